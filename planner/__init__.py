@@ -1,0 +1,1 @@
+"""Property-based planning of key-element sequences (the first stage of propcomm)."""

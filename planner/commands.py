@@ -1,0 +1,3 @@
+"""Command-line commands contributed by the planner."""
+
+commands: list = []

@@ -1,0 +1,22 @@
+"""Session-wide test settings shared by every package's tests."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+
+@pytest.fixture(autouse=True)
+def _isolated_instance(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
+    """Point PROPCOMM_INSTANCE at a temporary folder so tests never touch ./instance."""
+    inst = tmp_path / "instance"
+    monkeypatch.setenv("PROPCOMM_INSTANCE", str(inst))
+    yield inst
+
+
+def postgres_url() -> str | None:
+    """Return the throwaway PostgreSQL URL CI provides, if any."""
+    return os.environ.get("PROPCOMM_TEST_DATABASE_URL")
