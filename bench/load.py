@@ -1,0 +1,423 @@
+"""Load-test the production server with simulated participants on PostgreSQL and SQLite.
+
+Loopback only. For each database this starts a throwaway server (`propcomm serve
+--workers N`), creates one rating study per load level from a generated tiny manifest,
+and ramps N participants: arrivals spread over a few seconds, each one answering a trial
+every 2 s (jittered) through a whole session. It prints throughput, p50/p95/p99 of trial
+submission and errors per level, searches for the largest N holding p99 <= 100 ms with no
+errors, and checks afterwards that every acknowledged answer is stored exactly once.
+
+    .venv/bin/python bench/load.py                 # both databases, default levels
+    .venv/bin/python bench/load.py --db sqlite --levels 50,100 --workers 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import hashlib
+import json
+import os
+import random
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections import Counter
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+import pandas as pd
+
+ROOT = Path(__file__).resolve().parent.parent
+PROPCOMM = str(Path(sys.executable).with_name("propcomm"))
+P99_LIMIT_MS = 100.0
+PG_PORT = 55433
+PG_DIR = "/tmp/propcomm-pg-bench"
+
+
+@dataclass
+class LevelResult:
+    """What one load level measured."""
+
+    participants: int
+    submit_ms: list[float] = field(default_factory=list)
+    requests: int = 0
+    errors: Counter[str] = field(default_factory=Counter)
+    acknowledged: dict[str, int] = field(default_factory=dict)
+    finished: int = 0
+    wall_s: float = 0.0
+    stored_ok: bool | None = None
+    storage_note: str = ""
+
+    def percentile(self, q: float) -> float:
+        """Return the q-th percentile of trial-submission latency in ms."""
+        if len(self.submit_ms) < 2:
+            return self.submit_ms[0] if self.submit_ms else float("nan")
+        return statistics.quantiles(self.submit_ms, n=100, method="inclusive")[int(q) - 1]
+
+    @property
+    def error_count(self) -> int:
+        """Return the number of failed requests."""
+        return sum(self.errors.values())
+
+    @property
+    def held(self) -> bool:
+        """Return whether this level met the target (p99, no errors, storage exact)."""
+        return (
+            self.error_count == 0
+            and self.percentile(99) <= P99_LIMIT_MS
+            and self.stored_ok is not False
+        )
+
+    def line(self) -> str:
+        """Return the one-line report of this level."""
+        rps = self.requests / self.wall_s if self.wall_s else 0.0
+        return (
+            f"N={self.participants:4d}  {rps:6.1f} req/s  "
+            f"{len(self.submit_ms) / self.wall_s if self.wall_s else 0:6.1f} answers/s  "
+            f"submit p50={self.percentile(50):6.1f} p95={self.percentile(95):6.1f} "
+            f"p99={self.percentile(99):6.1f} ms  errors={self.error_count}"
+            f"{' ' + dict(self.errors).__repr__() if self.errors else ''}  "
+            f"finished={self.finished}/{self.participants}  "
+            f"stored-once={'yes' if self.stored_ok else 'NO' if self.stored_ok is False else '?'}"
+            f"{' (' + self.storage_note + ')' if self.storage_note else ''}"
+        )
+
+
+def free_port() -> int:
+    """Return a free TCP port on loopback."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def write_tiny_manifest(folder: Path, n_clips: int) -> Path:
+    """Write a rating-set manifest of n_clips tiny placeholder clips and return its path."""
+    folder.mkdir(parents=True, exist_ok=True)
+    properties = ["hot", "cold", "heavy", "light", "slippery", "sticky", "fragile", "smelly"]
+    clips = []
+    for i in range(n_clips):
+        prop = properties[i % len(properties)]
+        reps = 1 + (i // len(properties)) % 4
+        clip_id = f"rating-{prop}-fan-r{reps}"
+        body = f"placeholder clip {clip_id}".encode()
+        (folder / f"{clip_id}.mp4").write_bytes(body)
+        (folder / f"{clip_id}.png").write_bytes(b"\x89PNG placeholder")
+        clips.append(
+            {
+                "id": clip_id,
+                "kind": "rating",
+                "property": prop,
+                "element": "fan",
+                "repetitions": reps,
+                "time_ratio": None,
+                "plan": None,
+                "duration_s": 1.0,
+                "width": 160,
+                "height": 90,
+                "fps": 10,
+                "sha256": hashlib.sha256(body).hexdigest(),
+                "path": f"{clip_id}.mp4",
+                "poster": f"{clip_id}.png",
+            }
+        )
+    manifest = folder / "manifest.json"
+    manifest.write_text(
+        json.dumps(
+            {
+                "schema_version": 1,
+                "kind": "propcomm.clip-manifest",
+                "set": "rating",
+                "created": "2026-01-01T00:00:00+00:00",
+                "clips": clips,
+            },
+            indent=1,
+        )
+    )
+    return manifest
+
+
+def propcomm(env: dict[str, str], *args: str, stdin: str | None = None) -> str:
+    """Run one propcomm command, failing loudly with its output, and return its stdout."""
+    done = subprocess.run(
+        [PROPCOMM, *args], env=env, input=stdin, capture_output=True, text=True, cwd=ROOT
+    )
+    if done.returncode:
+        raise SystemExit(f"propcomm {' '.join(args)} failed:\n{done.stdout}\n{done.stderr}")
+    return done.stdout
+
+
+@contextlib.contextmanager
+def postgres_server() -> Iterator[str]:
+    """Start a throwaway PostgreSQL on loopback for the bench and stop it afterwards."""
+    env = {**os.environ, "PROPCOMM_PG_DIR": PG_DIR}
+    out = subprocess.run(
+        ["bash", str(ROOT / ".ci" / "postgres.sh"), "start", str(PG_PORT)],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    url = out.strip().split("=", 1)[1]
+    try:
+        yield url
+    finally:
+        subprocess.run(
+            ["bash", str(ROOT / ".ci" / "postgres.sh"), "stop"],
+            env=env,
+            capture_output=True,
+            check=False,
+        )
+
+
+@contextlib.contextmanager
+def app_server(env: dict[str, str], workers: int) -> Iterator[str]:
+    """Serve the app with the production server in its own process group; yield its URL."""
+    port = free_port()
+    log = open(Path(env["PROPCOMM_INSTANCE"]) / f"serve-{port}.log", "w")  # noqa: SIM115
+    proc = subprocess.Popen(
+        [PROPCOMM, "serve", "--host", "127.0.0.1", "--port", str(port), "--workers", str(workers)],
+        env=env,
+        cwd=ROOT,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            if proc.poll() is not None:
+                raise SystemExit(f"server exited early; see {log.name}")
+            with contextlib.suppress(httpx.HTTPError):
+                if httpx.get(f"{url}/api/v1/openapi.json", timeout=2).status_code == 200:
+                    break
+            if time.monotonic() > deadline:
+                raise SystemExit(f"server did not answer within 60 s; see {log.name}")
+            time.sleep(0.2)
+        yield url
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        log.close()
+
+
+async def participant(
+    client: httpx.AsyncClient,
+    slug: str,
+    number: int,
+    start_at: float,
+    pace_s: float,
+    result: LevelResult,
+    rng: random.Random,
+) -> None:
+    """Walk one simulated participant through a whole session, recording what was acknowledged."""
+    await asyncio.sleep(max(0.0, start_at - time.monotonic()))
+    # Each simulated participant looks like its own client behind the reverse proxy.
+    headers = {
+        "X-Forwarded-For": f"10.{number // 65536 % 256}.{number // 256 % 256}.{number % 256}"
+    }
+
+    async def call(
+        method: str, path: str, body: Mapping[str, object] | None = None
+    ) -> httpx.Response | None:
+        result.requests += 1
+        try:
+            response = await client.request(method, path, json=body, headers=headers)
+        except httpx.HTTPError as exc:
+            result.errors[type(exc).__name__] += 1
+            return None
+        if response.status_code >= 400:
+            result.errors[f"{method} {path.split('/')[-1]} {response.status_code}"] += 1
+            return None
+        return response
+
+    joined = await call(
+        "POST", f"/api/v1/studies/{slug}/participants", {"external_id": f"load-{number}"}
+    )
+    if joined is None:
+        return
+    token = joined.json()["token"]
+    base = f"/api/v1/participants/{token}"
+    result.acknowledged[token] = 0
+    if await call("POST", f"{base}/consent", {"agree": True}) is None:
+        return
+    if (
+        await call(
+            "POST",
+            f"{base}/demographics",
+            {"age": 30 + number % 40, "gender": "female" if number % 2 else "male"},
+        )
+        is None
+    ):
+        return
+    while True:
+        trial = await call("GET", f"{base}/trials/next")
+        if trial is None:
+            return
+        shown = trial.json()
+        if shown.get("done"):
+            break
+        await asyncio.sleep(pace_s * rng.uniform(0.75, 1.25))
+        answer = {
+            "rating": rng.randint(-3, 3),
+            "watched_fraction": 1.0,
+            "rt_ms": int(pace_s * 1000),
+        }
+        t0 = time.perf_counter()
+        stored = await call("POST", f"{base}/trials/{shown['index']}", answer)
+        result.submit_ms.append((time.perf_counter() - t0) * 1000)
+        if stored is None:
+            return
+        result.acknowledged[token] += 1
+    if await call("POST", f"{base}/post", {"comments": "load test"}) is not None:
+        result.finished += 1
+
+
+async def run_level(
+    url: str, slug: str, n: int, ramp_s: float, pace_s: float, seed: int
+) -> LevelResult:
+    """Drive n participants against one study and return what they measured."""
+    result = LevelResult(participants=n)
+    rng = random.Random(seed)
+    limits = httpx.Limits(max_connections=n, max_keepalive_connections=n)
+    async with httpx.AsyncClient(base_url=url, limits=limits, timeout=30) as client:
+        start = time.monotonic() + 0.5
+        t0 = time.perf_counter()
+        await asyncio.gather(
+            *(
+                participant(
+                    client,
+                    slug,
+                    i,
+                    start + ramp_s * i / n,
+                    pace_s,
+                    result,
+                    random.Random(rng.random()),
+                )
+                for i in range(n)
+            )
+        )
+        result.wall_s = time.perf_counter() - t0
+    return result
+
+
+def verify_stored(env: dict[str, str], url: str, slug: str, result: LevelResult, out: Path) -> None:
+    """Check every acknowledged answer is stored exactly once, from the export and the API."""
+    propcomm(env, "study", "export", "--slug", slug, "--out", str(out))
+    ratings = pd.read_csv(out / "ratings.csv")
+    duplicates = int(ratings.duplicated(["participant", "trial_index"]).sum())
+    stored_counts = sorted(ratings.groupby("participant").size().tolist())
+    acked_counts = sorted(c for c in result.acknowledged.values() if c)
+    mismatched = 0
+    with httpx.Client(base_url=url, timeout=30) as client:
+        for token, count in result.acknowledged.items():
+            if client.get(f"/api/v1/participants/{token}").json()["next_index"] != count:
+                mismatched += 1
+    acked = sum(result.acknowledged.values())
+    result.stored_ok = (
+        duplicates == 0
+        and len(ratings) == acked
+        and stored_counts == acked_counts
+        and mismatched == 0
+    )
+    result.storage_note = (
+        f"{len(ratings)} rows for {acked} acknowledged, {duplicates} duplicates, "
+        f"{mismatched} resume mismatches"
+    )
+
+
+def bench_database(
+    name: str, database_url: str | None, args: argparse.Namespace
+) -> list[LevelResult]:
+    """Run the level search on one database and print one line per level plus a summary."""
+    with tempfile.TemporaryDirectory(prefix=f"propcomm-load-{name}-") as tmp:
+        env = {**os.environ, "PROPCOMM_INSTANCE": str(Path(tmp) / "instance")}
+        if database_url:
+            env["DATABASE_URL"] = database_url
+        else:
+            env.pop("DATABASE_URL", None)
+        Path(env["PROPCOMM_INSTANCE"]).mkdir()
+        manifest = write_tiny_manifest(Path(tmp) / "clips", args.trials)
+        propcomm(env, "db", "upgrade")
+        levels = [int(x) for x in args.levels.split(",")]
+        slugs = {n: f"load-{name}-{n}" for n in levels}
+        for slug in slugs.values():
+            propcomm(
+                env, "study", "create", "--kind", "rating", "--slug", slug, "--clips", str(manifest)
+            )
+        results: list[LevelResult] = []
+        started = time.monotonic()
+        with app_server(env, args.workers) as url:
+            for n in levels:
+                if time.monotonic() - started > args.budget_s:
+                    print(
+                        f"  [{name}] time budget {args.budget_s:.0f} s used; stopping before N={n}"
+                    )
+                    break
+                result = asyncio.run(
+                    run_level(url, slugs[n], n, args.ramp_s, args.pace_s, args.seed)
+                )
+                verify_stored(env, url, slugs[n], result, Path(tmp) / f"export-{n}")
+                results.append(result)
+                print(f"  [{name}] {result.line()}", flush=True)
+                if not result.held:
+                    break
+        best = max((r.participants for r in results if r.held), default=0)
+        last = next((r for r in results if r.participants == best), None)
+        summary = (
+            f"{name}: largest N at p99 <= {P99_LIMIT_MS:.0f} ms with 0 errors = {best}"
+            + (
+                f" (p99 {last.percentile(99):.1f} ms, "
+                f"{len(last.submit_ms) / last.wall_s:.1f} answers/s)"
+                if last
+                else ""
+            )
+            + f"; {args.workers} workers, pace {args.pace_s:g} s, {args.trials} trials/session"
+        )
+        print(summary, flush=True)
+        return results
+
+
+def main() -> None:
+    """Parse options and run the bench on the chosen databases."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--db", choices=["both", "postgres", "sqlite"], default="both")
+    parser.add_argument(
+        "--levels",
+        default="100,200,350,500,700",
+        help="participant counts to try, ascending (stops at the first miss)",
+    )
+    parser.add_argument("--workers", type=int, default=2 * (os.cpu_count() or 1) + 1)
+    parser.add_argument("--trials", type=int, default=8, help="clips (trials) per session")
+    parser.add_argument("--pace-s", type=float, default=2.0, help="seconds between answers")
+    parser.add_argument("--ramp-s", type=float, default=5.0, help="arrivals spread over this")
+    parser.add_argument(
+        "--budget-s",
+        type=float,
+        default=150.0,
+        help="per database: start no new level after this many seconds",
+    )
+    parser.add_argument("--seed", type=int, default=6)
+    args = parser.parse_args()
+    if args.db in ("both", "postgres"):
+        with postgres_server() as url:
+            bench_database("postgresql", url, args)
+    if args.db in ("both", "sqlite"):
+        bench_database("sqlite", None, args)
+
+
+if __name__ == "__main__":
+    main()
