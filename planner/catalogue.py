@@ -1,0 +1,247 @@
+"""Load the motion catalogue: key elements, hold states, sub-goals and transitions."""
+
+from __future__ import annotations
+
+import difflib
+import json
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+from planner.instance import DATA_DIR
+
+CATALOGUE_PATH = DATA_DIR / "catalogue.json"
+SCHEMA_VERSION = 1
+KIND = "propcomm.catalogue"
+STAGES = ("prepare", "grasp", "handle", "transport")
+#: The hold a sequence starts from: the object rests on the table.
+INITIAL_HOLD = "none"
+SAME = "same"
+DEFAULT_SEQUENCE = ("grasp from middle", "move")
+
+
+class CatalogueError(ValueError):
+    """A catalogue file is malformed or a name does not resolve."""
+
+
+def did_you_mean(name: str, valid: Iterable[str]) -> str:
+    """Return a hint listing the valid names and the closest matches to `name`."""
+    names = sorted(set(valid))
+    close = difflib.get_close_matches(name, names, n=3, cutoff=0.5)
+    hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
+    return f"{hint} Valid names: {', '.join(names)}."
+
+
+@dataclass(frozen=True)
+class Subgoals:
+    """Names of the sub-goal poses of a motion; `cycle` runs once per repetition."""
+
+    enter: tuple[str, ...]
+    cycle: tuple[str, ...]
+    exit: tuple[str, ...]
+
+    def expand(self, repetitions: int) -> tuple[tuple[str, str, int | None], ...]:
+        """Return (name, phase, repetition) for every pose, in execution order."""
+        poses: list[tuple[str, str, int | None]] = [(n, "enter", None) for n in self.enter]
+        for k in range(1, repetitions + 1):
+            poses.extend((n, "cycle", k) for n in self.cycle)
+        poses.extend((n, "exit", None) for n in self.exit)
+        return tuple(poses)
+
+
+@dataclass(frozen=True)
+class Motion:
+    """One physical key element the robot can execute."""
+
+    id: str
+    name: str
+    stage: str
+    repeatable: bool
+    default: bool
+    description: str
+    hold_in: tuple[str, ...]
+    hold_out: str
+    subgoals: Subgoals
+
+    @property
+    def max_repetitions(self) -> int:
+        """Return how many repetitions the motion allows (1 for unrepeatable ones)."""
+        return 4 if self.repeatable else 1
+
+    def leaves(self, hold: str) -> str:
+        """Return the hold state the motion leaves when started from `hold`."""
+        return hold if self.hold_out == SAME else self.hold_out
+
+
+@dataclass(frozen=True)
+class Transition:
+    """A regrasp that changes one held state into another."""
+
+    id: str
+    from_hold: str
+    to_hold: str
+
+
+@dataclass(frozen=True)
+class Catalogue:
+    """The robot's key elements and regrasp transitions."""
+
+    path: Path
+    robot: str
+    hold_states: Mapping[str, str]
+    stages: tuple[str, ...]
+    max_repetitions: int
+    default_sequence: tuple[str, ...]
+    motions: tuple[Motion, ...]
+    transitions: tuple[Transition, ...]
+
+    def motion(self, name_or_id: str) -> Motion:
+        """Return the motion with this Table II name or snake_case id."""
+        for m in self.motions:
+            if name_or_id in (m.name, m.id):
+                return m
+        raise CatalogueError(
+            f"Unknown key element {name_or_id!r} in {self.path}."
+            + did_you_mean(name_or_id, [m.name for m in self.motions])
+        )
+
+    def transition(self, from_hold: str, to_hold: str) -> Transition:
+        """Return the regrasp from one hold state to another."""
+        for t in self.transitions:
+            if (t.from_hold, t.to_hold) == (from_hold, to_hold):
+                return t
+        valid = [f"{t.from_hold}->{t.to_hold}" for t in self.transitions]
+        raise CatalogueError(
+            f"No transition {from_hold}->{to_hold} in {self.path}."
+            + did_you_mean(f"{from_hold}->{to_hold}", valid)
+        )
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Return every motion's Table II name."""
+        return tuple(m.name for m in self.motions)
+
+
+class _Reader:
+    """Check fields of a JSON object and name file, row and field on failure."""
+
+    def __init__(self, path: Path, where: str, obj: Any) -> None:
+        self.path, self.where, self.obj = path, where, obj
+        if not isinstance(obj, dict):
+            self.fail(None, f"must be an object, got {type(obj).__name__}")
+
+    def fail(self, field: str | None, message: str) -> None:
+        """Raise a CatalogueError naming file, row and field."""
+        at = f"{self.where}, field {field!r}" if field else self.where
+        raise CatalogueError(f"{self.path}: {at}: {message}")
+
+    def get(self, field: str, kind: type | tuple[type, ...]) -> Any:
+        """Return a required field, checking its JSON type."""
+        if field not in self.obj:
+            self.fail(field, "missing")
+        value = self.obj[field]
+        # bool is an int in Python, but a JSON boolean is never a valid number here.
+        if not isinstance(value, kind) or (isinstance(value, bool) and kind in (int, float)):
+            name = kind.__name__ if isinstance(kind, type) else "/".join(k.__name__ for k in kind)
+            self.fail(field, f"must be {name}, got {json.dumps(value)}")
+        return value
+
+    def names(self, field: str, valid: Iterable[str] | None = None) -> tuple[str, ...]:
+        """Return a list field of strings, each one of `valid` if given."""
+        values = self.get(field, list)
+        allowed = None if valid is None else set(valid)
+        for v in values:
+            if not isinstance(v, str):
+                self.fail(field, f"entries must be strings, got {json.dumps(v)}")
+            if allowed is not None and v not in allowed:
+                self.fail(field, f"unknown name {v!r}." + did_you_mean(v, allowed))
+        return tuple(values)
+
+
+def read_json(path: Path, kind: str, error: type[ValueError]) -> dict[str, Any]:
+    """Read a schema-versioned JSON object of the given kind."""
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise error(f"{path}: file not found") from None
+    except json.JSONDecodeError as exc:
+        raise error(f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}): "
+                    f"{exc.msg}") from None
+    if not isinstance(data, dict):
+        raise error(f"{path}: must hold a JSON object, got {type(data).__name__}")
+    if data.get("kind") != kind:
+        raise error(f"{path}: field 'kind' must be {kind!r}, got {data.get('kind')!r}")
+    if data.get("schema_version") != SCHEMA_VERSION:
+        raise error(f"{path}: field 'schema_version' must be {SCHEMA_VERSION}, "
+                    f"got {data.get('schema_version')!r}")
+    return data
+
+
+def _motion(path: Path, index: int, raw: Any, holds: Mapping[str, str],
+            stages: tuple[str, ...]) -> Motion:
+    """Parse and check one motion entry."""
+    r = _Reader(path, f"motions[{index}]", raw)
+    name = r.get("name", str)
+    r.where = f"motions[{index}] ({name})"
+    stage = r.get("stage", str)
+    if stage not in stages:
+        r.fail("stage", f"unknown stage {stage!r}." + did_you_mean(stage, stages))
+    hold_in = r.names("hold_in", holds)
+    if not hold_in:
+        r.fail("hold_in", "must name at least one hold state")
+    hold_out = r.get("hold_out", str)
+    if hold_out != SAME and hold_out not in holds:
+        r.fail("hold_out", f"unknown hold state {hold_out!r}."
+               + did_you_mean(hold_out, [*holds, SAME]))
+    sg = _Reader(path, f"{r.where}, field 'subgoals'", r.get("subgoals", dict))
+    subgoals = Subgoals(sg.names("enter"), sg.names("cycle"), sg.names("exit"))
+    repeatable = r.get("repeatable", bool)
+    if repeatable and not subgoals.cycle:
+        r.fail("subgoals", "a repeatable motion needs a non-empty 'cycle'")
+    return Motion(
+        id=r.get("id", str), name=name, stage=stage, repeatable=repeatable,
+        default=r.get("default", bool), description=r.get("description", str),
+        hold_in=hold_in, hold_out=hold_out, subgoals=subgoals,
+    )
+
+
+def load_catalogue(path: Path | str | None = None) -> Catalogue:
+    """Load and check the catalogue (the packaged one by default)."""
+    path = Path(path) if path is not None else CATALOGUE_PATH
+    data = read_json(path, KIND, CatalogueError)
+    top = _Reader(path, "top level", data)
+    holds = top.get("hold_states", dict)
+    stages = top.names("stages")
+    if stages != STAGES:
+        top.fail("stages", f"must be {list(STAGES)}, got {list(stages)}")
+    max_reps = top.get("max_repetitions", int)
+    if max_reps != 4:
+        top.fail("max_repetitions", f"must be 4, got {max_reps}")
+    motions = tuple(_motion(path, i, m, holds, stages)
+                    for i, m in enumerate(top.get("motions", list)))
+    for field in ("id", "name"):
+        seen: set[str] = set()
+        for i, m in enumerate(motions):
+            value = getattr(m, field)
+            if value in seen:
+                raise CatalogueError(f"{path}: motions[{i}], field {field!r}: "
+                                     f"duplicate {value!r}")
+            seen.add(value)
+    by_name = {m.name for m in motions}
+    default_sequence = top.names("default_sequence", by_name)
+    transitions = []
+    for i, raw in enumerate(top.get("transitions", list)):
+        r = _Reader(path, f"transitions[{i}]", raw)
+        src, dst = r.get("from", str), r.get("to", str)
+        for field, hold in (("from", src), ("to", dst)):
+            if hold not in holds or hold == INITIAL_HOLD:
+                r.fail(field, f"must be a held state, got {hold!r}."
+                       + did_you_mean(hold, [h for h in holds if h != INITIAL_HOLD]))
+        transitions.append(Transition(id=r.get("id", str), from_hold=src, to_hold=dst))
+    return Catalogue(
+        path=path, robot=str(data.get("robot", "")),
+        hold_states=MappingProxyType(dict(holds)), stages=stages, max_repetitions=max_reps,
+        default_sequence=default_sequence, motions=motions, transitions=tuple(transitions),
+    )

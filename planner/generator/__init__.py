@@ -1,0 +1,142 @@
+"""Generate the highest-utility executable key-element sequence for a property."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+from planner.catalogue import SAME, Catalogue, Motion, load_catalogue
+from planner.generator import dfs, exact
+from planner.generator.problem import (
+    SCALE,
+    Candidate,
+    Problem,
+    Solution,
+    compile_problem,
+    limit_units,
+)
+from planner.plan import (
+    DEFAULT_GOAL_POSE,
+    DEFAULT_INITIAL_POSE,
+    TRANSITION,
+    Plan,
+    PlanElement,
+    Subgoal,
+)
+from planner.timings import Timings, load_timings
+from planner.utilities import UtilityTable, load_utilities
+
+ALGORITHMS = ("exact", "dfs")
+
+__all__ = ["ALGORITHMS", "PlanningError", "build_problem", "plan_sequence", "solve"]
+
+
+class PlanningError(ValueError):
+    """No plan can be made for the request; the message says why."""
+
+
+def build_problem(property: str, catalogue: Catalogue, timings: Timings,
+                  utilities: UtilityTable) -> Problem:
+    """Return the abstract problem: the property's candidates and the transitions."""
+    timings.check(catalogue)
+    rows = utilities.elements(property)
+    candidates = []
+    for m in catalogue.motions:
+        if m.name not in rows:
+            continue
+        candidates.append(Candidate(
+            name=m.name, stage=m.stage, hold_in=m.hold_in, hold_out=m.hold_out,
+            durations=timings.motions[m.name], utilities=rows[m.name]))
+    transitions = tuple((t.from_hold, t.to_hold, timings.transition(t.from_hold, t.to_hold))
+                        for t in catalogue.transitions)
+    return Problem(tuple(candidates), transitions)
+
+
+def solve(problem: Problem, limit_s: float, algorithm: str = "exact") -> Solution | None:
+    """Return the best sequence of `problem` fitting `limit_s` seconds, or None."""
+    limit = limit_units(limit_s)
+    if algorithm == "exact":
+        return exact.solve(problem, limit)
+    if algorithm == "dfs":
+        return dfs.solve(compile_problem(problem), limit)
+    raise PlanningError(f"Unknown algorithm {algorithm!r}; choose one of {list(ALGORITHMS)}")
+
+
+def _subgoals(motion: Motion, repetitions: int) -> tuple[Subgoal, ...]:
+    """Return a motion's sub-goal poses; transport poses are relative to the goal."""
+    frame = "goal" if motion.stage == "transport" else "object"
+    return tuple(Subgoal(name, frame, phase, rep)
+                 for name, phase, rep in motion.subgoals.expand(repetitions))
+
+
+def _elements(solution: Solution, catalogue: Catalogue, timings: Timings,
+              utilities: UtilityTable, property: str) -> tuple[PlanElement, ...]:
+    """Expand chosen key elements into plan elements with transitions inserted."""
+    problem_links = {(t.from_hold, t.to_hold): t for t in catalogue.transitions}
+    hold = "none"
+    out: list[PlanElement] = []
+    for name, reps in solution.steps:
+        m = catalogue.motion(name)
+        if hold not in m.hold_in:
+            # Same rule as the search: cheapest accepted target, then its name.
+            options = sorted((timings.transition(hold, t), t) for t in m.hold_in
+                             if (hold, t) in problem_links)
+            target = options[0][1]
+            t = problem_links[(hold, target)]
+            out.append(PlanElement(
+                element=t.id, motion=t.id, stage=TRANSITION, repetitions=1,
+                utility=0.0, duration_s=options[0][0], hold_in=hold, hold_out=target,
+                subgoals=(Subgoal(t.id, "object", "enter", None),)))
+            hold = target
+        after = hold if m.hold_out == SAME else m.hold_out
+        out.append(PlanElement(
+            element=m.name, motion=m.id, stage=m.stage, repetitions=reps,
+            utility=utilities.utility(property, m.name, reps),
+            duration_s=timings.duration(m.name, reps), hold_in=hold, hold_out=after,
+            subgoals=_subgoals(m, reps)))
+        hold = after
+    return tuple(out)
+
+
+def plan_sequence(property: str, time_ratio: float, *, algorithm: str = "exact",
+                  catalogue: Catalogue | None = None, timings: Timings | None = None,
+                  utilities: UtilityTable | None = None,
+                  initial_pose: Sequence[float] | None = None,
+                  goal_pose: Sequence[float] | None = None) -> Plan:
+    """Return the highest-utility executable plan for `property` at `time_ratio`."""
+    if algorithm not in ALGORITHMS:
+        raise PlanningError(f"Unknown algorithm {algorithm!r}; choose one of {list(ALGORITHMS)}")
+    if not (isinstance(time_ratio, int | float) and math.isfinite(time_ratio)) or time_ratio < 1:
+        raise PlanningError(f"Time ratio must be a number >= 1 (1 = the default sequence's "
+                            f"duration), got {time_ratio!r}")
+    catalogue = catalogue or load_catalogue()
+    timings = timings or load_timings()
+    utilities = utilities or load_utilities(catalogue=catalogue)
+    poses = []
+    for label, pose, default in (("initial_pose", initial_pose, DEFAULT_INITIAL_POSE),
+                                 ("goal_pose", goal_pose, DEFAULT_GOAL_POSE)):
+        values = tuple(float(v) for v in (pose if pose is not None else default))
+        if len(values) != 7 or not all(math.isfinite(v) for v in values):
+            raise PlanningError(f"{label} must be 7 finite numbers (x y z qx qy qz qw), "
+                                f"got {list(values)}")
+        poses.append(values)
+    problem = build_problem(property, catalogue, timings, utilities)
+    default_s = timings.default_duration(catalogue.default_sequence)
+    limit_s = float(time_ratio) * default_s
+    solution = solve(problem, limit_s, algorithm)
+    if solution is None:
+        shortest = exact.shortest(problem)
+        if shortest is None:
+            raise PlanningError(f"No executable sequence exists for {property!r}: check the "
+                                f"catalogue's hold states and transitions")
+        raise PlanningError(
+            f"Nothing fits for {property!r} at ratio {time_ratio}: the limit is "
+            f"{limit_s:.3f} s, the shortest executable sequence takes "
+            f"{shortest / SCALE:.3f} s")
+    elements = _elements(solution, catalogue, timings, utilities, property)
+    return Plan(
+        property=property, time_ratio=float(time_ratio), time_limit_s=limit_s,
+        duration_s=math.fsum(e.duration_s for e in elements),
+        utility=math.fsum(e.utility for e in elements), algorithm=algorithm,
+        utilities_source=utilities.source_label, timings_status=timings.status,
+        initial_pose=poses[0], goal_pose=poses[1], elements=elements)

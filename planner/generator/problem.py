@@ -1,0 +1,146 @@
+"""The abstract planning problem both algorithms solve, and how sequences are scored.
+
+A sequence is: any prepare candidates (each at most once, any order), exactly one grasp
+candidate, any handle candidates (each at most once), exactly one transport candidate.
+Where the hold left by one element is not in the next one's `hold_in`, the cheapest
+transition from that hold to an accepted one is inserted (ties: target hold name); if none
+exists the sequence is not executable.
+
+Ties between sequences of equal utility are broken, in this order, by: shorter duration,
+fewer key elements, then the tuple of key-element names in execution order compared
+lexicographically, then the tuple of repetition counts.  Utilities and durations are
+compared as integers in units of 1e-9 so that ties are exact whatever the summation order.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from planner.catalogue import INITIAL_HOLD, SAME, STAGES
+
+#: Utilities and seconds are compared in these integer units (1e-9).
+SCALE = 1_000_000_000
+#: Set stages allow any subset in any order; the others take exactly one candidate.
+SET_STAGES = frozenset({"prepare", "handle"})
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A key element the sequence may use, with durations and utilities per repetition."""
+
+    name: str
+    stage: str
+    hold_in: tuple[str, ...]
+    hold_out: str
+    durations: tuple[float, ...]
+    utilities: tuple[float | None, ...]
+
+
+@dataclass(frozen=True)
+class Problem:
+    """Candidates and transition durations; the same for every time limit."""
+
+    candidates: tuple[Candidate, ...]
+    transitions: tuple[tuple[str, str, float], ...]
+    initial_hold: str = INITIAL_HOLD
+
+
+@dataclass(frozen=True)
+class Solution:
+    """A chosen sequence of (key element, repetitions) in execution order."""
+
+    steps: tuple[tuple[str, int], ...]
+    utility: int
+    duration: int
+
+
+@dataclass(frozen=True)
+class Option:
+    """One candidate at one repetition count, in integer units."""
+
+    repetitions: int
+    utility: int
+    duration: int
+
+
+@dataclass(frozen=True)
+class Compiled:
+    """A problem indexed for fast search: candidates per stage and hold connections."""
+
+    names: tuple[str, ...]
+    stages: tuple[tuple[int, ...], ...]
+    options: tuple[tuple[Option, ...], ...]
+    #: connect[hold][candidate] = (transition cost, hold the candidate starts in) or None.
+    connect: dict[str, tuple[tuple[int, str] | None, ...]]
+    #: leave[candidate] = hold out, or SAME.
+    leave: tuple[str, ...]
+    initial_hold: str
+
+
+def units(value: float) -> int:
+    """Return `value` in integer units of 1e-9."""
+    return round(value * SCALE)
+
+
+def limit_units(limit_s: float) -> int:
+    """Return the time limit in units, with the 1e-9 s tolerance."""
+    return units(limit_s) + 1
+
+
+def compile_problem(problem: Problem) -> Compiled:
+    """Index a problem: options per candidate, candidates per stage, hold connections."""
+    cands = problem.candidates
+    options = []
+    for c in cands:
+        opts = tuple(Option(k + 1, units(u), units(c.durations[k]))
+                     for k, u in enumerate(c.utilities)
+                     if u is not None and k < len(c.durations))
+        options.append(opts)
+    stages = tuple(tuple(i for i, c in enumerate(cands) if c.stage == s and options[i])
+                   for s in STAGES)
+    holds = {problem.initial_hold}
+    for c in cands:
+        holds.update(c.hold_in)
+        if c.hold_out != SAME:
+            holds.add(c.hold_out)
+    for a, b, _ in problem.transitions:
+        holds.update((a, b))
+    cost = {(a, b): units(d) for a, b, d in problem.transitions}
+    connect: dict[str, tuple[tuple[int, str] | None, ...]] = {}
+    for h in holds:
+        row: list[tuple[int, str] | None] = []
+        for c in cands:
+            if h in c.hold_in:
+                row.append((0, h))
+                continue
+            reachable = sorted((cost[(h, t)], t) for t in c.hold_in if (h, t) in cost)
+            row.append(reachable[0] if reachable else None)
+        connect[h] = tuple(row)
+    return Compiled(names=tuple(c.name for c in cands), stages=stages,
+                    options=tuple(options), connect=connect,
+                    leave=tuple(c.hold_out for c in cands), initial_hold=problem.initial_hold)
+
+
+def is_set_stage(index: int) -> bool:
+    """Return whether stage `index` allows any subset rather than exactly one."""
+    return STAGES[index] in SET_STAGES
+
+
+def evaluate(problem: Problem, steps: Sequence[tuple[str, int]]) -> tuple[int, int] | None:
+    """Return (utility, duration) in units of an executable sequence, else None."""
+    cp = compile_problem(problem)
+    index = {n: i for i, n in enumerate(cp.names)}
+    hold, u, d = cp.initial_hold, 0, 0
+    for name, reps in steps:
+        i = index[name]
+        link = cp.connect.get(hold, ())[i] if hold in cp.connect else None
+        if link is None:
+            return None
+        cost, hold = link
+        opt = next((o for o in cp.options[i] if o.repetitions == reps), None)
+        if opt is None:
+            return None
+        u, d = u + opt.utility, d + cost + opt.duration
+        hold = hold if cp.leave[i] == SAME else cp.leave[i]
+    return u, d

@@ -1,0 +1,205 @@
+"""The plan format: an executable key-element sequence the simulator consumes."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from planner.catalogue import SCHEMA_VERSION, STAGES
+
+KIND = "propcomm.plan"
+TRANSITION = "transition"
+PLAN_STAGES = (*STAGES, TRANSITION)
+#: Box on the table in front of the robot and the handover spot, as x y z qx qy qz qw.
+DEFAULT_INITIAL_POSE = (0.65, 0.0, 0.8, 0.0, 0.0, 0.0, 1.0)
+DEFAULT_GOAL_POSE = (0.65, 0.45, 1.0, 0.0, 0.0, 0.0, 1.0)
+#: Rounding slack for the sums a plan states about its elements.
+_SUM_TOLERANCE = 1e-6
+
+
+class PlanFormatError(ValueError):
+    """A plan file or dict is malformed."""
+
+
+@dataclass(frozen=True)
+class Subgoal:
+    """One sub-goal pose reference: a named pose relative to a frame."""
+
+    name: str
+    frame: str
+    phase: str | None = None
+    repetition: int | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """Return the JSON form."""
+        return {"name": self.name, "frame": self.frame, "phase": self.phase,
+                "repetition": self.repetition}
+
+
+@dataclass(frozen=True)
+class PlanElement:
+    """One step of a plan: a key element at a repetition count, or a transition."""
+
+    element: str
+    motion: str
+    stage: str
+    repetitions: int
+    utility: float
+    duration_s: float
+    hold_in: str
+    hold_out: str
+    subgoals: tuple[Subgoal, ...]
+
+    def to_dict(self) -> dict[str, Any]:
+        """Return the JSON form."""
+        return {"element": self.element, "motion": self.motion, "stage": self.stage,
+                "repetitions": self.repetitions, "utility": self.utility,
+                "duration_s": self.duration_s, "hold_in": self.hold_in,
+                "hold_out": self.hold_out, "subgoals": [s.to_dict() for s in self.subgoals]}
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The highest-utility executable sequence for a property under a time limit."""
+
+    property: str
+    time_ratio: float
+    time_limit_s: float
+    duration_s: float
+    utility: float
+    algorithm: str
+    utilities_source: str
+    timings_status: str
+    initial_pose: tuple[float, ...]
+    goal_pose: tuple[float, ...]
+    elements: tuple[PlanElement, ...]
+
+    def key_elements(self) -> tuple[PlanElement, ...]:
+        """Return the elements that are not transitions."""
+        return tuple(e for e in self.elements if e.stage != TRANSITION)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Return the JSON form described in docs/formats.md."""
+        return {
+            "schema_version": SCHEMA_VERSION, "kind": KIND, "property": self.property,
+            "time_ratio": self.time_ratio, "time_limit_s": self.time_limit_s,
+            "duration_s": self.duration_s, "utility": self.utility,
+            "algorithm": self.algorithm, "utilities_source": self.utilities_source,
+            "timings_status": self.timings_status,
+            "object": {"initial_pose": list(self.initial_pose),
+                       "goal_pose": list(self.goal_pose)},
+            "elements": [e.to_dict() for e in self.elements],
+        }
+
+
+class _Fields:
+    """Read typed fields of one JSON object, naming source and location on failure."""
+
+    def __init__(self, source: str, where: str, obj: Any) -> None:
+        self.source, self.where, self.obj = source, where, obj
+        if not isinstance(obj, dict):
+            self.fail(None, f"must be an object, got {type(obj).__name__}")
+
+    def fail(self, field: str | None, message: str) -> None:
+        """Raise PlanFormatError naming source, location and field."""
+        at = f"{self.where}, field {field!r}" if field else self.where
+        raise PlanFormatError(f"{self.source}: {at}: {message}")
+
+    def get(self, field: str, kind: type | tuple[type, ...], optional: bool = False) -> Any:
+        """Return a field after checking its JSON type."""
+        if field not in self.obj or self.obj[field] is None:
+            if optional:
+                return None
+            self.fail(field, "missing")
+        value = self.obj[field]
+        numeric = kind is float or (isinstance(kind, tuple) and float in kind)
+        if numeric and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if not isinstance(value, kind) or (isinstance(value, bool) and kind is not bool):
+            self.fail(field, f"has the wrong type: {json.dumps(value)}")
+        if isinstance(value, float) and not math.isfinite(value):
+            self.fail(field, "must be finite")
+        return value
+
+    def pose(self, field: str) -> tuple[float, ...]:
+        """Return a 7-number pose (x y z qx qy qz qw)."""
+        value = self.get(field, list)
+        if len(value) != 7 or not all(
+                isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+            self.fail(field, "must be 7 numbers: x, y, z, qx, qy, qz, qw")
+        return tuple(float(v) for v in value)
+
+
+def _element(source: str, index: int, raw: Any) -> PlanElement:
+    """Parse one plan element."""
+    f = _Fields(source, f"elements[{index}]", raw)
+    stage = f.get("stage", str)
+    if stage not in PLAN_STAGES:
+        f.fail("stage", f"must be one of {list(PLAN_STAGES)}, got {stage!r}")
+    reps = f.get("repetitions", int)
+    if not 1 <= reps <= 4:
+        f.fail("repetitions", f"must be 1..4, got {reps}")
+    subgoals = []
+    for j, s in enumerate(f.get("subgoals", list)):
+        g = _Fields(source, f"elements[{index}].subgoals[{j}]", s)
+        subgoals.append(Subgoal(g.get("name", str), g.get("frame", str),
+                                g.get("phase", str, optional=True),
+                                g.get("repetition", int, optional=True)))
+    duration = f.get("duration_s", float)
+    if duration < 0:
+        f.fail("duration_s", f"must not be negative, got {duration}")
+    return PlanElement(
+        element=f.get("element", str), motion=f.get("motion", str), stage=stage,
+        repetitions=reps, utility=f.get("utility", float), duration_s=duration,
+        hold_in=f.get("hold_in", str), hold_out=f.get("hold_out", str),
+        subgoals=tuple(subgoals),
+    )
+
+
+def load_plan(path_or_dict: Path | str | dict[str, Any]) -> Plan:
+    """Load a plan from a JSON file or from its dict form, checking it fully."""
+    if isinstance(path_or_dict, dict):
+        source, data = "plan", path_or_dict
+    else:
+        source = str(path_or_dict)
+        try:
+            data = json.loads(Path(path_or_dict).read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise PlanFormatError(f"{source}: file not found") from None
+        except json.JSONDecodeError as exc:
+            raise PlanFormatError(f"{source}: not valid JSON (line {exc.lineno}): "
+                                  f"{exc.msg}") from None
+    top = _Fields(source, "top level", data)
+    if data.get("kind") != KIND:
+        top.fail("kind", f"must be {KIND!r}, got {data.get('kind')!r}")
+    if data.get("schema_version") != SCHEMA_VERSION:
+        top.fail("schema_version", f"must be {SCHEMA_VERSION}, "
+                 f"got {data.get('schema_version')!r}")
+    obj = _Fields(source, "object", top.get("object", dict))
+    elements = tuple(_element(source, i, e) for i, e in enumerate(top.get("elements", list)))
+    plan = Plan(
+        property=top.get("property", str), time_ratio=top.get("time_ratio", float),
+        time_limit_s=top.get("time_limit_s", float), duration_s=top.get("duration_s", float),
+        utility=top.get("utility", float), algorithm=top.get("algorithm", str),
+        utilities_source=top.get("utilities_source", str),
+        timings_status=top.get("timings_status", str),
+        initial_pose=obj.pose("initial_pose"), goal_pose=obj.pose("goal_pose"),
+        elements=elements,
+    )
+    total = math.fsum(e.duration_s for e in elements)
+    if abs(total - plan.duration_s) > _SUM_TOLERANCE:
+        top.fail("duration_s", f"is {plan.duration_s} but the elements sum to {total}")
+    utility = math.fsum(e.utility for e in elements)
+    if abs(utility - plan.utility) > _SUM_TOLERANCE:
+        top.fail("utility", f"is {plan.utility} but the elements sum to {utility}")
+    return plan
+
+
+def save_plan(plan: Plan, path: Path | str) -> Path:
+    """Write `plan` as JSON and return the path."""
+    path = Path(path)
+    path.write_text(json.dumps(plan.to_dict(), indent=2) + "\n", encoding="utf-8")
+    return path
