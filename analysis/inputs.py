@@ -1,0 +1,269 @@
+"""Load and validate the study's answers (CSV export or database) for the analyses."""
+
+from __future__ import annotations
+
+import difflib
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+
+from planner.catalogue import load_catalogue
+from planner.utilities import TABLE2_PATH, load_utilities
+
+#: The method's eight property categories (METHOD.md); extended by the planner's tables.
+METHOD_PROPERTIES: tuple[str, ...] = (
+    "hot", "cold", "heavy", "light", "slippery", "sticky", "fragile", "smelly",
+)
+
+RATING_COLUMNS: tuple[str, ...] = ("participant", "property", "element", "repetitions", "rating")
+RECOGNITION_COLUMNS: tuple[str, ...] = (
+    "participant", "time_ratio", "shown_property", "chosen_property",
+)
+#: How many offending rows an error message lists before summarising the rest.
+_MAX_LISTED = 10
+
+
+class InputError(ValueError):
+    """Raised when answers are malformed; the message names the file, rows and fields."""
+
+
+@dataclass(frozen=True)
+class Vocabulary:
+    """Valid property and element names, and which elements are repeatable."""
+
+    properties: tuple[str, ...]
+    elements: tuple[str, ...]
+    repeatable: frozenset[str]
+    max_repetitions: int
+
+
+def load_vocabulary() -> Vocabulary:
+    """Return the valid names from the planner's catalogue and published utility table."""
+    catalogue = load_catalogue()
+    properties = list(METHOD_PROPERTIES)
+    for name in load_utilities(TABLE2_PATH, catalogue).properties:
+        if name not in properties:
+            properties.append(name)
+    return Vocabulary(
+        properties=tuple(properties),
+        elements=tuple(m.name for m in catalogue.motions),
+        repeatable=frozenset(m.name for m in catalogue.motions if m.repeatable),
+        max_repetitions=int(catalogue.max_repetitions),
+    )
+
+
+def _line(index: int) -> int:
+    """Return the CSV line number of a data row (line 1 is the header)."""
+    return int(index) + 2
+
+
+def _positions(mask: pd.Series) -> list[int]:
+    """Return the row positions where a boolean mask is true."""
+    return [i for i, flag in enumerate(mask.tolist()) if flag]
+
+
+def _rows_message(source: str, what: str, problems: list[str]) -> str:
+    """Format one error listing the offending rows."""
+    listed = problems[:_MAX_LISTED]
+    more = len(problems) - len(listed)
+    tail = f"\n  ... and {more} more" if more > 0 else ""
+    return f"{source}: {what}:\n  " + "\n  ".join(listed) + tail
+
+
+def _suggest(name: str, valid: Iterable[str]) -> str:
+    """Return a did-you-mean hint for an unknown name."""
+    close = difflib.get_close_matches(name, list(valid), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _require_columns(df: pd.DataFrame, required: Iterable[str], source: str) -> None:
+    """Fail naming every required column the file lacks."""
+    missing = [c for c in required if c not in df.columns]
+    if missing:
+        raise InputError(
+            f"{source}: missing column(s) {', '.join(missing)}; "
+            f"found {', '.join(map(str, df.columns)) or 'none'}"
+        )
+
+
+def _check_names(
+    df: pd.DataFrame, column: str, valid: tuple[str, ...], source: str, errors: list[str]
+) -> None:
+    """Collect rows whose `column` is not one of `valid`."""
+    bad = [
+        f"line {_line(i)}: {column} {v!r} is unknown{_suggest(str(v), valid)}"
+        for i, v in enumerate(df[column].tolist())
+        if v not in valid
+    ]
+    if bad:
+        errors.append(_rows_message(source, f"unknown {column}; valid: {', '.join(valid)}", bad))
+
+
+def _integer_column(
+    df: pd.DataFrame, column: str, source: str, errors: list[str]
+) -> pd.Series:
+    """Parse a column of integers, collecting rows that are missing or not whole numbers."""
+    numeric = pd.to_numeric(df[column], errors="coerce")
+    bad_mask = numeric.isna() | (numeric.round() != numeric)
+    if bad_mask.any():
+        raw = df[column].tolist()
+        bad = [f"line {_line(i)}: {column} {raw[i]!r}" for i in _positions(bad_mask)]
+        errors.append(_rows_message(source, f"{column} must be an integer", bad))
+    return numeric
+
+
+def _check_duplicates(
+    df: pd.DataFrame, key: list[str], source: str, errors: list[str]
+) -> None:
+    """Collect rows answering the same clip twice for one participant."""
+    dup = df.duplicated(subset=key, keep=False)
+    if dup.any():
+        columns = {k: df[k].tolist() for k in key}
+        bad = [
+            f"line {_line(i)}: " + ", ".join(f"{k}={columns[k][i]}" for k in key)
+            for i in _positions(dup)
+        ]
+        errors.append(_rows_message(source, "duplicate (participant, clip) answers", bad))
+
+
+def _raise(errors: list[str]) -> None:
+    """Raise one InputError with every collected problem."""
+    if errors:
+        raise InputError("\n".join(errors))
+
+
+def validate_ratings(
+    df: pd.DataFrame, source: str = "ratings", vocabulary: Vocabulary | None = None
+) -> pd.DataFrame:
+    """Return a clean copy of rating answers, or raise InputError naming the bad rows."""
+    vocab = vocabulary or load_vocabulary()
+    _require_columns(df, RATING_COLUMNS, source)
+    df = df.reset_index(drop=True).copy()
+    errors: list[str] = []
+    if df.empty:
+        raise InputError(f"{source}: no rating rows")
+    missing_pid = df["participant"].isna() | (df["participant"].astype(str).str.strip() == "")
+    if missing_pid.any():
+        bad = [f"line {_line(i)}: participant is empty" for i in _positions(missing_pid)]
+        errors.append(_rows_message(source, "missing participant", bad))
+    df["property"] = df["property"].astype(str).str.strip()
+    df["element"] = df["element"].astype(str).str.strip()
+    _check_names(df, "property", vocab.properties, source, errors)
+    _check_names(df, "element", vocab.elements, source, errors)
+    ratings = _integer_column(df, "rating", source, errors)
+    out_of_range = ratings.notna() & ((ratings < -3) | (ratings > 3))
+    if out_of_range.any():
+        raw = df["rating"].tolist()
+        bad = [f"line {_line(i)}: rating {raw[i]!r}" for i in _positions(out_of_range)]
+        errors.append(_rows_message(source, "rating outside -3..3", bad))
+    reps = _integer_column(df, "repetitions", source, errors)
+    bad_reps = []
+    for i, (r, element) in enumerate(zip(reps.tolist(), df["element"].tolist(), strict=True)):
+        if pd.isna(r) or element not in vocab.elements:
+            continue
+        limit = vocab.max_repetitions if element in vocab.repeatable else 1
+        if not 1 <= float(r) <= limit:
+            bad_reps.append(
+                f"line {_line(i)}: repetitions {int(r)} for {element!r} (allowed 1..{limit})"
+            )
+    if bad_reps:
+        errors.append(_rows_message(source, "repetitions out of range", bad_reps))
+    df["participant"] = df["participant"].astype(str)
+    _check_duplicates(df, ["participant", "property", "element", "repetitions"], source, errors)
+    _raise(errors)
+    df["rating"] = ratings.astype(int)
+    df["repetitions"] = reps.astype(int)
+    return df
+
+
+def validate_recognition(
+    df: pd.DataFrame, source: str = "recognition", vocabulary: Vocabulary | None = None
+) -> pd.DataFrame:
+    """Return a clean copy of recognition answers, or raise InputError naming the bad rows."""
+    vocab = vocabulary or load_vocabulary()
+    _require_columns(df, RECOGNITION_COLUMNS, source)
+    df = df.reset_index(drop=True).copy()
+    errors: list[str] = []
+    if df.empty:
+        raise InputError(f"{source}: no recognition rows")
+    for column in ("shown_property", "chosen_property"):
+        df[column] = df[column].astype(str).str.strip()
+        _check_names(df, column, vocab.properties, source, errors)
+    ratio = pd.to_numeric(df["time_ratio"], errors="coerce")
+    bad_ratio = ratio.isna() | (ratio <= 0)
+    if bad_ratio.any():
+        raw = df["time_ratio"].tolist()
+        bad = [f"line {_line(i)}: time_ratio {raw[i]!r}" for i in _positions(bad_ratio)]
+        errors.append(_rows_message(source, "time_ratio must be a positive number", bad))
+    if "plausible" in df.columns:
+        bad_plausible = []
+        for i, value in enumerate(df["plausible"].tolist()):
+            for name in _split_properties(value):
+                if name not in vocab.properties:
+                    bad_plausible.append(
+                        f"line {_line(i)}: plausible {name!r} is unknown"
+                        f"{_suggest(name, vocab.properties)}"
+                    )
+        if bad_plausible:
+            errors.append(_rows_message(source, "unknown plausible property", bad_plausible))
+    df["participant"] = df["participant"].astype(str)
+    df["time_ratio"] = ratio
+    _check_duplicates(df, ["participant", "time_ratio", "shown_property"], source, errors)
+    _raise(errors)
+    df["correct"] = (df["shown_property"] == df["chosen_property"]).astype(int)
+    return df
+
+
+def _split_properties(value: object) -> list[str]:
+    """Split a `;`-joined property list, treating empty cells as no properties."""
+    if value is None or (isinstance(value, float) and pd.isna(value)):
+        return []
+    return [p.strip() for p in str(value).split(";") if p.strip()]
+
+
+def _read_csv(path: Path) -> pd.DataFrame:
+    """Read a CSV as strings so validation sees exactly what the file says."""
+    try:
+        return pd.read_csv(path, dtype=str, keep_default_na=False, na_values=[""])
+    except FileNotFoundError as exc:
+        raise InputError(f"{path}: no such file") from exc
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: not a readable CSV ({exc})") from exc
+
+
+def load_ratings(path: str | Path) -> pd.DataFrame:
+    """Load and validate a ratings CSV."""
+    path = Path(path)
+    return validate_ratings(_read_csv(path), source=str(path))
+
+
+def load_recognition(path: str | Path) -> pd.DataFrame:
+    """Load and validate a recognition CSV."""
+    path = Path(path)
+    return validate_recognition(_read_csv(path), source=str(path))
+
+
+def study_frames(database_url: str, slug: str) -> dict[str, pd.DataFrame]:
+    """Return the study's export frames (ratings, recognition, ...) from its database."""
+    from study.export import export_frames  # type: ignore[import-not-found]
+
+    frames = export_frames(database_url, slug)
+    return {str(name): frame for name, frame in dict(frames).items()}
+
+
+def study_ratings(database_url: str, slug: str) -> pd.DataFrame:
+    """Load and validate a rating study's answers from its database."""
+    frame = study_frames(database_url, slug).get("ratings")
+    if frame is None or frame.empty:
+        raise InputError(f"study {slug!r}: no rating answers")
+    return validate_ratings(frame, source=f"study {slug!r} ratings")
+
+
+def study_recognition(database_url: str, slug: str) -> pd.DataFrame:
+    """Load and validate a recognition study's answers from its database."""
+    frame = study_frames(database_url, slug).get("recognition")
+    if frame is None or frame.empty:
+        raise InputError(f"study {slug!r}: no recognition answers")
+    return validate_recognition(frame, source=f"study {slug!r} recognition")
