@@ -1,0 +1,161 @@
+"""Turn a motion's sub-goal poses into a jerk-limited joint trajectory.
+
+The planner knows nothing about the robot: it is handed an inverse-kinematics function,
+a collision check and (optionally) a forward-kinematics error, so it never imports a
+simulator.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from ruckig import InputParameter, Result, Ruckig
+from ruckig import Trajectory as RuckigTrajectory
+
+
+class Subgoal(Protocol):
+    """What the planner needs from a sub-goal; the rest is for ik/collision."""
+
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def speed(self) -> float: ...
+
+    @property
+    def pause_s(self) -> float: ...
+
+
+class MotionPlanningError(RuntimeError):
+    """A motion could not be planned; names the motion and the sub-goal."""
+
+    def __init__(self, motion: str, subgoal: str, reason: str) -> None:
+        super().__init__(f"motion {motion!r}, sub-goal {subgoal!r}: {reason}")
+        self.motion, self.subgoal, self.reason = motion, subgoal, reason
+
+
+class UnreachableSubgoal(MotionPlanningError):
+    """Inverse kinematics found no configuration reaching the sub-goal."""
+
+
+class CollisionDetected(MotionPlanningError):
+    """The trajectory towards a sub-goal collides with the robot itself or the scene."""
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Per-joint velocity, acceleration and jerk limits (all positive)."""
+
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    jerk: np.ndarray
+
+
+@dataclass(frozen=True)
+class JointTrajectory:
+    """A planned motion sampled every dt seconds, plus when each sub-goal was reached."""
+
+    motion: str
+    dt: float
+    times: np.ndarray
+    positions: np.ndarray
+    subgoal_index: np.ndarray
+    reached_at: tuple[float, ...]
+    duration_s: float
+
+
+IkFunction = Callable[[Subgoal, np.ndarray], "np.ndarray | None"]
+CollisionFunction = Callable[[np.ndarray, Subgoal], "str | None"]
+FkErrorFunction = Callable[[Subgoal, np.ndarray], float]
+
+
+def _segment(start: np.ndarray, goal: np.ndarray, limits: Limits, speed: float,
+             motion: str, name: str) -> RuckigTrajectory:
+    """Plan one rest-to-rest jerk-limited segment with ruckig."""
+    dof = len(start)
+    inp = InputParameter(dof)
+    inp.current_position = start.tolist()
+    inp.target_position = goal.tolist()
+    inp.max_velocity = (limits.velocity * speed).tolist()
+    inp.max_acceleration = (limits.acceleration * speed).tolist()
+    inp.max_jerk = (limits.jerk * speed).tolist()
+    traj = RuckigTrajectory(dof)
+    result = Ruckig(dof).calculate(inp, traj)
+    if result not in (Result.Working, Result.Finished):
+        raise UnreachableSubgoal(motion, name, f"ruckig could not plan the segment ({result})")
+    return traj
+
+
+def plan_motion(
+    motion: str,
+    subgoals: Sequence[Subgoal],
+    start: np.ndarray,
+    ik: IkFunction,
+    collision: CollisionFunction,
+    limits: Limits,
+    dt: float,
+    fk_error: FkErrorFunction | None = None,
+    tolerance: float = 0.01,
+    check_every: int = 3,
+) -> JointTrajectory:
+    """Plan start → each sub-goal in turn, stopping at each; raise naming a failing sub-goal."""
+    if not subgoals:
+        raise ValueError(f"motion {motion!r} has no sub-goals")
+    q = np.asarray(start, dtype=float)
+    pieces: list[tuple[float, RuckigTrajectory | None, np.ndarray]] = []
+    reached: list[float] = []
+    t = 0.0
+    for sg in subgoals:
+        goal = ik(sg, q)
+        if goal is None:
+            raise UnreachableSubgoal(motion, sg.name, "no inverse-kinematics solution")
+        goal = np.asarray(goal, dtype=float)
+        if fk_error is not None:
+            err = fk_error(sg, goal)
+            if err > tolerance:
+                raise UnreachableSubgoal(
+                    motion, sg.name, f"best configuration misses the pose by {err:.3f}"
+                )
+        if not 0 < sg.speed <= 1:
+            raise ValueError(f"motion {motion!r}, sub-goal {sg.name!r}: speed must be in (0, 1]")
+        seg = _segment(q, goal, limits, sg.speed, motion, sg.name)
+        pieces.append((seg.duration, seg, goal))
+        t += seg.duration
+        if sg.pause_s > 0:
+            pieces.append((sg.pause_s, None, goal))
+            t += sg.pause_s
+        reached.append(t)
+        q = goal
+    duration = t
+    # The last sample sits exactly at the end, so segments join at their canonical states.
+    n = int(np.ceil(duration / dt - 1e-9)) + 1
+    times = np.minimum(np.arange(n) * dt, duration)
+    positions = np.empty((n, len(start)))
+    index = np.empty(n, dtype=int)
+    # Map every piece back to the sub-goal it serves, so collisions name the right one.
+    owner = []
+    sg_i = -1
+    for _, seg, _ in pieces:
+        if seg is not None:
+            sg_i += 1
+        owner.append(sg_i)
+    starts = np.cumsum([0.0] + [p[0] for p in pieces[:-1]])
+    piece = 0
+    for i, ti in enumerate(times):
+        while piece < len(pieces) - 1 and ti >= starts[piece] + pieces[piece][0]:
+            piece += 1
+        dur, seg, goal = pieces[piece]
+        if seg is None:
+            positions[i] = goal
+        else:
+            local = min(max(ti - starts[piece], 0.0), dur)
+            positions[i] = seg.at_time(local)[0]
+        index[i] = owner[piece]
+    for i in list(range(0, n, max(1, check_every))) + [n - 1]:
+        hit = collision(positions[i], subgoals[index[i]])
+        if hit:
+            raise CollisionDetected(motion, subgoals[index[i]].name, hit)
+    return JointTrajectory(motion, dt, times, positions, index, tuple(reached), duration)

@@ -1,0 +1,200 @@
+"""PyBullet kinematics of the reduced TIAGo++: forward kinematics, arm IK, collision checks."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pybullet as p
+from scipy.spatial.transform import Rotation
+
+from sim.render import enable_egl
+from sim.robot import ARMS, RobotModel, load_robot
+from sim.scene import Scene, World, build_world, load_scene
+
+HEAD = ("head_1_joint", "head_2_joint")
+#: Finger flexion at closure 1 (the Hey5 flex joints' upper limit is 0.785 rad).
+FINGER_CLOSED = 0.78
+
+
+def dof_names() -> list[str]:
+    """Return the configuration vector's names: torso, head, both arms, both hand closures."""
+    names = ["torso_lift_joint", *HEAD]
+    for side in ARMS:
+        names += [f"arm_{side}_{i}_joint" for i in range(1, 8)]
+    return names + ["hand_left", "hand_right"]
+
+
+DOF = dof_names()
+INDEX = {n: i for i, n in enumerate(DOF)}
+
+
+def arm_slice(side: str) -> slice:
+    """Return the slice of the configuration vector holding one arm's 7 joints."""
+    start = INDEX[f"arm_{side}_1_joint"]
+    return slice(start, start + 7)
+
+
+def pose(xyz: np.ndarray | list[float], rot: np.ndarray | None = None) -> np.ndarray:
+    """Return a 4x4 transform from a position and an optional rotation matrix."""
+    tf = np.eye(4)
+    tf[:3, 3] = xyz
+    if rot is not None:
+        tf[:3, :3] = rot
+    return tf
+
+
+def pose_to_xyzq(tf: np.ndarray) -> tuple[list[float], list[float]]:
+    """Return position and xyzw quaternion of a 4x4 transform."""
+    return tf[:3, 3].tolist(), Rotation.from_matrix(tf[:3, :3]).as_quat().tolist()
+
+
+@dataclass
+class Kinematics:
+    """One PyBullet client with the robot and scene loaded, used for IK, FK and collisions."""
+
+    scene: Scene
+    client: int
+    robot: RobotModel
+    world: World
+    allowed_pairs: frozenset[tuple[int, int]]
+    egl_loaded: bool = False
+
+    @classmethod
+    def create(cls, model_dir: Path, scene: Scene | None = None,
+               egl: bool = False) -> Kinematics:
+        """Connect a DIRECT client, load robot and scene and learn always-touching link pairs."""
+        scene = scene or load_scene()
+        client = p.connect(p.DIRECT)
+        # The EGL plugin only draws bodies created after it is loaded.
+        loaded = enable_egl(client) if egl else False
+        robot = load_robot(client, model_dir)
+        world = build_world(client, scene)
+        kin = cls(scene, client, robot, world, frozenset(), bool(egl and loaded))
+        q = kin.neutral()
+        kin.set_state(q)
+        p.performCollisionDetection(physicsClientId=client)
+        # Links touching in the neutral pose (shoulder covers, finger bases) touch by design.
+        pairs = {tuple(sorted((c[3], c[4])))
+                 for c in p.getContactPoints(robot.body, robot.body, physicsClientId=client)}
+        kin.allowed_pairs = frozenset(pairs)  # type: ignore[assignment]
+        return kin
+
+    def close(self) -> None:
+        """Disconnect the client."""
+        p.disconnect(self.client)
+
+    def neutral(self) -> np.ndarray:
+        """Return a configuration with the scene's torso and head and arms at zero."""
+        q = np.zeros(len(DOF))
+        r = self.scene.data["robot"]
+        q[INDEX["torso_lift_joint"]] = r["torso_lift"]
+        q[INDEX["head_1_joint"]], q[INDEX["head_2_joint"]] = r["head"]
+        return q
+
+    def set_state(self, q: np.ndarray) -> None:
+        """Put the robot in configuration q (no dynamics)."""
+        body, c, ji = self.robot.body, self.client, self.robot.joint_index
+        for name, value in zip(DOF[:-2], q[:-2], strict=True):
+            p.resetJointState(body, ji[name], float(value), physicsClientId=c)
+        for side, closure in zip(ARMS, q[-2:], strict=True):
+            for name in self.robot.finger_joints(side):
+                p.resetJointState(body, ji[name], float(closure) * FINGER_CLOSED,
+                                  physicsClientId=c)
+
+    def set_object(self, tf: np.ndarray) -> None:
+        """Place the box at a 4x4 pose."""
+        xyz, quat = pose_to_xyzq(tf)
+        p.resetBasePositionAndOrientation(self.world.obj, xyz, quat, physicsClientId=self.client)
+
+    def link_pose(self, link: str) -> np.ndarray:
+        """Return the world pose of a robot link frame in the current state."""
+        s = p.getLinkState(self.robot.body, self.robot.link_index[link],
+                           computeForwardKinematics=True, physicsClientId=self.client)
+        return pose(s[4], np.array(p.getMatrixFromQuaternion(s[5])).reshape(3, 3))
+
+    def hand_pose(self, side: str) -> np.ndarray:
+        """Return the world pose of a hand's grasping frame (x: fingers, y: palm normal)."""
+        return self.link_pose(f"arm_{side}_7_link") @ self.robot.grasp_offset[side]
+
+    def limits(self, side: str) -> tuple[np.ndarray, np.ndarray]:
+        """Return lower and upper limits of one arm's joints."""
+        names = self.robot.arm_joints(side)
+        return (np.array([self.robot.lower[n] for n in names]),
+                np.array([self.robot.upper[n] for n in names]))
+
+    def solve_arm(self, side: str, target: np.ndarray, q: np.ndarray, rest: np.ndarray,
+                  iterations: int = 150) -> tuple[np.ndarray, float]:
+        """Damped least squares IK of one arm with the rest pose in the null space."""
+        q = q.copy()
+        sl = arm_slice(side)
+        lo, hi = self.limits(side)
+        link = self.robot.ee_link(side)
+        movable = list(self.robot.joint_index)
+        cols = [movable.index(n) for n in self.robot.arm_joints(side)]
+        best, best_err = q.copy(), np.inf
+        for _ in range(iterations):
+            self.set_state(q)
+            cur = self.hand_pose(side)
+            dp = target[:3, 3] - cur[:3, 3]
+            dr = Rotation.from_matrix(target[:3, :3] @ cur[:3, :3].T).as_rotvec()
+            err = float(np.linalg.norm(dp) + 0.1 * np.linalg.norm(dr))
+            if err < best_err:
+                best, best_err = q.copy(), err
+            if np.linalg.norm(dp) < 0.002 and np.linalg.norm(dr) < 0.02:
+                break
+            s = p.getLinkState(self.robot.body, link, computeForwardKinematics=True,
+                               physicsClientId=self.client)
+            # PyBullet's localPosition is in the link frame (checked against finite differences).
+            link_rot = np.array(p.getMatrixFromQuaternion(s[5])).reshape(3, 3)
+            local = link_rot.T @ (cur[:3, 3] - np.array(s[4]))
+            joints = [p.getJointState(self.robot.body, self.robot.joint_index[n],
+                                      physicsClientId=self.client)[0] for n in movable]
+            zeros = [0.0] * len(movable)
+            jl, ja = p.calculateJacobian(self.robot.body, link, local.tolist(), joints, zeros,
+                                         zeros, physicsClientId=self.client)
+            jac = np.vstack([np.array(jl)[:, cols], np.array(ja)[:, cols]])
+            e = np.concatenate([dp, 0.6 * dr])
+            lam = 0.05
+            jinv = jac.T @ np.linalg.inv(jac @ jac.T + lam**2 * np.eye(6))
+            null = np.eye(7) - jinv @ jac
+            step = jinv @ e + null @ (0.1 * (rest - q[sl]))
+            norm = np.linalg.norm(step)
+            if norm > 0.3:
+                step *= 0.3 / norm
+            q[sl] = np.clip(q[sl] + step, lo, hi)
+        return best, best_err
+
+    def pose_error(self, side: str, target: np.ndarray, q: np.ndarray) -> float:
+        """Return position error plus 0.1 m per radian of orientation error at q."""
+        self.set_state(q)
+        cur = self.hand_pose(side)
+        dr = Rotation.from_matrix(target[:3, :3] @ cur[:3, :3].T).as_rotvec()
+        return float(np.linalg.norm(target[:3, 3] - cur[:3, 3]) + 0.1 * np.linalg.norm(dr))
+
+    def collision(self, q: np.ndarray, object_held: bool) -> str | None:
+        """Return a description of the first self- or scene collision at q, else None."""
+        self.set_state(q)
+        c, body = self.client, self.robot.body
+        p.performCollisionDetection(physicsClientId=c)
+        names = {i: n for n, i in self.robot.link_index.items()}
+        names[-1] = "base"
+        for ct in p.getContactPoints(body, body, physicsClientId=c):
+            pair = tuple(sorted((ct[3], ct[4])))
+            if pair not in self.allowed_pairs and ct[8] < -0.002:
+                return f"self-collision {names[ct[3]]} / {names[ct[4]]}"
+        for ct in p.getContactPoints(body, self.world.table, physicsClientId=c):
+            if ct[8] < -0.002:
+                return f"{names[ct[3]]} hits the table"
+        for ct in p.getContactPoints(body, self.world.obj, physicsClientId=c):
+            # Hands touch the box on purpose; arms must not pass through it.
+            if ct[8] < -0.01 and not names[ct[3]].startswith("hand_") and not (
+                object_held and names[ct[3]].startswith("arm_") and names[ct[3]].endswith("7_link")
+            ):
+                return f"{names[ct[3]]} passes through the box"
+        if object_held:
+            for ct in p.getContactPoints(self.world.obj, self.world.table, physicsClientId=c):
+                if ct[8] < -0.005:
+                    return "the held box passes through the table"
+        return None
