@@ -1,0 +1,71 @@
+"""`propcomm analyze utilities` on files: CSV, fit report and the planner-format table."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pandas as pd
+from click.testing import CliRunner
+
+from analysis.simulate import Clip, simulate_ratings
+from planner.cli import main
+from planner.utilities import TABLE2_PATH, load_utilities
+
+
+def _ratings_file(tmp_path: Path, truth: dict[Clip, float]) -> Path:
+    path = tmp_path / "ratings.csv"
+    simulate_ratings(truth, participants=20, seed=8).to_csv(path, index=False)
+    return path
+
+
+def test_cli_writes_utilities_fit_and_table(
+    tmp_path: Path, true_utilities: dict[Clip, float]
+) -> None:
+    source = _ratings_file(tmp_path, true_utilities)
+    out = tmp_path / "utilities"
+    result = CliRunner().invoke(main, ["analyze", "utilities", "--ratings", str(source),
+                                       "--out", str(out), "--n-boot", "500"])
+    assert result.exit_code == 0, result.output
+    assert "MixedLM: fitted with" in result.output
+    table = pd.read_csv(out / "utilities.csv")
+    assert list(table.columns) == ["property", "element", "repetitions", "n", "mean",
+                                   "ci_low", "ci_high", "mixed_estimate"]
+    assert len(table) == len(true_utilities) and (table["n"] == 20).all()
+    ratings = pd.read_csv(source)
+    expected = ratings.groupby(["property", "element", "repetitions"])["rating"].mean()
+    for row in table.itertuples(index=False):
+        assert row.mean == expected[(row.property, row.element, row.repetitions)]
+    fit = json.loads((out / "fit.json").read_text())
+    assert fit["ok"] and fit["optimiser"] in {"lbfgs", "powell", "nm", "bfgs"}
+
+    planner_table = load_utilities(out / "utility_table.json")
+    assert planner_table.provenance.n == 20
+    assert planner_table.provenance.method == "mean rating"
+    for row in table.itertuples(index=False):
+        got = planner_table.utility(row.property, row.element, row.repetitions)
+        assert got == round(row.mean, 4)
+    # Unrated entries come from the base (here Table II, the default active table).
+    table2 = load_utilities(TABLE2_PATH)
+    assert planner_table.utility("hot", "switch while move") == table2.utility(
+        "hot", "switch while move")
+    assert planner_table.provenance.extra["measured_entries"] == len(true_utilities)
+
+
+def test_cli_no_base_writes_only_rated_entries(
+    tmp_path: Path, true_utilities: dict[Clip, float]
+) -> None:
+    source = _ratings_file(tmp_path, true_utilities)
+    out = tmp_path / "utilities"
+    result = CliRunner().invoke(main, ["analyze", "utilities", "--ratings", str(source),
+                                       "--out", str(out), "--no-base", "--n-boot", "200"])
+    assert result.exit_code == 0, result.output
+    data = json.loads((out / "utility_table.json").read_text())
+    assert data["kind"] == "propcomm.utilities" and data["schema_version"] == 1
+    assert len(data["utilities"]) == len(true_utilities)
+
+
+def test_cli_needs_exactly_one_source(tmp_path: Path) -> None:
+    result = CliRunner().invoke(main, ["analyze", "utilities", "--out", str(tmp_path / "o")])
+    assert result.exit_code != 0
+    assert "exactly one of --ratings FILE or --study SLUG" in result.output

@@ -1,0 +1,150 @@
+"""Recognition statistics against textbook values and the published layout."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+from statsmodels.stats.contingency_tables import Table
+
+from analysis.inputs import METHOD_PROPERTIES, validate_recognition
+from analysis.recognition import (
+    analyse_recognition,
+    cochran_armitage,
+    confusion_matrix,
+    gee_trend,
+    p_above_chance,
+    recognition_rates,
+    wilson_interval,
+)
+from planner.cli import main
+
+RATIOS = (1.0, 1.5, 2.0, 2.5, 3.0)
+
+
+@pytest.mark.parametrize(
+    ("correct", "n", "low", "high"),
+    [
+        (8, 10, 0.4902, 0.9433),
+        # Newcombe (1998), Statistics in Medicine 17:857, Table I, method 3 (Wilson score).
+        (81, 263, 0.2553, 0.3662),
+        (15, 148, 0.0624, 0.1605),
+        (0, 20, 0.0000, 0.1611),
+        (1, 29, 0.0061, 0.1718),
+    ],
+)
+def test_wilson_matches_textbook(correct: int, n: int, low: float, high: float) -> None:
+    got_low, got_high = wilson_interval(correct, n)
+    assert got_low == pytest.approx(low, abs=5e-5)
+    assert got_high == pytest.approx(high, abs=5e-5)
+
+
+@pytest.mark.parametrize(("correct", "n"), [(5, 20), (1, 20), (12, 20), (0, 8), (40, 160)])
+def test_binomial_tail_equals_the_summed_pmf(correct: int, n: int) -> None:
+    p = 1 / 8
+    by_hand = sum(math.comb(n, k) * p**k * (1 - p) ** (n - k) for k in range(correct, n + 1))
+    assert p_above_chance(correct, n) == pytest.approx(by_hand, rel=1e-10)
+
+
+def test_cochran_armitage_by_hand_and_against_linear_by_linear() -> None:
+    correct, n, scores = [2, 5, 9], [10, 10, 10], [1.0, 2.0, 3.0]
+    result = cochran_armitage(correct, n, scores)
+    # By hand from the textbook formula, pooled proportion 16/30.
+    p_bar = 16 / 30
+    numerator = 1 * (2 - 10 * p_bar) + 2 * (5 - 10 * p_bar) + 3 * (9 - 10 * p_bar)
+    variance = p_bar * (1 - p_bar) * (10 * (1 + 4 + 9) - (10 * 6) ** 2 / 30)
+    assert result.statistic == pytest.approx(numerator / math.sqrt(variance))
+    # statsmodels' linear-by-linear statistic differs only by the factor sqrt((N-1)/N).
+    table = np.array([correct, [m - c for m, c in zip(n, correct, strict=True)]])
+    lbl = Table(table).test_ordinal_association(row_scores=np.array([1.0, 0.0]),
+                                                col_scores=np.array(scores))
+    assert abs(result.statistic) == pytest.approx(abs(lbl.zscore) * math.sqrt(30 / 29))
+    assert result.p_increasing < 0.01
+
+
+def _simulated_responses(seed: int, participants: int = 20) -> pd.DataFrame:
+    """Return answers whose recognition rate rises with the time ratio."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for p in range(participants):
+        for ratio in RATIOS:
+            rate = 0.1 + 0.25 * (ratio - 1)
+            for shown in METHOD_PROPERTIES:
+                if rng.random() < rate:
+                    chosen = shown
+                else:
+                    chosen = str(rng.choice([q for q in METHOD_PROPERTIES if q != shown]))
+                rows.append({"participant": f"p{p}", "time_ratio": ratio,
+                             "shown_property": shown, "chosen_property": chosen})
+    return validate_recognition(pd.DataFrame(rows))
+
+
+def test_confusion_layout_columns_shown_rows_chosen_with_unequal_cells() -> None:
+    df = _simulated_responses(1)
+    # Drop some answers so the columns have unequal counts.
+    df = df.drop(df.index[(df["shown_property"] == "hot") & (df["participant"] == "p3")])
+    matrix = confusion_matrix(df, 1.0, METHOD_PROPERTIES)
+    assert list(matrix.columns) == list(METHOD_PROPERTIES)
+    assert list(matrix.index) == list(METHOD_PROPERTIES)
+    at_one = df[df["time_ratio"] == 1.0]
+    for shown in METHOD_PROPERTIES:
+        assert matrix[shown].sum() == (at_one["shown_property"] == shown).sum()
+        hits = ((at_one["shown_property"] == shown) & (at_one["chosen_property"] == shown)).sum()
+        assert matrix.loc[shown, shown] == hits
+    assert matrix["hot"].sum() == 19 and matrix["cold"].sum() == 20
+
+
+def test_rates_trend_and_gee_detect_a_rising_rate() -> None:
+    df = _simulated_responses(2)
+    rates = recognition_rates(df)
+    assert rates["time_ratio"].tolist() == list(RATIOS)
+    assert rates["n"].tolist() == [160] * 5
+    assert rates["rate"].iloc[-1] > rates["rate"].iloc[0]
+    assert (rates["ci_low"] <= rates["rate"]).all() and (rates["rate"] <= rates["ci_high"]).all()
+    assert rates["p_vs_chance"].iloc[-1] < 1e-6
+    gee = gee_trend(df)
+    assert gee.error is None
+    assert gee.coefficient is not None and gee.coefficient > 0
+    assert gee.p_value is not None and gee.p_value < 0.001
+    assert gee.participants == 20
+
+
+def test_gee_is_skipped_without_several_participants() -> None:
+    df = _simulated_responses(3, participants=1)
+    assert gee_trend(df).error is not None
+    results = analyse_recognition(df, METHOD_PROPERTIES)
+    assert results.trend["gee"]["error"] is not None
+    assert results.trend["cochran_armitage"]["statistic"] is not None
+
+
+def test_cli_recognition_on_files(tmp_path: Path) -> None:
+    df = _simulated_responses(4)
+    df["plausible"] = df["chosen_property"] + ";" + df["shown_property"]
+    source = tmp_path / "recognition.csv"
+    df.drop(columns=["correct"]).to_csv(source, index=False)
+    out = tmp_path / "results"
+    result = CliRunner().invoke(main, ["analyze", "recognition", "--responses", str(source),
+                                       "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "ratio 3:" in result.output and "Cochran-Armitage" in result.output
+    names = sorted(p.name for p in out.iterdir())
+    assert names == sorted([f"confusion_{r:g}.csv" for r in RATIOS]
+                           + ["recognition_rates.csv", "property_rates.csv", "trend.json"])
+    rates = pd.read_csv(out / "recognition_rates.csv")
+    assert list(rates.columns) == ["time_ratio", "n", "correct", "rate", "ci_low", "ci_high",
+                                   "p_vs_chance"]
+    matrix = pd.read_csv(out / "confusion_2.5.csv", index_col=0)
+    assert matrix.to_numpy().sum() == 160
+    assert matrix.loc["light", "light"] == ((df["time_ratio"] == 2.5)
+                                            & (df["shown_property"] == "light")
+                                            & (df["chosen_property"] == "light")).sum()
+    per_property = pd.read_csv(out / "property_rates.csv")
+    assert set(per_property["time_ratio"]) == {*(f"{r}" for r in RATIOS), "all"}
+    trend = json.loads((out / "trend.json").read_text())
+    assert trend["cochran_armitage"]["statistic"] > 0
+    assert trend["gee"]["coefficient"] > 0
