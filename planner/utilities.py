@@ -219,6 +219,7 @@ def install_utilities(path: Path | str) -> Path:
     number = 1 + max((int(_INSTALLED.match(p.name).group(1))  # type: ignore[union-attr]
                       for p in installed), default=0)
     today = datetime.now(UTC).date().isoformat()
+    utilities_dir().mkdir(parents=True, exist_ok=True)
     target = utilities_dir() / f"{number:04d}-{today}.json"
     extra = {**dict(table.provenance.extra), "installed_from": str(source),
              "installed_at": datetime.now(UTC).isoformat(timespec="seconds"),
