@@ -1,1 +1,122 @@
-"""study package."""
+"""Study platform: run rating and recognition studies in the browser."""
+
+from __future__ import annotations
+
+import os
+import secrets
+from pathlib import Path
+from typing import Any
+
+from flask import Flask, Response, jsonify, request
+from flask.typing import ResponseReturnValue
+from werkzeug.exceptions import HTTPException
+
+SECRET_KEY_FILE = "secret_key"
+
+
+def _secret_key(instance: Path) -> str:
+    """Return SECRET_KEY from the environment, else the instance file (created once)."""
+    if os.environ.get("SECRET_KEY"):
+        return os.environ["SECRET_KEY"]
+    path = instance / SECRET_KEY_FILE
+    if not path.exists():
+        instance.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as fh:
+            fh.write(secrets.token_hex(32))
+    return path.read_text().strip()
+
+
+def _csp(app: Flask) -> str:
+    """Return the Content-Security-Policy, admitting the clip CDN if configured."""
+    media = "'self'"
+    prefix = app.config.get("CLIP_URL_PREFIX")
+    if prefix:
+        from urllib.parse import urlsplit
+
+        parts = urlsplit(prefix)
+        media += f" {parts.scheme}://{parts.netloc}"
+    return (
+        "default-src 'self'; script-src 'self'; style-src 'self'; "
+        f"img-src 'self' data: {media}; media-src {media}; connect-src 'self'; "
+        "object-src 'none'; base-uri 'none'; frame-ancestors 'none'; form-action 'self'"
+    )
+
+
+def _security_headers(app: Flask, response: Response) -> Response:
+    """Attach CSP and the other security headers to every response."""
+    response.headers["Content-Security-Policy"] = app.config["CSP"]
+    response.headers["X-Content-Type-Options"] = "nosniff"
+    response.headers["X-Frame-Options"] = "DENY"
+    # Participant tokens live in URLs, so never leak them through the Referer header.
+    response.headers["Referrer-Policy"] = "no-referrer"
+    response.headers["Cross-Origin-Opener-Policy"] = "same-origin"
+    response.headers["Permissions-Policy"] = "camera=(), microphone=(), geolocation=()"
+    if request.is_secure:
+        response.headers["Strict-Transport-Security"] = "max-age=31536000"
+    return response
+
+
+def _api_errors(app: Flask) -> None:
+    """Answer errors on /api/ paths with JSON bodies."""
+    from study.errors import ApiError
+
+    @app.errorhandler(ApiError)
+    def _api_error(exc: ApiError) -> ResponseReturnValue:
+        return jsonify(exc.payload), exc.status
+
+    @app.errorhandler(HTTPException)
+    def _http_error(exc: HTTPException) -> ResponseReturnValue:
+        if request.path.startswith("/api/"):
+            messages = {413: "body too large", 429: "too many requests; try again shortly"}
+            error = messages.get(exc.code or 500, exc.description or exc.name)
+            return jsonify(error=error), exc.code or 500
+        return exc
+
+
+def create_app(test_config: dict[str, Any] | None = None) -> Flask:
+    """Build the study platform application."""
+    from planner.instance import instance_dir
+    from study import api, auth, dashboard, participant
+    from study.db import default_database_url, session_factory
+    from study.extensions import csrf, limiter, login_manager
+
+    instance = instance_dir()
+    app = Flask(__name__, instance_path=str(instance), instance_relative_config=True)
+    app.config.from_mapping(
+        DATABASE_URL=default_database_url(),
+        MAX_CONTENT_LENGTH=16 * 1024,
+        JOIN_RATE_LIMIT="30 per minute",
+        RATELIMIT_STORAGE_URI="memory://",
+        RATELIMIT_HEADERS_ENABLED=True,
+        CLIP_URL_PREFIX=os.environ.get("CLIP_URL_PREFIX"),
+        CLIP_MAX_AGE=3600,
+        SESSION_COOKIE_HTTPONLY=True,
+        SESSION_COOKIE_SAMESITE="Lax",
+        SESSION_COOKIE_SECURE=os.environ.get("PROPCOMM_SECURE_COOKIES") == "1",
+        WTF_CSRF_TIME_LIMIT=None,
+        PUBLIC_URL=os.environ.get("PROPCOMM_PUBLIC_URL"),
+    )
+    if test_config:
+        app.config.update(test_config)
+    if not app.config.get("SECRET_KEY"):
+        app.config["SECRET_KEY"] = _secret_key(instance)
+    app.config["CSP"] = _csp(app)
+    app.extensions["propcomm.sessions"] = session_factory(app.config["DATABASE_URL"])
+
+    csrf.init_app(app)
+    limiter.init_app(app)
+    login_manager.init_app(app)
+    app.register_blueprint(api.bp)
+    csrf.exempt(api.bp)  # token-in-path JSON API: no cookies, and non-JSON bodies get 415
+    app.register_blueprint(participant.bp)
+    app.register_blueprint(auth.bp)
+    app.register_blueprint(dashboard.bp)
+    _api_errors(app)
+    app.after_request(lambda response: _security_headers(app, response))
+
+    @app.get("/healthz")
+    def healthz() -> ResponseReturnValue:
+        return jsonify(ok=True)
+
+    return app

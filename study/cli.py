@@ -1,3 +1,192 @@
-"""Command-line commands contributed by study."""
+"""Command-line commands contributed by study: db, serve, user and study groups."""
 
-commands: list = []
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+import click
+
+from study.db import default_database_url, session_factory, upgrade
+
+
+def _url(ctx_url: str | None) -> str:
+    """Return the database URL from an option or the environment."""
+    return ctx_url or default_database_url()
+
+
+url_option = click.option(
+    "--database-url", default=None, help="SQLAlchemy URL (default: DATABASE_URL or instance SQLite)."
+)
+
+
+@click.group("db")
+def db_group() -> None:
+    """Manage the study database schema."""
+
+
+@db_group.command("upgrade")
+@url_option
+@click.option("--revision", default="head", show_default=True)
+def db_upgrade(database_url: str | None, revision: str) -> None:
+    """Apply the Alembic migrations."""
+    url = _url(database_url)
+    upgrade(url, revision)
+    click.echo(f"database at revision {revision}")
+
+
+@click.command("serve")
+@click.option("--host", default="127.0.0.1", show_default=True)
+@click.option("--port", default=8000, show_default=True, type=int)
+@click.option("--workers", default=2, show_default=True, type=int)
+def serve(host: str, port: int, workers: int) -> None:
+    """Run the study platform under gunicorn (apply `propcomm db upgrade` first)."""
+    from gunicorn.app.base import BaseApplication
+
+    from study import create_app
+
+    class _Server(BaseApplication):  # type: ignore[misc]
+        """Gunicorn application serving the Flask app."""
+
+        def load_config(self) -> None:
+            self.cfg.set("bind", f"{host}:{port}")
+            self.cfg.set("workers", workers)
+            self.cfg.set("threads", 4)
+            self.cfg.set("accesslog", "-")
+
+        def load(self) -> Any:
+            return create_app()
+
+    click.echo(f"serving on http://{host}:{port} with {workers} workers")
+    _Server().run()
+
+
+@click.group("user")
+def user_group() -> None:
+    """Manage experimenter accounts."""
+
+
+@user_group.command("create")
+@click.argument("email")
+@url_option
+def user_create(email: str, database_url: str | None) -> None:
+    """Create an experimenter; the password is read from stdin."""
+    from study.auth import create_user
+
+    password = sys.stdin.readline().rstrip("\r\n")
+    try:
+        with session_factory(_url(database_url))() as session, session.begin():
+            user = create_user(session, email, password)
+            created = user.email
+    except ValueError as exc:
+        raise click.ClickException(str(exc)) from exc
+    click.echo(f"created user {created}")
+
+
+@click.group("study")
+def study_group() -> None:
+    """Create, list, open, close and export studies."""
+
+
+@study_group.command("create")
+@click.option("--kind", required=True, help="rating or recognition")
+@click.option("--slug", required=True)
+@click.option("--clips", "manifest", required=True, help="clip manifest JSON")
+@click.option("--title", default=None)
+@click.option("--planned-n", type=int, default=None)
+@click.option("--lease-minutes", type=int, default=60, show_default=True)
+@click.option("--plausible", is_flag=True, help="also ask for every plausible property")
+@click.option("--completion-url", default=None)
+@click.option("--consent-file", type=click.Path(exists=True, dir_okay=False), default=None)
+@click.option("--properties", default="", help="comma-separated subset of properties")
+@click.option("--base-url", default="http://127.0.0.1:8000", show_default=True)
+@url_option
+def study_create(
+    kind: str, slug: str, manifest: str, title: str | None, planned_n: int | None,
+    lease_minutes: int, plausible: bool, completion_url: str | None, consent_file: str | None,
+    properties: str, base_url: str, database_url: str | None,
+) -> None:
+    """Create a study from a clip manifest and print its participant link."""
+    from study.studies import StudyError, StudySettings, consent_from_file, create_study, planned_n_warning
+
+    settings = StudySettings(
+        kind=kind, slug=slug, manifest=manifest, title=title, planned_n=planned_n,
+        lease_minutes=lease_minutes, plausible=plausible, completion_url=completion_url,
+        consent_text=consent_from_file(consent_file),
+        properties=tuple(p.strip() for p in properties.split(",") if p.strip()),
+    )
+    try:
+        with session_factory(_url(database_url))() as session, session.begin():
+            study = create_study(session, settings)
+            rows, trials, warning = study.rows, study.trial_count, planned_n_warning(study)
+    except StudyError as exc:
+        raise click.ClickException(str(exc)) from exc
+    click.echo(f"created {kind} study {slug!r}: {trials} trials, {rows} design rows")
+    if warning:
+        click.echo(f"warning: {warning}", err=True)
+    click.echo(f"{base_url.rstrip('/')}/s/{slug}")
+
+
+@study_group.command("list")
+@url_option
+def study_list(database_url: str | None) -> None:
+    """List studies with their state and participant counts."""
+    from sqlalchemy import select
+
+    from study.models import Study
+
+    with session_factory(_url(database_url))() as session:
+        for s in session.scalars(select(Study).order_by(Study.slug)):
+            done = sum(p.trials_completed_at is not None for p in s.participants)
+            click.echo(
+                f"{s.slug}\t{s.kind}\t{s.state}\t{len(s.participants)} joined\t{done} completed"
+                f"\t{s.rows} rows\t{s.title}"
+            )
+
+
+def _set_state(slug: str, state: str, database_url: str | None) -> None:
+    """Open or close a study from the command line."""
+    from study.studies import StudyError, set_state
+
+    try:
+        with session_factory(_url(database_url))() as session, session.begin():
+            set_state(session, slug, state)
+    except StudyError as exc:
+        raise click.ClickException(str(exc)) from exc
+    click.echo(f"study {slug!r} is {state}")
+
+
+@study_group.command("open")
+@click.argument("slug")
+@url_option
+def study_open(slug: str, database_url: str | None) -> None:
+    """Open a study to new participants."""
+    _set_state(slug, "open", database_url)
+
+
+@study_group.command("close")
+@click.argument("slug")
+@url_option
+def study_close(slug: str, database_url: str | None) -> None:
+    """Close a study to new participants (those already in may finish)."""
+    _set_state(slug, "closed", database_url)
+
+
+@study_group.command("export")
+@click.option("--slug", required=True)
+@click.option("--out", required=True, type=click.Path(file_okay=False))
+@url_option
+def study_export(slug: str, out: str, database_url: str | None) -> None:
+    """Write ratings.csv, recognition.csv, participants.csv and codebook.csv."""
+    from study.export import export_frames, write_export
+    from study.studies import StudyError
+
+    try:
+        frames = export_frames(_url(database_url), slug)
+    except StudyError as exc:
+        raise click.ClickException(str(exc)) from exc
+    for path in write_export(frames, out):
+        click.echo(f"{path}\t{len(frames[path.stem])} rows")
+
+
+commands: list[click.Command] = [db_group, serve, user_group, study_group]

@@ -1,0 +1,206 @@
+"""JSON API v1 that the participant pages drive (OpenAPI document included)."""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any
+
+from flask import Blueprint, current_app, jsonify, request, url_for
+from flask.typing import ResponseReturnValue
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from study import assignment, schemas, service
+from study.design import Trial, recognition_choices
+from study.errors import ApiError
+from study.extensions import limiter
+from study.models import Study
+
+bp = Blueprint("api", __name__, url_prefix="/api/v1")
+_INDEX = re.compile(r"^[0-9]{1,9}$")
+
+
+@contextmanager
+def transaction() -> Iterator[Session]:
+    """Yield a session inside one transaction, committed only if nothing failed."""
+    factory = current_app.extensions["propcomm.sessions"]
+    with factory() as session, session.begin():
+        yield session
+
+
+def _reject_constant(name: str) -> Any:
+    """Refuse NaN and Infinity, which are not JSON."""
+    raise ValueError(f"{name} is not valid JSON")
+
+
+def json_body(schema: dict[str, Any]) -> dict[str, Any]:
+    """Return the request's JSON object after checking type, size and schema."""
+    if request.mimetype != "application/json":
+        raise ApiError(415, "send the body as application/json")
+    raw = request.get_data(cache=True)
+    try:
+        data = json.loads(raw or b"null", parse_constant=_reject_constant)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ApiError(400, f"body is not valid JSON: {exc}") from exc
+    try:
+        return schemas.validate(schema, data)
+    except schemas.SchemaError as exc:
+        raise ApiError(422, exc.message, field=exc.field) from exc
+
+
+def clip_url(study: Study, clip_id: str, poster: bool = False) -> str | None:
+    """Return where the browser fetches a clip (the app itself, or a CDN prefix)."""
+    clip = service.clip_record(study, clip_id)
+    if clip is None:
+        return None
+    if poster and not clip.get("poster"):
+        return None
+    prefix = current_app.config.get("CLIP_URL_PREFIX")
+    if prefix:
+        return f"{prefix.rstrip('/')}/{clip['poster'] if poster else clip['path']}"
+    endpoint = "participant.poster" if poster else "participant.clip"
+    return url_for(endpoint, slug=study.slug, clip_id=clip_id)
+
+
+def _trial_body(study: Study, trial: Trial, after: Trial | None) -> dict[str, Any]:
+    """Describe one trial for the page."""
+    body: dict[str, Any] = {
+        "index": trial.index,
+        "kind": trial.kind,
+        "clip_id": trial.clip_id,
+        "clip_url": clip_url(study, trial.clip_id),
+        "poster_url": clip_url(study, trial.clip_id, poster=True),
+        "next_clip_url": clip_url(study, after.clip_id) if after else None,
+        "trial_count": study.trial_count,
+    }
+    if trial.kind == "rating":
+        body["property"] = trial.property
+    else:
+        body["choices"] = recognition_choices(study.clips)
+        body["plausible"] = study.plausible
+    return body
+
+
+def _join_limit() -> str:
+    """Return the configured join rate limit."""
+    return str(current_app.config["JOIN_RATE_LIMIT"])
+
+
+@bp.get("/openapi.json")
+def openapi() -> ResponseReturnValue:
+    """Serve the OpenAPI 3.1 document of this API."""
+    return jsonify(schemas.openapi_document())
+
+
+@bp.get("/studies/<slug>")
+def get_study(slug: str) -> ResponseReturnValue:
+    """Describe a study to its participants."""
+    with transaction() as session:
+        study = session.scalars(select(Study).where(Study.slug == slug)).first()
+        if study is None:
+            raise ApiError(404, f"no study {slug!r}")
+        return jsonify(
+            slug=study.slug,
+            kind=study.kind,
+            title=study.title,
+            state=study.state,
+            trial_count=study.trial_count,
+            rows=study.rows,
+        )
+
+
+@bp.post("/studies/<slug>/participants")
+@limiter.limit(_join_limit)
+def join(slug: str) -> ResponseReturnValue:
+    """Admit a participant to the least-filled row, or return a known one."""
+    body = json_body(schemas.JOIN)
+    with transaction() as session:
+        participant, created = assignment.join(
+            session, slug, body.get("external_id"), body.get("study_id"), body.get("session_id")
+        )
+        reply = {
+            "token": participant.token,
+            "row": participant.row,
+            "trial_count": participant.study.trial_count,
+        }
+    return jsonify(reply), 201 if created else 200
+
+
+def _participant_view(
+    step: Callable[[Session, Any], Any] | None = None,
+) -> Callable[[str], ResponseReturnValue]:
+    """Build a handler that locks the participant, applies a step, and reports state."""
+
+    def view(token: str) -> ResponseReturnValue:
+        with transaction() as session:
+            participant = service.lock_participant(session, token)
+            if step is not None:
+                step(session, participant)
+            return jsonify(service.state_body(session, participant))
+
+    return view
+
+
+bp.add_url_rule("/participants/<token>", "participant", _participant_view(), methods=["GET"])
+
+
+@bp.post("/participants/<token>/consent")
+def consent(token: str) -> ResponseReturnValue:
+    """Record the participant's consent."""
+    json_body(schemas.CONSENT)
+    return _participant_view(lambda _s, p: service.give_consent(p))(token)
+
+
+@bp.post("/participants/<token>/demographics")
+def demographics(token: str) -> ResponseReturnValue:
+    """Record age and gender."""
+    body = json_body(schemas.DEMOGRAPHICS)
+    return _participant_view(
+        lambda _s, p: service.give_demographics(p, int(body["age"]), body["gender"])
+    )(token)
+
+
+@bp.get("/participants/<token>/trials/next")
+def next_trial(token: str) -> ResponseReturnValue:
+    """Return the first unanswered trial, or that all are done."""
+    with transaction() as session:
+        participant = service.lock_participant(session, token)
+        trial, after = service.next_trial(session, participant)
+        if trial is None:
+            return jsonify(done=True)
+        return jsonify(_trial_body(participant.study, trial, after))
+
+
+@bp.post("/participants/<token>/trials/<index>")
+def answer(token: str, index: str) -> ResponseReturnValue:
+    """Store one answer; a replay of the same answer is accepted once, silently."""
+    if request.mimetype != "application/json":
+        raise ApiError(415, "send the body as application/json")
+    if not _INDEX.match(index):
+        raise ApiError(422, "index must be a non-negative integer", field="index")
+    with transaction() as session:
+        participant = service.lock_participant(session, token)
+        schema = (
+            schemas.RATING_ANSWER if participant.study.kind == "rating"
+            else schemas.RECOGNITION_ANSWER
+        )
+        body = json_body(schema)
+        created = service.answer(session, participant, int(index), body)
+        reply = {"index": int(index), **service.state_body(session, participant)}
+    return jsonify(reply), 201 if created else 200
+
+
+@bp.post("/participants/<token>/post")
+def post_study(token: str) -> ResponseReturnValue:
+    """Record the post-study answers and hand out the completion code."""
+    body = json_body(schemas.POST)
+    with transaction() as session:
+        participant = service.lock_participant(session, token)
+        service.finish(participant, body["comments"], body.get("answers"))
+        return jsonify(
+            completion_code=participant.completion_code,
+            completion_url=participant.study.completion_url,
+        )

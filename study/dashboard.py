@@ -1,0 +1,235 @@
+"""Experimenter dashboard: create, monitor, open/close, inspect, export and delete."""
+
+from __future__ import annotations
+
+import base64
+import io
+import zipfile
+from dataclasses import dataclass
+from importlib.metadata import entry_points
+
+from flask import Blueprint, abort, current_app, flash, redirect, render_template, send_file, url_for
+from flask.typing import ResponseReturnValue
+from flask_login import login_required
+from flask_wtf import FlaskForm
+from sqlalchemy import select
+from wtforms import BooleanField, IntegerField, SelectField, StringField, TextAreaField
+from wtforms.validators import URL, DataRequired, Length, NumberRange, Optional
+
+from study.api import transaction
+from study.design import KINDS
+from study.export import frames_for, participant_label
+from study.models import Participant, Study, utcnow
+from study.studies import StudyError, StudySettings, create_study, find_study, planned_n_warning
+
+bp = Blueprint("dashboard", __name__, url_prefix="/dashboard")
+EXPORTS = ("ratings", "recognition", "participants", "codebook")
+MAX_ROWS_SHOWN = 60
+
+
+class ActionForm(FlaskForm):
+    """A button that only carries the CSRF token."""
+
+
+class StudyForm(FlaskForm):
+    """Settings of a new study."""
+
+    kind = SelectField("Kind", choices=[(k, k.capitalize()) for k in KINDS])
+    slug = StringField("Slug (a-z, 0-9, -)", validators=[DataRequired(), Length(2, 64)])
+    title = StringField("Title", validators=[Optional(), Length(max=200)])
+    manifest = StringField("Clip manifest (path on the server)", validators=[DataRequired()])
+    planned_n = IntegerField("Planned N", validators=[Optional(), NumberRange(1, 100000)])
+    lease_minutes = IntegerField("Lease (minutes)", default=60, validators=[NumberRange(1, 1440)])
+    plausible = BooleanField("Also ask for every plausible property (recognition)")
+    completion_url = StringField(
+        "Completion URL (redirect when done)", validators=[Optional(), URL(require_tld=False)]
+    )
+    consent_text = TextAreaField("Consent text (blank: default)", validators=[Length(max=20000)])
+
+
+@dataclass(frozen=True)
+class RowProgress:
+    """How far one design row has filled."""
+
+    row: int
+    started: int
+    completed: int
+    active: int
+    abandoned: int
+
+
+def progress(study: Study) -> list[RowProgress]:
+    """Count started, completed, active and abandoned participants per design row."""
+    now = utcnow()
+    counts: dict[int, list[int]] = {}
+    for p in study.participants:
+        c = counts.setdefault(p.row, [0, 0, 0, 0])
+        c[0] += 1
+        if p.trials_completed_at is not None:
+            c[1] += 1
+        elif p.lease_expires_at > now:
+            c[2] += 1
+        else:
+            c[3] += 1
+    shown = range(study.rows) if study.rows <= MAX_ROWS_SHOWN else sorted(counts)
+    return [RowProgress(r, *counts.get(r, [0, 0, 0, 0])) for r in shown]
+
+
+def figures(slug: str) -> list[tuple[str, str | None, str | None]]:
+    """Call every dashboard-figure plug-in; return (title, base64 PNG, error) triples."""
+    url = current_app.config["DATABASE_URL"]
+    out: list[tuple[str, str | None, str | None]] = []
+    for ep in sorted(entry_points(group="propcomm.dashboard_figures"), key=lambda e: e.name):
+        try:
+            for title, png in ep.load()(url, slug):
+                out.append((title, base64.b64encode(png).decode("ascii"), None))
+        except Exception as exc:  # a broken plug-in must not take the dashboard down
+            out.append((f"{ep.name} figures", None, f"{type(exc).__name__}: {exc}"))
+    return out
+
+
+@bp.get("/")
+@login_required
+def index() -> ResponseReturnValue:
+    """List every study."""
+    with transaction() as session:
+        studies = list(session.scalars(select(Study).order_by(Study.created_at.desc())))
+        summary = [(s, len(s.participants)) for s in studies]
+    return render_template("dashboard/index.html", studies=summary, form=ActionForm())
+
+
+@bp.route("/studies/new", methods=["GET", "POST"])
+@login_required
+def new_study() -> ResponseReturnValue:
+    """Create a study from a clip manifest."""
+    form = StudyForm()
+    if form.validate_on_submit():
+        settings = StudySettings(
+            kind=form.kind.data or "",
+            slug=(form.slug.data or "").strip(),
+            manifest=(form.manifest.data or "").strip(),
+            title=form.title.data or None,
+            planned_n=form.planned_n.data,
+            lease_minutes=form.lease_minutes.data or 60,
+            plausible=bool(form.plausible.data),
+            completion_url=form.completion_url.data or None,
+            consent_text=form.consent_text.data or None,
+        )
+        try:
+            with transaction() as session:
+                study = create_study(session, settings)
+                slug = study.slug
+        except StudyError as exc:
+            field = getattr(form, exc.field if exc.field != "clips" else "manifest", None)
+            if field is not None:
+                field.errors = [*field.errors, str(exc)]
+            else:
+                flash(str(exc), "error")
+        else:
+            flash(f"Study {slug!r} created and open.", "info")
+            return redirect(url_for("dashboard.study_page", slug=slug))
+    return render_template("dashboard/new.html", form=form)
+
+
+@bp.get("/studies/<slug>")
+@login_required
+def study_page(slug: str) -> ResponseReturnValue:
+    """Show a study's links, live progress per row, participants and figures."""
+    with transaction() as session:
+        study = _study_or_404(session, slug)
+        rows = progress(study)
+        people = [(participant_label(p), p, len(p.responses)) for p in study.participants]
+        link = url_for("participant.join_page", slug=slug, _external=True)
+        public = current_app.config.get("PUBLIC_URL")
+        if public:
+            link = public.rstrip("/") + url_for("participant.join_page", slug=slug)
+        prolific = (
+            f"{link}?PROLIFIC_PID={{{{%PROLIFIC_PID%}}}}&STUDY_ID={{{{%STUDY_ID%}}}}"
+            f"&SESSION_ID={{{{%SESSION_ID%}}}}"
+        )
+        warning = planned_n_warning(study)
+        return render_template(
+            "dashboard/study.html", study=study, rows=rows, people=people, link=link,
+            prolific=prolific, warning=warning, figures=figures(slug), form=ActionForm(),
+            exports=EXPORTS, now=utcnow(),
+        )
+
+
+def _study_or_404(session: object, slug: str) -> Study:
+    """Return the study or answer 404."""
+    try:
+        return find_study(session, slug)  # type: ignore[arg-type]
+    except StudyError:
+        abort(404)
+
+
+@bp.post("/studies/<slug>/<any(open, close):action>")
+@login_required
+def set_state(slug: str, action: str) -> ResponseReturnValue:
+    """Open or close a study to new participants."""
+    ActionForm().validate_on_submit() or abort(400)
+    with transaction() as session:
+        _study_or_404(session, slug).state = "open" if action == "open" else "closed"
+    return redirect(url_for("dashboard.study_page", slug=slug))
+
+
+def _participant_or_404(session: object, slug: str, pid: int) -> Participant:
+    """Return a participant of the study or answer 404."""
+    study = _study_or_404(session, slug)
+    person = next((p for p in study.participants if p.id == pid), None)
+    if person is None:
+        abort(404)
+    return person
+
+
+@bp.get("/studies/<slug>/participants/<int:pid>")
+@login_required
+def participant_page(slug: str, pid: int) -> ResponseReturnValue:
+    """Show one participant's answers."""
+    with transaction() as session:
+        person = _participant_or_404(session, slug, pid)
+        return render_template(
+            "dashboard/participant.html", study=person.study, person=person,
+            label=participant_label(person), form=ActionForm(),
+        )
+
+
+@bp.post("/studies/<slug>/participants/<int:pid>/delete")
+@login_required
+def delete_participant(slug: str, pid: int) -> ResponseReturnValue:
+    """Delete one participant and every answer they gave."""
+    ActionForm().validate_on_submit() or abort(400)
+    with transaction() as session:
+        person = _participant_or_404(session, slug, pid)
+        label = participant_label(person)
+        session.delete(person)
+    flash(f"Deleted {label} and their answers.", "info")
+    return redirect(url_for("dashboard.study_page", slug=slug))
+
+
+@bp.get("/studies/<slug>/export/<name>.csv")
+@login_required
+def export_csv(slug: str, name: str) -> ResponseReturnValue:
+    """Download one export table as CSV."""
+    if name not in EXPORTS:
+        abort(404)
+    with transaction() as session:
+        frame = frames_for(session, _study_or_404(session, slug))[name]
+    data = io.BytesIO(frame.to_csv(index=False).encode("utf-8"))
+    return send_file(data, mimetype="text/csv", as_attachment=True, download_name=f"{name}.csv")
+
+
+@bp.get("/studies/<slug>/export.zip")
+@login_required
+def export_zip(slug: str) -> ResponseReturnValue:
+    """Download every export table in one zip."""
+    with transaction() as session:
+        frames = frames_for(session, _study_or_404(session, slug))
+    data = io.BytesIO()
+    with zipfile.ZipFile(data, "w", zipfile.ZIP_DEFLATED) as archive:
+        for name, frame in frames.items():
+            archive.writestr(f"{name}.csv", frame.to_csv(index=False))
+    data.seek(0)
+    return send_file(
+        data, mimetype="application/zip", as_attachment=True, download_name=f"{slug}-export.zip"
+    )

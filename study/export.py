@@ -1,0 +1,170 @@
+"""Tidy long-form export of a study's answers (the columns the analysis reads)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from datetime import datetime
+from pathlib import Path
+
+import pandas as pd
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from study.db import session_factory
+from study.models import Participant, Response, Study, utcnow
+from study.studies import find_study
+
+TRIAL_COLUMNS = ["trial_index", "rt_ms", "watched_fraction", "replays", "clip_id", "answered_at"]
+RATING_COLUMNS = ["participant", "property", "element", "repetitions", "rating", *TRIAL_COLUMNS]
+RECOGNITION_COLUMNS = [
+    "participant", "time_ratio", "shown_property", "chosen_property", "plausible", *TRIAL_COLUMNS
+]
+PARTICIPANT_COLUMNS = [
+    "participant", "token_hash", "row", "external_id", "recruiter_study_id",
+    "recruiter_session_id", "state", "abandoned", "answers", "age", "gender", "joined_at",
+    "consented_at", "demographics_at", "trials_completed_at", "finished_at",
+    "lease_expires_at", "comments", "post_answers",
+]
+_TRIAL_DOC = [
+    ("trial_index", "integer", "position of the trial in the participant's order, from 0"),
+    ("rt_ms", "integer", "milliseconds from the clip's end to the answer (browser clock)"),
+    ("watched_fraction", "number", "largest fraction of the clip played, 0..1"),
+    ("replays", "integer", "times the participant replayed the clip"),
+    ("clip_id", "string", "clip id in the study's clip manifest"),
+    ("answered_at", "datetime", "when the server stored the answer (UTC, ISO-8601)"),
+]
+CODEBOOK = [
+    ("ratings.csv", "participant", "string", "opaque participant id (not the token)"),
+    ("ratings.csv", "property", "string", "property named in the question"),
+    ("ratings.csv", "element", "string", "key element shown (Table II name)"),
+    ("ratings.csv", "repetitions", "integer", "repetitions of the element, 1..4"),
+    ("ratings.csv", "rating", "integer", "-3 hindered recognition .. 0 neutral .. +3 helped"),
+    *[("ratings.csv", *row) for row in _TRIAL_DOC],
+    ("recognition.csv", "participant", "string", "opaque participant id (not the token)"),
+    ("recognition.csv", "time_ratio", "number", "allowed duration / default sequence duration"),
+    ("recognition.csv", "shown_property", "string", "property the plan was made for"),
+    ("recognition.csv", "chosen_property", "string", "property the participant chose as best"),
+    ("recognition.csv", "plausible", "string", "properties also judged plausible, joined by ';'"),
+    *[("recognition.csv", *row) for row in _TRIAL_DOC],
+    ("participants.csv", "participant", "string", "opaque participant id"),
+    ("participants.csv", "token_hash", "string", "sha256 of the participant token"),
+    ("participants.csv", "row", "integer", "design row (Latin-square order) assigned"),
+    ("participants.csv", "external_id", "string", "recruiter id, e.g. PROLIFIC_PID"),
+    ("participants.csv", "recruiter_study_id", "string", "recruiter STUDY_ID"),
+    ("participants.csv", "recruiter_session_id", "string", "recruiter SESSION_ID"),
+    ("participants.csv", "state", "string", "consent|demographics|trials|post|done"),
+    ("participants.csv", "abandoned", "boolean", "lease expired before all trials were answered"),
+    ("participants.csv", "answers", "integer", "number of committed answers"),
+    ("participants.csv", "age", "integer", "age in years"),
+    ("participants.csv", "gender", "string", "self-reported gender"),
+    ("participants.csv", "joined_at", "datetime", "when the participant joined (UTC)"),
+    ("participants.csv", "consented_at", "datetime", "when consent was given (UTC)"),
+    ("participants.csv", "demographics_at", "datetime", "when demographics were given (UTC)"),
+    ("participants.csv", "trials_completed_at", "datetime", "when the last trial was answered"),
+    ("participants.csv", "finished_at", "datetime", "when the post-study questions were sent"),
+    ("participants.csv", "lease_expires_at", "datetime", "when the row lease ends (UTC)"),
+    ("participants.csv", "comments", "string", "free-text closing comments"),
+    ("participants.csv", "post_answers", "string", "JSON list of answers to the post prompts"),
+]
+
+
+def participant_label(participant: Participant) -> str:
+    """Return the opaque id a participant has in exports."""
+    return f"P{participant.id:04d}"
+
+
+def _iso(value: datetime | None) -> str | None:
+    """Format a timestamp for CSV."""
+    return value.isoformat() if value else None
+
+
+def _trial_fields(response: Response) -> dict[str, object]:
+    """Return the columns every answer row carries."""
+    return {
+        "trial_index": response.trial_index,
+        "rt_ms": response.rt_ms,
+        "watched_fraction": response.watched_fraction,
+        "replays": response.replays,
+        "clip_id": response.clip_id,
+        "answered_at": _iso(response.answered_at),
+    }
+
+
+def frames_for(session: Session, study: Study) -> dict[str, pd.DataFrame]:
+    """Build the export tables of one study from an open session."""
+    now = utcnow()
+    people = list(
+        session.scalars(
+            select(Participant).where(Participant.study_id == study.id).order_by(Participant.id)
+        )
+    )
+    ratings: list[dict[str, object]] = []
+    recognition: list[dict[str, object]] = []
+    rows: list[dict[str, object]] = []
+    for person in people:
+        label = participant_label(person)
+        for r in person.responses:
+            if r.kind == "rating":
+                ratings.append({
+                    "participant": label, "property": r.shown_property, "element": r.element,
+                    "repetitions": r.repetitions, "rating": r.rating, **_trial_fields(r),
+                })
+            else:
+                recognition.append({
+                    "participant": label, "time_ratio": r.time_ratio,
+                    "shown_property": r.shown_property, "chosen_property": r.chosen,
+                    "plausible": ";".join(r.plausible or []), **_trial_fields(r),
+                })
+        rows.append({
+            "participant": label,
+            "token_hash": hashlib.sha256(person.token.encode()).hexdigest(),
+            "row": person.row,
+            "external_id": person.external_id,
+            "recruiter_study_id": person.recruiter_study_id,
+            "recruiter_session_id": person.recruiter_session_id,
+            "state": person.state,
+            "abandoned": person.trials_completed_at is None and person.lease_expires_at <= now,
+            "answers": len(person.responses),
+            "age": person.age,
+            "gender": person.gender,
+            "joined_at": _iso(person.joined_at),
+            "consented_at": _iso(person.consented_at),
+            "demographics_at": _iso(person.demographics_at),
+            "trials_completed_at": _iso(person.trials_completed_at),
+            "finished_at": _iso(person.finished_at),
+            "lease_expires_at": _iso(person.lease_expires_at),
+            "comments": person.comments,
+            "post_answers": json.dumps(person.post_answers) if person.post_answers else None,
+        })
+    ints = {"repetitions": "Int64", "rating": "Int64", "rt_ms": "Int64", "trial_index": "Int64"}
+    rating_frame = pd.DataFrame(ratings, columns=RATING_COLUMNS)
+    recognition_frame = pd.DataFrame(recognition, columns=RECOGNITION_COLUMNS)
+    return {
+        "ratings": rating_frame.astype({k: v for k, v in ints.items() if k in RATING_COLUMNS}),
+        "recognition": recognition_frame.astype(
+            {k: v for k, v in ints.items() if k in RECOGNITION_COLUMNS}
+        ),
+        "participants": pd.DataFrame(rows, columns=PARTICIPANT_COLUMNS).astype(
+            {"row": "Int64", "age": "Int64", "answers": "Int64"}
+        ),
+        "codebook": pd.DataFrame(CODEBOOK, columns=["file", "column", "type", "description"]),
+    }
+
+
+def export_frames(database_url: str, slug: str) -> dict[str, pd.DataFrame]:
+    """Return ratings, recognition, participants and codebook frames of a study."""
+    with session_factory(database_url)() as session:
+        return frames_for(session, find_study(session, slug))
+
+
+def write_export(frames: dict[str, pd.DataFrame], out: str | Path) -> list[Path]:
+    """Write the export frames as CSV files into a folder; return the files written."""
+    folder = Path(out)
+    folder.mkdir(parents=True, exist_ok=True)
+    written = []
+    for name, frame in frames.items():
+        path = folder / f"{name}.csv"
+        frame.to_csv(path, index=False)
+        written.append(path)
+    return written

@@ -1,0 +1,157 @@
+"""Database tables of the study platform (schema changes go through Alembic only)."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Any
+
+from flask_login import UserMixin
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    DateTime,
+    Float,
+    ForeignKey,
+    Integer,
+    String,
+    Text,
+    TypeDecorator,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+
+def utcnow() -> datetime:
+    """Return the current time, timezone-aware in UTC."""
+    return datetime.now(UTC)
+
+
+class UTCDateTime(TypeDecorator[datetime]):
+    """Store timestamps as UTC and always hand them back timezone-aware."""
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value: datetime | None, dialect: Any) -> datetime | None:
+        """Normalise to UTC before storing."""
+        if value is None:
+            return None
+        return value.astimezone(UTC) if value.tzinfo else value.replace(tzinfo=UTC)
+
+    def process_result_value(self, value: datetime | None, dialect: Any) -> datetime | None:
+        """Attach UTC to naive values SQLite hands back."""
+        if value is None:
+            return None
+        return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
+
+
+class Base(DeclarativeBase):
+    """Declarative base of every table."""
+
+
+class User(UserMixin, Base):
+    """An experimenter who may log in to the dashboard."""
+
+    __tablename__ = "users"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    email: Mapped[str] = mapped_column(String(254), unique=True)
+    password_hash: Mapped[str] = mapped_column(String(255))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class Study(Base):
+    """A rating or recognition study over a fixed snapshot of a clip manifest."""
+
+    __tablename__ = "studies"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    slug: Mapped[str] = mapped_column(String(64), unique=True)
+    kind: Mapped[str] = mapped_column(String(16))
+    title: Mapped[str] = mapped_column(String(200))
+    state: Mapped[str] = mapped_column(String(16), default="open")
+    manifest_path: Mapped[str] = mapped_column(Text)
+    clips: Mapped[list[dict[str, Any]]] = mapped_column(JSON)
+    familiarisation: Mapped[list[dict[str, Any]]] = mapped_column(JSON, default=list)
+    rows: Mapped[int] = mapped_column(Integer)
+    trial_count: Mapped[int] = mapped_column(Integer)
+    planned_n: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    lease_minutes: Mapped[int] = mapped_column(Integer, default=60)
+    plausible: Mapped[bool] = mapped_column(Boolean, default=False)
+    completion_url: Mapped[str | None] = mapped_column(Text, nullable=True)
+    consent_text: Mapped[str] = mapped_column(Text)
+    post_prompts: Mapped[list[str]] = mapped_column(JSON, default=list)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+    participants: Mapped[list[Participant]] = relationship(
+        back_populates="study", cascade="all, delete-orphan", passive_deletes=True
+    )
+
+
+class Participant(Base):
+    """One person's session in a study, holding a design row under a lease."""
+
+    __tablename__ = "participants"
+    __table_args__ = (UniqueConstraint("study_id", "external_id", name="uq_participant_external"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    token: Mapped[str] = mapped_column(String(64), unique=True)
+    row: Mapped[int] = mapped_column(Integer)
+    state: Mapped[str] = mapped_column(String(16), default="consent")
+    external_id: Mapped[str | None] = mapped_column(String(128), nullable=True)
+    recruiter_study_id: Mapped[str | None] = mapped_column(String(128), nullable=True)
+    recruiter_session_id: Mapped[str | None] = mapped_column(String(128), nullable=True)
+    age: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    gender: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    completion_code: Mapped[str] = mapped_column(String(32))
+    comments: Mapped[str | None] = mapped_column(Text, nullable=True)
+    post_answers: Mapped[list[str] | None] = mapped_column(JSON, nullable=True)
+    served_index: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    served_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    joined_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    consented_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    demographics_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    trials_completed_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    lease_expires_at: Mapped[datetime] = mapped_column(UTCDateTime)
+
+    study: Mapped[Study] = relationship(back_populates="participants")
+    responses: Mapped[list[Response]] = relationship(
+        back_populates="participant",
+        cascade="all, delete-orphan",
+        passive_deletes=True,
+        order_by="Response.trial_index",
+    )
+
+
+class Response(Base):
+    """One committed answer to one trial."""
+
+    __tablename__ = "responses"
+    __table_args__ = (
+        UniqueConstraint("participant_id", "trial_index", name="uq_response_trial"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    participant_id: Mapped[int] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), index=True
+    )
+    trial_index: Mapped[int] = mapped_column(Integer)
+    clip_id: Mapped[str] = mapped_column(String(128))
+    kind: Mapped[str] = mapped_column(String(16))
+    shown_property: Mapped[str] = mapped_column(String(16))
+    element: Mapped[str | None] = mapped_column(String(128), nullable=True)
+    repetitions: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    time_ratio: Mapped[float | None] = mapped_column(Float, nullable=True)
+    rating: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    chosen: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    plausible: Mapped[list[str] | None] = mapped_column(JSON, nullable=True)
+    rt_ms: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    watched_fraction: Mapped[float | None] = mapped_column(Float, nullable=True)
+    replays: Mapped[int] = mapped_column(Integer, default=0)
+    playback_errors: Mapped[int] = mapped_column(Integer, default=0)
+    served_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    answered_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+    participant: Mapped[Participant] = relationship(back_populates="responses")

@@ -1,0 +1,81 @@
+"""Participant pages: join link, the session page the trial script drives, and clips."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from flask import Blueprint, abort, current_app, render_template, send_file
+from flask.typing import ResponseReturnValue
+from sqlalchemy import select
+
+from study.api import clip_url, transaction
+from study.models import Participant, Study
+from study.service import clip_record
+
+bp = Blueprint("participant", __name__)
+
+RATING_ANCHORS = {-3: "hindered recognition", 0: "neutral", 3: "helped recognition"}
+
+
+def _study(slug: str) -> Study:
+    """Return the study named by the URL, or 404."""
+    with transaction() as session:
+        study = session.scalars(select(Study).where(Study.slug == slug)).first()
+    if study is None:
+        abort(404)
+    return study
+
+
+@bp.get("/s/<slug>")
+def join_page(slug: str) -> ResponseReturnValue:
+    """Show the study's landing page; the script joins and moves on to the session."""
+    return render_template("participant/join.html", study=_study(slug))
+
+
+@bp.get("/p/<token>")
+def session_page(token: str) -> ResponseReturnValue:
+    """Show the single page that walks a participant through every step."""
+    with transaction() as session:
+        participant = session.scalars(select(Participant).where(Participant.token == token)).first()
+        if participant is None:
+            abort(404)
+        study = participant.study
+        familiarisation = [
+            {"id": c["id"], "url": clip_url(study, c["id"])} for c in study.familiarisation
+        ]
+    return render_template(
+        "participant/session.html",
+        study=study,
+        token=token,
+        familiarisation=familiarisation,
+        anchors=RATING_ANCHORS,
+    )
+
+
+def _send_clip(slug: str, clip_id: str, poster: bool) -> ResponseReturnValue:
+    """Send a clip file by id from the study's manifest folder (never a client path)."""
+    study = _study(slug)
+    clip = clip_record(study, clip_id)
+    name = clip and (clip.get("poster") if poster else clip.get("path"))
+    if not name:
+        abort(404)
+    path = Path(study.manifest_path).parent / name
+    if not path.is_file():
+        abort(404)
+    response = send_file(
+        path, conditional=True, max_age=current_app.config["CLIP_MAX_AGE"], etag=True
+    )
+    response.headers["Cache-Control"] = f"public, max-age={current_app.config['CLIP_MAX_AGE']}"
+    return response
+
+
+@bp.get("/clips/<slug>/<clip_id>")
+def clip(slug: str, clip_id: str) -> ResponseReturnValue:
+    """Serve a clip with Range support and caching headers."""
+    return _send_clip(slug, clip_id, poster=False)
+
+
+@bp.get("/clips/<slug>/<clip_id>/poster")
+def poster(slug: str, clip_id: str) -> ResponseReturnValue:
+    """Serve a clip's poster image."""
+    return _send_clip(slug, clip_id, poster=True)

@@ -1,0 +1,189 @@
+"""Participant progress: consent, demographics, trials and the post-study questions."""
+
+from __future__ import annotations
+
+from datetime import timedelta
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from study.design import Trial, recognition_choices, trial_list
+from study.errors import ApiError
+from study.models import Participant, Response, Study, utcnow
+
+STATES = ("consent", "demographics", "trials", "post", "done")
+
+
+def lock_participant(session: Session, token: str) -> Participant:
+    """Load a participant by token and hold its row lock for the transaction."""
+    participant = session.scalars(
+        select(Participant).where(Participant.token == token).with_for_update()
+    ).first()
+    if participant is None:
+        raise ApiError(404, "unknown participant token")
+    return participant
+
+
+def trials_of(participant: Participant) -> list[Trial]:
+    """Return the participant's ordered trial list (fixed by their design row)."""
+    return trial_list(participant.study.kind, participant.study.clips, participant.row)
+
+
+def answered(session: Session, participant: Participant) -> int:
+    """Return how many trials the participant has answered (always a prefix)."""
+    query = select(func.count()).select_from(Response).where(
+        Response.participant_id == participant.id
+    )
+    return int(session.execute(query).scalar_one())
+
+
+def _touch(participant: Participant) -> None:
+    """Extend the lease of a participant who is still working."""
+    if participant.trials_completed_at is None:
+        participant.lease_expires_at = utcnow() + timedelta(
+            minutes=participant.study.lease_minutes
+        )
+
+
+def state_body(session: Session, participant: Participant) -> dict[str, Any]:
+    """Return the participant's state as the API reports it."""
+    done = participant.state == "done"
+    return {
+        "state": participant.state,
+        "next_index": answered(session, participant),
+        "trial_count": participant.study.trial_count,
+        "completion_code": participant.completion_code if done else None,
+        "row": participant.row,
+        "completion_url": participant.study.completion_url if done else None,
+    }
+
+
+def give_consent(participant: Participant) -> None:
+    """Record consent (a repeat is a no-op)."""
+    if participant.state == "consent":
+        participant.state = "demographics"
+        participant.consented_at = utcnow()
+        _touch(participant)
+
+
+def give_demographics(participant: Participant, age: int, gender: str) -> None:
+    """Record demographics once; the same values again are a no-op."""
+    if participant.state == "consent":
+        raise ApiError(409, "consent comes before demographics", state=participant.state)
+    if participant.state != "demographics":
+        if (participant.age, participant.gender) != (age, gender):
+            raise ApiError(409, "demographics were already recorded", state=participant.state)
+        return
+    participant.age, participant.gender = age, gender
+    participant.demographics_at = utcnow()
+    participant.state = "trials"
+    _touch(participant)
+
+
+def clip_record(study: Study, clip_id: str) -> dict[str, Any] | None:
+    """Return a study clip (trial or familiarisation) by id."""
+    for clip in [*study.clips, *study.familiarisation]:
+        if clip["id"] == clip_id:
+            return clip
+    return None
+
+
+def next_trial(session: Session, participant: Participant) -> tuple[Trial | None, Trial | None]:
+    """Return the next unanswered trial and the one after it; record when it was served."""
+    if participant.state in ("consent", "demographics"):
+        raise ApiError(409, f"finish the {participant.state} step first", state=participant.state)
+    trials = trials_of(participant)
+    index = answered(session, participant)
+    if index >= len(trials):
+        return None, None
+    if participant.served_index != index:
+        participant.served_index, participant.served_at = index, utcnow()
+    after = trials[index + 1] if index + 1 < len(trials) else None
+    return trials[index], after
+
+
+def _same_answer(stored: Response, body: dict[str, Any]) -> bool:
+    """Tell whether a replayed body carries the answer already stored."""
+    if stored.kind == "rating":
+        return stored.rating == int(body["rating"])
+    return stored.chosen == body["chosen"] and sorted(stored.plausible or []) == sorted(
+        body.get("plausible") or []
+    )
+
+
+def answer(session: Session, participant: Participant, index: int, body: dict[str, Any]) -> bool:
+    """Store the answer to trial `index`; return False when it replays the stored one."""
+    study = participant.study
+    if study.kind == "recognition":
+        choices = recognition_choices(study.clips)
+        if body["chosen"] not in choices:
+            raise ApiError(422, f"chosen must be one of: {', '.join(choices)}", field="chosen")
+        plausible = body.get("plausible") or []
+        if plausible and not study.plausible:
+            raise ApiError(422, "this study does not ask for plausible properties", field="plausible")
+        if any(p not in choices for p in plausible):
+            raise ApiError(422, f"plausible must be among: {', '.join(choices)}", field="plausible")
+    next_index = answered(session, participant)
+    stored = session.scalars(
+        select(Response).where(
+            Response.participant_id == participant.id, Response.trial_index == index
+        )
+    ).first()
+    if stored is not None:
+        if _same_answer(stored, body):
+            return False
+        raise ApiError(
+            409, f"trial {index} already has a different answer", expected_index=next_index
+        )
+    if participant.state in ("consent", "demographics"):
+        raise ApiError(
+            409, f"finish the {participant.state} step first", expected_index=next_index
+        )
+    if index != next_index:
+        raise ApiError(
+            409, f"trial {index} is not the next one; answer trial {next_index}",
+            expected_index=next_index,
+        )
+    trial = trials_of(participant)[index]
+    now = utcnow()
+    session.add(
+        Response(
+            participant_id=participant.id,
+            trial_index=index,
+            clip_id=trial.clip_id,
+            kind=trial.kind,
+            shown_property=trial.property,
+            element=trial.element,
+            repetitions=trial.repetitions,
+            time_ratio=trial.time_ratio,
+            rating=int(body["rating"]) if trial.kind == "rating" else None,
+            chosen=body.get("chosen"),
+            plausible=sorted(body.get("plausible") or []) if trial.kind == "recognition" else None,
+            rt_ms=int(body["rt_ms"]) if "rt_ms" in body else None,
+            watched_fraction=body.get("watched_fraction"),
+            replays=int(body.get("replays", 0)),
+            playback_errors=int(body.get("playback_errors", 0)),
+            served_at=participant.served_at if participant.served_index == index else None,
+            answered_at=now,
+        )
+    )
+    _touch(participant)
+    if index + 1 == study.trial_count:
+        participant.state = "post"
+        participant.trials_completed_at = now
+    return True
+
+
+def finish(participant: Participant, comments: str, answers: list[str] | None) -> bool:
+    """Record the post-study answers; return False when they were already recorded."""
+    if participant.state in ("consent", "demographics", "trials"):
+        raise ApiError(409, "answer every trial first", state=participant.state)
+    if participant.state == "done":
+        if participant.comments != comments or (participant.post_answers or []) != (answers or []):
+            raise ApiError(409, "the post-study answers were already recorded", state="done")
+        return False
+    participant.comments, participant.post_answers = comments, answers or []
+    participant.state = "done"
+    participant.finished_at = utcnow()
+    return True

@@ -1,0 +1,39 @@
+// Join a study: reuse a stored token if this browser already joined, else ask the API.
+"use strict";
+(function () {
+  const box = document.getElementById("join");
+  const start = document.getElementById("start");
+  if (!box || !start) return;
+  const slug = box.dataset.slug;
+  const key = "propcomm:" + slug;
+  const errorBox = document.getElementById("join-error");
+  const query = new URLSearchParams(window.location.search);
+  const go = (token) => { window.location.assign(box.dataset.session.replace("TOKEN", encodeURIComponent(token))); };
+
+  async function join() {
+    start.disabled = true;
+    const body = {};
+    // Prolific (and similar recruiters) pass their ids in the link.
+    const pid = query.get("PROLIFIC_PID") || query.get("external_id");
+    if (pid) body.external_id = pid;
+    if (query.get("STUDY_ID")) body.study_id = query.get("STUDY_ID");
+    if (query.get("SESSION_ID")) body.session_id = query.get("SESSION_ID");
+    const stored = window.localStorage.getItem(key);
+    if (stored && !pid) {
+      const check = await fetch("/api/v1/participants/" + encodeURIComponent(stored));
+      if (check.ok) return go(stored);
+    }
+    const response = await fetch(box.dataset.api, {
+      method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body),
+    });
+    const data = await response.json().catch(() => ({}));
+    if (response.ok) {
+      window.localStorage.setItem(key, data.token);
+      return go(data.token);
+    }
+    errorBox.textContent = data.error || "Could not join the study.";
+    errorBox.hidden = false;
+    start.disabled = false;
+  }
+  start.addEventListener("click", () => { join().catch((e) => { errorBox.textContent = String(e); errorBox.hidden = false; start.disabled = false; }); });
+})();

@@ -1,0 +1,191 @@
+// Drive one participant's session through the JSON API: consent, demographics,
+// instructions, trials (answers unlock when the clip has ended), post questions, done.
+"use strict";
+(function () {
+  const root = document.getElementById("session");
+  if (!root) return;
+  const api = root.dataset.api;
+  const kind = root.dataset.kind;
+  const $ = (id) => document.getElementById(id);
+  const steps = ["consent", "demographics", "instructions", "trial", "post", "done"];
+  let trial = null;
+  let metrics = null;
+
+  function show(step) {
+    for (const s of steps) $("step-" + s).hidden = s !== step;
+    $("status").hidden = true;
+  }
+  function fail(message) {
+    $("error").textContent = message;
+    $("error").hidden = false;
+  }
+  async function call(method, path, body) {
+    const init = { method, headers: {} };
+    if (body !== undefined) {
+      init.headers["Content-Type"] = "application/json";
+      init.body = JSON.stringify(body);
+    }
+    const response = await fetch(api + path, init);
+    const data = await response.json().catch(() => ({}));
+    return { status: response.status, data };
+  }
+
+  async function route() {
+    const { status, data } = await call("GET", "");
+    if (status !== 200) return fail(data.error || "This link is not valid.");
+    if (data.state === "trials") {
+      // Instructions and familiarisation come before the first trial only.
+      if (data.next_index === 0 && !sessionStorage.getItem("begun:" + api)) return show("instructions");
+      return nextTrial();
+    }
+    if (data.state === "done") return done(data.completion_code, data.completion_url);
+    show(data.state);
+  }
+
+  function setAnswerEnabled(enabled) {
+    for (const id of ["rating-set", "chosen-set", "plausible-set"]) {
+      if ($(id)) $(id).disabled = !enabled;
+    }
+    $("replay").disabled = !enabled;
+    updateSubmit();
+  }
+  function updateSubmit() {
+    const form = $("answer-form");
+    const picked = kind === "rating" ? form.querySelector("input[name=rating]:checked")
+                                     : form.querySelector("input[name=chosen]:checked");
+    $("submit-answer").disabled = !(picked && metrics && metrics.endedAt !== null);
+  }
+  function choiceList(container, name, type, choices) {
+    container.replaceChildren();
+    for (const value of choices) {
+      const label = document.createElement("label");
+      const input = document.createElement("input");
+      input.type = type; input.name = name; input.value = value;
+      if (type === "radio") input.required = true;
+      label.append(input, document.createTextNode(" " + value));
+      container.append(label);
+    }
+  }
+
+  async function nextTrial() {
+    const { status, data } = await call("GET", "/trials/next");
+    if (status !== 200) return fail(data.error || "Could not load the next video.");
+    if (data.done) return route();
+    trial = data;
+    metrics = { endedAt: null, maxTime: 0, replays: 0, errors: 0 };
+    $("answer-form").reset();
+    $("trial-number").textContent = "Video " + (data.index + 1);
+    $("trial-progress").value = data.index;
+    if (kind === "rating") {
+      $("property-name").textContent = data.property;
+    } else {
+      choiceList($("choices"), "chosen", "radio", data.choices);
+      if ($("plausible-choices")) choiceList($("plausible-choices"), "plausible", "checkbox", data.choices);
+    }
+    setAnswerEnabled(false);
+    $("playback-error").hidden = true;
+    show("trial");
+    const video = $("clip");
+    if (data.poster_url) video.poster = data.poster_url; else video.removeAttribute("poster");
+    video.src = data.clip_url;
+    video.play().catch(() => { video.controls = true; });  // autoplay refused: let them press play
+    // Fetch the next clip while this one plays, so it starts without a wait.
+    if (data.next_clip_url) { $("preload").src = data.next_clip_url; $("preload").load(); }
+  }
+
+  const video = $("clip");
+  video.addEventListener("timeupdate", () => {
+    if (metrics && video.duration) metrics.maxTime = Math.max(metrics.maxTime, video.currentTime / video.duration);
+  });
+  video.addEventListener("ended", () => {
+    if (!metrics) return;
+    metrics.maxTime = 1;
+    if (metrics.endedAt === null) metrics.endedAt = performance.now();
+    video.controls = false;
+    setAnswerEnabled(true);
+  });
+  video.addEventListener("error", () => {
+    if (!metrics || !video.getAttribute("src")) return;
+    metrics.errors += 1;
+    $("playback-error").hidden = false;
+  });
+  $("retry").addEventListener("click", () => {
+    $("playback-error").hidden = true;
+    video.load();
+    video.play().catch(() => { video.controls = true; });
+  });
+  $("replay").addEventListener("click", () => {
+    metrics.replays += 1;
+    video.currentTime = 0;
+    video.play().catch(() => { video.controls = true; });
+  });
+  $("answer-form").addEventListener("change", updateSubmit);
+
+  $("answer-form").addEventListener("submit", async (event) => {
+    event.preventDefault();
+    if (!trial || metrics.endedAt === null) return;
+    $("submit-answer").disabled = true;
+    const form = $("answer-form");
+    const body = {
+      rt_ms: Math.round(performance.now() - metrics.endedAt),
+      watched_fraction: Math.min(1, Math.round(metrics.maxTime * 1000) / 1000),
+      replays: metrics.replays,
+      playback_errors: metrics.errors,
+    };
+    if (kind === "rating") {
+      body.rating = Number(form.querySelector("input[name=rating]:checked").value);
+    } else {
+      body.chosen = form.querySelector("input[name=chosen]:checked").value;
+      if ($("plausible-choices")) {
+        body.plausible = [...form.querySelectorAll("input[name=plausible]:checked")].map((i) => i.value);
+      }
+    }
+    const { status, data } = await call("POST", "/trials/" + trial.index, body);
+    // 409 means the server expects another trial (e.g. answered in another tab): resync.
+    if (status === 201 || status === 200 || status === 409) {
+      if (data.state && data.state !== "trials") return route();
+      return nextTrial();
+    }
+    $("submit-answer").disabled = false;
+    fail(data.error || "Your answer could not be saved; please try again.");
+  });
+
+  $("consent-form").addEventListener("submit", async (event) => {
+    event.preventDefault();
+    const { status, data } = await call("POST", "/consent", { agree: $("agree").checked });
+    if (status === 200) return route();
+    fail(data.error || "Could not record consent.");
+  });
+  $("demographics-form").addEventListener("submit", async (event) => {
+    event.preventDefault();
+    const { status, data } = await call("POST", "/demographics", {
+      age: Number($("age").value), gender: $("gender").value,
+    });
+    if (status === 200) return route();
+    fail(data.error || "Please check your answers.");
+  });
+  $("begin").addEventListener("click", () => {
+    sessionStorage.setItem("begun:" + api, "1");
+    for (const v of document.querySelectorAll("video.familiarisation")) v.pause();
+    nextTrial();
+  });
+  $("post-form").addEventListener("submit", async (event) => {
+    event.preventDefault();
+    const answers = [...document.querySelectorAll("textarea.prompt")].map((t) => t.value);
+    const { status, data } = await call("POST", "/post", { comments: $("comments").value, answers });
+    if (status === 200) return done(data.completion_code, data.completion_url);
+    fail(data.error || "Could not send your answers.");
+  });
+
+  function done(code, url) {
+    $("completion-code").textContent = code;
+    show("done");
+    if (url) {
+      $("redirect-link").href = url;
+      $("redirect-note").hidden = false;
+      setTimeout(() => { window.location.assign(url); }, 4000);
+    }
+  }
+
+  route().catch((e) => fail(String(e)));
+})();
