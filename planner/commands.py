@@ -181,7 +181,8 @@ def list_tables() -> None:
     with _clear_errors():
         active = active_utilities_path()
         catalogue = load_catalogue()
-        click.echo(f"{'' if active else '*'} table2  {_describe(load_utilities(TABLE2_PATH, catalogue))}")
+        table2 = load_utilities(TABLE2_PATH, catalogue)
+        click.echo(f"{' ' if active else '*'} table2  {_describe(table2)}")
         for path in installed_utilities():
             mark = "*" if active is not None and path == active else " "
             click.echo(f"{mark} {path.name}  {_describe(load_utilities(path, catalogue))}")

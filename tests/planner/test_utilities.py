@@ -69,7 +69,8 @@ def test_lookup_errors_name_valid_choices() -> None:
      r"utilities\[16\], field 'repetitions': 'grasp from top' allows 1..1, got 2"),
     (lambda d: d["utilities"][0].__setitem__("utility", 7),
      r"utilities\[0\], field 'utility': must be a mean rating in \[-3.0, 3.0\]"),
-    (lambda d: d["utilities"][1].__setitem__("utility", "high"), r"utilities\[1\], field 'utility'"),
+    (lambda d: d["utilities"][1].__setitem__("utility", "high"),
+     r"utilities\[1\], field 'utility'"),
     (lambda d: d["utilities"].append(dict(d["utilities"][0])), r"utilities\[117\]: duplicate"),
     (lambda d: d["provenance"].__setitem__("date", "13/12/2026"), r"provenance.date"),
     (lambda d: d.__setitem__("kind", "propcomm.plan"), r"field 'kind' must be"),
@@ -114,7 +115,7 @@ def test_install_keeps_versions_and_moves_the_active_pointer(tmp_path: Path,
     assert first.parent == _isolated_instance / "utilities"
     active = load_utilities()
     assert active.utility("light", "rotate", 1) == -2.9
-    assert active.provenance.extra["installed_from"] == str((second_dir / "utilities.json"))
+    assert active.provenance.extra["installed_from"] == str(second_dir / "utilities.json")
     assert active.provenance.extra["version"] == 2
     assert active.provenance.method == "mixed model"
     assert load_utilities(first).utility("light", "rotate", 1) == 2.9
