@@ -13,11 +13,21 @@ from analysis.inputs import (
     load_ratings,
     load_recognition,
     load_vocabulary,
+    study_frames,
     study_ratings,
     study_recognition,
+    validate_ratings,
+    validate_recognition,
 )
 from analysis.outputs import build_utility_table, staged_dir, write_json, write_utility_table
 from analysis.recognition import analyse_recognition, ratio_label
+from analysis.report import (
+    ReportInputs,
+    render_report,
+    report_sources,
+    utility_changes,
+    write_report,
+)
 from analysis.utilities import estimate_utilities
 from planner.instance import instance_dir
 from planner.utilities import UtilityError, load_utilities
@@ -148,4 +158,72 @@ def analyze_recognition(
     click.echo(f"wrote {out}")
 
 
-commands: list[click.Command] = [analyze]
+@click.command()
+@click.option("--study", "slugs", multiple=True,
+              help="Study to include (repeat for a rating and a recognition study).")
+@database_option
+@click.option("--ratings", "ratings_file", type=click.Path(path_type=Path), default=None)
+@click.option("--responses", "responses_file", type=click.Path(path_type=Path), default=None)
+@click.option("--previous", "previous_path", type=click.Path(path_type=Path, dir_okay=False),
+              default=None, help="Planner utility table before the update.")
+@click.option("--updated", "updated_path", type=click.Path(path_type=Path, dir_okay=False),
+              default=None, help="Planner utility table after the update.")
+@click.option("--plan-changes", "plan_changes_path",
+              type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="Text from `propcomm utilities diff` to show with the table changes.")
+@click.option("--title", default="propcomm analysis report", show_default=True)
+@click.option("--out", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="HTML file (default: <instance>/reports/<name>.html).")
+def report(
+    slugs: tuple[str, ...], database_url: str | None, ratings_file: Path | None,
+    responses_file: Path | None, previous_path: Path | None, updated_path: Path | None,
+    plan_changes_path: Path | None, title: str, out: Path | None,
+) -> None:
+    """Write one self-contained HTML report with figures and tables."""
+    if not (slugs or ratings_file or responses_file):
+        raise click.UsageError("give --study SLUG and/or --ratings FILE / --responses FILE")
+    if (previous_path is None) != (updated_path is None):
+        raise click.UsageError("--previous and --updated go together")
+    try:
+        inputs = collect_report_inputs(slugs, database_url, ratings_file, responses_file,
+                                       previous_path, updated_path, plan_changes_path, title)
+    except (InputError, UtilityError) as exc:
+        raise click.ClickException(str(exc)) from exc
+    name = "-".join(slugs) or "report"
+    target = out or instance_dir() / "reports" / f"{name}.html"
+    write_report(render_report(inputs), target)
+    click.echo(f"report: {target}")
+
+
+def collect_report_inputs(
+    slugs: tuple[str, ...], database_url: str | None, ratings_file: Path | None,
+    responses_file: Path | None, previous_path: Path | None, updated_path: Path | None,
+    plan_changes_path: Path | None, title: str,
+) -> ReportInputs:
+    """Load everything a report shows from files and studies."""
+    ratings = [load_ratings(ratings_file)] if ratings_file else []
+    responses = [load_recognition(responses_file)] if responses_file else []
+    url = database_url or default_database_url()
+    for slug in slugs:
+        frames = study_frames(url, slug)
+        if frames.get("ratings") is not None and len(frames["ratings"]):
+            ratings.append(validate_ratings(frames["ratings"], source=f"study {slug!r}"))
+        if frames.get("recognition") is not None and len(frames["recognition"]):
+            responses.append(validate_recognition(frames["recognition"],
+                                                  source=f"study {slug!r}"))
+    changes = None
+    if previous_path is not None and updated_path is not None:
+        plan_text = plan_changes_path.read_text() if plan_changes_path else None
+        changes = utility_changes(load_utilities(previous_path), load_utilities(updated_path),
+                                  plan_text)
+    files = [f for f in (ratings_file, responses_file) if f is not None]
+    return ReportInputs(
+        title=title,
+        sources=report_sources(files, slugs),
+        ratings=pd.concat(ratings, ignore_index=True) if ratings else None,
+        responses=pd.concat(responses, ignore_index=True) if responses else None,
+        utility_changes=changes,
+    )
+
+
+commands: list[click.Command] = [analyze, report]
