@@ -179,11 +179,27 @@ def postgres_server() -> Iterator[str]:
 
 @contextlib.contextmanager
 def app_server(env: dict[str, str], workers: int) -> Iterator[str]:
-    """Serve the app with the production server in its own process group; yield its URL."""
+    """Serve the app with gunicorn as `propcomm serve` does; yield its URL.
+
+    `propcomm serve` keys the join rate limit (30 per minute) on the client address and
+    offers no way to raise it, while every simulated participant arrives from loopback; so
+    the bench runs the same gunicorn settings (workers, 4 threads) on the app factory with
+    only JOIN_RATE_LIMIT raised.
+    """
     port = free_port()
     log = open(Path(env["PROPCOMM_INSTANCE"]) / f"serve-{port}.log", "w")  # noqa: SIM115
+    factory = "study:create_app({'JOIN_RATE_LIMIT': '1000000 per minute'})"
     proc = subprocess.Popen(
-        [PROPCOMM, "serve", "--host", "127.0.0.1", "--port", str(port), "--workers", str(workers)],
+        [
+            str(Path(sys.executable).with_name("gunicorn")),
+            "--bind",
+            f"127.0.0.1:{port}",
+            "--workers",
+            str(workers),
+            "--threads",
+            "4",
+            factory,
+        ],
         env=env,
         cwd=ROOT,
         stdout=log,
@@ -318,24 +334,22 @@ def verify_stored(env: dict[str, str], url: str, slug: str, result: LevelResult,
     """Check every acknowledged answer is stored exactly once, from the export and the API."""
     propcomm(env, "study", "export", "--slug", slug, "--out", str(out))
     ratings = pd.read_csv(out / "ratings.csv")
+    people = pd.read_csv(out / "participants.csv")
     duplicates = int(ratings.duplicated(["participant", "trial_index"]).sum())
-    stored_counts = sorted(ratings.groupby("participant").size().tolist())
-    acked_counts = sorted(c for c in result.acknowledged.values() if c)
-    mismatched = 0
+    stored = ratings.groupby("participant").size()
+    by_hash = dict(zip(people["token_hash"], people["participant"], strict=True))
+    wrong = 0
     with httpx.Client(base_url=url, timeout=30) as client:
         for token, count in result.acknowledged.items():
-            if client.get(f"/api/v1/participants/{token}").json()["next_index"] != count:
-                mismatched += 1
+            who = by_hash.get(hashlib.sha256(token.encode()).hexdigest())
+            resumes_at = client.get(f"/api/v1/participants/{token}").json()["next_index"]
+            if who is None or int(stored.get(who, 0)) != count or resumes_at != count:
+                wrong += 1
     acked = sum(result.acknowledged.values())
-    result.stored_ok = (
-        duplicates == 0
-        and len(ratings) == acked
-        and stored_counts == acked_counts
-        and mismatched == 0
-    )
+    result.stored_ok = duplicates == 0 and len(ratings) == acked and wrong == 0
     result.storage_note = (
         f"{len(ratings)} rows for {acked} acknowledged, {duplicates} duplicates, "
-        f"{mismatched} resume mismatches"
+        f"{wrong} participants differing"
     )
 
 
