@@ -1,3 +1,138 @@
-"""First-run demo: build a small clip set, create demo studies and serve them."""
+"""First run: build a small clip set, create demo studies and an account, then serve them."""
 
-commands: list = []
+from __future__ import annotations
+
+import secrets
+from dataclasses import dataclass
+from pathlib import Path
+
+import click
+
+from planner.instance import instance_dir
+
+DEMO_EMAIL = "demo@example.org"
+DEMO_PROPERTIES = ("hot", "light")
+DEMO_ELEMENTS = ("touch and withdraw", "raise and lower")
+DEMO_RATIOS = ("1", "2")
+DEMO_SIZE = ("320", "180")
+
+
+@dataclass(frozen=True)
+class DemoStudy:
+    """One demo study: its slug, kind, and the clip set it is built from."""
+
+    slug: str
+    kind: str
+    clip_set: str
+
+
+STUDIES = (
+    DemoStudy("demo-rating", "rating", "demo-rating"),
+    DemoStudy("demo-recognition", "recognition", "demo-recognition"),
+)
+
+
+def _step(number: int, text: str) -> None:
+    """Print one numbered progress line."""
+    click.secho(f"[{number}/6] {text}", bold=True, err=True)
+
+
+def _run(args: list[str]) -> None:
+    """Run another propcomm command in this process, stopping the demo if it fails."""
+    from planner.cli import main  # the root group; imported late since it loads this module
+
+    # Not standalone: a failing command raises its ClickException here instead of exiting.
+    code = main.main(args, prog_name="propcomm", standalone_mode=False)
+    if isinstance(code, int) and code:
+        raise click.ClickException(f"propcomm {' '.join(args)} exited with {code}")
+
+
+def _render(clips: Path) -> dict[str, Path]:
+    """Render (or reuse from the segment cache) the demo clip sets; return their manifests."""
+    common = ["--width", DEMO_SIZE[0], "--height", DEMO_SIZE[1], "--fps", "12",
+              "--properties", ",".join(DEMO_PROPERTIES)]
+    _run(["render", "rating-set", "--out", str(clips / "demo-rating"),
+          "--elements", ",".join(DEMO_ELEMENTS), "--repetitions", "1,2", *common])
+    _run(["render", "recognition-set", "--out", str(clips / "demo-recognition"),
+          "--ratios", ",".join(DEMO_RATIOS), *common])
+    manifests = {s.clip_set: clips / s.clip_set / "manifest.json" for s in STUDIES}
+    for name, path in manifests.items():
+        if not path.is_file():
+            raise click.ClickException(f"rendering {name} wrote no manifest at {path}")
+    return manifests
+
+
+def _studies(database_url: str, manifests: dict[str, Path]) -> list[tuple[DemoStudy, bool]]:
+    """Create each demo study unless it exists; return them with whether each is new."""
+    from study.db import session_factory
+    from study.studies import StudyError, StudySettings, create_study, find_study
+
+    made = []
+    with session_factory(database_url)() as session, session.begin():
+        for demo in STUDIES:
+            try:
+                find_study(session, demo.slug)
+            except StudyError:
+                create_study(session, StudySettings(
+                    kind=demo.kind, slug=demo.slug, manifest=str(manifests[demo.clip_set]),
+                    title=f"Demo {demo.kind} study",
+                    plausible=demo.kind == "recognition",
+                ))
+                made.append((demo, True))
+            else:
+                made.append((demo, False))
+    return made
+
+
+def _account(database_url: str) -> str:
+    """Create the demo experimenter, or reset its password; return the new password."""
+    from sqlalchemy import select
+    from werkzeug.security import generate_password_hash
+
+    from study.auth import create_user
+    from study.db import session_factory
+    from study.models import User
+
+    password = secrets.token_urlsafe(12)
+    with session_factory(database_url)() as session, session.begin():
+        user = session.scalars(select(User).where(User.email == DEMO_EMAIL)).first()
+        if user is None:
+            create_user(session, DEMO_EMAIL, password)
+        else:
+            user.password_hash = generate_password_hash(password)
+    return password
+
+
+@click.command("demo")
+@click.option("--host", default="127.0.0.1", show_default=True)
+@click.option("--port", default=5000, show_default=True, type=int)
+@click.option("--workers", default=2, show_default=True, type=int)
+@click.option("--no-serve", is_flag=True, help="set everything up, print the links, then stop")
+def demo(host: str, port: int, workers: int, no_serve: bool) -> None:
+    """Build a small clip set, create demo studies and an account, and serve them."""
+    from study.db import default_database_url, upgrade
+
+    database_url = default_database_url()
+    base = f"http://{host}:{port}"
+    _step(1, "Upgrading the database")
+    upgrade(database_url)
+    _step(2, f"Rendering the demo clips at {'x'.join(DEMO_SIZE)} (cached segments are reused)")
+    manifests = _render(instance_dir() / "clips")
+    _step(3, "Creating the demo studies")
+    studies = _studies(database_url, manifests)
+    _step(4, f"Setting a new password for {DEMO_EMAIL}")
+    password = _account(database_url)
+    _step(5, "Ready")
+    for study, new in studies:
+        state = "created" if new else "reused"
+        click.echo(f"  {study.kind} study ({state}): {base}/s/{study.slug}")
+    click.echo(f"  dashboard: {base}/dashboard/")
+    click.echo(f"  login: {DEMO_EMAIL}  password: {password}  (shown once; rerun to reset)")
+    if no_serve:
+        _step(6, "Not serving (--no-serve)")
+        return
+    _step(6, f"Serving on {base} with {workers} workers (Ctrl-C stops)")
+    _run(["serve", "--host", host, "--port", str(port), "--workers", str(workers)])
+
+
+commands: list[click.Command] = [demo]
