@@ -124,15 +124,15 @@ def _check(schema: dict[str, Any], value: Any, field: str) -> None:
             _check(schema.get("items", {}), item, field)
     if expected == "object":
         props = schema.get("properties", {})
+        # Unknown fields first: a rating sent to a recognition trial names "rating".
+        for key in value:
+            if key not in props and schema.get("additionalProperties") is False:
+                raise SchemaError(key, f"{key} is not a field here; valid: {', '.join(props)}")
         for key in schema.get("required", []):
             if key not in value:
                 raise SchemaError(key, f"{key} is required")
         for key, item in value.items():
             if key not in props:
-                if schema.get("additionalProperties") is False:
-                    raise SchemaError(
-                        key, f"{key} is not a field here; valid: {', '.join(props) or 'none'}"
-                    )
                 continue
             _check(props[key], item, field or key)
 

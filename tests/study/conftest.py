@@ -1,0 +1,200 @@
+"""Fixtures of the study tests: tiny clips and manifests, databases, app and client."""
+
+from __future__ import annotations
+
+import json
+import os
+import uuid
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import imageio_ffmpeg
+import numpy as np
+import pytest
+from flask import Flask
+from flask.testing import FlaskClient
+from sqlalchemy import create_engine, text
+from sqlalchemy.engine import make_url
+
+from study import create_app
+from study.db import dispose_engine, session_factory, upgrade
+from study.design import PROPERTIES
+from study.studies import StudySettings, create_study
+
+RATING_CLIPS = [
+    ("hot", "fan", 1), ("hot", "fan", 2), ("hot", "touch and withdraw", 1),
+    ("cold", "rub", 1), ("cold", "rub", 2), ("heavy", "jitter while move", 1),
+]
+RECOGNITION_RATIOS = (1.0, 1.5, 2.0, 2.5, 3.0)
+
+
+def write_clip(path: Path, shade: int = 128, size: tuple[int, int] = (64, 36), frames: int = 10) -> None:
+    """Write a tiny H.264 clip of a moving bar."""
+    writer = imageio_ffmpeg.write_frames(
+        str(path), size, fps=10, codec="libx264", pix_fmt_out="yuv420p",
+        macro_block_size=1, output_params=["-movflags", "+faststart"],
+    )
+    writer.send(None)
+    for i in range(frames):
+        frame = np.full((size[1], size[0], 3), shade, dtype=np.uint8)
+        frame[:, (i * 6) % size[0] : (i * 6) % size[0] + 6] = 255
+        writer.send(frame.tobytes())
+    writer.close()
+
+
+def _entry(clip_id: str, kind: str, **fields: Any) -> dict[str, Any]:
+    """Return one manifest clip record per docs/formats.md."""
+    return {
+        "id": clip_id, "kind": kind, "property": None, "element": None, "repetitions": None,
+        "time_ratio": None, "plan": None, "duration_s": 1.0, "width": 64, "height": 36,
+        "fps": 10, "sha256": "0" * 64, "path": f"{clip_id}.mp4", "poster": None, **fields,
+    }
+
+
+def write_manifest(folder: Path, clip_set: str, clips: list[dict[str, Any]], source: Path) -> Path:
+    """Write a manifest and a copy of the source clip for every entry."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for clip in clips:
+        (folder / clip["path"]).write_bytes(source.read_bytes())
+    path = folder / "manifest.json"
+    path.write_text(json.dumps({
+        "schema_version": 1, "kind": "propcomm.clip-manifest", "set": clip_set,
+        "created": "2026-12-13T00:00:00Z", "clips": clips,
+    }))
+    return path
+
+
+@pytest.fixture(scope="session")
+def clip_source(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Return one tiny clip file that every manifest entry copies."""
+    path = tmp_path_factory.mktemp("clip") / "source.mp4"
+    write_clip(path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def rating_manifest(tmp_path_factory: pytest.TempPathFactory, clip_source: Path) -> Path:
+    """Return a rating-set manifest: 3 properties, 6 clips, one familiarisation clip."""
+    clips = [
+        _entry(f"rating-{p}-{e.replace(' ', '_')}-r{r}", "rating", property=p, element=e, repetitions=r)
+        for p, e, r in RATING_CLIPS
+    ]
+    clips.append(_entry("familiarisation-default", "familiarisation"))
+    return write_manifest(tmp_path_factory.mktemp("rating"), "rating", clips, clip_source)
+
+
+@pytest.fixture(scope="session")
+def recognition_manifest(tmp_path_factory: pytest.TempPathFactory, clip_source: Path) -> Path:
+    """Return the full recognition grid: five time ratios by eight properties."""
+    clips = [
+        _entry(f"recognition-{p}-t{ratio}", "recognition", property=p, time_ratio=ratio)
+        for ratio in RECOGNITION_RATIOS for p in PROPERTIES
+    ]
+    return write_manifest(tmp_path_factory.mktemp("recognition"), "recognition", clips, clip_source)
+
+
+@pytest.fixture(scope="session")
+def small_recognition_manifest(tmp_path_factory: pytest.TempPathFactory, clip_source: Path) -> Path:
+    """Return a 2-ratio by 2-property recognition grid for browser sessions."""
+    clips = [
+        _entry(f"recognition-{p}-t{ratio}", "recognition", property=p, time_ratio=ratio)
+        for ratio in (1.0, 3.0) for p in ("heavy", "light")
+    ]
+    return write_manifest(tmp_path_factory.mktemp("recog-small"), "recognition", clips, clip_source)
+
+
+@pytest.fixture(scope="session")
+def _postgres_server_db() -> Iterator[str | None]:
+    """Create one uniquely named PostgreSQL database for the session, dropped after."""
+    base = os.environ.get("PROPCOMM_TEST_DATABASE_URL")
+    if not base:
+        yield None
+        return
+    name = f"propcomm_study_{uuid.uuid4().hex[:12]}"
+    admin = create_engine(base, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'CREATE DATABASE "{name}"'))
+    url = make_url(base).set(database=name).render_as_string(hide_password=False)
+    upgrade(url)
+    yield url
+    dispose_engine(url)
+    with admin.connect() as conn:
+        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    admin.dispose()
+
+
+def _truncate(url: str) -> None:
+    """Empty every table so each test starts from a clean PostgreSQL database."""
+    with session_factory(url)() as session, session.begin():
+        session.execute(text("TRUNCATE responses, participants, studies, users RESTART IDENTITY CASCADE"))
+
+
+@pytest.fixture
+def sqlite_url(tmp_path: Path) -> Iterator[str]:
+    """Return a fresh SQLite database created by the Alembic migrations."""
+    url = f"sqlite:///{tmp_path / 'study.db'}"
+    upgrade(url)
+    yield url
+    dispose_engine(url)
+
+
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=[pytest.mark.slow, pytest.mark.postgres])])
+def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    """Return an empty migrated database on each backend (PostgreSQL when CI provides it)."""
+    if request.param == "sqlite":
+        url = f"sqlite:///{tmp_path / 'study.db'}"
+        upgrade(url)
+        yield url
+        dispose_engine(url)
+        return
+    url = request.getfixturevalue("_postgres_server_db")
+    if url is None:
+        pytest.skip("PROPCOMM_TEST_DATABASE_URL is not set")
+    _truncate(url)
+    yield url
+
+
+def make_app(url: str, **config: Any) -> Flask:
+    """Build a test app over a database URL."""
+    return create_app({
+        "TESTING": True, "SECRET_KEY": "test-secret", "DATABASE_URL": url,
+        "JOIN_RATE_LIMIT": "100000 per minute", **config,
+    })
+
+
+@pytest.fixture
+def app_for() -> Callable[..., Flask]:
+    """Return the test-app builder, for tests that need their own config."""
+    return make_app
+
+
+@pytest.fixture
+def app(db_url: str) -> Flask:
+    """Return the app over the parametrised database."""
+    return make_app(db_url)
+
+
+@pytest.fixture
+def client(app: Flask) -> FlaskClient:
+    """Return a test client of the app."""
+    return app.test_client()
+
+
+@pytest.fixture
+def make_study() -> Callable[..., str]:
+    """Return a function creating a study in a database; it returns the slug."""
+
+    def make(url: str, kind: str, manifest: Path, slug: str | None = None, **settings: Any) -> str:
+        slug = slug or f"{kind}-study"
+        with session_factory(url)() as session, session.begin():
+            create_study(session, StudySettings(kind=kind, slug=slug, manifest=str(manifest), **settings))
+        return slug
+
+    return make
+
+
+@pytest.fixture
+def new_study(db_url: str, make_study: Callable[..., str]) -> Callable[..., str]:
+    """Return a function creating a study in the parametrised database."""
+    return lambda kind, manifest, slug=None, **kw: make_study(db_url, kind, manifest, slug, **kw)

@@ -1,0 +1,331 @@
+"""API v1 on SQLite and PostgreSQL: whole bot sessions and every failure case."""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Callable
+from datetime import timedelta
+from pathlib import Path
+from typing import Any
+
+import pytest
+from flask.testing import FlaskClient
+from sqlalchemy import func, select, update
+
+from study.db import session_factory
+from study.design import PROPERTIES, trial_list
+from study.models import Participant, Response, Study, utcnow
+
+API = "/api/v1"
+
+
+def join(client: FlaskClient, slug: str, **body: Any) -> dict[str, Any]:
+    """Join a study and return the reply body."""
+    r = client.post(f"{API}/studies/{slug}/participants", json=body)
+    assert r.status_code in (200, 201), r.get_json()
+    return r.get_json()
+
+
+def start(client: FlaskClient, slug: str, **body: Any) -> str:
+    """Join, consent and give demographics; return the token."""
+    token = join(client, slug, **body)["token"]
+    assert client.post(f"{API}/participants/{token}/consent", json={"agree": True}).status_code == 200
+    r = client.post(f"{API}/participants/{token}/demographics", json={"age": 30, "gender": "female"})
+    assert r.status_code == 200 and r.get_json()["state"] == "trials"
+    return token
+
+
+def answer_for(trial: dict[str, Any], rng: random.Random) -> dict[str, Any]:
+    """Make up a valid answer with trial metrics."""
+    body: dict[str, Any] = {
+        "rt_ms": rng.randint(200, 5000), "watched_fraction": 1.0, "replays": rng.randint(0, 2),
+        "playback_errors": 0,
+    }
+    if trial["kind"] == "rating":
+        body["rating"] = rng.randint(-3, 3)
+    else:
+        body["chosen"] = rng.choice(trial["choices"])
+        if trial["plausible"]:
+            body["plausible"] = sorted(rng.sample(trial["choices"], 2))
+    return body
+
+
+def walk(client: FlaskClient, slug: str, seed: int = 0, **join_body: Any) -> tuple[str, list]:
+    """Walk one participant through a whole session; return token and (trial, answer) pairs."""
+    rng = random.Random(seed)
+    token = start(client, slug, **join_body)
+    given = []
+    while True:
+        trial = client.get(f"{API}/participants/{token}/trials/next").get_json()
+        if trial.get("done"):
+            break
+        body = answer_for(trial, rng)
+        r = client.post(f"{API}/participants/{token}/trials/{trial['index']}", json=body)
+        assert r.status_code == 201, r.get_json()
+        given.append((trial, body))
+    r = client.post(f"{API}/participants/{token}/post", json={"comments": "fine", "answers": ["a", "b"]})
+    assert r.status_code == 200
+    return token, given
+
+
+def stored(url: str) -> tuple[int, int, list[tuple]]:
+    """Snapshot what the database holds: participants, responses and their states."""
+    with session_factory(url)() as s:
+        people = s.scalar(select(func.count()).select_from(Participant))
+        answers = s.scalar(select(func.count()).select_from(Response))
+        states = [
+            (p.state, p.age, p.gender, p.comments, p.consented_at is None)
+            for p in s.scalars(select(Participant).order_by(Participant.id))
+        ]
+    return int(people or 0), int(answers or 0), states
+
+
+def test_rating_bot_session_stores_every_answer(client, db_url, new_study, rating_manifest):
+    slug = new_study("rating", rating_manifest)
+    token, given = walk(client, slug, seed=1, external_id="PID-1", study_id="S1", session_id="X1")
+    assert len(given) == 6
+    state = client.get(f"{API}/participants/{token}").get_json()
+    assert state["state"] == "done" and state["next_index"] == 6 and state["completion_code"]
+    with session_factory(db_url)() as s:
+        p = s.scalars(select(Participant)).one()
+        assert (p.external_id, p.recruiter_study_id, p.recruiter_session_id) == ("PID-1", "S1", "X1")
+        assert (p.age, p.gender, p.comments, p.post_answers) == (30, "female", "fine", ["a", "b"])
+        expected = trial_list("rating", p.study.clips, p.row)
+        assert [r.trial_index for r in p.responses] == list(range(6))
+        for r, t, (served, body) in zip(p.responses, expected, given, strict=True):
+            assert (r.clip_id, r.shown_property, r.element, r.repetitions) == (
+                t.clip_id, t.property, t.element, t.repetitions)
+            assert served["clip_id"] == t.clip_id and served["property"] == t.property
+            assert (r.rating, r.rt_ms, r.replays, r.watched_fraction) == (
+                body["rating"], body["rt_ms"], body["replays"], 1.0)
+            assert r.chosen is None and r.served_at is not None and r.answered_at >= r.served_at
+        assert p.trials_completed_at is not None and p.finished_at is not None
+
+
+def test_recognition_bot_sessions_store_every_answer(client, db_url, new_study, recognition_manifest):
+    slug = new_study("recognition", recognition_manifest, plausible=True)
+    info = client.get(f"{API}/studies/{slug}").get_json()
+    assert info == {"slug": slug, "kind": "recognition", "title": info["title"], "state": "open",
+                    "trial_count": 40, "rows": 40}
+    runs = [walk(client, slug, seed=i) for i in range(3)]
+    with session_factory(db_url)() as s:
+        people = list(s.scalars(select(Participant).order_by(Participant.id)))
+        assert [p.row for p in people] == [0, 1, 2]
+        for p, (_token, given) in zip(people, runs, strict=True):
+            expected = trial_list("recognition", p.study.clips, p.row)
+            assert len(p.responses) == 40
+            for r, t, (served, body) in zip(p.responses, expected, given, strict=True):
+                assert (r.clip_id, r.shown_property, r.time_ratio) == (t.clip_id, t.property, t.time_ratio)
+                assert served["choices"] == list(PROPERTIES) and "property" not in served
+                assert (r.chosen, r.plausible, r.rt_ms) == (body["chosen"], body["plausible"], body["rt_ms"])
+                assert r.rating is None
+
+
+def test_rejoin_by_external_id_keeps_token_and_row(client, db_url, new_study, rating_manifest):
+    slug = new_study("rating", rating_manifest)
+    r1 = client.post(f"{API}/studies/{slug}/participants", json={"external_id": "P-42"})
+    other = join(client, slug)
+    r2 = client.post(f"{API}/studies/{slug}/participants", json={"external_id": "P-42"})
+    assert (r1.status_code, r2.status_code) == (201, 200)
+    assert r1.get_json() == r2.get_json() and other["row"] != r1.get_json()["row"]
+    assert stored(db_url)[0] == 2
+
+
+def test_resume_at_first_unanswered_trial(client, new_study, rating_manifest):
+    slug = new_study("rating", rating_manifest)
+    token = start(client, slug)
+    first = client.get(f"{API}/participants/{token}/trials/next").get_json()
+    client.post(f"{API}/participants/{token}/trials/0", json={"rating": 2})
+    # A reload (same token) resumes at trial 1, not at 0.
+    again = client.get(f"{API}/participants/{token}/trials/next").get_json()
+    assert (first["index"], again["index"]) == (0, 1)
+    assert client.get(f"{API}/participants/{token}").get_json()["next_index"] == 1
+
+
+def test_identical_replay_is_idempotent(client, db_url, new_study, rating_manifest):
+    slug = new_study("rating", rating_manifest)
+    token = start(client, slug)
+    url = f"{API}/participants/{token}/trials/0"
+    assert client.post(url, json={"rating": 1, "rt_ms": 900}).status_code == 201
+    assert client.post(url, json={"rating": 1, "rt_ms": 900}).status_code == 200
+    assert stored(db_url)[1] == 1
+
+
+def test_least_filled_row_and_expired_lease_returns_row(client, db_url, new_study, rating_manifest):
+    slug = new_study("rating", rating_manifest, lease_minutes=5)
+    rows = [join(client, slug)["row"] for _ in range(7)]
+    assert rows == [0, 1, 2, 3, 4, 5, 0]  # 3 properties -> Williams 6 rows
+    with session_factory(db_url)() as s, s.begin():
+        # The participant in row 3 walked away an hour ago.
+        s.execute(update(Participant).where(Participant.row == 3)
+                  .values(lease_expires_at=utcnow() - timedelta(hours=1)))
+    assert join(client, slug)["row"] == 3
+    assert join(client, slug)["row"] == 1
+
+
+def test_errors_store_nothing(client, db_url, new_study, rating_manifest):
+    slug = new_study("rating", rating_manifest)
+    token = start(client, slug)
+    client.post(f"{API}/participants/{token}/trials/0", json={"rating": 0})
+    before = stored(db_url)
+    base = f"{API}/participants/{token}"
+    cases: list[tuple[str, Any, int, dict[str, Any]]] = [
+        ("trials/0", {"rating": 3}, 409, {"expected_index": 1}),
+        ("trials/5", {"rating": 3}, 409, {"expected_index": 1}),
+        ("trials/1", {"rating": 4}, 422, {"field": "rating"}),
+        ("trials/1", {"rating": -4}, 422, {"field": "rating"}),
+        ("trials/1", {"rating": 1.5}, 422, {"field": "rating"}),
+        ("trials/1", {"rating": True}, 422, {"field": "rating"}),
+        ("trials/1", {"rating": "2"}, 422, {"field": "rating"}),
+        ("trials/1", {}, 422, {"field": "rating"}),
+        ("trials/1", {"rating": 1, "chosen": "hot"}, 422, {"field": "chosen"}),
+        ("trials/1", {"rating": 1, "watched_fraction": 1.5}, 422, {"field": "watched_fraction"}),
+        ("trials/1", {"rating": 1, "rt_ms": -1}, 422, {"field": "rt_ms"}),
+        ("trials/1", [1], 422, {"field": ""}),
+        ("trials/-1", {"rating": 1}, 422, {"field": "index"}),
+        ("trials/x", {"rating": 1}, 422, {"field": "index"}),
+        ("demographics", {"age": 31, "gender": "female"}, 409, {}),
+        ("demographics", {"age": 12, "gender": "female"}, 422, {"field": "age"}),
+        ("demographics", {"age": 30, "gender": "femal"}, 422, {"field": "gender"}),
+        ("consent", {"agree": False}, 422, {"field": "agree"}),
+        ("post", {"comments": "too early"}, 409, {}),
+        ("post", {"comments": "x" * 5001}, 422, {"field": "comments"}),
+    ]
+    for path, body, status, extra in cases:
+        r = client.post(f"{base}/{path}", json=body)
+        assert r.status_code == status, (path, body, r.get_json())
+        data = r.get_json()
+        assert isinstance(data["error"], str) and data["error"]
+        for key, value in extra.items():
+            assert data[key] == value, (path, body, data)
+    assert stored(db_url) == before
+
+
+def test_transport_errors_are_json_and_store_nothing(client, db_url, new_study, rating_manifest):
+    slug = new_study("rating", rating_manifest)
+    token = start(client, slug)
+    before = stored(db_url)
+    url = f"{API}/participants/{token}/trials/0"
+    r = client.post(url, data="rating=1", content_type="application/x-www-form-urlencoded")
+    assert r.status_code == 415 and "json" in r.get_json()["error"]
+    r = client.post(url, data='{"rating": 1', content_type="application/json")
+    assert r.status_code == 400 and r.get_json()["error"]
+    r = client.post(url, data='{"rating": NaN}', content_type="application/json")
+    assert r.status_code == 400
+    big = '{"rating": 1, "pad": "' + "x" * 20000 + '"}'
+    r = client.post(url, data=big, content_type="application/json")
+    assert r.status_code == 413 and r.get_json()["error"] == "body too large"
+    r = client.post(f"{API}/participants/nope/trials/0", json={"rating": 1})
+    assert r.status_code == 404 and r.get_json()["error"] == "unknown participant token"
+    assert client.get(f"{API}/participants/nope").status_code == 404
+    assert client.post(f"{API}/studies/nope/participants", json={}).status_code == 404
+    assert client.post(f"{API}/studies/{slug}/participants", json={"external_id": ""}).status_code == 422
+    assert client.post(f"{API}/studies/{slug}/participants", json={"bad": 1}).get_json()["field"] == "bad"
+    assert stored(db_url) == before
+
+
+def test_steps_out_of_order_are_refused(client, db_url, new_study, rating_manifest):
+    slug = new_study("rating", rating_manifest)
+    token = join(client, slug)["token"]
+    base = f"{API}/participants/{token}"
+    assert client.get(f"{base}/trials/next").status_code == 409
+    assert client.post(f"{base}/trials/0", json={"rating": 1}).get_json()["expected_index"] == 0
+    assert client.post(f"{base}/demographics", json={"age": 30, "gender": "male"}).status_code == 409
+    assert stored(db_url)[1] == 0
+    assert client.get(base).get_json()["state"] == "consent"
+
+
+def test_recognition_value_checks(client, db_url, new_study, small_recognition_manifest):
+    slug = new_study("recognition", small_recognition_manifest, plausible=False)
+    token = start(client, slug)
+    url = f"{API}/participants/{token}/trials/0"
+    before = stored(db_url)
+    for body, field in [
+        ({"chosen": "hot"}, "chosen"),  # a property this study does not offer
+        ({"chosen": "hevy"}, "chosen"),
+        ({"chosen": "heavy", "plausible": ["light"]}, "plausible"),  # study does not ask for it
+        ({"rating": 2}, "rating"),
+    ]:
+        r = client.post(url, json=body)
+        assert (r.status_code, r.get_json()["field"]) == (422, field), body
+    assert stored(db_url) == before
+    assert client.post(url, json={"chosen": "heavy"}).status_code == 201
+    assert client.post(url, json={"chosen": "light"}).get_json()["expected_index"] == 1
+
+
+def test_closed_study_refuses_new_but_lets_returning_finish(client, db_url, new_study, rating_manifest):
+    slug = new_study("rating", rating_manifest)
+    token = start(client, slug, external_id="back")
+    with session_factory(db_url)() as s, s.begin():
+        s.execute(update(Study).values(state="closed"))
+    r = client.post(f"{API}/studies/{slug}/participants", json={})
+    assert r.status_code == 403 and "not open" in r.get_json()["error"]
+    assert join(client, slug, external_id="back")["token"] == token
+    assert client.post(f"{API}/participants/{token}/trials/0", json={"rating": 1}).status_code == 201
+    assert stored(db_url)[0] == 1
+
+
+def test_join_is_rate_limited(db_url, app_for, new_study, rating_manifest):
+    slug = new_study("rating", rating_manifest)
+    client = app_for(db_url, JOIN_RATE_LIMIT="3 per minute").test_client()
+    codes = [client.post(f"{API}/studies/{slug}/participants", json={}).status_code for _ in range(5)]
+    assert codes == [201, 201, 201, 429, 429]
+    r = client.post(f"{API}/studies/{slug}/participants", json={})
+    assert r.get_json()["error"].startswith("too many requests")
+    assert stored(db_url)[0] == 3
+
+
+def test_clip_serving_with_range_and_cache(client, new_study, rating_manifest):
+    slug = new_study("rating", rating_manifest)
+    token = start(client, slug)
+    trial = client.get(f"{API}/participants/{token}/trials/next").get_json()
+    assert trial["clip_url"] == f"/clips/{slug}/{trial['clip_id']}"
+    full = client.get(trial["clip_url"])
+    assert full.status_code == 200 and full.mimetype == "video/mp4"
+    assert "max-age=3600" in full.headers["Cache-Control"] and full.headers.get("ETag")
+    part = client.get(trial["clip_url"], headers={"Range": "bytes=0-99"})
+    assert part.status_code == 206 and part.data == full.data[:100]
+    assert part.headers["Content-Range"].startswith("bytes 0-99/")
+    assert client.get(f"/clips/{slug}/../manifest.json").status_code == 404
+    assert client.get(f"/clips/{slug}/no-such-clip").status_code == 404
+
+
+def test_security_headers_everywhere(client, new_study, rating_manifest):
+    slug = new_study("rating", rating_manifest)
+    for path in ["/healthz", f"/s/{slug}", f"{API}/openapi.json", "/dashboard/login", "/nowhere"]:
+        r = client.get(path)
+        csp = r.headers["Content-Security-Policy"]
+        assert "default-src 'self'" in csp and "script-src 'self'" in csp, path
+        assert r.headers["X-Content-Type-Options"] == "nosniff"
+        assert r.headers["Referrer-Policy"] == "no-referrer"
+        assert r.headers["X-Frame-Options"] == "DENY"
+
+
+def test_tokens_are_128_bit_and_unique(client, new_study, rating_manifest):
+    slug = new_study("rating", rating_manifest)
+    tokens = {join(client, slug)["token"] for _ in range(20)}
+    assert len(tokens) == 20 and all(len(t) == 22 for t in tokens)  # 16 bytes, base64url
+
+
+def test_openapi_describes_every_participant_endpoint(client):
+    doc = client.get(f"{API}/openapi.json").get_json()
+    assert doc["openapi"].startswith("3.1")
+    ops = {(path, method) for path, item in doc["paths"].items() for method in item}
+    assert ops == {
+        ("/api/v1/studies/{slug}", "get"), ("/api/v1/studies/{slug}/participants", "post"),
+        ("/api/v1/participants/{token}", "get"), ("/api/v1/participants/{token}/consent", "post"),
+        ("/api/v1/participants/{token}/demographics", "post"),
+        ("/api/v1/participants/{token}/trials/next", "get"),
+        ("/api/v1/participants/{token}/trials/{index}", "post"),
+        ("/api/v1/participants/{token}/post", "post"),
+    }
+    schemas = doc["components"]["schemas"]
+    for name in ["Join", "Consent", "Demographics", "RatingAnswer", "RecognitionAnswer", "Post"]:
+        assert schemas[name]["additionalProperties"] is False, name
+    assert schemas["RatingAnswer"]["properties"]["rating"] == {"type": "integer", "minimum": -3, "maximum": 3}
+    assert schemas["RecognitionAnswer"]["properties"]["chosen"]["enum"] == list(PROPERTIES)
+    for path, item in doc["paths"].items():
+        for method, op in item.items():
+            if method == "post":
+                assert op["requestBody"]["required"] is True, path
+            assert {"400", "404"} <= set(op["responses"]), path
