@@ -198,3 +198,37 @@ def make_study() -> Callable[..., str]:
 def new_study(db_url: str, make_study: Callable[..., str]) -> Callable[..., str]:
     """Return a function creating a study in the parametrised database."""
     return lambda kind, manifest, slug=None, **kw: make_study(db_url, kind, manifest, slug, **kw)
+
+
+class LiveServer:
+    """A threaded WSGI server running an app on a free local port."""
+
+    def __init__(self, app: Flask) -> None:
+        import threading
+
+        from werkzeug.serving import make_server
+
+        self.server = make_server("127.0.0.1", 0, app, threaded=True)
+        self.url = f"http://127.0.0.1:{self.server.server_port}"
+        self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
+        self.thread.start()
+
+    def stop(self) -> None:
+        """Shut the server down."""
+        self.server.shutdown()
+        self.thread.join()
+
+
+@pytest.fixture
+def live_server() -> Iterator[Callable[[Flask], LiveServer]]:
+    """Return a function starting live servers, all stopped after the test."""
+    started: list[LiveServer] = []
+
+    def run(app: Flask) -> LiveServer:
+        server = LiveServer(app)
+        started.append(server)
+        return server
+
+    yield run
+    for server in started:
+        server.stop()
