@@ -105,7 +105,7 @@ def _integer_column(
     df: pd.DataFrame, column: str, source: str, errors: list[str]
 ) -> pd.Series:
     """Parse a column of integers, collecting rows that are missing or not whole numbers."""
-    numeric = pd.to_numeric(df[column], errors="coerce")
+    numeric = pd.to_numeric(df[column], errors="coerce").astype("float64")
     bad_mask = numeric.isna() | (numeric.round() != numeric)
     if bad_mask.any():
         raw = df[column].tolist()
