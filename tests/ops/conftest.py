@@ -1,0 +1,246 @@
+"""Shared pieces of the operations tests: tiny manifests, a migrated app, live servers."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from flask import Flask
+from sqlalchemy import create_engine, inspect, text
+from sqlalchemy.engine import make_url
+
+ROOT = Path(__file__).resolve().parents[2]
+PROPCOMM = str(Path(sys.executable).with_name("propcomm"))
+PROPERTIES = ("hot", "cold", "heavy", "light", "slippery", "sticky", "fragile", "smelly")
+
+
+def write_manifest(folder: Path, kind: str, properties: tuple[str, ...] = ("hot", "light"),
+                   reps: tuple[int, ...] = (1, 2), ratios: tuple[float, ...] = (1.0, 2.0)) -> Path:
+    """Write a manifest of tiny placeholder clips of one kind and return its path."""
+    folder.mkdir(parents=True, exist_ok=True)
+    cells: list[dict[str, Any]] = []
+    if kind == "rating":
+        cells = [{"property": p, "element": "fan", "repetitions": r, "time_ratio": None,
+                  "id": f"rating-{p}-fan-r{r}"} for p in properties for r in reps]
+    else:
+        cells = [{"property": p, "element": None, "repetitions": None, "time_ratio": t,
+                  "id": f"recognition-{p}-t{t:g}"} for t in ratios for p in properties]
+    clips = []
+    for cell in cells:
+        body = f"placeholder {cell['id']}".encode()
+        (folder / f"{cell['id']}.mp4").write_bytes(body)
+        (folder / f"{cell['id']}.png").write_bytes(b"\x89PNG placeholder")
+        clips.append({**cell, "kind": kind, "plan": None, "duration_s": 1.0, "width": 160,
+                      "height": 90, "fps": 10, "sha256": hashlib.sha256(body).hexdigest(),
+                      "path": f"{cell['id']}.mp4", "poster": f"{cell['id']}.png"})
+    manifest = folder / "manifest.json"
+    manifest.write_text(json.dumps({
+        "schema_version": 1, "kind": "propcomm.clip-manifest", "set": kind,
+        "created": "2026-01-01T00:00:00+00:00", "clips": clips,
+    }))
+    return manifest
+
+
+def row_counts(database_url: str) -> dict[str, int]:
+    """Return the number of rows in every table of a database."""
+    engine = create_engine(database_url)
+    try:
+        with engine.connect() as conn:
+            return {
+                table: int(conn.execute(text(f'SELECT count(*) FROM "{table}"')).scalar_one())
+                for table in inspect(conn).get_table_names()
+            }
+    finally:
+        engine.dispose()
+
+
+def propcomm(env: dict[str, str], *args: str, stdin: str | None = None) -> str:
+    """Run one propcomm command, asserting success, and return its stdout."""
+    done = subprocess.run([PROPCOMM, *args], env=env, input=stdin, capture_output=True,
+                          text=True, cwd=ROOT, timeout=600)
+    assert done.returncode == 0, f"propcomm {' '.join(args)}:\n{done.stdout}\n{done.stderr}"
+    return done.stdout
+
+
+@contextlib.contextmanager
+def fresh_postgres_database(server_url: str) -> Iterator[str]:
+    """Create a uniquely named database on the shared server, yield its URL, drop it after."""
+    name = f"propcomm_ops_{uuid.uuid4().hex[:12]}"
+    admin = create_engine(server_url, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'CREATE DATABASE "{name}"'))
+    try:
+        yield make_url(server_url).set(database=name).render_as_string(hide_password=False)
+    finally:
+        from study.db import dispose_engine
+
+        dispose_engine(make_url(server_url).set(database=name).render_as_string(False))
+        with admin.connect() as conn:
+            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        admin.dispose()
+
+
+def free_port() -> int:
+    """Return a free TCP port on loopback."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class Server:
+    """A `propcomm serve` process group on loopback."""
+
+    env: dict[str, str]
+    workers: int
+    port: int = 0
+    proc: subprocess.Popen[bytes] | None = None
+
+    @property
+    def url(self) -> str:
+        """Return the base URL."""
+        return f"http://127.0.0.1:{self.port}"
+
+    def start(self) -> Server:
+        """Start the server and wait until it answers."""
+        self.port = self.port or free_port()
+        log = Path(self.env["PROPCOMM_INSTANCE"]) / f"serve-{self.port}.log"
+        log.parent.mkdir(parents=True, exist_ok=True)
+        self.proc = subprocess.Popen(
+            [PROPCOMM, "serve", "--host", "127.0.0.1", "--port", str(self.port),
+             "--workers", str(self.workers)],
+            env=self.env, cwd=ROOT, stdout=log.open("ab"), stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
+        deadline = time.monotonic() + 60
+        while True:
+            assert self.proc.poll() is None, f"server exited early:\n{log.read_text()}"
+            with contextlib.suppress(httpx.HTTPError):
+                if httpx.get(f"{self.url}/healthz", timeout=2).status_code == 200:
+                    return self
+            assert time.monotonic() < deadline, f"server never answered:\n{log.read_text()}"
+            time.sleep(0.2)
+
+    def kill(self, sig: int = signal.SIGKILL) -> None:
+        """Send a signal to the whole process group and reap the leader."""
+        if self.proc is None:
+            return
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.proc.pid, sig)
+        try:
+            self.proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait()
+        self.proc = None
+
+
+@pytest.fixture
+def serve() -> Iterator[Callable[..., Server]]:
+    """Start `propcomm serve` processes; every one still running is killed at teardown."""
+    started: list[Server] = []
+
+    def start(env: dict[str, str], workers: int = 2, port: int = 0) -> Server:
+        server = Server(env=env, workers=workers, port=port).start()
+        started.append(server)
+        return server
+
+    yield start
+    for server in started:
+        server.kill(signal.SIGTERM)
+
+
+@pytest.fixture
+def ops_env(tmp_path: Path) -> dict[str, str]:
+    """Return an environment for propcomm subprocesses in this test's instance folder."""
+    env = {**os.environ, "PROPCOMM_INSTANCE": os.environ["PROPCOMM_INSTANCE"]}
+    env.pop("DATABASE_URL", None)
+    Path(env["PROPCOMM_INSTANCE"]).mkdir(parents=True, exist_ok=True)
+    return env
+
+
+@dataclass
+class Platform:
+    """A migrated in-process study app with helpers to set up studies and users."""
+
+    app: Flask
+    database_url: str
+    clips: Path
+
+    def study(self, kind: str = "rating", slug: str | None = None, **settings: Any) -> str:
+        """Create a study over a fresh tiny manifest and return its slug."""
+        from study.studies import StudySettings, create_study
+
+        slug = slug or f"{kind}-{uuid.uuid4().hex[:8]}"
+        manifest = write_manifest(self.clips / slug, kind)
+        with self.app.extensions["propcomm.sessions"]() as session, session.begin():
+            create_study(session, StudySettings(kind=kind, slug=slug, manifest=str(manifest),
+                                                **settings))
+        return slug
+
+    def user(self, email: str = "lab@example.org", password: str = "correct horse") -> str:
+        """Create an experimenter account and return its email."""
+        from study.auth import create_user
+
+        with self.app.extensions["propcomm.sessions"]() as session, session.begin():
+            create_user(session, email, password)
+        return email
+
+    def rows(self) -> dict[str, int]:
+        """Return the row count of every table."""
+        return row_counts(self.database_url)
+
+    @staticmethod
+    def join(client: Any, slug: str, **body: Any) -> str:
+        """Join through the API, pass consent and demographics; return the token."""
+        reply = client.post(f"/api/v1/studies/{slug}/participants", json=body)
+        assert reply.status_code in (200, 201), reply.get_data(as_text=True)
+        token: str = reply.get_json()["token"]
+        for step, answer in (("consent", {"agree": True}),
+                             ("demographics", {"age": 33, "gender": "female"})):
+            done = client.post(f"/api/v1/participants/{token}/{step}", json=answer)
+            assert done.status_code == 200, done.get_data(as_text=True)
+        return token
+
+
+@pytest.fixture
+def platform(tmp_path: Path) -> Iterator[Platform]:
+    """Return a migrated SQLite-backed app (CSRF on, as in production)."""
+    from study import create_app
+    from study.db import dispose_engine, upgrade
+
+    url = f"sqlite:///{tmp_path / 'ops.db'}"
+    upgrade(url)
+    app = create_app({"DATABASE_URL": url, "SECRET_KEY": "ops-tests", "TESTING": True})
+    yield Platform(app=app, database_url=url, clips=tmp_path / "clips")
+    dispose_engine(url)
+
+
+@pytest.fixture
+def manifest() -> Callable[..., Path]:
+    """Return the tiny-manifest writer."""
+    return write_manifest
+
+
+@pytest.fixture
+def pg_database() -> Iterator[str]:
+    """Yield a fresh PostgreSQL database URL (skipped without PROPCOMM_TEST_DATABASE_URL)."""
+    server = os.environ.get("PROPCOMM_TEST_DATABASE_URL")
+    if not server:
+        pytest.skip("PROPCOMM_TEST_DATABASE_URL is not set")
+    with fresh_postgres_database(server) as url:
+        yield url
