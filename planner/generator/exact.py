@@ -57,8 +57,41 @@ def _one_stage(cp: Compiled, stage: tuple[int, ...], layer: Layer) -> Layer:
     return {h: prune(labs) for h, labs in out.items()}
 
 
+def _uniform_stage(cp: Compiled, stage: tuple[int, ...], layer: Layer) -> Layer:
+    """Append any subset of a stage whose candidates share hold_in and keep the hold.
+
+    Order cannot matter here: the first candidate (if the entry hold is not accepted)
+    triggers the same cheapest transition whichever it is, and the rest run in that hold.
+    So a 0/1 knapsack over the candidates in name order (the tie-break's best order) is
+    exact, instead of a walk over all subsets.
+    """
+    ordered = sorted(stage, key=lambda i: cp.names[i])
+    out: defaultdict[str, list[Label]] = defaultdict(list)
+    for hold, labels in layer.items():
+        out[hold].extend(labels)
+        link = cp.connect[hold][ordered[0]]
+        if link is None:
+            continue
+        cost, start = link
+        # Shift by the transition once; it is paid only if some candidate follows.
+        base = [(lab[0] + cost, lab[1], lab[2], lab[3], lab[4]) for lab in labels]
+        chosen: list[Label] = []
+        for i in ordered:
+            grown: list[Label] = []
+            for lab in (*base, *chosen):
+                d, neg_u, n, names, reps = lab
+                grown.extend((d + o.duration, neg_u - o.utility, n + 1, (*names, cp.names[i]),
+                              (*reps, o.repetitions)) for o in cp.options[i])
+            chosen = prune(chosen + grown)
+        out[start].extend(chosen)
+    return {h: prune(labs) for h, labs in out.items()}
+
+
 def _set_stage(cp: Compiled, stage: tuple[int, ...], layer: Layer) -> Layer:
     """Append any ordered subset of the stage's candidates to every label."""
+    if stage and all(cp.keeps_hold(i) and cp.accepts[i] == cp.accepts[stage[0]]
+                     for i in stage):
+        return _uniform_stage(cp, stage, layer)
     result: defaultdict[str, list[Label]] = defaultdict(list)
     frontier: dict[tuple[str, int], list[Label]] = {(h, 0): labs for h, labs in layer.items()}
     while frontier:

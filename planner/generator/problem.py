@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 
 from planner.catalogue import INITIAL_HOLD, SAME, STAGES
 
@@ -76,6 +77,12 @@ class Compiled:
     #: leave[candidate] = hold out, or SAME.
     leave: tuple[str, ...]
     initial_hold: str
+    #: accepts[candidate] = the holds it may start from.
+    accepts: tuple[frozenset[str], ...] = ()
+
+    def keeps_hold(self, i: int) -> bool:
+        """Return whether candidate `i` always leaves the hold it started in."""
+        return self.leave[i] == SAME or self.accepts[i] == frozenset({self.leave[i]})
 
 
 def units(value: float) -> int:
@@ -88,6 +95,7 @@ def limit_units(limit_s: float) -> int:
     return units(limit_s) + 1
 
 
+@lru_cache(maxsize=256)
 def compile_problem(problem: Problem) -> Compiled:
     """Index a problem: options per candidate, candidates per stage, hold connections."""
     cands = problem.candidates
@@ -119,7 +127,8 @@ def compile_problem(problem: Problem) -> Compiled:
         connect[h] = tuple(row)
     return Compiled(names=tuple(c.name for c in cands), stages=stages,
                     options=tuple(options), connect=connect,
-                    leave=tuple(c.hold_out for c in cands), initial_hold=problem.initial_hold)
+                    leave=tuple(c.hold_out for c in cands), initial_hold=problem.initial_hold,
+                    accepts=tuple(frozenset(c.hold_in) for c in cands))
 
 
 def is_set_stage(index: int) -> bool:

@@ -167,16 +167,20 @@ HOLDS = ("none", "a", "b", "c")
 
 @st.composite
 def problems(draw) -> Problem:
-    sizes = {"prepare": draw(st.integers(0, 3)), "grasp": draw(st.integers(1, 3)),
-             "handle": draw(st.integers(0, 3)), "transport": draw(st.integers(1, 2))}
-    names = draw(st.permutations([f"e{i:02d}" for i in range(12)]))
+    sizes = {"prepare": draw(st.integers(0, 4)), "grasp": draw(st.integers(1, 3)),
+             "handle": draw(st.integers(0, 4)), "transport": draw(st.integers(1, 2))}
+    names = draw(st.permutations([f"e{i:02d}" for i in range(16)]))
     cands = []
     for stage, count in sizes.items():
+        # Like the real catalogue, a set stage often shares one hold_in and keeps the hold.
+        uniform = stage in ("prepare", "handle") and draw(st.booleans())
+        shared = tuple(draw(st.lists(st.sampled_from(HOLDS), min_size=1, max_size=2,
+                                     unique=True)))
         for _ in range(count):
             reps = draw(st.sampled_from([1, 4])) if stage in ("prepare", "handle") else 1
-            hold_in = tuple(draw(st.lists(st.sampled_from(HOLDS), min_size=1, max_size=3,
-                                          unique=True)))
-            hold_out = draw(st.sampled_from((*HOLDS, SAME)))
+            hold_in = shared if uniform else tuple(draw(st.lists(
+                st.sampled_from(HOLDS), min_size=1, max_size=3, unique=True)))
+            hold_out = SAME if uniform else draw(st.sampled_from((*HOLDS, SAME)))
             durations = tuple(draw(st.integers(1, 8)) * 0.5 for _ in range(reps))
             utilities = tuple(draw(st.one_of(st.none(), st.integers(-4, 12).map(lambda x: x / 4)))
                               for _ in range(reps))
@@ -210,7 +214,7 @@ def brute_force(problem: Problem, limit_s: float):
     return best
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(problems(), st.integers(0, 40).map(lambda x: x / 2))
 def test_exact_equals_dfs_and_fits(problem: Problem, limit_s: float) -> None:
     fast, reference = solve(problem, limit_s, "exact"), solve(problem, limit_s, "dfs")
