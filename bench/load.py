@@ -106,7 +106,8 @@ def write_tiny_manifest(folder: Path, n_clips: int) -> Path:
     for i in range(n_clips):
         prop = properties[i % len(properties)]
         reps = 1 + (i // len(properties)) % 4
-        clip_id = f"rating-{prop}-fan-r{reps}"
+        element = ("fan", "rub", "shake", "rotate")[i // (4 * len(properties)) % 4]
+        clip_id = f"rating-{prop}-{element}-r{reps}-{i}"
         body = f"placeholder clip {clip_id}".encode()
         (folder / f"{clip_id}.mp4").write_bytes(body)
         (folder / f"{clip_id}.png").write_bytes(b"\x89PNG placeholder")
@@ -115,7 +116,7 @@ def write_tiny_manifest(folder: Path, n_clips: int) -> Path:
                 "id": clip_id,
                 "kind": "rating",
                 "property": prop,
-                "element": "fan",
+                "element": element,
                 "repetitions": reps,
                 "time_ratio": None,
                 "plan": None,

@@ -103,6 +103,9 @@ def create_app(test_config: dict[str, Any] | None = None) -> Flask:
         app.config["SECRET_KEY"] = _secret_key(instance)
     app.config["CSP"] = _csp(app)
     app.extensions["propcomm.sessions"] = session_factory(app.config["DATABASE_URL"])
+    app.extensions["propcomm.read_sessions"] = session_factory(
+        app.config["DATABASE_URL"], write=False
+    )
 
     csrf.init_app(app)
     limiter.init_app(app)

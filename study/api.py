@@ -24,9 +24,9 @@ _INDEX = re.compile(r"^[0-9]{1,9}$")
 
 
 @contextmanager
-def transaction() -> Iterator[Session]:
+def transaction(write: bool = True) -> Iterator[Session]:
     """Yield a session inside one transaction, committed only if nothing failed."""
-    factory = current_app.extensions["propcomm.sessions"]
+    factory = current_app.extensions["propcomm.sessions" if write else "propcomm.read_sessions"]
     with factory() as session, session.begin():
         yield session
 
@@ -98,7 +98,7 @@ def openapi() -> ResponseReturnValue:
 @bp.get("/studies/<slug>")
 def get_study(slug: str) -> ResponseReturnValue:
     """Describe a study to its participants."""
-    with transaction() as session:
+    with transaction(write=False) as session:
         study = session.scalars(select(Study).where(Study.slug == slug)).first()
         if study is None:
             raise ApiError(404, f"no study {slug!r}")
@@ -135,7 +135,7 @@ def _participant_view(
     """Build a handler that locks the participant, applies a step, and reports state."""
 
     def view(token: str) -> ResponseReturnValue:
-        with transaction() as session:
+        with transaction(write=step is not None) as session:
             participant = service.lock_participant(session, token)
             if step is not None:
                 step(session, participant)

@@ -45,7 +45,7 @@ def create_user(session: Session, email: str, password: str) -> User:
 @login_manager.user_loader
 def _load_user(user_id: str) -> User | None:
     """Return the logged-in user for the session cookie."""
-    factory = current_app.extensions["propcomm.sessions"]
+    factory = current_app.extensions["propcomm.read_sessions"]
     with factory() as session:
         return session.get(User, int(user_id)) if user_id.isdigit() else None
 
@@ -56,7 +56,7 @@ def login() -> ResponseReturnValue:
     """Log an experimenter in."""
     form = LoginForm()
     if form.validate_on_submit():
-        factory = current_app.extensions["propcomm.sessions"]
+        factory = current_app.extensions["propcomm.read_sessions"]
         with factory() as session:
             email = (form.email.data or "").strip().lower()
             user = session.scalars(select(User).where(User.email == email)).first()

@@ -92,7 +92,7 @@ def figures(slug: str) -> list[tuple[str, str | None, str | None]]:
 @login_required
 def index() -> ResponseReturnValue:
     """List every study."""
-    with transaction() as session:
+    with transaction(write=False) as session:
         studies = list(session.scalars(select(Study).order_by(Study.created_at.desc())))
         summary = [(s, len(s.participants)) for s in studies]
     return render_template("dashboard/index.html", studies=summary, form=ActionForm())
@@ -135,7 +135,8 @@ def new_study() -> ResponseReturnValue:
 @login_required
 def study_page(slug: str) -> ResponseReturnValue:
     """Show a study's links, live progress per row, participants and figures."""
-    with transaction() as session:
+    plots = figures(slug)  # outside our transaction: plug-ins open their own
+    with transaction(write=False) as session:
         study = _study_or_404(session, slug)
         rows = progress(study)
         people = [(participant_label(p), p, len(p.responses)) for p in study.participants]
@@ -150,7 +151,7 @@ def study_page(slug: str) -> ResponseReturnValue:
         warning = planned_n_warning(study)
         return render_template(
             "dashboard/study.html", study=study, rows=rows, people=people, link=link,
-            prolific=prolific, warning=warning, figures=figures(slug), form=ActionForm(),
+            prolific=prolific, warning=warning, figures=plots, form=ActionForm(),
             exports=EXPORTS, now=utcnow(),
         )
 
@@ -186,7 +187,7 @@ def _participant_or_404(session: object, slug: str, pid: int) -> Participant:
 @login_required
 def participant_page(slug: str, pid: int) -> ResponseReturnValue:
     """Show one participant's answers."""
-    with transaction() as session:
+    with transaction(write=False) as session:
         person = _participant_or_404(session, slug, pid)
         return render_template(
             "dashboard/participant.html", study=person.study, person=person,
@@ -213,7 +214,7 @@ def export_csv(slug: str, name: str) -> ResponseReturnValue:
     """Download one export table as CSV."""
     if name not in EXPORTS:
         abort(404)
-    with transaction() as session:
+    with transaction(write=False) as session:
         frame = frames_for(session, _study_or_404(session, slug))[name]
     data = io.BytesIO(frame.to_csv(index=False).encode("utf-8"))
     return send_file(data, mimetype="text/csv", as_attachment=True, download_name=f"{name}.csv")
@@ -223,7 +224,7 @@ def export_csv(slug: str, name: str) -> ResponseReturnValue:
 @login_required
 def export_zip(slug: str) -> ResponseReturnValue:
     """Download every export table in one zip."""
-    with transaction() as session:
+    with transaction(write=False) as session:
         frames = frames_for(session, _study_or_404(session, slug))
     data = io.BytesIO()
     with zipfile.ZipFile(data, "w", zipfile.ZIP_DEFLATED) as archive:

@@ -16,6 +16,7 @@ from planner.instance import instance_dir
 
 MIGRATIONS_DIR = Path(study.__file__).resolve().parents[1] / "migrations"
 
+WRITE_OPTION = "propcomm_write"
 _engines: dict[str, Engine] = {}
 _lock = threading.Lock()
 
@@ -43,9 +44,10 @@ def _configure_sqlite(engine: Engine) -> None:
 
     @event.listens_for(engine, "begin")
     def _on_begin(connection: Any) -> None:
-        # Taking the write lock up front makes read-count-then-insert (assignment)
-        # atomic; SQLite has no row locks.
-        connection.exec_driver_sql("BEGIN IMMEDIATE")
+        # Writers take the write lock up front, which makes read-count-then-insert
+        # (assignment) atomic since SQLite has no row locks; readers never block in WAL.
+        write = connection.get_execution_options().get(WRITE_OPTION, False)
+        connection.exec_driver_sql("BEGIN IMMEDIATE" if write else "BEGIN")
 
 
 def get_engine(url: str) -> Engine:
@@ -75,9 +77,12 @@ def dispose_engine(url: str) -> None:
         engine.dispose()
 
 
-def session_factory(url: str) -> sessionmaker[Session]:
-    """Return a session factory bound to the URL's engine."""
-    return sessionmaker(get_engine(url), expire_on_commit=False)
+def session_factory(url: str, write: bool = True) -> sessionmaker[Session]:
+    """Return a session factory; write sessions hold SQLite's write lock from the start."""
+    engine = get_engine(url)
+    if write:
+        engine = engine.execution_options(**{WRITE_OPTION: True})
+    return sessionmaker(engine, expire_on_commit=False)
 
 
 def alembic_config(url: str) -> Any:

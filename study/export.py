@@ -154,7 +154,7 @@ def frames_for(session: Session, study: Study) -> dict[str, pd.DataFrame]:
 
 def export_frames(database_url: str, slug: str) -> dict[str, pd.DataFrame]:
     """Return ratings, recognition, participants and codebook frames of a study."""
-    with session_factory(database_url)() as session:
+    with session_factory(database_url, write=False)() as session:
         return frames_for(session, find_study(session, slug))
 
 

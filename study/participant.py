@@ -19,7 +19,7 @@ RATING_ANCHORS = {-3: "hindered recognition", 0: "neutral", 3: "helped recogniti
 
 def _study(slug: str) -> Study:
     """Return the study named by the URL, or 404."""
-    with transaction() as session:
+    with transaction(write=False) as session:
         study = session.scalars(select(Study).where(Study.slug == slug)).first()
     if study is None:
         abort(404)
@@ -35,7 +35,7 @@ def join_page(slug: str) -> ResponseReturnValue:
 @bp.get("/p/<token>")
 def session_page(token: str) -> ResponseReturnValue:
     """Show the single page that walks a participant through every step."""
-    with transaction() as session:
+    with transaction(write=False) as session:
         participant = session.scalars(select(Participant).where(Participant.token == token)).first()
         if participant is None:
             abort(404)

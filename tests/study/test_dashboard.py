@@ -1,0 +1,189 @@
+"""Experimenter dashboard: login, CSRF, create, monitor, inspect, delete and export."""
+
+from __future__ import annotations
+
+import csv
+import io
+import re
+import zipfile
+from datetime import timedelta
+from importlib.metadata import EntryPoint
+
+import pytest
+from flask.testing import FlaskClient
+from sqlalchemy import func, select, update
+
+from study import dashboard
+from study.auth import create_user
+from study.db import session_factory
+from study.models import Participant, Response, Study, utcnow
+
+API = "/api/v1"
+EMAIL, PASSWORD = "lab@example.org", "correct horse battery"
+
+
+def csrf(client: FlaskClient, path: str) -> str:
+    """Return the CSRF token of the form on a page."""
+    html = client.get(path).get_data(as_text=True)
+    match = re.search(r'name="csrf_token" type="hidden" value="([^"]+)"', html) or re.search(
+        r'name="csrf_token" value="([^"]+)"', html)
+    assert match, html[:500]
+    return match.group(1)
+
+
+@pytest.fixture
+def url(sqlite_url: str) -> str:
+    with session_factory(sqlite_url)() as s, s.begin():
+        create_user(s, EMAIL, PASSWORD)
+    return sqlite_url
+
+
+@pytest.fixture
+def anon(url: str, app_for) -> FlaskClient:
+    return app_for(url).test_client()
+
+
+@pytest.fixture
+def lab(anon: FlaskClient) -> FlaskClient:
+    token = csrf(anon, "/dashboard/login")
+    r = anon.post("/dashboard/login", data={"email": EMAIL, "password": PASSWORD, "csrf_token": token})
+    assert r.status_code == 302 and r.headers["Location"].endswith("/dashboard/")
+    return anon
+
+
+def count(url: str, model: type) -> int:
+    with session_factory(url)() as s:
+        return int(s.scalar(select(func.count()).select_from(model)) or 0)
+
+
+def walk(client: FlaskClient, slug: str, answers: int, finish: bool = False) -> str:
+    """Join and answer the first `answers` rating trials."""
+    token = client.post(f"{API}/studies/{slug}/participants", json={}).get_json()["token"]
+    client.post(f"{API}/participants/{token}/consent", json={"agree": True})
+    client.post(f"{API}/participants/{token}/demographics", json={"age": 40, "gender": "male"})
+    for i in range(answers):
+        assert client.post(f"{API}/participants/{token}/trials/{i}", json={"rating": i % 3}).status_code == 201
+    if finish:
+        assert client.post(f"{API}/participants/{token}/post", json={"comments": "ok"}).status_code == 200
+    return token
+
+
+def test_experimenter_routes_refuse_anonymous(url, anon, make_study, rating_manifest):
+    slug = make_study(url, "rating", rating_manifest)
+    walk(anon, slug, 1)
+    for path in ["/dashboard/", "/dashboard/studies/new", f"/dashboard/studies/{slug}",
+                 f"/dashboard/studies/{slug}/participants/1",
+                 f"/dashboard/studies/{slug}/export/ratings.csv", f"/dashboard/studies/{slug}/export.zip"]:
+        r = anon.get(path)
+        assert r.status_code == 302 and "/dashboard/login" in r.headers["Location"], path
+        assert b"rating-hot" not in r.data and b"<table" not in r.data
+    for path in [f"/dashboard/studies/{slug}/close", f"/dashboard/studies/{slug}/participants/1/delete"]:
+        r = anon.post(path, data={"csrf_token": csrf(anon, "/dashboard/login")})
+        assert r.status_code == 302 and "/dashboard/login" in r.headers["Location"], path
+    assert count(url, Participant) == 1 and count(url, Response) == 1
+    with session_factory(url)() as s:
+        assert s.scalars(select(Study.state)).one() == "open"
+
+
+def test_wrong_password_and_missing_csrf_are_refused(url, anon):
+    token = csrf(anon, "/dashboard/login")
+    r = anon.post("/dashboard/login", data={"email": EMAIL, "password": "wrong", "csrf_token": token})
+    assert r.status_code == 200 and b"Wrong email or password" in r.data
+    assert anon.get("/dashboard/").status_code == 302
+    r = anon.post("/dashboard/login", data={"email": EMAIL, "password": PASSWORD})
+    assert r.status_code == 400 and anon.get("/dashboard/").status_code == 302
+
+
+def test_create_study_by_form(url, lab, rating_manifest):
+    form = {"kind": "rating", "slug": "hot-cold", "title": "Pilot", "manifest": str(rating_manifest),
+            "planned_n": "20", "lease_minutes": "30", "completion_url": "https://app.prolific.com/submissions/complete?cc=ABC",
+            "consent_text": "Please agree."}
+    r = lab.post("/dashboard/studies/new", data=form)  # no CSRF token
+    assert r.status_code == 400 and count(url, Study) == 0
+    form["csrf_token"] = csrf(lab, "/dashboard/studies/new")
+    r = lab.post("/dashboard/studies/new", data=form)
+    assert r.status_code == 302 and r.headers["Location"].endswith("/dashboard/studies/hot-cold")
+    page = lab.get("/dashboard/studies/hot-cold").get_data(as_text=True)
+    assert "http://localhost/s/hot-cold" in page
+    assert "PROLIFIC_PID={{%PROLIFIC_PID%}}&amp;STUDY_ID={{%STUDY_ID%}}" in page
+    assert "planned N (20) is not a multiple of the design&#39;s 6 rows" in page
+    with session_factory(url)() as s:
+        study = s.scalars(select(Study)).one()
+        assert (study.title, study.planned_n, study.lease_minutes, study.rows, study.trial_count) == (
+            "Pilot", 20, 30, 6, 6)
+        assert study.consent_text == "Please agree." and study.completion_url.endswith("cc=ABC")
+        assert [c["id"] for c in study.familiarisation] == ["familiarisation-default"]
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    ({"manifest": "/no/such/manifest.json"}, "no such clip manifest"),
+    ({"slug": "Bad Slug"}, "must be 2-64 of a-z"),
+    ({"kind": "ratings"}, "Not a valid choice"),
+    ({"kind": "recognition"}, "no recognition clips"),
+    ({"completion_url": "javascript:alert(1)"}, "Invalid URL"),
+])
+def test_create_study_errors_store_nothing(url, lab, rating_manifest, change, message):
+    form = {"kind": "rating", "slug": "s1", "manifest": str(rating_manifest), "lease_minutes": "60",
+            "csrf_token": csrf(lab, "/dashboard/studies/new"), **change}
+    r = lab.post("/dashboard/studies/new", data=form)
+    assert r.status_code == 200 and message in r.get_data(as_text=True)
+    assert count(url, Study) == 0
+
+
+def test_progress_answers_delete_and_state(url, lab, make_study, rating_manifest):
+    slug = make_study(url, "rating", rating_manifest, planned_n=12)
+    walk(lab, slug, 6, finish=True)  # row 0: completed
+    walk(lab, slug, 2)  # row 1: active
+    walk(lab, slug, 1)  # row 2: will be abandoned
+    with session_factory(url)() as s, s.begin():
+        s.execute(update(Participant).where(Participant.row == 2)
+                  .values(lease_expires_at=utcnow() - timedelta(minutes=1)))
+    page = lab.get(f"/dashboard/studies/{slug}").get_data(as_text=True)
+    assert "not a multiple" not in page
+    rows = re.findall(r"<tr><td>(\d)</td><td>(\d)</td><td>(\d)</td><td>(\d)</td><td>(\d)</td></tr>", page)
+    assert rows[:4] == [("0", "1", "1", "0", "0"), ("1", "1", "0", "1", "0"),
+                        ("2", "1", "0", "0", "1"), ("3", "0", "0", "0", "0")]
+    assert "(abandoned)" in page
+    with session_factory(url)() as s:
+        pid = s.scalars(select(Participant.id).where(Participant.row == 1)).one()
+    detail = lab.get(f"/dashboard/studies/{slug}/participants/{pid}").get_data(as_text=True)
+    assert detail.count("<tr><td>") == 2 and "rating-" in detail
+    token = csrf(lab, f"/dashboard/studies/{slug}/participants/{pid}")
+    assert lab.post(f"/dashboard/studies/{slug}/participants/{pid}/delete").status_code == 400
+    r = lab.post(f"/dashboard/studies/{slug}/participants/{pid}/delete", data={"csrf_token": token})
+    assert r.status_code == 302
+    assert count(url, Participant) == 2 and count(url, Response) == 7
+    # Row 1 is free again, so the next arrival takes it.
+    assert lab.post(f"{API}/studies/{slug}/participants", json={}).get_json()["row"] == 1
+    r = lab.post(f"/dashboard/studies/{slug}/close", data={"csrf_token": token})
+    assert r.status_code == 302
+    assert lab.post(f"{API}/studies/{slug}/participants", json={}).status_code == 403
+    lab.post(f"/dashboard/studies/{slug}/open", data={"csrf_token": token})
+    assert lab.post(f"{API}/studies/{slug}/participants", json={}).status_code == 201
+
+
+def test_csv_and_zip_export(url, lab, make_study, rating_manifest):
+    slug = make_study(url, "rating", rating_manifest)
+    walk(lab, slug, 6, finish=True)
+    r = lab.get(f"/dashboard/studies/{slug}/export/ratings.csv")
+    assert r.status_code == 200 and r.mimetype == "text/csv"
+    table = list(csv.DictReader(io.StringIO(r.get_data(as_text=True))))
+    assert list(table[0]) == ["participant", "property", "element", "repetitions", "rating",
+                              "trial_index", "rt_ms", "watched_fraction", "replays", "clip_id", "answered_at"]
+    assert [int(row["rating"]) for row in table] == [0, 1, 2, 0, 1, 2]
+    archive = zipfile.ZipFile(io.BytesIO(lab.get(f"/dashboard/studies/{slug}/export.zip").data))
+    assert sorted(archive.namelist()) == ["codebook.csv", "participants.csv", "ratings.csv", "recognition.csv"]
+    assert lab.get(f"/dashboard/studies/{slug}/export/secrets.csv").status_code == 404
+
+
+def test_figure_plugins_are_shown_and_failures_reported(url, lab, make_study, rating_manifest, monkeypatch):
+    slug = make_study(url, "rating", rating_manifest)
+    plugins = [
+        EntryPoint("analysis", "analysis.figures:dashboard_figures", "propcomm.dashboard_figures"),
+        # A real callable with the wrong signature stands in for a broken plug-in.
+        EntryPoint("broken", "study.design:williams", "propcomm.dashboard_figures"),
+    ]
+    monkeypatch.setattr(dashboard, "entry_points", lambda group: plugins)
+    r = lab.get(f"/dashboard/studies/{slug}")
+    assert r.status_code == 200
+    assert "broken figures" in r.get_data(as_text=True) and "TypeError" in r.get_data(as_text=True)
