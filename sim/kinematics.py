@@ -125,35 +125,40 @@ class Kinematics:
                 np.array([self.robot.upper[n] for n in names]))
 
     def solve_arm(self, side: str, target: np.ndarray, q: np.ndarray, rest: np.ndarray,
-                  iterations: int = 150) -> tuple[np.ndarray, float]:
+                  iterations: int = 120) -> tuple[np.ndarray, float]:
         """Damped least squares IK of one arm with the rest pose in the null space."""
         q = q.copy()
         sl = arm_slice(side)
         lo, hi = self.limits(side)
+        body, c = self.robot.body, self.client
         link = self.robot.ee_link(side)
         movable = list(self.robot.joint_index)
+        arm_ids = [self.robot.joint_index[n] for n in self.robot.arm_joints(side)]
         cols = [movable.index(n) for n in self.robot.arm_joints(side)]
+        offset = self.robot.grasp_offset[side]
+        self.set_state(q)
+        joints = [p.getJointState(body, self.robot.joint_index[n], physicsClientId=c)[0]
+                  for n in movable]
+        zeros = [0.0] * len(movable)
         best, best_err = q.copy(), np.inf
         for _ in range(iterations):
-            self.set_state(q)
-            cur = self.hand_pose(side)
-            dp = target[:3, 3] - cur[:3, 3]
-            dr = Rotation.from_matrix(target[:3, :3] @ cur[:3, :3].T).as_rotvec()
+            for ji, col, value in zip(arm_ids, cols, q[sl], strict=True):
+                p.resetJointState(body, ji, float(value), physicsClientId=c)
+                joints[col] = float(value)
+            s = p.getLinkState(body, link, computeForwardKinematics=True, physicsClientId=c)
+            link_rot = np.array(p.getMatrixFromQuaternion(s[5])).reshape(3, 3)
+            cur_rot = link_rot @ offset[:3, :3]
+            cur_pos = np.array(s[4]) + link_rot @ offset[:3, 3]
+            dp = target[:3, 3] - cur_pos
+            dr = Rotation.from_matrix(target[:3, :3] @ cur_rot.T).as_rotvec()
             err = float(np.linalg.norm(dp) + 0.1 * np.linalg.norm(dr))
             if err < best_err:
                 best, best_err = q.copy(), err
             if np.linalg.norm(dp) < 0.002 and np.linalg.norm(dr) < 0.02:
                 break
-            s = p.getLinkState(self.robot.body, link, computeForwardKinematics=True,
-                               physicsClientId=self.client)
             # PyBullet's localPosition is in the link frame (checked against finite differences).
-            link_rot = np.array(p.getMatrixFromQuaternion(s[5])).reshape(3, 3)
-            local = link_rot.T @ (cur[:3, 3] - np.array(s[4]))
-            joints = [p.getJointState(self.robot.body, self.robot.joint_index[n],
-                                      physicsClientId=self.client)[0] for n in movable]
-            zeros = [0.0] * len(movable)
-            jl, ja = p.calculateJacobian(self.robot.body, link, local.tolist(), joints, zeros,
-                                         zeros, physicsClientId=self.client)
+            jl, ja = p.calculateJacobian(body, link, offset[:3, 3].tolist(), joints, zeros,
+                                         zeros, physicsClientId=c)
             jac = np.vstack([np.array(jl)[:, cols], np.array(ja)[:, cols]])
             e = np.concatenate([dp, 0.6 * dr])
             lam = 0.05

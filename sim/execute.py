@@ -1,0 +1,314 @@
+"""Execute catalogue motions and hold transitions kinematically from canonical hold states."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from planner.catalogue import Catalogue, Motion
+from planner.motion import JointTrajectory, Limits, plan_motion
+from sim.kinematics import DOF, INDEX, Kinematics, arm_slice, pose
+from sim.motions import MotionData, mirror
+from sim.robot import ARMS
+
+#: Reached when position error + 0.1 m/rad x orientation error is below this.
+IK_TOLERANCE = 0.008
+IK_SEEDS = 6
+
+
+def frame_rotation(fingers: list[float], palm: list[float]) -> np.ndarray:
+    """Return the hand rotation whose x axis follows the fingers and y axis the palm normal."""
+    x = np.asarray(fingers, float)
+    x /= np.linalg.norm(x)
+    y = np.asarray(palm, float)
+    y = y - y.dot(x) * x
+    y /= np.linalg.norm(y)
+    return np.column_stack([x, y, np.cross(x, y)])
+
+
+@dataclass(frozen=True)
+class Step:
+    """A sub-goal as the motion planner sees it."""
+
+    name: str
+    speed: float
+    pause_s: float
+    index: int
+
+
+@dataclass(frozen=True)
+class Execution:
+    """A planned motion: joint trajectory plus the box pose at every sample."""
+
+    motion: str
+    repetitions: int
+    hold_in: str
+    trajectory: JointTrajectory
+    object_poses: np.ndarray
+    subgoals: tuple[str, ...]
+
+    @property
+    def duration_s(self) -> float:
+        """Return the execution time in simulated seconds."""
+        return self.trajectory.duration_s
+
+
+@dataclass
+class _Canonical:
+    q: np.ndarray
+    grips: dict[str, np.ndarray]
+    obj: np.ndarray
+
+
+class Executor:
+    """Plans motions on one Kinematics instance; canonical hold states are computed once."""
+
+    def __init__(self, kin: Kinematics, data: MotionData, catalogue: Catalogue) -> None:
+        self.kin, self.data, self.catalogue = kin, data, catalogue
+        lim = kin.scene.limits
+        vel, acc, jerk = [], [], []
+        for name in DOF:
+            if name.startswith("hand_"):
+                vel.append(lim["hand_velocity"])
+                acc.append(lim["hand_acceleration"])
+                jerk.append(lim["hand_jerk"])
+                continue
+            group = "torso" if name.startswith("torso") else "head" if name.startswith(
+                "head") else "arm"
+            vel.append(kin.robot.velocity[name])
+            acc.append(lim[f"{group}_acceleration"])
+            jerk.append(lim[f"{group}_jerk"])
+        self.limits = Limits(np.array(vel), np.array(acc), np.array(jerk))
+        self.default_speed = float(lim["default_speed"])
+        rest_left = np.array(data.data["rest"]["left"], float)
+        self.rest = {"left": rest_left, "right": rest_left.copy()}
+        self._ik_cache: dict[tuple[Any, ...], tuple[np.ndarray, float]] = {}
+        q = kin.neutral()
+        for side in ARMS:
+            q[arm_slice(side)] = self.rest[side]
+        self.home = q.copy()
+        for side in ARMS:
+            spec = data.data["home"]["left"]
+            spec = spec if side == "left" else mirror(spec)
+            target = self._hand_target(spec, side, np.eye(4), self.home)
+            solved, err = self._solve(side, target, self.home)
+            if err > IK_TOLERANCE:
+                raise RuntimeError(f"home pose of the {side} arm is unreachable ({err:.3f})")
+            self.home = solved
+        for side in ARMS:
+            self.home[INDEX[f"hand_{side}"]] = 0.2
+        self._canonical: dict[str, _Canonical] = {}
+
+    # -- frames and targets -------------------------------------------------------------
+    def _frame(self, name: str, obj: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """Return the world pose of a named reference frame at configuration q."""
+        if name == "object":
+            return obj
+        if name == "world":
+            return np.eye(4)
+        self.kin.set_state(q)
+        if name == "torso":
+            return self.kin.link_pose("torso_lift_link")
+        if name == "head":
+            return pose(self.kin.link_pose("head_2_link")[:3, 3])
+        if name in ("hand_left", "hand_right"):
+            return pose(self.kin.hand_pose(name.split("_")[1])[:3, 3])
+        raise ValueError(f"unknown frame {name!r}; valid: object, torso, head, hand_left, "
+                         f"hand_right, world")
+
+    def _hand_target(self, spec: dict[str, Any], side: str, obj: np.ndarray,
+                     q: np.ndarray) -> np.ndarray:
+        """Return a hand's world target pose from a pose or grasp-site spec."""
+        if "site" in spec:
+            site = self.data.data["sites"][spec["site"]]
+            site = site if side == "left" else mirror(site)
+            off = np.asarray(spec.get("offset", [0, 0, 0]), float)
+            local = pose(np.asarray(site["xyz"], float) + off,
+                         frame_rotation(site["fingers"], site["palm"]))
+            return obj @ local
+        base = self._frame(spec["frame"], obj, q)
+        return base @ pose(spec["xyz"], frame_rotation(spec["fingers"], spec["palm"]))
+
+    def _object_target(self, spec: dict[str, Any], obj: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """Return the box's world target pose from an object spec."""
+        frame = spec["frame"]
+        if frame in ("initial", "lifted", "goal"):
+            origin = self.kin.scene.object_xyz(frame)
+        elif frame == "object":
+            origin = obj[:3, 3]
+        else:
+            origin = self._frame(frame, obj, q)[:3, 3]
+        rot = Rotation.from_euler("xyz", spec.get("rpy", [0, 0, 0])).as_matrix()
+        return pose(origin + np.asarray(spec.get("xyz", [0, 0, 0]), float), rot)
+
+    def _solve(self, side: str, target: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, float]:
+        """Solve one arm's IK from the current pose, then the rest pose, then fixed seeds."""
+        key = (side, tuple(np.round(target[:3].ravel(), 4)), tuple(np.round(q, 3)))
+        if key in self._ik_cache:
+            sol, err = self._ik_cache[key]
+            return sol.copy(), err
+        sl = arm_slice(side)
+        lo, hi = self.kin.limits(side)
+        rng = np.random.default_rng(7)
+        seeds = [q[sl].copy(), self.rest[side]]
+        seeds += [lo + (hi - lo) * rng.random(7) for _ in range(IK_SEEDS)]
+        best, best_err = q.copy(), np.inf
+        for seed in seeds:
+            start = q.copy()
+            start[sl] = seed
+            sol, err = self.kin.solve_arm(side, target, start, self.rest[side])
+            if err < best_err:
+                best, best_err = sol, err
+            if err < IK_TOLERANCE:
+                break
+        self._ik_cache[key] = (best.copy(), best_err)
+        return best, best_err
+
+    # -- object pose ---------------------------------------------------------------------
+    def _object_pose(self, q: np.ndarray, grips: dict[str, np.ndarray],
+                     static: np.ndarray) -> np.ndarray:
+        """Return the box pose: following the first gripping hand, else where it rests."""
+        if not grips:
+            return static
+        side = "left" if "left" in grips else "right"
+        self.kin.set_state(q)
+        return self.kin.hand_pose(side) @ grips[side]
+
+    def canonical(self, hold: str) -> _Canonical:
+        """Return (and cache) the canonical configuration, grips and box pose of a hold."""
+        if hold in self._canonical:
+            return self._canonical[hold]
+        sites = self.data.hold_sites(hold)
+        scene = self.kin.scene
+        obj = pose(scene.object_xyz("lifted" if sites else "initial"))
+        q = self.home.copy()
+        grips = {}
+        for side, site in sites.items():
+            target = self._hand_target({"site": site}, side, obj, q)
+            q, err = self._solve(side, target, q)
+            if err > IK_TOLERANCE:
+                raise RuntimeError(f"canonical pose of hold {hold!r} unreachable ({side} arm)")
+            q[INDEX[f"hand_{side}"]] = 1.0 if site != "bottom" else 0.6
+        for side in sites:
+            self.kin.set_state(q)
+            grips[side] = np.linalg.inv(self.kin.hand_pose(side)) @ obj
+        self._canonical[hold] = _Canonical(q, grips, obj)
+        return self._canonical[hold]
+
+    # -- running -------------------------------------------------------------------------
+    def run_motion(self, motion: Motion | str, repetitions: int = 1,
+                   hold_in: str | None = None) -> Execution:
+        """Plan a catalogue motion at a repetition count from its canonical start state."""
+        m = motion if isinstance(motion, Motion) else self.catalogue.motion(motion)
+        if not 1 <= repetitions <= m.max_repetitions:
+            raise ValueError(f"motion {m.name!r} takes 1..{m.max_repetitions} repetitions, "
+                             f"got {repetitions}")
+        hold = hold_in or m.hold_in[0]
+        if hold not in m.hold_in:
+            raise ValueError(f"motion {m.name!r} cannot start from hold {hold!r}; "
+                             f"valid: {list(m.hold_in)}")
+        steps: list[dict[str, Any]] = []
+        for name, _, _ in m.subgoals.expand(repetitions):
+            steps.extend(self.data.subgoal(m.id, name))
+        if m.stage != "transport":
+            steps.append({"name": f"return_to_{m.leaves(hold)}", "return": m.leaves(hold)})
+        return self._run(m.name, steps, hold, repetitions)
+
+    def transition_steps(self, from_hold: str, to_hold: str) -> list[dict[str, Any]]:
+        """Return the regrasp sub-goals: each hand whose site changes lets go and re-grips."""
+        src, dst = self.data.hold_sites(from_hold), self.data.hold_sites(to_hold)
+        approach = self.data.data["approach"]
+        steps: list[dict[str, Any]] = []
+        for side in ARMS:
+            if side in dst and src.get(side) != dst[side]:
+                site = dst[side]
+                off = approach[site] if side == "left" else mirror(approach[site])
+                first: dict[str, Any] = {"name": f"{side}_to_{site}_approach",
+                                         side: {"site": site, "offset": off},
+                                         "hands": {side: 0.0}}
+                if side in src:
+                    first["release"] = [side]
+                steps.append(first)
+                steps.append({"name": f"{side}_grip_{site}", side: {"site": site},
+                              "hands": {side: 1.0 if site != "bottom" else 0.6},
+                              "grip": {side: site}})
+        for side in ARMS:
+            if side in src and side not in dst:
+                steps.append({"name": f"{side}_release", "release": [side], side: "home",
+                              "hands": {side: 0.2}})
+        steps.append({"name": f"return_to_{to_hold}", "return": to_hold})
+        return steps
+
+    def run_transition(self, from_hold: str, to_hold: str) -> Execution:
+        """Plan the regrasp from one held state to another."""
+        t = self.catalogue.transition(from_hold, to_hold)
+        return self._run(t.id, self.transition_steps(from_hold, to_hold), from_hold, 1)
+
+    def _run(self, name: str, dicts: list[dict[str, Any]], hold: str,
+             repetitions: int) -> Execution:
+        """Plan a list of step dicts from a hold's canonical state."""
+        start = self.canonical(hold)
+        state: dict[str, Any] = {"grips": dict(start.grips), "obj": start.obj.copy()}
+        during: list[tuple[dict[str, np.ndarray], np.ndarray]] = [({}, start.obj)] * len(dicts)
+        for d in dicts:
+            d.setdefault("speed", 0.0)
+            d.setdefault("pause_s", 0.0)
+        steps = [Step(d["name"], float(d["speed"]) or self.default_speed, float(d["pause_s"]), i)
+                 for i, d in enumerate(dicts)]
+
+        def ik(step: Any, q: np.ndarray) -> np.ndarray | None:
+            d = dicts[step.index]
+            grips = {s: g for s, g in state["grips"].items() if s not in d.get("release", [])}
+            obj_now = self._object_pose(q, state["grips"], state["obj"])
+            during[step.index] = (dict(grips), obj_now)
+            if "return" in d:
+                canon = self.canonical(d["return"])
+                state["grips"], state["obj"] = dict(canon.grips), canon.obj.copy()
+                return canon.q.copy()
+            obj_target = self._object_target(d["object"], obj_now, q) if "object" in d else obj_now
+            q_new = q.copy()
+            if "torso" in d:
+                q_new[INDEX["torso_lift_joint"]] = d["torso"]
+            if "head" in d:
+                q_new[INDEX["head_1_joint"]], q_new[INDEX["head_2_joint"]] = d["head"]
+            for side, closure in d.get("hands", {}).items():
+                q_new[INDEX[f"hand_{side}"]] = closure
+            for side in ARMS:
+                spec = d.get(side)
+                if spec == "home":
+                    q_new[arm_slice(side)] = self.home[arm_slice(side)]
+                    continue
+                if isinstance(spec, dict):
+                    target = self._hand_target(spec, side, obj_target, q_new)
+                elif side in grips and "object" in d:
+                    target = obj_target @ np.linalg.inv(grips[side])
+                else:
+                    continue
+                q_new, err = self._solve(side, target, q_new)
+                if err > IK_TOLERANCE:
+                    return None
+            if not grips or "object" in d:
+                obj_end = obj_target
+            else:
+                obj_end = self._object_pose(q_new, grips, obj_now)
+            for side in d.get("grip", {}):
+                self.kin.set_state(q_new)
+                grips[side] = np.linalg.inv(self.kin.hand_pose(side)) @ obj_end
+            state["grips"], state["obj"] = grips, obj_end
+            return q_new
+
+        def collision(q: np.ndarray, step: Any) -> str | None:
+            grips, static = during[step.index]
+            self.kin.set_object(self._object_pose(q, grips, static))
+            return self.kin.collision(q, bool(grips))
+
+        traj = plan_motion(name, steps, start.q, ik, collision, self.limits,
+                           dt=1.0 / float(self.kin.scene.render["fps"]))
+        objs = np.empty((len(traj.times), 4, 4))
+        for i, q in enumerate(traj.positions):
+            grips, static = during[traj.subgoal_index[i]]
+            objs[i] = self._object_pose(q, grips, static)
+        return Execution(name, repetitions, hold, traj, objs, tuple(s.name for s in steps))
