@@ -1,3 +1,6 @@
 """Command-line commands contributed by sim."""
 
-commands: list = []
+from sim.measure import timings
+from sim.render_cli import render
+
+commands = [timings, render]
