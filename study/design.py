@@ -139,5 +139,8 @@ def trial_list(kind: str, clips: Sequence[dict[str, Any]], row: int) -> list[Tri
 
 
 def recognition_choices(clips: Sequence[dict[str, Any]]) -> list[str]:
-    """Return the properties offered as answers in a recognition study."""
-    return _ordered_properties(clips)
+    """Return the properties offered as answers in a recognition study (always all eight)."""
+    # As published, any of the eight properties may be attributed to any demonstration,
+    # even when a study shows only some of them: the unshown ones stay as distractors.
+    del clips
+    return list(PROPERTIES)

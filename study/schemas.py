@@ -6,6 +6,8 @@ from typing import Any
 
 from study.design import PROPERTIES
 
+PARTICIPANT_STATES = ("consent", "demographics", "trials", "post", "done")
+
 GENDERS = ("female", "male", "non-binary", "other", "prefer not to say")
 MAX_TEXT = 5000
 _ID_STRING = {"type": "string", "minLength": 1, "maxLength": 128, "pattern": r"^[\x21-\x7e]+$"}
@@ -339,7 +341,10 @@ def openapi_document() -> dict[str, Any]:
                 "RecognitionAnswer": RECOGNITION_ANSWER,
                 "Post": POST,
                 "Error": _error_schema(),
-                "Conflict": _error_schema({"expected_index": {"type": "integer"}}),
+                "Conflict": _error_schema({
+                    "expected_index": {"type": "integer"},
+                    "state": {"type": "string", "enum": list(PARTICIPANT_STATES)},
+                }),
             }
         },
     }

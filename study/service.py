@@ -11,8 +11,9 @@ from sqlalchemy.orm import Session
 from study.design import Trial, recognition_choices, trial_list
 from study.errors import ApiError
 from study.models import Participant, Response, Study, utcnow
+from study.schemas import PARTICIPANT_STATES
 
-STATES = ("consent", "demographics", "trials", "post", "done")
+STATES = PARTICIPANT_STATES
 
 
 def lock_participant(session: Session, token: str) -> Participant:
@@ -134,18 +135,27 @@ def answer(session: Session, participant: Participant, index: int, body: dict[st
         if _same_answer(stored, body):
             return False
         raise ApiError(
-            409, f"trial {index} already has a different answer", expected_index=next_index
+            409, f"trial {index} already has a different answer",
+            expected_index=next_index, state=participant.state,
         )
     if participant.state in ("consent", "demographics"):
         raise ApiError(
-            409, f"finish the {participant.state} step first", expected_index=next_index
+            409, f"finish the {participant.state} step first",
+            expected_index=next_index, state=participant.state,
+        )
+    trials = trials_of(participant)
+    if next_index >= len(trials):
+        # Every trial is answered, so there is no next index to name: name the step instead.
+        raise ApiError(
+            409, f"all {len(trials)} trials are answered; the next step is {participant.state!r}",
+            state=participant.state,
         )
     if index != next_index:
         raise ApiError(
             409, f"trial {index} is not the next one; answer trial {next_index}",
-            expected_index=next_index,
+            expected_index=next_index, state=participant.state,
         )
-    trial = trials_of(participant)[index]
+    trial = trials[index]
     now = utcnow()
     session.add(
         Response(

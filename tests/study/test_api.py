@@ -3,12 +3,9 @@
 from __future__ import annotations
 
 import random
-from collections.abc import Callable
 from datetime import timedelta
-from pathlib import Path
 from typing import Any
 
-import pytest
 from flask.testing import FlaskClient
 from sqlalchemy import func, select, update
 
@@ -201,6 +198,29 @@ def test_errors_store_nothing(client, db_url, new_study, rating_manifest):
     assert stored(db_url) == before
 
 
+def test_answers_past_the_last_trial_are_refused_naming_the_step(
+    client, db_url, new_study, rating_manifest
+):
+    slug = new_study("rating", rating_manifest)
+    token = start(client, slug)
+    base = f"{API}/participants/{token}"
+    for index in range(6):
+        assert client.post(f"{base}/trials/{index}", json={"rating": 1}).status_code == 201
+    before = stored(db_url)
+    for index in (6, 7, 0):
+        r = client.post(f"{base}/trials/{index}", json={"rating": -2})
+        assert r.status_code == 409, (index, r.get_json())
+        assert r.get_json()["state"] == "post" and r.get_json()["error"]
+    r = client.post(f"{base}/trials/6", json={"rating": -2})
+    assert "all 6 trials are answered" in r.get_json()["error"]
+    assert client.post(f"{base}/trials/5", json={"rating": 1}).status_code == 200  # replay
+    assert stored(db_url) == before
+    assert client.post(f"{base}/post", json={"comments": ""}).status_code == 200
+    r = client.post(f"{base}/trials/6", json={"rating": 0})
+    assert (r.status_code, r.get_json()["state"]) == (409, "done")
+    assert stored(db_url)[1] == 6
+
+
 def test_transport_errors_are_json_and_store_nothing(client, db_url, new_study, rating_manifest):
     slug = new_study("rating", rating_manifest)
     token = start(client, slug)
@@ -239,17 +259,22 @@ def test_recognition_value_checks(client, db_url, new_study, small_recognition_m
     slug = new_study("recognition", small_recognition_manifest, plausible=False)
     token = start(client, slug)
     url = f"{API}/participants/{token}/trials/0"
+    # All eight properties are offered although this study shows only heavy and light.
+    assert client.get(f"{API}/participants/{token}/trials/next").get_json()["choices"] == list(
+        PROPERTIES
+    )
     before = stored(db_url)
     for body, field in [
-        ({"chosen": "hot"}, "chosen"),  # a property this study does not offer
+        ({"chosen": "HEAVY"}, "chosen"),
         ({"chosen": "hevy"}, "chosen"),
+        ({"chosen": ""}, "chosen"),
         ({"chosen": "heavy", "plausible": ["light"]}, "plausible"),  # study does not ask for it
         ({"rating": 2}, "rating"),
     ]:
         r = client.post(url, json=body)
         assert (r.status_code, r.get_json()["field"]) == (422, field), body
     assert stored(db_url) == before
-    assert client.post(url, json={"chosen": "heavy"}).status_code == 201
+    assert client.post(url, json={"chosen": "hot"}).status_code == 201  # a distractor
     assert client.post(url, json={"chosen": "light"}).get_json()["expected_index"] == 1
 
 
