@@ -8,13 +8,16 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 import pytest
 from click.testing import CliRunner
 from werkzeug.serving import make_server
 
-from analysis.inputs import study_frames
+from analysis.inputs import load_vocabulary, study_frames
+from analysis.simulate import RecognitionModel, plan_evidence
 from planner.cli import main
+from planner.utilities import load_utilities
 from study import create_app
 from study.db import dispose_engine, upgrade
 
@@ -149,13 +152,22 @@ def test_recognition_bots_choose_by_the_plans_evidence(
     assert "16 simulated participants gave 64 answers" in output
     answers = study_frames(db, "rec")["recognition"]
     assert len(answers) == 64
-    assert set(answers["chosen_property"]) <= {"light", "heavy"}
+    properties = load_vocabulary().properties
+    assert set(answers["chosen_property"]) <= set(properties)
     correct = answers["shown_property"] == answers["chosen_property"]
-    at_three = correct[answers["time_ratio"] == 3.0].mean()
-    at_one = correct[answers["time_ratio"] == 1.0].mean()
-    # At ratio 3 the light plan gives light 2.0 and heavy -1.5 evidence; the heavy plan
-    # gives heavy 1.0 and light 0. At ratio 1 no property has evidence: a coin flip.
-    assert at_three > 0.75 and at_three > at_one
+    table = load_utilities(true_table)
+    model = RecognitionModel()
+    for ratio in (1.0, 3.0):
+        # Expected rate: the model's probability of the shown property, over both plans.
+        expected = np.mean([
+            model.probabilities(plan_evidence(PLANS[p, ratio], table.rows, properties))[p]
+            for p in ("light", "heavy")])
+        observed = correct[answers["time_ratio"] == ratio].mean()
+        band = 4 * np.sqrt(expected * (1 - expected) / 32)
+        assert abs(observed - expected) < band, (ratio, observed, expected)
+    # At ratio 1 no property has evidence (chance, 1/8); at 3 the plans point to theirs.
+    assert correct[answers["time_ratio"] == 3.0].mean() > correct[
+        answers["time_ratio"] == 1.0].mean()
     assert answers["plausible"].str.len().gt(0).all()
 
     out = tmp_path / "recognition-results"
