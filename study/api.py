@@ -202,5 +202,5 @@ def post_study(token: str) -> ResponseReturnValue:
         service.finish(participant, body["comments"], body.get("answers"))
         return jsonify(
             completion_code=participant.completion_code,
-            completion_url=participant.study.completion_url,
+            completion_url=service.completion_url(participant),
         )

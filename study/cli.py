@@ -99,12 +99,15 @@ def study_group() -> None:
 @click.option("--completion-url", default=None)
 @click.option("--consent-file", type=click.Path(exists=True, dir_okay=False), default=None)
 @click.option("--properties", default="", help="comma-separated subset of properties")
+@click.option(
+    "--prompt", "prompts", multiple=True, help="a post-study question (repeat; default: two)"
+)
 @click.option("--base-url", default="http://127.0.0.1:8000", show_default=True)
 @url_option
 def study_create(
     kind: str, slug: str, manifest: str, title: str | None, planned_n: int | None,
     lease_minutes: int, plausible: bool, completion_url: str | None, consent_file: str | None,
-    properties: str, base_url: str, database_url: str | None,
+    properties: str, prompts: tuple[str, ...], base_url: str, database_url: str | None,
 ) -> None:
     """Create a study from a clip manifest and print its participant link."""
     from study.studies import StudyError, StudySettings, consent_from_file, create_study, planned_n_warning
@@ -114,6 +117,7 @@ def study_create(
         lease_minutes=lease_minutes, plausible=plausible, completion_url=completion_url,
         consent_text=consent_from_file(consent_file),
         properties=tuple(p.strip() for p in properties.split(",") if p.strip()),
+        post_prompts=prompts,
     )
     try:
         with session_factory(_url(database_url))() as session, session.begin():

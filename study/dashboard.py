@@ -5,10 +5,20 @@ from __future__ import annotations
 import base64
 import io
 import zipfile
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from importlib.metadata import entry_points
 
-from flask import Blueprint, abort, current_app, flash, redirect, render_template, send_file, url_for
+from flask import (
+    Blueprint,
+    abort,
+    current_app,
+    flash,
+    jsonify,
+    redirect,
+    render_template,
+    send_file,
+    url_for,
+)
 from flask.typing import ResponseReturnValue
 from flask_login import login_required
 from flask_wtf import FlaskForm
@@ -42,9 +52,13 @@ class StudyForm(FlaskForm):
     lease_minutes = IntegerField("Lease (minutes)", default=60, validators=[NumberRange(1, 1440)])
     plausible = BooleanField("Also ask for every plausible property (recognition)")
     completion_url = StringField(
-        "Completion URL (redirect when done)", validators=[Optional(), URL(require_tld=False)]
+        "Completion URL (redirect when done; {code} becomes the participant's code)",
+        validators=[Optional(), URL(require_tld=False)],
     )
     consent_text = TextAreaField("Consent text (blank: default)", validators=[Length(max=20000)])
+    post_prompts = TextAreaField(
+        "Post-study questions, one per line (blank: default)", validators=[Length(max=6000)]
+    )
 
 
 @dataclass(frozen=True)
@@ -114,6 +128,7 @@ def new_study() -> ResponseReturnValue:
             plausible=bool(form.plausible.data),
             completion_url=form.completion_url.data or None,
             consent_text=form.consent_text.data or None,
+            post_prompts=tuple((form.post_prompts.data or "").splitlines()),
         )
         try:
             with transaction() as session:
@@ -154,6 +169,17 @@ def study_page(slug: str) -> ResponseReturnValue:
             prolific=prolific, warning=warning, figures=plots, form=ActionForm(),
             exports=EXPORTS, now=utcnow(),
         )
+
+
+@bp.get("/studies/<slug>/progress.json")
+@login_required
+def progress_json(slug: str) -> ResponseReturnValue:
+    """Report live progress per design row, which the study page polls."""
+    with transaction(write=False) as session:
+        study = _study_or_404(session, slug)
+        rows = [asdict(r) for r in progress(study)]
+        state = study.state
+    return jsonify(slug=slug, state=state, rows=rows)
 
 
 def _study_or_404(session: object, slug: str) -> Study:

@@ -15,7 +15,10 @@ from study.db import session_factory
 from study.models import Participant, Response, Study, utcnow
 from study.studies import find_study
 
-TRIAL_COLUMNS = ["trial_index", "rt_ms", "watched_fraction", "replays", "clip_id", "answered_at"]
+TRIAL_COLUMNS = [
+    "trial_index", "rt_ms", "watched_fraction", "replays", "clip_id", "answered_at",
+    "playback_errors", "served_at",
+]
 RATING_COLUMNS = ["participant", "property", "element", "repetitions", "rating", *TRIAL_COLUMNS]
 RECOGNITION_COLUMNS = [
     "participant", "time_ratio", "shown_property", "chosen_property", "plausible", *TRIAL_COLUMNS
@@ -33,6 +36,8 @@ _TRIAL_DOC = [
     ("replays", "integer", "times the participant replayed the clip"),
     ("clip_id", "string", "clip id in the study's clip manifest"),
     ("answered_at", "datetime", "when the server stored the answer (UTC, ISO-8601)"),
+    ("playback_errors", "integer", "times the browser failed to play the clip"),
+    ("served_at", "datetime", "when the server first handed out the trial (UTC, ISO-8601)"),
 ]
 CODEBOOK = [
     ("ratings.csv", "participant", "string", "opaque participant id (not the token)"),
@@ -88,6 +93,8 @@ def _trial_fields(response: Response) -> dict[str, object]:
         "replays": response.replays,
         "clip_id": response.clip_id,
         "answered_at": _iso(response.answered_at),
+        "playback_errors": response.playback_errors,
+        "served_at": _iso(response.served_at),
     }
 
 
@@ -137,7 +144,10 @@ def frames_for(session: Session, study: Study) -> dict[str, pd.DataFrame]:
             "comments": person.comments,
             "post_answers": json.dumps(person.post_answers) if person.post_answers else None,
         })
-    ints = {"repetitions": "Int64", "rating": "Int64", "rt_ms": "Int64", "trial_index": "Int64"}
+    ints = {
+        "repetitions": "Int64", "rating": "Int64", "rt_ms": "Int64", "trial_index": "Int64",
+        "replays": "Int64", "playback_errors": "Int64",
+    }
     rating_frame = pd.DataFrame(ratings, columns=RATING_COLUMNS)
     recognition_frame = pd.DataFrame(recognition, columns=RECOGNITION_COLUMNS)
     return {

@@ -47,6 +47,12 @@ def _touch(participant: Participant) -> None:
         )
 
 
+def completion_url(participant: Participant) -> str | None:
+    """Return the recruiter's completion URL, with {code} replaced by the participant's code."""
+    url = participant.study.completion_url
+    return url.replace("{code}", participant.completion_code) if url else None
+
+
 def state_body(session: Session, participant: Participant) -> dict[str, Any]:
     """Return the participant's state as the API reports it."""
     done = participant.state == "done"
@@ -56,7 +62,7 @@ def state_body(session: Session, participant: Participant) -> dict[str, Any]:
         "trial_count": participant.study.trial_count,
         "completion_code": participant.completion_code if done else None,
         "row": participant.row,
-        "completion_url": participant.study.completion_url if done else None,
+        "completion_url": completion_url(participant) if done else None,
     }
 
 

@@ -29,6 +29,10 @@ DEFAULT_PROMPTS = (
 )
 
 
+MAX_PROMPTS = 10  # the post-study schema accepts at most ten answers
+MAX_PROMPT_CHARS = 500
+
+
 class StudyError(ValueError):
     """Study settings that cannot be used, with the setting named."""
 
@@ -51,6 +55,7 @@ class StudySettings:
     completion_url: str | None = None
     consent_text: str | None = None
     properties: tuple[str, ...] = ()
+    post_prompts: tuple[str, ...] = ()
 
 
 def _check_grid(clips: list[dict[str, Any]], manifest: str) -> None:
@@ -90,6 +95,11 @@ def validate_settings(session: Session, s: StudySettings) -> dict[str, Any]:
             close = difflib.get_close_matches(prop, PROPERTIES, n=1)
             hint = f"; did you mean {close[0]!r}?" if close else ""
             raise StudyError("properties", f"{prop!r} is not a property{hint}")
+    prompts = [p.strip() for p in s.post_prompts if p.strip()] or list(DEFAULT_PROMPTS)
+    if len(prompts) > MAX_PROMPTS:
+        raise StudyError("post_prompts", f"at most {MAX_PROMPTS} post-study prompts, not {len(prompts)}")
+    if any(len(p) > MAX_PROMPT_CHARS for p in prompts):
+        raise StudyError("post_prompts", f"a prompt may have at most {MAX_PROMPT_CHARS} characters")
     try:
         manifest = load_manifest(s.manifest)
     except ValueError as exc:
@@ -118,7 +128,7 @@ def validate_settings(session: Session, s: StudySettings) -> dict[str, Any]:
         "plausible": s.plausible and s.kind == "recognition",
         "completion_url": s.completion_url or None,
         "consent_text": (s.consent_text or DEFAULT_CONSENT).strip(),
-        "post_prompts": list(DEFAULT_PROMPTS),
+        "post_prompts": prompts,
     }
 
 

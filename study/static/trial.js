@@ -10,6 +10,7 @@
   const steps = ["consent", "demographics", "instructions", "trial", "post", "done"];
   let trial = null;
   let metrics = null;
+  const MAX_PLAYBACK_ERRORS = 2;
 
   function show(step) {
     for (const s of steps) $("step-" + s).hidden = s !== step;
@@ -73,11 +74,12 @@
     if (data.done) return route();
     trial = data;
     metrics = { endedAt: null, maxTime: 0, replays: 0, errors: 0 };
+    $("playback-note").hidden = true;
     $("answer-form").reset();
     $("trial-number").textContent = "Video " + (data.index + 1);
     $("trial-progress").value = data.index;
     if (kind === "rating") {
-      $("property-name").textContent = data.property;
+      $("property-name").textContent = String(data.property).toUpperCase();
     } else {
       choiceList($("choices"), "chosen", "radio", data.choices);
       if ($("plausible-choices")) choiceList($("plausible-choices"), "plausible", "checkbox", data.choices);
@@ -108,6 +110,13 @@
     if (!metrics || !video.getAttribute("src")) return;
     metrics.errors += 1;
     $("playback-error").hidden = false;
+    // After a failed retry, do not trap the participant: unlock the answer, and the
+    // stored playback_errors and watched_fraction let the analysis exclude the trial.
+    if (metrics.errors >= MAX_PLAYBACK_ERRORS && metrics.endedAt === null) {
+      metrics.endedAt = performance.now();
+      $("playback-note").hidden = false;
+      setAnswerEnabled(true);
+    }
   });
   $("retry").addEventListener("click", () => {
     $("playback-error").hidden = true;

@@ -221,6 +221,18 @@ def test_answers_past_the_last_trial_are_refused_naming_the_step(
     assert stored(db_url)[1] == 6
 
 
+def test_completion_url_carries_the_participants_code(client, new_study, rating_manifest):
+    slug = new_study("rating", rating_manifest, completion_url="https://r.example/done?cc={code}")
+    token = start(client, slug)
+    base = f"{API}/participants/{token}"
+    assert client.get(base).get_json()["completion_url"] is None  # not before the end
+    for index in range(6):
+        client.post(f"{base}/trials/{index}", json={"rating": 0})
+    done = client.post(f"{base}/post", json={"comments": ""}).get_json()
+    assert done["completion_url"] == f"https://r.example/done?cc={done['completion_code']}"
+    assert client.get(base).get_json()["completion_url"] == done["completion_url"]
+
+
 def test_transport_errors_are_json_and_store_nothing(client, db_url, new_study, rating_manifest):
     slug = new_study("rating", rating_manifest)
     token = start(client, slug)

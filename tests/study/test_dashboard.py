@@ -73,7 +73,8 @@ def test_experimenter_routes_refuse_anonymous(url, anon, make_study, rating_mani
     walk(anon, slug, 1)
     for path in ["/dashboard/", "/dashboard/studies/new", f"/dashboard/studies/{slug}",
                  f"/dashboard/studies/{slug}/participants/1",
-                 f"/dashboard/studies/{slug}/export/ratings.csv", f"/dashboard/studies/{slug}/export.zip"]:
+                 f"/dashboard/studies/{slug}/export/ratings.csv", f"/dashboard/studies/{slug}/export.zip",
+                 f"/dashboard/studies/{slug}/progress.json"]:
         r = anon.get(path)
         assert r.status_code == 302 and "/dashboard/login" in r.headers["Location"], path
         assert b"rating-hot" not in r.data and b"<table" not in r.data
@@ -97,7 +98,8 @@ def test_wrong_password_and_missing_csrf_are_refused(url, anon):
 def test_create_study_by_form(url, lab, rating_manifest):
     form = {"kind": "rating", "slug": "hot-cold", "title": "Pilot", "manifest": str(rating_manifest),
             "planned_n": "20", "lease_minutes": "30", "completion_url": "https://app.prolific.com/submissions/complete?cc=ABC",
-            "consent_text": "Please agree."}
+            "consent_text": "Please agree.",
+            "post_prompts": "What did you notice?\n\n  Anything unclear?  \n"}
     r = lab.post("/dashboard/studies/new", data=form)  # no CSRF token
     assert r.status_code == 400 and count(url, Study) == 0
     form["csrf_token"] = csrf(lab, "/dashboard/studies/new")
@@ -113,6 +115,7 @@ def test_create_study_by_form(url, lab, rating_manifest):
             "Pilot", 20, 30, 6, 6)
         assert study.consent_text == "Please agree." and study.completion_url.endswith("cc=ABC")
         assert [c["id"] for c in study.familiarisation] == ["familiarisation-default"]
+        assert study.post_prompts == ["What did you notice?", "Anything unclear?"]
 
 
 @pytest.mark.parametrize(("change", "message"), [
@@ -121,6 +124,7 @@ def test_create_study_by_form(url, lab, rating_manifest):
     ({"kind": "ratings"}, "Not a valid choice"),
     ({"kind": "recognition"}, "no recognition clips"),
     ({"completion_url": "javascript:alert(1)"}, "Invalid URL"),
+    ({"post_prompts": "\n".join(f"question {i}?" for i in range(11))}, "at most 10 post-study"),
 ])
 def test_create_study_errors_store_nothing(url, lab, rating_manifest, change, message):
     form = {"kind": "rating", "slug": "s1", "manifest": str(rating_manifest), "lease_minutes": "60",
@@ -144,6 +148,12 @@ def test_progress_answers_delete_and_state(url, lab, make_study, rating_manifest
     assert rows[:4] == [("0", "1", "1", "0", "0"), ("1", "1", "0", "1", "0"),
                         ("2", "1", "0", "0", "1"), ("3", "0", "0", "0", "0")]
     assert "(abandoned)" in page
+    live = lab.get(f"/dashboard/studies/{slug}/progress.json").get_json()
+    assert live["state"] == "open" and live["rows"][:3] == [
+        {"row": 0, "started": 1, "completed": 1, "active": 0, "abandoned": 0},
+        {"row": 1, "started": 1, "completed": 0, "active": 1, "abandoned": 0},
+        {"row": 2, "started": 1, "completed": 0, "active": 0, "abandoned": 1},
+    ]
     with session_factory(url)() as s:
         pid = s.scalars(select(Participant.id).where(Participant.row == 1)).one()
     detail = lab.get(f"/dashboard/studies/{slug}/participants/{pid}").get_data(as_text=True)
@@ -168,8 +178,12 @@ def test_csv_and_zip_export(url, lab, make_study, rating_manifest):
     r = lab.get(f"/dashboard/studies/{slug}/export/ratings.csv")
     assert r.status_code == 200 and r.mimetype == "text/csv"
     table = list(csv.DictReader(io.StringIO(r.get_data(as_text=True))))
-    assert list(table[0]) == ["participant", "property", "element", "repetitions", "rating",
-                              "trial_index", "rt_ms", "watched_fraction", "replays", "clip_id", "answered_at"]
+    assert list(table[0]) == [
+        "participant", "property", "element", "repetitions", "rating", "trial_index", "rt_ms",
+        "watched_fraction", "replays", "clip_id", "answered_at", "playback_errors", "served_at",
+    ]
+    # This walk never fetched trials/next, so no trial has a served time.
+    assert {row["playback_errors"] for row in table} == {"0"} and {r["served_at"] for r in table} == {""}
     assert [int(row["rating"]) for row in table] == [0, 1, 2, 0, 1, 2]
     archive = zipfile.ZipFile(io.BytesIO(lab.get(f"/dashboard/studies/{slug}/export.zip").data))
     assert sorted(archive.namelist()) == ["codebook.csv", "participants.csv", "ratings.csv", "recognition.csv"]

@@ -1,0 +1,89 @@
+"""Study command line: users, create (with consent file and prompts), open/close, export."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+from click.testing import CliRunner
+from sqlalchemy import func, select
+
+from study.cli import study_group, user_group
+from study.db import session_factory
+from study.models import Study, User
+
+
+def run(group, args: list[str], url: str, stdin: str | None = None):
+    """Invoke a command group against a database and return the result."""
+    return CliRunner().invoke(group, [*args, "--database-url", url], input=stdin)
+
+
+def studies(url: str) -> int:
+    with session_factory(url)() as s:
+        return int(s.scalar(select(func.count()).select_from(Study)) or 0)
+
+
+def test_user_create_reads_the_password_from_stdin(sqlite_url):
+    r = run(user_group, ["create", "Lab@Example.org"], sqlite_url, stdin="long enough pw\n")
+    assert r.exit_code == 0 and "created user lab@example.org" in r.output
+    r = run(user_group, ["create", "x@example.org"], sqlite_url, stdin="short\n")
+    assert r.exit_code != 0 and "at least 8 characters" in r.output
+    with session_factory(sqlite_url)() as s:
+        users = list(s.scalars(select(User)))
+    assert [u.email for u in users] == ["lab@example.org"]
+    assert users[0].password_hash != "long enough pw"
+
+
+def test_study_create_with_consent_file_prompts_and_warning(sqlite_url, rating_manifest, tmp_path):
+    consent = tmp_path / "consent.txt"
+    consent.write_text("First paragraph.\n\nSecond paragraph.\n", encoding="utf-8")
+    r = run(study_group, [
+        "create", "--kind", "rating", "--slug", "pilot", "--clips", str(rating_manifest),
+        "--planned-n", "10", "--consent-file", str(consent), "--prompt", "What helped?",
+        "--prompt", "What confused you?", "--base-url", "https://lab.example/",
+    ], sqlite_url)
+    assert r.exit_code == 0, r.output
+    assert "6 trials, 6 design rows" in r.output and "https://lab.example/s/pilot" in r.output
+    assert "planned N (10) is not a multiple" in r.output
+    with session_factory(sqlite_url)() as s:
+        study = s.scalars(select(Study)).one()
+        assert study.consent_text == "First paragraph.\n\nSecond paragraph."
+        assert study.post_prompts == ["What helped?", "What confused you?"]
+    assert run(study_group, ["close", "pilot"], sqlite_url).output.strip() == "study 'pilot' is closed"
+    listing = run(study_group, ["list"], sqlite_url).output
+    assert listing.startswith("pilot\trating\tclosed\t0 joined\t0 completed\t6 rows")
+
+
+def test_study_create_errors_name_the_setting_and_store_nothing(sqlite_url, rating_manifest):
+    base = ["create", "--slug", "s1", "--clips", str(rating_manifest)]
+    cases = [
+        (["--kind", "ratin"], "did you mean 'rating'?"),
+        (["--kind", "rating", "--properties", "hot,smely"], "did you mean 'smelly'?"),
+        (["--kind", "recognition"], "no recognition clips"),
+        (["--kind", "rating", "--lease-minutes", "0"], "lease_minutes"),
+        (["--kind", "rating", *[a for i in range(11) for a in ("--prompt", f"q{i}")]],
+         "at most 10 post-study prompts"),
+    ]
+    for extra, message in cases:
+        r = run(study_group, [*base, *extra], sqlite_url)
+        assert r.exit_code != 0 and message in r.output, (extra, r.output)
+    assert run(study_group, ["open", "nope"], sqlite_url).exit_code != 0
+    assert studies(sqlite_url) == 0
+
+
+def test_study_export_writes_the_four_tables(sqlite_url, rating_manifest, tmp_path):
+    run(study_group, ["create", "--kind", "rating", "--slug", "exp", "--clips",
+                      str(rating_manifest)], sqlite_url)
+    out = tmp_path / "out"
+    r = run(study_group, ["export", "--slug", "exp", "--out", str(out)], sqlite_url)
+    assert r.exit_code == 0, r.output
+    assert sorted(p.name for p in out.iterdir()) == [
+        "codebook.csv", "participants.csv", "ratings.csv", "recognition.csv"]
+    with (out / "codebook.csv").open() as fh:
+        documented = {(row["file"], row["column"]) for row in csv.DictReader(fh)}
+    for name in ("ratings.csv", "recognition.csv", "participants.csv"):
+        header = (out / name).read_text().splitlines()[0].split(",")
+        assert {(name, column) for column in header} <= documented, name
+    r = run(study_group, ["export", "--slug", "exq", "--out", str(tmp_path / "x")], sqlite_url)
+    assert r.exit_code != 0 and "did you mean 'exp'?" in r.output
+    assert not Path(tmp_path / "x").exists()
