@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import hashlib
 import json
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -13,7 +15,7 @@ import sys
 import time
 import uuid
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -108,6 +110,7 @@ class Server:
     env: dict[str, str]
     workers: int
     port: int = 0
+    config: dict[str, Any] | None = None
     proc: subprocess.Popen[bytes] | None = None
 
     @property
@@ -115,14 +118,24 @@ class Server:
         """Return the base URL."""
         return f"http://127.0.0.1:{self.port}"
 
+    def command(self) -> list[str]:
+        """Return `propcomm serve`, or gunicorn with its settings on a configured factory."""
+        if self.config is None:
+            return [PROPCOMM, "serve", "--host", "127.0.0.1", "--port", str(self.port),
+                    "--workers", str(self.workers)]
+        # `propcomm serve` cannot change the app's config (e.g. the per-address join limit,
+        # which every loopback bot shares), so run its gunicorn settings on the factory.
+        return [str(Path(sys.executable).with_name("gunicorn")), "--bind",
+                f"127.0.0.1:{self.port}", "--workers", str(self.workers), "--threads", "4",
+                f"study:create_app({self.config!r})"]
+
     def start(self) -> Server:
         """Start the server and wait until it answers."""
         self.port = self.port or free_port()
         log = Path(self.env["PROPCOMM_INSTANCE"]) / f"serve-{self.port}.log"
         log.parent.mkdir(parents=True, exist_ok=True)
         self.proc = subprocess.Popen(
-            [PROPCOMM, "serve", "--host", "127.0.0.1", "--port", str(self.port),
-             "--workers", str(self.workers)],
+            self.command(),
             env=self.env, cwd=ROOT, stdout=log.open("ab"), stderr=subprocess.STDOUT,
             start_new_session=True,
         )
@@ -154,8 +167,9 @@ def serve() -> Iterator[Callable[..., Server]]:
     """Start `propcomm serve` processes; every one still running is killed at teardown."""
     started: list[Server] = []
 
-    def start(env: dict[str, str], workers: int = 2, port: int = 0) -> Server:
-        server = Server(env=env, workers=workers, port=port).start()
+    def start(env: dict[str, str], workers: int = 2, port: int = 0,
+              config: dict[str, Any] | None = None) -> Server:
+        server = Server(env=env, workers=workers, port=port, config=config).start()
         started.append(server)
         return server
 
@@ -244,3 +258,114 @@ def pg_database() -> Iterator[str]:
         pytest.skip("PROPCOMM_TEST_DATABASE_URL is not set")
     with fresh_postgres_database(server) as url:
         yield url
+
+
+@dataclass
+class Walker:
+    """One simulated participant: its token and which answers the server acknowledged."""
+
+    number: int
+    token: str = ""
+    row: int = -1
+    trial_count: int = 0
+    acked: dict[int, int] = field(default_factory=dict)
+    in_flight: dict[int, int] = field(default_factory=dict)
+    finished: bool = False
+    refusals: list[str] = field(default_factory=list)
+
+    def rating(self, index: int) -> int:
+        """Return this walker's (deterministic) rating of a trial."""
+        return (self.number * 7 + index * 3) % 7 - 3
+
+
+async def join_walker(client: httpx.AsyncClient, slug: str, walker: Walker) -> None:
+    """Join a study and pass consent and demographics, or record why the server refused."""
+    reply = await client.post(f"/api/v1/studies/{slug}/participants",
+                              json={"external_id": f"ops-{walker.number}"})
+    if reply.status_code not in (200, 201):
+        walker.refusals.append(f"join {reply.status_code} {reply.text}")
+        return
+    body = reply.json()
+    walker.token, walker.row, walker.trial_count = body["token"], body["row"], body["trial_count"]
+    for step, answer in (("consent", {"agree": True}),
+                         ("demographics", {"age": 20 + walker.number % 50, "gender": "male"})):
+        done = await client.post(f"/api/v1/participants/{walker.token}/{step}", json=answer)
+        if done.status_code != 200:
+            walker.refusals.append(f"{step} {done.status_code} {done.text}")
+
+
+async def walk(client: httpx.AsyncClient, walker: Walker, pause_s: float,
+               seed: int, stop: asyncio.Event | None = None) -> None:
+    """Answer trials until done, until `stop` is set, or until the server stops answering.
+
+    A submission whose reply never arrived goes to `in_flight`: it may or may not be stored.
+    """
+    rng = random.Random(seed)
+    base = f"/api/v1/participants/{walker.token}"
+    while not walker.finished and not (stop and stop.is_set()):
+        try:
+            shown = await client.get(f"{base}/trials/next")
+        except httpx.TransportError:
+            return
+        if shown.status_code != 200:
+            walker.refusals.append(f"next {shown.status_code} {shown.text}")
+            return
+        if shown.json().get("done"):
+            try:
+                post = await client.post(f"{base}/post", json={"comments": "ops"})
+            except httpx.TransportError:
+                return
+            walker.finished = post.status_code == 200
+            if not walker.finished:
+                walker.refusals.append(f"post {post.status_code} {post.text}")
+            return
+        index = int(shown.json()["index"])
+        await asyncio.sleep(pause_s * rng.uniform(0.5, 1.5))
+        rating = walker.rating(index)
+        try:
+            stored = await client.post(f"{base}/trials/{index}",
+                                       json={"rating": rating, "watched_fraction": 1.0})
+        except httpx.TransportError:
+            walker.in_flight[index] = rating
+            return
+        if stored.status_code not in (200, 201):
+            walker.refusals.append(f"answer {index} {stored.status_code} {stored.text}")
+            return
+        walker.acked[index] = rating
+
+
+def stored_answers(database_url: str, slug: str) -> dict[str, list[tuple[int, int]]]:
+    """Return, per participant token of a study, its stored (trial index, rating) pairs."""
+    engine = create_engine(database_url)
+    try:
+        with engine.connect() as conn:
+            rows = conn.execute(text(
+                "SELECT p.token, r.trial_index, r.rating FROM responses r "
+                "JOIN participants p ON p.id = r.participant_id "
+                "JOIN studies s ON s.id = p.study_id WHERE s.slug = :slug "
+                "ORDER BY p.token, r.trial_index"), {"slug": slug}).all()
+    finally:
+        engine.dispose()
+    out: dict[str, list[tuple[int, int]]] = {}
+    for token, index, rating in rows:
+        out.setdefault(token, []).append((int(index), int(rating)))
+    return out
+
+
+@pytest.fixture
+def database(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    """Yield a fresh database URL: PostgreSQL for param "postgres", else a SQLite file."""
+    if getattr(request, "param", "postgres") == "sqlite":
+        yield f"sqlite:///{tmp_path / 'ops.db'}"
+        return
+    server = os.environ.get("PROPCOMM_TEST_DATABASE_URL")
+    if not server:
+        pytest.skip("PROPCOMM_TEST_DATABASE_URL is not set")
+    with fresh_postgres_database(server) as url:
+        yield url
+
+
+@pytest.fixture
+def ops() -> Any:
+    """Return this module, so tests reach its helpers (Walker, walk, propcomm...)."""
+    return sys.modules[__name__]

@@ -1,0 +1,199 @@
+"""Faults: SIGKILL the server mid-session and restart it; abandoned leases return their rows.
+
+Every answer the server acknowledged (2xx) must be stored exactly once, an answer whose
+reply was lost may be stored at most once, and each participant resumes at the first
+trial without a stored answer.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import re
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from sqlalchemy import create_engine, text
+
+PARTICIPANTS = 40
+#: Answers acknowledged across all participants before the server is killed.
+KILL_AFTER = 100
+NO_JOIN_LIMIT = {"JOIN_RATE_LIMIT": "1000000 per minute"}
+
+pytestmark = pytest.mark.slow
+
+
+def backends(*names: str) -> list[Any]:
+    """Parametrise the `database` fixture; PostgreSQL runs also carry the postgres mark."""
+    return [pytest.param(n, marks=[pytest.mark.postgres] if n == "postgres" else [], id=n)
+            for n in names]
+
+
+def make_study(ops: Any, env: dict[str, str], folder: Path, properties: tuple[str, ...],
+               lease_minutes: int = 60) -> str:
+    """Upgrade the database and create a rating study over a tiny manifest; return its slug."""
+    slug = f"crash-{len(properties)}-{lease_minutes}"
+    manifest = ops.write_manifest(folder / slug, "rating", properties=properties)
+    ops.propcomm(env, "db", "upgrade")
+    ops.propcomm(env, "study", "create", "--kind", "rating", "--slug", slug,
+                 "--clips", str(manifest), "--lease-minutes", str(lease_minutes))
+    return slug
+
+
+def check_resume(walkers: list[Any], stored: dict[str, list[tuple[int, int]]], url: str) -> None:
+    """Each stored set is a prefix holding every acknowledged answer; the API resumes there."""
+    with httpx.Client(base_url=url, timeout=30) as client:
+        for w in walkers:
+            pairs = stored.get(w.token, [])
+            indices = [i for i, _ in pairs]
+            assert indices == list(range(len(pairs))), f"participant {w.number}: {indices}"
+            kept = dict(pairs)
+            for index, rating in w.acked.items():
+                assert kept.get(index) == rating, f"participant {w.number}: lost answer {index}"
+            unacknowledged = set(kept) - set(w.acked)
+            assert unacknowledged <= set(w.in_flight), f"{w.number}: stored {unacknowledged}"
+            for index in unacknowledged:
+                assert kept[index] == w.in_flight[index]
+            state = client.get(f"/api/v1/participants/{w.token}").json()
+            assert state["next_index"] == len(pairs), f"participant {w.number}: {state}"
+            if len(pairs) < w.trial_count:
+                shown = client.get(f"/api/v1/participants/{w.token}/trials/next").json()
+                assert shown["index"] == len(pairs), f"participant {w.number}: {shown}"
+
+
+async def run_until_killed(ops: Any, server: Any, slug: str, walkers: list[Any]) -> None:
+    """Join everyone, let them answer, and SIGKILL the server group mid-way."""
+    async with httpx.AsyncClient(base_url=server.url, timeout=10) as client:
+        await asyncio.gather(*(ops.join_walker(client, slug, w) for w in walkers))
+        assert not [w.refusals for w in walkers if w.refusals]
+        tasks = [asyncio.create_task(ops.walk(client, w, 0.05, seed=w.number)) for w in walkers]
+        while sum(len(w.acked) for w in walkers) < KILL_AFTER:
+            assert not all(t.done() for t in tasks), "sessions ended before the kill"
+            await asyncio.sleep(0.01)
+        await asyncio.to_thread(server.kill)
+        await asyncio.wait_for(asyncio.gather(*tasks), timeout=60)
+
+
+async def run_to_the_end(ops: Any, url: str, walkers: list[Any]) -> None:
+    """Let every participant continue from wherever the server says they are."""
+    async with httpx.AsyncClient(base_url=url, timeout=30) as client:
+        await asyncio.gather(*(ops.walk(client, w, 0.0, seed=w.number) for w in walkers))
+
+
+@pytest.mark.parametrize("database", backends("postgres", "sqlite"), indirect=True)
+def test_acknowledged_answers_survive_sigkill(ops: Any, ops_env: dict[str, str], database: str,
+                                              serve: Any, tmp_path: Path) -> None:
+    env = {**ops_env, "DATABASE_URL": database}
+    slug = make_study(ops, env, tmp_path, ("hot", "cold", "heavy", "light"))
+    server = serve(env, workers=3, config=NO_JOIN_LIMIT)
+    walkers = [ops.Walker(n) for n in range(PARTICIPANTS)]
+
+    asyncio.run(run_until_killed(ops, server, slug, walkers))
+    assert not [w.refusals for w in walkers if w.refusals]
+    unfinished = [w for w in walkers if len(w.acked) < w.trial_count]
+    assert unfinished, "the kill came after every session had finished"
+
+    server.start()
+    check_resume(walkers, ops.stored_answers(database, slug), server.url)
+
+    asyncio.run(run_to_the_end(ops, server.url, walkers))
+    assert not [w.refusals for w in walkers if w.refusals]
+    assert all(w.finished for w in walkers)
+    stored = ops.stored_answers(database, slug)
+    check_resume(walkers, stored, server.url)
+    for w in walkers:
+        assert stored[w.token] == [(i, w.rating(i)) for i in range(w.trial_count)]
+
+
+def log_in(url: str, ops: Any, env: dict[str, str]) -> httpx.Client:
+    """Create an experimenter and return a client logged in to the dashboard."""
+    ops.propcomm(env, "user", "create", "lab@example.org", stdin="correct horse\n")
+    client = httpx.Client(base_url=url, timeout=30)
+    page = client.get("/dashboard/login").text
+    token = re.search(r'name="csrf_token"[^>]*value="([^"]+)"', page)
+    assert token, "no CSRF token on the login page"
+    reply = client.post("/dashboard/login", data={
+        "email": "lab@example.org", "password": "correct horse", "csrf_token": token.group(1)})
+    assert reply.status_code == 302, reply.text
+    return client
+
+
+def row_progress(client: httpx.Client, slug: str) -> dict[int, tuple[int, ...]]:
+    """Read the dashboard's per-row table: started, completed, active, abandoned."""
+    page = client.get(f"/dashboard/studies/{slug}")
+    assert page.status_code == 200
+    cells = re.findall(r"<tr><td>(\d+)</td><td>(\d+)</td><td>(\d+)</td><td>(\d+)</td>"
+                       r"<td>(\d+)</td></tr>", page.text)
+    return {int(r[0]): tuple(int(x) for x in r[1:]) for r in cells}
+
+
+def lease_of(database: str, token: str) -> datetime:
+    """Return when a participant's lease ends."""
+    engine = create_engine(database)
+    try:
+        with engine.connect() as conn:
+            value = conn.execute(text("SELECT lease_expires_at FROM participants "
+                                      "WHERE token = :t"), {"t": token}).scalar_one()
+    finally:
+        engine.dispose()
+    moment = value if isinstance(value, datetime) else datetime.fromisoformat(str(value))
+    return moment if moment.tzinfo else moment.replace(tzinfo=UTC)
+
+
+async def join_and_walk(ops: Any, url: str, slug: str, walkers: list[Any],
+                        answers: int | None = None) -> None:
+    """Join walkers one after another (rows in order); each answers `answers` or all trials."""
+    async with httpx.AsyncClient(base_url=url, timeout=30) as client:
+        for w in walkers:
+            await ops.join_walker(client, slug, w)
+            if answers is None:
+                await ops.walk(client, w, 0.0, seed=w.number)
+            else:
+                while len(w.acked) < answers:
+                    shown = (await client.get(
+                        f"/api/v1/participants/{w.token}/trials/next")).json()
+                    index = shown["index"]
+                    reply = await client.post(f"/api/v1/participants/{w.token}/trials/{index}",
+                                              json={"rating": w.rating(index)})
+                    assert reply.status_code == 201, reply.text
+                    w.acked[index] = w.rating(index)
+
+
+@pytest.mark.parametrize("database", backends("postgres"), indirect=True)
+def test_an_abandoned_session_returns_its_row_after_the_lease(
+        ops: Any, ops_env: dict[str, str], database: str, serve: Any, tmp_path: Path) -> None:
+    env = {**ops_env, "DATABASE_URL": database}
+    slug = make_study(ops, env, tmp_path, ("hot", "light"), lease_minutes=1)
+    server = serve(env, workers=2)  # the real `propcomm serve`; a handful of joins only
+    quitter, *finishers = [ops.Walker(n) for n in range(4)]
+    # Rows fill in order, so the quitter (first) must take the last row to make the test
+    # tell "its row came back" apart from "lowest row on ties".
+    asyncio.run(join_and_walk(ops, server.url, slug, finishers))
+    asyncio.run(join_and_walk(ops, server.url, slug, [quitter], answers=1))
+    rows = sorted(w.row for w in [*finishers, quitter])
+    assert rows == [0, 1, 2, 3] and quitter.row == 3
+    assert all(w.finished for w in finishers)
+
+    # While the quitter's lease holds, every row has one participant: a newcomer gets row 0.
+    early = ops.Walker(10)
+    asyncio.run(join_and_walk(ops, server.url, slug, [early]))
+    assert early.row == 0 and early.finished
+    dashboard = log_in(server.url, ops, env)
+    assert row_progress(dashboard, slug)[3] == (1, 0, 1, 0)
+
+    wait = (lease_of(database, quitter.token) - datetime.now(UTC)).total_seconds()
+    assert 0 < wait <= 61, wait
+    time.sleep(wait + 1)
+    assert row_progress(dashboard, slug)[3] == (1, 0, 0, 1)
+    page = dashboard.get(f"/dashboard/studies/{slug}").text
+    assert page.count("(abandoned)") == 1
+
+    # Row 3 is empty again, so the next arrival takes it rather than row 1.
+    late = ops.Walker(11)
+    asyncio.run(join_and_walk(ops, server.url, slug, [late], answers=0))
+    assert late.row == 3
+    assert row_progress(dashboard, slug)[3] == (2, 0, 1, 1)
+    dashboard.close()
