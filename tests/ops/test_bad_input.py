@@ -147,10 +147,6 @@ def test_the_post_questions_replay_once_and_refuse_a_change(platform: Any) -> No
     assert changed.status_code == 409
 
 
-@pytest.mark.xfail(strict=True, raises=IndexError, reason=(
-    "study bug: POST trials/<trial_count> after the last trial reaches "
-    "trials_of(participant)[index] in study/service.py:answer and raises IndexError (500) "
-    "instead of a 409 naming the state"))
 def test_an_answer_past_the_last_trial_is_refused(platform: Any) -> None:
     slug = platform.study("rating")
     client = platform.app.test_client()
