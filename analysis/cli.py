@@ -21,6 +21,7 @@ from analysis.inputs import (
     validate_ratings,
     validate_recognition,
 )
+from analysis.loop import loop
 from analysis.outputs import build_utility_table, staged_dir, write_json, write_utility_table
 from analysis.recognition import analyse_recognition, ratio_label
 from analysis.report import (
@@ -272,4 +273,4 @@ def bots(
     click.echo(summary.message())
 
 
-commands: list[click.Command] = [analyze, report, bots]
+commands: list[click.Command] = [analyze, report, bots, loop]
