@@ -157,5 +157,10 @@ def plan_motion(
     for i in list(range(0, n, max(1, check_every))) + [n - 1]:
         hit = collision(positions[i], subgoals[index[i]])
         if hit:
-            raise CollisionDetected(motion, subgoals[index[i]].name, hit)
+            k = index[i]
+            begin = reached[k - 1] if k > 0 else 0.0
+            share = (times[i] - begin) / max(reached[k] - begin, 1e-9)
+            raise CollisionDetected(
+                motion, subgoals[k].name, f"{hit} at t={times[i]:.2f} s ({share:.0%} of the way)"
+            )
     return JointTrajectory(motion, dt, times, positions, index, tuple(reached), duration)

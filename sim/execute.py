@@ -9,13 +9,18 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from planner.catalogue import Catalogue, Motion
-from planner.motion import JointTrajectory, Limits, plan_motion
+from planner.motion import JointTrajectory, Limits, UnreachableSubgoal, plan_motion
 from sim.kinematics import DOF, INDEX, Kinematics, arm_slice, pose
 from sim.motions import MotionData, mirror
 from sim.robot import ARMS
 
-#: Reached when position error + 0.1 m/rad x orientation error is below this.
-IK_TOLERANCE = 0.008
+#: A hand target is reached within this distance (m) ...
+POS_TOLERANCE = 0.006
+#: ... and this orientation error (rad); a hand spec may allow more with "slack_rad".
+ROT_TOLERANCE = 0.12
+#: Gesture targets (not grasp sites) only need to look right: 1 cm and about 17 degrees.
+GESTURE_POS_TOLERANCE = 0.01
+GESTURE_ROT_TOLERANCE = 0.3
 IK_SEEDS = 6
 
 
@@ -94,9 +99,10 @@ class Executor:
             spec = data.data["home"]["left"]
             spec = spec if side == "left" else mirror(spec)
             target = self._hand_target(spec, side, np.eye(4), self.home)
-            solved, err = self._solve(side, target, self.home)
-            if err > IK_TOLERANCE:
-                raise RuntimeError(f"home pose of the {side} arm is unreachable ({err:.3f})")
+            solved, ok, pos, rot = self._solve(side, target, self.home)
+            if not ok:
+                raise RuntimeError(f"home pose of the {side} arm is unreachable "
+                                   f"({pos:.3f} m, {rot:.2f} rad off)")
             self.home = solved
         for side in ARMS:
             self.home[INDEX[f"hand_{side}"]] = 0.2
@@ -144,28 +150,40 @@ class Executor:
         rot = Rotation.from_euler("xyz", spec.get("rpy", [0, 0, 0])).as_matrix()
         return pose(origin + np.asarray(spec.get("xyz", [0, 0, 0]), float), rot)
 
-    def _solve(self, side: str, target: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, float]:
-        """Solve one arm's IK from the current pose, then the rest pose, then fixed seeds."""
-        key = (side, tuple(np.round(target[:3].ravel(), 4)), tuple(np.round(q, 3)))
+    def _solve(self, side: str, target: np.ndarray, q: np.ndarray, slack: float = ROT_TOLERANCE,
+               reach: float = POS_TOLERANCE) -> tuple[np.ndarray, bool, float, float]:
+        """Solve one arm's IK; return the configuration, whether it is reached and its errors.
+
+        Seeds: the current pose, the rest pose, then fixed random ones; a second pass weights
+        orientation less, so a wrist at its limit does not drag the hand off position.
+        """
+        key = (side, tuple(np.round(target[:3].ravel(), 4)), tuple(np.round(q, 3)), slack, reach)
         if key in self._ik_cache:
-            sol, err = self._ik_cache[key]
-            return sol.copy(), err
+            sol, ok, pos, rot = self._ik_cache[key]
+            return sol.copy(), ok, pos, rot
         sl = arm_slice(side)
         lo, hi = self.kin.limits(side)
         rng = np.random.default_rng(7)
         seeds = [q[sl].copy(), self.rest[side]]
         seeds += [lo + (hi - lo) * rng.random(7) for _ in range(IK_SEEDS)]
-        best, best_err = q.copy(), np.inf
-        for seed in seeds:
-            start = q.copy()
-            start[sl] = seed
-            sol, err = self.kin.solve_arm(side, target, start, self.rest[side])
-            if err < best_err:
-                best, best_err = sol, err
-            if err < IK_TOLERANCE:
+        best, best_score, best_err = q.copy(), np.inf, (np.inf, np.inf)
+        for rot_weight in (0.6, 0.15):
+            for seed in seeds:
+                start = q.copy()
+                start[sl] = seed
+                sol, _ = self.kin.solve_arm(side, target, start, self.rest[side],
+                                            rot_weight=rot_weight)
+                pos, rot = self.kin.pose_errors(side, target, sol)
+                score = max(pos / reach, rot / slack)
+                if score < best_score:
+                    best, best_score, best_err = sol, score, (pos, rot)
+                if score <= 1:
+                    break
+            if best_score <= 1:
                 break
-        self._ik_cache[key] = (best.copy(), best_err)
-        return best, best_err
+        out = (best.copy(), bool(best_score <= 1), *best_err)
+        self._ik_cache[key] = out
+        return best, out[1], out[2], out[3]
 
     # -- object pose ---------------------------------------------------------------------
     def _object_pose(self, q: np.ndarray, grips: dict[str, np.ndarray],
@@ -188,8 +206,8 @@ class Executor:
         grips = {}
         for side, site in sites.items():
             target = self._hand_target({"site": site}, side, obj, q)
-            q, err = self._solve(side, target, q)
-            if err > IK_TOLERANCE:
+            q, ok, _, _ = self._solve(side, target, q)
+            if not ok:
                 raise RuntimeError(f"canonical pose of hold {hold!r} unreachable ({side} arm)")
             q[INDEX[f"hand_{side}"]] = 1.0 if site != "bottom" else 0.6
         for side in sites:
@@ -287,9 +305,16 @@ class Executor:
                     target = obj_target @ np.linalg.inv(grips[side])
                 else:
                     continue
-                q_new, err = self._solve(side, target, q_new)
-                if err > IK_TOLERANCE:
-                    return None
+                slack, reach = ROT_TOLERANCE, POS_TOLERANCE
+                if isinstance(spec, dict) and "site" not in spec:
+                    slack, reach = GESTURE_ROT_TOLERANCE, GESTURE_POS_TOLERANCE
+                if isinstance(spec, dict):
+                    slack = float(spec.get("slack_rad", slack))
+                q_new, ok, pos, rot = self._solve(side, target, q_new, slack, reach)
+                if not ok:
+                    raise UnreachableSubgoal(
+                        name, step.name, f"the {side} hand misses its target by {pos:.3f} m "
+                        f"and {rot:.2f} rad (target {np.round(target[:3, 3], 3).tolist()})")
             if not grips or "object" in d:
                 obj_end = obj_target
             else:

@@ -125,7 +125,7 @@ class Kinematics:
                 np.array([self.robot.upper[n] for n in names]))
 
     def solve_arm(self, side: str, target: np.ndarray, q: np.ndarray, rest: np.ndarray,
-                  iterations: int = 120) -> tuple[np.ndarray, float]:
+                  iterations: int = 120, rot_weight: float = 0.6) -> tuple[np.ndarray, float]:
         """Damped least squares IK of one arm with the rest pose in the null space."""
         q = q.copy()
         sl = arm_slice(side)
@@ -151,7 +151,7 @@ class Kinematics:
             cur_pos = np.array(s[4]) + link_rot @ offset[:3, 3]
             dp = target[:3, 3] - cur_pos
             dr = Rotation.from_matrix(target[:3, :3] @ cur_rot.T).as_rotvec()
-            err = float(np.linalg.norm(dp) + 0.1 * np.linalg.norm(dr))
+            err = float(np.linalg.norm(dp) + rot_weight / 6 * np.linalg.norm(dr))
             if err < best_err:
                 best, best_err = q.copy(), err
             if np.linalg.norm(dp) < 0.002 and np.linalg.norm(dr) < 0.02:
@@ -160,16 +160,25 @@ class Kinematics:
             jl, ja = p.calculateJacobian(body, link, offset[:3, 3].tolist(), joints, zeros,
                                          zeros, physicsClientId=c)
             jac = np.vstack([np.array(jl)[:, cols], np.array(ja)[:, cols]])
-            e = np.concatenate([dp, 0.6 * dr])
+            e = np.concatenate([dp, rot_weight * dr])
             lam = 0.05
             jinv = jac.T @ np.linalg.inv(jac @ jac.T + lam**2 * np.eye(6))
-            null = np.eye(7) - jinv @ jac
+            # The exact pseudo-inverse gives a true null-space projector; a damped one would
+            # leak the rest-pose pull into the task and leave the hand ~1 cm off.
+            null = np.eye(7) - np.linalg.pinv(jac, rcond=1e-3) @ jac
             step = jinv @ e + null @ (0.1 * (rest - q[sl]))
             norm = np.linalg.norm(step)
             if norm > 0.3:
                 step *= 0.3 / norm
             q[sl] = np.clip(q[sl] + step, lo, hi)
         return best, best_err
+
+    def pose_errors(self, side: str, target: np.ndarray, q: np.ndarray) -> tuple[float, float]:
+        """Return the hand's position error (m) and orientation error (rad) at q."""
+        self.set_state(q)
+        cur = self.hand_pose(side)
+        dr = Rotation.from_matrix(target[:3, :3] @ cur[:3, :3].T).as_rotvec()
+        return float(np.linalg.norm(target[:3, 3] - cur[:3, 3])), float(np.linalg.norm(dr))
 
     def pose_error(self, side: str, target: np.ndarray, q: np.ndarray) -> float:
         """Return position error plus 0.1 m per radian of orientation error at q."""
