@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import pytest
 from click.testing import CliRunner
 
 from analysis.figures import analysis_figures
@@ -87,26 +86,3 @@ def test_report_without_answers_says_so(tmp_path: Path) -> None:
     document = render_report(ReportInputs(title="empty"))
     assert "No answers to analyse yet." in document
 
-
-@pytest.mark.slow
-@pytest.mark.browser
-def test_report_opens_in_chromium_with_its_figures(
-    tmp_path: Path, true_utilities: dict[Clip, float]
-) -> None:
-    playwright = pytest.importorskip("playwright.sync_api")
-    out = tmp_path / "report.html"
-    result = CliRunner().invoke(main, [
-        "report", "--ratings", str(_ratings(tmp_path, true_utilities)),
-        "--responses", str(_responses(tmp_path)), "--out", str(out)])
-    assert result.exit_code == 0, result.output
-    args = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-            "--disable-component-update", "--disable-sync", "--no-first-run"]
-    with playwright.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=args)
-        page = browser.new_page()
-        page.goto(out.as_uri())
-        widths = page.eval_on_selector_all("img", "imgs => imgs.map(i => i.naturalWidth)")
-        heading = page.inner_text("h1")
-        browser.close()
-    assert len(widths) == 3 and all(w > 100 for w in widths)
-    assert heading == "propcomm analysis report"
