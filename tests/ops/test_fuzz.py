@@ -1,0 +1,116 @@
+"""Schemathesis fuzzing of the participant API from its own OpenAPI document.
+
+Every operation gets schema-conforming and schema-violating requests, with path
+parameters drawn from random strings and from real slugs and tokens of participants in
+every state. No request may answer 5xx, and a request answered 4xx must write no row.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+import schemathesis
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from schemathesis.generation.modes import GenerationMode
+from sqlalchemy import create_engine, inspect, text
+
+pytestmark = pytest.mark.slow
+
+EXAMPLES = 60
+
+
+def participants_in_every_state(client: Any, slug: str, kind: str) -> list[str]:
+    """Join participants and walk them to consent, demographics, trials, post and done."""
+    answer = {"rating": 1} if kind == "rating" else {"chosen": "hot"}
+    tokens = []
+    for stop in range(5):
+        token = client.post(f"/api/v1/studies/{slug}/participants", json={}).get_json()["token"]
+        steps = [("consent", {"agree": True}), ("demographics", {"age": 40, "gender": "other"})]
+        for step, body in steps[:stop]:
+            assert client.post(f"/api/v1/participants/{token}/{step}", json=body).status_code == 200
+        if stop >= 3:
+            total = client.get(f"/api/v1/participants/{token}").get_json()["trial_count"]
+            for index in range(1 if stop == 3 else total):
+                done = client.post(f"/api/v1/participants/{token}/trials/{index}", json=answer)
+                assert done.status_code == 201, done.get_data(as_text=True)
+        if stop == 4:
+            client.post(f"/api/v1/participants/{token}/post", json={"comments": "fuzz"})
+        tokens.append(token)
+    return tokens
+
+
+class Counts:
+    """Row counts of every table, read through one engine."""
+
+    def __init__(self, url: str) -> None:
+        self.engine = create_engine(url)
+        with self.engine.connect() as conn:
+            self.tables = inspect(conn).get_table_names()
+
+    def __call__(self) -> dict[str, int]:
+        with self.engine.connect() as conn:
+            return {t: int(conn.execute(text(f'SELECT count(*) FROM "{t}"')).scalar_one())
+                    for t in self.tables}
+
+
+def test_fuzzed_requests_never_fail_the_server_nor_write_when_refused(
+        manifest: Any, tmp_path: Path) -> None:
+    from study import create_app
+    from study.db import dispose_engine, upgrade
+    from study.studies import StudySettings, create_study
+
+    url = f"sqlite:///{tmp_path / 'fuzz.db'}"
+    upgrade(url)
+    app = create_app({"DATABASE_URL": url, "SECRET_KEY": "fuzz", "TESTING": True,
+                      "JOIN_RATE_LIMIT": "1000000 per minute"})
+    with app.extensions["propcomm.sessions"]() as session, session.begin():
+        for kind in ("rating", "recognition"):
+            create_study(session, StudySettings(kind=kind, slug=f"fuzz-{kind}", plausible=True,
+                                                manifest=str(manifest(tmp_path / kind, kind))))
+    client = app.test_client()
+    tokens = [t for kind in ("rating", "recognition")
+              for t in participants_in_every_state(client, f"fuzz-{kind}", kind)]
+    real = {"token": tokens, "slug": ["fuzz-rating", "fuzz-recognition"]}
+
+    schema = schemathesis.openapi.from_wsgi("/api/v1/openapi.json", app)
+    counts = Counts(url)
+    seen: dict[str, set[int]] = {}
+    operations = [result.ok() for result in schema.get_all_operations()]
+    assert len(operations) >= 8, [op.label for op in operations]
+    for operation in operations:
+        names = {p.name for p in operation.path_parameters}
+        strategies = []
+        for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE):
+            strategies.append(operation.as_strategy(mode))
+            for name in names & set(real):
+                strategies += [operation.as_strategy(mode, path_parameters={name: value})
+                               for value in real[name]]
+            if "index" in names:
+                # Real tokens with the indices near where they stand: accepted, replayed
+                # and out-of-order answers.
+                strategies += [operation.as_strategy(
+                    mode, path_parameters={"token": token, "index": str(index)})
+                    for token in real["token"] for index in range(3)]
+
+        @settings(max_examples=EXAMPLES, deadline=None, database=None, derandomize=True,
+                  suppress_health_check=list(HealthCheck))
+        @given(case=st.one_of(strategies))
+        def fuzz(case: Any) -> None:
+            label = case.operation.label
+            before = counts()
+            response = case.call()
+            seen.setdefault(label, set()).add(response.status_code)
+            assert response.status_code < 500, (case.as_curl_command(), response.text)
+            if 400 <= response.status_code < 500:
+                assert counts() == before, (case.as_curl_command(), response.status_code)
+
+        fuzz()
+    dispose_engine(url)
+    # The budget reached both sides of every write operation: accepted and refused.
+    for label, codes in seen.items():
+        assert any(c >= 400 for c in codes), (label, codes)
+    assert any(c < 300 for codes in seen.values() for c in codes), seen
+    print({label: sorted(codes) for label, codes in seen.items()})
