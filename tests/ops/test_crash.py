@@ -166,7 +166,7 @@ async def join_and_walk(ops: Any, url: str, slug: str, walkers: list[Any],
 def test_an_abandoned_session_returns_its_row_after_the_lease(
         ops: Any, ops_env: dict[str, str], database: str, serve: Any, tmp_path: Path) -> None:
     env = {**ops_env, "DATABASE_URL": database}
-    slug = make_study(ops, env, tmp_path, ("hot", "light"), lease_minutes=1)
+    slug = make_study(ops, env, tmp_path, ("hot", "cold", "heavy", "light"), lease_minutes=1)
     server = serve(env, workers=2)  # the real `propcomm serve`; a handful of joins only
     quitter, *finishers = [ops.Walker(n) for n in range(4)]
     # Rows fill in order, so the quitter (first) must take the last row to make the test

@@ -14,6 +14,7 @@ import pytest
 import schemathesis
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from schemathesis.core.result import Ok
 from schemathesis.generation.modes import GenerationMode
 from sqlalchemy import create_engine, inspect, text
 
@@ -78,7 +79,11 @@ def test_fuzzed_requests_never_fail_the_server_nor_write_when_refused(
     schema = schemathesis.openapi.from_wsgi("/api/v1/openapi.json", app)
     counts = Counts(url)
     seen: dict[str, set[int]] = {}
-    operations = [result.ok() for result in schema.get_all_operations()]
+    operations = []
+    for result in schema.get_all_operations():
+        # An operation Schemathesis cannot read is a broken OpenAPI document: say which.
+        assert isinstance(result, Ok), f"the OpenAPI document is unusable: {result}"
+        operations.append(result.ok())
     assert len(operations) >= 8, [op.label for op in operations]
     for operation in operations:
         names = {p.name for p in operation.path_parameters}
