@@ -115,3 +115,52 @@ def test_mixedlm_accepts_lbfgs_when_participants_differ(true_utilities: Utilitie
     fit = fit_mixed(ratings)
     assert fit.optimiser == "lbfgs" and not fit.fallback and not fit.boundary
     assert fit.attempts[0].group_variance is not None and fit.attempts[0].group_variance > 0.3
+
+
+def _half_rated(truth: Utilities, seed: int) -> pd.DataFrame:
+    """Return ratings where each participant rates a random 40% of the clips."""
+    model = RatingModel(offset_sd=1.0, noise_sd=0.5)
+    ratings = simulate_ratings(truth, participants=20, seed=seed, model=model)
+    rng = np.random.default_rng(seed)
+    keep = rng.random(len(ratings)) < 0.4
+    return ratings[keep].reset_index(drop=True)
+
+
+def test_mixed_estimate_removes_participant_offsets_in_unbalanced_data(
+    make_utilities: Callable[[int], Utilities]
+) -> None:
+    # Who rated a clip varies, so a clip mean carries its raters' offsets; the mixed
+    # model estimates each participant's offset from all their answers and removes it.
+    # The sample's mean offset shifts every clip alike and no estimator can see it, so
+    # compare the errors of the differences between clips (errors centred per sample).
+    mean_errors, mixed_errors = [], []
+    for seed in range(12):
+        truth = make_utilities(seed)
+        table, fit = estimate_utilities(_half_rated(truth, seed), n_boot=200, seed=seed)
+        assert fit is not None and fit.optimiser is not None and not fit.boundary
+        for found, column in ((mean_errors, "mean"), (mixed_errors, "mixed_estimate")):
+            error = _errors(table, truth, column)
+            found.append(error - error.mean())
+    mean_rmse = float(np.sqrt(np.mean(np.concatenate(mean_errors) ** 2)))
+    mixed_rmse = float(np.sqrt(np.mean(np.concatenate(mixed_errors) ** 2)))
+    assert mixed_rmse < 0.8 * mean_rmse, (mixed_rmse, mean_rmse)
+
+
+@pytest.mark.parametrize("missing", [0.0, 0.3])
+def test_recovery_rmse_over_seeds(
+    make_utilities: Callable[[int], Utilities], missing: float
+) -> None:
+    errors: dict[str, list[np.ndarray]] = {"mean": [], "mixed_estimate": []}
+    for seed in range(10):
+        truth = make_utilities(seed)
+        ratings = simulate_ratings(truth, participants=20, seed=seed, missing=missing)
+        table, _ = estimate_utilities(ratings, n_boot=200, seed=seed)
+        for column, found in errors.items():
+            found.append(_errors(table, truth, column))
+    for column, found in errors.items():
+        pooled = np.concatenate(found)
+        rmse = float(np.sqrt(np.mean(pooled**2)))
+        # The standard error of a clip mean is about 0.21 here (0.24 with 30% missing):
+        # an unbiased estimator's RMSE sits near it, and its mean error near zero.
+        assert 0.12 < rmse < 0.32, (column, rmse)
+        assert abs(float(pooled.mean())) < 0.08, (column, pooled.mean())
