@@ -1,24 +1,45 @@
-"""Exact planning from the Pareto front of (duration, utility) over all sequences.
+"""Exact planning from the Pareto front of (duration, utility) over all sequences that fit.
 
 Stage by stage, labels (duration, -utility, length, names, repetitions) are kept per hold
-state; inside a set stage also per subset of used candidates, since order only matters
-through holds.  A label is dropped when another with the same future (same hold, same
-subset) is no longer and at least as good in the tie-break order, so the front keeps every
-sequence that can be optimal for some time limit.  The front does not depend on the
-limit, so it is built once per problem and a query is a binary search.
+state.  A label is dropped when another with the same future is no longer and at least as
+good in the tie-break order, or when it is already longer than the bound (durations are
+positive, so it can only grow).  Within a set stage, candidates with the same hold_in and
+hold_out behave identically wherever they stand, so swapping two of them changes neither
+duration nor utility, and putting them in name order is best for the tie-break.  Hence
+only sequences whose candidates of each such class come in name order are searched: the
+state is the hold plus, per class, how far through its name-ordered list the sequence has
+got.  With one class this is a 0/1 knapsack; with all-distinct classes, a walk over
+subsets.  The front for a bound answers every limit up to it by binary search, so it is
+cached per problem and rebuilt only for a larger limit.
 """
 
 from __future__ import annotations
 
 import bisect
-from collections import defaultdict
-from functools import lru_cache
+import itertools
+from collections import OrderedDict, defaultdict
+from collections.abc import Callable
+from typing import Any
 
 from planner.catalogue import SAME
-from planner.generator.problem import Compiled, Problem, Solution, compile_problem, is_set_stage
+from planner.generator.problem import (
+    Compiled,
+    Option,
+    Problem,
+    Solution,
+    compile_problem,
+    is_set_stage,
+)
 
-Label = tuple[int, int, int, tuple[str, ...], tuple[int, ...]]
+#: A path as nested pairs ((((), a), b), c): equal-length paths compare like flat tuples,
+#: and growing one costs a pair instead of a copy.
+Chain = tuple[Any, ...]
+Label = tuple[int, int, int, Chain, Chain]
 Layer = dict[str, list[Label]]
+Prune = Callable[[list[Label]], list[Label]]
+#: Problems whose fronts are kept; a plan --all touches one per property.
+CACHE_SIZE = 256
+_fronts: OrderedDict[Problem, tuple[float, tuple[int, ...], tuple[Label, ...]]] = OrderedDict()
 
 
 def prune(labels: list[Label]) -> list[Label]:
@@ -31,113 +52,201 @@ def prune(labels: list[Label]) -> list[Label]:
     return kept
 
 
-def _extend(cp: Compiled, i: int, hold: str, lab: Label) -> tuple[str, list[Label]] | None:
-    """Return the hold after candidate `i` and the labels for each of its options."""
-    link = cp.connect[hold][i]
-    if link is None:
-        return None
-    cost, start = link
-    after = start if cp.leave[i] == SAME else cp.leave[i]
-    d, neg_u, n, names, reps = lab
-    name = cp.names[i]
-    return after, [(d + cost + o.duration, neg_u - o.utility, n + 1, (*names, name),
-                    (*reps, o.repetitions)) for o in cp.options[i]]
+def shortest_only(labels: list[Label]) -> list[Label]:
+    """Keep only the shortest label (for finding the shortest executable sequence)."""
+    return [min(labels)] if labels else []
 
 
-def _one_stage(cp: Compiled, stage: tuple[int, ...], layer: Layer) -> Layer:
-    """Append exactly one candidate of the stage to every label."""
-    out: defaultdict[str, list[Label]] = defaultdict(list)
-    for hold, labels in layer.items():
-        for i in stage:
-            for lab in labels:
-                ext = _extend(cp, i, hold, lab)
-                if ext is None:
-                    break
-                out[ext[0]].extend(ext[1])
-    return {h: prune(labs) for h, labs in out.items()}
+def flatten(chain: Chain) -> tuple[Any, ...]:
+    """Return the items of a nested-pair chain in order."""
+    items = []
+    while chain:
+        chain, item = chain
+        items.append(item)
+    return tuple(reversed(items))
 
 
-def _uniform_stage(cp: Compiled, stage: tuple[int, ...], layer: Layer) -> Layer:
-    """Append any subset of a stage whose candidates share hold_in and keep the hold.
+def _completion(cp: Compiled) -> list[dict[str, float]]:
+    """Return, per stage, a lower bound on the time still needed from each hold.
 
-    Order cannot matter here: the first candidate (if the entry hold is not accepted)
-    triggers the same cheapest transition whichever it is, and the rest run in that hold.
-    So a 0/1 knapsack over the candidates in name order (the tie-break's best order) is
-    exact, instead of a walk over all subsets.
+    Entry s bounds what a label needs once it has chosen within stage s: for a one-of
+    stage that is the rest after it, for a set stage it may still add more of that stage.
+    Use-once is ignored, so these are bounds, not exact times.
     """
-    ordered = sorted(stage, key=lambda i: cp.names[i])
-    out: defaultdict[str, list[Label]] = defaultdict(list)
-    for hold, labels in layer.items():
-        out[hold].extend(labels)
-        link = cp.connect[hold][ordered[0]]
+    holds = list(cp.connect)
+    inf = float("inf")
+    after_stage = dict.fromkeys(holds, 0.0)
+    out: list[dict[str, float]] = [{} for _ in cp.stages]
+    for index in range(len(cp.stages) - 1, -1, -1):
+        stage = cp.stages[index]
+
+        def through(h: str, table: dict[str, float], i: int) -> float:
+            link = cp.connect[h][i]
+            if link is None or not cp.options[i]:
+                return inf
+            cost, start = link
+            after = start if cp.leave[i] == SAME else cp.leave[i]
+            return cost + min(o.duration for o in cp.options[i]) + table.get(after, inf)
+
+        if is_set_stage(index):
+            table = dict(after_stage)
+            # Positive durations: a few relaxation rounds over the holds settle the bound.
+            for _ in range(len(holds)):
+                new = {h: min([table[h], *(through(h, table, i) for i in stage)])
+                       for h in holds}
+                if new == table:
+                    break
+                table = new
+            out[index] = table
+            after_stage = table
+        else:
+            out[index] = after_stage
+            after_stage = {h: min([inf, *(through(h, after_stage, i) for i in stage)])
+                           for h in holds}
+    return out
+
+
+def useful_options(options: tuple[Option, ...]) -> tuple[Option, ...]:
+    """Drop repetition counts another count of the same element beats.
+
+    Swapping a count for one no longer and at least as useful (fewer repetitions on a
+    tie) leaves holds alone and never loses in the tie-break order, so a best sequence
+    never needs the beaten count.
+    """
+    ordered = sorted(options, key=lambda o: (o.duration, -o.utility, o.repetitions))
+    kept: list[Option] = []
+    for o in ordered:
+        if not kept or o.utility > kept[-1].utility:
+            kept.append(o)
+    return tuple(kept)
+
+
+class _Builder:
+    """Build the front of one compiled problem under a duration bound."""
+
+    def __init__(self, cp: Compiled, bound: float, keep: Prune) -> None:
+        self.cp, self.limit, self.keep = cp, bound, keep
+        self.completion = _completion(cp)
+        self.need: dict[str, float] = {}
+        self.options = tuple(useful_options(opts) for opts in cp.options)
+
+    def extend(self, i: int, hold: str, labels: list[Label]) -> tuple[str, list[Label]] | None:
+        """Return the hold after candidate `i` and the labels for its options that fit.
+
+        `labels` must be sorted by duration, as `keep` leaves them.
+        """
+        cp = self.cp
+        link = cp.connect[hold][i]
         if link is None:
-            continue
+            return None
         cost, start = link
-        # Shift by the transition once; it is paid only if some candidate follows.
-        base = [(lab[0] + cost, lab[1], lab[2], lab[3], lab[4]) for lab in labels]
-        chosen: list[Label] = []
-        for i in ordered:
-            grown: list[Label] = []
-            for lab in (*base, *chosen):
-                d, neg_u, n, names, reps = lab
-                grown.extend((d + o.duration, neg_u - o.utility, n + 1, (*names, cp.names[i]),
-                              (*reps, o.repetitions)) for o in cp.options[i])
-            chosen = prune(chosen + grown)
-        out[start].extend(chosen)
-    return {h: prune(labs) for h, labs in out.items()}
+        after = start if cp.leave[i] == SAME else cp.leave[i]
+        need = self.need.get(after, float("inf"))
+        out: list[Label] = []
+        if need == float("inf"):
+            # No completion exists from this hold, so nothing built here could finish.
+            return after, out
+        name, room = cp.names[i], self.limit - need
+        append = out.append
+        for o in self.options[i]:
+            step, gain, reps_k = cost + o.duration, o.utility, o.repetitions
+            cap = room - step
+            for d, neg_u, n, names, reps in labels:
+                if d > cap:
+                    break
+                append((d + step, neg_u - gain, n + 1, (names, name), (reps, reps_k)))
+        return after, out
 
-
-def _set_stage(cp: Compiled, stage: tuple[int, ...], layer: Layer) -> Layer:
-    """Append any ordered subset of the stage's candidates to every label."""
-    if stage and all(cp.keeps_hold(i) and cp.accepts[i] == cp.accepts[stage[0]]
-                     for i in stage):
-        return _uniform_stage(cp, stage, layer)
-    result: defaultdict[str, list[Label]] = defaultdict(list)
-    frontier: dict[tuple[str, int], list[Label]] = {(h, 0): labs for h, labs in layer.items()}
-    while frontier:
-        nxt: defaultdict[tuple[str, int], list[Label]] = defaultdict(list)
-        for (hold, used), labels in frontier.items():
-            result[hold].extend(labels)
+    def one_stage(self, stage: tuple[int, ...], layer: Layer) -> Layer:
+        """Append exactly one candidate of the stage to every label."""
+        out: defaultdict[str, list[Label]] = defaultdict(list)
+        for hold, labels in layer.items():
             for i in stage:
-                bit = 1 << i
-                if used & bit:
-                    continue
-                for lab in labels:
-                    ext = _extend(cp, i, hold, lab)
-                    if ext is None:
-                        break
-                    nxt[(ext[0], used | bit)].extend(ext[1])
-        frontier = {k: prune(v) for k, v in nxt.items()}
-    return {h: prune(labs) for h, labs in result.items()}
+                ext = self.extend(i, hold, labels)
+                if ext is not None:
+                    out[ext[0]].extend(ext[1])
+        return {h: kept for h, labs in out.items() if (kept := self.keep(labs))}
+
+    def set_stage(self, stage: tuple[int, ...], layer: Layer) -> Layer:
+        """Append any ordered subset of the stage, searching name order within each class."""
+        cp = self.cp
+        groups: defaultdict[tuple[frozenset[str], str], list[int]] = defaultdict(list)
+        for i in stage:
+            groups[(cp.accepts[i], cp.leave[i])].append(i)
+        classes = [sorted(g, key=lambda i: cp.names[i]) for g in groups.values()]
+        if not classes or not layer:
+            return layer
+        states: defaultdict[tuple[int, ...], defaultdict[str, list[Label]]] = \
+            defaultdict(lambda: defaultdict(list))
+        states[(0,) * len(classes)].update(layer)
+        # Lexicographic order visits every state after all states it is reached from.
+        for at in itertools.product(*(range(len(c) + 1) for c in classes)):
+            here = states.pop(at, None)
+            if here is None:
+                continue
+            if all(p == len(c) for p, c in zip(at, classes, strict=True)):
+                return {h: kept for h, labs in here.items() if (kept := self.keep(labs))}
+            for hold, labs in here.items():
+                labels = self.keep(labs)
+                for k, members in enumerate(classes):
+                    if at[k] == len(members):
+                        continue
+                    nxt = states[(*at[:k], at[k] + 1, *at[k + 1:])]
+                    # Skipping the class's next candidate keeps every label as it is.
+                    nxt[hold].extend(labels)
+                    ext = self.extend(members[at[k]], hold, labels)
+                    if ext is not None:
+                        nxt[ext[0]].extend(ext[1])
+        # Only an empty layer never reaches the last state: nothing is executable.
+        return {}
+
+    def front(self) -> list[Label]:
+        """Return the front of complete executable sequences, shortest first."""
+        cp = self.cp
+        layer: Layer = {cp.initial_hold: [(0, 0, 0, (), ())]}
+        for index, stage in enumerate(cp.stages):
+            # A prefix must leave time for what any completion from its hold needs.
+            self.need = self.completion[index]
+            layer = (self.set_stage if is_set_stage(index) else self.one_stage)(stage, layer)
+        return self.keep([lab for labs in layer.values() for lab in labs])
 
 
-def build_front(cp: Compiled) -> list[Label]:
-    """Return the Pareto front of complete executable sequences, shortest first."""
-    layer: Layer = {cp.initial_hold: [(0, 0, 0, (), ())]}
-    for index, stage in enumerate(cp.stages):
-        step = _set_stage if is_set_stage(index) else _one_stage
-        layer = step(cp, stage, layer)
-    return prune([lab for labs in layer.values() for lab in labs])
+def build_front(cp: Compiled, bound: float = float("inf"), keep: Prune = prune) -> list[Label]:
+    """Return the Pareto front of executable sequences no longer than `bound` units."""
+    return _Builder(cp, bound, keep).front()
 
 
-@lru_cache(maxsize=256)
-def front(problem: Problem) -> tuple[tuple[int, ...], tuple[Label, ...]]:
-    """Return (durations, labels) of the problem's front, cached per problem."""
-    labels = build_front(compile_problem(problem))
-    return tuple(lab[0] for lab in labels), tuple(labels)
+def front(problem: Problem, limit: int) -> tuple[tuple[int, ...], tuple[Label, ...]]:
+    """Return (durations, labels) of a front valid up to `limit`, cached per problem."""
+    cached = _fronts.get(problem)
+    if cached is not None and cached[0] >= limit:
+        _fronts.move_to_end(problem)
+        return cached[1], cached[2]
+    labels = build_front(compile_problem(problem), limit)
+    durations = tuple(lab[0] for lab in labels)
+    _fronts[problem] = (limit, durations, tuple(labels))
+    _fronts.move_to_end(problem)
+    while len(_fronts) > CACHE_SIZE:
+        _fronts.popitem(last=False)
+    return durations, tuple(labels)
+
+
+def clear_cache() -> None:
+    """Forget every cached front (the benchmark times cold queries with it)."""
+    _fronts.clear()
 
 
 def solve(problem: Problem, limit: int) -> Solution | None:
     """Return the best sequence with duration <= `limit` units, or None if none fits."""
-    durations, labels = front(problem)
+    durations, labels = front(problem, limit)
     at = bisect.bisect_right(durations, limit)
     if at == 0:
         return None
     d, neg_u, _, names, reps = labels[at - 1]
-    return Solution(tuple(zip(names, reps, strict=True)), -neg_u, d)
+    return Solution(tuple(zip(flatten(names), flatten(reps), strict=True)), -neg_u, d)
 
 
 def shortest(problem: Problem) -> int | None:
     """Return the duration in units of the shortest executable sequence, if any."""
-    durations, _ = front(problem)
-    return durations[0] if durations else None
+    labels = build_front(compile_problem(problem), keep=shortest_only)
+    return labels[0][0] if labels else None
