@@ -26,5 +26,5 @@
     total.replaceChildren(cells("All", sums, "th"));
     stamp.textContent = "· updated " + new Date().toLocaleTimeString();
   }
-  setInterval(() => { refresh().catch(() => {}); }, 10000);
+  setInterval(() => { refresh().catch(() => {}); }, Number(table.dataset.interval) || 10000);
 })();

@@ -1,0 +1,462 @@
+"""Playwright drives Debian's Chromium through real served sessions of both kinds."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import shutil
+import zipfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import imageio_ffmpeg
+import numpy as np
+import pytest
+from sqlalchemy import select, update
+
+from study import create_app
+from study.auth import create_user
+from study.db import session_factory
+from study.design import PROPERTIES
+from study.models import Participant, utcnow
+from study.studies import StudySettings, create_study
+
+pytestmark = [pytest.mark.slow, pytest.mark.browser]
+
+SIZE = (160, 90)
+FPS, FRAMES = 8, 8  # one-second clips
+VIEWPORT = {"width": 1280, "height": 800}
+EMAIL, PASSWORD = "lab@example.org", "correct horse battery"
+RATING_CLIPS = [
+    ("hot", "fan", 1), ("hot", "fan", 2), ("cold", "rub", 1),
+    ("cold", "rub", 2), ("heavy", "jitter while move", 1), ("heavy", "hold stiffly", 1),
+]
+# Records, before trial.js reacts, whether the answer was still locked when a clip ended.
+ENDED_PROBE = """
+window.__ended = [];
+document.addEventListener("ended", (event) => {
+  const locked = document.getElementById("rating-set") || document.getElementById("chosen-set");
+  window.__ended.push({ id: event.target.id, src: event.target.currentSrc,
+                        locked: locked ? locked.disabled : null });
+}, true);
+"""
+
+
+def chromium_path() -> str:
+    """Return the Chromium to drive, or skip when there is none."""
+    path = os.environ.get("PROPCOMM_CHROMIUM") or "/usr/bin/chromium"
+    if not Path(path).exists() and not shutil.which(path):
+        pytest.skip(f"no Chromium at {path} (set PROPCOMM_CHROMIUM)")
+    return path
+
+
+def artifacts() -> Path:
+    """Return the folder screenshots go to (PROPCOMM_ARTIFACTS or ./test-artifacts)."""
+    folder = Path(os.environ.get("PROPCOMM_ARTIFACTS") or "test-artifacts")
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
+
+
+def screenshot(page: Any, name: str, readme: str | None = None) -> None:
+    """Save a screenshot as an artifact, and as the README image when asked to refresh it."""
+    path = artifacts() / f"{name}.png"
+    page.screenshot(path=str(path))
+    if readme and os.environ.get("PROPCOMM_UPDATE_SCREENSHOTS") == "1":
+        target = Path(__file__).resolve().parents[2] / "docs" / readme
+        target.write_bytes(path.read_bytes())
+
+
+def scene_clip(path: Path, seed: int) -> None:
+    """Write a one-second H.264 clip of a gripper lifting a box off a table."""
+    w, h = SIZE
+    rng = np.random.default_rng(seed)
+    tint = rng.integers(0, 40, size=3)
+    writer = imageio_ffmpeg.write_frames(
+        str(path), SIZE, fps=FPS, codec="libx264", pix_fmt_out="yuv420p",
+        macro_block_size=1, output_params=["-movflags", "+faststart"],
+    )
+    writer.send(None)
+    for i in range(FRAMES):
+        frame = np.empty((h, w, 3), dtype=np.uint8)
+        frame[:] = np.linspace(235, 200, h, dtype=np.uint8)[:, None, None]
+        frame[:, :, 2] = np.minimum(255, frame[:, :, 2] + 10)
+        frame[62:, :] = (120 + tint[0], 96 + tint[1], 72)  # table top
+        frame[68:, :] = (92, 72, 56)
+        lift, shift = int(14 * i / (FRAMES - 1)), int(30 * i / (FRAMES - 1))
+        x0, y0 = 50 + shift, 42 - lift
+        frame[y0 : y0 + 20, x0 : x0 + 28] = (196, 140 + tint[2], 70)  # the box
+        frame[y0 + 2 : y0 + 4, x0 + 2 : x0 + 26] = (220, 170, 100)
+        frame[y0 - 14 : y0 - 4, x0 + 11 : x0 + 17] = (70, 74, 84)  # wrist
+        frame[y0 - 6 : y0 + 8, x0 - 3 : x0] = (90, 94, 104)  # fingers
+        frame[y0 - 6 : y0 + 8, x0 + 28 : x0 + 31] = (90, 94, 104)
+        frame[y0 - 6 : y0 - 3, x0 - 3 : x0 + 31] = (90, 94, 104)
+        frame[: y0 - 14, x0 + 12 : x0 + 16] = (60, 64, 74)  # arm
+        writer.send(frame.tobytes())
+    writer.close()
+
+
+def write_manifest(folder: Path, clip_set: str, clips: list[dict[str, Any]], clip: Path) -> Path:
+    """Write a clip manifest whose every entry is a copy of one clip."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for record in clips:
+        shutil.copyfile(clip, folder / record["path"])
+    path = folder / "manifest.json"
+    path.write_text(json.dumps({
+        "schema_version": 1, "kind": "propcomm.clip-manifest", "set": clip_set,
+        "created": "2026-12-13T00:00:00Z", "clips": clips,
+    }))
+    return path
+
+
+def entry(clip_id: str, kind: str, **fields: Any) -> dict[str, Any]:
+    """Return one manifest record per docs/formats.md."""
+    return {
+        "id": clip_id, "kind": kind, "property": None, "element": None, "repetitions": None,
+        "time_ratio": None, "plan": None, "duration_s": FRAMES / FPS, "width": SIZE[0],
+        "height": SIZE[1], "fps": FPS, "sha256": "0" * 64, "path": f"{clip_id}.mp4",
+        "poster": None, **fields,
+    }
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Return one generated scene clip the manifests copy."""
+    path = tmp_path_factory.mktemp("scene") / "scene.mp4"
+    scene_clip(path, seed=3)
+    return path
+
+
+@pytest.fixture(scope="module")
+def rating_set(tmp_path_factory: pytest.TempPathFactory, scene: Path) -> Path:
+    """Return a rating manifest of six clips over three properties, plus familiarisation."""
+    clips = [
+        entry(f"rating-{p}-{e.replace(' ', '_')}-r{r}", "rating", property=p, element=e,
+              repetitions=r)
+        for p, e, r in RATING_CLIPS
+    ]
+    clips.append(entry("familiarisation-default", "familiarisation"))
+    return write_manifest(tmp_path_factory.mktemp("b-rating"), "rating", clips, scene)
+
+
+@pytest.fixture(scope="module")
+def recognition_set(tmp_path_factory: pytest.TempPathFactory, scene: Path) -> Path:
+    """Return a two-ratio by two-property recognition manifest."""
+    clips = [
+        entry(f"recognition-{p}-t{ratio}", "recognition", property=p, time_ratio=ratio)
+        for ratio in (1.0, 3.0) for p in ("heavy", "light")
+    ]
+    clips.append(entry("familiarisation-default", "familiarisation"))
+    return write_manifest(tmp_path_factory.mktemp("b-recog"), "recognition", clips, scene)
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    """Launch headless Chromium once for the module."""
+    executable = chromium_path()
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        # Default autoplay policy, as participants have it: muted clips may play.
+        instance = pw.chromium.launch(executable_path=executable)
+        yield instance
+        instance.close()
+
+
+@pytest.fixture
+def page_for(browser: Any) -> Iterator[Any]:
+    """Return a function opening a fresh 1280x800 page that records console errors."""
+    contexts: list[Any] = []
+
+    def open_page() -> Any:
+        context = browser.new_context(viewport=VIEWPORT, accept_downloads=True)
+        context.add_init_script(ENDED_PROBE)
+        contexts.append(context)
+        page = context.new_page()
+        page.set_default_timeout(20000)
+        page.errors = []  # type: ignore[attr-defined]
+        page.on("console", lambda m: m.type == "error" and page.errors.append(m.text))
+        page.on("pageerror", lambda e: page.errors.append(str(e)))
+        return page
+
+    yield open_page
+    for context in contexts:
+        context.close()
+
+
+def serve(live_server: Any, url: str, **config: Any) -> Any:
+    """Start a live server over a database, polling progress quickly."""
+    return live_server(create_app({
+        "SECRET_KEY": "browser-test", "DATABASE_URL": url, "PROGRESS_POLL_MS": 300,
+        "JOIN_RATE_LIMIT": "1000 per minute", **config,
+    }))
+
+
+@pytest.fixture
+def served(sqlite_url: str, live_server: Any) -> Any:
+    """Return a live server over a fresh SQLite database."""
+    return serve(live_server, sqlite_url)
+
+
+def new_study(url: str, kind: str, manifest: Path, slug: str, **settings: Any) -> None:
+    """Create a study directly in the database."""
+    with session_factory(url)() as s, s.begin():
+        create_study(s, StudySettings(kind=kind, slug=slug, manifest=str(manifest), **settings))
+
+
+def participant_rows(url: str) -> list[Participant]:
+    """Load every participant with their answers."""
+    with session_factory(url)() as s:
+        people = list(s.scalars(select(Participant).order_by(Participant.id)))
+        for p in people:
+            _ = p.responses, p.study.clips
+        s.expunge_all()
+    return people
+
+
+def consent_and_demographics(page: Any, consent: str) -> None:
+    """Pass the consent and demographics steps as a participant would."""
+    page.locator("#step-consent").wait_for(state="visible")
+    assert consent in page.locator(".consent-text").inner_text()
+    page.click("#consent-form button[type=submit]")
+    assert page.locator("#step-consent").is_visible()  # the box must be ticked first
+    page.check("#agree")
+    page.click("#consent-form button[type=submit]")
+    page.locator("#step-demographics").wait_for(state="visible")
+    page.fill("#age", "34")
+    page.select_option("#gender", "female")
+    page.click("#demographics-form button[type=submit]")
+    page.locator("#step-instructions").wait_for(state="visible")
+    assert page.locator("video.familiarisation").count() == 1
+    page.click("#begin")
+
+
+def wait_for_trial(page: Any, number: int) -> None:
+    """Wait until the trial with this 1-based number is on screen."""
+    page.locator("#step-trial").wait_for(state="visible")
+    page.wait_for_function(
+        "(n) => document.getElementById('trial-number').textContent === 'Video ' + n",
+        arg=number,
+    )
+
+
+def wait_until_answerable(page: Any, fieldset: str) -> None:
+    """Wait until the clip has ended and the answer fieldset is enabled."""
+    page.wait_for_function("(id) => !document.getElementById(id).disabled", arg=fieldset)
+
+
+def post_questions(page: Any) -> str:
+    """Answer the post-study prompts and return the completion code shown."""
+    page.locator("#step-post").wait_for(state="visible")
+    prompts = page.locator("textarea.prompt")
+    for i in range(prompts.count()):
+        prompts.nth(i).fill(f"answer {i}")
+    page.fill("#comments", "smooth motions")
+    page.click("#post-form button[type=submit]")
+    page.locator("#step-done").wait_for(state="visible")
+    return str(page.locator("#completion-code").inner_text())
+
+
+def test_rating_session_in_chromium(served, sqlite_url, page_for, rating_set):
+    slug = "rate"
+    new_study(sqlite_url, "rating", rating_set, slug, consent_text="We record ratings only.",
+              completion_url=f"{served.url}/healthz?cc={{code}}")
+    page = page_for()
+    page.goto(f"{served.url}/s/{slug}?PROLIFIC_PID=pp-1&STUDY_ID=st-1&SESSION_ID=se-1")
+    page.click("#start")
+    consent_and_demographics(page, "We record ratings only.")
+    given: dict[int, int] = {}
+    shown: dict[int, str] = {}
+    preloads: dict[int, str] = {}
+    for index in range(len(RATING_CLIPS)):
+        wait_for_trial(page, index + 1)
+        shown[index] = page.locator("#property-name").inner_text()
+        preloads[index] = page.eval_on_selector("#preload", "v => v.getAttribute('src') || ''")
+        wait_until_answerable(page, "rating-set")
+        assert page.locator("#rating-set input[type=radio]").count() == 7
+        anchors = page.locator("#rating-set .anchor").all_inner_texts()
+        assert [a for a in anchors if a] == [
+            "hindered recognition", "neutral", "helped recognition"]
+        if index == 1:  # watch this one twice
+            page.click("#replay")
+            page.wait_for_function(
+                "() => window.__ended.filter(e => e.id === 'clip').length >= 3")
+        given[index] = index % 7 - 3 if index != 2 else 2
+        page.check(f"#rating-set input[value='{given[index]}']")
+        if index == 2:
+            screenshot(page, "rating-trial", readme="screenshot-trial.png")
+        page.click("#submit-answer")
+    page.locator("#step-post").wait_for(state="visible")
+    ended = page.evaluate("window.__ended.filter(e => e.id === 'clip').map(e => e.locked)")
+    # Each clip's first end found the scale locked; only the replay of trial 2 did not.
+    assert ended == [True, True, False, True, True, True, True]
+    code = post_questions(page)
+    page.wait_for_url(f"**/healthz?cc={code}", timeout=15000)  # the recruiter redirect
+    [person] = participant_rows(sqlite_url)
+    assert (person.external_id, person.recruiter_study_id, person.recruiter_session_id) == (
+        "pp-1", "st-1", "se-1")
+    assert (person.age, person.gender, person.state, person.completion_code) == (
+        34, "female", "done", code)
+    assert person.comments == "smooth motions" and person.post_answers == ["answer 0", "answer 1"]
+    assert [r.trial_index for r in person.responses] == list(range(len(RATING_CLIPS)))
+    clip_urls = {c["id"]: f"/clips/{slug}/{c['id']}" for c in person.study.clips}
+    for r in person.responses:
+        assert r.rating == given[r.trial_index] and r.kind == "rating"
+        assert shown[r.trial_index] == r.shown_property.upper()  # property named in upper case
+        assert r.watched_fraction == 1.0 and r.playback_errors == 0
+        assert r.rt_ms is not None and 0 <= r.rt_ms < 60000
+        assert r.replays == (1 if r.trial_index == 1 else 0)
+        assert r.served_at is not None and r.answered_at >= r.served_at
+        if r.trial_index > 0:  # the previous trial preloaded this one's clip
+            assert preloads[r.trial_index - 1] == clip_urls[r.clip_id]
+    assert preloads[len(RATING_CLIPS) - 1] in ("", preloads[len(RATING_CLIPS) - 2])
+    assert page.errors == []
+
+
+def test_scale_is_locked_until_the_clip_ends(served, sqlite_url, page_for, rating_set):
+    new_study(sqlite_url, "rating", rating_set, "lock")
+    page = page_for()
+    page.goto(f"{served.url}/s/lock")
+    page.click("#start")
+    consent_and_demographics(page, "voluntary")
+    for index in range(2):
+        wait_for_trial(page, index + 1)
+        wait_until_answerable(page, "rating-set")
+        assert page.locator("#submit-answer").is_disabled()  # nothing picked yet
+        page.check("#rating-set input[value='0']")
+        page.click("#submit-answer")
+    wait_for_trial(page, 3)
+    ended = page.evaluate("window.__ended.filter(e => e.id === 'clip')")
+    # Every clip end found the scale still locked: it only unlocks in reaction to `ended`.
+    assert len(ended) == 2 and all(e["locked"] is True for e in ended)
+    assert ended[0]["src"] != ended[1]["src"]
+    assert page.errors == []
+
+
+def test_recognition_session_in_chromium(served, sqlite_url, page_for, recognition_set):
+    slug = "recog"
+    new_study(sqlite_url, "recognition", recognition_set, slug, plausible=True)
+    page = page_for()
+    page.goto(f"{served.url}/s/{slug}")
+    page.click("#start")
+    consent_and_demographics(page, "voluntary")
+    picks: dict[int, tuple[str, list[str]]] = {}
+    for index in range(4):
+        wait_for_trial(page, index + 1)
+        wait_until_answerable(page, "chosen-set")
+        values = page.eval_on_selector_all("#choices input", "xs => xs.map(x => x.value)")
+        assert values == list(PROPERTIES)
+        assert page.locator("#plausible-choices input[type=checkbox]").count() == 8
+        assert page.locator("#submit-answer").is_disabled()  # a best choice is required
+        chosen = PROPERTIES[(index * 3) % 8]
+        plausible = sorted({PROPERTIES[(index + 1) % 8], chosen})
+        page.check(f"#choices input[value='{chosen}']")
+        for value in plausible:
+            page.check(f"#plausible-choices input[value='{value}']")
+        picks[index] = (chosen, plausible)
+        if index == 0:
+            screenshot(page, "recognition-trial")
+        page.click("#submit-answer")
+    code = post_questions(page)
+    ended = page.evaluate("window.__ended.filter(e => e.id === 'clip')")
+    assert len(ended) == 4 and all(e["locked"] is True for e in ended)
+    screenshot(page, "recognition-done")
+    [person] = participant_rows(sqlite_url)
+    assert person.completion_code == code and person.state == "done"
+    assert len(person.responses) == 4
+    for r in person.responses:
+        assert (r.chosen, r.plausible) == picks[r.trial_index]
+        assert r.shown_property in ("heavy", "light") and r.time_ratio in (1.0, 3.0)
+        assert r.watched_fraction == 1.0 and r.rt_ms is not None and r.rt_ms >= 0
+    assert page.errors == []
+
+
+def test_experimenter_creates_monitors_and_exports(live_server, sqlite_url, page_for, rating_set):
+    public = "https://study.example.org"
+    served = serve(live_server, sqlite_url, PUBLIC_URL=public)
+    with session_factory(sqlite_url)() as s, s.begin():
+        create_user(s, EMAIL, PASSWORD)
+    page = page_for()
+    page.goto(f"{served.url}/dashboard/")
+    assert "/dashboard/login" in page.url
+    page.fill("input[name=email]", EMAIL)
+    page.fill("input[name=password]", "wrong password")
+    page.click("form button[type=submit]")
+    assert "Wrong email or password" in page.content()
+    page.fill("input[name=email]", EMAIL)
+    page.fill("input[name=password]", PASSWORD)
+    page.click("form button[type=submit]")
+    page.wait_for_url("**/dashboard/")
+    page.goto(f"{served.url}/dashboard/studies/new")
+    page.select_option("select[name=kind]", "rating")
+    page.fill("input[name=slug]", "pilot")
+    page.fill("input[name=title]", "Hot, cold and heavy: rating pilot")
+    page.fill("input[name=manifest]", str(rating_set))
+    page.fill("input[name=planned_n]", "20")
+    page.click("form.card button[type=submit]")
+    page.wait_for_url("**/dashboard/studies/pilot")
+    assert "is not a multiple of the design" in page.locator(".warning").inner_text()
+    assert page.locator("#participant-link").inner_text() == f"{public}/s/pilot"
+    assert page.locator("#prolific-link").inner_text() == (
+        f"{public}/s/pilot?PROLIFIC_PID={{{{%PROLIFIC_PID%}}}}&STUDY_ID={{{{%STUDY_ID%}}}}"
+        "&SESSION_ID={{%SESSION_ID%}}")
+    page.click("#toggle-state")  # close ...
+    page.wait_for_selector(".badge-closed")
+    page.click("#toggle-state")  # ... and open again
+    page.wait_for_selector(".badge-open")
+
+    api = page.context.request
+    tokens = []
+    for answers in (6, 3, 1, 0):
+        reply = api.post(f"{served.url}/api/v1/studies/pilot/participants",
+                         data={"external_id": f"prolific-{answers:02d}"})
+        token = reply.json()["token"]
+        tokens.append(token)
+        base = f"{served.url}/api/v1/participants/{token}"
+        api.post(f"{base}/consent", data={"agree": True})
+        api.post(f"{base}/demographics", data={"age": 25 + answers, "gender": "male"})
+        for i in range(answers):
+            api.get(f"{base}/trials/next")
+            assert api.post(f"{base}/trials/{i}", data={"rating": i % 7 - 3}).status == 201
+        if answers == 6:
+            assert api.post(f"{base}/post", data={"comments": "ok"}).ok
+    with session_factory(sqlite_url)() as s, s.begin():
+        s.execute(update(Participant).where(Participant.row == 2)
+                  .values(lease_expires_at=utcnow()))
+    # The page polls: the table updates without a reload.
+    page.wait_for_function(
+        "() => [...document.querySelectorAll('#progress-total th')]"
+        ".map(c => c.textContent).join() === 'All,4,1,2,1'"
+    )
+    rows = page.eval_on_selector_all(
+        "#progress-rows tr", "trs => trs.map(tr => [...tr.cells].map(c => c.textContent))"
+    )
+    assert rows[:5] == [["0", "1", "1", "0", "0"], ["1", "1", "0", "1", "0"],
+                        ["2", "1", "0", "0", "1"], ["3", "1", "0", "1", "0"],
+                        ["4", "0", "0", "0", "0"]]
+    page.reload()
+    screenshot(page, "dashboard-study", readme="screenshot-dashboard.png")
+
+    page.click("text=P0001")
+    page.wait_for_url("**/participants/*")
+    assert page.locator("table tbody tr").count() == 6
+    page.go_back()
+    with page.expect_download() as info:
+        page.click("text=all (zip)")
+    archive = zipfile.ZipFile(Path(info.value.path()))
+    assert sorted(archive.namelist()) == [
+        "codebook.csv", "participants.csv", "ratings.csv", "recognition.csv"]
+    ratings = list(csv.DictReader(io.StringIO(archive.read("ratings.csv").decode())))
+    assert list(ratings[0])[:11] == [
+        "participant", "property", "element", "repetitions", "rating", "trial_index", "rt_ms",
+        "watched_fraction", "replays", "clip_id", "answered_at"]
+    assert len(ratings) == 10 and {r["participant"] for r in ratings} == {
+        "P0001", "P0002", "P0003"}
+    people = list(csv.DictReader(io.StringIO(archive.read("participants.csv").decode())))
+    assert [p["state"] for p in people] == ["done", "trials", "trials", "trials"]
+    assert [p["answers"] for p in people] == ["6", "3", "1", "0"]
+    assert [p["external_id"] for p in people] == [
+        "prolific-06", "prolific-03", "prolific-01", "prolific-00"]
+    assert page.errors == []
