@@ -84,22 +84,36 @@ def encoder_params(scene: Scene) -> list[str]:
 def write_mp4(path: Path, frames: Iterator[np.ndarray] | Sequence[np.ndarray], width: int,
               height: int, fps: int, scene: Scene) -> int:
     """Encode RGB frames into an H.264 yuv420p MP4 and return the frame count."""
+    if width % 2 or height % 2:
+        raise ValueError(f"{path}: H.264 yuv420p needs an even width and height, "
+                         f"got {width}x{height}")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.mp4")
     writer = imageio_ffmpeg.write_frames(
         str(tmp), (width, height), fps=fps, codec=scene.render["codec"],
         pix_fmt_out=scene.render["pixelformat"], quality=None,
-        macro_block_size=int(scene.render["macro_block_size"]),
+        macro_block_size=macro_block(width, height, int(scene.render["macro_block_size"])),
         output_params=encoder_params(scene), ffmpeg_log_level="error",
     )
     writer.send(None)
     count = 0
-    for frame in frames:
-        writer.send(frame)
-        count += 1
-    writer.close()
+    try:
+        for frame in frames:
+            writer.send(frame)
+            count += 1
+    finally:
+        writer.close()
+    if count == 0:
+        tmp.unlink(missing_ok=True)
+        raise ValueError(f"{path}: no frames to encode")
     tmp.replace(path)
     return count
+
+
+def macro_block(width: int, height: int, preferred: int) -> int:
+    """Return the scene's macro block size if the frame fits it, else 2 (never resize)."""
+    # imageio scales frames up to a multiple of the block; yuv420p itself only needs 2.
+    return preferred if width % preferred == 0 and height % preferred == 0 else 2
 
 
 def concat_mp4(parts: Sequence[Path], out: Path) -> None:

@@ -1,8 +1,241 @@
 """Render demonstration clips and clip sets."""
 
+from __future__ import annotations
+
+import contextlib
+import re
+import tempfile
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
 import click
+
+DEFAULT_RATIOS = "1,1.5,2,2.5,3"
+
+
+def _split(text: str | None) -> list[str]:
+    """Split a comma-separated option into stripped, non-empty items."""
+    return [t.strip() for t in (text or "").split(",") if t.strip()]
+
+
+def _numbers(text: str | None, kind: type, option: str) -> list[Any]:
+    """Parse a comma-separated list of numbers, naming the option on failure."""
+    try:
+        return [kind(t) for t in _split(text)]
+    except ValueError:
+        raise click.BadParameter(f"{text!r} is not a comma-separated list of "
+                                 f"{kind.__name__}s", param_hint=option) from None
+
+
+@contextlib.contextmanager
+def _errors() -> Iterator[None]:
+    """Turn the packages' input errors into clean CLI errors."""
+    from sim.clipset import RenderFailed
+
+    try:
+        yield
+    except (ValueError, RenderFailed) as exc:
+        raise click.ClickException(str(exc)) from None
+
+
+def _render_options(func: Callable[..., Any]) -> Callable[..., Any]:
+    """Add the size, frame-rate and parallelism options every render command takes."""
+    opts = [
+        click.option("--width", type=int, help="Frame width (default: the scene's, 640)."),
+        click.option("--height", type=int, help="Frame height (default: the scene's, 360)."),
+        click.option("--fps", type=int, help="Frames per second (default: the scene's, 30)."),
+        click.option("--workers", type=int, help="Local render processes (default: CPUs)."),
+        click.option("--scheduler", metavar="tcp://HOST:PORT",
+                     help="Render segments on this Dask distributed scheduler."),
+        click.option("--allow-missing", is_flag=True,
+                     help="Write the set without clips whose segments fail to render."),
+        click.option("--quiet", is_flag=True, help="No progress bars."),
+    ]
+    for opt in reversed(opts):
+        func = opt(func)
+    return func
+
+
+def _settings(width: int | None, height: int | None, fps: int | None,
+              workers: int | None, scheduler: str | None) -> Any:
+    """Check the common options and return render settings."""
+    from sim.segments import default_settings
+
+    if workers is not None and scheduler:
+        raise click.UsageError("Give --workers or --scheduler, not both.")
+    if workers is not None and workers < 1:
+        raise click.BadParameter("must be at least 1", param_hint="--workers")
+    if scheduler and not re.match(r"^(tcp|tls)://[^/\s]+:\d+$", scheduler):
+        raise click.BadParameter(f"{scheduler!r} is not tcp://HOST:PORT",
+                                 param_hint="--scheduler")
+    return default_settings(width, height, fps)
+
+
+def _context(utilities: str | None) -> Any:
+    """Load catalogue, timings and the utility table (FILE, else active, else Table II)."""
+    from planner.catalogue import load_catalogue
+    from planner.timings import load_timings
+    from planner.utilities import load_utilities
+
+    catalogue = load_catalogue()
+    return catalogue, load_timings(), load_utilities(utilities, catalogue)
+
+
+def _cost(timings: Any, catalogue: Any) -> Callable[[Any], float]:
+    """Return a segment's expected duration from the timings, for scheduling."""
+    def cost(spec: Any) -> float:
+        try:
+            if spec.transition:
+                t = next(t for t in catalogue.transitions if t.id == spec.motion)
+                return float(timings.transition(t.from_hold, t.to_hold))
+            return float(timings.duration(catalogue.motion(spec.motion).name, spec.repetitions))
+        except (ValueError, StopIteration):
+            return 0.0
+    return cost
+
+
+def _summary(name: str, result: Any) -> None:
+    """Print what a set build did."""
+    r = result.report
+    click.echo(f"{name}: {result.clips} clips -> {result.manifest}")
+    click.echo(f"  segments: {r.rendered} rendered, {r.reused} reused"
+               + (f", {len(r.failed)} failed" if r.failed else "")
+               + (f" (renderer {r.renderer})" if r.renderer else ""))
+    click.echo(f"  clips: {result.clips_joined} joined, {result.clips_reused} unchanged")
+    if result.skipped:
+        click.echo(f"  skipped (segments failed): {', '.join(result.skipped)}", err=True)
 
 
 @click.group()
 def render() -> None:
     """Render demonstration clips, clip sets and contact sheets."""
+
+
+@render.command("rating-set")
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Folder for the clips and manifest.json.")
+@click.option("--properties", help="Comma-separated properties (default: all in the table).")
+@click.option("--elements", help="Comma-separated Table II names, e.g. \"fan,raise and lower\".")
+@click.option("--repetitions", help="Comma-separated repetition counts, e.g. 1,2.")
+@click.option("--utilities", metavar="FILE",
+              help="Utility table naming the rated elements (default: active, else Table II).")
+@_render_options
+def rating_set(out: Path, properties: str | None, elements: str | None,
+               repetitions: str | None, utilities: str | None, width: int | None,
+               height: int | None, fps: int | None, workers: int | None,
+               scheduler: str | None, allow_missing: bool, quiet: bool) -> None:
+    """Render one clip per property x key element x repetition count, as published."""
+    from sim.clips import rating_jobs
+    from sim.clipset import build_set
+
+    reps = _numbers(repetitions, int, "--repetitions")
+    with _errors():
+        settings = _settings(width, height, fps, workers, scheduler)
+        catalogue, timings, table = _context(utilities)
+        jobs = rating_jobs(catalogue, table, timings, _split(properties) or None,
+                           _split(elements) or None, reps or None)
+        result = build_set(jobs, out, "rating", settings, workers, scheduler,
+                           allow_missing=allow_missing, cost=_cost(timings, catalogue),
+                           progress=not quiet)
+    _summary("rating set", result)
+
+
+@render.command("recognition-set")
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Folder for the clips and manifest.json.")
+@click.option("--ratios", default=DEFAULT_RATIOS, show_default=True,
+              help="Comma-separated time ratios.")
+@click.option("--properties", help="Comma-separated properties (default: all in the table).")
+@click.option("--utilities", metavar="FILE",
+              help="Utility table the planner uses (default: active, else Table II).")
+@_render_options
+def recognition_set(out: Path, ratios: str, properties: str | None, utilities: str | None,
+                    width: int | None, height: int | None, fps: int | None,
+                    workers: int | None, scheduler: str | None, allow_missing: bool,
+                    quiet: bool) -> None:
+    """Render the planned sequence for every property x time ratio, plus familiarisation."""
+    from planner.generator import plan_sequence
+    from sim.clips import familiarisation_job, recognition_job
+    from sim.clipset import build_set
+
+    values = _numbers(ratios, float, "--ratios")
+    if not values:
+        raise click.BadParameter("give at least one ratio", param_hint="--ratios")
+    with _errors():
+        settings = _settings(width, height, fps, workers, scheduler)
+        catalogue, timings, table = _context(utilities)
+        props = _split(properties) or list(table.properties)
+        jobs = [familiarisation_job(catalogue, timings)]
+        for prop in props:
+            for ratio in values:
+                plan = plan_sequence(prop, ratio, catalogue=catalogue, timings=timings,
+                                     utilities=table)
+                jobs.append(recognition_job(catalogue, plan))
+        result = build_set(jobs, out, "recognition", settings, workers, scheduler,
+                           allow_missing=allow_missing, cost=_cost(timings, catalogue),
+                           progress=not quiet)
+    _summary("recognition set", result)
+
+
+@render.command("plan")
+@click.option("--property", "property_", metavar="NAME", help="Property to convey.")
+@click.option("--ratio", type=float, help="Time ratio (>= 1).")
+@click.option("--plan", "plan_file", type=click.Path(dir_okay=False, exists=True,
+                                                      path_type=Path),
+              help="Render this plan JSON instead of planning.")
+@click.option("-o", "--output", "output", required=True,
+              type=click.Path(dir_okay=False, path_type=Path), help="MP4 file to write.")
+@click.option("--utilities", metavar="FILE", help="Utility table the planner uses.")
+@_render_options
+def plan_clip(property_: str | None, ratio: float | None, plan_file: Path | None,
+              output: Path, utilities: str | None, width: int | None, height: int | None,
+              fps: int | None, workers: int | None, scheduler: str | None,
+              allow_missing: bool, quiet: bool) -> None:
+    """Render one planned sequence into an MP4 (and a poster PNG beside it)."""
+    from planner.generator import plan_sequence
+    from planner.plan import load_plan
+    from sim.clips import recognition_job
+    from sim.clipset import build_set
+
+    if plan_file is None and (property_ is None or ratio is None):
+        raise click.UsageError("Give --property and --ratio, or --plan PLAN.json.")
+    if output.suffix.lower() != ".mp4":
+        raise click.BadParameter(f"{output} must end in .mp4", param_hint="--output")
+    with _errors():
+        settings = _settings(width, height, fps, workers, scheduler)
+        catalogue, timings, table = _context(utilities)
+        if plan_file is not None:
+            plan = load_plan(plan_file)
+        else:
+            assert property_ is not None and ratio is not None
+            plan = plan_sequence(property_, ratio, catalogue=catalogue, timings=timings,
+                                 utilities=table)
+        job = recognition_job(catalogue, plan)
+        output.resolve().parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=output.resolve().parent) as tmp:
+            result = build_set([job], Path(tmp), "plan", settings, workers, scheduler,
+                               cost=_cost(timings, catalogue), progress=not quiet)
+            Path(tmp, f"{job.id}.mp4").replace(output)
+            Path(tmp, f"{job.id}.png").replace(output.with_suffix(".png"))
+    r = result.report
+    click.echo(f"{output}: {plan.property} at ratio {plan.time_ratio:g}, "
+               f"{len(plan.elements)} elements; segments {r.rendered} rendered, "
+               f"{r.reused} reused")
+
+
+@render.command("contact-sheet")
+@click.argument("manifest", type=click.Path(dir_okay=False, exists=True, path_type=Path))
+@click.option("-o", "--output", "output", required=True,
+              type=click.Path(dir_okay=False, path_type=Path), help="PNG file to write.")
+@click.option("--frames", "frames", type=click.IntRange(1, 24), default=6, show_default=True,
+              help="Frames sampled across each clip.")
+@click.option("--thumb-width", type=click.IntRange(32, 640), default=160, show_default=True,
+              help="Width of each frame in the sheet.")
+def contact_sheet_cmd(manifest: Path, output: Path, frames: int, thumb_width: int) -> None:
+    """Write a PNG grid: one labelled row per clip, frames sampled across it."""
+    from sim.contact import contact_sheet
+
+    with _errors():
+        rows = contact_sheet(manifest, output, frames, thumb_width)
+    click.echo(f"{output}: {rows} rows x {frames} frames")

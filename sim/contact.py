@@ -1,0 +1,104 @@
+"""Contact sheets: one labelled row of sampled frames per clip, to check motions at a glance."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import imageio_ffmpeg
+import numpy as np
+from PIL import Image, ImageDraw, ImageFont
+
+from sim.manifest import ClipRecord, load_manifest
+
+LABEL_WIDTH = 300
+PAD = 4
+BACKGROUND = (250, 250, 250)
+INK = (20, 20, 20)
+
+
+def sample_frames(video: Path, total: int, count: int, width: int) -> list[np.ndarray]:
+    """Decode `count` frames spread evenly over a clip, scaled to `width` pixels wide."""
+    picks = sorted({round(i * (total - 1) / max(count - 1, 1)) for i in range(count)})
+    select = "+".join(f"eq(n\\,{n})" for n in picks)
+    cmd = [imageio_ffmpeg.get_ffmpeg_exe(), "-v", "error", "-i", str(video), "-vf",
+           f"select={select},scale={width}:-2", "-fps_mode", "passthrough", "-f", "rawvideo",
+           "-pix_fmt", "rgb24", "pipe:1"]
+    out = subprocess.run(cmd, capture_output=True, check=False)
+    if out.returncode:
+        raise ValueError(f"{video}: cannot decode: {out.stderr.decode()[-300:]}")
+    probe = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-i", str(video)],
+                           capture_output=True, text=True).stderr
+    w, h = _scaled_size(probe, width)
+    raw = np.frombuffer(out.stdout, dtype=np.uint8)
+    n = raw.size // (w * h * 3)
+    if n == 0:
+        raise ValueError(f"{video}: no frames decoded")
+    return list(raw[: n * w * h * 3].reshape(n, h, w, 3))
+
+
+def _scaled_size(probe: str, width: int) -> tuple[int, int]:
+    """Return the size ffmpeg's scale=width:-2 gives for the stream ffmpeg -i printed."""
+    import re
+
+    match = re.search(r"Video:.*?(\d{2,5})x(\d{2,5})", probe)
+    if not match:
+        raise ValueError("no video stream found")
+    sw, sh = int(match.group(1)), int(match.group(2))
+    h = int(round(sh * width / sw / 2)) * 2
+    return width, max(h, 2)
+
+
+def _label(clip: ClipRecord) -> list[str]:
+    """Return the text lines that name a clip."""
+    lines = [clip.id]
+    if clip.kind == "rating":
+        lines.append(f"{clip.property}: {clip.element} x{clip.repetitions}")
+    elif clip.kind == "recognition" and clip.plan:
+        lines.append(f"{clip.property} at ratio {clip.time_ratio:g}")
+        steps = [e["element"] + (f" x{e['repetitions']}" if e["repetitions"] > 1 else "")
+                 for e in clip.plan.get("elements", []) if e.get("stage") != "transition"]
+        lines.extend(_wrap(" > ".join(steps), 44))
+    else:
+        lines.append("default sequence")
+    lines.append(f"{clip.duration_s:.1f} s")
+    return lines
+
+
+def _wrap(text: str, width: int) -> list[str]:
+    """Wrap text on spaces to lines of at most `width` characters."""
+    lines, cur = [], ""
+    for word in text.split(" "):
+        if cur and len(cur) + 1 + len(word) > width:
+            lines.append(cur)
+            cur = word
+        else:
+            cur = f"{cur} {word}".strip()
+    return [*lines, cur] if cur else lines
+
+
+def contact_sheet(manifest_path: Path, output: Path, frames: int = 6,
+                  thumb_width: int = 160) -> int:
+    """Write a PNG with one row per clip of the manifest; return the row count."""
+    manifest = load_manifest(manifest_path)
+    font = ImageFont.load_default()
+    rows: list[tuple[ClipRecord, list[np.ndarray]]] = []
+    for clip in manifest.clips:
+        total = clip.frames or max(1, int(round(clip.duration_s * clip.fps)))
+        rows.append((clip, sample_frames(manifest.folder / clip.path, total, frames,
+                                         thumb_width)))
+    thumb_h = max(f.shape[0] for _, fs in rows for f in fs)
+    row_h = max(thumb_h, 12 * 6) + PAD
+    sheet = Image.new("RGB", (LABEL_WIDTH + frames * (thumb_width + PAD) + PAD,
+                              len(rows) * row_h + PAD), BACKGROUND)
+    draw = ImageDraw.Draw(sheet)
+    for r, (clip, fs) in enumerate(rows):
+        y = PAD + r * row_h
+        for i, line in enumerate(_label(clip)[:6]):
+            draw.text((PAD, y + 2 + 12 * i), line, fill=INK, font=font)
+        for i, f in enumerate(fs):
+            sheet.paste(Image.fromarray(f), (LABEL_WIDTH + i * (thumb_width + PAD), y))
+    output = Path(output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    sheet.save(output)
+    return len(rows)

@@ -1,0 +1,230 @@
+"""Write and strictly read the clip manifest (docs/formats.md, "Clip manifest")."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from sim.render import sha256_file
+
+KIND = "propcomm.clip-manifest"
+SCHEMA_VERSION = 1
+CLIP_KINDS = ("rating", "recognition", "familiarisation")
+SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+FIELDS = ("id", "kind", "property", "element", "repetitions", "time_ratio", "plan",
+          "duration_s", "width", "height", "fps", "sha256", "path", "poster")
+
+
+class ManifestError(ValueError):
+    """A manifest is malformed or does not match its clip files."""
+
+
+@dataclass(frozen=True)
+class ClipRecord:
+    """One manifest entry."""
+
+    id: str
+    kind: str
+    property: str | None
+    element: str | None
+    repetitions: int | None
+    time_ratio: float | None
+    plan: dict[str, Any] | None
+    duration_s: float
+    width: int
+    height: int
+    fps: int
+    sha256: str
+    path: str
+    poster: str | None
+    #: Optional: the segment keys the clip was assembled from, in order.
+    segments: tuple[str, ...] = ()
+    #: Optional: the clip's frame count.
+    frames: int | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """Return the JSON form."""
+        out = {f: getattr(self, f) for f in FIELDS}
+        if self.segments:
+            out["segments"] = list(self.segments)
+        if self.frames is not None:
+            out["frames"] = self.frames
+        return out
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """A loaded and checked manifest."""
+
+    path: Path
+    set: str
+    created: str
+    clips: tuple[ClipRecord, ...] = field(default=())
+
+    @property
+    def folder(self) -> Path:
+        """Return the folder clip paths are relative to."""
+        return self.path.parent
+
+    def clip(self, clip_id: str) -> ClipRecord:
+        """Return a clip by id."""
+        for c in self.clips:
+            if c.id == clip_id:
+                return c
+        raise KeyError(clip_id)
+
+
+def write_manifest(path: Path, set_name: str, clips: list[ClipRecord]) -> Path:
+    """Write a manifest atomically after checking it against the clip files."""
+    path = Path(path)
+    data = {"schema_version": SCHEMA_VERSION, "kind": KIND, "set": set_name,
+            "created": datetime.now(UTC).isoformat(timespec="seconds"),
+            "clips": [c.to_dict() for c in clips]}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+    try:
+        _parse(tmp, data, path.parent)
+    except ManifestError:
+        tmp.unlink(missing_ok=True)
+        raise
+    tmp.replace(path)
+    return path
+
+
+class _Clip:
+    """Typed field access on one raw clip, naming the file, clip and field on failure."""
+
+    def __init__(self, where: str, raw: dict[str, Any]) -> None:
+        self.where, self.raw = where, raw
+
+    def fail(self, name: str, message: str) -> ManifestError:
+        """Return an error naming the field."""
+        return ManifestError(f"{self.where}, field {name!r}: {message}")
+
+    def get(self, name: str, kinds: tuple[type, ...], nullable: bool = False) -> Any:
+        """Return a field, checking presence and JSON type."""
+        if name not in self.raw:
+            raise self.fail(name, "missing")
+        value = self.raw[name]
+        if value is None and nullable:
+            return None
+        if isinstance(value, bool) or not isinstance(value, kinds):
+            names = "/".join(k.__name__ for k in kinds) + (" or null" if nullable else "")
+            raise self.fail(name, f"must be {names}, got {json.dumps(value)[:60]}")
+        if isinstance(value, float) and not math.isfinite(value):
+            raise self.fail(name, "must be finite")
+        return value
+
+    def file(self, name: str, folder: Path, nullable: bool = False) -> str | None:
+        """Return a relative file path that exists inside the manifest's folder."""
+        value = self.get(name, (str,), nullable)
+        if value is None:
+            return None
+        rel = Path(value)
+        if not value or rel.is_absolute() or ".." in rel.parts:
+            raise self.fail(name, f"must be a path relative to {folder}, got {value!r}")
+        if not (folder / rel).is_file():
+            raise self.fail(name, f"file {folder / rel} does not exist")
+        return value
+
+
+def _clip(where: str, raw: Any, folder: Path) -> ClipRecord:
+    """Check one clip entry, its file and checksum."""
+    if not isinstance(raw, dict):
+        raise ManifestError(f"{where}: must be an object")
+    c = _Clip(where, raw)
+    clip_id = c.get("id", (str,))
+    if not SAFE_ID.match(clip_id):
+        raise c.fail("id", f"{clip_id!r} must be letters, digits, '.', '_' or '-'")
+    c.where = f"{where} ({clip_id})"
+    kind = c.get("kind", (str,))
+    if kind not in CLIP_KINDS:
+        raise c.fail("kind", f"{kind!r} is not one of {list(CLIP_KINDS)}")
+    prop = c.get("property", (str,), nullable=kind == "familiarisation")
+    element = c.get("element", (str,), nullable=kind != "rating")
+    reps = c.get("repetitions", (int,), nullable=kind != "rating")
+    ratio = c.get("time_ratio", (int, float), nullable=kind != "recognition")
+    plan = c.get("plan", (dict,), nullable=kind != "recognition")
+    if kind != "rating" and (element is not None or reps is not None):
+        raise c.fail("element" if element is not None else "repetitions",
+                     f"must be null for a {kind} clip")
+    if kind != "recognition" and (ratio is not None or plan is not None):
+        raise c.fail("time_ratio" if ratio is not None else "plan",
+                     f"must be null for a {kind} clip")
+    if reps is not None and not 1 <= reps <= 4:
+        raise c.fail("repetitions", f"must be 1..4, got {reps}")
+    if ratio is not None and ratio <= 0:
+        raise c.fail("time_ratio", f"must be positive, got {ratio}")
+    if plan is not None and (plan.get("property") != prop or plan.get("kind") != "propcomm.plan"):
+        raise c.fail("plan", f"must be a propcomm.plan for property {prop!r}")
+    duration = float(c.get("duration_s", (int, float)))
+    if duration <= 0:
+        raise c.fail("duration_s", f"must be positive, got {duration}")
+    size = {}
+    for name in ("width", "height", "fps"):
+        size[name] = c.get(name, (int,))
+        if size[name] < 1:
+            raise c.fail(name, f"must be a positive integer, got {size[name]}")
+    digest = c.get("sha256", (str,))
+    if not re.fullmatch(r"[0-9a-f]{64}", digest):
+        raise c.fail("sha256", "must be 64 lowercase hex digits")
+    path = c.file("path", folder)
+    assert path is not None
+    poster = c.file("poster", folder, nullable=True)
+    actual = sha256_file(folder / path)
+    if actual != digest:
+        raise c.fail("sha256", f"{folder / path} has sha256 {actual}, the manifest says {digest}")
+    segments = raw.get("segments", [])
+    if not isinstance(segments, list) or not all(isinstance(s, str) for s in segments):
+        raise c.fail("segments", "must be a list of segment keys")
+    frames = raw.get("frames")
+    if frames is not None and (not isinstance(frames, int) or isinstance(frames, bool)
+                               or frames < 1):
+        raise c.fail("frames", f"must be a positive integer, got {frames!r}")
+    return ClipRecord(clip_id, kind, prop, element, reps,
+                      float(ratio) if ratio is not None else None, plan, duration,
+                      size["width"], size["height"], size["fps"], digest, path, poster,
+                      tuple(segments), frames)
+
+
+def _parse(path: Path, data: Any, folder: Path) -> Manifest:
+    """Check a parsed manifest; clip files resolve against folder."""
+    if not isinstance(data, dict):
+        raise ManifestError(f"{path}: must hold a JSON object")
+    if data.get("schema_version") != SCHEMA_VERSION:
+        raise ManifestError(f"{path}: field 'schema_version' must be {SCHEMA_VERSION}, got "
+                            f"{data.get('schema_version')!r}")
+    if data.get("kind") != KIND:
+        raise ManifestError(f"{path}: field 'kind' must be {KIND!r}, got {data.get('kind')!r}")
+    for name in ("set", "created"):
+        if not isinstance(data.get(name), str) or not data[name]:
+            raise ManifestError(f"{path}: field {name!r} must be a non-empty string")
+    raw = data.get("clips")
+    if not isinstance(raw, list) or not raw:
+        raise ManifestError(f"{path}: field 'clips' must be a non-empty list")
+    clips = tuple(_clip(f"{path}: clips[{i}]", r, folder) for i, r in enumerate(raw))
+    seen: set[str] = set()
+    for c in clips:
+        if c.id in seen:
+            raise ManifestError(f"{path}: clip id {c.id!r} occurs more than once")
+        seen.add(c.id)
+    return Manifest(path, data["set"], data["created"], clips)
+
+
+def load_manifest(path: Path | str) -> Manifest:
+    """Load a manifest and check every field, file and checksum, naming what is wrong."""
+    path = Path(path).resolve()
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ManifestError(f"{path}: no such clip manifest") from None
+    except json.JSONDecodeError as exc:
+        raise ManifestError(f"{path}: not valid JSON (line {exc.lineno}): {exc.msg}") from None
+    return _parse(path, data, path.parent)
