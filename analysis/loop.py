@@ -62,6 +62,7 @@ class LoopSettings:
     wait: bool = False
     host: str = "127.0.0.1"
     port: int = 0
+    workers: int | None = None
 
     @property
     def rating_slug(self) -> str:
@@ -185,8 +186,9 @@ class Loop:
 
     def _size(self) -> list[str]:
         """Return the render size and frame-rate options."""
-        return ["--width", str(self.s.width), "--height", str(self.s.height),
+        size = ["--width", str(self.s.width), "--height", str(self.s.height),
                 "--fps", str(self.s.fps)]
+        return size + (["--workers", str(self.s.workers)] if self.s.workers else [])
 
     def plans(self, table: Path, target: Path) -> Path:
         """Plan every loop property at every ratio with `table`; save the plans as JSON."""
@@ -401,13 +403,15 @@ def parse_numbers(value: str, option: str, kind: type, low: float, high: float) 
               help="Address the study platform listens on during the loop.")
 @click.option("--port", type=click.IntRange(min=0, max=65535), default=0,
               help="Port of the study platform (default: a free one).")
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="Render processes (default: the renderer's).")
 @click.option("--database-url", default=None, metavar="URL",
               help="Study database (default: $DATABASE_URL, else the instance's SQLite file).")
 def loop(
     out: Path | None, name: str | None, properties: str, elements: str | None,
     repetitions: str, ratios: str, n: int, width: int, height: int, fps: int, seed: int,
     n_boot: int, start_table: Path | None, truth: Path | None, wait: bool, host: str,
-    port: int, database_url: str | None,
+    port: int, workers: int | None, database_url: str | None,
 ) -> None:
     """Run the research loop: rate, estimate, update the planner, replan, recognise, report.
 
@@ -431,6 +435,7 @@ def loop(
         ratios=parse_numbers(ratios, "--ratios", float, 1.0, 10.0),
         n=n, width=width, height=height, fps=fps, seed=seed, n_boot=n_boot,
         start_table=start_table, truth=truth, wait=wait, host=host, port=port,
+        workers=workers,
     )
     report_path = Loop(settings).run()
     click.echo(f"report: {report_path}")
