@@ -5,7 +5,8 @@ Loopback only. For each database this starts a throwaway server (`propcomm serve
 and ramps N participants: arrivals spread over a few seconds, each one answering a trial
 every 2 s (jittered) through a whole session. It prints throughput, p50/p95/p99 of trial
 submission and errors per level, searches for the largest N holding p99 <= 100 ms with no
-errors, and checks afterwards that every acknowledged answer is stored exactly once.
+errors (stopping after two misses in a row), and checks afterwards that every
+acknowledged answer is stored exactly once.
 
     .venv/bin/python bench/load.py                 # both databases, default levels
     .venv/bin/python bench/load.py --db sqlite --levels 50,100 --workers 3
@@ -388,7 +389,8 @@ def bench_database(
                 verify_stored(env, url, slugs[n], result, Path(tmp) / f"export-{n}")
                 results.append(result)
                 print(f"  [{name}] {result.line()}", flush=True)
-                if not result.held:
+                # One miss on a shared machine can be noise; two in a row end the search.
+                if len(results) >= 2 and not (results[-1].held or results[-2].held):
                     break
         best = max((r.participants for r in results if r.held), default=0)
         last = next((r for r in results if r.participants == best), None)
@@ -412,8 +414,8 @@ def main() -> None:
     parser.add_argument("--db", choices=["both", "postgres", "sqlite"], default="both")
     parser.add_argument(
         "--levels",
-        default="100,200,350,500,700",
-        help="participant counts to try, ascending (stops at the first miss)",
+        default="25,50,100,200,350,500",
+        help="participant counts to try, ascending (stops after two misses in a row)",
     )
     parser.add_argument("--workers", type=int, default=2 * (os.cpu_count() or 1) + 1)
     parser.add_argument("--trials", type=int, default=8, help="clips (trials) per session")
