@@ -70,6 +70,9 @@ class JointTrajectory:
 IkFunction = Callable[[Subgoal, np.ndarray], "np.ndarray | None"]
 CollisionFunction = Callable[[np.ndarray, Subgoal], "str | None"]
 FkErrorFunction = Callable[[Subgoal, np.ndarray], float]
+#: Given a sub-goal and the start and goal configurations of a colliding segment, return
+#: candidate via configurations to try, best first.
+DetourFunction = Callable[[Subgoal, np.ndarray, np.ndarray], "Sequence[np.ndarray]"]
 
 
 def _segment(start: np.ndarray, goal: np.ndarray, limits: Limits, speed: float,
@@ -89,6 +92,36 @@ def _segment(start: np.ndarray, goal: np.ndarray, limits: Limits, speed: float,
     return traj
 
 
+def _first_hit(seg: RuckigTrajectory, sg: Subgoal, collision: CollisionFunction,
+               step: float) -> tuple[float, str] | None:
+    """Return the time and description of the first collision sampled along a segment."""
+    n = max(1, int(np.ceil(seg.duration / step)))
+    for ti in np.linspace(0.0, seg.duration, n + 1):
+        hit = collision(np.asarray(seg.at_time(float(ti))[0]), sg)
+        if hit:
+            return float(ti), hit
+    return None
+
+
+def _free_segments(q: np.ndarray, goal: np.ndarray, sg: Subgoal, limits: Limits,
+                   collision: CollisionFunction, detour: DetourFunction | None,
+                   step: float, motion: str) -> list[RuckigTrajectory]:
+    """Return collision-free segments q → goal, through one detour via if the direct one hits."""
+    seg = _segment(q, goal, limits, sg.speed, motion, sg.name)
+    hit = _first_hit(seg, sg, collision, step)
+    if hit is None:
+        return [seg]
+    for via in (detour(sg, q, goal) if detour else []):
+        via = np.asarray(via, dtype=float)
+        first = _segment(q, via, limits, sg.speed, motion, sg.name)
+        second = _segment(via, goal, limits, sg.speed, motion, sg.name)
+        if _first_hit(first, sg, collision, step) is None and _first_hit(
+                second, sg, collision, step) is None:
+            return [first, second]
+    share = hit[0] / max(seg.duration, 1e-9)
+    raise CollisionDetected(motion, sg.name, f"{hit[1]} ({share:.0%} of the way)")
+
+
 def plan_motion(
     motion: str,
     subgoals: Sequence[Subgoal],
@@ -100,15 +133,21 @@ def plan_motion(
     fk_error: FkErrorFunction | None = None,
     tolerance: float = 0.01,
     check_every: int = 3,
+    detour: DetourFunction | None = None,
 ) -> JointTrajectory:
-    """Plan start → each sub-goal in turn, stopping at each; raise naming a failing sub-goal."""
+    """Plan start → each sub-goal in turn, stopping at each; raise naming a failing sub-goal.
+
+    Each segment is checked for collisions every check_every samples as soon as it is
+    planned; a colliding one is retried through the detour function's via configurations.
+    """
     if not subgoals:
         raise ValueError(f"motion {motion!r} has no sub-goals")
     q = np.asarray(start, dtype=float)
-    pieces: list[tuple[float, RuckigTrajectory | None, np.ndarray]] = []
+    # (duration, segment or None for a pause, held configuration, sub-goal index)
+    pieces: list[tuple[float, RuckigTrajectory | None, np.ndarray, int]] = []
     reached: list[float] = []
     t = 0.0
-    for sg in subgoals:
+    for k, sg in enumerate(subgoals):
         goal = ik(sg, q)
         if goal is None:
             raise UnreachableSubgoal(motion, sg.name, "no inverse-kinematics solution")
@@ -121,11 +160,12 @@ def plan_motion(
                 )
         if not 0 < sg.speed <= 1:
             raise ValueError(f"motion {motion!r}, sub-goal {sg.name!r}: speed must be in (0, 1]")
-        seg = _segment(q, goal, limits, sg.speed, motion, sg.name)
-        pieces.append((seg.duration, seg, goal))
-        t += seg.duration
+        for seg in _free_segments(q, goal, sg, limits, collision, detour,
+                                  dt * max(1, check_every), motion):
+            pieces.append((seg.duration, seg, goal, k))
+            t += seg.duration
         if sg.pause_s > 0:
-            pieces.append((sg.pause_s, None, goal))
+            pieces.append((sg.pause_s, None, goal, k))
             t += sg.pause_s
         reached.append(t)
         q = goal
@@ -135,32 +175,17 @@ def plan_motion(
     times = np.minimum(np.arange(n) * dt, duration)
     positions = np.empty((n, len(start)))
     index = np.empty(n, dtype=int)
-    # Map every piece back to the sub-goal it serves, so collisions name the right one.
-    owner = []
-    sg_i = -1
-    for _, seg, _ in pieces:
-        if seg is not None:
-            sg_i += 1
-        owner.append(sg_i)
     starts = np.cumsum([0.0] + [p[0] for p in pieces[:-1]])
     piece = 0
     for i, ti in enumerate(times):
         while piece < len(pieces) - 1 and ti >= starts[piece] + pieces[piece][0]:
             piece += 1
-        dur, seg, goal = pieces[piece]
+        dur, seg, goal, owner = pieces[piece]
         if seg is None:
             positions[i] = goal
         else:
             local = min(max(ti - starts[piece], 0.0), dur)
             positions[i] = seg.at_time(local)[0]
-        index[i] = owner[piece]
-    for i in list(range(0, n, max(1, check_every))) + [n - 1]:
-        hit = collision(positions[i], subgoals[index[i]])
-        if hit:
-            k = index[i]
-            begin = reached[k - 1] if k > 0 else 0.0
-            share = (times[i] - begin) / max(reached[k] - begin, 1e-9)
-            raise CollisionDetected(
-                motion, subgoals[k].name, f"{hit} at t={times[i]:.2f} s ({share:.0%} of the way)"
-            )
+        index[i] = owner
+    positions[-1] = q
     return JointTrajectory(motion, dt, times, positions, index, tuple(reached), duration)

@@ -216,6 +216,31 @@ class Executor:
         self._canonical[hold] = _Canonical(q, grips, obj)
         return self._canonical[hold]
 
+    def _detours(self, q0: np.ndarray, q1: np.ndarray, holding: set[str]) -> list[np.ndarray]:
+        """Return via configurations that lift free hands over the way between q0 and q1."""
+        mid = (q0 + q1) / 2
+        free = [s for s in ARMS if s not in holding
+                and np.abs(q1[arm_slice(s)] - q0[arm_slice(s)]).max() > 0.05]
+        if not free:
+            return []
+        out = []
+        for lift, back in ((0.12, 0.0), (0.2, -0.1), (0.05, -0.15), (0.3, -0.05)):
+            via = mid.copy()
+            for side in free:
+                self.kin.set_state(q0)
+                a = self.kin.hand_pose(side)
+                self.kin.set_state(q1)
+                b = self.kin.hand_pose(side)
+                target = b.copy()
+                target[:3, 3] = (a[:3, 3] + b[:3, 3]) / 2 + [back, 0.0, lift]
+                via, _, _, _ = self._solve(side, target, via, slack=np.pi, reach=0.05)
+            out.append(via)
+        home = mid.copy()
+        for side in free:
+            home[arm_slice(side)] = self.home[arm_slice(side)]
+        out.append(home)
+        return out
+
     # -- running -------------------------------------------------------------------------
     def run_motion(self, motion: Motion | str, repetitions: int = 1,
                    hold_in: str | None = None) -> Execution:
@@ -245,7 +270,7 @@ class Executor:
                 site = dst[side]
                 off = approach[site] if side == "left" else mirror(approach[site])
                 first: dict[str, Any] = {"name": f"{side}_to_{site}_approach",
-                                         side: {"site": site, "offset": off},
+                                         side: {"site": site, "offset": off, "slack_rad": 0.3},
                                          "hands": {side: 0.0}}
                 if side in src:
                     first["release"] = [side]
@@ -306,6 +331,9 @@ class Executor:
                 else:
                     continue
                 slack, reach = ROT_TOLERANCE, POS_TOLERANCE
+                if not isinstance(spec, dict) and "object" in d:
+                    # A held box may be allowed to tilt where the wrists cannot follow.
+                    slack = float(d["object"].get("slack_rad", slack))
                 if isinstance(spec, dict) and "site" not in spec:
                     slack, reach = GESTURE_ROT_TOLERANCE, GESTURE_POS_TOLERANCE
                 if isinstance(spec, dict):
@@ -315,7 +343,7 @@ class Executor:
                     raise UnreachableSubgoal(
                         name, step.name, f"the {side} hand misses its target by {pos:.3f} m "
                         f"and {rot:.2f} rad (target {np.round(target[:3, 3], 3).tolist()})")
-            if not grips or "object" in d:
+            if not grips:
                 obj_end = obj_target
             else:
                 obj_end = self._object_pose(q_new, grips, obj_now)
@@ -328,10 +356,13 @@ class Executor:
         def collision(q: np.ndarray, step: Any) -> str | None:
             grips, static = during[step.index]
             self.kin.set_object(self._object_pose(q, grips, static))
-            return self.kin.collision(q, bool(grips))
+            return self.kin.collision(q, set(grips))
+
+        def detour(step: Any, q0: np.ndarray, q1: np.ndarray) -> list[np.ndarray]:
+            return self._detours(q0, q1, set(during[step.index][0]))
 
         traj = plan_motion(name, steps, start.q, ik, collision, self.limits,
-                           dt=1.0 / float(self.kin.scene.render["fps"]))
+                           dt=1.0 / float(self.kin.scene.render["fps"]), detour=detour)
         objs = np.empty((len(traj.times), 4, 4))
         for i, q in enumerate(traj.positions):
             grips, static = during[traj.subgoal_index[i]]

@@ -187,7 +187,7 @@ class Kinematics:
         dr = Rotation.from_matrix(target[:3, :3] @ cur[:3, :3].T).as_rotvec()
         return float(np.linalg.norm(target[:3, 3] - cur[:3, 3]) + 0.1 * np.linalg.norm(dr))
 
-    def collision(self, q: np.ndarray, object_held: bool) -> str | None:
+    def collision(self, q: np.ndarray, object_held: bool | set[str]) -> str | None:
         """Return a description of the first self- or scene collision at q, else None."""
         self.set_state(q)
         c, body = self.client, self.robot.body
@@ -201,12 +201,18 @@ class Kinematics:
         for ct in p.getContactPoints(body, self.world.table, physicsClientId=c):
             if ct[8] < -0.002:
                 return f"{names[ct[3]]} hits the table"
+        holding = set(object_held) if isinstance(object_held, set) else set(
+            ARMS if object_held else ())
         for ct in p.getContactPoints(body, self.world.obj, physicsClientId=c):
-            # Hands touch the box on purpose; arms must not pass through it.
-            if ct[8] < -0.01 and not names[ct[3]].startswith("hand_") and not (
-                object_held and names[ct[3]].startswith("arm_") and names[ct[3]].endswith("7_link")
-            ):
-                return f"{names[ct[3]]} passes through the box"
+            link = names[ct[3]]
+            # A gripping palm follows the box only approximately between samples.
+            if any(link == f"arm_{side}_7_link" for side in holding):
+                continue
+            # Fingers touch the box on purpose, and the palm is merged into arm_*_7_link, so
+            # that link may press in slightly; the rest of the arm must stay clear.
+            allowed = 0.035 if link.endswith("_7_link") else 0.01
+            if ct[8] < -allowed and not link.startswith("hand_"):
+                return f"{link} passes through the box"
         if object_held:
             for ct in p.getContactPoints(self.world.obj, self.world.table, physicsClientId=c):
                 if ct[8] < -0.005:
