@@ -16,7 +16,9 @@ def _url(ctx_url: str | None) -> str:
 
 
 url_option = click.option(
-    "--database-url", default=None, help="SQLAlchemy URL (default: DATABASE_URL or instance SQLite)."
+    "--database-url",
+    default=None,
+    help="SQLAlchemy URL (default: DATABASE_URL or instance SQLite).",
 )
 
 
@@ -110,7 +112,13 @@ def study_create(
     properties: str, prompts: tuple[str, ...], base_url: str, database_url: str | None,
 ) -> None:
     """Create a study from a clip manifest and print its participant link."""
-    from study.studies import StudyError, StudySettings, consent_from_file, create_study, planned_n_warning
+    from study.studies import (
+        StudyError,
+        StudySettings,
+        consent_from_file,
+        create_study,
+        planned_n_warning,
+    )
 
     settings = StudySettings(
         kind=kind, slug=slug, manifest=manifest, title=title, planned_n=planned_n,

@@ -44,7 +44,7 @@ class ActionForm(FlaskForm):
 class StudyForm(FlaskForm):
     """Settings of a new study."""
 
-    kind = SelectField("Kind", choices=[(k, k.capitalize()) for k in KINDS])
+    kind = SelectField("Kind", choices=list(KINDS))
     slug = StringField("Slug (a-z, 0-9, -)", validators=[DataRequired(), Length(2, 64)])
     title = StringField("Title", validators=[Optional(), Length(max=200)])
     manifest = StringField("Clip manifest (path on the server)", validators=[DataRequired()])

@@ -119,7 +119,7 @@ def _clip(raw: Any, folder: Path, where: str) -> Clip:
         property=prop,
         element=element if kind == "rating" else None,
         repetitions=reps if kind == "rating" else None,
-        time_ratio=float(ratio) if kind == "recognition" else None,
+        time_ratio=float(ratio) if kind == "recognition" and ratio is not None else None,
         duration_s=float(duration) if duration is not None else None,
         path=_relative_file(folder, raw.get("path"), where, "path"),
         poster=_relative_file(folder, poster, where, "poster") if poster else None,

@@ -171,7 +171,8 @@ def _responses(ok: dict[str, tuple[str, dict[str, Any]]], *errors: int) -> dict[
         429: "Too many joins",
     }
     for code in errors:
-        out[str(code)] = {"description": names[code], **_json("Conflict" if code == 409 else "Error")}
+        schema = "Conflict" if code == 409 else "Error"
+        out[str(code)] = {"description": names[code], **_json(schema)}
     out["400"] = {"description": "Body is not valid JSON", **_json("Error")}
     return out
 
@@ -190,7 +191,7 @@ def openapi_document() -> dict[str, Any]:
         "type": "object",
         "required": ["state", "next_index", "trial_count", "completion_code"],
         "properties": {
-            "state": {"type": "string", "enum": ["consent", "demographics", "trials", "post", "done"]},
+            "state": {"type": "string", "enum": list(PARTICIPANT_STATES)},
             "next_index": {"type": "integer", "minimum": 0},
             "trial_count": {"type": "integer", "minimum": 1},
             "completion_code": {"type": ["string", "null"]},

@@ -128,7 +128,9 @@ def answer(session: Session, participant: Participant, index: int, body: dict[st
             raise ApiError(422, f"chosen must be one of: {', '.join(choices)}", field="chosen")
         plausible = body.get("plausible") or []
         if plausible and not study.plausible:
-            raise ApiError(422, "this study does not ask for plausible properties", field="plausible")
+            raise ApiError(
+                422, "this study does not ask for plausible properties", field="plausible"
+            )
         if any(p not in choices for p in plausible):
             raise ApiError(422, f"plausible must be among: {', '.join(choices)}", field="plausible")
     next_index = answered(session, participant)

@@ -97,7 +97,9 @@ def validate_settings(session: Session, s: StudySettings) -> dict[str, Any]:
             raise StudyError("properties", f"{prop!r} is not a property{hint}")
     prompts = [p.strip() for p in s.post_prompts if p.strip()] or list(DEFAULT_PROMPTS)
     if len(prompts) > MAX_PROMPTS:
-        raise StudyError("post_prompts", f"at most {MAX_PROMPTS} post-study prompts, not {len(prompts)}")
+        raise StudyError(
+            "post_prompts", f"at most {MAX_PROMPTS} post-study prompts, not {len(prompts)}"
+        )
     if any(len(p) > MAX_PROMPT_CHARS for p in prompts):
         raise StudyError("post_prompts", f"a prompt may have at most {MAX_PROMPT_CHARS} characters")
     try:

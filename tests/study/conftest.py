@@ -23,17 +23,28 @@ from study.design import PROPERTIES
 from study.studies import StudySettings, create_study
 
 RATING_CLIPS = [
-    ("hot", "fan", 1), ("hot", "fan", 2), ("hot", "touch and withdraw", 1),
-    ("cold", "rub", 1), ("cold", "rub", 2), ("heavy", "jitter while move", 1),
+    ("hot", "fan", 1),
+    ("hot", "fan", 2),
+    ("hot", "touch and withdraw", 1),
+    ("cold", "rub", 1),
+    ("cold", "rub", 2),
+    ("heavy", "jitter while move", 1),
 ]
 RECOGNITION_RATIOS = (1.0, 1.5, 2.0, 2.5, 3.0)
 
 
-def write_clip(path: Path, shade: int = 128, size: tuple[int, int] = (64, 36), frames: int = 10) -> None:
+def write_clip(
+    path: Path, shade: int = 128, size: tuple[int, int] = (64, 36), frames: int = 10
+) -> None:
     """Write a tiny H.264 clip of a moving bar."""
     writer = imageio_ffmpeg.write_frames(
-        str(path), size, fps=10, codec="libx264", pix_fmt_out="yuv420p",
-        macro_block_size=1, output_params=["-movflags", "+faststart"],
+        str(path),
+        size,
+        fps=10,
+        codec="libx264",
+        pix_fmt_out="yuv420p",
+        macro_block_size=1,
+        output_params=["-movflags", "+faststart"],
     )
     writer.send(None)
     for i in range(frames):
@@ -46,9 +57,21 @@ def write_clip(path: Path, shade: int = 128, size: tuple[int, int] = (64, 36), f
 def _entry(clip_id: str, kind: str, **fields: Any) -> dict[str, Any]:
     """Return one manifest clip record per docs/formats.md."""
     return {
-        "id": clip_id, "kind": kind, "property": None, "element": None, "repetitions": None,
-        "time_ratio": None, "plan": None, "duration_s": 1.0, "width": 64, "height": 36,
-        "fps": 10, "sha256": "0" * 64, "path": f"{clip_id}.mp4", "poster": None, **fields,
+        "id": clip_id,
+        "kind": kind,
+        "property": None,
+        "element": None,
+        "repetitions": None,
+        "time_ratio": None,
+        "plan": None,
+        "duration_s": 1.0,
+        "width": 64,
+        "height": 36,
+        "fps": 10,
+        "sha256": "0" * 64,
+        "path": f"{clip_id}.mp4",
+        "poster": None,
+        **fields,
     }
 
 
@@ -58,10 +81,17 @@ def write_manifest(folder: Path, clip_set: str, clips: list[dict[str, Any]], sou
     for clip in clips:
         (folder / clip["path"]).write_bytes(source.read_bytes())
     path = folder / "manifest.json"
-    path.write_text(json.dumps({
-        "schema_version": 1, "kind": "propcomm.clip-manifest", "set": clip_set,
-        "created": "2026-12-13T00:00:00Z", "clips": clips,
-    }))
+    path.write_text(
+        json.dumps(
+            {
+                "schema_version": 1,
+                "kind": "propcomm.clip-manifest",
+                "set": clip_set,
+                "created": "2026-12-13T00:00:00Z",
+                "clips": clips,
+            }
+        )
+    )
     return path
 
 
@@ -77,7 +107,9 @@ def clip_source(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def rating_manifest(tmp_path_factory: pytest.TempPathFactory, clip_source: Path) -> Path:
     """Return a rating-set manifest: 3 properties, 6 clips, one familiarisation clip."""
     clips = [
-        _entry(f"rating-{p}-{e.replace(' ', '_')}-r{r}", "rating", property=p, element=e, repetitions=r)
+        _entry(
+            f"rating-{p}-{e.replace(' ', '_')}-r{r}", "rating", property=p, element=e, repetitions=r
+        )
         for p, e, r in RATING_CLIPS
     ]
     clips.append(_entry("familiarisation-default", "familiarisation"))
@@ -89,7 +121,8 @@ def recognition_manifest(tmp_path_factory: pytest.TempPathFactory, clip_source: 
     """Return the full recognition grid: five time ratios by eight properties."""
     clips = [
         _entry(f"recognition-{p}-t{ratio}", "recognition", property=p, time_ratio=ratio)
-        for ratio in RECOGNITION_RATIOS for p in PROPERTIES
+        for ratio in RECOGNITION_RATIOS
+        for p in PROPERTIES
     ]
     return write_manifest(tmp_path_factory.mktemp("recognition"), "recognition", clips, clip_source)
 
@@ -99,7 +132,8 @@ def small_recognition_manifest(tmp_path_factory: pytest.TempPathFactory, clip_so
     """Return a 2-ratio by 2-property recognition grid for browser sessions."""
     clips = [
         _entry(f"recognition-{p}-t{ratio}", "recognition", property=p, time_ratio=ratio)
-        for ratio in (1.0, 3.0) for p in ("heavy", "light")
+        for ratio in (1.0, 3.0)
+        for p in ("heavy", "light")
     ]
     return write_manifest(tmp_path_factory.mktemp("recog-small"), "recognition", clips, clip_source)
 
@@ -127,7 +161,9 @@ def _postgres_server_db() -> Iterator[str | None]:
 def _truncate(url: str) -> None:
     """Empty every table so each test starts from a clean PostgreSQL database."""
     with session_factory(url)() as session, session.begin():
-        session.execute(text("TRUNCATE responses, participants, studies, users RESTART IDENTITY CASCADE"))
+        session.execute(
+            text("TRUNCATE responses, participants, studies, users RESTART IDENTITY CASCADE")
+        )
 
 
 @pytest.fixture
@@ -139,7 +175,9 @@ def sqlite_url(tmp_path: Path) -> Iterator[str]:
     dispose_engine(url)
 
 
-@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=[pytest.mark.slow, pytest.mark.postgres])])
+@pytest.fixture(
+    params=["sqlite", pytest.param("postgres", marks=[pytest.mark.slow, pytest.mark.postgres])]
+)
 def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
     """Return an empty migrated database on each backend (PostgreSQL when CI provides it)."""
     if request.param == "sqlite":
@@ -157,10 +195,15 @@ def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
 
 def make_app(url: str, **config: Any) -> Flask:
     """Build a test app over a database URL."""
-    return create_app({
-        "TESTING": True, "SECRET_KEY": "test-secret", "DATABASE_URL": url,
-        "JOIN_RATE_LIMIT": "100000 per minute", **config,
-    })
+    return create_app(
+        {
+            "TESTING": True,
+            "SECRET_KEY": "test-secret",
+            "DATABASE_URL": url,
+            "JOIN_RATE_LIMIT": "100000 per minute",
+            **config,
+        }
+    )
 
 
 @pytest.fixture
@@ -188,7 +231,9 @@ def make_study() -> Callable[..., str]:
     def make(url: str, kind: str, manifest: Path, slug: str | None = None, **settings: Any) -> str:
         slug = slug or f"{kind}-study"
         with session_factory(url)() as session, session.begin():
-            create_study(session, StudySettings(kind=kind, slug=slug, manifest=str(manifest), **settings))
+            create_study(
+                session, StudySettings(kind=kind, slug=slug, manifest=str(manifest), **settings)
+            )
         return slug
 
     return make

@@ -26,8 +26,12 @@ def join(client: FlaskClient, slug: str, **body: Any) -> dict[str, Any]:
 def start(client: FlaskClient, slug: str, **body: Any) -> str:
     """Join, consent and give demographics; return the token."""
     token = join(client, slug, **body)["token"]
-    assert client.post(f"{API}/participants/{token}/consent", json={"agree": True}).status_code == 200
-    r = client.post(f"{API}/participants/{token}/demographics", json={"age": 30, "gender": "female"})
+    assert (
+        client.post(f"{API}/participants/{token}/consent", json={"agree": True}).status_code == 200
+    )
+    r = client.post(
+        f"{API}/participants/{token}/demographics", json={"age": 30, "gender": "female"}
+    )
     assert r.status_code == 200 and r.get_json()["state"] == "trials"
     return token
 
@@ -35,7 +39,9 @@ def start(client: FlaskClient, slug: str, **body: Any) -> str:
 def answer_for(trial: dict[str, Any], rng: random.Random) -> dict[str, Any]:
     """Make up a valid answer with trial metrics."""
     body: dict[str, Any] = {
-        "rt_ms": rng.randint(200, 5000), "watched_fraction": 1.0, "replays": rng.randint(0, 2),
+        "rt_ms": rng.randint(200, 5000),
+        "watched_fraction": 1.0,
+        "replays": rng.randint(0, 2),
         "playback_errors": 0,
     }
     if trial["kind"] == "rating":
@@ -60,7 +66,9 @@ def walk(client: FlaskClient, slug: str, seed: int = 0, **join_body: Any) -> tup
         r = client.post(f"{API}/participants/{token}/trials/{trial['index']}", json=body)
         assert r.status_code == 201, r.get_json()
         given.append((trial, body))
-    r = client.post(f"{API}/participants/{token}/post", json={"comments": "fine", "answers": ["a", "b"]})
+    r = client.post(
+        f"{API}/participants/{token}/post", json={"comments": "fine", "answers": ["a", "b"]}
+    )
     assert r.status_code == 200
     return token, given
 
@@ -85,25 +93,45 @@ def test_rating_bot_session_stores_every_answer(client, db_url, new_study, ratin
     assert state["state"] == "done" and state["next_index"] == 6 and state["completion_code"]
     with session_factory(db_url)() as s:
         p = s.scalars(select(Participant)).one()
-        assert (p.external_id, p.recruiter_study_id, p.recruiter_session_id) == ("PID-1", "S1", "X1")
+        assert (p.external_id, p.recruiter_study_id, p.recruiter_session_id) == (
+            "PID-1",
+            "S1",
+            "X1",
+        )
         assert (p.age, p.gender, p.comments, p.post_answers) == (30, "female", "fine", ["a", "b"])
         expected = trial_list("rating", p.study.clips, p.row)
         assert [r.trial_index for r in p.responses] == list(range(6))
         for r, t, (served, body) in zip(p.responses, expected, given, strict=True):
             assert (r.clip_id, r.shown_property, r.element, r.repetitions) == (
-                t.clip_id, t.property, t.element, t.repetitions)
+                t.clip_id,
+                t.property,
+                t.element,
+                t.repetitions,
+            )
             assert served["clip_id"] == t.clip_id and served["property"] == t.property
             assert (r.rating, r.rt_ms, r.replays, r.watched_fraction) == (
-                body["rating"], body["rt_ms"], body["replays"], 1.0)
+                body["rating"],
+                body["rt_ms"],
+                body["replays"],
+                1.0,
+            )
             assert r.chosen is None and r.served_at is not None and r.answered_at >= r.served_at
         assert p.trials_completed_at is not None and p.finished_at is not None
 
 
-def test_recognition_bot_sessions_store_every_answer(client, db_url, new_study, recognition_manifest):
+def test_recognition_bot_sessions_store_every_answer(
+    client, db_url, new_study, recognition_manifest
+):
     slug = new_study("recognition", recognition_manifest, plausible=True)
     info = client.get(f"{API}/studies/{slug}").get_json()
-    assert info == {"slug": slug, "kind": "recognition", "title": info["title"], "state": "open",
-                    "trial_count": 40, "rows": 40}
+    assert info == {
+        "slug": slug,
+        "kind": "recognition",
+        "title": info["title"],
+        "state": "open",
+        "trial_count": 40,
+        "rows": 40,
+    }
     runs = [walk(client, slug, seed=i) for i in range(3)]
     with session_factory(db_url)() as s:
         people = list(s.scalars(select(Participant).order_by(Participant.id)))
@@ -112,9 +140,17 @@ def test_recognition_bot_sessions_store_every_answer(client, db_url, new_study, 
             expected = trial_list("recognition", p.study.clips, p.row)
             assert len(p.responses) == 40
             for r, t, (served, body) in zip(p.responses, expected, given, strict=True):
-                assert (r.clip_id, r.shown_property, r.time_ratio) == (t.clip_id, t.property, t.time_ratio)
+                assert (r.clip_id, r.shown_property, r.time_ratio) == (
+                    t.clip_id,
+                    t.property,
+                    t.time_ratio,
+                )
                 assert served["choices"] == list(PROPERTIES) and "property" not in served
-                assert (r.chosen, r.plausible, r.rt_ms) == (body["chosen"], body["plausible"], body["rt_ms"])
+                assert (r.chosen, r.plausible, r.rt_ms) == (
+                    body["chosen"],
+                    body["plausible"],
+                    body["rt_ms"],
+                )
                 assert r.rating is None
 
 
@@ -154,8 +190,11 @@ def test_least_filled_row_and_expired_lease_returns_row(client, db_url, new_stud
     assert rows == [0, 1, 2, 3, 4, 5, 0]  # 3 properties -> Williams 6 rows
     with session_factory(db_url)() as s, s.begin():
         # The participant in row 3 walked away an hour ago.
-        s.execute(update(Participant).where(Participant.row == 3)
-                  .values(lease_expires_at=utcnow() - timedelta(hours=1)))
+        s.execute(
+            update(Participant)
+            .where(Participant.row == 3)
+            .values(lease_expires_at=utcnow() - timedelta(hours=1))
+        )
     assert join(client, slug)["row"] == 3
     assert join(client, slug)["row"] == 1
 
@@ -251,8 +290,14 @@ def test_transport_errors_are_json_and_store_nothing(client, db_url, new_study, 
     assert r.status_code == 404 and r.get_json()["error"] == "unknown participant token"
     assert client.get(f"{API}/participants/nope").status_code == 404
     assert client.post(f"{API}/studies/nope/participants", json={}).status_code == 404
-    assert client.post(f"{API}/studies/{slug}/participants", json={"external_id": ""}).status_code == 422
-    assert client.post(f"{API}/studies/{slug}/participants", json={"bad": 1}).get_json()["field"] == "bad"
+    assert (
+        client.post(f"{API}/studies/{slug}/participants", json={"external_id": ""}).status_code
+        == 422
+    )
+    assert (
+        client.post(f"{API}/studies/{slug}/participants", json={"bad": 1}).get_json()["field"]
+        == "bad"
+    )
     assert stored(db_url) == before
 
 
@@ -262,7 +307,9 @@ def test_steps_out_of_order_are_refused(client, db_url, new_study, rating_manife
     base = f"{API}/participants/{token}"
     assert client.get(f"{base}/trials/next").status_code == 409
     assert client.post(f"{base}/trials/0", json={"rating": 1}).get_json()["expected_index"] == 0
-    assert client.post(f"{base}/demographics", json={"age": 30, "gender": "male"}).status_code == 409
+    assert (
+        client.post(f"{base}/demographics", json={"age": 30, "gender": "male"}).status_code == 409
+    )
     assert stored(db_url)[1] == 0
     assert client.get(base).get_json()["state"] == "consent"
 
@@ -290,7 +337,9 @@ def test_recognition_value_checks(client, db_url, new_study, small_recognition_m
     assert client.post(url, json={"chosen": "light"}).get_json()["expected_index"] == 1
 
 
-def test_closed_study_refuses_new_but_lets_returning_finish(client, db_url, new_study, rating_manifest):
+def test_closed_study_refuses_new_but_lets_returning_finish(
+    client, db_url, new_study, rating_manifest
+):
     slug = new_study("rating", rating_manifest)
     token = start(client, slug, external_id="back")
     with session_factory(db_url)() as s, s.begin():
@@ -298,14 +347,18 @@ def test_closed_study_refuses_new_but_lets_returning_finish(client, db_url, new_
     r = client.post(f"{API}/studies/{slug}/participants", json={})
     assert r.status_code == 403 and "not open" in r.get_json()["error"]
     assert join(client, slug, external_id="back")["token"] == token
-    assert client.post(f"{API}/participants/{token}/trials/0", json={"rating": 1}).status_code == 201
+    assert (
+        client.post(f"{API}/participants/{token}/trials/0", json={"rating": 1}).status_code == 201
+    )
     assert stored(db_url)[0] == 1
 
 
 def test_join_is_rate_limited(db_url, app_for, new_study, rating_manifest):
     slug = new_study("rating", rating_manifest)
     client = app_for(db_url, JOIN_RATE_LIMIT="3 per minute").test_client()
-    codes = [client.post(f"{API}/studies/{slug}/participants", json={}).status_code for _ in range(5)]
+    codes = [
+        client.post(f"{API}/studies/{slug}/participants", json={}).status_code for _ in range(5)
+    ]
     assert codes == [201, 201, 201, 429, 429]
     r = client.post(f"{API}/studies/{slug}/participants", json={})
     assert r.get_json()["error"].startswith("too many requests")
@@ -349,8 +402,10 @@ def test_openapi_describes_every_participant_endpoint(client):
     assert doc["openapi"].startswith("3.1")
     ops = {(path, method) for path, item in doc["paths"].items() for method in item}
     assert ops == {
-        ("/api/v1/studies/{slug}", "get"), ("/api/v1/studies/{slug}/participants", "post"),
-        ("/api/v1/participants/{token}", "get"), ("/api/v1/participants/{token}/consent", "post"),
+        ("/api/v1/studies/{slug}", "get"),
+        ("/api/v1/studies/{slug}/participants", "post"),
+        ("/api/v1/participants/{token}", "get"),
+        ("/api/v1/participants/{token}/consent", "post"),
         ("/api/v1/participants/{token}/demographics", "post"),
         ("/api/v1/participants/{token}/trials/next", "get"),
         ("/api/v1/participants/{token}/trials/{index}", "post"),
@@ -359,7 +414,11 @@ def test_openapi_describes_every_participant_endpoint(client):
     schemas = doc["components"]["schemas"]
     for name in ["Join", "Consent", "Demographics", "RatingAnswer", "RecognitionAnswer", "Post"]:
         assert schemas[name]["additionalProperties"] is False, name
-    assert schemas["RatingAnswer"]["properties"]["rating"] == {"type": "integer", "minimum": -3, "maximum": 3}
+    assert schemas["RatingAnswer"]["properties"]["rating"] == {
+        "type": "integer",
+        "minimum": -3,
+        "maximum": 3,
+    }
     assert schemas["RecognitionAnswer"]["properties"]["chosen"]["enum"] == list(PROPERTIES)
     for path, item in doc["paths"].items():
         for method, op in item.items():

@@ -31,8 +31,12 @@ FPS, FRAMES = 8, 8  # one-second clips
 VIEWPORT = {"width": 1280, "height": 800}
 EMAIL, PASSWORD = "lab@example.org", "correct horse battery"
 RATING_CLIPS = [
-    ("hot", "fan", 1), ("hot", "fan", 2), ("cold", "rub", 1),
-    ("cold", "rub", 2), ("heavy", "jitter while move", 1), ("heavy", "hold stiffly", 1),
+    ("hot", "fan", 1),
+    ("hot", "fan", 2),
+    ("cold", "rub", 1),
+    ("cold", "rub", 2),
+    ("heavy", "jitter while move", 1),
+    ("heavy", "hold stiffly", 1),
 ]
 # Records, before trial.js reacts, whether the answer was still locked when a clip ended.
 ENDED_PROBE = """
@@ -75,8 +79,13 @@ def scene_clip(path: Path, seed: int) -> None:
     rng = np.random.default_rng(seed)
     tint = rng.integers(0, 40, size=3)
     writer = imageio_ffmpeg.write_frames(
-        str(path), SIZE, fps=FPS, codec="libx264", pix_fmt_out="yuv420p",
-        macro_block_size=1, output_params=["-movflags", "+faststart"],
+        str(path),
+        SIZE,
+        fps=FPS,
+        codec="libx264",
+        pix_fmt_out="yuv420p",
+        macro_block_size=1,
+        output_params=["-movflags", "+faststart"],
     )
     writer.send(None)
     for i in range(FRAMES):
@@ -104,20 +113,38 @@ def write_manifest(folder: Path, clip_set: str, clips: list[dict[str, Any]], cli
     for record in clips:
         shutil.copyfile(clip, folder / record["path"])
     path = folder / "manifest.json"
-    path.write_text(json.dumps({
-        "schema_version": 1, "kind": "propcomm.clip-manifest", "set": clip_set,
-        "created": "2026-12-13T00:00:00Z", "clips": clips,
-    }))
+    path.write_text(
+        json.dumps(
+            {
+                "schema_version": 1,
+                "kind": "propcomm.clip-manifest",
+                "set": clip_set,
+                "created": "2026-12-13T00:00:00Z",
+                "clips": clips,
+            }
+        )
+    )
     return path
 
 
 def entry(clip_id: str, kind: str, **fields: Any) -> dict[str, Any]:
     """Return one manifest record per docs/formats.md."""
     return {
-        "id": clip_id, "kind": kind, "property": None, "element": None, "repetitions": None,
-        "time_ratio": None, "plan": None, "duration_s": FRAMES / FPS, "width": SIZE[0],
-        "height": SIZE[1], "fps": FPS, "sha256": "0" * 64, "path": f"{clip_id}.mp4",
-        "poster": None, **fields,
+        "id": clip_id,
+        "kind": kind,
+        "property": None,
+        "element": None,
+        "repetitions": None,
+        "time_ratio": None,
+        "plan": None,
+        "duration_s": FRAMES / FPS,
+        "width": SIZE[0],
+        "height": SIZE[1],
+        "fps": FPS,
+        "sha256": "0" * 64,
+        "path": f"{clip_id}.mp4",
+        "poster": None,
+        **fields,
     }
 
 
@@ -133,8 +160,9 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def rating_set(tmp_path_factory: pytest.TempPathFactory, scene: Path) -> Path:
     """Return a rating manifest of six clips over three properties, plus familiarisation."""
     clips = [
-        entry(f"rating-{p}-{e.replace(' ', '_')}-r{r}", "rating", property=p, element=e,
-              repetitions=r)
+        entry(
+            f"rating-{p}-{e.replace(' ', '_')}-r{r}", "rating", property=p, element=e, repetitions=r
+        )
         for p, e, r in RATING_CLIPS
     ]
     clips.append(entry("familiarisation-default", "familiarisation"))
@@ -146,7 +174,8 @@ def recognition_set(tmp_path_factory: pytest.TempPathFactory, scene: Path) -> Pa
     """Return a two-ratio by two-property recognition manifest."""
     clips = [
         entry(f"recognition-{p}-t{ratio}", "recognition", property=p, time_ratio=ratio)
-        for ratio in (1.0, 3.0) for p in ("heavy", "light")
+        for ratio in (1.0, 3.0)
+        for p in ("heavy", "light")
     ]
     clips.append(entry("familiarisation-default", "familiarisation"))
     return write_manifest(tmp_path_factory.mktemp("b-recog"), "recognition", clips, scene)
@@ -188,10 +217,17 @@ def page_for(browser: Any) -> Iterator[Any]:
 
 def serve(live_server: Any, url: str, **config: Any) -> Any:
     """Start a live server over a database, polling progress quickly."""
-    return live_server(create_app({
-        "SECRET_KEY": "browser-test", "DATABASE_URL": url, "PROGRESS_POLL_MS": 300,
-        "JOIN_RATE_LIMIT": "1000 per minute", **config,
-    }))
+    return live_server(
+        create_app(
+            {
+                "SECRET_KEY": "browser-test",
+                "DATABASE_URL": url,
+                "PROGRESS_POLL_MS": 300,
+                "JOIN_RATE_LIMIT": "1000 per minute",
+                **config,
+            }
+        )
+    )
 
 
 @pytest.fixture
@@ -261,8 +297,14 @@ def post_questions(page: Any) -> str:
 
 def test_rating_session_in_chromium(served, sqlite_url, page_for, rating_set):
     slug = "rate"
-    new_study(sqlite_url, "rating", rating_set, slug, consent_text="We record ratings only.",
-              completion_url=f"{served.url}/healthz?cc={{code}}")
+    new_study(
+        sqlite_url,
+        "rating",
+        rating_set,
+        slug,
+        consent_text="We record ratings only.",
+        completion_url=f"{served.url}/healthz?cc={{code}}",
+    )
     page = page_for()
     page.goto(f"{served.url}/s/{slug}?PROLIFIC_PID=pp-1&STUDY_ID=st-1&SESSION_ID=se-1")
     page.click("#start")
@@ -278,11 +320,13 @@ def test_rating_session_in_chromium(served, sqlite_url, page_for, rating_set):
         assert page.locator("#rating-set input[type=radio]").count() == 7
         anchors = page.locator("#rating-set .anchor").all_inner_texts()
         assert [a for a in anchors if a] == [
-            "hindered recognition", "neutral", "helped recognition"]
+            "hindered recognition",
+            "neutral",
+            "helped recognition",
+        ]
         if index == 1:  # watch this one twice
             page.click("#replay")
-            page.wait_for_function(
-                "() => window.__ended.filter(e => e.id === 'clip').length >= 3")
+            page.wait_for_function("() => window.__ended.filter(e => e.id === 'clip').length >= 3")
         given[index] = index % 7 - 3 if index != 2 else 2
         page.check(f"#rating-set input[value='{given[index]}']")
         if index == 2:
@@ -296,9 +340,16 @@ def test_rating_session_in_chromium(served, sqlite_url, page_for, rating_set):
     page.wait_for_url(f"**/healthz?cc={code}", timeout=15000)  # the recruiter redirect
     [person] = participant_rows(sqlite_url)
     assert (person.external_id, person.recruiter_study_id, person.recruiter_session_id) == (
-        "pp-1", "st-1", "se-1")
+        "pp-1",
+        "st-1",
+        "se-1",
+    )
     assert (person.age, person.gender, person.state, person.completion_code) == (
-        34, "female", "done", code)
+        34,
+        "female",
+        "done",
+        code,
+    )
     assert person.comments == "smooth motions" and person.post_answers == ["answer 0", "answer 1"]
     assert [r.trial_index for r in person.responses] == list(range(len(RATING_CLIPS)))
     clip_urls = {c["id"]: f"/clips/{slug}/{c['id']}" for c in person.study.clips}
@@ -401,7 +452,8 @@ def test_experimenter_creates_monitors_and_exports(live_server, sqlite_url, page
     assert page.locator("#participant-link").inner_text() == f"{public}/s/pilot"
     assert page.locator("#prolific-link").inner_text() == (
         f"{public}/s/pilot?PROLIFIC_PID={{{{%PROLIFIC_PID%}}}}&STUDY_ID={{{{%STUDY_ID%}}}}"
-        "&SESSION_ID={{%SESSION_ID%}}")
+        "&SESSION_ID={{%SESSION_ID%}}"
+    )
     page.click("#toggle-state")  # close ...
     page.wait_for_selector(".badge-closed")
     page.click("#toggle-state")  # ... and open again
@@ -410,8 +462,10 @@ def test_experimenter_creates_monitors_and_exports(live_server, sqlite_url, page
     api = page.context.request
     tokens = []
     for answers in (6, 3, 1, 0):
-        reply = api.post(f"{served.url}/api/v1/studies/pilot/participants",
-                         data={"external_id": f"prolific-{answers:02d}"})
+        reply = api.post(
+            f"{served.url}/api/v1/studies/pilot/participants",
+            data={"external_id": f"prolific-{answers:02d}"},
+        )
         token = reply.json()["token"]
         tokens.append(token)
         base = f"{served.url}/api/v1/participants/{token}"
@@ -423,8 +477,7 @@ def test_experimenter_creates_monitors_and_exports(live_server, sqlite_url, page
         if answers == 6:
             assert api.post(f"{base}/post", data={"comments": "ok"}).ok
     with session_factory(sqlite_url)() as s, s.begin():
-        s.execute(update(Participant).where(Participant.row == 2)
-                  .values(lease_expires_at=utcnow()))
+        s.execute(update(Participant).where(Participant.row == 2).values(lease_expires_at=utcnow()))
     # The page polls: the table updates without a reload.
     page.wait_for_function(
         "() => [...document.querySelectorAll('#progress-total th')]"
@@ -433,9 +486,13 @@ def test_experimenter_creates_monitors_and_exports(live_server, sqlite_url, page
     rows = page.eval_on_selector_all(
         "#progress-rows tr", "trs => trs.map(tr => [...tr.cells].map(c => c.textContent))"
     )
-    assert rows[:5] == [["0", "1", "1", "0", "0"], ["1", "1", "0", "1", "0"],
-                        ["2", "1", "0", "0", "1"], ["3", "1", "0", "1", "0"],
-                        ["4", "0", "0", "0", "0"]]
+    assert rows[:5] == [
+        ["0", "1", "1", "0", "0"],
+        ["1", "1", "0", "1", "0"],
+        ["2", "1", "0", "0", "1"],
+        ["3", "1", "0", "1", "0"],
+        ["4", "0", "0", "0", "0"],
+    ]
     page.reload()
     screenshot(page, "dashboard-study", readme="screenshot-dashboard.png")
 
@@ -447,16 +504,33 @@ def test_experimenter_creates_monitors_and_exports(live_server, sqlite_url, page
         page.click("text=all (zip)")
     archive = zipfile.ZipFile(Path(info.value.path()))
     assert sorted(archive.namelist()) == [
-        "codebook.csv", "participants.csv", "ratings.csv", "recognition.csv"]
+        "codebook.csv",
+        "participants.csv",
+        "ratings.csv",
+        "recognition.csv",
+    ]
     ratings = list(csv.DictReader(io.StringIO(archive.read("ratings.csv").decode())))
     assert list(ratings[0])[:11] == [
-        "participant", "property", "element", "repetitions", "rating", "trial_index", "rt_ms",
-        "watched_fraction", "replays", "clip_id", "answered_at"]
-    assert len(ratings) == 10 and {r["participant"] for r in ratings} == {
-        "P0001", "P0002", "P0003"}
+        "participant",
+        "property",
+        "element",
+        "repetitions",
+        "rating",
+        "trial_index",
+        "rt_ms",
+        "watched_fraction",
+        "replays",
+        "clip_id",
+        "answered_at",
+    ]
+    assert len(ratings) == 10 and {r["participant"] for r in ratings} == {"P0001", "P0002", "P0003"}
     people = list(csv.DictReader(io.StringIO(archive.read("participants.csv").decode())))
     assert [p["state"] for p in people] == ["done", "trials", "trials", "trials"]
     assert [p["answers"] for p in people] == ["6", "3", "1", "0"]
     assert [p["external_id"] for p in people] == [
-        "prolific-06", "prolific-03", "prolific-01", "prolific-00"]
+        "prolific-06",
+        "prolific-03",
+        "prolific-01",
+        "prolific-00",
+    ]
     assert page.errors == []

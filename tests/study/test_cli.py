@@ -37,11 +37,29 @@ def test_user_create_reads_the_password_from_stdin(sqlite_url):
 def test_study_create_with_consent_file_prompts_and_warning(sqlite_url, rating_manifest, tmp_path):
     consent = tmp_path / "consent.txt"
     consent.write_text("First paragraph.\n\nSecond paragraph.\n", encoding="utf-8")
-    r = run(study_group, [
-        "create", "--kind", "rating", "--slug", "pilot", "--clips", str(rating_manifest),
-        "--planned-n", "10", "--consent-file", str(consent), "--prompt", "What helped?",
-        "--prompt", "What confused you?", "--base-url", "https://lab.example/",
-    ], sqlite_url)
+    r = run(
+        study_group,
+        [
+            "create",
+            "--kind",
+            "rating",
+            "--slug",
+            "pilot",
+            "--clips",
+            str(rating_manifest),
+            "--planned-n",
+            "10",
+            "--consent-file",
+            str(consent),
+            "--prompt",
+            "What helped?",
+            "--prompt",
+            "What confused you?",
+            "--base-url",
+            "https://lab.example/",
+        ],
+        sqlite_url,
+    )
     assert r.exit_code == 0, r.output
     assert "6 trials, 6 design rows" in r.output and "https://lab.example/s/pilot" in r.output
     assert "planned N (10) is not a multiple" in r.output
@@ -49,7 +67,9 @@ def test_study_create_with_consent_file_prompts_and_warning(sqlite_url, rating_m
         study = s.scalars(select(Study)).one()
         assert study.consent_text == "First paragraph.\n\nSecond paragraph."
         assert study.post_prompts == ["What helped?", "What confused you?"]
-    assert run(study_group, ["close", "pilot"], sqlite_url).output.strip() == "study 'pilot' is closed"
+    assert (
+        run(study_group, ["close", "pilot"], sqlite_url).output.strip() == "study 'pilot' is closed"
+    )
     listing = run(study_group, ["list"], sqlite_url).output
     assert listing.startswith("pilot\trating\tclosed\t0 joined\t0 completed\t6 rows")
 
@@ -61,8 +81,10 @@ def test_study_create_errors_name_the_setting_and_store_nothing(sqlite_url, rati
         (["--kind", "rating", "--properties", "hot,smely"], "did you mean 'smelly'?"),
         (["--kind", "recognition"], "no recognition clips"),
         (["--kind", "rating", "--lease-minutes", "0"], "lease_minutes"),
-        (["--kind", "rating", *[a for i in range(11) for a in ("--prompt", f"q{i}")]],
-         "at most 10 post-study prompts"),
+        (
+            ["--kind", "rating", *[a for i in range(11) for a in ("--prompt", f"q{i}")]],
+            "at most 10 post-study prompts",
+        ),
     ]
     for extra, message in cases:
         r = run(study_group, [*base, *extra], sqlite_url)
@@ -72,13 +94,20 @@ def test_study_create_errors_name_the_setting_and_store_nothing(sqlite_url, rati
 
 
 def test_study_export_writes_the_four_tables(sqlite_url, rating_manifest, tmp_path):
-    run(study_group, ["create", "--kind", "rating", "--slug", "exp", "--clips",
-                      str(rating_manifest)], sqlite_url)
+    run(
+        study_group,
+        ["create", "--kind", "rating", "--slug", "exp", "--clips", str(rating_manifest)],
+        sqlite_url,
+    )
     out = tmp_path / "out"
     r = run(study_group, ["export", "--slug", "exp", "--out", str(out)], sqlite_url)
     assert r.exit_code == 0, r.output
     assert sorted(p.name for p in out.iterdir()) == [
-        "codebook.csv", "participants.csv", "ratings.csv", "recognition.csv"]
+        "codebook.csv",
+        "participants.csv",
+        "ratings.csv",
+        "recognition.csv",
+    ]
     with (out / "codebook.csv").open() as fh:
         documented = {(row["file"], row["column"]) for row in csv.DictReader(fh)}
     for name in ("ratings.csv", "recognition.csv", "participants.csv"):

@@ -26,7 +26,8 @@ def csrf(client: FlaskClient, path: str) -> str:
     """Return the CSRF token of the form on a page."""
     html = client.get(path).get_data(as_text=True)
     match = re.search(r'name="csrf_token" type="hidden" value="([^"]+)"', html) or re.search(
-        r'name="csrf_token" value="([^"]+)"', html)
+        r'name="csrf_token" value="([^"]+)"', html
+    )
     assert match, html[:500]
     return match.group(1)
 
@@ -46,7 +47,9 @@ def anon(url: str, app_for) -> FlaskClient:
 @pytest.fixture
 def lab(anon: FlaskClient) -> FlaskClient:
     token = csrf(anon, "/dashboard/login")
-    r = anon.post("/dashboard/login", data={"email": EMAIL, "password": PASSWORD, "csrf_token": token})
+    r = anon.post(
+        "/dashboard/login", data={"email": EMAIL, "password": PASSWORD, "csrf_token": token}
+    )
     assert r.status_code == 302 and r.headers["Location"].endswith("/dashboard/")
     return anon
 
@@ -62,23 +65,39 @@ def walk(client: FlaskClient, slug: str, answers: int, finish: bool = False) -> 
     client.post(f"{API}/participants/{token}/consent", json={"agree": True})
     client.post(f"{API}/participants/{token}/demographics", json={"age": 40, "gender": "male"})
     for i in range(answers):
-        assert client.post(f"{API}/participants/{token}/trials/{i}", json={"rating": i % 3}).status_code == 201
+        assert (
+            client.post(
+                f"{API}/participants/{token}/trials/{i}", json={"rating": i % 3}
+            ).status_code
+            == 201
+        )
     if finish:
-        assert client.post(f"{API}/participants/{token}/post", json={"comments": "ok"}).status_code == 200
+        assert (
+            client.post(f"{API}/participants/{token}/post", json={"comments": "ok"}).status_code
+            == 200
+        )
     return token
 
 
 def test_experimenter_routes_refuse_anonymous(url, anon, make_study, rating_manifest):
     slug = make_study(url, "rating", rating_manifest)
     walk(anon, slug, 1)
-    for path in ["/dashboard/", "/dashboard/studies/new", f"/dashboard/studies/{slug}",
-                 f"/dashboard/studies/{slug}/participants/1",
-                 f"/dashboard/studies/{slug}/export/ratings.csv", f"/dashboard/studies/{slug}/export.zip",
-                 f"/dashboard/studies/{slug}/progress.json"]:
+    for path in [
+        "/dashboard/",
+        "/dashboard/studies/new",
+        f"/dashboard/studies/{slug}",
+        f"/dashboard/studies/{slug}/participants/1",
+        f"/dashboard/studies/{slug}/export/ratings.csv",
+        f"/dashboard/studies/{slug}/export.zip",
+        f"/dashboard/studies/{slug}/progress.json",
+    ]:
         r = anon.get(path)
         assert r.status_code == 302 and "/dashboard/login" in r.headers["Location"], path
         assert b"rating-hot" not in r.data and b"<table" not in r.data
-    for path in [f"/dashboard/studies/{slug}/close", f"/dashboard/studies/{slug}/participants/1/delete"]:
+    for path in [
+        f"/dashboard/studies/{slug}/close",
+        f"/dashboard/studies/{slug}/participants/1/delete",
+    ]:
         r = anon.post(path, data={"csrf_token": csrf(anon, "/dashboard/login")})
         assert r.status_code == 302 and "/dashboard/login" in r.headers["Location"], path
     assert count(url, Participant) == 1 and count(url, Response) == 1
@@ -88,7 +107,9 @@ def test_experimenter_routes_refuse_anonymous(url, anon, make_study, rating_mani
 
 def test_wrong_password_and_missing_csrf_are_refused(url, anon):
     token = csrf(anon, "/dashboard/login")
-    r = anon.post("/dashboard/login", data={"email": EMAIL, "password": "wrong", "csrf_token": token})
+    r = anon.post(
+        "/dashboard/login", data={"email": EMAIL, "password": "wrong", "csrf_token": token}
+    )
     assert r.status_code == 200 and b"Wrong email or password" in r.data
     assert anon.get("/dashboard/").status_code == 302
     r = anon.post("/dashboard/login", data={"email": EMAIL, "password": PASSWORD})
@@ -96,10 +117,17 @@ def test_wrong_password_and_missing_csrf_are_refused(url, anon):
 
 
 def test_create_study_by_form(url, lab, rating_manifest):
-    form = {"kind": "rating", "slug": "hot-cold", "title": "Pilot", "manifest": str(rating_manifest),
-            "planned_n": "20", "lease_minutes": "30", "completion_url": "https://app.prolific.com/submissions/complete?cc=ABC",
-            "consent_text": "Please agree.",
-            "post_prompts": "What did you notice?\n\n  Anything unclear?  \n"}
+    form = {
+        "kind": "rating",
+        "slug": "hot-cold",
+        "title": "Pilot",
+        "manifest": str(rating_manifest),
+        "planned_n": "20",
+        "lease_minutes": "30",
+        "completion_url": "https://app.prolific.com/submissions/complete?cc=ABC",
+        "consent_text": "Please agree.",
+        "post_prompts": "What did you notice?\n\n  Anything unclear?  \n",
+    }
     r = lab.post("/dashboard/studies/new", data=form)  # no CSRF token
     assert r.status_code == 400 and count(url, Study) == 0
     form["csrf_token"] = csrf(lab, "/dashboard/studies/new")
@@ -111,24 +139,38 @@ def test_create_study_by_form(url, lab, rating_manifest):
     assert "planned N (20) is not a multiple of the design&#39;s 6 rows" in page
     with session_factory(url)() as s:
         study = s.scalars(select(Study)).one()
-        assert (study.title, study.planned_n, study.lease_minutes, study.rows, study.trial_count) == (
-            "Pilot", 20, 30, 6, 6)
+        assert (
+            study.title,
+            study.planned_n,
+            study.lease_minutes,
+            study.rows,
+            study.trial_count,
+        ) == ("Pilot", 20, 30, 6, 6)
         assert study.consent_text == "Please agree." and study.completion_url.endswith("cc=ABC")
         assert [c["id"] for c in study.familiarisation] == ["familiarisation-default"]
         assert study.post_prompts == ["What did you notice?", "Anything unclear?"]
 
 
-@pytest.mark.parametrize(("change", "message"), [
-    ({"manifest": "/no/such/manifest.json"}, "no such clip manifest"),
-    ({"slug": "Bad Slug"}, "must be 2-64 of a-z"),
-    ({"kind": "ratings"}, "Not a valid choice"),
-    ({"kind": "recognition"}, "no recognition clips"),
-    ({"completion_url": "javascript:alert(1)"}, "Invalid URL"),
-    ({"post_prompts": "\n".join(f"question {i}?" for i in range(11))}, "at most 10 post-study"),
-])
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"manifest": "/no/such/manifest.json"}, "no such clip manifest"),
+        ({"slug": "Bad Slug"}, "must be 2-64 of a-z"),
+        ({"kind": "ratings"}, "Not a valid choice"),
+        ({"kind": "recognition"}, "no recognition clips"),
+        ({"completion_url": "javascript:alert(1)"}, "Invalid URL"),
+        ({"post_prompts": "\n".join(f"question {i}?" for i in range(11))}, "at most 10 post-study"),
+    ],
+)
 def test_create_study_errors_store_nothing(url, lab, rating_manifest, change, message):
-    form = {"kind": "rating", "slug": "s1", "manifest": str(rating_manifest), "lease_minutes": "60",
-            "csrf_token": csrf(lab, "/dashboard/studies/new"), **change}
+    form = {
+        "kind": "rating",
+        "slug": "s1",
+        "manifest": str(rating_manifest),
+        "lease_minutes": "60",
+        "csrf_token": csrf(lab, "/dashboard/studies/new"),
+        **change,
+    }
     r = lab.post("/dashboard/studies/new", data=form)
     assert r.status_code == 200 and message in r.get_data(as_text=True)
     assert count(url, Study) == 0
@@ -140,13 +182,22 @@ def test_progress_answers_delete_and_state(url, lab, make_study, rating_manifest
     walk(lab, slug, 2)  # row 1: active
     walk(lab, slug, 1)  # row 2: will be abandoned
     with session_factory(url)() as s, s.begin():
-        s.execute(update(Participant).where(Participant.row == 2)
-                  .values(lease_expires_at=utcnow() - timedelta(minutes=1)))
+        s.execute(
+            update(Participant)
+            .where(Participant.row == 2)
+            .values(lease_expires_at=utcnow() - timedelta(minutes=1))
+        )
     page = lab.get(f"/dashboard/studies/{slug}").get_data(as_text=True)
     assert "not a multiple" not in page
-    rows = re.findall(r"<tr><td>(\d)</td><td>(\d)</td><td>(\d)</td><td>(\d)</td><td>(\d)</td></tr>", page)
-    assert rows[:4] == [("0", "1", "1", "0", "0"), ("1", "1", "0", "1", "0"),
-                        ("2", "1", "0", "0", "1"), ("3", "0", "0", "0", "0")]
+    rows = re.findall(
+        r"<tr><td>(\d)</td><td>(\d)</td><td>(\d)</td><td>(\d)</td><td>(\d)</td></tr>", page
+    )
+    assert rows[:4] == [
+        ("0", "1", "1", "0", "0"),
+        ("1", "1", "0", "1", "0"),
+        ("2", "1", "0", "0", "1"),
+        ("3", "0", "0", "0", "0"),
+    ]
     assert "(abandoned)" in page
     live = lab.get(f"/dashboard/studies/{slug}/progress.json").get_json()
     assert live["state"] == "open" and live["rows"][:3] == [
@@ -179,18 +230,38 @@ def test_csv_and_zip_export(url, lab, make_study, rating_manifest):
     assert r.status_code == 200 and r.mimetype == "text/csv"
     table = list(csv.DictReader(io.StringIO(r.get_data(as_text=True))))
     assert list(table[0]) == [
-        "participant", "property", "element", "repetitions", "rating", "trial_index", "rt_ms",
-        "watched_fraction", "replays", "clip_id", "answered_at", "playback_errors", "served_at",
+        "participant",
+        "property",
+        "element",
+        "repetitions",
+        "rating",
+        "trial_index",
+        "rt_ms",
+        "watched_fraction",
+        "replays",
+        "clip_id",
+        "answered_at",
+        "playback_errors",
+        "served_at",
     ]
     # This walk never fetched trials/next, so no trial has a served time.
-    assert {row["playback_errors"] for row in table} == {"0"} and {r["served_at"] for r in table} == {""}
+    assert {row["playback_errors"] for row in table} == {"0"} and {
+        r["served_at"] for r in table
+    } == {""}
     assert [int(row["rating"]) for row in table] == [0, 1, 2, 0, 1, 2]
     archive = zipfile.ZipFile(io.BytesIO(lab.get(f"/dashboard/studies/{slug}/export.zip").data))
-    assert sorted(archive.namelist()) == ["codebook.csv", "participants.csv", "ratings.csv", "recognition.csv"]
+    assert sorted(archive.namelist()) == [
+        "codebook.csv",
+        "participants.csv",
+        "ratings.csv",
+        "recognition.csv",
+    ]
     assert lab.get(f"/dashboard/studies/{slug}/export/secrets.csv").status_code == 404
 
 
-def test_figure_plugins_are_shown_and_failures_reported(url, lab, make_study, rating_manifest, monkeypatch):
+def test_figure_plugins_are_shown_and_failures_reported(
+    url, lab, make_study, rating_manifest, monkeypatch
+):
     slug = make_study(url, "rating", rating_manifest)
     plugins = [
         EntryPoint("analysis", "analysis.figures:dashboard_figures", "propcomm.dashboard_figures"),

@@ -51,8 +51,10 @@ def test_rating_rows_are_property_blocks_from_squares(rating_manifest: Path) -> 
         block_orders.append(tuple(blocks))
     # Block order follows the 3-property Williams square: all six orders appear once.
     assert len(set(block_orders)) == 6
-    hot_orders = {tuple(t.clip_id for t in trial_list("rating", clips, r) if t.property == "hot")
-                  for r in range(rows)}
+    hot_orders = {
+        tuple(t.clip_id for t in trial_list("rating", clips, r) if t.property == "hot")
+        for r in range(rows)
+    }
     assert len(hot_orders) == 6  # the 3-clip hot block walks its own square
 
 
