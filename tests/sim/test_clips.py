@@ -1,0 +1,197 @@
+"""Clip composition follows the published embedding; sets assemble locally and on Dask."""
+
+from __future__ import annotations
+
+from fnmatch import fnmatch
+from pathlib import Path
+
+import pytest
+
+from planner.catalogue import load_catalogue
+from planner.generator import plan_sequence
+from planner.timings import load_timings
+from planner.utilities import load_utilities
+from sim.clips import (
+    ClipJob,
+    CompositionError,
+    chain,
+    familiarisation_job,
+    plan_segments,
+    rating_jobs,
+    recognition_job,
+)
+from sim.clipset import build_set
+from sim.render import probe
+from sim.segments import RenderSettings, SegmentCache, SegmentSpec
+
+CAT = load_catalogue()
+TIMINGS = load_timings()
+
+
+def _names(specs: tuple[SegmentSpec, ...]) -> list[str]:
+    return [s.motion for s in specs]
+
+
+def _holds_chain(specs: tuple[SegmentSpec, ...]) -> None:
+    """Every segment starts from the hold the previous one left, the first from 'none'."""
+    hold = "none"
+    for s in specs:
+        assert s.hold_in == hold, specs
+        hold = s.hold_out
+    assert [s.terminal for s in specs] == [False] * (len(specs) - 1) + [True]
+
+
+@pytest.mark.parametrize(("element", "expected"), [
+    ("fan", ["fan", "grasp_from_middle", "move"]),
+    ("grasp from top", ["grasp_from_top", "move"]),
+    ("grasp with one hand", ["grasp_with_one_hand", "regrasp_left_to_*", "move"]),
+    ("raise and lower", ["grasp_from_middle", "regrasp_both_middle_to_left", "raise_and_lower",
+                         "regrasp_left_to_*", "move"]),
+    ("cradle", ["grasp_from_middle", "cradle", "move"]),
+    ("jitter while move", ["grasp_from_middle", "jitter_while_move"]),
+    ("fan while move", ["grasp_from_middle", "regrasp_both_middle_to_left", "fan_while_move"]),
+])
+def test_rating_embedding_as_published(element: str, expected: list[str]) -> None:
+    from sim.clips import rating_steps
+
+    specs = chain(CAT, rating_steps(CAT, element, 2), TIMINGS)
+    names = _names(specs)
+    assert len(names) == len(expected)
+    assert all(fnmatch(n, e) for n, e in zip(names, expected, strict=True)), names
+    _holds_chain(specs)
+    for i, s in enumerate(specs):
+        if s.transition:
+            # The generator's rule: the cheapest hold the next element accepts, then by name.
+            accepted = CAT.motion(specs[i + 1].motion).hold_in
+            best = min(accepted, key=lambda h: (TIMINGS.transition(s.hold_in, h), h))
+            assert s.hold_out == best
+    reps = {s.motion: s.repetitions for s in specs}
+    m = CAT.motion(element)
+    assert reps[m.id] == (2 if m.stage in ("prepare", "handle") else 1)
+
+
+def test_rating_set_covers_every_rated_element_and_count() -> None:
+    table = load_utilities()
+    jobs = rating_jobs(CAT, table, TIMINGS)
+    expected = {(p, e, r) for p in table.properties for e in table.elements(p)
+                if not CAT.motion(e).default
+                for r in range(1, CAT.motion(e).max_repetitions + 1)}
+    assert {(j.property, j.element, j.repetitions) for j in jobs} == expected
+    assert len({j.id for j in jobs}) == len(jobs)
+
+
+def test_rating_selection_and_unknown_names() -> None:
+    table = load_utilities()
+    jobs = rating_jobs(CAT, table, TIMINGS, ["hot", "light"],
+                       ["touch and withdraw", "raise and lower"], [1, 2])
+    assert {(j.property, j.element) for j in jobs} <= {
+        (p, e) for p in ("hot", "light") for e in ("touch and withdraw", "raise and lower")}
+    assert {j.repetitions for j in jobs} == {1, 2}
+    with pytest.raises(CompositionError, match="Valid names: .*raise and lower"):
+        rating_jobs(CAT, table, TIMINGS, elements=["raise and lowr"])
+    with pytest.raises(ValueError, match="Unknown property 'warm'"):
+        rating_jobs(CAT, table, TIMINGS, properties=["warm"])
+    with pytest.raises(CompositionError, match="repetitions"):
+        rating_jobs(CAT, table, TIMINGS, repetitions=[5])
+
+
+@pytest.mark.parametrize("prop", ["light", "smelly", "hot"])
+@pytest.mark.parametrize("ratio", [1.0, 2.0, 3.0])
+def test_recognition_clip_is_the_plan_in_order(prop: str, ratio: float) -> None:
+    plan = plan_sequence(prop, ratio)
+    specs = plan_segments(CAT, plan)
+    assert _names(specs) == [e.motion for e in plan.elements]
+    assert [s.repetitions for s in specs] == [e.repetitions for e in plan.elements]
+    _holds_chain(specs)
+    job = recognition_job(CAT, plan)
+    assert job.kind == "recognition" and job.plan == plan.to_dict()
+    assert job.time_ratio == ratio and job.element is None
+
+
+def test_familiarisation_is_the_default_sequence() -> None:
+    job = familiarisation_job(CAT, TIMINGS)
+    assert _names(job.segments) == ["grasp_from_middle", "move"]
+    _holds_chain(job.segments)
+
+
+def test_plan_with_wrong_hold_is_refused() -> None:
+    from planner.plan import load_plan
+
+    data = plan_sequence("light", 2.0).to_dict()
+    data["elements"][0]["hold_in"] = "left"
+    with pytest.raises(CompositionError, match="plan element 0"):
+        plan_segments(CAT, load_plan(data))
+
+
+# -- rendering ----------------------------------------------------------------------------
+SETTINGS = RenderSettings(96, 54, 4)
+ROTATE = SegmentSpec("rotate", 1, "left", "left")
+TAP = SegmentSpec("tap", 1, "left", "left")
+TAP_END = SegmentSpec("tap", 1, "left", "left", terminal=True)
+JOBS = [
+    ClipJob("familiarisation-handle", "familiarisation", (ROTATE, TAP_END)),
+    ClipJob("rating-light-tap-r1", "rating", (TAP, ROTATE, TAP_END), property="light",
+            element="tap", repetitions=1),
+]
+
+
+@pytest.fixture(scope="module")
+def local_set(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, object]:
+    """Build the tiny set once with the in-process renderer."""
+    root = tmp_path_factory.mktemp("local")
+    result = build_set(JOBS, root / "set", "rating", SETTINGS, workers=1,
+                       cache=SegmentCache(root / "segments"), progress=False)
+    return root, result
+
+
+@pytest.mark.slow
+@pytest.mark.render
+def test_concatenation_keeps_frame_counts(local_set: tuple[Path, object]) -> None:
+    from sim.manifest import load_manifest
+
+    root, result = local_set
+    m = load_manifest(root / "set" / "manifest.json")
+    segs = {s.key: s for s in result.report.segments.values()}  # type: ignore[attr-defined]
+    assert result.report.rendered == 3  # type: ignore[attr-defined]
+    for clip in m.clips:
+        parts = [segs[k] for k in clip.segments]
+        info = probe(m.folder / clip.path)
+        assert info["frames"] == sum(p.frames for p in parts) == clip.frames
+        assert info["size"] == (96, 54) and info["codec"] == "h264"
+        assert clip.duration_s == pytest.approx(clip.frames / 4, abs=1e-3)
+
+
+@pytest.mark.slow
+@pytest.mark.render
+def test_rebuild_reuses_segments_and_clips(local_set: tuple[Path, object]) -> None:
+    root, first = local_set
+    again = build_set(JOBS, root / "set", "rating", SETTINGS, workers=1,
+                      cache=SegmentCache(root / "segments"), progress=False)
+    assert (again.report.rendered, again.report.reused) == (0, 3)
+    assert (again.clips_joined, again.clips_reused) == (0, 2)
+    assert again.manifest.read_bytes() != b""
+
+
+@pytest.mark.slow
+@pytest.mark.render
+def test_dask_local_cluster_renders_the_same_set(local_set: tuple[Path, object],
+                                                 tmp_path: Path) -> None:
+    from distributed import LocalCluster
+
+    from sim.manifest import load_manifest
+
+    root, _ = local_set
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster:
+        result = build_set(JOBS, tmp_path / "set", "rating", SETTINGS,
+                           scheduler=cluster.scheduler_address,
+                           cache=SegmentCache(tmp_path / "segments"), progress=False)
+    assert result.report.rendered == 3 and not result.report.failed
+    local = load_manifest(root / "set" / "manifest.json")
+    remote = load_manifest(result.manifest)
+    strip = [(c.id, c.kind, c.segments, c.frames, c.duration_s, c.width, c.height)
+             for c in local.clips]
+    assert [(c.id, c.kind, c.segments, c.frames, c.duration_s, c.width, c.height)
+            for c in remote.clips] == strip
+    for c in remote.clips:
+        assert probe(remote.folder / c.path)["frames"] == c.frames
