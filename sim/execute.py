@@ -90,7 +90,7 @@ class Executor:
         self.default_speed = float(lim["default_speed"])
         rest_left = np.array(data.data["rest"]["left"], float)
         self.rest = {"left": rest_left, "right": rest_left.copy()}
-        self._ik_cache: dict[tuple[Any, ...], tuple[np.ndarray, float]] = {}
+        self._ik_cache: dict[tuple[Any, ...], tuple[np.ndarray, bool, float, float]] = {}
         q = kin.neutral()
         for side in ARMS:
             q[arm_slice(side)] = self.rest[side]
@@ -343,10 +343,8 @@ class Executor:
                     raise UnreachableSubgoal(
                         name, step.name, f"the {side} hand misses its target by {pos:.3f} m "
                         f"and {rot:.2f} rad (target {np.round(target[:3, 3], 3).tolist()})")
-            if not grips:
-                obj_end = obj_target
-            else:
-                obj_end = self._object_pose(q_new, grips, obj_now)
+            # A held box ends where the hands took it, which may differ from a tilted target.
+            obj_end = self._object_pose(q_new, grips, obj_target) if grips else obj_target
             for side in d.get("grip", {}):
                 self.kin.set_state(q_new)
                 grips[side] = np.linalg.inv(self.kin.hand_pose(side)) @ obj_end
