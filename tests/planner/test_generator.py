@@ -10,7 +10,14 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from planner.catalogue import SAME, STAGES, load_catalogue
-from planner.generator import ALGORITHMS, PlanningError, build_problem, plan_sequence, solve
+from planner.generator import (
+    ALGORITHMS,
+    PlanningError,
+    build_problem,
+    exact,
+    plan_sequence,
+    solve,
+)
 from planner.generator.problem import SCALE, Candidate, Problem, evaluate, limit_units
 from planner.plan import load_plan
 from planner.timings import load_timings
@@ -38,10 +45,14 @@ def test_light_at_ratio_1_is_one_grasp_and_one_transport(data) -> None:
     assert [e.stage for e in p.key_elements()] == ["grasp", "transport"]
 
 
-def test_light_with_more_time_adds_raise_and_lower(data) -> None:
-    names = {e.element for e in plan(data, "light", 2).key_elements()}
-    assert "raise and lower" in names
-    assert {e.stage for e in plan(data, "light", 2).key_elements()} >= {"handle"}
+def test_light_with_more_time_adds_handle_elements_such_as_raise_and_lower(data) -> None:
+    # As published: more time brings handle elements (raise and lower among them) and a
+    # higher utility.  Which ratio first fits them depends on the measured timings.
+    plans = [plan(data, "light", ratio) for ratio in RATIOS]
+    handles = [{e.element for e in p.key_elements() if e.stage == "handle"} for p in plans]
+    assert not handles[0]
+    assert "raise and lower" in set().union(*handles[1:])
+    assert plans[-1].utility > plans[0].utility
 
 
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
@@ -81,23 +92,56 @@ def test_exact_and_dfs_agree_on_the_real_catalogue(data) -> None:
                 plan(data, prop, ratio, "dfs").elements
 
 
-def test_transition_is_inserted_with_its_time(data) -> None:
-    p = plan(data, "light", 1.5)
-    stages = [e.stage for e in p.elements]
-    assert "transition" in stages
-    t = p.elements[stages.index("transition")]
-    assert t.utility == 0 and t.motion.startswith("regrasp_")
-    assert t.duration_s == load_timings().transition(t.hold_in, t.hold_out)
+def only(tmp_path: Path, prop: str, keep: dict[str, dict[int, float]]):
+    """Return a copy of Table II where `prop` rates only the given elements and counts."""
+    def edit(d: dict) -> None:
+        d["utilities"] = [e for e in d["utilities"] if e["property"] != prop] + [
+            {"property": prop, "element": name, "repetitions": k, "utility": u}
+            for name, counts in keep.items() for k, u in counts.items()]
+    return load_utilities(edited(tmp_path, "utilities", edit))
 
 
-def test_subgoals_follow_repetitions(data) -> None:
-    p = plan(data, "smelly", 2.5)
-    fan = next(e for e in p.elements if e.element == "fan while cover")
-    motion = load_catalogue().motion("fan while cover")
-    assert len(fan.subgoals) == len(motion.subgoals.expand(fan.repetitions))
-    assert {s.frame for s in fan.subgoals} == {"object"}
-    move = p.elements[-1]
-    assert {s.frame for s in move.subgoals} == {"goal"}
+def test_transition_is_inserted_with_its_time(tmp_path: Path, data) -> None:
+    cat, timings, _ = data
+    # Grasping with one hand leaves the left hand holding; move needs both hands.
+    table = only(tmp_path, "light", {"grasp with one hand": {1: 2.0}})
+    grasp = cat.motion("grasp with one hand")
+    move = cat.motion("move")
+    assert grasp.hold_out not in move.hold_in
+    needed = min(timings.transition(grasp.hold_out, h) for h in move.hold_in
+                 if (grasp.hold_out, h) in timings.transitions)
+    total = timings.duration(grasp.name) + needed + timings.duration(move.name)
+    p = plan_sequence("light", total / timings.default_duration() + 1e-6, catalogue=cat,
+                      timings=timings, utilities=table)
+    assert [e.stage for e in p.elements] == ["grasp", "transition", "transport"]
+    t = p.elements[1]
+    assert t.utility == 0 and t.motion == f"regrasp_{t.hold_in}_to_{t.hold_out}"
+    assert (t.hold_in, t.duration_s) == (grasp.hold_out, needed)
+    assert t.hold_out in move.hold_in and p.elements[2].hold_in == t.hold_out
+    assert p.duration_s == pytest.approx(total)
+
+
+def test_subgoals_follow_repetitions(tmp_path: Path, data) -> None:
+    cat, timings, _ = data
+    table = only(tmp_path, "light", {"grasp with one hand": {1: 0.5},
+                                      "raise and lower": {3: 2.0}})
+    p = plan_sequence("light", 10, catalogue=cat, timings=timings, utilities=table)
+    raise_ = next(e for e in p.elements if e.element == "raise and lower")
+    motion = cat.motion("raise and lower")
+    assert raise_.repetitions == 3
+    expected = motion.subgoals.expand(3)
+    assert [(s.name, s.phase, s.repetition) for s in raise_.subgoals] == list(expected)
+    assert sum(s.phase == "cycle" for s in raise_.subgoals) == 3 * len(motion.subgoals.cycle)
+    for e in p.key_elements():
+        assert {s.frame for s in e.subgoals} == {"goal" if e.stage == "transport" else "object"}
+
+
+def test_every_planned_element_lists_its_subgoal_poses(data) -> None:
+    cat, _, table = data
+    for prop in table.properties:
+        for e in plan(data, prop, 3).key_elements():
+            poses = cat.motion(e.element).subgoals.expand(e.repetitions)
+            assert [s.name for s in e.subgoals] == [name for name, _, _ in poses]
 
 
 def test_ratio_below_one_is_refused(data) -> None:
@@ -113,15 +157,24 @@ def test_unknown_property_and_algorithm(data) -> None:
 
 
 def test_nothing_fits_names_limit_and_shortest(tmp_path: Path, data) -> None:
-    # Without both_middle, move needs a regrasp after grasp from middle: longer than ratio 1.
+    # If move only started from both_top, light's grasps would each need a regrasp first.
     def edit(d: dict) -> None:
-        d["motions"][1]["hold_in"] = ["both_top"]
+        move = next(m for m in d["motions"] if m["name"] == "move")
+        move["hold_in"] = ["both_top"]
     cat = load_catalogue(edited(tmp_path, "catalogue", edit))
     timings = load_timings()
-    with pytest.raises(PlanningError, match=r"limit is 8\.000 s, the shortest executable "
-                                            r"sequence takes 10\.000 s"):
-        plan_sequence("light", 1, catalogue=cat, timings=timings,
-                      utilities=load_utilities(catalogue=cat))
+    table = load_utilities(catalogue=cat)
+    grasps = [cat.motion(n) for n in table.elements("light") if cat.motion(n).stage == "grasp"]
+    assert all(g.hold_out != "both_top" for g in grasps)
+    shortest = min(timings.duration(g.name) + timings.transition(g.hold_out, "both_top")
+                   for g in grasps) + timings.duration("move")
+    limit = timings.default_duration()
+    assert shortest > limit
+    with pytest.raises(PlanningError, match=rf"limit is {limit:.3f} s, the shortest "
+                                            rf"executable sequence takes {shortest:.3f} s"):
+        plan_sequence("light", 1, catalogue=cat, timings=timings, utilities=table)
+    assert plan_sequence("light", shortest / limit + 1e-6, catalogue=cat, timings=timings,
+                         utilities=table).duration_s == pytest.approx(shortest)
 
 
 def cand(name: str, stage: str, d: float, u: float, hold_in=("none",), hold_out=SAME):
@@ -133,21 +186,27 @@ def base(extra=()):
             *extra)
 
 
+def steps(problem: Problem, limit_s: float, algorithm: str) -> tuple[tuple[str, int], ...]:
+    best = solve(problem, limit_s, algorithm)
+    assert best is not None
+    return best.steps
+
+
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
 def test_ties_prefer_shorter_then_fewer_then_names(algorithm: str) -> None:
     # Same utility: the shorter grasp wins.
     p = Problem(base((cand("b", "grasp", 0.5, 0, ("none",), "h"),)), ())
-    assert solve(p, 10, algorithm).steps == (("b", 1), ("t", 1))
+    assert steps(p, 10, algorithm) == (("b", 1), ("t", 1))
     # Same utility and duration: one transport beats a handle plus a transport.
     p = Problem(base((cand("h1", "handle", 1, 1, ("h",)),
                       cand("t2", "transport", 2, 1, ("h",)))), ())
-    assert solve(p, 3, algorithm).steps == (("g", 1), ("t2", 1))
-    assert solve(p, 4, algorithm).steps == (("g", 1), ("h1", 1), ("t2", 1))
+    assert steps(p, 3, algorithm) == (("g", 1), ("t2", 1))
+    assert steps(p, 4, algorithm) == (("g", 1), ("h1", 1), ("t2", 1))
     # Same utility, duration and length: lexicographic by names in execution order.
     p = Problem(base((cand("p2", "prepare", 1, 1, ("none",), "none"),
                       cand("p1", "prepare", 1, 1, ("none",), "none"))), ())
-    assert solve(p, 3, algorithm).steps == (("p1", 1), ("g", 1), ("t", 1))
-    assert solve(p, 4, algorithm).steps == (("p1", 1), ("p2", 1), ("g", 1), ("t", 1))
+    assert steps(p, 3, algorithm) == (("p1", 1), ("g", 1), ("t", 1))
+    assert steps(p, 4, algorithm) == (("p1", 1), ("p2", 1), ("g", 1), ("t", 1))
 
 
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
@@ -156,31 +215,36 @@ def test_cheapest_transition_is_chosen(algorithm: str) -> None:
              cand("t", "transport", 1, 1, ("b", "c")))
     p = Problem(cands, (("a", "b", 3.0), ("a", "c", 2.0)))
     best = solve(p, 10, algorithm)
-    assert best.duration == 4 * SCALE
+    assert best is not None and best.duration == 4 * SCALE
     assert solve(p, 3.9, algorithm) is None
 
 
 # Random problems: a few holds, small stages, durations and utilities on coarse grids so
 # that ties are frequent and the tie-break is exercised.
 HOLDS = ("none", "a", "b", "c")
+SET_STAGES = ("prepare", "handle")
 
 
 @st.composite
 def problems(draw) -> Problem:
     sizes = {"prepare": draw(st.integers(0, 4)), "grasp": draw(st.integers(1, 3)),
-             "handle": draw(st.integers(0, 4)), "transport": draw(st.integers(1, 2))}
+             "handle": draw(st.integers(0, 5)), "transport": draw(st.integers(1, 2))}
     names = draw(st.permutations([f"e{i:02d}" for i in range(16)]))
+    holds = st.lists(st.sampled_from(HOLDS), min_size=1, max_size=3, unique=True).map(tuple)
     cands = []
     for stage, count in sizes.items():
-        # Like the real catalogue, a set stage often shares one hold_in and keeps the hold.
-        uniform = stage in ("prepare", "handle") and draw(st.booleans())
-        shared = tuple(draw(st.lists(st.sampled_from(HOLDS), min_size=1, max_size=2,
-                                     unique=True)))
+        # Like the real catalogue, a set stage's candidates often fall into a few classes
+        # sharing hold_in and hold_out (the exact search orders each class by name).
+        templates = [(draw(holds), draw(st.sampled_from((*HOLDS, SAME))))
+                     for _ in range(draw(st.integers(1, 2)))]
+        mode = draw(st.sampled_from(("classes", "random"))) if stage in SET_STAGES \
+            else "random"
         for _ in range(count):
-            reps = draw(st.sampled_from([1, 4])) if stage in ("prepare", "handle") else 1
-            hold_in = shared if uniform else tuple(draw(st.lists(
-                st.sampled_from(HOLDS), min_size=1, max_size=3, unique=True)))
-            hold_out = SAME if uniform else draw(st.sampled_from((*HOLDS, SAME)))
+            reps = draw(st.sampled_from([1, 4])) if stage in SET_STAGES else 1
+            if mode == "classes":
+                hold_in, hold_out = draw(st.sampled_from(templates))
+            else:
+                hold_in, hold_out = draw(holds), draw(st.sampled_from((*HOLDS, SAME)))
             durations = tuple(draw(st.integers(1, 8)) * 0.5 for _ in range(reps))
             utilities = tuple(draw(st.one_of(st.none(), st.integers(-4, 12).map(lambda x: x / 4)))
                               for _ in range(reps))
@@ -257,3 +321,25 @@ def test_build_problem_uses_only_rated_elements(data) -> None:
     cat, timings, table = data
     problem = build_problem("light", cat, timings, table)
     assert {c.name for c in problem.candidates} == set(table.elements("light"))
+
+
+@settings(max_examples=80, deadline=None)
+@given(problems(), st.lists(st.integers(0, 40).map(lambda x: x / 2), min_size=2, max_size=6))
+def test_cached_fronts_answer_later_queries_in_any_order(problem: Problem,
+                                                         limits: list[float]) -> None:
+    exact.clear_cache()
+    for limit_s in limits:
+        assert solve(problem, limit_s, "exact") == solve(problem, limit_s, "dfs")
+
+
+@settings(max_examples=80, deadline=None)
+@given(problems())
+def test_shortest_is_the_first_duration_anything_fits_in(problem: Problem) -> None:
+    shortest = exact.shortest(problem)
+    if shortest is None:
+        assert solve(problem, 1000.0, "dfs") is None
+        return
+    best = solve(problem, shortest / SCALE, "dfs")
+    assert best is not None
+    # Durations lie on a 0.5 s grid, so a quarter second less leaves nothing that fits.
+    assert solve(problem, shortest / SCALE - 0.25, "dfs") is None
