@@ -123,7 +123,7 @@ def catalog(utilities: str | None, as_json: bool) -> None:
     """Show every property's key elements with utilities, durations and hold states."""
     with _clear_errors():
         catalogue, timings, table = _context(utilities)
-    elements = []
+    elements: list[dict[str, Any]] = []
     for prop in table.properties:
         rows = table.elements(prop)
         for m in catalogue.motions:
@@ -149,14 +149,16 @@ def catalog(utilities: str | None, as_json: bool) -> None:
 
     click.echo(f"Default sequence {' + '.join(catalogue.default_sequence)}: {default_s:.2f} s "
                f"(timings {timings.status}, utilities {table.source_label})")
-    click.echo(f"{'property':<9} {'element':<32} {'stage':<9} {'hold in -> out':<40} "
-               f"utility by reps / seconds by reps")
-    for e in elements:
-        holds = f"{','.join(e['hold_in'])} -> {e['hold_out']}"
+    holds = [f"{','.join(e['hold_in'])} -> {e['hold_out']}" for e in elements]
+    width = max([len("hold in -> out"), *map(len, holds)])
+    name_width = max([len("element"), *(len(e["element"]) for e in elements)])
+    click.echo(f"{'property':<9} {'element':<{name_width}} {'stage':<9} "
+               f"{'hold in -> out':<{width}} utility by reps / seconds by reps")
+    for e, hold in zip(elements, holds, strict=True):
         u = cells(e["utilities"], lambda v: "-" if v is None else f"{v:.2f}")
         d = cells(e["durations_s"], lambda v: f"{v:.1f}")
-        click.echo(f"{e['property']:<9} {e['element']:<32} {e['stage']:<9} {holds:<40} "
-                   f"{u} / {d}")
+        click.echo(f"{e['property']:<9} {e['element']:<{name_width}} {e['stage']:<9} "
+                   f"{hold:<{width}} {u} / {d}")
     click.echo("\nTransitions:")
     for t in transitions:
         click.echo(f"  {t['from']:>12} -> {t['to']:<12} {t['duration_s']:.2f} s")

@@ -5,9 +5,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 from click.testing import CliRunner
 
+from planner.catalogue import load_catalogue
 from planner.cli import main
+from planner.timings import load_timings
 from planner.utilities import active_utilities_path
 
 from .helpers import edited
@@ -36,7 +39,16 @@ def test_plan_all_prints_40_fitting_plans() -> None:
     assert code == 0
     plans = json.loads(out)
     assert len(plans) == 40
-    assert all(p["duration_s"] <= p["time_limit_s"] + 1e-9 for p in plans)
+    default_s = json.loads(run("catalog", "--json")[1])["default_duration_s"]
+    for p in plans:
+        assert p["time_limit_s"] == pytest.approx(p["time_ratio"] * default_s)
+        assert p["duration_s"] <= p["time_limit_s"] + 1e-9
+        assert p["duration_s"] == pytest.approx(sum(e["duration_s"] for e in p["elements"]))
+        stages = [e["stage"] for e in p["elements"]]
+        assert stages.count("grasp") == 1 and stages.count("transport") == 1
+    light = next(p for p in plans if (p["property"], p["time_ratio"]) == ("light", 1))
+    assert [e["stage"] for e in light["elements"] if e["stage"] != "transition"] == \
+        ["grasp", "transport"]
     assert {(p["property"], p["time_ratio"]) for p in plans} == {
         (p, r) for p in {q["property"] for q in plans} for r in (1, 1.5, 2, 2.5, 3)}
     code, out = run("plan", "--all", "--ratios", "1,5", "--json", "--algorithm", "dfs")
@@ -73,8 +85,16 @@ def test_catalog_json() -> None:
     assert len(fan["hot"]["utilities"]) == len(fan["hot"]["durations_s"]) == 4
     assert fan["hot"]["repeatable"] and fan["hot"]["stage"] == "prepare"
     assert {"hold_in", "hold_out"} <= set(fan["hot"])
-    assert len(cat["transitions"]) == 12
-    assert all(t["duration_s"] > 0 for t in cat["transitions"])
+    catalogue, timings = load_catalogue(), load_timings()
+    assert cat["default_duration_s"] == pytest.approx(timings.default_duration())
+    assert [(t["from"], t["to"]) for t in cat["transitions"]] == \
+        [(t.from_hold, t.to_hold) for t in catalogue.transitions]
+    assert all(t["duration_s"] == timings.transition(t["from"], t["to"])
+               for t in cat["transitions"])
+    for e in cat["elements"]:
+        assert set(e) >= {"property", "element", "stage", "repeatable", "utilities",
+                          "durations_s", "hold_in", "hold_out"}
+        assert len(e["utilities"]) == len(e["durations_s"]) == (4 if e["repeatable"] else 1)
     code, out = run("catalog")
     assert code == 0 and "Transitions:" in out
 

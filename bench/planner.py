@@ -1,0 +1,156 @@
+"""Time the planner's dfs and exact per query on Table II, and exact on a 10x catalogue."""
+
+from __future__ import annotations
+
+import random
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+# Run as a script, bench/ leads sys.path and this file's name would shadow the package.
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+
+from planner.catalogue import load_catalogue  # noqa: E402
+from planner.generator import build_problem, exact, solve  # noqa: E402
+from planner.generator.problem import Candidate, Problem, Solution, compile_problem  # noqa: E402
+from planner.timings import load_timings  # noqa: E402
+from planner.utilities import TABLE2_PATH, load_utilities  # noqa: E402
+
+RATIOS = (1.0, 1.5, 2.0, 2.5, 3.0, 5.0)
+SCALE = 10
+#: Stop repeating a query after this many seconds of it (the first run always counts).
+REPEAT_BUDGET_S = 0.3
+MAX_REPEATS = 25
+#: One dfs query slower than this is timed once, and later dfs rows are skipped.
+DFS_CAP_S = 20.0
+TARGET_SPEEDUP_AT_3 = 1000.0
+TARGET_EXACT_S = 1e-3
+TARGET_SCALED_S = 10e-3
+
+
+def cold(problem: Problem, limit_s: float, algorithm: str) -> Solution | None:
+    """Solve with every cache emptied, as a first query for this problem would."""
+    exact.clear_cache()
+    compile_problem.cache_clear()
+    return solve(problem, limit_s, algorithm)
+
+
+def median_time(query: Callable[[Problem, float, str], Solution | None], problem: Problem,
+                limit_s: float, algorithm: str) -> tuple[float, Solution | None, int]:
+    """Return the median seconds of repeated queries, the answer and the number of runs."""
+    times: list[float] = []
+    answer = None
+    spent = 0.0
+    while not times or (spent < REPEAT_BUDGET_S and len(times) < MAX_REPEATS):
+        # CPU time of this process: the machine may be shared, and the query is one thread.
+        start = time.process_time()
+        answer = query(problem, limit_s, algorithm)
+        times.append(time.process_time() - start)
+        spent += times[-1]
+    return statistics.median(times), answer, len(times)
+
+
+def scaled(problem: Problem, factor: int, seed: str) -> Problem:
+    """Return a problem with `factor` variants of every candidate, same stages and holds."""
+    rng = random.Random(seed)
+    candidates = list(problem.candidates)
+    for c in problem.candidates:
+        for k in range(1, factor):
+            stretch = rng.uniform(0.8, 1.25)
+            candidates.append(Candidate(
+                f"{c.name} #{k}", c.stage, c.hold_in, c.hold_out,
+                tuple(round(d * stretch, 3) for d in c.durations),
+                tuple(None if u is None else round(u + rng.uniform(-0.3, 0.3), 3)
+                      for u in c.utilities)))
+    return Problem(tuple(candidates), problem.transitions, problem.initial_hold)
+
+
+def ms(seconds: float) -> str:
+    """Return seconds as milliseconds for the tables."""
+    return f"{seconds * 1e3:10.3f}"
+
+
+def main() -> int:
+    """Print the tables and whether each target is met; return 1 on a utility mismatch."""
+    catalogue = load_catalogue()
+    timings = load_timings()
+    table = load_utilities(TABLE2_PATH, catalogue)
+    default_s = timings.default_duration(catalogue.default_sequence)
+    problems = {p: build_problem(p, catalogue, timings, table) for p in table.properties}
+    print(f"Table II, timings {timings.status}, default sequence {default_s:.3f} s; "
+          f"CPU time, median of up to {MAX_REPEATS} runs per query; exact 'cold' empties its "
+          f"caches first, 'warm' reuses the cached front.")
+    print(f"{'ratio':>5} {'property':<9} {'dfs ms':>10} {'exact ms':>10} {'warm ms':>10} "
+          f"{'dfs/exact':>10} {'dfs/warm':>10}  same")
+    mismatches = 0
+    dfs_capped = False
+    summary: dict[float, tuple[list[float], list[float], list[float]]] = {}
+    for ratio in RATIOS:
+        limit = ratio * default_s
+        dfs_times, cold_times, warm_times = summary.setdefault(ratio, ([], [], []))
+        for prop, problem in problems.items():
+            t_cold, fast, _ = median_time(cold, problem, limit, "exact")
+            t_warm, _, _ = median_time(solve, problem, limit, "exact")
+            cold_times.append(t_cold)
+            warm_times.append(t_warm)
+            if dfs_capped:
+                print(f"{ratio:>5g} {prop:<9} {'skipped':>10} {ms(t_cold)} {ms(t_warm)}")
+                continue
+            t_dfs, reference, runs = median_time(cold, problem, limit, "dfs")
+            dfs_times.append(t_dfs)
+            same = fast is not None and reference is not None and \
+                fast.utility == reference.utility
+            mismatches += not same
+            print(f"{ratio:>5g} {prop:<9} {ms(t_dfs)} {ms(t_cold)} {ms(t_warm)} "
+                  f"{t_dfs / t_cold:10.1f} {t_dfs / t_warm:10.0f}  "
+                  f"{'yes' if same else 'NO'}{'' if runs > 1 else ' (dfs timed once)'}")
+            if t_dfs > DFS_CAP_S:
+                dfs_capped = True
+                print(f"  dfs took over {DFS_CAP_S:.0f} s: later dfs queries are skipped")
+    print("\nPer ratio over the 8 properties (median query; total dfs / total exact):")
+    print(f"{'ratio':>5} {'dfs ms':>10} {'exact ms':>10} {'warm ms':>10} "
+          f"{'dfs/exact':>10} {'dfs/warm':>10}")
+    for ratio, (dfs_times, cold_times, warm_times) in summary.items():
+        if len(dfs_times) < len(cold_times):
+            print(f"{ratio:>5g} {'(dfs capped on some properties)':>32}")
+            continue
+        print(f"{ratio:>5g} {ms(statistics.median(dfs_times))} "
+              f"{ms(statistics.median(cold_times))} {ms(statistics.median(warm_times))} "
+              f"{sum(dfs_times) / sum(cold_times):10.1f} "
+              f"{sum(dfs_times) / sum(warm_times):10.0f}")
+
+    print(f"\nexact on a synthetic catalogue {SCALE}x larger (every property's candidates "
+          f"x{SCALE}, durations x0.8..1.25, utilities +-0.3), cold:")
+    print(f"{'ratio':>5} {'median ms':>10} {'max ms':>10} {'slowest':<9}")
+    big = {p: scaled(problem, SCALE, p) for p, problem in problems.items()}
+    scaled_worst = 0.0
+    for ratio in RATIOS:
+        limit = ratio * default_s
+        times = {p: median_time(cold, problem, limit, "exact")[0]
+                 for p, problem in big.items()}
+        slowest = max(times, key=lambda p: times[p])
+        scaled_worst = max(scaled_worst, times[slowest]) if ratio <= 3 else scaled_worst
+        print(f"{ratio:>5g} {ms(statistics.median(times.values()))} {ms(times[slowest])} "
+              f"{slowest:<9}")
+
+    dfs3, cold3, warm3 = summary[3.0]
+    worst_exact = max(t for _, c, _ in summary.values() for t in c)
+    print("\nTargets:")
+    if len(dfs3) == len(cold3):
+        print(f"  exact >= {TARGET_SPEEDUP_AT_3:.0f}x faster than dfs at ratio 3: total "
+              f"{sum(dfs3) / sum(cold3):.0f}x cold, {sum(dfs3) / sum(warm3):.0f}x warm; "
+              f"per property cold {min(d / c for d, c in zip(dfs3, cold3, strict=True)):.1f}"
+              f"x to {max(d / c for d, c in zip(dfs3, cold3, strict=True)):.0f}x")
+    print(f"  exact <= {TARGET_EXACT_S * 1e3:g} ms per query: slowest cold query "
+          f"{worst_exact * 1e3:.3f} ms")
+    print(f"  exact <= {TARGET_SCALED_S * 1e3:g} ms on the {SCALE}x catalogue (ratios 1..3): "
+          f"slowest property median {scaled_worst * 1e3:.3f} ms")
+    print(f"  identical utilities: {'yes' if not mismatches else f'NO ({mismatches} differ)'}")
+    return 1 if mismatches else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
