@@ -70,7 +70,7 @@ class Timings:
         return math.fsum(self.duration(name) for name in sequence)
 
     def check(self, catalogue: Catalogue) -> None:
-        """Raise TimingsError unless every motion and transition has its durations."""
+        """Raise TimingsError unless timings and catalogue name the same motions and transitions."""
         for m in catalogue.motions:
             if m.name not in self.motions:
                 raise TimingsError(f"Timings lack key element {m.name!r} of the catalogue")
@@ -79,6 +79,16 @@ class Timings:
                                    f"value(s), got {len(self.motions[m.name])}")
         for t in catalogue.transitions:
             self.transition(t.from_hold, t.to_hold)
+        # A name the catalogue lacks is a stale or mistyped entry, not one to ignore.
+        for name in self.motions:
+            if name not in catalogue.names:
+                raise TimingsError(f"Timings name key element {name!r}, which the catalogue "
+                                   f"{catalogue.path} lacks." + did_you_mean(name, catalogue.names))
+        pairs = [f"{t.from_hold}->{t.to_hold}" for t in catalogue.transitions]
+        for a, b in self.transitions:
+            if f"{a}->{b}" not in pairs:
+                raise TimingsError(f"Timings name transition {a}->{b}, which the catalogue "
+                                   f"{catalogue.path} lacks." + did_you_mean(f"{a}->{b}", pairs))
 
 
 def _seconds(path: Path, where: str, value: Any) -> float:

@@ -70,3 +70,15 @@ def test_check_reports_missing_motion(tmp_path: Path) -> None:
     path = edited(tmp_path, "timings", lambda d: d["motions"].pop("rotate"))
     with pytest.raises(TimingsError, match="lack key element 'rotate'"):
         load_timings(path).check(load_catalogue())
+
+
+def test_check_reports_names_the_catalogue_lacks(tmp_path: Path) -> None:
+    def rename(d: dict) -> None:
+        d["motions"]["raise and lowr"] = d["motions"]["raise and lower"]
+    path = edited(tmp_path, "timings", rename)
+    with pytest.raises(TimingsError, match=r"key element 'raise and lowr', which the catalogue"
+                                           r" .* lacks\. Did you mean 'raise and lower'"):
+        load_timings(path).check(load_catalogue())
+    path = edited(tmp_path, "timings", lambda d: d["transitions"].__setitem__("left->none", 1.0))
+    with pytest.raises(TimingsError, match=r"transition left->none, which the catalogue"):
+        load_timings(path).check(load_catalogue())
