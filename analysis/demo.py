@@ -14,7 +14,8 @@ DEMO_EMAIL = "demo@example.org"
 DEMO_PROPERTIES = ("hot", "light")
 DEMO_ELEMENTS = ("touch and withdraw", "raise and lower")
 DEMO_RATIOS = ("1", "2")
-DEMO_SIZE = ("320", "180")
+DEMO_SIZE = (320, 180)
+DEMO_FPS = 12
 
 
 @dataclass(frozen=True)
@@ -47,9 +48,9 @@ def _run(args: list[str]) -> None:
         raise click.ClickException(f"propcomm {' '.join(args)} exited with {code}")
 
 
-def _render(clips: Path) -> dict[str, Path]:
+def _render(clips: Path, size: tuple[int, int], fps: int) -> dict[str, Path]:
     """Render (or reuse from the segment cache) the demo clip sets; return their manifests."""
-    common = ["--width", DEMO_SIZE[0], "--height", DEMO_SIZE[1], "--fps", "12",
+    common = ["--width", str(size[0]), "--height", str(size[1]), "--fps", str(fps),
               "--properties", ",".join(DEMO_PROPERTIES)]
     _run(["render", "rating-set", "--out", str(clips / "demo-rating"),
           "--elements", ",".join(DEMO_ELEMENTS), "--repetitions", "1,2", *common])
@@ -108,7 +109,13 @@ def _account(database_url: str) -> str:
 @click.option("--port", default=5000, show_default=True, type=int)
 @click.option("--workers", default=2, show_default=True, type=int)
 @click.option("--no-serve", is_flag=True, help="set everything up, print the links, then stop")
-def demo(host: str, port: int, workers: int, no_serve: bool) -> None:
+@click.option("--width", default=DEMO_SIZE[0], show_default=True, type=click.IntRange(16, 1920),
+              help="clip width in pixels")
+@click.option("--height", default=DEMO_SIZE[1], show_default=True, type=click.IntRange(16, 1080),
+              help="clip height in pixels")
+@click.option("--fps", default=DEMO_FPS, show_default=True, type=click.IntRange(1, 60))
+def demo(host: str, port: int, workers: int, no_serve: bool, width: int, height: int,
+         fps: int) -> None:
     """Build a small clip set, create demo studies and an account, and serve them."""
     from study.db import default_database_url, upgrade
 
@@ -116,8 +123,9 @@ def demo(host: str, port: int, workers: int, no_serve: bool) -> None:
     base = f"http://{host}:{port}"
     _step(1, "Upgrading the database")
     upgrade(database_url)
-    _step(2, f"Rendering the demo clips at {'x'.join(DEMO_SIZE)} (cached segments are reused)")
-    manifests = _render(instance_dir() / "clips")
+    _step(2, f"Rendering the demo clips at {width}x{height}, {fps} fps "
+             "(cached segments and unchanged clips are reused)")
+    manifests = _render(instance_dir() / "clips", (width, height), fps)
     _step(3, "Creating the demo studies")
     studies = _studies(database_url, manifests)
     _step(4, f"Setting a new password for {DEMO_EMAIL}")
