@@ -130,10 +130,13 @@ class _Builder:
         self.need: dict[str, float] = {}
         self.options = tuple(useful_options(opts) for opts in cp.options)
 
-    def extend(self, i: int, hold: str, labels: list[Label]) -> tuple[str, list[Label]] | None:
+    def extend(self, i: int, hold: str, labels: list[Label],
+               optional: bool = False) -> tuple[str, list[Label]] | None:
         """Return the hold after candidate `i` and the labels for its options that fit.
 
-        `labels` must be sorted by duration, as `keep` leaves them.
+        `labels` must be sorted by duration, as `keep` leaves them.  With `optional` (a
+        set stage, where skipping the candidate keeps each label as it is) an option that
+        leaves the hold alone and adds no utility is dropped: the skipped label beats it.
         """
         cp = self.cp
         link = cp.connect[hold][i]
@@ -148,8 +151,11 @@ class _Builder:
             return after, out
         name, room = cp.names[i], self.limit - need
         append = out.append
+        pointless = optional and cost == 0 and after == hold
         for o in self.options[i]:
             step, gain, reps_k = cost + o.duration, o.utility, o.repetitions
+            if pointless and gain <= 0:
+                continue
             cap = room - step
             for d, neg_u, n, names, reps in labels:
                 if d > cap:
@@ -194,7 +200,7 @@ class _Builder:
                     nxt = states[(*at[:k], at[k] + 1, *at[k + 1:])]
                     # Skipping the class's next candidate keeps every label as it is.
                     nxt[hold].extend(labels)
-                    ext = self.extend(members[at[k]], hold, labels)
+                    ext = self.extend(members[at[k]], hold, labels, optional=True)
                     if ext is not None:
                         nxt[ext[0]].extend(ext[1])
         # Only an empty layer never reaches the last state: nothing is executable.
