@@ -18,6 +18,8 @@ from sim.robot import ARMS
 POS_TOLERANCE = 0.006
 #: ... and this orientation error (rad); a hand spec may allow more with "slack_rad".
 ROT_TOLERANCE = 0.12
+#: A held box may tilt this much (rad) from its target where the wrists cannot follow.
+HELD_ROT_TOLERANCE = 0.25
 #: Gesture targets (not grasp sites) only need to look right: 1 cm and about 17 degrees.
 GESTURE_POS_TOLERANCE = 0.01
 GESTURE_ROT_TOLERANCE = 0.3
@@ -54,11 +56,23 @@ class Execution:
     trajectory: JointTrajectory
     object_poses: np.ndarray
     subgoals: tuple[str, ...]
+    #: Per sub-goal: hand side -> (world target pose, position tolerance in m).
+    targets: tuple[dict[str, tuple[np.ndarray, float]], ...] = ()
+    #: Per sub-goal: the hands gripping the box while moving towards it.
+    holding: tuple[frozenset[str], ...] = ()
 
     @property
     def duration_s(self) -> float:
         """Return the execution time in simulated seconds."""
         return self.trajectory.duration_s
+
+    def sample(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Return the joint configuration and the box pose at sample i."""
+        return self.trajectory.positions[i], self.object_poses[i]
+
+    def holding_at(self, i: int) -> frozenset[str]:
+        """Return the hands gripping the box at sample i."""
+        return self.holding[int(self.trajectory.subgoal_index[i])]
 
 
 @dataclass
@@ -296,6 +310,7 @@ class Executor:
         start = self.canonical(hold)
         state: dict[str, Any] = {"grips": dict(start.grips), "obj": start.obj.copy()}
         during: list[tuple[dict[str, np.ndarray], np.ndarray]] = [({}, start.obj)] * len(dicts)
+        targets: list[dict[str, tuple[np.ndarray, float]]] = [{} for _ in dicts]
         for d in dicts:
             d.setdefault("speed", 0.0)
             d.setdefault("pause_s", 0.0)
@@ -309,6 +324,9 @@ class Executor:
             during[step.index] = (dict(grips), obj_now)
             if "return" in d:
                 canon = self.canonical(d["return"])
+                # The canonical grips (a few mm from the ones taken) make the box end exactly
+                # where the hold state puts it, so concatenated segments join seamlessly.
+                during[step.index] = (dict(canon.grips), canon.obj.copy())
                 state["grips"], state["obj"] = dict(canon.grips), canon.obj.copy()
                 return canon.q.copy()
             obj_target = self._object_target(d["object"], obj_now, q) if "object" in d else obj_now
@@ -333,12 +351,13 @@ class Executor:
                 slack, reach = ROT_TOLERANCE, POS_TOLERANCE
                 if not isinstance(spec, dict) and "object" in d:
                     # A held box may be allowed to tilt where the wrists cannot follow.
-                    slack = float(d["object"].get("slack_rad", slack))
+                    slack = float(d["object"].get("slack_rad", HELD_ROT_TOLERANCE))
                 if isinstance(spec, dict) and "site" not in spec:
                     slack, reach = GESTURE_ROT_TOLERANCE, GESTURE_POS_TOLERANCE
                 if isinstance(spec, dict):
                     slack = float(spec.get("slack_rad", slack))
                 q_new, ok, pos, rot = self._solve(side, target, q_new, slack, reach)
+                targets[step.index][side] = (target, reach)
                 if not ok:
                     raise UnreachableSubgoal(
                         name, step.name, f"the {side} hand misses its target by {pos:.3f} m "
@@ -365,4 +384,5 @@ class Executor:
         for i, q in enumerate(traj.positions):
             grips, static = during[traj.subgoal_index[i]]
             objs[i] = self._object_pose(q, grips, static)
-        return Execution(name, repetitions, hold, traj, objs, tuple(s.name for s in steps))
+        return Execution(name, repetitions, hold, traj, objs, tuple(s.name for s in steps),
+                         tuple(targets), tuple(frozenset(g) for g, _ in during))
