@@ -11,7 +11,8 @@ from PIL import Image, ImageDraw, ImageFont
 
 from sim.manifest import ClipRecord, load_manifest
 
-LABEL_WIDTH = 300
+LABEL_WIDTH = 260
+LINE = 14
 PAD = 4
 BACKGROUND = (250, 250, 250)
 INK = (20, 20, 20)
@@ -50,19 +51,16 @@ def _scaled_size(probe: str, width: int) -> tuple[int, int]:
 
 
 def _label(clip: ClipRecord) -> list[str]:
-    """Return the text lines that name a clip."""
-    lines = [clip.id]
+    """Return the text lines that name a clip, most telling first."""
     if clip.kind == "rating":
-        lines.append(f"{clip.property}: {clip.element} x{clip.repetitions}")
-    elif clip.kind == "recognition" and clip.plan:
-        lines.append(f"{clip.property} at ratio {clip.time_ratio:g}")
+        return [clip.id, f"{clip.property}: {clip.element} x{clip.repetitions}",
+                f"{clip.duration_s:.1f} s"]
+    if clip.kind == "recognition" and clip.plan:
         steps = [e["element"] + (f" x{e['repetitions']}" if e["repetitions"] > 1 else "")
                  for e in clip.plan.get("elements", []) if e.get("stage") != "transition"]
-        lines.extend(_wrap(" > ".join(steps), 44))
-    else:
-        lines.append("default sequence")
-    lines.append(f"{clip.duration_s:.1f} s")
-    return lines
+        return [clip.id, f"{clip.property}, ratio {clip.time_ratio:g}, {clip.duration_s:.1f} s",
+                *_wrap(" > ".join(steps), 38)]
+    return [clip.id, "default sequence", f"{clip.duration_s:.1f} s"]
 
 
 def _wrap(text: str, width: int) -> list[str]:
@@ -81,21 +79,21 @@ def contact_sheet(manifest_path: Path, output: Path, frames: int = 6,
                   thumb_width: int = 160) -> int:
     """Write a PNG with one row per clip of the manifest; return the row count."""
     manifest = load_manifest(manifest_path)
-    font = ImageFont.load_default()
+    font = ImageFont.load_default(size=12)
     rows: list[tuple[ClipRecord, list[np.ndarray]]] = []
     for clip in manifest.clips:
         total = clip.frames or max(1, int(round(clip.duration_s * clip.fps)))
         rows.append((clip, sample_frames(manifest.folder / clip.path, total, frames,
                                          thumb_width)))
     thumb_h = max(f.shape[0] for _, fs in rows for f in fs)
-    row_h = max(thumb_h, 12 * 6) + PAD
+    row_h = max(thumb_h, LINE * 4) + PAD
     sheet = Image.new("RGB", (LABEL_WIDTH + frames * (thumb_width + PAD) + PAD,
                               len(rows) * row_h + PAD), BACKGROUND)
     draw = ImageDraw.Draw(sheet)
     for r, (clip, fs) in enumerate(rows):
         y = PAD + r * row_h
-        for i, line in enumerate(_label(clip)[:6]):
-            draw.text((PAD, y + 2 + 12 * i), line, fill=INK, font=font)
+        for i, line in enumerate(_label(clip)[: (row_h - PAD) // LINE]):
+            draw.text((PAD, y + 1 + LINE * i), line, fill=INK, font=font)
         for i, f in enumerate(fs):
             sheet.paste(Image.fromarray(f), (LABEL_WIDTH + i * (thumb_width + PAD), y))
     output = Path(output)
