@@ -77,16 +77,17 @@ def _completion(cp: Compiled) -> list[dict[str, float]]:
     inf = float("inf")
     after_stage = dict.fromkeys(holds, 0.0)
     out: list[dict[str, float]] = [{} for _ in cp.stages]
+    fastest = [min((o.duration for o in opts), default=inf) for opts in cp.options]
     for index in range(len(cp.stages) - 1, -1, -1):
         stage = cp.stages[index]
 
         def through(h: str, table: dict[str, float], i: int) -> float:
             link = cp.connect[h][i]
-            if link is None or not cp.options[i]:
+            if link is None or fastest[i] == inf:
                 return inf
             cost, start = link
             after = start if cp.leave[i] == SAME else cp.leave[i]
-            return cost + min(o.duration for o in cp.options[i]) + table.get(after, inf)
+            return cost + fastest[i] + table.get(after, inf)
 
         if is_set_stage(index):
             table = dict(after_stage)

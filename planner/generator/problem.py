@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import NamedTuple
 
 from planner.catalogue import INITIAL_HOLD, SAME, STAGES
 
@@ -56,8 +57,7 @@ class Solution:
     duration: int
 
 
-@dataclass(frozen=True)
-class Option:
+class Option(NamedTuple):
     """One candidate at one repetition count, in integer units."""
 
     repetitions: int
