@@ -10,6 +10,8 @@ import pandas as pd
 import statsmodels.formula.api as smf
 from statsmodels.tools.sm_exceptions import ConvergenceWarning
 
+from analysis.blas import one_blas_thread
+
 CLIP_KEY: list[str] = ["property", "element", "repetitions"]
 UTILITY_COLUMNS: list[str] = [*CLIP_KEY, "n", "mean", "ci_low", "ci_high", "mixed_estimate"]
 #: Optimisers tried in order; lbfgs alone can report success on a degenerate fit.
@@ -129,7 +131,8 @@ def fit_mixed(ratings: pd.DataFrame, optimisers: tuple[str, ...] = OPTIMISERS) -
     accepted = None
     boundary_candidate = None
     for method in optimisers:
-        result, attempt = _try_fit(data, method)
+        with one_blas_thread():
+            result, attempt = _try_fit(data, method)
         attempts.append(attempt)
         if attempt.accepted:
             accepted = result
