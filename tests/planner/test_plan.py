@@ -14,7 +14,11 @@ from planner.plan import PlanFormatError, load_plan, save_plan
 
 @pytest.fixture(scope="module")
 def plan_dict() -> dict:
-    return plan_sequence("light", 2).to_dict()
+    # The malformed-plan cases edit the third element and the first one's second pose.
+    plans = [plan_sequence(prop, 3) for prop in ("light", "hot", "smelly", "sticky")]
+    plan = max(plans, key=lambda p: len(p.elements))
+    assert len(plan.elements) >= 3 and len(plan.elements[0].subgoals) >= 2
+    return plan.to_dict()
 
 
 def test_format_has_the_documented_fields(plan_dict: dict) -> None:
