@@ -9,7 +9,13 @@ import pandas as pd
 import pytest
 from click.testing import CliRunner
 
-from analysis.loop import count_plan_changes
+from analysis.inputs import study_ratings
+from analysis.loop import (
+    completed_participants,
+    count_plan_changes,
+    serve_study,
+    wait_for_participants,
+)
 from planner.cli import main
 from planner.utilities import TABLE2_PATH, active_utilities_path, load_utilities
 
@@ -51,6 +57,44 @@ def test_plan_changes_are_counted_from_the_diff_output(tmp_path: Path) -> None:
     assert changed and count_plan_changes(result.output) == len(changed)
     same = CliRunner().invoke(main, ["utilities", "diff", str(TABLE2_PATH), str(TABLE2_PATH)])
     assert count_plan_changes(same.output) == 0
+
+
+def _rating_manifest(folder: Path) -> Path:
+    """Write a two-clip rating manifest with placeholder clip files."""
+    folder.mkdir(parents=True)
+    clips = []
+    for reps in (1, 2):
+        clip_id = f"rating-light-rotate-r{reps}"
+        (folder / f"{clip_id}.mp4").write_bytes(b"\x00")
+        clips.append({"id": clip_id, "kind": "rating", "property": "light",
+                      "element": "rotate", "repetitions": reps, "time_ratio": None,
+                      "plan": None, "duration_s": 1.0, "width": 16, "height": 16, "fps": 4,
+                      "sha256": "0" * 64, "path": f"{clip_id}.mp4", "poster": None})
+    path = folder / "manifest.json"
+    path.write_text(json.dumps({"schema_version": 1, "kind": "propcomm.clip-manifest",
+                                "set": "rating", "created": "2026-12-13T00:00:00Z",
+                                "clips": clips}))
+    return path
+
+
+def test_served_study_counts_participants_who_finished(tmp_path: Path) -> None:
+    database = f"sqlite:///{tmp_path / 'served.db'}"
+    manifest = _rating_manifest(tmp_path / "clips")
+    runner = CliRunner()
+    for args in (["db", "upgrade", "--database-url", database],
+                 ["study", "create", "--kind", "rating", "--slug", "served", "--clips",
+                  str(manifest), "--database-url", database]):
+        result = runner.invoke(main, args)
+        assert result.exit_code == 0, result.output
+    assert completed_participants(database, "served") == 0
+    with serve_study(database, "127.0.0.1", 0, bots_only=True) as url:
+        result = runner.invoke(main, ["bots", "--study", "served", "--n", "3", "--url", url,
+                                      "--manifest", str(manifest), "--database-url", database])
+        assert result.exit_code == 0, result.output
+    assert completed_participants(database, "served") == 3
+    # Enough have finished, so waiting returns at once.
+    wait_for_participants(database, "served", 3, f"{url}/s/served")
+    assert len(study_ratings(database, "served")) == 6
 
 
 def _truth(tmp_path: Path) -> Path:
