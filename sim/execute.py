@@ -58,7 +58,7 @@ class Execution:
     subgoals: tuple[str, ...]
     #: Per sub-goal: hand side -> (world target pose, position tolerance in m).
     targets: tuple[dict[str, tuple[np.ndarray, float]], ...] = ()
-    #: Per sub-goal: the hands gripping the box while moving towards it.
+    #: Per sub-goal: the hands gripping (or taking or leaving a grip on) the box meanwhile.
     holding: tuple[frozenset[str], ...] = ()
 
     @property
@@ -311,6 +311,8 @@ class Executor:
         state: dict[str, Any] = {"grips": dict(start.grips), "obj": start.obj.copy()}
         during: list[tuple[dict[str, np.ndarray], np.ndarray]] = [({}, start.obj)] * len(dicts)
         targets: list[dict[str, tuple[np.ndarray, float]]] = [{} for _ in dicts]
+        # Hands leaving or taking a grip in a step may press into the box during it.
+        touching: list[set[str]] = [set() for _ in dicts]
         for d in dicts:
             d.setdefault("speed", 0.0)
             d.setdefault("pause_s", 0.0)
@@ -322,6 +324,7 @@ class Executor:
             grips = {s: g for s, g in state["grips"].items() if s not in d.get("release", [])}
             obj_now = self._object_pose(q, state["grips"], state["obj"])
             during[step.index] = (dict(grips), obj_now)
+            touching[step.index] = set(state["grips"]) | set(d.get("grip", {}))
             if "return" in d:
                 canon = self.canonical(d["return"])
                 # The canonical grips (a few mm from the ones taken) make the box end exactly
@@ -373,7 +376,7 @@ class Executor:
         def collision(q: np.ndarray, step: Any) -> str | None:
             grips, static = during[step.index]
             self.kin.set_object(self._object_pose(q, grips, static))
-            return self.kin.collision(q, set(grips))
+            return self.kin.collision(q, set(grips) | touching[step.index])
 
         def detour(step: Any, q0: np.ndarray, q1: np.ndarray) -> list[np.ndarray]:
             return self._detours(q0, q1, set(during[step.index][0]))
@@ -385,4 +388,6 @@ class Executor:
             grips, static = during[traj.subgoal_index[i]]
             objs[i] = self._object_pose(q, grips, static)
         return Execution(name, repetitions, hold, traj, objs, tuple(s.name for s in steps),
-                         tuple(targets), tuple(frozenset(g) for g, _ in during))
+                         tuple(targets),
+                         tuple(frozenset(g) | frozenset(t) for (g, _), t in zip(
+                             during, touching, strict=True)))
