@@ -208,6 +208,7 @@ def page_for(browser: Any) -> Iterator[Any]:
         page.errors = []  # type: ignore[attr-defined]
         page.on("console", lambda m: m.type == "error" and page.errors.append(m.text))
         page.on("pageerror", lambda e: page.errors.append(str(e)))
+        page.on("response", lambda r: r.status >= 400 and page.errors.append(f"{r.status} {r.url}"))
         return page
 
     yield open_page
@@ -337,6 +338,7 @@ def test_rating_session_in_chromium(served, sqlite_url, page_for, rating_set):
     # Each clip's first end found the scale locked; only the replay of trial 2 did not.
     assert ended == [True, True, False, True, True, True, True]
     code = post_questions(page)
+    errors = list(page.errors)  # the recruiter's page is not ours: it may lack a favicon
     page.wait_for_url(f"**/healthz?cc={code}", timeout=15000)  # the recruiter redirect
     [person] = participant_rows(sqlite_url)
     assert (person.external_id, person.recruiter_study_id, person.recruiter_session_id) == (
@@ -363,7 +365,7 @@ def test_rating_session_in_chromium(served, sqlite_url, page_for, rating_set):
         if r.trial_index > 0:  # the previous trial preloaded this one's clip
             assert preloads[r.trial_index - 1] == clip_urls[r.clip_id]
     assert preloads[len(RATING_CLIPS) - 1] in ("", preloads[len(RATING_CLIPS) - 2])
-    assert page.errors == []
+    assert errors == []
 
 
 def test_scale_is_locked_until_the_clip_ends(served, sqlite_url, page_for, rating_set):
