@@ -10,8 +10,9 @@ from click.testing import CliRunner
 
 from planner.catalogue import load_catalogue
 from planner.cli import main
+from planner.generator import plan_sequence
 from planner.timings import load_timings
-from planner.utilities import active_utilities_path
+from planner.utilities import TABLE2_PATH, active_utilities_path, load_utilities
 
 from .helpers import edited
 
@@ -126,10 +127,20 @@ def test_utilities_update_list_show_and_diff(tmp_path: Path) -> None:
     assert code == 0 and "-2.00" in out
     code, out = run("utilities", "diff", "table2", "active")
     assert code == 0
-    assert "light at ratio 2:" in out and "raise and lower" in out.split("new:")[0]
+    # Exactly the light plans that used raise and lower change (which ratios those are
+    # depends on the timings).
+    before = {r: plan_sequence("light", r, utilities=load_utilities(TABLE2_PATH))
+              for r in (1, 1.5, 2, 2.5, 3)}
+    using = [r for r, p in before.items()
+             if "raise and lower" in {e.element for e in p.key_elements()}]
+    assert using
+    for r in using:
+        assert f"light at ratio {r:g}:" in out
+        assert "raise and lower" in out.split(f"light at ratio {r:g}:")[1].split("new:")[0]
+    assert f"{len(using)} plan(s) change." in out
     assert "hot at ratio" not in out
     # The plan now uses the installed table.
-    code, out = run("plan", "--property", "light", "--ratio", "2", "--json")
+    code, out = run("plan", "--property", "light", "--ratio", f"{using[0]:g}", "--json")
     assert "raise and lower" not in [e["element"] for e in json.loads(out)["elements"]]
     assert json.loads(out)["utilities_source"].endswith(".json")
 
