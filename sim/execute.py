@@ -284,7 +284,7 @@ class Executor:
                 site = dst[side]
                 off = approach[site] if side == "left" else mirror(approach[site])
                 first: dict[str, Any] = {"name": f"{side}_to_{site}_approach",
-                                         side: {"site": site, "offset": off, "slack_rad": 0.3},
+                                         side: {"site": site, "offset": off, "slack_rad": 0.4},
                                          "hands": {side: 0.0}}
                 if side in src:
                     first["release"] = [side]
@@ -355,6 +355,7 @@ class Executor:
                 if not isinstance(spec, dict) and "object" in d:
                     # A held box may be allowed to tilt where the wrists cannot follow.
                     slack = float(d["object"].get("slack_rad", HELD_ROT_TOLERANCE))
+                    reach = GESTURE_POS_TOLERANCE
                 if isinstance(spec, dict) and "site" not in spec:
                     slack, reach = GESTURE_ROT_TOLERANCE, GESTURE_POS_TOLERANCE
                 if isinstance(spec, dict):
