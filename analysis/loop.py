@@ -110,15 +110,22 @@ def capture_cli(args: list[str]) -> str:
 @contextlib.contextmanager
 def serve_study(database_url: str, host: str, port: int, bots_only: bool) -> Iterator[str]:
     """Serve the study platform from a background thread; yield its base URL."""
-    from werkzeug.serving import make_server
+    from werkzeug.serving import WSGIRequestHandler, make_server
 
     from study import create_app
+
+    class QuietHandler(WSGIRequestHandler):
+        """Handle requests without one log line each; the loop shows its own progress."""
+
+        def log_request(self, code: int | str = "-", size: int | str = "-") -> None:
+            """Log nothing for a served request."""
 
     config: dict[str, Any] = {"DATABASE_URL": database_url}
     if bots_only:
         # Every join comes from this process's own simulated participants.
         config["JOIN_RATE_LIMIT"] = _BOT_JOIN_LIMIT
-    server = make_server(host, port, create_app(config), threaded=True)
+    server = make_server(host, port, create_app(config), threaded=True,
+                         request_handler=QuietHandler)
     thread = threading.Thread(target=server.serve_forever, name="propcomm-loop-server",
                               daemon=True)
     thread.start()

@@ -19,11 +19,12 @@ from analysis.loop import (
 from planner.cli import main
 from planner.utilities import TABLE2_PATH, active_utilities_path, load_utilities
 
-PROPERTIES = ("light", "heavy")
+# Elements whose clips, and plans at these ratios, need no one-handed hold.
+PROPERTIES = ("heavy", "hot")
 RATIOS = ("1", "2")
 #: Rated elements whose true utility the bots' response model turns negative.
-LOWERED = {("light", "raise and lower"): -2.0, ("heavy", "fail"): -2.0}
-ELEMENTS = ("raise and lower", "rotate", "fail")
+LOWERED = {("heavy", "fail"): -2.0, ("hot", "touch and withdraw"): -2.0}
+ELEMENTS = ("fail", "touch and withdraw", "fan")
 
 
 @pytest.mark.parametrize(
@@ -136,7 +137,7 @@ def test_bots_driven_loop_changes_the_planner_and_the_report_shows_it(tmp_path: 
     for (prop, element), _ in LOWERED.items():
         assert table.utility(prop, element, 1) < 0 < table2.utility(prop, element, 1)
     # Entries the loop did not rate are carried over from the previous table.
-    assert table.utility("hot", "fan", 2) == table2.utility("hot", "fan", 2)
+    assert table.utility("light", "rotate", 2) == table2.utility("light", "rotate", 2)
 
     record = json.loads((out / "loop.json").read_text())
     assert record["finished"] and len(record["stages_done"]) == 12
@@ -146,8 +147,11 @@ def test_bots_driven_loop_changes_the_planner_and_the_report_shows_it(tmp_path: 
     after = json.loads((out / "plans" / "after.json").read_text())
     assert len(before) == len(after) == len(PROPERTIES) * len(RATIOS)
     uses = {(p["property"], p["time_ratio"], e["element"]) for p in after for e in p["elements"]}
-    assert ("light", 2.0, "raise and lower") not in uses
     assert ("heavy", 2.0, "fail") not in uses
+    assert ("hot", 2.0, "touch and withdraw") not in uses
+    before_uses = {(p["property"], p["time_ratio"], e["element"]) for p in before
+                   for e in p["elements"]}
+    assert {("heavy", 2.0, "fail"), ("hot", 2.0, "touch and withdraw")} <= before_uses
 
     # The recognition set was planned with the new table.
     manifest = json.loads((out / "clips" / "recognition" / "manifest.json").read_text())
@@ -160,6 +164,7 @@ def test_bots_driven_loop_changes_the_planner_and_the_report_shows_it(tmp_path: 
 
     document = report.read_text()
     assert "Planner utility table changes" in document
-    assert "light at ratio 2" in document and "light at ratio 2" in changes
+    for prop in PROPERTIES:
+        assert f"{prop} at ratio 2" in changes and f"{prop} at ratio 2" in document
     assert document.count('src="data:image/png;base64,') == 3
     assert "Confusion matrix, time ratio 2" in document
