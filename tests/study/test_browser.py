@@ -253,7 +253,7 @@ def participant_rows(url: str) -> list[Participant]:
     return people
 
 
-def consent_and_demographics(page: Any, consent: str) -> None:
+def consent_and_demographics(page: Any, consent: str, familiarisation: int = 1) -> None:
     """Pass the consent and demographics steps as a participant would."""
     page.locator("#step-consent").wait_for(state="visible")
     assert consent in page.locator(".consent-text").inner_text()
@@ -266,7 +266,7 @@ def consent_and_demographics(page: Any, consent: str) -> None:
     page.select_option("#gender", "female")
     page.click("#demographics-form button[type=submit]")
     page.locator("#step-instructions").wait_for(state="visible")
-    assert page.locator("video.familiarisation").count() == 1
+    assert page.locator("video.familiarisation").count() == familiarisation
     page.click("#begin")
 
 
@@ -385,7 +385,56 @@ def test_scale_is_locked_until_the_clip_ends(served, sqlite_url, page_for, ratin
     # Every clip end found the scale still locked: it only unlocks in reaction to `ended`.
     assert len(ended) == 2 and all(e["locked"] is True for e in ended)
     assert ended[0]["src"] != ended[1]["src"]
+    # A reload resumes at the first unanswered trial, without the instructions again; the
+    # join page, opened again in the same browser, goes back to the same session.
+    page.reload()
+    wait_for_trial(page, 3)
+    assert page.locator("#step-instructions").is_hidden()
+    session_url = page.url
+    page.goto(f"{served.url}/s/lock")
+    page.click("#start")
+    page.wait_for_url(session_url)
+    wait_for_trial(page, 3)
+    [person] = participant_rows(sqlite_url)
+    assert [r.rating for r in person.responses] == [0, 0]
     assert page.errors == []
+
+
+def test_a_clip_that_will_not_play_is_recorded_and_does_not_trap(
+    served, sqlite_url, page_for, tmp_path, scene
+):
+    clips = [
+        entry("rating-hot-fan-r1", "rating", property="hot", element="fan", repetitions=1),
+        entry("rating-hot-fan-r2", "rating", property="hot", element="fan", repetitions=2),
+    ]
+    manifest = write_manifest(tmp_path / "broken", "rating", clips, scene)
+    (manifest.parent / "rating-hot-fan-r1.mp4").write_bytes(b"this is not a video" * 50)
+    new_study(sqlite_url, "rating", manifest, "broken")
+    page = page_for()
+    page.goto(f"{served.url}/s/broken")
+    page.click("#start")
+    consent_and_demographics(page, "voluntary", familiarisation=0)
+    wait_for_trial(page, 1)
+    page.locator("#playback-error").wait_for(state="visible")
+    # One failure: offer a retry first, the scale stays locked.
+    assert page.eval_on_selector("#rating-set", "f => f.disabled") is True
+    assert page.locator("#rating-set input").first.is_disabled()
+    page.click("#retry")
+    page.locator("#playback-note").wait_for(state="visible")
+    wait_until_answerable(page, "rating-set")
+    page.check("#rating-set input[value='-1']")
+    page.click("#submit-answer")
+    wait_for_trial(page, 2)
+    assert page.locator("#playback-error").is_hidden()
+    wait_until_answerable(page, "rating-set")
+    page.check("#rating-set input[value='1']")
+    page.click("#submit-answer")
+    page.locator("#step-post").wait_for(state="visible")
+    [person] = participant_rows(sqlite_url)
+    broken, fine = person.responses
+    assert (broken.rating, broken.playback_errors, broken.watched_fraction) == (-1, 2, 0.0)
+    assert (fine.rating, fine.playback_errors, fine.watched_fraction) == (1, 0, 1.0)
+    assert broken.clip_id == "rating-hot-fan-r1" and broken.rt_ms is not None
 
 
 def test_recognition_session_in_chromium(served, sqlite_url, page_for, recognition_set):
