@@ -34,17 +34,19 @@ def test_cli_writes_utilities_fit_and_table(
     assert len(table) == len(true_utilities) and (table["n"] == 20).all()
     ratings = pd.read_csv(source)
     expected = ratings.groupby(["property", "element", "repetitions"])["rating"].mean()
-    for row in table.itertuples(index=False):
-        assert row.mean == expected[(row.property, row.element, row.repetitions)]
+    rows = [(str(p), str(e), int(r), float(m)) for p, e, r, m in
+            zip(table["property"], table["element"], table["repetitions"], table["mean"],
+                strict=True)]
+    for prop, element, reps, mean in rows:
+        assert mean == expected[(prop, element, reps)]
     fit = json.loads((out / "fit.json").read_text())
     assert fit["ok"] and fit["optimiser"] in {"lbfgs", "powell", "nm", "bfgs"}
 
     planner_table = load_utilities(out / "utility_table.json")
     assert planner_table.provenance.n == 20
     assert planner_table.provenance.method == "mean rating"
-    for row in table.itertuples(index=False):
-        got = planner_table.utility(row.property, row.element, row.repetitions)
-        assert got == round(row.mean, 4)
+    for prop, element, reps, mean in rows:
+        assert planner_table.utility(prop, element, reps) == round(mean, 4)
     # Unrated entries come from the base (here Table II, the default active table).
     table2 = load_utilities(TABLE2_PATH)
     assert planner_table.utility("hot", "switch while move") == table2.utility(

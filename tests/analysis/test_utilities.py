@@ -133,7 +133,8 @@ def test_mixed_estimate_removes_participant_offsets_in_unbalanced_data(
     # model estimates each participant's offset from all their answers and removes it.
     # The sample's mean offset shifts every clip alike and no estimator can see it, so
     # compare the errors of the differences between clips (errors centred per sample).
-    mean_errors, mixed_errors = [], []
+    mean_errors: list[np.ndarray] = []
+    mixed_errors: list[np.ndarray] = []
     for seed in range(12):
         truth = make_utilities(seed)
         table, fit = estimate_utilities(_half_rated(truth, seed), n_boot=200, seed=seed)
