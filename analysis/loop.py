@@ -63,6 +63,7 @@ class LoopSettings:
     host: str = "127.0.0.1"
     port: int = 0
     workers: int | None = None
+    allow_missing: bool = False
 
     @property
     def rating_slug(self) -> str:
@@ -191,11 +192,13 @@ class Loop:
         """Join option values with commas."""
         return ",".join(f"{v:g}" if isinstance(v, float) else str(v) for v in values)
 
-    def _size(self) -> list[str]:
-        """Return the render size and frame-rate options."""
+    def _render_options(self) -> list[str]:
+        """Return the size, frame-rate and worker options both render commands take."""
         size = ["--width", str(self.s.width), "--height", str(self.s.height),
                 "--fps", str(self.s.fps)]
-        return size + (["--workers", str(self.s.workers)] if self.s.workers else [])
+        if self.s.workers:
+            size += ["--workers", str(self.s.workers)]
+        return size + (["--allow-missing"] if self.s.allow_missing else [])
 
     def plans(self, table: Path, target: Path) -> Path:
         """Plan every loop property at every ratio with `table`; save the plans as JSON."""
@@ -215,7 +218,7 @@ class Loop:
         args = ["render", "rating-set", "--out", str(folder),
                 "--properties", ",".join(self.s.properties),
                 "--repetitions", self._csv(self.s.repetitions),
-                "--utilities", str(self.previous), *self._size()]
+                "--utilities", str(self.previous), *self._render_options()]
         if self.s.elements:
             args[4:4] = ["--elements", ",".join(self.s.elements)]
         run_cli(args)
@@ -227,7 +230,7 @@ class Loop:
         run_cli(["render", "recognition-set", "--out", str(folder),
                  "--ratios", self._csv(self.s.ratios),
                  "--properties", ",".join(self.s.properties),
-                 "--utilities", str(table), *self._size()])
+                 "--utilities", str(table), *self._render_options()])
         return self._manifest(folder)
 
     @staticmethod
@@ -412,13 +415,15 @@ def parse_numbers(value: str, option: str, kind: type, low: float, high: float) 
               help="Port of the study platform (default: a free one).")
 @click.option("--workers", type=click.IntRange(min=1), default=None,
               help="Render processes (default: the renderer's).")
+@click.option("--allow-missing", is_flag=True,
+              help="Build the clip sets without clips whose segments fail to render.")
 @click.option("--database-url", default=None, metavar="URL",
               help="Study database (default: $DATABASE_URL, else the instance's SQLite file).")
 def loop(
     out: Path | None, name: str | None, properties: str, elements: str | None,
     repetitions: str, ratios: str, n: int, width: int, height: int, fps: int, seed: int,
     n_boot: int, start_table: Path | None, truth: Path | None, wait: bool, host: str,
-    port: int, workers: int | None, database_url: str | None,
+    port: int, workers: int | None, allow_missing: bool, database_url: str | None,
 ) -> None:
     """Run the research loop: rate, estimate, update the planner, replan, recognise, report.
 
@@ -442,7 +447,7 @@ def loop(
         ratios=parse_numbers(ratios, "--ratios", float, 1.0, 10.0),
         n=n, width=width, height=height, fps=fps, seed=seed, n_boot=n_boot,
         start_table=start_table, truth=truth, wait=wait, host=host, port=port,
-        workers=workers,
+        workers=workers, allow_missing=allow_missing,
     )
     report_path = Loop(settings).run()
     click.echo(f"report: {report_path}")
