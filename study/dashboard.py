@@ -50,6 +50,10 @@ class StudyForm(FlaskForm):
     manifest = StringField("Clip manifest (path on the server)", validators=[DataRequired()])
     planned_n = IntegerField("Planned N", validators=[Optional(), NumberRange(1, 100000)])
     lease_minutes = IntegerField("Lease (minutes)", default=60, validators=[NumberRange(1, 1440)])
+    properties = StringField(
+        "Properties (comma-separated subset; blank: every property in the manifest)",
+        validators=[Optional(), Length(max=200)],
+    )
     plausible = BooleanField("Also ask for every plausible property (recognition)")
     completion_url = StringField(
         "Completion URL (redirect when done; {code} becomes the participant's code)",
@@ -129,6 +133,9 @@ def new_study() -> ResponseReturnValue:
             completion_url=form.completion_url.data or None,
             consent_text=form.consent_text.data or None,
             post_prompts=tuple((form.post_prompts.data or "").splitlines()),
+            properties=tuple(
+                p.strip().lower() for p in (form.properties.data or "").split(",") if p.strip()
+            ),
         )
         try:
             with transaction() as session:

@@ -151,6 +151,34 @@ def test_create_study_by_form(url, lab, rating_manifest):
         assert study.post_prompts == ["What did you notice?", "Anything unclear?"]
 
 
+def test_create_a_subset_study_and_read_post_answers(url, lab, rating_manifest):
+    form = {
+        "kind": "rating",
+        "slug": "warm",
+        "manifest": str(rating_manifest),
+        "properties": "Hot, cold",
+        "lease_minutes": "60",
+        "post_prompts": "What helped?\nWhat confused you?",
+        "csrf_token": csrf(lab, "/dashboard/studies/new"),
+    }
+    assert lab.post("/dashboard/studies/new", data=form).status_code == 302
+    with session_factory(url)() as s:
+        study = s.scalars(select(Study)).one()
+        assert study.trial_count == 5 and {c["property"] for c in study.clips} == {"hot", "cold"}
+    token = walk(lab, "warm", 5)
+    r = lab.post(
+        f"{API}/participants/{token}/post",
+        json={"comments": "none", "answers": ["the fanning", "the rubbing"]},
+    )
+    assert r.status_code == 200
+    with session_factory(url)() as s:
+        pid = s.scalars(select(Participant.id)).one()
+    page = lab.get(f"/dashboard/studies/warm/participants/{pid}").get_data(as_text=True)
+    assert re.search(r"What helped\?</p>\s*<blockquote>the fanning</blockquote>", page)
+    assert re.search(r"What confused you\?</p>\s*<blockquote>the rubbing</blockquote>", page)
+    assert "<blockquote>none</blockquote>" in page
+
+
 @pytest.mark.parametrize(
     ("change", "message"),
     [
@@ -160,6 +188,8 @@ def test_create_study_by_form(url, lab, rating_manifest):
         ({"kind": "recognition"}, "no recognition clips"),
         ({"completion_url": "javascript:alert(1)"}, "Invalid URL"),
         ({"post_prompts": "\n".join(f"question {i}?" for i in range(11))}, "at most 10 post-study"),
+        ({"properties": "hot, smely"}, "did you mean &#39;smelly&#39;?"),
+        ({"properties": "fragile"}, "no rating clips"),
     ],
 )
 def test_create_study_errors_store_nothing(url, lab, rating_manifest, change, message):
