@@ -1,0 +1,157 @@
+"""Time the renderer, the segment pipeline, both clip sets cold, and a warm recognition rebuild."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+# Run as a script, bench/ leads sys.path and this file's name would shadow the package.
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+
+from planner.catalogue import load_catalogue  # noqa: E402
+from planner.generator import PlanningError, plan_sequence  # noqa: E402
+from planner.timings import load_timings  # noqa: E402
+from planner.utilities import load_utilities, utilities_to_dict  # noqa: E402
+from sim.clips import ClipJob  # noqa: E402
+from sim.clipset import SetResult  # noqa: E402
+from sim.segments import RenderSettings  # noqa: E402
+
+SETS_TARGET_S = 600.0
+REBUILD_TARGET_S = 30.0
+RATIOS = (1.0, 1.5, 2.0, 2.5, 3.0)
+
+
+def raw_fps(width: int, height: int, fps: int, frames: int = 30) -> tuple[float, float, str]:
+    """Return frames/s of bare getCameraImage calls (wall and per CPU second) and the renderer."""
+    from sim.segments import RenderSettings, SegmentRenderer
+
+    r = SegmentRenderer(RenderSettings(width, height, fps))
+    try:
+        home = r.executor.canonical("both_middle")
+        r.kin.set_state(home.q)
+        r.kin.set_object(home.obj)
+        r.camera.frame()
+        wall, cpu = time.perf_counter(), time.process_time()
+        for _ in range(frames):
+            r.camera.frame()
+        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+        return frames / wall, frames / max(cpu, 1e-9), r.renderer_name
+    finally:
+        r.close()
+
+
+def pipeline_fps(width: int, height: int, fps: int, root: Path) -> tuple[float, int]:
+    """Return frames/s of one segment planned, rendered and encoded in this process."""
+    from sim.segments import RenderSettings, SegmentCache, SegmentRenderer, SegmentSpec
+
+    settings = RenderSettings(width, height, fps)
+    r = SegmentRenderer(settings)
+    try:
+        spec = SegmentSpec("rotate", 2, "left", "left")
+        start = time.perf_counter()
+        seg = r.render_into(SegmentCache(root / "pipeline"), spec, r.ctx.key(spec))
+        return seg.frames / (time.perf_counter() - start), seg.frames
+    finally:
+        r.close()
+
+
+def jobs(table_path: Path | None) -> tuple[list[ClipJob], list[ClipJob]]:
+    """Return the full rating jobs and recognition jobs (plans that cannot be made skipped)."""
+    from sim.clips import familiarisation_job, rating_jobs, recognition_job
+
+    cat, timings = load_catalogue(), load_timings()
+    table = load_utilities(table_path, cat)
+    rating = rating_jobs(cat, table, timings)
+    recog = [familiarisation_job(cat, timings)]
+    for prop in table.properties:
+        for ratio in RATIOS:
+            try:
+                plan = plan_sequence(prop, ratio, catalogue=cat, timings=timings,
+                                     utilities=table)
+            except PlanningError:
+                continue
+            recog.append(recognition_job(cat, plan))
+    return rating, recog
+
+
+def changed_table(folder: Path) -> Path:
+    """Write Table II with every utility of a few elements changed, so some plans change."""
+    data = utilities_to_dict(load_utilities())
+    for entry in data["utilities"]:
+        if entry["element"] in ("rotate", "raise and lower", "tap", "fan"):
+            entry["utility"] = round(max(-3.0, entry["utility"] - 1.0), 3)
+    data["provenance"]["source"] = "bench: changed utilities"
+    path = folder / "changed.json"
+    path.write_text(json.dumps(data))
+    load_utilities(path)  # the changed table must still be a valid one
+    return path
+
+
+def build(jobs_: list[ClipJob], out: Path, name: str, settings: RenderSettings,
+          workers: int) -> tuple[float, SetResult]:
+    """Build one set (allowing motions that do not execute yet) and time it."""
+    from sim.clipset import build_set
+
+    start = time.perf_counter()
+    result = build_set(jobs_, out, name, settings, workers=workers, allow_missing=True,
+                       progress=True)
+    return time.perf_counter() - start, result
+
+
+def main() -> None:
+    """Run the render benchmark and print figures and ratios."""
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--width", type=int, default=640)
+    parser.add_argument("--height", type=int, default=360)
+    parser.add_argument("--fps", type=int, default=30)
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--skip-sets", action="store_true",
+                        help="Only the renderer and pipeline figures.")
+    args = parser.parse_args()
+    load = os.getloadavg()[0]
+    print(f"machine: {os.cpu_count()} CPUs, load average {load:.1f} at start "
+          f"(a shared machine inflates every wall-clock figure)")
+    with tempfile.TemporaryDirectory(prefix="propcomm-bench-") as tmp:
+        root = Path(tmp)
+        os.environ["PROPCOMM_INSTANCE"] = str(root / "instance")
+        size = f"{args.width}x{args.height}@{args.fps}"
+        wall, cpu, renderer = raw_fps(args.width, args.height, args.fps)
+        print(f"raw renderer ({renderer}, {size}): {wall:.1f} frames/s wall, "
+              f"{cpu:.1f} frames per CPU second")
+        pipe, frames = pipeline_fps(args.width, args.height, args.fps, root)
+        print(f"pipeline, one process (plan + render + encode {frames} frames): "
+              f"{pipe:.1f} frames/s = {pipe / wall:.2f} x raw")
+        if args.skip_sets:
+            return
+        settings = RenderSettings(args.width, args.height, args.fps)
+        rating, recog = jobs(None)
+        t_rating, r_rating = build(rating, root / "rating", "rating", settings, args.workers)
+        t_recog, r_recog = build(recog, root / "recognition", "recognition", settings,
+                                 args.workers)
+        total = t_rating + t_recog
+        for name, t, r, n in (("rating", t_rating, r_rating, len(rating)),
+                              ("recognition", t_recog, r_recog, len(recog))):
+            rep = r.report
+            print(f"{name} set cold ({args.workers} workers): {t:.1f} s, {r.clips}/{n} clips, "
+                  f"segments {rep.rendered} rendered, {rep.reused} reused, "
+                  f"{len(rep.failed)} do not execute yet")
+        print(f"both sets: {total:.1f} s = {total / SETS_TARGET_S:.2f} x the "
+              f"{SETS_TARGET_S:.0f} s target")
+        _, changed = jobs(changed_table(root))
+        t_re, r_re = build(changed, root / "recognition", "recognition", settings,
+                           args.workers)
+        rep = r_re.report
+        print(f"recognition rebuild after a utility change (warm cache): {t_re:.1f} s = "
+              f"{t_re / REBUILD_TARGET_S:.2f} x the {REBUILD_TARGET_S:.0f} s target; "
+              f"segments {rep.rendered} rendered, {rep.reused} reused; clips "
+              f"{r_re.clips_joined} joined, {r_re.clips_reused} unchanged")
+
+
+if __name__ == "__main__":
+    main()
