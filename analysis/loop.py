@@ -259,74 +259,77 @@ class Loop:
 
     def run(self) -> Path:
         """Run every stage; return the report's path."""
-        s, out = self.s, self.out
         self.record.previous_table = str(self.previous)
         self._begin()
         click.echo(f"  utility table: {self.previous}", err=True)
-        self._done(plans_before=self.plans(self.previous, out / "plans" / "before.json"))
-
+        self._done(plans_before=self.plans(self.previous, self.out / "plans" / "before.json"))
         self._begin()
         rating_manifest = self.render_rating()
         self._done(rating_manifest=rating_manifest)
-
         self._begin()
-        run_cli(["db", "upgrade", "--database-url", s.database_url])
-        self.create_study("rating", s.rating_slug, rating_manifest)
+        run_cli(["db", "upgrade", "--database-url", self.s.database_url])
+        self.create_study("rating", self.s.rating_slug, rating_manifest)
         self._done()
-
-        with serve_study(s.database_url, s.host, s.port, bots_only=not s.wait) as base_url:
+        with serve_study(self.s.database_url, self.s.host, self.s.port,
+                         bots_only=not self.s.wait) as base_url:
             click.echo(f"  study platform at {base_url}", err=True)
             self._begin()
-            self.collect(s.rating_slug, rating_manifest, base_url)
+            self.collect(self.s.rating_slug, rating_manifest, base_url)
             self._done()
-
-            self._begin()
-            utilities_dir = out / "analysis" / "utilities"
-            run_cli(["analyze", "utilities", "--study", s.rating_slug,
-                     "--database-url", s.database_url, "--out", str(utilities_dir),
-                     "--base", str(self.previous), "--n-boot", str(s.n_boot),
-                     "--seed", str(s.seed)])
-            self._done(utilities=utilities_dir / "utilities.csv")
-
-            self._begin()
-            run_cli(["utilities", "update", "--from", str(utilities_dir)])
-            updated = active_utilities_path()
-            if updated is None:
-                raise click.ClickException("`propcomm utilities update` left no active table")
-            self.updated = updated
-            self.record.updated_table = str(updated)
-            self._done(updated_table=updated)
-
-            self._begin()
-            plans_after = self.plans(updated, out / "plans" / "after.json")
-            diff = capture_cli(["utilities", "diff", str(self.previous), str(updated),
-                                "--ratios", self._csv(s.ratios)])
-            changes = out / "plans" / "changes.txt"
-            changes.write_text(diff, encoding="utf-8")
-            self.record.plans_changed = count_plan_changes(diff)
-            click.echo(f"  {self.record.plans_changed} plan(s) change", err=True)
-            self._done(plans_after=plans_after, plan_changes=changes)
-
+            updated, changes = self.update_planner()
             self._begin()
             recognition_manifest = self.render_recognition(updated)
             self._done(recognition_manifest=recognition_manifest)
-
             self._begin()
-            self.create_study("recognition", s.recognition_slug, recognition_manifest)
+            self.create_study("recognition", self.s.recognition_slug, recognition_manifest)
             self._done()
-
             self._begin()
-            self.collect(s.recognition_slug, recognition_manifest, base_url)
+            self.collect(self.s.recognition_slug, recognition_manifest, base_url)
             self._done()
+        return self.finish(updated, changes)
+
+    def update_planner(self) -> tuple[Path, Path]:
+        """Estimate utilities, install them, replan; return the new table and the diff file."""
+        s = self.s
+        self._begin()
+        utilities_dir = self.out / "analysis" / "utilities"
+        run_cli(["analyze", "utilities", "--study", s.rating_slug,
+                 "--database-url", s.database_url, "--out", str(utilities_dir),
+                 "--base", str(self.previous), "--n-boot", str(s.n_boot),
+                 "--seed", str(s.seed)])
+        self._done(utilities=utilities_dir / "utilities.csv")
 
         self._begin()
-        recognition_dir = out / "analysis" / "recognition"
+        run_cli(["utilities", "update", "--from", str(utilities_dir)])
+        updated = active_utilities_path()
+        if updated is None:
+            raise click.ClickException("`propcomm utilities update` left no active table")
+        self.updated = updated
+        self.record.updated_table = str(updated)
+        self._done(updated_table=updated)
+
+        self._begin()
+        plans_after = self.plans(updated, self.out / "plans" / "after.json")
+        diff = capture_cli(["utilities", "diff", str(self.previous), str(updated),
+                            "--ratios", self._csv(s.ratios)])
+        changes = self.out / "plans" / "changes.txt"
+        changes.write_text(diff, encoding="utf-8")
+        self.record.plans_changed = count_plan_changes(diff)
+        click.echo(f"  {self.record.plans_changed} plan(s) change", err=True)
+        self._done(plans_after=plans_after, plan_changes=changes)
+        return updated, changes
+
+    def finish(self, updated: Path, changes: Path) -> Path:
+        """Analyse the recognition answers and write the report; return its path."""
+        s = self.s
+        self._begin()
+        recognition_dir = self.out / "analysis" / "recognition"
         run_cli(["analyze", "recognition", "--study", s.recognition_slug,
                  "--database-url", s.database_url, "--out", str(recognition_dir)])
         self._done(recognition=recognition_dir / "recognition_rates.csv")
 
         self._begin()
-        report_path = out / "report.html"
+        report_path = self.out / "report.html"
         run_cli(["report", "--study", s.rating_slug, "--study", s.recognition_slug,
                  "--database-url", s.database_url, "--previous", str(self.previous),
                  "--updated", str(updated), "--plan-changes", str(changes),
@@ -334,7 +337,6 @@ class Loop:
         self.record.finished = datetime.now(UTC).isoformat(timespec="seconds")
         self._done(report=report_path)
         return report_path
-
 
 def count_plan_changes(diff_text: str) -> int:
     """Return how many plans `propcomm utilities diff` reported as changed."""
