@@ -50,11 +50,16 @@ document.addEventListener("ended", (event) => {
 
 
 def chromium_path() -> str:
-    """Return the Chromium to drive, or skip when there is none."""
-    path = os.environ.get("PROPCOMM_CHROMIUM") or "/usr/bin/chromium"
-    if not Path(path).exists() and not shutil.which(path):
-        pytest.skip(f"no Chromium at {path} (set PROPCOMM_CHROMIUM)")
-    return path
+    """Return the Chromium to drive; skip when there is none, fail when one is misnamed."""
+    chosen = os.environ.get("PROPCOMM_CHROMIUM")
+    if chosen:
+        found = chosen if Path(chosen).exists() else shutil.which(chosen)
+        if not found:
+            pytest.fail(f"PROPCOMM_CHROMIUM={chosen} does not exist")
+        return found
+    if not Path("/usr/bin/chromium").exists():
+        pytest.skip("no Chromium: PROPCOMM_CHROMIUM is unset and /usr/bin/chromium is missing")
+    return "/usr/bin/chromium"
 
 
 def artifacts() -> Path:
@@ -185,7 +190,7 @@ def recognition_set(tmp_path_factory: pytest.TempPathFactory, scene: Path) -> Pa
 def browser() -> Iterator[Any]:
     """Launch headless Chromium once for the module."""
     executable = chromium_path()
-    from playwright.sync_api import sync_playwright
+    sync_playwright = pytest.importorskip("playwright.sync_api").sync_playwright
 
     with sync_playwright() as pw:
         # Default autoplay policy, as participants have it: muted clips may play.
