@@ -15,6 +15,7 @@
   function show(step) {
     for (const s of steps) $("step-" + s).hidden = s !== step;
     $("status").hidden = true;
+    $("error").hidden = true;
   }
   function fail(message) {
     $("error").textContent = message;
@@ -26,7 +27,14 @@
       init.headers["Content-Type"] = "application/json";
       init.body = JSON.stringify(body);
     }
-    const response = await fetch(api + path, init);
+    let response;
+    try {
+      response = await fetch(api + path, init);
+    } catch (error) {
+      // Offline or the reply was lost: report status 0 so the step can be retried; the
+      // server treats the same answer sent again as a replay, never as a second answer.
+      return { status: 0, data: { error: "No connection to the server; please try again." } };
+    }
     const data = await response.json().catch(() => ({}));
     return { status: response.status, data };
   }
@@ -152,6 +160,7 @@
     const { status, data } = await call("POST", "/trials/" + trial.index, body);
     // 409 means the server expects another trial (e.g. answered in another tab): resync.
     if (status === 201 || status === 200 || status === 409) {
+      $("error").hidden = true;
       if (data.state && data.state !== "trials") return route();
       return nextTrial();
     }

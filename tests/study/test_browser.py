@@ -405,6 +405,44 @@ def test_scale_is_locked_until_the_clip_ends(served, sqlite_url, page_for, ratin
     assert page.errors == []
 
 
+def test_a_lost_connection_neither_loses_nor_doubles_an_answer(
+    served, sqlite_url, page_for, rating_set
+):
+    new_study(sqlite_url, "rating", rating_set, "flaky")
+    page = page_for()
+    page.goto(f"{served.url}/s/flaky")
+    page.click("#start")
+    consent_and_demographics(page, "voluntary")
+    answer_url = "**/api/v1/participants/*/trials/0"
+
+    def offline(route: Any) -> None:
+        route.abort("internetdisconnected")
+
+    def reply_lost(route: Any) -> None:
+        route.fetch()  # the server stores the answer ...
+        route.abort("connectionreset")  # ... but the browser never hears back
+
+    wait_for_trial(page, 1)
+    wait_until_answerable(page, "rating-set")
+    page.check("#rating-set input[value='3']")
+    page.route(answer_url, offline)
+    page.click("#submit-answer")
+    page.locator("#error").wait_for(state="visible")
+    assert "No connection" in page.locator("#error").inner_text()
+    assert participant_rows(sqlite_url)[0].responses == []
+    page.unroute(answer_url, offline)
+    page.route(answer_url, reply_lost)
+    page.click("#submit-answer")  # enabled again: the participant retries
+    page.locator("#error").wait_for(state="visible")
+    assert [r.rating for r in participant_rows(sqlite_url)[0].responses] == [3]
+    page.unroute(answer_url, reply_lost)
+    page.click("#submit-answer")  # the replay is accepted once and the session moves on
+    wait_for_trial(page, 2)
+    assert page.locator("#error").is_hidden()
+    [person] = participant_rows(sqlite_url)
+    assert [(r.trial_index, r.rating) for r in person.responses] == [(0, 3)]
+
+
 def test_a_clip_that_will_not_play_is_recorded_and_does_not_trap(
     served, sqlite_url, page_for, tmp_path, scene
 ):
