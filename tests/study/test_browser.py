@@ -258,9 +258,13 @@ def participant_rows(url: str) -> list[Participant]:
     return people
 
 
-def consent_and_demographics(page: Any, consent: str, familiarisation: int = 1) -> None:
+def consent_and_demographics(
+    page: Any, consent: str, familiarisation: int = 1, shots: str | None = None
+) -> None:
     """Pass the consent and demographics steps as a participant would."""
     page.locator("#step-consent").wait_for(state="visible")
+    if shots:
+        screenshot(page, f"{shots}-1-consent")
     assert consent in page.locator(".consent-text").inner_text()
     page.click("#consent-form button[type=submit]")
     assert page.locator("#step-consent").is_visible()  # the box must be ticked first
@@ -269,9 +273,13 @@ def consent_and_demographics(page: Any, consent: str, familiarisation: int = 1) 
     page.locator("#step-demographics").wait_for(state="visible")
     page.fill("#age", "34")
     page.select_option("#gender", "female")
+    if shots:
+        screenshot(page, f"{shots}-2-demographics")
     page.click("#demographics-form button[type=submit]")
     page.locator("#step-instructions").wait_for(state="visible")
     assert page.locator("video.familiarisation").count() == familiarisation
+    if shots:
+        screenshot(page, f"{shots}-3-instructions")
     page.click("#begin")
 
 
@@ -314,7 +322,7 @@ def test_rating_session_in_chromium(served, sqlite_url, page_for, rating_set):
     page = page_for()
     page.goto(f"{served.url}/s/{slug}?PROLIFIC_PID=pp-1&STUDY_ID=st-1&SESSION_ID=se-1")
     page.click("#start")
-    consent_and_demographics(page, "We record ratings only.")
+    consent_and_demographics(page, "We record ratings only.", shots="rating")
     given: dict[int, int] = {}
     shown: dict[int, str] = {}
     preloads: dict[int, str] = {}
@@ -343,6 +351,7 @@ def test_rating_session_in_chromium(served, sqlite_url, page_for, rating_set):
     # Each clip's first end found the scale locked; only the replay of trial 2 did not.
     assert ended == [True, True, False, True, True, True, True]
     code = post_questions(page)
+    screenshot(page, "rating-5-done")
     errors = list(page.errors)  # the recruiter's page is not ours: it may lack a favicon
     page.wait_for_url(f"**/healthz?cc={code}", timeout=15000)  # the recruiter redirect
     [person] = participant_rows(sqlite_url)
