@@ -56,6 +56,24 @@ class LevelResult:
     wall_s: float = 0.0
     stored_ok: bool | None = None
     storage_note: str = ""
+    server_cpu_s: float = 0.0
+    database_cpu_s: float = 0.0
+    load_average: float = 0.0
+
+    def cpu_ms_per_request(self) -> float:
+        """Return server plus database CPU time per request, in ms."""
+        return 1000 * (self.server_cpu_s + self.database_cpu_s) / max(self.requests, 1)
+
+    def capacity(self, pace_s: float) -> int:
+        """Estimate how many participants this machine's cores could hold at full use.
+
+        From CPU time per request (not wall time), so it does not depend on what else the
+        machine was doing; each participant makes about two requests per answer.
+        """
+        per_request = self.cpu_ms_per_request() / 1000
+        if per_request <= 0:
+            return 0
+        return int((os.cpu_count() or 1) / per_request / (2 / pace_s))
 
     def percentile(self, q: float) -> float:
         """Return the q-th percentile of trial-submission latency in ms."""
@@ -87,9 +105,43 @@ class LevelResult:
             f"p99={self.percentile(99):6.1f} ms  errors={self.error_count}"
             f"{' ' + dict(self.errors).__repr__() if self.errors else ''}  "
             f"finished={self.finished}/{self.participants}  "
+            f"cpu/request: app {1000 * self.server_cpu_s / max(self.requests, 1):.1f} ms"
+            f" + db {1000 * self.database_cpu_s / max(self.requests, 1):.1f} ms  "
+            f"load avg {self.load_average:.1f}  "
             f"stored-once={'yes' if self.stored_ok else 'NO' if self.stored_ok is False else '?'}"
             f"{' (' + self.storage_note + ')' if self.storage_note else ''}"
         )
+
+
+def tree_cpu_s(root: int | None) -> float:
+    """Return the CPU seconds (user + system) of a process, its reaped and living children."""
+    if root is None:
+        return 0.0
+    parents: dict[int, int] = {}
+    used: dict[int, float] = {}
+    tick = os.sysconf("SC_CLK_TCK")
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # exited while we looked
+        parents[int(entry.name)] = int(fields[1])
+        # utime, stime, and cutime, cstime of children that exited and were waited for
+        used[int(entry.name)] = sum(int(f) for f in fields[11:15]) / tick
+    tree, grew = {root}, True
+    while grew:
+        more = {pid for pid, parent in parents.items() if parent in tree} - tree
+        tree |= more
+        grew = bool(more)
+    return sum(used.get(pid, 0.0) for pid in tree)
+
+
+def postmaster_pid() -> int | None:
+    """Return the pid of the bench's PostgreSQL server, if it runs."""
+    pid_file = Path(PG_DIR) / "data" / "postmaster.pid"
+    return int(pid_file.read_text().split()[0]) if pid_file.is_file() else None
 
 
 def free_port() -> int:
@@ -180,7 +232,7 @@ def postgres_server() -> Iterator[str]:
 
 
 @contextlib.contextmanager
-def app_server(env: dict[str, str], workers: int) -> Iterator[str]:
+def app_server(env: dict[str, str], workers: int) -> Iterator[tuple[str, int]]:
     """Serve the app with gunicorn as `propcomm serve` does; yield its URL.
 
     `propcomm serve` keys the join rate limit (30 per minute) on the client address and
@@ -220,7 +272,7 @@ def app_server(env: dict[str, str], workers: int) -> Iterator[str]:
             if time.monotonic() > deadline:
                 raise SystemExit(f"server did not answer within 60 s; see {log.name}")
             time.sleep(0.2)
-        yield url
+        yield url, proc.pid
     finally:
         with contextlib.suppress(ProcessLookupError):
             os.killpg(proc.pid, signal.SIGTERM)
@@ -376,21 +428,27 @@ def bench_database(
             )
         results: list[LevelResult] = []
         started = time.monotonic()
-        with app_server(env, args.workers) as url:
+        database_pid = postmaster_pid() if database_url else None
+        with app_server(env, args.workers) as (url, server_pid):
             for n in levels:
                 if time.monotonic() - started > args.budget_s:
                     print(
                         f"  [{name}] time budget {args.budget_s:.0f} s used; stopping before N={n}"
                     )
                     break
+                cpu = tree_cpu_s(server_pid), tree_cpu_s(database_pid)
                 result = asyncio.run(
                     run_level(url, slugs[n], n, args.ramp_s, args.pace_s, args.seed)
                 )
+                result.server_cpu_s = tree_cpu_s(server_pid) - cpu[0]
+                result.database_cpu_s = tree_cpu_s(database_pid) - cpu[1]
+                result.load_average = os.getloadavg()[0]
                 verify_stored(env, url, slugs[n], result, Path(tmp) / f"export-{n}")
                 results.append(result)
                 print(f"  [{name}] {result.line()}", flush=True)
                 # One miss on a shared machine can be noise; two in a row end the search.
-                if len(results) >= 2 and not (results[-1].held or results[-2].held):
+                if (not args.every_level and len(results) >= 2
+                        and not (results[-1].held or results[-2].held)):
                     break
         best = max((r.participants for r in results if r.held), default=0)
         last = next((r for r in results if r.participants == best), None)
@@ -405,6 +463,16 @@ def bench_database(
             + f"; {args.workers} workers, pace {args.pace_s:g} s, {args.trials} trials/session"
         )
         print(summary, flush=True)
+        if results:
+            biggest = results[-1]
+            print(
+                f"{name}: CPU per request {biggest.cpu_ms_per_request():.1f} ms (app + database,"
+                f" at N={biggest.participants}); {os.cpu_count()} cores fully used would hold"
+                f" about {biggest.capacity(args.pace_s)} participants at this pace"
+                + (" (SQLite also serialises writers, so it holds fewer)"
+                   if database_url is None else ""),
+                flush=True,
+            )
         return results
 
 
@@ -428,7 +496,11 @@ def main() -> None:
         help="per database: start no new level after this many seconds",
     )
     parser.add_argument("--seed", type=int, default=6)
+    parser.add_argument("--every-level", action="store_true",
+                        help="run every level even after misses (within the time budget)")
     args = parser.parse_args()
+    # Turn SIGTERM into an exit so the servers this bench started are stopped on the way out.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     if args.db in ("both", "postgres"):
         with postgres_server() as url:
             bench_database("postgresql", url, args)
