@@ -9,11 +9,12 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, TypeAlias
 
 import numpy as np
 from ruckig import InputParameter, Result, Ruckig
 from ruckig import Trajectory as RuckigTrajectory
+from scipy.interpolate import CubicSpline
 
 
 class Subgoal(Protocol):
@@ -67,6 +68,7 @@ class JointTrajectory:
     duration_s: float
 
 
+#: Returns the sub-goal's configuration, or waypoints (one per row) ending there, or None.
 IkFunction = Callable[[Subgoal, np.ndarray], "np.ndarray | None"]
 CollisionFunction = Callable[[np.ndarray, Subgoal], "str | None"]
 FkErrorFunction = Callable[[Subgoal, np.ndarray], float]
@@ -92,7 +94,45 @@ def _segment(start: np.ndarray, goal: np.ndarray, limits: Limits, speed: float,
     return traj
 
 
-def _first_hit(seg: RuckigTrajectory, sg: Subgoal, collision: CollisionFunction,
+class PathSegment:
+    """A jerk-limited traversal of a joint path through waypoints (a Cartesian line, say).
+
+    A cubic spline through the waypoints, parametrised by s in [0, 1], is followed with a
+    one-dimensional ruckig profile for s whose limits keep every joint inside its own.
+    """
+
+    def __init__(self, waypoints: np.ndarray, limits: Limits, speed: float, motion: str,
+                 name: str) -> None:
+        steps = np.linalg.norm(np.diff(waypoints, axis=0), axis=1)
+        knots = np.concatenate([[0.0], np.cumsum(steps)])
+        if knots[-1] <= 1e-9:
+            raise UnreachableSubgoal(motion, name, "the path has no length")
+        knots /= knots[-1]
+        keep = np.concatenate([[True], np.diff(knots) > 1e-9])
+        self.spline = CubicSpline(knots[keep], waypoints[keep], bc_type="natural")
+        s = np.linspace(0.0, 1.0, 400)
+        d1 = np.abs(self.spline(s, 1)).max(axis=0) + 1e-9
+        d2 = np.abs(self.spline(s, 2)).max(axis=0) + 1e-9
+        vel, acc, jerk = (limits.velocity * speed, limits.acceleration * speed,
+                          limits.jerk * speed)
+        # |q'| s' <= v and |q''| s'^2 + |q'| |s''| <= a, half of a for each term.
+        sd = float(min((vel / d1).min(), np.sqrt(0.5 * acc / d2).min()))
+        sdd = float((0.5 * acc / d1).min())
+        sddd = float((0.3 * jerk / d1).min())
+        one = Limits(np.array([sd]), np.array([sdd]), np.array([sddd]))
+        self.profile = _segment(np.zeros(1), np.ones(1), one, 1.0, motion, name)
+        self.duration = float(self.profile.duration)
+
+    def at_time(self, t: float) -> tuple[np.ndarray]:
+        """Return the joint configuration at time t (as a 1-tuple, like ruckig)."""
+        s = float(np.clip(self.profile.at_time(t)[0][0], 0.0, 1.0))
+        return (np.asarray(self.spline(s)),)
+
+
+Segment: TypeAlias = "RuckigTrajectory | PathSegment"
+
+
+def _first_hit(seg: Segment, sg: Subgoal, collision: CollisionFunction,
                step: float) -> tuple[float, str] | None:
     """Return the time and description of the first collision sampled along a segment."""
     n = max(1, int(np.ceil(seg.duration / step)))
@@ -105,12 +145,26 @@ def _first_hit(seg: RuckigTrajectory, sg: Subgoal, collision: CollisionFunction,
 
 def _free_segments(q: np.ndarray, goal: np.ndarray, sg: Subgoal, limits: Limits,
                    collision: CollisionFunction, detour: DetourFunction | None,
-                   step: float, motion: str) -> list[RuckigTrajectory]:
-    """Return collision-free segments q → goal, through one detour via if the direct one hits."""
-    seg = _segment(q, goal, limits, sg.speed, motion, sg.name)
+                   step: float, motion: str) -> list[Segment]:
+    """Return collision-free segments q → goal, through one detour via if the direct one hits.
+
+    A goal with one row per waypoint is a path to follow through them; if that path
+    collides, the direct joint-space segment and the detours are tried instead.
+    """
+    seg: Segment
+    if goal.ndim == 2:
+        seg = PathSegment(np.vstack([q, goal]), limits, sg.speed, motion, sg.name)
+    else:
+        seg = _segment(q, goal, limits, sg.speed, motion, sg.name)
     hit = _first_hit(seg, sg, collision, step)
     if hit is None:
         return [seg]
+    if goal.ndim == 2:
+        # The straight path hits something: fall back to joint space and its detours.
+        goal = goal[-1]
+        direct = _segment(q, goal, limits, sg.speed, motion, sg.name)
+        if _first_hit(direct, sg, collision, step) is None:
+            return [direct]
     for via in (detour(sg, q, goal) if detour else []):
         via = np.asarray(via, dtype=float)
         first = _segment(q, via, limits, sg.speed, motion, sg.name)
@@ -144,14 +198,16 @@ def plan_motion(
         raise ValueError(f"motion {motion!r} has no sub-goals")
     q = np.asarray(start, dtype=float)
     # (duration, segment or None for a pause, held configuration, sub-goal index)
-    pieces: list[tuple[float, RuckigTrajectory | None, np.ndarray, int]] = []
+    pieces: list[tuple[float, Segment | None, np.ndarray, int]] = []
     reached: list[float] = []
     t = 0.0
     for k, sg in enumerate(subgoals):
         goal = ik(sg, q)
         if goal is None:
             raise UnreachableSubgoal(motion, sg.name, "no inverse-kinematics solution")
-        goal = np.asarray(goal, dtype=float)
+        path = np.asarray(goal, dtype=float)
+        # The sub-goal may come as waypoints (one row each) ending at its configuration.
+        goal = path[-1] if path.ndim == 2 else path
         if fk_error is not None:
             err = fk_error(sg, goal)
             if err > tolerance:
@@ -160,7 +216,7 @@ def plan_motion(
                 )
         if not 0 < sg.speed <= 1:
             raise ValueError(f"motion {motion!r}, sub-goal {sg.name!r}: speed must be in (0, 1]")
-        for seg in _free_segments(q, goal, sg, limits, collision, detour,
+        for seg in _free_segments(q, path, sg, limits, collision, detour,
                                   dt * max(1, check_every), motion):
             pieces.append((seg.duration, seg, goal, k))
             t += seg.duration

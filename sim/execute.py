@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+from scipy.spatial.transform import Rotation, Slerp
 
 from planner.catalogue import Catalogue, Motion
 from planner.motion import JointTrajectory, Limits, UnreachableSubgoal, plan_motion
@@ -24,6 +24,9 @@ HELD_ROT_TOLERANCE = 0.25
 GESTURE_POS_TOLERANCE = 0.01
 GESTURE_ROT_TOLERANCE = 0.3
 IK_SEEDS = 6
+#: Straight-line hand moves get a waypoint every this many metres or radians.
+LINE_STEP_M = 0.04
+LINE_STEP_RAD = 0.25
 
 
 def frame_rotation(fingers: list[float], palm: list[float]) -> np.ndarray:
@@ -230,6 +233,33 @@ class Executor:
         self._canonical[hold] = _Canonical(q, grips, obj)
         return self._canonical[hold]
 
+    def _line_path(self, q0: np.ndarray, q1: np.ndarray,
+                   lines: dict[str, tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+        """Return waypoints q0 → q1 moving the given hands along straight Cartesian lines.
+
+        Other joints move linearly; each waypoint's IK is seeded from the previous one so
+        the arm stays on one branch. The last row is q1 exactly.
+        """
+        dist = max(np.linalg.norm(b[:3, 3] - a[:3, 3]) for a, b in lines.values())
+        angle = max(Rotation.from_matrix(b[:3, :3] @ a[:3, :3].T).magnitude()
+                    for a, b in lines.values())
+        n = int(np.clip(np.ceil(max(dist / LINE_STEP_M, angle / LINE_STEP_RAD)), 1, 16))
+        if n == 1:
+            return q1
+        rows, prev = [], q0.copy()
+        for f in np.arange(1, n) / n:
+            qf = q0 + (q1 - q0) * f
+            for side, (a, b) in lines.items():
+                sl = arm_slice(side)
+                qf[sl] = prev[sl]
+                rot = Slerp([0, 1], Rotation.from_matrix([a[:3, :3], b[:3, :3]]))(f)
+                target = pose(a[:3, 3] + (b[:3, 3] - a[:3, 3]) * f, rot.as_matrix())
+                qf, _ = self.kin.solve_arm(side, target, qf, self.rest[side], iterations=60)
+            rows.append(qf)
+            prev = qf
+        rows.append(q1)
+        return np.array(rows)
+
     def _detours(self, q0: np.ndarray, q1: np.ndarray, holding: set[str]) -> list[np.ndarray]:
         """Return via configurations that lift free hands over the way between q0 and q1."""
         mid = (q0 + q1) / 2
@@ -340,6 +370,8 @@ class Executor:
                 q_new[INDEX["head_1_joint"]], q_new[INDEX["head_2_joint"]] = d["head"]
             for side, closure in d.get("hands", {}).items():
                 q_new[INDEX[f"hand_{side}"]] = closure
+            # Hands carrying the box, or going to a grasp site, move along straight lines.
+            lines: dict[str, tuple[np.ndarray, np.ndarray]] = {}
             for side in ARMS:
                 spec = d.get(side)
                 if spec == "home":
@@ -360,6 +392,12 @@ class Executor:
                     slack, reach = GESTURE_ROT_TOLERANCE, GESTURE_POS_TOLERANCE
                 if isinstance(spec, dict):
                     slack = float(spec.get("slack_rad", slack))
+                if isinstance(spec, dict) and "site" in spec:
+                    self.kin.set_state(q)
+                    lines[side] = (self.kin.hand_pose(side), target)
+                elif not isinstance(spec, dict):
+                    inv = np.linalg.inv(grips[side])
+                    lines[side] = (obj_now @ inv, obj_target @ inv)
                 q_new, ok, pos, rot = self._solve(side, target, q_new, slack, reach)
                 targets[step.index][side] = (target, reach)
                 if not ok:
@@ -372,7 +410,7 @@ class Executor:
                 self.kin.set_state(q_new)
                 grips[side] = np.linalg.inv(self.kin.hand_pose(side)) @ obj_end
             state["grips"], state["obj"] = grips, obj_end
-            return q_new
+            return self._line_path(q, q_new, lines) if lines else q_new
 
         def collision(q: np.ndarray, step: Any) -> str | None:
             grips, static = during[step.index]
