@@ -219,6 +219,18 @@ def test_cheapest_transition_is_chosen(algorithm: str) -> None:
     assert solve(p, 3.9, algorithm) is None
 
 
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_order_against_names_when_hold_out_differs(algorithm: str) -> None:
+    # h1 and h2 start from the same holds but leave different ones: only h2 then h1 ends
+    # in the hold the transport needs, although h1 sorts first.
+    cands = (cand("g", "grasp", 1, 0, ("none",), "a"),
+             cand("h1", "handle", 1, 1, ("a", "c"), "c"),
+             cand("h2", "handle", 1, 1, ("a", "c"), "a"),
+             cand("t", "transport", 1, 0, ("c",)))
+    assert steps(Problem(cands, ()), 10, algorithm) == (("g", 1), ("h2", 1), ("h1", 1),
+                                                         ("t", 1))
+
+
 # Random problems: a few holds, small stages, durations and utilities on coarse grids so
 # that ties are frequent and the tie-break is exercised.
 HOLDS = ("none", "a", "b", "c")
@@ -230,25 +242,34 @@ def problems(draw) -> Problem:
     sizes = {"prepare": draw(st.integers(0, 4)), "grasp": draw(st.integers(1, 3)),
              "handle": draw(st.integers(0, 5)), "transport": draw(st.integers(1, 2))}
     names = draw(st.permutations([f"e{i:02d}" for i in range(16)]))
-    holds = st.lists(st.sampled_from(HOLDS), min_size=1, max_size=3, unique=True).map(tuple)
+    holds = st.lists(st.sampled_from(HOLDS), min_size=1, max_size=3, unique=True)
     cands = []
     for stage, count in sizes.items():
-        # Like the real catalogue, a set stage's candidates often fall into a few classes
-        # sharing hold_in and hold_out (the exact search orders each class by name).
-        templates = [(draw(holds), draw(st.sampled_from((*HOLDS, SAME))))
-                     for _ in range(draw(st.integers(1, 2)))]
+        # Elements before the grasp mostly start from the table, as in the real catalogue.
+        from_table = stage in ("prepare", "grasp") and draw(st.integers(0, 3)) > 0
+
+        def hold_in(extra: list[str], table: bool = from_table) -> tuple[str, ...]:
+            return tuple(dict.fromkeys(["none", *extra] if table else extra))
+
+        # A set stage's candidates often fall into a few classes sharing hold_in and
+        # hold_out (the exact search orders each class by name); classes may share hold_in
+        # and differ in hold_out only.
+        first = hold_in(draw(holds))
+        templates = [(first, draw(st.sampled_from((*HOLDS, SAME)))),
+                     (first if draw(st.booleans()) else hold_in(draw(holds)),
+                      draw(st.sampled_from((*HOLDS, SAME))))]
         mode = draw(st.sampled_from(("classes", "random"))) if stage in SET_STAGES \
             else "random"
         for _ in range(count):
             reps = draw(st.sampled_from([1, 4])) if stage in SET_STAGES else 1
             if mode == "classes":
-                hold_in, hold_out = draw(st.sampled_from(templates))
+                accepts, leaves = draw(st.sampled_from(templates))
             else:
-                hold_in, hold_out = draw(holds), draw(st.sampled_from((*HOLDS, SAME)))
+                accepts, leaves = hold_in(draw(holds)), draw(st.sampled_from((*HOLDS, SAME)))
             durations = tuple(draw(st.integers(1, 8)) * 0.5 for _ in range(reps))
             utilities = tuple(draw(st.one_of(st.none(), st.integers(-4, 12).map(lambda x: x / 4)))
                               for _ in range(reps))
-            cands.append(Candidate(names.pop(), stage, hold_in, hold_out, durations, utilities))
+            cands.append(Candidate(names.pop(), stage, accepts, leaves, durations, utilities))
     pairs = [(a, b) for a in HOLDS[1:] for b in HOLDS[1:] if a != b]
     chosen = draw(st.lists(st.sampled_from(pairs), unique=True, max_size=len(pairs)))
     transitions = tuple((a, b, draw(st.integers(1, 4)) * 0.5) for a, b in chosen)
