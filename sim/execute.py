@@ -315,7 +315,7 @@ class Executor:
                 off = approach[site] if side == "left" else mirror(approach[site])
                 first: dict[str, Any] = {"name": f"{side}_to_{site}_approach",
                                          side: {"site": site, "offset": off, "slack_rad": 0.4},
-                                         "hands": {side: 0.0}}
+                                         "hands": {side: 0.0}, "touch": [side]}
                 if side in src:
                     first["release"] = [side]
                 steps.append(first)
@@ -354,7 +354,8 @@ class Executor:
             grips = {s: g for s, g in state["grips"].items() if s not in d.get("release", [])}
             obj_now = self._object_pose(q, state["grips"], state["obj"])
             during[step.index] = (dict(grips), obj_now)
-            touching[step.index] = set(state["grips"]) | set(d.get("grip", {}))
+            touching[step.index] = (set(state["grips"]) | set(d.get("grip", {}))
+                                    | set(d.get("touch", [])))
             if "return" in d:
                 canon = self.canonical(d["return"])
                 # The canonical grips (a few mm from the ones taken) make the box end exactly
