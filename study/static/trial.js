@@ -142,6 +142,7 @@
     event.preventDefault();
     if (!trial || metrics.endedAt === null) return;
     $("submit-answer").disabled = true;
+    $("error").hidden = true;  // a retry clears the last failure until it fails again
     const form = $("answer-form");
     const body = {
       rt_ms: Math.round(performance.now() - metrics.endedAt),
