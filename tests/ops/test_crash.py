@@ -96,8 +96,15 @@ def test_acknowledged_answers_survive_sigkill(ops: Any, ops_env: dict[str, str],
     unfinished = [w for w in walkers if len(w.acked) < w.trial_count]
     assert unfinished, "the kill came after every session had finished"
 
+    acknowledged = sum(len(w.acked) for w in walkers)
+    lost_replies = sum(len(w.in_flight) for w in walkers)
     server.start()
-    check_resume(walkers, ops.stored_answers(database, slug), server.url)
+    stored_at_restart = ops.stored_answers(database, slug)
+    check_resume(walkers, stored_at_restart, server.url)
+    print(f"\n{database.split(':')[0]}: killed after {acknowledged} acknowledged answers with "
+          f"{lost_replies} replies lost in flight ({sum(map(len, stored_at_restart.values()))} "
+          f"stored); all {len(walkers)} sessions ({len(unfinished)} mid-way) resume at the "
+          "first unanswered trial")
 
     asyncio.run(run_to_the_end(ops, server.url, walkers))
     assert not [w.refusals for w in walkers if w.refusals]
