@@ -164,14 +164,44 @@ class _Builder:
                 append((d + step, neg_u - gain, n + 1, (names, name), (reps, reps_k)))
         return after, out
 
-    def one_stage(self, stage: tuple[int, ...], layer: Layer) -> Layer:
-        """Append exactly one candidate of the stage to every label."""
+    def one_stage(self, stage: tuple[int, ...], layer: Layer, last: bool = False) -> Layer:
+        """Append exactly one candidate of the stage to every label.
+
+        From one hold, an option (time it adds, utility, name, repetitions) that another
+        one leaving the same hold beats can never be part of a best sequence, so only the
+        unbeaten ones are appended.  After the last stage the hold no longer matters.
+        """
+        cp = self.cp
+        inf = float("inf")
         out: defaultdict[str, list[Label]] = defaultdict(list)
         for hold, labels in layer.items():
+            moves: defaultdict[str, list[tuple[int, int, str, int, str]]] = defaultdict(list)
             for i in stage:
-                ext = self.extend(i, hold, labels)
-                if ext is not None:
-                    out[ext[0]].extend(ext[1])
+                link = cp.connect[hold][i]
+                if link is None:
+                    continue
+                cost, start = link
+                after = start if cp.leave[i] == SAME else cp.leave[i]
+                if self.need.get(after, inf) == inf:
+                    continue
+                moves["" if last else after].extend(
+                    (cost + o.duration, -o.utility, cp.names[i], o.repetitions, after)
+                    for o in self.options[i])
+            for group, found in moves.items():
+                found.sort()
+                best = inf
+                target = out[group]
+                append = target.append
+                for step, loss, name, reps_k, after in found:
+                    if loss >= best:
+                        continue
+                    best = loss
+                    cap = self.limit - self.need[after] - step
+                    for d, neg_u, n, names, reps in labels:
+                        if d > cap:
+                            break
+                        append((d + step, neg_u + loss, n + 1, (names, name),
+                                (reps, reps_k)))
         return {h: kept for h, labs in out.items() if (kept := self.keep(labs))}
 
     def set_stage(self, stage: tuple[int, ...], layer: Layer) -> Layer:
@@ -214,7 +244,10 @@ class _Builder:
         for index, stage in enumerate(cp.stages):
             # A prefix must leave time for what any completion from its hold needs.
             self.need = self.completion[index]
-            layer = (self.set_stage if is_set_stage(index) else self.one_stage)(stage, layer)
+            if is_set_stage(index):
+                layer = self.set_stage(stage, layer)
+            else:
+                layer = self.one_stage(stage, layer, last=index == len(cp.stages) - 1)
         return self.keep([lab for labs in layer.values() for lab in labs])
 
 
