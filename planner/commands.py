@@ -106,8 +106,11 @@ def plan(property_: str | None, ratio: float | None, all_: bool, ratios: str, al
         else:
             assert property_ is not None and ratio is not None
             requests = [(property_, ratio)]
-        plans = [plan_sequence(p, r, algorithm=algorithm, catalogue=catalogue,
-                               timings=timings, utilities=table) for p, r in requests]
+        # Largest ratio first: exact then answers the smaller ones from its cached front.
+        made = {(p, r): plan_sequence(p, r, algorithm=algorithm, catalogue=catalogue,
+                                      timings=timings, utilities=table)
+                for p, r in sorted(set(requests), key=lambda q: -q[1])}
+        plans = [made[q] for q in requests]
     if as_json:
         payload: Any = [p.to_dict() for p in plans] if all_ else plans[0].to_dict()
         click.echo(json.dumps(payload, indent=2))

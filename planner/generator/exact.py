@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import bisect
 import itertools
+import threading
 from collections import OrderedDict, defaultdict
 from collections.abc import Callable
 from typing import Any
@@ -40,6 +41,7 @@ Prune = Callable[[list[Label]], list[Label]]
 #: Problems whose fronts are kept; a plan --all touches one per property.
 CACHE_SIZE = 256
 _fronts: OrderedDict[Problem, tuple[float, tuple[int, ...], tuple[Label, ...]]] = OrderedDict()
+_lock = threading.Lock()
 
 
 def prune(labels: list[Label]) -> list[Label]:
@@ -258,22 +260,27 @@ def build_front(cp: Compiled, bound: float = float("inf"), keep: Prune = prune) 
 
 def front(problem: Problem, limit: int) -> tuple[tuple[int, ...], tuple[Label, ...]]:
     """Return (durations, labels) of a front valid up to `limit`, cached per problem."""
-    cached = _fronts.get(problem)
-    if cached is not None and cached[0] >= limit:
-        _fronts.move_to_end(problem)
-        return cached[1], cached[2]
-    labels = build_front(compile_problem(problem), limit)
+    with _lock:
+        cached = _fronts.get(problem)
+        if cached is not None and cached[0] >= limit:
+            _fronts.move_to_end(problem)
+            return cached[1], cached[2]
+    labels = tuple(build_front(compile_problem(problem), limit))
     durations = tuple(lab[0] for lab in labels)
-    _fronts[problem] = (limit, durations, tuple(labels))
-    _fronts.move_to_end(problem)
-    while len(_fronts) > CACHE_SIZE:
-        _fronts.popitem(last=False)
-    return durations, tuple(labels)
+    with _lock:
+        # A concurrent query may have built a front for a larger limit meanwhile.
+        if problem not in _fronts or _fronts[problem][0] < limit:
+            _fronts[problem] = (limit, durations, labels)
+        _fronts.move_to_end(problem)
+        while len(_fronts) > CACHE_SIZE:
+            _fronts.popitem(last=False)
+    return durations, labels
 
 
 def clear_cache() -> None:
     """Forget every cached front (the benchmark times cold queries with it)."""
-    _fronts.clear()
+    with _lock:
+        _fronts.clear()
 
 
 def solve(problem: Problem, limit: int) -> Solution | None:
