@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import secrets
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,14 +50,43 @@ def _run(args: list[str]) -> None:
         raise click.ClickException(f"propcomm {' '.join(args)} exited with {code}")
 
 
-def _render(clips: Path, size: tuple[int, int], fps: int) -> dict[str, Path]:
-    """Render (or reuse from the segment cache) the demo clip sets; return their manifests."""
+def _reusable(manifest: Path, size: tuple[int, int], fps: int) -> int:
+    """Return how many clips an earlier demo render left intact at this size, else 0."""
+    try:
+        clips = json.loads(manifest.read_text())["clips"]
+        for clip in clips:
+            if (clip["width"], clip["height"], clip["fps"]) != (*size, fps):
+                return 0
+            if clip["kind"] != "familiarisation" and clip["property"] not in DEMO_PROPERTIES:
+                return 0
+            body = (manifest.parent / clip["path"]).read_bytes()
+            if hashlib.sha256(body).hexdigest() != clip["sha256"]:
+                return 0
+            if not (manifest.parent / clip["poster"]).is_file():
+                return 0
+    except (OSError, ValueError, KeyError, TypeError):
+        return 0  # missing, unreadable or from another version: render again
+    shown = {c["property"] for c in clips if c["kind"] != "familiarisation"}
+    return len(clips) if shown == set(DEMO_PROPERTIES) else 0
+
+
+def _render(clips: Path, size: tuple[int, int], fps: int, again: bool) -> dict[str, Path]:
+    """Render the demo clip sets unless an earlier run left them intact; return manifests."""
     common = ["--width", str(size[0]), "--height", str(size[1]), "--fps", str(fps),
               "--properties", ",".join(DEMO_PROPERTIES)]
-    _run(["render", "rating-set", "--out", str(clips / "demo-rating"),
-          "--elements", ",".join(DEMO_ELEMENTS), "--repetitions", "1,2", *common])
-    _run(["render", "recognition-set", "--out", str(clips / "demo-recognition"),
-          "--ratios", ",".join(DEMO_RATIOS), *common])
+    commands = {
+        "demo-rating": ["render", "rating-set", "--out", str(clips / "demo-rating"),
+                        "--elements", ",".join(DEMO_ELEMENTS), "--repetitions", "1,2"],
+        "demo-recognition": ["render", "recognition-set", "--out",
+                             str(clips / "demo-recognition"), "--ratios", ",".join(DEMO_RATIOS)],
+    }
+    for name, command in commands.items():
+        kept = 0 if again else _reusable(clips / name / "manifest.json", size, fps)
+        if kept:
+            click.echo(f"  {name}: reusing {kept} clips rendered earlier at "
+                       f"{size[0]}x{size[1]}, {fps} fps (--rerender renders them again)")
+        else:
+            _run([*command, *common])
     manifests = {s.clip_set: clips / s.clip_set / "manifest.json" for s in STUDIES}
     for name, path in manifests.items():
         if not path.is_file():
@@ -114,8 +145,9 @@ def _account(database_url: str) -> str:
 @click.option("--height", default=DEMO_SIZE[1], show_default=True, type=click.IntRange(16, 1080),
               help="clip height in pixels")
 @click.option("--fps", default=DEMO_FPS, show_default=True, type=click.IntRange(1, 60))
+@click.option("--rerender", is_flag=True, help="render the clips even if intact ones exist")
 def demo(host: str, port: int, workers: int, no_serve: bool, width: int, height: int,
-         fps: int) -> None:
+         fps: int, rerender: bool) -> None:
     """Build a small clip set, create demo studies and an account, and serve them."""
     from study.db import default_database_url, upgrade
 
@@ -124,8 +156,8 @@ def demo(host: str, port: int, workers: int, no_serve: bool, width: int, height:
     _step(1, "Upgrading the database")
     upgrade(database_url)
     _step(2, f"Rendering the demo clips at {width}x{height}, {fps} fps "
-             "(cached segments and unchanged clips are reused)")
-    manifests = _render(instance_dir() / "clips", (width, height), fps)
+             "(clips from an earlier run are reused)")
+    manifests = _render(instance_dir() / "clips", (width, height), fps, rerender)
     _step(3, "Creating the demo studies")
     studies = _studies(database_url, manifests)
     _step(4, f"Setting a new password for {DEMO_EMAIL}")
