@@ -27,30 +27,27 @@ REBUILD_TARGET_S = 30.0
 RATIOS = (1.0, 1.5, 2.0, 2.5, 3.0)
 
 
-def raw_fps(width: int, height: int, fps: int, frames: int = 30) -> tuple[float, float, str]:
-    """Return frames/s of bare getCameraImage calls (wall and per CPU second) and the renderer."""
-    from sim.segments import RenderSettings, SegmentRenderer
+def raw_fps(settings: RenderSettings, frames: int = 30) -> tuple[float, float, str]:
+    """Return frames/s of bare camera frames (wall and per CPU second) and the renderer."""
+    from sim.segments import SegmentRenderer
 
-    r = SegmentRenderer(RenderSettings(width, height, fps))
+    r = SegmentRenderer(settings)
     try:
         home = r.executor.canonical("both_middle")
-        r.kin.set_state(home.q)
-        r.kin.set_object(home.obj)
-        r.camera.frame()
+        r.view.show(home.q, home.obj)
         wall, cpu = time.perf_counter(), time.process_time()
         for _ in range(frames):
-            r.camera.frame()
+            r.view.camera.frame()
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
         return frames / wall, frames / max(cpu, 1e-9), r.renderer_name
     finally:
         r.close()
 
 
-def pipeline_fps(width: int, height: int, fps: int, root: Path) -> tuple[float, int]:
+def pipeline_fps(settings: RenderSettings, root: Path) -> tuple[float, int]:
     """Return frames/s of one segment planned, rendered and encoded in this process."""
-    from sim.segments import RenderSettings, SegmentCache, SegmentRenderer, SegmentSpec
+    from sim.segments import SegmentCache, SegmentRenderer, SegmentSpec
 
-    settings = RenderSettings(width, height, fps)
     r = SegmentRenderer(settings)
     try:
         spec = SegmentSpec("rotate", 2, "left", "left")
@@ -111,6 +108,7 @@ def main() -> None:
     parser.add_argument("--height", type=int, default=360)
     parser.add_argument("--fps", type=int, default=30)
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--renderer", default="fast", choices=("fast", "egl", "tiny"))
     parser.add_argument("--skip-sets", action="store_true",
                         help="Only the renderer and pipeline figures.")
     args = parser.parse_args()
@@ -121,15 +119,18 @@ def main() -> None:
         root = Path(tmp)
         os.environ["PROPCOMM_INSTANCE"] = str(root / "instance")
         size = f"{args.width}x{args.height}@{args.fps}"
-        wall, cpu, renderer = raw_fps(args.width, args.height, args.fps)
-        print(f"raw renderer ({renderer}, {size}): {wall:.1f} frames/s wall, "
-              f"{cpu:.1f} frames per CPU second")
-        pipe, frames = pipeline_fps(args.width, args.height, args.fps, root)
-        print(f"pipeline, one process (plan + render + encode {frames} frames): "
-              f"{pipe:.1f} frames/s = {pipe / wall:.2f} x raw")
+        raw: dict[str, float] = {}
+        for name in ("egl", "tiny", "fast"):
+            wall, cpu, actual = raw_fps(RenderSettings(args.width, args.height, args.fps, name))
+            raw[name] = wall
+            print(f"raw renderer {name} (drawn by {actual}, {size}): {wall:.1f} frames/s wall, "
+                  f"{cpu:.1f} frames per CPU second = {wall / raw['egl']:.2f} x egl")
+        settings = RenderSettings(args.width, args.height, args.fps, args.renderer)
+        pipe, frames = pipeline_fps(settings, root)
+        print(f"pipeline ({args.renderer}), one process (plan + render + encode {frames} "
+              f"frames): {pipe:.1f} frames/s = {pipe / raw[args.renderer]:.2f} x raw")
         if args.skip_sets:
             return
-        settings = RenderSettings(args.width, args.height, args.fps)
         rating, recog = jobs(None)
         t_rating, r_rating = build(rating, root / "rating", "rating", settings, args.workers)
         t_recog, r_recog = build(recog, root / "recognition", "recognition", settings,

@@ -45,6 +45,10 @@ def _render_options(func: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--width", type=int, help="Frame width (default: the scene's, 640)."),
         click.option("--height", type=int, help="Frame height (default: the scene's, 360)."),
         click.option("--fps", type=int, help="Frames per second (default: the scene's, 30)."),
+        click.option("--renderer", type=click.Choice(["auto", "fast", "egl", "tiny"]),
+                     help="fast: TinyRenderer over a cached background; egl: PyBullet's EGL "
+                          "plugin; tiny: TinyRenderer (default: PROPCOMM_RENDERER, else the "
+                          "scene's, auto = fast)."),
         click.option("--workers", type=int, help="Local render processes (default: CPUs)."),
         click.option("--scheduler", metavar="tcp://HOST:PORT",
                      help="Render segments on this Dask distributed scheduler."),
@@ -57,7 +61,7 @@ def _render_options(func: Callable[..., Any]) -> Callable[..., Any]:
     return func
 
 
-def _settings(width: int | None, height: int | None, fps: int | None,
+def _settings(width: int | None, height: int | None, fps: int | None, renderer: str | None,
               workers: int | None, scheduler: str | None) -> Any:
     """Check the common options and return render settings."""
     from sim.segments import default_settings
@@ -69,7 +73,7 @@ def _settings(width: int | None, height: int | None, fps: int | None,
     if scheduler and not re.match(r"^(tcp|tls)://[^/\s]+:\d+$", scheduler):
         raise click.BadParameter(f"{scheduler!r} is not tcp://HOST:PORT",
                                  param_hint="--scheduler")
-    return default_settings(width, height, fps)
+    return default_settings(width, height, fps, renderer)
 
 
 def _context(utilities: str | None) -> Any:
@@ -123,7 +127,7 @@ def render() -> None:
 @_render_options
 def rating_set(out: Path, properties: str | None, elements: str | None,
                repetitions: str | None, utilities: str | None, width: int | None,
-               height: int | None, fps: int | None, workers: int | None,
+               height: int | None, fps: int | None, renderer: str | None, workers: int | None,
                scheduler: str | None, allow_missing: bool, quiet: bool) -> None:
     """Render one clip per property x key element x repetition count, as published."""
     from sim.clips import rating_jobs
@@ -131,7 +135,7 @@ def rating_set(out: Path, properties: str | None, elements: str | None,
 
     reps = _numbers(repetitions, int, "--repetitions")
     with _errors():
-        settings = _settings(width, height, fps, workers, scheduler)
+        settings = _settings(width, height, fps, renderer, workers, scheduler)
         catalogue, timings, table = _context(utilities)
         jobs = rating_jobs(catalogue, table, timings, _split(properties) or None,
                            _split(elements) or None, reps or None)
@@ -152,8 +156,8 @@ def rating_set(out: Path, properties: str | None, elements: str | None,
 @_render_options
 def recognition_set(out: Path, ratios: str, properties: str | None, utilities: str | None,
                     width: int | None, height: int | None, fps: int | None,
-                    workers: int | None, scheduler: str | None, allow_missing: bool,
-                    quiet: bool) -> None:
+                    renderer: str | None, workers: int | None, scheduler: str | None,
+                    allow_missing: bool, quiet: bool) -> None:
     """Render the planned sequence for every property x time ratio, plus familiarisation."""
     from planner.generator import plan_sequence
     from sim.clips import familiarisation_job, recognition_job
@@ -163,7 +167,7 @@ def recognition_set(out: Path, ratios: str, properties: str | None, utilities: s
     if not values:
         raise click.BadParameter("give at least one ratio", param_hint="--ratios")
     with _errors():
-        settings = _settings(width, height, fps, workers, scheduler)
+        settings = _settings(width, height, fps, renderer, workers, scheduler)
         catalogue, timings, table = _context(utilities)
         props = _split(properties) or list(table.properties)
         jobs = [familiarisation_job(catalogue, timings)]
@@ -190,7 +194,7 @@ def recognition_set(out: Path, ratios: str, properties: str | None, utilities: s
 @_render_options
 def plan_clip(property_: str | None, ratio: float | None, plan_file: Path | None,
               output: Path, utilities: str | None, width: int | None, height: int | None,
-              fps: int | None, workers: int | None, scheduler: str | None,
+              fps: int | None, renderer: str | None, workers: int | None, scheduler: str | None,
               allow_missing: bool, quiet: bool) -> None:
     """Render one planned sequence into an MP4 (and a poster PNG beside it)."""
     from planner.generator import plan_sequence
@@ -203,7 +207,7 @@ def plan_clip(property_: str | None, ratio: float | None, plan_file: Path | None
     if output.suffix.lower() != ".mp4":
         raise click.BadParameter(f"{output} must end in .mp4", param_hint="--output")
     with _errors():
-        settings = _settings(width, height, fps, workers, scheduler)
+        settings = _settings(width, height, fps, renderer, workers, scheduler)
         catalogue, timings, table = _context(utilities)
         if plan_file is not None:
             plan = load_plan(plan_file)

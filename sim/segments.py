@@ -16,6 +16,7 @@ import numpy as np
 from planner.catalogue import Catalogue, load_catalogue
 from planner.instance import instance_dir
 from sim.motions import MotionData, load_motion_data
+from sim.render_model import CELL_M, MESH_VERSION
 from sim.scene import Scene, load_scene
 
 #: Bump when the way frames are sampled or encoded changes, so old segments are not reused.
@@ -23,7 +24,8 @@ RENDER_VERSION = 1
 #: Seconds the last frame of a clip is held, so the box is seen resting at the goal.
 TAIL_S = 0.5
 #: Code (besides the data) that decides what a segment shows.
-_CODE = ("sim/execute.py", "sim/kinematics.py", "sim/robot.py", "planner/motion.py")
+_CODE = ("sim/execute.py", "sim/kinematics.py", "sim/robot.py", "planner/motion.py",
+         "sim/view.py", "sim/render_model.py")
 _ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -53,6 +55,7 @@ class RenderSettings:
     width: int
     height: int
     fps: int
+    renderer: str = "fast"
     scene_path: str | None = None
     motions_path: str | None = None
     catalogue_path: str | None = None
@@ -68,14 +71,23 @@ class RenderSettings:
                              f"{self.width}x{self.height}")
         if self.fps > 120:
             raise ValueError(f"render setting 'fps' must be at most 120, got {self.fps}")
+        from sim.view import RENDERERS
+
+        if self.renderer not in RENDERERS[1:]:
+            raise ValueError(f"render setting 'renderer' must be one of {list(RENDERERS[1:])}, "
+                             f"got {self.renderer!r}")
 
 
 def default_settings(width: int | None = None, height: int | None = None,
-                     fps: int | None = None, scene: Scene | None = None) -> RenderSettings:
+                     fps: int | None = None, renderer: str | None = None,
+                     scene: Scene | None = None) -> RenderSettings:
     """Return render settings, filling what is not given from the scene's render section."""
-    r = (scene or load_scene()).render
+    from sim.view import chosen_renderer
+
+    scene = scene or load_scene()
+    r = scene.render
     return RenderSettings(int(width or r["width"]), int(height or r["height"]),
-                          int(fps or r["fps"]))
+                          int(fps or r["fps"]), chosen_renderer(scene, renderer))
 
 
 def _sha(obj: Any) -> str:
@@ -108,7 +120,8 @@ class KeyContext:
         s = self.settings
         return _sha({"version": RENDER_VERSION, "robot": model_hash(),
                      "scene": self.scene.digest(), "code": code,
-                     "size": [s.width, s.height], "fps": s.fps})
+                     "size": [s.width, s.height], "fps": s.fps, "renderer": s.renderer,
+                     "mesh": [MESH_VERSION, CELL_M]})
 
     def key(self, spec: SegmentSpec) -> str:
         """Return the content hash of a segment."""
@@ -201,29 +214,30 @@ def frame_indices(duration_s: float, samples: int, sim_fps: float, fps: int,
 
 
 class SegmentRenderer:
-    """One PyBullet client with robot, scene, Executor and camera: renders segments."""
+    """A planning client with the Executor plus a render view: renders segments."""
 
     def __init__(self, settings: RenderSettings) -> None:
         from sim.execute import Executor
         from sim.kinematics import Kinematics
-        from sim.render import make_camera
+        from sim.view import open_view
 
         self.settings = settings
         self.ctx = KeyContext(settings)
-        want_egl = str(self.ctx.scene.render.get("renderer", "auto")) != "tiny"
         models = instance_dir() / "cache" / "models"
-        self.kin = Kinematics.create(models, self.ctx.scene, egl=want_egl)
+        # Planning runs on the full model; the view shows a copy with pixel-sized meshes.
+        self.kin = Kinematics.create(models, self.ctx.scene)
         self.executor = Executor(self.kin, self.ctx.motions, self.ctx.catalogue)
-        self.camera = make_camera(self.kin.client, self.ctx.scene, settings.width,
-                                  settings.height, self.kin.egl_loaded)
+        self.view = open_view(self.ctx.scene, settings.width, settings.height,
+                              settings.renderer, models)
 
     @property
     def renderer_name(self) -> str:
-        """Return 'egl' or 'tiny'."""
-        return self.camera.renderer_name
+        """Return the renderer actually drawing: fast, egl or tiny."""
+        return self.view.name
 
     def close(self) -> None:
-        """Disconnect the PyBullet client."""
+        """Disconnect the PyBullet clients."""
+        self.view.close()
         self.kin.close()
 
     def execute(self, spec: SegmentSpec) -> Any:
@@ -245,9 +259,7 @@ class SegmentRenderer:
             frame: np.ndarray | None = None
             for i in idx:
                 if i != last or frame is None:
-                    self.kin.set_state(traj.positions[i])
-                    self.kin.set_object(ex.object_poses[i])
-                    frame = self.camera.frame()
+                    frame = self.view.show(traj.positions[i], ex.object_poses[i])
                     last = i
                 yield frame
 

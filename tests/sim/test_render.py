@@ -67,3 +67,43 @@ def test_segment_render_has_expected_frames_size_and_codec(tmp_path: Path) -> No
 
     poster = imread(seg.poster)
     assert poster.shape[:2] == (54, 96) and float(poster[..., :3].std()) > 0.02
+
+
+def test_simplified_meshes_keep_their_shape(tmp_path: Path) -> None:
+    from sim.render_model import read_stl, simplify, write_stl
+    from sim.robot import _find_robots_dir
+
+    src = _find_robots_dir() / "tiago_description/meshes/arm/arm_2.stl"
+    tris = read_stl(src)
+    small = simplify(tris, 0.003)
+    assert 0 < len(small) < len(tris) / 2
+    lo, hi = tris.reshape(-1, 3).min(0), tris.reshape(-1, 3).max(0)
+    assert np.allclose(small.reshape(-1, 3).min(0), lo, atol=0.003)
+    assert np.allclose(small.reshape(-1, 3).max(0), hi, atol=0.003)
+    write_stl(tmp_path / "s.stl", small)
+    assert np.allclose(read_stl(tmp_path / "s.stl"), small, atol=1e-5)
+
+
+@pytest.mark.slow
+@pytest.mark.render
+def test_fast_view_matches_tinyrenderer_drawing_everything(tmp_path: Path) -> None:
+    from sim.view import open_view
+
+    scene = load_scene()
+    data = {**scene.data, "light": {**scene.data["light"], "shadow": False}}
+    plain = type(scene)(data, scene.path)
+    renderer = SegmentRenderer(RenderSettings(160, 90, 4))
+    try:
+        state = renderer.executor.canonical("both_middle")
+        fast = renderer.view.show(state.q, state.obj)
+        tiny = open_view(plain, 160, 90, "tiny", tmp_path)
+        try:
+            full = tiny.show(state.q, state.obj)
+        finally:
+            tiny.close()
+    finally:
+        renderer.close()
+    assert renderer.renderer_name == "fast" and fast.shape == full.shape == (90, 160, 3)
+    # Depth merging gives the same picture as drawing all bodies in one pass.
+    same = np.all(np.abs(fast.astype(int) - full.astype(int)) <= 3, axis=-1)
+    assert same.mean() > 0.99

@@ -1,0 +1,116 @@
+"""A render-only copy of the reduced TIAGo++ whose visual meshes are simplified to pixel size."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+
+from sim.robot import (
+    PACKAGE_PREFIX,
+    RobotModel,
+    _find_robots_dir,
+    grasp_offsets,
+    quiet_stdout,
+    reduced_urdf_text,
+)
+
+#: Vertex-cluster size in metres: at 640x360 from the participant's seat a pixel covers
+#: about 5 mm of the robot, so 3 mm clusters change nothing a viewer can see.
+CELL_M = 0.003
+#: Bump when the simplification changes, so old meshes are not reused.
+MESH_VERSION = 1
+
+
+def read_stl(path: Path) -> np.ndarray:
+    """Return an STL's triangles as an (n, 3, 3) float array (binary or ASCII)."""
+    data = path.read_bytes()
+    if len(data) >= 84:
+        n = int(np.frombuffer(data, "<u4", 1, 80)[0])
+        if 84 + 50 * n == len(data):
+            rec = np.dtype([("normal", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")])
+            return np.frombuffer(data, rec, n, 84)["v"].astype(float)
+    words = data.decode("ascii", "replace").split()
+    coords = [float(words[i + k]) for i, w in enumerate(words) if w == "vertex"
+              for k in (1, 2, 3)]
+    return np.asarray(coords, float).reshape(-1, 3, 3)
+
+
+def write_stl(path: Path, tris: np.ndarray) -> None:
+    """Write triangles as a binary STL with face normals."""
+    normals = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    normals = normals / np.where(length > 0, length, 1.0)
+    rec = np.zeros(len(tris), np.dtype([("normal", "<f4", 3), ("v", "<f4", (3, 3)),
+                                        ("attr", "<u2")]))
+    rec["normal"], rec["v"] = normals, tris
+    header = b"propcomm simplified mesh".ljust(80, b" ")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_bytes(header + np.uint32(len(tris)).tobytes() + rec.tobytes())
+    tmp.replace(path)
+
+
+def simplify(tris: np.ndarray, cell: float) -> np.ndarray:
+    """Merge vertices within a cell (vertex clustering) and drop collapsed triangles."""
+    verts = tris.reshape(-1, 3)
+    keys = np.floor(verts / cell).astype(np.int64)
+    _, cluster, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    cluster = cluster.ravel()
+    centres = np.zeros((len(counts), 3))
+    np.add.at(centres, cluster, verts)
+    centres /= counts[:, None]
+    faces = cluster.reshape(-1, 3)
+    keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (
+        faces[:, 0] != faces[:, 2])
+    faces = faces[keep]
+    # Triangles that collapse onto the same three clusters are drawn once.
+    _, first = np.unique(faces, axis=0, return_index=True)
+    return centres[faces[np.sort(first)]]
+
+
+def render_urdf(folder: Path, cell: float = CELL_M) -> Path:
+    """Write the reduced URDF with simplified visual meshes into folder; return its path."""
+    robots = _find_robots_dir()
+    root = ET.fromstring(reduced_urdf_text())
+    meshes = folder / "meshes"
+    meshes.mkdir(parents=True, exist_ok=True)
+    for visual in root.iter("visual"):
+        mesh = visual.find("geometry/mesh")
+        if mesh is None or not mesh.get("filename", "").lower().endswith(".stl"):
+            continue
+        src = Path(mesh.get("filename", "").replace(PACKAGE_PREFIX, str(robots) + "/"))
+        digest = hashlib.sha256(src.read_bytes() + f"{cell}:{MESH_VERSION}".encode())
+        dst = meshes / f"{src.stem}_{digest.hexdigest()[:12]}.stl"
+        if not dst.exists():
+            write_stl(dst, simplify(read_stl(src), cell))
+        mesh.set("filename", str(dst))
+    text = ET.tostring(root, encoding="unicode").replace(PACKAGE_PREFIX, str(robots) + "/")
+    path = folder / f"tiago_dual_render_{hashlib.sha256(text.encode()).hexdigest()[:12]}.urdf"
+    if not path.exists():
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(text)
+        tmp.replace(path)
+    return path
+
+
+def load_render_robot(client: int, folder: Path, cell: float = CELL_M) -> RobotModel:
+    """Load the render-only robot (same joints as the planning model) into a client."""
+    import pybullet as p
+
+    urdf = render_urdf(folder, cell)
+    with quiet_stdout():
+        body = p.loadURDF(str(urdf), useFixedBase=True, flags=p.URDF_MERGE_FIXED_LINKS,
+                          physicsClientId=client)
+    joint_index, link_index, lower, upper, velocity = {}, {}, {}, {}, {}
+    for i in range(p.getNumJoints(body, physicsClientId=client)):
+        info = p.getJointInfo(body, i, physicsClientId=client)
+        name, link = info[1].decode(), info[12].decode()
+        link_index[link] = i
+        if info[2] in (p.JOINT_REVOLUTE, p.JOINT_PRISMATIC):
+            joint_index[name] = i
+            lower[name], upper[name], velocity[name] = info[8], info[9], info[11]
+    return RobotModel(client, body, joint_index, link_index, lower, upper, velocity,
+                      grasp_offsets())
