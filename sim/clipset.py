@@ -44,6 +44,15 @@ def _previous(out: Path) -> dict[str, ClipRecord]:
         return {}
 
 
+def _remove_stale(out: Path, old: dict[str, ClipRecord], new: list[ClipRecord]) -> None:
+    """Delete the files of clips the previous manifest listed and the new one does not."""
+    keep = {name for c in new for name in (c.path, c.poster) if name}
+    for clip in old.values():
+        for name in (clip.path, clip.poster):
+            if name and name not in keep:
+                (out / name).unlink(missing_ok=True)
+
+
 def _join(parts: Sequence[Path], target: Path) -> None:
     """Concatenate segments without re-encoding (a single segment is copied)."""
     if len(parts) == 1:
@@ -105,4 +114,5 @@ def build_set(jobs: Sequence[ClipJob], out: Path, set_name: str, settings: Rende
             height=settings.height, fps=settings.fps, sha256=digest, path=video.name,
             poster=poster.name, segments=seq, frames=frames))
     manifest = write_manifest(out / "manifest.json", set_name, records)
+    _remove_stale(out, old, records)
     return SetResult(manifest, len(records), joined, reused, report, skipped)

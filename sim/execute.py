@@ -268,7 +268,8 @@ class Executor:
         if not free:
             return []
         out = []
-        for lift, back in ((0.12, 0.0), (0.2, -0.1), (0.05, -0.15), (0.3, -0.05)):
+        for lift, back in ((0.12, 0.0), (0.2, -0.1), (0.05, -0.15), (0.3, -0.05),
+                           (-0.1, 0.1), (0.0, 0.15), (-0.15, 0.0)):
             via = mid.copy()
             for side in free:
                 self.kin.set_state(q0)
@@ -393,7 +394,7 @@ class Executor:
                     slack, reach = GESTURE_ROT_TOLERANCE, GESTURE_POS_TOLERANCE
                 if isinstance(spec, dict):
                     slack = float(spec.get("slack_rad", slack))
-                if isinstance(spec, dict) and "site" in spec:
+                if isinstance(spec, dict) and ("site" in spec or spec.get("line")):
                     self.kin.set_state(q)
                     lines[side] = (self.kin.hand_pose(side), target)
                 elif not isinstance(spec, dict):

@@ -199,7 +199,9 @@ class Kinematics:
             if pair not in self.allowed_pairs and ct[8] < -0.002:
                 return f"self-collision {names[ct[3]]} / {names[ct[4]]}"
         for ct in p.getContactPoints(body, self.world.table, physicsClientId=c):
-            if ct[8] < -0.002:
+            # A palm or finger may rest on the table top (hands slide under the box there).
+            hand = names[ct[3]].startswith("hand_") or names[ct[3]].endswith("_7_link")
+            if ct[8] < (-0.01 if hand else -0.002):
                 return f"{names[ct[3]]} hits the table"
         holding = set(object_held) if isinstance(object_held, set) else set(
             ARMS if object_held else ())

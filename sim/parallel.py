@@ -8,6 +8,7 @@ import tempfile
 import threading
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -155,7 +156,11 @@ def _run_local(order: list[tuple[str, SegmentSpec]], settings: RenderSettings,
                    for key, spec in order}
         for fut in as_completed(futures):
             key, spec = futures[fut]
-            _, seg, err, name = fut.result()
+            try:
+                _, seg, err, name = fut.result()
+            except BrokenProcessPool as exc:
+                # A worker died (e.g. the renderer crashed): report, do not hang or trace.
+                seg, err, name = None, f"render worker died: {exc}", ""
             _record(report, key, spec, seg, err, name)
             bar.set_postfix_str(spec.label, refresh=False)
             bar.update()
