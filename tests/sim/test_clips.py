@@ -174,6 +174,25 @@ def test_rebuild_reuses_segments_and_clips(local_set: tuple[Path, object]) -> No
 
 @pytest.mark.slow
 @pytest.mark.render
+def test_rebuild_with_fewer_clips_removes_only_their_files(local_set: tuple[Path, object],
+                                                           tmp_path: Path) -> None:
+    import shutil
+
+    from sim.manifest import load_manifest
+
+    root, _ = local_set
+    out = tmp_path / "set"
+    shutil.copytree(root / "set", out)
+    (out / "notes.txt").write_text("mine")
+    result = build_set(JOBS[1:], out, "rating", SETTINGS, workers=1,
+                       cache=SegmentCache(root / "segments"), progress=False)
+    assert [c.id for c in load_manifest(result.manifest).clips] == [JOBS[1].id]
+    assert not (out / f"{JOBS[0].id}.mp4").exists() and not (out / f"{JOBS[0].id}.png").exists()
+    assert (out / f"{JOBS[1].id}.mp4").exists() and (out / "notes.txt").read_text() == "mine"
+
+
+@pytest.mark.slow
+@pytest.mark.render
 def test_dask_local_cluster_renders_the_same_set(local_set: tuple[Path, object],
                                                  tmp_path: Path) -> None:
     from distributed import LocalCluster
@@ -195,3 +214,36 @@ def test_dask_local_cluster_renders_the_same_set(local_set: tuple[Path, object],
             for c in remote.clips] == strip
     for c in remote.clips:
         assert probe(remote.folder / c.path)["frames"] == c.frames
+
+
+# -- command line -------------------------------------------------------------------------
+def _cli(args: list[str]) -> tuple[int, str]:
+    from click.testing import CliRunner
+
+    from sim.render_cli import render
+
+    result = CliRunner().invoke(render, args)
+    return result.exit_code, result.output
+
+
+@pytest.mark.parametrize(("args", "words"), [
+    (["rating-set", "--out", "{tmp}/r", "--elements", "fan,raise and lowr"],
+     ["unknown key element 'raise and lowr'", "Valid names:", "raise and lower"]),
+    (["rating-set", "--out", "{tmp}/r", "--properties", "warm"], ["Unknown property 'warm'"]),
+    (["rating-set", "--out", "{tmp}/r", "--repetitions", "1,x"], ["--repetitions"]),
+    (["rating-set", "--out", "{tmp}/r", "--width", "97"], ["even width"]),
+    (["rating-set", "--out", "{tmp}/r", "--workers", "2", "--scheduler", "tcp://h:1"],
+     ["not both"]),
+    (["rating-set", "--out", "{tmp}/r", "--scheduler", "http://h"], ["tcp://HOST:PORT"]),
+    (["recognition-set", "--out", "{tmp}/r", "--ratios", "0.5"], ["Time ratio"]),
+    (["plan", "-o", "{tmp}/x.mp4"], ["--property and --ratio"]),
+    (["plan", "--property", "hot", "--ratio", "1", "-o", "{tmp}/x.avi"], ["must end in .mp4"]),
+])
+def test_bad_input_fails_clearly_and_writes_nothing(tmp_path: Path, args: list[str],
+                                                    words: list[str]) -> None:
+    out = tmp_path / "out"
+    code, output = _cli([a.replace("{tmp}", str(out)) for a in args])
+    assert code != 0
+    for w in words:
+        assert w in output
+    assert not out.exists()
