@@ -417,7 +417,8 @@ class Executor:
         def collision(q: np.ndarray, step: Any) -> str | None:
             grips, static = during[step.index]
             self.kin.set_object(self._object_pose(q, grips, static))
-            return self.kin.collision(q, set(grips) | touching[step.index])
+            pairs = frozenset((a, b) for a, b in dicts[step.index].get("contact", []))
+            return self.kin.collision(q, set(grips) | touching[step.index], pairs)
 
         def detour(step: Any, q0: np.ndarray, q1: np.ndarray) -> list[np.ndarray]:
             return self._detours(q0, q1, set(during[step.index][0]))

@@ -187,8 +187,13 @@ class Kinematics:
         dr = Rotation.from_matrix(target[:3, :3] @ cur[:3, :3].T).as_rotvec()
         return float(np.linalg.norm(target[:3, 3] - cur[:3, 3]) + 0.1 * np.linalg.norm(dr))
 
-    def collision(self, q: np.ndarray, object_held: bool | set[str]) -> str | None:
-        """Return a description of the first self- or scene collision at q, else None."""
+    def collision(self, q: np.ndarray, object_held: bool | set[str],
+                  contact: frozenset[tuple[str, str]] = frozenset()) -> str | None:
+        """Return a description of the first self- or scene collision at q, else None.
+
+        object_held: the hands gripping the box (True: both); contact: pairs of link-name
+        prefixes that may touch (up to 2 cm), such as a hand rubbing the other forearm.
+        """
         self.set_state(q)
         c, body = self.client, self.robot.body
         p.performCollisionDetection(physicsClientId=c)
@@ -196,7 +201,11 @@ class Kinematics:
         names[-1] = "base"
         for ct in p.getContactPoints(body, body, physicsClientId=c):
             pair = tuple(sorted((ct[3], ct[4])))
-            if pair not in self.allowed_pairs and ct[8] < -0.002:
+            na, nb = names[ct[3]], names[ct[4]]
+            touch = any((na.startswith(a) and nb.startswith(b)) or (na.startswith(b) and
+                        nb.startswith(a)) for a, b in contact)
+            depth = 0.02 if touch else 0.002
+            if pair not in self.allowed_pairs and ct[8] < -depth:
                 return f"self-collision {names[ct[3]]} / {names[ct[4]]}"
         for ct in p.getContactPoints(body, self.world.table, physicsClientId=c):
             # A palm or finger may rest on the table top (hands slide under the box there).

@@ -14,7 +14,7 @@ MOTIONS_PATH = Path(__file__).resolve().parent / "data" / "motions.json"
 MOTIONS_KIND = "propcomm.motions"
 SIDE_KEYS = ("left", "right", "both")
 FIELDS = {"left", "right", "both", "hands", "grip", "release", "object", "torso", "head",
-          "speed", "pause_s", "sequence", "touch"}
+          "speed", "pause_s", "sequence", "touch", "contact"}
 
 
 class MotionDataError(ValueError):

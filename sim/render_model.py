@@ -19,8 +19,8 @@ from sim.robot import (
 )
 
 #: Vertex-cluster size in metres: at 640x360 from the participant's seat a pixel covers
-#: about 5 mm of the robot, so 3 mm clusters change nothing a viewer can see.
-CELL_M = 0.003
+#: about 5 mm of the robot, so 5 mm clusters change little a viewer can see.
+CELL_M = 0.005
 #: Bump when the simplification changes, so old meshes are not reused.
 MESH_VERSION = 1
 

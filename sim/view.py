@@ -51,6 +51,7 @@ class CompositeCamera:
 
     fg: Camera
     background: np.ndarray
+    #: Background depth, flattened to match the flattened foreground depth.
     depth: np.ndarray
     kwargs: dict[str, object] = field(repr=False)
 
@@ -60,9 +61,13 @@ class CompositeCamera:
         img = p.getCameraImage(c.width, c.height, c.view, c.projection,
                                renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK,
                                physicsClientId=c.client, **self.kwargs)
-        rgb = np.reshape(np.asarray(img[2], np.uint8), (c.height, c.width, 4))[:, :, :3]
-        depth = np.reshape(np.asarray(img[3], np.float32), (c.height, c.width))
-        return np.where((depth < self.depth)[:, :, None], rgb, self.background)
+        rgba = np.reshape(np.asarray(img[2], np.uint8), (-1, 4))
+        depth = np.reshape(np.asarray(img[3], np.float32), -1)
+        # The robot and box cover a small part of the view: copy only their pixels.
+        near = np.flatnonzero(depth < self.depth)
+        out = self.background.copy()
+        out.reshape(-1, 3)[near] = rgba[near, :3]
+        return out
 
 
 @dataclass
@@ -115,7 +120,7 @@ def open_view(scene: Scene, width: int, height: int, renderer: str,
                            renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK,
                            physicsClientId=back, **kwargs)
     background = np.reshape(np.asarray(img[2], np.uint8), (height, width, 4))[:, :, :3].copy()
-    depth = np.reshape(np.asarray(img[3], np.float32), (height, width)).copy()
+    depth = np.reshape(np.asarray(img[3], np.float32), -1).copy()
     p.disconnect(back)
     kin, _ = _robot_client(scene, model_dir, False)
     w = kin.world
