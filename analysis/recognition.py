@@ -15,6 +15,8 @@ from statsmodels.stats.proportion import proportion_confint
 
 #: Guessing one of the method's eight properties at random.
 CHANCE = 1.0 / 8.0
+#: Log-odds slopes (or CI ends) beyond this mean the fit diverged; exp() would overflow.
+_MAX_LOG_ODDS = 50.0
 RATE_COLUMNS: list[str] = ["n", "correct", "rate", "ci_low", "ci_high", "p_vs_chance"]
 
 
@@ -159,6 +161,11 @@ def gee_trend(responses: pd.DataFrame) -> GeeTrend:
     coef = float(result.params["time_ratio"])
     se = float(result.bse["time_ratio"])
     low, high = (float(v) for v in result.conf_int().loc["time_ratio"])
+    if not all(math.isfinite(v) and abs(v) < _MAX_LOG_ODDS for v in (coef, se, low, high)):
+        # Every answer right above some ratio and wrong below it: the slope diverges.
+        return GeeTrend(None, None, None, None, None, None, None, participants, messages,
+                        "GEE estimate diverged: the answers separate completely by ratio "
+                        f"(slope {coef:.3g}, SE {se:.3g}); see the Cochran-Armitage test")
     dep = model.cov_struct.dep_params
     return GeeTrend(
         coefficient=coef,

@@ -148,3 +148,17 @@ def test_cli_recognition_on_files(tmp_path: Path) -> None:
     trend = json.loads((out / "trend.json").read_text())
     assert trend["cochran_armitage"]["statistic"] > 0
     assert trend["gee"]["coefficient"] > 0
+
+
+def test_gee_reports_complete_separation_instead_of_failing() -> None:
+    # Everyone wrong at ratio 1 and right at ratio 2: the logistic slope diverges.
+    rows = [{"participant": f"p{p}", "time_ratio": ratio, "shown_property": shown,
+             "chosen_property": shown if ratio == 2.0 else "cold"}
+            for p in range(6) for ratio in (1.0, 2.0) for shown in ("heavy", "slippery")]
+    df = validate_recognition(pd.DataFrame(rows))
+    gee = gee_trend(df)
+    assert gee.error is not None and "separate completely" in gee.error
+    assert gee.odds_ratio_per_unit is None
+    results = analyse_recognition(df, METHOD_PROPERTIES)
+    json.dumps(results.trend, allow_nan=False)
+    assert results.trend["cochran_armitage"]["p_increasing"] < 0.001
