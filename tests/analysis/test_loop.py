@@ -19,12 +19,12 @@ from analysis.loop import (
 from planner.cli import main
 from planner.utilities import TABLE2_PATH, active_utilities_path, load_utilities
 
-# Elements whose clips, and plans at these ratios, need no one-handed hold.
-PROPERTIES = ("heavy", "hot")
+# Two properties whose preferred elements at ratio 2 are unrepeated prepare elements.
+PROPERTIES = ("heavy", "slippery")
 RATIOS = ("1", "2")
 #: Rated elements whose true utility the bots' response model turns negative.
-LOWERED = {("heavy", "fail"): -2.0, ("hot", "touch and withdraw"): -2.0}
-ELEMENTS = ("fail", "touch and withdraw", "fan")
+LOWERED = {("heavy", "fail"): -2.0, ("slippery", "slip"): -2.0}
+ELEMENTS = ("fail", "slip")
 
 
 @pytest.mark.parametrize(
@@ -119,7 +119,7 @@ def test_bots_driven_loop_changes_the_planner_and_the_report_shows_it(tmp_path: 
     result = CliRunner().invoke(main, [
         "loop", "--out", str(out), "--name", "tiny", "--database-url", database,
         "--properties", ",".join(PROPERTIES), "--elements", ",".join(ELEMENTS),
-        "--repetitions", "1,2", "--ratios", ",".join(RATIOS), "--n", str(n),
+        "--repetitions", "1,2,3,4", "--ratios", ",".join(RATIOS), "--n", str(n),
         "--width", "64", "--height", "36", "--fps", "4", "--n-boot", "200",
         "--truth", str(_truth(tmp_path)), "--workers", "1", "--seed", "3",
     ])
@@ -148,10 +148,10 @@ def test_bots_driven_loop_changes_the_planner_and_the_report_shows_it(tmp_path: 
     assert len(before) == len(after) == len(PROPERTIES) * len(RATIOS)
     uses = {(p["property"], p["time_ratio"], e["element"]) for p in after for e in p["elements"]}
     assert ("heavy", 2.0, "fail") not in uses
-    assert ("hot", 2.0, "touch and withdraw") not in uses
+    assert ("slippery", 2.0, "slip") not in uses
     before_uses = {(p["property"], p["time_ratio"], e["element"]) for p in before
                    for e in p["elements"]}
-    assert {("heavy", 2.0, "fail"), ("hot", 2.0, "touch and withdraw")} <= before_uses
+    assert {("heavy", 2.0, "fail"), ("slippery", 2.0, "slip")} <= before_uses
 
     # The recognition set was planned with the new table.
     manifest = json.loads((out / "clips" / "recognition" / "manifest.json").read_text())
