@@ -14,8 +14,8 @@ from sim.manifest import ClipRecord, load_manifest
 LABEL_WIDTH = 260
 LINE = 14
 PAD = 4
-BACKGROUND = (250, 250, 250)
-INK = (20, 20, 20)
+BACKGROUND = (36, 38, 46)
+INK = (235, 235, 235)
 
 
 def sample_frames(video: Path, total: int, count: int, width: int) -> list[np.ndarray]:
