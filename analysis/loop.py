@@ -452,4 +452,4 @@ def loop(
         workers=workers, allow_missing=allow_missing,
     )
     report_path = Loop(settings).run()
-    click.echo(f"report: {report_path}")
+    click.echo(f"loop {name} finished; report: {report_path}")
