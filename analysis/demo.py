@@ -13,8 +13,9 @@ import click
 from planner.instance import instance_dir
 
 DEMO_EMAIL = "demo@example.org"
-DEMO_PROPERTIES = ("hot", "light")
-DEMO_ELEMENTS = ("touch and withdraw", "raise and lower")
+# Two contrasting properties, each with its best-rated key element (Table II).
+DEMO_PROPERTIES = ("heavy", "light")
+DEMO_ELEMENTS = ("fail", "raise and lower")
 DEMO_RATIOS = ("1", "2")
 DEMO_SIZE = (320, 180)
 DEMO_FPS = 12
