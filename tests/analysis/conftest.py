@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import json
+import os
+import uuid
+from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -37,3 +41,51 @@ def true_utilities() -> dict[Clip, float]:
 def make_utilities() -> Callable[[int], dict[Clip, float]]:
     """Return the factory of seeded known utilities."""
     return known_utilities
+
+
+def _write_rating_manifest(folder: Path, clips: tuple[Clip, ...]) -> Path:
+    """Write a rating clip manifest with one-byte placeholder clip files."""
+    folder.mkdir(parents=True)
+    records = []
+    for prop, element, reps in clips:
+        clip_id = f"rating-{prop}-{element.replace(' ', '-')}-r{reps}"
+        (folder / f"{clip_id}.mp4").write_bytes(b"\x00")
+        records.append({"id": clip_id, "kind": "rating", "property": prop,
+                        "element": element, "repetitions": reps, "time_ratio": None,
+                        "plan": None, "duration_s": 1.0, "width": 16, "height": 16, "fps": 4,
+                        "sha256": "0" * 64, "path": f"{clip_id}.mp4", "poster": None})
+    path = folder / "manifest.json"
+    path.write_text(json.dumps({"schema_version": 1, "kind": "propcomm.clip-manifest",
+                                "set": "rating", "created": "2026-12-13T00:00:00Z",
+                                "clips": records}))
+    return path
+
+
+@pytest.fixture
+def rating_manifest() -> Callable[[Path, tuple[Clip, ...]], Path]:
+    """Return the writer of small rating manifests (placeholder clips, real format)."""
+    return _write_rating_manifest
+
+
+@pytest.fixture(scope="session")
+def postgres_database() -> Iterator[str | None]:
+    """Create one throwaway PostgreSQL database for the session (None without a server)."""
+    base = os.environ.get("PROPCOMM_TEST_DATABASE_URL")
+    if not base:
+        yield None
+        return
+    from sqlalchemy import create_engine, text
+    from sqlalchemy.engine import make_url
+
+    from study.db import dispose_engine
+
+    name = f"propcomm_analysis_{uuid.uuid4().hex[:12]}"
+    admin = create_engine(base, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'CREATE DATABASE "{name}"'))
+    url = make_url(base).set(database=name).render_as_string(hide_password=False)
+    yield url
+    dispose_engine(url)
+    with admin.connect() as conn:
+        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    admin.dispose()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import pandas as pd
@@ -16,6 +17,7 @@ from analysis.loop import (
     serve_study,
     wait_for_participants,
 )
+from analysis.simulate import Clip
 from planner.cli import main
 from planner.utilities import TABLE2_PATH, active_utilities_path, load_utilities
 
@@ -60,27 +62,12 @@ def test_plan_changes_are_counted_from_the_diff_output(tmp_path: Path) -> None:
     assert count_plan_changes(same.output) == 0
 
 
-def _rating_manifest(folder: Path) -> Path:
-    """Write a two-clip rating manifest with placeholder clip files."""
-    folder.mkdir(parents=True)
-    clips = []
-    for reps in (1, 2):
-        clip_id = f"rating-light-rotate-r{reps}"
-        (folder / f"{clip_id}.mp4").write_bytes(b"\x00")
-        clips.append({"id": clip_id, "kind": "rating", "property": "light",
-                      "element": "rotate", "repetitions": reps, "time_ratio": None,
-                      "plan": None, "duration_s": 1.0, "width": 16, "height": 16, "fps": 4,
-                      "sha256": "0" * 64, "path": f"{clip_id}.mp4", "poster": None})
-    path = folder / "manifest.json"
-    path.write_text(json.dumps({"schema_version": 1, "kind": "propcomm.clip-manifest",
-                                "set": "rating", "created": "2026-12-13T00:00:00Z",
-                                "clips": clips}))
-    return path
-
-
-def test_served_study_counts_participants_who_finished(tmp_path: Path) -> None:
+def test_served_study_counts_participants_who_finished(
+    tmp_path: Path, rating_manifest: Callable[[Path, tuple[Clip, ...]], Path]
+) -> None:
     database = f"sqlite:///{tmp_path / 'served.db'}"
-    manifest = _rating_manifest(tmp_path / "clips")
+    manifest = rating_manifest(tmp_path / "clips", (("light", "rotate", 1),
+                                                    ("light", "rotate", 2)))
     runner = CliRunner()
     for args in (["db", "upgrade", "--database-url", database],
                  ["study", "create", "--kind", "rating", "--slug", "served", "--clips",
