@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import sys
 import tempfile
 import time
@@ -90,15 +91,22 @@ def changed_table(folder: Path) -> Path:
     return path
 
 
+def _cpu() -> float:
+    """Return CPU seconds used by this process and its finished children (workers, ffmpeg)."""
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def build(jobs_: list[ClipJob], out: Path, name: str, settings: RenderSettings,
-          workers: int) -> tuple[float, SetResult]:
-    """Build one set (allowing motions that do not execute yet) and time it."""
+          workers: int) -> tuple[float, float, SetResult]:
+    """Build one set (allowing motions that do not execute) and return wall and CPU seconds."""
     from sim.clipset import build_set
 
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), _cpu()
     result = build_set(jobs_, out, name, settings, workers=workers, allow_missing=True,
                        progress=True)
-    return time.perf_counter() - start, result
+    return time.perf_counter() - start, _cpu() - cpu, result
 
 
 def main() -> None:
@@ -132,24 +140,29 @@ def main() -> None:
         if args.skip_sets:
             return
         rating, recog = jobs(None)
-        t_rating, r_rating = build(rating, root / "rating", "rating", settings, args.workers)
-        t_recog, r_recog = build(recog, root / "recognition", "recognition", settings,
-                                 args.workers)
-        total = t_rating + t_recog
-        for name, t, r, n in (("rating", t_rating, r_rating, len(rating)),
-                              ("recognition", t_recog, r_recog, len(recog))):
+        t_rating, c_rating, r_rating = build(rating, root / "rating", "rating", settings,
+                                             args.workers)
+        t_recog, c_recog, r_recog = build(recog, root / "recognition", "recognition", settings,
+                                          args.workers)
+        total, cpu = t_rating + t_recog, c_rating + c_recog
+        for name, t, c, r, n in (("rating", t_rating, c_rating, r_rating, len(rating)),
+                                 ("recognition", t_recog, c_recog, r_recog, len(recog))):
             rep = r.report
-            print(f"{name} set cold ({args.workers} workers): {t:.1f} s, {r.clips}/{n} clips, "
-                  f"segments {rep.rendered} rendered, {rep.reused} reused, "
-                  f"{len(rep.failed)} do not execute yet")
-        print(f"both sets: {total:.1f} s = {total / SETS_TARGET_S:.2f} x the "
-              f"{SETS_TARGET_S:.0f} s target")
+            frames = sum(s.frames for s in rep.segments.values())
+            print(f"{name} set cold ({args.workers} workers): {t:.1f} s wall, {c:.1f} CPU s, "
+                  f"{r.clips}/{n} clips, {frames} frames in its segments, {rep.rendered} rendered, "
+                  f"{rep.reused} reused, {len(rep.failed)} do not execute")
+        idle = cpu / (os.cpu_count() or 1)
+        print(f"both sets: {total:.1f} s wall = {total / SETS_TARGET_S:.2f} x the "
+              f"{SETS_TARGET_S:.0f} s target; {cpu:.1f} CPU s, i.e. about {idle:.0f} s on an "
+              f"idle {os.cpu_count()}-core machine = {idle / SETS_TARGET_S:.2f} x the target")
         _, changed = jobs(changed_table(root))
-        t_re, r_re = build(changed, root / "recognition", "recognition", settings,
-                           args.workers)
+        t_re, c_re, r_re = build(changed, root / "recognition", "recognition", settings,
+                                 args.workers)
         rep = r_re.report
-        print(f"recognition rebuild after a utility change (warm cache): {t_re:.1f} s = "
-              f"{t_re / REBUILD_TARGET_S:.2f} x the {REBUILD_TARGET_S:.0f} s target; "
+        print(f"recognition rebuild after a utility change (warm cache): {t_re:.1f} s wall, "
+              f"{c_re:.1f} CPU s = {t_re / REBUILD_TARGET_S:.2f} x the "
+              f"{REBUILD_TARGET_S:.0f} s target; "
               f"segments {rep.rendered} rendered, {rep.reused} reused; clips "
               f"{r_re.clips_joined} joined, {r_re.clips_reused} unchanged")
 
