@@ -144,6 +144,9 @@ def main() -> int:
               f"{sum(dfs3) / sum(cold3):.0f}x cold, {sum(dfs3) / sum(warm3):.0f}x warm; "
               f"per property cold {min(d / c for d, c in zip(dfs3, cold3, strict=True)):.1f}"
               f"x to {max(d / c for d, c in zip(dfs3, cold3, strict=True)):.0f}x")
+        need_us = statistics.median(dfs3) / TARGET_SPEEDUP_AT_3 * 1e6
+        print(f"    (dfs's median query at ratio 3 takes {statistics.median(dfs3) * 1e3:.3f} ms, "
+              f"so {TARGET_SPEEDUP_AT_3:.0f}x needs {need_us:.1f} us per query)")
     print(f"  exact <= {TARGET_EXACT_S * 1e3:g} ms per query: slowest cold query "
           f"{worst_exact * 1e3:.3f} ms")
     print(f"  exact <= {TARGET_SCALED_S * 1e3:g} ms on the {SCALE}x catalogue (ratios 1..3): "
