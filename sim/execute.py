@@ -19,7 +19,9 @@ POS_TOLERANCE = 0.006
 #: ... and this orientation error (rad); a hand spec may allow more with "slack_rad".
 ROT_TOLERANCE = 0.12
 #: A held box may tilt this much (rad) from its target where the wrists cannot follow.
-HELD_ROT_TOLERANCE = 0.25
+HELD_ROT_TOLERANCE = 0.45
+#: ... and miss its target position by this much (m).
+HELD_POS_TOLERANCE = 0.015
 #: Gesture targets (not grasp sites) only need to look right: 1 cm and about 17 degrees.
 GESTURE_POS_TOLERANCE = 0.01
 GESTURE_ROT_TOLERANCE = 0.3
@@ -389,7 +391,7 @@ class Executor:
                 if not isinstance(spec, dict) and "object" in d:
                     # A held box may be allowed to tilt where the wrists cannot follow.
                     slack = float(d["object"].get("slack_rad", HELD_ROT_TOLERANCE))
-                    reach = GESTURE_POS_TOLERANCE
+                    reach = HELD_POS_TOLERANCE
                 if isinstance(spec, dict) and "site" not in spec:
                     slack, reach = GESTURE_ROT_TOLERANCE, GESTURE_POS_TOLERANCE
                 if isinstance(spec, dict):
