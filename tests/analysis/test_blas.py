@@ -1,4 +1,4 @@
-"""one_blas_thread: one OpenBLAS thread inside the block, the old counts restored after."""
+"""one_blas_thread: one BLAS thread inside the block, the old counts restored after."""
 
 from __future__ import annotations
 
@@ -9,8 +9,7 @@ from analysis.blas import blas_threads, one_blas_thread
 
 def test_one_thread_inside_and_restored_after() -> None:
     before = blas_threads()
-    if not before:
-        pytest.skip("numpy/scipy here do not bundle OpenBLAS")
+    assert before, "numpy's BLAS was not found"
     with one_blas_thread():
         assert blas_threads() == [1] * len(before)
     assert blas_threads() == before
