@@ -2,7 +2,8 @@
 
 Every operation gets schema-conforming and schema-violating requests, with path
 parameters drawn from random strings and from real slugs and tokens of participants in
-every state. No request may answer 5xx, and a request answered 4xx must write no row.
+every state. No request may answer 5xx, every reply must match what the document declares
+for its status code, and a request answered 4xx must write no row.
 """
 
 from __future__ import annotations
@@ -16,11 +17,17 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from schemathesis.core.result import Ok
 from schemathesis.generation.modes import GenerationMode
+from schemathesis.specs.openapi.checks import (
+    content_type_conformance,
+    response_schema_conformance,
+    status_code_conformance,
+)
 from sqlalchemy import create_engine, inspect, text
 
 pytestmark = pytest.mark.slow
 
 EXAMPLES = 60
+DOCUMENTED = [status_code_conformance, content_type_conformance, response_schema_conformance]
 
 
 def participants_in_every_state(client: Any, slug: str, kind: str) -> list[str]:
@@ -109,6 +116,9 @@ def test_fuzzed_requests_never_fail_the_server_nor_write_when_refused(
             response = case.call()
             seen.setdefault(label, set()).add(response.status_code)
             assert response.status_code < 500, (case.as_curl_command(), response.text)
+            # The reply must be one the document promises: a listed status code, JSON, and
+            # a body matching that status code's schema.
+            case.validate_response(response, checks=DOCUMENTED)
             if 400 <= response.status_code < 500:
                 assert counts() == before, (case.as_curl_command(), response.status_code)
 
