@@ -98,28 +98,27 @@ def measure(db: str, participants: int, clips: int) -> dict[str, Any]:
             totals = {"next": [0.0, 0], "answer": [0.0, 0]}
             calls = {"next": 0, "answer": 0}
 
-            def timed(name: str, call: Any) -> Any:
+            def timed(name: str, method: str, path: str, **kwargs: Any) -> Any:
                 before_s, before_n = time.process_time(), statements[0]
-                reply = call()
+                reply = client.open(path, method=method, **kwargs)
                 totals[name][0] += time.process_time() - before_s
                 totals[name][1] += statements[0] - before_n
                 calls[name] += 1
                 return reply
 
             for _ in tqdm(range(participants), desc=f"{db} sessions", file=sys.stderr):
-                token = client.post("/api/v1/studies/bench/participants", json={}).json["token"]
+                joined = client.post("/api/v1/studies/bench/participants", json={})
+                token = joined.get_json()["token"]
                 base = f"/api/v1/participants/{token}"
                 client.post(f"{base}/consent", json={"agree": True})
                 client.post(f"{base}/demographics", json={"age": 30, "gender": "female"})
                 while True:
-                    trial = timed("next", lambda: client.get(f"{base}/trials/next")).json
+                    trial = timed("next", "GET", f"{base}/trials/next").json
                     if trial.get("done"):
                         break
                     reply = timed(
-                        "answer",
-                        lambda: client.post(
-                            f"{base}/trials/{trial['index']}", json={"rating": 1, "rt_ms": 900}
-                        ),
+                        "answer", "POST", f"{base}/trials/{trial['index']}",
+                        json={"rating": 1, "rt_ms": 900},
                     )
                     assert reply.status_code == 201, reply.json
         finally:
