@@ -27,8 +27,8 @@ GESTURE_POS_TOLERANCE = 0.01
 GESTURE_ROT_TOLERANCE = 0.3
 IK_SEEDS = 6
 #: Straight-line hand moves get a waypoint every this many metres or radians.
-LINE_STEP_M = 0.04
-LINE_STEP_RAD = 0.25
+LINE_STEP_M = 0.08
+LINE_STEP_RAD = 0.5
 
 
 def frame_rotation(fingers: list[float], palm: list[float]) -> np.ndarray:
@@ -65,6 +65,8 @@ class Execution:
     targets: tuple[dict[str, tuple[np.ndarray, float]], ...] = ()
     #: Per sub-goal: the hands gripping (or taking or leaving a grip on) the box meanwhile.
     holding: tuple[frozenset[str], ...] = ()
+    #: Per sub-goal: link-name prefix pairs allowed to touch (a hand rubbing an arm).
+    contacts: tuple[frozenset[tuple[str, str]], ...] = ()
 
     @property
     def duration_s(self) -> float:
@@ -78,6 +80,10 @@ class Execution:
     def holding_at(self, i: int) -> frozenset[str]:
         """Return the hands gripping the box at sample i."""
         return self.holding[int(self.trajectory.subgoal_index[i])]
+
+    def contacts_at(self, i: int) -> frozenset[tuple[str, str]]:
+        """Return the link pairs allowed to touch at sample i."""
+        return self.contacts[int(self.trajectory.subgoal_index[i])]
 
 
 @dataclass
@@ -346,6 +352,7 @@ class Executor:
         targets: list[dict[str, tuple[np.ndarray, float]]] = [{} for _ in dicts]
         # Hands leaving or taking a grip in a step may press into the box during it.
         touching: list[set[str]] = [set() for _ in dicts]
+        contacts = [frozenset((str(a), str(b)) for a, b in d.get("contact", [])) for d in dicts]
         for d in dicts:
             d.setdefault("speed", 0.0)
             d.setdefault("pause_s", 0.0)
@@ -419,14 +426,15 @@ class Executor:
         def collision(q: np.ndarray, step: Any) -> str | None:
             grips, static = during[step.index]
             self.kin.set_object(self._object_pose(q, grips, static))
-            pairs = frozenset((a, b) for a, b in dicts[step.index].get("contact", []))
-            return self.kin.collision(q, set(grips) | touching[step.index], pairs)
+            return self.kin.collision(q, set(grips) | touching[step.index],
+                                      contacts[step.index])
 
         def detour(step: Any, q0: np.ndarray, q1: np.ndarray) -> list[np.ndarray]:
             return self._detours(q0, q1, set(during[step.index][0]))
 
         traj = plan_motion(name, steps, start.q, ik, collision, self.limits,
-                           dt=1.0 / float(self.kin.scene.render["fps"]), detour=detour)
+                           dt=1.0 / float(self.kin.scene.render["fps"]), detour=detour,
+                           check_every=2)
         objs = np.empty((len(traj.times), 4, 4))
         for i, q in enumerate(traj.positions):
             grips, static = during[traj.subgoal_index[i]]
@@ -434,4 +442,4 @@ class Executor:
         return Execution(name, repetitions, hold, traj, objs, tuple(s.name for s in steps),
                          tuple(targets),
                          tuple(frozenset(g) | frozenset(t) for (g, _), t in zip(
-                             during, touching, strict=True)))
+                             during, touching, strict=True)), tuple(contacts))
