@@ -18,10 +18,11 @@ import httpx
 import pytest
 from sqlalchemy import create_engine, text
 
-PARTICIPANTS = 40
+#: Below the default join limit (30 a minute per address, per worker), so the real
+#: `propcomm serve` admits everyone although all participants share one address.
+PARTICIPANTS = 28
 #: Answers acknowledged across all participants before the server is killed.
-KILL_AFTER = 100
-NO_JOIN_LIMIT = {"JOIN_RATE_LIMIT": "1000000 per minute"}
+KILL_AFTER = 80
 
 pytestmark = pytest.mark.slow
 
@@ -88,7 +89,7 @@ def test_acknowledged_answers_survive_sigkill(ops: Any, ops_env: dict[str, str],
                                               serve: Any, tmp_path: Path) -> None:
     env = {**ops_env, "DATABASE_URL": database}
     slug = make_study(ops, env, tmp_path, ("hot", "cold", "heavy", "light"))
-    server = serve(env, workers=3, config=NO_JOIN_LIMIT)
+    server = serve(env, workers=3)
     walkers = [ops.Walker(n) for n in range(PARTICIPANTS)]
 
     asyncio.run(run_until_killed(ops, server, slug, walkers))
