@@ -15,6 +15,7 @@ from sqlalchemy.orm import Session
 
 from study import assignment, schemas, service
 from study.design import Trial, recognition_choices
+from study.design_cache import design_of
 from study.errors import ApiError
 from study.extensions import limiter
 from study.models import Study
@@ -79,7 +80,7 @@ def _trial_body(study: Study, trial: Trial, after: Trial | None) -> dict[str, An
     if trial.kind == "rating":
         body["property"] = trial.property
     else:
-        body["choices"] = recognition_choices(study.clips)
+        body["choices"] = recognition_choices(design_of(study).clips)
         body["plausible"] = study.plausible
     return body
 
@@ -139,7 +140,7 @@ def _participant_view(
             participant = service.lock_participant(session, token)
             if step is not None:
                 step(session, participant)
-            return jsonify(service.state_body(session, participant))
+            return jsonify(service.state_body(participant))
 
     return view
 
@@ -166,12 +167,17 @@ def demographics(token: str) -> ResponseReturnValue:
 @bp.get("/participants/<token>/trials/next")
 def next_trial(token: str) -> ResponseReturnValue:
     """Return the first unanswered trial, or that all are done."""
-    with transaction() as session:
-        participant = service.lock_participant(session, token)
-        trial, after = service.next_trial(session, participant)
+    with transaction(write=False) as session:
+        participant = service.find_participant(session, token)
+        trial, after = service.next_trial(participant)
         if trial is None:
             return jsonify(done=True)
-        return jsonify(_trial_body(participant.study, trial, after))
+        body = _trial_body(participant.study, trial, after)
+    if participant.served_index != trial.index:
+        # Writing only on the first serving keeps reloads and polls read-only.
+        with transaction() as session:
+            service.mark_served(session, participant.id, trial.index)
+    return jsonify(body)
 
 
 @bp.post("/participants/<token>/trials/<index>")
@@ -189,7 +195,7 @@ def answer(token: str, index: str) -> ResponseReturnValue:
         )
         body = json_body(schema)
         created = service.answer(session, participant, int(index), body)
-        reply = {"index": int(index), **service.state_body(session, participant)}
+        reply = {"index": int(index), **service.state_body(participant)}
     return jsonify(reply), 201 if created else 200
 
 

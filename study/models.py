@@ -107,6 +107,8 @@ class Participant(Base):
     completion_code: Mapped[str] = mapped_column(String(32))
     comments: Mapped[str | None] = mapped_column(Text, nullable=True)
     post_answers: Mapped[list[str] | None] = mapped_column(JSON, nullable=True)
+    # How many trials are answered (they are always a prefix): the next trial's index.
+    answered: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     served_index: Mapped[int | None] = mapped_column(Integer, nullable=True)
     served_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     joined_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)

@@ -5,10 +5,11 @@ from __future__ import annotations
 from datetime import timedelta
 from typing import Any
 
-from sqlalchemy import func, select
-from sqlalchemy.orm import Session
+from sqlalchemy import Select, select, update
+from sqlalchemy.orm import Session, joinedload
 
-from study.design import Trial, recognition_choices, trial_list
+from study.design import Trial, recognition_choices
+from study.design_cache import design_of
 from study.errors import ApiError
 from study.models import Participant, Response, Study, utcnow
 from study.schemas import PARTICIPANT_STATES
@@ -16,27 +17,40 @@ from study.schemas import PARTICIPANT_STATES
 STATES = PARTICIPANT_STATES
 
 
+def _by_token(token: str) -> Select[Participant]:
+    """Select a participant by token together with its study row, without the clip lists."""
+    # The clip lists are the bulk of a study row and never change: design_of caches them.
+    return select(Participant).where(Participant.token == token).options(
+        joinedload(Participant.study, innerjoin=True).defer(Study.clips).defer(
+            Study.familiarisation
+        )
+    )
+
+
 def lock_participant(session: Session, token: str) -> Participant:
     """Load a participant by token and hold its row lock for the transaction."""
-    participant = session.scalars(
-        select(Participant).where(Participant.token == token).with_for_update()
-    ).first()
+    participant = session.scalars(_by_token(token).with_for_update(of=Participant)).first()
     if participant is None:
         raise ApiError(404, "unknown participant token")
     return participant
 
 
-def trials_of(participant: Participant) -> list[Trial]:
+def find_participant(session: Session, token: str) -> Participant:
+    """Load a participant by token without locking, for read-only requests."""
+    participant = session.scalars(_by_token(token)).first()
+    if participant is None:
+        raise ApiError(404, "unknown participant token")
+    return participant
+
+
+def trials_of(participant: Participant) -> tuple[Trial, ...]:
     """Return the participant's ordered trial list (fixed by their design row)."""
-    return trial_list(participant.study.kind, participant.study.clips, participant.row)
+    return design_of(participant.study).trials(participant.row)
 
 
-def answered(session: Session, participant: Participant) -> int:
+def answered(participant: Participant) -> int:
     """Return how many trials the participant has answered (always a prefix)."""
-    query = select(func.count()).select_from(Response).where(
-        Response.participant_id == participant.id
-    )
-    return int(session.execute(query).scalar_one())
+    return participant.answered
 
 
 def _touch(participant: Participant) -> None:
@@ -53,12 +67,12 @@ def completion_url(participant: Participant) -> str | None:
     return url.replace("{code}", participant.completion_code) if url else None
 
 
-def state_body(session: Session, participant: Participant) -> dict[str, Any]:
+def state_body(participant: Participant) -> dict[str, Any]:
     """Return the participant's state as the API reports it."""
     done = participant.state == "done"
     return {
         "state": participant.state,
-        "next_index": answered(session, participant),
+        "next_index": answered(participant),
         "trial_count": participant.study.trial_count,
         "completion_code": participant.completion_code if done else None,
         "row": participant.row,
@@ -90,24 +104,35 @@ def give_demographics(participant: Participant, age: int, gender: str) -> None:
 
 def clip_record(study: Study, clip_id: str) -> dict[str, Any] | None:
     """Return a study clip (trial or familiarisation) by id."""
-    for clip in [*study.clips, *study.familiarisation]:
-        if clip["id"] == clip_id:
-            return clip
-    return None
+    return design_of(study).clip(clip_id)
 
 
-def next_trial(session: Session, participant: Participant) -> tuple[Trial | None, Trial | None]:
-    """Return the next unanswered trial and the one after it; record when it was served."""
+def next_trial(participant: Participant) -> tuple[Trial | None, Trial | None]:
+    """Return the next unanswered trial and the one after it."""
     if participant.state in ("consent", "demographics"):
         raise ApiError(409, f"finish the {participant.state} step first", state=participant.state)
     trials = trials_of(participant)
-    index = answered(session, participant)
+    index = answered(participant)
     if index >= len(trials):
         return None, None
-    if participant.served_index != index:
-        participant.served_index, participant.served_at = index, utcnow()
     after = trials[index + 1] if index + 1 < len(trials) else None
     return trials[index], after
+
+
+def mark_served(session: Session, participant_id: int, index: int) -> None:
+    """Record when trial `index` was first served, unless it was answered meanwhile."""
+    # One conditional UPDATE: it takes the row lock itself, and the WHERE clause is
+    # checked again under it, so a concurrent answer is never stamped with a stale index.
+    session.execute(
+        update(Participant)
+        .where(
+            Participant.id == participant_id,
+            Participant.answered == index,
+            Participant.served_index.is_distinct_from(index),
+        )
+        .values(served_index=index, served_at=utcnow())
+        .execution_options(synchronize_session=False)
+    )
 
 
 def _same_answer(stored: Response, body: dict[str, Any]) -> bool:
@@ -123,7 +148,7 @@ def answer(session: Session, participant: Participant, index: int, body: dict[st
     """Store the answer to trial `index`; return False when it replays the stored one."""
     study = participant.study
     if study.kind == "recognition":
-        choices = recognition_choices(study.clips)
+        choices = recognition_choices(design_of(study).clips)
         if body["chosen"] not in choices:
             raise ApiError(422, f"chosen must be one of: {', '.join(choices)}", field="chosen")
         plausible = body.get("plausible") or []
@@ -133,8 +158,9 @@ def answer(session: Session, participant: Participant, index: int, body: dict[st
             )
         if any(p not in choices for p in plausible):
             raise ApiError(422, f"plausible must be among: {', '.join(choices)}", field="plausible")
-    next_index = answered(session, participant)
-    stored = session.scalars(
+    next_index = answered(participant)
+    # Only an index behind the count can have a stored answer (they form a prefix).
+    stored = None if index >= next_index else session.scalars(
         select(Response).where(
             Response.participant_id == participant.id, Response.trial_index == index
         )
@@ -186,6 +212,7 @@ def answer(session: Session, participant: Participant, index: int, body: dict[st
             answered_at=now,
         )
     )
+    participant.answered = index + 1
     _touch(participant)
     if index + 1 == study.trial_count:
         participant.state = "post"
