@@ -5,8 +5,9 @@ Loopback only. For each database this starts a throwaway server (`propcomm serve
 and ramps N participants: arrivals spread over a few seconds, each one answering a trial
 every 2 s (jittered) through a whole session. It prints throughput, p50/p95/p99 of trial
 submission and errors per level, searches for the largest N holding p99 <= 100 ms with no
-errors (stopping after two misses in a row), and checks afterwards that every
-acknowledged answer is stored exactly once.
+errors (stopping after two misses in a row, then bisecting between the last level held
+and the first missed), and checks afterwards that every acknowledged answer is stored
+exactly once.
 
     .venv/bin/python bench/load.py                 # both databases, default levels
     .venv/bin/python bench/load.py --db sqlite --levels 50,100 --workers 3
@@ -421,35 +422,52 @@ def bench_database(
         manifest = write_tiny_manifest(Path(tmp) / "clips", args.trials)
         propcomm(env, "db", "upgrade")
         levels = [int(x) for x in args.levels.split(",")]
-        slugs = {n: f"load-{name}-{n}" for n in levels}
-        for slug in slugs.values():
-            propcomm(
-                env, "study", "create", "--kind", "rating", "--slug", slug, "--clips", str(manifest)
-            )
         results: list[LevelResult] = []
         started = time.monotonic()
         database_pid = postmaster_pid() if database_url else None
         with app_server(env, args.workers) as (url, server_pid):
-            for n in levels:
-                if time.monotonic() - started > args.budget_s:
-                    print(
-                        f"  [{name}] time budget {args.budget_s:.0f} s used; stopping before N={n}"
-                    )
-                    break
+
+            def measure(n: int) -> LevelResult:
+                slug = f"load-{name}-{n}"
+                propcomm(env, "study", "create", "--kind", "rating", "--slug", slug,
+                         "--clips", str(manifest))
                 cpu = tree_cpu_s(server_pid), tree_cpu_s(database_pid)
-                result = asyncio.run(
-                    run_level(url, slugs[n], n, args.ramp_s, args.pace_s, args.seed)
-                )
+                result = asyncio.run(run_level(url, slug, n, args.ramp_s, args.pace_s, args.seed))
                 result.server_cpu_s = tree_cpu_s(server_pid) - cpu[0]
                 result.database_cpu_s = tree_cpu_s(database_pid) - cpu[1]
                 result.load_average = os.getloadavg()[0]
-                verify_stored(env, url, slugs[n], result, Path(tmp) / f"export-{n}")
+                verify_stored(env, url, slug, result, Path(tmp) / f"export-{n}")
                 results.append(result)
                 print(f"  [{name}] {result.line()}", flush=True)
+                return result
+
+            def over_budget(n: int) -> bool:
+                if time.monotonic() - started <= args.budget_s:
+                    return False
+                print(f"  [{name}] time budget {args.budget_s:.0f} s used; stopping before N={n}")
+                return True
+
+            for n in levels:
+                if over_budget(n):
+                    break
+                measure(n)
                 # One miss on a shared machine can be noise; two in a row end the search.
                 if (not args.every_level and len(results) >= 2
                         and not (results[-1].held or results[-2].held)):
                     break
+            # Narrow the gap between the largest level held and the next one missed.
+            for _ in range(args.refine):
+                held = [r.participants for r in results if r.held]
+                if not held:
+                    break
+                above = [r.participants for r in results
+                         if not r.held and r.participants > max(held)]
+                if not above:
+                    break
+                n = (max(held) + min(above)) // 2
+                if n in {r.participants for r in results} or over_budget(n):
+                    break
+                measure(n)
         best = max((r.participants for r in results if r.held), default=0)
         last = next((r for r in results if r.participants == best), None)
         summary = (
@@ -464,7 +482,7 @@ def bench_database(
         )
         print(summary, flush=True)
         if results:
-            biggest = results[-1]
+            biggest = max(results, key=lambda r: r.participants)
             print(
                 f"{name}: CPU per request {biggest.cpu_ms_per_request():.1f} ms (app + database,"
                 f" at N={biggest.participants}); {os.cpu_count()} cores fully used would hold"
@@ -496,6 +514,8 @@ def main() -> None:
         help="per database: start no new level after this many seconds",
     )
     parser.add_argument("--seed", type=int, default=6)
+    parser.add_argument("--refine", type=int, default=2,
+                        help="extra levels bisecting between the last held and first missed N")
     parser.add_argument("--every-level", action="store_true",
                         help="run every level even after misses (within the time budget)")
     args = parser.parse_args()
