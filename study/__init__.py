@@ -10,6 +10,7 @@ from typing import Any
 from flask import Flask, Response, jsonify, request
 from flask.typing import ResponseReturnValue
 from werkzeug.exceptions import HTTPException
+from werkzeug.middleware.proxy_fix import ProxyFix
 
 SECRET_KEY_FILE = "secret_key"
 
@@ -25,6 +26,19 @@ def _secret_key(instance: Path) -> str:
         with os.fdopen(fd, "w") as fh:
             fh.write(secrets.token_hex(32))
     return path.read_text().strip()
+
+
+def proxy_hops(value: Any) -> int:
+    """Return the number of trusted reverse proxies, refusing anything but an integer >= 0."""
+    try:
+        hops = int(str(value).strip())
+    except ValueError:
+        hops = -1
+    if hops < 0:
+        raise ValueError(
+            f"PROXY_HOPS (env PROPCOMM_PROXY_HOPS) must be a whole number >= 0, got {value!r}"
+        )
+    return hops
 
 
 def _csp(app: Flask) -> str:
@@ -97,12 +111,20 @@ def create_app(test_config: dict[str, Any] | None = None) -> Flask:
         SESSION_COOKIE_SECURE=os.environ.get("PROPCOMM_SECURE_COOKIES") == "1",
         WTF_CSRF_TIME_LIMIT=None,
         PUBLIC_URL=os.environ.get("PROPCOMM_PUBLIC_URL"),
+        PROXY_HOPS=os.environ.get("PROPCOMM_PROXY_HOPS", "0"),
     )
     if test_config:
         app.config.update(test_config)
     if not app.config.get("SECRET_KEY"):
         app.config["SECRET_KEY"] = _secret_key(instance)
     app.config["CSP"] = _csp(app)
+    app.config["PROXY_HOPS"] = hops = proxy_hops(app.config["PROXY_HOPS"])
+    if hops:
+        # Behind N proxies the client is the Nth address from the right of X-Forwarded-For;
+        # anything further left was sent by the client and is not trusted.
+        app.wsgi_app = ProxyFix(  # type: ignore[method-assign]
+            app.wsgi_app, x_for=hops, x_proto=hops, x_host=hops, x_port=hops, x_prefix=hops
+        )
     app.extensions["propcomm.sessions"] = session_factory(app.config["DATABASE_URL"])
     app.extensions["propcomm.read_sessions"] = session_factory(
         app.config["DATABASE_URL"], write=False

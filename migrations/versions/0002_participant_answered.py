@@ -18,8 +18,10 @@ depends_on: str | Sequence[str] | None = None
 
 def upgrade() -> None:
     """Add the answered count and fill it from the responses already stored."""
-    with op.batch_alter_table("participants") as batch:
-        batch.add_column(sa.Column("answered", sa.Integer(), nullable=False, server_default="0"))
+    # A plain ADD COLUMN on both backends (batch mode could copy the table, see downgrade).
+    op.add_column(
+        "participants", sa.Column("answered", sa.Integer(), nullable=False, server_default="0")
+    )
     # Answers are always a prefix of the trial list, so the count is also the next index.
     op.execute(
         "UPDATE participants SET answered = "
@@ -29,5 +31,7 @@ def upgrade() -> None:
 
 def downgrade() -> None:
     """Drop the answered count (the responses table still holds every answer)."""
-    with op.batch_alter_table("participants") as batch:
-        batch.drop_column("answered")
+    # Not batch mode: on SQLite that copies the table and drops the old one, and with
+    # foreign keys on the drop cascades to every stored response. SQLite >= 3.35 drops a
+    # plain column in place, as PostgreSQL does.
+    op.execute("ALTER TABLE participants DROP COLUMN answered")
