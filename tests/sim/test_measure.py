@@ -61,3 +61,13 @@ def test_measure_refuses_a_bad_worker_count(tmp_path: Path) -> None:
                                        "--out", str(tmp_path / "t.json")])
     assert out.exit_code != 0 and "--workers" in out.output
     assert not (tmp_path / "t.json").exists()
+
+
+def test_committed_timings_are_measured_for_this_model() -> None:
+    """The packaged timings are measured and stamped with the current model's hash."""
+    t = load_timings()
+    assert t.status == "measured" and t.measured_at
+    assert t.model_hash == model_hash(), "robot, scene or motion data changed: re-run " \
+        "`propcomm timings measure`"
+    t.check(CATALOGUE)
+    assert all(v > 0 for values in t.motions.values() for v in values)
