@@ -5,8 +5,9 @@ from __future__ import annotations
 from datetime import timedelta
 from typing import Any
 
-from sqlalchemy import Select, select, update
+from sqlalchemy import Select, Table, bindparam, insert, select, update
 from sqlalchemy.orm import Session, joinedload
+from sqlalchemy.orm.attributes import set_committed_value
 
 from study.design import Trial, recognition_choices
 from study.design_cache import design_of
@@ -17,19 +18,26 @@ from study.schemas import PARTICIPANT_STATES
 STATES = PARTICIPANT_STATES
 
 
-def _by_token(token: str) -> Select[Participant]:
-    """Select a participant by token together with its study row, without the clip lists."""
-    # The clip lists are the bulk of a study row and never change: design_of caches them.
-    return select(Participant).where(Participant.token == token).options(
-        joinedload(Participant.study, innerjoin=True).defer(Study.clips).defer(
-            Study.familiarisation
-        )
+# A participant by token with its study row but not the clip lists, which are the bulk
+# of a study row and never change (design_of caches them). Built once: constructing the
+# statement on every request cost about a tenth of an answer's CPU.
+_BY_TOKEN: Select[Participant] = (
+    select(Participant)
+    .where(Participant.token == bindparam("token"))
+    .options(
+        joinedload(Participant.study, innerjoin=True)
+        .defer(Study.clips)
+        .defer(Study.familiarisation)
     )
+)
+_LOCK_BY_TOKEN = _BY_TOKEN.with_for_update(of=Participant)
+_PARTICIPANTS: Table = Participant.__table__  # type: ignore[assignment]
+_RESPONSES: Table = Response.__table__  # type: ignore[assignment]
 
 
 def lock_participant(session: Session, token: str) -> Participant:
     """Load a participant by token and hold its row lock for the transaction."""
-    participant = session.scalars(_by_token(token).with_for_update(of=Participant)).first()
+    participant = session.scalars(_LOCK_BY_TOKEN, {"token": token}).first()
     if participant is None:
         raise ApiError(404, "unknown participant token")
     return participant
@@ -37,10 +45,21 @@ def lock_participant(session: Session, token: str) -> Participant:
 
 def find_participant(session: Session, token: str) -> Participant:
     """Load a participant by token without locking, for read-only requests."""
-    participant = session.scalars(_by_token(token)).first()
+    participant = session.scalars(_BY_TOKEN, {"token": token}).first()
     if participant is None:
         raise ApiError(404, "unknown participant token")
     return participant
+
+
+def _write(session: Session, participant: Participant, **values: Any) -> None:
+    """Update a participant's columns with one UPDATE and mirror them on the loaded object."""
+    # A core UPDATE skips the unit of work, which cost a third of an answer's CPU; the
+    # object gets the same values as committed ones, so nothing is flushed again.
+    session.execute(
+        update(_PARTICIPANTS).where(_PARTICIPANTS.c.id == participant.id).values(**values)
+    )
+    for key, value in values.items():
+        set_committed_value(participant, key, value)
 
 
 def trials_of(participant: Participant) -> tuple[Trial, ...]:
@@ -124,14 +143,13 @@ def mark_served(session: Session, participant_id: int, index: int) -> None:
     # One conditional UPDATE: it takes the row lock itself, and the WHERE clause is
     # checked again under it, so a concurrent answer is never stamped with a stale index.
     session.execute(
-        update(Participant)
+        update(_PARTICIPANTS)
         .where(
-            Participant.id == participant_id,
-            Participant.answered == index,
-            Participant.served_index.is_distinct_from(index),
+            _PARTICIPANTS.c.id == participant_id,
+            _PARTICIPANTS.c.answered == index,
+            _PARTICIPANTS.c.served_index.is_distinct_from(index),
         )
         .values(served_index=index, served_at=utcnow())
-        .execution_options(synchronize_session=False)
     )
 
 
@@ -191,8 +209,8 @@ def answer(session: Session, participant: Participant, index: int, body: dict[st
         )
     trial = trials[index]
     now = utcnow()
-    session.add(
-        Response(
+    session.execute(
+        insert(_RESPONSES).values(
             participant_id=participant.id,
             trial_index=index,
             clip_id=trial.clip_id,
@@ -212,11 +230,12 @@ def answer(session: Session, participant: Participant, index: int, body: dict[st
             answered_at=now,
         )
     )
-    participant.answered = index + 1
-    _touch(participant)
+    values: dict[str, Any] = {"answered": index + 1}
+    if participant.trials_completed_at is None:  # as _touch: a working participant's lease
+        values["lease_expires_at"] = now + timedelta(minutes=study.lease_minutes)
     if index + 1 == study.trial_count:
-        participant.state = "post"
-        participant.trials_completed_at = now
+        values.update(state="post", trials_completed_at=now)
+    _write(session, participant, **values)
     return True
 
 
