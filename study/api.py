@@ -85,6 +85,17 @@ def _trial_body(study: Study, trial: Trial, after: Trial | None) -> dict[str, An
     return body
 
 
+# The two requests of every trial carry no rate limit; skipping the limiter's lookup of
+# limits for them saves about a tenth of their CPU. Any other endpoint is still checked.
+_UNLIMITED_HOT_ENDPOINTS = frozenset({"api.next_trial", "api.answer"})
+
+
+@limiter.request_filter
+def _unlimited_hot_path() -> bool:
+    """Tell the limiter to skip the per-trial requests, which have no limit."""
+    return request.endpoint in _UNLIMITED_HOT_ENDPOINTS
+
+
 def _join_limit() -> str:
     """Return the configured join rate limit."""
     return str(current_app.config["JOIN_RATE_LIMIT"])
@@ -173,8 +184,15 @@ def next_trial(token: str) -> ResponseReturnValue:
         if trial is None:
             return jsonify(done=True)
         body = _trial_body(participant.study, trial, after)
-    if participant.served_index != trial.index:
         # Writing only on the first serving keeps reloads and polls read-only.
+        stamp = participant.served_index != trial.index
+        if stamp and session.get_bind().dialect.name != "sqlite":
+            # PostgreSQL: the conditional UPDATE takes the row lock itself, so it may join
+            # this transaction. SQLite must not turn a read into a write mid-transaction
+            # (it can fail as busy), so there it gets a write transaction of its own.
+            service.mark_served(session, participant.id, trial.index)
+            stamp = False
+    if stamp:
         with transaction() as session:
             service.mark_served(session, participant.id, trial.index)
     return jsonify(body)
