@@ -119,12 +119,15 @@ def main() -> None:
     parser.add_argument("--renderer", default="fast", choices=("fast", "egl", "tiny"))
     parser.add_argument("--skip-sets", action="store_true",
                         help="Only the renderer and pipeline figures.")
+    parser.add_argument("--keep", type=Path, metavar="DIR",
+                        help="Work in DIR and keep it (clip sets, segment cache) instead of a "
+                             "temporary folder; a second run there measures a warm cache.")
     args = parser.parse_args()
     load = os.getloadavg()[0]
     print(f"machine: {os.cpu_count()} CPUs, load average {load:.1f} at start "
           f"(a shared machine inflates every wall-clock figure)")
     with tempfile.TemporaryDirectory(prefix="propcomm-bench-") as tmp:
-        root = Path(tmp)
+        root = args.keep.resolve() if args.keep else Path(tmp)
         os.environ["PROPCOMM_INSTANCE"] = str(root / "instance")
         size = f"{args.width}x{args.height}@{args.fps}"
         raw: dict[str, float] = {}
