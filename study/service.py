@@ -33,6 +33,10 @@ _BY_TOKEN: Select[Participant] = (
 _LOCK_BY_TOKEN = _BY_TOKEN.with_for_update(of=Participant)
 _PARTICIPANTS: Table = Participant.__table__  # type: ignore[assignment]
 _RESPONSES: Table = Response.__table__  # type: ignore[assignment]
+# Prebuilt writes: the parameters name the columns. Building .values(...) per request
+# cost as much CPU as executing the statement.
+_INSERT_RESPONSE = insert(_RESPONSES)
+_UPDATE_PARTICIPANT = update(_PARTICIPANTS).where(_PARTICIPANTS.c.id == bindparam("pid"))
 
 
 def lock_participant(session: Session, token: str) -> Participant:
@@ -55,9 +59,7 @@ def _write(session: Session, participant: Participant, **values: Any) -> None:
     """Update a participant's columns with one UPDATE and mirror them on the loaded object."""
     # A core UPDATE skips the unit of work, which cost a third of an answer's CPU; the
     # object gets the same values as committed ones, so nothing is flushed again.
-    session.execute(
-        update(_PARTICIPANTS).where(_PARTICIPANTS.c.id == participant.id).values(**values)
-    )
+    session.execute(_UPDATE_PARTICIPANT, {"pid": participant.id, **values})
     for key, value in values.items():
         set_committed_value(participant, key, value)
 
@@ -210,7 +212,8 @@ def answer(session: Session, participant: Participant, index: int, body: dict[st
     trial = trials[index]
     now = utcnow()
     session.execute(
-        insert(_RESPONSES).values(
+        _INSERT_RESPONSE,
+        dict(
             participant_id=participant.id,
             trial_index=index,
             clip_id=trial.clip_id,
@@ -228,7 +231,7 @@ def answer(session: Session, participant: Participant, index: int, body: dict[st
             playback_errors=int(body.get("playback_errors", 0)),
             served_at=participant.served_at if participant.served_index == index else None,
             answered_at=now,
-        )
+        ),
     )
     values: dict[str, Any] = {"answered": index + 1}
     if participant.trials_completed_at is None:  # as _touch: a working participant's lease
