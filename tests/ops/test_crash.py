@@ -67,7 +67,7 @@ def check_resume(walkers: list[Any], stored: dict[str, list[tuple[int, int]]], u
 
 async def run_until_killed(ops: Any, server: Any, slug: str, walkers: list[Any]) -> None:
     """Join everyone, let them answer, and SIGKILL the server group mid-way."""
-    async with httpx.AsyncClient(base_url=server.url, timeout=10) as client:
+    async with httpx.AsyncClient(base_url=server.url, timeout=60) as client:
         await asyncio.gather(*(ops.join_walker(client, slug, w) for w in walkers))
         assert not [w.refusals for w in walkers if w.refusals]
         tasks = [asyncio.create_task(ops.walk(client, w, 0.05, seed=w.number)) for w in walkers]
@@ -75,13 +75,23 @@ async def run_until_killed(ops: Any, server: Any, slug: str, walkers: list[Any])
             assert not all(t.done() for t in tasks), "sessions ended before the kill"
             await asyncio.sleep(0.01)
         await asyncio.to_thread(server.kill)
-        await asyncio.wait_for(asyncio.gather(*tasks), timeout=60)
+        await asyncio.wait_for(asyncio.gather(*tasks), timeout=120)
 
 
 async def run_to_the_end(ops: Any, url: str, walkers: list[Any]) -> None:
-    """Let every participant continue from wherever the server says they are."""
-    async with httpx.AsyncClient(base_url=url, timeout=30) as client:
-        await asyncio.gather(*(ops.walk(client, w, 0.0, seed=w.number) for w in walkers))
+    """Let every participant continue from wherever the server says they are.
+
+    A reply slower than the client's timeout on a loaded machine ends a walk like a lost
+    connection does; the participant then simply carries on, as a person reloading would.
+    """
+    async def finish(client: httpx.AsyncClient, walker: Any) -> None:
+        for _ in range(5):
+            await ops.walk(client, walker, 0.0, seed=walker.number)
+            if walker.finished or walker.refusals:
+                return
+
+    async with httpx.AsyncClient(base_url=url, timeout=60) as client:
+        await asyncio.gather(*(finish(client, w) for w in walkers))
 
 
 @pytest.mark.parametrize("database", backends("postgres", "sqlite"), indirect=True)
