@@ -10,7 +10,7 @@ from __future__ import annotations
 import asyncio
 import re
 import time
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -186,25 +186,28 @@ def test_an_abandoned_session_returns_its_row_after_the_lease(
     env = {**ops_env, "DATABASE_URL": database}
     slug = make_study(ops, env, tmp_path, ("hot", "cold", "heavy", "light"), lease_minutes=1)
     server = serve(env, workers=2)  # the real `propcomm serve`; a handful of joins only
+    dashboard = log_in(server.url, ops, env)
     quitter, *finishers = [ops.Walker(n) for n in range(4)]
-    # Rows fill in order, so the quitter (first) must take the last row to make the test
-    # tell "its row came back" apart from "lowest row on ties".
+    # Rows fill in order, so the quitter (last to join) takes the last row, which lets the
+    # test tell "its row came back" apart from "lowest row on ties".
     asyncio.run(join_and_walk(ops, server.url, slug, finishers))
-    asyncio.run(join_and_walk(ops, server.url, slug, [quitter], answers=1))
-    rows = sorted(w.row for w in [*finishers, quitter])
-    assert rows == [0, 1, 2, 3] and quitter.row == 3
     assert all(w.finished for w in finishers)
+    before = datetime.now(UTC)
+    asyncio.run(join_and_walk(ops, server.url, slug, [quitter], answers=1))
+    after = datetime.now(UTC)
+    assert sorted(w.row for w in [*finishers, quitter]) == [0, 1, 2, 3] and quitter.row == 3
+    # The lease runs one minute from the quitter's last answer.
+    lease = lease_of(database, quitter.token)
+    slack = timedelta(seconds=1)
+    assert before + timedelta(minutes=1) - slack <= lease <= after + timedelta(minutes=1) + slack
 
     # While the quitter's lease holds, every row has one participant: a newcomer gets row 0.
     early = ops.Walker(10)
     asyncio.run(join_and_walk(ops, server.url, slug, [early]))
     assert early.row == 0 and early.finished
-    dashboard = log_in(server.url, ops, env)
     assert row_progress(dashboard, slug)[3] == (1, 0, 1, 0)
 
-    wait = (lease_of(database, quitter.token) - datetime.now(UTC)).total_seconds()
-    assert 0 < wait <= 61, wait
-    time.sleep(wait + 1)
+    time.sleep(max(0.0, (lease - datetime.now(UTC)).total_seconds()) + 1)
     assert row_progress(dashboard, slug)[3] == (1, 0, 0, 1)
     page = dashboard.get(f"/dashboard/studies/{slug}").text
     assert page.count("(abandoned)") == 1
