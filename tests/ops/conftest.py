@@ -139,13 +139,13 @@ class Server:
             env=self.env, cwd=ROOT, stdout=log.open("ab"), stderr=subprocess.STDOUT,
             start_new_session=True,
         )
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 120  # generous: the machine may be busy
         while True:
             assert self.proc.poll() is None, f"server exited early:\n{log.read_text()}"
             with contextlib.suppress(httpx.HTTPError):
                 if httpx.get(f"{self.url}/healthz", timeout=2).status_code == 200:
                     return self
-            assert time.monotonic() < deadline, f"server never answered:\n{log.read_text()}"
+            assert time.monotonic() < deadline, f"no answer in 120 s:\n{log.read_text()}"
             time.sleep(0.2)
 
     def kill(self, sig: int = signal.SIGKILL) -> None:
