@@ -37,6 +37,15 @@ _RESPONSES: Table = Response.__table__  # type: ignore[assignment]
 # cost as much CPU as executing the statement.
 _INSERT_RESPONSE = insert(_RESPONSES)
 _UPDATE_PARTICIPANT = update(_PARTICIPANTS).where(_PARTICIPANTS.c.id == bindparam("pid"))
+_MARK_SERVED = (
+    update(_PARTICIPANTS)
+    .where(
+        _PARTICIPANTS.c.id == bindparam("pid"),
+        _PARTICIPANTS.c.answered == bindparam("at_index"),
+        _PARTICIPANTS.c.served_index.is_distinct_from(bindparam("at_index")),
+    )
+    .values(served_index=bindparam("at_index"), served_at=bindparam("now"))
+)
 
 
 def lock_participant(session: Session, token: str) -> Participant:
@@ -144,15 +153,7 @@ def mark_served(session: Session, participant_id: int, index: int) -> None:
     """Record when trial `index` was first served, unless it was answered meanwhile."""
     # One conditional UPDATE: it takes the row lock itself, and the WHERE clause is
     # checked again under it, so a concurrent answer is never stamped with a stale index.
-    session.execute(
-        update(_PARTICIPANTS)
-        .where(
-            _PARTICIPANTS.c.id == participant_id,
-            _PARTICIPANTS.c.answered == index,
-            _PARTICIPANTS.c.served_index.is_distinct_from(index),
-        )
-        .values(served_index=index, served_at=utcnow())
-    )
+    session.execute(_MARK_SERVED, {"pid": participant_id, "at_index": index, "now": utcnow()})
 
 
 def _same_answer(stored: Response, body: dict[str, Any]) -> bool:
