@@ -18,16 +18,18 @@ from study.schemas import PARTICIPANT_STATES
 STATES = PARTICIPANT_STATES
 
 
-# A participant by token with its study row but not the clip lists, which are the bulk
-# of a study row and never change (design_of caches them). Built once: constructing the
-# statement on every request cost about a tenth of an answer's CPU.
+# A participant by token with the study columns its requests read, not the clip lists,
+# which are the bulk of a study row and never change (design_of caches them). Built
+# once: constructing the statement per request cost about a tenth of an answer's CPU.
 _BY_TOKEN: Select[Participant] = (
     select(Participant)
     .where(Participant.token == bindparam("token"))
     .options(
-        joinedload(Participant.study, innerjoin=True)
-        .defer(Study.clips)
-        .defer(Study.familiarisation)
+        # Only what participant requests read; anything else loads lazily if ever needed.
+        joinedload(Participant.study, innerjoin=True).load_only(
+            Study.slug, Study.kind, Study.created_at, Study.trial_count, Study.lease_minutes,
+            Study.plausible, Study.completion_url,
+        )
     )
 )
 _LOCK_BY_TOKEN = _BY_TOKEN.with_for_update(of=Participant)
