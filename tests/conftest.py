@@ -20,3 +20,13 @@ def _isolated_instance(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Itera
 def postgres_url() -> str | None:
     """Return the throwaway PostgreSQL URL CI provides, if any."""
     return os.environ.get("PROPCOMM_TEST_DATABASE_URL")
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Refuse to run when CI asked for PostgreSQL but none is configured."""
+    # Without this, a CI run whose database failed to start would skip every
+    # PostgreSQL test and still pass.
+    if os.environ.get("PROPCOMM_REQUIRE_POSTGRES") and not postgres_url():
+        raise pytest.UsageError(
+            "PROPCOMM_REQUIRE_POSTGRES is set but PROPCOMM_TEST_DATABASE_URL is not"
+        )
