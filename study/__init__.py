@@ -49,7 +49,9 @@ def _csp(app: Flask) -> str:
         from urllib.parse import urlsplit
 
         parts = urlsplit(prefix)
-        media += f" {parts.scheme}://{parts.netloc}"
+        # A relative prefix (e.g. /media/) is same-origin and already covered by 'self'.
+        if parts.scheme and parts.netloc:
+            media += f" {parts.scheme}://{parts.netloc}"
     return (
         "default-src 'self'; script-src 'self'; style-src 'self'; "
         f"img-src 'self' data: {media}; media-src {media}; connect-src 'self'; "

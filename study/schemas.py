@@ -185,7 +185,8 @@ def openapi_document() -> dict[str, Any]:
         "name": "index",
         "in": "path",
         "required": True,
-        "schema": {"type": "integer", "minimum": 0},
+        # The API reads at most nine digits, so say so rather than let clients find out.
+        "schema": {"type": "integer", "minimum": 0, "maximum": 999_999_999},
     }
     state = {
         "type": "object",
