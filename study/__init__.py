@@ -102,8 +102,9 @@ def create_app(test_config: dict[str, Any] | None = None) -> Flask:
     app.config.from_mapping(
         DATABASE_URL=default_database_url(),
         MAX_CONTENT_LENGTH=16 * 1024,
-        JOIN_RATE_LIMIT="30 per minute",
-        RATELIMIT_STORAGE_URI="memory://",
+        JOIN_RATE_LIMIT=os.environ.get("PROPCOMM_JOIN_RATE_LIMIT", "30 per minute"),
+        # memory:// counts per worker; a redis:// or memcached:// URI shares the count.
+        RATELIMIT_STORAGE_URI=os.environ.get("PROPCOMM_RATELIMIT_STORAGE_URI", "memory://"),
         RATELIMIT_HEADERS_ENABLED=True,
         CLIP_URL_PREFIX=os.environ.get("CLIP_URL_PREFIX"),
         CLIP_MAX_AGE=3600,

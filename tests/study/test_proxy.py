@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 from flask import jsonify, request
 
@@ -61,3 +63,12 @@ def test_bad_proxy_hops_are_refused_by_name(monkeypatch, sqlite_url, value):
     with pytest.raises(ValueError, match="PROPCOMM_PROXY_HOPS"):
         create_app({"TESTING": True, "SECRET_KEY": "x", "DATABASE_URL": sqlite_url})
     assert proxy_hops(" 3 ") == 3 and proxy_hops(0) == 0
+
+
+def test_the_join_limit_comes_from_the_environment(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("PROPCOMM_JOIN_RATE_LIMIT", "2 per minute")
+    app = create_app({"TESTING": True, "DATABASE_URL": f"sqlite:///{tmp_path / 'env.db'}",
+                      "SECRET_KEY": "test"})
+    assert app.config["JOIN_RATE_LIMIT"] == "2 per minute"
