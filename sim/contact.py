@@ -11,7 +11,7 @@ from PIL import Image, ImageDraw, ImageFont
 
 from sim.manifest import ClipRecord, load_manifest
 
-LABEL_WIDTH = 260
+LABEL_WIDTH = 300
 LINE = 14
 PAD = 4
 BACKGROUND = (36, 38, 46)
