@@ -13,7 +13,7 @@ from sim.robot import (
     PACKAGE_PREFIX,
     RobotModel,
     _find_robots_dir,
-    grasp_offsets,
+    describe_robot,
     quiet_stdout,
     reduced_urdf_text,
 )
@@ -104,13 +104,4 @@ def load_render_robot(client: int, folder: Path, cell: float = CELL_M) -> RobotM
     with quiet_stdout():
         body = p.loadURDF(str(urdf), useFixedBase=True, flags=p.URDF_MERGE_FIXED_LINKS,
                           physicsClientId=client)
-    joint_index, link_index, lower, upper, velocity = {}, {}, {}, {}, {}
-    for i in range(p.getNumJoints(body, physicsClientId=client)):
-        info = p.getJointInfo(body, i, physicsClientId=client)
-        name, link = info[1].decode(), info[12].decode()
-        link_index[link] = i
-        if info[2] in (p.JOINT_REVOLUTE, p.JOINT_PRISMATIC):
-            joint_index[name] = i
-            lower[name], upper[name], velocity[name] = info[8], info[9], info[11]
-    return RobotModel(client, body, joint_index, link_index, lower, upper, velocity,
-                      grasp_offsets())
+    return describe_robot(client, body)

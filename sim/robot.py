@@ -159,6 +159,13 @@ def load_robot(client: int, folder: Path) -> RobotModel:
     flags |= p.URDF_USE_SELF_COLLISION_EXCLUDE_ALL_PARENTS
     with quiet_stdout():
         body = p.loadURDF(str(urdf), useFixedBase=True, flags=flags, physicsClientId=client)
+    return describe_robot(client, body)
+
+
+def describe_robot(client: int, body: int) -> RobotModel:
+    """Return a loaded robot body's joint and link indices, limits and grasp offsets."""
+    import pybullet as p
+
     joint_index, link_index, lower, upper, velocity = {}, {}, {}, {}, {}
     for i in range(p.getNumJoints(body, physicsClientId=client)):
         info = p.getJointInfo(body, i, physicsClientId=client)
