@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import uuid
 from collections.abc import Callable, Iterator
@@ -21,6 +20,8 @@ from study import create_app
 from study.db import dispose_engine, session_factory, upgrade
 from study.design import PROPERTIES
 from study.studies import StudySettings, create_study
+
+from .manifests import entry, write_manifest
 
 RATING_CLIPS = [
     ("hot", "fan", 1),
@@ -54,47 +55,6 @@ def write_clip(
     writer.close()
 
 
-def _entry(clip_id: str, kind: str, **fields: Any) -> dict[str, Any]:
-    """Return one manifest clip record per docs/formats.md."""
-    return {
-        "id": clip_id,
-        "kind": kind,
-        "property": None,
-        "element": None,
-        "repetitions": None,
-        "time_ratio": None,
-        "plan": None,
-        "duration_s": 1.0,
-        "width": 64,
-        "height": 36,
-        "fps": 10,
-        "sha256": "0" * 64,
-        "path": f"{clip_id}.mp4",
-        "poster": None,
-        **fields,
-    }
-
-
-def write_manifest(folder: Path, clip_set: str, clips: list[dict[str, Any]], source: Path) -> Path:
-    """Write a manifest and a copy of the source clip for every entry."""
-    folder.mkdir(parents=True, exist_ok=True)
-    for clip in clips:
-        (folder / clip["path"]).write_bytes(source.read_bytes())
-    path = folder / "manifest.json"
-    path.write_text(
-        json.dumps(
-            {
-                "schema_version": 1,
-                "kind": "propcomm.clip-manifest",
-                "set": clip_set,
-                "created": "2026-12-13T00:00:00Z",
-                "clips": clips,
-            }
-        )
-    )
-    return path
-
-
 @pytest.fixture(scope="session")
 def clip_source(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Return one tiny clip file that every manifest entry copies."""
@@ -107,12 +67,12 @@ def clip_source(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def rating_manifest(tmp_path_factory: pytest.TempPathFactory, clip_source: Path) -> Path:
     """Return a rating-set manifest: 3 properties, 6 clips, one familiarisation clip."""
     clips = [
-        _entry(
+        entry(
             f"rating-{p}-{e.replace(' ', '_')}-r{r}", "rating", property=p, element=e, repetitions=r
         )
         for p, e, r in RATING_CLIPS
     ]
-    clips.append(_entry("familiarisation-default", "familiarisation"))
+    clips.append(entry("familiarisation-default", "familiarisation"))
     return write_manifest(tmp_path_factory.mktemp("rating"), "rating", clips, clip_source)
 
 
@@ -120,7 +80,7 @@ def rating_manifest(tmp_path_factory: pytest.TempPathFactory, clip_source: Path)
 def recognition_manifest(tmp_path_factory: pytest.TempPathFactory, clip_source: Path) -> Path:
     """Return the full recognition grid: five time ratios by eight properties."""
     clips = [
-        _entry(f"recognition-{p}-t{ratio}", "recognition", property=p, time_ratio=ratio)
+        entry(f"recognition-{p}-t{ratio}", "recognition", property=p, time_ratio=ratio)
         for ratio in RECOGNITION_RATIOS
         for p in PROPERTIES
     ]
@@ -131,7 +91,7 @@ def recognition_manifest(tmp_path_factory: pytest.TempPathFactory, clip_source: 
 def small_recognition_manifest(tmp_path_factory: pytest.TempPathFactory, clip_source: Path) -> Path:
     """Return a 2-ratio by 2-property recognition grid for browser sessions."""
     clips = [
-        _entry(f"recognition-{p}-t{ratio}", "recognition", property=p, time_ratio=ratio)
+        entry(f"recognition-{p}-t{ratio}", "recognition", property=p, time_ratio=ratio)
         for ratio in (1.0, 3.0)
         for p in ("heavy", "light")
     ]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import os
 import shutil
 import zipfile
@@ -23,6 +22,9 @@ from study.db import session_factory
 from study.design import PROPERTIES
 from study.models import Participant, utcnow
 from study.studies import StudySettings, create_study
+
+from .manifests import entry as manifest_entry
+from .manifests import write_manifest
 
 pytestmark = [pytest.mark.slow, pytest.mark.browser]
 
@@ -112,45 +114,10 @@ def scene_clip(path: Path, seed: int) -> None:
     writer.close()
 
 
-def write_manifest(folder: Path, clip_set: str, clips: list[dict[str, Any]], clip: Path) -> Path:
-    """Write a clip manifest whose every entry is a copy of one clip."""
-    folder.mkdir(parents=True, exist_ok=True)
-    for record in clips:
-        shutil.copyfile(clip, folder / record["path"])
-    path = folder / "manifest.json"
-    path.write_text(
-        json.dumps(
-            {
-                "schema_version": 1,
-                "kind": "propcomm.clip-manifest",
-                "set": clip_set,
-                "created": "2026-12-13T00:00:00Z",
-                "clips": clips,
-            }
-        )
-    )
-    return path
-
-
 def entry(clip_id: str, kind: str, **fields: Any) -> dict[str, Any]:
-    """Return one manifest record per docs/formats.md."""
-    return {
-        "id": clip_id,
-        "kind": kind,
-        "property": None,
-        "element": None,
-        "repetitions": None,
-        "time_ratio": None,
-        "plan": None,
-        "duration_s": FRAMES / FPS,
-        "width": SIZE[0],
-        "height": SIZE[1],
-        "fps": FPS,
-        "sha256": "0" * 64,
-        "path": f"{clip_id}.mp4",
-        "poster": None,
-        **fields,
-    }
+    """Return one manifest record for a clip made by scene_clip."""
+    return manifest_entry(clip_id, kind, duration_s=FRAMES / FPS, width=SIZE[0],
+                          height=SIZE[1], fps=FPS, **fields)
 
 
 @pytest.fixture(scope="module")
