@@ -26,7 +26,24 @@ def pytest_sessionstart(session: pytest.Session) -> None:
     """Refuse to run when CI asked for PostgreSQL but none is configured."""
     # Without this, a CI run whose database failed to start would skip every
     # PostgreSQL test and still pass.
-    if os.environ.get("PROPCOMM_REQUIRE_POSTGRES") and not postgres_url():
+    if not os.environ.get("PROPCOMM_REQUIRE_POSTGRES"):
+        return
+    url = postgres_url()
+    if not url:
         raise pytest.UsageError(
             "PROPCOMM_REQUIRE_POSTGRES is set but PROPCOMM_TEST_DATABASE_URL is not"
         )
+    # One clear line up front instead of every PostgreSQL test erroring at setup.
+    import sqlalchemy as sa
+
+    engine = sa.create_engine(url, connect_args={"connect_timeout": 10})
+    try:
+        with engine.connect() as conn:
+            conn.execute(sa.text("SELECT 1"))
+    except sa.exc.OperationalError as exc:
+        raise pytest.UsageError(
+            f"PROPCOMM_REQUIRE_POSTGRES is set but PostgreSQL at {url} does not answer: "
+            f"{str(exc.orig).splitlines()[0]}"
+        ) from None
+    finally:
+        engine.dispose()
