@@ -71,12 +71,50 @@ def simplify(tris: np.ndarray, cell: float) -> np.ndarray:
     return centres[faces[np.sort(first)]]
 
 
-def render_urdf(folder: Path, cell: float = CELL_M) -> Path:
+#: Which visuals a render URDF keeps: all of them, only links a joint can move, or only
+#: the links fixed to the ground (base, wheels, lower torso), which the fast renderer draws
+#: once into its background instead of on every frame.
+PARTS = ("all", "moving", "static")
+
+
+def static_links(root: ET.Element) -> frozenset[str]:
+    """Return the links joined to the URDF's root by fixed joints only."""
+    children: dict[str, list[tuple[str, str]]] = {}
+    child_links = set()
+    for joint in root.findall("joint"):
+        up, down = joint.find("parent"), joint.find("child")
+        if up is None or down is None:
+            continue
+        children.setdefault(up.get("link", ""), []).append(
+            (down.get("link", ""), joint.get("type", "")))
+        child_links.add(down.get("link", ""))
+    todo = [link.get("name", "") for link in root.findall("link")
+            if link.get("name", "") not in child_links]
+    found = set(todo)
+    while todo:
+        for name, kind in children.get(todo.pop(), []):
+            if kind == "fixed" and name not in found:
+                found.add(name)
+                todo.append(name)
+    return frozenset(found)
+
+
+def render_urdf(folder: Path, cell: float = CELL_M, part: str = "all") -> Path:
     """Write the reduced URDF with simplified visual meshes into folder; return its path."""
+    if part not in PARTS:
+        raise ValueError(f"unknown render part {part!r}; valid: {', '.join(PARTS)}")
     robots = _find_robots_dir()
     root = ET.fromstring(reduced_urdf_text())
     meshes = folder / "meshes"
     meshes.mkdir(parents=True, exist_ok=True)
+    fixed = static_links(root)
+    for link in root.findall("link"):
+        drop = (part == "moving" and link.get("name") in fixed) or (
+            part == "static" and link.get("name") not in fixed)
+        if drop:
+            # Collision shapes go too: PyBullet draws them on links without a visual.
+            for shape in link.findall("visual") + link.findall("collision"):
+                link.remove(shape)
     for visual in root.iter("visual"):
         mesh = visual.find("geometry/mesh")
         if mesh is None or not mesh.get("filename", "").lower().endswith(".stl"):
@@ -96,11 +134,12 @@ def render_urdf(folder: Path, cell: float = CELL_M) -> Path:
     return path
 
 
-def load_render_robot(client: int, folder: Path, cell: float = CELL_M) -> RobotModel:
+def load_render_robot(client: int, folder: Path, cell: float = CELL_M,
+                      part: str = "all") -> RobotModel:
     """Load the render-only robot (same joints as the planning model) into a client."""
     import pybullet as p
 
-    urdf = render_urdf(folder, cell)
+    urdf = render_urdf(folder, cell, part)
     with quiet_stdout():
         body = p.loadURDF(str(urdf), useFixedBase=True, flags=p.URDF_MERGE_FIXED_LINKS,
                           physicsClientId=client)

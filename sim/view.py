@@ -45,28 +45,143 @@ def _light_kwargs(camera: Camera, shadow: bool) -> dict[str, object]:
             "lightSpecularCoeff": light["specular"]}
 
 
+#: Pixels added around the projected bounds of the moving bodies before cropping, so
+#: rounding at the rectangle's edge never cuts off a rasterised pixel.
+CROP_MARGIN_PX = 2
+
+
+def _quat_matrices(quats: np.ndarray) -> np.ndarray:
+    """Return rotation matrices (n, 3, 3) for quaternions (n, 4) in PyBullet's x, y, z, w."""
+    x, y, z, w = quats.T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def _local_bounds(geometry: int, dims: np.ndarray, mesh_file: str) -> np.ndarray:
+    """Return the 8 corners of a visual shape's box in its own frame."""
+    if geometry == p.GEOM_MESH:
+        from sim.render_model import read_stl
+
+        verts = read_stl(Path(mesh_file)).reshape(-1, 3) * dims
+        lo, hi = verts.min(axis=0), verts.max(axis=0)
+    elif geometry == p.GEOM_BOX:
+        lo, hi = -dims / 2, dims / 2
+    elif geometry == p.GEOM_SPHERE:
+        lo, hi = -np.full(3, dims[0]), np.full(3, dims[0])
+    elif geometry in (p.GEOM_CYLINDER, p.GEOM_CAPSULE):
+        # dims = (length, radius); a capsule's caps add a radius at each end.
+        r, half = dims[1], dims[0] / 2 + (dims[1] if geometry == p.GEOM_CAPSULE else 0.0)
+        lo, hi = np.array([-r, -r, -half]), np.array([r, r, half])
+    else:
+        raise ValueError(f"cannot bound visual geometry type {geometry} of {mesh_file!r}")
+    return np.array([[hi[0] if k & 1 else lo[0], hi[1] if k & 2 else lo[1],
+                      hi[2] if k & 4 else lo[2]] for k in range(8)])
+
+
+@dataclass
+class BodyBounds:
+    """Corners of every visual shape of one body, in the frames of the links carrying them."""
+
+    body: int
+    #: Link index per row of `corners` (-1: the base).
+    links: np.ndarray
+    corners: np.ndarray
+
+    @classmethod
+    def of(cls, client: int, body: int) -> BodyBounds:
+        """Collect the visual shapes' corners from PyBullet's visual shape data."""
+        links, corners = [], []
+        for shape in p.getVisualShapeData(body, physicsClientId=client):
+            link, geometry, dims, mesh, xyz, quat = shape[1:7]
+            name = mesh.decode() if isinstance(mesh, bytes) else str(mesh)
+            local = _local_bounds(geometry, np.asarray(dims, float), name)
+            rot = _quat_matrices(np.asarray([quat], float))[0]
+            corners.append(local @ rot.T + np.asarray(xyz))
+            links.append(np.full(8, link))
+        if not corners:
+            return cls(body, np.zeros(0, int), np.zeros((0, 3)))
+        return cls(body, np.concatenate(links), np.concatenate(corners))
+
+    def world(self, client: int) -> np.ndarray:
+        """Return the corners in world coordinates in the body's current state."""
+        if not len(self.links):
+            return self.corners
+        ids = np.unique(self.links)
+        frames: dict[int, tuple[tuple[float, ...], tuple[float, ...]]] = {}
+        moving = [int(i) for i in ids if i >= 0]
+        if moving:
+            # The link frame (URDF origin) carries the visuals, not the inertial frame.
+            states = p.getLinkStates(self.body, moving, computeForwardKinematics=True,
+                                     physicsClientId=client)
+            frames.update({i: (s[4], s[5]) for i, s in zip(moving, states, strict=True)})
+        if -1 in ids:
+            frames[-1] = p.getBasePositionAndOrientation(self.body, physicsClientId=client)
+        order = {int(i): k for k, i in enumerate(ids)}
+        pos = np.asarray([frames[int(i)][0] for i in ids], float)
+        rot = _quat_matrices(np.asarray([frames[int(i)][1] for i in ids], float))
+        row = np.array([order[int(i)] for i in self.links])
+        return np.einsum("nij,nj->ni", rot[row], self.corners) + pos[row]
+
+
 @dataclass
 class CompositeCamera:
     """TinyRenderer on the moving bodies, merged by depth over a background drawn once."""
 
     fg: Camera
     background: np.ndarray
-    #: Background depth, flattened to match the flattened foreground depth.
+    #: Background depth, (height, width).
     depth: np.ndarray
     kwargs: dict[str, object] = field(repr=False)
+    #: Visual bounds of the moving bodies; empty draws the whole frame every time.
+    bounds: tuple[BodyBounds, ...] = ()
+
+    def crop(self) -> tuple[int, int, int, int] | None:
+        """Return the pixel rectangle (x0, y0, x1, y1) the moving bodies can cover now."""
+        c = self.fg
+        if not self.bounds:
+            return None
+        pts = np.concatenate([b.world(c.client) for b in self.bounds])
+        view = np.asarray(c.view, float).reshape(4, 4).T
+        proj = np.asarray(c.projection, float).reshape(4, 4).T
+        clip = (proj @ view) @ np.c_[pts, np.ones(len(pts))].T
+        if np.any(clip[3] <= 1e-6):
+            return None  # something at or behind the eye: draw the whole frame
+        ndc = clip[:2] / clip[3]
+        cols = (ndc[0] + 1) / 2 * c.width
+        rows = (1 - ndc[1]) / 2 * c.height
+        x0 = max(0, int(np.floor(cols.min())) - CROP_MARGIN_PX)
+        x1 = min(c.width, int(np.ceil(cols.max())) + CROP_MARGIN_PX)
+        y0 = max(0, int(np.floor(rows.min())) - CROP_MARGIN_PX)
+        y1 = min(c.height, int(np.ceil(rows.max())) + CROP_MARGIN_PX)
+        if x1 <= x0 or y1 <= y0:
+            return (0, 0, 0, 0)
+        return x0, y0, x1, y1
 
     def frame(self) -> np.ndarray:
         """Render the robot and box and put them in front of the background where nearer."""
         c = self.fg
-        img = p.getCameraImage(c.width, c.height, c.view, c.projection,
+        rect = self.crop()
+        x0, y0, x1, y1 = rect if rect is not None else (0, 0, c.width, c.height)
+        out = self.background.copy()
+        w, h = x1 - x0, y1 - y0
+        if w == 0 or h == 0:
+            return out
+        # Draw only the rectangle: scale and shift clip space so it fills a w x h image,
+        # which rasterises the same pixels as the full frame would there.
+        shift = np.array([[c.width / w, 0, 0, (c.width - 2 * x0 - w) / w],
+                          [0, c.height / h, 0, -(c.height - 2 * y0 - h) / h],
+                          [0, 0, 1, 0], [0, 0, 0, 1]])
+        proj = shift @ np.asarray(c.projection, float).reshape(4, 4).T
+        img = p.getCameraImage(w, h, c.view, proj.T.reshape(-1).tolist(),
                                renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK,
                                physicsClientId=c.client, **self.kwargs)
-        rgba = np.reshape(np.asarray(img[2], np.uint8), (-1, 4))
-        depth = np.reshape(np.asarray(img[3], np.float32), -1)
-        # The robot and box cover a small part of the view: copy only their pixels.
-        near = np.flatnonzero(depth < self.depth)
-        out = self.background.copy()
-        out.reshape(-1, 3)[near] = rgba[near, :3]
+        rgba = np.reshape(np.asarray(img[2], np.uint8), (h, w, 4))
+        depth = np.reshape(np.asarray(img[3], np.float32), (h, w))
+        near = depth < self.depth[y0:y1, x0:x1]
+        out[y0:y1, x0:x1][near] = rgba[near][:, :3]
         return out
 
 
@@ -91,12 +206,13 @@ class View:
             p.disconnect(c)
 
 
-def _robot_client(scene: Scene, model_dir: Path, egl: bool) -> tuple[Kinematics, bool]:
+def _robot_client(scene: Scene, model_dir: Path, egl: bool,
+                  part: str = "all") -> tuple[Kinematics, bool]:
     """Connect a client with the simplified robot and the scene (EGL loaded first if asked)."""
     client = p.connect(p.DIRECT)
     # The EGL plugin only draws bodies created after it is loaded.
     loaded = enable_egl(client) if egl else False
-    robot = load_render_robot(client, model_dir)
+    robot = load_render_robot(client, model_dir, part=part)
     world = build_world(client, scene)
     return Kinematics(scene, client, robot, world, frozenset(), loaded), loaded
 
@@ -113,6 +229,8 @@ def open_view(scene: Scene, width: int, height: int, renderer: str,
     back = p.connect(p.DIRECT)
     world = build_world(back, scene)
     p.removeBody(world.obj, physicsClientId=back)
+    # The base, wheels and lower torso never move: they belong to the background.
+    load_render_robot(back, model_dir, part="static")
     bg_cam = make_camera(back, scene, width, height, False)
     # Shadows would need the robot in the background pass; the merge draws none.
     kwargs = _light_kwargs(bg_cam, shadow=False)
@@ -120,13 +238,15 @@ def open_view(scene: Scene, width: int, height: int, renderer: str,
                            renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK,
                            physicsClientId=back, **kwargs)
     background = np.reshape(np.asarray(img[2], np.uint8), (height, width, 4))[:, :, :3].copy()
-    depth = np.reshape(np.asarray(img[3], np.float32), -1).copy()
+    depth = np.reshape(np.asarray(img[3], np.float32), (height, width)).copy()
     p.disconnect(back)
-    kin, _ = _robot_client(scene, model_dir, False)
+    kin, _ = _robot_client(scene, model_dir, False, part="moving")
     w = kin.world
     # Keep only the box: floor, table and legs are in the background image.
     for body in range(w.floor, w.obj):
         p.removeBody(body, physicsClientId=kin.client)
     kin.world = World(kin.client, -1, -1, w.obj)
     fg = make_camera(kin.client, scene, width, height, False)
-    return View("fast", kin, CompositeCamera(fg, background, depth, kwargs), (kin.client,))
+    bounds = (BodyBounds.of(kin.client, kin.robot.body), BodyBounds.of(kin.client, w.obj))
+    return View("fast", kin, CompositeCamera(fg, background, depth, kwargs, bounds),
+                (kin.client,))

@@ -107,3 +107,64 @@ def test_fast_view_matches_tinyrenderer_drawing_everything(tmp_path: Path) -> No
     # Depth merging gives the same picture as drawing all bodies in one pass.
     same = np.all(np.abs(fast.astype(int) - full.astype(int)) <= 3, axis=-1)
     assert same.mean() > 0.99
+
+
+@pytest.mark.slow
+@pytest.mark.render
+@pytest.mark.parametrize("motion", ["raise_and_lower", "turn_over_while_move", "fan",
+                                    "switch_while_move"])
+def test_fast_view_crop_never_cuts_off_a_moving_part(tmp_path: Path, motion: str) -> None:
+    from sim.view import CompositeCamera, open_view
+
+    scene = load_scene()
+    data = {**scene.data, "light": {**scene.data["light"], "shadow": False}}
+    plain = type(scene)(data, scene.path)
+    renderer = SegmentRenderer(RenderSettings(160, 90, 4))
+    tiny = open_view(plain, 160, 90, "tiny", tmp_path)
+    try:
+        camera = renderer.view.camera
+        assert isinstance(camera, CompositeCamera) and camera.bounds
+        ex = renderer.executor.run_motion(motion, 1)
+        steps = len(ex.trajectory.times)
+        for i in np.linspace(0, steps - 1, 5).astype(int):
+            q, obj = ex.sample(int(i))
+            fast = renderer.view.show(q, obj)
+            full = tiny.show(q, obj)
+            rect = camera.crop()
+            assert rect is not None
+            x0, y0, x1, y1 = rect
+            # Every pixel where the robot or box covers the background lies in the crop.
+            drawn = np.any(full.astype(int) != camera.background.astype(int), axis=-1)
+            outside = drawn.copy()
+            outside[y0:y1, x0:x1] = False
+            assert not outside.any(), f"{motion} sample {i}: robot drawn outside {rect}"
+            same = np.all(np.abs(fast.astype(int) - full.astype(int)) <= 3, axis=-1)
+            assert same.mean() > 0.995, f"{motion} sample {i}: {1 - same.mean():.2%} differ"
+    finally:
+        tiny.close()
+        renderer.close()
+
+
+def test_static_and_moving_parts_split_the_visuals(tmp_path: Path) -> None:
+    import xml.etree.ElementTree as ET
+
+    from sim.render_model import render_urdf, static_links
+    from sim.robot import reduced_urdf_text
+
+    fixed = static_links(ET.fromstring(reduced_urdf_text()))
+    assert {"base_link", "wheel_left_link", "torso_fixed_link"} <= fixed
+    assert not {"torso_lift_link", "arm_left_1_link", "head_1_link"} & fixed
+
+    def shaped(part: str, tag: str) -> set[str]:
+        root = ET.parse(render_urdf(tmp_path, part=part)).getroot()
+        return {link.get("name", "") for link in root.findall("link")
+                if link.find(tag) is not None}
+
+    everything = shaped("all", "visual")
+    assert shaped("static", "visual") == everything & fixed
+    assert shaped("moving", "visual") == everything - fixed
+    # PyBullet draws a link's collision shape when it has no visual: none may be left.
+    assert not shaped("static", "collision") - fixed
+    assert not shaped("moving", "collision") & fixed
+    with pytest.raises(ValueError, match="unknown render part 'top'"):
+        render_urdf(tmp_path, part="top")
