@@ -19,7 +19,6 @@ import argparse
 import asyncio
 import contextlib
 import hashlib
-import json
 import os
 import random
 import signal
@@ -154,6 +153,8 @@ def free_port() -> int:
 
 def write_tiny_manifest(folder: Path, n_clips: int) -> Path:
     """Write a rating-set manifest of n_clips tiny placeholder clips and return its path."""
+    from sim.manifest import ClipRecord, write_manifest
+
     folder.mkdir(parents=True, exist_ok=True)
     properties = ["hot", "cold", "heavy", "light", "slippery", "sticky", "fragile", "smelly"]
     clips = []
@@ -165,38 +166,12 @@ def write_tiny_manifest(folder: Path, n_clips: int) -> Path:
         body = f"placeholder clip {clip_id}".encode()
         (folder / f"{clip_id}.mp4").write_bytes(body)
         (folder / f"{clip_id}.png").write_bytes(b"\x89PNG placeholder")
-        clips.append(
-            {
-                "id": clip_id,
-                "kind": "rating",
-                "property": prop,
-                "element": element,
-                "repetitions": reps,
-                "time_ratio": None,
-                "plan": None,
-                "duration_s": 1.0,
-                "width": 160,
-                "height": 90,
-                "fps": 10,
-                "sha256": hashlib.sha256(body).hexdigest(),
-                "path": f"{clip_id}.mp4",
-                "poster": f"{clip_id}.png",
-            }
-        )
-    manifest = folder / "manifest.json"
-    manifest.write_text(
-        json.dumps(
-            {
-                "schema_version": 1,
-                "kind": "propcomm.clip-manifest",
-                "set": "rating",
-                "created": "2026-01-01T00:00:00+00:00",
-                "clips": clips,
-            },
-            indent=1,
-        )
-    )
-    return manifest
+        clips.append(ClipRecord(
+            id=clip_id, kind="rating", property=prop, element=element, repetitions=reps,
+            time_ratio=None, plan=None, duration_s=1.0, width=160, height=90, fps=10,
+            sha256=hashlib.sha256(body).hexdigest(), path=f"{clip_id}.mp4",
+            poster=f"{clip_id}.png"))
+    return write_manifest(folder / "manifest.json", "rating", clips)
 
 
 def propcomm(env: dict[str, str], *args: str, stdin: str | None = None) -> str:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import difflib
 import json
 import math
 import os
@@ -146,7 +147,9 @@ def _clip(where: str, raw: Any, folder: Path) -> ClipRecord:
     c.where = f"{where} ({clip_id})"
     kind = c.get("kind", (str,))
     if kind not in CLIP_KINDS:
-        raise c.fail("kind", f"{kind!r} is not one of {list(CLIP_KINDS)}")
+        close = difflib.get_close_matches(kind, CLIP_KINDS, n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise c.fail("kind", f"{kind!r} is not one of {list(CLIP_KINDS)}{hint}")
     prop = c.get("property", (str,), nullable=kind == "familiarisation")
     element = c.get("element", (str,), nullable=kind != "rating")
     reps = c.get("repetitions", (int,), nullable=kind != "rating")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import uuid
 from collections.abc import Callable, Iterator
@@ -45,20 +44,20 @@ def make_utilities() -> Callable[[int], dict[Clip, float]]:
 
 def _write_rating_manifest(folder: Path, clips: tuple[Clip, ...]) -> Path:
     """Write a rating clip manifest with one-byte placeholder clip files."""
+    from sim.manifest import ClipRecord, write_manifest
+    from sim.render import sha256_file
+
     folder.mkdir(parents=True)
     records = []
     for prop, element, reps in clips:
         clip_id = f"rating-{prop}-{element.replace(' ', '-')}-r{reps}"
         (folder / f"{clip_id}.mp4").write_bytes(b"\x00")
-        records.append({"id": clip_id, "kind": "rating", "property": prop,
-                        "element": element, "repetitions": reps, "time_ratio": None,
-                        "plan": None, "duration_s": 1.0, "width": 16, "height": 16, "fps": 4,
-                        "sha256": "0" * 64, "path": f"{clip_id}.mp4", "poster": None})
-    path = folder / "manifest.json"
-    path.write_text(json.dumps({"schema_version": 1, "kind": "propcomm.clip-manifest",
-                                "set": "rating", "created": "2026-12-13T00:00:00Z",
-                                "clips": records}))
-    return path
+        records.append(ClipRecord(
+            id=clip_id, kind="rating", property=prop, element=element, repetitions=reps,
+            time_ratio=None, plan=None, duration_s=1.0, width=16, height=16, fps=4,
+            sha256=sha256_file(folder / f"{clip_id}.mp4"), path=f"{clip_id}.mp4",
+            poster=None))
+    return write_manifest(folder / "manifest.json", "rating", records)
 
 
 @pytest.fixture

@@ -41,14 +41,14 @@ def _clip(clip_id: str, kind: str, **fields: Any) -> dict[str, Any]:
 
 
 def _manifest(folder: Path, clip_set: str, clips: list[dict[str, Any]]) -> Path:
+    from sim.manifest import ClipRecord, write_manifest
+    from sim.render import sha256_file
+
     folder.mkdir(parents=True)
     for clip in clips:
         (folder / clip["path"]).write_bytes(b"\x00")
-    path = folder / "manifest.json"
-    path.write_text(json.dumps({"schema_version": 1, "kind": "propcomm.clip-manifest",
-                                "set": clip_set, "created": "2026-12-13T00:00:00Z",
-                                "clips": clips}))
-    return path
+        clip["sha256"] = sha256_file(folder / clip["path"])
+    return write_manifest(folder / "manifest.json", clip_set, [ClipRecord(**c) for c in clips])
 
 
 def _plan(prop: str, ratio: float) -> dict[str, Any]:

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 import pytest
@@ -49,10 +49,13 @@ def _invoke(args: list[str]) -> str:
 
 def _recognition_manifest(folder: Path) -> Path:
     """Write a recognition manifest: light and heavy plans at ratios 1 and 3."""
+    from sim.manifest import ClipRecord, write_manifest
+    from sim.render import sha256_file
+
     folder.mkdir(parents=True)
     plans = {1.0: [("grasp from middle", 1), ("move", 1)],
              3.0: [("grasp with one hand", 1), ("raise and lower", 2), ("move", 1)]}
-    clips = []
+    clips: list[dict[str, Any]] = []
     for prop in ("light", "heavy"):
         for ratio, steps in plans.items():
             clip_id = f"recognition-{prop}-t{ratio:g}"
@@ -64,13 +67,11 @@ def _recognition_manifest(folder: Path) -> Path:
             clips.append({"id": clip_id, "kind": "recognition", "property": prop,
                           "element": None, "repetitions": None, "time_ratio": ratio,
                           "plan": plan, "duration_s": 1.0, "width": 16, "height": 16,
-                          "fps": 4, "sha256": "0" * 64, "path": f"{clip_id}.mp4",
+                          "fps": 4, "sha256": sha256_file(folder / f"{clip_id}.mp4"),
+                          "path": f"{clip_id}.mp4",
                           "poster": None})
-    path = folder / "manifest.json"
-    path.write_text(json.dumps({"schema_version": 1, "kind": "propcomm.clip-manifest",
-                                "set": "recognition", "created": "2026-12-13T00:00:00Z",
-                                "clips": clips}))
-    return path
+    return write_manifest(folder / "manifest.json", "recognition",
+                          [ClipRecord(**c) for c in clips])
 
 
 def test_both_analyses_read_a_study_from_its_database(

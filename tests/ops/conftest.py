@@ -5,7 +5,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hashlib
-import json
 import os
 import random
 import signal
@@ -33,28 +32,27 @@ PROPERTIES = ("hot", "cold", "heavy", "light", "slippery", "sticky", "fragile", 
 def write_manifest(folder: Path, kind: str, properties: tuple[str, ...] = ("hot", "light"),
                    reps: tuple[int, ...] = (1, 2), ratios: tuple[float, ...] = (1.0, 2.0)) -> Path:
     """Write a manifest of tiny placeholder clips of one kind and return its path."""
+    from sim.manifest import ClipRecord
+    from sim.manifest import write_manifest as write_clip_manifest
+
     folder.mkdir(parents=True, exist_ok=True)
     cells: list[dict[str, Any]] = []
     if kind == "rating":
         cells = [{"property": p, "element": "fan", "repetitions": r, "time_ratio": None,
-                  "id": f"rating-{p}-fan-r{r}"} for p in properties for r in reps]
+                  "plan": None, "id": f"rating-{p}-fan-r{r}"} for p in properties for r in reps]
     else:
         cells = [{"property": p, "element": None, "repetitions": None, "time_ratio": t,
+                  "plan": {"kind": "propcomm.plan", "property": p},
                   "id": f"recognition-{p}-t{t:g}"} for t in ratios for p in properties]
     clips = []
     for cell in cells:
         body = f"placeholder {cell['id']}".encode()
         (folder / f"{cell['id']}.mp4").write_bytes(body)
         (folder / f"{cell['id']}.png").write_bytes(b"\x89PNG placeholder")
-        clips.append({**cell, "kind": kind, "plan": None, "duration_s": 1.0, "width": 160,
-                      "height": 90, "fps": 10, "sha256": hashlib.sha256(body).hexdigest(),
-                      "path": f"{cell['id']}.mp4", "poster": f"{cell['id']}.png"})
-    manifest = folder / "manifest.json"
-    manifest.write_text(json.dumps({
-        "schema_version": 1, "kind": "propcomm.clip-manifest", "set": kind,
-        "created": "2026-01-01T00:00:00+00:00", "clips": clips,
-    }))
-    return manifest
+        clips.append(ClipRecord(**cell, kind=kind, duration_s=1.0, width=160, height=90,
+                                fps=10, sha256=hashlib.sha256(body).hexdigest(),
+                                path=f"{cell['id']}.mp4", poster=f"{cell['id']}.png"))
+    return write_clip_manifest(folder / "manifest.json", kind, clips)
 
 
 def row_counts(database_url: str) -> dict[str, int]:

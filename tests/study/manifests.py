@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
-import json
+import hashlib
 from pathlib import Path
 from typing import Any
+
+from sim.manifest import ClipRecord
+from sim.manifest import write_manifest as write_clip_manifest
 
 
 def entry(clip_id: str, kind: str, **fields: Any) -> dict[str, Any]:
     """Return one manifest clip record per docs/formats.md."""
+    if kind == "recognition" and "plan" not in fields:
+        # The study reads only the plan's kind and property; the rest is the planner's.
+        fields["plan"] = {"kind": "propcomm.plan", "property": fields.get("property")}
     return {
         "id": clip_id,
         "kind": kind,
@@ -29,20 +35,12 @@ def entry(clip_id: str, kind: str, **fields: Any) -> dict[str, Any]:
 
 
 def write_manifest(folder: Path, clip_set: str, clips: list[dict[str, Any]], source: Path) -> Path:
-    """Write a manifest and a copy of the source clip for every entry."""
+    """Write a manifest and a copy of the source clip for every entry, with its checksum."""
     folder.mkdir(parents=True, exist_ok=True)
+    body = source.read_bytes()
+    digest = hashlib.sha256(body).hexdigest()
     for clip in clips:
-        (folder / clip["path"]).write_bytes(source.read_bytes())
-    path = folder / "manifest.json"
-    path.write_text(
-        json.dumps(
-            {
-                "schema_version": 1,
-                "kind": "propcomm.clip-manifest",
-                "set": clip_set,
-                "created": "2026-12-13T00:00:00Z",
-                "clips": clips,
-            }
-        )
-    )
-    return path
+        (folder / clip["path"]).write_bytes(body)
+        clip["sha256"] = digest
+    return write_clip_manifest(folder / "manifest.json", clip_set,
+                               [ClipRecord(**clip) for clip in clips])

@@ -427,8 +427,9 @@ def test_a_clip_that_will_not_play_is_recorded_and_does_not_trap(
         entry("rating-hot-fan-r2", "rating", property="hot", element="fan", repetitions=2),
     ]
     manifest = write_manifest(tmp_path / "broken", "rating", clips, scene)
-    (manifest.parent / "rating-hot-fan-r1.mp4").write_bytes(b"this is not a video" * 50)
     new_study(sqlite_url, "rating", manifest, "broken")
+    # Damaged on disk after the study was created (creation checks every checksum).
+    (manifest.parent / "rating-hot-fan-r1.mp4").write_bytes(b"this is not a video" * 50)
     page = page_for()
     page.goto(f"{served.url}/s/broken")
     page.click("#start")

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from study.design import PROPERTIES, design_rows, trial_list, williams
-from study.manifest import load_manifest
+from study.manifest import Manifest, load_manifest
 
 
 @pytest.mark.parametrize("n", range(1, 12))
@@ -87,10 +87,16 @@ def test_unknown_kind_is_named(rating_manifest: Path) -> None:
         design_rows("ratings", _clips(rating_manifest, "rating"))
 
 
+def load_manifest_path(folder: Path, data: dict) -> Manifest:
+    """Write data as folder/manifest.json and load it."""
+    (folder / "manifest.json").write_text(json.dumps(data))
+    return load_manifest(folder / "manifest.json")
+
+
 def test_manifest_errors_name_file_clip_and_field(tmp_path: Path, rating_manifest: Path) -> None:
     good = json.loads(rating_manifest.read_text())
     for clip in good["clips"]:
-        (tmp_path / clip["path"]).write_bytes(b"x")
+        (tmp_path / clip["path"]).write_bytes((rating_manifest.parent / clip["path"]).read_bytes())
 
     def broken(change, match: str) -> None:
         data = json.loads(json.dumps(good))
@@ -100,13 +106,15 @@ def test_manifest_errors_name_file_clip_and_field(tmp_path: Path, rating_manifes
         with pytest.raises(ValueError, match=match):
             load_manifest(path)
 
-    broken(lambda d: d.update(kind="propcomm.plan"), "kind is 'propcomm.plan'")
-    broken(lambda d: d.update(schema_version=2), "schema_version 2 is not supported")
-    broken(lambda d: d["clips"][0].update(property="hott"), r"clip 0 .*did you mean 'hot'")
-    broken(lambda d: d["clips"][1].update(kind="ratin"), r"clip 1 .*did you mean 'rating'")
-    broken(lambda d: d["clips"][0].update(path="../escape.mp4"), "relative to the manifest folder")
+    assert len(load_manifest_path(tmp_path, good).clips) == len(good["clips"])
+    broken(lambda d: d.update(kind="propcomm.plan"), "'kind' must be .*got 'propcomm.plan'")
+    broken(lambda d: d.update(schema_version=2), "'schema_version' must be 1, got 2")
+    broken(lambda d: d["clips"][0].update(property="hott"), r"clips\[0\] .*did you mean 'hot'")
+    broken(lambda d: d["clips"][1].update(kind="ratin"), r"clips\[1\] .*did you mean 'rating'")
+    broken(lambda d: d["clips"][0].update(path="../escape.mp4"), "must be a path relative to")
     broken(lambda d: d["clips"][0].update(path="missing.mp4"), "does not exist")
-    broken(lambda d: d["clips"][0].update(repetitions=5), "'repetitions' must be an integer 1..4")
+    broken(lambda d: d["clips"][0].update(sha256="0" * 64), "'sha256': .* the manifest says 0+")
+    broken(lambda d: d["clips"][0].update(repetitions=5), "'repetitions': must be 1..4, got 5")
     broken(lambda d: d["clips"][0].update(id="a/b"), "field 'id'")
     broken(lambda d: d["clips"].append(dict(d["clips"][0])), "occurs more than once")
     broken(lambda d: d.update(clips=[]), "non-empty list")
