@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import time
 import zlib
 from collections.abc import Mapping
@@ -45,15 +44,13 @@ class BotSummary:
 
 def load_clips(manifest: Path) -> dict[str, dict[str, Any]]:
     """Return a clip manifest's clips by id, with their plans (docs/formats.md)."""
+    from sim.manifest import ManifestError, load_manifest
+
     try:
-        data = json.loads(Path(manifest).read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        raise BotError(f"{manifest}: cannot read the clip manifest ({exc})") from exc
-    if data.get("kind") != "propcomm.clip-manifest" or data.get("schema_version") != 1:
-        kind, version = data.get("kind"), data.get("schema_version")
-        raise BotError(f"{manifest}: not a version-1 clip manifest "
-                       f"(kind {kind!r}, schema_version {version!r})")
-    return {str(c["id"]): dict(c) for c in data.get("clips", [])}
+        loaded = load_manifest(manifest)
+    except ManifestError as exc:
+        raise BotError(f"cannot read the clip manifest: {exc}") from exc
+    return {c.id: c.to_dict() for c in loaded.clips}
 
 
 def _get(clip: Any, key: str) -> Any:

@@ -176,3 +176,15 @@ def test_recognition_bots_choose_by_the_plans_evidence(
     assert result.exit_code == 0, result.output
     rates = pd.read_csv(out / "recognition_rates.csv")
     assert rates["n"].tolist() == [32, 32]
+
+
+def test_a_manifest_whose_clip_changed_is_refused_by_name(tmp_path: Path) -> None:
+    from analysis.bots import BotError, load_clips
+
+    manifest = _manifest(tmp_path / "clips", "rating", [
+        _clip("rating-light-rotate-r1", "rating", property="light", element="rotate",
+              repetitions=1)])
+    assert list(load_clips(manifest)) == ["rating-light-rotate-r1"]
+    (tmp_path / "clips" / "rating-light-rotate-r1.mp4").write_bytes(b"changed")
+    with pytest.raises(BotError, match=r"rating-light-rotate-r1.*'sha256'"):
+        load_clips(manifest)
