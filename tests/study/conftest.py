@@ -21,7 +21,7 @@ from study.db import dispose_engine, session_factory, upgrade
 from study.design import PROPERTIES
 from study.studies import StudySettings, create_study
 
-from .manifests import entry, write_manifest
+from .manifests import rating_entries, recognition_entries, write_manifest
 
 RATING_CLIPS = [
     ("hot", "fan", 1),
@@ -66,35 +66,21 @@ def clip_source(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="session")
 def rating_manifest(tmp_path_factory: pytest.TempPathFactory, clip_source: Path) -> Path:
     """Return a rating-set manifest: 3 properties, 6 clips, one familiarisation clip."""
-    clips = [
-        entry(
-            f"rating-{p}-{e.replace(' ', '_')}-r{r}", "rating", property=p, element=e, repetitions=r
-        )
-        for p, e, r in RATING_CLIPS
-    ]
-    clips.append(entry("familiarisation-default", "familiarisation"))
+    clips = rating_entries(RATING_CLIPS)
     return write_manifest(tmp_path_factory.mktemp("rating"), "rating", clips, clip_source)
 
 
 @pytest.fixture(scope="session")
 def recognition_manifest(tmp_path_factory: pytest.TempPathFactory, clip_source: Path) -> Path:
     """Return the full recognition grid: five time ratios by eight properties."""
-    clips = [
-        entry(f"recognition-{p}-t{ratio}", "recognition", property=p, time_ratio=ratio)
-        for ratio in RECOGNITION_RATIOS
-        for p in PROPERTIES
-    ]
+    clips = recognition_entries(RECOGNITION_RATIOS, PROPERTIES)
     return write_manifest(tmp_path_factory.mktemp("recognition"), "recognition", clips, clip_source)
 
 
 @pytest.fixture(scope="session")
 def small_recognition_manifest(tmp_path_factory: pytest.TempPathFactory, clip_source: Path) -> Path:
     """Return a 2-ratio by 2-property recognition grid for browser sessions."""
-    clips = [
-        entry(f"recognition-{p}-t{ratio}", "recognition", property=p, time_ratio=ratio)
-        for ratio in (1.0, 3.0)
-        for p in ("heavy", "light")
-    ]
+    clips = recognition_entries((1.0, 3.0), ("heavy", "light"))
     return write_manifest(tmp_path_factory.mktemp("recog-small"), "recognition", clips, clip_source)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +33,22 @@ def entry(clip_id: str, kind: str, **fields: Any) -> dict[str, Any]:
         "poster": None,
         **fields,
     }
+
+
+def rating_entries(cells: Iterable[tuple[str, str, int]],
+                   make: Callable[..., dict[str, Any]] = entry) -> list[dict[str, Any]]:
+    """Return rating records for (property, element, repetitions) plus a familiarisation clip."""
+    clips = [make(f"rating-{p}-{e.replace(' ', '_')}-r{r}", "rating", property=p, element=e,
+                  repetitions=r) for p, e, r in cells]
+    return [*clips, make("familiarisation-default", "familiarisation")]
+
+
+def recognition_entries(ratios: Iterable[float], properties: Iterable[str],
+                        make: Callable[..., dict[str, Any]] = entry) -> list[dict[str, Any]]:
+    """Return recognition records for every time ratio by property, ratio-major."""
+    props = list(properties)
+    return [make(f"recognition-{p}-t{ratio}", "recognition", property=p, time_ratio=ratio)
+            for ratio in ratios for p in props]
 
 
 def write_manifest(folder: Path, clip_set: str, clips: list[dict[str, Any]], source: Path) -> Path:

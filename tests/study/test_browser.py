@@ -24,7 +24,7 @@ from study.models import Participant, utcnow
 from study.studies import StudySettings, create_study
 
 from .manifests import entry as manifest_entry
-from .manifests import write_manifest
+from .manifests import rating_entries, recognition_entries, write_manifest
 
 pytestmark = [pytest.mark.slow, pytest.mark.browser]
 
@@ -130,25 +130,15 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def rating_set(tmp_path_factory: pytest.TempPathFactory, scene: Path) -> Path:
-    """Return a rating manifest of six clips over three properties, plus familiarisation."""
-    clips = [
-        entry(
-            f"rating-{p}-{e.replace(' ', '_')}-r{r}", "rating", property=p, element=e, repetitions=r
-        )
-        for p, e, r in RATING_CLIPS
-    ]
-    clips.append(entry("familiarisation-default", "familiarisation"))
+    """Return a rating manifest of five clips over three properties, plus familiarisation."""
+    clips = rating_entries(RATING_CLIPS, entry)
     return write_manifest(tmp_path_factory.mktemp("b-rating"), "rating", clips, scene)
 
 
 @pytest.fixture(scope="module")
 def recognition_set(tmp_path_factory: pytest.TempPathFactory, scene: Path) -> Path:
     """Return a two-ratio by two-property recognition manifest."""
-    clips = [
-        entry(f"recognition-{p}-t{ratio}", "recognition", property=p, time_ratio=ratio)
-        for ratio in (1.0, 3.0)
-        for p in ("heavy", "light")
-    ]
+    clips = recognition_entries((1.0, 3.0), ("heavy", "light"), entry)
     clips.append(entry("familiarisation-default", "familiarisation"))
     return write_manifest(tmp_path_factory.mktemp("b-recog"), "recognition", clips, scene)
 
