@@ -121,3 +121,85 @@ def test_motion_planner_does_not_import_pybullet() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
     assert out.stdout.strip() == "False"
+
+
+# -- looks: the geometry that makes a motion read as its description ----------------------
+TRANSPORT = [pytest.param(m.id, h, id=f"{m.id}-{h}") for m in CATALOGUE.motions
+             if m.stage == "transport" for h in m.hold_in]
+
+
+def _hand_in_box(ex: Executor, run: Execution, i: int, side: str) -> np.ndarray:
+    """Return a hand's position in the box frame at sample i."""
+    q, obj = run.sample(i)
+    ex.kin.set_state(q)
+    return (np.linalg.inv(obj) @ ex.kin.hand_pose(side))[:3, 3]
+
+
+def _at_face(ex: Executor, run: Execution, i: int, side: str, low: float = -0.05) -> bool:
+    """Return whether a hand is in front of the face at sample i (at most `low` m below it)."""
+    ex.kin.set_state(run.sample(i)[0])
+    rel = ex.kin.hand_pose(side)[:3, 3] - ex.kin.link_pose("head_2_link")[:3, 3]
+    return bool(0.15 < rel[0] < 0.35 and abs(rel[1]) < 0.15 and low < rel[2] < 0.1)
+
+
+def _samples_in(run: Execution, name: str) -> list[int]:
+    """Return the sample indices that belong to the sub-goals of a name."""
+    steps = {k for k, n in enumerate(run.subgoals) if n == name}
+    return [i for i, k in enumerate(run.trajectory.subgoal_index) if int(k) in steps]
+
+
+@pytest.mark.parametrize(("motion", "hold"), TRANSPORT)
+def test_transport_carries_the_box_a_visible_way(executor: Executor, motion: str,
+                                                 hold: str) -> None:
+    """Every transport element moves the box at least 30 cm on its way to the goal."""
+    run = executor.run_motion(motion, 1, hold_in=hold)
+    path = np.linalg.norm(np.diff(run.object_poses[:, :3, 3], axis=0), axis=1).sum()
+    assert path >= 0.3, f"{motion} from {hold}: the box travels only {path:.2f} m"
+
+
+@pytest.mark.parametrize("hold", CATALOGUE.motion("turn_over_while_move").hold_in)
+def test_turn_over_ends_upside_down_in_both_hands(executor: Executor, hold: str) -> None:
+    """Turn over while move never drops the box and ends with it upside down in both hands."""
+    run = executor.run_motion("turn over while move", 1, hold_in=hold)
+    assert all(run.holding_at(i) for i in range(len(run.trajectory.times)))
+    assert run.holding_at(len(run.trajectory.times) - 1) == {"left", "right"}
+    up = run.object_poses[-1][:3, 2]
+    assert up[2] < -0.9, f"the box's top points {np.round(up, 2).tolist()} at the goal"
+
+
+def test_touch_and_sniff_brings_both_hands_to_the_face(executor: Executor) -> None:
+    """After touching the box, both hands are in front of the face together."""
+    run = executor.run_motion("touch and sniff", 1)
+    assert any(all(_at_face(executor, run, i, s, low=-0.08) for s in ("left", "right"))
+               for i in _samples_in(run, "hands_to_nose")), "the hands never meet at the face"
+
+
+def test_breathe_while_hold_brings_the_free_hand_to_the_face(executor: Executor) -> None:
+    """The free hand comes up in front of the face while the other holds the box."""
+    run = executor.run_motion("breathe while hold", 1)
+    samples = _samples_in(run, "breathe_close")
+    assert any(_at_face(executor, run, i, "right") for i in samples)
+    assert all(run.holding_at(i) == {"left"} for i in samples)
+
+
+def test_rub_while_hold_rubs_the_top_of_the_box(executor: Executor) -> None:
+    """The free hand stays on the box's top face and strokes across it at least 6 cm."""
+    run = executor.run_motion("rub while hold", 2)
+    top = executor.kin.scene.object_size[2] / 2
+    samples = _samples_in(run, "rub_forward") + _samples_in(run, "rub_back")
+    local = np.array([_hand_in_box(executor, run, i, "right") for i in samples])
+    half = executor.kin.scene.object_size[:2] / 2
+    assert np.all(np.abs(local[:, :2]) <= half), "the hand leaves the top face"
+    assert np.all((local[:, 2] > top) & (local[:, 2] < top + 0.06)), "the hand is off the top"
+    assert np.ptp(local[:, 1]) >= 0.06
+
+
+@pytest.mark.parametrize("hold", CATALOGUE.motion("support_while_move").hold_in)
+def test_support_while_move_has_one_hand_under_the_box(executor: Executor, hold: str) -> None:
+    """During the carry one hand is under the box's bottom face, within its outline."""
+    run = executor.run_motion("support while move", 1, hold_in=hold)
+    bottom = -executor.kin.scene.object_size[2] / 2
+    half = executor.kin.scene.object_size[:2] / 2
+    for i in _samples_in(run, "carry_supported"):
+        local = _hand_in_box(executor, run, i, "right")
+        assert local[2] < bottom and np.all(np.abs(local[:2]) < half), local
