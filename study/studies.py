@@ -14,7 +14,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from study.design import KINDS, PROPERTIES, design_rows, trial_list
-from study.manifest import load_manifest
+from study.manifest import clip_record, load_manifest
 from study.models import Study
 
 SLUG = re.compile(r"^[a-z0-9][a-z0-9-]{1,63}$")
@@ -107,7 +107,7 @@ def validate_settings(session: Session, s: StudySettings) -> dict[str, Any]:
     except ValueError as exc:
         raise StudyError("clips", str(exc)) from exc
     clips = [
-        c.as_record() for c in manifest.clips
+        clip_record(c) for c in manifest.clips
         if c.kind == s.kind and (not s.properties or c.property in s.properties)
     ]
     if not clips:
@@ -122,7 +122,8 @@ def validate_settings(session: Session, s: StudySettings) -> dict[str, Any]:
         "state": "open",
         "manifest_path": str(manifest.path),
         "clips": clips,
-        "familiarisation": [c.as_record() for c in manifest.clips if c.kind == "familiarisation"],
+        "familiarisation": [clip_record(c) for c in manifest.clips
+                            if c.kind == "familiarisation"],
         "rows": rows,
         "trial_count": len(trial_list(s.kind, clips, 0)),
         "planned_n": s.planned_n,

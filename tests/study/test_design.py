@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from study.design import PROPERTIES, design_rows, trial_list, williams
-from study.manifest import Manifest, load_manifest
+from study.manifest import Manifest, clip_record, load_manifest
 
 
 @pytest.mark.parametrize("n", range(1, 12))
@@ -34,7 +34,7 @@ def test_williams_rejects_empty() -> None:
 
 
 def _clips(manifest: Path, kind: str) -> list[dict]:
-    return [c.as_record() for c in load_manifest(manifest).clips if c.kind == kind]
+    return [clip_record(c) for c in load_manifest(manifest).clips if c.kind == kind]
 
 
 def test_rating_rows_are_property_blocks_from_squares(rating_manifest: Path) -> None:
