@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -93,15 +94,22 @@ class Kinematics:
         q[INDEX["head_1_joint"]], q[INDEX["head_2_joint"]] = r["head"]
         return q
 
+    @cached_property
+    def _state_joints(self) -> tuple[list[int], list[int]]:
+        """Return the joint indices set_state writes (DOF order, then each hand's fingers)."""
+        ji = self.robot.joint_index
+        fingers = [self.robot.finger_joints(side) for side in ARMS]
+        indices = [ji[name] for name in DOF[:-2]] + [ji[n] for names in fingers for n in names]
+        return indices, [len(names) for names in fingers]
+
     def set_state(self, q: np.ndarray) -> None:
         """Put the robot in configuration q (no dynamics)."""
-        body, c, ji = self.robot.body, self.client, self.robot.joint_index
-        for name, value in zip(DOF[:-2], q[:-2], strict=True):
-            p.resetJointState(body, ji[name], float(value), physicsClientId=c)
-        for side, closure in zip(ARMS, q[-2:], strict=True):
-            for name in self.robot.finger_joints(side):
-                p.resetJointState(body, ji[name], float(closure) * FINGER_CLOSED,
-                                  physicsClientId=c)
+        indices, per_hand = self._state_joints
+        # One call for every joint: the render loop sets about 90 joints per frame.
+        values = np.concatenate([q[:-2], np.repeat(np.asarray(q[-2:]) * FINGER_CLOSED,
+                                                   per_hand)])
+        p.resetJointStatesMultiDof(self.robot.body, indices, [[float(v)] for v in values],
+                                   physicsClientId=self.client)
 
     def set_object(self, tf: np.ndarray) -> None:
         """Place the box at a 4x4 pose."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Protocol
 
@@ -86,8 +87,10 @@ class BodyBounds:
     """Corners of every visual shape of one body, in the frames of the links carrying them."""
 
     body: int
-    #: Link index per row of `corners` (-1: the base).
-    links: np.ndarray
+    #: The links carrying visuals, in order (-1: the base).
+    ids: tuple[int, ...]
+    #: Per row of `corners`, its position in `ids`.
+    row: np.ndarray
     corners: np.ndarray
 
     @classmethod
@@ -102,28 +105,27 @@ class BodyBounds:
             corners.append(local @ rot.T + np.asarray(xyz))
             links.append(np.full(8, link))
         if not corners:
-            return cls(body, np.zeros(0, int), np.zeros((0, 3)))
-        return cls(body, np.concatenate(links), np.concatenate(corners))
+            return cls(body, (), np.zeros(0, int), np.zeros((0, 3)))
+        every = np.concatenate(links)
+        ids, row = np.unique(every, return_inverse=True)
+        return cls(body, tuple(int(i) for i in ids), row.ravel(), np.concatenate(corners))
 
     def world(self, client: int) -> np.ndarray:
         """Return the corners in world coordinates in the body's current state."""
-        if not len(self.links):
+        if not self.ids:
             return self.corners
-        ids = np.unique(self.links)
-        frames: dict[int, tuple[tuple[float, ...], tuple[float, ...]]] = {}
-        moving = [int(i) for i in ids if i >= 0]
-        if moving:
+        frames: list[tuple[tuple[float, ...], tuple[float, ...]]] = []
+        if self.ids[0] == -1:
+            frames.append(p.getBasePositionAndOrientation(self.body, physicsClientId=client))
+        links = [i for i in self.ids if i >= 0]
+        if links:
             # The link frame (URDF origin) carries the visuals, not the inertial frame.
-            states = p.getLinkStates(self.body, moving, computeForwardKinematics=True,
+            states = p.getLinkStates(self.body, links, computeForwardKinematics=True,
                                      physicsClientId=client)
-            frames.update({i: (s[4], s[5]) for i, s in zip(moving, states, strict=True)})
-        if -1 in ids:
-            frames[-1] = p.getBasePositionAndOrientation(self.body, physicsClientId=client)
-        order = {int(i): k for k, i in enumerate(ids)}
-        pos = np.asarray([frames[int(i)][0] for i in ids], float)
-        rot = _quat_matrices(np.asarray([frames[int(i)][1] for i in ids], float))
-        row = np.array([order[int(i)] for i in self.links])
-        return np.einsum("nij,nj->ni", rot[row], self.corners) + pos[row]
+            frames.extend((s[4], s[5]) for s in states)
+        pos = np.asarray([f[0] for f in frames], float)
+        rot = _quat_matrices(np.asarray([f[1] for f in frames], float))
+        return np.einsum("nij,nj->ni", rot[self.row], self.corners) + pos[self.row]
 
 
 @dataclass
@@ -138,15 +140,19 @@ class CompositeCamera:
     #: Visual bounds of the moving bodies; empty draws the whole frame every time.
     bounds: tuple[BodyBounds, ...] = ()
 
+    @cached_property
+    def _clip_from_world(self) -> np.ndarray:
+        """Return projection times view, mapping world points to clip space."""
+        view = np.asarray(self.fg.view, float).reshape(4, 4).T
+        return np.asarray(self.fg.projection, float).reshape(4, 4).T @ view
+
     def crop(self) -> tuple[int, int, int, int] | None:
         """Return the pixel rectangle (x0, y0, x1, y1) the moving bodies can cover now."""
         c = self.fg
         if not self.bounds:
             return None
         pts = np.concatenate([b.world(c.client) for b in self.bounds])
-        view = np.asarray(c.view, float).reshape(4, 4).T
-        proj = np.asarray(c.projection, float).reshape(4, 4).T
-        clip = (proj @ view) @ np.c_[pts, np.ones(len(pts))].T
+        clip = self._clip_from_world @ np.c_[pts, np.ones(len(pts))].T
         if np.any(clip[3] <= 1e-6):
             return None  # something at or behind the eye: draw the whole frame
         ndc = clip[:2] / clip[3]
@@ -181,7 +187,7 @@ class CompositeCamera:
         rgba = np.reshape(np.asarray(img[2], np.uint8), (h, w, 4))
         depth = np.reshape(np.asarray(img[3], np.float32), (h, w))
         near = depth < self.depth[y0:y1, x0:x1]
-        out[y0:y1, x0:x1][near] = rgba[near][:, :3]
+        np.copyto(out[y0:y1, x0:x1], rgba[:, :, :3], where=near[:, :, None])
         return out
 
 
