@@ -63,6 +63,21 @@ def _join(parts: Sequence[Path], target: Path) -> None:
         concat_mp4(parts, target)
 
 
+def _element_span(ctx: KeyContext, job: ClipJob,
+                  frames: Sequence[int]) -> tuple[int, int] | None:
+    """Return the frames [start, end) of a rating clip's rated element, else None."""
+    if job.kind != "rating" or job.element is None:
+        return None
+    motion = ctx.catalogue.motion(job.element).id
+    start = 0
+    for spec, n in zip(job.segments, frames, strict=True):
+        # The defaults (grasp from middle, move) are rated in place of their own stage.
+        if spec.motion == motion and not spec.transition:
+            return (start, start + n)
+        start += n
+    return None
+
+
 def build_set(jobs: Sequence[ClipJob], out: Path, set_name: str, settings: RenderSettings,
               workers: int | None = None, scheduler: str | None = None,
               cache: SegmentCache | None = None, allow_missing: bool = False,
@@ -107,12 +122,13 @@ def build_set(jobs: Sequence[ClipJob], out: Path, set_name: str, settings: Rende
             digest = sha256_file(video)
         made.setdefault(seq, video)
         frames = sum(s.frames for s in segs)
+        span = _element_span(ctx, job, [s.frames for s in segs])
         records.append(ClipRecord(
             id=job.id, kind=job.kind, property=job.property, element=job.element,
             repetitions=job.repetitions, time_ratio=job.time_ratio, plan=job.plan,
             duration_s=round(frames / settings.fps, 4), width=settings.width,
             height=settings.height, fps=settings.fps, sha256=digest, path=video.name,
-            poster=poster.name, segments=seq, frames=frames))
+            poster=poster.name, segments=seq, frames=frames, element_span=span))
     manifest = write_manifest(out / "manifest.json", set_name, records)
     _remove_stale(out, old, records)
     return SetResult(manifest, len(records), joined, reused, report, skipped)

@@ -18,9 +18,17 @@ BACKGROUND = (36, 38, 46)
 INK = (235, 235, 235)
 
 
-def sample_frames(video: Path, total: int, count: int, width: int) -> list[np.ndarray]:
-    """Decode `count` frames spread evenly over a clip, scaled to `width` pixels wide."""
-    picks = sorted({round(i * (total - 1) / max(count - 1, 1)) for i in range(count)})
+def frame_picks(total: int, count: int, span: tuple[int, int] | None = None) -> list[int]:
+    """Return up to `count` frame numbers spread evenly over a clip or a span [start, end)."""
+    first, end = span or (0, total)
+    last = max(first, min(end, total) - 1)
+    return sorted({first + round(i * (last - first) / max(count - 1, 1)) for i in range(count)})
+
+
+def sample_frames(video: Path, total: int, count: int, width: int,
+                  span: tuple[int, int] | None = None) -> list[np.ndarray]:
+    """Decode `count` frames spread evenly over a clip (or a span of it), `width` px wide."""
+    picks = frame_picks(total, count, span)
     select = "+".join(f"eq(n\\,{n})" for n in picks)
     cmd = [imageio_ffmpeg.get_ffmpeg_exe(), "-v", "error", "-i", str(video), "-vf",
            f"select={select},scale={width}:-2", "-fps_mode", "passthrough", "-f", "rawvideo",
@@ -53,8 +61,12 @@ def _scaled_size(probe: str, width: int) -> tuple[int, int]:
 def _label(clip: ClipRecord) -> list[str]:
     """Return the text lines that name a clip, most telling first."""
     if clip.kind == "rating":
-        return [clip.id, f"{clip.property}: {clip.element} x{clip.repetitions}",
-                f"{clip.duration_s:.1f} s"]
+        lines = [clip.id, f"{clip.property}: {clip.element} x{clip.repetitions}",
+                 f"{clip.duration_s:.1f} s"]
+        if clip.element_span is not None:
+            a, b = clip.element_span
+            lines.append(f"element only: {a / clip.fps:.1f}-{b / clip.fps:.1f} s")
+        return lines
     if clip.kind == "recognition" and clip.plan:
         steps = [e["element"] + (f" x{e['repetitions']}" if e["repetitions"] > 1 else "")
                  for e in clip.plan.get("elements", []) if e.get("stage") != "transition"]
@@ -83,8 +95,9 @@ def contact_sheet(manifest_path: Path, output: Path, frames: int = 6,
     rows: list[tuple[ClipRecord, list[np.ndarray]]] = []
     for clip in manifest.clips:
         total = clip.frames or max(1, int(round(clip.duration_s * clip.fps)))
+        # A rating clip's pick and move look alike across clips: show its element.
         rows.append((clip, sample_frames(manifest.folder / clip.path, total, frames,
-                                         thumb_width)))
+                                         thumb_width, clip.element_span)))
     thumb_h = max(f.shape[0] for _, fs in rows for f in fs)
     row_h = max(thumb_h, LINE * 4) + PAD
     sheet = Image.new("RGB", (LABEL_WIDTH + frames * (thumb_width + PAD) + PAD,

@@ -48,6 +48,8 @@ class ClipRecord:
     segments: tuple[str, ...] = ()
     #: Optional: the clip's frame count.
     frames: int | None = None
+    #: Optional, rating clips: the frames [start, end) that show the rated key element.
+    element_span: tuple[int, int] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """Return the JSON form."""
@@ -56,6 +58,8 @@ class ClipRecord:
             out["segments"] = list(self.segments)
         if self.frames is not None:
             out["frames"] = self.frames
+        if self.element_span is not None:
+            out["element_span"] = list(self.element_span)
         return out
 
 
@@ -191,10 +195,17 @@ def _clip(where: str, raw: Any, folder: Path) -> ClipRecord:
     if frames is not None and (not isinstance(frames, int) or isinstance(frames, bool)
                                or frames < 1):
         raise c.fail("frames", f"must be a positive integer, got {frames!r}")
+    span = raw.get("element_span")
+    if span is not None and (
+            kind != "rating" or not isinstance(span, list) or len(span) != 2
+            or not all(isinstance(v, int) and not isinstance(v, bool) for v in span)
+            or not 0 <= span[0] < span[1] or (frames is not None and span[1] > frames)):
+        raise c.fail("element_span", f"must be [start, end) frames of a rating clip, "
+                                     f"0 <= start < end <= frames, got {span!r}")
     return ClipRecord(clip_id, kind, prop, element, reps,
                       float(ratio) if ratio is not None else None, plan, duration,
                       size["width"], size["height"], size["fps"], digest, path, poster,
-                      tuple(segments), frames)
+                      tuple(segments), frames, tuple(span) if span is not None else None)
 
 
 def _parse(path: Path, data: Any, folder: Path) -> Manifest:

@@ -163,6 +163,33 @@ def test_concatenation_keeps_frame_counts(local_set: tuple[Path, object]) -> Non
 
 @pytest.mark.slow
 @pytest.mark.render
+def test_rating_clip_names_the_frames_of_its_element(local_set: tuple[Path, object]) -> None:
+    from sim.contact import sample_frames
+    from sim.manifest import load_manifest
+
+    root, result = local_set
+    m = load_manifest(root / "set" / "manifest.json")
+    segs = {s.key: s for s in result.report.segments.values()}  # type: ignore[attr-defined]
+    rating = m.clip("rating-light-tap-r1")
+    # The rated tap is the clip's first segment; rotate and the closing tap follow it.
+    assert rating.element_span == (0, segs[rating.segments[0]].frames)
+    assert m.clip("familiarisation-handle").element_span is None
+    picked = sample_frames(m.folder / rating.path, rating.frames or 0, 3, 96,
+                           span=rating.element_span)
+    assert len(picked) == 3 and picked[0].shape == (54, 96, 3)
+
+
+def test_frame_picks_spread_over_the_span() -> None:
+    from sim.contact import frame_picks
+
+    assert frame_picks(100, 3) == [0, 50, 99]
+    assert frame_picks(100, 3, (20, 41)) == [20, 30, 40]
+    assert frame_picks(100, 6, (10, 12)) == [10, 11]
+    assert frame_picks(30, 2, (25, 90)) == [25, 29]  # a span past the end is clipped
+
+
+@pytest.mark.slow
+@pytest.mark.render
 def test_rebuild_reuses_segments_and_clips(local_set: tuple[Path, object]) -> None:
     root, first = local_set
     again = build_set(JOBS, root / "set", "rating", SETTINGS, workers=1,

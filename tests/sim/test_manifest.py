@@ -72,6 +72,10 @@ def _corrupt(tmp_path: Path, change: Any) -> str:
     (lambda d: d["clips"][1].update(id=d["clips"][0]["id"]), ["more than once"]),
     (lambda d: d["clips"][0].update(id="bad id"), ["'id'"]),
     (lambda d: d.update(clips=[]), ["'clips'"]),
+    (lambda d: d["clips"][1].update(element_span=[0, 2]), ["recognition-light-ratio1",
+                                                           "'element_span'"]),
+    (lambda d: d["clips"][0].update(element_span=[4, 2]), ["'element_span'", "[4, 2]"]),
+    (lambda d: d["clips"][0].update(element_span=[0]), ["'element_span'"]),
 ])
 def test_corrupted_manifest_names_the_field(tmp_path: Path, change: Any,
                                             words: list[str]) -> None:
