@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from fnmatch import fnmatch
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -144,15 +145,21 @@ def local_set(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, object]:
     return root, result
 
 
-@pytest.mark.slow
-@pytest.mark.render
-def test_concatenation_keeps_frame_counts(local_set: tuple[Path, object]) -> None:
+def _built(local_set: tuple[Path, object]) -> tuple[Any, dict[str, Any]]:
+    """Return the tiny set's manifest and its rendered segments by key."""
     from sim.manifest import load_manifest
 
     root, result = local_set
-    m = load_manifest(root / "set" / "manifest.json")
-    segs = {s.key: s for s in result.report.segments.values()}  # type: ignore[attr-defined]
-    assert result.report.rendered == 3  # type: ignore[attr-defined]
+    report = result.report  # type: ignore[attr-defined]
+    return (load_manifest(root / "set" / "manifest.json"),
+            {s.key: s for s in report.segments.values()})
+
+
+@pytest.mark.slow
+@pytest.mark.render
+def test_concatenation_keeps_frame_counts(local_set: tuple[Path, object]) -> None:
+    m, segs = _built(local_set)
+    assert local_set[1].report.rendered == 3  # type: ignore[attr-defined]
     for clip in m.clips:
         parts = [segs[k] for k in clip.segments]
         info = probe(m.folder / clip.path)
@@ -165,11 +172,8 @@ def test_concatenation_keeps_frame_counts(local_set: tuple[Path, object]) -> Non
 @pytest.mark.render
 def test_rating_clip_names_the_frames_of_its_element(local_set: tuple[Path, object]) -> None:
     from sim.contact import sample_frames
-    from sim.manifest import load_manifest
 
-    root, result = local_set
-    m = load_manifest(root / "set" / "manifest.json")
-    segs = {s.key: s for s in result.report.segments.values()}  # type: ignore[attr-defined]
+    m, segs = _built(local_set)
     rating = m.clip("rating-light-tap-r1")
     # The rated tap is the clip's first segment; rotate and the closing tap follow it.
     assert rating.element_span == (0, segs[rating.segments[0]].frames)
