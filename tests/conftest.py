@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
-from collections.abc import Iterator
+import uuid
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager
 from pathlib import Path
 
 import pytest
@@ -20,6 +23,37 @@ def _isolated_instance(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Itera
 def postgres_url() -> str | None:
     """Return the throwaway PostgreSQL URL CI provides, if any."""
     return os.environ.get("PROPCOMM_TEST_DATABASE_URL")
+
+
+@contextlib.contextmanager
+def _fresh_database(prefix: str) -> Iterator[str]:
+    """Create a uniquely named database on CI's PostgreSQL server, yield its URL, drop it."""
+    base = postgres_url()
+    if not base:
+        pytest.skip("PROPCOMM_TEST_DATABASE_URL is not set")
+    from sqlalchemy import create_engine, text
+    from sqlalchemy.engine import make_url
+
+    from study.db import dispose_engine
+
+    name = f"{prefix}_{uuid.uuid4().hex[:12]}"
+    admin = create_engine(base, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'CREATE DATABASE "{name}"'))
+    url = make_url(base).set(database=name).render_as_string(hide_password=False)
+    try:
+        yield url
+    finally:
+        dispose_engine(url)
+        with admin.connect() as conn:
+            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        admin.dispose()
+
+
+@pytest.fixture(scope="session")
+def fresh_postgres() -> Callable[[str], AbstractContextManager[str]]:
+    """Return the maker of throwaway PostgreSQL databases (it skips without a server)."""
+    return _fresh_database
 
 
 def pytest_sessionstart(session: pytest.Session) -> None:

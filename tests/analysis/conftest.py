@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import os
-import uuid
 from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager
 from pathlib import Path
 
 import numpy as np
@@ -67,24 +67,12 @@ def rating_manifest() -> Callable[[Path, tuple[Clip, ...]], Path]:
 
 
 @pytest.fixture(scope="session")
-def postgres_database() -> Iterator[str | None]:
+def postgres_database(
+    fresh_postgres: Callable[[str], AbstractContextManager[str]],
+) -> Iterator[str | None]:
     """Create one throwaway PostgreSQL database for the session (None without a server)."""
-    base = os.environ.get("PROPCOMM_TEST_DATABASE_URL")
-    if not base:
+    if not os.environ.get("PROPCOMM_TEST_DATABASE_URL"):
         yield None
         return
-    from sqlalchemy import create_engine, text
-    from sqlalchemy.engine import make_url
-
-    from study.db import dispose_engine
-
-    name = f"propcomm_analysis_{uuid.uuid4().hex[:12]}"
-    admin = create_engine(base, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-    url = make_url(base).set(database=name).render_as_string(hide_password=False)
-    yield url
-    dispose_engine(url)
-    with admin.connect() as conn:
-        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-    admin.dispose()
+    with fresh_postgres("propcomm_analysis") as url:
+        yield url

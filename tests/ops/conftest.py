@@ -14,6 +14,7 @@ import sys
 import time
 import uuid
 from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,7 +23,6 @@ import httpx
 import pytest
 from flask import Flask
 from sqlalchemy import create_engine, inspect, text
-from sqlalchemy.engine import make_url
 
 ROOT = Path(__file__).resolve().parents[2]
 PROPCOMM = str(Path(sys.executable).with_name("propcomm"))
@@ -74,24 +74,6 @@ def propcomm(env: dict[str, str], *args: str, stdin: str | None = None) -> str:
                           text=True, cwd=ROOT, timeout=600)
     assert done.returncode == 0, f"propcomm {' '.join(args)}:\n{done.stdout}\n{done.stderr}"
     return done.stdout
-
-
-@contextlib.contextmanager
-def fresh_postgres_database(server_url: str) -> Iterator[str]:
-    """Create a uniquely named database on the shared server, yield its URL, drop it after."""
-    name = f"propcomm_ops_{uuid.uuid4().hex[:12]}"
-    admin = create_engine(server_url, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-    try:
-        yield make_url(server_url).set(database=name).render_as_string(hide_password=False)
-    finally:
-        from study.db import dispose_engine
-
-        dispose_engine(make_url(server_url).set(database=name).render_as_string(False))
-        with admin.connect() as conn:
-            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        admin.dispose()
 
 
 def free_port() -> int:
@@ -249,12 +231,9 @@ def manifest() -> Callable[..., Path]:
 
 
 @pytest.fixture
-def pg_database() -> Iterator[str]:
+def pg_database(fresh_postgres: Callable[[str], AbstractContextManager[str]]) -> Iterator[str]:
     """Yield a fresh PostgreSQL database URL (skipped without PROPCOMM_TEST_DATABASE_URL)."""
-    server = os.environ.get("PROPCOMM_TEST_DATABASE_URL")
-    if not server:
-        pytest.skip("PROPCOMM_TEST_DATABASE_URL is not set")
-    with fresh_postgres_database(server) as url:
+    with fresh_postgres("propcomm_ops") as url:
         yield url
 
 
@@ -351,15 +330,13 @@ def stored_answers(database_url: str, slug: str) -> dict[str, list[tuple[int, in
 
 
 @pytest.fixture
-def database(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+def database(request: pytest.FixtureRequest, tmp_path: Path,
+             fresh_postgres: Callable[[str], AbstractContextManager[str]]) -> Iterator[str]:
     """Yield a fresh database URL: PostgreSQL for param "postgres", else a SQLite file."""
     if getattr(request, "param", "postgres") == "sqlite":
         yield f"sqlite:///{tmp_path / 'ops.db'}"
         return
-    server = os.environ.get("PROPCOMM_TEST_DATABASE_URL")
-    if not server:
-        pytest.skip("PROPCOMM_TEST_DATABASE_URL is not set")
-    with fresh_postgres_database(server) as url:
+    with fresh_postgres("propcomm_ops") as url:
         yield url
 
 

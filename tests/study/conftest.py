@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import os
-import uuid
 from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager
 from pathlib import Path
 from typing import Any
 
@@ -13,8 +13,7 @@ import numpy as np
 import pytest
 from flask import Flask
 from flask.testing import FlaskClient
-from sqlalchemy import create_engine, text
-from sqlalchemy.engine import make_url
+from sqlalchemy import text
 
 from study import create_app
 from study.db import dispose_engine, session_factory, upgrade
@@ -85,23 +84,16 @@ def small_recognition_manifest(tmp_path_factory: pytest.TempPathFactory, clip_so
 
 
 @pytest.fixture(scope="session")
-def _postgres_server_db() -> Iterator[str | None]:
-    """Create one uniquely named PostgreSQL database for the session, dropped after."""
-    base = os.environ.get("PROPCOMM_TEST_DATABASE_URL")
-    if not base:
+def _postgres_server_db(
+    fresh_postgres: Callable[[str], AbstractContextManager[str]],
+) -> Iterator[str | None]:
+    """Create one migrated PostgreSQL database for the session (None without a server)."""
+    if not os.environ.get("PROPCOMM_TEST_DATABASE_URL"):
         yield None
         return
-    name = f"propcomm_study_{uuid.uuid4().hex[:12]}"
-    admin = create_engine(base, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-    url = make_url(base).set(database=name).render_as_string(hide_password=False)
-    upgrade(url)
-    yield url
-    dispose_engine(url)
-    with admin.connect() as conn:
-        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-    admin.dispose()
+    with fresh_postgres("propcomm_study") as url:
+        upgrade(url)
+        yield url
 
 
 def _truncate(url: str) -> None:
