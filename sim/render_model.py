@@ -16,6 +16,7 @@ from sim.robot import (
     describe_robot,
     quiet_stdout,
     reduced_urdf_text,
+    write_once,
 )
 
 #: Vertex-cluster size in metres. At 640x360 from the participant's seat a pixel covers
@@ -127,12 +128,8 @@ def render_urdf(folder: Path, cell: float = CELL_M, part: str = "all") -> Path:
             write_stl(dst, simplify(read_stl(src), cell))
         mesh.set("filename", str(dst))
     text = ET.tostring(root, encoding="unicode").replace(PACKAGE_PREFIX, str(robots) + "/")
-    path = folder / f"tiago_dual_render_{hashlib.sha256(text.encode()).hexdigest()[:12]}.urdf"
-    if not path.exists():
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(text)
-        tmp.replace(path)
-    return path
+    name = hashlib.sha256(text.encode()).hexdigest()[:12]
+    return write_once(folder / f"tiago_dual_render_{name}.urdf", text)
 
 
 def load_render_robot(client: int, folder: Path, cell: float = CELL_M,

@@ -76,9 +76,13 @@ def write_reduced_urdf(folder: Path) -> Path:
     text = reduced_urdf_text().replace(PACKAGE_PREFIX, str(_find_robots_dir()) + "/")
     digest = hashlib.sha256(text.encode()).hexdigest()[:12]
     folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"tiago_dual_reduced_{digest}.urdf"
+    return write_once(folder / f"tiago_dual_reduced_{digest}.urdf", text)
+
+
+def write_once(path: Path, text: str) -> Path:
+    """Write text to a content-named path unless it exists (atomically, so workers may race)."""
     if not path.exists():
-        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         tmp.write_text(text)
         tmp.replace(path)
     return path
