@@ -66,6 +66,25 @@ def rating_manifest() -> Callable[[Path, tuple[Clip, ...]], Path]:
     return _write_rating_manifest
 
 
+def create_rating_study(database: str, slug: str, manifest: Path) -> None:
+    """Upgrade a database and create a rating study over a manifest, through the CLI."""
+    from click.testing import CliRunner
+
+    from planner.cli import main
+
+    for args in (["db", "upgrade", "--database-url", database],
+                 ["study", "create", "--kind", "rating", "--slug", slug, "--clips",
+                  str(manifest), "--database-url", database]):
+        result = CliRunner().invoke(main, args)
+        assert result.exit_code == 0, result.output
+
+
+@pytest.fixture
+def rating_study() -> Callable[[str, str, Path], None]:
+    """Return the maker of a migrated database holding one rating study."""
+    return create_rating_study
+
+
 @pytest.fixture(scope="session")
 def postgres_database(
     fresh_postgres: Callable[[str], AbstractContextManager[str]],

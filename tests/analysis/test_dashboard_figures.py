@@ -16,17 +16,14 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
 def test_dashboard_shows_utility_bars_once_answers_arrive(
-    tmp_path: Path, rating_manifest: Callable[[Path, tuple[Clip, ...]], Path]
+    tmp_path: Path, rating_manifest: Callable[[Path, tuple[Clip, ...]], Path],
+    rating_study: Callable[[str, str, Path], None],
 ) -> None:
     database = f"sqlite:///{tmp_path / 'dash.db'}"
     manifest = rating_manifest(tmp_path / "clips", tuple(("light", "rotate", r)
                                                          for r in range(1, 5)))
+    rating_study(database, "dash", manifest)
     runner = CliRunner()
-    for args in (["db", "upgrade", "--database-url", database],
-                 ["study", "create", "--kind", "rating", "--slug", "dash", "--clips",
-                  str(manifest), "--database-url", database]):
-        result = runner.invoke(main, args)
-        assert result.exit_code == 0, result.output
     assert dashboard_figures(database, "dash") == []
     with serve_study(database, "127.0.0.1", 0, bots_only=True) as url:
         result = runner.invoke(main, ["bots", "--study", "dash", "--n", "4", "--url", url,

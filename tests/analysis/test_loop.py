@@ -63,17 +63,14 @@ def test_plan_changes_are_counted_from_the_diff_output(tmp_path: Path) -> None:
 
 
 def test_served_study_counts_participants_who_finished(
-    tmp_path: Path, rating_manifest: Callable[[Path, tuple[Clip, ...]], Path]
+    tmp_path: Path, rating_manifest: Callable[[Path, tuple[Clip, ...]], Path],
+    rating_study: Callable[[str, str, Path], None],
 ) -> None:
     database = f"sqlite:///{tmp_path / 'served.db'}"
     manifest = rating_manifest(tmp_path / "clips", (("light", "rotate", 1),
                                                     ("light", "rotate", 2)))
+    rating_study(database, "served", manifest)
     runner = CliRunner()
-    for args in (["db", "upgrade", "--database-url", database],
-                 ["study", "create", "--kind", "rating", "--slug", "served", "--clips",
-                  str(manifest), "--database-url", database]):
-        result = runner.invoke(main, args)
-        assert result.exit_code == 0, result.output
     assert completed_participants(database, "served") == 0
     with serve_study(database, "127.0.0.1", 0, bots_only=True) as url:
         result = runner.invoke(main, ["bots", "--study", "served", "--n", "3", "--url", url,
