@@ -65,7 +65,8 @@ def scaled(problem: Problem, factor: int, seed: str) -> Problem:
                 tuple(round(d * stretch, 3) for d in c.durations),
                 tuple(None if u is None else round(u + rng.uniform(-0.3, 0.3), 3)
                       for u in c.utilities)))
-    return Problem(tuple(candidates), problem.transitions, problem.initial_hold)
+    return Problem(tuple(candidates), problem.transitions, problem.initial_hold,
+                   problem.charge_transitions)
 
 
 def ms(seconds: float) -> str:

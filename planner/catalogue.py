@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import difflib
 import json
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -10,15 +9,15 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+from planner.files import FileFormatError, did_you_mean
+from planner.files import read_json as read_versioned_json
+from planner.holds import INITIAL_HOLD, SAME, leaves
 from planner.instance import DATA_DIR
 
 CATALOGUE_PATH = DATA_DIR / "catalogue.json"
 SCHEMA_VERSION = 1
 KIND = "propcomm.catalogue"
 STAGES = ("prepare", "grasp", "handle", "transport")
-#: The hold a sequence starts from: the object rests on the table.
-INITIAL_HOLD = "none"
-SAME = "same"
 DEFAULT_SEQUENCE = ("grasp from middle", "move")
 
 
@@ -26,12 +25,8 @@ class CatalogueError(ValueError):
     """A catalogue file is malformed or a name does not resolve."""
 
 
-def did_you_mean(name: str, valid: Iterable[str]) -> str:
-    """Return a hint listing the valid names and the closest matches to `name`."""
-    names = sorted(set(valid))
-    close = difflib.get_close_matches(name, names, n=3, cutoff=0.5)
-    hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
-    return f"{hint} Valid names: {', '.join(names)}."
+__all__ = ["DEFAULT_SEQUENCE", "INITIAL_HOLD", "SAME", "STAGES", "Catalogue", "CatalogueError",
+           "Motion", "Subgoals", "Transition", "did_you_mean", "load_catalogue", "read_json"]
 
 
 @dataclass(frozen=True)
@@ -64,15 +59,17 @@ class Motion:
     hold_in: tuple[str, ...]
     hold_out: str
     subgoals: Subgoals
+    #: The catalogue's limit on repetitions of a repeatable motion.
+    repetition_limit: int = 4
 
     @property
     def max_repetitions(self) -> int:
         """Return how many repetitions the motion allows (1 for unrepeatable ones)."""
-        return 4 if self.repeatable else 1
+        return self.repetition_limit if self.repeatable else 1
 
     def leaves(self, hold: str) -> str:
         """Return the hold state the motion leaves when started from `hold`."""
-        return hold if self.hold_out == SAME else self.hold_out
+        return leaves(self.hold_out, hold)
 
 
 @dataclass(frozen=True)
@@ -160,27 +157,17 @@ class _Reader:
         return tuple(values)
 
 
-def read_json(path: Path, kind: str, error: type[ValueError]) -> dict[str, Any]:
-    """Read a schema-versioned JSON object of the given kind."""
+def read_json(path: Path | str, kind: str, error: type[ValueError]) -> dict[str, Any]:
+    """Read a schema-versioned JSON object of the given kind, raising `error` if it is not."""
     try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise error(f"{path}: file not found") from None
-    except json.JSONDecodeError as exc:
-        raise error(f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}): "
-                    f"{exc.msg}") from None
-    if not isinstance(data, dict):
-        raise error(f"{path}: must hold a JSON object, got {type(data).__name__}")
-    if data.get("kind") != kind:
-        raise error(f"{path}: field 'kind' must be {kind!r}, got {data.get('kind')!r}")
-    if data.get("schema_version") != SCHEMA_VERSION:
-        raise error(f"{path}: field 'schema_version' must be {SCHEMA_VERSION}, "
-                    f"got {data.get('schema_version')!r}")
+        data: dict[str, Any] = read_versioned_json(path, kind, SCHEMA_VERSION)
+    except FileFormatError as exc:
+        raise error(str(exc)) from None
     return data
 
 
 def _motion(path: Path, index: int, raw: Any, holds: Mapping[str, str],
-            stages: tuple[str, ...]) -> Motion:
+            stages: tuple[str, ...], max_repetitions: int) -> Motion:
     """Parse and check one motion entry."""
     r = _Reader(path, f"motions[{index}]", raw)
     name = r.get("name", str)
@@ -204,6 +191,7 @@ def _motion(path: Path, index: int, raw: Any, holds: Mapping[str, str],
         id=r.get("id", str), name=name, stage=stage, repeatable=repeatable,
         default=r.get("default", bool), description=r.get("description", str),
         hold_in=hold_in, hold_out=hold_out, subgoals=subgoals,
+        repetition_limit=max_repetitions,
     )
 
 
@@ -217,9 +205,9 @@ def load_catalogue(path: Path | str | None = None) -> Catalogue:
     if stages != STAGES:
         top.fail("stages", f"must be {list(STAGES)}, got {list(stages)}")
     max_reps = top.get("max_repetitions", int)
-    if max_reps != 4:
-        top.fail("max_repetitions", f"must be 4, got {max_reps}")
-    motions = tuple(_motion(path, i, m, holds, stages)
+    if max_reps < 1:
+        top.fail("max_repetitions", f"must be at least 1, got {max_reps}")
+    motions = tuple(_motion(path, i, m, holds, stages, max_reps)
                     for i, m in enumerate(top.get("motions", list)))
     for field in ("id", "name"):
         seen: set[str] = set()

@@ -8,10 +8,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from planner.catalogue import SCHEMA_VERSION, STAGES
+from planner.catalogue import SCHEMA_VERSION, STAGES, Catalogue, load_catalogue
+from planner.files import FileFormatError, read_json, write_json
 
 KIND = "propcomm.plan"
 TRANSITION = "transition"
+#: measured: regrasps between holds are planned and timed; none: the published planner,
+#: a sequence's duration is the sum of its elements' (sim still regrasps when rendering).
+TRANSITION_MODES = ("measured", "none")
+#: What a plan made without transitions says about its durations.
+NO_TRANSITIONS_NOTE = ("planned without transitions: durations exclude the regrasps sim "
+                       "inserts where an element starts from another hold than the last left")
 PLAN_STAGES = (*STAGES, TRANSITION)
 #: Box on the table in front of the robot and the handover spot, as x y z qx qy qz qw.
 DEFAULT_INITIAL_POSE = (0.65, 0.0, 0.8, 0.0, 0.0, 0.0, 1.0)
@@ -76,23 +83,31 @@ class Plan:
     initial_pose: tuple[float, ...]
     goal_pose: tuple[float, ...]
     elements: tuple[PlanElement, ...]
+    transitions: str = "measured"
 
     def key_elements(self) -> tuple[PlanElement, ...]:
         """Return the elements that are not transitions."""
         return tuple(e for e in self.elements if e.stage != TRANSITION)
 
+    def sequence(self) -> tuple[tuple[str, int], ...]:
+        """Return the key elements and their repetitions, in order (what a viewer sees)."""
+        return tuple((e.element, e.repetitions) for e in self.key_elements())
+
     def to_dict(self) -> dict[str, Any]:
         """Return the JSON form described in docs/formats.md."""
-        return {
+        out = {
             "schema_version": SCHEMA_VERSION, "kind": KIND, "property": self.property,
             "time_ratio": self.time_ratio, "time_limit_s": self.time_limit_s,
             "duration_s": self.duration_s, "utility": self.utility,
             "algorithm": self.algorithm, "utilities_source": self.utilities_source,
-            "timings_status": self.timings_status,
+            "timings_status": self.timings_status, "transitions": self.transitions,
             "object": {"initial_pose": list(self.initial_pose),
                        "goal_pose": list(self.goal_pose)},
             "elements": [e.to_dict() for e in self.elements],
         }
+        if self.transitions == "none":
+            out["note"] = NO_TRANSITIONS_NOTE
+        return out
 
 
 class _Fields:
@@ -133,15 +148,15 @@ class _Fields:
         return tuple(float(v) for v in value)
 
 
-def _element(source: str, index: int, raw: Any) -> PlanElement:
+def _element(source: str, index: int, raw: Any, max_repetitions: int) -> PlanElement:
     """Parse one plan element."""
     f = _Fields(source, f"elements[{index}]", raw)
     stage = f.get("stage", str)
     if stage not in PLAN_STAGES:
         f.fail("stage", f"must be one of {list(PLAN_STAGES)}, got {stage!r}")
     reps = f.get("repetitions", int)
-    if not 1 <= reps <= 4:
-        f.fail("repetitions", f"must be 1..4, got {reps}")
+    if not 1 <= reps <= max_repetitions:
+        f.fail("repetitions", f"must be 1..{max_repetitions}, got {reps}")
     subgoals = []
     for j, s in enumerate(f.get("subgoals", list)):
         g = _Fields(source, f"elements[{index}].subgoals[{j}]", s)
@@ -159,27 +174,32 @@ def _element(source: str, index: int, raw: Any) -> PlanElement:
     )
 
 
-def load_plan(path_or_dict: Path | str | dict[str, Any]) -> Plan:
+def load_plan(path_or_dict: Path | str | dict[str, Any],
+              catalogue: Catalogue | None = None) -> Plan:
     """Load a plan from a JSON file or from its dict form, checking it fully."""
     if isinstance(path_or_dict, dict):
         source, data = "plan", path_or_dict
     else:
         source = str(path_or_dict)
         try:
-            data = json.loads(Path(path_or_dict).read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise PlanFormatError(f"{source}: file not found") from None
-        except json.JSONDecodeError as exc:
-            raise PlanFormatError(f"{source}: not valid JSON (line {exc.lineno}): "
-                                  f"{exc.msg}") from None
+            data = read_json(path_or_dict)
+        except FileFormatError as exc:
+            raise PlanFormatError(str(exc)) from None
     top = _Fields(source, "top level", data)
     if data.get("kind") != KIND:
         top.fail("kind", f"must be {KIND!r}, got {data.get('kind')!r}")
     if data.get("schema_version") != SCHEMA_VERSION:
         top.fail("schema_version", f"must be {SCHEMA_VERSION}, "
                  f"got {data.get('schema_version')!r}")
+    mode = top.get("transitions", str, optional=True) or "measured"
+    if mode not in TRANSITION_MODES:
+        top.fail("transitions", f"must be one of {list(TRANSITION_MODES)}, got {mode!r}")
     obj = _Fields(source, "object", top.get("object", dict))
-    elements = tuple(_element(source, i, e) for i, e in enumerate(top.get("elements", list)))
+    limit = (catalogue or load_catalogue()).max_repetitions
+    elements = tuple(_element(source, i, e, limit)
+                     for i, e in enumerate(top.get("elements", list)))
+    if mode == "none" and any(e.stage == TRANSITION for e in elements):
+        top.fail("elements", "a plan made with transitions 'none' lists no transition")
     plan = Plan(
         property=top.get("property", str), time_ratio=top.get("time_ratio", float),
         time_limit_s=top.get("time_limit_s", float), duration_s=top.get("duration_s", float),
@@ -187,7 +207,7 @@ def load_plan(path_or_dict: Path | str | dict[str, Any]) -> Plan:
         utilities_source=top.get("utilities_source", str),
         timings_status=top.get("timings_status", str),
         initial_pose=obj.pose("initial_pose"), goal_pose=obj.pose("goal_pose"),
-        elements=elements,
+        elements=elements, transitions=mode,
     )
     total = math.fsum(e.duration_s for e in elements)
     if abs(total - plan.duration_s) > _SUM_TOLERANCE:
@@ -199,7 +219,5 @@ def load_plan(path_or_dict: Path | str | dict[str, Any]) -> Plan:
 
 
 def save_plan(plan: Plan, path: Path | str) -> Path:
-    """Write `plan` as JSON and return the path."""
-    path = Path(path)
-    path.write_text(json.dumps(plan.to_dict(), indent=2) + "\n", encoding="utf-8")
-    return path
+    """Write `plan` as JSON atomically and return the path."""
+    return write_json(path, plan.to_dict())

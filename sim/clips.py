@@ -6,13 +6,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from planner.catalogue import (
-    DEFAULT_SEQUENCE,
-    INITIAL_HOLD,
-    Catalogue,
-    CatalogueError,
-    did_you_mean,
-)
+from planner.catalogue import DEFAULT_SEQUENCE, Catalogue, CatalogueError
+from planner.files import did_you_mean
+from planner.holds import INITIAL_HOLD, HoldError, regrasp_costs
+from planner.holds import chain as chain_steps
 from planner.plan import TRANSITION, Plan
 from planner.timings import Timings
 from planner.utilities import UtilityTable
@@ -39,34 +36,16 @@ class ClipJob:
     plan: dict[str, Any] | None = None
 
 
-def _transition_target(catalogue: Catalogue, timings: Timings | None, hold: str,
-                       accepted: Sequence[str]) -> str:
-    """Return the hold to regrasp into: the cheapest accepted one, then by name."""
-    links = {(t.from_hold, t.to_hold) for t in catalogue.transitions}
-    options = [h for h in accepted if (hold, h) in links]
-    if not options:
-        raise CompositionError(f"no regrasp from hold {hold!r} into any of {list(accepted)}")
-    # The generator's rule, so rating clips regrasp the way planned sequences do.
-    cost = (lambda h: timings.transition(hold, h)) if timings else (lambda h: 0.0)
-    return sorted(options, key=lambda h: (cost(h), h))[0]
-
-
 def chain(catalogue: Catalogue, steps: Sequence[tuple[str, int]],
           timings: Timings | None = None) -> tuple[SegmentSpec, ...]:
     """Turn (element, repetitions) steps into segments, inserting regrasps where needed."""
-    hold = INITIAL_HOLD
-    out: list[SegmentSpec] = []
-    for name, reps in steps:
-        m = catalogue.motion(name)
-        if hold not in m.hold_in:
-            target = _transition_target(catalogue, timings, hold, m.hold_in)
-            t = catalogue.transition(hold, target)
-            out.append(SegmentSpec(t.id, 1, hold, target, transition=True))
-            hold = target
-        after = m.leaves(hold)
-        out.append(SegmentSpec(m.id, reps, hold, after))
-        hold = after
-    return _terminate(out)
+    # The planner's rule, so rating clips regrasp the way planned sequences do.
+    try:
+        chained = chain_steps(catalogue, steps, regrasp_costs(catalogue, timings))
+    except HoldError as exc:
+        raise CompositionError(str(exc)) from None
+    return _terminate([SegmentSpec(s.motion, s.repetitions, s.hold_in, s.hold_out,
+                                   transition=s.transition) for s in chained])
 
 
 def _terminate(specs: list[SegmentSpec]) -> tuple[SegmentSpec, ...]:
@@ -135,14 +114,29 @@ def rating_jobs(catalogue: Catalogue, table: UtilityTable, timings: Timings | No
 
 
 def plan_segments(catalogue: Catalogue, plan: Plan) -> tuple[SegmentSpec, ...]:
-    """Return a plan's elements, transitions included, as segments in order."""
+    """Return a plan's elements, transitions included, as segments in order.
+
+    A plan made with transitions "none" lists no regrasp; where an element starts from
+    another hold than the last one left, the regrasp into it is executed all the same.
+    """
+    ids = {t.id for t in catalogue.transitions}
+    hold = INITIAL_HOLD
     out = []
     for i, e in enumerate(plan.elements):
+        if e.hold_in != hold:
+            if plan.transitions != "none":
+                raise CompositionError(f"plan element {i} ({e.element}) starts from hold "
+                                       f"{e.hold_in!r}, but the step before left {hold!r}")
+            try:
+                t = catalogue.transition(hold, e.hold_in)
+            except CatalogueError as exc:
+                raise CompositionError(f"plan element {i}: {exc}") from None
+            out.append(SegmentSpec(t.id, 1, hold, e.hold_in, transition=True))
         if e.stage == TRANSITION:
-            ids = {t.id for t in catalogue.transitions}
             if e.motion not in ids:
                 raise CompositionError(f"plan element {i}: unknown transition {e.motion!r}")
             out.append(SegmentSpec(e.motion, 1, e.hold_in, e.hold_out, transition=True))
+            hold = e.hold_out
             continue
         try:
             m = catalogue.motion(e.motion)
@@ -151,7 +145,11 @@ def plan_segments(catalogue: Catalogue, plan: Plan) -> tuple[SegmentSpec, ...]:
         if e.hold_in not in m.hold_in:
             raise CompositionError(f"plan element {i} ({m.name}) starts from hold "
                                    f"{e.hold_in!r}; it accepts {list(m.hold_in)}")
-        out.append(SegmentSpec(m.id, e.repetitions, e.hold_in, m.leaves(e.hold_in)))
+        if not 1 <= e.repetitions <= m.max_repetitions:
+            raise CompositionError(f"plan element {i} ({m.name}): repetitions must be "
+                                   f"1..{m.max_repetitions}, got {e.repetitions}")
+        hold = m.leaves(e.hold_in)
+        out.append(SegmentSpec(m.id, e.repetitions, e.hold_in, hold))
     if not out:
         raise CompositionError("the plan has no elements")
     return _terminate(out)

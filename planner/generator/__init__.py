@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from planner.catalogue import SAME, Catalogue, Motion, load_catalogue
+from planner.catalogue import Catalogue, Motion, load_catalogue
 from planner.generator import dfs, exact
 from planner.generator.problem import (
     SCALE,
@@ -15,10 +15,12 @@ from planner.generator.problem import (
     compile_problem,
     limit_units,
 )
+from planner.holds import chain, regrasp_costs
 from planner.plan import (
     DEFAULT_GOAL_POSE,
     DEFAULT_INITIAL_POSE,
     TRANSITION,
+    TRANSITION_MODES,
     Plan,
     PlanElement,
     Subgoal,
@@ -28,16 +30,25 @@ from planner.utilities import UtilityTable, load_utilities
 
 ALGORITHMS = ("exact", "dfs")
 
-__all__ = ["ALGORITHMS", "PlanningError", "build_problem", "plan_sequence", "solve"]
+__all__ = ["ALGORITHMS", "TRANSITION_MODES", "PlanningError", "build_problem", "plan_sequence",
+           "solve"]
 
 
 class PlanningError(ValueError):
     """No plan can be made for the request; the message says why."""
 
 
+def _check_mode(transitions: str) -> None:
+    """Raise PlanningError unless `transitions` is a known transition mode."""
+    if transitions not in TRANSITION_MODES:
+        raise PlanningError(f"Unknown transition mode {transitions!r}; choose one of "
+                            f"{list(TRANSITION_MODES)}")
+
+
 def build_problem(property: str, catalogue: Catalogue, timings: Timings,
-                  utilities: UtilityTable) -> Problem:
+                  utilities: UtilityTable, transitions: str = "measured") -> Problem:
     """Return the abstract problem: the property's candidates and the transitions."""
+    _check_mode(transitions)
     timings.check(catalogue)
     rows = utilities.elements(property)
     candidates = []
@@ -47,9 +58,8 @@ def build_problem(property: str, catalogue: Catalogue, timings: Timings,
         candidates.append(Candidate(
             name=m.name, stage=m.stage, hold_in=m.hold_in, hold_out=m.hold_out,
             durations=timings.motions[m.name], utilities=rows[m.name]))
-    transitions = tuple((t.from_hold, t.to_hold, timings.transition(t.from_hold, t.to_hold))
-                        for t in catalogue.transitions)
-    return Problem(tuple(candidates), transitions)
+    links = tuple((a, b, d) for (a, b), d in regrasp_costs(catalogue, timings).items())
+    return Problem(tuple(candidates), links, charge_transitions=transitions == "measured")
 
 
 def solve(problem: Problem, limit_s: float, algorithm: str = "exact") -> Solution | None:
@@ -70,31 +80,26 @@ def _subgoals(motion: Motion, repetitions: int) -> tuple[Subgoal, ...]:
 
 
 def _elements(solution: Solution, catalogue: Catalogue, timings: Timings,
-              utilities: UtilityTable, property: str) -> tuple[PlanElement, ...]:
-    """Expand chosen key elements into plan elements with transitions inserted."""
-    problem_links = {(t.from_hold, t.to_hold): t for t in catalogue.transitions}
-    hold = "none"
+              utilities: UtilityTable, property: str,
+              transitions: str) -> tuple[PlanElement, ...]:
+    """Expand chosen key elements into plan elements, with transitions when measured."""
+    steps = chain(catalogue, solution.steps, regrasp_costs(catalogue, timings),
+                  regrasps=transitions == "measured")
     out: list[PlanElement] = []
-    for name, reps in solution.steps:
-        m = catalogue.motion(name)
-        if hold not in m.hold_in:
-            # Same rule as the search: cheapest accepted target, then its name.
-            options = sorted((timings.transition(hold, t), t) for t in m.hold_in
-                             if (hold, t) in problem_links)
-            target = options[0][1]
-            t = problem_links[(hold, target)]
+    for step in steps:
+        if step.transition:
             out.append(PlanElement(
-                element=t.id, motion=t.id, stage=TRANSITION, repetitions=1,
-                utility=0.0, duration_s=options[0][0], hold_in=hold, hold_out=target,
-                subgoals=(Subgoal(t.id, "object", "enter", None),)))
-            hold = target
-        after = hold if m.hold_out == SAME else m.hold_out
+                element=step.name, motion=step.motion, stage=TRANSITION, repetitions=1,
+                utility=0.0, duration_s=timings.transition(step.hold_in, step.hold_out),
+                hold_in=step.hold_in, hold_out=step.hold_out,
+                subgoals=(Subgoal(step.motion, "object", "enter", None),)))
+            continue
+        m = catalogue.motion(step.name)
         out.append(PlanElement(
-            element=m.name, motion=m.id, stage=m.stage, repetitions=reps,
-            utility=utilities.utility(property, m.name, reps),
-            duration_s=timings.duration(m.name, reps), hold_in=hold, hold_out=after,
-            subgoals=_subgoals(m, reps)))
-        hold = after
+            element=m.name, motion=m.id, stage=m.stage, repetitions=step.repetitions,
+            utility=utilities.utility(property, m.name, step.repetitions),
+            duration_s=timings.duration(m.name, step.repetitions), hold_in=step.hold_in,
+            hold_out=step.hold_out, subgoals=_subgoals(m, step.repetitions)))
     return tuple(out)
 
 
@@ -102,10 +107,16 @@ def plan_sequence(property: str, time_ratio: float, *, algorithm: str = "exact",
                   catalogue: Catalogue | None = None, timings: Timings | None = None,
                   utilities: UtilityTable | None = None,
                   initial_pose: Sequence[float] | None = None,
-                  goal_pose: Sequence[float] | None = None) -> Plan:
-    """Return the highest-utility executable plan for `property` at `time_ratio`."""
+                  goal_pose: Sequence[float] | None = None,
+                  transitions: str = "measured") -> Plan:
+    """Return the highest-utility executable plan for `property` at `time_ratio`.
+
+    `transitions="none"` plans as published: no regrasp is timed or listed, so the
+    duration is the sum of the key elements' times.
+    """
     if algorithm not in ALGORITHMS:
         raise PlanningError(f"Unknown algorithm {algorithm!r}; choose one of {list(ALGORITHMS)}")
+    _check_mode(transitions)
     if not (isinstance(time_ratio, int | float) and math.isfinite(time_ratio)) or time_ratio < 1:
         raise PlanningError(f"Time ratio must be a number >= 1 (1 = the default sequence's "
                             f"duration), got {time_ratio!r}")
@@ -120,7 +131,7 @@ def plan_sequence(property: str, time_ratio: float, *, algorithm: str = "exact",
             raise PlanningError(f"{label} must be 7 finite numbers (x y z qx qy qz qw), "
                                 f"got {list(values)}")
         poses.append(values)
-    problem = build_problem(property, catalogue, timings, utilities)
+    problem = build_problem(property, catalogue, timings, utilities, transitions)
     default_s = timings.default_duration(catalogue.default_sequence)
     limit_s = float(time_ratio) * default_s
     solution = solve(problem, limit_s, algorithm)
@@ -133,10 +144,11 @@ def plan_sequence(property: str, time_ratio: float, *, algorithm: str = "exact",
             f"Nothing fits for {property!r} at ratio {time_ratio}: the limit is "
             f"{limit_s:.3f} s, the shortest executable sequence takes "
             f"{shortest / SCALE:.3f} s")
-    elements = _elements(solution, catalogue, timings, utilities, property)
+    elements = _elements(solution, catalogue, timings, utilities, property, transitions)
     return Plan(
         property=property, time_ratio=float(time_ratio), time_limit_s=limit_s,
         duration_s=math.fsum(e.duration_s for e in elements),
         utility=math.fsum(e.utility for e in elements), algorithm=algorithm,
         utilities_source=utilities.source_label, timings_status=timings.status,
-        initial_pose=poses[0], goal_pose=poses[1], elements=elements)
+        initial_pose=poses[0], goal_pose=poses[1], elements=elements,
+        transitions=transitions)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from planner.catalogue import SAME
 from planner.generator.problem import Compiled, Solution, is_set_stage
 
 _Key = tuple[int, int, int, tuple[str, ...], tuple[int, ...]]
@@ -29,14 +28,12 @@ def solve(cp: Compiled, limit: int) -> Solution | None:
             link = links[i]
             if used & bit or link is None:
                 continue
-            cost, start = link
-            after = start if cp.leave[i] == SAME else cp.leave[i]
             for opt in cp.options[i]:
-                nd = d + cost + opt.duration
+                nd = d + link.cost + opt.duration
                 # Durations are positive, so nothing below an over-long prefix can fit.
                 if nd > limit:
                     continue
-                visit(stage if repeatable_stage else stage + 1, used | bit, after,
+                visit(stage if repeatable_stage else stage + 1, used | bit, link.after,
                       u + opt.utility, nd, (*names, cp.names[i]), (*reps, opt.repetitions))
 
     visit(0, 0, cp.initial_hold, 0, 0, (), ())

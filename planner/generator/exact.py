@@ -22,7 +22,6 @@ from collections import OrderedDict, defaultdict
 from collections.abc import Callable
 from typing import Any
 
-from planner.catalogue import SAME
 from planner.generator.problem import (
     Compiled,
     Option,
@@ -87,9 +86,7 @@ def _completion(cp: Compiled) -> list[dict[str, float]]:
             link = cp.connect[h][i]
             if link is None or fastest[i] == inf:
                 return inf
-            cost, start = link
-            after = start if cp.leave[i] == SAME else cp.leave[i]
-            return cost + fastest[i] + table.get(after, inf)
+            return link.cost + fastest[i] + table.get(link.after, inf)
 
         if is_set_stage(index):
             table = dict(after_stage)
@@ -145,8 +142,7 @@ class _Builder:
         link = cp.connect[hold][i]
         if link is None:
             return None
-        cost, start = link
-        after = start if cp.leave[i] == SAME else cp.leave[i]
+        cost, after = link.cost, link.after
         need = self.need.get(after, float("inf"))
         out: list[Label] = []
         if need == float("inf"):
@@ -182,12 +178,11 @@ class _Builder:
                 link = cp.connect[hold][i]
                 if link is None:
                     continue
-                cost, start = link
-                after = start if cp.leave[i] == SAME else cp.leave[i]
+                after = link.after
                 if self.need.get(after, inf) == inf:
                     continue
                 moves["" if last else after].extend(
-                    (cost + o.duration, -o.utility, cp.names[i], o.repetitions, after)
+                    (link.cost + o.duration, -o.utility, cp.names[i], o.repetitions, after)
                     for o in self.options[i])
             for group, found in moves.items():
                 found.sort()

@@ -3,8 +3,10 @@
 A sequence is: any prepare candidates (each at most once, any order), exactly one grasp
 candidate, any handle candidates (each at most once), exactly one transport candidate.
 Where the hold left by one element is not in the next one's `hold_in`, the cheapest
-transition from that hold to an accepted one is inserted (ties: target hold name); if none
-exists the sequence is not executable.
+transition from that hold to an accepted one is inserted (`planner.holds.regrasp`); if none
+exists the sequence is not executable.  With `charge_transitions` False (the published
+planner, which knows no holds) the same transitions are chosen but cost no time, so a
+sequence's duration is the sum of its elements' times.
 
 Ties between sequences of equal utility are broken, in this order, by: shorter duration,
 fewer key elements, then the tuple of key-element names in execution order compared
@@ -19,7 +21,8 @@ from dataclasses import dataclass
 from functools import lru_cache
 from typing import NamedTuple
 
-from planner.catalogue import INITIAL_HOLD, SAME, STAGES
+from planner.catalogue import STAGES
+from planner.holds import INITIAL_HOLD, SAME, leaves, regrasp
 
 #: Utilities and seconds are compared in these integer units (1e-9).
 SCALE = 1_000_000_000
@@ -46,6 +49,8 @@ class Problem:
     candidates: tuple[Candidate, ...]
     transitions: tuple[tuple[str, str, float], ...]
     initial_hold: str = INITIAL_HOLD
+    #: False: transitions are still chosen by their times but add none to a sequence's.
+    charge_transitions: bool = True
 
 
 @dataclass(frozen=True)
@@ -55,6 +60,14 @@ class Solution:
     steps: tuple[tuple[str, int], ...]
     utility: int
     duration: int
+
+
+class Link(NamedTuple):
+    """How a candidate follows a hold: regrasp cost (units), start hold, hold it leaves."""
+
+    cost: int
+    start: str
+    after: str
 
 
 class Option(NamedTuple):
@@ -72,17 +85,13 @@ class Compiled:
     names: tuple[str, ...]
     stages: tuple[tuple[int, ...], ...]
     options: tuple[tuple[Option, ...], ...]
-    #: connect[hold][candidate] = (transition cost, hold the candidate starts in) or None.
-    connect: dict[str, tuple[tuple[int, str] | None, ...]]
+    #: connect[hold][candidate] = how the candidate follows that hold, or None.
+    connect: dict[str, tuple[Link | None, ...]]
     #: leave[candidate] = hold out, or SAME.
     leave: tuple[str, ...]
     initial_hold: str
     #: accepts[candidate] = the holds it may start from.
     accepts: tuple[frozenset[str], ...] = ()
-
-    def keeps_hold(self, i: int) -> bool:
-        """Return whether candidate `i` always leaves the hold it started in."""
-        return self.leave[i] == SAME or self.accepts[i] == frozenset({self.leave[i]})
 
 
 def units(value: float) -> int:
@@ -115,15 +124,18 @@ def compile_problem(problem: Problem) -> Compiled:
     for a, b, _ in problem.transitions:
         holds.update((a, b))
     cost = {(a, b): units(d) for a, b, d in problem.transitions}
-    connect: dict[str, tuple[tuple[int, str] | None, ...]] = {}
+    connect: dict[str, tuple[Link | None, ...]] = {}
+    seconds = {(a, b): d for a, b, d in problem.transitions}
     for h in holds:
-        row: list[tuple[int, str] | None] = []
+        row: list[Link | None] = []
         for c in cands:
-            if h in c.hold_in:
-                row.append((0, h))
+            link = regrasp(h, c.hold_in, seconds)
+            if link is None:
+                row.append(None)
                 continue
-            reachable = sorted((cost[(h, t)], t) for t in c.hold_in if (h, t) in cost)
-            row.append(reachable[0] if reachable else None)
+            start = link[1]
+            charged = cost[(h, start)] if start != h and problem.charge_transitions else 0
+            row.append(Link(charged, start, leaves(c.hold_out, start)))
         connect[h] = tuple(row)
     return Compiled(names=tuple(c.name for c in cands), stages=stages,
                     options=tuple(options), connect=connect,
@@ -146,10 +158,9 @@ def evaluate(problem: Problem, steps: Sequence[tuple[str, int]]) -> tuple[int, i
         link = cp.connect.get(hold, ())[i] if hold in cp.connect else None
         if link is None:
             return None
-        cost, hold = link
         opt = next((o for o in cp.options[i] if o.repetitions == reps), None)
         if opt is None:
             return None
-        u, d = u + opt.utility, d + cost + opt.duration
-        hold = hold if cp.leave[i] == SAME else cp.leave[i]
+        u, d = u + opt.utility, d + link.cost + opt.duration
+        hold = link.after
     return u, d

@@ -94,7 +94,8 @@ def test_hold_out_same_keeps_the_hold() -> None:
      r"motions\[4\], field 'name': duplicate 'fan'"),
     (lambda d: d["transitions"][1].__setitem__("to", "none"),
      r"transitions\[1\], field 'to': must be a held state"),
-    (lambda d: d.__setitem__("schema_version", 2), r"field 'schema_version' must be 1"),
+    (lambda d: d.__setitem__("schema_version", 2),
+     r"schema_version 2 is not supported \(this propcomm reads 1\)"),
 ])
 def test_malformed_catalogue_names_file_row_and_field(tmp_path: Path, edit, expected) -> None:
     path = edited(tmp_path, "catalogue", edit)
@@ -106,7 +107,7 @@ def test_malformed_catalogue_names_file_row_and_field(tmp_path: Path, edit, expe
 def test_unreadable_catalogue(tmp_path: Path) -> None:
     bad = tmp_path / "c.json"
     bad.write_text("{not json", encoding="utf-8")
-    with pytest.raises(CatalogueError, match=r"c\.json: not valid JSON \(line 1"):
+    with pytest.raises(CatalogueError, match=r"c\.json: not readable JSON"):
         load_catalogue(bad)
-    with pytest.raises(CatalogueError, match="file not found"):
+    with pytest.raises(CatalogueError, match="missing.json: no such file"):
         load_catalogue(tmp_path / "missing.json")

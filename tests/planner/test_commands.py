@@ -72,7 +72,7 @@ def test_plan_errors_are_clear() -> None:
     code, out = run("plan", "--all", "--ratios", "1,x")
     assert code != 0 and "--ratios" in out
     code, out = run("plan", "--property", "hot", "--ratio", "2", "--utilities", "nope.json")
-    assert code != 0 and "nope.json: file not found" in out
+    assert code != 0 and "nope.json: no such file" in out
 
 
 def test_catalog_json() -> None:

@@ -73,7 +73,8 @@ def test_lookup_errors_name_valid_choices() -> None:
      r"utilities\[1\], field 'utility'"),
     (lambda d: d["utilities"].append(dict(d["utilities"][0])), r"utilities\[117\]: duplicate"),
     (lambda d: d["provenance"].__setitem__("date", "13/12/2026"), r"provenance.date"),
-    (lambda d: d.__setitem__("kind", "propcomm.plan"), r"field 'kind' must be"),
+    (lambda d: d.__setitem__("kind", "propcomm.plan"),
+     r"kind must be 'propcomm.utilities', got 'propcomm.plan'"),
 ])
 def test_malformed_table(tmp_path: Path, edit, expected) -> None:
     path = edited(tmp_path, "utilities", edit)

@@ -88,7 +88,7 @@ def test_rating_selection_and_unknown_names() -> None:
     assert {(j.property, j.element) for j in jobs} <= {
         (p, e) for p in ("hot", "light") for e in ("touch and withdraw", "raise and lower")}
     assert {j.repetitions for j in jobs} == {1, 2}
-    with pytest.raises(CompositionError, match="Valid names: .*raise and lower"):
+    with pytest.raises(CompositionError, match="Valid: .*raise and lower"):
         rating_jobs(CAT, table, TIMINGS, elements=["raise and lowr"])
     with pytest.raises(ValueError, match="Unknown property 'warm'"):
         rating_jobs(CAT, table, TIMINGS, properties=["warm"])
@@ -259,7 +259,7 @@ def _cli(args: list[str]) -> tuple[int, str]:
 
 @pytest.mark.parametrize(("args", "words"), [
     (["rating-set", "--out", "{tmp}/r", "--elements", "fan,raise and lowr"],
-     ["unknown key element 'raise and lowr'", "Valid names:", "raise and lower"]),
+     ["unknown key element 'raise and lowr'", "Valid:", "raise and lower"]),
     (["rating-set", "--out", "{tmp}/r", "--properties", "warm"], ["Unknown property 'warm'"]),
     (["rating-set", "--out", "{tmp}/r", "--repetitions", "1,x"], ["--repetitions"]),
     (["rating-set", "--out", "{tmp}/r", "--width", "97"], ["even width"]),
