@@ -16,10 +16,12 @@ MAX_STUDIES = 64
 class StudyDesign:
     """A study's immutable clips by id and its trial list per design row, built lazily."""
 
-    def __init__(self, kind: str, clips: list[dict[str, Any]], familiar: list[dict[str, Any]]):
+    def __init__(self, kind: str, clips: list[dict[str, Any]], familiar: list[dict[str, Any]],
+                 catch_trials: int = 0):
         """Index the clips of one study."""
         self.kind = kind
         self.clips = clips
+        self.catch_trials = catch_trials
         self.by_id = {clip["id"]: clip for clip in [*familiar, *clips]}
         # Trial clips win over a familiarisation clip of the same id, as in a linear search
         # over trial clips first.
@@ -30,7 +32,9 @@ class StudyDesign:
         """Return the ordered trials of one design row."""
         trials = self._rows.get(row)
         if trials is None:
-            trials = self._rows[row] = tuple(trial_list(self.kind, self.clips, row))
+            trials = self._rows[row] = tuple(
+                trial_list(self.kind, self.clips, row, self.catch_trials)
+            )
         return trials
 
     def clip(self, clip_id: str) -> dict[str, Any] | None:
@@ -50,7 +54,10 @@ def design_of(study: Study) -> StudyDesign:
     design = _cache.get(key)
     if design is None:
         # Reading the (possibly deferred) clip columns may query the study's session.
-        design = StudyDesign(study.kind, list(study.clips), list(study.familiarisation))
+        # A study stored before catch trials existed has none.
+        catch_trials = getattr(study, "catch_trials", None) or 0
+        design = StudyDesign(study.kind, list(study.clips), list(study.familiarisation),
+                             catch_trials)
         with _lock:
             if len(_cache) >= MAX_STUDIES:
                 _cache.clear()
