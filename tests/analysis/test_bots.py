@@ -1,4 +1,4 @@
-"""Simulated participants over the real HTTP API of a served study platform."""
+"""Simulated participants and the session walker, over the real HTTP API of a served study."""
 
 from __future__ import annotations
 
@@ -14,8 +14,10 @@ import pytest
 from click.testing import CliRunner
 from werkzeug.serving import make_server
 
+from analysis.bots import Bot, Call, Reply, Walker, catch_answer, httpx_transport, run
+from analysis.bots_cli import bots_command
 from analysis.inputs import load_vocabulary, study_frames
-from analysis.simulate import RecognitionModel, plan_evidence
+from analysis.simulate import RatingModel, RecognitionModel, plan_evidence
 from planner.cli import main
 from planner.utilities import load_utilities
 from study import create_app
@@ -34,7 +36,7 @@ PLANS = {
 
 def _clip(clip_id: str, kind: str, **fields: Any) -> dict[str, Any]:
     record = {"id": clip_id, "kind": kind, "property": None, "element": None,
-              "repetitions": None, "time_ratio": None, "plan": None, "duration_s": 1.0,
+              "repetitions": None, "time_ratio": None, "plan": None, "duration_s": 0.4,
               "width": 16, "height": 16, "fps": 5, "sha256": "0" * 64,
               "path": f"{clip_id}.mp4", "poster": None}
     return record | fields
@@ -95,10 +97,10 @@ def _create(db: str, kind: str, slug: str, manifest: Path, *extra: str) -> None:
     assert result.exit_code == 0, result.output
 
 
-def _bots(base: str, db: str, slug: str, table: Path, n: int, seed: int) -> str:
-    result = CliRunner().invoke(main, ["bots", "--study", slug, "--n", str(n), "--url", base,
-                                       "--utilities", str(table), "--seed", str(seed),
-                                       "--database-url", db])
+def _bots(base: str, db: str, slug: str, table: Path, n: int, seed: int, *extra: str) -> str:
+    result = CliRunner().invoke(bots_command, ["--study", slug, "--n", str(n), "--url", base,
+                                               "--utilities", str(table), "--seed", str(seed),
+                                               "--database-url", db, *extra])
     assert result.exit_code == 0, result.output
     return result.output
 
@@ -188,3 +190,216 @@ def test_a_manifest_whose_clip_changed_is_refused_by_name(tmp_path: Path) -> Non
     (tmp_path / "clips" / "rating-light-rotate-r1.mp4").write_bytes(b"changed")
     with pytest.raises(BotError, match=r"rating-light-rotate-r1.*'sha256'"):
         load_clips(manifest)
+
+
+# --- the session walker -------------------------------------------------------------------
+
+def _rating_study(tmp_path: Path, db: str, slug: str) -> Path:
+    clips = [_clip(f"rating-{p}-{e}-r{r}", "rating", property=p, element=e, repetitions=r)
+             for p, e, r in TRUE]
+    manifest = _manifest(tmp_path / slug, "rating", clips)
+    _create(db, "rating", slug, manifest)
+    return manifest
+
+
+def _responses(db: str) -> list[tuple[str, int, int]]:
+    from sqlalchemy import create_engine, text
+
+    engine = create_engine(db)
+    try:
+        with engine.connect() as conn:
+            return [tuple(r) for r in conn.execute(text(
+                "SELECT p.token, r.trial_index, r.rating FROM responses r JOIN participants p "
+                "ON p.id = r.participant_id ORDER BY p.token, r.trial_index")).all()]
+    finally:
+        engine.dispose()
+
+
+def test_steps_that_must_fail_are_refused_and_store_nothing(
+    tmp_path: Path, served: tuple[str, str], true_table: Path
+) -> None:
+    base, db = served
+    manifest = _rating_study(tmp_path, db, "mf")
+    import httpx
+
+    from analysis.bots import load_clips
+
+    bot = Bot("mf", 0, 0, load_clips(manifest), load_utilities(true_table), RatingModel(),
+              RecognitionModel())
+    walker = Walker("mf", bot, must_fail=("replay", "wrong-token", "early"))
+    with httpx.Client(base_url=base, timeout=30) as client:
+        run(walker, httpx_transport(client))
+    assert walker.refusals == [] and walker.finished and walker.completion_code
+    assert {"replay", "wrong-token"} <= set(walker.checks)
+    # Exactly the acknowledged answers are stored: no refused step wrote a row.
+    stored = _responses(db)
+    assert [(i, r) for _, i, r in stored] == [(i, walker.acked[i]["rating"])
+                                              for i in range(walker.trial_count)]
+    trial = walker.timings.get("must-fail early")
+    if trial is None:
+        pytest.skip("this server has no viewing rule (answerable_in_ms): early not sent")
+    assert walker.checks["early"].startswith("refused with 422")
+
+
+def test_bots_join_flagged_and_refused_steps_show_in_the_summary(
+    tmp_path: Path, served: tuple[str, str], true_table: Path
+) -> None:
+    base, db = served
+    _rating_study(tmp_path, db, "flag")
+    output = _bots(base, db, "flag", true_table, 3, 0, "--must-fail", "replay,wrong-token")
+    assert "3 simulated participants gave 12 answers" in output
+    assert "refused as they must be: replay, wrong-token" in output
+    people = study_frames(db, "flag")["participants"]
+    if "simulated" not in people.columns:
+        assert "could not flag 3 of them" in output
+        pytest.skip("this study package has no simulated flag yet (CONTRACTS C1)")
+    assert people["simulated"].astype(bool).all()
+
+
+def test_an_unknown_must_fail_step_is_refused_by_name() -> None:
+    result = CliRunner().invoke(bots_command, ["--study", "x", "--must-fail", "replay,late"])
+    assert result.exit_code == 2 and "unknown 'late'" in result.output
+    with pytest.raises(ValueError, match="late"):
+        Walker("x", None, must_fail=("late",))  # type: ignore[arg-type]
+
+
+class FakeStudy:
+    """A scripted API v1 of one rating study; `lenient` accepts what it must refuse."""
+
+    def __init__(self, trials: int = 3, answerable_ms: int = 300, lenient: bool = False,
+                 catch: dict[int, dict[str, Any]] | None = None) -> None:
+        self.trials, self.answerable_ms, self.lenient = trials, answerable_ms, lenient
+        self.catch = catch or {}
+        self.stored: dict[int, dict[str, Any]] = {}
+        self.state = "consent"
+        self.clock = 0.0
+        self.served_at: float | None = None
+
+    def sleep(self, seconds: float) -> None:
+        self.clock += seconds
+
+    def __call__(self, call: Call) -> Reply:
+        parts = call.path.split("/")
+        if call.path.endswith("/participants") and call.method == "POST":
+            return Reply(201, {"token": "tok", "row": 0, "trial_count": self.trials})
+        if "tok" not in parts:
+            return Reply(404, {"error": "unknown participant token"})
+        state = {"state": self.state, "next_index": len(self.stored), "trial_count":
+                 self.trials, "completion_code": "C" if self.state == "done" else None}
+        if parts[-1] == "tok":
+            return Reply(200, state)
+        if parts[-1] in ("consent", "demographics"):
+            self.state = {"consent": "demographics", "demographics": "trials"}[parts[-1]]
+            return Reply(200, {**state, "state": self.state})
+        if parts[-1] == "next":
+            index = len(self.stored)
+            if index == self.trials:
+                return Reply(200, {"done": True})
+            self.served_at = self.clock
+            return Reply(200, {"index": index, "kind": "rating", "clip_id": f"s{index}",
+                               "property": "light", "answerable_in_ms": self.answerable_ms,
+                               **self.catch.get(index, {})})
+        if parts[-1] == "post":
+            self.state = "done"
+            return Reply(200, {"completion_code": "C"})
+        index = int(parts[-1])
+        if index in self.stored:
+            same = self.stored[index] == call.body
+            return Reply(200 if same or self.lenient else 409, {"error": "x"})
+        early = self.clock < (self.served_at or 0) + self.answerable_ms / 1000 - 0.01
+        if early and not self.lenient:
+            return Reply(422, {"error": "too early", "field": "timing",
+                               "retry_after_ms": self.answerable_ms})
+        self.stored[index] = call.body
+        if len(self.stored) == self.trials:
+            self.state = "post"
+        return Reply(201, {"index": index, **state})
+
+
+class Rater:
+    """Answers for the fake study: always rating 1."""
+
+    def demographics(self) -> dict[str, Any]:
+        return {"age": 30, "gender": "female"}
+
+    def answer(self, trial: Any) -> dict[str, Any]:
+        return {"rating": 1}
+
+    def post(self) -> dict[str, Any]:
+        return {"comments": ""}
+
+
+def test_the_walker_watches_each_clip_to_its_end_before_answering() -> None:
+    study = FakeStudy(trials=3, answerable_ms=300)
+    waits: list[float] = []
+
+    def sleep(seconds: float) -> None:
+        waits.append(seconds)
+        study.sleep(seconds)
+
+    walker = run(Walker("fake", Rater()), study, sleep=sleep)
+    assert walker.refusals == [] and walker.finished
+    assert len(study.stored) == 3 and len(waits) == 3
+    assert all(w >= 0.29 for w in waits)
+    assert walker.timings["answer"] and "early" not in walker.checks
+
+
+def test_a_server_that_accepts_a_must_fail_step_fails_the_walk() -> None:
+    for step in ("replay", "early"):
+        study = FakeStudy(lenient=True)
+        walker = run(Walker("fake", Rater(), must_fail=(step,)), study, sleep=study.sleep)
+        assert not walker.finished
+        assert walker.refusals and "must fail with" in walker.refusals[0].detail, step
+    strict = FakeStudy()
+    walker = run(Walker("fake", Rater(), must_fail=("replay", "early", "wrong-token")), strict,
+                 sleep=strict.sleep)
+    assert walker.refusals == [] and walker.finished
+    assert set(walker.checks) == {"replay", "early", "wrong-token"}
+
+
+def test_a_lost_reply_leaves_the_answer_in_flight_not_refused() -> None:
+    study = FakeStudy()
+
+    def dropping(call: Call) -> Reply:
+        if call.step == "answer" and call.path.endswith("/1"):
+            study(call)  # stored, but the reply never arrives
+            return Reply(0, error="ConnectError: reset")
+        return study(call)
+
+    walker = run(Walker("fake", Rater()), dropping, sleep=study.sleep)
+    assert walker.refusals == [] and walker.interrupted and not walker.finished
+    assert set(walker.acked) == {0} and set(walker.in_flight) == {1}
+    # Walking again resumes where the server says, and finishes.
+    run(walker, study, sleep=study.sleep)
+    assert walker.finished and set(walker.acked) == {0, 2}
+
+
+def test_catch_trials_are_answered_as_instructed() -> None:
+    assert catch_answer({"kind": "rating"}) is None
+    assert catch_answer({"catch_instruction": "Answer +2 for this clip."}) == {"rating": 2}
+    assert catch_answer({"catch_instruction": "Please answer \u22123 here"}) == {"rating": -3}
+    assert catch_answer({"catch_expected": "-1"}) == {"rating": -1}
+    choices = ["hot", "cold", "heavy", "light"]
+    assert catch_answer({"choices": choices, "catch_instruction": "Choose heavy."}) == {
+        "chosen": "heavy"}
+    assert catch_answer({"choices": choices, "catch_expected": "cold"}) == {"chosen": "cold"}
+    with pytest.raises(Exception, match="which choice"):
+        catch_answer({"choices": choices, "catch_instruction": "Choose whatever you like"})
+    # In a walk, the instruction overrides the response model.
+    study = FakeStudy(catch={1: {"catch_instruction": "answer -2 for this clip"}})
+    run(Walker("fake", Rater()), study, sleep=study.sleep)
+    assert [study.stored[i]["rating"] for i in range(3)] == [1, -2, 1]
+
+
+def test_bots_map_opaque_stimulus_names_to_manifest_clips(true_table: Path) -> None:
+    clips = {"rating-light-rotate-r1": _clip("rating-light-rotate-r1", "rating",
+                                             property="light", element="rotate",
+                                             repetitions=1)}
+    table = load_utilities(true_table)
+    bot = Bot("s", 0, 0, clips, table, RatingModel(noise_sd=0, offset_sd=0),
+              RecognitionModel(), stimuli={"s0123": "rating-light-rotate-r1"})
+    answer = bot.answer({"kind": "rating", "clip_id": "s0123", "property": "light"})
+    assert answer["rating"] == round(TRUE[("light", "rotate", 1)])
+    blind = Bot("s", 0, 0, clips, table, RatingModel(), RecognitionModel())
+    with pytest.raises(Exception, match="no stimulus map"):
+        blind.answer({"kind": "rating", "clip_id": "s0123", "property": "light"})
