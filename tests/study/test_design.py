@@ -9,8 +9,24 @@ from pathlib import Path
 
 import pytest
 
-from study.design import PROPERTIES, design_rows, trial_list, williams
+from planner.method import RATING_SCALE
+from study.design import (
+    DESIGNS,
+    KINDS,
+    PROPERTIES,
+    Trial,
+    design_rows,
+    mirrored_williams,
+    rating_rows,
+    recognition_choices,
+    trial_list,
+    williams,
+)
+from study.design_cli import arrival_rows, balance, catalogue_clips
 from study.manifest import Manifest, clip_record, load_manifest
+
+#: The issue's bound on every clip's mean position within its block over 20 arrivals.
+LOW, HIGH = 0.35, 0.65
 
 
 @pytest.mark.parametrize("n", range(1, 12))
@@ -33,8 +49,108 @@ def test_williams_rejects_empty() -> None:
         williams(0)
 
 
+@pytest.mark.parametrize("n", range(1, 12))
+def test_mirrored_williams_balances_every_pair_of_rows(n: int) -> None:
+    square = mirrored_williams(n)
+    assert len(square) == 2 * n
+    for row in square:
+        assert sorted(row) == list(range(n))
+    for column in zip(*square, strict=True):
+        assert Counter(column) == {i: 2 for i in range(n)}  # each item twice per position
+    # Rows 2k and 2k+1 mirror each other, so every even prefix averages to the middle.
+    for k in range(n):
+        assert square[2 * k + 1] == square[2 * k][::-1]
+    carry = Counter(pair for row in square for pair in pairwise(row))
+    if n > 1:
+        assert carry == {(a, b): 2 for a in range(n) for b in range(n) if a != b}
+
+
 def _clips(manifest: Path, kind: str) -> list[dict]:
     return [clip_record(c) for c in load_manifest(manifest).clips if c.kind == kind]
+
+
+@pytest.fixture(scope="module")
+def catalogue_rating() -> list[dict]:
+    """Return the clips `render rating-set` would produce from the catalogue and utilities."""
+    return catalogue_clips("rating")
+
+
+def _old_rating_walk(clips: list[dict], row: int) -> list[Trial]:
+    """Return a row of the design before the change: rows 0-7 of each block square only."""
+    props = [p for p in PROPERTIES if any(c["property"] == p for c in clips)]
+    square = williams(len(props))
+    ordered: list[dict] = []
+    for p_index in square[row % len(square)]:
+        block = sorted((c for c in clips if c["property"] == props[p_index]),
+                       key=lambda c: (c["element"], c["repetitions"], c["id"]))
+        block_square = williams(len(block))
+        ordered += [block[i] for i in block_square[row % len(block_square)]]
+    return [Trial(i, c["id"], c["kind"], c["property"], c["element"], c["repetitions"], None)
+            for i, c in enumerate(ordered)]
+
+
+def _first_twenty(clips: list[dict]) -> list[list[Trial]]:
+    return [trial_list("rating", clips, row)
+            for row in arrival_rows(design_rows("rating", clips), 20)]
+
+
+def test_first_twenty_arrivals_see_every_clip_mid_block(catalogue_rating: list[dict]) -> None:
+    assert len(catalogue_rating) > 100 and len({c["property"] for c in catalogue_rating}) == 8
+    orders = _first_twenty(catalogue_rating)
+    assert len({row for row in arrival_rows(design_rows("rating", catalogue_rating), 20)}) == 20
+    result = balance("rating", orders)
+    assert set(result.clips) == {c["id"] for c in catalogue_rating}
+    low, high = result.clip_range
+    assert low >= LOW and high <= HIGH, result.worst_clip
+
+
+def test_old_walk_fails_the_same_bound(catalogue_rating: list[dict]) -> None:
+    # Only 8 rows, so each block walked rows 0-7 of its square: the same measure must fail.
+    old_rows = 8
+    orders = [_old_rating_walk(catalogue_rating, row) for row in arrival_rows(old_rows, 20)]
+    low, high = balance("rating", orders).clip_range
+    assert low < LOW or high > HIGH
+
+
+def test_block_order_stays_the_property_williams_square(catalogue_rating: list[dict]) -> None:
+    rows = design_rows("rating", catalogue_rating)
+    square = williams(8)
+    assert rows % len(square) == 0
+    assert rows >= 2 * max(Counter(c["property"] for c in catalogue_rating).values())
+    for row in range(rows):
+        trials = trial_list("rating", catalogue_rating, row)
+        assert sorted(t.clip_id for t in trials) == sorted(c["id"] for c in catalogue_rating)
+        blocks = [p for p, _ in groupby(t.property for t in trials)]
+        assert blocks == [PROPERTIES[i] for i in square[row % len(square)]]
+
+
+def test_repetition_orders_differ_between_participants(catalogue_rating: list[dict]) -> None:
+    seen: dict[tuple[str, str], set[tuple[int, ...]]] = {}
+    for trials in _first_twenty(catalogue_rating):
+        runs: dict[tuple[str, str], list[int]] = {}
+        for t in trials:
+            runs.setdefault((t.property, str(t.element)), []).append(int(t.repetitions or 0))
+        for key, reps in runs.items():
+            seen.setdefault(key, set()).add(tuple(reps))
+    repeated = {key: orders for key, orders in seen.items() if len(next(iter(orders))) > 1}
+    assert repeated  # the catalogue has repeatable elements
+    for key, orders in repeated.items():
+        assert len(orders) > 1, f"{key} is shown in one repetition order to everybody"
+    # Nor do most participants see an element's repetitions in a monotone run (1->4, 4->1).
+    monotone = sum(
+        1 for orders in repeated.values() for o in orders
+        if list(o) in (sorted(o), sorted(o, reverse=True))
+    )
+    assert monotone < sum(len(o) for o in repeated.values()) / 2
+
+
+def test_rating_list_is_a_pure_function_of_clips_and_row(catalogue_rating: list[dict]) -> None:
+    rows = rating_rows(catalogue_rating)
+    shuffled = list(reversed(catalogue_rating))
+    for row in (0, 5, rows - 1):
+        trials = trial_list("rating", catalogue_rating, row)
+        assert trial_list("rating", shuffled, row) == trials  # input order does not matter
+        assert trial_list("rating", catalogue_rating, row + rows) == trials
 
 
 def test_rating_rows_are_property_blocks_from_squares(rating_manifest: Path) -> None:
@@ -62,8 +178,8 @@ def test_recognition_rows_balance_ratios_and_properties(recognition_manifest: Pa
     clips = _clips(recognition_manifest, "recognition")
     rows = design_rows("recognition", clips)
     assert rows == 40  # lcm(2*5 ratio rows, 8 property rows)
-    first_ratio = Counter()
-    first_property = Counter()
+    first_ratio: Counter[float | None] = Counter()
+    first_property: Counter[str] = Counter()
     for row in range(rows):
         trials = trial_list("recognition", clips, row)
         assert sorted(t.clip_id for t in trials) == sorted(c["id"] for c in clips)
@@ -82,9 +198,103 @@ def test_trial_list_is_deterministic(recognition_manifest: Path) -> None:
     assert trial_list("recognition", clips, 47) == trial_list("recognition", clips, 7)
 
 
+def _old_recognition_walk(clips: list[dict], row: int) -> list[str]:
+    """Return a recognition row as the design before the change built it."""
+    ratios = sorted({float(c["time_ratio"]) for c in clips})
+    props = [p for p in PROPERTIES if any(c["property"] == p for c in clips)]
+    cell = {(float(c["time_ratio"]), c["property"]): c["id"] for c in clips}
+    ratio_square, prop_square = williams(len(ratios)), williams(len(props))
+    out = []
+    for position, r in enumerate(ratio_square[row % len(ratio_square)]):
+        out += [cell[(ratios[r], props[p])]
+                for p in prop_square[(row + position) % len(prop_square)]]
+    return out
+
+
+def test_recognition_design_is_unchanged(recognition_manifest: Path) -> None:
+    clips = _clips(recognition_manifest, "recognition")
+    for row in range(design_rows("recognition", clips)):
+        trials = trial_list("recognition", clips, row)
+        assert [t.clip_id for t in trials] == _old_recognition_walk(clips, row)
+
+
+def test_recognition_needs_the_whole_grid(recognition_manifest: Path) -> None:
+    clips = [c for c in _clips(recognition_manifest, "recognition")
+             if not (c["property"] == "cold" and c["time_ratio"] == 2.0)]
+    with pytest.raises(ValueError, match="missing: cold at ratio 2$"):
+        trial_list("recognition", clips, 0)
+
+
 def test_unknown_kind_is_named(rating_manifest: Path) -> None:
     with pytest.raises(ValueError, match="unknown study kind 'ratings'"):
         design_rows("ratings", _clips(rating_manifest, "rating"))
+    with pytest.raises(ValueError, match="valid kinds: rating, recognition"):
+        trial_list("ratings", _clips(rating_manifest, "rating"), 0)
+
+
+def test_kinds_are_a_table_not_branches() -> None:
+    assert set(DESIGNS) == set(KINDS) == {"rating", "recognition"}
+    source = Path(__file__).parents[2].joinpath("study", "design.py").read_text()
+    assert "kind ==" not in source and "kind !=" not in source
+    assert recognition_choices() == list(PROPERTIES)
+    assert recognition_choices([{"property": "hot"}]) == list(PROPERTIES)  # old callers
+
+
+def _ordinary(trials: list[Trial]) -> list[Trial]:
+    return [t for t in trials if t.catch_expected is None]
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_catch_trials_are_spread_and_vary_by_row(
+    kind: str, catalogue_rating: list[dict], recognition_manifest: Path
+) -> None:
+    clips = catalogue_rating if kind == "rating" else _clips(recognition_manifest, kind)
+    block = DESIGNS[kind].block
+    k = 3
+    positions, answers = set(), set()
+    for row in range(design_rows(kind, clips)):
+        plain = trial_list(kind, clips, row)
+        trials = trial_list(kind, clips, row, catch_trials=k)
+        assert len(trials) == len(plain) + k
+        assert [t.index for t in trials] == list(range(len(trials)))
+        # Without its catch trials the list is the ordinary one, in the same order.
+        assert [t.clip_id for t in _ordinary(trials)] == [t.clip_id for t in plain]
+        # Blocks stay contiguous: a catch trial shows a clip of the block it sits in.
+        assert len([v for v, _ in groupby(getattr(t, block) for t in trials)]) == len(
+            [v for v, _ in groupby(getattr(t, block) for t in plain)])
+        catch = [t for t in trials if t.catch_expected is not None]
+        assert len(catch) == k
+        where = tuple(t.index for t in catch)
+        assert 0 not in where and len(trials) - 1 not in where
+        # Spread: the j-th catch trial falls in the j-th of k equal stretches of the
+        # gaps between ordinary trials (counted by the ordinary trials before it).
+        gaps = len(plain) - 1
+        before = [i - j for j, i in enumerate(where)]
+        assert all(j * gaps // k < b <= (j + 1) * gaps // k for j, b in enumerate(before))
+        for t in catch:
+            assert t.clip_id in {c["id"] for c in clips}
+            assert t.catch_instruction and t.catch_instruction.strip()
+            neighbours = {trials[t.index - 1].clip_id, trials[t.index + 1].clip_id}
+            assert t.clip_id not in neighbours
+            if kind == "rating":
+                assert int(t.catch_expected or "") in set(RATING_SCALE) - {0}
+                assert f"{int(t.catch_expected or ''):+d}" in t.catch_instruction
+            else:
+                assert t.catch_expected in PROPERTIES and t.catch_expected != t.property
+                assert f'"{t.catch_expected}"' in t.catch_instruction
+        assert all(t.catch_instruction is None for t in _ordinary(trials))
+        assert trial_list(kind, clips, row, catch_trials=k) == trials
+        positions.add(where)
+        answers.add(tuple(t.catch_expected for t in catch))
+    assert len(positions) > 1 and len(answers) > 1
+
+
+@pytest.mark.parametrize("bad", [-1, 6, 1.5, True, "2"])
+def test_catch_trial_count_is_checked(rating_manifest: Path, bad: object) -> None:
+    clips = _clips(rating_manifest, "rating")  # 6 clips: 5 gaps between them
+    with pytest.raises(ValueError, match="catch_trials must be"):
+        trial_list("rating", clips, 0, catch_trials=bad)  # type: ignore[arg-type]
+    assert len(trial_list("rating", clips, 0, catch_trials=5)) == 11
 
 
 def load_manifest_path(folder: Path, data: dict) -> Manifest:
