@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.resources
 import os
 import threading
 from pathlib import Path
@@ -14,11 +15,29 @@ from sqlalchemy.orm import Session, sessionmaker
 import study
 from planner.instance import instance_dir
 
-MIGRATIONS_DIR = Path(study.__file__).resolve().parents[1] / "migrations"
-
 WRITE_OPTION = "propcomm_write"
 _engines: dict[str, Engine] = {}
 _lock = threading.Lock()
+
+
+def migrations_dir() -> Path:
+    """Return the folder of the Alembic migrations, in a checkout or an installed wheel."""
+    # The wheel installs the top-level `migrations` package next to `study`, and a checkout
+    # has the folder next to it too; the sibling is looked at first so that an unrelated
+    # package named `migrations` elsewhere on sys.path is never picked up instead.
+    sibling = Path(study.__file__).resolve().parents[1] / "migrations"
+    if (sibling / "env.py").is_file():
+        return sibling
+    try:
+        found = Path(str(importlib.resources.files("migrations")))
+    except (ModuleNotFoundError, TypeError):
+        found = None
+    if found is not None and (found / "env.py").is_file() and (found / "versions").is_dir():
+        return found
+    raise RuntimeError(
+        f"the Alembic migrations are missing: no env.py in {sibling} and no installed "
+        "`migrations` package; reinstall propcomm (pip install .) to restore them"
+    )
 
 
 def default_database_url() -> str:
@@ -86,11 +105,11 @@ def session_factory(url: str, write: bool = True) -> sessionmaker[Session]:
 
 
 def alembic_config(url: str) -> Any:
-    """Return an Alembic config over the repository's migrations folder."""
+    """Return an Alembic config over the migrations shipped with propcomm."""
     from alembic.config import Config
 
     config = Config()
-    config.set_main_option("script_location", str(MIGRATIONS_DIR))
+    config.set_main_option("script_location", str(migrations_dir()))
     # ConfigParser interpolation would choke on '%' in passwords.
     config.set_main_option("sqlalchemy.url", url.replace("%", "%%"))
     return config
