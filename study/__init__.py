@@ -74,8 +74,9 @@ def _security_headers(app: Flask, response: Response) -> Response:
 
 
 def _api_errors(app: Flask) -> None:
-    """Answer errors on /api/ paths with JSON bodies."""
+    """Answer errors on /api/ paths with JSON bodies, and elsewhere with pages for people."""
     from study.errors import ApiError
+    from study.landing import error_page
 
     @app.errorhandler(ApiError)
     def _api_error(exc: ApiError) -> ResponseReturnValue:
@@ -87,13 +88,13 @@ def _api_errors(app: Flask) -> None:
             messages = {413: "body too large", 429: "too many requests; try again shortly"}
             error = messages.get(exc.code or 500, exc.description or exc.name)
             return jsonify(error=error), exc.code or 500
-        return exc
+        return error_page(exc)
 
 
 def create_app(test_config: dict[str, Any] | None = None) -> Flask:
     """Build the study platform application."""
     from planner.instance import instance_dir
-    from study import api, auth, dashboard, participant
+    from study import api, auth, dashboard, landing, participant
     from study.db import default_database_url, session_factory
     from study.extensions import csrf, limiter, login_manager
 
@@ -141,6 +142,7 @@ def create_app(test_config: dict[str, Any] | None = None) -> Flask:
     app.register_blueprint(participant.bp)
     app.register_blueprint(auth.bp)
     app.register_blueprint(dashboard.bp)
+    landing.init_app(app)
     _api_errors(app)
     app.after_request(lambda response: _security_headers(app, response))
 
