@@ -223,7 +223,7 @@ def summary_lines(kind: str, clips: Sequence[Clip], arrivals: Sequence[Arrival],
     used = sorted({a.row for a in arrivals})
     low, high = result.clip_range
     worst, worst_pos = result.worst_clip
-    name = "property" if result.block_field == "property" else "time ratio"
+    name = result.block_field.replace("_", " ")
     lines = [
         f"{kind} design: {len(clips)} clips in {len(result.blocks)} blocks (one per {name}), "
         f"{rows} design rows",
