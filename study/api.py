@@ -18,7 +18,7 @@ from study.design import Trial, recognition_choices
 from study.design_cache import design_of
 from study.errors import ApiError
 from study.extensions import limiter
-from study.models import Study
+from study.models import Study, utcnow
 
 bp = Blueprint("api", __name__, url_prefix="/api/v1")
 _INDEX = re.compile(r"^[0-9]{1,9}$")
@@ -66,7 +66,9 @@ def clip_url(study: Study, clip_id: str, poster: bool = False) -> str | None:
     return url_for(endpoint, slug=study.slug, clip_id=clip_id)
 
 
-def _trial_body(study: Study, trial: Trial, after: Trial | None) -> dict[str, Any]:
+def _trial_body(
+    study: Study, trial: Trial, after: Trial | None, answerable_in_ms: int
+) -> dict[str, Any]:
     """Describe one trial for the page."""
     body: dict[str, Any] = {
         "index": trial.index,
@@ -76,6 +78,8 @@ def _trial_body(study: Study, trial: Trial, after: Trial | None) -> dict[str, An
         "poster_url": clip_url(study, trial.clip_id, poster=True),
         "next_clip_url": clip_url(study, after.clip_id) if after else None,
         "trial_count": study.trial_count,
+        "duration_s": service.clip_duration(study, trial),
+        "answerable_in_ms": answerable_in_ms,
     }
     if trial.kind == "rating":
         body["property"] = trial.property
@@ -131,7 +135,8 @@ def join(slug: str) -> ResponseReturnValue:
     body = json_body(schemas.JOIN)
     with transaction() as session:
         participant, created = assignment.join(
-            session, slug, body.get("external_id"), body.get("study_id"), body.get("session_id")
+            session, slug, body.get("external_id"), body.get("study_id"), body.get("session_id"),
+            simulated=bool(body.get("simulated", False)),
         )
         reply = {
             "token": participant.token,
@@ -183,18 +188,23 @@ def next_trial(token: str) -> ResponseReturnValue:
         trial, after = service.next_trial(participant)
         if trial is None:
             return jsonify(done=True)
-        body = _trial_body(participant.study, trial, after)
+        # One clock reading for the stamp and the wait it implies, so a client that waits
+        # answerable_in_ms is never early by the time the stamp took.
+        now = utcnow()
+        since = service.served_at(participant, trial.index)
+        wait_ms = service.answerable_in_ms(participant.study, trial, since, now)
+        body = _trial_body(participant.study, trial, after, wait_ms)
         # Writing only on the first serving keeps reloads and polls read-only.
-        stamp = participant.served_index != trial.index
+        stamp = since is None
         if stamp and session.get_bind().dialect.name != "sqlite":
             # PostgreSQL: the conditional UPDATE takes the row lock itself, so it may join
             # this transaction. SQLite must not turn a read into a write mid-transaction
             # (it can fail as busy), so there it gets a write transaction of its own.
-            service.mark_served(session, participant.id, trial.index)
+            service.mark_served(session, participant.id, trial.index, now)
             stamp = False
     if stamp:
         with transaction() as session:
-            service.mark_served(session, participant.id, trial.index)
+            service.mark_served(session, participant.id, trial.index, now)
     return jsonify(body)
 
 

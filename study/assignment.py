@@ -49,6 +49,7 @@ def join(
     external_id: str | None,
     recruiter_study_id: str | None = None,
     recruiter_session_id: str | None = None,
+    simulated: bool = False,
 ) -> tuple[Participant, bool]:
     """Return the participant for an arrival (created or returning); caller commits."""
     study = lock_study(session, slug)
@@ -76,6 +77,7 @@ def join(
         external_id=external_id,
         recruiter_study_id=recruiter_study_id,
         recruiter_session_id=recruiter_session_id,
+        simulated=simulated,
         completion_code=secrets.token_hex(4).upper(),
         joined_at=now,
         lease_expires_at=now + lease,

@@ -104,12 +104,21 @@ def study_group() -> None:
 @click.option(
     "--prompt", "prompts", multiple=True, help="a post-study question (repeat; default: two)"
 )
+@click.option(
+    "--exclusion-policy", "policy_file", type=click.Path(dir_okay=False), default=None,
+    help="JSON file of exclusion rules (defaults: docs/formats.md); analysis applies them",
+)
+@click.option(
+    "--catch-trials", type=int, default=0, show_default=True,
+    help="instructed-response trials per participant",
+)
 @click.option("--base-url", default="http://127.0.0.1:8000", show_default=True)
 @url_option
 def study_create(
     kind: str, slug: str, manifest: str, title: str | None, planned_n: int | None,
     lease_minutes: int, plausible: bool, completion_url: str | None, consent_file: str | None,
-    properties: str, prompts: tuple[str, ...], base_url: str, database_url: str | None,
+    properties: str, prompts: tuple[str, ...], policy_file: str | None, catch_trials: int,
+    base_url: str, database_url: str | None,
 ) -> None:
     """Create a study from a clip manifest and print its participant link."""
     from study.studies import (
@@ -117,17 +126,19 @@ def study_create(
         StudySettings,
         consent_from_file,
         create_study,
+        exclusion_policy_from_file,
         planned_n_warning,
     )
 
-    settings = StudySettings(
-        kind=kind, slug=slug, manifest=manifest, title=title, planned_n=planned_n,
-        lease_minutes=lease_minutes, plausible=plausible, completion_url=completion_url,
-        consent_text=consent_from_file(consent_file),
-        properties=tuple(p.strip() for p in properties.split(",") if p.strip()),
-        post_prompts=prompts,
-    )
     try:
+        settings = StudySettings(
+            kind=kind, slug=slug, manifest=manifest, title=title, planned_n=planned_n,
+            lease_minutes=lease_minutes, plausible=plausible, completion_url=completion_url,
+            consent_text=consent_from_file(consent_file),
+            properties=tuple(p.strip() for p in properties.split(",") if p.strip()),
+            post_prompts=prompts, exclusion_policy=exclusion_policy_from_file(policy_file),
+            catch_trials=catch_trials,
+        )
         with session_factory(_url(database_url))() as session, session.begin():
             study = create_study(session, settings)
             rows, trials, warning = study.rows, study.trial_count, planned_n_warning(study)
@@ -189,7 +200,7 @@ def study_close(slug: str, database_url: str | None) -> None:
 @click.option("--out", required=True, type=click.Path(file_okay=False))
 @url_option
 def study_export(slug: str, out: str, database_url: str | None) -> None:
-    """Write ratings.csv, recognition.csv, participants.csv and codebook.csv."""
+    """Write ratings, recognition, participants, stimuli and codebook CSVs and study.json."""
     from study.export import export_frames, write_export
     from study.studies import StudyError
 
@@ -198,7 +209,8 @@ def study_export(slug: str, out: str, database_url: str | None) -> None:
     except StudyError as exc:
         raise click.ClickException(str(exc)) from exc
     for path in write_export(frames, out):
-        click.echo(f"{path}\t{len(frames[path.stem])} rows")
+        size = "settings" if path.suffix == ".json" else f"{len(frames[path.stem])} rows"
+        click.echo(f"{path}\t{size}")
 
 
 commands: list[click.Command] = [db_group, serve, user_group, study_group]

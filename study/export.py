@@ -1,4 +1,4 @@
-"""Tidy long-form export of a study's answers (the columns the analysis reads)."""
+"""Tidy long-form export of a study's answers and settings (what the analysis reads)."""
 
 from __future__ import annotations
 
@@ -6,18 +6,25 @@ import hashlib
 import json
 from datetime import datetime
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from planner.files import write_json
 from study.db import session_factory
 from study.models import Participant, Response, Study, utcnow
-from study.studies import find_study
+from study.service import VIEWING_TOLERANCE_S
+from study.stimuli import stimulus_map
+from study.studies import exclusion_policy_of, find_study
 
+#: Kind and schema version of the study settings file (study.json).
+STUDY_EXPORT_KIND, STUDY_EXPORT_SCHEMA = "propcomm.study-export", 1
+# New columns go last: readers accept extra trailing columns (docs/formats.md).
 TRIAL_COLUMNS = [
     "trial_index", "rt_ms", "watched_fraction", "replays", "clip_id", "answered_at",
-    "playback_errors", "served_at",
+    "playback_errors", "served_at", "catch_expected", "simulated",
 ]
 RATING_COLUMNS = ["participant", "property", "element", "repetitions", "rating", *TRIAL_COLUMNS]
 RECOGNITION_COLUMNS = [
@@ -27,8 +34,9 @@ PARTICIPANT_COLUMNS = [
     "participant", "token_hash", "row", "external_id", "recruiter_study_id",
     "recruiter_session_id", "state", "abandoned", "answers", "age", "gender", "joined_at",
     "consented_at", "demographics_at", "trials_completed_at", "finished_at",
-    "lease_expires_at", "comments", "post_answers",
+    "lease_expires_at", "comments", "post_answers", "simulated",
 ]
+STIMULI_COLUMNS = ["public_id", "clip_id"]
 _TRIAL_DOC = [
     ("trial_index", "integer", "position of the trial in the participant's order, from 0"),
     ("rt_ms", "integer", "milliseconds from the clip's end to the answer (browser clock)"),
@@ -38,6 +46,9 @@ _TRIAL_DOC = [
     ("answered_at", "datetime", "when the server stored the answer (UTC, ISO-8601)"),
     ("playback_errors", "integer", "times the browser failed to play the clip"),
     ("served_at", "datetime", "when the server first handed out the trial (UTC, ISO-8601)"),
+    ("catch_expected", "string", "instructed answer of a catch trial (rating: e.g. 2; "
+     "recognition: a property); empty for an ordinary trial. Analyses leave catch trials out"),
+    ("simulated", "integer", "1 if the participant was a bot (propcomm bots), 0 for a person"),
 ]
 CODEBOOK = [
     ("ratings.csv", "participant", "string", "opaque participant id (not the token)"),
@@ -71,6 +82,11 @@ CODEBOOK = [
     ("participants.csv", "lease_expires_at", "datetime", "when the row lease ends (UTC)"),
     ("participants.csv", "comments", "string", "free-text closing comments"),
     ("participants.csv", "post_answers", "string", "JSON list of answers to the post prompts"),
+    ("participants.csv", "simulated", "integer",
+     "1 if the participant was a bot (propcomm bots), 0 for a person"),
+    ("stimuli.csv", "public_id", "string",
+     "opaque name the participant's browser saw for the clip (URLs, trial bodies)"),
+    ("stimuli.csv", "clip_id", "string", "clip id in the study's clip manifest"),
 ]
 
 
@@ -84,7 +100,7 @@ def _iso(value: datetime | None) -> str | None:
     return value.isoformat() if value else None
 
 
-def _trial_fields(response: Response) -> dict[str, object]:
+def _trial_fields(response: Response, simulated: bool) -> dict[str, object]:
     """Return the columns every answer row carries."""
     return {
         "trial_index": response.trial_index,
@@ -95,6 +111,8 @@ def _trial_fields(response: Response) -> dict[str, object]:
         "answered_at": _iso(response.answered_at),
         "playback_errors": response.playback_errors,
         "served_at": _iso(response.served_at),
+        "catch_expected": response.catch_expected,
+        "simulated": int(simulated),
     }
 
 
@@ -115,13 +133,14 @@ def frames_for(session: Session, study: Study) -> dict[str, pd.DataFrame]:
             if r.kind == "rating":
                 ratings.append({
                     "participant": label, "property": r.shown_property, "element": r.element,
-                    "repetitions": r.repetitions, "rating": r.rating, **_trial_fields(r),
+                    "repetitions": r.repetitions, "rating": r.rating,
+                    **_trial_fields(r, person.simulated),
                 })
             else:
                 recognition.append({
                     "participant": label, "time_ratio": r.time_ratio,
                     "shown_property": r.shown_property, "chosen_property": r.chosen,
-                    "plausible": ";".join(r.plausible or []), **_trial_fields(r),
+                    "plausible": ";".join(r.plausible or []), **_trial_fields(r, person.simulated),
                 })
         rows.append({
             "participant": label,
@@ -143,10 +162,11 @@ def frames_for(session: Session, study: Study) -> dict[str, pd.DataFrame]:
             "lease_expires_at": _iso(person.lease_expires_at),
             "comments": person.comments,
             "post_answers": json.dumps(person.post_answers) if person.post_answers else None,
+            "simulated": int(person.simulated),
         })
     ints = {
         "repetitions": "Int64", "rating": "Int64", "rt_ms": "Int64", "trial_index": "Int64",
-        "replays": "Int64", "playback_errors": "Int64",
+        "replays": "Int64", "playback_errors": "Int64", "simulated": "Int64",
     }
     rating_frame = pd.DataFrame(ratings, columns=RATING_COLUMNS)
     recognition_frame = pd.DataFrame(recognition, columns=RECOGNITION_COLUMNS)
@@ -156,25 +176,50 @@ def frames_for(session: Session, study: Study) -> dict[str, pd.DataFrame]:
             {k: v for k, v in ints.items() if k in RECOGNITION_COLUMNS}
         ),
         "participants": pd.DataFrame(rows, columns=PARTICIPANT_COLUMNS).astype(
-            {"row": "Int64", "age": "Int64", "answers": "Int64"}
+            {"row": "Int64", "age": "Int64", "answers": "Int64", "simulated": "Int64"}
         ),
+        "stimuli": _stimuli_frame(study),
         "codebook": pd.DataFrame(CODEBOOK, columns=["file", "column", "type", "description"]),
     }
 
 
-def export_frames(database_url: str, slug: str) -> dict[str, pd.DataFrame]:
-    """Return ratings, recognition, participants and codebook frames of a study."""
+def _stimuli_frame(study: Study) -> pd.DataFrame:
+    """List each clip's public name beside its readable id, in clip id order."""
+    pairs: list[tuple[str, str]] = sorted(stimulus_map(study).items(), key=lambda kv: kv[1])
+    return pd.DataFrame(pairs, columns=STIMULI_COLUMNS)
+
+
+def study_settings(study: Study) -> dict[str, Any]:
+    """Return the study's settings as study.json carries them (kind propcomm.study-export)."""
+    return {
+        "schema_version": STUDY_EXPORT_SCHEMA,
+        "kind": STUDY_EXPORT_KIND,
+        "slug": study.slug,
+        "study_kind": study.kind,
+        "viewing_tolerance_s": VIEWING_TOLERANCE_S,
+        "exclusion_policy": exclusion_policy_of(study),
+        "catch_trials": int(study.catch_trials or 0),
+    }
+
+
+def export_frames(database_url: str, slug: str) -> dict[str, Any]:
+    """Return the export frames of a study (ratings, recognition, participants, stimuli,
+    codebook) and, under "study", its settings."""
     with session_factory(database_url, write=False)() as session:
-        return frames_for(session, find_study(session, slug))
+        study = find_study(session, slug)
+        return {**frames_for(session, study), "study": study_settings(study)}
 
 
-def write_export(frames: dict[str, pd.DataFrame], out: str | Path) -> list[Path]:
-    """Write the export frames as CSV files into a folder; return the files written."""
+def write_export(frames: dict[str, Any], out: str | Path) -> list[Path]:
+    """Write each frame as NAME.csv and the settings as study.json; return the files written."""
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
     written = []
     for name, frame in frames.items():
-        path = folder / f"{name}.csv"
-        frame.to_csv(path, index=False)
+        if isinstance(frame, pd.DataFrame):
+            path = folder / f"{name}.csv"
+            frame.to_csv(path, index=False)
+        else:
+            path = write_json(folder / f"{name}.json", frame)
         written.append(path)
     return written

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import secrets
 from datetime import UTC, datetime
 from typing import Any
 
@@ -17,8 +18,14 @@ from sqlalchemy import (
     Text,
     TypeDecorator,
     UniqueConstraint,
+    false,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+
+def new_stimulus_key() -> str:
+    """Return a random 256-bit key naming one study's stimuli."""
+    return secrets.token_hex(32)
 
 
 def utcnow() -> datetime:
@@ -81,6 +88,12 @@ class Study(Base):
     completion_url: Mapped[str | None] = mapped_column(Text, nullable=True)
     consent_text: Mapped[str] = mapped_column(Text)
     post_prompts: Mapped[list[str]] = mapped_column(JSON, default=list)
+    # Keys the opaque names the participant's browser sees (study.stimuli); nullable in
+    # the schema only because migration 0003 fills it for older studies after adding it.
+    stimulus_key: Mapped[str] = mapped_column(String(64), nullable=True, default=new_stimulus_key)
+    # The declared exclusion policy (study.studies.EXCLUSION_DEFAULTS); analysis applies it.
+    exclusion_policy: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    catch_trials: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
     participants: Mapped[list[Participant]] = relationship(
@@ -107,6 +120,8 @@ class Participant(Base):
     completion_code: Mapped[str] = mapped_column(String(32))
     comments: Mapped[str | None] = mapped_column(Text, nullable=True)
     post_answers: Mapped[list[str] | None] = mapped_column(JSON, nullable=True)
+    # Created by a bot (analysis.bots), never a person: kept apart in every export.
+    simulated: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
     # How many trials are answered (they are always a prefix): the next trial's index.
     answered: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     served_index: Mapped[int | None] = mapped_column(Integer, nullable=True)
@@ -146,6 +161,8 @@ class Response(Base):
     element: Mapped[str | None] = mapped_column(String(128), nullable=True)
     repetitions: Mapped[int | None] = mapped_column(Integer, nullable=True)
     time_ratio: Mapped[float | None] = mapped_column(Float, nullable=True)
+    # The instructed answer of a catch trial (None for an ordinary trial).
+    catch_expected: Mapped[str | None] = mapped_column(String(32), nullable=True)
     rating: Mapped[int | None] = mapped_column(Integer, nullable=True)
     chosen: Mapped[str | None] = mapped_column(String(16), nullable=True)
     plausible: Mapped[list[str] | None] = mapped_column(JSON, nullable=True)

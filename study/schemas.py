@@ -21,7 +21,11 @@ _TRIAL_EXTRAS: dict[str, Any] = {
 JOIN: dict[str, Any] = {
     "type": "object",
     "additionalProperties": False,
-    "properties": {"external_id": _ID_STRING, "study_id": _ID_STRING, "session_id": _ID_STRING},
+    "properties": {
+        "external_id": _ID_STRING, "study_id": _ID_STRING, "session_id": _ID_STRING,
+        # Set by bots (analysis.bots) so simulated answers never pass as a person's.
+        "simulated": {"type": "boolean"},
+    },
 }
 CONSENT: dict[str, Any] = {
     "type": "object",
@@ -147,7 +151,12 @@ def validate(schema: dict[str, Any], value: Any) -> dict[str, Any]:
 
 def _error_schema(extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """Return the schema of a JSON error body."""
-    props: dict[str, Any] = {"error": {"type": "string"}, "field": {"type": "string"}}
+    props: dict[str, Any] = {
+        "error": {"type": "string"},
+        "field": {"type": "string"},
+        # With field "timing": how long to wait before sending the same answer again.
+        "retry_after_ms": {"type": "integer", "minimum": 0},
+    }
     props.update(extra or {})
     return {"type": "object", "required": ["error"], "properties": props}
 
@@ -167,7 +176,7 @@ def _responses(ok: dict[str, tuple[str, dict[str, Any]]], *errors: int) -> dict[
         409: "Out of order or conflicting with a stored answer",
         413: "Body too large",
         415: "Body is not application/json",
-        422: "Invalid value",
+        422: "Invalid value, or (field timing) an answer before the clip could have ended",
         429: "Too many joins",
     }
     for code in errors:
@@ -214,6 +223,8 @@ def openapi_document() -> dict[str, Any]:
             "choices": {"type": "array", "items": {"type": "string", "enum": list(PROPERTIES)}},
             "plausible": {"type": "boolean"},
             "trial_count": {"type": "integer"},
+            "duration_s": {"type": "number", "minimum": 0},
+            "answerable_in_ms": {"type": "integer", "minimum": 0},
         },
     }
     stored = {"type": "object", "required": ["index"], "properties": {"index": {"type": "integer"}}}

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from datetime import timedelta
+import math
+from datetime import datetime, timedelta
 from typing import Any
 
 from sqlalchemy import Select, Table, bindparam, insert, select, update
@@ -16,6 +17,10 @@ from study.models import Participant, Response, Study, utcnow
 from study.schemas import PARTICIPANT_STATES
 
 STATES = PARTICIPANT_STATES
+
+#: How much earlier than the clip's end (since its trial was served) an answer may arrive:
+#: covers the request's own travel and the browser's clock, not a skipped clip.
+VIEWING_TOLERANCE_S = 0.25
 
 
 # A participant by token with the study columns its requests read, not the clip lists,
@@ -151,11 +156,41 @@ def next_trial(participant: Participant) -> tuple[Trial | None, Trial | None]:
     return trials[index], after
 
 
-def mark_served(session: Session, participant_id: int, index: int) -> None:
+def mark_served(
+    session: Session, participant_id: int, index: int, now: datetime | None = None
+) -> None:
     """Record when trial `index` was first served, unless it was answered meanwhile."""
     # One conditional UPDATE: it takes the row lock itself, and the WHERE clause is
     # checked again under it, so a concurrent answer is never stamped with a stale index.
-    session.execute(_MARK_SERVED, {"pid": participant_id, "at_index": index, "now": utcnow()})
+    session.execute(
+        _MARK_SERVED, {"pid": participant_id, "at_index": index, "now": now or utcnow()}
+    )
+
+
+def clip_duration(study: Study, trial: Trial) -> float:
+    """Return the duration in seconds of the clip a trial shows."""
+    clip = design_of(study).clip(trial.clip_id)
+    return float(clip["duration_s"]) if clip else 0.0
+
+
+def served_at(participant: Participant, index: int) -> datetime | None:
+    """Return when trial `index` was first served to the participant, if it was."""
+    return participant.served_at if participant.served_index == index else None
+
+
+def viewing_wait_s(study: Study, trial: Trial, since: datetime | None, now: datetime) -> float:
+    """Return how long from `now` until an answer to the trial is accepted (0 if it is)."""
+    # An answer is accepted once the clip could have played to its end since the trial
+    # was served, less VIEWING_TOLERANCE_S; a trial never served waits its whole clip.
+    needed = max(0.0, clip_duration(study, trial) - VIEWING_TOLERANCE_S)
+    if since is None:
+        return needed
+    return max(0.0, needed - (now - since).total_seconds())
+
+
+def answerable_in_ms(study: Study, trial: Trial, since: datetime | None, now: datetime) -> int:
+    """Return the whole milliseconds a client waits before answering (rounded up)."""
+    return math.ceil(viewing_wait_s(study, trial, since, now) * 1000)
 
 
 def _same_answer(stored: Response, body: dict[str, Any]) -> bool:
@@ -214,6 +249,19 @@ def answer(session: Session, participant: Participant, index: int, body: dict[st
         )
     trial = trials[index]
     now = utcnow()
+    since = served_at(participant, index)
+    # A page that reported a playback error may answer early: the clip could not play,
+    # and the stored playback_errors let the analysis exclude the answer.
+    if int(body.get("playback_errors", 0)) < 1:
+        wait_ms = answerable_in_ms(study, trial, since, now)
+        if wait_ms > 0:
+            reason = (
+                f"trial {index} was not served yet: fetch it with GET trials/next and answer "
+                "after its clip has played" if since is None else
+                f"trial {index} is answered before its clip could have ended; "
+                f"send the answer again in {wait_ms} ms"
+            )
+            raise ApiError(422, reason, field="timing", retry_after_ms=wait_ms)
     session.execute(
         _INSERT_RESPONSE,
         dict(
@@ -232,7 +280,7 @@ def answer(session: Session, participant: Participant, index: int, body: dict[st
             watched_fraction=body.get("watched_fraction"),
             replays=int(body.get("replays", 0)),
             playback_errors=int(body.get("playback_errors", 0)),
-            served_at=participant.served_at if participant.served_index == index else None,
+            served_at=since,
             answered_at=now,
         ),
     )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import difflib
+import json
 import re
 from collections import Counter
 from dataclasses import dataclass
@@ -15,7 +16,7 @@ from sqlalchemy.orm import Session
 
 from study.design import KINDS, PROPERTIES, design_rows, trial_list
 from study.manifest import clip_record, load_manifest
-from study.models import Study
+from study.models import Study, new_stimulus_key
 
 SLUG = re.compile(r"^[a-z0-9][a-z0-9-]{1,63}$")
 DEFAULT_CONSENT = (
@@ -31,6 +32,41 @@ DEFAULT_PROMPTS = (
 
 MAX_PROMPTS = 10  # the post-study schema accepts at most ten answers
 MAX_PROMPT_CHARS = 500
+MAX_CATCH_TRIALS = 20
+
+#: The exclusion policy a study gets when it declares none (CONTRACTS C4). An answer is
+#: excluded below min_watched_fraction, above max_playback_errors or below min_rt_ms; a
+#: participant who failed a catch trial (catch_trials) or gave one answer to every
+#: ordinary trial (identical_answers). None switches a rule off.
+EXCLUSION_DEFAULTS: dict[str, Any] = {
+    "min_watched_fraction": 0.95,
+    "max_playback_errors": 0,
+    "min_rt_ms": 200,
+    "catch_trials": True,
+    "identical_answers": True,
+}
+# What each rule accepts: (JSON type name, check of the value, wording of the check).
+_POLICY_RULES: dict[str, tuple[str, Any, str]] = {
+    "min_watched_fraction": (
+        "number", lambda v: _is_number(v) and 0 <= v <= 1, "a number from 0 to 1"
+    ),
+    "max_playback_errors": (
+        "integer", lambda v: _is_int(v) and v >= 0, "a non-negative integer"
+    ),
+    "min_rt_ms": ("integer", lambda v: _is_int(v) and v >= 0, "a non-negative integer"),
+    "catch_trials": ("boolean", lambda v: isinstance(v, bool), "true or false"),
+    "identical_answers": ("boolean", lambda v: isinstance(v, bool), "true or false"),
+}
+
+
+def _is_number(value: Any) -> bool:
+    """Tell a JSON number (never a boolean)."""
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _is_int(value: Any) -> bool:
+    """Tell a JSON integer (never a boolean)."""
+    return isinstance(value, int) and not isinstance(value, bool)
 
 
 class StudyError(ValueError):
@@ -56,6 +92,56 @@ class StudySettings:
     consent_text: str | None = None
     properties: tuple[str, ...] = ()
     post_prompts: tuple[str, ...] = ()
+    exclusion_policy: dict[str, Any] | None = None
+    catch_trials: int = 0
+
+
+def check_exclusion_policy(policy: Any, source: str = "exclusion_policy") -> dict[str, Any]:
+    """Return the full policy (defaults for keys not given); refuse unknown keys and bad values."""
+    if policy is None:
+        return dict(EXCLUSION_DEFAULTS)
+    if not isinstance(policy, dict):
+        raise StudyError("exclusion_policy", f"{source}: must be a JSON object of rules")
+    for key, value in policy.items():
+        if key not in _POLICY_RULES:
+            close = difflib.get_close_matches(str(key), _POLICY_RULES, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise StudyError(
+                "exclusion_policy",
+                f"{source}: {key!r} is not a rule ({', '.join(_POLICY_RULES)}){hint}",
+            )
+        _type, valid, wording = _POLICY_RULES[key]
+        if value is not None and not valid(value):
+            raise StudyError(
+                "exclusion_policy",
+                f"{source}: {key} must be {wording} or null (off), not {value!r}",
+            )
+    return {**EXCLUSION_DEFAULTS, **policy}
+
+
+def exclusion_policy_from_file(path: str | None) -> dict[str, Any] | None:
+    """Read an exclusion policy JSON file, if one is given (checked at study creation)."""
+    if not path:
+        return None
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise StudyError("exclusion_policy", f"{path}: not readable JSON ({exc})") from exc
+    if not isinstance(data, dict):
+        raise StudyError("exclusion_policy", f"{path}: must be a JSON object of rules")
+    return data
+
+
+def exclusion_policy_of(study: Study) -> dict[str, Any]:
+    """Return a study's declared exclusion policy (the defaults for older studies)."""
+    return {**EXCLUSION_DEFAULTS, **(study.exclusion_policy or {})}
+
+
+def _trial_count(kind: str, clips: list[dict[str, Any]], catch_trials: int) -> int:
+    """Return how many trials a participant answers, catch trials included."""
+    if catch_trials:
+        return len(trial_list(kind, clips, 0, catch_trials=catch_trials))
+    return len(trial_list(kind, clips, 0))
 
 
 def _check_grid(clips: list[dict[str, Any]], manifest: str) -> None:
@@ -95,6 +181,11 @@ def validate_settings(session: Session, s: StudySettings) -> dict[str, Any]:
             close = difflib.get_close_matches(prop, PROPERTIES, n=1)
             hint = f"; did you mean {close[0]!r}?" if close else ""
             raise StudyError("properties", f"{prop!r} is not a property{hint}")
+    if not 0 <= s.catch_trials <= MAX_CATCH_TRIALS:
+        raise StudyError(
+            "catch_trials", f"must be from 0 to {MAX_CATCH_TRIALS}, not {s.catch_trials}"
+        )
+    policy = check_exclusion_policy(s.exclusion_policy)
     prompts = [p.strip() for p in s.post_prompts if p.strip()] or list(DEFAULT_PROMPTS)
     if len(prompts) > MAX_PROMPTS:
         raise StudyError(
@@ -125,13 +216,16 @@ def validate_settings(session: Session, s: StudySettings) -> dict[str, Any]:
         "familiarisation": [clip_record(c) for c in manifest.clips
                             if c.kind == "familiarisation"],
         "rows": rows,
-        "trial_count": len(trial_list(s.kind, clips, 0)),
+        "trial_count": _trial_count(s.kind, clips, s.catch_trials),
         "planned_n": s.planned_n,
         "lease_minutes": s.lease_minutes,
         "plausible": s.plausible and s.kind == "recognition",
         "completion_url": s.completion_url or None,
         "consent_text": (s.consent_text or DEFAULT_CONSENT).strip(),
         "post_prompts": prompts,
+        "stimulus_key": new_stimulus_key(),
+        "exclusion_policy": policy,
+        "catch_trials": s.catch_trials,
     }
 
 

@@ -158,7 +158,15 @@
         body.plausible = [...form.querySelectorAll("input[name=plausible]:checked")].map((i) => i.value);
       }
     }
-    const { status, data } = await call("POST", "/trials/" + trial.index, body);
+    let reply = await call("POST", "/trials/" + trial.index, body);
+    // 422 "timing": the server counts the clip from when it served the trial, so an answer
+    // can arrive a moment early (a clip that started late is still fine here). Wait as
+    // told and send the same answer again; it is never dropped.
+    for (let tries = 0; reply.status === 422 && reply.data.field === "timing" && tries < 5; tries++) {
+      await new Promise((resolve) => setTimeout(resolve, Math.max(50, reply.data.retry_after_ms || 0)));
+      reply = await call("POST", "/trials/" + trial.index, body);
+    }
+    const { status, data } = reply;
     // 409 means the server expects another trial (e.g. answered in another tab): resync.
     if (status === 201 || status === 200 || status === 409) {
       $("error").hidden = true;

@@ -34,9 +34,9 @@ RECOGNITION_RATIOS = (1.0, 1.5, 2.0, 2.5, 3.0)
 
 
 def write_clip(
-    path: Path, shade: int = 128, size: tuple[int, int] = (64, 36), frames: int = 10
+    path: Path, shade: int = 128, size: tuple[int, int] = (64, 36), frames: int = 3
 ) -> None:
-    """Write a tiny H.264 clip of a moving bar."""
+    """Write a tiny H.264 clip of a moving bar (10 fps: 3 frames last CLIP_S)."""
     writer = imageio_ffmpeg.write_frames(
         str(path),
         size,

@@ -10,6 +10,10 @@ from typing import Any
 from sim.manifest import ClipRecord
 from sim.manifest import write_manifest as write_clip_manifest
 
+#: Clip length of the test manifests: short, since the server accepts an answer only after
+#: the clip (less study.service.VIEWING_TOLERANCE_S) has had time to play (CONTRACTS C2).
+CLIP_S = 0.3
+
 
 def entry(clip_id: str, kind: str, **fields: Any) -> dict[str, Any]:
     """Return one manifest clip record per docs/formats.md."""
@@ -24,7 +28,7 @@ def entry(clip_id: str, kind: str, **fields: Any) -> dict[str, Any]:
         "repetitions": None,
         "time_ratio": None,
         "plan": None,
-        "duration_s": 1.0,
+        "duration_s": CLIP_S,
         "width": 64,
         "height": 36,
         "fps": 10,

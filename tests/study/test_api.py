@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import random
+import time
 from datetime import timedelta
 from typing import Any
 
@@ -36,6 +37,19 @@ def start(client: FlaskClient, slug: str, **body: Any) -> str:
     return token
 
 
+def ready(client: FlaskClient, token: str) -> dict[str, Any]:
+    """Fetch the next trial and wait until the server accepts its answer, as a page does."""
+    trial = client.get(f"{API}/participants/{token}/trials/next").get_json()
+    time.sleep(trial.get("answerable_in_ms", 0) / 1000)
+    return trial
+
+
+def answer_next(client: FlaskClient, token: str, body: dict[str, Any]) -> Any:
+    """Serve the next trial, wait for its clip and send an answer; return the reply."""
+    trial = ready(client, token)
+    return client.post(f"{API}/participants/{token}/trials/{trial['index']}", json=body)
+
+
 def answer_for(trial: dict[str, Any], rng: random.Random) -> dict[str, Any]:
     """Make up a valid answer with trial metrics."""
     body: dict[str, Any] = {
@@ -59,7 +73,7 @@ def walk(client: FlaskClient, slug: str, seed: int = 0, **join_body: Any) -> tup
     token = start(client, slug, **join_body)
     given = []
     while True:
-        trial = client.get(f"{API}/participants/{token}/trials/next").get_json()
+        trial = ready(client, token)
         if trial.get("done"):
             break
         body = answer_for(trial, rng)
@@ -167,7 +181,7 @@ def test_rejoin_by_external_id_keeps_token_and_row(client, db_url, new_study, ra
 def test_resume_at_first_unanswered_trial(client, new_study, rating_manifest):
     slug = new_study("rating", rating_manifest)
     token = start(client, slug)
-    first = client.get(f"{API}/participants/{token}/trials/next").get_json()
+    first = ready(client, token)
     client.post(f"{API}/participants/{token}/trials/0", json={"rating": 2})
     # A reload (same token) resumes at trial 1, not at 0.
     again = client.get(f"{API}/participants/{token}/trials/next").get_json()
@@ -179,6 +193,7 @@ def test_identical_replay_is_idempotent(client, db_url, new_study, rating_manife
     slug = new_study("rating", rating_manifest)
     token = start(client, slug)
     url = f"{API}/participants/{token}/trials/0"
+    ready(client, token)
     assert client.post(url, json={"rating": 1, "rt_ms": 900}).status_code == 201
     assert client.post(url, json={"rating": 1, "rt_ms": 900}).status_code == 200
     assert stored(db_url)[1] == 1
@@ -202,7 +217,8 @@ def test_least_filled_row_and_expired_lease_returns_row(client, db_url, new_stud
 def test_errors_store_nothing(client, db_url, new_study, rating_manifest):
     slug = new_study("rating", rating_manifest)
     token = start(client, slug)
-    client.post(f"{API}/participants/{token}/trials/0", json={"rating": 0})
+    assert answer_next(client, token, {"rating": 0}).status_code == 201
+    ready(client, token)  # trial 1 is served and its clip over: only the body is at fault
     before = stored(db_url)
     base = f"{API}/participants/{token}"
     cases: list[tuple[str, Any, int, dict[str, Any]]] = [
@@ -243,8 +259,8 @@ def test_answers_past_the_last_trial_are_refused_naming_the_step(
     slug = new_study("rating", rating_manifest)
     token = start(client, slug)
     base = f"{API}/participants/{token}"
-    for index in range(6):
-        assert client.post(f"{base}/trials/{index}", json={"rating": 1}).status_code == 201
+    for _ in range(6):
+        assert answer_next(client, token, {"rating": 1}).status_code == 201
     before = stored(db_url)
     for index in (6, 7, 0):
         r = client.post(f"{base}/trials/{index}", json={"rating": -2})
@@ -265,8 +281,8 @@ def test_completion_url_carries_the_participants_code(client, new_study, rating_
     token = start(client, slug)
     base = f"{API}/participants/{token}"
     assert client.get(base).get_json()["completion_url"] is None  # not before the end
-    for index in range(6):
-        client.post(f"{base}/trials/{index}", json={"rating": 0})
+    for _ in range(6):
+        answer_next(client, token, {"rating": 0})
     done = client.post(f"{base}/post", json={"comments": ""}).get_json()
     assert done["completion_url"] == f"https://r.example/done?cc={done['completion_code']}"
     assert client.get(base).get_json()["completion_url"] == done["completion_url"]
@@ -319,9 +335,7 @@ def test_recognition_value_checks(client, db_url, new_study, small_recognition_m
     token = start(client, slug)
     url = f"{API}/participants/{token}/trials/0"
     # All eight properties are offered although this study shows only heavy and light.
-    assert client.get(f"{API}/participants/{token}/trials/next").get_json()["choices"] == list(
-        PROPERTIES
-    )
+    assert ready(client, token)["choices"] == list(PROPERTIES)
     before = stored(db_url)
     for body, field in [
         ({"chosen": "HEAVY"}, "chosen"),
@@ -347,9 +361,7 @@ def test_closed_study_refuses_new_but_lets_returning_finish(
     r = client.post(f"{API}/studies/{slug}/participants", json={})
     assert r.status_code == 403 and "not open" in r.get_json()["error"]
     assert join(client, slug, external_id="back")["token"] == token
-    assert (
-        client.post(f"{API}/participants/{token}/trials/0", json={"rating": 1}).status_code == 201
-    )
+    assert answer_next(client, token, {"rating": 1}).status_code == 201
     assert stored(db_url)[0] == 1
 
 
@@ -425,3 +437,118 @@ def test_openapi_describes_every_participant_endpoint(client):
             if method == "post":
                 assert op["requestBody"]["required"] is True, path
             assert {"400", "404"} <= set(op["responses"]), path
+
+
+def test_participants_created_by_bots_are_flagged(client, db_url, new_study, rating_manifest):
+    slug = new_study("rating", rating_manifest)
+    bot = join(client, slug, simulated=True)["token"]
+    person = join(client, slug, external_id="PID-7")["token"]
+    before = stored(db_url)
+    r = client.post(f"{API}/studies/{slug}/participants", json={"simulated": "yes"})
+    assert (r.status_code, r.get_json()["field"]) == (422, "simulated")
+    assert stored(db_url) == before
+    # A returning participant keeps the flag they joined with.
+    assert join(client, slug, external_id="PID-7", simulated=True)["token"] == person
+    with session_factory(db_url)() as s:
+        flags = {p.token: p.simulated for p in s.scalars(select(Participant))}
+    assert flags == {bot: True, person: False}
+
+
+def _long_clips(tmp_path, clip_source, seconds: float):
+    """Write a rating manifest whose clips last `seconds`."""
+    from .manifests import entry, rating_entries, write_manifest
+
+    def make(clip_id, kind, **fields):
+        return entry(clip_id, kind, duration_s=seconds, **fields)
+
+    clips = rating_entries([("hot", "fan", 1), ("hot", "fan", 2)], make)
+    return write_manifest(tmp_path / "long", "rating", clips, clip_source)
+
+
+def _backdate_serving(url: str, token: str, seconds: float) -> None:
+    """Pretend the participant's current trial was served `seconds` ago."""
+    with session_factory(url)() as s, s.begin():
+        s.execute(
+            update(Participant).where(Participant.token == token)
+            .values(served_at=utcnow() - timedelta(seconds=seconds))
+        )
+
+
+def test_an_answer_before_the_clip_could_end_is_refused(
+    client, db_url, new_study, tmp_path, clip_source
+):
+    from study.service import VIEWING_TOLERANCE_S
+
+    slug = new_study("rating", _long_clips(tmp_path, clip_source, 30.0))
+    token = start(client, slug)
+    url = f"{API}/participants/{token}/trials/0"
+    before = stored(db_url)
+    # Never served: refused the same way, with the whole clip still to wait.
+    r = client.post(url, json={"rating": 2})
+    assert (r.status_code, r.get_json()["field"]) == (422, "timing")
+    assert r.get_json()["retry_after_ms"] == int((30.0 - VIEWING_TOLERANCE_S) * 1000)
+    assert "not served" in r.get_json()["error"]
+    trial = client.get(f"{API}/participants/{token}/trials/next").get_json()
+    assert trial["duration_s"] == 30.0
+    assert 0 < trial["answerable_in_ms"] <= int((30.0 - VIEWING_TOLERANCE_S) * 1000)
+    r = client.post(url, json={"rating": 2, "rt_ms": 10})
+    body = r.get_json()
+    assert (r.status_code, body["field"]) == (422, "timing"), body
+    assert 0 < body["retry_after_ms"] <= trial["answerable_in_ms"]
+    assert stored(db_url) == before
+    # Most of the clip has played: the wait shrinks but the answer is still early.
+    _backdate_serving(db_url, token, 20.0)
+    again = client.get(f"{API}/participants/{token}/trials/next").get_json()
+    assert again["index"] == 0 and 0 < again["answerable_in_ms"] <= 10_000
+    assert client.post(url, json={"rating": 2}).status_code == 422
+    assert stored(db_url) == before
+    # Once the clip could have ended, the same answer is stored.
+    _backdate_serving(db_url, token, 30.0 - VIEWING_TOLERANCE_S)
+    assert client.get(f"{API}/participants/{token}/trials/next").get_json()[
+        "answerable_in_ms"] == 0
+    assert client.post(url, json={"rating": 2}).status_code == 201
+    # A page that reports a playback error may answer at once.
+    client.get(f"{API}/participants/{token}/trials/next")
+    r = client.post(f"{API}/participants/{token}/trials/1",
+                    json={"rating": -1, "playback_errors": 1, "watched_fraction": 0.0})
+    assert r.status_code == 201, r.get_json()
+    with session_factory(db_url)() as s:
+        rows = [(r.trial_index, r.rating, r.playback_errors)
+                for r in s.scalars(select(Response).order_by(Response.trial_index))]
+    assert rows == [(0, 2, 0), (1, -1, 1)]
+
+
+def test_waiting_answerable_in_ms_is_enough(client, db_url, new_study, rating_manifest):
+    from study.service import VIEWING_TOLERANCE_S
+
+    from .manifests import CLIP_S
+
+    slug = new_study("rating", rating_manifest)
+    token = start(client, slug)
+    trial = client.get(f"{API}/participants/{token}/trials/next").get_json()
+    assert trial["duration_s"] == CLIP_S
+    assert trial["answerable_in_ms"] <= round((CLIP_S - VIEWING_TOLERANCE_S) * 1000)
+    time.sleep(trial["answerable_in_ms"] / 1000)
+    r = client.post(f"{API}/participants/{token}/trials/0", json={"rating": 0})
+    assert r.status_code == 201, r.get_json()
+
+
+def test_export_marks_simulated_participants_and_answers(client, db_url, new_study,
+                                                         rating_manifest):
+    from study.export import CODEBOOK, export_frames
+
+    slug = new_study("rating", rating_manifest)
+    walk(client, slug, seed=3, simulated=True)
+    walk(client, slug, seed=4)
+    frames = export_frames(db_url, slug)
+    people = frames["participants"]
+    assert list(people["simulated"]) == [1, 0]
+    by_person = dict(zip(people["participant"], people["simulated"], strict=True))
+    ratings = frames["ratings"]
+    assert len(ratings) == 12
+    assert all(ratings["simulated"] == ratings["participant"].map(by_person))
+    assert ratings["catch_expected"].isna().all()
+    documented = {(f, c) for f, c, _t, _d in CODEBOOK}
+    for name in ("ratings", "recognition", "participants"):
+        assert (f"{name}.csv", "simulated") in documented
+    assert frames["study"]["kind"] == "propcomm.study-export"

@@ -6,6 +6,7 @@ import csv
 import io
 import os
 import shutil
+import time
 import zipfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -21,6 +22,7 @@ from study.auth import create_user
 from study.db import session_factory
 from study.design import PROPERTIES
 from study.models import Participant, utcnow
+from study.service import VIEWING_TOLERANCE_S
 from study.studies import StudySettings, create_study
 
 from .manifests import entry as manifest_entry
@@ -116,8 +118,8 @@ def scene_clip(path: Path, seed: int) -> None:
 
 def entry(clip_id: str, kind: str, **fields: Any) -> dict[str, Any]:
     """Return one manifest record for a clip made by scene_clip."""
-    return manifest_entry(clip_id, kind, duration_s=FRAMES / FPS, width=SIZE[0],
-                          height=SIZE[1], fps=FPS, **fields)
+    fields = {"duration_s": FRAMES / FPS, **fields}
+    return manifest_entry(clip_id, kind, width=SIZE[0], height=SIZE[1], fps=FPS, **fields)
 
 
 @pytest.fixture(scope="module")
@@ -447,6 +449,33 @@ def test_a_clip_that_will_not_play_is_recorded_and_does_not_trap(
     assert broken.clip_id == "rating-hot-fan-r1" and broken.rt_ms is not None
 
 
+def test_an_early_answer_is_sent_again_after_the_servers_wait(
+    served, sqlite_url, page_for, tmp_path, scene
+):
+    # The manifest says the clip lasts 2.5 s though the file plays for 1 s: the page may
+    # answer when the file ends, the server counts 2.5 s, and the page must wait and resend.
+    clips = [entry("rating-hot-fan-r1", "rating", property="hot", element="fan", repetitions=1,
+                   duration_s=2.5)]
+    manifest = write_manifest(tmp_path / "long", "rating", clips, scene)
+    new_study(sqlite_url, "rating", manifest, "early")
+    page = page_for()
+    page.goto(f"{served.url}/s/early")
+    page.click("#start")
+    consent_and_demographics(page, "voluntary", familiarisation=0)
+    wait_for_trial(page, 1)
+    wait_until_answerable(page, "rating-set")
+    page.check("#rating-set input[value='2']")
+    page.click("#submit-answer")
+    page.locator("#step-post").wait_for(state="visible")
+    [person] = participant_rows(sqlite_url)
+    [answer] = person.responses
+    assert (answer.rating, answer.playback_errors) == (2, 0)
+    assert (answer.answered_at - answer.served_at).total_seconds() >= 2.5 - VIEWING_TOLERANCE_S
+    # The only failed requests were the refused early sends (and Chromium's note of them).
+    refused = [e for e in page.errors if e.startswith("422 ")]
+    assert refused and all(e.startswith("422 ") or "status of 422" in e for e in page.errors)
+
+
 def test_recognition_session_in_chromium(served, sqlite_url, page_for, recognition_set):
     slug = "recog"
     new_study(sqlite_url, "recognition", recognition_set, slug, plausible=True)
@@ -533,7 +562,8 @@ def test_experimenter_creates_monitors_and_exports(live_server, sqlite_url, page
         api.post(f"{base}/consent", data={"agree": True})
         api.post(f"{base}/demographics", data={"age": 25 + answers, "gender": "male"})
         for i in range(answers):
-            api.get(f"{base}/trials/next")
+            shown = api.get(f"{base}/trials/next").json()
+            time.sleep(shown["answerable_in_ms"] / 1000)  # the server counts the clip
             assert api.post(f"{base}/trials/{i}", data={"rating": i % 7 - 3}).status == 201
         if answers == 6:
             assert api.post(f"{base}/post", data={"comments": "ok"}).ok
@@ -569,6 +599,7 @@ def test_experimenter_creates_monitors_and_exports(live_server, sqlite_url, page
         "participants.csv",
         "ratings.csv",
         "recognition.csv",
+        "stimuli.csv",
     ]
     ratings = list(csv.DictReader(io.StringIO(archive.read("ratings.csv").decode())))
     assert list(ratings[0])[:11] == [

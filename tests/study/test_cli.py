@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 from pathlib import Path
 
 from click.testing import CliRunner
@@ -11,6 +12,8 @@ from sqlalchemy import func, select
 from study.cli import study_group, user_group
 from study.db import session_factory
 from study.models import Study, User
+from study.service import VIEWING_TOLERANCE_S
+from study.studies import EXCLUSION_DEFAULTS
 
 
 def run(group, args: list[str], url: str, stdin: str | None = None):
@@ -93,7 +96,7 @@ def test_study_create_errors_name_the_setting_and_store_nothing(sqlite_url, rati
     assert studies(sqlite_url) == 0
 
 
-def test_study_export_writes_the_four_tables(sqlite_url, rating_manifest, tmp_path):
+def test_study_export_writes_the_tables_and_settings(sqlite_url, rating_manifest, tmp_path):
     run(
         study_group,
         ["create", "--kind", "rating", "--slug", "exp", "--clips", str(rating_manifest)],
@@ -107,12 +110,53 @@ def test_study_export_writes_the_four_tables(sqlite_url, rating_manifest, tmp_pa
         "participants.csv",
         "ratings.csv",
         "recognition.csv",
+        "stimuli.csv",
+        "study.json",
     ]
+    settings = json.loads((out / "study.json").read_text())
+    assert settings == {
+        "schema_version": 1, "kind": "propcomm.study-export", "slug": "exp",
+        "study_kind": "rating", "viewing_tolerance_s": VIEWING_TOLERANCE_S,
+        "exclusion_policy": EXCLUSION_DEFAULTS, "catch_trials": 0,
+    }
     with (out / "codebook.csv").open() as fh:
         documented = {(row["file"], row["column"]) for row in csv.DictReader(fh)}
-    for name in ("ratings.csv", "recognition.csv", "participants.csv"):
+    for name in ("ratings.csv", "recognition.csv", "participants.csv", "stimuli.csv"):
         header = (out / name).read_text().splitlines()[0].split(",")
         assert {(name, column) for column in header} <= documented, name
     r = run(study_group, ["export", "--slug", "exq", "--out", str(tmp_path / "x")], sqlite_url)
     assert r.exit_code != 0 and "did you mean 'exp'?" in r.output
     assert not Path(tmp_path / "x").exists()
+
+
+def test_exclusion_policy_file_is_checked_and_stored(sqlite_url, rating_manifest, tmp_path):
+    base = ["create", "--kind", "rating", "--clips", str(rating_manifest)]
+    policy = tmp_path / "policy.json"
+    cases = [
+        ({"min_rt_ms": 300, "min_watched": 0.9}, "'min_watched' is not a rule"),
+        ({"min_rt_ms": 300, "min_watched": 0.9}, "did you mean 'min_watched_fraction'?"),
+        ({"min_watched_fraction": 1.5}, "min_watched_fraction must be a number from 0 to 1"),
+        ({"max_playback_errors": -1}, "max_playback_errors must be a non-negative integer"),
+        ({"catch_trials": "yes"}, "catch_trials must be true or false"),
+        (["min_rt_ms"], "must be a JSON object"),
+    ]
+    for body, message in cases:
+        policy.write_text(json.dumps(body))
+        r = run(study_group, [*base, "--slug", "bad", "--exclusion-policy", str(policy)],
+                sqlite_url)
+        assert r.exit_code != 0 and message in r.output, (body, r.output)
+    policy.write_text("{not json")
+    r = run(study_group, [*base, "--slug", "bad", "--exclusion-policy", str(policy)], sqlite_url)
+    assert r.exit_code != 0 and "not readable JSON" in r.output
+    r = run(study_group, [*base, "--slug", "bad", "--catch-trials", "-1"], sqlite_url)
+    assert r.exit_code != 0 and "catch_trials" in r.output
+    assert studies(sqlite_url) == 0
+    policy.write_text(json.dumps({"min_rt_ms": 350, "identical_answers": None}))
+    r = run(study_group, [*base, "--slug", "good", "--exclusion-policy", str(policy)], sqlite_url)
+    assert r.exit_code == 0, r.output
+    with session_factory(sqlite_url)() as s:
+        study = s.scalars(select(Study)).one()
+        # Keys not given keep their defaults; null switches a rule off.
+        assert study.exclusion_policy == {**EXCLUSION_DEFAULTS, "min_rt_ms": 350,
+                                          "identical_answers": None}
+        assert study.catch_trials == 0 and len(study.stimulus_key) == 64

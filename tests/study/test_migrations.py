@@ -1,0 +1,64 @@
+"""Migration 0003: older studies get a stimulus key and the default policy; nothing is lost."""
+
+from __future__ import annotations
+
+import json
+
+from alembic import command
+from sqlalchemy import inspect, text
+
+from study.db import alembic_config, get_engine, upgrade
+from study.studies import EXCLUSION_DEFAULTS
+
+
+def _seed_study_at_0002(url: str) -> None:
+    """Insert two studies, a participant and an answer with the 0002 schema."""
+    now = "2026-12-01 10:00:00"
+    with get_engine(url).begin() as conn:
+        for slug in ("old-a", "old-b"):
+            conn.execute(text(
+                "INSERT INTO studies (slug, kind, title, state, manifest_path, clips, "
+                "familiarisation, rows, trial_count, lease_minutes, plausible, consent_text, "
+                "post_prompts, created_at) VALUES (:slug, 'rating', 't', 'open', 'm', '[]', "
+                "'[]', 1, 1, 60, false, 'c', '[]', :now)"
+            ), {"slug": slug, "now": now})
+        sid = conn.execute(text("SELECT id FROM studies WHERE slug = 'old-a'")).scalar_one()
+        conn.execute(text(
+            "INSERT INTO participants (study_id, token, row, state, completion_code, "
+            "joined_at, lease_expires_at, answered) VALUES (:sid, 'tok', 0, 'trials', 'C', "
+            ":now, :now, 1)"
+        ), {"sid": sid, "now": now})
+        pid = conn.execute(text("SELECT id FROM participants")).scalar_one()
+        conn.execute(text(
+            "INSERT INTO responses (participant_id, trial_index, clip_id, kind, shown_property, "
+            "replays, playback_errors, answered_at) VALUES (:pid, 0, 'c', 'rating', 'hot', 0, "
+            "0, :now)"
+        ), {"pid": pid, "now": now})
+
+
+def test_migration_0003_fills_keys_and_policy_and_downgrades(db_url):
+    config = alembic_config(db_url)
+    command.downgrade(config, "0002")
+    try:
+        _seed_study_at_0002(db_url)
+        upgrade(db_url)
+        with get_engine(db_url).connect() as conn:
+            studies = conn.execute(text(
+                "SELECT stimulus_key, exclusion_policy, catch_trials FROM studies ORDER BY slug"
+            )).all()
+            simulated = conn.execute(text("SELECT simulated FROM participants")).scalar_one()
+            expected = conn.execute(text("SELECT catch_expected FROM responses")).scalar_one()
+        keys = [key for key, _policy, _catch in studies]
+        assert all(len(key) == 64 for key in keys) and keys[0] != keys[1]
+        for _key, policy, catch in studies:
+            stored = json.loads(policy) if isinstance(policy, str) else policy
+            assert stored == EXCLUSION_DEFAULTS and catch == 0
+        assert not simulated and expected is None
+        command.downgrade(config, "0002")
+        engine = get_engine(db_url)
+        assert "simulated" not in {c["name"] for c in inspect(engine).get_columns("participants")}
+        assert "stimulus_key" not in {c["name"] for c in inspect(engine).get_columns("studies")}
+        with engine.connect() as conn:
+            assert conn.execute(text("SELECT count(*) FROM responses")).scalar_one() == 1
+    finally:
+        upgrade(db_url)
