@@ -17,6 +17,7 @@ from typing import Any
 from planner.method import PROPERTIES, RATING_SCALE
 
 __all__ = [
+    "balance_unit",
     "DESIGNS",
     "KINDS",
     "PROPERTIES",
@@ -25,8 +26,10 @@ __all__ = [
     "design_rows",
     "kind_design",
     "mirrored_williams",
+    "rating_balance_unit",
     "rating_rows",
     "rating_trials",
+    "recognition_balance_unit",
     "recognition_choices",
     "recognition_rows",
     "recognition_trials",
@@ -146,6 +149,13 @@ def rating_rows(clips: Sequence[Clip]) -> int:
     return prop_rows * math.ceil(longest / prop_rows)
 
 
+def rating_balance_unit(clips: Sequence[Clip]) -> int:
+    """Return the arrival count whose multiples put every block and clip at mean position 0.5."""
+    # Block order is balanced after every whole property square, which is even, and
+    # positions within blocks after every even number of arrivals.
+    return williams_rows(len(_ordered_properties(clips)))
+
+
 def rating_trials(clips: Sequence[Clip], row: int, catch_trials: int = 0) -> list[Trial]:
     """Return the ordered trials of one rating design row: one block per property."""
     props, blocks = _rating_blocks(clips)
@@ -169,6 +179,11 @@ def recognition_rows(clips: Sequence[Clip]) -> int:
     """Return the number of design rows of a recognition study over these clips."""
     ratios, props = _recognition_grid(clips)
     return math.lcm(williams_rows(len(ratios)), williams_rows(len(props)))
+
+
+def recognition_balance_unit(clips: Sequence[Clip]) -> int:
+    """Return the arrival count whose multiples put every block and clip at mean position 0.5."""
+    return recognition_rows(clips)
 
 
 def recognition_trials(clips: Sequence[Clip], row: int, catch_trials: int = 0) -> list[Trial]:
@@ -266,13 +281,20 @@ class KindDesign:
     trials: Callable[..., list[Trial]]
     #: The clip field whose value is constant within a block of trials.
     block: str
+    #: The arrival count whose multiples give every block a mean position of 0.5 in the
+    #: session and every clip 0.5 in its block (it divides the number of rows).
+    balance_unit: Callable[[Sequence[Clip]], int]
 
 
 #: The design of every study kind, looked up by kind name.
 DESIGNS: dict[str, KindDesign] = {
-    "rating": KindDesign(rows=rating_rows, trials=rating_trials, block="property"),
+    "rating": KindDesign(
+        rows=rating_rows, trials=rating_trials, block="property",
+        balance_unit=rating_balance_unit,
+    ),
     "recognition": KindDesign(
-        rows=recognition_rows, trials=recognition_trials, block="time_ratio"
+        rows=recognition_rows, trials=recognition_trials, block="time_ratio",
+        balance_unit=recognition_balance_unit,
     ),
 }
 
@@ -290,6 +312,11 @@ def kind_design(kind: str) -> KindDesign:
 def design_rows(kind: str, clips: Sequence[Clip]) -> int:
     """Return the number of design rows a study of this kind over these clips has."""
     return kind_design(kind).rows(clips)
+
+
+def balance_unit(kind: str, clips: Sequence[Clip]) -> int:
+    """Return the arrival count whose multiples put every block and clip at mean position 0.5."""
+    return kind_design(kind).balance_unit(clips)
 
 
 def trial_list(kind: str, clips: Sequence[Clip], row: int, catch_trials: int = 0) -> list[Trial]:

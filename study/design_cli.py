@@ -12,7 +12,15 @@ from typing import Any
 import click
 
 from study.assignment import least_filled_row
-from study.design import KINDS, PROPERTIES, Trial, design_rows, kind_design, trial_list
+from study.design import (
+    KINDS,
+    PROPERTIES,
+    Trial,
+    balance_unit,
+    design_rows,
+    kind_design,
+    trial_list,
+)
 
 Clip = dict[str, Any]
 
@@ -226,7 +234,8 @@ def summary_lines(kind: str, clips: Sequence[Clip], arrivals: Sequence[Arrival],
     name = result.block_field.replace("_", " ")
     lines = [
         f"{kind} design: {len(clips)} clips in {len(result.blocks)} blocks (one per {name}), "
-        f"{rows} design rows",
+        f"{rows} design rows; blocks and clips sit at mean position 0.50 after every "
+        f"multiple of {balance_unit(kind, clips)} arrivals",
         f"first {n} arrivals: {len(used)} distinct rows"
         + (f", {catch_trials} catch trials each" if catch_trials else "")
         + f", {len(arrivals[0].trials)} trials per participant",

@@ -15,6 +15,7 @@ from study.design import (
     KINDS,
     PROPERTIES,
     Trial,
+    balance_unit,
     design_rows,
     mirrored_williams,
     rating_rows,
@@ -102,6 +103,23 @@ def test_first_twenty_arrivals_see_every_clip_mid_block(catalogue_rating: list[d
     assert set(result.clips) == {c["id"] for c in catalogue_rating}
     low, high = result.clip_range
     assert low >= LOW and high <= HIGH, result.worst_clip
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_positions_are_exact_at_multiples_of_the_balance_unit(
+    kind: str, catalogue_rating: list[dict], recognition_manifest: Path
+) -> None:
+    clips = catalogue_rating if kind == "rating" else _clips(recognition_manifest, kind)
+    unit, rows = balance_unit(kind, clips), design_rows(kind, clips)
+    assert rows % unit == 0
+    arrivals = [trial_list(kind, clips, row) for row in arrival_rows(rows, 2 * unit + 1)]
+    for n in (unit, 2 * unit):
+        result = balance(kind, arrivals[:n])
+        for pos in [*result.blocks.values(), *result.clips.values()]:
+            assert pos == pytest.approx(0.5)
+    # One arrival more tips some position off the middle: the measure can tell.
+    result = balance(kind, arrivals)
+    assert max(abs(p - 0.5) for p in [*result.blocks.values(), *result.clips.values()]) > 0.001
 
 
 def test_old_walk_fails_the_same_bound(catalogue_rating: list[dict]) -> None:
