@@ -11,8 +11,17 @@ from typing import Any
 import click
 
 from planner.catalogue import Catalogue, load_catalogue
-from planner.generator import ALGORITHMS, PlanningError, plan_sequence
-from planner.plan import Plan
+from planner.generator import ALGORITHMS, plan_sequence
+from planner.method import DEFAULT_RATIOS as RATIOS
+from planner.plan import (
+    NO_TRANSITIONS_NOTE,
+    TRANSITION_MODES,
+    Plan,
+    PlanChange,
+    describe_sequence,
+    plan_all,
+    plan_changes,
+)
 from planner.timings import Timings, load_timings
 from planner.utilities import (
     TABLE2_PATH,
@@ -23,7 +32,7 @@ from planner.utilities import (
     load_utilities,
 )
 
-DEFAULT_RATIOS = "1,1.5,2,2.5,3"
+DEFAULT_RATIOS = ",".join(f"{r:g}" for r in RATIOS)
 ANALYSIS_TABLE = "utility_table.json"
 
 
@@ -63,10 +72,13 @@ def _table_from(spec: str | None, catalogue: Catalogue) -> UtilityTable:
 
 def _plan_rows(plan: Plan) -> str:
     """Return a plan as a readable table."""
+    mode = "" if plan.transitions == "measured" else ", transitions none"
     lines = [f"{plan.property} at ratio {plan.time_ratio:g}: utility {plan.utility:.2f}, "
              f"{plan.duration_s:.2f} s of {plan.time_limit_s:.2f} s "
              f"({plan.algorithm}, utilities {plan.utilities_source}, "
-             f"timings {plan.timings_status})"]
+             f"timings {plan.timings_status}{mode})"]
+    if plan.transitions == "none":
+        lines.append(f"  ({NO_TRANSITIONS_NOTE})")
     lines.append(f"  {'#':>2}  {'element':<34} {'stage':<10} {'reps':>4} {'utility':>8} "
                  f"{'seconds':>8}")
     for i, e in enumerate(plan.elements, 1):
@@ -81,6 +93,29 @@ def _context(utilities: str | None) -> tuple[Catalogue, Timings, UtilityTable]:
     return catalogue, load_timings(), _table_from(utilities, catalogue)
 
 
+def transitions_option(func: Callable[..., Any]) -> Callable[..., Any]:
+    """Add --transitions measured|none (CONTRACTS C6) to a command."""
+    return click.option(
+        "--transitions", type=click.Choice(TRANSITION_MODES), default="measured",
+        show_default=True,
+        help="measured: plan and time the regrasps between holds; none: the published "
+             "planner, a sequence takes the sum of its elements' times (sim still "
+             "regrasps when rendering).")(func)
+
+
+def _mode_differences(plans: list[Plan], others: list[Plan]) -> list[str]:
+    """Return lines naming the plans whose sequence differs between the two modes."""
+    lines = []
+    for a, b in zip(plans, others, strict=True):
+        if a.sequence() != b.sequence():
+            lines.append(f"  {a.property} at ratio {a.time_ratio:g}:\n"
+                         f"    {a.transitions:<8} {describe_sequence(a)} "
+                         f"(utility {a.utility:.2f})\n"
+                         f"    {b.transitions:<8} {describe_sequence(b)} "
+                         f"(utility {b.utility:.2f})")
+    return lines
+
+
 @click.command("plan")
 @click.option("--property", "property_", metavar="NAME", help="Property to convey, e.g. hot.")
 @click.option("--ratio", type=float, help="Time ratio (allowed / default duration), >= 1.")
@@ -90,9 +125,10 @@ def _context(utilities: str | None) -> tuple[Catalogue, Timings, UtilityTable]:
 @click.option("--algorithm", type=click.Choice(ALGORITHMS), default="exact", show_default=True)
 @click.option("--utilities", "utilities", metavar="FILE",
               help="Utility table JSON (default: the active installed table, else Table II).")
+@transitions_option
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
 def plan(property_: str | None, ratio: float | None, all_: bool, ratios: str, algorithm: str,
-         utilities: str | None, as_json: bool) -> None:
+         utilities: str | None, transitions: str, as_json: bool) -> None:
     """Plan the highest-utility key-element sequence for a property and time ratio."""
     if all_ and (property_ or ratio is not None):
         raise click.UsageError("--all plans every property and ratio; "
@@ -102,20 +138,30 @@ def plan(property_: str | None, ratio: float | None, all_: bool, ratios: str, al
     with _clear_errors():
         catalogue, timings, table = _context(utilities)
         if all_:
-            requests = [(p, r) for p in table.properties for r in _ratios(ratios)]
+            values = _ratios(ratios)
+            plans = plan_all(None, values, table, transitions, algorithm,
+                             catalogue=catalogue, timings=timings)
         else:
             assert property_ is not None and ratio is not None
-            requests = [(property_, ratio)]
-        # Largest ratio first: exact then answers the smaller ones from its cached front.
-        made = {(p, r): plan_sequence(p, r, algorithm=algorithm, catalogue=catalogue,
-                                      timings=timings, utilities=table)
-                for p, r in sorted(set(requests), key=lambda q: -q[1])}
-        plans = [made[q] for q in requests]
+            plans = [plan_sequence(property_, ratio, algorithm=algorithm, catalogue=catalogue,
+                                   timings=timings, utilities=table, transitions=transitions)]
+        differences: list[str] = []
+        if all_ and not as_json:
+            other = next(m for m in TRANSITION_MODES if m != transitions)
+            differences = _mode_differences(plans, plan_all(
+                None, values, table, other, algorithm, catalogue=catalogue, timings=timings))
     if as_json:
         payload: Any = [p.to_dict() for p in plans] if all_ else plans[0].to_dict()
         click.echo(json.dumps(payload, indent=2))
-    else:
-        click.echo("\n\n".join(_plan_rows(p) for p in plans))
+        return
+    click.echo("\n\n".join(_plan_rows(p) for p in plans))
+    if all_:
+        if differences:
+            click.echo(f"\n{len(differences)} plan(s) differ between --transitions measured "
+                       f"and --transitions none:")
+            click.echo("\n".join(differences))
+        else:
+            click.echo("\nNo plan differs between --transitions measured and none.")
 
 
 @click.command("catalog")
@@ -211,55 +257,66 @@ def show(file: str | None) -> None:
 @click.option("--from", "from_dir", required=True, metavar="DIR",
               type=click.Path(file_okay=False, path_type=Path),
               help=f"Analysis output folder holding {ANALYSIS_TABLE}.")
-def update(from_dir: Path) -> None:
+@click.option("--allow-simulated", is_flag=True,
+              help="Install a table derived from simulated participants (refused otherwise).")
+def update(from_dir: Path, allow_simulated: bool) -> None:
     """Install DIR/utility_table.json from the analysis as the active utility table."""
     source = from_dir / ANALYSIS_TABLE
     if not source.is_file():
         raise click.ClickException(f"{source} not found: run the analysis first, it writes "
                                    f"{ANALYSIS_TABLE} into its output folder")
     with _clear_errors():
-        target = install_utilities(source)
+        target = install_utilities(source, allow_simulated=allow_simulated)
         table = load_utilities(target)
     click.echo(f"Installed {target.name} (active): {_describe(table)}")
+    if table.provenance.simulated:
+        click.echo(f"Note: this table comes from {table.provenance.simulated_participants} "
+                   f"simulated participant(s), installed because of --allow-simulated.")
+
+
+def _carried(change: PlanChange) -> str:
+    """Return a note on the carried-over entries the new plan relies on, or ''."""
+    if not change.carried_over:
+        return ""
+    steps = ", ".join(f"{n} x{k}" if k > 1 else n for n, k in change.carried_over)
+    return f"\n  relies on carried-over (not measured) utilities: {steps}"
+
+
+def format_changes(changes: list[PlanChange]) -> str:
+    """Return plan changes as text: sequence changes, utility-only ones, then counts."""
+    sequence = [c for c in changes if c.kind == "sequence"]
+    utility = [c for c in changes if c.kind == "utility"]
+    unchanged = [c for c in changes if c.kind == "unchanged" and c.carried_over]
+    lines = [f"{c.property} at ratio {c.time_ratio:g}:\n  old: {c.side('old')}\n"
+             f"  new: {c.side('new')}{_carried(c)}" for c in sequence]
+    if utility:
+        lines.append("Utility changes only (same sequence):")
+        lines.extend(f"  {c.property} at ratio {c.time_ratio:g}: {describe_sequence(c.new)}, "
+                     f"utility {c.old.utility:.2f} -> {c.new.utility:.2f}{_carried(c)}"
+                     for c in utility if c.old is not None and c.new is not None)
+    if unchanged:
+        lines.append("Unchanged plans relying on carried-over utilities:")
+        lines.extend(f"  {c.property} at ratio {c.time_ratio:g}{_carried(c)}"
+                     for c in unchanged)
+    lines.append(f"{len(sequence)} plan(s) change." if sequence else "No plan changes.")
+    if utility:
+        lines.append(f"{len(utility)} plan(s) change in utility only.")
+    return "\n".join(lines)
 
 
 @utilities.command("diff")
 @click.argument("old")
 @click.argument("new")
 @click.option("--ratios", default=DEFAULT_RATIOS, show_default=True)
-def diff(old: str, new: str, ratios: str) -> None:
-    """List every property x ratio whose plan changes from table OLD to table NEW."""
+@transitions_option
+def diff(old: str, new: str, ratios: str, transitions: str) -> None:
+    """List every property x ratio whose plan sequence changes from table OLD to table NEW."""
     with _clear_errors():
         catalogue, timings = load_catalogue(), load_timings()
         tables = [_table_from(spec, catalogue) for spec in (old, new)]
-        changes = 0
-        properties = list(dict.fromkeys([*tables[0].properties, *tables[1].properties]))
-        for prop in properties:
-            for ratio in _ratios(ratios):
-                plans: list[Plan | str] = []
-                for table in tables:
-                    if prop not in table.properties:
-                        plans.append("(property not in table)")
-                        continue
-                    try:
-                        plans.append(plan_sequence(prop, ratio, catalogue=catalogue,
-                                                   timings=timings, utilities=table))
-                    except PlanningError as exc:
-                        plans.append(f"(no plan: {exc})")
-                shown = [p if isinstance(p, str) else
-                         f"{' + '.join(_step(e) for e in p.key_elements())} "
-                         f"(utility {p.utility:.2f})" for p in plans]
-                if shown[0] != shown[1]:
-                    changes += 1
-                    click.echo(f"{prop} at ratio {ratio:g}:\n  old: {shown[0]}\n"
-                               f"  new: {shown[1]}")
-    click.echo(f"{changes} plan(s) change." if changes else "No plan changes.")
-
-
-def _step(element: Any) -> str:
-    """Return 'name xK' for repeated elements, else the name."""
-    return f"{element.element} x{element.repetitions}" if element.repetitions > 1 \
-        else element.element
+        changes = plan_changes(tables[0], tables[1], _ratios(ratios), transitions=transitions,
+                               catalogue=catalogue, timings=timings, include_unchanged=True)
+    click.echo(format_changes(changes))
 
 
 commands: list[click.Command] = [plan, catalog, utilities]

@@ -4,12 +4,18 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from planner.catalogue import SCHEMA_VERSION, STAGES, Catalogue, load_catalogue
 from planner.files import FileFormatError, read_json, write_json
+from planner.method import DEFAULT_RATIOS
+
+if TYPE_CHECKING:
+    from planner.timings import Timings
+    from planner.utilities import UtilityTable
 
 KIND = "propcomm.plan"
 TRANSITION = "transition"
@@ -221,3 +227,134 @@ def load_plan(path_or_dict: Path | str | dict[str, Any],
 def save_plan(plan: Plan, path: Path | str) -> Path:
     """Write `plan` as JSON atomically and return the path."""
     return write_json(path, plan.to_dict())
+
+
+# --- planning many properties and ratios, and comparing utility tables ---------------------
+
+def plan_all(properties: Sequence[str] | None = None,
+             ratios: Sequence[float] = DEFAULT_RATIOS,
+             utilities: UtilityTable | Path | str | None = None,
+             transitions: str = "measured", algorithm: str = "exact", *,
+             catalogue: Catalogue | None = None, timings: Timings | None = None) -> list[Plan]:
+    """Return one plan per property x ratio, property by property, ratios in the order given.
+
+    `properties` defaults to every property of the table; `utilities` is a table, a path,
+    or None for the active installed table (else Table II).
+    """
+    from planner.generator import plan_sequence
+    from planner.timings import load_timings
+    from planner.utilities import UtilityTable, load_utilities
+
+    catalogue = catalogue or load_catalogue()
+    timings = timings or load_timings()
+    table = utilities if isinstance(utilities, UtilityTable) \
+        else load_utilities(utilities, catalogue)
+    props = list(properties) if properties is not None else list(table.properties)
+    requests = [(p, float(r)) for p in props for r in ratios]
+    # Largest ratio first: exact then answers the smaller ones from its cached front.
+    made = {q: plan_sequence(q[0], q[1], algorithm=algorithm, catalogue=catalogue,
+                             timings=timings, utilities=table, transitions=transitions)
+            for q in sorted(set(requests), key=lambda q: -q[1])}
+    return [made[q] for q in requests]
+
+
+def shared_sequences(plans: Sequence[Plan]) -> dict[float, list[tuple[str, ...]]]:
+    """Return, per time ratio, the groups of properties whose plans show one sequence."""
+    groups: dict[float, dict[tuple[tuple[str, int], ...], list[str]]] = {}
+    for p in plans:
+        groups.setdefault(p.time_ratio, {}).setdefault(p.sequence(), []).append(p.property)
+    return {ratio: [tuple(props) for props in by_seq.values() if len(props) > 1]
+            for ratio, by_seq in groups.items()}
+
+
+def describe_sequence(plan: Plan) -> str:
+    """Return the key elements as 'a + b x2 + c'."""
+    return " + ".join(f"{name} x{reps}" if reps > 1 else name for name, reps in plan.sequence())
+
+
+#: Kinds of PlanChange: the sequence (elements or repetitions) changes; only the utility
+#: does; nothing does (listed only on request, e.g. to show reliance on carried-over entries).
+CHANGE_KINDS = ("sequence", "utility", "unchanged")
+
+
+@dataclass(frozen=True)
+class PlanChange:
+    """How one property x ratio plans under an old and a new utility table."""
+
+    property: str
+    time_ratio: float
+    kind: str
+    old: Plan | None
+    new: Plan | None
+    #: Why there is no plan on a side (no such property in the table, nothing fits).
+    old_error: str | None = None
+    new_error: str | None = None
+    #: Key elements (name, repetitions) of the new plan whose utility the new table
+    #: carried over from its base table instead of measuring.
+    carried_over: tuple[tuple[str, int], ...] = ()
+
+    def side(self, which: str) -> str:
+        """Return one side ('old' or 'new') as text: the sequence and utility, or why none."""
+        plan, error = (self.old, self.old_error) if which == "old" else (self.new, self.new_error)
+        if plan is None:
+            return f"(no plan: {error})"
+        return f"{describe_sequence(plan)} (utility {plan.utility:.2f})"
+
+
+def _plan_or_error(property: str, ratio: float, table: UtilityTable, catalogue: Catalogue,
+                   timings: Timings, transitions: str,
+                   algorithm: str) -> tuple[Plan | None, str | None]:
+    """Return (plan, None), or (None, why) when the table cannot plan this."""
+    from planner.generator import PlanningError, plan_sequence
+
+    if property not in table.properties:
+        return None, "property not in table"
+    try:
+        return plan_sequence(property, ratio, algorithm=algorithm, catalogue=catalogue,
+                             timings=timings, utilities=table, transitions=transitions), None
+    except PlanningError as exc:
+        return None, str(exc)
+
+
+def plan_changes(old: UtilityTable, new: UtilityTable,
+                 ratios: Sequence[float] = DEFAULT_RATIOS, *,
+                 properties: Sequence[str] | None = None, transitions: str = "measured",
+                 algorithm: str = "exact", catalogue: Catalogue | None = None,
+                 timings: Timings | None = None,
+                 include_unchanged: bool = False) -> list[PlanChange]:
+    """Return how each property x ratio's plan changes from table `old` to table `new`.
+
+    A plan changes ("sequence") only when its key elements or their repetitions do;
+    a different total utility alone is kind "utility". Plans that stay the same are
+    left out unless `include_unchanged`.
+    """
+    from planner.timings import load_timings
+
+    catalogue = catalogue or load_catalogue()
+    timings = timings or load_timings()
+    props = list(properties) if properties is not None else \
+        list(dict.fromkeys([*old.properties, *new.properties]))
+    out: list[PlanChange] = []
+    for prop in props:
+        for ratio in ratios:
+            before, why_before = _plan_or_error(prop, float(ratio), old, catalogue, timings,
+                                                transitions, algorithm)
+            after, why_after = _plan_or_error(prop, float(ratio), new, catalogue, timings,
+                                              transitions, algorithm)
+            if (before is None) != (after is None) or (
+                    before is not None and after is not None
+                    and before.sequence() != after.sequence()):
+                kind = "sequence"
+            elif before is not None and after is not None and \
+                    abs(before.utility - after.utility) > _SUM_TOLERANCE:
+                kind = "utility"
+            else:
+                kind = "unchanged"
+            carried = () if after is None else tuple(
+                step for step in after.sequence()
+                if new.source(prop, step[0], step[1]) == "carried_over")
+            if kind == "unchanged" and not include_unchanged:
+                continue
+            out.append(PlanChange(prop, float(ratio), kind, before, after, why_before,
+                                  why_after, carried))
+    return out

@@ -16,17 +16,20 @@ from planner.catalogue import (
     SCHEMA_VERSION,
     Catalogue,
     CatalogueError,
-    did_you_mean,
     load_catalogue,
     read_json,
 )
+from planner.files import atomic_write_text, did_you_mean, write_json
 from planner.instance import DATA_DIR, instance_dir
+from planner.method import RATING_MAX, RATING_MIN
 
 TABLE2_PATH = DATA_DIR / "utilities" / "table2.json"
 KIND = "propcomm.utilities"
 ACTIVE = "active"
 #: Ratings run from -3 (hindered recognition) to +3 (helped), so a mean lies in between.
-RATING_RANGE = (-3.0, 3.0)
+RATING_RANGE = (float(RATING_MIN), float(RATING_MAX))
+#: Where an entry of a study's table comes from: measured in it, or kept from the base table.
+SOURCES = ("measured", "carried_over")
 _INSTALLED = re.compile(r"^(\d{4})-\d{4}-\d{2}-\d{2}\.json$")
 
 
@@ -49,6 +52,17 @@ class Provenance:
         return {"source": self.source, "date": self.date, "n": self.n,
                 "method": self.method, **dict(self.extra)}
 
+    @property
+    def simulated(self) -> bool:
+        """Return whether simulated participants' answers went into the table."""
+        return self.extra.get("simulated") is True
+
+    @property
+    def simulated_participants(self) -> int:
+        """Return how many simulated participants' answers went into the table."""
+        value = self.extra.get("simulated_participants")
+        return value if isinstance(value, int) else 0
+
 
 @dataclass(frozen=True)
 class UtilityTable:
@@ -57,6 +71,9 @@ class UtilityTable:
     provenance: Provenance
     rows: Mapping[str, Mapping[str, tuple[float | None, ...]]]
     path: Path | None = None
+    #: (property, element, repetitions) -> "measured" | "carried_over", for entries that say.
+    sources: Mapping[tuple[str, str, int], str] = field(
+        default_factory=lambda: MappingProxyType({}))
 
     @property
     def properties(self) -> tuple[str, ...]:
@@ -91,6 +108,10 @@ class UtilityTable:
                                f"for {property!r}; rated counts: {rated}")
         return value
 
+    def source(self, property: str, element: str, repetitions: int = 1) -> str | None:
+        """Return where an entry comes from ("measured", "carried_over"), if the table says."""
+        return self.sources.get((property, element, repetitions))
+
 
 def _fail(path: Path | str, where: str, message: str) -> UtilityError:
     """Return a UtilityError naming file, row and field."""
@@ -113,6 +134,14 @@ def _provenance(path: Path, raw: Any) -> Provenance:
         raise _fail(path, "field 'provenance.date'",
                     f"must be YYYY-MM-DD, got {raw['date']!r}") from None
     extra = {k: v for k, v in raw.items() if k not in checks}
+    if "simulated" in extra and not isinstance(extra["simulated"], bool):
+        raise _fail(path, "field 'provenance.simulated'",
+                    f"must be true or false, got {json.dumps(extra['simulated'])}")
+    count = extra.get("simulated_participants")
+    if "simulated_participants" in extra and (
+            not isinstance(count, int) or isinstance(count, bool) or count < 0):
+        raise _fail(path, "field 'provenance.simulated_participants'",
+                    f"must be a whole number >= 0, got {json.dumps(count)}")
     return Provenance(raw["source"], raw["date"], raw["n"], raw["method"],
                       MappingProxyType(extra))
 
@@ -130,6 +159,8 @@ def load_utilities(path: Path | str | None = None,
     if not isinstance(entries, list):
         raise _fail(path, "field 'utilities'", "must be a list")
     rows: dict[str, dict[str, list[float | None]]] = {}
+    sources: dict[tuple[str, str, int], str] = {}
+    slots_per_element = catalogue.max_repetitions
     for i, raw in enumerate(entries):
         where = f"utilities[{i}]"
         if not isinstance(raw, dict):
@@ -156,36 +187,48 @@ def load_utilities(path: Path | str | None = None,
         if not (math.isfinite(value) and low <= value <= high):
             raise _fail(path, f"{where}, field 'utility'",
                         f"must be a mean rating in [{low}, {high}], got {value}")
-        slots = rows.setdefault(prop, {}).setdefault(motion.name, [None] * 4)
+        slots = rows.setdefault(prop, {}).setdefault(motion.name,
+                                                     [None] * slots_per_element)
         if slots[reps - 1] is not None:
             raise _fail(path, where, f"duplicate entry for {prop!r}, {motion.name!r}, "
                         f"{reps} repetitions")
         slots[reps - 1] = value
+        if "source" in raw:
+            if raw["source"] not in SOURCES:
+                raise _fail(path, f"{where}, field 'source'", f"must be one of "
+                            f"{list(SOURCES)}, got {json.dumps(raw['source'])}")
+            sources[(prop, motion.name, reps)] = raw["source"]
     for prop_rows in rows.values():
         # Defaults are what a sequence falls back on, so every property has them.
         for name in catalogue.default_sequence:
-            prop_rows.setdefault(name, [0.0, None, None, None])
+            prop_rows.setdefault(name, [0.0] + [None] * (slots_per_element - 1))
     frozen = {p: MappingProxyType({e: tuple(v) for e, v in r.items()})
               for p, r in rows.items()}
-    return UtilityTable(provenance, MappingProxyType(frozen), path)
+    return UtilityTable(provenance, MappingProxyType(frozen), path,
+                        MappingProxyType(sources))
 
 
 def utilities_to_dict(table: UtilityTable) -> dict[str, Any]:
     """Return the JSON form of `table`."""
-    entries = [
-        {"property": p, "element": e, "repetitions": k + 1, "utility": v}
-        for p, row in table.rows.items() for e, values in row.items()
-        for k, v in enumerate(values) if v is not None
-    ]
+    entries = []
+    for p, row in table.rows.items():
+        for e, values in row.items():
+            for k, v in enumerate(values):
+                if v is None:
+                    continue
+                entry: dict[str, Any] = {"property": p, "element": e, "repetitions": k + 1,
+                                         "utility": v}
+                source = table.source(p, e, k + 1)
+                if source is not None:
+                    entry["source"] = source
+                entries.append(entry)
     return {"schema_version": SCHEMA_VERSION, "kind": KIND,
             "provenance": table.provenance.to_dict(), "utilities": entries}
 
 
 def save_utilities(table: UtilityTable, path: Path | str) -> Path:
-    """Write `table` as JSON and return the path."""
-    path = Path(path)
-    path.write_text(json.dumps(utilities_to_dict(table), indent=2) + "\n", encoding="utf-8")
-    return path
+    """Write `table` as JSON atomically and return the path."""
+    return write_json(path, utilities_to_dict(table))
 
 
 def utilities_dir() -> Path:
@@ -211,10 +254,19 @@ def installed_utilities() -> list[Path]:
     return sorted(p for p in folder.glob("*.json") if _INSTALLED.match(p.name))
 
 
-def install_utilities(path: Path | str) -> Path:
-    """Check a table, copy it in as the next version and make it active."""
+def install_utilities(path: Path | str, allow_simulated: bool = False) -> Path:
+    """Check a table, copy it in as the next version and make it active.
+
+    A table derived from simulated participants is refused unless `allow_simulated`.
+    """
     source = Path(path).resolve()
     table = load_utilities(source)
+    if table.provenance.simulated and not allow_simulated:
+        raise UtilityError(
+            f"{source}: this table comes from simulated participants (provenance.simulated "
+            f"is true; {table.provenance.simulated_participants} simulated participant(s)). "
+            f"Nothing was installed; install it anyway with --allow-simulated "
+            f"(Python: allow_simulated=True).")
     installed = installed_utilities()
     number = 1 + max((int(_INSTALLED.match(p.name).group(1))  # type: ignore[union-attr]
                       for p in installed), default=0)
@@ -226,13 +278,9 @@ def install_utilities(path: Path | str) -> Path:
              "version": number}
     stamped = UtilityTable(Provenance(table.provenance.source, table.provenance.date,
                                       table.provenance.n, table.provenance.method,
-                                      MappingProxyType(extra)), table.rows, target)
-    tmp = target.with_name(target.name + ".tmp")
-    save_utilities(stamped, tmp)
-    tmp.replace(target)
-    pointer = utilities_dir() / ACTIVE
-    pointer_tmp = pointer.with_name(ACTIVE + ".tmp")
-    pointer_tmp.write_text(target.name + "\n", encoding="utf-8")
-    pointer_tmp.replace(pointer)
+                                      MappingProxyType(extra)), table.rows, target,
+                           table.sources)
+    save_utilities(stamped, target)
+    atomic_write_text(utilities_dir() / ACTIVE, target.name + "\n")
     return target
 

@@ -11,6 +11,7 @@ from click.testing import CliRunner
 from planner.catalogue import load_catalogue
 from planner.cli import main
 from planner.generator import plan_sequence
+from planner.plan import plan_all, plan_changes
 from planner.timings import load_timings
 from planner.utilities import TABLE2_PATH, active_utilities_path, load_utilities
 
@@ -154,3 +155,101 @@ def test_utilities_update_refuses_malformed(tmp_path: Path) -> None:
     assert active_utilities_path() is None
     code, out = run("utilities", "diff", "table2", "active")
     assert code != 0 and "No utility table is installed" in out
+
+
+def test_plan_without_transitions_records_the_mode() -> None:
+    code, out = run("plan", "--property", "light", "--ratio", "1.5", "--transitions", "none",
+                    "--json")
+    assert code == 0
+    plan = json.loads(out)
+    assert plan["transitions"] == "none" and "exclude the regrasps" in plan["note"]
+    assert all(e["stage"] != "transition" for e in plan["elements"])
+    assert plan["duration_s"] == pytest.approx(sum(e["duration_s"] for e in plan["elements"]))
+    code, out = run("plan", "--property", "light", "--ratio", "1.5", "--json")
+    assert json.loads(out)["transitions"] == "measured"
+    code, out = run("plan", "--property", "light", "--ratio", "1.5", "--transitions", "some")
+    assert code != 0 and "'measured', 'none'" in out
+
+
+def test_plan_all_names_the_plans_the_transition_modes_disagree_on() -> None:
+    code, out = run("plan", "--all", "--ratios", "1,2,3")
+    assert code == 0
+    measured = plan_all(ratios=(1, 2, 3))
+    published = plan_all(ratios=(1, 2, 3), transitions="none")
+    differ = [(a.property, a.time_ratio) for a, b in zip(measured, published, strict=True)
+              if a.sequence() != b.sequence()]
+    assert differ, "the shipped data should show at least one difference"
+    assert f"\n{len(differ)} plan(s) differ" in out
+    listed = out.split("differ between --transitions measured and --transitions none:")[1]
+    for prop, ratio in differ:
+        assert f"  {prop} at ratio {ratio:g}:\n" in listed
+    same = {(a.property, a.time_ratio) for a in measured} - set(differ)
+    for prop, ratio in same:
+        assert f"  {prop} at ratio {ratio:g}:\n" not in listed
+    # JSON stays a plain list of plans in the chosen mode.
+    code, out = run("plan", "--all", "--ratios", "1,2", "--transitions", "none", "--json")
+    assert {p["transitions"] for p in json.loads(out)} == {"none"}
+
+
+def _simulated_dir(tmp_path: Path, count: int) -> Path:
+    out = tmp_path / "simulated"
+    out.mkdir()
+
+    def change(d: dict) -> None:
+        d["provenance"] = {"source": "propcomm rating study", "date": "2026-12-13", "n": count,
+                           "method": "mean rating", "simulated": True,
+                           "simulated_participants": count}
+    edited(tmp_path, "utilities", change).rename(out / "utility_table.json")
+    return out
+
+
+def test_utilities_update_refuses_a_simulated_table_without_the_flag(tmp_path: Path) -> None:
+    folder = _simulated_dir(tmp_path, 6)
+    code, out = run("utilities", "update", "--from", str(folder))
+    assert code != 0
+    assert "--allow-simulated" in out and "6 simulated participant(s)" in out
+    assert active_utilities_path() is None
+    code, out = run("utilities", "update", "--from", str(folder), "--allow-simulated")
+    assert code == 0 and "Installed 0001-" in out and "6 simulated participant(s)" in out
+    assert load_utilities(active_utilities_path()).provenance.simulated
+
+
+def test_utilities_diff_lists_utility_only_changes_apart(tmp_path: Path) -> None:
+    table2 = load_utilities(TABLE2_PATH)
+    ratios = (1, 1.5, 2, 2.5, 3)
+    before = {(p.property, p.time_ratio): p for p in plan_all(ratios=ratios, utilities=table2)}
+    # An element some plan already uses: raising its utility keeps those sequences.
+    used = next(e for p in before.values() for e in p.key_elements() if e.utility > 0)
+    prop = next(p.property for p in before.values() if used in p.key_elements())
+
+    def change(d: dict) -> None:
+        d["provenance"] = {"source": "propcomm rating study", "date": "2026-12-13", "n": 5,
+                           "method": "mean rating"}
+        for e in d["utilities"]:
+            e["source"] = "measured"
+            if (e["property"], e["element"], e["repetitions"]) == \
+                    (prop, used.element, used.repetitions):
+                e["utility"] = min(3.0, e["utility"] + 0.5)
+                e["source"] = "carried_over"
+    new_path = edited(tmp_path, "utilities", change)
+    new = load_utilities(new_path)
+    after = {(p.property, p.time_ratio): p for p in plan_all(ratios=ratios, utilities=new)}
+    sequence = {q for q in before if before[q].sequence() != after[q].sequence()}
+    utility_only = {q for q in before if q not in sequence
+                    and before[q].utility != pytest.approx(after[q].utility)}
+    assert utility_only, "the change must leave some plan's sequence as it was"
+    changes = plan_changes(table2, new, ratios)
+    assert {(c.property, c.time_ratio) for c in changes if c.kind == "sequence"} == sequence
+    assert {(c.property, c.time_ratio) for c in changes if c.kind == "utility"} == utility_only
+    for c in changes:
+        relies = (used.element, used.repetitions) in after[(c.property, c.time_ratio)].sequence()
+        assert bool(c.carried_over) == (relies and c.property == prop)
+    code, out = run("utilities", "diff", "table2", str(new_path))
+    assert code == 0
+    assert f"{len(sequence)} plan(s) change." in out or (not sequence and
+                                                         "No plan changes." in out)
+    assert f"{len(utility_only)} plan(s) change in utility only." in out
+    listed = out.split("Utility changes only (same sequence):")[1]
+    for p, r in utility_only:
+        assert f"  {p} at ratio {r:g}: " in listed
+    assert "relies on carried-over (not measured) utilities: " + used.element in out

@@ -18,7 +18,14 @@ from planner.generator import (
     plan_sequence,
     solve,
 )
-from planner.generator.problem import SCALE, Candidate, Problem, evaluate, limit_units
+from planner.generator.problem import (
+    SCALE,
+    Candidate,
+    Problem,
+    evaluate,
+    limit_units,
+    units,
+)
 from planner.plan import load_plan
 from planner.timings import load_timings
 from planner.utilities import load_utilities
@@ -26,6 +33,7 @@ from planner.utilities import load_utilities
 from .helpers import edited
 
 RATIOS = (1, 1.5, 2, 2.5, 3)
+MODES = ("measured", "none")
 
 
 @pytest.fixture(scope="module")
@@ -34,10 +42,11 @@ def data():
     return cat, load_timings(), load_utilities(catalogue=cat)
 
 
-def plan(data, prop: str, ratio: float, algorithm: str = "exact"):
+def plan(data, prop: str, ratio: float, algorithm: str = "exact",
+         transitions: str = "measured"):
     cat, timings, table = data
     return plan_sequence(prop, ratio, algorithm=algorithm, catalogue=cat, timings=timings,
-                         utilities=table)
+                         utilities=table, transitions=transitions)
 
 
 def test_light_at_ratio_1_is_one_grasp_and_one_transport(data) -> None:
@@ -55,13 +64,16 @@ def test_light_with_more_time_adds_handle_elements_such_as_raise_and_lower(data)
     assert plans[-1].utility > plans[0].utility
 
 
+@pytest.mark.parametrize("transitions", MODES)
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
-def test_all_plans_fit_are_well_formed_and_monotone(data, algorithm: str) -> None:
+def test_all_plans_fit_are_well_formed_and_monotone(data, algorithm: str,
+                                                    transitions: str) -> None:
     cat, _, table = data
     for prop in table.properties:
         previous = None
         for ratio in RATIOS:
-            p = plan(data, prop, ratio, algorithm)
+            p = plan(data, prop, ratio, algorithm, transitions)
+            assert p.transitions == transitions
             assert p.duration_s <= p.time_limit_s + 1e-6
             assert p.time_limit_s == pytest.approx(ratio * load_timings().default_duration())
             stages = [e.stage for e in p.key_elements()]
@@ -73,9 +85,14 @@ def test_all_plans_fit_are_well_formed_and_monotone(data, algorithm: str) -> Non
             holds = "none"
             for e in p.elements:
                 motion = cat.motion(e.element) if e.stage != "transition" else None
-                assert e.hold_in == holds
+                if transitions == "measured":
+                    assert e.hold_in == holds
+                elif e.hold_in != holds:
+                    # Unplanned regrasp: the catalogue must have it, or sim cannot render.
+                    cat.transition(holds, e.hold_in)
                 if motion is not None:
                     assert e.hold_in in motion.hold_in
+                    assert e.hold_out == motion.leaves(e.hold_in)
                     assert e.utility == table.utility(prop, e.element, e.repetitions)
                 holds = e.hold_out
             assert load_plan(p.to_dict()) == p
@@ -84,12 +101,53 @@ def test_all_plans_fit_are_well_formed_and_monotone(data, algorithm: str) -> Non
             previous = p.utility
 
 
-def test_exact_and_dfs_agree_on_the_real_catalogue(data) -> None:
+@pytest.mark.parametrize("transitions", MODES)
+def test_exact_and_dfs_agree_on_the_real_catalogue(data, transitions: str) -> None:
     _, _, table = data
     for prop in table.properties:
         for ratio in (*RATIOS, 5):
-            assert plan(data, prop, ratio, "exact").elements == \
-                plan(data, prop, ratio, "dfs").elements
+            assert plan(data, prop, ratio, "exact", transitions).elements == \
+                plan(data, prop, ratio, "dfs", transitions).elements
+
+
+def test_without_transitions_a_sequence_takes_its_elements_time(data) -> None:
+    cat, timings, table = data
+    for prop in table.properties:
+        for ratio in RATIOS:
+            measured = plan(data, prop, ratio)
+            published = plan(data, prop, ratio, transitions="none")
+            assert all(e.stage != "transition" for e in published.elements)
+            assert published.duration_s == pytest.approx(
+                sum(timings.duration(e.element, e.repetitions) for e in published.elements))
+            # Dropping regrasp times only frees time, so the utility cannot fall.
+            assert published.utility >= measured.utility - 1e-9
+            assert published.to_dict()["transitions"] == "none"
+            assert "exclude the regrasps" in published.to_dict()["note"]
+            assert load_plan(published.to_dict()) == published
+
+
+def test_without_transitions_a_one_hand_grasp_fits_beside_the_default(tmp_path: Path,
+                                                                       data) -> None:
+    # Give grasp with one hand the default grasp's time and let move start only from a
+    # two-hand hold: with transitions none the one-hand grasp fits at ratio 1 although
+    # move needs a regrasp after it; measured, the regrasp's time does not fit.
+    def same_time(d: dict) -> None:
+        d["motions"]["grasp with one hand"] = list(d["motions"]["grasp from middle"])
+
+    cat = two_hand_move(tmp_path)
+    equal = load_timings(edited(tmp_path, "timings", same_time))
+    table = only(tmp_path, "light", {"grasp with one hand": {1: 2.0}})
+    none = plan_sequence("light", 1, catalogue=cat, timings=equal, utilities=table,
+                         transitions="none")
+    assert [e.element for e in none.elements] == ["grasp with one hand", "move"]
+    assert none.elements[1].hold_in in cat.motion("move").hold_in
+    measured = plan_sequence("light", 1, catalogue=cat, timings=equal, utilities=table)
+    assert [e.element for e in measured.elements] == ["grasp from middle", "move"]
+
+
+def test_unknown_transition_mode_is_refused(data) -> None:
+    with pytest.raises(PlanningError, match="Unknown transition mode 'some'.*'measured', 'none'"):
+        plan(data, "hot", 2, transitions="some")
 
 
 def only(tmp_path: Path, prop: str, keep: dict[str, dict[int, float]]):
@@ -101,9 +159,18 @@ def only(tmp_path: Path, prop: str, keep: dict[str, dict[int, float]]):
     return load_utilities(edited(tmp_path, "utilities", edit))
 
 
+def two_hand_move(tmp_path: Path):
+    """Return the catalogue with move starting only from two-hand holds."""
+    def edit(d: dict) -> None:
+        move = next(m for m in d["motions"] if m["name"] == "move")
+        move["hold_in"] = [h for h in move["hold_in"] if h != "left"]
+    return load_catalogue(edited(tmp_path, "catalogue", edit))
+
+
 def test_transition_is_inserted_with_its_time(tmp_path: Path, data) -> None:
-    cat, timings, _ = data
-    # Grasping with one hand leaves the left hand holding; move needs both hands.
+    _, timings, _ = data
+    # Grasping with one hand leaves the left hand holding; this move needs both hands.
+    cat = two_hand_move(tmp_path)
     table = only(tmp_path, "light", {"grasp with one hand": {1: 2.0}})
     grasp = cat.motion("grasp with one hand")
     move = cat.motion("move")
@@ -273,7 +340,29 @@ def problems(draw) -> Problem:
     pairs = [(a, b) for a in HOLDS[1:] for b in HOLDS[1:] if a != b]
     chosen = draw(st.lists(st.sampled_from(pairs), unique=True, max_size=len(pairs)))
     transitions = tuple((a, b, draw(st.integers(1, 4)) * 0.5) for a, b in chosen)
-    return Problem(tuple(cands), transitions)
+    return Problem(tuple(cands), transitions, charge_transitions=draw(st.booleans()))
+
+
+def score(problem: Problem, steps) -> tuple[int, int] | None:
+    """Return (utility, duration) in units of a sequence, walking its holds directly."""
+    by_name = {c.name: c for c in problem.candidates}
+    cost = {(a, b): d for a, b, d in problem.transitions}
+    hold, utility, duration = problem.initial_hold, 0, 0
+    for name, reps in steps:
+        c = by_name[name]
+        if hold not in c.hold_in:
+            reachable = sorted((cost[(hold, h)], h) for h in c.hold_in if (hold, h) in cost)
+            if not reachable:
+                return None
+            paid, hold = reachable[0]
+            if problem.charge_transitions:
+                duration += units(paid)
+        if reps > len(c.durations) or c.utilities[reps - 1] is None:
+            return None
+        utility += units(c.utilities[reps - 1])
+        duration += units(c.durations[reps - 1])
+        hold = hold if c.hold_out == SAME else c.hold_out
+    return utility, duration
 
 
 def brute_force(problem: Problem, limit_s: float):
@@ -291,7 +380,7 @@ def brute_force(problem: Problem, limit_s: float):
         seq = [c for part in parts for c in part]
         for reps in itertools.product(*(range(1, len(c.utilities) + 1) for c in seq)):
             steps = tuple((c.name, k) for c, k in zip(seq, reps, strict=True))
-            scored = evaluate(problem, steps)
+            scored = score(problem, steps)
             if scored is None or scored[1] > limit_units(limit_s):
                 continue
             key = (-scored[0], scored[1], len(steps), tuple(n for n, _ in steps), reps)
@@ -307,6 +396,24 @@ def test_exact_equals_dfs_and_fits(problem: Problem, limit_s: float) -> None:
     if fast is not None:
         assert fast.duration <= limit_units(limit_s)
         assert evaluate(problem, fast.steps) == (fast.utility, fast.duration)
+        assert score(problem, fast.steps) == (fast.utility, fast.duration)
+
+
+@settings(max_examples=80, deadline=None)
+@given(problems(), st.integers(0, 40).map(lambda x: x / 2))
+def test_free_transitions_never_lower_the_best_utility(problem: Problem,
+                                                       limit_s: float) -> None:
+    charged = Problem(problem.candidates, problem.transitions, charge_transitions=True)
+    free = Problem(problem.candidates, problem.transitions, charge_transitions=False)
+    for algorithm in ALGORITHMS:
+        with_cost, without = solve(charged, limit_s, algorithm), solve(free, limit_s, algorithm)
+        if with_cost is not None:
+            assert without is not None and without.utility >= with_cost.utility
+            # Free transitions: the sequence takes exactly its elements' time.
+        if without is not None:
+            by_name = {c.name: c for c in free.candidates}
+            assert without.duration == sum(units(by_name[n].durations[k - 1])
+                                           for n, k in without.steps)
 
 
 @settings(max_examples=40, deadline=None)
@@ -314,7 +421,7 @@ def test_exact_equals_dfs_and_fits(problem: Problem, limit_s: float) -> None:
 def test_dfs_matches_itertools_brute_force(problem: Problem, limit_s: float) -> None:
     small = Problem(tuple(c for c in problem.candidates
                           if c.stage in ("grasp", "transport") or len(c.utilities) == 1),
-                    problem.transitions)
+                    problem.transitions, charge_transitions=problem.charge_transitions)
     got = solve(small, limit_s, "dfs")
     expected = brute_force(small, limit_s)
     if expected is None:

@@ -75,3 +75,21 @@ def test_malformed_plan(tmp_path: Path, plan_dict: dict, edit, expected) -> None
     with pytest.raises(PlanFormatError, match=expected) as info:
         load_plan(path)
     assert str(path) in str(info.value)
+
+
+def test_transition_mode_is_recorded_and_checked(plan_dict: dict) -> None:
+    assert plan_dict["transitions"] == "measured" and "note" not in plan_dict
+    data = copy.deepcopy(plan_dict)
+    del data["transitions"]
+    assert load_plan(data).transitions == "measured"
+    data["transitions"] = "free"
+    with pytest.raises(PlanFormatError, match=r"field 'transitions': must be one of"):
+        load_plan(data)
+    data = copy.deepcopy(plan_dict)
+    data["transitions"] = "none"
+    data["elements"].insert(1, {"element": "regrasp_left_to_both_middle",
+                                "motion": "regrasp_left_to_both_middle", "stage": "transition",
+                                "repetitions": 1, "utility": 0.0, "duration_s": 0.0,
+                                "hold_in": "left", "hold_out": "both_middle", "subgoals": []})
+    with pytest.raises(PlanFormatError, match="lists no transition"):
+        load_plan(data)

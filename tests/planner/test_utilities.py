@@ -137,3 +137,53 @@ def test_broken_active_pointer_is_reported(_isolated_instance: Path) -> None:
     with pytest.raises(UtilityError, match="not an installed table"):
         load_utilities()
     assert json.loads(TABLE2_PATH.read_text())["kind"] == "propcomm.utilities"
+
+
+def _with_sources(d: dict) -> None:
+    for i, e in enumerate(d["utilities"]):
+        e["source"] = "carried_over" if i % 3 == 0 else "measured"
+
+
+def test_entry_sources_are_read_and_saved(tmp_path: Path) -> None:
+    table = load_utilities(edited(tmp_path, "utilities", _with_sources))
+    raw = json.loads(TABLE2_PATH.read_text())["utilities"]
+    for i, e in enumerate(raw):
+        expected = "carried_over" if i % 3 == 0 else "measured"
+        assert table.source(e["property"], e["element"], e["repetitions"]) == expected
+    assert load_utilities().source("hot", "fan", 1) is None
+    again = load_utilities(save_utilities(table, tmp_path / "again.json"))
+    assert again.sources == table.sources
+
+
+def test_unknown_entry_source_is_refused(tmp_path: Path) -> None:
+    path = edited(tmp_path, "utilities",
+                  lambda d: d["utilities"][3].__setitem__("source", "guessed"))
+    with pytest.raises(UtilityError, match=r"utilities\[3\], field 'source': must be one of "
+                                           r"\['measured', 'carried_over'\]"):
+        load_utilities(path)
+
+
+@pytest.mark.parametrize(("value", "field"), [
+    ("yes", "simulated"), (-1, "simulated_participants"), (True, "simulated_participants")])
+def test_malformed_simulated_provenance(tmp_path: Path, value, field) -> None:
+    path = edited(tmp_path, "utilities", lambda d: d["provenance"].__setitem__(field, value))
+    with pytest.raises(UtilityError, match=rf"provenance\.{field}"):
+        load_utilities(path)
+
+
+def test_install_refuses_simulated_tables_unless_allowed(tmp_path: Path) -> None:
+    def simulated(d: dict) -> None:
+        d["provenance"].update(simulated=True, simulated_participants=4)
+        _with_sources(d)
+    path = edited(tmp_path, "utilities", simulated)
+    with pytest.raises(UtilityError, match=r"4 simulated participant\(s\).*--allow-simulated"):
+        install_utilities(path)
+    assert installed_utilities() == [] and active_utilities_path() is None
+    target = install_utilities(path, allow_simulated=True)
+    installed = load_utilities(target)
+    assert installed.provenance.simulated and installed.provenance.simulated_participants == 4
+    assert installed.sources == load_utilities(path).sources
+    # A table that says it is not simulated installs without the flag.
+    real = edited(tmp_path, "utilities",
+                  lambda d: d["provenance"].update(simulated=False, simulated_participants=0))
+    assert not load_utilities(install_utilities(real)).provenance.simulated

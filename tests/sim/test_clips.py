@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from fnmatch import fnmatch
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -45,27 +45,31 @@ def _holds_chain(specs: tuple[SegmentSpec, ...]) -> None:
 @pytest.mark.parametrize(("element", "expected"), [
     ("fan", ["fan", "grasp_from_middle", "move"]),
     ("grasp from top", ["grasp_from_top", "move"]),
-    ("grasp with one hand", ["grasp_with_one_hand", "regrasp_left_to_*", "move"]),
-    ("raise and lower", ["grasp_from_middle", "regrasp_both_middle_to_left", "raise_and_lower",
-                         "regrasp_left_to_*", "move"]),
+    ("grasp with one hand", ["grasp_with_one_hand", "move"]),
+    ("raise and lower", ["grasp_from_middle", "raise_and_lower", "move"]),
     ("cradle", ["grasp_from_middle", "cradle", "move"]),
     ("jitter while move", ["grasp_from_middle", "jitter_while_move"]),
-    ("fan while move", ["grasp_from_middle", "regrasp_both_middle_to_left", "fan_while_move"]),
+    ("fan while move", ["grasp_from_middle", "fan_while_move"]),
 ])
 def test_rating_embedding_as_published(element: str, expected: list[str]) -> None:
     from sim.clips import rating_steps
 
     specs = chain(CAT, rating_steps(CAT, element, 2), TIMINGS)
-    names = _names(specs)
-    assert len(names) == len(expected)
-    assert all(fnmatch(n, e) for n, e in zip(names, expected, strict=True)), names
+    assert [s.motion for s in specs if not s.transition] == expected
     _holds_chain(specs)
+    # A regrasp stands exactly where a key element does not accept the hold before it
+    # (which holds those are is the catalogue's business), and chooses by the planner's
+    # rule: the cheapest hold the next element accepts, then by name.
     for i, s in enumerate(specs):
+        follows = specs[i - 1].hold_out if i else "none"
         if s.transition:
-            # The generator's rule: the cheapest hold the next element accepts, then by name.
             accepted = CAT.motion(specs[i + 1].motion).hold_in
-            best = min(accepted, key=lambda h: (TIMINGS.transition(s.hold_in, h), h))
+            assert s.hold_in not in accepted
+            best = min((h for h in accepted if (s.hold_in, h) in TIMINGS.transitions),
+                       key=lambda h: (TIMINGS.transition(s.hold_in, h), h))
             assert s.hold_out == best
+        else:
+            assert follows in CAT.motion(s.motion).hold_in
     reps = {s.motion: s.repetitions for s in specs}
     m = CAT.motion(element)
     assert reps[m.id] == (2 if m.stage in ("prepare", "handle") else 1)
@@ -107,6 +111,52 @@ def test_recognition_clip_is_the_plan_in_order(prop: str, ratio: float) -> None:
     job = recognition_job(CAT, plan)
     assert job.kind == "recognition" and job.plan == plan.to_dict()
     assert job.time_ratio == ratio and job.element is None
+
+
+@pytest.mark.parametrize("prop", ["light", "slippery", "sticky"])
+@pytest.mark.parametrize("ratio", [1.5, 2.0, 3.0])
+def test_a_plan_without_transitions_is_rendered_with_the_regrasps_it_needs(
+        prop: str, ratio: float) -> None:
+    plan = plan_sequence(prop, ratio, transitions="none")
+    specs = plan_segments(CAT, plan)
+    # Every key element in order, a regrasp wherever the holds do not meet, and nothing else.
+    assert [s.motion for s in specs if not s.transition] == [e.motion for e in plan.elements]
+    _holds_chain(specs)
+    hold = "none"
+    for e in plan.elements:
+        if e.hold_in != hold:
+            assert any(s.transition and (s.hold_in, s.hold_out) == (hold, e.hold_in)
+                       for s in specs)
+        hold = e.hold_out
+    regrasps = sum(s.transition for s in specs)
+    assert regrasps == sum(a.hold_out != b.hold_in
+                           for a, b in pairwise(plan.elements))
+
+
+def test_plans_without_transitions_somewhere_need_a_regrasp() -> None:
+    # Otherwise the test above would not exercise the inserted regrasps.
+    plans = [plan_sequence(p, r, transitions="none")
+             for p in ("light", "slippery", "sticky") for r in (1.5, 2.0, 3.0)]
+    assert any(any(s.transition for s in plan_segments(CAT, p)) for p in plans)
+
+
+def test_measured_plan_whose_holds_do_not_meet_is_refused() -> None:
+    from planner.plan import load_plan
+
+    # Make one key element start from another hold it accepts than the one it is given:
+    # a measured plan would need a regrasp there and lists none.
+    for plan in (plan_sequence(p, 3.0) for p in ("light", "sticky", "hot", "heavy")):
+        data = plan.to_dict()
+        for i, e in enumerate(data["elements"][1:], 1):
+            others = [] if e["stage"] == "transition" else \
+                [h for h in CAT.motion(e["motion"]).hold_in if h != e["hold_in"]]
+            if others:
+                e["hold_in"] = others[0]
+                with pytest.raises(CompositionError, match=rf"plan element {i} .*but the "
+                                                           rf"step before left"):
+                    plan_segments(CAT, load_plan(data))
+                return
+    pytest.fail("no planned element accepts two holds")
 
 
 def test_familiarisation_is_the_default_sequence() -> None:
