@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -11,21 +12,31 @@ import pandas as pd
 
 from analysis.bots import BotError, load_clips, run_bots
 from analysis.inputs import (
+    Answers,
     InputError,
-    load_ratings,
-    load_recognition,
+    load_rating_answers,
+    load_recognition_answers,
     load_vocabulary,
-    study_frames,
-    study_ratings,
-    study_recognition,
+    study_export,
+    study_rating_answers,
+    study_recognition_answers,
     validate_ratings,
     validate_recognition,
 )
 from analysis.loop import loop
-from analysis.outputs import build_utility_table, staged_dir, write_json, write_utility_table
-from analysis.recognition import analyse_recognition, ratio_label
+from analysis.outputs import (
+    build_utility_table,
+    entry_sources,
+    staged_dir,
+    write_json,
+    write_utility_table,
+)
+from analysis.quality import ExclusionPolicy, Screening, screen
+from analysis.recognition import N_BOOT, RecognitionResults, analyse_recognition, ratio_label
 from analysis.report import (
     ReportInputs,
+    UtilityResults,
+    read_utility_results,
     render_report,
     report_sources,
     utility_changes,
@@ -33,7 +44,7 @@ from analysis.report import (
 )
 from analysis.utilities import estimate_utilities
 from planner.instance import instance_dir
-from planner.utilities import TABLE2_PATH, UtilityError, load_utilities
+from planner.utilities import TABLE2_PATH, UtilityError, UtilityTable, load_utilities
 
 
 def default_database_url() -> str:
@@ -47,66 +58,140 @@ database_option = click.option(
 )
 
 
-def _ratings(file: Path | None, slug: str | None, database_url: str | None) -> pd.DataFrame:
-    """Load ratings from exactly one of a CSV file or a study."""
+def _ratings(file: Path | None, slug: str | None, database_url: str | None) -> Answers:
+    """Load ratings (and the study's settings) from exactly one of a CSV file or a study."""
     if (file is None) == (slug is None):
         raise click.UsageError("give exactly one of --ratings FILE or --study SLUG")
     if file is not None:
-        return load_ratings(file)
-    return study_ratings(database_url or default_database_url(), str(slug))
+        return load_rating_answers(file)
+    return study_rating_answers(database_url or default_database_url(), str(slug))
 
 
-def _responses(file: Path | None, slug: str | None, database_url: str | None) -> pd.DataFrame:
-    """Load recognition answers from exactly one of a CSV file or a study."""
+def _responses(file: Path | None, slug: str | None, database_url: str | None) -> Answers:
+    """Load recognition answers (and settings) from exactly one of a CSV file or a study."""
     if (file is None) == (slug is None):
         raise click.UsageError("give exactly one of --responses FILE or --study SLUG")
     if file is not None:
-        return load_recognition(file)
-    return study_recognition(database_url or default_database_url(), str(slug))
+        return load_recognition_answers(file)
+    return study_recognition_answers(database_url or default_database_url(), str(slug))
+
+
+def _policy(answers: Answers, no_exclusions: bool) -> ExclusionPolicy:
+    """Return the study's declared policy, or none with --no-exclusions."""
+    if no_exclusions:
+        return ExclusionPolicy.off(f"--no-exclusions; declared: {answers.settings.policy.source}")
+    return answers.settings.policy
+
+
+def _screened(answers: pd.DataFrame, policy: ExclusionPolicy | None, column: str) -> Screening:
+    """Apply the policy (the study defaults when None), refusing to leave nothing."""
+    screening = screen(answers, policy or ExclusionPolicy(), column)
+    if screening.kept.empty:
+        raise InputError("\n".join(["no answers are left after the exclusion policy:",
+                                     *screening.lines(),
+                                     "(rerun with --no-exclusions to analyse every answer)"]))
+    return screening
 
 
 def run_utilities(
     ratings: pd.DataFrame, out: Path, source: str, base_path: Path | None, use_base: bool,
-    n_boot: int, seed: int,
+    n_boot: int, seed: int, policy: ExclusionPolicy | None = None,
 ) -> list[str]:
-    """Write utilities.csv, fit.json and utility_table.json into `out`; return messages."""
-    table, fit = estimate_utilities(ratings, n_boot=n_boot, seed=seed)
+    """Write utilities.csv, fit.json, utility_table.json and exclusions.json; return messages."""
+    screening = _screened(ratings, policy, "rating")
+    kept = screening.kept
+    table, fit = estimate_utilities(kept, n_boot=n_boot, seed=seed)
     base = load_utilities(base_path) if use_base else None
+    simulated = screening.simulated_participants
     utility_table = build_utility_table(
-        table, source=source, participants=ratings["participant"].nunique(), base=base
+        table, source=source, participants=kept["participant"].nunique(), base=base,
+        simulated_participants=simulated,
     )
     with staged_dir(out) as stage:
         table.to_csv(stage / "utilities.csv", index=False)
         write_json(stage / "fit.json", fit.to_dict() if fit else None)
-        write_utility_table(utility_table, stage / "utility_table.json")
-    messages = [f"{len(table)} clips from {ratings['participant'].nunique()} participants"]
+        write_json(stage / "exclusions.json", screening.to_dict())
+        write_utility_table(utility_table, stage / "utility_table.json",
+                            sources=entry_sources(utility_table, table))
+    messages = [*screening.lines(),
+                f"{len(table)} clips from {kept['participant'].nunique()} participants"]
     if fit is not None:
         messages.append(fit.message())
     if base is not None:
         carried = utility_table.provenance.extra.get("carried_over_entries", 0)
-        messages.append(f"{carried} unrated entries kept from {base.source_label}")
+        messages.append(f"{carried} unrated entries kept from {base.source_label} "
+                        "(marked carried_over)")
+    if simulated:
+        messages.append(f"SIMULATED: {simulated} of {screening.participants_kept} participants "
+                        "were simulated; the table says so (provenance.simulated) and "
+                        "`propcomm utilities update` installs it only with --allow-simulated")
     return messages
 
 
-def run_recognition(responses: pd.DataFrame, out: Path) -> list[str]:
-    """Write confusion matrices, rates, property rates and trend.json into `out`."""
-    results = analyse_recognition(responses, load_vocabulary().properties)
+def _percent(value: object) -> str:
+    """Return a rate as a whole percentage, or '-' when undefined."""
+    number = float(value) if isinstance(value, int | float) else math.nan
+    return "-" if math.isnan(number) else f"{number:.0%}"
+
+
+def recognition_lines(results: RecognitionResults) -> list[str]:
+    """Return the printed summary of a recognition analysis, naming each interval."""
+    lines = [f"intervals: {results.intervals_note()}"]
+    for row in results.rates.itertuples(index=False):
+        lines.append(
+            f"ratio {row.time_ratio:g}: {row.correct}/{row.n} correct ({_percent(row.rate)}); "
+            f"Wilson 95% CI {_percent(row.ci_low)}-{_percent(row.ci_high)}; "
+            f"cluster bootstrap 95% CI {_percent(row.cluster_low)}-"
+            f"{_percent(row.cluster_high)} ({row.participants} participants)")
+    hu = results.unbiased_hit_rates
+    if len(hu):
+        lines.append("unbiased hit rate Hu per property (Wagner 1993) vs its chance level "
+                     "hu_chance; p: Wilcoxon signed-rank across participants, one-sided:")
+        for scope, group in hu.groupby("time_ratio", sort=False):
+            cells = ", ".join(f"{r.property} {r.hu:.2f} (chance {r.hu_chance:.2f}, "
+                              f"p={r.p_value:.2g})" for r in group.itertuples(index=False))
+            label = "all ratios" if scope == "all" else f"ratio {float(str(scope)):g}"
+            lines.append(f"  {label}: {cells}")
+    ca = results.trend["cochran_armitage"]
+    if ca["statistic"] is not None:
+        lines.append(f"Cochran-Armitage z={ca['statistic']:.2f}, p={ca['p_two_sided']:.3g} "
+                     "(answers treated as independent)")
+    gee = results.trend.get("gee")
+    if gee and gee.get("coefficient") is not None:
+        lines.append(f"GEE logit, participant clusters, {gee['covariance']}: odds ratio per "
+                     f"unit ratio {gee['odds_ratio_per_unit']:.2f} (95% CI "
+                     f"{gee['ci_low']:.2f}-{gee['ci_high']:.2f}), p={gee['p_value']:.3g}")
+    elif gee:
+        lines.append(f"GEE not fitted: {gee.get('error')}")
+    return lines
+
+
+def run_recognition(
+    responses: pd.DataFrame, out: Path, policy: ExclusionPolicy | None = None,
+    n_boot: int = N_BOOT, seed: int = 0,
+) -> list[str]:
+    """Write confusion matrices, rates, Hu, trend.json and exclusions.json into `out`."""
+    screening = _screened(responses, policy, "chosen_property")
+    results = analyse_recognition(screening.kept, load_vocabulary().properties,
+                                  n_boot=n_boot, seed=seed)
     with staged_dir(out) as stage:
         for ratio, matrix in results.confusions.items():
             matrix.to_csv(stage / f"confusion_{ratio_label(ratio)}.csv")
         results.rates.to_csv(stage / "recognition_rates.csv", index=False)
         results.property_rates.to_csv(stage / "property_rates.csv", index=False)
+        results.unbiased_hit_rates.to_csv(stage / "unbiased_hit_rates.csv", index=False)
         write_json(stage / "trend.json", results.trend)
-    lines = [
-        f"ratio {r:g}: {c}/{n} correct ({rate:.0%}, 95% CI {lo:.0%}-{hi:.0%})"
-        for r, n, c, rate, lo, hi in results.rates[
-            ["time_ratio", "n", "correct", "rate", "ci_low", "ci_high"]
-        ].itertuples(index=False)
-    ]
-    ca = results.trend["cochran_armitage"]
-    if ca["statistic"] is not None:
-        lines.append(f"Cochran-Armitage z={ca['statistic']:.2f}, p={ca['p_two_sided']:.3g}")
+        write_json(stage / "exclusions.json", screening.to_dict())
+    lines = [*screening.lines(), *recognition_lines(results)]
+    if screening.simulated_participants:
+        lines.append(f"SIMULATED: {screening.simulated_participants} of "
+                     f"{screening.participants_kept} participants were simulated")
     return lines
+
+
+no_exclusions_option = click.option(
+    "--no-exclusions", is_flag=True,
+    help="Ignore the study's exclusion policy (catch trials still stay out of estimates).")
 
 
 @click.group()
@@ -125,15 +210,17 @@ def analyze() -> None:
 @click.option("--no-base", is_flag=True, help="Write only the rated entries.")
 @click.option("--n-boot", type=click.IntRange(min=100), default=2000, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
+@no_exclusions_option
 def analyze_utilities(
     ratings_file: Path | None, slug: str | None, database_url: str | None, out: Path,
-    base_path: Path | None, no_base: bool, n_boot: int, seed: int,
+    base_path: Path | None, no_base: bool, n_boot: int, seed: int, no_exclusions: bool,
 ) -> None:
     """Estimate utilities (mean, bootstrap CI, MixedLM) and write a utility table."""
     try:
-        ratings = _ratings(ratings_file, slug, database_url)
+        answers = _ratings(ratings_file, slug, database_url)
         source = f"study {slug}" if slug else str(ratings_file)
-        messages = run_utilities(ratings, out, source, base_path, not no_base, n_boot, seed)
+        messages = run_utilities(answers.frame, out, source, base_path, not no_base, n_boot,
+                                 seed, policy=_policy(answers, no_exclusions))
     except (InputError, UtilityError) as exc:
         raise click.ClickException(str(exc)) from exc
     for line in messages:
@@ -147,13 +234,19 @@ def analyze_utilities(
 @click.option("--study", "slug", default=None, help="Read the answers of this study.")
 @database_option
 @click.option("--out", type=click.Path(path_type=Path, file_okay=False), required=True)
+@click.option("--n-boot", type=click.IntRange(min=100), default=N_BOOT, show_default=True,
+              help="Resamples of the participant (cluster) bootstrap.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@no_exclusions_option
 def analyze_recognition(
-    responses_file: Path | None, slug: str | None, database_url: str | None, out: Path
+    responses_file: Path | None, slug: str | None, database_url: str | None, out: Path,
+    n_boot: int, seed: int, no_exclusions: bool,
 ) -> None:
-    """Write confusion matrices, recognition rates and trend tests."""
+    """Write confusion matrices, rates (Wilson and cluster-bootstrap CIs), Hu and trends."""
     try:
-        responses = _responses(responses_file, slug, database_url)
-        lines = run_recognition(responses, out)
+        answers = _responses(responses_file, slug, database_url)
+        lines = run_recognition(answers.frame, out, _policy(answers, no_exclusions),
+                                n_boot=n_boot, seed=seed)
     except InputError as exc:
         raise click.ClickException(str(exc)) from exc
     for line in lines:
@@ -167,6 +260,11 @@ def analyze_recognition(
 @database_option
 @click.option("--ratings", "ratings_file", type=click.Path(path_type=Path), default=None)
 @click.option("--responses", "responses_file", type=click.Path(path_type=Path), default=None)
+@click.option("--utilities", "utilities_dir", type=click.Path(path_type=Path, file_okay=False),
+              default=None,
+              help="Folder `analyze utilities --out` wrote: show its utilities instead of "
+                   "estimating them again (default: the one the --updated table was "
+                   "installed from, if it is there).")
 @click.option("--previous", "previous_path", type=click.Path(path_type=Path, dir_okay=False),
               default=None, help="Planner utility table before the update.")
 @click.option("--updated", "updated_path", type=click.Path(path_type=Path, dir_okay=False),
@@ -174,59 +272,160 @@ def analyze_recognition(
 @click.option("--plan-changes", "plan_changes_path",
               type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="Text from `propcomm utilities diff` to show with the table changes.")
+@click.option("--ratios", default=None,
+              help="Time ratios whose plans are compared (default: the recognition "
+                   "answers' ratios, else 1,1.5,2,2.5,3).")
+@click.option("--n-boot", type=click.IntRange(min=100), default=N_BOOT, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@no_exclusions_option
 @click.option("--title", default="propcomm analysis report", show_default=True)
 @click.option("--out", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="HTML file (default: <instance>/reports/<name>.html).")
 def report(
     slugs: tuple[str, ...], database_url: str | None, ratings_file: Path | None,
-    responses_file: Path | None, previous_path: Path | None, updated_path: Path | None,
-    plan_changes_path: Path | None, title: str, out: Path | None,
+    responses_file: Path | None, utilities_dir: Path | None, previous_path: Path | None,
+    updated_path: Path | None, plan_changes_path: Path | None, ratios: str | None,
+    n_boot: int, seed: int, no_exclusions: bool, title: str, out: Path | None,
 ) -> None:
     """Write one self-contained HTML report with figures and tables."""
-    if not (slugs or ratings_file or responses_file):
+    if not (slugs or ratings_file or responses_file or utilities_dir):
         raise click.UsageError("give --study SLUG and/or --ratings FILE / --responses FILE")
     if (previous_path is None) != (updated_path is None):
         raise click.UsageError("--previous and --updated go together")
     try:
-        inputs = collect_report_inputs(slugs, database_url, ratings_file, responses_file,
-                                       previous_path, updated_path, plan_changes_path, title)
-    except (InputError, UtilityError) as exc:
+        inputs = collect_report_inputs(
+            slugs, database_url, ratings_file, responses_file, previous_path, updated_path,
+            plan_changes_path, title, utilities_dir=utilities_dir,
+            ratios=_report_ratios(ratios), n_boot=n_boot, seed=seed,
+            no_exclusions=no_exclusions)
+    except (InputError, UtilityError, FileNotFoundError) as exc:
         raise click.ClickException(str(exc)) from exc
     name = "-".join(slugs) or "report"
     target = out or instance_dir() / "reports" / f"{name}.html"
     write_report(render_report(inputs), target)
+    if _simulated_in(inputs):
+        click.echo("report shows the SIMULATED PARTICIPANTS banner")
     click.echo(f"report: {target}")
+
+
+def _report_ratios(text: str | None) -> tuple[float, ...] | None:
+    """Parse --ratios of the report, naming a bad value."""
+    if text is None:
+        return None
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise click.BadParameter(f"{text!r} is not a comma-separated list of numbers",
+                                 param_hint="--ratios") from None
+    if not values or any(v < 1 for v in values):
+        raise click.BadParameter("give time ratios >= 1", param_hint="--ratios")
+    return values
+
+
+def _simulated_in(inputs: ReportInputs) -> bool:
+    """Return whether the report carries the simulated-participants banner."""
+    from analysis.report import _simulated_banner
+
+    return _simulated_banner(inputs) is not None
+
+
+def _combined(
+    answers: list[Answers], column: str, no_exclusions: bool
+) -> tuple[pd.DataFrame | None, Screening | None]:
+    """Return the answers of every source and their screening, each by its own policy."""
+    if not answers:
+        return None, None
+    screenings = [screen(a.frame, _policy(a, no_exclusions), column) for a in answers]
+    if len(screenings) == 1:
+        return answers[0].frame, screenings[0]
+    first = screenings[0]
+    merged = Screening(
+        kept=pd.concat([s.kept for s in screenings], ignore_index=True),
+        catch=pd.concat([s.catch for s in screenings], ignore_index=True),
+        rules=tuple(_sum_rules(screenings)),
+        excluded={p: r for s in screenings for p, r in s.excluded.items()},
+        policy=first.policy,
+        answers_total=sum(s.answers_total for s in screenings),
+        participants_total=sum(s.participants_total for s in screenings),
+    )
+    return pd.concat([a.frame for a in answers], ignore_index=True), merged
+
+
+def _sum_rules(screenings: list[Screening]) -> list:
+    """Return each rule's counts summed over several answer sets."""
+    from dataclasses import replace
+
+    out = list(screenings[0].rules)
+    for other in screenings[1:]:
+        out = [replace(a, participants=a.participants + b.participants,
+                       answers=a.answers + b.answers, applied=a.applied or b.applied)
+               for a, b in zip(out, other.rules, strict=True)]
+    return out
 
 
 def collect_report_inputs(
     slugs: tuple[str, ...], database_url: str | None, ratings_file: Path | None,
     responses_file: Path | None, previous_path: Path | None, updated_path: Path | None,
-    plan_changes_path: Path | None, title: str,
+    plan_changes_path: Path | None, title: str, *, utilities_dir: Path | None = None,
+    ratios: tuple[float, ...] | None = None, n_boot: int = N_BOOT, seed: int = 0,
+    no_exclusions: bool = False,
 ) -> ReportInputs:
     """Load everything a report shows from files and studies."""
-    ratings = [load_ratings(ratings_file)] if ratings_file else []
-    responses = [load_recognition(responses_file)] if responses_file else []
+    ratings = [load_rating_answers(ratings_file)] if ratings_file else []
+    responses = [load_recognition_answers(responses_file)] if responses_file else []
     url = database_url or default_database_url()
     for slug in slugs:
-        frames = study_frames(url, slug)
+        frames, settings = study_export(url, slug)
         if frames.get("ratings") is not None and len(frames["ratings"]):
-            ratings.append(validate_ratings(frames["ratings"], source=f"study {slug!r}"))
+            source = f"study {slug!r}"
+            ratings.append(Answers(validate_ratings(frames["ratings"], source=source),
+                                   settings, source))
         if frames.get("recognition") is not None and len(frames["recognition"]):
-            responses.append(validate_recognition(frames["recognition"],
-                                                  source=f"study {slug!r}"))
+            source = f"study {slug!r}"
+            responses.append(Answers(validate_recognition(frames["recognition"],
+                                                          source=source), settings, source))
+    rating_frame, rating_screening = _combined(ratings, "rating", no_exclusions)
+    response_frame, recognition_screening = _combined(responses, "chosen_property",
+                                                      no_exclusions)
     changes = None
+    updated = None
     if previous_path is not None and updated_path is not None:
         plan_text = plan_changes_path.read_text() if plan_changes_path else None
-        changes = utility_changes(load_utilities(previous_path), load_utilities(updated_path),
-                                  plan_text)
+        updated = load_utilities(updated_path)
+        if ratios is None and response_frame is not None:
+            ratios = tuple(sorted({float(r) for r in response_frame["time_ratio"].dropna()}))
+        changes = utility_changes(load_utilities(previous_path), updated, plan_text,
+                                  ratios=ratios)
+    results = None
+    if utilities_dir is not None:
+        results = read_utility_results(utilities_dir)
+    elif updated is not None:
+        results = _installed_from(updated)
     files = [f for f in (ratings_file, responses_file) if f is not None]
     return ReportInputs(
         title=title,
         sources=report_sources(files, slugs),
-        ratings=pd.concat(ratings, ignore_index=True) if ratings else None,
-        responses=pd.concat(responses, ignore_index=True) if responses else None,
+        ratings=rating_frame,
+        responses=response_frame,
         utility_changes=changes,
+        rating_screening=rating_screening,
+        recognition_screening=recognition_screening,
+        utility_results=results,
+        n_boot=n_boot,
+        seed=seed,
     )
+
+
+def _installed_from(table: UtilityTable) -> UtilityResults | None:
+    """Return the analysis an installed (or analysis-written) table came from, if present."""
+    candidates = [table.provenance.extra.get("installed_from"), table.path]
+    for candidate in candidates:
+        if not candidate:
+            continue
+        folder = Path(str(candidate)).parent
+        if (folder / "utilities.csv").is_file() and (folder / "utility_table.json").is_file():
+            return read_utility_results(folder)
+    return None
 
 
 def study_manifest_path(database_url: str, slug: str) -> Path:

@@ -2,20 +2,21 @@
 
 from __future__ import annotations
 
-import difflib
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 
+from analysis.quality import PolicyError, StudySettings, catch_mask, settings_beside, study_settings
 from planner.catalogue import load_catalogue
+from planner.files import did_you_mean
+from planner.method import PROPERTIES, RATING_MAX, RATING_MIN
 from planner.utilities import TABLE2_PATH, load_utilities
 
 #: The method's eight property categories (METHOD.md); extended by the planner's tables.
-METHOD_PROPERTIES: tuple[str, ...] = (
-    "hot", "cold", "heavy", "light", "slippery", "sticky", "fragile", "smelly",
-)
+METHOD_PROPERTIES: tuple[str, ...] = PROPERTIES
 
 RATING_COLUMNS: tuple[str, ...] = ("participant", "property", "element", "repetitions", "rating")
 RECOGNITION_COLUMNS: tuple[str, ...] = (
@@ -73,9 +74,8 @@ def _rows_message(source: str, what: str, problems: list[str]) -> str:
 
 
 def _suggest(name: str, valid: Iterable[str]) -> str:
-    """Return a did-you-mean hint for an unknown name."""
-    close = difflib.get_close_matches(name, list(valid), n=1)
-    return f" (did you mean {close[0]!r}?)" if close else ""
+    """Return a did-you-mean hint for an unknown name (the valid names are listed once)."""
+    return did_you_mean(name, valid, list_valid=False)
 
 
 def _require_columns(df: pd.DataFrame, required: Iterable[str], source: str) -> None:
@@ -89,24 +89,30 @@ def _require_columns(df: pd.DataFrame, required: Iterable[str], source: str) -> 
 
 
 def _check_names(
-    df: pd.DataFrame, column: str, valid: tuple[str, ...], source: str, errors: list[str]
+    df: pd.DataFrame, column: str, valid: tuple[str, ...], source: str, errors: list[str],
+    skip: pd.Series | None = None,
 ) -> None:
-    """Collect rows whose `column` is not one of `valid`."""
+    """Collect rows whose `column` is not one of `valid` (rows in `skip` are not checked)."""
+    skipped = skip.tolist() if skip is not None else [False] * len(df)
     bad = [
-        f"line {_line(i)}: {column} {v!r} is unknown{_suggest(str(v), valid)}"
+        f"line {_line(i)}: {column} {v!r} is unknown.{_suggest(str(v), valid)}"
         for i, v in enumerate(df[column].tolist())
-        if v not in valid
+        if v not in valid and not skipped[i]
     ]
     if bad:
         errors.append(_rows_message(source, f"unknown {column}; valid: {', '.join(valid)}", bad))
 
 
 def _integer_column(
-    df: pd.DataFrame, column: str, source: str, errors: list[str]
+    df: pd.DataFrame, column: str, source: str, errors: list[str],
+    optional: pd.Series | None = None,
 ) -> pd.Series:
     """Parse a column of integers, collecting rows that are missing or not whole numbers."""
     numeric = pd.to_numeric(df[column], errors="coerce").astype("float64")
     bad_mask = numeric.isna() | (numeric.round() != numeric)
+    if optional is not None:
+        # Rows where the value may be empty (catch trials) fail only if it is not whole.
+        bad_mask &= ~(optional & df[column].isna())
     if bad_mask.any():
         raw = df[column].tolist()
         bad = [f"line {_line(i)}: {column} {raw[i]!r}" for i in _positions(bad_mask)]
@@ -115,10 +121,12 @@ def _integer_column(
 
 
 def _check_duplicates(
-    df: pd.DataFrame, key: list[str], source: str, errors: list[str]
+    df: pd.DataFrame, key: list[str], source: str, errors: list[str], catch: pd.Series
 ) -> None:
-    """Collect rows answering the same clip twice for one participant."""
-    dup = df.duplicated(subset=key, keep=False)
+    """Collect rows answering the same clip twice for one participant (catch trials apart)."""
+    # A catch trial may reuse a clip the participant also answered as an ordinary trial.
+    dup = pd.Series(False, index=df.index)
+    dup[~catch] = df[~catch].duplicated(subset=key, keep=False)
     if dup.any():
         columns = {k: df[k].tolist() for k in key}
         bad = [
@@ -148,20 +156,22 @@ def validate_ratings(
     if missing_pid.any():
         bad = [f"line {_line(i)}: participant is empty" for i in _positions(missing_pid)]
         errors.append(_rows_message(source, "missing participant", bad))
+    catch = _quality_columns(df, source, errors)
     df["property"] = df["property"].astype(str).str.strip()
     df["element"] = df["element"].astype(str).str.strip()
-    _check_names(df, "property", vocab.properties, source, errors)
-    _check_names(df, "element", vocab.elements, source, errors)
+    # A catch trial's answer is instructed, so the clip it names need not be a rated one.
+    _check_names(df, "property", vocab.properties, source, errors, skip=catch)
+    _check_names(df, "element", vocab.elements, source, errors, skip=catch)
     ratings = _integer_column(df, "rating", source, errors)
-    out_of_range = ratings.notna() & ((ratings < -3) | (ratings > 3))
+    out_of_range = ratings.notna() & ((ratings < RATING_MIN) | (ratings > RATING_MAX))
     if out_of_range.any():
         raw = df["rating"].tolist()
         bad = [f"line {_line(i)}: rating {raw[i]!r}" for i in _positions(out_of_range)]
-        errors.append(_rows_message(source, "rating outside -3..3", bad))
-    reps = _integer_column(df, "repetitions", source, errors)
+        errors.append(_rows_message(source, f"rating outside {RATING_MIN}..{RATING_MAX}", bad))
+    reps = _integer_column(df, "repetitions", source, errors, optional=catch)
     bad_reps = []
     for i, (r, element) in enumerate(zip(reps.tolist(), df["element"].tolist(), strict=True)):
-        if pd.isna(r) or element not in vocab.elements:
+        if pd.isna(r) or element not in vocab.elements or catch.iloc[i]:
             continue
         limit = vocab.max_repetitions if element in vocab.repeatable else 1
         if not 1 <= float(r) <= limit:
@@ -171,10 +181,11 @@ def validate_ratings(
     if bad_reps:
         errors.append(_rows_message(source, "repetitions out of range", bad_reps))
     df["participant"] = df["participant"].astype(str)
-    _check_duplicates(df, ["participant", "property", "element", "repetitions"], source, errors)
+    _check_duplicates(df, ["participant", "property", "element", "repetitions"], source, errors,
+                      catch)
     _raise(errors)
     df["rating"] = ratings.astype(int)
-    df["repetitions"] = reps.astype(int)
+    df["repetitions"] = reps.astype(int) if reps.notna().all() else reps.astype("Int64")
     return df
 
 
@@ -188,11 +199,14 @@ def validate_recognition(
     errors: list[str] = []
     if df.empty:
         raise InputError(f"{source}: no recognition rows")
+    catch = _quality_columns(df, source, errors)
     for column in ("shown_property", "chosen_property"):
         df[column] = df[column].astype(str).str.strip()
-        _check_names(df, column, vocab.properties, source, errors)
+        # The property chosen must be one of the answers even on a catch trial.
+        skip = catch if column == "shown_property" else None
+        _check_names(df, column, vocab.properties, source, errors, skip=skip)
     ratio = pd.to_numeric(df["time_ratio"], errors="coerce")
-    bad_ratio = ratio.isna() | (ratio <= 0)
+    bad_ratio = (ratio.isna() & ~catch) | (ratio <= 0)
     if bad_ratio.any():
         raw = df["time_ratio"].tolist()
         bad = [f"line {_line(i)}: time_ratio {raw[i]!r}" for i in _positions(bad_ratio)]
@@ -203,17 +217,64 @@ def validate_recognition(
             for name in _split_properties(value):
                 if name not in vocab.properties:
                     bad_plausible.append(
-                        f"line {_line(i)}: plausible {name!r} is unknown"
+                        f"line {_line(i)}: plausible {name!r} is unknown."
                         f"{_suggest(name, vocab.properties)}"
                     )
         if bad_plausible:
             errors.append(_rows_message(source, "unknown plausible property", bad_plausible))
     df["participant"] = df["participant"].astype(str)
     df["time_ratio"] = ratio
-    _check_duplicates(df, ["participant", "time_ratio", "shown_property"], source, errors)
+    _check_duplicates(df, ["participant", "time_ratio", "shown_property"], source, errors,
+                      catch)
     _raise(errors)
     df["correct"] = (df["shown_property"] == df["chosen_property"]).astype(int)
     return df
+
+
+#: Optional per-answer columns (newer exports) parsed as numbers: (column, whole, low, high).
+_QUALITY_NUMBERS: tuple[tuple[str, bool, float, float | None], ...] = (
+    ("watched_fraction", False, 0.0, 1.0),
+    ("playback_errors", True, 0.0, None),
+    ("rt_ms", True, 0.0, None),
+)
+_TRUE = frozenset({"1", "true", "yes", "t"})
+_FALSE = frozenset({"0", "false", "no", "f", "", "nan", "none", "<na>"})
+
+
+def _quality_columns(df: pd.DataFrame, source: str, errors: list[str]) -> pd.Series:
+    """Normalise `simulated`, `catch_expected` and the viewing columns; return the catch mask."""
+    if "simulated" in df.columns:
+        text = df["simulated"].astype(str).str.strip().str.lower()
+        bad = ~text.isin(_TRUE | _FALSE)
+        if bad.any():
+            raw = df["simulated"].tolist()
+            errors.append(_rows_message(source, "simulated must be 0 or 1", [
+                f"line {_line(i)}: simulated {raw[i]!r}" for i in _positions(bad)]))
+        df["simulated"] = text.isin(_TRUE)
+    else:
+        # Older exports predate the flag; their participants were created by the platform.
+        df["simulated"] = False
+    if "catch_expected" in df.columns:
+        values = df["catch_expected"].astype("string").str.strip()
+        df["catch_expected"] = values.where(values.notna() & values.ne(""), None).astype(object)
+    for column, whole, low, high in _QUALITY_NUMBERS:
+        if column not in df.columns:
+            continue
+        numeric = pd.to_numeric(df[column], errors="coerce").astype("float64")
+        given = df[column].notna() & df[column].astype(str).str.strip().ne("")
+        bad = (given & numeric.isna()) | (numeric < low)
+        if high is not None:
+            bad |= numeric > high
+        if whole:
+            bad |= numeric.notna() & (numeric.round() != numeric)
+        if bad.any():
+            raw = df[column].tolist()
+            limits = f"{low:g}..{high:g}" if high is not None else f">= {low:g}"
+            kind = "a whole number" if whole else "a number"
+            errors.append(_rows_message(source, f"{column} must be {kind} {limits}", [
+                f"line {_line(i)}: {column} {raw[i]!r}" for i in _positions(bad)]))
+        df[column] = numeric
+    return catch_mask(df)
 
 
 def _split_properties(value: object) -> list[str]:
@@ -245,25 +306,78 @@ def load_recognition(path: str | Path) -> pd.DataFrame:
     return validate_recognition(_read_csv(path), source=str(path))
 
 
-def study_frames(database_url: str, slug: str) -> dict[str, pd.DataFrame]:
-    """Return the study's export frames (ratings, recognition, ...) from its database."""
+@dataclass(frozen=True)
+class Answers:
+    """Validated answers with the settings of the study they came from."""
+
+    frame: pd.DataFrame
+    settings: StudySettings = field(default_factory=StudySettings)
+    source: str = ""
+
+
+def _settings_of(csv_path: Path) -> StudySettings:
+    """Return the settings in the study.json beside a CSV, as an InputError if malformed."""
+    try:
+        return settings_beside(csv_path)
+    except PolicyError as exc:
+        raise InputError(str(exc)) from exc
+
+
+def load_rating_answers(path: str | Path) -> Answers:
+    """Load a ratings CSV and the study.json beside it (defaults when there is none)."""
+    path = Path(path)
+    return Answers(load_ratings(path), _settings_of(path), str(path))
+
+
+def load_recognition_answers(path: str | Path) -> Answers:
+    """Load a recognition CSV and the study.json beside it (defaults when there is none)."""
+    path = Path(path)
+    return Answers(load_recognition(path), _settings_of(path), str(path))
+
+
+def study_export(database_url: str, slug: str) -> tuple[dict[str, pd.DataFrame], StudySettings]:
+    """Return a study's export frames and its settings (defaults for an older export)."""
     from study.export import export_frames  # type: ignore[import-not-found]
 
-    frames = export_frames(database_url, slug)
-    return {str(name): frame for name, frame in dict(frames).items()}
+    exported: dict[Any, Any] = dict(export_frames(database_url, slug))
+    frames = {str(k): v for k, v in exported.items() if isinstance(v, pd.DataFrame)}
+    try:
+        settings = study_settings(exported.get("study"), f"study {slug!r}")
+    except PolicyError as exc:
+        raise InputError(str(exc)) from exc
+    return frames, settings
+
+
+def study_frames(database_url: str, slug: str) -> dict[str, pd.DataFrame]:
+    """Return the study's export frames (ratings, recognition, ...) from its database."""
+    return study_export(database_url, slug)[0]
+
+
+def study_rating_answers(database_url: str, slug: str) -> Answers:
+    """Load a rating study's answers and settings from its database."""
+    frames, settings = study_export(database_url, slug)
+    frame = frames.get("ratings")
+    if frame is None or frame.empty:
+        raise InputError(f"study {slug!r}: no rating answers")
+    source = f"study {slug!r} ratings"
+    return Answers(validate_ratings(frame, source=source), settings, source)
+
+
+def study_recognition_answers(database_url: str, slug: str) -> Answers:
+    """Load a recognition study's answers and settings from its database."""
+    frames, settings = study_export(database_url, slug)
+    frame = frames.get("recognition")
+    if frame is None or frame.empty:
+        raise InputError(f"study {slug!r}: no recognition answers")
+    source = f"study {slug!r} recognition"
+    return Answers(validate_recognition(frame, source=source), settings, source)
 
 
 def study_ratings(database_url: str, slug: str) -> pd.DataFrame:
     """Load and validate a rating study's answers from its database."""
-    frame = study_frames(database_url, slug).get("ratings")
-    if frame is None or frame.empty:
-        raise InputError(f"study {slug!r}: no rating answers")
-    return validate_ratings(frame, source=f"study {slug!r} ratings")
+    return study_rating_answers(database_url, slug).frame
 
 
 def study_recognition(database_url: str, slug: str) -> pd.DataFrame:
     """Load and validate a recognition study's answers from its database."""
-    frame = study_frames(database_url, slug).get("recognition")
-    if frame is None or frame.empty:
-        raise InputError(f"study {slug!r}: no recognition answers")
-    return validate_recognition(frame, source=f"study {slug!r} recognition")
+    return study_recognition_answers(database_url, slug).frame

@@ -6,7 +6,7 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
@@ -15,7 +15,18 @@ from typing import Any
 
 import pandas as pd
 
-from planner.utilities import Provenance, UtilityTable, load_utilities, save_utilities
+from planner.files import atomic_write_text, read_json
+from planner.utilities import (
+    Provenance,
+    UtilityError,
+    UtilityTable,
+    load_utilities,
+    utilities_to_dict,
+)
+
+#: Where a utility-table entry comes from (C5): rated in this study, or from the base table.
+MEASURED, CARRIED_OVER = "measured", "carried_over"
+EntryKey = tuple[str, str, int]
 
 
 @contextmanager
@@ -36,8 +47,8 @@ def staged_dir(out: Path) -> Iterator[Path]:
 
 
 def write_json(path: Path, data: Any) -> None:
-    """Write indented JSON with a trailing newline."""
-    path.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    """Write indented standard JSON (no NaN) atomically, with a trailing newline."""
+    atomic_write_text(path, json.dumps(data, indent=2, allow_nan=False) + "\n")
 
 
 def build_utility_table(
@@ -46,8 +57,14 @@ def build_utility_table(
     participants: int,
     base: UtilityTable | None = None,
     value_column: str = "mean",
+    simulated_participants: int = 0,
 ) -> UtilityTable:
-    """Return the planner-format table of the measured utilities, unrated ones from `base`."""
+    """Return the planner-format table of the measured utilities, unrated ones from `base`.
+
+    `simulated_participants` is how many of the participants whose answers went in were
+    bots; the provenance says so, and the planner refuses to install such a table unless
+    told to.
+    """
     rows: dict[str, dict[str, list[float | None]]] = {}
     if base is not None:
         for prop, elements in base.rows.items():
@@ -66,7 +83,9 @@ def build_utility_table(
         slots[int(reps) - 1] = round(float(value), 4)
         measured += 1
     extra: dict[str, Any] = {"measured_entries": measured, "carried_over_entries": carried,
-                             "estimate": value_column}
+                             "estimate": value_column,
+                             "simulated": simulated_participants > 0,
+                             "simulated_participants": int(simulated_participants)}
     if base is not None:
         extra["base"] = base.source_label
     provenance = Provenance(
@@ -80,14 +99,47 @@ def build_utility_table(
     return UtilityTable(provenance, MappingProxyType(frozen))
 
 
-def write_utility_table(table: UtilityTable, path: Path) -> None:
-    """Save the table with the planner's writer and check it loads back."""
-    save_utilities(table, path)
+def entry_sources(
+    table: UtilityTable, utilities: pd.DataFrame, value_column: str = "mean"
+) -> dict[EntryKey, str]:
+    """Return measured or carried_over for every entry of a table built from `utilities`."""
+    rated = {
+        (str(p), str(e), int(r))
+        for p, e, r, v in zip(utilities["property"], utilities["element"],
+                              utilities["repetitions"], utilities[value_column], strict=True)
+        if not pd.isna(v)
+    }
+    return {
+        (prop, element, k + 1): MEASURED if (prop, element, k + 1) in rated else CARRIED_OVER
+        for prop, row in table.rows.items() for element, values in row.items()
+        for k, value in enumerate(values) if value is not None
+    }
+
+
+def write_utility_table(
+    table: UtilityTable, path: Path, sources: Mapping[EntryKey, str] | None = None
+) -> None:
+    """Save the table in the planner's format, each entry saying its source; check it loads."""
+    data = utilities_to_dict(table)
+    if sources is not None:
+        for entry in data["utilities"]:
+            key = (entry["property"], entry["element"], entry["repetitions"])
+            entry["source"] = sources.get(key, CARRIED_OVER)
+    write_json(path, data)
     load_utilities(path)
 
 
-def write_csv(frame: pd.DataFrame, path: Path, **kwargs: Any) -> None:
-    """Write a CSV keeping floats at full (round-trip) precision."""
-    frame.to_csv(path, **kwargs)
-
-
+def read_entry_sources(path: Path | str) -> dict[EntryKey, str]:
+    """Return the `source` each entry of a utility-table file declares (empty if none do)."""
+    try:
+        data = read_json(path)
+    except ValueError as exc:
+        raise UtilityError(str(exc)) from exc
+    entries = data.get("utilities") if isinstance(data, dict) else None
+    out: dict[EntryKey, str] = {}
+    for entry in entries if isinstance(entries, list) else []:
+        if isinstance(entry, dict) and entry.get("source") in (MEASURED, CARRIED_OVER):
+            key = (str(entry.get("property")), str(entry.get("element")),
+                   int(entry.get("repetitions", 1)))
+            out[key] = str(entry["source"])
+    return out

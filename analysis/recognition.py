@@ -1,11 +1,18 @@
-"""Recognition results: confusion matrices, rates with Wilson CIs, chance tests and trends."""
+"""Recognition results: confusion matrices, rates with two kinds of interval, Hu and trends.
+
+Two intervals are given for every rate. Wilson treats every answer as independent, as a
+published confusion matrix invites; the cluster bootstrap resamples whole participants,
+so it widens when some people recognise more than others (answers of one person are
+not independent). Wagner's (1993) unbiased hit rate Hu corrects the raw hit rate for
+response bias: a property chosen for most clips gets a high hit rate by that alone.
+"""
 
 from __future__ import annotations
 
 import math
 import warnings
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import pandas as pd
@@ -13,11 +20,31 @@ import statsmodels.api as sm
 from scipy import stats
 from statsmodels.stats.proportion import proportion_confint
 
+from analysis.quality import drop_catch
+from planner.method import PROPERTIES
+
 #: Guessing one of the method's eight properties at random.
-CHANCE = 1.0 / 8.0
+CHANCE = 1.0 / len(PROPERTIES)
 #: Log-odds slopes (or CI ends) beyond this mean the fit diverged; exp() would overflow.
 _MAX_LOG_ODDS = 50.0
-RATE_COLUMNS: list[str] = ["n", "correct", "rate", "ci_low", "ci_high", "p_vs_chance"]
+#: Resamples of the participant (cluster) bootstrap unless told otherwise.
+N_BOOT = 2000
+#: ci_low/ci_high are Wilson (answers independent); cluster_* resample participants.
+RATE_COLUMNS: list[str] = ["n", "correct", "rate", "ci_low", "ci_high", "p_vs_chance",
+                           "participants", "cluster_low", "cluster_high"]
+HU_COLUMNS: list[str] = ["time_ratio", "property", "participants", "hit_rate", "hu", "pc",
+                         "hu_chance", "p_value", "p_vs_pc"]
+#: How the two intervals differ, for printed output and the report.
+INTERVALS_NOTE = ("Wilson 95% CI (ci_low, ci_high) treats every answer as independent; "
+                  "cluster bootstrap 95% CI (cluster_low, cluster_high) resamples whole "
+                  "participants ({n_boot} resamples, seed {seed}, percentile interval).")
+HU_NOTE = ("Hu = Wagner's (1993) unbiased hit rate, hits^2 / (times shown x times chosen), "
+           "per participant; pc = shown x chosen / N^2 of that participant's matrix "
+           "(Wagner's chance level); hu_chance = the exact mean of Hu when the participant's "
+           "choices are shuffled over the clips (pc plus a small-count term). p_value: "
+           "Wilcoxon signed-rank test across participants, one-sided, Hu > hu_chance; "
+           "p_vs_pc: the same against pc, which is optimistic with one clip per property.")
+GEE_COVARIANCE = "bias-reduced sandwich (Mancl and DeRouen 2001)"
 
 
 def wilson_interval(correct: int, n: int, level: float = 0.95) -> tuple[float, float]:
@@ -47,8 +74,39 @@ def confusion_matrix(
     return table.astype(int)
 
 
-def _rate_row(correct: int, n: int) -> dict[str, float | int]:
-    """Return rate, Wilson CI and chance p-value for one cell."""
+def cluster_bootstrap(
+    responses: pd.DataFrame, cells: pd.Series, n_boot: int = N_BOOT, seed: int = 0,
+    level: float = 0.95,
+) -> dict[object, tuple[float, float]]:
+    """Return percentile CIs of each cell's rate, resampling whole participants."""
+    if responses.empty:
+        return {}
+    participants = np.sort(responses["participant"].astype(str).unique())
+    labels = list(dict.fromkeys(cells.tolist()))
+    p_idx = np.searchsorted(participants, responses["participant"].astype(str).to_numpy())
+    c_idx = pd.Index(labels).get_indexer(cells.tolist())
+    hits = np.zeros((len(participants), len(labels)))
+    answers = np.zeros_like(hits)
+    np.add.at(hits, (p_idx, c_idx), responses["correct"].to_numpy(dtype=float))
+    np.add.at(answers, (p_idx, c_idx), 1.0)
+    rng = np.random.default_rng(seed)
+    n_p = len(participants)
+    # Drawing a participant k times counts all their answers k times: the pooled rate.
+    weights = rng.multinomial(n_p, np.full(n_p, 1.0 / n_p), size=n_boot).astype(float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rates = (weights @ hits) / (weights @ answers)
+    alpha = (1.0 - level) / 2.0
+    out: dict[object, tuple[float, float]] = {}
+    for j, label in enumerate(labels):
+        column = rates[:, j][np.isfinite(rates[:, j])]
+        out[label] = ((float(np.quantile(column, alpha)), float(np.quantile(column, 1 - alpha)))
+                      if len(column) else (math.nan, math.nan))
+    return out
+
+
+def _rate_row(group: pd.DataFrame, cluster: tuple[float, float]) -> dict[str, float | int]:
+    """Return counts, rate, Wilson CI, chance p-value and cluster CI for one cell."""
+    correct, n = int(group["correct"].sum()), len(group)
     low, high = wilson_interval(correct, n)
     return {
         "n": n,
@@ -57,32 +115,111 @@ def _rate_row(correct: int, n: int) -> dict[str, float | int]:
         "ci_low": low,
         "ci_high": high,
         "p_vs_chance": p_above_chance(correct, n),
+        "participants": int(group["participant"].nunique()),
+        "cluster_low": cluster[0],
+        "cluster_high": cluster[1],
     }
 
 
-def recognition_rates(responses: pd.DataFrame) -> pd.DataFrame:
-    """Return per-ratio n, correct, rate, Wilson CI and p against 1/8."""
-    rows = []
-    for ratio, group in responses.groupby("time_ratio", sort=True):
-        rows.append({"time_ratio": ratio, **_rate_row(int(group["correct"].sum()), len(group))})
+def recognition_rates(
+    responses: pd.DataFrame, n_boot: int = N_BOOT, seed: int = 0
+) -> pd.DataFrame:
+    """Return per-ratio counts and rate with Wilson and cluster-bootstrap CIs, p vs 1/8."""
+    intervals = cluster_bootstrap(responses, responses["time_ratio"], n_boot, seed)
+    rows = [{"time_ratio": ratio, **_rate_row(group, intervals[ratio])}
+            for ratio, group in responses.groupby("time_ratio", sort=True)]
     return pd.DataFrame(rows, columns=["time_ratio", *RATE_COLUMNS])
 
 
-def property_rates(responses: pd.DataFrame, properties: Sequence[str]) -> pd.DataFrame:
+def property_rates(
+    responses: pd.DataFrame, properties: Sequence[str], n_boot: int = N_BOOT, seed: int = 0
+) -> pd.DataFrame:
     """Return rates per (ratio, shown property) and pooled over ratios ("all")."""
+    by_cell = responses["time_ratio"].astype(str) + "|" + responses["shown_property"]
+    per_cell = cluster_bootstrap(responses, by_cell, n_boot, seed)
+    pooled = cluster_bootstrap(responses, responses["shown_property"], n_boot, seed)
     rows = []
     for ratio, by_ratio in responses.groupby("time_ratio", sort=True):
         for prop in properties:
             group = by_ratio[by_ratio["shown_property"] == prop]
             if len(group):
-                row = _rate_row(int(group["correct"].sum()), len(group))
+                row = _rate_row(group, per_cell[f"{ratio}|{prop}"])
                 rows.append({"time_ratio": str(ratio), "property": prop, **row})
     for prop in properties:
         group = responses[responses["shown_property"] == prop]
         if len(group):
-            row = _rate_row(int(group["correct"].sum()), len(group))
-            rows.append({"time_ratio": "all", "property": prop, **row})
+            rows.append({"time_ratio": "all", "property": prop,
+                         **_rate_row(group, pooled[prop])})
     return pd.DataFrame(rows, columns=["time_ratio", "property", *RATE_COLUMNS])
+
+
+def hu_chance(shown: float, chosen: float, total: float) -> float:
+    """Return the mean Hu of one cell when the choices are shuffled over the clips."""
+    if shown <= 0 or chosen <= 0 or total <= 0:
+        return 0.0
+    # Hits are then hypergeometric: `chosen` draws from `total` clips, `shown` of them this
+    # property. Hu = hits^2 / (shown chosen), so its mean is E[hits^2] / (shown chosen).
+    mean = chosen * shown / total
+    variance = 0.0 if total <= 1 else (
+        chosen * (shown / total) * ((total - shown) / total) * ((total - chosen) / (total - 1)))
+    return (variance + mean**2) / (shown * chosen)
+
+
+def participant_hu(responses: pd.DataFrame, properties: Sequence[str]) -> pd.DataFrame:
+    """Return Hu, pc and hu_chance per participant, scope (a ratio or "all") and property."""
+    rows = []
+    scopes = [(str(r), g) for r, g in responses.groupby("time_ratio", sort=True)]
+    scopes.append(("all", responses))
+    for scope, part in scopes:
+        for pid, answers in part.groupby("participant", sort=True):
+            total = len(answers)
+            shown_counts = answers["shown_property"].value_counts()
+            chosen_counts = answers["chosen_property"].value_counts()
+            hit_counts = answers.loc[answers["correct"] == 1, "shown_property"].value_counts()
+            for prop in properties:
+                shown = int(shown_counts.get(prop, 0))
+                if shown == 0:
+                    continue
+                chosen = int(chosen_counts.get(prop, 0))
+                hits = int(hit_counts.get(prop, 0))
+                rows.append({
+                    "time_ratio": scope, "property": prop, "participant": pid,
+                    "shown": shown, "chosen": chosen, "hits": hits, "total": total,
+                    "hu": hits**2 / (shown * chosen) if chosen else 0.0,
+                    "pc": shown * chosen / total**2,
+                    "hu_chance": hu_chance(shown, chosen, total),
+                })
+    return pd.DataFrame(rows, columns=["time_ratio", "property", "participant", "shown",
+                                       "chosen", "hits", "total", "hu", "pc", "hu_chance"])
+
+
+def paired_above(values: np.ndarray, reference: np.ndarray) -> tuple[float, float]:
+    """Return Wilcoxon's signed-rank statistic and one-sided p that values exceed reference."""
+    # Rounding keeps float noise (1e-17) from counting as a difference.
+    diff = np.round(np.asarray(values, float) - np.asarray(reference, float), 12)
+    diff = diff[diff != 0]
+    if len(diff) == 0:
+        # Every participant exactly at chance: nothing points above it.
+        return math.nan, 1.0
+    result = stats.wilcoxon(diff, alternative="greater", zero_method="wilcox")
+    return float(result.statistic), float(result.pvalue)
+
+
+def unbiased_hit_rates(responses: pd.DataFrame, properties: Sequence[str]) -> pd.DataFrame:
+    """Return mean Hu, pc and hu_chance per (ratio, property) with paired tests across people."""
+    per_person = participant_hu(responses, properties)
+    rows = []
+    for (scope, prop), group in per_person.groupby(["time_ratio", "property"], sort=False):
+        _, p_value = paired_above(group["hu"].to_numpy(), group["hu_chance"].to_numpy())
+        _, p_vs_pc = paired_above(group["hu"].to_numpy(), group["pc"].to_numpy())
+        rows.append({
+            "time_ratio": scope, "property": prop, "participants": len(group),
+            "hit_rate": float(group["hits"].sum() / group["shown"].sum()),
+            "hu": float(group["hu"].mean()), "pc": float(group["pc"].mean()),
+            "hu_chance": float(group["hu_chance"].mean()),
+            "p_value": p_value, "p_vs_pc": p_vs_pc,
+        })
+    return pd.DataFrame(rows, columns=HU_COLUMNS)
 
 
 @dataclass(frozen=True)
@@ -121,7 +258,11 @@ def cochran_armitage(
 
 @dataclass(frozen=True)
 class GeeTrend:
-    """Logistic GEE of correct ~ time_ratio, exchangeable within participant."""
+    """Logistic GEE of correct ~ time_ratio, exchangeable within participant.
+
+    Standard errors are the bias-reduced sandwich of Mancl and DeRouen (2001): the plain
+    robust sandwich is too small with the twenty or so participants of a study.
+    """
 
     coefficient: float | None
     std_error: float | None
@@ -133,10 +274,11 @@ class GeeTrend:
     participants: int
     warnings: tuple[str, ...]
     error: str | None
+    covariance: str = GEE_COVARIANCE
 
 
 def gee_trend(responses: pd.DataFrame) -> GeeTrend:
-    """Fit a logistic GEE clustered by participant (robust SEs) to the ratio trend."""
+    """Fit a logistic GEE clustered by participant (bias-reduced SEs) to the ratio trend."""
     data = responses.sort_values(["participant", "time_ratio"]).reset_index(drop=True)
     participants = int(data["participant"].nunique())
     if participants < 2 or data["time_ratio"].nunique() < 2:
@@ -153,7 +295,7 @@ def gee_trend(responses: pd.DataFrame) -> GeeTrend:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            result = model.fit()
+            result = model.fit(cov_type="bias_reduced")
         except (np.linalg.LinAlgError, ValueError, ZeroDivisionError) as exc:
             return GeeTrend(None, None, None, None, None, None, None, participants, (),
                             f"GEE failed: {exc}")
@@ -185,7 +327,8 @@ def trend_report(responses: pd.DataFrame, rates: pd.DataFrame) -> dict:
     """Return the Cochran–Armitage and GEE trend results as JSON-ready data."""
     ca = cochran_armitage(rates["correct"].tolist(), rates["n"].tolist(),
                           rates["time_ratio"].tolist())
-    report: dict = {"cochran_armitage": _finite(asdict(ca))}
+    report: dict = {"cochran_armitage": {
+        **_finite(asdict(ca)), "note": "answers treated as independent"}}
     has_ids = responses["participant"].astype(str).str.strip().ne("").all()
     report["gee"] = _finite(asdict(gee_trend(responses))) if has_ids else None
     return report
@@ -211,19 +354,32 @@ class RecognitionResults:
     rates: pd.DataFrame
     property_rates: pd.DataFrame
     trend: dict
+    unbiased_hit_rates: pd.DataFrame = field(
+        default_factory=lambda: pd.DataFrame(columns=HU_COLUMNS))
+    n_boot: int = N_BOOT
+    seed: int = 0
+
+    def intervals_note(self) -> str:
+        """Return the sentence saying which interval is which."""
+        return INTERVALS_NOTE.format(n_boot=self.n_boot, seed=self.seed)
 
 
 def analyse_recognition(
-    responses: pd.DataFrame, properties: Sequence[str]
+    responses: pd.DataFrame, properties: Sequence[str], n_boot: int = N_BOOT, seed: int = 0
 ) -> RecognitionResults:
-    """Compute confusion matrices, rates, per-property rates and trend tests."""
+    """Compute confusion matrices, rates, per-property rates, Hu and trend tests."""
+    # Instructed-response (catch) trials say nothing about recognition.
+    responses = drop_catch(responses)
     ratios = sorted(float(r) for r in responses["time_ratio"].unique())
-    rates = recognition_rates(responses)
+    rates = recognition_rates(responses, n_boot, seed)
     return RecognitionResults(
         confusions={r: confusion_matrix(responses, r, properties) for r in ratios},
         rates=rates,
-        property_rates=property_rates(responses, properties),
+        property_rates=property_rates(responses, properties, n_boot, seed),
         trend=trend_report(responses, rates),
+        unbiased_hit_rates=unbiased_hit_rates(responses, properties),
+        n_boot=n_boot,
+        seed=seed,
     )
 
 

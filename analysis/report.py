@@ -4,20 +4,25 @@ from __future__ import annotations
 
 import base64
 import html
-import os
-import tempfile
-from collections.abc import Sequence
+import json
+import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 
 from analysis.figures import analysis_figures
 from analysis.inputs import load_vocabulary
-from analysis.recognition import analyse_recognition
+from analysis.outputs import CARRIED_OVER, MEASURED, EntryKey, read_entry_sources
+from analysis.quality import ExclusionPolicy, Screening, screen, simulated_participants
+from analysis.recognition import GEE_COVARIANCE, HU_NOTE, N_BOOT, analyse_recognition
 from analysis.utilities import estimate_utilities
-from planner.utilities import UtilityTable
+from planner.files import atomic_write_text
+from planner.method import DEFAULT_RATIOS
+from planner.utilities import UtilityTable, load_utilities
 
 _STYLE = """
 body { font-family: system-ui, sans-serif; margin: 2rem auto; max-width: 70rem;
@@ -29,7 +34,31 @@ th { background: #f3f3f3; } td:first-child, th:first-child { text-align: left; }
 figure { margin: 1rem 0; } img { max-width: 100%; }
 figcaption { font-size: 0.9rem; color: #555; }
 .note { background: #f7f7e8; padding: 0.5rem 1rem; border-left: 3px solid #cc9; }
+.simulated { background: #fde8e8; border: 2px solid #c33; padding: 0.7rem 1rem;
+             font-weight: 600; }
 """
+
+
+@dataclass(frozen=True)
+class PlanChange:
+    """One property x ratio whose plan differs between the previous and updated tables."""
+
+    property: str
+    time_ratio: float
+    previous: str
+    updated: str
+    carried_over: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class PlanChanges:
+    """Plans compared by their key-element sequence; utility-only changes listed apart."""
+
+    ratios: tuple[float, ...]
+    sequence: tuple[PlanChange, ...] = ()
+    utility_only: tuple[PlanChange, ...] = ()
+    relying_on_carried: tuple[PlanChange, ...] = ()
+    error: str | None = None
 
 
 @dataclass(frozen=True)
@@ -40,6 +69,21 @@ class UtilityChanges:
     updated: str
     changes: pd.DataFrame
     plan_changes: str | None = None
+    sources: Mapping[EntryKey, str] = field(default_factory=dict)
+    plans: PlanChanges | None = None
+    updated_simulated: bool = False
+
+
+@dataclass(frozen=True)
+class UtilityResults:
+    """A utilities analysis as `propcomm analyze utilities` wrote it into a folder."""
+
+    folder: Path
+    table: pd.DataFrame
+    fit: dict[str, Any] | None
+    exclusions: dict[str, Any] | None
+    utility_table: UtilityTable
+    sources: Mapping[EntryKey, str]
 
 
 @dataclass(frozen=True)
@@ -52,12 +96,109 @@ class ReportInputs:
     responses: pd.DataFrame | None = None
     utility_changes: UtilityChanges | None = None
     notes: tuple[str, ...] = field(default_factory=tuple)
+    #: Answers after each study's exclusion policy; None: the default policy is applied.
+    rating_screening: Screening | None = None
+    recognition_screening: Screening | None = None
+    #: The utilities the analysis wrote; None: they are estimated here from the ratings.
+    utility_results: UtilityResults | None = None
+    n_boot: int = N_BOOT
+    seed: int = 0
+
+
+def read_utility_results(folder: Path | str) -> UtilityResults:
+    """Read utilities.csv, utility_table.json, fit.json and exclusions.json of an analysis."""
+    folder = Path(folder)
+    csv_path, table_path = folder / "utilities.csv", folder / "utility_table.json"
+    for path in (csv_path, table_path):
+        if not path.is_file():
+            raise FileNotFoundError(f"{path} not found: give the folder "
+                                    "`propcomm analyze utilities --out` wrote")
+    extras: dict[str, dict[str, Any] | None] = {}
+    for name in ("fit", "exclusions"):
+        path = folder / f"{name}.json"
+        extras[name] = json.loads(path.read_text(encoding="utf-8")) if path.is_file() else None
+    return UtilityResults(
+        folder=folder, table=pd.read_csv(csv_path), fit=extras["fit"],
+        exclusions=extras["exclusions"], utility_table=load_utilities(table_path),
+        sources=read_entry_sources(table_path),
+    )
+
+
+def table_sources(table: UtilityTable) -> dict[EntryKey, str]:
+    """Return the entry sources a table's file declares, following an install to its source."""
+    if table.path is None:
+        return {}
+    sources = read_entry_sources(table.path)
+    installed_from = table.provenance.extra.get("installed_from")
+    if not sources and isinstance(installed_from, str) and Path(installed_from).is_file():
+        # The planner's install may keep only the utilities; the analysis file has both.
+        sources = read_entry_sources(installed_from)
+    return sources
+
+
+def _step(element: str, repetitions: int) -> str:
+    """Return 'name xK' for a repeated element, else the name."""
+    return f"{element} x{repetitions}" if repetitions > 1 else element
+
+
+def plan_changes(
+    previous: UtilityTable, updated: UtilityTable, ratios: Sequence[float] = DEFAULT_RATIOS,
+    sources: Mapping[EntryKey, str] | None = None,
+) -> PlanChanges:
+    """Compare each property x ratio's plan by its sequence of key elements."""
+    from planner.catalogue import load_catalogue
+    from planner.generator import plan_sequence
+    from planner.timings import load_timings
+
+    ratios = tuple(sorted(set(float(r) for r in ratios)))
+    try:
+        catalogue, timings = load_catalogue(), load_timings()
+    except ValueError as exc:
+        return PlanChanges(ratios, error=f"plans not compared: {exc}")
+    defaults = set(catalogue.default_sequence)
+    sources = sources or {}
+    changed: list[PlanChange] = []
+    utility_only: list[PlanChange] = []
+    carried: list[PlanChange] = []
+    for prop in updated.properties:
+        for ratio in ratios:
+            shown: list[str] = []
+            steps: list[tuple[tuple[str, int], ...] | None] = []
+            utilities: list[float | None] = []
+            for table in (previous, updated):
+                try:
+                    plan = plan_sequence(prop, ratio, catalogue=catalogue, timings=timings,
+                                         utilities=table)
+                except ValueError as exc:
+                    shown.append(f"(no plan: {exc})")
+                    steps.append(None)
+                    utilities.append(None)
+                    continue
+                seq = tuple((e.element, e.repetitions) for e in plan.key_elements())
+                steps.append(seq)
+                utilities.append(plan.utility)
+                shown.append(f"{' + '.join(_step(*s) for s in seq)} "
+                             f"(utility {plan.utility:.2f})")
+            relies = tuple(
+                _step(e, r) for e, r in (steps[1] or ())
+                if e not in defaults and sources.get((prop, e, r)) == CARRIED_OVER)
+            change = PlanChange(prop, ratio, shown[0], shown[1], relies)
+            if steps[0] != steps[1]:
+                changed.append(change)
+            elif utilities[0] is not None and utilities[1] is not None and not math.isclose(
+                    utilities[0], utilities[1], abs_tol=1e-9):
+                utility_only.append(change)
+            if relies:
+                carried.append(change)
+    return PlanChanges(ratios, tuple(changed), tuple(utility_only), tuple(carried))
 
 
 def utility_changes(
-    previous: UtilityTable, updated: UtilityTable, plan_changes: str | None = None
+    previous: UtilityTable, updated: UtilityTable, plan_changes_text: str | None = None,
+    ratios: Sequence[float] | None = None, compare_plans: bool = True,
 ) -> UtilityChanges:
-    """Return the entries added, removed or changed between two utility tables."""
+    """Return the entries added, removed or changed between two tables, and the plans."""
+    sources = table_sources(updated)
     rows = []
     properties = list(dict.fromkeys([*previous.rows, *updated.rows]))
     for prop in properties:
@@ -71,13 +212,19 @@ def utility_changes(
                 if old != new:
                     delta = new - old if old is not None and new is not None else None
                     rows.append({"property": prop, "element": element, "repetitions": k + 1,
-                                 "previous": old, "updated": new, "change": delta})
+                                 "previous": old, "updated": new, "change": delta,
+                                 "source": sources.get((prop, element, k + 1), "")})
+    plans = (plan_changes(previous, updated, ratios or DEFAULT_RATIOS, sources)
+             if compare_plans else None)
     return UtilityChanges(
         previous=previous.source_label,
         updated=updated.source_label,
         changes=pd.DataFrame(rows, columns=["property", "element", "repetitions", "previous",
-                                            "updated", "change"]),
-        plan_changes=plan_changes,
+                                            "updated", "change", "source"]),
+        plan_changes=plan_changes_text,
+        sources=sources,
+        plans=plans,
+        updated_simulated=bool(updated.provenance.extra.get("simulated", False)),
     )
 
 
@@ -95,68 +242,208 @@ def _table(frame: pd.DataFrame, digits: int = 3) -> str:
                          na_rep="", border=0, escape=True)
 
 
-def _utilities_section(ratings: pd.DataFrame) -> str:
-    """Return the utilities section: bars, fit message and the table."""
-    table, fit = estimate_utilities(ratings)
-    parts = ["<h2>Utilities</h2>",
-             f"<p>{ratings['participant'].nunique()} participants, {len(ratings)} ratings, "
-             f"{len(table)} clips. Utility is the mean rating (the published definition); "
-             "CIs come from a bootstrap over participants; the mixed estimate from "
-             "MixedLM rating ~ 0 + C(clip) with participant random intercepts.</p>"]
-    if fit is not None:
-        parts.append(f'<p class="note">{html.escape(fit.message())}</p>')
-    parts += [_figure(t, p) for t, p in analysis_figures(utilities=table)]
-    parts.append(_table(table))
+def _screening_html(screening: Screening, what: str) -> str:
+    """Return the exclusion summary of one answer set: the policy and each rule's count."""
+    rows = [{"rule": r.description, "applied": "yes" if r.applied else f"no ({r.note})",
+             "participants excluded": r.participants if r.rule.startswith("participant")
+             else "", "answers excluded": r.answers,
+             "note": r.note if r.applied else ""} for r in screening.rules]
+    parts = [f"<h3>Exclusions ({html.escape(what)})</h3>",
+             f"<p>{html.escape(screening.policy.describe())}. Rules are applied in the "
+             "order listed; each count is what the rule excluded beyond the rules before it. "
+             f"{len(screening.catch)} catch-trial answers are left out of every estimate. "
+             f"Kept: {screening.participants_kept} of {screening.participants_total} "
+             f"participants, {len(screening.kept)} of {screening.answers_total} answers.</p>"]
+    if screening.rules:
+        parts.append(_table(pd.DataFrame(rows)))
     return "\n".join(parts)
 
 
-def _recognition_section(responses: pd.DataFrame) -> str:
-    """Return the recognition section: curve, heatmaps, rates and trend tests."""
-    results = analyse_recognition(responses, load_vocabulary().properties)
+def _exclusions_html(data: Mapping[str, Any], what: str) -> str:
+    """Return the exclusion summary an analysis folder's exclusions.json recorded."""
+    rows = [{"rule": r["description"],
+             "applied": "yes" if r["applied"] else f"no ({r['note']})",
+             "participants excluded": r["participants"] if r["rule"].startswith("participant")
+             else "", "answers excluded": r["answers"]} for r in data.get("rules", [])]
+    state = "on" if data.get("enabled", True) else "off"
+    parts = [f"<h3>Exclusions ({html.escape(what)})</h3>",
+             f"<p>Exclusion policy {state} ({html.escape(str(data.get('source', '')))}). "
+             f"{data.get('catch_answers', 0)} catch-trial answers left out of every estimate. "
+             f"Kept: {data.get('participants_kept')} of {data.get('participants_total')} "
+             f"participants, {data.get('answers_kept')} of {data.get('answers_total')} "
+             "answers.</p>"]
+    if rows:
+        parts.append(_table(pd.DataFrame(rows)))
+    return "\n".join(parts)
+
+
+def _utilities_section(inputs: ReportInputs, screening: Screening | None) -> str:
+    """Return the utilities section: bars, fit message, exclusions and the table."""
+    parts = ["<h2>Utilities</h2>"]
+    given = inputs.utility_results
+    if given is not None:
+        table = given.table
+        fit_message = _fit_message(given.fit)
+        source_note = (f"Read from {html.escape(str(given.folder))} (the analysis that wrote "
+                       "the utility table), not recomputed.")
+        exclusions = (_exclusions_html(given.exclusions, "ratings")
+                      if given.exclusions else "")
+        sources = given.sources
+    else:
+        assert screening is not None
+        table, fit = estimate_utilities(screening.kept, n_boot=inputs.n_boot, seed=inputs.seed)
+        fit_message = fit.message() if fit is not None else None
+        source_note = (f"Estimated for this report ({inputs.n_boot} bootstrap resamples, "
+                       f"seed {inputs.seed}).")
+        exclusions = _screening_html(screening, "ratings")
+        sources = {}
+    participants = screening.participants_kept if screening is not None else "?"
+    answers = len(screening.kept) if screening is not None else int(table["n"].sum())
+    parts.append(
+        f"<p>{participants} participants, {answers} ratings, {len(table)} clips. "
+        "Utility is the mean rating (the published definition); CIs come from a bootstrap "
+        "over participants; the mixed estimate from MixedLM rating ~ 0 + C(clip) with "
+        f"participant random intercepts. {source_note}</p>")
+    if fit_message:
+        parts.append(f'<p class="note">{html.escape(fit_message)}</p>')
+    parts.append(exclusions)
+    parts += [_figure(t, p) for t, p in analysis_figures(utilities=table)]
+    shown = table.copy()
+    if sources:
+        shown["source"] = [sources.get((str(p), str(e), int(r)), "") for p, e, r in zip(
+            shown["property"], shown["element"], shown["repetitions"], strict=True)]
+    parts.append(_table(shown))
+    return "\n".join(parts)
+
+
+def _fit_message(fit: Mapping[str, Any] | None) -> str | None:
+    """Return one line about the MixedLM fit recorded in fit.json."""
+    if not fit:
+        return None
+    if not fit.get("ok"):
+        return "MixedLM: no optimiser gave an acceptable fit; mixed_estimate left empty"
+    text = f"MixedLM: fitted with {fit.get('optimiser')}"
+    if fit.get("boundary"):
+        text += " (boundary fit: participant variance zero, estimates equal the clip means)"
+    elif fit.get("fallback"):
+        text += " (fallback optimiser)"
+    return text
+
+
+def _recognition_section(inputs: ReportInputs, screening: Screening) -> str:
+    """Return the recognition section: curve, heatmaps, both intervals, Hu and trend tests."""
+    responses = screening.kept
+    results = analyse_recognition(responses, load_vocabulary().properties,
+                                  n_boot=inputs.n_boot, seed=inputs.seed)
     parts = ["<h2>Recognition</h2>",
              f"<p>{responses['participant'].nunique()} participants, {len(responses)} answers. "
-             "Wilson 95% CIs; p against chance is the exact one-sided binomial test "
-             "against 1/8.</p>"]
+             "p_vs_chance is the exact one-sided binomial test against 1/8 (answers treated "
+             "as independent, and blind to response bias: see Hu below).</p>",
+             f'<p class="note">Two intervals: {html.escape(results.intervals_note())}</p>',
+             _screening_html(screening, "recognition answers")]
     figures = analysis_figures(rates=results.rates, confusions=results.confusions)
     parts += [_figure(t, p) for t, p in figures]
     parts += ["<h3>Recognition rate per time ratio</h3>", _table(results.rates)]
     ca = results.trend["cochran_armitage"]
     if ca["statistic"] is not None:
-        parts.append(f"<p>Cochran–Armitage trend over the time ratio: z = {ca['statistic']:.3f}, "
-                     f"two-sided p = {ca['p_two_sided']:.3g}.</p>")
+        parts.append(f"<p>Cochran–Armitage trend over the time ratio (answers treated as "
+                     f"independent): z = {ca['statistic']:.3f}, two-sided p = "
+                     f"{ca['p_two_sided']:.3g}.</p>")
     gee = results.trend.get("gee")
     if gee and gee.get("coefficient") is not None:
         parts.append(
-            "<p>Logistic GEE (exchangeable within participant): odds ratio per unit time "
-            f"ratio {gee['odds_ratio_per_unit']:.3f} (95% CI {gee['ci_low']:.3f}–"
+            "<p>Logistic GEE (exchangeable within participant; standard errors: "
+            f"{html.escape(GEE_COVARIANCE)}): odds ratio per unit time ratio "
+            f"{gee['odds_ratio_per_unit']:.3f} (95% CI {gee['ci_low']:.3f}–"
             f"{gee['ci_high']:.3f}), p = {gee['p_value']:.3g}.</p>")
     elif gee:
         parts.append(f"<p>GEE not fitted: {html.escape(str(gee.get('error')))}</p>")
     parts += ["<h3>Per-property recognition</h3>", _table(results.property_rates)]
+    parts += ["<h3>Unbiased hit rate (Hu) per property and time ratio</h3>",
+              f'<p class="note">{html.escape(HU_NOTE)}</p>', _table(results.unbiased_hit_rates)]
     for ratio, matrix in results.confusions.items():
         parts.append(f"<h3>Confusion matrix, time ratio {ratio:g}</h3>")
         parts.append(matrix.to_html(border=0))
     return "\n".join(parts)
 
 
+def _plan_rows(changes: Sequence[PlanChange]) -> pd.DataFrame:
+    """Return plan changes as a table."""
+    return pd.DataFrame(
+        [{"property": c.property, "time ratio": c.time_ratio, "previous": c.previous,
+          "updated": c.updated, "relies on carried-over": ", ".join(c.carried_over)}
+         for c in changes],
+        columns=["property", "time ratio", "previous", "updated", "relies on carried-over"])
+
+
 def _changes_section(changes: UtilityChanges) -> str:
-    """Return the section listing how the planner's utility table changed."""
+    """Return the section listing how the planner's utility table and plans changed."""
     parts = ["<h2>Planner utility table changes</h2>",
              f"<p>Previous: {html.escape(changes.previous)}<br>"
              f"Updated: {html.escape(changes.updated)}</p>",
              f"<p>{len(changes.changes)} entries changed.</p>"]
+    if changes.sources:
+        measured = sum(v == MEASURED for v in changes.sources.values())
+        carried = sum(v == CARRIED_OVER for v in changes.sources.values())
+        parts.append(f"<p>Of the updated table's entries, {measured} were measured in this "
+                     f"study and {carried} carried over from the base table (column "
+                     "<code>source</code>).</p>")
     if len(changes.changes):
         parts.append(_table(changes.changes))
+    plans = changes.plans
+    if plans is not None:
+        ratios = ", ".join(f"{r:g}" for r in plans.ratios)
+        if plans.error:
+            parts.append(f"<p>{html.escape(plans.error)}</p>")
+        else:
+            parts += [f"<h3>Plans that change (time ratios {ratios})</h3>",
+                      f"<p>{len(plans.sequence)} plan(s) change their sequence of key "
+                      f"elements; {len(plans.utility_only)} keep their sequence and change "
+                      "only their utility (listed apart).</p>"]
+            if plans.sequence:
+                parts.append(_table(_plan_rows(plans.sequence)))
+            if plans.utility_only:
+                parts += ["<h3>Utility-only changes (same sequence)</h3>",
+                          _table(_plan_rows(plans.utility_only))]
+            if plans.relying_on_carried:
+                parts += [f"<p>{len(plans.relying_on_carried)} updated plan(s) rely on an "
+                          "entry this study did not measure (carried over from the base "
+                          "table):</p>", _table(_plan_rows(plans.relying_on_carried))]
     if changes.plan_changes:
-        parts += ["<h3>Plans that change</h3>",
-                  f"<pre>{html.escape(changes.plan_changes)}</pre>"]
+        parts += ["<details><summary>Output of <code>propcomm utilities diff</code>"
+                  "</summary>", f"<pre>{html.escape(changes.plan_changes)}</pre></details>"]
     return "\n".join(parts)
+
+
+def _simulated_banner(inputs: ReportInputs) -> str | None:
+    """Return the banner text when any participant or the updated table was simulated."""
+    counts = []
+    for what, frame in (("rating", inputs.ratings), ("recognition", inputs.responses)):
+        if frame is not None and len(frame):
+            n = simulated_participants(frame)
+            if n:
+                counts.append(f"{n} of {frame['participant'].nunique()} {what} participants")
+    table_simulated = (inputs.utility_changes is not None
+                       and inputs.utility_changes.updated_simulated)
+    if inputs.utility_results is not None:
+        extra = inputs.utility_results.utility_table.provenance.extra
+        table_simulated = table_simulated or bool(extra.get("simulated", False))
+    if not counts and not table_simulated:
+        return None
+    who = " and ".join(counts) if counts else "the participants behind the updated table"
+    return (f"SIMULATED PARTICIPANTS: {who} were simulated (bots with a stated response "
+            "model), not people. These results show that the pipeline runs; they are not "
+            "evidence about how people perceive the robot.")
 
 
 def render_report(inputs: ReportInputs) -> str:
     """Return the report as one self-contained HTML document."""
     when = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
-    body = [f"<h1>{html.escape(inputs.title)}</h1>", f"<p>Generated {when}.</p>"]
+    body = [f"<h1>{html.escape(inputs.title)}</h1>"]
+    banner = _simulated_banner(inputs)
+    if banner:
+        body.append(f'<p class="simulated" role="alert">{html.escape(banner)}</p>')
+    body.append(f"<p>Generated {when}.</p>")
     if inputs.sources:
         items = "".join(f"<li>{html.escape(s)}</li>" for s in inputs.sources)
         body.append(f"<p>Sources:</p><ul>{items}</ul>")
@@ -164,12 +451,23 @@ def render_report(inputs: ReportInputs) -> str:
     if inputs.utility_changes is not None:
         body.append(_changes_section(inputs.utility_changes))
     has_answers = False
-    if inputs.ratings is not None and len(inputs.ratings):
-        body.append(_utilities_section(inputs.ratings))
+    rating_screening = inputs.rating_screening
+    if rating_screening is None and inputs.ratings is not None and len(inputs.ratings):
+        rating_screening = screen(inputs.ratings, ExclusionPolicy(), "rating")
+    if rating_screening is not None or inputs.utility_results is not None:
+        body.append(_utilities_section(inputs, rating_screening))
         has_answers = True
-    if inputs.responses is not None and len(inputs.responses):
-        body.append(_recognition_section(inputs.responses))
+    recognition_screening = inputs.recognition_screening
+    if (recognition_screening is None and inputs.responses is not None
+            and len(inputs.responses)):
+        recognition_screening = screen(inputs.responses, ExclusionPolicy(), "chosen_property")
+    if recognition_screening is not None and len(recognition_screening.kept):
+        body.append(_recognition_section(inputs, recognition_screening))
         has_answers = True
+    elif recognition_screening is not None:
+        body.append("<h2>Recognition</h2>"
+                    + _screening_html(recognition_screening, "recognition answers")
+                    + "<p>No recognition answers are left after the exclusions.</p>")
     if not has_answers:
         body.append("<p>No answers to analyse yet.</p>")
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
@@ -178,14 +476,8 @@ def render_report(inputs: ReportInputs) -> str:
 
 
 def write_report(document: str, path: Path) -> Path:
-    """Write the report atomically (temp file, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    with os.fdopen(fd, "w", encoding="utf-8") as handle:
-        handle.write(document)
-    os.replace(tmp, path)
-    return path
+    """Write the report atomically; it follows the umask like any other file."""
+    return atomic_write_text(path, document)
 
 
 def report_sources(files: Sequence[Path], slugs: Sequence[str]) -> tuple[str, ...]:

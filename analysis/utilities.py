@@ -11,6 +11,7 @@ import statsmodels.formula.api as smf
 from statsmodels.tools.sm_exceptions import ConvergenceWarning
 
 from analysis.blas import one_blas_thread
+from analysis.quality import drop_catch
 
 CLIP_KEY: list[str] = ["property", "element", "repetitions"]
 UTILITY_COLUMNS: list[str] = [*CLIP_KEY, "n", "mean", "ci_low", "ci_high", "mixed_estimate"]
@@ -210,6 +211,8 @@ def estimate_utilities(
     ratings: pd.DataFrame, n_boot: int = 2000, seed: int = 0, mixed: bool = True
 ) -> tuple[pd.DataFrame, MixedFit | None]:
     """Return the utilities table (one row per clip) and the mixed model's fit report."""
+    # An instructed answer ("answer +2 for this clip") says nothing about the clip.
+    ratings = drop_catch(ratings)
     table = clip_means(ratings).merge(
         bootstrap_ci(ratings, n_boot=n_boot, seed=seed), on=CLIP_KEY
     )

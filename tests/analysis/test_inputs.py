@@ -36,8 +36,8 @@ def test_unknown_property_and_element_name_rows_and_suggest(tmp_path: Path) -> N
     with pytest.raises(InputError) as err:
         load_ratings(_write(tmp_path, text))
     message = str(err.value)
-    assert "line 5: property 'ligth' is unknown (did you mean 'light'?)" in message
-    assert "line 6: element 'rotat' is unknown (did you mean 'rotate'?)" in message
+    assert "line 5: property 'ligth' is unknown. Did you mean 'light'?" in message
+    assert "line 6: element 'rotat' is unknown. Did you mean 'rotate'" in message
     assert "ratings.csv" in message
 
 
@@ -82,9 +82,9 @@ def test_recognition_validation(tmp_path: Path) -> None:
     with pytest.raises(InputError) as err:
         load_recognition(_write(tmp_path, text, "recognition.csv"))
     message = str(err.value)
-    assert "line 4: chosen_property 'colt' is unknown (did you mean 'cold'?)" in message
+    assert "line 4: chosen_property 'colt' is unknown. Did you mean 'cold'" in message
     assert "line 4: time_ratio 'zero'" in message
-    assert "line 4: plausible 'fragil' is unknown (did you mean 'fragile'?)" in message
+    assert "line 4: plausible 'fragil' is unknown. Did you mean 'fragile'" in message
     assert "duplicate" in message and "line 2:" in message and "line 3:" in message
 
 

@@ -132,12 +132,22 @@ def test_cli_recognition_on_files(tmp_path: Path) -> None:
                                        "--out", str(out)])
     assert result.exit_code == 0, result.output
     assert "ratio 3:" in result.output and "Cochran-Armitage" in result.output
+    # The output says which interval is which.
+    assert "Wilson 95% CI (ci_low, ci_high) treats every answer as independent" in result.output
+    assert "resamples whole participants (2000 resamples, seed 0" in result.output
+    assert "cluster bootstrap 95% CI" in result.output and "unbiased hit rate Hu" in result.output
+    assert "bias-reduced sandwich (Mancl and DeRouen 2001)" in result.output
     names = sorted(p.name for p in out.iterdir())
     assert names == sorted([f"confusion_{r:g}.csv" for r in RATIOS]
-                           + ["recognition_rates.csv", "property_rates.csv", "trend.json"])
+                           + ["recognition_rates.csv", "property_rates.csv", "trend.json",
+                              "unbiased_hit_rates.csv", "exclusions.json"])
     rates = pd.read_csv(out / "recognition_rates.csv")
     assert list(rates.columns) == ["time_ratio", "n", "correct", "rate", "ci_low", "ci_high",
-                                   "p_vs_chance"]
+                                   "p_vs_chance", "participants", "cluster_low",
+                                   "cluster_high"]
+    hu = pd.read_csv(out / "unbiased_hit_rates.csv")
+    assert set(hu["time_ratio"].astype(str)) == {*(f"{r}" for r in RATIOS), "all"}
+    assert (hu["participants"] == 20).all()
     matrix = pd.read_csv(out / "confusion_2.5.csv", index_col=0)
     assert matrix.to_numpy().sum() == 160
     assert matrix.loc["light", "light"] == ((df["time_ratio"] == 2.5)
