@@ -36,6 +36,9 @@ _MAX_RETRIES = 20
 MUST_FAIL: dict[str, int] = {"replay": 409, "early": 422, "wrong-token": 404}
 #: What each pre-trial state of a participant posts to move on (path suffix).
 _PRE_TRIAL_STEPS = ("consent", "demographics", "instructions")
+#: Where a walk may stop: after joining, after a pre-trial step, before the first trial
+#: ("ready"), or at the end.
+UNTIL = ("joined", *_PRE_TRIAL_STEPS, "ready", "done")
 
 
 class BotError(RuntimeError):
@@ -187,6 +190,8 @@ class Walker:
     timings: dict[str, list[float]] = field(default_factory=dict)
     requests: int = 0
     flagged: bool = True
+    #: Whether the join created the participant (201), not found a known one (200).
+    created: bool | None = None
     #: Why the last walk stopped without a reply (server gone, timed out), else None.
     interrupted: str | None = None
     unused_clips: set[str] = field(default_factory=set)
@@ -205,20 +210,27 @@ class Walker:
     # --- the walk -----------------------------------------------------------------------
 
     def steps(self, until: str = "done") -> Generator[Call | Wait, Reply | None, None]:
-        """Walk the session to `until` ("ready": up to the first trial; "done": the end)."""
+        """Walk the session to `until`: a step of UNTIL (stop once it is passed) or "done"."""
+        if until not in UNTIL:
+            raise ValueError(f"until must be one of {', '.join(UNTIL)}, got {until!r}")
         self.interrupted = None
         if not self.token and not (yield from self._join()):
+            return
+        if until == "joined":
             return
         state = yield from self._call(Call("state", "GET", self.base))
         if state is None:
             return
         self.state = str(state.field("state", ""))
         while self.state in _PRE_TRIAL_STEPS:
-            reply = yield from self._pre_trial(self.state)
+            step = self.state
+            reply = yield from self._pre_trial(step)
             if reply is None:
                 return
             self.state = str(reply.field("state", ""))
-        if until == "ready" or self.state == "":
+            if until == step:
+                return
+        if until != "done" or self.state == "":
             return
         if self.state == "trials" and not (yield from self._trials()):
             return
@@ -247,6 +259,7 @@ class Walker:
             reply = yield from self._call(Call("join", "POST", path, body))
         if reply is None:
             return False
+        self.created = reply.status == 201
         self.token = str(reply.field("token"))
         self.row = int(reply.field("row", -1))
         self.trial_count = int(reply.field("trial_count", 0))

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import hashlib
 import os
@@ -13,9 +12,9 @@ import subprocess
 import sys
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import AbstractContextManager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -24,9 +23,12 @@ import pytest
 from flask import Flask
 from sqlalchemy import create_engine, inspect, text
 
+from analysis.bots import Walker, flask_transport, run
+
 ROOT = Path(__file__).resolve().parents[2]
 PROPCOMM = str(Path(sys.executable).with_name("propcomm"))
-PROPERTIES = ("hot", "cold", "heavy", "light", "slippery", "sticky", "fragile", "smelly")
+#: Clip duration of the tiny manifests (0.15 s to wait after the viewing tolerance).
+CLIP_S = 0.4
 
 
 def write_manifest(folder: Path, kind: str, properties: tuple[str, ...] = ("hot", "light"),
@@ -49,7 +51,8 @@ def write_manifest(folder: Path, kind: str, properties: tuple[str, ...] = ("hot"
         body = f"placeholder {cell['id']}".encode()
         (folder / f"{cell['id']}.mp4").write_bytes(body)
         (folder / f"{cell['id']}.png").write_bytes(b"\x89PNG placeholder")
-        clips.append(ClipRecord(**cell, kind=kind, duration_s=1.0, width=160, height=90,
+        # Short clips: every participant watches each to its end before answering.
+        clips.append(ClipRecord(**cell, kind=kind, duration_s=CLIP_S, width=160, height=90,
                                 fps=10, sha256=hashlib.sha256(body).hexdigest(),
                                 path=f"{cell['id']}.mp4", poster=f"{cell['id']}.png"))
     return write_clip_manifest(folder / "manifest.json", kind, clips)
@@ -201,14 +204,18 @@ class Platform:
     @staticmethod
     def join(client: Any, slug: str, **body: Any) -> str:
         """Join through the API, pass consent and demographics; return the token."""
-        reply = client.post(f"/api/v1/studies/{slug}/participants", json=body)
-        assert reply.status_code in (200, 201), reply.get_data(as_text=True)
-        token: str = reply.get_json()["token"]
-        for step, answer in (("consent", {"agree": True}),
-                             ("demographics", {"age": 33, "gender": "female"})):
-            done = client.post(f"/api/v1/participants/{token}/{step}", json=answer)
-            assert done.status_code == 200, done.get_data(as_text=True)
-        return token
+        who = walker(0, slug, external_id=body.pop("external_id", None), **body)
+        run(who, flask_transport(client), until="ready")
+        assert not who.refusals and who.token, who.refusals
+        return who.token
+
+    @staticmethod
+    def answer(client: Any, token: str, count: int = 1, number: int = 0) -> Walker:
+        """Answer the next `count` trials as the page does (after each clip has played)."""
+        who = walker(number, token=token, max_answers=count)
+        run(who, flask_transport(client))
+        assert not who.refusals and len(who.acked) == count, who.refusals
+        return who
 
 
 @pytest.fixture
@@ -237,78 +244,48 @@ def pg_database(fresh_postgres: Callable[[str], AbstractContextManager[str]]) ->
         yield url
 
 
-@dataclass
-class Walker:
-    """One simulated participant: its token and which answers the server acknowledged."""
+class OpsAnswers:
+    """Deterministic answers of ops participant `number` (ratings depend on trial index)."""
 
-    number: int
-    token: str = ""
-    row: int = -1
-    trial_count: int = 0
-    acked: dict[int, int] = field(default_factory=dict)
-    in_flight: dict[int, int] = field(default_factory=dict)
-    finished: bool = False
-    refusals: list[str] = field(default_factory=list)
+    def __init__(self, number: int) -> None:
+        self.number = number
 
     def rating(self, index: int) -> int:
-        """Return this walker's (deterministic) rating of a trial."""
+        """Return this participant's rating of trial `index`."""
         return (self.number * 7 + index * 3) % 7 - 3
 
+    def demographics(self) -> dict[str, Any]:
+        """Return an age and gender."""
+        return {"age": 20 + self.number % 50, "gender": "male"}
 
-async def join_walker(client: httpx.AsyncClient, slug: str, walker: Walker) -> None:
-    """Join a study and pass consent and demographics, or record why the server refused."""
-    reply = await client.post(f"/api/v1/studies/{slug}/participants",
-                              json={"external_id": f"ops-{walker.number}"})
-    if reply.status_code not in (200, 201):
-        walker.refusals.append(f"join {reply.status_code} {reply.text}")
-        return
-    body = reply.json()
-    walker.token, walker.row, walker.trial_count = body["token"], body["row"], body["trial_count"]
-    for step, answer in (("consent", {"agree": True}),
-                         ("demographics", {"age": 20 + walker.number % 50, "gender": "male"})):
-        done = await client.post(f"/api/v1/participants/{walker.token}/{step}", json=answer)
-        if done.status_code != 200:
-            walker.refusals.append(f"{step} {done.status_code} {done.text}")
+    def answer(self, trial: Mapping[str, Any]) -> dict[str, Any]:
+        """Return a rating, or the first choice of a recognition trial."""
+        if trial.get("choices"):
+            return {"chosen": str(trial["choices"][0]), "watched_fraction": 1.0}
+        return {"rating": self.rating(int(trial["index"])), "watched_fraction": 1.0}
+
+    def post(self) -> dict[str, Any]:
+        """Return the post-study comment."""
+        return {"comments": "ops"}
 
 
-async def walk(client: httpx.AsyncClient, walker: Walker, pause_s: float,
-               seed: int, stop: asyncio.Event | None = None) -> None:
-    """Answer trials until done, until `stop` is set, or until the server stops answering.
+def walker(number: int, slug: str = "", **options: Any) -> Walker:
+    """Return ops participant `number` as a session walker (analysis.bots)."""
+    options.setdefault("external_id", f"ops-{number}")
+    return Walker(slug, OpsAnswers(number), number=number, simulated=False, **options)
 
-    A submission whose reply never arrived goes to `in_flight`: it may or may not be stored.
-    """
+
+def rating_of(walker: Walker, index: int) -> int:
+    """Return the rating a walker gives trial `index`."""
+    answers = walker.answers
+    assert isinstance(answers, OpsAnswers)
+    return answers.rating(index)
+
+
+def paced(pause_s: float, seed: int) -> Callable[[], float]:
+    """Return a jittered pause between answers (0.5-1.5 x pause_s), seeded."""
     rng = random.Random(seed)
-    base = f"/api/v1/participants/{walker.token}"
-    while not walker.finished and not (stop and stop.is_set()):
-        try:
-            shown = await client.get(f"{base}/trials/next")
-        except httpx.TransportError:
-            return
-        if shown.status_code != 200:
-            walker.refusals.append(f"next {shown.status_code} {shown.text}")
-            return
-        if shown.json().get("done"):
-            try:
-                post = await client.post(f"{base}/post", json={"comments": "ops"})
-            except httpx.TransportError:
-                return
-            walker.finished = post.status_code == 200
-            if not walker.finished:
-                walker.refusals.append(f"post {post.status_code} {post.text}")
-            return
-        index = int(shown.json()["index"])
-        await asyncio.sleep(pause_s * rng.uniform(0.5, 1.5))
-        rating = walker.rating(index)
-        try:
-            stored = await client.post(f"{base}/trials/{index}",
-                                       json={"rating": rating, "watched_fraction": 1.0})
-        except httpx.TransportError:
-            walker.in_flight[index] = rating
-            return
-        if stored.status_code not in (200, 201):
-            walker.refusals.append(f"answer {index} {stored.status_code} {stored.text}")
-            return
-        walker.acked[index] = rating
+    return lambda: pause_s * rng.uniform(0.5, 1.5)
 
 
 def stored_answers(database_url: str, slug: str) -> dict[str, list[tuple[int, int]]]:
@@ -342,5 +319,5 @@ def database(request: pytest.FixtureRequest, tmp_path: Path,
 
 @pytest.fixture
 def ops() -> Any:
-    """Return this module, so tests reach its helpers (Walker, walk, propcomm...)."""
+    """Return this module, so tests reach its helpers (walker, propcomm, ...)."""
     return sys.modules[__name__]

@@ -13,11 +13,11 @@ from werkzeug.routing.converters import AnyConverter, IntegerConverter
 
 #: Routes anyone may call; every other route must refuse a visitor who is not logged in.
 PUBLIC_ENDPOINTS = {"static", "healthz", "auth.login", "auth.logout"}
-PUBLIC_BLUEPRINTS = {"api", "participant"}
+PUBLIC_BLUEPRINTS = {"api", "participant", "landing"}
 
 
 def answer(client: FlaskClient, token: str, index: int | str, **body: Any) -> Any:
-    """Submit one rating answer."""
+    """Submit one rating answer at once (accepted answers go through `platform.answer`)."""
     return client.post(f"/api/v1/participants/{token}/trials/{index}",
                        json=body or {"rating": 2})
 
@@ -49,8 +49,7 @@ def test_a_token_acts_only_on_its_own_participant(platform: Any) -> None:
     slug = platform.study("rating")
     client = platform.app.test_client()
     alice, bob = platform.join(client, slug), platform.join(client, slug)
-    assert answer(client, alice, 0).status_code == 201
-    assert answer(client, alice, 1).status_code == 201
+    platform.answer(client, alice, 2)
     # Bob is untouched by Alice's answers, and cannot answer "her" next trial as his own.
     assert next_index(client, bob) == 0
     refused = answer(client, bob, 2)
@@ -81,7 +80,7 @@ def test_a_token_from_another_study_does_not_reach_this_study(platform: Any) -> 
     mine = platform.join(client, rating, external_id="shared-pid")
     # The same recruiter id in two studies is two participants with two tokens.
     assert mine != theirs
-    assert answer(client, theirs, 0).status_code == 201
+    platform.answer(client, theirs, 1)
     assert next_index(client, mine) == 0
 
 
@@ -91,12 +90,12 @@ def test_a_replayed_answer_is_stored_once_and_a_changed_one_is_refused(platform:
     slug = platform.study("rating")
     client = platform.app.test_client()
     token = platform.join(client, slug)
-    assert answer(client, token, 0, rating=-1).status_code == 201
+    first = platform.answer(client, token, 1).acked[0]
     stored = platform.rows()
-    replay = answer(client, token, 0, rating=-1)
+    replay = answer(client, token, 0, **first)
     assert replay.status_code == 200
     assert platform.rows() == stored
-    changed = answer(client, token, 0, rating=3)
+    changed = answer(client, token, 0, **{**first, "rating": -first["rating"] or 1})
     assert changed.status_code == 409
     assert changed.get_json()["expected_index"] == 1
     assert platform.rows() == stored
@@ -108,7 +107,7 @@ def test_an_out_of_order_index_names_the_expected_one(platform: Any, index: str)
     slug = platform.study("rating")
     client = platform.app.test_client()
     token = platform.join(client, slug)
-    assert answer(client, token, 0).status_code == 201
+    platform.answer(client, token, 1)
     before = platform.rows()
     refused = answer(client, token, index)
     assert refused.status_code == 409
@@ -137,8 +136,7 @@ def test_the_post_questions_replay_once_and_refuse_a_change(platform: Any) -> No
     early = client.post(f"/api/v1/participants/{token}/post", json={"comments": "too soon"})
     assert early.status_code == 409
     trials = client.get(f"/api/v1/participants/{token}").get_json()["trial_count"]
-    for index in range(trials):
-        assert answer(client, token, index).status_code == 201
+    platform.answer(client, token, trials)
     first = client.post(f"/api/v1/participants/{token}/post", json={"comments": "fine"})
     again = client.post(f"/api/v1/participants/{token}/post", json={"comments": "fine"})
     assert first.status_code == again.status_code == 200
@@ -152,8 +150,7 @@ def test_an_answer_past_the_last_trial_is_refused(platform: Any) -> None:
     client = platform.app.test_client()
     token = platform.join(client, slug)
     trials = client.get(f"/api/v1/participants/{token}").get_json()["trial_count"]
-    for index in range(trials):
-        assert answer(client, token, index).status_code == 201
+    platform.answer(client, token, trials)
     before = platform.rows()
     assert answer(client, token, trials).status_code == 409
     assert platform.rows() == before
@@ -186,8 +183,7 @@ def test_long_comments_under_the_body_limit_are_refused_naming_the_field(platfor
     client = platform.app.test_client()
     slug = platform.study("rating")
     token = platform.join(client, slug)
-    for index in range(4):
-        assert answer(client, token, index).status_code == 201
+    platform.answer(client, token, 4)
     before = platform.rows()
     reply = client.post(f"/api/v1/participants/{token}/post", json={"comments": "y" * 12000})
     assert reply.status_code == 422

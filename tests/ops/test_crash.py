@@ -18,6 +18,8 @@ import httpx
 import pytest
 from sqlalchemy import create_engine, text
 
+from analysis.bots import arun
+
 #: Below the default join limit (30 a minute per address, per worker), so the real
 #: `propcomm serve` admits everyone although all participants share one address.
 PARTICIPANTS = 28
@@ -52,12 +54,12 @@ def check_resume(walkers: list[Any], stored: dict[str, list[tuple[int, int]]], u
             indices = [i for i, _ in pairs]
             assert indices == list(range(len(pairs))), f"participant {w.number}: {indices}"
             kept = dict(pairs)
-            for index, rating in w.acked.items():
-                assert kept.get(index) == rating, f"participant {w.number}: lost answer {index}"
+            for index, body in w.acked.items():
+                assert kept.get(index) == body["rating"], f"{w.number}: lost answer {index}"
             unacknowledged = set(kept) - set(w.acked)
             assert unacknowledged <= set(w.in_flight), f"{w.number}: stored {unacknowledged}"
             for index in unacknowledged:
-                assert kept[index] == w.in_flight[index]
+                assert kept[index] == w.in_flight[index]["rating"]
             state = client.get(f"/api/v1/participants/{w.token}").json()
             assert state["next_index"] == len(pairs), f"participant {w.number}: {state}"
             if len(pairs) < w.trial_count:
@@ -68,9 +70,11 @@ def check_resume(walkers: list[Any], stored: dict[str, list[tuple[int, int]]], u
 async def run_until_killed(ops: Any, server: Any, slug: str, walkers: list[Any]) -> None:
     """Join everyone, let them answer, and SIGKILL the server group mid-way."""
     async with httpx.AsyncClient(base_url=server.url, timeout=60) as client:
-        await asyncio.gather(*(ops.join_walker(client, slug, w) for w in walkers))
+        await asyncio.gather(*(arun(w, client, until="ready") for w in walkers))
         assert not [w.refusals for w in walkers if w.refusals]
-        tasks = [asyncio.create_task(ops.walk(client, w, 0.05, seed=w.number)) for w in walkers]
+        for w in walkers:
+            w.pace_s = ops.paced(0.05, seed=w.number)
+        tasks = [asyncio.create_task(arun(w, client)) for w in walkers]
         while sum(len(w.acked) for w in walkers) < KILL_AFTER:
             assert not all(t.done() for t in tasks), "sessions ended before the kill"
             await asyncio.sleep(0.01)
@@ -85,8 +89,9 @@ async def run_to_the_end(ops: Any, url: str, walkers: list[Any]) -> None:
     connection does; the participant then simply carries on, as a person reloading would.
     """
     async def finish(client: httpx.AsyncClient, walker: Any) -> None:
+        walker.pace_s = 0.0
         for _ in range(5):
-            await ops.walk(client, walker, 0.0, seed=walker.number)
+            await arun(walker, client)
             if walker.finished or walker.refusals:
                 return
 
@@ -100,7 +105,7 @@ def test_acknowledged_answers_survive_sigkill(ops: Any, ops_env: dict[str, str],
     env = {**ops_env, "DATABASE_URL": database}
     slug = make_study(ops, env, tmp_path, ("hot", "cold", "heavy", "light"))
     server = serve(env, workers=3)
-    walkers = [ops.Walker(n) for n in range(PARTICIPANTS)]
+    walkers = [ops.walker(n, slug) for n in range(PARTICIPANTS)]
 
     asyncio.run(run_until_killed(ops, server, slug, walkers))
     assert not [w.refusals for w in walkers if w.refusals]
@@ -123,7 +128,7 @@ def test_acknowledged_answers_survive_sigkill(ops: Any, ops_env: dict[str, str],
     stored = ops.stored_answers(database, slug)
     check_resume(walkers, stored, server.url)
     for w in walkers:
-        assert stored[w.token] == [(i, w.rating(i)) for i in range(w.trial_count)]
+        assert stored[w.token] == [(i, ops.rating_of(w, i)) for i in range(w.trial_count)]
 
 
 def log_in(url: str, ops: Any, env: dict[str, str]) -> httpx.Client:
@@ -161,23 +166,14 @@ def lease_of(database: str, token: str) -> datetime:
     return moment if moment.tzinfo else moment.replace(tzinfo=UTC)
 
 
-async def join_and_walk(ops: Any, url: str, slug: str, walkers: list[Any],
-                        answers: int | None = None) -> None:
+async def join_and_walk(url: str, walkers: list[Any], answers: int | None = None) -> None:
     """Join walkers one after another (rows in order); each answers `answers` or all trials."""
     async with httpx.AsyncClient(base_url=url, timeout=30) as client:
         for w in walkers:
-            await ops.join_walker(client, slug, w)
-            if answers is None:
-                await ops.walk(client, w, 0.0, seed=w.number)
-            else:
-                while len(w.acked) < answers:
-                    shown = (await client.get(
-                        f"/api/v1/participants/{w.token}/trials/next")).json()
-                    index = shown["index"]
-                    reply = await client.post(f"/api/v1/participants/{w.token}/trials/{index}",
-                                              json={"rating": w.rating(index)})
-                    assert reply.status_code == 201, reply.text
-                    w.acked[index] = w.rating(index)
+            w.max_answers = answers
+            await arun(w, client)
+            assert not w.refusals and not w.interrupted, w.refusals
+            assert answers is None or len(w.acked) == answers
 
 
 @pytest.mark.parametrize("database", backends("postgres"), indirect=True)
@@ -187,13 +183,13 @@ def test_an_abandoned_session_returns_its_row_after_the_lease(
     slug = make_study(ops, env, tmp_path, ("hot", "cold", "heavy", "light"), lease_minutes=1)
     server = serve(env, workers=2)  # the real `propcomm serve`; a handful of joins only
     dashboard = log_in(server.url, ops, env)
-    quitter, *finishers = [ops.Walker(n) for n in range(4)]
+    quitter, *finishers = [ops.walker(n, slug) for n in range(4)]
     # Rows fill in order, so the quitter (last to join) takes the last row, which lets the
     # test tell "its row came back" apart from "lowest row on ties".
-    asyncio.run(join_and_walk(ops, server.url, slug, finishers))
+    asyncio.run(join_and_walk(server.url, finishers))
     assert all(w.finished for w in finishers)
     before = datetime.now(UTC)
-    asyncio.run(join_and_walk(ops, server.url, slug, [quitter], answers=1))
+    asyncio.run(join_and_walk(server.url, [quitter], answers=1))
     after = datetime.now(UTC)
     assert sorted(w.row for w in [*finishers, quitter]) == [0, 1, 2, 3] and quitter.row == 3
     # The lease runs one minute from the quitter's last answer.
@@ -202,8 +198,8 @@ def test_an_abandoned_session_returns_its_row_after_the_lease(
     assert before + timedelta(minutes=1) - slack <= lease <= after + timedelta(minutes=1) + slack
 
     # While the quitter's lease holds, every row has one participant: a newcomer gets row 0.
-    early = ops.Walker(10)
-    asyncio.run(join_and_walk(ops, server.url, slug, [early]))
+    early = ops.walker(10, slug)
+    asyncio.run(join_and_walk(server.url, [early]))
     assert early.row == 0 and early.finished
     assert row_progress(dashboard, slug)[3] == (1, 0, 1, 0)
 
@@ -213,8 +209,8 @@ def test_an_abandoned_session_returns_its_row_after_the_lease(
     assert page.count("(abandoned)") == 1
 
     # Row 3 is empty again, so the next arrival takes it rather than row 1.
-    late = ops.Walker(11)
-    asyncio.run(join_and_walk(ops, server.url, slug, [late], answers=0))
+    late = ops.walker(11, slug)
+    asyncio.run(join_and_walk(server.url, [late], answers=0))
     assert late.row == 3
     assert row_progress(dashboard, slug)[3] == (2, 0, 1, 1)
     dashboard.close()

@@ -24,29 +24,23 @@ from schemathesis.specs.openapi.checks import (
 )
 from sqlalchemy import create_engine, inspect, text
 
+from analysis.bots import flask_transport, run
+
 pytestmark = pytest.mark.slow
 
 EXAMPLES = 60
 DOCUMENTED = [status_code_conformance, content_type_conformance, response_schema_conformance]
 
 
-def participants_in_every_state(client: Any, slug: str, kind: str) -> list[str]:
-    """Join participants and walk them to consent, demographics, trials, post and done."""
-    answer = {"rating": 1} if kind == "rating" else {"chosen": "hot"}
+def participants_in_every_state(ops: Any, client: Any, slug: str) -> list[str]:
+    """Walk participants to consent, demographics, trials, post and done (analysis.bots)."""
     tokens = []
-    for stop in range(5):
-        token = client.post(f"/api/v1/studies/{slug}/participants", json={}).get_json()["token"]
-        steps = [("consent", {"agree": True}), ("demographics", {"age": 40, "gender": "other"})]
-        for step, body in steps[:stop]:
-            assert client.post(f"/api/v1/participants/{token}/{step}", json=body).status_code == 200
-        if stop >= 3:
-            total = client.get(f"/api/v1/participants/{token}").get_json()["trial_count"]
-            for index in range(1 if stop == 3 else total):
-                done = client.post(f"/api/v1/participants/{token}/trials/{index}", json=answer)
-                assert done.status_code == 201, done.get_data(as_text=True)
-        if stop == 4:
-            client.post(f"/api/v1/participants/{token}/post", json={"comments": "fuzz"})
-        tokens.append(token)
+    for stop in ("joined", "consent", "ready", 1, "done"):
+        walker = ops.walker(len(tokens), slug,
+                            max_answers=stop if isinstance(stop, int) else None)
+        run(walker, flask_transport(client), until=stop if isinstance(stop, str) else "done")
+        assert not walker.refusals and walker.token, walker.refusals
+        tokens.append(walker.token)
     return tokens
 
 
@@ -65,7 +59,7 @@ class Counts:
 
 
 def test_fuzzed_requests_never_fail_the_server_nor_write_when_refused(
-        manifest: Any, tmp_path: Path) -> None:
+        ops: Any, manifest: Any, tmp_path: Path) -> None:
     from study import create_app
     from study.db import dispose_engine, upgrade
     from study.studies import StudySettings, create_study
@@ -80,7 +74,7 @@ def test_fuzzed_requests_never_fail_the_server_nor_write_when_refused(
                                                 manifest=str(manifest(tmp_path / kind, kind))))
     client = app.test_client()
     tokens = [t for kind in ("rating", "recognition")
-              for t in participants_in_every_state(client, f"fuzz-{kind}", kind)]
+              for t in participants_in_every_state(ops, client, f"fuzz-{kind}")]
     real = {"token": tokens, "slug": ["fuzz-rating", "fuzz-recognition"]}
 
     schema = schemathesis.openapi.from_wsgi("/api/v1/openapi.json", app)

@@ -12,22 +12,23 @@ import httpx
 import pytest
 from sqlalchemy import create_engine, text
 
+from analysis.bots import arun
+
 pytestmark = [pytest.mark.slow, pytest.mark.postgres]
 
 ARRIVALS = 120
 NO_JOIN_LIMIT = {"JOIN_RATE_LIMIT": "1000000 per minute"}
 
 
-async def arrive(urls: list[str], slug: str) -> list[tuple[int, str, int, int]]:
+async def arrive(ops: Any, urls: list[str], slug: str) -> list[tuple[int, str, int, int]]:
     """Join every arrival twice at once, once through each server; return what each said."""
     clients = [httpx.AsyncClient(base_url=u, timeout=60) for u in urls]
     try:
         async def one(number: int, server: int) -> tuple[int, str, int, int]:
-            reply = await clients[server].post(f"/api/v1/studies/{slug}/participants",
-                                               json={"external_id": f"arrival-{number}"})
-            assert reply.status_code in (200, 201), reply.text
-            body = reply.json()
-            return number, body["token"], int(body["row"]), reply.status_code
+            arrival = await arun(ops.walker(number, slug, external_id=f"arrival-{number}"),
+                                 clients[server], until="joined")
+            assert not arrival.refusals and not arrival.interrupted, arrival.refusals
+            return number, arrival.token, arrival.row, 201 if arrival.created else 200
 
         # Alternate which server sees an arrival first, so both create participants.
         order = [(n, (n + k) % 2) for n in range(ARRIVALS) for k in (0, 1)]
@@ -49,7 +50,7 @@ def test_two_servers_share_one_balanced_assignment(ops: Any, ops_env: dict[str, 
     servers = [serve(env, workers=2, config=NO_JOIN_LIMIT) for _ in range(2)]
     assert servers[0].proc and servers[1].proc and servers[0].port != servers[1].port
 
-    replies = asyncio.run(arrive([s.url for s in servers], "two"))
+    replies = asyncio.run(arrive(ops, [s.url for s in servers], "two"))
 
     # Both replies for one arrival name the same participant, and exactly one created it.
     by_arrival = {n: list(g) for n, g in itertools.groupby(sorted(replies), key=lambda r: r[0])}
