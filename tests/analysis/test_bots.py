@@ -222,10 +222,10 @@ def test_steps_that_must_fail_are_refused_and_store_nothing(
     manifest = _rating_study(tmp_path, db, "mf")
     import httpx
 
-    from analysis.bots import load_clips
+    from analysis.bots import load_clips, study_stimuli
 
     bot = Bot("mf", 0, 0, load_clips(manifest), load_utilities(true_table), RatingModel(),
-              RecognitionModel())
+              RecognitionModel(), stimuli=study_stimuli(db, "mf"))
     walker = Walker("mf", bot, must_fail=("replay", "wrong-token", "early"))
     with httpx.Client(base_url=base, timeout=30) as client:
         run(walker, httpx_transport(client))
