@@ -4,12 +4,16 @@ from __future__ import annotations
 
 import base64
 import io
+import json
 import zipfile
 from dataclasses import asdict, dataclass
 from importlib.metadata import entry_points
+from pathlib import Path
+from typing import Any
 
 from flask import (
     Blueprint,
+    Flask,
     abort,
     current_app,
     flash,
@@ -22,19 +26,22 @@ from flask import (
 from flask.typing import ResponseReturnValue
 from flask_login import login_required
 from flask_wtf import FlaskForm
-from sqlalchemy import select
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
 from wtforms import BooleanField, IntegerField, SelectField, StringField, TextAreaField
 from wtforms.validators import URL, DataRequired, Length, NumberRange, Optional
 
 from study.api import transaction
 from study.design import KINDS
-from study.export import frames_for, participant_label
-from study.models import Participant, Study, utcnow
+from study.export import frames_for, participant_label, study_settings
+from study.figure_cache import Figure, FigureCache, answer_stamp
+from study.models import Participant, Response, Study, utcnow
 from study.studies import StudyError, StudySettings, create_study, find_study, planned_n_warning
 
 bp = Blueprint("dashboard", __name__, url_prefix="/dashboard")
-EXPORTS = ("ratings", "recognition", "participants", "codebook")
+EXPORTS = ("ratings", "recognition", "participants", "stimuli", "codebook")
 MAX_ROWS_SHOWN = 60
+FIGURES = "propcomm.figures"
 
 
 class ActionForm(FlaskForm):
@@ -93,17 +100,62 @@ def progress(study: Study) -> list[RowProgress]:
     return [RowProgress(r, *counts.get(r, [0, 0, 0, 0])) for r in shown]
 
 
-def figures(slug: str) -> list[tuple[str, str | None, str | None]]:
+def compute_figures(database_url: str, slug: str) -> list[Figure]:
     """Call every dashboard-figure plug-in; return (title, base64 PNG, error) triples."""
-    url = current_app.config["DATABASE_URL"]
-    out: list[tuple[str, str | None, str | None]] = []
+    out: list[Figure] = []
     for ep in sorted(entry_points(group="propcomm.dashboard_figures"), key=lambda e: e.name):
         try:
-            for title, png in ep.load()(url, slug):
+            for title, png in ep.load()(database_url, slug):
                 out.append((title, base64.b64encode(png).decode("ascii"), None))
         except Exception as exc:  # a broken plug-in must not take the dashboard down
             out.append((f"{ep.name} figures", None, f"{type(exc).__name__}: {exc}"))
     return out
+
+
+def figures(slug: str) -> list[Figure]:
+    """Compute a study's figures now, on the request path (the pages use the cache)."""
+    return compute_figures(current_app.config["DATABASE_URL"], slug)
+
+
+@bp.record_once
+def _make_figure_cache(state: Any) -> None:
+    """Give the app its figure cache in the instance folder, shared by its workers."""
+    app: Flask = state.app
+    app.extensions[FIGURES] = FigureCache(
+        Path(app.instance_path) / "figures",
+        # Looked up at call time, so a test can replace the plug-ins.
+        lambda url, slug: compute_figures(url, slug),
+        background=app.config.get("FIGURES_IN_BACKGROUND", True),
+    )
+
+
+def figure_cache() -> FigureCache:
+    """Return the app's figure cache."""
+    cache: FigureCache = current_app.extensions[FIGURES]
+    return cache
+
+
+def simulated_counts(session: Session, study_id: int | None = None) -> dict[int, int]:
+    """Count simulated participants per study (every study, or one)."""
+    query = (
+        select(Participant.study_id, func.count())
+        .where(Participant.simulated.is_(True))
+        .group_by(Participant.study_id)
+    )
+    if study_id is not None:
+        query = query.where(Participant.study_id == study_id)
+    return {sid: int(n) for sid, n in session.execute(query)}
+
+
+def answer_counts(session: Session, study_id: int) -> dict[int, int]:
+    """Count each participant's answers in one query (not one query per participant)."""
+    query = (
+        select(Response.participant_id, func.count())
+        .join(Participant, Participant.id == Response.participant_id)
+        .where(Participant.study_id == study_id)
+        .group_by(Response.participant_id)
+    )
+    return {pid: int(n) for pid, n in session.execute(query)}
 
 
 @bp.get("/")
@@ -112,8 +164,19 @@ def index() -> ResponseReturnValue:
     """List every study."""
     with transaction(write=False) as session:
         studies = list(session.scalars(select(Study).order_by(Study.created_at.desc())))
-        summary = [(s, len(s.participants)) for s in studies]
-    return render_template("dashboard/index.html", studies=summary, form=ActionForm())
+        joined = {
+            sid: int(n)
+            for sid, n in session.execute(
+                select(Participant.study_id, func.count()).group_by(Participant.study_id)
+            )
+        }
+        simulated = simulated_counts(session)
+    summary = [(s, int(joined.get(s.id, 0)), simulated.get(s.id, 0)) for s in studies]
+    return render_template(
+        "dashboard/index.html", studies=summary, form=ActionForm(),
+        simulated_total=sum(simulated.values()),
+        simulated_studies=sum(1 for n in simulated.values() if n),
+    )
 
 
 @bp.route("/studies/new", methods=["GET", "POST"])
@@ -157,11 +220,13 @@ def new_study() -> ResponseReturnValue:
 @login_required
 def study_page(slug: str) -> ResponseReturnValue:
     """Show a study's links, live progress per row, participants and figures."""
-    plots = figures(slug)  # outside our transaction: plug-ins open their own
     with transaction(write=False) as session:
         study = _study_or_404(session, slug)
+        stamp = answer_stamp(session, study)
         rows = progress(study)
-        people = [(participant_label(p), p, len(p.responses)) for p in study.participants]
+        counts = answer_counts(session, study.id)
+        people = [(participant_label(p), p, counts.get(p.id, 0)) for p in study.participants]
+        simulated = simulated_counts(session, study.id).get(study.id, 0)
         link = url_for("participant.join_page", slug=slug, _external=True)
         public = current_app.config.get("PUBLIC_URL")
         if public:
@@ -171,11 +236,31 @@ def study_page(slug: str) -> ResponseReturnValue:
             f"&SESSION_ID={{{{%SESSION_ID%}}}}"
         )
         warning = planned_n_warning(study)
-        return render_template(
-            "dashboard/study.html", study=study, rows=rows, people=people, link=link,
-            prolific=prolific, warning=warning, figures=plots, form=ActionForm(),
-            exports=EXPORTS, now=utcnow(),
-        )
+    # Outside our transaction: a figure computation (sync mode only) opens its own.
+    shown, fresh = figure_cache().get(current_app.config["DATABASE_URL"], slug, stamp)
+    return render_template(
+        "dashboard/study.html", study=study, rows=rows, people=people, link=link,
+        prolific=prolific, warning=warning, figures=shown.figures if shown else [],
+        figure_set=shown, figures_fresh=fresh, answers=stamp.answers, simulated=simulated,
+        form=ActionForm(), exports=EXPORTS, now=utcnow(),
+    )
+
+
+@bp.get("/studies/<slug>/figures.json")
+@login_required
+def figures_json(slug: str) -> ResponseReturnValue:
+    """Report the study's figures and whether they fit its answers, which the page polls."""
+    with transaction(write=False) as session:
+        stamp = answer_stamp(session, _study_or_404(session, slug))
+    shown, fresh = figure_cache().get(current_app.config["DATABASE_URL"], slug, stamp)
+    figures = shown.figures if shown else []
+    return jsonify(
+        fresh=fresh,
+        answers_now=stamp.answers,
+        answers=shown.answers if shown else None,
+        computed_at=shown.computed_at if shown else None,
+        figures=[{"title": t, "png": p, "error": e} for t, p, e in figures],
+    )
 
 
 @bp.get("/studies/<slug>/progress.json")
@@ -258,11 +343,15 @@ def export_csv(slug: str, name: str) -> ResponseReturnValue:
 def export_zip(slug: str) -> ResponseReturnValue:
     """Download every export table in one zip."""
     with transaction(write=False) as session:
-        frames = frames_for(session, _study_or_404(session, slug))
+        study = _study_or_404(session, slug)
+        frames = frames_for(session, study)
+        settings = study_settings(study)
     data = io.BytesIO()
     with zipfile.ZipFile(data, "w", zipfile.ZIP_DEFLATED) as archive:
         for name, frame in frames.items():
             archive.writestr(f"{name}.csv", frame.to_csv(index=False))
+        # The same study.json as `propcomm study export`: the settings analysis reads.
+        archive.writestr("study.json", json.dumps(settings, indent=2, ensure_ascii=False) + "\n")
     data.seek(0)
     return send_file(
         data, mimetype="application/zip", as_attachment=True, download_name=f"{slug}-export.zip"

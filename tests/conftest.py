@@ -8,6 +8,7 @@ import uuid
 from collections.abc import Callable, Iterator
 from contextlib import AbstractContextManager
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -48,6 +49,31 @@ def _fresh_database(prefix: str) -> Iterator[str]:
         with admin.connect() as conn:
             conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
         admin.dispose()
+
+
+@pytest.fixture
+def chromium_page() -> Iterator[Callable[..., Any]]:
+    """Return a maker of Chromium pages (skipped without Chromium); all closed after the test."""
+    import shutil
+
+    chosen = os.environ.get("PROPCOMM_CHROMIUM")
+    found = (chosen if Path(chosen).exists() else shutil.which(chosen)) if chosen else None
+    if chosen and not found:
+        pytest.fail(f"PROPCOMM_CHROMIUM={chosen} does not exist")
+    if not chosen:
+        if not Path("/usr/bin/chromium").exists():
+            pytest.skip("no Chromium: PROPCOMM_CHROMIUM is unset and /usr/bin/chromium is missing")
+        found = "/usr/bin/chromium"
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=found)
+        try:
+            yield lambda width=1280, height=800: browser.new_page(
+                viewport={"width": width, "height": height}
+            )
+        finally:
+            browser.close()
 
 
 @pytest.fixture(scope="session")

@@ -4,18 +4,23 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import re
 import zipfile
+from collections.abc import Iterator
 from datetime import timedelta
 from importlib.metadata import EntryPoint
+from typing import Any
 
 import pytest
 from flask.testing import FlaskClient
 from sqlalchemy import func, select, update
 
+from analysis.bots import Walker, flask_transport, run
 from study import dashboard
 from study.auth import create_user
 from study.db import session_factory
+from study.figure_cache import FigureCache
 from study.models import Participant, Response, Study, utcnow
 
 API = "/api/v1"
@@ -40,8 +45,11 @@ def url(sqlite_url: str) -> str:
 
 
 @pytest.fixture
-def anon(url: str, app_for) -> FlaskClient:
-    return app_for(url).test_client()
+def anon(url: str, app_for) -> Iterator[FlaskClient]:
+    app = app_for(url)
+    yield app.test_client()
+    # No figure computation may outlive the test's database.
+    app.extensions[dashboard.FIGURES].wait()
 
 
 @pytest.fixture
@@ -59,24 +67,29 @@ def count(url: str, model: type) -> int:
         return int(s.scalar(select(func.count()).select_from(model)) or 0)
 
 
-def walk(client: FlaskClient, slug: str, answers: int, finish: bool = False) -> str:
-    """Join and answer the first `answers` rating trials."""
-    token = client.post(f"{API}/studies/{slug}/participants", json={}).get_json()["token"]
-    client.post(f"{API}/participants/{token}/consent", json={"agree": True})
-    client.post(f"{API}/participants/{token}/demographics", json={"age": 40, "gender": "male"})
-    for i in range(answers):
-        assert (
-            client.post(
-                f"{API}/participants/{token}/trials/{i}", json={"rating": i % 3}
-            ).status_code
-            == 201
-        )
-    if finish:
-        assert (
-            client.post(f"{API}/participants/{token}/post", json={"comments": "ok"}).status_code
-            == 200
-        )
-    return token
+class FixedAnswers:
+    """Answers of a scripted participant: trial i is rated i % 3."""
+
+    def demographics(self) -> dict[str, Any]:
+        return {"age": 40, "gender": "male"}
+
+    def answer(self, trial: dict[str, Any]) -> dict[str, Any]:
+        return {"rating": int(trial["index"]) % 3}
+
+    def post(self) -> dict[str, Any]:
+        return {"comments": "ok"}
+
+
+def walk(
+    client: FlaskClient, slug: str, answers: int, finish: bool = False, simulated: bool = False
+) -> str:
+    """Join and answer the first `answers` rating trials, watching each clip to its end."""
+    walker = Walker(slug, FixedAnswers(), simulated=simulated,
+                    max_answers=None if finish else answers)
+    run(walker, flask_transport(client))
+    assert not walker.refusals, walker.refusals
+    assert len(walker.acked) == answers and walker.finished == finish
+    return walker.token
 
 
 def test_experimenter_routes_refuse_anonymous(url, anon, make_study, rating_manifest):
@@ -259,25 +272,15 @@ def test_csv_and_zip_export(url, lab, make_study, rating_manifest):
     r = lab.get(f"/dashboard/studies/{slug}/export/ratings.csv")
     assert r.status_code == 200 and r.mimetype == "text/csv"
     table = list(csv.DictReader(io.StringIO(r.get_data(as_text=True))))
-    assert list(table[0]) == [
-        "participant",
-        "property",
-        "element",
-        "repetitions",
-        "rating",
-        "trial_index",
-        "rt_ms",
-        "watched_fraction",
-        "replays",
-        "clip_id",
-        "answered_at",
-        "playback_errors",
-        "served_at",
-    ]
-    # This walk never fetched trials/next, so no trial has a served time.
-    assert {row["playback_errors"] for row in table} == {"0"} and {
-        r["served_at"] for r in table
-    } == {""}
+    columns = list(table[0])
+    expected = ["participant", "property", "element", "repetitions", "rating", "trial_index",
+                "rt_ms", "watched_fraction", "replays", "clip_id", "answered_at",
+                "playback_errors", "served_at", "simulated"]
+    # Columns may be added; these keep their relative order.
+    assert [c for c in columns if c in expected] == expected
+    assert {row["playback_errors"] for row in table} == {"0"}
+    # Every trial was fetched before it was answered, so each has a served time.
+    assert all(row["served_at"] for row in table) and {r["simulated"] for r in table} == {"0"}
     assert [int(row["rating"]) for row in table] == [0, 1, 2, 0, 1, 2]
     archive = zipfile.ZipFile(io.BytesIO(lab.get(f"/dashboard/studies/{slug}/export.zip").data))
     assert sorted(archive.namelist()) == [
@@ -285,20 +288,182 @@ def test_csv_and_zip_export(url, lab, make_study, rating_manifest):
         "participants.csv",
         "ratings.csv",
         "recognition.csv",
+        "stimuli.csv",
+        "study.json",
     ]
+    settings = json.loads(archive.read("study.json"))
+    assert settings["kind"] == "propcomm.study-export" and settings["slug"] == slug
+    assert archive.read("ratings.csv").decode() == r.get_data(as_text=True)
+    stimuli = lab.get(f"/dashboard/studies/{slug}/export/stimuli.csv")
+    assert stimuli.status_code == 200 and "public_id" in stimuli.get_data(as_text=True)
     assert lab.get(f"/dashboard/studies/{slug}/export/secrets.csv").status_code == 404
+
+
+def figure_cache(client: FlaskClient) -> FigureCache:
+    cache: FigureCache = client.application.extensions[dashboard.FIGURES]
+    return cache
 
 
 def test_figure_plugins_are_shown_and_failures_reported(
     url, lab, make_study, rating_manifest, monkeypatch
 ):
     slug = make_study(url, "rating", rating_manifest)
+    walk(lab, slug, 2)
     plugins = [
         EntryPoint("analysis", "analysis.figures:dashboard_figures", "propcomm.dashboard_figures"),
         # A real callable with the wrong signature stands in for a broken plug-in.
         EntryPoint("broken", "study.design:williams", "propcomm.dashboard_figures"),
     ]
     monkeypatch.setattr(dashboard, "entry_points", lambda group: plugins)
+    first = lab.get(f"/dashboard/studies/{slug}").get_data(as_text=True)
+    assert "Computing the figures for 2 answers" in first and "<figure>" not in first
+    figure_cache(lab).wait()
     r = lab.get(f"/dashboard/studies/{slug}")
-    assert r.status_code == 200
-    assert "broken figures" in r.get_data(as_text=True) and "TypeError" in r.get_data(as_text=True)
+    page = r.get_data(as_text=True)
+    assert r.status_code == 200 and 'data-fresh="1"' in page
+    assert "broken figures" in page and "TypeError" in page
+    assert "Utilities per key element" in page and 'src="data:image/png;base64,' in page
+
+
+class CountingPlugin:
+    """A figure plug-in that draws nothing but counts its calls and the answers it saw."""
+
+    name = "counting"
+
+    def __init__(self) -> None:
+        self.calls: list[int] = []
+
+    def load(self) -> Any:
+        def figures(database_url: str, slug: str) -> list[tuple[str, bytes]]:
+            with session_factory(database_url)() as s:
+                n = int(s.scalar(select(func.count()).select_from(Response)) or 0)
+            self.calls.append(n)
+            return [(f"{n} answers", f"png of {n}".encode())]
+
+        return figures
+
+
+@pytest.fixture
+def counting(monkeypatch) -> CountingPlugin:
+    plugin = CountingPlugin()
+    monkeypatch.setattr(dashboard, "entry_points", lambda group: [plugin])
+    return plugin
+
+
+def shown_titles(client: FlaskClient, slug: str) -> list[str]:
+    page = client.get(f"/dashboard/studies/{slug}").get_data(as_text=True)
+    return re.findall(r"<figcaption>([^<]*)</figcaption>", page)
+
+
+def test_figures_are_computed_once_per_set_of_answers(
+    url, lab, make_study, rating_manifest, counting
+):
+    slug = make_study(url, "rating", rating_manifest)
+    walk(lab, slug, 2)
+    cache = figure_cache(lab)
+    assert shown_titles(lab, slug) == []  # the first view starts the work ...
+    cache.wait()
+    assert counting.calls == [2]
+    for _ in range(3):  # ... and views without new answers reuse it
+        assert shown_titles(lab, slug) == ["2 answers"]
+    assert counting.calls == [2] and cache.computed == 1
+    polled = lab.get(f"/dashboard/studies/{slug}/figures.json").get_json()
+    assert polled["fresh"] and polled["answers"] == 2 and polled["answers_now"] == 2
+    assert polled["figures"][0]["title"] == "2 answers"
+    assert counting.calls == [2]
+
+    token = walk(lab, slug, 1)
+    # A new answer: the page shows the last figures at once, marked, and recomputes.
+    page = lab.get(f"/dashboard/studies/{slug}").get_data(as_text=True)
+    assert "From 2 answers; updating for 3 answers" in page and 'data-fresh="0"' in page
+    assert "<figcaption>2 answers</figcaption>" in page
+    cache.wait()
+    assert counting.calls == [2, 3]
+    assert shown_titles(lab, slug) == ["3 answers"] and counting.calls == [2, 3]
+
+    # Deleting a participant changes the answers too.
+    with session_factory(url)() as s:
+        pid = s.scalars(select(Participant.id).where(Participant.token == token)).one()
+    form = {"csrf_token": csrf(lab, f"/dashboard/studies/{slug}/participants/{pid}")}
+    assert lab.post(f"/dashboard/studies/{slug}/participants/{pid}/delete",
+                    data=form).status_code == 302
+    cache.wait()
+    lab.get(f"/dashboard/studies/{slug}")
+    cache.wait()
+    assert counting.calls == [2, 3, 2] and shown_titles(lab, slug) == ["2 answers"]
+
+
+def test_workers_share_the_figures(url, app_for, lab, make_study, rating_manifest, counting):
+    slug = make_study(url, "rating", rating_manifest)
+    walk(lab, slug, 1)
+    # A second app over the same instance folder and database stands in for another
+    # gunicorn worker; computing in the request makes the order of events certain.
+    other = app_for(url, FIGURES_IN_BACKGROUND=False).test_client()
+    token = csrf(other, "/dashboard/login")
+    other.post("/dashboard/login", data={"email": EMAIL, "password": PASSWORD,
+                                         "csrf_token": token})
+    assert shown_titles(other, slug) == ["1 answers"] and counting.calls == [1]
+    assert shown_titles(lab, slug) == ["1 answers"] and counting.calls == [1]
+    assert figure_cache(lab).computed == 0 and figure_cache(other).computed == 1
+
+
+def test_a_damaged_figure_file_is_computed_again(url, app_for, make_study, rating_manifest,
+                                                 counting):
+    slug = make_study(url, "rating", rating_manifest)
+    client = app_for(url, FIGURES_IN_BACKGROUND=False).test_client()
+    client.post("/dashboard/login", data={"email": EMAIL, "password": PASSWORD,
+                                          "csrf_token": csrf(client, "/dashboard/login")})
+    assert shown_titles(client, slug) == ["0 answers"]
+    for path in figure_cache(client).folder.glob("study-*.json"):
+        path.write_text('{"kind": "something else"}')
+    assert shown_titles(client, slug) == ["0 answers"] and counting.calls == [0, 0]
+
+
+def test_simulated_participants_get_a_banner(url, lab, make_study, rating_manifest, counting):
+    slug = make_study(url, "rating", rating_manifest)
+    other = make_study(url, "rating", rating_manifest, slug="people-only")
+    walk(lab, slug, 1)
+    walk(lab, other, 1)
+    for path in ("/dashboard/", f"/dashboard/studies/{slug}", f"/dashboard/studies/{other}"):
+        assert 'id="simulated-banner"' not in lab.get(path).get_data(as_text=True), path
+    walk(lab, slug, 1, simulated=True)
+    with session_factory(url)() as s:
+        assert sorted(s.scalars(select(Participant.simulated))) == [False, False, True]
+    index = lab.get("/dashboard/").get_data(as_text=True)
+    banner = re.search(r'<p class="banner-simulated" id="simulated-banner"[^>]*>(.*?)</p>',
+                       index, re.S)
+    assert banner and re.sub(r"\s+", " ", banner.group(1)).count("1 participant in 1 study")
+    assert index.count("1 simulated</span>") == 1
+    page = lab.get(f"/dashboard/studies/{slug}").get_data(as_text=True)
+    assert re.search(r"1 of the 2 participants in this study were\s+simulated", page)
+    assert page.count('badge-simulated">simulated</span>') == 1
+    assert 'id="simulated-banner"' not in lab.get(f"/dashboard/studies/{other}").get_data(
+        as_text=True)
+    figure_cache(lab).wait()
+
+
+@pytest.mark.slow
+@pytest.mark.browser
+def test_the_study_page_shows_new_figures_without_a_reload(
+    url, app_for, make_study, rating_manifest, counting, live_server, chromium_page
+):
+    slug = make_study(url, "rating", rating_manifest)
+    app = app_for(url)
+    served = live_server(app)
+    page = chromium_page()
+    page.goto(f"{served.url}/dashboard/login")
+    page.fill("input[name=email]", EMAIL)
+    page.fill("input[name=password]", PASSWORD)
+    page.click("form button[type=submit]")
+    page.wait_for_url("**/dashboard/")
+    walk(app.test_client(), slug, 2, simulated=True)
+    page.goto(f"{served.url}/dashboard/studies/{slug}")
+    assert page.locator("#simulated-banner").is_visible()
+    assert page.locator("#figures").get_attribute("data-fresh") == "0"
+    assert page.locator("#figure-list figure").count() == 0
+    # The page polls figures.json and swaps the figures in once they fit the answers.
+    page.wait_for_selector('#figures[data-fresh="1"]', timeout=20000)
+    assert page.locator("#figure-list figcaption").all_inner_texts() == ["2 answers"]
+    assert page.locator("#figures-status").inner_text() == "From 2 answers"
+    assert counting.calls == [2]
+    app.extensions[dashboard.FIGURES].wait()

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import re
-from collections.abc import Iterator
 from typing import Any
 
 import pytest
@@ -132,32 +131,11 @@ def test_api_errors_stay_json(anon, slug):
 
 # --- in a browser -------------------------------------------------------------------------
 
-@pytest.fixture
-def browser_page() -> Iterator[Any]:
-    """Yield a Chromium page (skipped without Chromium)."""
-    import os
-    import shutil
-    from pathlib import Path
-
-    chosen = os.environ.get("PROPCOMM_CHROMIUM") or "/usr/bin/chromium"
-    found = chosen if Path(chosen).exists() else shutil.which(chosen)
-    if not found:
-        pytest.skip(f"no Chromium at {chosen}")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=found, args=["--no-sandbox"])
-        try:
-            yield browser.new_page(viewport={"width": 390, "height": 844})
-        finally:
-            browser.close()
-
-
 @pytest.mark.slow
 @pytest.mark.browser
-def test_error_pages_in_a_browser(sqlite_url, app, slug, live_server, browser_page):
+def test_error_pages_in_a_browser(sqlite_url, app, slug, live_server, chromium_page):
     served = live_server(app)
-    page = browser_page
+    page = chromium_page(390, 844)
     errors: list[str] = []
     page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
     page.goto(f"{served.url}/s/{slug}/?PROLIFIC_PID=pp-1")

@@ -1,0 +1,183 @@
+"""Dashboard figures computed once per study and set of answers, off the request path."""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import logging
+import threading
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from planner.files import FileFormatError, atomic_write_text, check_header
+from study.models import Participant, Response, Study
+
+# (title, base64 PNG or None, error message or None), as the study page shows them.
+Figure = tuple[str, str | None, str | None]
+Compute = Callable[[str, str], list[Figure]]
+
+log = logging.getLogger(__name__)
+KIND, SCHEMA_VERSION = "propcomm.dashboard-figures", 1
+
+
+@dataclass(frozen=True)
+class Stamp:
+    """Which answers a study has: figures computed for one stamp fit only that stamp."""
+
+    study_id: int
+    created: str
+    answers: int
+    last_id: int
+    last_answered: str
+
+    @property
+    def key(self) -> str:
+        """Return the stamp as one comparable string."""
+        # The newest answer time tells a delete-then-answer apart from no change, even on
+        # SQLite, which may hand a deleted row's id to the next answer.
+        return f"{self.study_id}/{self.created}/{self.answers}/{self.last_id}/{self.last_answered}"
+
+
+def answer_stamp(session: Session, study: Study) -> Stamp:
+    """Return the stamp of a study's answers in one aggregate query."""
+    count, last_id, last_answered = session.execute(
+        select(func.count(Response.id), func.max(Response.id), func.max(Response.answered_at))
+        .join(Participant, Participant.id == Response.participant_id)
+        .where(Participant.study_id == study.id)
+    ).one()
+    return Stamp(
+        study_id=study.id,
+        created=study.created_at.isoformat() if study.created_at else "",
+        answers=int(count or 0),
+        last_id=int(last_id or 0),
+        last_answered=str(last_answered or ""),
+    )
+
+
+@dataclass(frozen=True)
+class FigureSet:
+    """The figures last computed for a study, and for which answers."""
+
+    key: str
+    answers: int
+    computed_at: str
+    figures: list[Figure]
+
+    def to_json(self) -> dict[str, Any]:
+        """Return the JSON form stored on disk and sent to the page."""
+        return {
+            "kind": KIND,
+            "schema_version": SCHEMA_VERSION,
+            "key": self.key,
+            "answers": self.answers,
+            "computed_at": self.computed_at,
+            "figures": [{"title": t, "png": p, "error": e} for t, p, e in self.figures],
+        }
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> FigureSet:
+        """Read the stored JSON form back."""
+        check_header(data, KIND, SCHEMA_VERSION, "dashboard figure cache")
+        figures = [(str(f["title"]), f.get("png"), f.get("error")) for f in data["figures"]]
+        return cls(str(data["key"]), int(data["answers"]), str(data["computed_at"]), figures)
+
+
+class FigureCache:
+    """Figure sets in the instance folder, shared by every worker process of the server.
+
+    A page asks for the figures of the current stamp. A hit is a file read. A miss hands
+    back the last set (if any) at once and computes the new one in a background thread;
+    a file lock per study makes the workers of one server compute it once between them.
+    """
+
+    def __init__(self, folder: Path, compute: Compute, background: bool = True) -> None:
+        self.folder = folder
+        self.compute = compute
+        self.background = background
+        self.computed = 0  # figure sets this process computed (the tests read it)
+        self._running: dict[int, threading.Thread] = {}
+        self._lock = threading.Lock()
+
+    def _path(self, study_id: int) -> Path:
+        """Return the file of a study's figure set."""
+        return self.folder / f"study-{study_id}.json"
+
+    def stored(self, study_id: int) -> FigureSet | None:
+        """Return the stored figure set of a study, or None (an unreadable file counts as none)."""
+        try:
+            return FigureSet.from_json(json.loads(self._path(study_id).read_text("utf-8")))
+        except FileNotFoundError:
+            return None
+        except (FileFormatError, ValueError, KeyError, TypeError) as exc:
+            # Written by another propcomm version, or damaged: compute it again.
+            log.warning("ignoring the unreadable figure cache %s: %s", self._path(study_id), exc)
+            return None
+
+    def get(self, database_url: str, slug: str, stamp: Stamp) -> tuple[FigureSet | None, bool]:
+        """Return the newest figure set and whether it fits the stamp; start work if not."""
+        found = self.stored(stamp.study_id)
+        if found is not None and found.key == stamp.key:
+            return found, True
+        if not self.background:
+            return self.refresh(database_url, slug, stamp), True
+        self._start(database_url, slug, stamp)
+        return found, False
+
+    def _start(self, database_url: str, slug: str, stamp: Stamp) -> None:
+        """Compute a study's figures in a thread unless this process already is."""
+        with self._lock:
+            running = self._running.get(stamp.study_id)
+            if running is not None and running.is_alive():
+                return  # a page view after it ends starts the next one if answers came in
+            thread = threading.Thread(
+                target=self._refresh_in_background, args=(database_url, slug, stamp),
+                name=f"figures-{slug}", daemon=True,
+            )
+            self._running[stamp.study_id] = thread
+            thread.start()
+
+    def _refresh_in_background(self, database_url: str, slug: str, stamp: Stamp) -> None:
+        """Refresh, logging instead of raising: nobody waits on this thread's result."""
+        try:
+            self.refresh(database_url, slug, stamp)
+        except Exception:  # a failure must not kill the worker; the next page view retries
+            log.exception("computing the dashboard figures of %r failed", slug)
+
+    @contextlib.contextmanager
+    def _locked(self, study_id: int) -> Iterator[None]:
+        """Hold a study's lock file, so one process computes while the others wait."""
+        self.folder.mkdir(parents=True, exist_ok=True)
+        with (self.folder / f"study-{study_id}.lock").open("a") as handle:
+            fcntl.flock(handle, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(handle, fcntl.LOCK_UN)
+
+    def refresh(self, database_url: str, slug: str, stamp: Stamp) -> FigureSet:
+        """Compute and store the figures of a stamp, unless another process just did."""
+        with self._locked(stamp.study_id):
+            found = self.stored(stamp.study_id)
+            if found is not None and found.key == stamp.key:
+                return found
+            figures = self.compute(database_url, slug)
+            made = FigureSet(
+                stamp.key, stamp.answers, datetime.now(UTC).isoformat(timespec="seconds"), figures
+            )
+            atomic_write_text(self._path(stamp.study_id), json.dumps(made.to_json()))
+            self.computed += 1
+            return made
+
+    def wait(self, timeout: float | None = None) -> None:
+        """Wait for this process's background computations to end."""
+        with self._lock:
+            threads = list(self._running.values())
+        for thread in threads:
+            thread.join(timeout)
