@@ -7,14 +7,22 @@ import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from tqdm import tqdm
 
+from planner.method import DEFAULT_RATIOS
 from sim.clips import ClipJob
 from sim.manifest import ClipRecord, ManifestError, load_manifest, write_manifest
 from sim.parallel import RenderReport, describe_failures, ensure_segments
 from sim.render import concat_mp4, sha256_file
 from sim.segments import KeyContext, RenderSettings, SegmentCache, SegmentSpec
+
+if TYPE_CHECKING:
+    from planner.catalogue import Catalogue
+    from planner.plan import Plan
+    from planner.timings import Timings
+    from planner.utilities import UtilityTable
 
 
 class RenderFailed(RuntimeError):
@@ -31,6 +39,8 @@ class SetResult:
     clips_reused: int
     report: RenderReport
     skipped: tuple[str, ...]
+    #: For a recognition set: the plans its clips show.
+    plans: tuple[Plan, ...] = ()
 
 
 def _previous(out: Path) -> dict[str, ClipRecord]:
@@ -128,7 +138,94 @@ def build_set(jobs: Sequence[ClipJob], out: Path, set_name: str, settings: Rende
             repetitions=job.repetitions, time_ratio=job.time_ratio, plan=job.plan,
             duration_s=round(frames / settings.fps, 4), width=settings.width,
             height=settings.height, fps=settings.fps, sha256=digest, path=video.name,
-            poster=poster.name, segments=seq, frames=frames, element_span=span))
+            poster=poster.name, segments=seq, frames=frames, element_span=span,
+            playback_speed=settings.playback_speed))
     manifest = write_manifest(out / "manifest.json", set_name, records)
     _remove_stale(out, old, records)
     return SetResult(manifest, len(records), joined, reused, report, skipped)
+
+
+# --- whole sets from the planner's data, for the CLI and the loop ---------------------------
+
+def segment_cost(timings: Timings, catalogue: Catalogue) -> Callable[[SegmentSpec], float]:
+    """Return a segment's expected duration from the timings, for scheduling."""
+    def cost(spec: SegmentSpec) -> float:
+        try:
+            if spec.transition:
+                return float(timings.transition(spec.hold_in, spec.hold_out))
+            return float(timings.duration(catalogue.motion(spec.motion).name, spec.repetitions))
+        except ValueError:
+            return 0.0
+    return cost
+
+
+def _inputs(utilities: UtilityTable | Path | str | None,
+            ) -> tuple[Catalogue, Timings, UtilityTable]:
+    """Load catalogue, timings and the utility table (given, FILE, else active/Table II)."""
+    from planner.catalogue import load_catalogue
+    from planner.timings import load_timings
+    from planner.utilities import UtilityTable, load_utilities
+
+    catalogue = load_catalogue()
+    table = utilities if isinstance(utilities, UtilityTable) \
+        else load_utilities(utilities, catalogue)
+    return catalogue, load_timings(), table
+
+
+def rating_set(out: Path | str, *, properties: Sequence[str] | None = None,
+               elements: Sequence[str] | None = None,
+               repetitions: Sequence[int] | None = None,
+               utilities: UtilityTable | Path | str | None = None,
+               settings: RenderSettings | None = None, workers: int | None = None,
+               scheduler: str | None = None, cache: SegmentCache | None = None,
+               allow_missing: bool = False, progress: bool = True) -> SetResult:
+    """Render the rating set (one clip per property x element x repetitions) into `out`."""
+    from sim.clips import rating_jobs
+    from sim.segments import default_settings
+
+    catalogue, timings, table = _inputs(utilities)
+    jobs = rating_jobs(catalogue, table, timings, properties or None, elements or None,
+                       repetitions or None)
+    return build_set(jobs, Path(out), "rating", settings or default_settings(), workers,
+                     scheduler, cache, allow_missing, segment_cost(timings, catalogue),
+                     progress)
+
+
+def recognition_set(out: Path | str, *, ratios: Sequence[float] = DEFAULT_RATIOS,
+                    properties: Sequence[str] | None = None,
+                    utilities: UtilityTable | Path | str | None = None,
+                    transitions: str = "measured", algorithm: str = "exact",
+                    plans: Sequence[Plan] | None = None,
+                    settings: RenderSettings | None = None, workers: int | None = None,
+                    scheduler: str | None = None, cache: SegmentCache | None = None,
+                    allow_missing: bool = False, progress: bool = True) -> SetResult:
+    """Render the familiarisation clip and each planned sequence into `out`.
+
+    The plans are made for every property x ratio (or given as `plans`); the result
+    carries them, so a caller can see which properties share a sequence.
+    """
+    from planner.plan import plan_all
+    from sim.clips import familiarisation_job, recognition_job
+    from sim.segments import default_settings
+
+    catalogue, timings, table = _inputs(utilities)
+    if plans is None:
+        plans = plan_all(properties, ratios, table, transitions, algorithm,
+                         catalogue=catalogue, timings=timings)
+    jobs = [familiarisation_job(catalogue, timings),
+            *(recognition_job(catalogue, plan) for plan in plans)]
+    result = build_set(jobs, Path(out), "recognition", settings or default_settings(), workers,
+                       scheduler, cache, allow_missing, segment_cost(timings, catalogue),
+                       progress)
+    return SetResult(result.manifest, result.clips, result.clips_joined, result.clips_reused,
+                     result.report, result.skipped, tuple(plans))
+
+
+def render_rating_set(out: Path | str, **options: Any) -> Path:
+    """Render the rating set into `out` (options as `rating_set`); return the manifest path."""
+    return rating_set(out, **options).manifest
+
+
+def render_recognition_set(out: Path | str, **options: Any) -> Path:
+    """Render the recognition set into `out` (see `recognition_set`); return its manifest."""
+    return recognition_set(out, **options).manifest

@@ -5,13 +5,14 @@ from __future__ import annotations
 import difflib
 import json
 import math
-import os
 import re
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from planner.catalogue import load_catalogue
+from planner.files import atomic_write_text
 from sim.render import sha256_file
 
 KIND = "propcomm.clip-manifest"
@@ -50,10 +51,13 @@ class ClipRecord:
     frames: int | None = None
     #: Optional, rating clips: the frames [start, end) that show the rated key element.
     element_span: tuple[int, int] | None = None
+    #: Optional: how many times faster than the robot moves the clip plays (1: real time).
+    playback_speed: float = 1.0
 
     def to_dict(self) -> dict[str, Any]:
         """Return the JSON form."""
         out = {f: getattr(self, f) for f in FIELDS}
+        out["playback_speed"] = self.playback_speed
         if self.segments:
             out["segments"] = list(self.segments)
         if self.frames is not None:
@@ -91,16 +95,9 @@ def write_manifest(path: Path, set_name: str, clips: list[ClipRecord]) -> Path:
     data = {"schema_version": SCHEMA_VERSION, "kind": KIND, "set": set_name,
             "created": datetime.now(UTC).isoformat(timespec="seconds"),
             "clips": [c.to_dict() for c in clips]}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
-    try:
-        _parse(tmp, data, path.parent)
-    except ManifestError:
-        tmp.unlink(missing_ok=True)
-        raise
-    tmp.replace(path)
-    return path
+    # Checked before anything is written, so a bad record leaves the old manifest alone.
+    _parse(path, data, path.parent)
+    return atomic_write_text(path, json.dumps(data, indent=2) + "\n")
 
 
 class _Clip:
@@ -140,7 +137,7 @@ class _Clip:
         return value
 
 
-def _clip(where: str, raw: Any, folder: Path) -> ClipRecord:
+def _clip(where: str, raw: Any, folder: Path, max_repetitions: int) -> ClipRecord:
     """Check one clip entry, its file and checksum."""
     if not isinstance(raw, dict):
         raise ManifestError(f"{where}: must be an object")
@@ -165,8 +162,8 @@ def _clip(where: str, raw: Any, folder: Path) -> ClipRecord:
     if kind != "recognition" and (ratio is not None or plan is not None):
         raise c.fail("time_ratio" if ratio is not None else "plan",
                      f"must be null for a {kind} clip")
-    if reps is not None and not 1 <= reps <= 4:
-        raise c.fail("repetitions", f"must be 1..4, got {reps}")
+    if reps is not None and not 1 <= reps <= max_repetitions:
+        raise c.fail("repetitions", f"must be 1..{max_repetitions}, got {reps}")
     if ratio is not None and ratio <= 0:
         raise c.fail("time_ratio", f"must be positive, got {ratio}")
     if plan is not None and (plan.get("property") != prop or plan.get("kind") != "propcomm.plan"):
@@ -202,10 +199,15 @@ def _clip(where: str, raw: Any, folder: Path) -> ClipRecord:
             or not 0 <= span[0] < span[1] or (frames is not None and span[1] > frames)):
         raise c.fail("element_span", f"must be [start, end) frames of a rating clip, "
                                      f"0 <= start < end <= frames, got {span!r}")
+    speed = raw.get("playback_speed", 1.0)
+    if isinstance(speed, bool) or not isinstance(speed, int | float) or not (
+            math.isfinite(speed) and speed > 0):
+        raise c.fail("playback_speed", f"must be a positive number, got {speed!r}")
     return ClipRecord(clip_id, kind, prop, element, reps,
                       float(ratio) if ratio is not None else None, plan, duration,
                       size["width"], size["height"], size["fps"], digest, path, poster,
-                      tuple(segments), frames, tuple(span) if span is not None else None)
+                      tuple(segments), frames, tuple(span) if span is not None else None,
+                      float(speed))
 
 
 def _parse(path: Path, data: Any, folder: Path) -> Manifest:
@@ -223,7 +225,8 @@ def _parse(path: Path, data: Any, folder: Path) -> Manifest:
     raw = data.get("clips")
     if not isinstance(raw, list) or not raw:
         raise ManifestError(f"{path}: field 'clips' must be a non-empty list")
-    clips = tuple(_clip(f"{path}: clips[{i}]", r, folder) for i, r in enumerate(raw))
+    limit = load_catalogue().max_repetitions
+    clips = tuple(_clip(f"{path}: clips[{i}]", r, folder, limit) for i, r in enumerate(raw))
     seen: set[str] = set()
     for c in clips:
         if c.id in seen:

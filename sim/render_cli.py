@@ -11,7 +11,10 @@ from typing import Any
 
 import click
 
-DEFAULT_RATIOS = "1,1.5,2,2.5,3"
+from planner.method import DEFAULT_RATIOS as RATIOS
+from planner.plan import TRANSITION_MODES
+
+DEFAULT_RATIOS = ",".join(f"{r:g}" for r in RATIOS)
 
 
 def _split(text: str | None) -> list[str]:
@@ -61,8 +64,26 @@ def _render_options(func: Callable[..., Any]) -> Callable[..., Any]:
     return func
 
 
+def _speed_option(func: Callable[..., Any]) -> Callable[..., Any]:
+    """Add --playback-speed to a set-rendering command."""
+    return click.option(
+        "--playback-speed", "playback_speed", type=float, default=1.0, show_default=True,
+        help="Render the same motion S times faster in clip time (for unattended simulated "
+             "runs, whose participants must watch every clip to its end); 1 = real time.")(func)
+
+
+def _transitions_option(func: Callable[..., Any]) -> Callable[..., Any]:
+    """Add --transitions measured|none (as on `propcomm plan`)."""
+    return click.option(
+        "--transitions", type=click.Choice(TRANSITION_MODES), default="measured",
+        show_default=True,
+        help="Plan with measured regrasps between holds, or none (the published planner; "
+             "the clips still show the regrasps the robot needs).")(func)
+
+
 def _settings(width: int | None, height: int | None, fps: int | None, renderer: str | None,
-              workers: int | None, scheduler: str | None) -> Any:
+              workers: int | None, scheduler: str | None,
+              playback_speed: float = 1.0) -> Any:
     """Check the common options and return render settings."""
     from sim.segments import default_settings
 
@@ -73,7 +94,12 @@ def _settings(width: int | None, height: int | None, fps: int | None, renderer: 
     if scheduler and not re.match(r"^(tcp|tls)://[^/\s]+:\d+$", scheduler):
         raise click.BadParameter(f"{scheduler!r} is not tcp://HOST:PORT",
                                  param_hint="--scheduler")
-    return default_settings(width, height, fps, renderer)
+    try:
+        return default_settings(width, height, fps, renderer, playback_speed=playback_speed)
+    except ValueError as exc:
+        if "playback_speed" in str(exc):
+            raise click.BadParameter(str(exc), param_hint="--playback-speed") from None
+        raise
 
 
 def _context(utilities: str | None) -> Any:
@@ -88,15 +114,9 @@ def _context(utilities: str | None) -> Any:
 
 def _cost(timings: Any, catalogue: Any) -> Callable[[Any], float]:
     """Return a segment's expected duration from the timings, for scheduling."""
-    def cost(spec: Any) -> float:
-        try:
-            if spec.transition:
-                t = next(t for t in catalogue.transitions if t.id == spec.motion)
-                return float(timings.transition(t.from_hold, t.to_hold))
-            return float(timings.duration(catalogue.motion(spec.motion).name, spec.repetitions))
-        except (ValueError, StopIteration):
-            return 0.0
-    return cost
+    from sim.clipset import segment_cost
+
+    return segment_cost(timings, catalogue)
 
 
 def _summary(name: str, result: Any) -> None:
@@ -124,25 +144,38 @@ def render() -> None:
 @click.option("--repetitions", help="Comma-separated repetition counts, e.g. 1,2.")
 @click.option("--utilities", metavar="FILE",
               help="Utility table naming the rated elements (default: active, else Table II).")
+@_speed_option
 @_render_options
 def rating_set(out: Path, properties: str | None, elements: str | None,
-               repetitions: str | None, utilities: str | None, width: int | None,
-               height: int | None, fps: int | None, renderer: str | None, workers: int | None,
-               scheduler: str | None, allow_missing: bool, quiet: bool) -> None:
+               repetitions: str | None, utilities: str | None, playback_speed: float,
+               width: int | None, height: int | None, fps: int | None, renderer: str | None,
+               workers: int | None, scheduler: str | None, allow_missing: bool,
+               quiet: bool) -> None:
     """Render one clip per property x key element x repetition count, as published."""
-    from sim.clips import rating_jobs
-    from sim.clipset import build_set
+    from sim.clipset import rating_set as build_rating_set
 
     reps = _numbers(repetitions, int, "--repetitions")
     with _errors():
-        settings = _settings(width, height, fps, renderer, workers, scheduler)
-        catalogue, timings, table = _context(utilities)
-        jobs = rating_jobs(catalogue, table, timings, _split(properties) or None,
-                           _split(elements) or None, reps or None)
-        result = build_set(jobs, out, "rating", settings, workers, scheduler,
-                           allow_missing=allow_missing, cost=_cost(timings, catalogue),
-                           progress=not quiet)
+        settings = _settings(width, height, fps, renderer, workers, scheduler, playback_speed)
+        result = build_rating_set(out, properties=_split(properties) or None,
+                                  elements=_split(elements) or None,
+                                  repetitions=reps or None, utilities=utilities,
+                                  settings=settings, workers=workers, scheduler=scheduler,
+                                  allow_missing=allow_missing, progress=not quiet)
     _summary("rating set", result)
+
+
+def _shared(plans: Any) -> list[str]:
+    """Return lines naming, per ratio, the properties whose plans show one sequence."""
+    from planner.plan import describe_sequence, shared_sequences
+
+    by_seq = {(p.time_ratio, p.property): p for p in plans}
+    lines = []
+    for ratio, groups in sorted(shared_sequences(plans).items()):
+        for props in groups:
+            lines.append(f"  ratio {ratio:g}: {', '.join(props)} share "
+                         f"{describe_sequence(by_seq[(ratio, props[0])])}")
+    return lines
 
 
 @render.command("recognition-set")
@@ -153,33 +186,35 @@ def rating_set(out: Path, properties: str | None, elements: str | None,
 @click.option("--properties", help="Comma-separated properties (default: all in the table).")
 @click.option("--utilities", metavar="FILE",
               help="Utility table the planner uses (default: active, else Table II).")
+@_transitions_option
+@_speed_option
 @_render_options
 def recognition_set(out: Path, ratios: str, properties: str | None, utilities: str | None,
-                    width: int | None, height: int | None, fps: int | None,
-                    renderer: str | None, workers: int | None, scheduler: str | None,
-                    allow_missing: bool, quiet: bool) -> None:
+                    transitions: str, playback_speed: float, width: int | None,
+                    height: int | None, fps: int | None, renderer: str | None,
+                    workers: int | None, scheduler: str | None, allow_missing: bool,
+                    quiet: bool) -> None:
     """Render the planned sequence for every property x time ratio, plus familiarisation."""
-    from planner.generator import plan_sequence
-    from sim.clips import familiarisation_job, recognition_job
-    from sim.clipset import build_set
+    from sim.clipset import recognition_set as build_recognition_set
 
     values = _numbers(ratios, float, "--ratios")
     if not values:
         raise click.BadParameter("give at least one ratio", param_hint="--ratios")
     with _errors():
-        settings = _settings(width, height, fps, renderer, workers, scheduler)
-        catalogue, timings, table = _context(utilities)
-        props = _split(properties) or list(table.properties)
-        jobs = [familiarisation_job(catalogue, timings)]
-        for prop in props:
-            for ratio in values:
-                plan = plan_sequence(prop, ratio, catalogue=catalogue, timings=timings,
-                                     utilities=table)
-                jobs.append(recognition_job(catalogue, plan))
-        result = build_set(jobs, out, "recognition", settings, workers, scheduler,
-                           allow_missing=allow_missing, cost=_cost(timings, catalogue),
-                           progress=not quiet)
+        settings = _settings(width, height, fps, renderer, workers, scheduler, playback_speed)
+        result = build_recognition_set(out, ratios=values,
+                                       properties=_split(properties) or None,
+                                       utilities=utilities, transitions=transitions,
+                                       settings=settings, workers=workers,
+                                       scheduler=scheduler, allow_missing=allow_missing,
+                                       progress=not quiet)
     _summary("recognition set", result)
+    shared = _shared(result.plans)
+    if shared:
+        click.echo("  properties sharing one sequence (their clips look alike):")
+        click.echo("\n".join(shared))
+    else:
+        click.echo("  every property has its own sequence at every ratio")
 
 
 @render.command("plan")
@@ -191,9 +226,11 @@ def recognition_set(out: Path, ratios: str, properties: str | None, utilities: s
 @click.option("-o", "--output", "output", required=True,
               type=click.Path(dir_okay=False, path_type=Path), help="MP4 file to write.")
 @click.option("--utilities", metavar="FILE", help="Utility table the planner uses.")
+@_transitions_option
 @_render_options
 def plan_clip(property_: str | None, ratio: float | None, plan_file: Path | None,
-              output: Path, utilities: str | None, width: int | None, height: int | None,
+              output: Path, utilities: str | None, transitions: str, width: int | None,
+              height: int | None,
               fps: int | None, renderer: str | None, workers: int | None, scheduler: str | None,
               allow_missing: bool, quiet: bool) -> None:
     """Render one planned sequence into an MP4 (and a poster PNG beside it)."""
@@ -214,7 +251,7 @@ def plan_clip(property_: str | None, ratio: float | None, plan_file: Path | None
         else:
             assert property_ is not None and ratio is not None
             plan = plan_sequence(property_, ratio, catalogue=catalogue, timings=timings,
-                                 utilities=table)
+                                 utilities=table, transitions=transitions)
         job = recognition_job(catalogue, plan)
         output.resolve().parent.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=output.resolve().parent) as tmp:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
@@ -23,6 +24,8 @@ from sim.scene import Scene, load_scene
 RENDER_VERSION = 1
 #: Seconds the last frame of a clip is held, so the box is seen resting at the goal.
 TAIL_S = 0.5
+#: Fastest playback a clip may be rendered at (simulated participants watch at this pace).
+MAX_PLAYBACK_SPEED = 100.0
 #: Code (besides the data) that decides what a segment shows.
 _CODE = ("sim/execute.py", "sim/kinematics.py", "sim/robot.py", "planner/motion.py",
          "sim/view.py", "sim/render_model.py")
@@ -59,6 +62,8 @@ class RenderSettings:
     scene_path: str | None = None
     motions_path: str | None = None
     catalogue_path: str | None = None
+    #: Clip seconds per motion second, inverted: 2 shows the same motion in half the time.
+    playback_speed: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("width", "height", "fps"):
@@ -71,6 +76,11 @@ class RenderSettings:
                              f"{self.width}x{self.height}")
         if self.fps > 120:
             raise ValueError(f"render setting 'fps' must be at most 120, got {self.fps}")
+        speed = self.playback_speed
+        if isinstance(speed, bool) or not isinstance(speed, int | float) or not (
+                math.isfinite(speed) and 0 < speed <= MAX_PLAYBACK_SPEED):
+            raise ValueError(f"render setting 'playback_speed' must be a number in "
+                             f"(0, {MAX_PLAYBACK_SPEED:g}], got {speed!r}")
         from sim.view import RENDERERS
 
         if self.renderer not in RENDERERS[1:]:
@@ -80,14 +90,16 @@ class RenderSettings:
 
 def default_settings(width: int | None = None, height: int | None = None,
                      fps: int | None = None, renderer: str | None = None,
-                     scene: Scene | None = None) -> RenderSettings:
+                     scene: Scene | None = None,
+                     playback_speed: float = 1.0) -> RenderSettings:
     """Return render settings, filling what is not given from the scene's render section."""
     from sim.view import chosen_renderer
 
     scene = scene or load_scene()
     r = scene.render
     return RenderSettings(int(width or r["width"]), int(height or r["height"]),
-                          int(fps or r["fps"]), chosen_renderer(scene, renderer))
+                          int(fps or r["fps"]), chosen_renderer(scene, renderer),
+                          playback_speed=float(playback_speed))
 
 
 def _sha(obj: Any) -> str:
@@ -118,10 +130,14 @@ class KeyContext:
         code = {name: hashlib.sha256((_ROOT / name).read_bytes()).hexdigest()
                 for name in _CODE if (_ROOT / name).exists()}
         s = self.settings
-        return _sha({"version": RENDER_VERSION, "robot": model_hash(),
-                     "scene": self.scene.digest(), "code": code,
-                     "size": [s.width, s.height], "fps": s.fps, "renderer": s.renderer,
-                     "mesh": [MESH_VERSION, CELL_M]})
+        shared = {"version": RENDER_VERSION, "robot": model_hash(),
+                  "scene": self.scene.digest(), "code": code,
+                  "size": [s.width, s.height], "fps": s.fps, "renderer": s.renderer,
+                  "mesh": [MESH_VERSION, CELL_M]}
+        # Only a changed speed enters the key, so segments cached at normal speed stay valid.
+        if s.playback_speed != 1:
+            shared["playback_speed"] = s.playback_speed
+        return _sha(shared)
 
     def key(self, spec: SegmentSpec) -> str:
         """Return the content hash of a segment."""
@@ -200,16 +216,18 @@ class SegmentCache:
 
 
 def frame_indices(duration_s: float, samples: int, sim_fps: float, fps: int,
-                  terminal: bool) -> list[int]:
+                  terminal: bool, playback_speed: float = 1.0) -> list[int]:
     """Return which trajectory samples to show at the output rate.
 
     A segment shows [0, duration) so the next one starts with its end state; the last
-    segment of a clip also shows its final state and holds it for TAIL_S.
+    segment of a clip also shows its final state and holds it for TAIL_S. At a playback
+    speed S, frame k shows motion time k * S / fps, so the clip (tail included) takes 1/S
+    of the time.
     """
-    n = max(1, int(np.ceil(duration_s * fps - 1e-9)))
-    idx = [min(int(round(k / fps * sim_fps)), samples - 1) for k in range(n)]
+    n = max(1, int(np.ceil(duration_s * fps / playback_speed - 1e-9)))
+    idx = [min(int(round(k * playback_speed / fps * sim_fps)), samples - 1) for k in range(n)]
     if terminal:
-        idx += [samples - 1] * (1 + int(round(TAIL_S * fps)))
+        idx += [samples - 1] * (1 + int(round(TAIL_S * fps / playback_speed)))
     return idx
 
 
@@ -252,7 +270,7 @@ class SegmentRenderer:
         ex = self.execute(spec)
         traj = ex.trajectory
         idx = frame_indices(ex.duration_s, len(traj.times), 1.0 / traj.dt,
-                            self.settings.fps, spec.terminal)
+                            self.settings.fps, spec.terminal, self.settings.playback_speed)
 
         def gen() -> Iterator[np.ndarray]:
             last = -1

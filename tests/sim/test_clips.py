@@ -297,6 +297,72 @@ def test_dask_local_cluster_renders_the_same_set(local_set: tuple[Path, object],
         assert probe(remote.folder / c.path)["frames"] == c.frames
 
 
+@pytest.mark.slow
+@pytest.mark.render
+def test_faster_playback_renders_shorter_clips_of_the_same_motion(
+        local_set: tuple[Path, object], tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    from sim.manifest import load_manifest
+
+    real, _ = _built(local_set)
+    result = build_set(JOBS, tmp_path / "set", "rating", replace(SETTINGS, playback_speed=4.0),
+                       workers=1, cache=SegmentCache(tmp_path / "segments"), progress=False)
+    fast = load_manifest(result.manifest)
+    assert result.report.rendered == 3  # a new speed is a new segment, never a cached one
+    for a, b in zip(real.clips, fast.clips, strict=True):
+        assert (a.playback_speed, b.playback_speed) == (1.0, 4.0)
+        # Each segment rounds up to whole frames, so allow one frame per segment.
+        assert b.frames is not None and a.frames is not None
+        assert a.frames / 4 - len(b.segments) <= b.frames < a.frames
+        assert probe(fast.folder / b.path)["frames"] == b.frames
+
+
+@pytest.mark.slow
+@pytest.mark.render
+def test_recognition_set_command_lists_properties_sharing_a_sequence(tmp_path: Path) -> None:
+    from planner.plan import describe_sequence, plan_all, shared_sequences
+    from sim.manifest import load_manifest
+
+    props, ratios = ["heavy", "light", "hot", "cold"], [1.0, 2.0]
+    code, out = _cli(["recognition-set", "--out", str(tmp_path / "rec"), "--ratios", "1,2",
+                      "--properties", ",".join(props), "--width", "64", "--height", "36",
+                      "--fps", "4", "--workers", "1", "--quiet", "--playback-speed", "8",
+                      "--transitions", "none"])
+    assert code == 0, out
+    plans = plan_all(props, ratios, transitions="none")
+    shared = shared_sequences(plans)
+    by_key = {(p.time_ratio, p.property): p for p in plans}
+    lines = [f"  ratio {r:g}: {', '.join(g)} share {describe_sequence(by_key[(r, g[0])])}"
+             for r in sorted(shared) for g in shared[r]]
+    if lines:
+        assert "properties sharing one sequence" in out
+        assert all(line in out.splitlines() for line in lines)
+    else:
+        assert "every property has its own sequence at every ratio" in out
+    m = load_manifest(tmp_path / "rec" / "manifest.json")
+    assert {c.playback_speed for c in m.clips} == {8.0}
+    shown = {(c.property, c.time_ratio): c.plan for c in m.clips if c.kind == "recognition"}
+    assert shown == {(p.property, p.time_ratio): p.to_dict() for p in plans}
+
+
+def test_shared_sequences_groups_properties_per_ratio() -> None:
+    from planner.plan import plan_all, shared_sequences
+
+    plans = plan_all(ratios=(1.0, 3.0))
+    shared = shared_sequences(plans)
+    for ratio, groups in shared.items():
+        for group in groups:
+            seqs = {p.sequence() for p in plans if p.time_ratio == ratio and p.property in group}
+            assert len(group) > 1 and len(seqs) == 1
+    # Every pair of properties with one sequence at a ratio is in one group.
+    for a in plans:
+        for b in plans:
+            if a.time_ratio == b.time_ratio and a.property < b.property and \
+                    a.sequence() == b.sequence():
+                assert any({a.property, b.property} <= set(g) for g in shared[a.time_ratio])
+
+
 # -- command line -------------------------------------------------------------------------
 def _cli(args: list[str]) -> tuple[int, str]:
     from click.testing import CliRunner
@@ -317,6 +383,10 @@ def _cli(args: list[str]) -> tuple[int, str]:
      ["not both"]),
     (["rating-set", "--out", "{tmp}/r", "--scheduler", "http://h"], ["tcp://HOST:PORT"]),
     (["recognition-set", "--out", "{tmp}/r", "--ratios", "0.5"], ["Time ratio"]),
+    (["recognition-set", "--out", "{tmp}/r", "--playback-speed", "0"],
+     ["--playback-speed", "must be a number in (0, 100]"]),
+    (["rating-set", "--out", "{tmp}/r", "--playback-speed", "nan"], ["--playback-speed"]),
+    (["recognition-set", "--out", "{tmp}/r", "--transitions", "some"], ["--transitions"]),
     (["plan", "-o", "{tmp}/x.mp4"], ["--property and --ratio"]),
     (["plan", "--property", "hot", "--ratio", "1", "-o", "{tmp}/x.avi"], ["must end in .mp4"]),
 ])

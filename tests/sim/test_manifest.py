@@ -76,6 +76,9 @@ def _corrupt(tmp_path: Path, change: Any) -> str:
                                                            "'element_span'"]),
     (lambda d: d["clips"][0].update(element_span=[4, 2]), ["'element_span'", "[4, 2]"]),
     (lambda d: d["clips"][0].update(element_span=[0]), ["'element_span'"]),
+    (lambda d: d["clips"][0].update(playback_speed=0), ["'playback_speed'", "positive"]),
+    (lambda d: d["clips"][1].update(playback_speed="fast"), ["recognition-light-ratio1",
+                                                             "'playback_speed'"]),
 ])
 def test_corrupted_manifest_names_the_field(tmp_path: Path, change: Any,
                                             words: list[str]) -> None:
@@ -106,3 +109,17 @@ def test_study_reader_accepts_what_sim_writes(tmp_path: Path) -> None:
 
     path = write_manifest(tmp_path / "manifest.json", "rating", _clips(tmp_path))
     assert [c.id for c in study_load(path).clips] == [c.id for c in load_manifest(path).clips]
+
+
+def test_playback_speed_is_recorded_and_defaults_to_real_time(tmp_path: Path) -> None:
+    clips = _clips(tmp_path)
+    fast = ClipRecord(**{**clips[1].__dict__, "playback_speed": 8.0})
+    path = write_manifest(tmp_path / "manifest.json", "recognition", [clips[0], fast])
+    raw = json.loads(path.read_text())
+    assert [c["playback_speed"] for c in raw["clips"]] == [1.0, 8.0]
+    assert [c.playback_speed for c in load_manifest(path).clips] == [1.0, 8.0]
+    # Manifests written before the field existed read as real time.
+    for c in raw["clips"]:
+        del c["playback_speed"]
+    path.write_text(json.dumps(raw))
+    assert {c.playback_speed for c in load_manifest(path).clips} == {1.0}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -33,6 +34,20 @@ def test_frame_indices_cover_the_segment_once() -> None:
     assert frame_indices(0.01, 2, 30.0, 6, terminal=False) == [0]
 
 
+@pytest.mark.parametrize("speed", [2.0, 4.0, 2.5])
+def test_faster_playback_shows_the_same_motion_in_fewer_frames(speed: float) -> None:
+    # 4 s sampled at 30 Hz (121 samples) shown at 4 fps.
+    real = frame_indices(4.0, 121, 30.0, 4, terminal=True)
+    fast = frame_indices(4.0, 121, 30.0, 4, terminal=True, playback_speed=speed)
+    moving = [i for i in fast if i < 120]
+    assert len(moving) == math.ceil(16 / speed)
+    # Frame k shows motion time k * speed / fps: evenly faster, from the start to the end.
+    assert moving == [round(k * speed / 4 * 30) for k in range(len(moving))]
+    assert fast[-1] == real[-1] == 120
+    assert fast.count(120) == 1 + round(TAIL_S * 4 / speed)
+    assert len(fast) < len(real)
+
+
 def test_segments_join_without_repeating_a_frame() -> None:
     # Two segments of 1 s at 4 fps: 4 + 4 frames, the end state appears once (in the next).
     a = frame_indices(1.0, 31, 30.0, 4, terminal=False)
@@ -44,6 +59,9 @@ def test_settings_are_checked() -> None:
         RenderSettings(95, 54, 4)
     with pytest.raises(ValueError, match="'fps'"):
         RenderSettings(96, 54, 0)
+    for speed in (0, -2, float("nan"), 1000, True):
+        with pytest.raises(ValueError, match="'playback_speed' must be a number in"):
+            RenderSettings(96, 54, 4, playback_speed=speed)
 
 
 def _modified_motions(tmp_path: Path) -> str:
@@ -63,6 +81,10 @@ def test_keys_depend_on_content_only(tmp_path: Path) -> None:
     assert len(keys) == 4
     bigger = KeyContext(RenderSettings(160, 90, 4))
     assert bigger.key(ROTATE) != base.key(ROTATE)
+    faster = KeyContext(replace(SETTINGS, playback_speed=4.0))
+    assert faster.key(ROTATE) != base.key(ROTATE)
+    # Real time (given as an int or a float) keeps the keys segments were cached under.
+    assert KeyContext(replace(SETTINGS, playback_speed=1)).key(ROTATE) == base.key(ROTATE)
     changed = KeyContext(replace(SETTINGS, motions_path=_modified_motions(tmp_path)))
     assert changed.key(ROTATE) != base.key(ROTATE)
     assert changed.key(TAP) == base.key(TAP)
