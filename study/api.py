@@ -13,7 +13,7 @@ from flask.typing import ResponseReturnValue
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from study import assignment, schemas, service
+from study import assignment, schemas, service, stimuli
 from study.design import Trial, recognition_choices
 from study.design_cache import design_of
 from study.errors import ApiError
@@ -53,17 +53,20 @@ def json_body(schema: dict[str, Any]) -> dict[str, Any]:
 
 
 def clip_url(study: Study, clip_id: str, poster: bool = False) -> str | None:
-    """Return where the browser fetches a clip (the app itself, or a CDN prefix)."""
+    """Return where the browser fetches a clip, named only by its opaque public name."""
     clip = service.clip_record(study, clip_id)
     if clip is None:
         return None
     if poster and not clip.get("poster"):
         return None
+    name = stimuli.public_name(study, clip_id)
     prefix = current_app.config.get("CLIP_URL_PREFIX")
     if prefix:
-        return f"{prefix.rstrip('/')}/{clip['poster'] if poster else clip['path']}"
+        # The CDN holds copies under the public names (`propcomm study stimuli --out`), so
+        # the address names no property, element or time ratio either.
+        return f"{prefix.rstrip('/')}/{stimuli.public_file(name, clip, poster)}"
     endpoint = "participant.poster" if poster else "participant.clip"
-    return url_for(endpoint, slug=study.slug, clip_id=clip_id)
+    return url_for(endpoint, slug=study.slug, clip_id=name)
 
 
 def _trial_body(
@@ -73,7 +76,9 @@ def _trial_body(
     body: dict[str, Any] = {
         "index": trial.index,
         "kind": trial.kind,
-        "clip_id": trial.clip_id,
+        # The browser sees only the opaque name (CONTRACTS C3): the readable id names the
+        # condition, which in a recognition study is the answer.
+        "clip_id": stimuli.public_name(study, trial.clip_id),
         "clip_url": clip_url(study, trial.clip_id),
         "poster_url": clip_url(study, trial.clip_id, poster=True),
         "next_clip_url": clip_url(study, after.clip_id) if after else None,

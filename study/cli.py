@@ -213,4 +213,27 @@ def study_export(slug: str, out: str, database_url: str | None) -> None:
         click.echo(f"{path}\t{size}")
 
 
+@study_group.command("stimuli")
+@click.option("--slug", required=True)
+@click.option(
+    "--out", type=click.Path(file_okay=False), default=None,
+    help="copy every clip and poster here under its public name (to upload to a CDN)",
+)
+@url_option
+def study_stimuli(slug: str, out: str | None, database_url: str | None) -> None:
+    """List the public names the participant's browser sees for a study's clips."""
+    from study.stimuli import copy_public_files, study_stimulus_map
+    from study.studies import StudyError
+
+    try:
+        mapping = study_stimulus_map(_url(database_url), slug)
+        copied = copy_public_files(_url(database_url), slug, out) if out else []
+    except StudyError as exc:
+        raise click.ClickException(str(exc)) from exc
+    for public, clip_id in sorted(mapping.items(), key=lambda kv: kv[1]):
+        click.echo(f"{public}\t{clip_id}")
+    if out:
+        click.echo(f"copied {len(copied)} files to {out}", err=True)
+
+
 commands: list[click.Command] = [db_group, serve, user_group, study_group]

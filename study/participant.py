@@ -8,6 +8,7 @@ from flask import Blueprint, abort, current_app, render_template, send_file
 from flask.typing import ResponseReturnValue
 from sqlalchemy import select
 
+from study import stimuli
 from study.api import clip_url, transaction
 from study.models import Participant, Study
 from study.service import clip_record
@@ -41,7 +42,8 @@ def session_page(token: str) -> ResponseReturnValue:
             abort(404)
         study = participant.study
         familiarisation = [
-            {"id": c["id"], "url": clip_url(study, c["id"])} for c in study.familiarisation
+            {"id": stimuli.public_name(study, c["id"]), "url": clip_url(study, c["id"])}
+            for c in study.familiarisation
         ]
     return render_template(
         "participant/session.html",
@@ -52,18 +54,26 @@ def session_page(token: str) -> ResponseReturnValue:
     )
 
 
-def _send_clip(slug: str, clip_id: str, poster: bool) -> ResponseReturnValue:
-    """Send a clip file by id from the study's manifest folder (never a client path)."""
+def _send_clip(slug: str, public: str, poster: bool) -> ResponseReturnValue:
+    """Send a clip file by its public name from the study's manifest folder."""
     study = _study(slug)
-    clip = clip_record(study, clip_id)
+    # Only public names resolve: a readable clip id in the address is a 404, so a browser
+    # can neither see nor probe the condition a clip shows (CONTRACTS C3).
+    clip_id = stimuli.clip_for(study, public)
+    clip = clip_record(study, clip_id) if clip_id else None
     name = clip and (clip.get("poster") if poster else clip.get("path"))
-    if not name:
+    if not clip or not name:
         abort(404)
     path = Path(study.manifest_path).parent / name
     if not path.is_file():
         abort(404)
+    stat = path.stat()
     response = send_file(
-        path, conditional=True, max_age=current_app.config["CLIP_MAX_AGE"], etag=True
+        path, conditional=True, max_age=current_app.config["CLIP_MAX_AGE"],
+        # Werkzeug's own ETag hashes the file's path, which holds the readable name.
+        etag=f"{public}-{'p' if poster else 'v'}-{stat.st_mtime_ns}-{stat.st_size}",
+        # Werkzeug names the file in Content-Disposition; name it by the public name too.
+        download_name=stimuli.public_file(public, clip, poster),
     )
     response.headers["Cache-Control"] = f"public, max-age={current_app.config['CLIP_MAX_AGE']}"
     return response
@@ -71,11 +81,11 @@ def _send_clip(slug: str, clip_id: str, poster: bool) -> ResponseReturnValue:
 
 @bp.get("/clips/<slug>/<clip_id>")
 def clip(slug: str, clip_id: str) -> ResponseReturnValue:
-    """Serve a clip with Range support and caching headers."""
+    """Serve a clip (by public name) with Range support and caching headers."""
     return _send_clip(slug, clip_id, poster=False)
 
 
 @bp.get("/clips/<slug>/<clip_id>/poster")
 def poster(slug: str, clip_id: str) -> ResponseReturnValue:
-    """Serve a clip's poster image."""
+    """Serve a clip's poster image (by public name)."""
     return _send_clip(slug, clip_id, poster=True)

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import shutil
 import threading
+from pathlib import Path, PurePosixPath
+from typing import Any
 
 from study.models import Study
 
@@ -58,6 +61,13 @@ def public_name(study: Study, clip_id: str) -> str:
     return public_id(study.stimulus_key, clip_id)
 
 
+def public_file(name: str, clip: dict[str, Any], poster: bool = False) -> str:
+    """Return the file name a clip (or its poster) has under its public name."""
+    source = clip["poster"] if poster else clip["path"]
+    suffix = PurePosixPath(str(source)).suffix
+    return f"{name}.poster{suffix}" if poster else f"{name}{suffix}"
+
+
 def study_stimulus_map(database_url: str, slug: str) -> dict[str, str]:
     """Return {public name: clip id} of a study, for callers outside a session (bots, loop)."""
     from study.db import session_factory
@@ -66,3 +76,25 @@ def study_stimulus_map(database_url: str, slug: str) -> dict[str, str]:
     with session_factory(database_url, write=False)() as session:
         return dict(stimulus_map(find_study(session, slug)))
 
+
+
+def copy_public_files(database_url: str, slug: str, out: str | Path) -> list[Path]:
+    """Copy a study's clips and posters into a folder under their public names."""
+    from study.db import session_factory
+    from study.studies import find_study
+
+    folder = Path(out)
+    folder.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    with session_factory(database_url, write=False)() as session:
+        study = find_study(session, slug)
+        source = Path(study.manifest_path).parent
+        for name, clip_id in stimulus_map(study).items():
+            clip = next(c for c in [*study.clips, *study.familiarisation] if c["id"] == clip_id)
+            for poster in (False, True):
+                if poster and not clip.get("poster"):
+                    continue
+                target = folder / public_file(name, clip, poster)
+                shutil.copyfile(source / (clip["poster"] if poster else clip["path"]), target)
+                written.append(target)
+    return written

@@ -13,6 +13,7 @@ from sqlalchemy import func, select, update
 from study.db import session_factory
 from study.design import PROPERTIES, trial_list
 from study.models import Participant, Response, Study, utcnow
+from study.stimuli import public_id
 
 API = "/api/v1"
 
@@ -122,7 +123,8 @@ def test_rating_bot_session_stores_every_answer(client, db_url, new_study, ratin
                 t.element,
                 t.repetitions,
             )
-            assert served["clip_id"] == t.clip_id and served["property"] == t.property
+            assert served["clip_id"] == public_id(p.study.stimulus_key, t.clip_id)
+            assert served["property"] == t.property
             assert (r.rating, r.rt_ms, r.replays, r.watched_fraction) == (
                 body["rating"],
                 body["rt_ms"],
@@ -552,3 +554,12 @@ def test_export_marks_simulated_participants_and_answers(client, db_url, new_stu
     for name in ("ratings", "recognition", "participants"):
         assert (f"{name}.csv", "simulated") in documented
     assert frames["study"]["kind"] == "propcomm.study-export"
+
+
+def test_a_clip_cdn_is_addressed_by_public_names(db_url, app_for, new_study, rating_manifest):
+    slug = new_study("rating", rating_manifest)
+    client = app_for(db_url, CLIP_URL_PREFIX="https://cdn.example.org/set/").test_client()
+    token = start(client, slug)
+    trial = client.get(f"{API}/participants/{token}/trials/next").get_json()
+    assert trial["clip_url"] == f"https://cdn.example.org/set/{trial['clip_id']}.mp4"
+    assert trial["next_clip_url"].startswith("https://cdn.example.org/set/s")

@@ -23,6 +23,7 @@ from study.db import session_factory
 from study.design import PROPERTIES
 from study.models import Participant, utcnow
 from study.service import VIEWING_TOLERANCE_S
+from study.stimuli import public_id
 from study.studies import StudySettings, create_study
 
 from .manifests import entry as manifest_entry
@@ -327,7 +328,8 @@ def test_rating_session_in_chromium(served, sqlite_url, page_for, rating_set):
     )
     assert person.comments == "smooth motions" and person.post_answers == ["answer 0", "answer 1"]
     assert [r.trial_index for r in person.responses] == list(range(len(RATING_CLIPS)))
-    clip_urls = {c["id"]: f"/clips/{slug}/{c['id']}" for c in person.study.clips}
+    key = person.study.stimulus_key
+    clip_urls = {c["id"]: f"/clips/{slug}/{public_id(key, c['id'])}" for c in person.study.clips}
     for r in person.responses:
         assert r.rating == given[r.trial_index] and r.kind == "rating"
         assert shown[r.trial_index] == r.shown_property.upper()  # property named in upper case
@@ -600,6 +602,7 @@ def test_experimenter_creates_monitors_and_exports(live_server, sqlite_url, page
         "ratings.csv",
         "recognition.csv",
         "stimuli.csv",
+        "study.json",
     ]
     ratings = list(csv.DictReader(io.StringIO(archive.read("ratings.csv").decode())))
     assert list(ratings[0])[:11] == [

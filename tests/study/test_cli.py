@@ -160,3 +160,21 @@ def test_exclusion_policy_file_is_checked_and_stored(sqlite_url, rating_manifest
         assert study.exclusion_policy == {**EXCLUSION_DEFAULTS, "min_rt_ms": 350,
                                           "identical_answers": None}
         assert study.catch_trials == 0 and len(study.stimulus_key) == 64
+
+
+def test_study_stimuli_lists_and_copies_under_public_names(sqlite_url, rating_manifest, tmp_path):
+    from study.stimuli import study_stimulus_map
+
+    run(study_group, ["create", "--kind", "rating", "--slug", "st", "--clips",
+                      str(rating_manifest)], sqlite_url)
+    out = tmp_path / "cdn"
+    r = run(study_group, ["stimuli", "--slug", "st", "--out", str(out)], sqlite_url)
+    assert r.exit_code == 0, r.output
+    mapping = study_stimulus_map(sqlite_url, "st")
+    listed = dict(line.split("\t") for line in r.stdout.splitlines())
+    assert listed == mapping and len(mapping) == 7  # six trial clips and familiarisation
+    assert sorted(p.name for p in out.iterdir()) == sorted(f"{name}.mp4" for name in mapping)
+    source = rating_manifest.parent
+    for name, clip_id in mapping.items():
+        assert (out / f"{name}.mp4").read_bytes() == (source / f"{clip_id}.mp4").read_bytes()
+    assert run(study_group, ["stimuli", "--slug", "nope"], sqlite_url).exit_code != 0
