@@ -19,15 +19,18 @@ from collections.abc import Callable, Collection, Generator, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import httpx
 import numpy as np
-from tqdm import tqdm
 
-from analysis.simulate import RatingModel, RecognitionModel, plan_evidence
-from planner.method import RATING_MAX, RATING_MIN
-from planner.utilities import UtilityError, UtilityTable
+if TYPE_CHECKING:
+    from analysis.simulate import RatingModel, RecognitionModel
+    from planner.utilities import UtilityTable
+
+# The walker itself needs only the standard library and httpx, so the request benchmark
+# can load this file by path into an interpreter whose packages come from an older tree;
+# the response model and the method's constants are imported where the bots use them.
 
 API = "/api/v1"
 #: Give up on a step refused for rate or timing this many times in a row.
@@ -138,6 +141,8 @@ def catch_answer(trial: Mapping[str, Any]) -> dict[str, Any] | None:
     if found is None:
         raise BotError(f"cannot read the instructed rating from {source!r}")
     value = int(found.group(2)) * (-1 if found.group(1) in ("-", "\u2212") else 1)
+    from planner.method import RATING_MAX, RATING_MIN
+
     if not RATING_MIN <= value <= RATING_MAX:
         raise BotError(f"the instructed rating {value} is outside {RATING_MIN}..{RATING_MAX}")
     return {"rating": value}
@@ -146,6 +151,8 @@ def catch_answer(trial: Mapping[str, Any]) -> dict[str, Any] | None:
 def _other_answer(body: Mapping[str, Any], trial: Mapping[str, Any]) -> dict[str, Any]:
     """Return an answer to the same trial that differs from `body` (for a replay check)."""
     if "rating" in body:
+        from planner.method import RATING_MIN
+
         rating = int(body["rating"])
         return {**body, "rating": rating - 1 if rating > RATING_MIN else rating + 1}
     choices = [str(c) for c in trial.get("choices") or []]
@@ -639,6 +646,8 @@ class Bot:
     def _rate(self, trial: Mapping[str, Any], clip_id: str, clip: Mapping[str, Any],
               rng: np.random.Generator) -> dict[str, Any]:
         """Rate a clip: its true utility + this bot's offset + noise."""
+        from planner.utilities import UtilityError
+
         prop = str(trial.get("property") or clip["property"])
         try:
             utility = self.utilities.utility(prop, str(clip["element"]),
@@ -651,6 +660,8 @@ class Bot:
     def _recognise(self, trial: Mapping[str, Any], clip_id: str, clip: Mapping[str, Any],
                    rng: np.random.Generator) -> dict[str, Any]:
         """Choose a property by the evidence the clip's plan gives each choice."""
+        from analysis.simulate import plan_evidence
+
         choices = [str(c) for c in trial["choices"]]
         evidence = plan_evidence(_plan_elements(clip.get("plan")), self.utilities.rows, choices)
         chosen, plausible = self.recognition_model.choose(evidence, rng)
@@ -686,6 +697,10 @@ def run_bots(
     answers), then walk concurrently, each watching every clip to its end. Opaque clip
     names are mapped through `stimuli`, else the study's map read from `database_url`.
     """
+    from tqdm import tqdm
+
+    from analysis.simulate import RatingModel, RecognitionModel
+
     rating_model = rating_model or RatingModel()
     recognition_model = recognition_model or RecognitionModel()
     if stimuli is None and database_url:

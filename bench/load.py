@@ -37,6 +37,9 @@ import httpx
 import pandas as pd
 
 ROOT = Path(__file__).resolve().parent.parent
+# Run as a script, this folder comes first on sys.path, and its planner.py would shadow
+# the planner package that sim and the walker import.
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != ROOT / "bench"]
 PROPCOMM = str(Path(sys.executable).with_name("propcomm"))
 P99_LIMIT_MS = 100.0
 PG_PORT = 55433
@@ -151,8 +154,11 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def write_tiny_manifest(folder: Path, n_clips: int) -> Path:
-    """Write a rating-set manifest of n_clips tiny placeholder clips and return its path."""
+def write_tiny_manifest(folder: Path, n_clips: int, duration_s: float = 1.0) -> Path:
+    """Write a rating-set manifest of n_clips tiny placeholder clips and return its path.
+
+    Participants wait `duration_s` (less the server's viewing tolerance) before answering.
+    """
     from sim.manifest import ClipRecord, write_manifest
 
     folder.mkdir(parents=True, exist_ok=True)
@@ -168,7 +174,7 @@ def write_tiny_manifest(folder: Path, n_clips: int) -> Path:
         (folder / f"{clip_id}.png").write_bytes(b"\x89PNG placeholder")
         clips.append(ClipRecord(
             id=clip_id, kind="rating", property=prop, element=element, repetitions=reps,
-            time_ratio=None, plan=None, duration_s=1.0, width=160, height=90, fps=10,
+            time_ratio=None, plan=None, duration_s=duration_s, width=160, height=90, fps=10,
             sha256=hashlib.sha256(body).hexdigest(), path=f"{clip_id}.mp4",
             poster=f"{clip_id}.png"))
     return write_manifest(folder / "manifest.json", "rating", clips)
@@ -260,6 +266,26 @@ def app_server(env: dict[str, str], workers: int) -> Iterator[tuple[str, int]]:
         log.close()
 
 
+class LoadAnswers:
+    """A load participant's answers: a random rating after each clip (seeded)."""
+
+    def __init__(self, number: int, pace_s: float, rng: random.Random) -> None:
+        self.number, self.pace_s, self.rng = number, pace_s, rng
+
+    def demographics(self) -> dict[str, object]:
+        """Return an age and gender."""
+        return {"age": 30 + self.number % 40, "gender": "female" if self.number % 2 else "male"}
+
+    def answer(self, trial: Mapping[str, object]) -> dict[str, object]:
+        """Return a random rating."""
+        return {"rating": self.rng.randint(-3, 3), "watched_fraction": 1.0,
+                "rt_ms": int(self.pace_s * 1000)}
+
+    def post(self) -> dict[str, object]:
+        """Return the post-study comment."""
+        return {"comments": "load test"}
+
+
 async def participant(
     client: httpx.AsyncClient,
     slug: str,
@@ -269,67 +295,29 @@ async def participant(
     result: LevelResult,
     rng: random.Random,
 ) -> None:
-    """Walk one simulated participant through a whole session, recording what was acknowledged."""
+    """Walk one participant through a whole session (analysis.bots), recording what it got."""
+    from analysis.bots import Walker, arun
+
     await asyncio.sleep(max(0.0, start_at - time.monotonic()))
-    # Each simulated participant looks like its own client behind the reverse proxy.
-    headers = {
-        "X-Forwarded-For": f"10.{number // 65536 % 256}.{number // 256 % 256}.{number % 256}"
-    }
-
-    async def call(
-        method: str, path: str, body: Mapping[str, object] | None = None
-    ) -> httpx.Response | None:
-        result.requests += 1
-        try:
-            response = await client.request(method, path, json=body, headers=headers)
-        except httpx.HTTPError as exc:
-            result.errors[type(exc).__name__] += 1
-            return None
-        if response.status_code >= 400:
-            result.errors[f"{method} {path.split('/')[-1]} {response.status_code}"] += 1
-            return None
-        return response
-
-    joined = await call(
-        "POST", f"/api/v1/studies/{slug}/participants", {"external_id": f"load-{number}"}
+    walker = Walker(
+        slug, LoadAnswers(number, pace_s, rng), number=number,
+        external_id=f"load-{number}", simulated=False,
+        # Each participant looks like its own client behind the reverse proxy.
+        headers={"X-Forwarded-For":
+                 f"10.{number // 65536 % 256}.{number // 256 % 256}.{number % 256}"},
+        # An answer comes pace_s (jittered) after its trial, or when the clip has ended.
+        pace_s=lambda: pace_s * rng.uniform(0.75, 1.25),
     )
-    if joined is None:
-        return
-    token = joined.json()["token"]
-    base = f"/api/v1/participants/{token}"
-    result.acknowledged[token] = 0
-    if await call("POST", f"{base}/consent", {"agree": True}) is None:
-        return
-    if (
-        await call(
-            "POST",
-            f"{base}/demographics",
-            {"age": 30 + number % 40, "gender": "female" if number % 2 else "male"},
-        )
-        is None
-    ):
-        return
-    while True:
-        trial = await call("GET", f"{base}/trials/next")
-        if trial is None:
-            return
-        shown = trial.json()
-        if shown.get("done"):
-            break
-        await asyncio.sleep(pace_s * rng.uniform(0.75, 1.25))
-        answer = {
-            "rating": rng.randint(-3, 3),
-            "watched_fraction": 1.0,
-            "rt_ms": int(pace_s * 1000),
-        }
-        t0 = time.perf_counter()
-        stored = await call("POST", f"{base}/trials/{shown['index']}", answer)
-        result.submit_ms.append((time.perf_counter() - t0) * 1000)
-        if stored is None:
-            return
-        result.acknowledged[token] += 1
-    if await call("POST", f"{base}/post", {"comments": "load test"}) is not None:
-        result.finished += 1
+    await arun(walker, client)
+    result.requests += walker.requests
+    result.submit_ms += walker.timings.get("answer", [])
+    for refusal in walker.refusals:
+        result.errors[f"{refusal.step} {refusal.status}"] += 1
+    if walker.interrupted:
+        result.errors[walker.interrupted.split(":")[0]] += 1
+    if walker.token:
+        result.acknowledged[walker.token] = len(walker.acked)
+    result.finished += walker.finished
 
 
 async def run_level(

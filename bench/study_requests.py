@@ -28,14 +28,37 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_BASELINE = "c02a69a"  # the study platform before the request-cost work
 
 
-def _load_manifest_writer() -> Any:
-    """Import write_tiny_manifest from bench/load.py (a script, not a package)."""
-    spec = importlib.util.spec_from_file_location("bench_load", ROOT / "bench" / "load.py")
+def _load_file(name: str, path: Path) -> Any:
+    """Import a module of this checkout by path, whatever tree the packages come from."""
+    spec = importlib.util.spec_from_file_location(name, path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_load"] = module  # dataclasses look their module up while building
+    sys.modules[name] = module  # dataclasses look their module up while building
     spec.loader.exec_module(module)
-    return module.write_tiny_manifest
+    return module
+
+
+def _load_manifest_writer() -> Any:
+    """Import write_tiny_manifest from bench/load.py (a script, not a package)."""
+    return _load_file("bench_load", ROOT / "bench" / "load.py").write_tiny_manifest
+
+
+def _load_walker() -> Any:
+    """Import this checkout's session walker, so both trees are driven by the same client."""
+    return _load_file("propcomm_walker", ROOT / "analysis" / "bots.py")
+
+
+class _Answers:
+    """The same answer to every trial."""
+
+    def demographics(self) -> dict[str, Any]:
+        return {"age": 30, "gender": "female"}
+
+    def answer(self, trial: Any) -> dict[str, Any]:
+        return {"rating": 1, "rt_ms": 900}
+
+    def post(self) -> dict[str, Any]:
+        return {"comments": "bench"}
 
 
 def _database(kind: str, folder: Path) -> tuple[str, Any]:
@@ -79,7 +102,9 @@ def measure(db: str, participants: int, clips: int) -> dict[str, Any]:
         url, drop = _database(db, folder)
         try:
             upgrade(url)
-            manifest = _load_manifest_writer()(folder / "clips", clips)
+            # Clips no longer than the viewing tolerance: answerable at once, so the
+            # sessions measure request cost, not waiting.
+            manifest = _load_manifest_writer()(folder / "clips", clips, duration_s=0.25)
             with session_factory(url)() as session, session.begin():
                 create_study(
                     session, StudySettings(kind="rating", slug="bench", manifest=str(manifest))
@@ -97,30 +122,24 @@ def measure(db: str, participants: int, clips: int) -> dict[str, Any]:
             event.listen(get_engine(url), "before_cursor_execute", count)
             totals = {"next": [0.0, 0], "answer": [0.0, 0]}
             calls = {"next": 0, "answer": 0}
+            walker = _load_walker()
+            send = walker.flask_transport(client)
 
-            def timed(name: str, method: str, path: str, **kwargs: Any) -> Any:
+            def timed(call: Any) -> Any:
+                """Send a call; add its CPU time and statements to its step's totals."""
                 before_s, before_n = time.process_time(), statements[0]
-                reply = client.open(path, method=method, **kwargs)
-                totals[name][0] += time.process_time() - before_s
-                totals[name][1] += statements[0] - before_n
-                calls[name] += 1
+                reply = send(call)
+                if call.step in totals:
+                    totals[call.step][0] += time.process_time() - before_s
+                    totals[call.step][1] += statements[0] - before_n
+                    calls[call.step] += 1
                 return reply
 
-            for _ in tqdm(range(participants), desc=f"{db} sessions", file=sys.stderr):
-                joined = client.post("/api/v1/studies/bench/participants", json={})
-                token = joined.get_json()["token"]
-                base = f"/api/v1/participants/{token}"
-                client.post(f"{base}/consent", json={"agree": True})
-                client.post(f"{base}/demographics", json={"age": 30, "gender": "female"})
-                while True:
-                    trial = timed("next", "GET", f"{base}/trials/next").json
-                    if trial.get("done"):
-                        break
-                    reply = timed(
-                        "answer", "POST", f"{base}/trials/{trial['index']}",
-                        json={"rating": 1, "rt_ms": 900},
-                    )
-                    assert reply.status_code == 201, reply.json
+            for number in tqdm(range(participants), desc=f"{db} sessions", file=sys.stderr):
+                session = walker.Walker("bench", _Answers(), number=number, simulated=False)
+                walker.run(session, timed)
+                if session.refusals or not session.finished:
+                    raise SystemExit(f"session {number} failed: {session.refusals}")
         finally:
             drop()
     return {

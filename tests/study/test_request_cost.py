@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime
@@ -9,6 +10,7 @@ from datetime import UTC, datetime
 from alembic import command
 from sqlalchemy import event, inspect, select, text
 
+from analysis.bots import Walker, flask_transport, run, study_stimuli
 from study.db import alembic_config, get_engine, session_factory, upgrade
 from study.models import Participant, Response, Study
 from study.service import mark_served
@@ -16,13 +18,45 @@ from study.service import mark_served
 API = "/api/v1"
 
 
+class Rating:
+    """Answers of a walker (analysis.bots) that rates every clip `rating`."""
+
+    def __init__(self, rating: int = 1) -> None:
+        self.rating = rating
+
+    def demographics(self):
+        return {"age": 30, "gender": "male"}
+
+    def answer(self, trial):
+        return {"rating": self.rating, "rt_ms": 800}
+
+    def post(self):
+        return {"comments": ""}
+
+
 def start(client, slug):
-    """Join, consent and give demographics; return the token."""
-    token = client.post(f"{API}/studies/{slug}/participants", json={}).get_json()["token"]
-    client.post(f"{API}/participants/{token}/consent", json={"agree": True})
-    r = client.post(f"{API}/participants/{token}/demographics", json={"age": 30, "gender": "male"})
-    assert r.get_json()["state"] == "trials"
-    return token
+    """Join, consent and give demographics (and instructions, if any); return the token."""
+    walker = run(Walker(slug, Rating(), simulated=False), flask_transport(client), until="ready")
+    assert not walker.refusals and walker.state == "trials", walker.refusals
+    return walker.token
+
+
+def answer_next(client, token, rating):
+    """Answer the next trial as the page does, once its clip has played; return its index."""
+    walker = run(Walker("", Rating(rating), token=token, max_answers=1),
+                 flask_transport(client))
+    assert not walker.refusals and len(walker.acked) == 1, walker.refusals
+    return next(iter(walker.acked))
+
+
+def watch(trial):
+    """Wait until the server accepts an answer to a served trial (the clip has played)."""
+    time.sleep(trial.get("answerable_in_ms", 0) / 1000)
+
+
+def shown(trial):
+    """Return a trial body without its countdown, which changes from one serving to the next."""
+    return {k: v for k, v in trial.items() if k != "answerable_in_ms"}
 
 
 @contextmanager
@@ -56,8 +90,10 @@ def test_next_writes_only_when_a_trial_is_first_served(client, db_url, new_study
     assert trial["index"] == 0 and len(first) == 1
     assert served.served_index == 0 and served.served_at is not None
     with writes(db_url) as again:
-        assert client.get(f"{API}/participants/{token}/trials/next").get_json() == trial
+        repeat = client.get(f"{API}/participants/{token}/trials/next").get_json()
+    assert shown(repeat) == shown(trial)
     assert again == [] and person(db_url, token).served_at == served.served_at
+    watch(repeat)
     r = client.post(f"{API}/participants/{token}/trials/0", json={"rating": 2, "rt_ms": 800})
     assert r.status_code == 201 and r.get_json()["next_index"] == 1
     assert client.get(f"{API}/participants/{token}/trials/next").get_json()["index"] == 1
@@ -69,8 +105,7 @@ def test_next_writes_only_when_a_trial_is_first_served(client, db_url, new_study
 
 def test_a_stale_serving_stamp_is_dropped(client, db_url, new_study, rating_manifest):
     token = start(client, new_study("rating", rating_manifest))
-    client.get(f"{API}/participants/{token}/trials/next")
-    client.post(f"{API}/participants/{token}/trials/0", json={"rating": 1})
+    assert answer_next(client, token, 1) == 0
     before = person(db_url, token)
     # A trials/next that read index 0 just before the answer committed must not stamp it.
     with session_factory(db_url)() as session, session.begin():
@@ -82,8 +117,8 @@ def test_a_stale_serving_stamp_is_dropped(client, db_url, new_study, rating_mani
 def test_answered_count_follows_stored_answers_only(client, db_url, new_study, rating_manifest):
     token = start(client, new_study("rating", rating_manifest))
     base = f"{API}/participants/{token}/trials"
-    assert client.post(f"{base}/0", json={"rating": 3}).status_code == 201
-    assert client.post(f"{base}/1", json={"rating": -1}).status_code == 201
+    assert answer_next(client, token, 3) == 0
+    assert answer_next(client, token, -1) == 1
     assert client.post(f"{base}/1", json={"rating": -1}).status_code == 200  # replay
     r = client.post(f"{base}/0", json={"rating": 0})  # conflicting replay
     assert r.status_code == 409 and r.get_json()["expected_index"] == 2
@@ -109,7 +144,9 @@ def test_a_recreated_study_serves_its_own_clips(
     new_study("recognition", small_recognition_manifest, slug)
     fresh = start(client, slug)
     trial = client.get(f"{API}/participants/{fresh}/trials/next").get_json()
-    assert trial["kind"] == "recognition" and trial["clip_id"].startswith("recognition")
+    names = study_stimuli(db_url, slug)  # blind studies name clips opaquely
+    assert trial["kind"] == "recognition"
+    assert names.get(trial["clip_id"], trial["clip_id"]).startswith("recognition")
     assert client.get(trial["clip_url"]).status_code == 200
 
 
