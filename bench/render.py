@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import resource
 import sys
@@ -16,6 +15,7 @@ _HERE = Path(__file__).resolve().parent
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 
 from planner.catalogue import load_catalogue  # noqa: E402
+from planner.files import write_json  # noqa: E402
 from planner.generator import PlanningError, plan_sequence  # noqa: E402
 from planner.timings import load_timings  # noqa: E402
 from planner.utilities import load_utilities, utilities_to_dict  # noqa: E402
@@ -85,8 +85,7 @@ def changed_table(folder: Path) -> Path:
         if entry["element"] in ("rotate", "raise and lower", "tap", "fan"):
             entry["utility"] = round(max(-3.0, entry["utility"] - 1.0), 3)
     data["provenance"]["source"] = "bench: changed utilities"
-    path = folder / "changed.json"
-    path.write_text(json.dumps(data))
+    path = write_json(folder / "changed.json", data)
     load_utilities(path)  # the changed table must still be a valid one
     return path
 

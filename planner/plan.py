@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from planner.catalogue import SCHEMA_VERSION, STAGES, Catalogue, load_catalogue
-from planner.files import FileFormatError, read_json, write_json
+from planner.files import FileFormatError, check_header, read_json, write_json
 from planner.method import DEFAULT_RATIOS
 
 if TYPE_CHECKING:
@@ -183,20 +183,13 @@ def _element(source: str, index: int, raw: Any, max_repetitions: int) -> PlanEle
 def load_plan(path_or_dict: Path | str | dict[str, Any],
               catalogue: Catalogue | None = None) -> Plan:
     """Load a plan from a JSON file or from its dict form, checking it fully."""
-    if isinstance(path_or_dict, dict):
-        source, data = "plan", path_or_dict
-    else:
-        source = str(path_or_dict)
-        try:
-            data = read_json(path_or_dict)
-        except FileFormatError as exc:
-            raise PlanFormatError(str(exc)) from None
+    source = "plan" if isinstance(path_or_dict, dict) else str(path_or_dict)
+    try:
+        data = path_or_dict if isinstance(path_or_dict, dict) else read_json(path_or_dict)
+        check_header(data, KIND, SCHEMA_VERSION, source)
+    except FileFormatError as exc:
+        raise PlanFormatError(str(exc)) from None
     top = _Fields(source, "top level", data)
-    if data.get("kind") != KIND:
-        top.fail("kind", f"must be {KIND!r}, got {data.get('kind')!r}")
-    if data.get("schema_version") != SCHEMA_VERSION:
-        top.fail("schema_version", f"must be {SCHEMA_VERSION}, "
-                 f"got {data.get('schema_version')!r}")
     mode = top.get("transitions", str, optional=True) or "measured"
     if mode not in TRANSITION_MODES:
         top.fail("transitions", f"must be one of {list(TRANSITION_MODES)}, got {mode!r}")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import difflib
 import json
 import math
 import re
@@ -12,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from planner.catalogue import load_catalogue
-from planner.files import atomic_write_text
+from planner.files import atomic_write_text, did_you_mean
 from sim.render import sha256_file
 
 KIND = "propcomm.clip-manifest"
@@ -148,9 +147,8 @@ def _clip(where: str, raw: Any, folder: Path, max_repetitions: int) -> ClipRecor
     c.where = f"{where} ({clip_id})"
     kind = c.get("kind", (str,))
     if kind not in CLIP_KINDS:
-        close = difflib.get_close_matches(kind, CLIP_KINDS, n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise c.fail("kind", f"{kind!r} is not one of {list(CLIP_KINDS)}{hint}")
+        raise c.fail("kind", f"{kind!r} is not one of {list(CLIP_KINDS)}."
+                     + did_you_mean(kind, CLIP_KINDS, list_valid=False))
     prop = c.get("property", (str,), nullable=kind == "familiarisation")
     element = c.get("element", (str,), nullable=kind != "rating")
     reps = c.get("repetitions", (int,), nullable=kind != "rating")

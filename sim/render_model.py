@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import hashlib
-import os
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
 
+from planner.files import atomic_write_bytes
 from sim.robot import (
     PACKAGE_PREFIX,
     RobotModel,
@@ -50,9 +50,7 @@ def write_stl(path: Path, tris: np.ndarray) -> None:
                                         ("attr", "<u2")]))
     rec["normal"], rec["v"] = normals, tris
     header = b"propcomm simplified mesh".ljust(80, b" ")
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(header + np.uint32(len(tris)).tobytes() + rec.tobytes())
-    tmp.replace(path)
+    atomic_write_bytes(path, header + np.uint32(len(tris)).tobytes() + rec.tobytes())
 
 
 def simplify(tris: np.ndarray, cell: float) -> np.ndarray:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from functools import cached_property
@@ -15,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from planner.catalogue import Catalogue, load_catalogue
+from planner.files import atomic_write_bytes, atomic_write_text
 from planner.instance import instance_dir
 from sim.motions import MotionData, load_motion_data
 from sim.render_model import CELL_M, MESH_VERSION
@@ -198,20 +198,15 @@ class SegmentCache:
         info = {"spec": asdict(spec), "frames": frames, "fps": fps,
                 "duration_s": frames / fps, "sim_duration_s": sim_duration_s,
                 "size": video.stat().st_size}
-        tmp = meta.with_name(f".{meta.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(info, indent=1))
-        tmp.replace(meta)
+        atomic_write_text(meta, json.dumps(info, indent=1))
         return Segment(key, video, poster, frames, frames / fps)
 
     def put_bytes(self, key: str, spec: SegmentSpec, video_bytes: bytes, poster_bytes: bytes,
                   frames: int, fps: int, sim_duration_s: float) -> Segment:
         """Store a segment rendered elsewhere (a Dask worker) from its bytes."""
         video, poster, _ = self.paths(key)
-        video.parent.mkdir(parents=True, exist_ok=True)
         for path, data in ((video, video_bytes), (poster, poster_bytes)):
-            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-            tmp.write_bytes(data)
-            tmp.replace(path)
+            atomic_write_bytes(path, data)
         return self.put_meta(key, spec, frames, fps, sim_duration_s)
 
 

@@ -57,7 +57,9 @@ def test_minimal_subgoals_are_accepted(plan_dict: dict) -> None:
 
 
 @pytest.mark.parametrize(("edit", "expected"), [
-    (lambda d: d.__setitem__("kind", "propcomm.timings"), r"field 'kind': must be"),
+    (lambda d: d.__setitem__("kind", "propcomm.timings"),
+     r"kind must be 'propcomm.plan', got 'propcomm.timings'"),
+    (lambda d: d.__setitem__("schema_version", 3), r"schema_version 3 is not supported"),
     (lambda d: d["elements"][1].__setitem__("stage", "hold"), r"elements\[1\], field 'stage'"),
     (lambda d: d["elements"][0].__setitem__("repetitions", 5), r"elements\[0\], field 'repetit"),
     (lambda d: d["elements"][2].pop("duration_s"), r"elements\[2\], field 'duration_s': missing"),
