@@ -123,6 +123,21 @@ def main() -> int:
               f"{sum(dfs_times) / sum(cold_times):10.1f} "
               f"{sum(dfs_times) / sum(warm_times):10.0f}")
 
+    # The published planner's mode: the same search with regrasps costing no time.
+    free = {p: build_problem(p, catalogue, timings, table, "none") for p in table.properties}
+    free_worst, free_mismatches = 0.0, 0
+    for ratio in RATIOS:
+        for problem in free.values():
+            t_cold, fast, _ = median_time(cold, problem, ratio * default_s, "exact")
+            free_worst = max(free_worst, t_cold)
+            if not dfs_capped:
+                free_mismatches += fast != cold(problem, ratio * default_s, "dfs")
+    mismatches += free_mismatches
+    print(f"\n--transitions none (regrasps cost no time): slowest cold exact query "
+          f"{free_worst * 1e3:.3f} ms; exact == dfs on every query: "
+          f"{'yes' if not free_mismatches else f'NO ({free_mismatches} differ)'}"
+          f"{' (dfs skipped)' if dfs_capped else ''}")
+
     print(f"\nexact on a synthetic catalogue {SCALE}x larger (every property's candidates "
           f"x{SCALE}, durations x0.8..1.25, utilities +-0.3), cold:")
     print(f"{'ratio':>5} {'median ms':>10} {'max ms':>10} {'slowest':<9}")
