@@ -1,4 +1,5 @@
-"""An installed wheel, outside the checkout, migrates its database, creates a study and serves."""
+"""An installed wheel, outside the checkout, migrates its database, creates a study and serves;
+`make clean` keeps the environment it was installed in."""
 
 from __future__ import annotations
 
@@ -124,3 +125,19 @@ def test_an_installed_wheel_migrates_creates_a_study_and_serves(
         except subprocess.TimeoutExpired:
             os.killpg(server.pid, signal.SIGKILL)
             server.wait()
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="no make")
+def test_make_clean_keeps_the_environment_and_distclean_removes_it(tmp_path: Path) -> None:
+    shutil.copy(ROOT / "Makefile", tmp_path / "Makefile")
+    for folder in (".venv/bin", ".venv/lib/__pycache__", "instance/clips", "study/__pycache__",
+                   ".pytest_cache", "docs"):
+        (tmp_path / folder).mkdir(parents=True)
+    (tmp_path / "study" / "dashboard.py").write_text("")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MAKE")}
+    run(env, tmp_path, "make", "clean")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".venv", "Makefile", "docs", "study"]
+    assert [p.name for p in (tmp_path / "study").iterdir()] == ["dashboard.py"]
+    assert (tmp_path / ".venv" / "lib" / "__pycache__").is_dir()  # the environment is left whole
+    run(env, tmp_path, "make", "distclean")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["Makefile", "docs", "study"]
