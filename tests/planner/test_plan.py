@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from planner.generator import plan_sequence
-from planner.plan import PlanFormatError, load_plan, save_plan
+from planner.plan import PlanFormatError, load_plan, plan_all, save_plan
 
 
 @pytest.fixture(scope="module")
@@ -95,3 +95,17 @@ def test_transition_mode_is_recorded_and_checked(plan_dict: dict) -> None:
                                 "hold_in": "left", "hold_out": "both_middle", "subgoals": []})
     with pytest.raises(PlanFormatError, match="lists no transition"):
         load_plan(data)
+
+
+def test_plan_all_plans_each_property_at_each_ratio_in_order() -> None:
+    from planner.utilities import load_utilities
+
+    plans = plan_all(["smelly", "hot"], (2, 1), transitions="none", algorithm="dfs")
+    assert [(p.property, p.time_ratio) for p in plans] == \
+        [("smelly", 2.0), ("smelly", 1.0), ("hot", 2.0), ("hot", 1.0)]
+    assert all(p.transitions == "none" and p.algorithm == "dfs" for p in plans)
+    assert plans[0] == plan_sequence("smelly", 2, transitions="none", algorithm="dfs")
+    everything = plan_all(utilities=load_utilities())
+    assert len(everything) == len(load_utilities().properties) * 5
+    with pytest.raises(ValueError, match="Did you mean 'fragile'"):
+        plan_all(["fragil"])

@@ -346,6 +346,22 @@ def test_recognition_set_command_lists_properties_sharing_a_sequence(tmp_path: P
     assert shown == {(p.property, p.time_ratio): p.to_dict() for p in plans}
 
 
+@pytest.mark.slow
+@pytest.mark.render
+def test_render_rating_set_returns_its_manifest(tmp_path: Path) -> None:
+    from sim.clipset import render_rating_set
+    from sim.manifest import load_manifest
+
+    path = render_rating_set(tmp_path / "rating", properties=["light"], elements=["rotate"],
+                             repetitions=[1], settings=RenderSettings(64, 36, 4,
+                                                                      playback_speed=4.0),
+                             workers=1, cache=SegmentCache(tmp_path / "segments"),
+                             progress=False)
+    m = load_manifest(path)
+    assert path == tmp_path / "rating" / "manifest.json"
+    assert [(c.id, c.playback_speed) for c in m.clips] == [("rating-light-rotate-r1", 4.0)]
+
+
 def test_shared_sequences_groups_properties_per_ratio() -> None:
     from planner.plan import plan_all, shared_sequences
 
