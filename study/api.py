@@ -91,6 +91,11 @@ def _trial_body(
     else:
         body["choices"] = recognition_choices(design_of(study).clips)
         body["plausible"] = study.plausible
+    if trial.catch_expected is not None:
+        # An instructed-response (catch) trial: the page shows the instruction, which
+        # states the expected answer in plain words, so the answer is no secret here.
+        body["catch_instruction"] = trial.catch_instruction
+        body["catch_expected"] = trial.catch_expected
     return body
 
 

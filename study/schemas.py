@@ -225,6 +225,10 @@ def openapi_document() -> dict[str, Any]:
             "trial_count": {"type": "integer"},
             "duration_s": {"type": "number", "minimum": 0},
             "answerable_in_ms": {"type": "integer", "minimum": 0},
+            # Only on an instructed-response (catch) trial: what to answer, in words and as
+            # the value itself.
+            "catch_instruction": {"type": "string"},
+            "catch_expected": {"type": "string"},
         },
     }
     stored = {"type": "object", "required": ["index"], "properties": {"index": {"type": "integer"}}}

@@ -33,7 +33,7 @@ _BY_TOKEN: Select[Participant] = (
         # Only what participant requests read; anything else loads lazily if ever needed.
         joinedload(Participant.study, innerjoin=True).load_only(
             Study.slug, Study.kind, Study.created_at, Study.trial_count, Study.lease_minutes,
-            Study.plausible, Study.completion_url,
+            Study.plausible, Study.completion_url, Study.stimulus_key, Study.catch_trials,
         )
     )
 )
@@ -273,6 +273,7 @@ def answer(session: Session, participant: Participant, index: int, body: dict[st
             element=trial.element,
             repetitions=trial.repetitions,
             time_ratio=trial.time_ratio,
+            catch_expected=trial.catch_expected,
             rating=int(body["rating"]) if trial.kind == "rating" else None,
             chosen=body.get("chosen"),
             plausible=sorted(body.get("plausible") or []) if trial.kind == "recognition" else None,

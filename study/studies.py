@@ -139,9 +139,10 @@ def exclusion_policy_of(study: Study) -> dict[str, Any]:
 
 def _trial_count(kind: str, clips: list[dict[str, Any]], catch_trials: int) -> int:
     """Return how many trials a participant answers, catch trials included."""
-    if catch_trials:
+    try:
         return len(trial_list(kind, clips, 0, catch_trials=catch_trials))
-    return len(trial_list(kind, clips, 0))
+    except ValueError as exc:  # the design names how many catch trials fit
+        raise StudyError("catch_trials", str(exc)) from exc
 
 
 def _check_grid(clips: list[dict[str, Any]], manifest: str) -> None:

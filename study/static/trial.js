@@ -85,6 +85,9 @@
     $("playback-note").hidden = true;
     $("answer-form").reset();
     $("trial-number").textContent = "Video " + (data.index + 1);
+    // An attention check says in plain words which answer to give for this clip.
+    $("catch-instruction").textContent = data.catch_instruction || "";
+    $("catch-instruction").hidden = !data.catch_instruction;
     $("trial-progress").value = data.index;
     if (kind === "rating") {
       $("property-name").textContent = String(data.property).toUpperCase();

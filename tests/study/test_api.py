@@ -563,3 +563,45 @@ def test_a_clip_cdn_is_addressed_by_public_names(db_url, app_for, new_study, rat
     trial = client.get(f"{API}/participants/{token}/trials/next").get_json()
     assert trial["clip_url"] == f"https://cdn.example.org/set/{trial['clip_id']}.mp4"
     assert trial["next_clip_url"].startswith("https://cdn.example.org/set/s")
+
+
+def test_catch_trials_are_served_with_their_instruction_and_exported(
+    client, db_url, new_study, rating_manifest
+):
+    from study.export import export_frames
+
+    slug = new_study("rating", rating_manifest, catch_trials=2)
+    token = start(client, slug)
+    assert client.get(f"{API}/participants/{token}").get_json()["trial_count"] == 8
+    catches = []
+    while True:
+        trial = ready(client, token)
+        if trial.get("done"):
+            break
+        if "catch_instruction" in trial:
+            # The instruction names the answer to give, and the body says it for bots.
+            assert f"{int(trial['catch_expected']):+d}" in trial["catch_instruction"]
+            catches.append(trial["index"])
+        # Follow the first instruction, not the second: the export keeps both answers.
+        rating = int(trial["catch_expected"]) if catches == [trial["index"]] else 0
+        r = client.post(f"{API}/participants/{token}/trials/{trial['index']}",
+                        json={"rating": rating})
+        assert r.status_code == 201
+    assert len(catches) == 2 and 0 not in catches and 7 not in catches
+    ratings = export_frames(db_url, slug)["ratings"]
+    assert len(ratings) == 8
+    marked = ratings[ratings["catch_expected"].notna()]
+    assert sorted(marked["trial_index"]) == catches
+    followed = marked[marked["trial_index"] == catches[0]].iloc[0]
+    assert int(followed["catch_expected"]) == followed["rating"]
+    assert export_frames(db_url, slug)["study"]["catch_trials"] == 2
+
+
+def test_too_many_catch_trials_are_refused_by_name(db_url, make_study, rating_manifest):
+    import pytest
+
+    from study.studies import StudyError
+
+    with pytest.raises(StudyError, match="catch_trials"):
+        make_study(db_url, "rating", rating_manifest, catch_trials=6)
+    assert stored(db_url)[0] == 0

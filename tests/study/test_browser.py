@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import os
+import re
 import shutil
 import time
 import zipfile
@@ -476,6 +477,30 @@ def test_an_early_answer_is_sent_again_after_the_servers_wait(
     # The only failed requests were the refused early sends (and Chromium's note of them).
     refused = [e for e in page.errors if e.startswith("422 ")]
     assert refused and all(e.startswith("422 ") or "status of 422" in e for e in page.errors)
+
+
+def test_a_catch_trial_shows_its_instruction(served, sqlite_url, page_for, recognition_set):
+    new_study(sqlite_url, "recognition", recognition_set, "check", catch_trials=1)
+    page = page_for()
+    page.goto(f"{served.url}/s/check")
+    page.click("#start")
+    consent_and_demographics(page, "voluntary")
+    instructions = {}
+    for index in range(5):  # four ordinary trials and one catch trial
+        wait_for_trial(page, index + 1)
+        wait_until_answerable(page, "chosen-set")
+        note = page.locator("#catch-instruction")
+        instructions[index] = note.inner_text() if note.is_visible() else None
+        told = re.search(r'choose "([a-z]+)"', instructions[index] or "")
+        page.check(f"#choices input[value='{told.group(1) if told else 'hot'}']")
+        page.click("#submit-answer")
+    page.locator("#step-post").wait_for(state="visible")
+    shown = {i: text for i, text in instructions.items() if text}
+    assert len(shown) == 1 and "Attention check" in next(iter(shown.values()))
+    [person] = participant_rows(sqlite_url)
+    [caught] = [r for r in person.responses if r.catch_expected]
+    assert caught.trial_index in shown and caught.chosen == caught.catch_expected
+    assert page.errors == []
 
 
 def test_recognition_session_in_chromium(served, sqlite_url, page_for, recognition_set):

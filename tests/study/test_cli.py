@@ -152,14 +152,16 @@ def test_exclusion_policy_file_is_checked_and_stored(sqlite_url, rating_manifest
     assert r.exit_code != 0 and "catch_trials" in r.output
     assert studies(sqlite_url) == 0
     policy.write_text(json.dumps({"min_rt_ms": 350, "identical_answers": None}))
-    r = run(study_group, [*base, "--slug", "good", "--exclusion-policy", str(policy)], sqlite_url)
+    r = run(study_group, [*base, "--slug", "good", "--exclusion-policy", str(policy),
+                          "--catch-trials", "1"], sqlite_url)
     assert r.exit_code == 0, r.output
+    assert "7 trials" in r.output  # six clips and one catch trial
     with session_factory(sqlite_url)() as s:
         study = s.scalars(select(Study)).one()
         # Keys not given keep their defaults; null switches a rule off.
         assert study.exclusion_policy == {**EXCLUSION_DEFAULTS, "min_rt_ms": 350,
                                           "identical_answers": None}
-        assert study.catch_trials == 0 and len(study.stimulus_key) == 64
+        assert study.catch_trials == 1 and len(study.stimulus_key) == 64
 
 
 def test_study_stimuli_lists_and_copies_under_public_names(sqlite_url, rating_manifest, tmp_path):
