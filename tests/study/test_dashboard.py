@@ -437,6 +437,14 @@ def test_simulated_participants_get_a_banner(url, lab, make_study, rating_manife
     page = lab.get(f"/dashboard/studies/{slug}").get_data(as_text=True)
     assert re.search(r"1 of the 2 participants in this study were\s+simulated", page)
     assert page.count('badge-simulated">simulated</span>') == 1
+    with session_factory(url)() as s:
+        people = dict(s.execute(select(Participant.simulated, Participant.id)
+                                .where(Participant.study_id == select(Study.id).where(
+                                    Study.slug == slug).scalar_subquery())).all())
+    bot = lab.get(f"/dashboard/studies/{slug}/participants/{people[True]}").get_data(as_text=True)
+    person = lab.get(f"/dashboard/studies/{slug}/participants/{people[False]}").get_data(
+        as_text=True)
+    assert 'id="simulated-banner"' in bot and 'id="simulated-banner"' not in person
     assert 'id="simulated-banner"' not in lab.get(f"/dashboard/studies/{other}").get_data(
         as_text=True)
     figure_cache(lab).wait()
