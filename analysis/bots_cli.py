@@ -11,7 +11,8 @@ import click
 import httpx
 
 from analysis.bots import MUST_FAIL, BotError, load_clips, run_bots
-from planner.method import PROPERTIES
+from analysis.loop import BOT_PLAYBACK_SPEED
+from planner.method import DEFAULT_RATIOS, PROPERTIES
 from planner.utilities import TABLE2_PATH, UtilityError, load_utilities
 
 database_option = click.option(
@@ -93,6 +94,12 @@ def _split(value: str, option: str) -> list[str]:
     return items
 
 
+def _hint(text: str) -> str:
+    """Return a did-you-mean hint in brackets, or ''."""
+    text = text.strip()
+    return f" ({text[0].lower()}{text[1:]})" if text else ""
+
+
 def parse_properties(value: str) -> tuple[str, ...]:
     """Return the properties of --properties, refusing unknown names."""
     from planner.files import did_you_mean
@@ -100,7 +107,8 @@ def parse_properties(value: str) -> tuple[str, ...]:
     names = _split(value, "--properties")
     unknown = [n for n in names if n not in PROPERTIES]
     if unknown:
-        hints = "; ".join(f"unknown {n!r}{did_you_mean(n, PROPERTIES, list_valid=False)}"
+        hints = "; ".join(f"unknown {n!r}" + _hint(did_you_mean(n, PROPERTIES,
+                                                                list_valid=False))
                           for n in unknown)
         raise click.BadParameter(f"{hints}; valid: {', '.join(PROPERTIES)}",
                                  param_hint="--properties")
@@ -130,4 +138,101 @@ def check_name(name: str | None) -> str:
     return name
 
 
-commands: list[click.Command] = [bots_command]
+@click.command("loop")
+@click.option("--out", type=click.Path(path_type=Path, file_okay=False), default=None,
+              help="Folder for clips, analyses, plans and the report "
+                   "(default: <instance>/loops/<name>).")
+@click.option("--name", default=None, help="Study slug prefix (default: loop-<UTC time>).")
+@click.option("--properties", default=",".join(PROPERTIES), show_default=True,
+              help="Properties to rate, plan and recognise.")
+@click.option("--elements", default=None,
+              help="Key elements to rate (Table II names; default: every element of the "
+                   "properties).")
+@click.option("--repetitions", default="1,2,3,4", show_default=True,
+              help="Repetition counts of repeatable elements to rate.")
+@click.option("--ratios", default=",".join(f"{r:g}" for r in DEFAULT_RATIOS),
+              show_default=True, help="Time ratios of the recognition study.")
+@click.option("--n", "n", type=click.IntRange(min=1), default=20, show_default=True,
+              help="Participants per study.")
+@click.option("--width", type=click.IntRange(min=16), default=640, show_default=True)
+@click.option("--height", type=click.IntRange(min=16), default=360, show_default=True)
+@click.option("--fps", type=click.IntRange(min=1), default=30, show_default=True)
+@click.option("--playback-speed", "playback_speed", type=click.FloatRange(min=0,
+              min_open=True, max=100), default=None,
+              help=f"Clip time over real time (default: {BOT_PLAYBACK_SPEED:g} with bots, who "
+                   "watch every clip to its end; 1 with --wait).")
+@click.option("--transitions", type=click.Choice(["measured", "none"]), default="measured",
+              show_default=True,
+              help="Plan with measured regrasp transitions, or as the published planner.")
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="Seed of the bots and the bootstrap.")
+@click.option("--n-boot", type=click.IntRange(min=100), default=2000, show_default=True)
+@click.option("--utilities", "start_table", type=click.Path(path_type=Path, dir_okay=False,
+              exists=True), default=None,
+              help="Utility table to start from (default: the active one, else Table II).")
+@click.option("--truth", type=click.Path(path_type=Path, dir_okay=False, exists=True),
+              default=None, help="True utilities of the bots' response model "
+                                 "(default: Table II).")
+@click.option("--wait", is_flag=True,
+              help="Wait for real participants instead of running bots.")
+@click.option("--concurrency", type=click.IntRange(min=1), default=8, show_default=True,
+              help="Bots walking at the same time.")
+@click.option("--host", default="127.0.0.1", show_default=True,
+              help="Address the study platform listens on during the loop.")
+@click.option("--port", type=click.IntRange(min=0, max=65535), default=0,
+              help="Port of the study platform (default: a free one).")
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="Render processes (default: the renderer's).")
+@click.option("--allow-missing", is_flag=True,
+              help="Build the clip sets without clips whose segments fail to render.")
+@database_option
+def loop_command(
+    out: Path | None, name: str | None, properties: str, elements: str | None,
+    repetitions: str, ratios: str, n: int, width: int, height: int, fps: int,
+    playback_speed: float | None, transitions: str, seed: int, n_boot: int,
+    start_table: Path | None, truth: Path | None, wait: bool, concurrency: int, host: str,
+    port: int, workers: int | None, allow_missing: bool, database_url: str | None,
+) -> None:
+    """Run the research loop: rate, estimate, update the planner, replan, recognise, report.
+
+    Plan -> render the rating set -> rating study -> answers (simulated participants over
+    HTTP, or real ones with --wait) -> utilities -> install the new table -> replan ->
+    render the recognition set -> recognition study -> answers -> analysis -> report.
+    A table estimated from simulated participants is installed with allow_simulated, and
+    the loop says so.
+    """
+    from analysis.loop import LoopError, LoopSettings, run_loop
+    from planner.instance import instance_dir
+
+    name = check_name(name)
+    try:
+        settings = LoopSettings(
+            out=out or instance_dir() / "loops" / name,
+            database_url=_database_url(database_url),
+            name=name,
+            properties=parse_properties(properties),
+            elements=tuple(_split(elements, "--elements")) if elements else (),
+            repetitions=parse_numbers(repetitions, "--repetitions", int, 1, 4),
+            ratios=parse_numbers(ratios, "--ratios", float, 1.0, 10.0),
+            n=n, width=width, height=height, fps=fps, seed=seed, n_boot=n_boot,
+            start_table=start_table, truth=truth, wait=wait, host=host, port=port,
+            workers=workers, allow_missing=allow_missing, transitions=transitions,
+            playback_speed=playback_speed, concurrency=concurrency,
+        )
+    except LoopError as exc:
+        raise click.UsageError(str(exc)) from exc
+    from sim.clipset import RenderFailed
+
+    try:
+        result = run_loop(settings, echo=lambda text: click.echo(text, err=True))
+    except (LoopError, BotError, RenderFailed, ValueError, OSError) as exc:
+        raise click.ClickException(str(exc)) from exc
+    changed = len(result.changed_plans)
+    click.echo(f"loop {name} finished: {changed} plan(s) changed their sequence; "
+               f"report: {result.report}")
+
+
+#: The old name, for callers that imported the command from analysis.loop.
+loop = loop_command
+
+commands: list[click.Command] = [bots_command, loop_command]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import secrets
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,7 +17,7 @@ DEMO_EMAIL = "demo@example.org"
 # Two contrasting properties, each with its best-rated key element (Table II).
 DEMO_PROPERTIES = ("heavy", "light")
 DEMO_ELEMENTS = ("fail", "raise and lower")
-DEMO_RATIOS = ("1", "2")
+DEMO_RATIOS = (1.0, 2.0)
 DEMO_SIZE = (320, 180)
 DEMO_FPS = 12
 
@@ -41,16 +42,6 @@ def _step(number: int, text: str) -> None:
     click.secho(f"[{number}/6] {text}", bold=True, err=True)
 
 
-def _run(args: list[str]) -> None:
-    """Run another propcomm command in this process, stopping the demo if it fails."""
-    from planner.cli import main  # the root group; imported late since it loads this module
-
-    # Not standalone: a failing command raises its ClickException here instead of exiting.
-    code = main.main(args, prog_name="propcomm", standalone_mode=False)
-    if isinstance(code, int) and code:
-        raise click.ClickException(f"propcomm {' '.join(args)} exited with {code}")
-
-
 def _reusable(manifest: Path, size: tuple[int, int], fps: int) -> int:
     """Return how many clips an earlier demo render left intact at this size, else 0."""
     try:
@@ -73,25 +64,32 @@ def _reusable(manifest: Path, size: tuple[int, int], fps: int) -> int:
 
 def _render(clips: Path, size: tuple[int, int], fps: int, again: bool) -> dict[str, Path]:
     """Render the demo clip sets unless an earlier run left them intact; return manifests."""
-    common = ["--width", str(size[0]), "--height", str(size[1]), "--fps", str(fps),
-              "--properties", ",".join(DEMO_PROPERTIES)]
-    commands = {
-        "demo-rating": ["render", "rating-set", "--out", str(clips / "demo-rating"),
-                        "--elements", ",".join(DEMO_ELEMENTS), "--repetitions", "1,2"],
-        "demo-recognition": ["render", "recognition-set", "--out",
-                             str(clips / "demo-recognition"), "--ratios", ",".join(DEMO_RATIOS)],
+    from sim.clipset import render_rating_set, render_recognition_set
+    from sim.segments import default_settings
+
+    settings = default_settings(size[0], size[1], fps)
+    renderers: dict[str, Callable[[Path], Path]] = {
+        "demo-rating": lambda out: render_rating_set(
+            out, properties=list(DEMO_PROPERTIES), elements=list(DEMO_ELEMENTS),
+            repetitions=[1, 2], settings=settings),
+        "demo-recognition": lambda out: render_recognition_set(
+            out, properties=list(DEMO_PROPERTIES), ratios=list(DEMO_RATIOS),
+            settings=settings),
     }
-    for name, command in commands.items():
-        kept = 0 if again else _reusable(clips / name / "manifest.json", size, fps)
+    manifests: dict[str, Path] = {}
+    for name, render in renderers.items():
+        folder = clips / name
+        kept = 0 if again else _reusable(folder / "manifest.json", size, fps)
         if kept:
             click.echo(f"  {name}: reusing {kept} clips rendered earlier at "
                        f"{size[0]}x{size[1]}, {fps} fps (--rerender renders them again)")
+            manifests[name] = folder / "manifest.json"
         else:
-            _run([*command, *common])
-    manifests = {s.clip_set: clips / s.clip_set / "manifest.json" for s in STUDIES}
-    for name, path in manifests.items():
-        if not path.is_file():
-            raise click.ClickException(f"rendering {name} wrote no manifest at {path}")
+            try:
+                manifests[name] = render(folder)
+            except (ValueError, RuntimeError) as exc:
+                raise click.ClickException(f"rendering {name}: {exc}") from exc
+            click.echo(f"  {name}: rendered -> {manifests[name]}")
     return manifests
 
 
@@ -119,20 +117,12 @@ def _studies(database_url: str, manifests: dict[str, Path]) -> list[tuple[DemoSt
 
 def _account(database_url: str) -> str:
     """Create the demo experimenter, or reset its password; return the new password."""
-    from sqlalchemy import select
-    from werkzeug.security import generate_password_hash
-
-    from study.auth import create_user
+    from study.auth import ensure_user
     from study.db import session_factory
-    from study.models import User
 
     password = secrets.token_urlsafe(12)
     with session_factory(database_url)() as session, session.begin():
-        user = session.scalars(select(User).where(User.email == DEMO_EMAIL)).first()
-        if user is None:
-            create_user(session, DEMO_EMAIL, password)
-        else:
-            user.password_hash = generate_password_hash(password)
+        ensure_user(session, DEMO_EMAIL, password, reset=True)
     return password
 
 
@@ -173,7 +163,9 @@ def demo(host: str, port: int, workers: int, no_serve: bool, width: int, height:
         _step(6, "Not serving (--no-serve)")
         return
     _step(6, f"Serving on {base} with {workers} workers (Ctrl-C stops)")
-    _run(["serve", "--host", host, "--port", str(port), "--workers", str(workers)])
+    from study.cli import serve
+
+    click.get_current_context().invoke(serve, host=host, port=port, workers=workers)
 
 
 commands: list[click.Command] = [demo]

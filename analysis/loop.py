@@ -1,24 +1,30 @@
-"""`propcomm loop`: plan, render, study, answer, estimate, update the planner, replan, report."""
+"""The research loop as a Python API: plan, render, study, answer, estimate, update, replan,
+recognise, report.
+
+Each stage is a function over the other packages' public functions that returns what it
+made (plans, manifests, tables, the list of changed plans); `Loop.run` chains them and
+`propcomm loop` (analysis.bots_cli) is a thin layer over it. Nothing here builds argv
+lists or reads text printed for people.
+"""
 
 from __future__ import annotations
 
 import contextlib
-import io
-import json
-import re
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import click
-from tqdm import tqdm
+from planner.files import write_json
+from planner.method import DEFAULT_RATIOS, PROPERTIES
+from planner.utilities import TABLE2_PATH, active_utilities_path, load_utilities
 
-from analysis.inputs import METHOD_PROPERTIES
-from planner.utilities import TABLE2_PATH, active_utilities_path
+if TYPE_CHECKING:
+    from analysis.bots import BotSummary
+    from planner.plan import Plan, PlanChange
 
 STAGES: tuple[str, ...] = (
     "Plan with the current utility table",
@@ -38,6 +44,13 @@ STAGES: tuple[str, ...] = (
 _BOT_JOIN_LIMIT = "100000 per minute"
 #: Seconds between checks of the database while waiting for real participants.
 _POLL_S = 10.0
+#: How much faster than real time the loop renders clips for simulated participants, who
+#: watch every clip to its end (the server's viewing rule) but need not do so in real time.
+BOT_PLAYBACK_SPEED = 10.0
+
+
+class LoopError(RuntimeError):
+    """A stage of the loop could not be done; the message says which and why."""
 
 
 @dataclass(frozen=True)
@@ -47,10 +60,10 @@ class LoopSettings:
     out: Path
     database_url: str
     name: str
-    properties: tuple[str, ...]
-    elements: tuple[str, ...]
-    repetitions: tuple[int, ...]
-    ratios: tuple[float, ...]
+    properties: tuple[str, ...] = PROPERTIES
+    elements: tuple[str, ...] = ()
+    repetitions: tuple[int, ...] = (1, 2, 3, 4)
+    ratios: tuple[float, ...] = DEFAULT_RATIOS
     n: int = 20
     width: int = 640
     height: int = 360
@@ -64,6 +77,27 @@ class LoopSettings:
     port: int = 0
     workers: int | None = None
     allow_missing: bool = False
+    transitions: str = "measured"
+    #: Clip time over real time; None: BOT_PLAYBACK_SPEED with bots, 1 with real people.
+    playback_speed: float | None = None
+    concurrency: int = 8
+
+    def __post_init__(self) -> None:
+        if self.wait and self.speed != 1:
+            raise LoopError(f"playback speed {self.speed:g}: real participants (--wait) "
+                            "watch the clips in real time; leave the speed at 1")
+
+    @property
+    def speed(self) -> float:
+        """Return the playback speed the clips are rendered at."""
+        if self.playback_speed is not None:
+            return float(self.playback_speed)
+        return 1.0 if self.wait else BOT_PLAYBACK_SPEED
+
+    @property
+    def simulated(self) -> bool:
+        """Return whether the answers come from the loop's own simulated participants."""
+        return not self.wait
 
     @property
     def rating_slug(self) -> str:
@@ -82,31 +116,184 @@ class LoopRecord:
 
     settings: dict[str, Any]
     started: str
+    simulated: bool = True
+    playback_speed: float = 1.0
     previous_table: str | None = None
     updated_table: str | None = None
+    installed_simulated: bool = False
     plans_changed: int | None = None
+    utility_only_changes: int | None = None
     stages_done: list[str] = field(default_factory=list)
     paths: dict[str, str] = field(default_factory=dict)
+    answers: dict[str, int] = field(default_factory=dict)
     finished: str | None = None
 
 
-def run_cli(args: list[str]) -> None:
-    """Run another propcomm command in this process; its failure stops the loop."""
-    from planner.cli import main  # the root group; imported late since it loads this module
+@dataclass
+class LoopResult:
+    """The values a whole run returns."""
 
-    # Not standalone: a failing command raises its ClickException here instead of exiting.
-    code = main.main(args, prog_name="propcomm", standalone_mode=False)
-    if isinstance(code, int) and code:
-        raise click.ClickException(f"propcomm {' '.join(args)} exited with {code}")
+    plans_before: list[Plan]
+    plans_after: list[Plan]
+    rating_manifest: Path
+    recognition_manifest: Path
+    previous_table: Path
+    updated_table: Path
+    changes: list[PlanChange]
+    report: Path
+    bots: dict[str, BotSummary] = field(default_factory=dict)
+
+    @property
+    def changed_plans(self) -> list[PlanChange]:
+        """Return the plans whose key-element sequence changed."""
+        return [c for c in self.changes if c.kind == "sequence"]
 
 
-def capture_cli(args: list[str]) -> str:
-    """Run a propcomm command in this process and return what it printed."""
-    buffer = io.StringIO()
-    with contextlib.redirect_stdout(buffer):
-        run_cli(args)
-    return buffer.getvalue()
+def _quiet_echo(text: str) -> None:
+    """Print nothing (the default reporter of the Python API)."""
 
+
+# --- stages, each returning what it made ------------------------------------------------------
+
+def make_plans(s: LoopSettings, table: Path) -> list[Plan]:
+    """Return one plan per loop property x ratio with `table`."""
+    from planner.plan import plan_all
+
+    return plan_all(s.properties, s.ratios, table, s.transitions)
+
+
+def save_plans(plans: Sequence[Plan], target: Path) -> Path:
+    """Write plans as one JSON list and return the path."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    return write_json(target, [p.to_dict() for p in plans])
+
+
+def render_settings(s: LoopSettings) -> Any:
+    """Return the render settings of both clip sets (size, frame rate, playback speed)."""
+    from sim.segments import default_settings
+
+    return default_settings(s.width, s.height, s.fps, playback_speed=s.speed)
+
+
+def render_rating(s: LoopSettings, table: Path, folder: Path) -> Path:
+    """Render the rating clips of the loop's properties and elements; return the manifest."""
+    from sim.clipset import render_rating_set
+
+    return render_rating_set(folder, properties=list(s.properties),
+                             elements=list(s.elements) or None,
+                             repetitions=list(s.repetitions), utilities=table,
+                             settings=render_settings(s), workers=s.workers,
+                             allow_missing=s.allow_missing, progress=False)
+
+
+def render_recognition(s: LoopSettings, plans: Sequence[Plan], folder: Path) -> Path:
+    """Render the familiarisation clip and the given plans; return the manifest."""
+    from sim.clipset import render_recognition_set
+
+    return render_recognition_set(folder, ratios=list(s.ratios), properties=list(s.properties),
+                                  plans=list(plans), settings=render_settings(s),
+                                  workers=s.workers, allow_missing=s.allow_missing,
+                                  progress=False)
+
+
+def create_study(s: LoopSettings, kind: str, slug: str, manifest: Path) -> None:
+    """Create one study from a clip manifest (recognition with plausibility asked)."""
+    from study.db import session_factory
+    from study.studies import StudyError, StudySettings
+    from study.studies import create_study as create
+
+    settings = StudySettings(kind=kind, slug=slug, manifest=str(manifest),
+                             title=f"{s.name} {kind}", planned_n=s.n,
+                             plausible=kind == "recognition")
+    try:
+        with session_factory(s.database_url)() as session, session.begin():
+            create(session, settings)
+    except StudyError as exc:
+        raise LoopError(f"cannot create study {slug!r}: {exc}") from exc
+
+
+def collect(s: LoopSettings, slug: str, manifest: Path, base_url: str,
+            echo: Callable[[str], None] = _quiet_echo) -> BotSummary | None:
+    """Get `n` completed participants: bots over HTTP, or real ones with `wait`."""
+    from analysis.bots import load_clips, run_bots
+
+    if s.wait:
+        wait_for_participants(s.database_url, slug, s.n, f"{base_url}/s/{slug}", echo)
+        return None
+    summary = run_bots(base_url, slug, s.n, load_clips(manifest),
+                       load_utilities(s.truth or TABLE2_PATH), seed=s.seed, progress=False,
+                       database_url=s.database_url, concurrency=s.concurrency)
+    echo(f"  {summary.message()}")
+    return summary
+
+
+def estimate(s: LoopSettings, previous: Path, folder: Path,
+             echo: Callable[[str], None] = _quiet_echo) -> Path:
+    """Estimate utilities from the rating study into `folder`; return its utility table."""
+    from analysis.cli import run_utilities
+    from analysis.inputs import study_rating_answers
+
+    answers = study_rating_answers(s.database_url, s.rating_slug)
+    for line in run_utilities(answers.frame, folder, f"study {s.rating_slug}", previous, True,
+                              s.n_boot, s.seed, policy=answers.settings.policy):
+        echo(f"  {line}")
+    return folder / "utility_table.json"
+
+
+def install(s: LoopSettings, table: Path, echo: Callable[[str], None] = _quiet_echo) -> Path:
+    """Install the estimated table as the planner's active one; return the installed file.
+
+    Only the loop's own simulated participants make it pass `allow_simulated=True`; a
+    table from simulated answers is otherwise refused (CONTRACTS C5).
+    """
+    from planner.utilities import install_utilities
+
+    installed = install_utilities(table, allow_simulated=s.simulated)
+    provenance = load_utilities(installed).provenance
+    if provenance.simulated:
+        echo(f"  installed {installed.name} with allow_simulated=True: it comes from "
+             f"{provenance.simulated_participants} SIMULATED participants, not people")
+    else:
+        echo(f"  installed {installed.name}")
+    return installed
+
+
+def replan(s: LoopSettings, previous: Path, updated: Path) -> list[PlanChange]:
+    """Return how every loop plan changes from the previous to the updated table."""
+    from planner.plan import plan_changes
+
+    return plan_changes(load_utilities(previous), load_utilities(updated), s.ratios,
+                        properties=s.properties, transitions=s.transitions,
+                        include_unchanged=True)
+
+
+def analyse_recognition(s: LoopSettings, folder: Path,
+                        echo: Callable[[str], None] = _quiet_echo) -> Path:
+    """Analyse the recognition study into `folder`; return its rates file."""
+    from analysis.cli import run_recognition
+    from analysis.inputs import study_recognition_answers
+
+    answers = study_recognition_answers(s.database_url, s.recognition_slug)
+    for line in run_recognition(answers.frame, folder, policy=answers.settings.policy,
+                                seed=s.seed):
+        echo(f"  {line}")
+    return folder / "recognition_rates.csv"
+
+
+def write_loop_report(s: LoopSettings, previous: Path, updated: Path, utilities_dir: Path,
+                      changes_text: Path, target: Path) -> Path:
+    """Write the report over both studies and the table the loop installed."""
+    from analysis.cli import collect_report_inputs
+    from analysis.report import render_report, write_report
+
+    inputs = collect_report_inputs(
+        (s.rating_slug, s.recognition_slug), s.database_url, None, None, previous, updated,
+        changes_text, f"propcomm loop {s.name}", utilities_dir=utilities_dir,
+        ratios=s.ratios, seed=s.seed)
+    return write_report(render_report(inputs), target)
+
+
+# --- serving and waiting ----------------------------------------------------------------------
 
 @contextlib.contextmanager
 def serve_study(database_url: str, host: str, port: int, bots_only: bool) -> Iterator[str]:
@@ -148,9 +335,12 @@ def completed_participants(database_url: str, slug: str) -> int:
     return int((people["state"] == "done").sum())
 
 
-def wait_for_participants(database_url: str, slug: str, n: int, link: str) -> None:
+def wait_for_participants(database_url: str, slug: str, n: int, link: str,
+                          echo: Callable[[str], None] = _quiet_echo) -> None:
     """Block until `n` real participants have completed the study, showing progress."""
-    click.echo(f"  waiting for {n} participants: {link}", err=True)
+    from tqdm import tqdm
+
+    echo(f"  waiting for {n} participants: {link}")
     with tqdm(total=n, desc=f"participants {slug}", unit="participant") as bar:
         while (done := completed_participants(database_url, slug)) < n:
             bar.update(done - bar.n)
@@ -158,298 +348,148 @@ def wait_for_participants(database_url: str, slug: str, n: int, link: str) -> No
         bar.update(min(done, n) - bar.n)
 
 
-class Loop:
-    """One run of the research loop; each stage calls a propcomm command."""
+# --- the whole run ----------------------------------------------------------------------------
 
-    def __init__(self, settings: LoopSettings) -> None:
+class Loop:
+    """One run of the research loop, stage by stage; `echo` reports progress."""
+
+    def __init__(self, settings: LoopSettings,
+                 echo: Callable[[str], None] = _quiet_echo) -> None:
         self.s = settings
         self.out = settings.out
+        self.echo = echo
         self.record = LoopRecord(
             settings={k: (str(v) if isinstance(v, Path) else v)
                       for k, v in asdict(settings).items()},
             started=datetime.now(UTC).isoformat(timespec="seconds"),
+            simulated=settings.simulated, playback_speed=settings.speed,
         )
         self.previous = settings.start_table or active_utilities_path() or TABLE2_PATH
-        self.truth = settings.truth or TABLE2_PATH
-        self.updated: Path | None = None
         self._stage = 0
 
     def _begin(self) -> None:
         """Announce the next stage."""
         self._stage += 1
-        text = STAGES[self._stage - 1]
-        click.secho(f"[{self._stage}/{len(STAGES)}] {text}", bold=True, err=True)
+        self.echo(f"[{self._stage}/{len(STAGES)}] {STAGES[self._stage - 1]}")
 
     def _done(self, **paths: Path) -> None:
         """Record the finished stage and its outputs, and save the record."""
         self.record.stages_done.append(STAGES[self._stage - 1])
         self.record.paths.update({k: str(v) for k, v in paths.items()})
         self.out.mkdir(parents=True, exist_ok=True)
-        (self.out / "loop.json").write_text(json.dumps(asdict(self.record), indent=2) + "\n",
-                                           encoding="utf-8")
+        write_json(self.out / "loop.json", asdict(self.record))
 
-    def _csv(self, values: tuple[Any, ...]) -> str:
-        """Join option values with commas."""
-        return ",".join(f"{v:g}" if isinstance(v, float) else str(v) for v in values)
-
-    def _render_options(self) -> list[str]:
-        """Return the size, frame-rate and worker options both render commands take."""
-        size = ["--width", str(self.s.width), "--height", str(self.s.height),
-                "--fps", str(self.s.fps)]
-        if self.s.workers:
-            size += ["--workers", str(self.s.workers)]
-        return size + (["--allow-missing"] if self.s.allow_missing else [])
-
-    def plans(self, table: Path, target: Path) -> Path:
-        """Plan every loop property at every ratio with `table`; save the plans as JSON."""
-        plans = []
-        for prop in self.s.properties:
-            for ratio in self.s.ratios:
-                text = capture_cli(["plan", "--property", prop, "--ratio", f"{ratio:g}",
-                                    "--utilities", str(table), "--json"])
-                plans.append(json.loads(text))
-        target.parent.mkdir(parents=True, exist_ok=True)
-        target.write_text(json.dumps(plans, indent=2) + "\n", encoding="utf-8")
-        return target
-
-    def render_rating(self) -> Path:
-        """Render the rating clips; return their manifest."""
-        folder = self.out / "clips" / "rating"
-        args = ["render", "rating-set", "--out", str(folder),
-                "--properties", ",".join(self.s.properties),
-                "--repetitions", self._csv(self.s.repetitions),
-                "--utilities", str(self.previous), *self._render_options()]
-        if self.s.elements:
-            args[4:4] = ["--elements", ",".join(self.s.elements)]
-        run_cli(args)
-        return self._manifest(folder)
-
-    def render_recognition(self, table: Path) -> Path:
-        """Render the recognition clips planned with `table`; return their manifest."""
-        folder = self.out / "clips" / "recognition"
-        run_cli(["render", "recognition-set", "--out", str(folder),
-                 "--ratios", self._csv(self.s.ratios),
-                 "--properties", ",".join(self.s.properties),
-                 "--utilities", str(table), *self._render_options()])
-        return self._manifest(folder)
-
-    @staticmethod
-    def _manifest(folder: Path) -> Path:
-        """Return a rendered set's manifest, failing if the renderer wrote none."""
-        manifest = folder / "manifest.json"
-        if not manifest.is_file():
-            raise click.ClickException(f"rendering wrote no manifest at {manifest}")
-        return manifest
-
-    def create_study(self, kind: str, slug: str, manifest: Path) -> None:
-        """Create one study from a clip manifest."""
-        extra = ["--plausible"] if kind == "recognition" else []
-        run_cli(["study", "create", "--kind", kind, "--slug", slug, "--clips", str(manifest),
-                 "--title", f"{self.s.name} {kind}", "--planned-n", str(self.s.n),
-                 "--database-url", self.s.database_url, *extra])
-
-    def collect(self, slug: str, manifest: Path, base_url: str) -> None:
-        """Get `n` completed participants: bots over HTTP, or real ones with --wait."""
-        if self.s.wait:
-            wait_for_participants(self.s.database_url, slug, self.s.n, f"{base_url}/s/{slug}")
-            return
-        run_cli(["bots", "--study", slug, "--n", str(self.s.n), "--url", base_url,
-                 "--manifest", str(manifest), "--utilities", str(self.truth),
-                 "--seed", str(self.s.seed), "--database-url", self.s.database_url])
-
-    def run(self) -> Path:
-        """Run every stage; return the report's path."""
+    def run(self) -> LoopResult:
+        """Run every stage and return what they made."""
+        s = self.s
         self.record.previous_table = str(self.previous)
         self._begin()
-        click.echo(f"  utility table: {self.previous}", err=True)
-        self._done(plans_before=self.plans(self.previous, self.out / "plans" / "before.json"))
+        self.echo(f"  utility table: {self.previous}")
+        plans_before = make_plans(s, self.previous)
+        self._done(plans_before=save_plans(plans_before, self.out / "plans" / "before.json"))
+
         self._begin()
-        rating_manifest = self.render_rating()
+        if s.speed != 1:
+            self.echo(f"  clips at playback speed {s.speed:g}x: the simulated participants "
+                      f"watch every clip to its end, in 1/{s.speed:g} of real time")
+        rating_manifest = render_rating(s, self.previous, self.out / "clips" / "rating")
         self._done(rating_manifest=rating_manifest)
+
         self._begin()
-        run_cli(["db", "upgrade", "--database-url", self.s.database_url])
-        self.create_study("rating", self.s.rating_slug, rating_manifest)
+        from study.db import upgrade
+
+        upgrade(s.database_url)
+        create_study(s, "rating", s.rating_slug, rating_manifest)
         self._done()
-        with serve_study(self.s.database_url, self.s.host, self.s.port,
-                         bots_only=not self.s.wait) as base_url:
-            click.echo(f"  study platform at {base_url}", err=True)
+        bots: dict[str, BotSummary] = {}
+        with serve_study(s.database_url, s.host, s.port, bots_only=s.simulated) as base_url:
+            self.echo(f"  study platform at {base_url}")
             self._begin()
-            self.collect(self.s.rating_slug, rating_manifest, base_url)
-            self._done()
-            updated, changes = self.update_planner()
+            self._collected(bots, s.rating_slug, collect(s, s.rating_slug, rating_manifest,
+                                                         base_url, self.echo))
+            updated, utilities_dir, changes, plans_after = self.update_planner()
+
             self._begin()
-            recognition_manifest = self.render_recognition(updated)
+            recognition_manifest = render_recognition(s, plans_after,
+                                                      self.out / "clips" / "recognition")
             self._done(recognition_manifest=recognition_manifest)
             self._begin()
-            self.create_study("recognition", self.s.recognition_slug, recognition_manifest)
+            create_study(s, "recognition", s.recognition_slug, recognition_manifest)
             self._done()
             self._begin()
-            self.collect(self.s.recognition_slug, recognition_manifest, base_url)
-            self._done()
-        return self.finish(updated, changes)
+            self._collected(bots, s.recognition_slug,
+                            collect(s, s.recognition_slug, recognition_manifest, base_url,
+                                    self.echo))
+        report = self.finish(updated, utilities_dir)
+        return LoopResult(plans_before, plans_after, rating_manifest, recognition_manifest,
+                          Path(self.previous), updated, changes, report, bots)
 
-    def update_planner(self) -> tuple[Path, Path]:
-        """Estimate utilities, install them, replan; return the new table and the diff file."""
+    def _collected(self, bots: dict[str, BotSummary], slug: str,
+                   summary: BotSummary | None) -> None:
+        """Record a stage's answers."""
+        if summary is not None:
+            bots[slug] = summary
+            self.record.answers[slug] = summary.answers
+        self._done()
+
+    def update_planner(self) -> tuple[Path, Path, list[PlanChange], list[Plan]]:
+        """Estimate, install, replan; return the new table, the analysis, changes, plans."""
+        from planner.commands import format_changes
+
         s = self.s
         self._begin()
         utilities_dir = self.out / "analysis" / "utilities"
-        run_cli(["analyze", "utilities", "--study", s.rating_slug,
-                 "--database-url", s.database_url, "--out", str(utilities_dir),
-                 "--base", str(self.previous), "--n-boot", str(s.n_boot),
-                 "--seed", str(s.seed)])
+        estimated = estimate(s, Path(self.previous), utilities_dir, self.echo)
         self._done(utilities=utilities_dir / "utilities.csv")
 
         self._begin()
-        run_cli(["utilities", "update", "--from", str(utilities_dir)])
-        updated = active_utilities_path()
-        if updated is None:
-            raise click.ClickException("`propcomm utilities update` left no active table")
-        self.updated = updated
+        updated = install(s, estimated, self.echo)
         self.record.updated_table = str(updated)
+        self.record.installed_simulated = bool(load_utilities(updated).provenance.simulated)
         self._done(updated_table=updated)
 
         self._begin()
-        plans_after = self.plans(updated, self.out / "plans" / "after.json")
-        diff = capture_cli(["utilities", "diff", str(self.previous), str(updated),
-                            "--ratios", self._csv(s.ratios)])
-        changes = self.out / "plans" / "changes.txt"
-        changes.write_text(diff, encoding="utf-8")
-        self.record.plans_changed = count_plan_changes(diff)
-        click.echo(f"  {self.record.plans_changed} plan(s) change", err=True)
-        self._done(plans_after=plans_after, plan_changes=changes)
-        return updated, changes
+        plans_after = make_plans(s, updated)
+        changes = replan(s, Path(self.previous), updated)
+        text = self.out / "plans" / "changes.txt"
+        text.write_text(format_changes(changes) + "\n", encoding="utf-8")
+        sequence = [c for c in changes if c.kind == "sequence"]
+        self.record.plans_changed = len(sequence)
+        self.record.utility_only_changes = sum(c.kind == "utility" for c in changes)
+        self.echo(f"  {len(sequence)} plan(s) change their sequence"
+                  + "".join(f"\n    {c.property} at ratio {c.time_ratio:g}: {c.side('old')}"
+                            f" -> {c.side('new')}" for c in sequence))
+        self._done(plans_after=save_plans(plans_after, self.out / "plans" / "after.json"),
+                   plan_changes=text)
+        return updated, utilities_dir, changes, plans_after
 
-    def finish(self, updated: Path, changes: Path) -> Path:
+    def finish(self, updated: Path, utilities_dir: Path) -> Path:
         """Analyse the recognition answers and write the report; return its path."""
-        s = self.s
         self._begin()
         recognition_dir = self.out / "analysis" / "recognition"
-        run_cli(["analyze", "recognition", "--study", s.recognition_slug,
-                 "--database-url", s.database_url, "--out", str(recognition_dir)])
-        self._done(recognition=recognition_dir / "recognition_rates.csv")
+        self._done(recognition=analyse_recognition(self.s, recognition_dir, self.echo))
 
         self._begin()
-        report_path = self.out / "report.html"
-        run_cli(["report", "--study", s.rating_slug, "--study", s.recognition_slug,
-                 "--database-url", s.database_url, "--previous", str(self.previous),
-                 "--updated", str(updated), "--plan-changes", str(changes),
-                 "--title", f"propcomm loop {s.name}", "--out", str(report_path)])
+        report = write_loop_report(self.s, Path(self.previous), updated, utilities_dir,
+                                   self.out / "plans" / "changes.txt",
+                                   self.out / "report.html")
+        if self.s.simulated:
+            self.echo("  the report carries the SIMULATED PARTICIPANTS banner")
         self.record.finished = datetime.now(UTC).isoformat(timespec="seconds")
-        self._done(report=report_path)
-        return report_path
-
-def count_plan_changes(diff_text: str) -> int:
-    """Return how many plans `propcomm utilities diff` reported as changed."""
-    match = re.search(r"^(\d+) plan\(s\) change\.$", diff_text, flags=re.MULTILINE)
-    return int(match.group(1)) if match else 0
+        self._done(report=report)
+        return report
 
 
-
-def _split(value: str, option: str) -> list[str]:
-    """Split a comma-separated option value, refusing an empty list."""
-    items = [v.strip() for v in value.split(",") if v.strip()]
-    if not items:
-        raise click.BadParameter("give at least one value", param_hint=option)
-    return items
+def run_loop(settings: LoopSettings,
+             echo: Callable[[str], None] = _quiet_echo) -> LoopResult:
+    """Run the whole loop with `settings`; return its plans, manifests, tables and report."""
+    return Loop(settings, echo).run()
 
 
-def parse_properties(value: str) -> tuple[str, ...]:
-    """Return the properties of --properties, refusing unknown names."""
-    from analysis.inputs import load_vocabulary
+def __getattr__(name: str) -> Any:
+    """Serve `loop`, the click command, from analysis.bots_cli (where it moved)."""
+    if name == "loop":
+        from analysis.bots_cli import loop_command
 
-    valid = load_vocabulary().properties
-    names = _split(value, "--properties")
-    unknown = [n for n in names if n not in valid]
-    if unknown:
-        raise click.BadParameter(f"unknown {', '.join(map(repr, unknown))}; valid: "
-                                 f"{', '.join(valid)}", param_hint="--properties")
-    return tuple(dict.fromkeys(names))
-
-
-def parse_numbers(value: str, option: str, kind: type, low: float, high: float) -> tuple:
-    """Return the numbers of a comma-separated option, each within [low, high]."""
-    out = []
-    for item in _split(value, option):
-        try:
-            number = kind(item)
-        except ValueError:
-            what = "an integer" if kind is int else "a number"
-            raise click.BadParameter(f"{item!r} is not {what}", param_hint=option) from None
-        if not low <= number <= high:
-            raise click.BadParameter(f"{item} is outside {low:g}..{high:g}", param_hint=option)
-        out.append(number)
-    return tuple(dict.fromkeys(out))
-
-
-@click.command("loop")
-@click.option("--out", type=click.Path(path_type=Path, file_okay=False), default=None,
-              help="Folder for clips, analyses, plans and the report "
-                   "(default: <instance>/loops/<name>).")
-@click.option("--name", default=None, help="Study slug prefix (default: loop-<UTC time>).")
-@click.option("--properties", default=",".join(METHOD_PROPERTIES), show_default=True,
-              help="Properties to rate, plan and recognise.")
-@click.option("--elements", default=None,
-              help="Key elements to rate (Table II names; default: every element of the "
-                   "properties).")
-@click.option("--repetitions", default="1,2,3,4", show_default=True,
-              help="Repetition counts of repeatable elements to rate.")
-@click.option("--ratios", default="1,1.5,2,2.5,3", show_default=True,
-              help="Time ratios of the recognition study.")
-@click.option("--n", "n", type=click.IntRange(min=1), default=20, show_default=True,
-              help="Participants per study.")
-@click.option("--width", type=click.IntRange(min=16), default=640, show_default=True)
-@click.option("--height", type=click.IntRange(min=16), default=360, show_default=True)
-@click.option("--fps", type=click.IntRange(min=1), default=30, show_default=True)
-@click.option("--seed", type=int, default=0, show_default=True,
-              help="Seed of the bots and the bootstrap.")
-@click.option("--n-boot", type=click.IntRange(min=100), default=2000, show_default=True)
-@click.option("--utilities", "start_table", type=click.Path(path_type=Path, dir_okay=False,
-              exists=True), default=None,
-              help="Utility table to start from (default: the active one, else Table II).")
-@click.option("--truth", type=click.Path(path_type=Path, dir_okay=False, exists=True),
-              default=None, help="True utilities of the bots' response model "
-                                 "(default: Table II).")
-@click.option("--wait", is_flag=True,
-              help="Wait for real participants instead of running bots.")
-@click.option("--host", default="127.0.0.1", show_default=True,
-              help="Address the study platform listens on during the loop.")
-@click.option("--port", type=click.IntRange(min=0, max=65535), default=0,
-              help="Port of the study platform (default: a free one).")
-@click.option("--workers", type=click.IntRange(min=1), default=None,
-              help="Render processes (default: the renderer's).")
-@click.option("--allow-missing", is_flag=True,
-              help="Build the clip sets without clips whose segments fail to render.")
-@click.option("--database-url", default=None, metavar="URL",
-              help="Study database (default: $DATABASE_URL, else the instance's SQLite file).")
-def loop(
-    out: Path | None, name: str | None, properties: str, elements: str | None,
-    repetitions: str, ratios: str, n: int, width: int, height: int, fps: int, seed: int,
-    n_boot: int, start_table: Path | None, truth: Path | None, wait: bool, host: str,
-    port: int, workers: int | None, allow_missing: bool, database_url: str | None,
-) -> None:
-    """Run the research loop: rate, estimate, update the planner, replan, recognise, report.
-
-    Plan -> render the rating set -> rating study -> answers (simulated participants over
-    HTTP, or real ones with --wait) -> utilities -> install the new table -> replan ->
-    render the recognition set -> recognition study -> answers -> analysis -> report.
-    """
-    from planner.instance import instance_dir
-    from study.db import default_database_url
-
-    name = name or "loop-" + datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
-    if not re.fullmatch(r"[a-z0-9][a-z0-9-]{0,50}", name):
-        raise click.BadParameter("use lower-case letters, digits and '-'", param_hint="--name")
-    settings = LoopSettings(
-        out=out or instance_dir() / "loops" / name,
-        database_url=database_url or default_database_url(),
-        name=name,
-        properties=parse_properties(properties),
-        elements=tuple(_split(elements, "--elements")) if elements else (),
-        repetitions=parse_numbers(repetitions, "--repetitions", int, 1, 4),
-        ratios=parse_numbers(ratios, "--ratios", float, 1.0, 10.0),
-        n=n, width=width, height=height, fps=fps, seed=seed, n_boot=n_boot,
-        start_table=start_table, truth=truth, wait=wait, host=host, port=port,
-        workers=workers, allow_missing=allow_missing,
-    )
-    report_path = Loop(settings).run()
-    click.echo(f"loop {name} finished; report: {report_path}")
+        return loop_command
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

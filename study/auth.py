@@ -42,6 +42,24 @@ def create_user(session: Session, email: str, password: str) -> User:
     return user
 
 
+def ensure_user(session: Session, email: str, password: str, reset: bool = False) -> bool:
+    """Create an experimenter account unless it exists; return whether it was created.
+
+    With `reset`, an existing account gets `password` instead (checked as for a new one).
+    """
+    email = email.strip().lower()
+    user = session.scalars(select(User).where(User.email == email)).first()
+    if user is None:
+        create_user(session, email, password)
+        return True
+    if reset:
+        if len(password) < MIN_PASSWORD:
+            raise ValueError(f"the password must have at least {MIN_PASSWORD} characters")
+        user.password_hash = generate_password_hash(password)
+        session.flush()
+    return False
+
+
 @login_manager.user_loader
 def _load_user(user_id: str) -> User | None:
     """Return the logged-in user for the session cookie."""
