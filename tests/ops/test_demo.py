@@ -11,6 +11,8 @@ import pytest
 from sqlalchemy import create_engine, text
 from werkzeug.security import check_password_hash
 
+from analysis.bots import flask_transport, run
+
 pytestmark = [pytest.mark.slow, pytest.mark.render]
 
 TINY = ("--width", "96", "--height", "54", "--fps", "4")
@@ -65,3 +67,16 @@ def test_the_demo_builds_once_and_reuses_everything(ops: Any, ops_env: dict[str,
     assert new_password != password
     assert check_password_hash(password_hash(instance), new_password)
     assert not check_password_hash(password_hash(instance), password)
+
+    # Each demo study can be taken: one participant walks to its first answer.
+    from study import create_app
+    from study.db import dispose_engine
+
+    url = f"sqlite:///{instance / 'propcomm.db'}"
+    client = create_app({"DATABASE_URL": url, "SECRET_KEY": "demo-test"}).test_client()
+    for kind in ("rating", "recognition"):
+        walker = ops.walker(0, f"demo-{kind}", max_answers=1)
+        run(walker, flask_transport(client))
+        assert walker.refusals == [] and len(walker.acked) == 1, (kind, walker.refusals)
+        assert walker.state == "trials" and not walker.finished
+    dispose_engine(url)
