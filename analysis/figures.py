@@ -16,6 +16,7 @@ import pandas as pd  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from analysis.recognition import CHANCE  # noqa: E402
+from planner.method import RATING_MAX, RATING_MIN  # noqa: E402
 
 
 def png_bytes(fig: Figure, dpi: int = 110) -> bytes:
@@ -45,13 +46,13 @@ def utility_bars(utilities: pd.DataFrame) -> Figure:
         err = np.vstack([mean - part["ci_low"].to_numpy(dtype=float),
                          part["ci_high"].to_numpy(dtype=float) - mean])
         colours = ["tab:blue" if m >= 0 else "tab:red" for m in mean]
-        ax.barh(y, mean, xerr=err, color=colours, alpha=0.8, capsize=2)
+        ax.barh(y, mean, xerr=np.clip(err, 0, None), color=colours, alpha=0.8, capsize=2)
         if "mixed_estimate" in part and part["mixed_estimate"].notna().any():
             ax.plot(part["mixed_estimate"], y, "k|", markersize=8, label="MixedLM")
         ax.set_yticks(y, labels, fontsize=8)
         ax.invert_yaxis()
         ax.axvline(0, color="grey", linewidth=0.8)
-        ax.set_xlim(-3, 3)
+        ax.set_xlim(RATING_MIN, RATING_MAX)
         ax.set_title(prop)
     for ax in list(axes.flat)[len(properties):]:
         ax.set_visible(False)
@@ -61,13 +62,21 @@ def utility_bars(utilities: pd.DataFrame) -> Figure:
 
 
 def recognition_curve(rates: pd.DataFrame) -> Figure:
-    """Return the recognition rate versus time ratio with Wilson 95% CIs."""
+    """Return the recognition rate versus time ratio with Wilson and cluster 95% CIs."""
     fig, ax = plt.subplots(figsize=(6, 4))
     x = rates["time_ratio"].to_numpy(dtype=float)
     rate = rates["rate"].to_numpy(dtype=float)
     err = np.vstack([rate - rates["ci_low"].to_numpy(dtype=float),
                      rates["ci_high"].to_numpy(dtype=float) - rate])
-    ax.errorbar(x, rate, yerr=err, marker="o", capsize=4, label="recognition rate")
+    ax.errorbar(x, rate, yerr=err, marker="o", capsize=4,
+                label="rate, Wilson CI (answers independent)")
+    if {"cluster_low", "cluster_high"} <= set(rates.columns):
+        # Drawn beside the Wilson bars so the two widths can be compared.
+        shift = 0.04 * (float(np.ptp(x)) or 1.0)
+        cluster = np.vstack([rate - rates["cluster_low"].to_numpy(dtype=float),
+                             rates["cluster_high"].to_numpy(dtype=float) - rate])
+        ax.errorbar(x + shift, rate, yerr=np.clip(cluster, 0, None), fmt="none", capsize=4,
+                    ecolor="tab:orange", label="cluster bootstrap CI (participants)")
     ax.axhline(CHANCE, color="grey", linestyle="--", label="chance (1/8)")
     ax.set_xlabel("time ratio")
     ax.set_ylabel("recognition rate")
@@ -115,7 +124,8 @@ def analysis_figures(
         figures.append(("Utilities per key element (mean rating, 95% CI)",
                         png_bytes(utility_bars(utilities))))
     if rates is not None and len(rates):
-        figures.append(("Recognition rate versus time ratio (Wilson 95% CI)",
+        figures.append(("Recognition rate versus time ratio (Wilson and cluster-bootstrap "
+                        "95% CIs)",
                         png_bytes(recognition_curve(rates))))
     if confusions:
         figures.append(("Confusion matrices (columns shown, rows chosen)",
@@ -127,25 +137,30 @@ def dashboard_figures(database_url: str, slug: str) -> list[tuple[str, bytes]]:
     """Return (title, PNG bytes) figures for one study."""
     from analysis.inputs import (
         load_vocabulary,
-        study_frames,
+        study_export,
         validate_ratings,
         validate_recognition,
     )
+    from analysis.quality import screen
     from analysis.recognition import analyse_recognition
     from analysis.utilities import estimate_utilities
 
-    frames = study_frames(database_url, slug)
+    frames, settings = study_export(database_url, slug)
     figures: list[tuple[str, bytes]] = []
     ratings = frames.get("ratings")
     if ratings is not None and len(ratings):
         clean = validate_ratings(ratings, source=f"study {slug!r} ratings")
-        # The dashboard is interactive, so a lighter bootstrap and no mixed model.
-        table, _ = estimate_utilities(clean, n_boot=500, mixed=False)
-        figures += analysis_figures(utilities=table)
+        kept = screen(clean, settings.policy, "rating").kept
+        if len(kept):
+            # The dashboard is interactive, so a lighter bootstrap and no mixed model.
+            table, _ = estimate_utilities(kept, n_boot=500, mixed=False)
+            figures += analysis_figures(utilities=table)
     responses = frames.get("recognition")
     if responses is not None and len(responses):
         clean = validate_recognition(responses, source=f"study {slug!r} recognition")
-        results = analyse_recognition(clean, load_vocabulary().properties)
-        figures += analysis_figures(rates=results.rates, confusions=results.confusions)
+        kept = screen(clean, settings.policy, "chosen_property").kept
+        if len(kept):
+            results = analyse_recognition(kept, load_vocabulary().properties, n_boot=500)
+            figures += analysis_figures(rates=results.rates, confusions=results.confusions)
     return figures
 

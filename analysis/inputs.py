@@ -244,7 +244,7 @@ _FALSE = frozenset({"0", "false", "no", "f", "", "nan", "none", "<na>"})
 def _quality_columns(df: pd.DataFrame, source: str, errors: list[str]) -> pd.Series:
     """Normalise `simulated`, `catch_expected` and the viewing columns; return the catch mask."""
     if "simulated" in df.columns:
-        text = df["simulated"].astype(str).str.strip().str.lower()
+        text = df["simulated"].map(lambda v: "" if pd.isna(v) else str(v).strip().lower())
         bad = ~text.isin(_TRUE | _FALSE)
         if bad.any():
             raw = df["simulated"].tolist()

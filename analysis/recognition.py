@@ -42,7 +42,8 @@ HU_NOTE = ("Hu = Wagner's (1993) unbiased hit rate, hits^2 / (times shown x time
            "per participant; pc = shown x chosen / N^2 of that participant's matrix "
            "(Wagner's chance level); hu_chance = the exact mean of Hu when the participant's "
            "choices are shuffled over the clips (pc plus a small-count term). p_value: "
-           "Wilcoxon signed-rank test across participants, one-sided, Hu > hu_chance; "
+           "Wilcoxon signed-rank test across participants, one-sided, Hu > hu_chance (zero "
+           "differences dropped; exact without ties, else the normal approximation); "
            "p_vs_pc: the same against pc, which is optimistic with one clip per property.")
 GEE_COVARIANCE = "bias-reduced sandwich (Mancl and DeRouen 2001)"
 
@@ -201,7 +202,12 @@ def paired_above(values: np.ndarray, reference: np.ndarray) -> tuple[float, floa
     if len(diff) == 0:
         # Every participant exactly at chance: nothing points above it.
         return math.nan, 1.0
-    result = stats.wilcoxon(diff, alternative="greater", zero_method="wilcox")
+    # Exact null distribution when the |differences| are all distinct; with ties, the
+    # normal approximation with tie correction (scipy would otherwise run an unseeded,
+    # slow permutation test).
+    ties = len(np.unique(np.abs(diff))) < len(diff)
+    method = "approx" if ties or len(diff) > 50 else "exact"
+    result = stats.wilcoxon(diff, alternative="greater", zero_method="wilcox", method=method)
     return float(result.statistic), float(result.pvalue)
 
 

@@ -71,3 +71,62 @@ def test_cli_needs_exactly_one_source(tmp_path: Path) -> None:
     result = CliRunner().invoke(main, ["analyze", "utilities", "--out", str(tmp_path / "o")])
     assert result.exit_code != 0
     assert "exactly one of --ratings FILE or --study SLUG" in result.output
+
+
+def test_table_provenance_counts_simulated_participants_and_entries_say_their_source(
+    tmp_path: Path, true_utilities: dict[Clip, float]
+) -> None:
+    ratings = simulate_ratings(true_utilities, participants=20, seed=8)
+    bots = sorted(ratings["participant"].unique())[:3]
+    ratings["simulated"] = ratings["participant"].isin(bots).astype(int)
+    source = tmp_path / "ratings.csv"
+    ratings.to_csv(source, index=False)
+    out = tmp_path / "utilities"
+    result = CliRunner().invoke(main, ["analyze", "utilities", "--ratings", str(source),
+                                       "--out", str(out), "--n-boot", "200"])
+    assert result.exit_code == 0, result.output
+    assert "SIMULATED: 3 of 20 participants were simulated" in result.output
+    data = json.loads((out / "utility_table.json").read_text())
+    assert data["provenance"]["simulated"] is True
+    assert data["provenance"]["simulated_participants"] == 3
+    sources = {(e["property"], e["element"], e["repetitions"]): e["source"]
+               for e in data["utilities"]}
+    assert {k for k, v in sources.items() if v == "measured"} == set(true_utilities)
+    carried = [k for k, v in sources.items() if v == "carried_over"]
+    assert len(carried) == data["provenance"]["carried_over_entries"] > 0
+    # The planner still reads the table (extra fields are ignored).
+    assert load_utilities(out / "utility_table.json").provenance.n == 20
+
+
+def test_real_participants_give_a_table_that_is_not_simulated(
+    tmp_path: Path, true_utilities: dict[Clip, float]
+) -> None:
+    source = _ratings_file(tmp_path, true_utilities)
+    out = tmp_path / "utilities"
+    result = CliRunner().invoke(main, ["analyze", "utilities", "--ratings", str(source),
+                                       "--out", str(out), "--n-boot", "200", "--no-base"])
+    assert result.exit_code == 0, result.output
+    assert "SIMULATED" not in result.output
+    data = json.loads((out / "utility_table.json").read_text())
+    assert data["provenance"]["simulated"] is False
+    assert data["provenance"]["simulated_participants"] == 0
+    assert {e["source"] for e in data["utilities"]} == {"measured"}
+
+
+def test_excluded_simulated_participants_do_not_count(
+    tmp_path: Path, true_utilities: dict[Clip, float]
+) -> None:
+    ratings = simulate_ratings(true_utilities, participants=6, seed=8)
+    bot = sorted(ratings["participant"].unique())[0]
+    ratings["simulated"] = (ratings["participant"] == bot).astype(int)
+    ratings["rt_ms"] = 900
+    ratings.loc[ratings["participant"] == bot, "rt_ms"] = 10
+    source = tmp_path / "ratings.csv"
+    ratings.to_csv(source, index=False)
+    out = tmp_path / "utilities"
+    result = CliRunner().invoke(main, ["analyze", "utilities", "--ratings", str(source),
+                                       "--out", str(out), "--n-boot", "200"])
+    assert result.exit_code == 0, result.output
+    provenance = json.loads((out / "utility_table.json").read_text())["provenance"]
+    assert provenance["n"] == 5
+    assert provenance["simulated"] is False and provenance["simulated_participants"] == 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from pathlib import Path
@@ -15,11 +16,15 @@ from statsmodels.stats.contingency_tables import Table
 from analysis.inputs import METHOD_PROPERTIES, validate_recognition
 from analysis.recognition import (
     analyse_recognition,
+    cluster_bootstrap,
     cochran_armitage,
     confusion_matrix,
     gee_trend,
+    hu_chance,
     p_above_chance,
+    participant_hu,
     recognition_rates,
+    unbiased_hit_rates,
     wilson_interval,
 )
 from planner.cli import main
@@ -172,3 +177,157 @@ def test_gee_reports_complete_separation_instead_of_failing() -> None:
     results = analyse_recognition(df, METHOD_PROPERTIES)
     json.dumps(results.trend, allow_nan=False)
     assert results.trend["cochran_armitage"]["p_increasing"] < 0.001
+
+
+def _clustered(seed: int, person_sd: float, participants: int = 20) -> pd.DataFrame:
+    """Return answers where each participant has their own recognition rate."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for p in range(participants):
+        # A participant-level random effect on the logit scale (0: everyone alike).
+        ability = rng.normal(0.0, person_sd)
+        for ratio in RATIOS:
+            rate = 1 / (1 + math.exp(-(-1.0 + 0.6 * (ratio - 1) + ability)))
+            for shown in METHOD_PROPERTIES:
+                chosen = shown if rng.random() < rate else str(
+                    rng.choice([q for q in METHOD_PROPERTIES if q != shown]))
+                rows.append({"participant": f"p{p}", "time_ratio": ratio,
+                             "shown_property": shown, "chosen_property": chosen})
+    return validate_recognition(pd.DataFrame(rows))
+
+
+def _width_ratio(rates: pd.DataFrame) -> float:
+    """Return the mean of cluster-bootstrap CI width over Wilson CI width."""
+    cluster = rates["cluster_high"] - rates["cluster_low"]
+    wilson = rates["ci_high"] - rates["ci_low"]
+    return float((cluster / wilson).mean())
+
+
+def test_cluster_interval_widens_with_a_participant_random_effect() -> None:
+    ratios_clustered, ratios_alike = [], []
+    for seed in range(4):
+        ratios_clustered.append(_width_ratio(recognition_rates(_clustered(seed, 1.5),
+                                                               n_boot=1000, seed=seed)))
+        ratios_alike.append(_width_ratio(recognition_rates(_clustered(seed, 0.0),
+                                                           n_boot=1000, seed=seed)))
+    # People who differ make their eight answers per ratio move together.
+    assert float(np.mean(ratios_clustered)) > 1.4, ratios_clustered
+    # Without a person effect, resampling people gives about the Wilson width.
+    assert 0.75 < float(np.mean(ratios_alike)) < 1.15, ratios_alike
+
+
+def test_published_counts_and_rates_stay_exactly_as_before() -> None:
+    df = _clustered(7, 1.0)
+    rates = recognition_rates(df, n_boot=200)
+    for ratio, group in df.groupby("time_ratio"):
+        row = rates.set_index("time_ratio").loc[ratio]
+        assert row["n"] == len(group) and row["correct"] == group["correct"].sum()
+        assert row["rate"] == group["correct"].sum() / len(group)
+        low, high = wilson_interval(int(group["correct"].sum()), len(group))
+        assert (row["ci_low"], row["ci_high"]) == (low, high)
+        assert row["cluster_low"] <= row["rate"] <= row["cluster_high"]
+        assert row["participants"] == 20
+
+
+def test_cluster_bootstrap_is_seeded() -> None:
+    df = _clustered(8, 1.0)
+    first = cluster_bootstrap(df, df["time_ratio"], n_boot=300, seed=4)
+    assert first == cluster_bootstrap(df, df["time_ratio"], n_boot=300, seed=4)
+    assert first != cluster_bootstrap(df, df["time_ratio"], n_boot=300, seed=5)
+
+
+def test_hu_chance_is_the_mean_hu_over_every_shuffle_of_the_choices() -> None:
+    shown = ["hot", "hot", "cold", "light", "light", "light"]
+    chosen = ["light", "hot", "light", "light", "cold", "light"]
+    found: dict[str, list[float]] = {p: [] for p in set(shown)}
+    for order in set(itertools.permutations(chosen)):
+        # One participant, one ratio, six clips (hot and light shown more than once).
+        frame = pd.DataFrame({"participant": "p", "time_ratio": 1.0, "shown_property": shown,
+                              "chosen_property": list(order)})
+        frame["correct"] = (frame["shown_property"] == frame["chosen_property"]).astype(int)
+        per_person = participant_hu(frame, ["hot", "cold", "light"])
+        for row in per_person[per_person["time_ratio"] == "1.0"].itertuples(index=False):
+            found[row.property].append(row.hu)
+    for prop, values in found.items():
+        n_shown, n_chosen = shown.count(prop), chosen.count(prop)
+        assert float(np.mean(values)) == pytest.approx(hu_chance(n_shown, n_chosen, 6))
+        # Wagner's pc is the large-count limit; with counts this small it sits below.
+        assert hu_chance(n_shown, n_chosen, 6) > n_shown * n_chosen / 36
+
+
+def _biased(seed: int, participants: int, light: float) -> pd.DataFrame:
+    """Return answers that call a clip light with probability `light`, whatever it shows.
+
+    Otherwise heavy is recognised and every other answer is a guess.
+    """
+    rng = np.random.default_rng(seed)
+    rows = []
+    for p in range(participants):
+        for ratio in RATIOS:
+            for shown in METHOD_PROPERTIES:
+                if rng.random() < light:
+                    chosen = "light"
+                elif shown == "heavy":
+                    chosen = "heavy"
+                else:
+                    chosen = str(rng.choice(METHOD_PROPERTIES))
+                rows.append({"participant": f"p{p}", "time_ratio": ratio,
+                             "shown_property": shown, "chosen_property": chosen})
+    return validate_recognition(pd.DataFrame(rows))
+
+
+def test_a_property_given_to_every_clip_has_a_high_hit_rate_but_hu_at_chance() -> None:
+    df = _biased(0, participants=20, light=1.0)
+    results = analyse_recognition(df, METHOD_PROPERTIES, n_boot=200)
+    light = results.property_rates.set_index(["time_ratio", "property"]).loc[("1.0", "light")]
+    assert light["rate"] == 1.0 and light["p_vs_chance"] < 1e-12
+    hu = results.unbiased_hit_rates.set_index(["time_ratio", "property"])
+    for ratio in RATIOS:
+        row = hu.loc[(str(ratio), "light")]
+        assert row["hu"] == pytest.approx(row["hu_chance"]) == pytest.approx(1 / 8)
+        assert row["pc"] == pytest.approx(1 / 8)
+        assert row["p_value"] == 1.0 and row["p_vs_pc"] == 1.0
+
+
+def test_hu_of_a_response_bias_stays_at_chance_while_pc_would_call_it_above() -> None:
+    df = _biased(1, participants=200, light=0.7)
+    light = df[df["shown_property"] == "light"]
+    assert light["correct"].mean() > 0.7
+    per_person = participant_hu(df, METHOD_PROPERTIES)
+    light_hu = per_person[(per_person["property"] == "light")
+                          & (per_person["time_ratio"] != "all")]
+    # Around its exact chance level on average; above Wagner's pc by the small-count term.
+    assert abs(float((light_hu["hu"] - light_hu["hu_chance"]).mean())) < 0.015
+    assert float((light_hu["hu"] - light_hu["pc"]).mean()) > 0.03
+    table = unbiased_hit_rates(df, METHOD_PROPERTIES).set_index(["time_ratio", "property"])
+    assert table.loc[("all", "heavy"), "p_value"] < 1e-10
+    assert table.loc[("all", "light"), "p_value"] > table.loc[("all", "light"), "p_vs_pc"]
+
+
+def test_catch_trials_never_enter_the_recognition_estimates() -> None:
+    df = _simulated_responses(5)
+    catch = pd.DataFrame({"participant": [f"p{p}" for p in range(20)], "time_ratio": 1.0,
+                          "shown_property": "hot", "chosen_property": "hot",
+                          "catch_expected": "hot"})
+    with_catch = validate_recognition(pd.concat([df.drop(columns="correct"), catch],
+                                                ignore_index=True))
+    plain = analyse_recognition(df, METHOD_PROPERTIES, n_boot=200)
+    both = analyse_recognition(with_catch, METHOD_PROPERTIES, n_boot=200)
+    pd.testing.assert_frame_equal(plain.rates, both.rates)
+    pd.testing.assert_frame_equal(plain.unbiased_hit_rates, both.unbiased_hit_rates)
+    assert plain.confusions[1.0].equals(both.confusions[1.0])
+
+
+def test_gee_uses_the_bias_reduced_sandwich() -> None:
+    import statsmodels.api as sm
+
+    df = _clustered(3, 1.0).sort_values(["participant", "time_ratio"]).reset_index(drop=True)
+    gee = gee_trend(df)
+    assert gee.covariance.startswith("bias-reduced sandwich (Mancl and DeRouen")
+    model = sm.GEE(df["correct"].astype(float), sm.add_constant(df[["time_ratio"]]),
+                   groups=df["participant"], family=sm.families.Binomial(),
+                   cov_struct=sm.cov_struct.Exchangeable())
+    robust = model.fit().bse["time_ratio"]
+    reduced = model.fit(cov_type="bias_reduced").bse["time_ratio"]
+    assert gee.std_error == pytest.approx(reduced)
+    assert reduced > robust

@@ -3,20 +3,25 @@
 from __future__ import annotations
 
 import base64
+import os
 import re
+import stat
 from pathlib import Path
+from types import MappingProxyType
 
 import numpy as np
 import pandas as pd
 from click.testing import CliRunner
 
 from analysis.figures import analysis_figures
-from analysis.inputs import METHOD_PROPERTIES
-from analysis.report import ReportInputs, render_report
+from analysis.inputs import METHOD_PROPERTIES, validate_ratings
+from analysis.report import ReportInputs, plan_changes, render_report, write_report
 from analysis.simulate import Clip, simulate_ratings
 from analysis.utilities import estimate_utilities
+from planner.catalogue import load_catalogue
 from planner.cli import main
-from planner.utilities import TABLE2_PATH
+from planner.generator import plan_sequence
+from planner.utilities import TABLE2_PATH, UtilityTable, load_utilities
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -86,3 +91,107 @@ def test_report_without_answers_says_so(tmp_path: Path) -> None:
     document = render_report(ReportInputs(title="empty"))
     assert "No answers to analyse yet." in document
 
+
+
+def _table_with(table: UtilityTable, values: dict[tuple[str, str, int], float]) -> UtilityTable:
+    """Return a copy of `table` with some entries set to other utilities."""
+    rows = {p: {e: list(v) for e, v in row.items()} for p, row in table.rows.items()}
+    for (prop, element, reps), value in values.items():
+        rows[prop][element][reps - 1] = value
+    frozen = {p: MappingProxyType({e: tuple(v) for e, v in r.items()}) for p, r in rows.items()}
+    return UtilityTable(table.provenance, MappingProxyType(frozen))
+
+
+def test_plans_count_as_changed_only_when_their_sequence_changes() -> None:
+    table2 = load_utilities(TABLE2_PATH)
+    plan = plan_sequence("hot", 3.0, utilities=table2)
+    defaults = set(load_catalogue().default_sequence)
+    chosen = [(e.element, e.repetitions) for e in plan.key_elements()
+              if e.element not in defaults]
+    assert chosen, "hot at ratio 3 should use a property-specific element"
+    element, reps = chosen[0]
+    current = table2.utility("hot", element, reps)
+    bumped = _table_with(table2, {("hot", element, reps): min(3.0, current + 0.05)})
+    same = plan_changes(table2, bumped, ratios=(3.0,))
+    assert [(c.property, c.time_ratio) for c in same.utility_only] == [("hot", 3.0)]
+    assert same.sequence == ()
+
+    # Every element of the plan now hinders recognition: the plan must drop them.
+    worse = _table_with(table2, {("hot", e, r): -3.0 for e, r in chosen})
+    changed = plan_changes(table2, worse, ratios=(3.0,))
+    assert [(c.property, c.time_ratio) for c in changed.sequence] == [("hot", 3.0)]
+    assert changed.utility_only == ()
+
+    sources = {("hot", element, reps): "carried_over"}
+    marked = plan_changes(table2, bumped, ratios=(3.0,), sources=sources)
+    assert [c.carried_over for c in marked.relying_on_carried] == [
+        (f"{element} x{reps}" if reps > 1 else element,)]
+
+
+def test_report_shows_the_simulated_banner_only_when_participants_were_simulated(
+    tmp_path: Path, true_utilities: dict[Clip, float]
+) -> None:
+    ratings = simulate_ratings(true_utilities, participants=6, seed=2)
+    real = render_report(ReportInputs(ratings=validate_ratings(ratings)))
+    assert "SIMULATED PARTICIPANTS" not in real
+    ratings["simulated"] = 1
+    simulated = render_report(ReportInputs(ratings=validate_ratings(ratings)))
+    assert 'class="simulated"' in simulated
+    assert "SIMULATED PARTICIPANTS: 6 of 6 rating participants were simulated" in simulated
+
+
+def test_report_reads_the_utilities_it_is_given_instead_of_estimating_again(
+    tmp_path: Path, true_utilities: dict[Clip, float]
+) -> None:
+    ratings = _ratings(tmp_path, true_utilities)
+    runner = CliRunner()
+    folder = tmp_path / "u"
+    result = runner.invoke(main, ["analyze", "utilities", "--ratings", str(ratings),
+                                  "--out", str(folder), "--n-boot", "200"])
+    assert result.exit_code == 0, result.output
+    written = pd.read_csv(folder / "utilities.csv")
+    # A value no estimate from these ratings would give: the report must show this one.
+    written.loc[0, ["ci_low", "mean", "ci_high"]] = [2.5, 2.71828, 2.9]
+    written.to_csv(folder / "utilities.csv", index=False)
+    out = tmp_path / "report.html"
+    result = runner.invoke(main, ["report", "--ratings", str(ratings), "--previous",
+                                  str(TABLE2_PATH), "--updated",
+                                  str(folder / "utility_table.json"), "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    document = out.read_text()
+    assert f"Read from {folder}" in document and "<td>2.72</td>" in document
+    # Entries the study did not rate are counted, and plans using them say so.
+    carried = load_utilities(folder / "utility_table.json").provenance.extra[
+        "carried_over_entries"]
+    assert (f"{len(true_utilities)} were measured in this study and {carried} carried over"
+            in document)
+    assert "rely on an entry this study did not measure" in document
+    assert "plan(s) change their sequence of key elements" in document
+
+    alone = tmp_path / "alone.html"
+    result = runner.invoke(main, ["report", "--ratings", str(ratings), "--out", str(alone)])
+    assert result.exit_code == 0, result.output
+    assert "Estimated for this report" in alone.read_text()
+    assert "<td>2.72</td>" not in alone.read_text()
+
+
+def test_report_names_both_intervals_hu_and_the_gee_correction(tmp_path: Path) -> None:
+    out = tmp_path / "report.html"
+    result = CliRunner().invoke(main, ["report", "--responses", str(_responses(tmp_path)),
+                                       "--out", str(out), "--n-boot", "200"])
+    assert result.exit_code == 0, result.output
+    document = out.read_text()
+    assert "treats every answer as independent" in document
+    assert "resamples whole participants (200 resamples, seed 0" in document
+    assert "Unbiased hit rate (Hu) per property and time ratio" in document
+    assert "bias-reduced sandwich (Mancl and DeRouen 2001)" in document
+    assert "Exclusions (recognition answers)" in document
+
+
+def test_report_file_follows_the_umask(tmp_path: Path) -> None:
+    old = os.umask(0o022)
+    try:
+        path = write_report("<html></html>", tmp_path / "r.html")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o644

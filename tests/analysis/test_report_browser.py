@@ -81,12 +81,17 @@ def test_report_opens_in_chromium_with_its_figures(
     assert all(i["complete"] and i["width"] > 0 and i["height"] > 0 for i in images), images
     for heading in ("Utilities", "Recognition", "Planner utility table changes",
                     "Recognition rate per time ratio", "Per-property recognition",
+                    "Unbiased hit rate (Hu) per property and time ratio",
                     *(f"Confusion matrix, time ratio {r:g}" for r in RATIOS)):
         assert heading in headings
     heads = [t["head"] for t in tables]
+    # The utilities the analysis wrote, each entry marked measured in this study.
     assert ["property", "element", "repetitions", "n", "mean", "ci_low", "ci_high",
-            "mixed_estimate"] in heads
-    assert ["time_ratio", "n", "correct", "rate", "ci_low", "ci_high", "p_vs_chance"] in heads
+            "mixed_estimate", "source"] in heads
+    assert ["time_ratio", "n", "correct", "rate", "ci_low", "ci_high", "p_vs_chance",
+            "participants", "cluster_low", "cluster_high"] in heads
+    assert ["time_ratio", "property", "participants", "hit_rate", "hu", "pc", "hu_chance",
+            "p_value", "p_vs_pc"] in heads
     # One 8x8 confusion matrix per ratio (header rows included in the row count).
     confusions = [t for t in tables if t["head"][-len(METHOD_PROPERTIES):] ==
                   list(METHOD_PROPERTIES)]
