@@ -287,7 +287,13 @@ class Walker:
                 return True
             index = int(trial["index"])
             served = time.monotonic()
-            body = catch_answer(trial) or self.answers.answer(trial)
+            body = self.answers.answer(trial)
+            instructed = catch_answer(trial)
+            if instructed is not None:
+                # A catch trial: give the instructed answer, watched and timed as any other.
+                body = {**body, **instructed}
+                if "plausible" in body:
+                    body["plausible"] = [body["chosen"]]
             if self._wants("early") and not (yield from self._early(trial, index, body)):
                 return False
             viewing = max(0, int(trial.get("answerable_in_ms") or 0)) / 1000

@@ -8,12 +8,14 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from planner.method import RATING_MAX, RATING_MIN
+
 Clip = tuple[str, str, int]
 
 
 @dataclass(frozen=True)
 class RatingModel:
-    """rating = true utility + participant offset + noise, rounded and clipped to -3..3."""
+    """rating = true utility + participant offset + noise, rounded and clipped to the scale."""
 
     offset_sd: float = 0.5
     noise_sd: float = 0.8
@@ -25,7 +27,7 @@ class RatingModel:
     def rate(self, utility: float, offset: float, rng: np.random.Generator) -> int:
         """Return one integer rating of a clip with the given true utility."""
         value = utility + offset + rng.normal(0.0, self.noise_sd)
-        return int(np.clip(np.rint(value), -3, 3))
+        return int(np.clip(np.rint(value), RATING_MIN, RATING_MAX))
 
 
 @dataclass(frozen=True)

@@ -391,6 +391,22 @@ def test_catch_trials_are_answered_as_instructed() -> None:
     assert [study.stored[i]["rating"] for i in range(3)] == [1, -2, 1]
 
 
+def test_bots_follow_the_catch_trials_of_a_real_study(
+    tmp_path: Path, served: tuple[str, str], true_table: Path
+) -> None:
+    base, db = served
+    clips = [_clip(f"rating-{p}-{e}-r{r}", "rating", property=p, element=e, repetitions=r)
+             for p, e, r in TRUE]
+    _create(db, "rating", "catch", _manifest(tmp_path / "catch", "rating", clips),
+            "--catch-trials", "1")
+    _bots(base, db, "catch", true_table, 4, 0)
+    ratings = study_frames(db, "catch")["ratings"]
+    catch = ratings[ratings["catch_expected"].notna() & (ratings["catch_expected"] != "")]
+    assert len(catch) == 4
+    assert (catch["rating"].astype(int) == catch["catch_expected"].astype(int)).all()
+    assert (catch["watched_fraction"] == 1.0).all()
+
+
 def test_bots_map_opaque_stimulus_names_to_manifest_clips(true_table: Path) -> None:
     clips = {"rating-light-rotate-r1": _clip("rating-light-rotate-r1", "rating",
                                              property="light", element="rotate",
