@@ -9,9 +9,16 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from planner.catalogue import Catalogue, Motion
-from planner.motion import JointTrajectory, Limits, UnreachableSubgoal, plan_motion
+from planner.motion import (
+    CollisionDetected,
+    JointTrajectory,
+    Limits,
+    MotionPlanningError,
+    UnreachableSubgoal,
+    plan_motion,
+)
 from sim.kinematics import DOF, INDEX, Kinematics, arm_slice, pose
-from sim.motions import MotionData, mirror
+from sim.motions import MotionData, MotionDataError, mirror
 from sim.robot import ARMS
 
 #: A hand target is reached within this distance (m) ...
@@ -29,6 +36,11 @@ IK_SEEDS = 6
 #: Straight-line hand moves get a waypoint every this many metres or radians.
 LINE_STEP_M = 0.08
 LINE_STEP_RAD = 0.5
+#: A phase-locked gesture key placed "as soon as possible" blends within this share of
+#: the joint limits (the rest is left for the carried box's own motion) ...
+AUTO_LIMIT_SHARE = 0.75
+#: ... and takes at least this long (s).
+AUTO_MIN_BLEND_S = 0.3
 
 
 def frame_rotation(fingers: list[float], palm: list[float]) -> np.ndarray:
@@ -67,6 +79,10 @@ class Execution:
     holding: tuple[frozenset[str], ...] = ()
     #: Per sub-goal: link-name prefix pairs allowed to touch (a hand rubbing an arm).
     contacts: tuple[frozenset[tuple[str, str]], ...] = ()
+    #: Per sample, where a hand takes or lets go within a sub-goal (phase-locked motions):
+    #: the hands gripping or touching the box, and the hands gripping it.
+    sample_holding: tuple[frozenset[str], ...] = ()
+    sample_gripping: tuple[frozenset[str], ...] = ()
 
     @property
     def duration_s(self) -> float:
@@ -78,7 +94,15 @@ class Execution:
         return self.trajectory.positions[i], self.object_poses[i]
 
     def holding_at(self, i: int) -> frozenset[str]:
-        """Return the hands gripping the box at sample i."""
+        """Return the hands gripping (or taking or leaving a grip on) the box at sample i."""
+        if self.sample_holding:
+            return self.sample_holding[i]
+        return self.holding[int(self.trajectory.subgoal_index[i])]
+
+    def gripping_at(self, i: int) -> frozenset[str]:
+        """Return the hands whose grip carries the box at sample i."""
+        if self.sample_gripping:
+            return self.sample_gripping[i]
         return self.holding[int(self.trajectory.subgoal_index[i])]
 
     def contacts_at(self, i: int) -> frozenset[tuple[str, str]]:
@@ -132,6 +156,7 @@ class Executor:
         for side in ARMS:
             self.home[INDEX[f"hand_{side}"]] = 0.2
         self._canonical: dict[str, _Canonical] = {}
+        self._bases: dict[str, Execution] = {}
 
     # -- frames and targets -------------------------------------------------------------
     def _frame(self, name: str, obj: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -306,6 +331,11 @@ class Executor:
         if hold not in m.hold_in:
             raise ValueError(f"motion {m.name!r} cannot start from hold {hold!r}; "
                              f"valid: {list(m.hold_in)}")
+        spec = self.data.phased(m.id)
+        if spec is not None:
+            base_motion, base_hold = self.data.base(spec["base"])
+            if (m.id, hold) != (base_motion, base_hold):
+                return self._run_phased(m, hold, spec)
         steps: list[dict[str, Any]] = []
         for name, _, _ in m.subgoals.expand(repetitions):
             steps.extend(self.data.subgoal(m.id, name))
@@ -443,3 +473,424 @@ class Executor:
                          tuple(targets),
                          tuple(frozenset(g) | frozenset(t) for (g, _), t in zip(
                              during, touching, strict=True)), tuple(contacts))
+
+    # -- phase-locked variants ------------------------------------------------------------
+    def base_execution(self, kind: str) -> Execution:
+        """Return (and cache) the default motion a phase-locked variant takes its timing from."""
+        if kind not in self._bases:
+            motion, hold = self.data.base(kind)
+            m = self.catalogue.motion(motion)
+            self._bases[kind] = self.run_motion(m, 1, hold)
+        return self._bases[kind]
+
+    def _run_phased(self, m: Motion, hold: str, spec: dict[str, Any]) -> Execution:
+        """Run a variant on its default motion's clock: same samples, gesture superimposed.
+
+        The box follows the default's path (plus the spec's offset); each hand either copies
+        the default's arm ("follow"), keeps its start pose, or blends between key targets
+        whose configurations are tracked sample by sample. The duration is the default's.
+        """
+        base = self.base_execution(spec["base"])
+        traj = base.trajectory
+        n, duration = len(traj.times), traj.duration_s
+        phase = traj.times / duration
+        clock = _Clock(base, m.name)
+        start = self.canonical(hold)
+        objs = _offset_path(base.object_poses, phase, spec.get("object"), m.name)
+        adapt = self.data.data["phased"]["bases"][spec["base"]].get("adapt", {}).get(hold)
+        if adapt:
+            # Where a hold's wrists cannot keep the box level (top grip near the goal), the
+            # box tilts on the way, as the planner lets a held box tilt elsewhere.
+            for i, s in enumerate(phase):
+                w = _smooth((s - adapt["from"]) / (adapt["to"] - adapt["from"]))
+                tilt = Rotation.from_euler("xyz", np.asarray(adapt["rpy"], float) * w)
+                objs[i, :3, :3] = tilt.as_matrix() @ objs[i, :3, :3]
+        q = np.repeat(start.q[None], n, axis=0)
+        for name in ("torso_lift_joint", "head_1_joint", "head_2_joint"):
+            q[:, INDEX[name]] = traj.positions[:, INDEX[name]]
+        gripping: list[set[str]] = [set() for _ in range(n)]
+        touching: list[set[str]] = [set() for _ in range(n)]
+        follow = spec.get("follow", [])
+        for side in follow:
+            q[:, arm_slice(side)] = traj.positions[:, arm_slice(side)]
+            q[:, INDEX[f"hand_{side}"]] = traj.positions[:, INDEX[f"hand_{side}"]]
+            for i in range(n):
+                if side in base.gripping_at(i):
+                    gripping[i].add(side)
+                if side in base.holding_at(i):
+                    touching[i].add(side)
+        placed: dict[str, list[_Key]] = {}
+        for side in ARMS:
+            if side in follow or (side not in spec and side not in start.grips):
+                continue
+            keys = self._keys(side, spec.get(side, []), start, hold, clock)
+            placed[side] = self._track_side(m.name, side, keys, start, hold, objs, phase,
+                                            duration, q, gripping, touching)
+        clock.keys = {f"{side}:{k.name}": float(k.at) for side, ks in placed.items()
+                      for k in ks}
+        names, ends = self._phases(m, spec, base, clock)
+        targets: list[dict[str, tuple[np.ndarray, float]]] = [{} for _ in names]
+        for side, ks in placed.items():
+            for key in ks[1:]:
+                at_end = np.flatnonzero(np.abs(ends - float(key.at)) < 1e-9)
+                i = min(int(np.searchsorted(phase, float(key.at) - 1e-12)), n - 1)
+                goal = self._key_pose(key, side, hold, start, objs[i])
+                if len(at_end) and goal is not None:
+                    tol = HELD_POS_TOLERANCE if key.target == "grip" else GESTURE_POS_TOLERANCE
+                    targets[int(at_end[0])][side] = (goal, tol)
+        index = np.minimum(np.searchsorted(ends, phase - 1e-12), len(names) - 1)
+        for i in range(n):
+            if base.gripping_at(i) and not gripping[i]:
+                raise MotionPlanningError(m.name, names[int(index[i])],
+                                          f"no hand holds the box at t={traj.times[i]:.2f} s")
+        contacts = tuple(frozenset((str(a), str(b)) for a, b in spec.get("contact", []))
+                         for _ in names)
+        out = JointTrajectory(m.name, traj.dt, traj.times.copy(), q, index,
+                              tuple(float(e) * duration for e in ends), duration)
+        run = Execution(m.name, 1, hold, out, objs, tuple(names), tuple(targets),
+                        tuple(frozenset() for _ in names), contacts,
+                        tuple(frozenset(g | t) for g, t in zip(gripping, touching, strict=True)),
+                        tuple(frozenset(g) for g in gripping))
+        self._check_phased(run)
+        return run
+
+    def _phases(self, m: Motion, spec: dict[str, Any], base: Execution,
+                clock: _Clock) -> tuple[list[str], np.ndarray]:
+        """Return the variant's sub-goal names and the phase (0..1) each ends at."""
+        names = [n for n, _, _ in m.subgoals.expand(1)]
+        raw = spec.get("phases")
+        if raw is None:
+            if len(names) != len(base.subgoals):
+                raise MotionDataError(f"{self.data.path}: phased motion {m.id!r} needs "
+                                      f"'phases' for its sub-goals {names}")
+            ends = [clock.at(k) for k in range(len(names))]
+        else:
+            if [r[0] for r in raw] != names:
+                raise MotionDataError(
+                    f"{self.data.path}: phased motion {m.id!r}: phases "
+                    f"{[r[0] for r in raw]} must be the catalogue's sub-goals {names}")
+            ends = [clock.phase(r[1]) for r in raw]
+        ends[-1] = 1.0
+        if any(b <= a for a, b in zip(ends, ends[1:], strict=False)):
+            raise MotionDataError(f"{self.data.path}: phased motion {m.id!r}: phase ends "
+                                  f"must increase, got {ends}")
+        return names, np.array(ends)
+
+    def _keys(self, side: str, raw: list[dict[str, Any]], start: _Canonical, hold: str,
+              clock: _Clock) -> list[_KeySpec]:
+        """Return a hand's key targets, starting with its pose in the hold's canonical state."""
+        gripping = side in start.grips
+        first = _KeySpec(0.0, "grip" if gripping else "start",
+                     float(start.q[INDEX[f"hand_{side}"]]), "start")
+        keys = [first]
+        for k, item in enumerate(raw):
+            when = item.get("when")
+            if when not in (None, "gripping", "free"):
+                raise MotionDataError(f"{self.data.path}: key 'when' must be gripping or free, "
+                                      f"got {when!r}")
+            if when == ("free" if gripping else "gripping"):
+                continue
+            target = item.get("to", keys[-1].target)
+            if isinstance(target, dict) and item.get("mirror"):
+                # A key written for the left hand, as "both" sub-goals are.
+                target = mirror(target)
+            hand = item.get("hand")
+            if hand is None:
+                hand = self._closure(side, target, hold, keys[-1].hand)
+            at = None if item.get("at") is None else clock.phase(item["at"])
+            speed = float(item.get("speed", 1.0))
+            if not 0.0 < speed <= 1.0:
+                raise MotionDataError(f"{self.data.path}: key speed must be in (0, 1], "
+                                      f"got {speed}")
+            keys.append(_KeySpec(at, target, float(hand), str(item.get("name", f"{side}_{k}")),
+                                 float(item.get("hold_s", 0.0)), speed))
+        return keys
+
+    def _blend_phase(self, side: str, delta: np.ndarray, hand: float, duration: float,
+                     speed: float = 1.0) -> float:
+        """Return the shortest minimum-jerk blend (as a phase) moving an arm by delta."""
+        sl, h = arm_slice(side), INDEX[f"hand_{side}"]
+        lim = self.limits
+        share = AUTO_LIMIT_SHARE * speed
+        d = np.append(np.abs(delta), abs(hand))
+        v = np.append(lim.velocity[sl], lim.velocity[h]) * share
+        a = np.append(lim.acceleration[sl], lim.acceleration[h]) * share
+        j = np.append(lim.jerk[sl], lim.jerk[h]) * share
+        need = np.maximum.reduce([1.875 * d / v, np.sqrt(5.7735 * d / a), np.cbrt(60.0 * d / j)])
+        return max(float(need.max()), AUTO_MIN_BLEND_S) / duration
+
+    def _site_of(self, side: str, hold: str) -> str:
+        """Return the grasp site a hand takes in this hold (the other hand's, if it is free)."""
+        sites = self.data.hold_sites(hold)
+        return sites.get(side) or next(iter(sites.values()), "middle")
+
+    def _closure(self, side: str, target: Any, hold: str, previous: float) -> float:
+        """Return a key's default hand closure: closed on a grip, open near the box."""
+        if target == "grip":
+            return 0.6 if self._site_of(side, hold) == "bottom" else 1.0
+        if target == "approach":
+            return 0.0
+        if target == "home":
+            return float(self.home[INDEX[f"hand_{side}"]])
+        return previous
+
+    def _key_pose(self, key: _Key | _KeySpec, side: str, hold: str, start: _Canonical,
+                  obj: np.ndarray) -> np.ndarray | None:
+        """Return a key's world hand pose with the box at obj (None for joint-space keys)."""
+        target = key.target
+        if target in ("start", "home"):
+            return None
+        if target == "grip":
+            if side in start.grips:
+                return obj @ np.linalg.inv(start.grips[side])
+            return self._grip_pose(side, hold, start, obj)
+        if target == "approach":
+            site = self._site_of(side, hold)
+            off = self.data.data["approach"][site]
+            off = off if side == "left" else mirror({"offset": off})["offset"]
+            return self._hand_target({"site": site, "offset": off}, side, obj, start.q)
+        if not isinstance(target, dict):
+            raise MotionDataError(f"{self.data.path}: unknown key target {target!r}; valid: "
+                                  f"grip, approach, start, home or a hand pose")
+        return self._hand_target(target, side, obj, start.q)
+
+    def _grip_pose(self, side: str, hold: str, start: _Canonical,
+                   obj: np.ndarray) -> np.ndarray:
+        """Return where a hand not gripping in this hold takes the box (the other's site)."""
+        return self._hand_target({"site": self._site_of(side, hold)}, side, obj, start.q)
+
+    @staticmethod
+    def _moves_with_box(key: _Key | _KeySpec) -> bool:
+        """Return whether a key's target is fixed to the box (so it is tracked per sample)."""
+        t = key.target
+        return t in ("grip", "approach") or (isinstance(t, dict) and (
+            "site" in t or t.get("frame") == "object"))
+
+    def _key_track(self, motion: str, side: str, key: _KeySpec, seed: np.ndarray, lo: int,
+                   hold: str, start: _Canonical, objs: np.ndarray) -> np.ndarray:
+        """Return one key's arm configuration at every sample from lo on (rows before: lo's)."""
+        sl = arm_slice(side)
+        n = len(objs)
+        track = np.repeat(seed[None, sl], n, axis=0)
+        if key.target == "start":
+            track[:] = start.q[sl]
+        elif key.target == "home":
+            track[:] = self.home[sl]
+        elif not self._moves_with_box(key):
+            # A pose in the torso or head frame stays put in the world: solve once.
+            goal = self._key_pose(key, side, hold, start, objs[lo])
+            assert goal is not None
+            sol, ok, pos, rot = self._solve(side, goal, seed, GESTURE_ROT_TOLERANCE,
+                                            GESTURE_POS_TOLERANCE)
+            if not ok:
+                raise UnreachableSubgoal(motion, key.name, f"the {side} hand misses its "
+                                         f"target by {pos:.3f} m and {rot:.2f} rad")
+            track[:] = sol[sl]
+        else:
+            prev = seed.copy()
+            for i in range(lo, n):
+                goal = self._key_pose(key, side, hold, start, objs[i])
+                assert goal is not None
+                if i == lo and key.name != "start":
+                    # Continue from the previous key's arm, so the blend stays on its branch;
+                    # only a target that continuation cannot reach gets a seeded solve.
+                    prev = self.kin.track_arm(side, goal, prev, iterations=150)
+                    pos, rot = self.kin.pose_errors(side, goal, prev)
+                    if pos > GESTURE_POS_TOLERANCE or rot > GESTURE_ROT_TOLERANCE:
+                        prev, _, _, _ = self._solve(side, goal, prev)
+                prev = self.kin.track_arm(side, goal, prev)
+                track[i] = prev[sl]
+            track[:lo] = track[lo]
+        return track
+
+    def _track_side(self, motion: str, side: str, keys: list[_KeySpec], start: _Canonical,
+                    hold: str, objs: np.ndarray, phase: np.ndarray, duration: float,
+                    q: np.ndarray, gripping: list[set[str]],
+                    touching: list[set[str]]) -> list[_Key]:
+        """Write one hand's joint values, blending between key configurations tracked in time.
+
+        A key without "at" comes as soon after the previous one as a blend within a share
+        of the joint limits allows (plus its hold_s); the keys are returned with their phases.
+        """
+        sl, hand = arm_slice(side), INDEX[f"hand_{side}"]
+        n = len(phase)
+        tracks: list[np.ndarray] = []
+        placed: list[_Key] = []
+        for k, key in enumerate(keys):
+            prev_at = placed[-1].at + placed[-1].hold_s / duration if placed else 0.0
+            lo = min(int(np.searchsorted(phase, prev_at - 1e-12)), n - 1)
+            seed = q[lo].copy()
+            seed[sl] = tracks[-1][lo] if tracks else start.q[sl]
+            track = self._key_track(motion, side, key, seed, lo, hold, start, objs)
+            if key.at is not None:
+                at = key.at
+            else:
+                at = prev_at + self._blend_phase(side, track[lo] - tracks[-1][lo],
+                                                 key.hand - placed[-1].hand, duration,
+                                                 key.speed)
+            if k and at <= prev_at:
+                raise MotionDataError(f"{self.data.path}: motion {motion!r}: {side} key "
+                                      f"{key.name!r} at {at:.3f} is not after the previous one")
+            if at > 1.0 + 1e-9:
+                raise MotionPlanningError(motion, key.name, f"the {side} hand's gesture needs "
+                                          f"{at:.2f} of the default's duration")
+            tracks.append(track)
+            placed.append(_Key(at, key.target, key.hand, key.name, key.hold_s, key.speed))
+        ats = [k.at for k in placed]
+        for k, done in enumerate(placed):
+            i = min(int(np.searchsorted(phase, done.at - 1e-12)), n - 1)
+            goal = self._key_pose(done, side, hold, start, objs[i])
+            if goal is not None:
+                probe = q[i].copy()
+                probe[sl] = tracks[k][i]
+                miss, _ = self.kin.pose_errors(side, goal, probe)
+                tol = HELD_POS_TOLERANCE if done.target == "grip" else GESTURE_POS_TOLERANCE
+                if miss > tol:
+                    raise UnreachableSubgoal(motion, done.name, f"the {side} hand misses its "
+                                             f"target by {miss:.3f} m")
+        for i in range(n):
+            j = int(np.searchsorted(ats, phase[i], side="right"))
+            a = placed[j - 1]
+            if j >= len(placed):
+                q[i, sl], q[i, hand] = tracks[j - 1][i], a.hand
+                held, near = a.target == "grip", self._moves_with_box(a)
+            else:
+                b = placed[j]
+                w = _smooth((phase[i] - a.at - a.hold_s / duration)
+                            / (b.at - a.at - a.hold_s / duration))
+                q[i, sl] = (1 - w) * tracks[j - 1][i] + w * tracks[j][i]
+                q[i, hand] = (1 - w) * a.hand + w * b.hand
+                held = a.target == "grip" and b.target == "grip"
+                near = self._moves_with_box(a) or self._moves_with_box(b)
+            if held:
+                gripping[i].add(side)
+            if near:
+                touching[i].add(side)
+        if placed[-1].target == "grip":
+            last = placed[-1]
+            first = min(int(np.searchsorted(phase, last.at - 1e-12)), n - 1)
+            slips = [self.kin.pose_errors(side, objs[i] @ np.linalg.inv(start.grips[side])
+                                          if side in start.grips else self._grip_pose(
+                                              side, hold, start, objs[i]), q[i])[0]
+                     for i in range(first, n)]
+            if slips and max(slips) > HELD_POS_TOLERANCE:
+                raise UnreachableSubgoal(motion, last.name,
+                                         f"the {side} hand slips {max(slips):.3f} m off its grip")
+        return placed
+
+    def _check_phased(self, run: Execution) -> None:
+        """Raise unless the phase-locked motion keeps the joint limits and stays clear."""
+        traj = run.trajectory
+        uniform = traj.positions[: len(traj.times) - 1]
+        dt = traj.dt
+        vel = np.diff(uniform, axis=0) / dt
+        acc = np.diff(vel, axis=0) / dt
+        jerk = np.diff(acc, axis=0) / dt
+        for what, values, limit, slack in (("velocity", vel, self.limits.velocity, 1.0),
+                                           ("acceleration", acc, self.limits.acceleration, 1.0),
+                                           ("jerk", jerk, self.limits.jerk, 1.0)):
+            over = np.abs(values) / limit
+            if over.max() > slack + 1e-6:
+                i, j = (int(x) for x in np.unravel_index(int(np.argmax(over)), over.shape))
+                k = int(traj.subgoal_index[min(i + 1, len(traj.times) - 1)])
+                raise MotionPlanningError(
+                    run.motion, run.subgoals[k], f"{DOF[j]} {what} {values[i, j]:.2f} exceeds "
+                    f"its limit {limit[j]:.2f} at t={traj.times[i]:.2f} s")
+        for i in range(0, len(traj.times), 2):
+            q, obj = run.sample(i)
+            self.kin.set_object(obj)
+            hit = self.kin.collision(q, set(run.holding_at(i)), run.contacts_at(i))
+            if hit:
+                k = int(traj.subgoal_index[i])
+                raise CollisionDetected(run.motion, run.subgoals[k],
+                                        f"{hit} at t={traj.times[i]:.2f} s")
+
+
+def _smooth(u: float) -> float:
+    """Return the minimum-jerk blend weight (zero velocity and acceleration at both ends)."""
+    u = min(max(u, 0.0), 1.0)
+    return u * u * u * (10.0 - 15.0 * u + 6.0 * u * u)
+
+
+@dataclass(frozen=True)
+class _KeySpec:
+    """A hand target of a phase-locked motion as written: its phase may be left open."""
+
+    at: float | None
+    target: Any
+    hand: float
+    name: str
+    hold_s: float = 0.0
+    speed: float = 1.0
+
+
+@dataclass(frozen=True)
+class _Key:
+    """A hand target a phase-locked motion reaches at a phase (0..1 of the duration)."""
+
+    at: float
+    target: Any
+    hand: float
+    name: str
+    #: Seconds the hand stays at this key before blending on.
+    hold_s: float = 0.0
+    #: Share of the automatic blend's limits used to reach this key (slow moves < 1).
+    speed: float = 1.0
+
+
+class _Clock:
+    """Phases (0..1) of a default motion's duration, by number or by its sub-goal names."""
+
+    def __init__(self, base: Execution, motion: str) -> None:
+        self.base, self.motion = base, motion
+        #: "side:key name" -> phase, once the hands' keys are placed.
+        self.keys: dict[str, float] = {}
+
+    def at(self, k: int) -> float:
+        """Return the phase at which the default reaches its k-th sub-goal."""
+        traj = self.base.trajectory
+        return float(traj.reached_at[k] / traj.duration_s)
+
+    def phase(self, value: Any) -> float:
+        """Return a phase given as a number in [0, 1] or a default sub-goal's name."""
+        if isinstance(value, str) and value in self.keys:
+            return self.keys[value]
+        if isinstance(value, str):
+            if value not in self.base.subgoals:
+                raise MotionDataError(f"motion {self.motion!r}: {value!r} is not a sub-goal of "
+                                      f"{self.base.motion!r}: {list(self.base.subgoals)}")
+            return self.at(self.base.subgoals.index(value))
+        value = float(value)
+        if not 0.0 <= value <= 1.0:
+            raise MotionDataError(f"motion {self.motion!r}: phase {value} is outside 0..1")
+        return value
+
+
+def _offset_path(poses: np.ndarray, phase: np.ndarray, spec: dict[str, Any] | None,
+                 motion: str) -> np.ndarray:
+    """Return the default's box path with a gesture's offset added (zero at both ends)."""
+    out = poses.copy()
+    if not spec:
+        return out
+    keys = [(0.0, np.zeros(3), np.zeros(3))]
+    for item in spec.get("keys", []):
+        keys.append((float(item[0]), np.asarray(item[1], float),
+                     np.asarray(item[2] if len(item) > 2 else [0, 0, 0], float)))
+    if np.any(keys[-1][1]) or np.any(keys[-1][2]) or (len(keys) > 1 and keys[-1][0] != 1.0):
+        raise MotionDataError(f"motion {motion!r}: the box offset must return to zero at "
+                              f"phase 1, so the box ends at the goal")
+    osc = spec.get("oscillate")
+    for i, s in enumerate(phase):
+        j = min(int(np.searchsorted([k[0] for k in keys], s, side="right")), len(keys) - 1)
+        a, b = keys[j - 1], keys[j]
+        w = _smooth((s - a[0]) / (b[0] - a[0])) if b[0] > a[0] else 1.0
+        xyz = (1 - w) * a[1] + w * b[1]
+        rpy = (1 - w) * a[2] + w * b[2]
+        if osc:
+            u = (s - osc["from"]) / (osc["to"] - osc["from"])
+            if 0.0 < u < 1.0:
+                xyz = xyz + np.asarray(osc["xyz"], float) * (
+                    np.sin(2 * np.pi * osc["cycles"] * u) * np.sin(np.pi * u) ** 2)
+        out[i, :3, 3] += xyz
+        out[i, :3, :3] = Rotation.from_euler("xyz", rpy).as_matrix() @ out[i, :3, :3]
+    return out

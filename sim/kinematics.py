@@ -15,6 +15,10 @@ from sim.robot import ARMS, RobotModel, load_robot
 from sim.scene import Scene, World, build_world, load_scene
 
 HEAD = ("head_1_joint", "head_2_joint")
+#: Tracking keeps joints this far (rad) from their limits where the null space allows ...
+LIMIT_MARGIN = 0.25
+#: ... moving back by this share of the intrusion per sample.
+LIMIT_GAIN = 0.3
 #: Finger flexion at closure 1 (the Hey5 flex joints' upper limit is 0.785 rad).
 FINGER_CLOSED = 0.78
 
@@ -180,6 +184,57 @@ class Kinematics:
                 step *= 0.3 / norm
             q[sl] = np.clip(q[sl] + step, lo, hi)
         return best, best_err
+
+    def track_arm(self, side: str, target: np.ndarray, q: np.ndarray, iterations: int = 30,
+                  rot_weight: float = 0.6) -> np.ndarray:
+        """Converge one arm onto a target from a nearby configuration, without null-space pull.
+
+        Tracking a moving target sample by sample needs a solution that changes smoothly
+        with the target: solve_arm stops at millimetres and pulls towards the rest pose,
+        which shows as noise in finite-difference accelerations, so this iterates damped
+        least squares until the weighted error is below a micrometre.
+        """
+        q = q.copy()
+        sl = arm_slice(side)
+        lo, hi = self.limits(side)
+        body, c = self.robot.body, self.client
+        link = self.robot.ee_link(side)
+        movable = list(self.robot.joint_index)
+        arm_ids = [self.robot.joint_index[n] for n in self.robot.arm_joints(side)]
+        cols = [movable.index(n) for n in self.robot.arm_joints(side)]
+        offset = self.robot.grasp_offset[side]
+        self.set_state(q)
+        joints = [p.getJointState(body, self.robot.joint_index[n], physicsClientId=c)[0]
+                  for n in movable]
+        zeros = [0.0] * len(movable)
+        weight = np.array([1.0, 1.0, 1.0, rot_weight, rot_weight, rot_weight])
+        for it in range(iterations):
+            for ji, col, value in zip(arm_ids, cols, q[sl], strict=True):
+                p.resetJointState(body, ji, float(value), physicsClientId=c)
+                joints[col] = float(value)
+            s = p.getLinkState(body, link, computeForwardKinematics=True, physicsClientId=c)
+            link_rot = np.array(p.getMatrixFromQuaternion(s[5])).reshape(3, 3)
+            cur_pos = np.array(s[4]) + link_rot @ offset[:3, 3]
+            dr = Rotation.from_matrix(target[:3, :3] @ (link_rot @ offset[:3, :3]).T).as_rotvec()
+            e = np.concatenate([target[:3, 3] - cur_pos, dr]) * weight
+            if np.linalg.norm(e) < 1e-6:
+                break
+            jl, ja = p.calculateJacobian(body, link, offset[:3, 3].tolist(), joints, zeros,
+                                         zeros, physicsClientId=c)
+            jac = np.vstack([np.array(jl)[:, cols], np.array(ja)[:, cols]]) * weight[:, None]
+            step = jac.T @ np.linalg.solve(jac @ jac.T + 1e-6 * np.eye(6), e)
+            if it == 0:
+                # Once per call, so the drift is a smooth function of the previous sample:
+                # move away from joint limits within the task's null space.
+                near_lo = np.clip(LIMIT_MARGIN - (q[sl] - lo), 0.0, None)
+                near_hi = np.clip(LIMIT_MARGIN - (hi - q[sl]), 0.0, None)
+                push = LIMIT_GAIN * (near_lo - near_hi)
+                step += (np.eye(7) - np.linalg.pinv(jac, rcond=1e-3) @ jac) @ push
+            norm = np.linalg.norm(step)
+            if norm > 0.2:
+                step *= 0.2 / norm
+            q[sl] = np.clip(q[sl] + step, lo, hi)
+        return q
 
     def pose_errors(self, side: str, target: np.ndarray, q: np.ndarray) -> tuple[float, float]:
         """Return the hand's position error (m) and orientation error (rad) at q."""

@@ -15,6 +15,8 @@ MOTIONS_KIND = "propcomm.motions"
 SIDE_KEYS = ("left", "right", "both")
 FIELDS = {"left", "right", "both", "hands", "grip", "release", "object", "torso", "head",
           "speed", "pause_s", "sequence", "touch", "contact"}
+#: Fields of a phase-locked motion: its base clock, sub-goal phases, box offset, hand keys.
+PHASED_FIELDS = {"base", "phases", "object", "follow", "left", "right", "contact", "note"}
 
 
 class MotionDataError(ValueError):
@@ -91,9 +93,36 @@ class MotionData:
             spec = {"left": site, "right": site}
         return spec
 
+    def phased(self, motion_id: str) -> dict[str, Any] | None:
+        """Return a phase-locked motion's spec (gesture on a default's clock), else None."""
+        spec = self.data.get("phased", {}).get("motions", {}).get(motion_id)
+        if spec is None:
+            return None
+        if not isinstance(spec, dict) or spec.get("base") not in self.data["phased"].get(
+                "bases", {}):
+            raise MotionDataError(
+                f"{self.path}: phased motion {motion_id!r} must name a base, one of "
+                f"{sorted(self.data['phased'].get('bases', {}))}")
+        unknown = set(spec) - PHASED_FIELDS
+        if unknown:
+            raise MotionDataError(f"{self.path}: phased motion {motion_id!r} has unknown "
+                                  f"field(s) {sorted(unknown)}; valid: {sorted(PHASED_FIELDS)}")
+        return spec
+
+    def base(self, kind: str) -> tuple[str, str]:
+        """Return the default motion id and hold a kind of phase-locked motion runs on."""
+        spec = self.data["phased"]["bases"][kind]
+        return spec["motion"], spec["hold"]
+
     def digest_for(self, motion_id: str, names: list[str]) -> str:
         """Return a hash of everything the given sub-goals of a motion depend on."""
         parts = {k: self.data[k] for k in ("rest", "home", "sites", "approach", "holds")}
+        spec = self.phased(motion_id)
+        if spec is not None:
+            # A phase-locked motion runs on its default's sub-goals, with its own keys.
+            base = self.data["phased"]["bases"][spec["base"]]
+            parts["phased"] = {"spec": spec, "base": base}
+            motion_id, names = base["motion"], list(base["subgoals"])
         parts["subgoals"] = {n: self.subgoal(motion_id, n) for n in sorted(set(names))}
         return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()
 

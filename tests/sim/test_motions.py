@@ -63,10 +63,9 @@ def test_motion_executes(executor: Executor, motion: str, repetitions: int) -> N
         np.testing.assert_allclose(obj0, start.obj, atol=1e-6)
         q1, obj1 = run.sample(-1)
         if m.stage == "transport":
-            # The box ends at its final sub-goal target; a held box may tilt up to
-            # HELD_ROT_TOLERANCE about the hand, which moves its centre a few cm.
-            last = executor.data.subgoal(m.id, m.subgoals.expand(1)[-1][0])[-1]["object"]
-            goal = executor._object_target(last, obj1, q1)[:3, 3]
+            # The box ends at the goal; a held box may tilt up to HELD_ROT_TOLERANCE about
+            # the hand, which moves its centre a few cm.
+            goal = executor.kin.scene.object_xyz("goal")
             assert np.linalg.norm(obj1[:3, 3] - goal) < 0.07
         else:
             end = executor.canonical(m.leaves(hold))
