@@ -39,6 +39,7 @@ from analysis.report import (
     read_utility_results,
     render_report,
     report_sources,
+    simulated_banner,
     utility_changes,
     write_report,
 )
@@ -303,7 +304,7 @@ def report(
     name = "-".join(slugs) or "report"
     target = out or instance_dir() / "reports" / f"{name}.html"
     write_report(render_report(inputs), target)
-    if _simulated_in(inputs):
+    if simulated_banner(inputs) is not None:
         click.echo("report shows the SIMULATED PARTICIPANTS banner")
     click.echo(f"report: {target}")
 
@@ -320,13 +321,6 @@ def _report_ratios(text: str | None) -> tuple[float, ...] | None:
     if not values or any(v < 1 for v in values):
         raise click.BadParameter("give time ratios >= 1", param_hint="--ratios")
     return values
-
-
-def _simulated_in(inputs: ReportInputs) -> bool:
-    """Return whether the report carries the simulated-participants banner."""
-    from analysis.report import _simulated_banner
-
-    return _simulated_banner(inputs) is not None
 
 
 def _combined(

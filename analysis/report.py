@@ -415,7 +415,7 @@ def _changes_section(changes: UtilityChanges) -> str:
     return "\n".join(parts)
 
 
-def _simulated_banner(inputs: ReportInputs) -> str | None:
+def simulated_banner(inputs: ReportInputs) -> str | None:
     """Return the banner text when any participant or the updated table was simulated."""
     counts = []
     for what, frame in (("rating", inputs.ratings), ("recognition", inputs.responses)):
@@ -440,7 +440,7 @@ def render_report(inputs: ReportInputs) -> str:
     """Return the report as one self-contained HTML document."""
     when = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
     body = [f"<h1>{html.escape(inputs.title)}</h1>"]
-    banner = _simulated_banner(inputs)
+    banner = simulated_banner(inputs)
     if banner:
         body.append(f'<p class="simulated" role="alert">{html.escape(banner)}</p>')
     body.append(f"<p>Generated {when}.</p>")

@@ -1,4 +1,5 @@
-"""Time utilities (bootstrap + MixedLM) on 20 participants x all rating clips, and on 10x."""
+"""Time utilities (bootstrap + MixedLM) on 20 participants x all rating clips, and on 10x;
+and the recognition statistics (cluster bootstrap, Hu, GEE) on 20 and 200 participants."""
 
 from __future__ import annotations
 
@@ -12,11 +13,16 @@ from pathlib import Path
 _HERE = Path(__file__).resolve().parent
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
 from analysis import utilities as utilities_module  # noqa: E402
 from analysis.blas import blas_threads  # noqa: E402
+from analysis.recognition import analyse_recognition  # noqa: E402
 from analysis.simulate import simulate_ratings  # noqa: E402
 from analysis.utilities import bootstrap_ci, fit_mixed  # noqa: E402
 from planner.catalogue import load_catalogue  # noqa: E402
+from planner.method import DEFAULT_RATIOS, PROPERTIES  # noqa: E402
 from planner.utilities import TABLE2_PATH, load_utilities  # noqa: E402
 
 TARGET_S = 5.0
@@ -45,6 +51,30 @@ def timed(participants: int, clips: dict[tuple[str, str, int], float]) -> dict[s
     mixed = time.perf_counter() - start
     return {"rows": len(ratings), "bootstrap_s": boot, "mixedlm_s": mixed,
             "total_s": boot + mixed, "optimiser": fit.optimiser or "none"}
+
+
+def recognition_answers(participants: int, seed: int = 0) -> pd.DataFrame:
+    """Return one answer per participant x ratio x property, rising with the ratio."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for p in range(participants):
+        ability = rng.normal(0.0, 1.0)
+        for ratio in DEFAULT_RATIOS:
+            rate = 1 / (1 + np.exp(-(-1.5 + 0.8 * (ratio - 1) + ability)))
+            for shown in PROPERTIES:
+                chosen = shown if rng.random() < rate else str(rng.choice(PROPERTIES))
+                rows.append({"participant": f"p{p}", "time_ratio": ratio,
+                             "shown_property": shown, "chosen_property": chosen,
+                             "correct": int(chosen == shown)})
+    return pd.DataFrame(rows)
+
+
+def recognition_timed(participants: int) -> tuple[int, float]:
+    """Return the answers and seconds of one full recognition analysis (2000 resamples)."""
+    answers = recognition_answers(participants)
+    start = time.perf_counter()
+    analyse_recognition(answers, PROPERTIES, n_boot=2000, seed=0)
+    return len(answers), time.perf_counter() - start
 
 
 @contextmanager
@@ -80,6 +110,11 @@ def main() -> None:
     print(f"baseline 20 participants with {blas_threads() or 'default'} BLAS threads: "
           f"MixedLM {base['mixedlm_s']:.2f} s, total {base['total_s']:.2f} s; "
           f"one thread is {float(base['total_s']) / totals[20]:.1f}x faster")  # type: ignore[arg-type]
+    recognition_timed(20)  # imports and first-call set-up
+    for participants in (20, 200):
+        answers, seconds = recognition_timed(participants)
+        print(f"recognition {participants:4d} participants: {answers} answers, cluster "
+              f"bootstrap (2000) + Hu + trend tests {seconds:.2f} s")
 
 
 if __name__ == "__main__":

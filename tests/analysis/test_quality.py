@@ -226,3 +226,49 @@ def test_cli_refuses_when_the_policy_leaves_no_answer(tmp_path: Path) -> None:
     assert result.exit_code != 0
     assert "no answers are left after the exclusion policy" in result.output
     assert "--no-exclusions" in result.output and not out.exists()
+
+
+def _fake_export(monkeypatch: pytest.MonkeyPatch, frames: dict) -> None:
+    """Make `study.export.export_frames` return these frames (C4's shape)."""
+    import study.export
+
+    monkeypatch.setattr(study.export, "export_frames", lambda url, slug: frames)
+
+
+def test_study_source_applies_the_policy_the_study_declared(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    ratings = _ratings(4)
+    ratings.loc[ratings["participant"] == "P0", "rt_ms"] = 700
+    catch = {**ratings.iloc[3].to_dict(), "catch_expected": "2", "rating": -3}
+    _fake_export(monkeypatch, {
+        "ratings": pd.concat([ratings, pd.DataFrame([catch])], ignore_index=True),
+        "study": {"schema_version": 1, "kind": "propcomm.study-export", "slug": "s",
+                  "study_kind": "rating", "viewing_tolerance_s": 0.25, "catch_trials": 1,
+                  "exclusion_policy": {"min_watched_fraction": 0.95,
+                                       "max_playback_errors": 0, "min_rt_ms": 800,
+                                       "catch_trials": True, "identical_answers": True}},
+    })
+    out = tmp_path / "u"
+    result = CliRunner().invoke(main, ["analyze", "utilities", "--study", "s", "--database-url",
+                                       "sqlite://", "--out", str(out), "--n-boot", "100"])
+    assert result.exit_code == 0, result.output
+    assert "exclusion policy (study 's')" in result.output
+    assert "catch trials left out of every estimate: 1 answers" in result.output
+    assert "failed a catch trial: 1 participant (3 answers)" in result.output
+    assert "rt_ms < 800: 3 answers" in result.output
+    assert "kept: 2 of 4 participants, 6 of 12 answers" in result.output
+
+
+def test_an_export_without_study_settings_gets_the_default_policy(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    ratings = _ratings(3)
+    ratings.loc[0, "watched_fraction"] = 0.9
+    _fake_export(monkeypatch, {"ratings": ratings})
+    result = CliRunner().invoke(main, ["analyze", "utilities", "--study", "s", "--database-url",
+                                       "sqlite://", "--out", str(tmp_path / "u"),
+                                       "--n-boot", "100"])
+    assert result.exit_code == 0, result.output
+    assert "exclusion policy (study 's': defaults)" in result.output
+    assert "watched_fraction < 0.95: 1 answer" in result.output
