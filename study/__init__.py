@@ -110,6 +110,10 @@ def create_app(test_config: dict[str, Any] | None = None) -> Flask:
         CLIP_URL_PREFIX=os.environ.get("CLIP_URL_PREFIX"),
         CLIP_MAX_AGE=3600,
         PROGRESS_POLL_MS=10000,
+        # Dashboard figures: computed in a background thread, at most once per interval
+        # per study while answers keep coming (the page shows the last ones meanwhile).
+        FIGURES_IN_BACKGROUND=True,
+        FIGURES_MIN_INTERVAL_S=float(os.environ.get("PROPCOMM_FIGURES_MIN_INTERVAL_S", "30")),
         SESSION_COOKIE_HTTPONLY=True,
         SESSION_COOKIE_SAMESITE="Lax",
         SESSION_COOKIE_SECURE=os.environ.get("PROPCOMM_SECURE_COOKIES") == "1",

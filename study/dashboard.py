@@ -125,7 +125,8 @@ def _make_figure_cache(state: Any) -> None:
         Path(app.instance_path) / "figures",
         # Looked up at call time, so a test can replace the plug-ins.
         lambda url, slug: compute_figures(url, slug),
-        background=app.config.get("FIGURES_IN_BACKGROUND", True),
+        background=bool(app.config["FIGURES_IN_BACKGROUND"]),
+        min_interval_s=float(app.config["FIGURES_MIN_INTERVAL_S"]),
     )
 
 

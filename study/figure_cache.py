@@ -7,6 +7,7 @@ import fcntl
 import json
 import logging
 import threading
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -97,10 +98,15 @@ class FigureCache:
     a file lock per study makes the workers of one server compute it once between them.
     """
 
-    def __init__(self, folder: Path, compute: Compute, background: bool = True) -> None:
+    def __init__(
+        self, folder: Path, compute: Compute, background: bool = True, min_interval_s: float = 0.0
+    ) -> None:
         self.folder = folder
         self.compute = compute
         self.background = background
+        # While answers stream in, every view would start a computation (seconds of CPU,
+        # taken from participants' requests); between two, the last figures are shown.
+        self.min_interval_s = min_interval_s
         self.computed = 0  # figure sets this process computed (the tests read it)
         self._running: dict[int, threading.Thread] = {}
         self._lock = threading.Lock()
@@ -127,8 +133,16 @@ class FigureCache:
             return found, True
         if not self.background:
             return self.refresh(database_url, slug, stamp), True
-        self._start(database_url, slug, stamp)
+        if found is None or self._age_s(stamp.study_id) >= self.min_interval_s:
+            self._start(database_url, slug, stamp)
         return found, False
+
+    def _age_s(self, study_id: int) -> float:
+        """Return how long ago the study's figures were stored (by any worker)."""
+        try:
+            return time.time() - self._path(study_id).stat().st_mtime
+        except FileNotFoundError:
+            return float("inf")
 
     def _start(self, database_url: str, slug: str, stamp: Stamp) -> None:
         """Compute a study's figures in a thread unless this process already is."""

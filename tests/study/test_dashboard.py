@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import os
 import re
 import zipfile
 from collections.abc import Iterator
@@ -46,7 +47,7 @@ def url(sqlite_url: str) -> str:
 
 @pytest.fixture
 def anon(url: str, app_for) -> Iterator[FlaskClient]:
-    app = app_for(url)
+    app = app_for(url, FIGURES_MIN_INTERVAL_S=0)
     yield app.test_client()
     # No figure computation may outlive the test's database.
     app.extensions[dashboard.FIGURES].wait()
@@ -393,6 +394,31 @@ def test_figures_are_computed_once_per_set_of_answers(
     assert counting.calls == [2, 3, 2] and shown_titles(lab, slug) == ["2 answers"]
 
 
+def test_figures_are_recomputed_at_most_once_per_interval(
+    url, app_for, make_study, rating_manifest, counting
+):
+    slug = make_study(url, "rating", rating_manifest)
+    app = app_for(url, FIGURES_MIN_INTERVAL_S=3600)
+    client = app.test_client()
+    client.post("/dashboard/login", data={"email": EMAIL, "password": PASSWORD,
+                                          "csrf_token": csrf(client, "/dashboard/login")})
+    cache = figure_cache(client)
+    walk(client, slug, 1)
+    client.get(f"/dashboard/studies/{slug}")  # nothing stored yet: computed at once
+    cache.wait()
+    walk(client, slug, 1)
+    for _ in range(3):
+        polled = client.get(f"/dashboard/studies/{slug}/figures.json").get_json()
+        assert not polled["fresh"] and polled["answers"] == 1 and polled["answers_now"] == 2
+    cache.wait()
+    assert counting.calls == [1] and shown_titles(client, slug) == ["1 answers"]
+    for path in cache.folder.glob("study-*.json"):  # as if the interval had passed
+        os.utime(path, (path.stat().st_atime - 3600, path.stat().st_mtime - 3600))
+    client.get(f"/dashboard/studies/{slug}")
+    cache.wait()
+    assert counting.calls == [1, 2] and shown_titles(client, slug) == ["2 answers"]
+
+
 def test_workers_share_the_figures(url, app_for, lab, make_study, rating_manifest, counting):
     slug = make_study(url, "rating", rating_manifest)
     walk(lab, slug, 1)
@@ -456,7 +482,7 @@ def test_the_study_page_shows_new_figures_without_a_reload(
     url, app_for, make_study, rating_manifest, counting, live_server, chromium_page
 ):
     slug = make_study(url, "rating", rating_manifest)
-    app = app_for(url)
+    app = app_for(url, FIGURES_MIN_INTERVAL_S=0)
     served = live_server(app)
     page = chromium_page()
     page.goto(f"{served.url}/dashboard/login")
