@@ -14,14 +14,33 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from study import assignment, schemas, service, stimuli
-from study.design import Trial, recognition_choices
-from study.design_cache import design_of
-from study.errors import ApiError
+from study.design import Trial
+from study.errors import ApiError, InvalidAnswer, NotFound, NotOpen, OutOfOrder, StudyFlowError
 from study.extensions import limiter
 from study.models import Study, utcnow
+from study.trial_types import trial_type
 
 bp = Blueprint("api", __name__, url_prefix="/api/v1")
 _INDEX = re.compile(r"^[0-9]{1,9}$")
+
+#: The HTTP status of each domain error (the service knows nothing of HTTP).
+STATUS: dict[type[StudyFlowError], int] = {
+    NotFound: 404, NotOpen: 403, OutOfOrder: 409, InvalidAnswer: 422,
+}
+
+
+def status_of(error: StudyFlowError) -> int:
+    """Return the HTTP status of a domain error (the nearest declared class)."""
+    for cls in type(error).__mro__:
+        if cls in STATUS:
+            return STATUS[cls]  # type: ignore[index]
+    return 400
+
+
+@bp.errorhandler(StudyFlowError)
+def _flow_error(error: StudyFlowError) -> ResponseReturnValue:
+    """Answer a domain error as JSON with its status; nothing was stored."""
+    return jsonify(error.payload), status_of(error)
 
 
 @contextmanager
@@ -86,11 +105,7 @@ def _trial_body(
         "duration_s": service.clip_duration(study, trial),
         "answerable_in_ms": answerable_in_ms,
     }
-    if trial.kind == "rating":
-        body["property"] = trial.property
-    else:
-        body["choices"] = recognition_choices(design_of(study).clips)
-        body["plausible"] = study.plausible
+    body.update(trial_type(study.kind).page_fields(study, trial))
     if trial.catch_expected is not None:
         # An instructed-response (catch) trial: the page shows the instruction, which
         # states the expected answer in plain words, so the answer is no secret here.
@@ -127,7 +142,7 @@ def get_study(slug: str) -> ResponseReturnValue:
     with transaction(write=False) as session:
         study = session.scalars(select(Study).where(Study.slug == slug)).first()
         if study is None:
-            raise ApiError(404, f"no study {slug!r}")
+            raise NotFound(f"no study {slug!r}")
         return jsonify(
             slug=study.slug,
             kind=study.kind,
@@ -227,11 +242,7 @@ def answer(token: str, index: str) -> ResponseReturnValue:
         raise ApiError(422, "index must be a non-negative integer", field="index")
     with transaction() as session:
         participant = service.lock_participant(session, token)
-        schema = (
-            schemas.RATING_ANSWER if participant.study.kind == "rating"
-            else schemas.RECOGNITION_ANSWER
-        )
-        body = json_body(schema)
+        body = json_body(schemas.ANSWERS[participant.study.kind])
         created = service.answer(session, participant, int(index), body)
         reply = {"index": int(index), **service.state_body(participant)}
     return jsonify(reply), 201 if created else 200

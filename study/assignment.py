@@ -8,7 +8,7 @@ from datetime import datetime, timedelta
 from sqlalchemy import func, or_, select
 from sqlalchemy.orm import Session
 
-from study.errors import ApiError
+from study.errors import NotFound, NotOpen
 from study.models import Participant, Study, utcnow
 
 
@@ -21,7 +21,7 @@ def lock_study(session: Session, slug: str) -> Study:
     """Load a study and hold its row lock (FOR UPDATE; SQLite holds its write lock)."""
     study = session.scalars(select(Study).where(Study.slug == slug).with_for_update()).first()
     if study is None:
-        raise ApiError(404, f"no study {slug!r}")
+        raise NotFound(f"no study {slug!r}")
     return study
 
 
@@ -67,7 +67,7 @@ def join(
                 known.lease_expires_at = now + lease
             return known, False
     if study.state != "open":
-        raise ApiError(403, f"study {slug!r} is not open")
+        raise NotOpen(f"study {slug!r} is not open")
     row = least_filled_row(row_fill(session, study, now), study.rows)
     participant = Participant(
         study_id=study.id,

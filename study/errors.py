@@ -1,4 +1,10 @@
-"""The error type API handlers raise; the app turns it into a JSON response."""
+"""Errors of the study platform: domain errors the service raises, and the API's HTTP error.
+
+The service, assignment and trial types raise the domain errors below, which say what
+went wrong in the participant's progress and name the field or the expected step; they
+know nothing of HTTP, so the CLI and the demo can call the same functions. Only the API
+(study.api) maps them to statuses; ApiError is what its own request checks raise.
+"""
 
 from __future__ import annotations
 
@@ -12,3 +18,45 @@ class ApiError(Exception):
         super().__init__(error)
         self.status = status
         self.payload: dict[str, Any] = {"error": error, **extra}
+
+
+class StudyFlowError(Exception):
+    """A step the study or the participant's progress does not allow."""
+
+    def __init__(self, error: str, **extra: Any) -> None:
+        super().__init__(error)
+        self.error = error
+        self.extra = extra
+
+    @property
+    def payload(self) -> dict[str, Any]:
+        """Return the error as a JSON-ready body: the message and what it names."""
+        return {"error": self.error, **self.extra}
+
+
+class NotFound(StudyFlowError):
+    """No such study, participant or trial."""
+
+
+class NotOpen(StudyFlowError):
+    """The study does not admit new participants."""
+
+
+class OutOfOrder(StudyFlowError):
+    """A step out of order, or one that conflicts with what is already stored."""
+
+
+class InvalidAnswer(StudyFlowError):
+    """A value the study cannot accept; `field` names it."""
+
+    def __init__(self, error: str, field: str, **extra: Any) -> None:
+        super().__init__(error, field=field, **extra)
+        self.field = field
+
+
+class TooEarly(InvalidAnswer):
+    """An answer before the clip could have ended since its trial was served."""
+
+    def __init__(self, error: str, retry_after_ms: int) -> None:
+        super().__init__(error, field="timing", retry_after_ms=retry_after_ms)
+        self.retry_after_ms = retry_after_ms

@@ -18,6 +18,7 @@ from study.models import Participant, Response, Study, utcnow
 from study.service import VIEWING_TOLERANCE_S
 from study.stimuli import stimulus_map
 from study.studies import exclusion_policy_of, find_study
+from study.trial_types import TRIAL_TYPES, trial_type
 
 #: Kind and schema version of the study settings file (study.json).
 STUDY_EXPORT_KIND, STUDY_EXPORT_SCHEMA = "propcomm.study-export", 1
@@ -26,10 +27,13 @@ TRIAL_COLUMNS = [
     "trial_index", "rt_ms", "watched_fraction", "replays", "clip_id", "answered_at",
     "playback_errors", "served_at", "catch_expected", "simulated",
 ]
-RATING_COLUMNS = ["participant", "property", "element", "repetitions", "rating", *TRIAL_COLUMNS]
-RECOGNITION_COLUMNS = [
-    "participant", "time_ratio", "shown_property", "chosen_property", "plausible", *TRIAL_COLUMNS
-]
+#: The columns of each trial type's answer file, by file name (e.g. "ratings").
+ANSWER_COLUMNS: dict[str, list[str]] = {
+    kind.export_name: ["participant", *(c.name for c in kind.columns), *TRIAL_COLUMNS]
+    for kind in TRIAL_TYPES.values()
+}
+RATING_COLUMNS = ANSWER_COLUMNS["ratings"]
+RECOGNITION_COLUMNS = ANSWER_COLUMNS["recognition"]
 PARTICIPANT_COLUMNS = [
     "participant", "token_hash", "row", "external_id", "recruiter_study_id",
     "recruiter_session_id", "state", "abandoned", "answers", "age", "gender", "joined_at",
@@ -51,18 +55,17 @@ _TRIAL_DOC = [
     ("simulated", "integer", "1 if the participant was a bot (propcomm bots), 0 for a person"),
 ]
 CODEBOOK = [
-    ("ratings.csv", "participant", "string", "opaque participant id (not the token)"),
-    ("ratings.csv", "property", "string", "property named in the question"),
-    ("ratings.csv", "element", "string", "key element shown (Table II name)"),
-    ("ratings.csv", "repetitions", "integer", "repetitions of the element, 1..4"),
-    ("ratings.csv", "rating", "integer", "-3 hindered recognition .. 0 neutral .. +3 helped"),
-    *[("ratings.csv", *row) for row in _TRIAL_DOC],
-    ("recognition.csv", "participant", "string", "opaque participant id (not the token)"),
-    ("recognition.csv", "time_ratio", "number", "allowed duration / default sequence duration"),
-    ("recognition.csv", "shown_property", "string", "property the plan was made for"),
-    ("recognition.csv", "chosen_property", "string", "property the participant chose as best"),
-    ("recognition.csv", "plausible", "string", "properties also judged plausible, joined by ';'"),
-    *[("recognition.csv", *row) for row in _TRIAL_DOC],
+    # Each trial type documents its own columns where it declares them.
+    *[
+        row
+        for kind in TRIAL_TYPES.values()
+        for row in [
+            (f"{kind.export_name}.csv", "participant", "string",
+             "opaque participant id (not the token)"),
+            *((f"{kind.export_name}.csv", c.name, c.type, c.description) for c in kind.columns),
+            *((f"{kind.export_name}.csv", *doc) for doc in _TRIAL_DOC),
+        ]
+    ],
     ("participants.csv", "participant", "string", "opaque participant id"),
     ("participants.csv", "token_hash", "string", "sha256 of the participant token"),
     ("participants.csv", "row", "integer", "design row (Latin-square order) assigned"),
@@ -124,24 +127,15 @@ def frames_for(session: Session, study: Study) -> dict[str, pd.DataFrame]:
             select(Participant).where(Participant.study_id == study.id).order_by(Participant.id)
         )
     )
-    ratings: list[dict[str, object]] = []
-    recognition: list[dict[str, object]] = []
+    answers: dict[str, list[dict[str, object]]] = {name: [] for name in ANSWER_COLUMNS}
     rows: list[dict[str, object]] = []
     for person in people:
         label = participant_label(person)
         for r in person.responses:
-            if r.kind == "rating":
-                ratings.append({
-                    "participant": label, "property": r.shown_property, "element": r.element,
-                    "repetitions": r.repetitions, "rating": r.rating,
-                    **_trial_fields(r, person.simulated),
-                })
-            else:
-                recognition.append({
-                    "participant": label, "time_ratio": r.time_ratio,
-                    "shown_property": r.shown_property, "chosen_property": r.chosen,
-                    "plausible": ";".join(r.plausible or []), **_trial_fields(r, person.simulated),
-                })
+            kind = trial_type(r.kind)
+            answers[kind.export_name].append({
+                "participant": label, **kind.export_row(r), **_trial_fields(r, person.simulated),
+            })
         rows.append({
             "participant": label,
             "token_hash": hashlib.sha256(person.token.encode()).hexdigest(),
@@ -164,17 +158,14 @@ def frames_for(session: Session, study: Study) -> dict[str, pd.DataFrame]:
             "post_answers": json.dumps(person.post_answers) if person.post_answers else None,
             "simulated": int(person.simulated),
         })
-    ints = {
-        "repetitions": "Int64", "rating": "Int64", "rt_ms": "Int64", "trial_index": "Int64",
-        "replays": "Int64", "playback_errors": "Int64", "simulated": "Int64",
-    }
-    rating_frame = pd.DataFrame(ratings, columns=RATING_COLUMNS)
-    recognition_frame = pd.DataFrame(recognition, columns=RECOGNITION_COLUMNS)
+    ints = {"rt_ms", "trial_index", "replays", "playback_errors", "simulated"}
+    ints |= {c.name for kind in TRIAL_TYPES.values() for c in kind.columns if c.type == "integer"}
+    frames = {}
+    for name, columns in ANSWER_COLUMNS.items():
+        frame = pd.DataFrame(answers[name], columns=columns)
+        frames[name] = frame.astype({c: "Int64" for c in columns if c in ints})
     return {
-        "ratings": rating_frame.astype({k: v for k, v in ints.items() if k in RATING_COLUMNS}),
-        "recognition": recognition_frame.astype(
-            {k: v for k, v in ints.items() if k in RECOGNITION_COLUMNS}
-        ),
+        **frames,
         "participants": pd.DataFrame(rows, columns=PARTICIPANT_COLUMNS).astype(
             {"row": "Int64", "age": "Int64", "answers": "Int64", "simulated": "Int64"}
         ),

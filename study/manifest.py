@@ -9,6 +9,7 @@ from typing import Any
 from sim.manifest import ClipRecord, Manifest, ManifestError
 from sim.manifest import load_manifest as load_clip_manifest
 from study.design import PROPERTIES
+from study.trial_types import is_familiarisation
 
 __all__ = ["Manifest", "ManifestError", "clip_record", "load_manifest"]
 
@@ -28,7 +29,7 @@ def load_manifest(path: str | Path) -> Manifest:
     # study only adds that every property is one it can ask participants about.
     loaded = load_clip_manifest(path)
     for i, c in enumerate(loaded.clips):
-        if c.kind != "familiarisation" and c.property not in PROPERTIES:
+        if not is_familiarisation(c) and c.property not in PROPERTIES:
             close = difflib.get_close_matches(str(c.property), PROPERTIES, n=1)
             hint = f"; did you mean {close[0]!r}?" if close else ""
             raise ManifestError(f"{loaded.path}: clips[{i}] ({c.id}): field 'property' is "

@@ -12,10 +12,13 @@ from study import stimuli
 from study.api import clip_url, transaction
 from study.models import Participant, Study
 from study.service import clip_record
+from study.trial_types import trial_type
+from study.trial_types.rating import RATING
 
 bp = Blueprint("participant", __name__)
 
-RATING_ANCHORS = {-3: "hindered recognition", 0: "neutral", 3: "helped recognition"}
+#: Kept for callers of the old name; the rating type declares its anchors.
+RATING_ANCHORS = RATING.anchors
 
 
 def _study(slug: str) -> Study:
@@ -50,7 +53,7 @@ def session_page(token: str) -> ResponseReturnValue:
         study=study,
         token=token,
         familiarisation=familiarisation,
-        anchors=RATING_ANCHORS,
+        trial_type=trial_type(study.kind),
     )
 
 

@@ -5,19 +5,13 @@ from __future__ import annotations
 from typing import Any
 
 from study.design import PROPERTIES
+from study.trial_types import KINDS, TRIAL_TYPES
 
 PARTICIPANT_STATES = ("consent", "demographics", "trials", "post", "done")
 
 GENDERS = ("female", "male", "non-binary", "other", "prefer not to say")
 MAX_TEXT = 5000
 _ID_STRING = {"type": "string", "minLength": 1, "maxLength": 128, "pattern": r"^[\x21-\x7e]+$"}
-_TRIAL_EXTRAS: dict[str, Any] = {
-    "watched_fraction": {"type": "number", "minimum": 0, "maximum": 1},
-    "rt_ms": {"type": "integer", "minimum": 0, "maximum": 86_400_000},
-    "replays": {"type": "integer", "minimum": 0, "maximum": 1000},
-    "playback_errors": {"type": "integer", "minimum": 0, "maximum": 1000},
-}
-
 JOIN: dict[str, Any] = {
     "type": "object",
     "additionalProperties": False,
@@ -42,27 +36,13 @@ DEMOGRAPHICS: dict[str, Any] = {
         "gender": {"type": "string", "enum": list(GENDERS)},
     },
 }
-RATING_ANSWER: dict[str, Any] = {
-    "type": "object",
-    "additionalProperties": False,
-    "required": ["rating"],
-    "properties": {"rating": {"type": "integer", "minimum": -3, "maximum": 3}, **_TRIAL_EXTRAS},
+#: The answer schema of each trial type, by study kind (declared by the type).
+ANSWERS: dict[str, dict[str, Any]] = {
+    name: kind.answer_schema() for name, kind in TRIAL_TYPES.items()
 }
-RECOGNITION_ANSWER: dict[str, Any] = {
-    "type": "object",
-    "additionalProperties": False,
-    "required": ["chosen"],
-    "properties": {
-        "chosen": {"type": "string", "enum": list(PROPERTIES)},
-        "plausible": {
-            "type": "array",
-            "items": {"type": "string", "enum": list(PROPERTIES)},
-            "uniqueItems": True,
-            "maxItems": len(PROPERTIES),
-        },
-        **_TRIAL_EXTRAS,
-    },
-}
+# Kept for callers that name the two built-in types' schemas.
+RATING_ANSWER = ANSWERS["rating"]
+RECOGNITION_ANSWER = ANSWERS["recognition"]
 POST: dict[str, Any] = {
     "type": "object",
     "additionalProperties": False,
@@ -149,6 +129,11 @@ def validate(schema: dict[str, Any], value: Any) -> dict[str, Any]:
     return value
 
 
+def _answer_name(kind: str) -> str:
+    """Return the OpenAPI component name of a trial type's answer schema."""
+    return f"{kind.capitalize()}Answer"
+
+
 def _error_schema(extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """Return the schema of a JSON error body."""
     props: dict[str, Any] = {
@@ -214,7 +199,7 @@ def openapi_document() -> dict[str, Any]:
         "properties": {
             "done": {"type": "boolean"},
             "index": {"type": "integer", "minimum": 0},
-            "kind": {"type": "string", "enum": ["rating", "recognition"]},
+            "kind": {"type": "string", "enum": list(KINDS)},
             "clip_id": {"type": "string"},
             "clip_url": {"type": "string"},
             "poster_url": {"type": ["string", "null"]},
@@ -254,7 +239,7 @@ def openapi_document() -> dict[str, Any]:
         "required": ["slug", "kind", "title", "state", "trial_count", "rows"],
         "properties": {
             "slug": {"type": "string"},
-            "kind": {"type": "string", "enum": ["rating", "recognition"]},
+            "kind": {"type": "string", "enum": list(KINDS)},
             "title": {"type": "string"},
             "state": {"type": "string", "enum": ["open", "closed"]},
             "trial_count": {"type": "integer"},
@@ -328,8 +313,8 @@ def openapi_document() -> dict[str, Any]:
                     "requestBody": {
                         "required": True,
                         **_json({"oneOf": [
-                            {"$ref": "#/components/schemas/RatingAnswer"},
-                            {"$ref": "#/components/schemas/RecognitionAnswer"},
+                            {"$ref": f"#/components/schemas/{_answer_name(kind)}"}
+                            for kind in KINDS
                         ]}),
                     },
                     "responses": _responses(
@@ -354,8 +339,7 @@ def openapi_document() -> dict[str, Any]:
                 "Join": JOIN,
                 "Consent": CONSENT,
                 "Demographics": DEMOGRAPHICS,
-                "RatingAnswer": RATING_ANSWER,
-                "RecognitionAnswer": RECOGNITION_ANSWER,
+                **{_answer_name(kind): ANSWERS[kind] for kind in KINDS},
                 "Post": POST,
                 "Error": _error_schema(),
                 "Conflict": _error_schema({

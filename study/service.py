@@ -10,11 +10,12 @@ from sqlalchemy import Select, Table, bindparam, insert, select, update
 from sqlalchemy.orm import Session, joinedload
 from sqlalchemy.orm.attributes import set_committed_value
 
-from study.design import Trial, recognition_choices
+from study.design import Trial
 from study.design_cache import design_of
-from study.errors import ApiError
+from study.errors import NotFound, OutOfOrder, TooEarly
 from study.models import Participant, Response, Study, utcnow
 from study.schemas import PARTICIPANT_STATES
+from study.trial_types import trial_type
 
 STATES = PARTICIPANT_STATES
 
@@ -59,7 +60,7 @@ def lock_participant(session: Session, token: str) -> Participant:
     """Load a participant by token and hold its row lock for the transaction."""
     participant = session.scalars(_LOCK_BY_TOKEN, {"token": token}).first()
     if participant is None:
-        raise ApiError(404, "unknown participant token")
+        raise NotFound("unknown participant token")
     return participant
 
 
@@ -67,7 +68,7 @@ def find_participant(session: Session, token: str) -> Participant:
     """Load a participant by token without locking, for read-only requests."""
     participant = session.scalars(_BY_TOKEN, {"token": token}).first()
     if participant is None:
-        raise ApiError(404, "unknown participant token")
+        raise NotFound("unknown participant token")
     return participant
 
 
@@ -128,10 +129,10 @@ def give_consent(participant: Participant) -> None:
 def give_demographics(participant: Participant, age: int, gender: str) -> None:
     """Record demographics once; the same values again are a no-op."""
     if participant.state == "consent":
-        raise ApiError(409, "consent comes before demographics", state=participant.state)
+        raise OutOfOrder("consent comes before demographics", state=participant.state)
     if participant.state != "demographics":
         if (participant.age, participant.gender) != (age, gender):
-            raise ApiError(409, "demographics were already recorded", state=participant.state)
+            raise OutOfOrder("demographics were already recorded", state=participant.state)
         return
     participant.age, participant.gender = age, gender
     participant.demographics_at = utcnow()
@@ -147,7 +148,7 @@ def clip_record(study: Study, clip_id: str) -> dict[str, Any] | None:
 def next_trial(participant: Participant) -> tuple[Trial | None, Trial | None]:
     """Return the next unanswered trial and the one after it."""
     if participant.state in ("consent", "demographics"):
-        raise ApiError(409, f"finish the {participant.state} step first", state=participant.state)
+        raise OutOfOrder(f"finish the {participant.state} step first", state=participant.state)
     trials = trials_of(participant)
     index = answered(participant)
     if index >= len(trials):
@@ -193,29 +194,11 @@ def answerable_in_ms(study: Study, trial: Trial, since: datetime | None, now: da
     return math.ceil(viewing_wait_s(study, trial, since, now) * 1000)
 
 
-def _same_answer(stored: Response, body: dict[str, Any]) -> bool:
-    """Tell whether a replayed body carries the answer already stored."""
-    if stored.kind == "rating":
-        return stored.rating == int(body["rating"])
-    return stored.chosen == body["chosen"] and sorted(stored.plausible or []) == sorted(
-        body.get("plausible") or []
-    )
-
-
 def answer(session: Session, participant: Participant, index: int, body: dict[str, Any]) -> bool:
     """Store the answer to trial `index`; return False when it replays the stored one."""
     study = participant.study
-    if study.kind == "recognition":
-        choices = recognition_choices(design_of(study).clips)
-        if body["chosen"] not in choices:
-            raise ApiError(422, f"chosen must be one of: {', '.join(choices)}", field="chosen")
-        plausible = body.get("plausible") or []
-        if plausible and not study.plausible:
-            raise ApiError(
-                422, "this study does not ask for plausible properties", field="plausible"
-            )
-        if any(p not in choices for p in plausible):
-            raise ApiError(422, f"plausible must be among: {', '.join(choices)}", field="plausible")
+    kind = trial_type(study.kind)
+    kind.check_answer(study, body)
     next_index = answered(participant)
     # Only an index behind the count can have a stored answer (they form a prefix).
     stored = None if index >= next_index else session.scalars(
@@ -224,27 +207,27 @@ def answer(session: Session, participant: Participant, index: int, body: dict[st
         )
     ).first()
     if stored is not None:
-        if _same_answer(stored, body):
+        if kind.same_answer(stored, body):
             return False
-        raise ApiError(
-            409, f"trial {index} already has a different answer",
+        raise OutOfOrder(
+            f"trial {index} already has a different answer",
             expected_index=next_index, state=participant.state,
         )
     if participant.state in ("consent", "demographics"):
-        raise ApiError(
-            409, f"finish the {participant.state} step first",
+        raise OutOfOrder(
+            f"finish the {participant.state} step first",
             expected_index=next_index, state=participant.state,
         )
     trials = trials_of(participant)
     if next_index >= len(trials):
         # Every trial is answered, so there is no next index to name: name the step instead.
-        raise ApiError(
-            409, f"all {len(trials)} trials are answered; the next step is {participant.state!r}",
+        raise OutOfOrder(
+            f"all {len(trials)} trials are answered; the next step is {participant.state!r}",
             state=participant.state,
         )
     if index != next_index:
-        raise ApiError(
-            409, f"trial {index} is not the next one; answer trial {next_index}",
+        raise OutOfOrder(
+            f"trial {index} is not the next one; answer trial {next_index}",
             expected_index=next_index, state=participant.state,
         )
     trial = trials[index]
@@ -261,7 +244,7 @@ def answer(session: Session, participant: Participant, index: int, body: dict[st
                 f"trial {index} is answered before its clip could have ended; "
                 f"send the answer again in {wait_ms} ms"
             )
-            raise ApiError(422, reason, field="timing", retry_after_ms=wait_ms)
+            raise TooEarly(reason, retry_after_ms=wait_ms)
     session.execute(
         _INSERT_RESPONSE,
         dict(
@@ -274,9 +257,7 @@ def answer(session: Session, participant: Participant, index: int, body: dict[st
             repetitions=trial.repetitions,
             time_ratio=trial.time_ratio,
             catch_expected=trial.catch_expected,
-            rating=int(body["rating"]) if trial.kind == "rating" else None,
-            chosen=body.get("chosen"),
-            plausible=sorted(body.get("plausible") or []) if trial.kind == "recognition" else None,
+            **kind.stored(body),
             rt_ms=int(body["rt_ms"]) if "rt_ms" in body else None,
             watched_fraction=body.get("watched_fraction"),
             replays=int(body.get("replays", 0)),
@@ -297,10 +278,10 @@ def answer(session: Session, participant: Participant, index: int, body: dict[st
 def finish(participant: Participant, comments: str, answers: list[str] | None) -> bool:
     """Record the post-study answers; return False when they were already recorded."""
     if participant.state in ("consent", "demographics", "trials"):
-        raise ApiError(409, "answer every trial first", state=participant.state)
+        raise OutOfOrder("answer every trial first", state=participant.state)
     if participant.state == "done":
         if participant.comments != comments or (participant.post_answers or []) != (answers or []):
-            raise ApiError(409, "the post-study answers were already recorded", state="done")
+            raise OutOfOrder("the post-study answers were already recorded", state="done")
         return False
     participant.comments, participant.post_answers = comments, answers or []
     participant.state = "done"

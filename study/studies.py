@@ -5,7 +5,6 @@ from __future__ import annotations
 import difflib
 import json
 import re
-from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -14,9 +13,10 @@ from urllib.parse import urlsplit
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from study.design import KINDS, PROPERTIES, design_rows, trial_list
+from study.design import PROPERTIES
 from study.manifest import clip_record, load_manifest
 from study.models import Study, new_stimulus_key
+from study.trial_types import KINDS, TrialType, is_familiarisation, trial_type
 
 SLUG = re.compile(r"^[a-z0-9][a-z0-9-]{1,63}$")
 DEFAULT_CONSENT = (
@@ -137,28 +137,12 @@ def exclusion_policy_of(study: Study) -> dict[str, Any]:
     return {**EXCLUSION_DEFAULTS, **(study.exclusion_policy or {})}
 
 
-def _trial_count(kind: str, clips: list[dict[str, Any]], catch_trials: int) -> int:
+def _trial_count(kind: TrialType, clips: list[dict[str, Any]], catch_trials: int) -> int:
     """Return how many trials a participant answers, catch trials included."""
     try:
-        return len(trial_list(kind, clips, 0, catch_trials=catch_trials))
+        return len(kind.trials(clips, 0, catch_trials))
     except ValueError as exc:  # the design names how many catch trials fit
         raise StudyError("catch_trials", str(exc)) from exc
-
-
-def _check_grid(clips: list[dict[str, Any]], manifest: str) -> None:
-    """Require exactly one recognition clip per (time ratio, property) cell."""
-    cells = Counter((c["time_ratio"], c["property"]) for c in clips)
-    doubled = [cell for cell, n in cells.items() if n > 1]
-    if doubled:
-        raise StudyError("clips", f"{manifest}: more than one clip for {doubled[0]}")
-    ratios = sorted({c["time_ratio"] for c in clips})
-    props = [p for p in PROPERTIES if any(c["property"] == p for c in clips)]
-    missing = [(r, p) for r in ratios for p in props if (r, p) not in cells]
-    if missing:
-        raise StudyError(
-            "clips", f"{manifest}: no recognition clip for time ratio {missing[0][0]} "
-            f"and property {missing[0][1]!r} ({len(missing)} cells missing)"
-        )
 
 
 def validate_settings(session: Session, s: StudySettings) -> dict[str, Any]:
@@ -198,15 +182,18 @@ def validate_settings(session: Session, s: StudySettings) -> dict[str, Any]:
         manifest = load_manifest(s.manifest)
     except ValueError as exc:
         raise StudyError("clips", str(exc)) from exc
+    kind = trial_type(s.kind)
     clips = [
         clip_record(c) for c in manifest.clips
-        if c.kind == s.kind and (not s.properties or c.property in s.properties)
+        if kind.shows(c) and (not s.properties or c.property in s.properties)
     ]
     if not clips:
         raise StudyError("clips", f"{manifest.path}: no {s.kind} clips to show")
-    if s.kind == "recognition":
-        _check_grid(clips, str(manifest.path))
-    rows = design_rows(s.kind, clips)
+    try:
+        kind.check_clips(clips, str(manifest.path))
+    except ValueError as exc:
+        raise StudyError("clips", str(exc)) from exc
+    rows = kind.rows(clips)
     return {
         "slug": s.slug,
         "kind": s.kind,
@@ -214,13 +201,12 @@ def validate_settings(session: Session, s: StudySettings) -> dict[str, Any]:
         "state": "open",
         "manifest_path": str(manifest.path),
         "clips": clips,
-        "familiarisation": [clip_record(c) for c in manifest.clips
-                            if c.kind == "familiarisation"],
+        "familiarisation": [clip_record(c) for c in manifest.clips if is_familiarisation(c)],
         "rows": rows,
-        "trial_count": _trial_count(s.kind, clips, s.catch_trials),
+        "trial_count": _trial_count(kind, clips, s.catch_trials),
         "planned_n": s.planned_n,
         "lease_minutes": s.lease_minutes,
-        "plausible": s.plausible and s.kind == "recognition",
+        "plausible": s.plausible and kind.asks_plausible,
         "completion_url": s.completion_url or None,
         "consent_text": (s.consent_text or DEFAULT_CONSENT).strip(),
         "post_prompts": prompts,

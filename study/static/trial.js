@@ -1,11 +1,13 @@
 // Drive one participant's session through the JSON API: consent, demographics,
 // instructions, trials (answers unlock when the clip has ended), post questions, done.
+// What a trial asks and how its answer is read comes from the trial type's renderer
+// (static/types/<kind>.js), which registers itself in window.propcommTrialTypes.
 "use strict";
 (function () {
   const root = document.getElementById("session");
   if (!root) return;
   const api = root.dataset.api;
-  const kind = root.dataset.kind;
+  const kindUi = (window.propcommTrialTypes || {})[root.dataset.kind];
   const $ = (id) => document.getElementById(id);
   const steps = ["consent", "demographics", "instructions", "trial", "post", "done"];
   let trial = null;
@@ -52,28 +54,15 @@
   }
 
   function setAnswerEnabled(enabled) {
-    for (const id of ["rating-set", "chosen-set", "plausible-set"]) {
+    for (const id of kindUi.fieldsets) {
       if ($(id)) $(id).disabled = !enabled;
     }
     $("replay").disabled = !enabled;
     updateSubmit();
   }
   function updateSubmit() {
-    const form = $("answer-form");
-    const picked = kind === "rating" ? form.querySelector("input[name=rating]:checked")
-                                     : form.querySelector("input[name=chosen]:checked");
+    const picked = kindUi.picked($("answer-form"));
     $("submit-answer").disabled = !(picked && metrics && metrics.endedAt !== null);
-  }
-  function choiceList(container, name, type, choices) {
-    container.replaceChildren();
-    for (const value of choices) {
-      const label = document.createElement("label");
-      const input = document.createElement("input");
-      input.type = type; input.name = name; input.value = value;
-      if (type === "radio") input.required = true;
-      label.append(input, document.createTextNode(" " + value));
-      container.append(label);
-    }
   }
 
   async function nextTrial() {
@@ -89,12 +78,7 @@
     $("catch-instruction").textContent = data.catch_instruction || "";
     $("catch-instruction").hidden = !data.catch_instruction;
     $("trial-progress").value = data.index;
-    if (kind === "rating") {
-      $("property-name").textContent = String(data.property).toUpperCase();
-    } else {
-      choiceList($("choices"), "chosen", "radio", data.choices);
-      if ($("plausible-choices")) choiceList($("plausible-choices"), "plausible", "checkbox", data.choices);
-    }
+    kindUi.show(data, $);
     setAnswerEnabled(false);
     $("playback-error").hidden = true;
     show("trial");
@@ -153,14 +137,7 @@
       replays: metrics.replays,
       playback_errors: metrics.errors,
     };
-    if (kind === "rating") {
-      body.rating = Number(form.querySelector("input[name=rating]:checked").value);
-    } else {
-      body.chosen = form.querySelector("input[name=chosen]:checked").value;
-      if ($("plausible-choices")) {
-        body.plausible = [...form.querySelectorAll("input[name=plausible]:checked")].map((i) => i.value);
-      }
-    }
+    Object.assign(body, kindUi.answer(form, $));
     let reply = await call("POST", "/trials/" + trial.index, body);
     // 422 "timing": the server counts the clip from when it served the trial, so an answer
     // can arrive a moment early (a clip that started late is still fine here). Wait as
@@ -217,5 +194,6 @@
     }
   }
 
+  if (!kindUi) return fail("This page could not load the questions for this study; please reload.");
   route().catch((e) => fail(String(e)));
 })();

@@ -1,0 +1,17 @@
+// Rating trials: name the property in the question, read the -3..+3 scale (see trial.js).
+"use strict";
+(function () {
+  const types = (window.propcommTrialTypes = window.propcommTrialTypes || {});
+  types.rating = {
+    fieldsets: ["rating-set"],
+    show(data, $) {
+      $("property-name").textContent = String(data.property).toUpperCase();
+    },
+    picked(form) {
+      return form.querySelector("input[name=rating]:checked") !== null;
+    },
+    answer(form) {
+      return { rating: Number(form.querySelector("input[name=rating]:checked").value) };
+    },
+  };
+})();

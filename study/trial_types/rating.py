@@ -1,0 +1,55 @@
+"""Rating trials: how much a clip helped recognise the property named in the question."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+from planner.method import RATING_MAX, RATING_MIN
+from study.design import Trial
+from study.trial_types import Column, TrialType, register
+
+if TYPE_CHECKING:
+    from study.models import Response, Study
+
+
+class Rating(TrialType):
+    """One clip per key element and repetitions, rated -3..+3 for its property."""
+
+    name = "rating"
+    export_name = "ratings"
+    answer_fields = {"rating": {"type": "integer", "minimum": RATING_MIN, "maximum": RATING_MAX}}
+    required_fields = ("rating",)
+    columns = (
+        Column("property", "string", "property named in the question"),
+        Column("element", "string", "key element shown (Table II name)"),
+        Column("repetitions", "integer", "repetitions of the element, 1..4"),
+        Column("rating", "integer", "-3 hindered recognition .. 0 neutral .. +3 helped"),
+    )
+    #: The words under the scale points (the rest stay bare numbers).
+    anchors = {RATING_MIN: "hindered recognition", 0: "neutral", RATING_MAX: "helped recognition"}
+    script = "types/rating.js"
+    template = "participant/types/rating.html"
+
+    def page_fields(self, study: Study, trial: Trial) -> dict[str, Any]:
+        """Name the property the question asks about (the page shows it in the question)."""
+        return {"property": trial.property}
+
+    def stored(self, body: dict[str, Any]) -> dict[str, Any]:
+        """Store the rating."""
+        return {"rating": int(body["rating"]), "chosen": None, "plausible": None}
+
+    def same_answer(self, stored: Response, body: dict[str, Any]) -> bool:
+        """A replay carries the same rating."""
+        return stored.rating == int(body["rating"])
+
+    def export_row(self, response: Response) -> dict[str, Any]:
+        """Export the condition and the rating."""
+        return {"property": response.shown_property, "element": response.element,
+                "repetitions": response.repetitions, "rating": response.rating}
+
+    def answer_text(self, response: Response) -> str:
+        """Show a rating with its sign."""
+        return f"{response.rating:+d}" if response.rating else "0"
+
+
+RATING = register(Rating())
