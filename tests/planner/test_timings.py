@@ -82,3 +82,43 @@ def test_check_reports_names_the_catalogue_lacks(tmp_path: Path) -> None:
     path = edited(tmp_path, "timings", lambda d: d["transitions"].__setitem__("left->none", 1.0))
     with pytest.raises(TimingsError, match=r"transition left->none, which the catalogue"):
         load_timings(path).check(load_catalogue())
+
+
+# -- what the measured timings let the planner do (issue 9) ---------------------------------
+def test_variants_take_no_longer_than_the_default_they_replace() -> None:
+    """Each '... while move' lasts as long as move; no grasp element outlasts the default."""
+    timings, cat = load_timings(), load_catalogue()
+    move, grasp = timings.duration("move"), timings.duration("grasp from middle")
+    for m in cat.motions:
+        if m.stage == "transport" and m.id != "turn_over_while_move":
+            assert timings.duration(m.name) == move, m.name
+        if m.stage == "grasp":
+            assert timings.duration(m.name) <= grasp, m.name
+
+
+def _plans(ratio: float) -> dict[str, tuple[tuple[str, int], ...]]:
+    """Return property -> planned (element, repetitions) steps at a ratio, shipped data."""
+    from planner.generator import plan_sequence
+    from planner.method import PROPERTIES
+
+    return {p: tuple((e.element, e.repetitions) for e in plan_sequence(p, ratio).key_elements())
+            for p in PROPERTIES}
+
+
+def test_ratio_one_plans_are_distinct_and_expressive() -> None:
+    """At ratio 1 heavy and smelly get an element of utility >= 2 and plans differ."""
+    from planner.generator import plan_sequence
+    from planner.utilities import load_utilities
+
+    table = load_utilities()
+    for prop in ("heavy", "smelly"):
+        plan = plan_sequence(prop, 1.0)
+        best = max(table.utility(prop, e.element, e.repetitions) for e in plan.key_elements())
+        assert best >= 2.0, (prop, plan.key_elements())
+    assert len(set(_plans(1.0).values())) >= 3
+
+
+def test_slip_and_raise_and_lower_come_early() -> None:
+    """By ratio 1.5 slippery slips; by ratio 2 light raises and lowers or rotates."""
+    assert "slip" in {e for e, _ in _plans(1.5)["slippery"]}
+    assert {"raise and lower", "rotate"} & {e for e, _ in _plans(2.0)["light"]}
