@@ -26,7 +26,6 @@ from analysis.inputs import (
 from analysis.loop import loop
 from analysis.outputs import (
     build_utility_table,
-    entry_sources,
     staged_dir,
     write_json,
     write_utility_table,
@@ -112,8 +111,7 @@ def run_utilities(
         table.to_csv(stage / "utilities.csv", index=False)
         write_json(stage / "fit.json", fit.to_dict() if fit else None)
         write_json(stage / "exclusions.json", screening.to_dict())
-        write_utility_table(utility_table, stage / "utility_table.json",
-                            sources=entry_sources(utility_table, table))
+        write_utility_table(utility_table, stage / "utility_table.json")
     messages = [*screening.lines(),
                 f"{len(table)} clips from {kept['participant'].nunique()} participants"]
     if fit is not None:

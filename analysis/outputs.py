@@ -8,6 +8,7 @@ import shutil
 import tempfile
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
+from dataclasses import replace
 from datetime import UTC, datetime
 from pathlib import Path
 from types import MappingProxyType
@@ -15,14 +16,8 @@ from typing import Any
 
 import pandas as pd
 
-from planner.files import atomic_write_text, read_json
-from planner.utilities import (
-    Provenance,
-    UtilityError,
-    UtilityTable,
-    load_utilities,
-    utilities_to_dict,
-)
+from planner.files import atomic_write_text
+from planner.utilities import Provenance, UtilityTable, load_utilities, save_utilities
 
 #: Where a utility-table entry comes from (C5): rated in this study, or from the base table.
 MEASURED, CARRIED_OVER = "measured", "carried_over"
@@ -96,7 +91,9 @@ def build_utility_table(
         extra=MappingProxyType(extra),
     )
     frozen = {p: MappingProxyType({e: tuple(v) for e, v in r.items()}) for p, r in rows.items()}
-    return UtilityTable(provenance, MappingProxyType(frozen))
+    table = UtilityTable(provenance, MappingProxyType(frozen))
+    return replace(table, sources=MappingProxyType(
+        entry_sources(table, utilities, value_column)))
 
 
 def entry_sources(
@@ -119,27 +116,8 @@ def entry_sources(
 def write_utility_table(
     table: UtilityTable, path: Path, sources: Mapping[EntryKey, str] | None = None
 ) -> None:
-    """Save the table in the planner's format, each entry saying its source; check it loads."""
-    data = utilities_to_dict(table)
+    """Save the table with the planner's writer (entries say their source); check it loads."""
     if sources is not None:
-        for entry in data["utilities"]:
-            key = (entry["property"], entry["element"], entry["repetitions"])
-            entry["source"] = sources.get(key, CARRIED_OVER)
-    write_json(path, data)
+        table = replace(table, sources=MappingProxyType(dict(sources)))
+    save_utilities(table, path)
     load_utilities(path)
-
-
-def read_entry_sources(path: Path | str) -> dict[EntryKey, str]:
-    """Return the `source` each entry of a utility-table file declares (empty if none do)."""
-    try:
-        data = read_json(path)
-    except ValueError as exc:
-        raise UtilityError(str(exc)) from exc
-    entries = data.get("utilities") if isinstance(data, dict) else None
-    out: dict[EntryKey, str] = {}
-    for entry in entries if isinstance(entries, list) else []:
-        if isinstance(entry, dict) and entry.get("source") in (MEASURED, CARRIED_OVER):
-            key = (str(entry.get("property")), str(entry.get("element")),
-                   int(entry.get("repetitions", 1)))
-            out[key] = str(entry["source"])
-    return out

@@ -5,7 +5,6 @@ from __future__ import annotations
 import base64
 import html
 import json
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -16,7 +15,7 @@ import pandas as pd
 
 from analysis.figures import analysis_figures
 from analysis.inputs import load_vocabulary
-from analysis.outputs import CARRIED_OVER, MEASURED, EntryKey, read_entry_sources
+from analysis.outputs import CARRIED_OVER, MEASURED, EntryKey
 from analysis.quality import ExclusionPolicy, Screening, screen, simulated_participants
 from analysis.recognition import GEE_COVARIANCE, HU_NOTE, N_BOOT, analyse_recognition
 from analysis.utilities import estimate_utilities
@@ -117,23 +116,17 @@ def read_utility_results(folder: Path | str) -> UtilityResults:
     for name in ("fit", "exclusions"):
         path = folder / f"{name}.json"
         extras[name] = json.loads(path.read_text(encoding="utf-8")) if path.is_file() else None
+    utility_table = load_utilities(table_path)
     return UtilityResults(
         folder=folder, table=pd.read_csv(csv_path), fit=extras["fit"],
-        exclusions=extras["exclusions"], utility_table=load_utilities(table_path),
-        sources=read_entry_sources(table_path),
+        exclusions=extras["exclusions"], utility_table=utility_table,
+        sources=dict(utility_table.sources),
     )
 
 
 def table_sources(table: UtilityTable) -> dict[EntryKey, str]:
-    """Return the entry sources a table's file declares, following an install to its source."""
-    if table.path is None:
-        return {}
-    sources = read_entry_sources(table.path)
-    installed_from = table.provenance.extra.get("installed_from")
-    if not sources and isinstance(installed_from, str) and Path(installed_from).is_file():
-        # The planner's install may keep only the utilities; the analysis file has both.
-        sources = read_entry_sources(installed_from)
-    return sources
+    """Return the entry sources a table declares (measured or carried_over)."""
+    return dict(table.sources)
 
 
 def _step(element: str, repetitions: int) -> str:
@@ -143,54 +136,30 @@ def _step(element: str, repetitions: int) -> str:
 
 def plan_changes(
     previous: UtilityTable, updated: UtilityTable, ratios: Sequence[float] = DEFAULT_RATIOS,
-    sources: Mapping[EntryKey, str] | None = None,
 ) -> PlanChanges:
-    """Compare each property x ratio's plan by its sequence of key elements."""
+    """Compare each property x ratio's plan by its sequence of key elements (planner's diff)."""
     from planner.catalogue import load_catalogue
-    from planner.generator import plan_sequence
-    from planner.timings import load_timings
+    from planner.plan import plan_changes as planner_changes
 
-    ratios = tuple(sorted(set(float(r) for r in ratios)))
+    ratios = tuple(sorted({float(r) for r in ratios}))
     try:
-        catalogue, timings = load_catalogue(), load_timings()
+        defaults = set(load_catalogue().default_sequence)
+        compared = planner_changes(previous, updated, ratios, properties=updated.properties,
+                                   include_unchanged=True)
     except ValueError as exc:
         return PlanChanges(ratios, error=f"plans not compared: {exc}")
-    defaults = set(catalogue.default_sequence)
-    sources = sources or {}
-    changed: list[PlanChange] = []
-    utility_only: list[PlanChange] = []
-    carried: list[PlanChange] = []
-    for prop in updated.properties:
-        for ratio in ratios:
-            shown: list[str] = []
-            steps: list[tuple[tuple[str, int], ...] | None] = []
-            utilities: list[float | None] = []
-            for table in (previous, updated):
-                try:
-                    plan = plan_sequence(prop, ratio, catalogue=catalogue, timings=timings,
-                                         utilities=table)
-                except ValueError as exc:
-                    shown.append(f"(no plan: {exc})")
-                    steps.append(None)
-                    utilities.append(None)
-                    continue
-                seq = tuple((e.element, e.repetitions) for e in plan.key_elements())
-                steps.append(seq)
-                utilities.append(plan.utility)
-                shown.append(f"{' + '.join(_step(*s) for s in seq)} "
-                             f"(utility {plan.utility:.2f})")
-            relies = tuple(
-                _step(e, r) for e, r in (steps[1] or ())
-                if e not in defaults and sources.get((prop, e, r)) == CARRIED_OVER)
-            change = PlanChange(prop, ratio, shown[0], shown[1], relies)
-            if steps[0] != steps[1]:
-                changed.append(change)
-            elif utilities[0] is not None and utilities[1] is not None and not math.isclose(
-                    utilities[0], utilities[1], abs_tol=1e-9):
-                utility_only.append(change)
-            if relies:
-                carried.append(change)
-    return PlanChanges(ratios, tuple(changed), tuple(utility_only), tuple(carried))
+    out: dict[str, list[PlanChange]] = {"sequence": [], "utility": [], "carried": []}
+    for change in compared:
+        # The defaults are utility 0 by definition, never rated, so never "carried over".
+        relies = tuple(_step(e, r) for e, r in change.carried_over if e not in defaults)
+        row = PlanChange(change.property, change.time_ratio, change.side("old"),
+                         change.side("new"), relies)
+        if change.kind in out:
+            out[change.kind].append(row)
+        if relies:
+            out["carried"].append(row)
+    return PlanChanges(ratios, tuple(out["sequence"]), tuple(out["utility"]),
+                       tuple(out["carried"]))
 
 
 def utility_changes(
@@ -214,8 +183,7 @@ def utility_changes(
                     rows.append({"property": prop, "element": element, "repetitions": k + 1,
                                  "previous": old, "updated": new, "change": delta,
                                  "source": sources.get((prop, element, k + 1), "")})
-    plans = (plan_changes(previous, updated, ratios or DEFAULT_RATIOS, sources)
-             if compare_plans else None)
+    plans = plan_changes(previous, updated, ratios or DEFAULT_RATIOS) if compare_plans else None
     return UtilityChanges(
         previous=previous.source_label,
         updated=updated.source_label,

@@ -6,11 +6,13 @@ import base64
 import os
 import re
 import stat
+from dataclasses import replace
 from pathlib import Path
 from types import MappingProxyType
 
 import numpy as np
 import pandas as pd
+import pytest
 from click.testing import CliRunner
 
 from analysis.figures import analysis_figures
@@ -21,7 +23,7 @@ from analysis.utilities import estimate_utilities
 from planner.catalogue import load_catalogue
 from planner.cli import main
 from planner.generator import plan_sequence
-from planner.utilities import TABLE2_PATH, UtilityTable, load_utilities
+from planner.utilities import TABLE2_PATH, UtilityTable, install_utilities, load_utilities
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -122,8 +124,8 @@ def test_plans_count_as_changed_only_when_their_sequence_changes() -> None:
     assert [(c.property, c.time_ratio) for c in changed.sequence] == [("hot", 3.0)]
     assert changed.utility_only == ()
 
-    sources = {("hot", element, reps): "carried_over"}
-    marked = plan_changes(table2, bumped, ratios=(3.0,), sources=sources)
+    sources = MappingProxyType({("hot", element, reps): "carried_over"})
+    marked = plan_changes(table2, replace(bumped, sources=sources), ratios=(3.0,))
     assert [c.carried_over for c in marked.relying_on_carried] == [
         (f"{element} x{reps}" if reps > 1 else element,)]
 
@@ -195,3 +197,27 @@ def test_report_file_follows_the_umask(tmp_path: Path) -> None:
     finally:
         os.umask(old)
     assert stat.S_IMODE(path.stat().st_mode) == 0o644
+
+
+def test_report_on_an_installed_table_reads_the_analysis_it_was_installed_from(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, true_utilities: dict[Clip, float]
+) -> None:
+    monkeypatch.setenv("PROPCOMM_INSTANCE", str(tmp_path / "instance"))
+    ratings = _ratings(tmp_path, true_utilities)
+    folder = tmp_path / "u"
+    runner = CliRunner()
+    result = runner.invoke(main, ["analyze", "utilities", "--ratings", str(ratings),
+                                  "--out", str(folder), "--n-boot", "200", "--seed", "3"])
+    assert result.exit_code == 0, result.output
+    installed = install_utilities(folder / "utility_table.json")
+    # The install keeps which entries were measured.
+    assert load_utilities(installed).sources == load_utilities(
+        folder / "utility_table.json").sources
+    out = tmp_path / "report.html"
+    result = runner.invoke(main, ["report", "--ratings", str(ratings), "--previous",
+                                  str(TABLE2_PATH), "--updated", str(installed),
+                                  "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    document = out.read_text()
+    assert f"Read from {folder}" in document
+    assert f"{len(true_utilities)} were measured in this study" in document
