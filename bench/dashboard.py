@@ -127,7 +127,9 @@ def main() -> None:
                 create_user(session, EMAIL, PASSWORD)
             app = create_app({"DATABASE_URL": url, "SECRET_KEY": "bench",
                               "JOIN_RATE_LIMIT": "100000 per minute",
-                              "WTF_CSRF_ENABLED": False})
+                              "WTF_CSRF_ENABLED": False,
+                              # Recompute on the next view, not 30 s later as a server does.
+                              "FIGURES_MIN_INTERVAL_S": 0})
             client = app.test_client()
             walked, _ = _timed(lambda: [
                 run(Walker("bench", Ratings(n), number=n, simulated=False),
@@ -173,6 +175,7 @@ def main() -> None:
             stale, reply = _timed(lambda: client.get(page))
             assert 'data-fresh="0"' in reply.get_data(as_text=True)
             cache.wait()
+            assert cache.computed == 2, cache.computed
             print(f"GET after one more answer (old figures shown, new ones started): "
                   f"{_ms(stale)}")
             inline, _ = _timed(lambda: compute_figures(url, "bench"))
