@@ -274,6 +274,8 @@ def analyze_recognition(
 @click.option("--ratios", default=None,
               help="Time ratios whose plans are compared (default: the recognition "
                    "answers' ratios, else 1,1.5,2,2.5,3).")
+@click.option("--transitions", type=click.Choice(["measured", "none"]), default="measured",
+              show_default=True, help="Transition mode of the plans compared (as `plan`).")
 @click.option("--n-boot", type=click.IntRange(min=100), default=N_BOOT, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
 @no_exclusions_option
@@ -284,7 +286,8 @@ def report(
     slugs: tuple[str, ...], database_url: str | None, ratings_file: Path | None,
     responses_file: Path | None, utilities_dir: Path | None, previous_path: Path | None,
     updated_path: Path | None, plan_changes_path: Path | None, ratios: str | None,
-    n_boot: int, seed: int, no_exclusions: bool, title: str, out: Path | None,
+    transitions: str, n_boot: int, seed: int, no_exclusions: bool, title: str,
+    out: Path | None,
 ) -> None:
     """Write one self-contained HTML report with figures and tables."""
     if not (slugs or ratings_file or responses_file or utilities_dir):
@@ -296,7 +299,7 @@ def report(
             slugs, database_url, ratings_file, responses_file, previous_path, updated_path,
             plan_changes_path, title, utilities_dir=utilities_dir,
             ratios=_report_ratios(ratios), n_boot=n_boot, seed=seed,
-            no_exclusions=no_exclusions)
+            no_exclusions=no_exclusions, transitions=transitions)
     except (InputError, UtilityError, FileNotFoundError) as exc:
         raise click.ClickException(str(exc)) from exc
     name = "-".join(slugs) or "report"
@@ -360,7 +363,7 @@ def collect_report_inputs(
     responses_file: Path | None, previous_path: Path | None, updated_path: Path | None,
     plan_changes_path: Path | None, title: str, *, utilities_dir: Path | None = None,
     ratios: tuple[float, ...] | None = None, n_boot: int = N_BOOT, seed: int = 0,
-    no_exclusions: bool = False,
+    no_exclusions: bool = False, transitions: str = "measured",
 ) -> ReportInputs:
     """Load everything a report shows from files and studies."""
     ratings = [load_rating_answers(ratings_file)] if ratings_file else []
@@ -387,7 +390,7 @@ def collect_report_inputs(
         if ratios is None and response_frame is not None:
             ratios = tuple(sorted({float(r) for r in response_frame["time_ratio"].dropna()}))
         changes = utility_changes(load_utilities(previous_path), updated, plan_text,
-                                  ratios=ratios)
+                                  ratios=ratios, transitions=transitions)
     results = None
     if utilities_dir is not None:
         results = read_utility_results(utilities_dir)

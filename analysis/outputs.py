@@ -33,6 +33,10 @@ def staged_dir(out: Path) -> Iterator[Path]:
     try:
         yield stage
         if not out.exists():
+            # mkdtemp makes the folder 0700; the results folder follows the umask instead.
+            umask = os.umask(0)
+            os.umask(umask)
+            stage.chmod(0o777 & ~umask)
             stage.rename(out)
             return
         for item in stage.iterdir():

@@ -136,6 +136,7 @@ def _step(element: str, repetitions: int) -> str:
 
 def plan_changes(
     previous: UtilityTable, updated: UtilityTable, ratios: Sequence[float] = DEFAULT_RATIOS,
+    transitions: str = "measured",
 ) -> PlanChanges:
     """Compare each property x ratio's plan by its sequence of key elements (planner's diff)."""
     from planner.catalogue import load_catalogue
@@ -145,7 +146,7 @@ def plan_changes(
     try:
         defaults = set(load_catalogue().default_sequence)
         compared = planner_changes(previous, updated, ratios, properties=updated.properties,
-                                   include_unchanged=True)
+                                   transitions=transitions, include_unchanged=True)
     except ValueError as exc:
         return PlanChanges(ratios, error=f"plans not compared: {exc}")
     out: dict[str, list[PlanChange]] = {"sequence": [], "utility": [], "carried": []}
@@ -165,6 +166,7 @@ def plan_changes(
 def utility_changes(
     previous: UtilityTable, updated: UtilityTable, plan_changes_text: str | None = None,
     ratios: Sequence[float] | None = None, compare_plans: bool = True,
+    transitions: str = "measured",
 ) -> UtilityChanges:
     """Return the entries added, removed or changed between two tables, and the plans."""
     sources = table_sources(updated)
@@ -183,7 +185,8 @@ def utility_changes(
                     rows.append({"property": prop, "element": element, "repetitions": k + 1,
                                  "previous": old, "updated": new, "change": delta,
                                  "source": sources.get((prop, element, k + 1), "")})
-    plans = plan_changes(previous, updated, ratios or DEFAULT_RATIOS) if compare_plans else None
+    plans = (plan_changes(previous, updated, ratios or DEFAULT_RATIOS, transitions)
+             if compare_plans else None)
     return UtilityChanges(
         previous=previous.source_label,
         updated=updated.source_label,
@@ -265,8 +268,12 @@ def _utilities_section(inputs: ReportInputs, screening: Screening | None) -> str
                        f"seed {inputs.seed}).")
         exclusions = _screening_html(screening, "ratings")
         sources = {}
-    participants = screening.participants_kept if screening is not None else "?"
-    answers = len(screening.kept) if screening is not None else int(table["n"].sum())
+    if screening is not None:
+        participants, answers = screening.participants_kept, len(screening.kept)
+    else:
+        recorded = (given.exclusions if given is not None else None) or {}
+        participants = recorded.get("participants_kept", "an unrecorded number of")
+        answers = recorded.get("answers_kept", int(table["n"].sum()))
     parts.append(
         f"<p>{participants} participants, {answers} ratings, {len(table)} clips. "
         "Utility is the mean rating (the published definition); CIs come from a bootstrap "

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import stat
 from pathlib import Path
 
 import pandas as pd
@@ -130,3 +132,20 @@ def test_excluded_simulated_participants_do_not_count(
     provenance = json.loads((out / "utility_table.json").read_text())["provenance"]
     assert provenance["n"] == 5
     assert provenance["simulated"] is False and provenance["simulated_participants"] == 0
+
+
+def test_output_folder_and_files_follow_the_umask(
+    tmp_path: Path, true_utilities: dict[Clip, float]
+) -> None:
+    source = _ratings_file(tmp_path, true_utilities)
+    out = tmp_path / "utilities"
+    old = os.umask(0o022)
+    try:
+        result = CliRunner().invoke(main, ["analyze", "utilities", "--ratings", str(source),
+                                           "--out", str(out), "--n-boot", "100"])
+    finally:
+        os.umask(old)
+    assert result.exit_code == 0, result.output
+    assert stat.S_IMODE(out.stat().st_mode) == 0o755
+    for name in ("utilities.csv", "utility_table.json", "fit.json", "exclusions.json"):
+        assert stat.S_IMODE((out / name).stat().st_mode) == 0o644, name
