@@ -11,6 +11,8 @@ from flask.testing import FlaskClient
 from werkzeug.routing import Rule
 from werkzeug.routing.converters import AnyConverter, IntegerConverter
 
+from analysis.bots import study_stimuli
+
 #: Routes anyone may call; every other route must refuse a visitor who is not logged in.
 PUBLIC_ENDPOINTS = {"static", "healthz", "auth.login", "auth.logout"}
 PUBLIC_BLUEPRINTS = {"api", "participant", "landing"}
@@ -271,17 +273,23 @@ def test_clip_urls_never_leave_the_study_clips(platform: Any) -> None:
     (folder / "secret.txt").write_text("TOP-SECRET-IN-FOLDER")
     (folder.parent / "secret.txt").write_text("TOP-SECRET-OUTSIDE")
     client = platform.app.test_client()
-    assert client.get(f"/clips/{slug}/rating-hot-fan-r1").status_code == 200
+    # Clips are served under their opaque per-study names (blind stimuli).
+    names = {clip: name for name, clip in study_stimuli(platform.database_url, slug).items()}
+    clip = names.get("rating-hot-fan-r1", "rating-hot-fan-r1")
+    assert client.get(f"/clips/{slug}/{clip}").status_code == 200
     attempts = [
         f"/clips/{slug}/secret.txt", f"/clips/{slug}/manifest.json",
-        f"/clips/{slug}/rating-hot-fan-r1.mp4", f"/clips/{slug}/..%2Fsecret.txt",
+        f"/clips/{slug}/{clip}.mp4", f"/clips/{slug}/rating-hot-fan-r1.mp4",
+        f"/clips/{slug}/..%2Fsecret.txt",
         f"/clips/{slug}/%2e%2e%2fsecret.txt", f"/clips/{slug}/..%5Csecret.txt",
-        f"/clips/{slug}/../secret.txt", f"/clips/{slug}/rating-hot-fan-r1/../../secret.txt",
+        f"/clips/{slug}/../secret.txt", f"/clips/{slug}/{clip}/../../secret.txt",
         f"/clips/{slug}/%252e%252e%252fsecret.txt", f"/clips/{slug}/..%00.mp4",
-        f"/clips/..%2F{slug}/rating-hot-fan-r1", f"/clips/{slug}/rating-hot-fan-r1%2F..",
-        f"/clips/{slug}/rating-hot-fan-r1/poster/..%2F..%2Fsecret.txt",
+        f"/clips/..%2F{slug}/{clip}", f"/clips/{slug}/{clip}%2F..",
+        f"/clips/{slug}/{clip}/poster/..%2F..%2Fsecret.txt",
         "/static/..%2F__init__.py", "/static/../__init__.py", "/static/%2e%2e/__init__.py",
     ]
+    if clip != "rating-hot-fan-r1":
+        attempts.append(f"/clips/{slug}/rating-hot-fan-r1")  # readable names are not served
     for path in attempts:
         reply = client.get(path)
         body = reply.get_data()
