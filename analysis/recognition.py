@@ -37,7 +37,9 @@ HU_COLUMNS: list[str] = ["time_ratio", "property", "participants", "hit_rate", "
 #: How the two intervals differ, for printed output and the report.
 INTERVALS_NOTE = ("Wilson 95% CI (ci_low, ci_high) treats every answer as independent; "
                   "cluster bootstrap 95% CI (cluster_low, cluster_high) resamples whole "
-                  "participants ({n_boot} resamples, seed {seed}, percentile interval).")
+                  "participants ({n_boot} resamples, seed {seed}, percentile interval; it "
+                  "shrinks to a point when every answer of a cell is right, or every one "
+                  "wrong, where Wilson still gives a range).")
 HU_NOTE = ("Hu = Wagner's (1993) unbiased hit rate, hits^2 / (times shown x times chosen), "
            "per participant; pc = shown x chosen / N^2 of that participant's matrix "
            "(Wagner's chance level); hu_chance = the exact mean of Hu when the participant's "
