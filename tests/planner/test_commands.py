@@ -60,7 +60,12 @@ def test_plan_all_prints_40_fitting_plans() -> None:
 def test_plain_plan_is_a_table() -> None:
     code, out = run("plan", "--property", "light", "--ratio", "1")
     assert code == 0
-    assert "light at ratio 1" in out and "grasp from middle" in out and "seconds" in out
+    assert "light at ratio 1" in out and "seconds" in out
+    rows = out.splitlines()[2:]
+    plan = plan_sequence("light", 1)
+    assert len(rows) == len(plan.elements)
+    for row, e in zip(rows, plan.elements, strict=True):
+        assert e.element in row and e.stage in row and f"{e.duration_s:.2f}" in row
 
 
 def test_plan_errors_are_clear() -> None:
