@@ -29,11 +29,12 @@ class DemoStudy:
     slug: str
     kind: str
     clip_set: str
+    plausible: bool = False
 
 
 STUDIES = (
     DemoStudy("demo-rating", "rating", "demo-rating"),
-    DemoStudy("demo-recognition", "recognition", "demo-recognition"),
+    DemoStudy("demo-recognition", "recognition", "demo-recognition", plausible=True),
 )
 
 
@@ -107,7 +108,7 @@ def _studies(database_url: str, manifests: dict[str, Path]) -> list[tuple[DemoSt
                 create_study(session, StudySettings(
                     kind=demo.kind, slug=demo.slug, manifest=str(manifests[demo.clip_set]),
                     title=f"Demo {demo.kind} study",
-                    plausible=demo.kind == "recognition",
+                    plausible=demo.plausible,
                 ))
                 made.append((demo, True))
             else:

@@ -146,7 +146,15 @@ class LoopResult:
     @property
     def changed_plans(self) -> list[PlanChange]:
         """Return the plans whose key-element sequence changed."""
-        return [c for c in self.changes if c.kind == "sequence"]
+        return by_kind(self.changes).get("sequence", [])
+
+
+def by_kind(changes: Sequence[PlanChange]) -> dict[str, list[PlanChange]]:
+    """Group plan changes by kind: "sequence", "utility" (only), "unchanged"."""
+    groups: dict[str, list[PlanChange]] = {}
+    for change in changes:
+        groups.setdefault(change.kind, []).append(change)
+    return groups
 
 
 def _quiet_echo(text: str) -> None:
@@ -196,15 +204,15 @@ def render_recognition(s: LoopSettings, plans: Sequence[Plan], folder: Path) -> 
                                   progress=False)
 
 
-def create_study(s: LoopSettings, kind: str, slug: str, manifest: Path) -> None:
-    """Create one study from a clip manifest (recognition with plausibility asked)."""
+def create_study(s: LoopSettings, kind: str, slug: str, manifest: Path,
+                 plausible: bool = False) -> None:
+    """Create one study of `kind` from a clip manifest (asking plausibility if told)."""
     from study.db import session_factory
     from study.studies import StudyError, StudySettings
     from study.studies import create_study as create
 
     settings = StudySettings(kind=kind, slug=slug, manifest=str(manifest),
-                             title=f"{s.name} {kind}", planned_n=s.n,
-                             plausible=kind == "recognition")
+                             title=f"{s.name} {kind}", planned_n=s.n, plausible=plausible)
     try:
         with session_factory(s.database_url)() as session, session.begin():
             create(session, settings)
@@ -414,7 +422,8 @@ class Loop:
                                                       self.out / "clips" / "recognition")
             self._done(recognition_manifest=recognition_manifest)
             self._begin()
-            create_study(s, "recognition", s.recognition_slug, recognition_manifest)
+            create_study(s, "recognition", s.recognition_slug, recognition_manifest,
+                         plausible=True)
             self._done()
             self._begin()
             self._collected(bots, s.recognition_slug,
@@ -453,9 +462,10 @@ class Loop:
         changes = replan(s, Path(self.previous), updated)
         text = self.out / "plans" / "changes.txt"
         text.write_text(format_changes(changes) + "\n", encoding="utf-8")
-        sequence = [c for c in changes if c.kind == "sequence"]
+        groups = by_kind(changes)
+        sequence = groups.get("sequence", [])
         self.record.plans_changed = len(sequence)
-        self.record.utility_only_changes = sum(c.kind == "utility" for c in changes)
+        self.record.utility_only_changes = len(groups.get("utility", []))
         self.echo(f"  {len(sequence)} plan(s) change their sequence"
                   + "".join(f"\n    {c.property} at ratio {c.time_ratio:g}: {c.side('old')}"
                             f" -> {c.side('new')}" for c in sequence))
