@@ -26,13 +26,14 @@ from planner.generator.problem import (
     limit_units,
     units,
 )
+from planner.method import DEFAULT_RATIOS
 from planner.plan import load_plan
 from planner.timings import load_timings
 from planner.utilities import load_utilities
 
 from .helpers import edited
 
-RATIOS = (1, 1.5, 2, 2.5, 3)
+RATIOS = DEFAULT_RATIOS
 MODES = ("measured", "none")
 
 
