@@ -696,12 +696,14 @@ def run_bots(
     recognition_model: RecognitionModel | None = None, progress: bool = True,
     stimuli: Mapping[str, str] | None = None, database_url: str | None = None,
     concurrency: int = 8, must_fail: Collection[str] = (),
+    must_fail_participants: int | None = None,
 ) -> BotSummary:
     """Run `n` simulated participants through a study, `concurrency` at a time.
 
     They join one after another (so rows follow bot numbers and a seed gives the same
     answers), then walk concurrently, each watching every clip to its end. Opaque clip
     names are mapped through `stimuli`, else the study's map read from `database_url`.
+    The first `must_fail_participants` (default: all) also send the `must_fail` steps.
     """
     from tqdm import tqdm
 
@@ -713,8 +715,10 @@ def run_bots(
         stimuli = study_stimuli(database_url, slug)
     bots = [Bot(slug, seed, number, clips, utilities, rating_model, recognition_model,
                 stimuli) for number in range(n)]
+    checked = n if must_fail_participants is None else must_fail_participants
     walkers = [Walker(slug, bot, number=number, external_id=f"bot-{seed}-{number}",
-                      must_fail=must_fail) for number, bot in enumerate(bots)]
+                      must_fail=must_fail if number < checked else ())
+               for number, bot in enumerate(bots)]
     base = url.rstrip("/")
     with httpx.Client(base_url=base, timeout=60.0) as client:
         for walker in walkers:

@@ -165,6 +165,8 @@ def test_bots_driven_loop_changes_the_planner_and_the_report_shows_it(tmp_path: 
     # table from simulated participants on purpose.
     assert "playback speed 10x" in result.output
     assert "with allow_simulated=True" in result.output and "SIMULATED" in result.output
+    # One bot per study checked the steps the server must refuse.
+    assert result.output.count("refused as they must be: ") == 2
 
     # The planner's active table is now the measured one, versioned, with provenance.
     active = active_utilities_path()
