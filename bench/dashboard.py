@@ -156,16 +156,20 @@ def main() -> None:
                   f"figures computed in the background in {_ms(computing)}")
 
             warm: list[float] = []
+            cpu_started = time.process_time()
             for _ in range(args.repeat):
                 took, reply = _timed(lambda: client.get(page))
                 assert 'data-fresh="1"' in reply.get_data(as_text=True)
                 warm.append(took)
+            # CPU time of this process: steadier than wall time on a shared machine.
+            cpu = (time.process_time() - cpu_started) / args.repeat
             figures = re.findall(r"<figcaption>([^<]*)</figcaption>", reply.get_data(as_text=True))
             polled = [_timed(lambda: client.get(f"{page}/figures.json"))[0]
                       for _ in range(args.repeat)]
             print(f"warm study page GET, {args.repeat} times: median {_ms(statistics.median(warm))}"
                   f", p95 {_ms(sorted(warm)[int(0.95 * (len(warm) - 1))])}, max {_ms(max(warm))} "
-                  f"({len(reply.data) // 1024} KiB, figures: {'; '.join(figures)})")
+                  f"({len(reply.data) // 1024} KiB, figures: {'; '.join(figures)}); "
+                  f"app CPU per GET {_ms(cpu)}; load average {os.getloadavg()[0]:.1f}")
             print(f"warm figures.json GET: median {_ms(statistics.median(polled))}")
             assert cache.computed == 1, cache.computed
 

@@ -34,8 +34,8 @@ from wtforms.validators import URL, DataRequired, Length, NumberRange, Optional
 from study.api import transaction
 from study.design import KINDS
 from study.export import frames_for, participant_label, study_settings
-from study.figure_cache import Figure, FigureCache, answer_stamp
-from study.models import Participant, Response, Study, utcnow
+from study.figure_cache import Figure, FigureCache, answer_stamp, answer_summary
+from study.models import Participant, Study, utcnow
 from study.studies import StudyError, StudySettings, create_study, find_study, planned_n_warning
 
 bp = Blueprint("dashboard", __name__, url_prefix="/dashboard")
@@ -136,27 +136,14 @@ def figure_cache() -> FigureCache:
     return cache
 
 
-def simulated_counts(session: Session, study_id: int | None = None) -> dict[int, int]:
-    """Count simulated participants per study (every study, or one)."""
+def simulated_counts(session: Session) -> dict[int, int]:
+    """Count the simulated participants of every study that has any."""
     query = (
         select(Participant.study_id, func.count())
         .where(Participant.simulated.is_(True))
         .group_by(Participant.study_id)
     )
-    if study_id is not None:
-        query = query.where(Participant.study_id == study_id)
     return {sid: int(n) for sid, n in session.execute(query)}
-
-
-def answer_counts(session: Session, study_id: int) -> dict[int, int]:
-    """Count each participant's answers in one query (not one query per participant)."""
-    query = (
-        select(Response.participant_id, func.count())
-        .join(Participant, Participant.id == Response.participant_id)
-        .where(Participant.study_id == study_id)
-        .group_by(Response.participant_id)
-    )
-    return {pid: int(n) for pid, n in session.execute(query)}
 
 
 @bp.get("/")
@@ -223,11 +210,10 @@ def study_page(slug: str) -> ResponseReturnValue:
     """Show a study's links, live progress per row, participants and figures."""
     with transaction(write=False) as session:
         study = _study_or_404(session, slug)
-        stamp = answer_stamp(session, study)
+        stamp, counts = answer_summary(session, study)
         rows = progress(study)
-        counts = answer_counts(session, study.id)
         people = [(participant_label(p), p, counts.get(p.id, 0)) for p in study.participants]
-        simulated = simulated_counts(session, study.id).get(study.id, 0)
+        simulated = sum(1 for p in study.participants if p.simulated)
         link = url_for("participant.join_page", slug=slug, _external=True)
         public = current_app.config.get("PUBLIC_URL")
         if public:
@@ -237,14 +223,15 @@ def study_page(slug: str) -> ResponseReturnValue:
             f"&SESSION_ID={{{{%SESSION_ID%}}}}"
         )
         warning = planned_n_warning(study)
-    # Outside our transaction: a figure computation (sync mode only) opens its own.
-    shown, fresh = figure_cache().get(current_app.config["DATABASE_URL"], slug, stamp)
-    return render_template(
-        "dashboard/study.html", study=study, rows=rows, people=people, link=link,
-        prolific=prolific, warning=warning, figures=shown.figures if shown else [],
-        figure_set=shown, figures_fresh=fresh, answers=stamp.answers, simulated=simulated,
-        form=ActionForm(), exports=EXPORTS, now=utcnow(),
-    )
+        # A file read; only with FIGURES_IN_BACKGROUND off does it compute, in its own session.
+        shown, fresh = figure_cache().get(current_app.config["DATABASE_URL"], slug, stamp)
+        # Rendered inside the transaction: the template may read lazily loaded attributes.
+        return render_template(
+            "dashboard/study.html", study=study, rows=rows, people=people, link=link,
+            prolific=prolific, warning=warning, figures=shown.figures if shown else [],
+            figure_set=shown, figures_fresh=fresh, answers=stamp.answers, simulated=simulated,
+            form=ActionForm(), exports=EXPORTS, now=utcnow(),
+        )
 
 
 @bp.get("/studies/<slug>/figures.json")

@@ -46,20 +46,32 @@ class Stamp:
         return f"{self.study_id}/{self.created}/{self.answers}/{self.last_id}/{self.last_answered}"
 
 
-def answer_stamp(session: Session, study: Study) -> Stamp:
-    """Return the stamp of a study's answers in one aggregate query."""
-    count, last_id, last_answered = session.execute(
-        select(func.count(Response.id), func.max(Response.id), func.max(Response.answered_at))
+def answer_summary(session: Session, study: Study) -> tuple[Stamp, dict[int, int]]:
+    """Return the stamp of a study's answers and each participant's count, in one query."""
+    per_person = session.execute(
+        select(
+            Response.participant_id,
+            func.count(Response.id),
+            func.max(Response.id),
+            func.max(Response.answered_at),
+        )
         .join(Participant, Participant.id == Response.participant_id)
         .where(Participant.study_id == study.id)
-    ).one()
-    return Stamp(
+        .group_by(Response.participant_id)
+    ).all()
+    stamp = Stamp(
         study_id=study.id,
         created=study.created_at.isoformat() if study.created_at else "",
-        answers=int(count or 0),
-        last_id=int(last_id or 0),
-        last_answered=str(last_answered or ""),
+        answers=sum(int(n) for _, n, _, _ in per_person),
+        last_id=max((int(i) for _, _, i, _ in per_person), default=0),
+        last_answered=str(max((a for _, _, _, a in per_person), default="")),
     )
+    return stamp, {int(pid): int(n) for pid, n, _, _ in per_person}
+
+
+def answer_stamp(session: Session, study: Study) -> Stamp:
+    """Return the stamp of a study's answers."""
+    return answer_summary(session, study)[0]
 
 
 @dataclass(frozen=True)
