@@ -145,7 +145,8 @@ def recognition_lines(results: RecognitionResults) -> list[str]:
     hu = results.unbiased_hit_rates
     if len(hu):
         lines.append("unbiased hit rate Hu per property (Wagner 1993) vs its chance level "
-                     "hu_chance; p: Wilcoxon signed-rank across participants, one-sided:")
+                     "hu_chance; p: permutation test within participants, one-sided "
+                     f"({results.n_boot} shuffles, seed {results.seed}):")
         for scope, group in hu.groupby("time_ratio", sort=False):
             cells = ", ".join(f"{r.property} {r.hu:.2f} (chance {r.hu_chance:.2f}, "
                               f"p={r.p_value:.2g})" for r in group.itertuples(index=False))

@@ -41,12 +41,15 @@ INTERVALS_NOTE = ("Wilson 95% CI (ci_low, ci_high) treats every answer as indepe
                   "shrinks to a point when every answer of a cell is right, or every one "
                   "wrong, where Wilson still gives a range).")
 HU_NOTE = ("Hu = Wagner's (1993) unbiased hit rate, hits^2 / (times shown x times chosen), "
-           "per participant; pc = shown x chosen / N^2 of that participant's matrix "
-           "(Wagner's chance level); hu_chance = the exact mean of Hu when the participant's "
-           "choices are shuffled over the clips (pc plus a small-count term). p_value: "
-           "Wilcoxon signed-rank test across participants, one-sided, Hu > hu_chance (zero "
-           "differences dropped; exact without ties, else the normal approximation); "
-           "p_vs_pc: the same against pc, which is optimistic with one clip per property.")
+           "per participant, averaged over participants; pc = shown x chosen / N^2 of that "
+           "participant's matrix (Wagner's chance level); hu_chance = the exact mean of Hu "
+           "when the participant's choices are shuffled over their clips (pc plus a "
+           "small-count term: with one clip per property, Hu's chance mean is 1/N, not pc). "
+           "p_value: permutation test within participants, one-sided, mean Hu above its "
+           "shuffled distribution (each participant's choices reordered over their clips, "
+           "{n_perm} shuffles, seed {seed}); p_vs_pc: Wagner's paired t-test of "
+           "arcsin(sqrt(Hu)) against arcsin(sqrt(pc)), one-sided, which is optimistic when "
+           "each property is shown once.")
 GEE_COVARIANCE = "bias-reduced sandwich (Mancl and DeRouen 2001)"
 
 
@@ -171,9 +174,7 @@ def hu_chance(shown: float, chosen: float, total: float) -> float:
 def participant_hu(responses: pd.DataFrame, properties: Sequence[str]) -> pd.DataFrame:
     """Return Hu, pc and hu_chance per participant, scope (a ratio or "all") and property."""
     rows = []
-    scopes = [(str(r), g) for r, g in responses.groupby("time_ratio", sort=True)]
-    scopes.append(("all", responses))
-    for scope, part in scopes:
+    for scope, part in _scopes(responses):
         for pid, answers in part.groupby("participant", sort=True):
             total = len(answers)
             shown_counts = answers["shown_property"].value_counts()
@@ -196,36 +197,81 @@ def participant_hu(responses: pd.DataFrame, properties: Sequence[str]) -> pd.Dat
                                        "chosen", "hits", "total", "hu", "pc", "hu_chance"])
 
 
-def paired_above(values: np.ndarray, reference: np.ndarray) -> tuple[float, float]:
-    """Return Wilcoxon's signed-rank statistic and one-sided p that values exceed reference."""
+def wagner_test(hu: np.ndarray, pc: np.ndarray) -> float:
+    """Return Wagner's one-sided paired t-test p of arcsin(sqrt(Hu)) above arcsin(sqrt(pc))."""
+    diff = np.arcsin(np.sqrt(np.asarray(hu, float))) - np.arcsin(np.sqrt(np.asarray(pc, float)))
     # Rounding keeps float noise (1e-17) from counting as a difference.
-    diff = np.round(np.asarray(values, float) - np.asarray(reference, float), 12)
-    diff = diff[diff != 0]
-    if len(diff) == 0:
-        # Every participant exactly at chance: nothing points above it.
-        return math.nan, 1.0
-    # Exact null distribution when the |differences| are all distinct; with ties, the
-    # normal approximation with tie correction (scipy would otherwise run an unseeded,
-    # slow permutation test).
-    ties = len(np.unique(np.abs(diff))) < len(diff)
-    method = "approx" if ties or len(diff) > 50 else "exact"
-    result = stats.wilcoxon(diff, alternative="greater", zero_method="wilcox", method=method)
-    return float(result.statistic), float(result.pvalue)
+    diff = np.round(diff, 12)
+    if len(diff) < 2 or not diff.any():
+        return 1.0
+    if np.all(diff == diff[0]):
+        # No spread: every participant equally far from chance.
+        return 0.0 if diff[0] > 0 else 1.0
+    return float(stats.ttest_1samp(diff, 0.0, alternative="greater").pvalue)
 
 
-def unbiased_hit_rates(responses: pd.DataFrame, properties: Sequence[str]) -> pd.DataFrame:
-    """Return mean Hu, pc and hu_chance per (ratio, property) with paired tests across people."""
+def _scopes(responses: pd.DataFrame) -> list[tuple[str, pd.DataFrame]]:
+    """Return the answers per time ratio (labelled as in the tables) and pooled ("all")."""
+    scopes = [(str(r), g) for r, g in responses.groupby("time_ratio", sort=True)]
+    scopes.append(("all", responses))
+    return scopes
+
+
+def hu_permutation_p(
+    responses: pd.DataFrame, properties: Sequence[str], n_perm: int = N_BOOT, seed: int = 0,
+) -> dict[tuple[str, str], float]:
+    """Return one-sided p that mean Hu exceeds chance, shuffling choices within participants.
+
+    Under the null hypothesis each participant's choices do not depend on the clip shown,
+    so any reordering of their choices over their clips is as likely as the one observed.
+    The statistic is the mean Hu over participants; p = (1 + shuffles at least as high) /
+    (1 + shuffles). Each participant keeps how often they chose every property, so
+    response bias is in the null distribution.
+    """
+    index = {p: k for k, p in enumerate(properties)}
+    rng = np.random.default_rng(seed)
+    out: dict[tuple[str, str], float] = {}
+    for scope, part in _scopes(responses):
+        observed = np.zeros(len(properties))
+        null = np.zeros((n_perm, len(properties)))
+        counted = np.zeros(len(properties))
+        for _, answers in part.groupby("participant", sort=True):
+            shown = np.array([index.get(p, -1) for p in answers["shown_property"]])
+            chosen = np.array([index.get(p, -1) for p in answers["chosen_property"]])
+            onehot = (shown[:, None] == np.arange(len(properties))[None, :]).astype(float)
+            n_shown = onehot.sum(axis=0)
+            n_chosen = (chosen[:, None] == np.arange(len(properties))).sum(axis=0)
+            denominator = n_shown * n_chosen
+            safe = np.where(denominator > 0, denominator, 1.0)
+            hits = (chosen == shown).astype(float) @ onehot
+            observed += np.where(denominator > 0, hits**2 / safe, 0.0)
+            shuffled = rng.permuted(np.tile(chosen, (n_perm, 1)), axis=1)
+            null_hits = (shuffled == shown[None, :]).astype(float) @ onehot
+            null += np.where(denominator > 0, null_hits**2 / safe, 0.0)
+            counted += n_shown > 0
+        for k, prop in enumerate(properties):
+            if counted[k]:
+                # Compare sums (the mean's denominator is the same on both sides).
+                above = int(np.sum(null[:, k] >= observed[k] - 1e-12))
+                out[(scope, prop)] = (1 + above) / (1 + n_perm)
+    return out
+
+
+def unbiased_hit_rates(
+    responses: pd.DataFrame, properties: Sequence[str], n_perm: int = N_BOOT, seed: int = 0,
+) -> pd.DataFrame:
+    """Return mean Hu, pc and hu_chance per (ratio, property) with tests across people."""
     per_person = participant_hu(responses, properties)
+    p_values = hu_permutation_p(responses, properties, n_perm, seed)
     rows = []
     for (scope, prop), group in per_person.groupby(["time_ratio", "property"], sort=False):
-        _, p_value = paired_above(group["hu"].to_numpy(), group["hu_chance"].to_numpy())
-        _, p_vs_pc = paired_above(group["hu"].to_numpy(), group["pc"].to_numpy())
         rows.append({
             "time_ratio": scope, "property": prop, "participants": len(group),
             "hit_rate": float(group["hits"].sum() / group["shown"].sum()),
             "hu": float(group["hu"].mean()), "pc": float(group["pc"].mean()),
             "hu_chance": float(group["hu_chance"].mean()),
-            "p_value": p_value, "p_vs_pc": p_vs_pc,
+            "p_value": p_values[(str(scope), str(prop))],
+            "p_vs_pc": wagner_test(group["hu"].to_numpy(), group["pc"].to_numpy()),
         })
     return pd.DataFrame(rows, columns=HU_COLUMNS)
 
@@ -371,6 +417,10 @@ class RecognitionResults:
         """Return the sentence saying which interval is which."""
         return INTERVALS_NOTE.format(n_boot=self.n_boot, seed=self.seed)
 
+    def hu_note(self) -> str:
+        """Return the sentences defining Hu, its chance levels and its two tests."""
+        return HU_NOTE.format(n_perm=self.n_boot, seed=self.seed)
+
 
 def analyse_recognition(
     responses: pd.DataFrame, properties: Sequence[str], n_boot: int = N_BOOT, seed: int = 0
@@ -385,7 +435,7 @@ def analyse_recognition(
         rates=rates,
         property_rates=property_rates(responses, properties, n_boot, seed),
         trend=trend_report(responses, rates),
-        unbiased_hit_rates=unbiased_hit_rates(responses, properties),
+        unbiased_hit_rates=unbiased_hit_rates(responses, properties, n_boot, seed),
         n_boot=n_boot,
         seed=seed,
     )

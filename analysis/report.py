@@ -17,7 +17,7 @@ from analysis.figures import analysis_figures
 from analysis.inputs import load_vocabulary
 from analysis.outputs import CARRIED_OVER, MEASURED, EntryKey
 from analysis.quality import ExclusionPolicy, Screening, screen, simulated_participants
-from analysis.recognition import GEE_COVARIANCE, HU_NOTE, N_BOOT, analyse_recognition
+from analysis.recognition import GEE_COVARIANCE, N_BOOT, analyse_recognition
 from analysis.utilities import estimate_utilities
 from planner.files import atomic_write_text
 from planner.method import DEFAULT_RATIOS
@@ -335,7 +335,8 @@ def _recognition_section(inputs: ReportInputs, screening: Screening) -> str:
         parts.append(f"<p>GEE not fitted: {html.escape(str(gee.get('error')))}</p>")
     parts += ["<h3>Per-property recognition</h3>", _table(results.property_rates)]
     parts += ["<h3>Unbiased hit rate (Hu) per property and time ratio</h3>",
-              f'<p class="note">{html.escape(HU_NOTE)}</p>', _table(results.unbiased_hit_rates)]
+              f'<p class="note">{html.escape(results.hu_note())}</p>',
+              _table(results.unbiased_hit_rates)]
     for ratio, matrix in results.confusions.items():
         parts.append(f"<h3>Confusion matrix, time ratio {ratio:g}</h3>")
         parts.append(matrix.to_html(border=0))

@@ -21,6 +21,7 @@ from analysis.recognition import (
     confusion_matrix,
     gee_trend,
     hu_chance,
+    hu_permutation_p,
     p_above_chance,
     participant_hu,
     recognition_rates,
@@ -299,9 +300,29 @@ def test_hu_of_a_response_bias_stays_at_chance_while_pc_would_call_it_above() ->
     # Around its exact chance level on average; above Wagner's pc by the small-count term.
     assert abs(float((light_hu["hu"] - light_hu["hu_chance"]).mean())) < 0.015
     assert float((light_hu["hu"] - light_hu["pc"]).mean()) > 0.03
-    table = unbiased_hit_rates(df, METHOD_PROPERTIES).set_index(["time_ratio", "property"])
-    assert table.loc[("all", "heavy"), "p_value"] < 1e-10
-    assert table.loc[("all", "light"), "p_value"] > table.loc[("all", "light"), "p_vs_pc"]
+    table = unbiased_hit_rates(df, METHOD_PROPERTIES, n_perm=500).set_index(
+        ["time_ratio", "property"])
+    # Heavy is really recognised: no shuffle of the choices reaches its Hu.
+    assert table.loc[("all", "heavy"), "p_value"] == pytest.approx(1 / 501)
+
+
+def test_hu_permutation_test_keeps_its_level_under_response_bias() -> None:
+    # Light is chosen whatever is shown, so "light above chance" is false in every data set.
+    rejected = []
+    for seed in range(40):
+        df = _biased(seed, participants=20, light=0.7)
+        p = hu_permutation_p(df[df["time_ratio"] == 1.0], METHOD_PROPERTIES, n_perm=200,
+                             seed=seed)
+        rejected.append(p[("1.0", "light")] < 0.05)
+    # A 5% test; 40 data sets put more than 4 rejections beyond chance variation.
+    assert sum(rejected) <= 4, sum(rejected)
+
+
+def test_hu_permutation_test_is_seeded() -> None:
+    df = _clustered(2, 1.0)
+    first = hu_permutation_p(df, METHOD_PROPERTIES, n_perm=200, seed=1)
+    assert first == hu_permutation_p(df, METHOD_PROPERTIES, n_perm=200, seed=1)
+    assert all(1 / 201 <= p <= 1.0 for p in first.values())
 
 
 def test_catch_trials_never_enter_the_recognition_estimates() -> None:
