@@ -201,7 +201,6 @@ class Walker:
     created: bool | None = None
     #: Why the last walk stopped without a reply (server gone, timed out), else None.
     interrupted: str | None = None
-    unused_clips: set[str] = field(default_factory=set)
 
     def __post_init__(self) -> None:
         unknown = set(self.must_fail) - set(MUST_FAIL)

@@ -1,5 +1,4 @@
-"""`propcomm bots` and `propcomm loop`: thin command-line layers over analysis.bots and
-analysis.loop."""
+"""`propcomm bots` and `propcomm loop`: thin command-line layers over the walker and loop."""
 
 from __future__ import annotations
 
