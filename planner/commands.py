@@ -12,6 +12,7 @@ import click
 
 from planner.catalogue import Catalogue, load_catalogue
 from planner.generator import ALGORITHMS, plan_sequence
+from planner.holds import INITIAL_HOLD
 from planner.method import DEFAULT_RATIOS as RATIOS
 from planner.plan import (
     NO_TRANSITIONS_NOTE,
@@ -81,9 +82,13 @@ def _plan_rows(plan: Plan) -> str:
         lines.append(f"  ({NO_TRANSITIONS_NOTE})")
     lines.append(f"  {'#':>2}  {'element':<34} {'stage':<10} {'reps':>4} {'utility':>8} "
                  f"{'seconds':>8}")
+    hold = INITIAL_HOLD
     for i, e in enumerate(plan.elements, 1):
+        if e.hold_in != hold:
+            lines.append(f"      (regrasp {hold} -> {e.hold_in}: executed, not timed)")
         lines.append(f"  {i:>2}  {e.element:<34} {e.stage:<10} {e.repetitions:>4} "
                      f"{e.utility:>8.2f} {e.duration_s:>8.2f}")
+        hold = e.hold_out
     return "\n".join(lines)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from itertools import pairwise
 from pathlib import Path
 
 import pytest
@@ -172,6 +173,17 @@ def test_plan_without_transitions_records_the_mode() -> None:
     assert plan["duration_s"] == pytest.approx(sum(e["duration_s"] for e in plan["elements"]))
     code, out = run("plan", "--property", "light", "--ratio", "1.5", "--json")
     assert json.loads(out)["transitions"] == "measured"
+    # The plain table shows where the untimed regrasps happen.
+    plans = [plan_sequence(p, r, transitions="none") for p in ("sticky", "slippery", "hot")
+             for r in (2, 2.5, 3)]
+    plan = next(p for p in plans
+                if any(a.hold_out != b.hold_in for a, b in pairwise(p.elements)))
+    code, out = run("plan", "--property", plan.property, "--ratio", f"{plan.time_ratio:g}",
+                    "--transitions", "none")
+    gaps = [(a.hold_out, b.hold_in) for a, b in pairwise(plan.elements) if a.hold_out != b.hold_in]
+    assert out.count("executed, not timed") == len(gaps)
+    for src, dst in gaps:
+        assert f"(regrasp {src} -> {dst}: executed, not timed)" in out
     code, out = run("plan", "--property", "light", "--ratio", "1.5", "--transitions", "some")
     assert code != 0 and "'measured', 'none'" in out
 
