@@ -159,12 +159,12 @@ def index() -> ResponseReturnValue:
             )
         }
         simulated = simulated_counts(session)
-    summary = [(s, int(joined.get(s.id, 0)), simulated.get(s.id, 0)) for s in studies]
-    return render_template(
-        "dashboard/index.html", studies=summary, form=ActionForm(),
-        simulated_total=sum(simulated.values()),
-        simulated_studies=sum(1 for n in simulated.values() if n),
-    )
+        summary = [(s, int(joined.get(s.id, 0)), simulated.get(s.id, 0)) for s in studies]
+        return render_template(
+            "dashboard/index.html", studies=summary, form=ActionForm(),
+            simulated_total=sum(simulated.values()),
+            simulated_studies=sum(1 for n in simulated.values() if n),
+        )
 
 
 @bp.route("/studies/new", methods=["GET", "POST"])
