@@ -62,13 +62,14 @@ def _executor() -> Executor:
 def run_job(job: Job) -> tuple[Job, float]:
     """Execute one job and return its duration in seconds; raise MeasureError on failure."""
     from planner.motion import MotionPlanningError
+    from sim.motions import MotionDataError
 
     ex = _executor()
     kind, a, b = job
     try:
         execution = (ex.run_motion(a, int(b)) if kind == "motion"
                      else ex.run_transition(a, str(b)))
-    except (MotionPlanningError, RuntimeError) as exc:
+    except (MotionPlanningError, MotionDataError, RuntimeError) as exc:
         what = f"{a} x{b}" if kind == "motion" else f"transition {a}->{b}"
         raise MeasureError(f"{what}: {exc}") from exc
     return job, round(float(execution.duration_s), 4)
