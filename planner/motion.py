@@ -1,8 +1,7 @@
 """Turn a motion's sub-goal poses into a jerk-limited joint trajectory.
 
 The planner knows nothing about the robot: it is handed an inverse-kinematics function,
-a collision check and (optionally) a forward-kinematics error, so it never imports a
-simulator.
+a collision check and (optionally) a detour function, so it never imports a simulator.
 """
 
 from __future__ import annotations
@@ -71,7 +70,6 @@ class JointTrajectory:
 #: Returns the sub-goal's configuration, or waypoints (one per row) ending there, or None.
 IkFunction = Callable[[Subgoal, np.ndarray], "np.ndarray | None"]
 CollisionFunction = Callable[[np.ndarray, Subgoal], "str | None"]
-FkErrorFunction = Callable[[Subgoal, np.ndarray], float]
 #: Given a sub-goal and the start and goal configurations of a colliding segment, return
 #: candidate via configurations to try, best first.
 DetourFunction = Callable[[Subgoal, np.ndarray, np.ndarray], "Sequence[np.ndarray]"]
@@ -184,8 +182,6 @@ def plan_motion(
     collision: CollisionFunction,
     limits: Limits,
     dt: float,
-    fk_error: FkErrorFunction | None = None,
-    tolerance: float = 0.01,
     check_every: int = 3,
     detour: DetourFunction | None = None,
 ) -> JointTrajectory:
@@ -208,12 +204,6 @@ def plan_motion(
         path = np.asarray(goal, dtype=float)
         # The sub-goal may come as waypoints (one row each) ending at its configuration.
         goal = path[-1] if path.ndim == 2 else path
-        if fk_error is not None:
-            err = fk_error(sg, goal)
-            if err > tolerance:
-                raise UnreachableSubgoal(
-                    motion, sg.name, f"best configuration misses the pose by {err:.3f}"
-                )
         if not 0 < sg.speed <= 1:
             raise ValueError(f"motion {motion!r}, sub-goal {sg.name!r}: speed must be in (0, 1]")
         for seg in _free_segments(q, path, sg, limits, collision, detour,

@@ -243,13 +243,6 @@ class Kinematics:
         dr = Rotation.from_matrix(target[:3, :3] @ cur[:3, :3].T).as_rotvec()
         return float(np.linalg.norm(target[:3, 3] - cur[:3, 3])), float(np.linalg.norm(dr))
 
-    def pose_error(self, side: str, target: np.ndarray, q: np.ndarray) -> float:
-        """Return position error plus 0.1 m per radian of orientation error at q."""
-        self.set_state(q)
-        cur = self.hand_pose(side)
-        dr = Rotation.from_matrix(target[:3, :3] @ cur[:3, :3].T).as_rotvec()
-        return float(np.linalg.norm(target[:3, 3] - cur[:3, 3]) + 0.1 * np.linalg.norm(dr))
-
     def collision(self, q: np.ndarray, object_held: bool | set[str],
                   contact: frozenset[tuple[str, str]] = frozenset()) -> str | None:
         """Return a description of the first self- or scene collision at q, else None.
