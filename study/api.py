@@ -205,6 +205,13 @@ def demographics(token: str) -> ResponseReturnValue:
     )(token)
 
 
+@bp.post("/participants/<token>/instructions")
+def instructions(token: str) -> ResponseReturnValue:
+    """Record that the instructions (and familiarisation) were seen; the trials begin."""
+    json_body(schemas.INSTRUCTIONS)
+    return _participant_view(lambda _s, p: service.begin_trials(p))(token)
+
+
 @bp.get("/participants/<token>/trials/next")
 def next_trial(token: str) -> ResponseReturnValue:
     """Return the first unanswered trial, or that all are done."""

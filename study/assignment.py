@@ -73,7 +73,7 @@ def join(
         study_id=study.id,
         token=new_token(),
         row=row,
-        state="consent",
+        progress=0,  # the consent step
         external_id=external_id,
         recruiter_study_id=recruiter_study_id,
         recruiter_session_id=recruiter_session_id,

@@ -38,7 +38,7 @@ PARTICIPANT_COLUMNS = [
     "participant", "token_hash", "row", "external_id", "recruiter_study_id",
     "recruiter_session_id", "state", "abandoned", "answers", "age", "gender", "joined_at",
     "consented_at", "demographics_at", "trials_completed_at", "finished_at",
-    "lease_expires_at", "comments", "post_answers", "simulated",
+    "lease_expires_at", "comments", "post_answers", "simulated", "progress",
 ]
 STIMULI_COLUMNS = ["public_id", "clip_id"]
 _TRIAL_DOC = [
@@ -72,7 +72,7 @@ CODEBOOK = [
     ("participants.csv", "external_id", "string", "recruiter id, e.g. PROLIFIC_PID"),
     ("participants.csv", "recruiter_study_id", "string", "recruiter STUDY_ID"),
     ("participants.csv", "recruiter_session_id", "string", "recruiter SESSION_ID"),
-    ("participants.csv", "state", "string", "consent|demographics|trials|post|done"),
+    ("participants.csv", "state", "string", "consent|demographics|instructions|trials|post|done"),
     ("participants.csv", "abandoned", "boolean", "lease expired before all trials were answered"),
     ("participants.csv", "answers", "integer", "number of committed answers"),
     ("participants.csv", "age", "integer", "age in years"),
@@ -87,6 +87,9 @@ CODEBOOK = [
     ("participants.csv", "post_answers", "string", "JSON list of answers to the post prompts"),
     ("participants.csv", "simulated", "integer",
      "1 if the participant was a bot (propcomm bots), 0 for a person"),
+    ("participants.csv", "progress", "integer",
+     "step reached: 0 consent, 1 demographics, 2 instructions, 3 + i trial i, "
+     "3 + trials post-study, 4 + trials done"),
     ("stimuli.csv", "public_id", "string",
      "opaque name the participant's browser saw for the clip (URLs, trial bodies)"),
     ("stimuli.csv", "clip_id", "string", "clip id in the study's clip manifest"),
@@ -157,6 +160,7 @@ def frames_for(session: Session, study: Study) -> dict[str, pd.DataFrame]:
             "comments": person.comments,
             "post_answers": json.dumps(person.post_answers) if person.post_answers else None,
             "simulated": int(person.simulated),
+            "progress": person.progress,
         })
     ints = {"rt_ms", "trial_index", "replays", "playback_errors", "simulated"}
     ints |= {c.name for kind in TRIAL_TYPES.values() for c in kind.columns if c.type == "integer"}
@@ -167,7 +171,8 @@ def frames_for(session: Session, study: Study) -> dict[str, pd.DataFrame]:
     return {
         **frames,
         "participants": pd.DataFrame(rows, columns=PARTICIPANT_COLUMNS).astype(
-            {"row": "Int64", "age": "Int64", "answers": "Int64", "simulated": "Int64"}
+            {"row": "Int64", "age": "Int64", "answers": "Int64", "simulated": "Int64",
+             "progress": "Int64"}
         ),
         "stimuli": _stimuli_frame(study),
         "codebook": pd.DataFrame(CODEBOOK, columns=["file", "column", "type", "description"]),

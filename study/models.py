@@ -22,6 +22,8 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
+from study import progress as steps
+
 
 def new_stimulus_key() -> str:
     """Return a random 256-bit key naming one study's stimuli."""
@@ -111,7 +113,9 @@ class Participant(Base):
     study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
     token: Mapped[str] = mapped_column(String(64), unique=True)
     row: Mapped[int] = mapped_column(Integer)
-    state: Mapped[str] = mapped_column(String(16), default="consent")
+    # The one index into the session's steps (study.progress): consent, demographics,
+    # instructions, each trial, post, done. State and answered count are read off it.
+    progress: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     external_id: Mapped[str | None] = mapped_column(String(128), nullable=True)
     recruiter_study_id: Mapped[str | None] = mapped_column(String(128), nullable=True)
     recruiter_session_id: Mapped[str | None] = mapped_column(String(128), nullable=True)
@@ -122,8 +126,6 @@ class Participant(Base):
     post_answers: Mapped[list[str] | None] = mapped_column(JSON, nullable=True)
     # Created by a bot (analysis.bots), never a person: kept apart in every export.
     simulated: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
-    # How many trials are answered (they are always a prefix): the next trial's index.
-    answered: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     served_index: Mapped[int | None] = mapped_column(Integer, nullable=True)
     served_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     joined_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
@@ -134,6 +136,19 @@ class Participant(Base):
     lease_expires_at: Mapped[datetime] = mapped_column(UTCDateTime)
 
     study: Mapped[Study] = relationship(back_populates="participants")
+
+    @property
+    def state(self) -> str:
+        """Return the step the participant is at (consent .. done), from the progress index."""
+        return steps.state_of(self.progress, self.study.trial_count)
+
+    @property
+    def answered(self) -> int:
+        """Return how many trials are answered (always a prefix): the next trial's index."""
+        # Past the trials the index is post (3 + n) or done (4 + n, the only step with
+        # finished_at): so the count needs no study row, even on a detached participant.
+        return max(self.progress - steps.FIRST_TRIAL - (self.finished_at is not None), 0)
+
     responses: Mapped[list[Response]] = relationship(
         back_populates="participant",
         cascade="all, delete-orphan",

@@ -5,9 +5,10 @@ from __future__ import annotations
 from typing import Any
 
 from study.design import PROPERTIES
+from study.progress import STATES
 from study.trial_types import KINDS, TRIAL_TYPES
 
-PARTICIPANT_STATES = ("consent", "demographics", "trials", "post", "done")
+PARTICIPANT_STATES = STATES
 
 GENDERS = ("female", "male", "non-binary", "other", "prefer not to say")
 MAX_TEXT = 5000
@@ -21,6 +22,7 @@ JOIN: dict[str, Any] = {
         "simulated": {"type": "boolean"},
     },
 }
+INSTRUCTIONS: dict[str, Any] = {"type": "object", "additionalProperties": False, "properties": {}}
 CONSENT: dict[str, Any] = {
     "type": "object",
     "additionalProperties": False,
@@ -299,6 +301,17 @@ def openapi_document() -> dict[str, Any]:
                     ),
                 }
             },
+            "/api/v1/participants/{token}/instructions": {
+                "post": {
+                    "operationId": "instructions",
+                    "parameters": [token],
+                    "requestBody": body("Instructions"),
+                    "responses": _responses(
+                        {"200": ("Instructions read; the trials begin", state)},
+                        404, 409, 413, 415, 422,
+                    ),
+                }
+            },
             "/api/v1/participants/{token}/trials/next": {
                 "get": {
                     "operationId": "nextTrial",
@@ -339,6 +352,7 @@ def openapi_document() -> dict[str, Any]:
                 "Join": JOIN,
                 "Consent": CONSENT,
                 "Demographics": DEMOGRAPHICS,
+                "Instructions": INSTRUCTIONS,
                 **{_answer_name(kind): ANSWERS[kind] for kind in KINDS},
                 "Post": POST,
                 "Error": _error_schema(),

@@ -10,6 +10,7 @@ from sqlalchemy import Select, Table, bindparam, insert, select, update
 from sqlalchemy.orm import Session, joinedload
 from sqlalchemy.orm.attributes import set_committed_value
 
+from study import progress as steps
 from study.design import Trial
 from study.design_cache import design_of
 from study.errors import NotFound, OutOfOrder, TooEarly
@@ -49,7 +50,7 @@ _MARK_SERVED = (
     update(_PARTICIPANTS)
     .where(
         _PARTICIPANTS.c.id == bindparam("pid"),
-        _PARTICIPANTS.c.answered == bindparam("at_index"),
+        _PARTICIPANTS.c.progress == bindparam("at_step"),
         _PARTICIPANTS.c.served_index.is_distinct_from(bindparam("at_index")),
     )
     .values(served_index=bindparam("at_index"), served_at=bindparam("now"))
@@ -121,7 +122,7 @@ def state_body(participant: Participant) -> dict[str, Any]:
 def give_consent(participant: Participant) -> None:
     """Record consent (a repeat is a no-op)."""
     if participant.state == "consent":
-        participant.state = "demographics"
+        participant.progress = steps.PRE_TRIAL.index("demographics")
         participant.consented_at = utcnow()
         _touch(participant)
 
@@ -136,8 +137,17 @@ def give_demographics(participant: Participant, age: int, gender: str) -> None:
         return
     participant.age, participant.gender = age, gender
     participant.demographics_at = utcnow()
-    participant.state = "trials"
+    participant.progress = steps.PRE_TRIAL.index("instructions")
     _touch(participant)
+
+
+def begin_trials(participant: Participant) -> None:
+    """Record that the instructions were read and the trials begin (a repeat is a no-op)."""
+    if steps.before("instructions", participant.progress, participant.study.trial_count):
+        raise OutOfOrder(f"finish the {participant.state} step first", state=participant.state)
+    if participant.state == "instructions":
+        participant.progress = steps.FIRST_TRIAL
+        _touch(participant)
 
 
 def clip_record(study: Study, clip_id: str) -> dict[str, Any] | None:
@@ -147,7 +157,7 @@ def clip_record(study: Study, clip_id: str) -> dict[str, Any] | None:
 
 def next_trial(participant: Participant) -> tuple[Trial | None, Trial | None]:
     """Return the next unanswered trial and the one after it."""
-    if participant.state in ("consent", "demographics"):
+    if participant.state in steps.PRE_TRIAL:
         raise OutOfOrder(f"finish the {participant.state} step first", state=participant.state)
     trials = trials_of(participant)
     index = answered(participant)
@@ -163,9 +173,10 @@ def mark_served(
     """Record when trial `index` was first served, unless it was answered meanwhile."""
     # One conditional UPDATE: it takes the row lock itself, and the WHERE clause is
     # checked again under it, so a concurrent answer is never stamped with a stale index.
-    session.execute(
-        _MARK_SERVED, {"pid": participant_id, "at_index": index, "now": now or utcnow()}
-    )
+    session.execute(_MARK_SERVED, {
+        "pid": participant_id, "at_index": index, "at_step": steps.trial_step(index),
+        "now": now or utcnow(),
+    })
 
 
 def clip_duration(study: Study, trial: Trial) -> float:
@@ -213,7 +224,7 @@ def answer(session: Session, participant: Participant, index: int, body: dict[st
             f"trial {index} already has a different answer",
             expected_index=next_index, state=participant.state,
         )
-    if participant.state in ("consent", "demographics"):
+    if participant.state in steps.PRE_TRIAL:
         raise OutOfOrder(
             f"finish the {participant.state} step first",
             expected_index=next_index, state=participant.state,
@@ -266,24 +277,24 @@ def answer(session: Session, participant: Participant, index: int, body: dict[st
             answered_at=now,
         ),
     )
-    values: dict[str, Any] = {"answered": index + 1}
+    values: dict[str, Any] = {"progress": steps.trial_step(index + 1)}
     if participant.trials_completed_at is None:  # as _touch: a working participant's lease
         values["lease_expires_at"] = now + timedelta(minutes=study.lease_minutes)
     if index + 1 == study.trial_count:
-        values.update(state="post", trials_completed_at=now)
+        values["trials_completed_at"] = now  # progress is now the post-study step
     _write(session, participant, **values)
     return True
 
 
 def finish(participant: Participant, comments: str, answers: list[str] | None) -> bool:
     """Record the post-study answers; return False when they were already recorded."""
-    if participant.state in ("consent", "demographics", "trials"):
+    if steps.before("post", participant.progress, participant.study.trial_count):
         raise OutOfOrder("answer every trial first", state=participant.state)
     if participant.state == "done":
         if participant.comments != comments or (participant.post_answers or []) != (answers or []):
             raise OutOfOrder("the post-study answers were already recorded", state="done")
         return False
     participant.comments, participant.post_answers = comments, answers or []
-    participant.state = "done"
+    participant.progress = steps.done_step(participant.study.trial_count)
     participant.finished_at = utcnow()
     return True

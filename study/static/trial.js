@@ -44,11 +44,8 @@
   async function route() {
     const { status, data } = await call("GET", "");
     if (status !== 200) return fail(data.error || "This link is not valid.");
-    if (data.state === "trials") {
-      // Instructions and familiarisation come before the first trial only.
-      if (data.next_index === 0 && !sessionStorage.getItem("begun:" + api)) return show("instructions");
-      return nextTrial();
-    }
+    // The server keeps every step, the instructions included, so a reload resumes there.
+    if (data.state === "trials") return nextTrial();
     if (data.state === "done") return done(data.completion_code, data.completion_url);
     show(data.state);
   }
@@ -171,10 +168,11 @@
     if (status === 200) return route();
     fail(data.error || "Please check your answers.");
   });
-  $("begin").addEventListener("click", () => {
-    sessionStorage.setItem("begun:" + api, "1");
+  $("begin").addEventListener("click", async () => {
     for (const v of document.querySelectorAll("video.familiarisation")) v.pause();
-    nextTrial();
+    const { status, data } = await call("POST", "/instructions", {});
+    if (status === 200) return route();
+    fail(data.error || "Could not start the videos; please try again.");
   });
   $("post-form").addEventListener("submit", async (event) => {
     event.preventDefault();

@@ -34,6 +34,8 @@ def start(client: FlaskClient, slug: str, **body: Any) -> str:
     r = client.post(
         f"{API}/participants/{token}/demographics", json={"age": 30, "gender": "female"}
     )
+    assert r.status_code == 200 and r.get_json()["state"] == "instructions"
+    r = client.post(f"{API}/participants/{token}/instructions", json={})
     assert r.status_code == 200 and r.get_json()["state"] == "trials"
     return token
 
@@ -421,12 +423,14 @@ def test_openapi_describes_every_participant_endpoint(client):
         ("/api/v1/participants/{token}", "get"),
         ("/api/v1/participants/{token}/consent", "post"),
         ("/api/v1/participants/{token}/demographics", "post"),
+        ("/api/v1/participants/{token}/instructions", "post"),
         ("/api/v1/participants/{token}/trials/next", "get"),
         ("/api/v1/participants/{token}/trials/{index}", "post"),
         ("/api/v1/participants/{token}/post", "post"),
     }
     schemas = doc["components"]["schemas"]
-    for name in ["Join", "Consent", "Demographics", "RatingAnswer", "RecognitionAnswer", "Post"]:
+    for name in ["Join", "Consent", "Demographics", "Instructions", "RatingAnswer",
+                 "RecognitionAnswer", "Post"]:
         assert schemas[name]["additionalProperties"] is False, name
     assert schemas["RatingAnswer"]["properties"]["rating"] == {
         "type": "integer",
@@ -605,3 +609,57 @@ def test_too_many_catch_trials_are_refused_by_name(db_url, make_study, rating_ma
     with pytest.raises(StudyError, match="catch_trials"):
         make_study(db_url, "rating", rating_manifest, catch_trials=6)
     assert stored(db_url)[0] == 0
+
+
+def test_one_progress_index_walks_every_step_instructions_included(
+    client, db_url, new_study, rating_manifest
+):
+    slug = new_study("rating", rating_manifest)
+    token = join(client, slug)["token"]
+    base = f"{API}/participants/{token}"
+
+    def progress() -> tuple[int, str]:
+        with session_factory(db_url)() as s:
+            p = s.scalars(select(Participant).where(Participant.token == token)).one()
+            return p.progress, p.state
+
+    assert progress() == (0, "consent")
+    r = client.post(f"{base}/instructions", json={})
+    assert (r.status_code, r.get_json()["state"]) == (409, "consent")
+    client.post(f"{base}/consent", json={"agree": True})
+    client.post(f"{base}/demographics", json={"age": 30, "gender": "male"})
+    assert progress() == (2, "instructions")
+    # The instructions step lives on the server: no trial before it, a reload stays there.
+    assert client.get(f"{base}/trials/next").status_code == 409
+    assert client.get(base).get_json()["state"] == "instructions"
+    assert client.post(f"{base}/instructions", json={"x": 1}).status_code == 422
+    assert progress() == (2, "instructions")
+    assert client.post(f"{base}/instructions", json={}).get_json()["state"] == "trials"
+    assert client.post(f"{base}/instructions", json={}).status_code == 200  # a repeat: no-op
+    assert progress() == (3, "trials")
+    for index in range(6):
+        assert answer_next(client, token, {"rating": 0}).status_code == 201
+        assert progress()[0] == 4 + index
+    assert progress() == (9, "post")
+    client.post(f"{base}/post", json={"comments": ""})
+    assert progress() == (10, "done")
+    assert client.post(f"{base}/instructions", json={}).get_json()["state"] == "done"
+
+
+def test_service_steps_raise_domain_errors_without_http(db_url, new_study, rating_manifest):
+    import pytest
+
+    from study import assignment, service
+    from study.errors import NotFound, OutOfOrder
+
+    slug = new_study("rating", rating_manifest)
+    with session_factory(db_url)() as s, s.begin():
+        person, created = assignment.join(s, slug, None)
+        assert created
+        with pytest.raises(OutOfOrder, match="consent comes before demographics"):
+            service.give_demographics(person, 30, "male")
+        service.give_consent(person)
+        with pytest.raises(NotFound):
+            service.lock_participant(s, "no-such-token")
+        with pytest.raises(NotFound, match="no study"):
+            assignment.join(s, "no-such-study", None)

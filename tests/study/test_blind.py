@@ -60,6 +60,7 @@ def walk_session(browser: Recorder, slug: str, answer: Any) -> list[dict[str, An
     browser.get(base)
     browser.post(f"{base}/consent", json={"agree": True})
     browser.post(f"{base}/demographics", json={"age": 40, "gender": "male"})
+    browser.post(f"{base}/instructions", json={})
     trials = []
     while True:
         trial = browser.get(f"{base}/trials/next").get_json()

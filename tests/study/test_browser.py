@@ -588,6 +588,7 @@ def test_experimenter_creates_monitors_and_exports(live_server, sqlite_url, page
         base = f"{served.url}/api/v1/participants/{token}"
         api.post(f"{base}/consent", data={"agree": True})
         api.post(f"{base}/demographics", data={"age": 25 + answers, "gender": "male"})
+        api.post(f"{base}/instructions", data={})
         for i in range(answers):
             shown = api.get(f"{base}/trials/next").json()
             time.sleep(shown["answerable_in_ms"] / 1000)  # the server counts the clip

@@ -62,3 +62,58 @@ def test_migration_0003_fills_keys_and_policy_and_downgrades(db_url):
             assert conn.execute(text("SELECT count(*) FROM responses")).scalar_one() == 1
     finally:
         upgrade(db_url)
+
+
+def test_migration_0004_derives_progress_and_downgrades(db_url):
+    config = alembic_config(db_url)
+    command.downgrade(config, "0003")
+    people = [("consent", 0), ("demographics", 0), ("trials", 0), ("trials", 2), ("post", 6),
+              ("done", 6)]
+    try:
+        now = "2026-12-01 10:00:00"
+        with get_engine(db_url).begin() as conn:
+            conn.execute(text(
+                "INSERT INTO studies (slug, kind, title, state, manifest_path, clips, "
+                "familiarisation, rows, trial_count, lease_minutes, plausible, consent_text, "
+                "post_prompts, created_at, catch_trials) VALUES ('s', 'rating', 't', 'open', "
+                "'m', '[]', '[]', 1, 6, 60, false, 'c', '[]', :now, 0)"
+            ), {"now": now})
+            sid = conn.execute(text("SELECT id FROM studies")).scalar_one()
+            for i, (state, answered) in enumerate(people):
+                conn.execute(text(
+                    "INSERT INTO participants (study_id, token, row, state, completion_code, "
+                    "joined_at, lease_expires_at, answered) VALUES (:sid, :tok, 0, :state, "
+                    "'C', :now, :now, :answered)"
+                ), {"sid": sid, "tok": f"t{i}", "state": state, "now": now,
+                    "answered": answered})
+        upgrade(db_url)
+        with get_engine(db_url).connect() as conn:
+            got = conn.execute(text("SELECT progress FROM participants ORDER BY token")).all()
+        # consent 0, demographics 1, instructions 2 (nothing answered yet), trial 2 -> 5,
+        # post 3 + 6, done 4 + 6.
+        assert [p for (p,) in got] == [0, 1, 2, 5, 9, 10]
+        columns = {c["name"] for c in inspect(get_engine(db_url)).get_columns("participants")}
+        assert "progress" in columns and not {"state", "answered"} & columns
+        command.downgrade(config, "0003")
+        with get_engine(db_url).connect() as conn:
+            back = conn.execute(text(
+                "SELECT state, answered FROM participants ORDER BY token")).all()
+        # The instructions step had no state of its own before: it reads as trials again.
+        assert [tuple(row) for row in back] == people
+    finally:
+        upgrade(db_url)
+
+
+def test_state_and_answered_are_read_off_the_progress_index():
+    from study import progress as steps
+    from study.models import Participant, Study, utcnow
+
+    study = Study(trial_count=6)
+    seen = []
+    for index in range(steps.done_step(6) + 1):
+        done = index == steps.done_step(6)
+        person = Participant(progress=index, study=study, finished_at=utcnow() if done else None)
+        assert person.answered == steps.answered_of(index, 6)
+        seen.append((person.state, person.answered))
+    assert seen == [("consent", 0), ("demographics", 0), ("instructions", 0),
+                    *[("trials", i) for i in range(6)], ("post", 6), ("done", 6)]
