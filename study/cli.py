@@ -236,4 +236,13 @@ def study_stimuli(slug: str, out: str | None, database_url: str | None) -> None:
         click.echo(f"copied {len(copied)} files to {out}", err=True)
 
 
+def _add_design_command() -> None:
+    """Register `propcomm study design` (study.design_cli) in the study group."""
+    from study.design_cli import design_command
+
+    study_group.add_command(design_command)
+
+
+_add_design_command()
+
 commands: list[click.Command] = [db_group, serve, user_group, study_group]

@@ -180,3 +180,11 @@ def test_study_stimuli_lists_and_copies_under_public_names(sqlite_url, rating_ma
     for name, clip_id in mapping.items():
         assert (out / f"{name}.mp4").read_bytes() == (source / f"{clip_id}.mp4").read_bytes()
     assert run(study_group, ["stimuli", "--slug", "nope"], sqlite_url).exit_code != 0
+
+
+def test_study_design_is_a_study_subcommand(rating_manifest):
+    r = CliRunner().invoke(study_group, ["design", "--kind", "rating", "--clips",
+                                         str(rating_manifest), "--participants", "2", "--json"])
+    assert r.exit_code == 0, r.output
+    orders = json.loads(r.output)
+    assert [o["row"] for o in orders] == [0, 1] and len(orders[0]["trials"]) == 6
