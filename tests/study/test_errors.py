@@ -148,9 +148,16 @@ def test_error_pages_in_a_browser(sqlite_url, app, slug, live_server, chromium_p
     card = page.locator("#error-page")
     assert card.evaluate("e => getComputedStyle(e).backgroundColor") == "rgb(255, 255, 255)"
     assert card.bounding_box()["width"] <= 390
+    # A session link that no longer works (cut short, or the session was deleted).
+    response = page.goto(f"{served.url}/p/gone-or-mistyped-token")
+    assert response is not None and response.status == 404
+    assert page.locator("h1").inner_text() == SESSION_NOT_FOUND.title
+    assert page.locator("#what-to-do li").count() == len(SESSION_NOT_FOUND.todo)
     close(sqlite_url, slug)
-    page.goto(f"{served.url}/s/{slug}")
+    response = page.goto(f"{served.url}/s/{slug}")
+    assert response is not None and response.status == 403
     assert page.locator("h1").inner_text() == STUDY_CLOSED.title
+    assert page.locator("#start").count() == 0
     icon = page.request.get(f"{served.url}/favicon.ico")
     assert icon.status == 200 and icon.headers["content-type"] == "image/vnd.microsoft.icon"
     # Only the deliberate 404 and 403 above may complain in the console.
