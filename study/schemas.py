@@ -115,7 +115,8 @@ def _check(schema: dict[str, Any], value: Any, field: str) -> None:
         # Unknown fields first: a rating sent to a recognition trial names "rating".
         for key in value:
             if key not in props and schema.get("additionalProperties") is False:
-                raise SchemaError(key, f"{key} is not a field here; valid: {', '.join(props)}")
+                valid = ", ".join(props) or "none (send {})"
+                raise SchemaError(key, f"{key} is not a field here; valid: {valid}")
         for key in schema.get("required", []):
             if key not in value:
                 raise SchemaError(key, f"{key} is required")

@@ -632,7 +632,9 @@ def test_one_progress_index_walks_every_step_instructions_included(
     # The instructions step lives on the server: no trial before it, a reload stays there.
     assert client.get(f"{base}/trials/next").status_code == 409
     assert client.get(base).get_json()["state"] == "instructions"
-    assert client.post(f"{base}/instructions", json={"x": 1}).status_code == 422
+    r = client.post(f"{base}/instructions", json={"x": 1})
+    assert (r.status_code, r.get_json()["field"]) == (422, "x")
+    assert "valid: none" in r.get_json()["error"]
     assert progress() == (2, "instructions")
     assert client.post(f"{base}/instructions", json={}).get_json()["state"] == "trials"
     assert client.post(f"{base}/instructions", json={}).status_code == 200  # a repeat: no-op
