@@ -142,9 +142,13 @@ def study_create(
         with session_factory(_url(database_url))() as session, session.begin():
             study = create_study(session, settings)
             rows, trials, warning = study.rows, study.trial_count, planned_n_warning(study)
+            policy = dict(study.exclusion_policy or {})
     except StudyError as exc:
         raise click.ClickException(str(exc)) from exc
-    click.echo(f"created {kind} study {slug!r}: {trials} trials, {rows} design rows")
+    catch = f" ({catch_trials} of them catch trials)" if catch_trials else ""
+    click.echo(f"created {kind} study {slug!r}: {trials} trials{catch}, {rows} design rows")
+    rules = ", ".join(f"{k} {'off' if v is None else v}" for k, v in policy.items())
+    click.echo(f"exclusion policy (analysis applies it; the export keeps every answer): {rules}")
     if warning:
         click.echo(f"warning: {warning}", err=True)
     click.echo(f"{base_url.rstrip('/')}/s/{slug}")

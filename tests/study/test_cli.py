@@ -155,7 +155,8 @@ def test_exclusion_policy_file_is_checked_and_stored(sqlite_url, rating_manifest
     r = run(study_group, [*base, "--slug", "good", "--exclusion-policy", str(policy),
                           "--catch-trials", "1"], sqlite_url)
     assert r.exit_code == 0, r.output
-    assert "7 trials" in r.output  # six clips and one catch trial
+    assert "7 trials (1 of them catch trials)" in r.output  # six clips and one catch trial
+    assert "min_rt_ms 350" in r.output and "identical_answers off" in r.output
     with session_factory(sqlite_url)() as s:
         study = s.scalars(select(Study)).one()
         # Keys not given keep their defaults; null switches a rule off.
