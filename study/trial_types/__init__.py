@@ -130,8 +130,13 @@ def is_familiarisation(clip: Any) -> bool:
 
 def register(kind: _T) -> _T:
     """Add a trial type to the registry (each module registers its one instance)."""
-    if kind.name not in DESIGNS:
-        raise ValueError(f"trial type {kind.name!r} has no design in study.design.DESIGNS")
+    try:
+        kind.design  # noqa: B018 - a type either has an entry in DESIGNS or its own design
+    except KeyError:
+        raise ValueError(
+            f"trial type {kind.name!r} has no design: add it to study.design.DESIGNS "
+            "or override TrialType.design"
+        ) from None
     TRIAL_TYPES[kind.name] = kind
     return kind
 
