@@ -177,7 +177,8 @@ def test_migration_0002_backfills_and_downgrades(db_url):
     command.downgrade(config, "0001")
     try:
         _seed_at_0001(db_url)
-        upgrade(db_url)
+        # Up to 0002 only: later revisions fold `answered` into the progress index.
+        upgrade(db_url, "0002")
         with get_engine(db_url).connect() as conn:
             counts = dict(conn.execute(text("SELECT token, answered FROM participants")).all())
         assert counts == {"tok1": 3, "tok2": 0}
