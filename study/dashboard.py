@@ -37,6 +37,7 @@ from study.export import frames_for, participant_label, study_settings
 from study.figure_cache import Figure, FigureCache, answer_stamp, answer_summary
 from study.models import Participant, Study, utcnow
 from study.studies import StudyError, StudySettings, create_study, find_study, planned_n_warning
+from study.trial_types import answer_text
 
 bp = Blueprint("dashboard", __name__, url_prefix="/dashboard")
 EXPORTS = ("ratings", "recognition", "participants", "stimuli", "codebook")
@@ -297,7 +298,7 @@ def participant_page(slug: str, pid: int) -> ResponseReturnValue:
         person = _participant_or_404(session, slug, pid)
         return render_template(
             "dashboard/participant.html", study=person.study, person=person,
-            label=participant_label(person), form=ActionForm(),
+            label=participant_label(person), form=ActionForm(), answer_text=answer_text,
         )
 
 

@@ -153,11 +153,12 @@ def _block_order(field: str, orders: Sequence[Sequence[Trial]]) -> list[str]:
 def manifest_clips(path: str | Path, kind: str) -> list[Clip]:
     """Return the clips of one kind in a clip manifest, as a study would store them."""
     from study.manifest import clip_record, load_manifest
+    from study.trial_types import trial_type
 
     manifest = load_manifest(path)
     clips = [
         {name: clip_record(c)[name] for name in DESIGN_FIELDS}
-        for c in manifest.clips if c.kind == kind
+        for c in manifest.clips if trial_type(kind).shows(c)
     ]
     if not clips:
         raise ValueError(f"{manifest.path}: no {kind} clips")

@@ -613,6 +613,8 @@ def test_experimenter_creates_monitors_and_exports(live_server, sqlite_url, page
         ["4", "0", "0", "0", "0"],
     ]
     page.reload()
+    # The figures are computed in the background; the README shows them, not the wait.
+    page.wait_for_selector('#figures[data-fresh="1"]', timeout=30000)
     screenshot(page, "dashboard-study", readme="screenshot-dashboard.png")
 
     page.click("text=P0001")
