@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -18,7 +19,14 @@ from planner.motion import (
     plan_motion,
 )
 from sim.kinematics import DOF, INDEX, Kinematics, arm_slice, pose
-from sim.motions import MotionData, MotionDataError, mirror
+from sim.motions import (
+    HandTarget,
+    MotionData,
+    MotionDataError,
+    ObjectTarget,
+    StepSpec,
+    mirror,
+)
 from sim.robot import ARMS
 
 #: A hand target is reached within this distance (m) ...
@@ -43,7 +51,7 @@ AUTO_LIMIT_SHARE = 0.75
 AUTO_MIN_BLEND_S = 0.3
 
 
-def frame_rotation(fingers: list[float], palm: list[float]) -> np.ndarray:
+def frame_rotation(fingers: Sequence[float], palm: Sequence[float]) -> np.ndarray:
     """Return the hand rotation whose x axis follows the fingers and y axis the palm normal."""
     x = np.asarray(fingers, float)
     x /= np.linalg.norm(x)
@@ -117,46 +125,84 @@ class _Canonical:
     obj: np.ndarray
 
 
+@dataclass(frozen=True)
+class _Solved:
+    """One step's inverse kinematics: where the arms go and what holds the box meanwhile."""
+
+    #: The step's configuration, or waypoints (one per row) ending there.
+    path: np.ndarray
+    end: np.ndarray
+    #: Grips carrying the box during the step, and where it rests if none does.
+    grips_during: dict[str, np.ndarray]
+    static: np.ndarray
+    #: Grips and box pose the next step starts from.
+    grips_after: dict[str, np.ndarray]
+    obj_after: np.ndarray
+    #: Hands that may press into the box (taking or leaving a grip, or touching it).
+    touching: frozenset[str]
+    targets: dict[str, tuple[np.ndarray, float]]
+
+
+#: A hand's step target: pose, orientation and position tolerance, straight line (or None).
+_Goal = tuple[np.ndarray, float, float, "tuple[np.ndarray, np.ndarray] | None"]
+
+
+def joint_limits(kin: Kinematics) -> Limits:
+    """Return per-joint limits: the robot model's velocities, the scene's accelerations."""
+    lim = kin.scene.limits
+    vel, acc, jerk = [], [], []
+    for name in DOF:
+        if name.startswith("hand_"):
+            vel.append(lim["hand_velocity"])
+            acc.append(lim["hand_acceleration"])
+            jerk.append(lim["hand_jerk"])
+            continue
+        group = "torso" if name.startswith("torso") else "head" if name.startswith(
+            "head") else "arm"
+        vel.append(kin.robot.velocity[name])
+        acc.append(lim[f"{group}_acceleration"])
+        jerk.append(lim[f"{group}_jerk"])
+    return Limits(np.array(vel), np.array(acc), np.array(jerk))
+
+
+def _vec3(values: Any) -> tuple[float, float, float]:
+    """Return three floats."""
+    x, y, z = (float(v) for v in values)
+    return (x, y, z)
+
+
 class Executor:
     """Plans motions on one Kinematics instance; canonical hold states are computed once."""
 
     def __init__(self, kin: Kinematics, data: MotionData, catalogue: Catalogue) -> None:
         self.kin, self.data, self.catalogue = kin, data, catalogue
-        lim = kin.scene.limits
-        vel, acc, jerk = [], [], []
-        for name in DOF:
-            if name.startswith("hand_"):
-                vel.append(lim["hand_velocity"])
-                acc.append(lim["hand_acceleration"])
-                jerk.append(lim["hand_jerk"])
-                continue
-            group = "torso" if name.startswith("torso") else "head" if name.startswith(
-                "head") else "arm"
-            vel.append(kin.robot.velocity[name])
-            acc.append(lim[f"{group}_acceleration"])
-            jerk.append(lim[f"{group}_jerk"])
-        self.limits = Limits(np.array(vel), np.array(acc), np.array(jerk))
-        self.default_speed = float(lim["default_speed"])
+        self.limits = joint_limits(kin)
+        self.default_speed = float(kin.scene.limits["default_speed"])
         rest_left = np.array(data.data["rest"]["left"], float)
         self.rest = {"left": rest_left, "right": rest_left.copy()}
         self._ik_cache: dict[tuple[Any, ...], tuple[np.ndarray, bool, float, float]] = {}
-        q = kin.neutral()
+        self.home = self._home_pose()
+        self._canonical: dict[str, _Canonical] = {}
+        self._bases: dict[str, Execution] = {}
+
+    def _home_pose(self) -> np.ndarray:
+        """Return the configuration with both hands at the home pose (from the rest pose)."""
+        q = self.kin.neutral()
         for side in ARMS:
             q[arm_slice(side)] = self.rest[side]
-        self.home = q.copy()
+        home = q.copy()
         for side in ARMS:
-            spec = data.data["home"]["left"]
+            spec = self.data.data["home"]["left"]
             spec = spec if side == "left" else mirror(spec)
-            target = self._hand_target(spec, side, np.eye(4), self.home)
-            solved, ok, pos, rot = self._solve(side, target, self.home)
+            target = self._hand_target(HandTarget.from_dict(spec), side, np.eye(4), home)
+            solved, ok, pos, rot = self._solve(side, target, home)
             if not ok:
                 raise RuntimeError(f"home pose of the {side} arm is unreachable "
                                    f"({pos:.3f} m, {rot:.2f} rad off)")
-            self.home = solved
+            home = solved
         for side in ARMS:
-            self.home[INDEX[f"hand_{side}"]] = 0.2
-        self._canonical: dict[str, _Canonical] = {}
-        self._bases: dict[str, Execution] = {}
+            home[INDEX[f"hand_{side}"]] = 0.2
+        return home
 
     # -- frames and targets -------------------------------------------------------------
     def _frame(self, name: str, obj: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -175,30 +221,31 @@ class Executor:
         raise ValueError(f"unknown frame {name!r}; valid: object, torso, head, hand_left, "
                          f"hand_right, world")
 
-    def _hand_target(self, spec: dict[str, Any], side: str, obj: np.ndarray,
+    def _hand_target(self, spec: HandTarget, side: str, obj: np.ndarray,
                      q: np.ndarray) -> np.ndarray:
-        """Return a hand's world target pose from a pose or grasp-site spec."""
-        if "site" in spec:
-            site = self.data.data["sites"][spec["site"]]
+        """Return a hand's world target pose from a pose or grasp-site target."""
+        if spec.site is not None:
+            site = self.data.data["sites"][spec.site]
             site = site if side == "left" else mirror(site)
-            off = np.asarray(spec.get("offset", [0, 0, 0]), float)
-            local = pose(np.asarray(site["xyz"], float) + off,
+            local = pose(np.asarray(site["xyz"], float) + np.asarray(spec.offset, float),
                          frame_rotation(site["fingers"], site["palm"]))
             return obj @ local
-        base = self._frame(spec["frame"], obj, q)
-        return base @ pose(spec["xyz"], frame_rotation(spec["fingers"], spec["palm"]))
+        if spec.frame is None:
+            raise ValueError("a hand target needs a site or a frame")
+        base = self._frame(spec.frame, obj, q)
+        return base @ pose(list(spec.xyz), frame_rotation(spec.fingers, spec.palm))
 
-    def _object_target(self, spec: dict[str, Any], obj: np.ndarray, q: np.ndarray) -> np.ndarray:
-        """Return the box's world target pose from an object spec."""
-        frame = spec["frame"]
+    def _object_target(self, spec: ObjectTarget, obj: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """Return the box's world target pose from an object target."""
+        frame = spec.frame
         if frame in ("initial", "lifted", "goal"):
             origin = self.kin.scene.object_xyz(frame)
         elif frame == "object":
             origin = obj[:3, 3]
         else:
             origin = self._frame(frame, obj, q)[:3, 3]
-        rot = Rotation.from_euler("xyz", spec.get("rpy", [0, 0, 0])).as_matrix()
-        return pose(origin + np.asarray(spec.get("xyz", [0, 0, 0]), float), rot)
+        rot = Rotation.from_euler("xyz", list(spec.rpy)).as_matrix()
+        return pose(origin + np.asarray(spec.xyz, float), rot)
 
     def _solve(self, side: str, target: np.ndarray, q: np.ndarray, slack: float = ROT_TOLERANCE,
                reach: float = POS_TOLERANCE) -> tuple[np.ndarray, bool, float, float]:
@@ -255,7 +302,7 @@ class Executor:
         q = self.home.copy()
         grips = {}
         for side, site in sites.items():
-            target = self._hand_target({"site": site}, side, obj, q)
+            target = self._hand_target(HandTarget(site=site), side, obj, q)
             q, ok, _, _ = self._solve(side, target, q)
             if not ok:
                 raise RuntimeError(f"canonical pose of hold {hold!r} unreachable ({side} arm)")
@@ -336,36 +383,37 @@ class Executor:
             base_motion, base_hold = self.data.base(spec["base"])
             if (m.id, hold) != (base_motion, base_hold):
                 return self._run_phased(m, hold, spec)
-        steps: list[dict[str, Any]] = []
-        for name, _, _ in m.subgoals.expand(repetitions):
-            steps.extend(self.data.subgoal(m.id, name))
+        steps = [step for name, _, _ in m.subgoals.expand(repetitions)
+                 for step in self.data.steps(m.id, name)]
         if m.stage != "transport":
-            steps.append({"name": f"return_to_{m.leaves(hold)}", "return": m.leaves(hold)})
+            leaves = m.leaves(hold)
+            steps.append(StepSpec(f"return_to_{leaves}", returns_to=leaves))
         return self._run(m.name, steps, hold, repetitions)
 
-    def transition_steps(self, from_hold: str, to_hold: str) -> list[dict[str, Any]]:
+    def transition_steps(self, from_hold: str, to_hold: str) -> list[StepSpec]:
         """Return the regrasp sub-goals: each hand whose site changes lets go and re-grips."""
         src, dst = self.data.hold_sites(from_hold), self.data.hold_sites(to_hold)
         approach = self.data.data["approach"]
-        steps: list[dict[str, Any]] = []
+        steps: list[StepSpec] = []
         for side in ARMS:
             if side in dst and src.get(side) != dst[side]:
                 site = dst[side]
+                # The approach offset is used as written for both hands (it is a list, which
+                # mirror() leaves alone); the timings were measured that way.
                 off = approach[site] if side == "left" else mirror(approach[site])
-                first: dict[str, Any] = {"name": f"{side}_to_{site}_approach",
-                                         side: {"site": site, "offset": off, "slack_rad": 0.4},
-                                         "hands": {side: 0.0}, "touch": [side]}
-                if side in src:
-                    first["release"] = [side]
-                steps.append(first)
-                steps.append({"name": f"{side}_grip_{site}", side: {"site": site},
-                              "hands": {side: 1.0 if site != "bottom" else 0.6},
-                              "grip": {side: site}})
+                steps.append(StepSpec(
+                    f"{side}_to_{site}_approach",
+                    hands={side: HandTarget(site=site, offset=_vec3(off), slack_rad=0.4)},
+                    closure={side: 0.0}, touch=frozenset({side}),
+                    release=frozenset({side}) if side in src else frozenset()))
+                steps.append(StepSpec(f"{side}_grip_{site}", hands={side: HandTarget(site=site)},
+                                      closure={side: 1.0 if site != "bottom" else 0.6},
+                                      grip={side: site}))
         for side in ARMS:
             if side in src and side not in dst:
-                steps.append({"name": f"{side}_release", "release": [side], side: "home",
-                              "hands": {side: 0.2}})
-        steps.append({"name": f"return_to_{to_hold}", "return": to_hold})
+                steps.append(StepSpec(f"{side}_release", release=frozenset({side}),
+                                      home=frozenset({side}), closure={side: 0.2}))
+        steps.append(StepSpec(f"return_to_{to_hold}", returns_to=to_hold))
         return steps
 
     def run_transition(self, from_hold: str, to_hold: str) -> Execution:
@@ -373,106 +421,121 @@ class Executor:
         t = self.catalogue.transition(from_hold, to_hold)
         return self._run(t.id, self.transition_steps(from_hold, to_hold), from_hold, 1)
 
-    def _run(self, name: str, dicts: list[dict[str, Any]], hold: str,
-             repetitions: int) -> Execution:
-        """Plan a list of step dicts from a hold's canonical state."""
-        start = self.canonical(hold)
-        state: dict[str, Any] = {"grips": dict(start.grips), "obj": start.obj.copy()}
-        during: list[tuple[dict[str, np.ndarray], np.ndarray]] = [({}, start.obj)] * len(dicts)
-        targets: list[dict[str, tuple[np.ndarray, float]]] = [{} for _ in dicts]
-        # Hands leaving or taking a grip in a step may press into the box during it.
-        touching: list[set[str]] = [set() for _ in dicts]
-        contacts = [frozenset((str(a), str(b)) for a, b in d.get("contact", [])) for d in dicts]
-        for d in dicts:
-            d.setdefault("speed", 0.0)
-            d.setdefault("pause_s", 0.0)
-        steps = [Step(d["name"], float(d["speed"]) or self.default_speed, float(d["pause_s"]), i)
-                 for i, d in enumerate(dicts)]
+    def _run(self, name: str, specs: list[StepSpec], hold: str, repetitions: int) -> Execution:
+        """Plan a list of steps from a hold's canonical state.
 
-        def ik(step: Any, q: np.ndarray) -> np.ndarray | None:
-            d = dicts[step.index]
-            grips = {s: g for s, g in state["grips"].items() if s not in d.get("release", [])}
-            obj_now = self._object_pose(q, state["grips"], state["obj"])
-            during[step.index] = (dict(grips), obj_now)
-            touching[step.index] = (set(state["grips"]) | set(d.get("grip", {}))
-                                    | set(d.get("touch", [])))
-            if "return" in d:
-                canon = self.canonical(d["return"])
-                # The canonical grips (a few mm from the ones taken) make the box end exactly
-                # where the hold state puts it, so concatenated segments join seamlessly.
-                during[step.index] = (dict(canon.grips), canon.obj.copy())
-                state["grips"], state["obj"] = dict(canon.grips), canon.obj.copy()
-                return canon.q.copy()
-            obj_target = self._object_target(d["object"], obj_now, q) if "object" in d else obj_now
-            q_new = q.copy()
-            if "torso" in d:
-                q_new[INDEX["torso_lift_joint"]] = d["torso"]
-            if "head" in d:
-                q_new[INDEX["head_1_joint"]], q_new[INDEX["head_2_joint"]] = d["head"]
-            for side, closure in d.get("hands", {}).items():
-                q_new[INDEX[f"hand_{side}"]] = closure
-            # Hands carrying the box, or going to a grasp site, move along straight lines.
-            lines: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-            for side in ARMS:
-                spec = d.get(side)
-                if spec == "home":
-                    q_new[arm_slice(side)] = self.home[arm_slice(side)]
-                    continue
-                if isinstance(spec, dict):
-                    target = self._hand_target(spec, side, obj_target, q_new)
-                elif side in grips and "object" in d:
-                    target = obj_target @ np.linalg.inv(grips[side])
-                else:
-                    continue
-                slack, reach = ROT_TOLERANCE, POS_TOLERANCE
-                if not isinstance(spec, dict) and "object" in d:
-                    # A held box may be allowed to tilt where the wrists cannot follow.
-                    slack = float(d["object"].get("slack_rad", HELD_ROT_TOLERANCE))
-                    reach = HELD_POS_TOLERANCE
-                if isinstance(spec, dict) and "site" not in spec:
-                    slack, reach = GESTURE_ROT_TOLERANCE, GESTURE_POS_TOLERANCE
-                if isinstance(spec, dict):
-                    slack = float(spec.get("slack_rad", slack))
-                if isinstance(spec, dict) and ("site" in spec or spec.get("line")):
-                    self.kin.set_state(q)
-                    lines[side] = (self.kin.hand_pose(side), target)
-                elif not isinstance(spec, dict):
-                    inv = np.linalg.inv(grips[side])
-                    lines[side] = (obj_now @ inv, obj_target @ inv)
-                q_new, ok, pos, rot = self._solve(side, target, q_new, slack, reach)
-                targets[step.index][side] = (target, reach)
-                if not ok:
-                    raise UnreachableSubgoal(
-                        name, step.name, f"the {side} hand misses its target by {pos:.3f} m "
-                        f"and {rot:.2f} rad (target {np.round(target[:3, 3], 3).tolist()})")
-            # A held box ends where the hands took it, which may differ from a tilted target.
-            obj_end = self._object_pose(q_new, grips, obj_target) if grips else obj_target
-            for side in d.get("grip", {}):
-                self.kin.set_state(q_new)
-                grips[side] = np.linalg.inv(self.kin.hand_pose(side)) @ obj_end
-            state["grips"], state["obj"] = grips, obj_end
-            return self._line_path(q, q_new, lines) if lines else q_new
+        Every step's inverse kinematics is solved first, in order (each starts where the
+        previous ended); the motion planner then times the configurations and checks the
+        way between them against what each step says holds or touches the box.
+        """
+        start = self.canonical(hold)
+        q, grips, obj = start.q, dict(start.grips), start.obj.copy()
+        solved: list[_Solved] = []
+        for spec in specs:
+            step = self._solve_step(name, spec, q, grips, obj)
+            solved.append(step)
+            q, grips, obj = step.end, step.grips_after, step.obj_after
+        steps = [Step(sp.name, sp.speed or self.default_speed, sp.pause_s, i)
+                 for i, sp in enumerate(specs)]
+
+        def ik(step: Any, q: np.ndarray) -> np.ndarray:
+            return solved[step.index].path
 
         def collision(q: np.ndarray, step: Any) -> str | None:
-            grips, static = during[step.index]
-            self.kin.set_object(self._object_pose(q, grips, static))
-            return self.kin.collision(q, set(grips) | touching[step.index],
-                                      contacts[step.index])
+            s = solved[step.index]
+            self.kin.set_object(self._object_pose(q, s.grips_during, s.static))
+            return self.kin.collision(q, set(s.grips_during) | s.touching,
+                                      specs[step.index].contact)
 
         def detour(step: Any, q0: np.ndarray, q1: np.ndarray) -> list[np.ndarray]:
-            return self._detours(q0, q1, set(during[step.index][0]))
+            return self._detours(q0, q1, set(solved[step.index].grips_during))
 
         traj = plan_motion(name, steps, start.q, ik, collision, self.limits,
                            dt=1.0 / float(self.kin.scene.render["fps"]), detour=detour,
                            check_every=2)
         objs = np.empty((len(traj.times), 4, 4))
-        for i, q in enumerate(traj.positions):
-            grips, static = during[traj.subgoal_index[i]]
-            objs[i] = self._object_pose(q, grips, static)
+        for i, qi in enumerate(traj.positions):
+            s = solved[traj.subgoal_index[i]]
+            objs[i] = self._object_pose(qi, s.grips_during, s.static)
         return Execution(name, repetitions, hold, traj, objs, tuple(s.name for s in steps),
-                         tuple(targets),
-                         tuple(frozenset(g) | frozenset(t) for (g, _), t in zip(
-                             during, touching, strict=True)), tuple(contacts))
+                         tuple(s.targets for s in solved),
+                         tuple(frozenset(s.grips_during) | s.touching for s in solved),
+                         tuple(sp.contact for sp in specs))
+
+    def _solve_step(self, motion: str, spec: StepSpec, q: np.ndarray,
+                    grips: dict[str, np.ndarray], obj: np.ndarray) -> _Solved:
+        """Solve one step from configuration q with the box gripped as given."""
+        during = {s: g for s, g in grips.items() if s not in spec.release}
+        obj_now = self._object_pose(q, grips, obj)
+        touching = frozenset(grips) | frozenset(spec.grip) | spec.touch
+        if spec.returns_to is not None:
+            # The canonical grips (a few mm from the ones taken) make the box end exactly
+            # where the hold state puts it, so concatenated segments join seamlessly.
+            canon = self.canonical(spec.returns_to)
+            return _Solved(canon.q.copy(), canon.q.copy(), dict(canon.grips), canon.obj.copy(),
+                           dict(canon.grips), canon.obj.copy(), touching, {})
+        obj_target = (self._object_target(spec.object, obj_now, q) if spec.object is not None
+                      else obj_now)
+        q_new = q.copy()
+        if spec.torso is not None:
+            q_new[INDEX["torso_lift_joint"]] = spec.torso
+        if spec.head is not None:
+            q_new[INDEX["head_1_joint"]], q_new[INDEX["head_2_joint"]] = spec.head
+        for side, closure in spec.closure.items():
+            q_new[INDEX[f"hand_{side}"]] = closure
+        # Hands carrying the box, or going to a grasp site, move along straight lines.
+        lines: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        targets: dict[str, tuple[np.ndarray, float]] = {}
+        for side in ARMS:
+            if side in spec.home:
+                q_new[arm_slice(side)] = self.home[arm_slice(side)]
+                continue
+            goal = self._step_goal(spec, side, q, q_new, during, obj_now, obj_target)
+            if goal is None:
+                continue
+            target, slack, reach, line = goal
+            if line is not None:
+                lines[side] = line
+            q_new, ok, pos, rot = self._solve(side, target, q_new, slack, reach)
+            targets[side] = (target, reach)
+            if not ok:
+                raise UnreachableSubgoal(
+                    motion, spec.name, f"the {side} hand misses its target by {pos:.3f} m "
+                    f"and {rot:.2f} rad (target {np.round(target[:3, 3], 3).tolist()})")
+        # A held box ends where the hands took it, which may differ from a tilted target.
+        obj_end = self._object_pose(q_new, during, obj_target) if during else obj_target
+        after = dict(during)
+        for side in spec.grip:
+            self.kin.set_state(q_new)
+            after[side] = np.linalg.inv(self.kin.hand_pose(side)) @ obj_end
+        path = self._line_path(q, q_new, lines) if lines else q_new
+        return _Solved(path, q_new, during, obj_now, after, obj_end, touching, targets)
+
+    def _step_goal(self, spec: StepSpec, side: str, q: np.ndarray, q_new: np.ndarray,
+                   during: dict[str, np.ndarray], obj_now: np.ndarray,
+                   obj_target: np.ndarray) -> _Goal | None:
+        """Return a hand's target, tolerances and straight line for a step (None: stays)."""
+        hand = spec.hands.get(side)
+        if hand is None:
+            if side not in during or spec.object is None:
+                return None
+            # A hand carrying the box follows it; a held box may tilt where wrists cannot.
+            inv = np.linalg.inv(during[side])
+            slack = (spec.object.slack_rad if spec.object.slack_rad is not None
+                     else HELD_ROT_TOLERANCE)
+            return (obj_target @ inv, slack, HELD_POS_TOLERANCE,
+                    (obj_now @ inv, obj_target @ inv))
+        target = self._hand_target(hand, side, obj_target, q_new)
+        slack, reach = ROT_TOLERANCE, POS_TOLERANCE
+        if hand.site is None:
+            slack, reach = GESTURE_ROT_TOLERANCE, GESTURE_POS_TOLERANCE
+        if hand.slack_rad is not None:
+            slack = hand.slack_rad
+        line = None
+        if hand.site is not None or hand.line:
+            self.kin.set_state(q)
+            line = (self.kin.hand_pose(side), target)
+        return target, slack, reach, line
 
     # -- phase-locked variants ------------------------------------------------------------
     def base_execution(self, kind: str) -> Execution:
@@ -491,12 +554,43 @@ class Executor:
         whose configurations are tracked sample by sample. The duration is the default's.
         """
         base = self.base_execution(spec["base"])
-        traj = base.trajectory
-        n, duration = len(traj.times), traj.duration_s
-        phase = traj.times / duration
+        line = self._timeline(m.name, hold, spec, base)
+        follow = spec.get("follow", [])
+        for side in follow:
+            line.copy_arm(side, base)
         clock = _Clock(base, m.name)
-        start = self.canonical(hold)
-        objs = _offset_path(base.object_poses, phase, spec.get("object"), m.name)
+        placed: dict[str, list[_Key]] = {}
+        for side in ARMS:
+            if side in follow or (side not in spec and side not in line.start.grips):
+                continue
+            keys = self._keys(side, spec.get(side, []), line.start, hold, clock)
+            placed[side] = self._track_side(side, keys, line)
+        clock.keys = {f"{side}:{k.name}": k.at for side, ks in placed.items() for k in ks}
+        names, ends = self._phases(m, spec, base, clock)
+        index = np.minimum(np.searchsorted(ends, line.phase - 1e-12), len(names) - 1)
+        traj = base.trajectory
+        for i in range(len(traj.times)):
+            if base.gripping_at(i) and not line.gripping[i]:
+                raise MotionPlanningError(m.name, names[int(index[i])],
+                                          f"no hand holds the box at t={traj.times[i]:.2f} s")
+        contacts = frozenset((str(a), str(b)) for a, b in spec.get("contact", []))
+        out = JointTrajectory(m.name, traj.dt, traj.times.copy(), line.q, index,
+                              tuple(float(e) * line.duration for e in ends), line.duration)
+        run = Execution(m.name, 1, hold, out, line.objs, tuple(names),
+                        self._phase_targets(placed, ends, line),
+                        tuple(frozenset() for _ in names), tuple(contacts for _ in names),
+                        tuple(frozenset(g | t) for g, t in zip(line.gripping, line.touching,
+                                                               strict=True)),
+                        tuple(frozenset(g) for g in line.gripping))
+        self._check_phased(run)
+        return run
+
+    def _timeline(self, motion: str, hold: str, spec: dict[str, Any],
+                  base: Execution) -> _Timeline:
+        """Return the samples to fill in: the box on the default's path, arms at the start."""
+        traj = base.trajectory
+        phase = traj.times / traj.duration_s
+        objs = _offset_path(base.object_poses, phase, spec.get("object"), motion)
         adapt = self.data.data["phased"]["bases"][spec["base"]].get("adapt", {}).get(hold)
         if adapt:
             # Where a hold's wrists cannot keep the box level (top grip near the goal), the
@@ -505,54 +599,26 @@ class Executor:
                 w = _smooth((s - adapt["from"]) / (adapt["to"] - adapt["from"]))
                 tilt = Rotation.from_euler("xyz", np.asarray(adapt["rpy"], float) * w)
                 objs[i, :3, :3] = tilt.as_matrix() @ objs[i, :3, :3]
-        q = np.repeat(start.q[None], n, axis=0)
+        start = self.canonical(hold)
+        q = np.repeat(start.q[None], len(phase), axis=0)
         for name in ("torso_lift_joint", "head_1_joint", "head_2_joint"):
             q[:, INDEX[name]] = traj.positions[:, INDEX[name]]
-        gripping: list[set[str]] = [set() for _ in range(n)]
-        touching: list[set[str]] = [set() for _ in range(n)]
-        follow = spec.get("follow", [])
-        for side in follow:
-            q[:, arm_slice(side)] = traj.positions[:, arm_slice(side)]
-            q[:, INDEX[f"hand_{side}"]] = traj.positions[:, INDEX[f"hand_{side}"]]
-            for i in range(n):
-                if side in base.gripping_at(i):
-                    gripping[i].add(side)
-                if side in base.holding_at(i):
-                    touching[i].add(side)
-        placed: dict[str, list[_Key]] = {}
-        for side in ARMS:
-            if side in follow or (side not in spec and side not in start.grips):
-                continue
-            keys = self._keys(side, spec.get(side, []), start, hold, clock)
-            placed[side] = self._track_side(m.name, side, keys, start, hold, objs, phase,
-                                            duration, q, gripping, touching)
-        clock.keys = {f"{side}:{k.name}": float(k.at) for side, ks in placed.items()
-                      for k in ks}
-        names, ends = self._phases(m, spec, base, clock)
-        targets: list[dict[str, tuple[np.ndarray, float]]] = [{} for _ in names]
-        for side, ks in placed.items():
-            for key in ks[1:]:
-                at_end = np.flatnonzero(np.abs(ends - float(key.at)) < 1e-9)
-                i = min(int(np.searchsorted(phase, float(key.at) - 1e-12)), n - 1)
-                goal = self._key_pose(key, side, hold, start, objs[i])
+        return _Timeline(motion, hold, start, phase, traj.duration_s, objs, q,
+                         [set() for _ in phase], [set() for _ in phase])
+
+    def _phase_targets(self, placed: dict[str, list[_Key]], ends: np.ndarray,
+                       line: _Timeline) -> tuple[dict[str, tuple[np.ndarray, float]], ...]:
+        """Return, per sub-goal, the hand targets reached exactly when it ends."""
+        targets: list[dict[str, tuple[np.ndarray, float]]] = [{} for _ in ends]
+        for side, keys in placed.items():
+            for key in keys[1:]:
+                at_end = np.flatnonzero(np.abs(ends - key.at) < 1e-9)
+                goal = self._key_pose(key, side, line.hold, line.start,
+                                      line.objs[line.index_at(key.at)])
                 if len(at_end) and goal is not None:
                     tol = HELD_POS_TOLERANCE if key.target == "grip" else GESTURE_POS_TOLERANCE
                     targets[int(at_end[0])][side] = (goal, tol)
-        index = np.minimum(np.searchsorted(ends, phase - 1e-12), len(names) - 1)
-        for i in range(n):
-            if base.gripping_at(i) and not gripping[i]:
-                raise MotionPlanningError(m.name, names[int(index[i])],
-                                          f"no hand holds the box at t={traj.times[i]:.2f} s")
-        contacts = tuple(frozenset((str(a), str(b)) for a, b in spec.get("contact", []))
-                         for _ in names)
-        out = JointTrajectory(m.name, traj.dt, traj.times.copy(), q, index,
-                              tuple(float(e) * duration for e in ends), duration)
-        run = Execution(m.name, 1, hold, out, objs, tuple(names), tuple(targets),
-                        tuple(frozenset() for _ in names), contacts,
-                        tuple(frozenset(g | t) for g, t in zip(gripping, touching, strict=True)),
-                        tuple(frozenset(g) for g in gripping))
-        self._check_phased(run)
-        return run
+        return tuple(targets)
 
     def _phases(self, m: Motion, spec: dict[str, Any], base: Execution,
                 clock: _Clock) -> tuple[list[str], np.ndarray]:
@@ -591,9 +657,9 @@ class Executor:
             if when == ("free" if gripping else "gripping"):
                 continue
             target = item.get("to", keys[-1].target)
-            if isinstance(target, dict) and item.get("mirror"):
-                # A key written for the left hand, as "both" sub-goals are.
-                target = mirror(target)
+            if isinstance(target, dict):
+                # A key may be written for the left hand, as "both" sub-goals are.
+                target = HandTarget.from_dict(mirror(target) if item.get("mirror") else target)
             hand = item.get("hand")
             if hand is None:
                 hand = self._closure(side, target, hold, keys[-1].hand)
@@ -648,8 +714,9 @@ class Executor:
             site = self._site_of(side, hold)
             off = self.data.data["approach"][site]
             off = off if side == "left" else mirror({"offset": off})["offset"]
-            return self._hand_target({"site": site, "offset": off}, side, obj, start.q)
-        if not isinstance(target, dict):
+            return self._hand_target(HandTarget(site=site, offset=_vec3(off)), side, obj,
+                                     start.q)
+        if not isinstance(target, HandTarget):
             raise MotionDataError(f"{self.data.path}: unknown key target {target!r}; valid: "
                                   f"grip, approach, start, home or a hand pose")
         return self._hand_target(target, side, obj, start.q)
@@ -657,14 +724,14 @@ class Executor:
     def _grip_pose(self, side: str, hold: str, start: _Canonical,
                    obj: np.ndarray) -> np.ndarray:
         """Return where a hand not gripping in this hold takes the box (the other's site)."""
-        return self._hand_target({"site": self._site_of(side, hold)}, side, obj, start.q)
+        return self._hand_target(HandTarget(site=self._site_of(side, hold)), side, obj, start.q)
 
     @staticmethod
     def _moves_with_box(key: _Key | _KeySpec) -> bool:
         """Return whether a key's target is fixed to the box (so it is tracked per sample)."""
         t = key.target
-        return t in ("grip", "approach") or (isinstance(t, dict) and (
-            "site" in t or t.get("frame") == "object"))
+        return t in ("grip", "approach") or (isinstance(t, HandTarget) and (
+            t.site is not None or t.frame == "object"))
 
     def _key_track(self, motion: str, side: str, key: _KeySpec, seed: np.ndarray, lo: int,
                    hold: str, start: _Canonical, objs: np.ndarray) -> np.ndarray:
@@ -703,80 +770,90 @@ class Executor:
             track[:lo] = track[lo]
         return track
 
-    def _track_side(self, motion: str, side: str, keys: list[_KeySpec], start: _Canonical,
-                    hold: str, objs: np.ndarray, phase: np.ndarray, duration: float,
-                    q: np.ndarray, gripping: list[set[str]],
-                    touching: list[set[str]]) -> list[_Key]:
+    def _track_side(self, side: str, keys: list[_KeySpec], line: _Timeline) -> list[_Key]:
         """Write one hand's joint values, blending between key configurations tracked in time.
 
         A key without "at" comes as soon after the previous one as a blend within a share
         of the joint limits allows (plus its hold_s); the keys are returned with their phases.
         """
-        sl, hand = arm_slice(side), INDEX[f"hand_{side}"]
-        n = len(phase)
-        tracks: list[np.ndarray] = []
-        placed: list[_Key] = []
-        for k, key in enumerate(keys):
-            prev_at = placed[-1].at + placed[-1].hold_s / duration if placed else 0.0
-            lo = min(int(np.searchsorted(phase, prev_at - 1e-12)), n - 1)
-            seed = q[lo].copy()
-            seed[sl] = tracks[-1][lo] if tracks else start.q[sl]
-            track = self._key_track(motion, side, key, seed, lo, hold, start, objs)
-            if key.at is not None:
-                at = key.at
-            else:
-                at = prev_at + self._blend_phase(side, track[lo] - tracks[-1][lo],
-                                                 key.hand - placed[-1].hand, duration,
-                                                 key.speed)
-            if k and at <= prev_at:
-                raise MotionDataError(f"{self.data.path}: motion {motion!r}: {side} key "
-                                      f"{key.name!r} at {at:.3f} is not after the previous one")
-            if at > 1.0 + 1e-9:
-                raise MotionPlanningError(motion, key.name, f"the {side} hand's gesture needs "
-                                          f"{at:.2f} of the default's duration")
-            tracks.append(track)
-            placed.append(_Key(at, key.target, key.hand, key.name, key.hold_s, key.speed))
-        ats = [k.at for k in placed]
+        placed, tracks = self._place_keys(side, keys, line)
+        sl = arm_slice(side)
         for k, done in enumerate(placed):
-            i = min(int(np.searchsorted(phase, done.at - 1e-12)), n - 1)
-            goal = self._key_pose(done, side, hold, start, objs[i])
+            i = line.index_at(done.at)
+            goal = self._key_pose(done, side, line.hold, line.start, line.objs[i])
             if goal is not None:
-                probe = q[i].copy()
+                probe = line.q[i].copy()
                 probe[sl] = tracks[k][i]
                 miss, _ = self.kin.pose_errors(side, goal, probe)
                 tol = HELD_POS_TOLERANCE if done.target == "grip" else GESTURE_POS_TOLERANCE
                 if miss > tol:
-                    raise UnreachableSubgoal(motion, done.name, f"the {side} hand misses its "
-                                             f"target by {miss:.3f} m")
-        for i in range(n):
-            j = int(np.searchsorted(ats, phase[i], side="right"))
+                    raise UnreachableSubgoal(line.motion, done.name, f"the {side} hand misses "
+                                             f"its target by {miss:.3f} m")
+        self._blend_keys(side, placed, tracks, line)
+        last = placed[-1]
+        if last.target == "grip":
+            slips = []
+            for i in range(line.index_at(last.at), len(line.phase)):
+                grip = self._key_pose(last, side, line.hold, line.start, line.objs[i])
+                assert grip is not None
+                slips.append(self.kin.pose_errors(side, grip, line.q[i])[0])
+            if slips and max(slips) > HELD_POS_TOLERANCE:
+                raise UnreachableSubgoal(line.motion, last.name,
+                                         f"the {side} hand slips {max(slips):.3f} m off its grip")
+        return placed
+
+    def _place_keys(self, side: str, keys: list[_KeySpec],
+                    line: _Timeline) -> tuple[list[_Key], list[np.ndarray]]:
+        """Return the keys with their phases and each key's tracked arm configurations."""
+        sl = arm_slice(side)
+        tracks: list[np.ndarray] = []
+        placed: list[_Key] = []
+        for k, key in enumerate(keys):
+            prev_at = placed[-1].at + placed[-1].hold_s / line.duration if placed else 0.0
+            lo = line.index_at(prev_at)
+            seed = line.q[lo].copy()
+            seed[sl] = tracks[-1][lo] if tracks else line.start.q[sl]
+            track = self._key_track(line.motion, side, key, seed, lo, line.hold, line.start,
+                                    line.objs)
+            if key.at is not None:
+                at = key.at
+            else:
+                at = prev_at + self._blend_phase(side, track[lo] - tracks[-1][lo],
+                                                 key.hand - placed[-1].hand, line.duration,
+                                                 key.speed)
+            if k and at <= prev_at:
+                raise MotionDataError(f"{self.data.path}: motion {line.motion!r}: {side} key "
+                                      f"{key.name!r} at {at:.3f} is not after the previous one")
+            if at > 1.0 + 1e-9:
+                raise MotionPlanningError(line.motion, key.name, f"the {side} hand's gesture "
+                                          f"needs {at:.2f} of the default's duration")
+            tracks.append(track)
+            placed.append(_Key(at, key.target, key.hand, key.name, key.hold_s, key.speed))
+        return placed, tracks
+
+    def _blend_keys(self, side: str, placed: list[_Key], tracks: list[np.ndarray],
+                    line: _Timeline) -> None:
+        """Write the arm and hand closure between keys, and which samples grip or touch."""
+        sl, hand = arm_slice(side), INDEX[f"hand_{side}"]
+        ats = [k.at for k in placed]
+        for i, s in enumerate(line.phase):
+            j = int(np.searchsorted(ats, s, side="right"))
             a = placed[j - 1]
             if j >= len(placed):
-                q[i, sl], q[i, hand] = tracks[j - 1][i], a.hand
+                line.q[i, sl], line.q[i, hand] = tracks[j - 1][i], a.hand
                 held, near = a.target == "grip", self._moves_with_box(a)
             else:
                 b = placed[j]
-                w = _smooth((phase[i] - a.at - a.hold_s / duration)
-                            / (b.at - a.at - a.hold_s / duration))
-                q[i, sl] = (1 - w) * tracks[j - 1][i] + w * tracks[j][i]
-                q[i, hand] = (1 - w) * a.hand + w * b.hand
+                leave = a.at + a.hold_s / line.duration
+                w = _smooth((s - leave) / (b.at - leave))
+                line.q[i, sl] = (1 - w) * tracks[j - 1][i] + w * tracks[j][i]
+                line.q[i, hand] = (1 - w) * a.hand + w * b.hand
                 held = a.target == "grip" and b.target == "grip"
                 near = self._moves_with_box(a) or self._moves_with_box(b)
             if held:
-                gripping[i].add(side)
+                line.gripping[i].add(side)
             if near:
-                touching[i].add(side)
-        if placed[-1].target == "grip":
-            last = placed[-1]
-            first = min(int(np.searchsorted(phase, last.at - 1e-12)), n - 1)
-            slips = [self.kin.pose_errors(side, objs[i] @ np.linalg.inv(start.grips[side])
-                                          if side in start.grips else self._grip_pose(
-                                              side, hold, start, objs[i]), q[i])[0]
-                     for i in range(first, n)]
-            if slips and max(slips) > HELD_POS_TOLERANCE:
-                raise UnreachableSubgoal(motion, last.name,
-                                         f"the {side} hand slips {max(slips):.3f} m off its grip")
-        return placed
+                line.touching[i].add(side)
 
     def _check_phased(self, run: Execution) -> None:
         """Raise unless the phase-locked motion keeps the joint limits and stays clear."""
@@ -804,6 +881,37 @@ class Executor:
                 k = int(traj.subgoal_index[i])
                 raise CollisionDetected(run.motion, run.subgoals[k],
                                         f"{hit} at t={traj.times[i]:.2f} s")
+
+
+@dataclass
+class _Timeline:
+    """The samples a phase-locked motion fills in: the default's clock, the box, the arms."""
+
+    motion: str
+    hold: str
+    start: _Canonical
+    phase: np.ndarray
+    duration: float
+    objs: np.ndarray
+    q: np.ndarray
+    #: Per sample: the hands gripping the box, and the hands that may touch it.
+    gripping: list[set[str]]
+    touching: list[set[str]]
+
+    def index_at(self, at: float) -> int:
+        """Return the first sample at or after a phase."""
+        return min(int(np.searchsorted(self.phase, at - 1e-12)), len(self.phase) - 1)
+
+    def copy_arm(self, side: str, base: Execution) -> None:
+        """Make one arm (and its hand) do exactly what it does in the default motion."""
+        traj = base.trajectory
+        self.q[:, arm_slice(side)] = traj.positions[:, arm_slice(side)]
+        self.q[:, INDEX[f"hand_{side}"]] = traj.positions[:, INDEX[f"hand_{side}"]]
+        for i in range(len(self.phase)):
+            if side in base.gripping_at(i):
+                self.gripping[i].add(side)
+            if side in base.holding_at(i):
+                self.touching[i].add(side)
 
 
 def _smooth(u: float) -> float:

@@ -6,6 +6,7 @@ import copy
 import difflib
 import hashlib
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,112 @@ def mirror(spec: Any) -> Any:
     return out
 
 
+Vec3 = tuple[float, float, float]
+
+
+def _vec(value: Any, default: Vec3 = (0.0, 0.0, 0.0)) -> Vec3:
+    """Return a 3-vector of floats (the default when the field is absent)."""
+    if value is None:
+        return default
+    x, y, z = (float(v) for v in value)
+    return (x, y, z)
+
+
+@dataclass(frozen=True)
+class HandTarget:
+    """Where a hand goes: a grasp site on the box (plus an offset) or a pose in a frame."""
+
+    site: str | None = None
+    offset: Vec3 = (0.0, 0.0, 0.0)
+    frame: str | None = None
+    xyz: Vec3 = (0.0, 0.0, 0.0)
+    fingers: Vec3 = (1.0, 0.0, 0.0)
+    palm: Vec3 = (0.0, -1.0, 0.0)
+    #: Orientation error (rad) this target tolerates; None: the executor's default.
+    slack_rad: float | None = None
+    #: Move there along a straight Cartesian line.
+    line: bool = False
+
+    @classmethod
+    def from_dict(cls, spec: dict[str, Any]) -> HandTarget:
+        """Return the target a motions.json hand spec describes."""
+        if "site" in spec:
+            return cls(site=str(spec["site"]), offset=_vec(spec.get("offset")),
+                       slack_rad=_maybe_float(spec.get("slack_rad")),
+                       line=bool(spec.get("line", False)))
+        return cls(frame=str(spec["frame"]), xyz=_vec(spec["xyz"]),
+                   fingers=_vec(spec["fingers"]), palm=_vec(spec["palm"]),
+                   slack_rad=_maybe_float(spec.get("slack_rad")),
+                   line=bool(spec.get("line", False)))
+
+
+@dataclass(frozen=True)
+class ObjectTarget:
+    """Where the held box goes: a named place or frame, an offset and a rotation."""
+
+    frame: str
+    xyz: Vec3 = (0.0, 0.0, 0.0)
+    rpy: Vec3 = (0.0, 0.0, 0.0)
+    #: How far (rad) the box may tilt from this where the wrists cannot follow.
+    slack_rad: float | None = None
+
+    @classmethod
+    def from_dict(cls, spec: dict[str, Any]) -> ObjectTarget:
+        """Return the target a motions.json object spec describes."""
+        return cls(str(spec["frame"]), _vec(spec.get("xyz")), _vec(spec.get("rpy")),
+                   _maybe_float(spec.get("slack_rad")))
+
+
+@dataclass(frozen=True)
+class StepSpec:
+    """One sub-goal step as the executor runs it, with every default already applied."""
+
+    name: str
+    #: Hands going to a target; hands listed in `home` go to the home pose instead.
+    hands: Mapping[str, HandTarget] = field(default_factory=dict)
+    home: frozenset[str] = frozenset()
+    #: Hand closure (0 open .. 1 closed) per side at the end of the step.
+    closure: Mapping[str, float] = field(default_factory=dict)
+    #: Hands that take a grip on the box (side -> site) at the end, or let go at the start.
+    grip: Mapping[str, str] = field(default_factory=dict)
+    release: frozenset[str] = frozenset()
+    object: ObjectTarget | None = None
+    torso: float | None = None
+    head: tuple[float, float] | None = None
+    #: Share of the joint limits (0: the scene's default speed) and a pause at the end.
+    speed: float = 0.0
+    pause_s: float = 0.0
+    #: Hands that may touch the box, and link-name prefix pairs that may touch each other.
+    touch: frozenset[str] = frozenset()
+    contact: frozenset[tuple[str, str]] = frozenset()
+    #: Go to this hold's canonical state (ends every non-transport motion).
+    returns_to: str | None = None
+
+    @classmethod
+    def from_dict(cls, step: dict[str, Any]) -> StepSpec:
+        """Return the step a resolved sub-goal dict (sides expanded) describes."""
+        hands = {side: HandTarget.from_dict(step[side]) for side in ("left", "right")
+                 if isinstance(step.get(side), dict)}
+        head = step.get("head")
+        return cls(
+            name=str(step["name"]), hands=hands,
+            home=frozenset(side for side in ("left", "right") if step.get(side) == "home"),
+            closure={k: float(v) for k, v in step.get("hands", {}).items()},
+            grip={k: str(v) for k, v in step.get("grip", {}).items()},
+            release=frozenset(step.get("release", [])),
+            object=ObjectTarget.from_dict(step["object"]) if "object" in step else None,
+            torso=_maybe_float(step.get("torso")),
+            head=None if head is None else (float(head[0]), float(head[1])),
+            speed=float(step.get("speed", 0.0)), pause_s=float(step.get("pause_s", 0.0)),
+            touch=frozenset(step.get("touch", [])),
+            contact=frozenset((str(a), str(b)) for a, b in step.get("contact", [])))
+
+
+def _maybe_float(value: Any) -> float | None:
+    """Return a float, or None for an absent field."""
+    return None if value is None else float(value)
+
+
 @dataclass(frozen=True)
 class MotionData:
     """The parsed motions.json."""
@@ -56,6 +163,10 @@ class MotionData:
             )
         steps = raw.get("sequence", [raw])
         return [self._resolve(motion_id, name, s) for s in steps]
+
+    def steps(self, motion_id: str, name: str) -> list[StepSpec]:
+        """Return the typed steps of one sub-goal of a motion."""
+        return [StepSpec.from_dict(d) for d in self.subgoal(motion_id, name)]
 
     def _resolve(self, motion_id: str, name: str, step: dict[str, Any]) -> dict[str, Any]:
         """Expand `both` into mirrored left/right specs and check the fields."""
