@@ -398,9 +398,9 @@ class Executor:
         for side in ARMS:
             if side in dst and src.get(side) != dst[side]:
                 site = dst[side]
-                # The approach offset is used as written for both hands (it is a list, which
-                # mirror() leaves alone); the timings were measured that way.
-                off = approach[site] if side == "left" else mirror(approach[site])
+                # Approach offsets are written for the left hand: the right one comes from -y.
+                off = approach[site] if side == "left" else mirror({"offset": approach[site]})[
+                    "offset"]
                 steps.append(StepSpec(
                     f"{side}_to_{site}_approach",
                     hands={side: HandTarget(site=site, offset=_vec3(off), slack_rad=0.4)},
