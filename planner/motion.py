@@ -128,6 +128,8 @@ class PathSegment:
 
 
 Segment: TypeAlias = "RuckigTrajectory | PathSegment"
+#: A stretch of a trajectory: duration, segment (None: a pause), held configuration, sub-goal.
+Piece: TypeAlias = "tuple[float, Segment | None, np.ndarray, int]"
 
 
 def _first_hit(seg: Segment, sg: Subgoal, collision: CollisionFunction,
@@ -194,7 +196,7 @@ def plan_motion(
         raise ValueError(f"motion {motion!r} has no sub-goals")
     q = np.asarray(start, dtype=float)
     # (duration, segment or None for a pause, held configuration, sub-goal index)
-    pieces: list[tuple[float, Segment | None, np.ndarray, int]] = []
+    pieces: list[Piece] = []
     reached: list[float] = []
     t = 0.0
     for k, sg in enumerate(subgoals):
@@ -215,11 +217,18 @@ def plan_motion(
             t += sg.pause_s
         reached.append(t)
         q = goal
-    duration = t
+    positions, index, times = _sample(pieces, t, dt, len(start))
+    positions[-1] = q
+    return JointTrajectory(motion, dt, times, positions, index, tuple(reached), t)
+
+
+def _sample(pieces: list[Piece], duration: float, dt: float,
+            dof: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return positions, owning sub-goal indices and times every dt over the pieces."""
     # The last sample sits exactly at the end, so segments join at their canonical states.
     n = int(np.ceil(duration / dt - 1e-9)) + 1
     times = np.minimum(np.arange(n) * dt, duration)
-    positions = np.empty((n, len(start)))
+    positions = np.empty((n, dof))
     index = np.empty(n, dtype=int)
     starts = np.cumsum([0.0] + [p[0] for p in pieces[:-1]])
     piece = 0
@@ -233,5 +242,4 @@ def plan_motion(
             local = min(max(ti - starts[piece], 0.0), dur)
             positions[i] = seg.at_time(local)[0]
         index[i] = owner
-    positions[-1] = q
-    return JointTrajectory(motion, dt, times, positions, index, tuple(reached), duration)
+    return positions, index, times
