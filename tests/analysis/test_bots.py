@@ -230,6 +230,9 @@ def test_steps_that_must_fail_are_refused_and_store_nothing(
     with httpx.Client(base_url=base, timeout=30) as client:
         run(walker, httpx_transport(client))
     assert walker.refusals == [] and walker.finished and walker.completion_code
+    # Every step of the session was walked, the server-side instructions step included.
+    assert {"join", "consent", "demographics", "instructions", "next", "answer",
+            "post"} <= set(walker.timings)
     assert {"replay", "wrong-token"} <= set(walker.checks)
     # Exactly the acknowledged answers are stored: no refused step wrote a row.
     stored = _responses(db)
