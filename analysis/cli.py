@@ -7,10 +7,8 @@ import os
 from pathlib import Path
 
 import click
-import httpx
 import pandas as pd
 
-from analysis.bots import BotError, load_clips, run_bots
 from analysis.inputs import (
     Answers,
     InputError,
@@ -23,7 +21,6 @@ from analysis.inputs import (
     validate_ratings,
     validate_recognition,
 )
-from analysis.loop import loop
 from analysis.outputs import (
     build_utility_table,
     staged_dir,
@@ -44,7 +41,7 @@ from analysis.report import (
 )
 from analysis.utilities import estimate_utilities
 from planner.instance import instance_dir
-from planner.utilities import TABLE2_PATH, UtilityError, UtilityTable, load_utilities
+from planner.utilities import UtilityError, UtilityTable, load_utilities
 
 
 def default_database_url() -> str:
@@ -424,48 +421,4 @@ def _installed_from(table: UtilityTable) -> UtilityResults | None:
     return None
 
 
-def study_manifest_path(database_url: str, slug: str) -> Path:
-    """Return the manifest file a study was created from."""
-    from study.db import session_factory  # type: ignore[import-not-found]
-    from study.studies import StudyError, find_study  # type: ignore[import-not-found]
-
-    try:
-        with session_factory(database_url)() as session:
-            return Path(find_study(session, slug).manifest_path)
-    except StudyError as exc:
-        raise click.ClickException(str(exc)) from exc
-
-
-@click.command()
-@click.option("--study", "slug", required=True, help="Study to take part in.")
-@click.option("--n", "n", type=click.IntRange(min=1), default=20, show_default=True)
-@click.option("--url", default="http://127.0.0.1:8000", show_default=True,
-              help="Base URL of the running study platform.")
-@click.option("--manifest", type=click.Path(path_type=Path, dir_okay=False, exists=True),
-              default=None, help="Clip manifest (default: the one the study was made from).")
-@click.option("--utilities", "utilities_path", type=click.Path(path_type=Path, dir_okay=False),
-              default=None, help="True utilities of the response model (default: Table II).")
-@click.option("--seed", type=int, default=0, show_default=True)
-@database_option
-def bots(
-    slug: str, n: int, url: str, manifest: Path | None, utilities_path: Path | None,
-    seed: int, database_url: str | None,
-) -> None:
-    """Run simulated participants over the study's HTTP API.
-
-    Response model: rating = the clip's true utility + a participant offset (SD 0.5) +
-    noise (SD 0.8), rounded and clipped to -3..3; recognition picks a property by a
-    softmax (sharpness 1.5) over the summed utilities each property gives the plan's
-    elements. Seeded: the same seed gives the same answers.
-    """
-    manifest = manifest or study_manifest_path(database_url or default_database_url(), slug)
-    try:
-        table = load_utilities(utilities_path or TABLE2_PATH)
-        clips = load_clips(manifest)
-        summary = run_bots(url, slug, n, clips, table, seed=seed)
-    except (UtilityError, BotError, httpx.HTTPError) as exc:
-        raise click.ClickException(str(exc)) from exc
-    click.echo(summary.message())
-
-
-commands: list[click.Command] = [analyze, report, bots, loop]
+commands: list[click.Command] = [analyze, report]
