@@ -27,8 +27,8 @@ TAIL_S = 0.5
 #: Fastest playback a clip may be rendered at (simulated participants watch at this pace).
 MAX_PLAYBACK_SPEED = 100.0
 #: Code (besides the data) that decides what a segment shows.
-_CODE = ("sim/execute.py", "sim/kinematics.py", "sim/robot.py", "planner/motion.py",
-         "sim/view.py", "sim/render_model.py")
+_CODE = ("sim/execute.py", "sim/motions.py", "sim/kinematics.py", "sim/robot.py",
+         "planner/motion.py", "sim/view.py", "sim/render_model.py")
 _ROOT = Path(__file__).resolve().parent.parent
 
 
