@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.resources
+import json
 import os
 import threading
 from pathlib import Path
@@ -69,6 +70,11 @@ def _configure_sqlite(engine: Engine) -> None:
         connection.exec_driver_sql("BEGIN IMMEDIATE" if write else "BEGIN")
 
 
+def _json_text(value: Any) -> str:
+    """Serialise a JSON column as readable UTF-8 (no \\u escapes for non-ASCII text)."""
+    return json.dumps(value, ensure_ascii=False)
+
+
 def get_engine(url: str) -> Engine:
     """Return the shared engine for a database URL, creating it on first use."""
     with _lock:
@@ -79,11 +85,15 @@ def get_engine(url: str) -> Engine:
                 if parsed.database and parsed.database != ":memory:":
                     Path(parsed.database).parent.mkdir(parents=True, exist_ok=True)
                 engine = create_engine(
-                    url, connect_args={"check_same_thread": False, "timeout": 30}
+                    url, connect_args={"check_same_thread": False, "timeout": 30},
+                    json_serializer=_json_text,
                 )
                 _configure_sqlite(engine)
             else:
-                engine = create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20)
+                engine = create_engine(
+                    url, pool_pre_ping=True, pool_size=10, max_overflow=20,
+                    json_serializer=_json_text,
+                )
             _engines[url] = engine
         return engine
 

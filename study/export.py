@@ -41,6 +41,12 @@ PARTICIPANT_COLUMNS = [
     "lease_expires_at", "comments", "post_answers", "simulated", "progress",
 ]
 STIMULI_COLUMNS = ["public_id", "clip_id"]
+#: Columns whose text comes from participants or their links (free text and recruiter ids).
+FREE_TEXT_COLUMNS = (
+    "external_id", "recruiter_study_id", "recruiter_session_id", "comments", "post_answers",
+)
+#: First characters that make a spreadsheet read a cell as a formula (OWASP, CSV injection).
+FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
 _TRIAL_DOC = [
     ("trial_index", "integer", "position of the trial in the participant's order, from 0"),
     ("rt_ms", "integer", "milliseconds from the clip's end to the answer (browser clock)"),
@@ -69,9 +75,12 @@ CODEBOOK = [
     ("participants.csv", "participant", "string", "opaque participant id"),
     ("participants.csv", "token_hash", "string", "sha256 of the participant token"),
     ("participants.csv", "row", "integer", "design row (Latin-square order) assigned"),
-    ("participants.csv", "external_id", "string", "recruiter id, e.g. PROLIFIC_PID"),
-    ("participants.csv", "recruiter_study_id", "string", "recruiter STUDY_ID"),
-    ("participants.csv", "recruiter_session_id", "string", "recruiter SESSION_ID"),
+    ("participants.csv", "external_id", "string",
+     "recruiter id, e.g. PROLIFIC_PID (spreadsheet-safe, see comments)"),
+    ("participants.csv", "recruiter_study_id", "string",
+     "recruiter STUDY_ID (spreadsheet-safe, see comments)"),
+    ("participants.csv", "recruiter_session_id", "string",
+     "recruiter SESSION_ID (spreadsheet-safe, see comments)"),
     ("participants.csv", "state", "string", "consent|demographics|instructions|trials|post|done"),
     ("participants.csv", "abandoned", "boolean", "lease expired before all trials were answered"),
     ("participants.csv", "answers", "integer", "number of committed answers"),
@@ -83,8 +92,14 @@ CODEBOOK = [
     ("participants.csv", "trials_completed_at", "datetime", "when the last trial was answered"),
     ("participants.csv", "finished_at", "datetime", "when the post-study questions were sent"),
     ("participants.csv", "lease_expires_at", "datetime", "when the row lease ends (UTC)"),
-    ("participants.csv", "comments", "string", "free-text closing comments"),
-    ("participants.csv", "post_answers", "string", "JSON list of answers to the post prompts"),
+    ("participants.csv", "comments", "string",
+     "free-text closing comments, UTF-8. Spreadsheet-safe: a text that starts with =, +, -, @, "
+     "a tab or a carriage return is written with a ' in front (OWASP CSV-injection advice), "
+     "so that a spreadsheet shows it as text instead of running it; strip that one ' to get "
+     "what the participant typed"),
+    ("participants.csv", "post_answers", "string",
+     "JSON list of the answers to the post-study prompts, in prompt order, as plain UTF-8 "
+     "(no \\u escapes); spreadsheet-safe like comments"),
     ("participants.csv", "simulated", "integer",
      "1 if the participant was a bot (propcomm bots), 0 for a person"),
     ("participants.csv", "progress", "integer",
@@ -99,6 +114,18 @@ CODEBOOK = [
 def participant_label(participant: Participant) -> str:
     """Return the opaque id a participant has in exports."""
     return f"P{participant.id:04d}"
+
+
+def spreadsheet_safe(value: object) -> object:
+    """Return a text cell a spreadsheet will not run as a formula (others unchanged)."""
+    if isinstance(value, str) and value.startswith(FORMULA_STARTS):
+        return "'" + value
+    return value
+
+
+def export_names(study: Study) -> list[str]:
+    """Return the names of the tables a study's export holds (its own answer file only)."""
+    return [trial_type(study.kind).export_name, "participants", "stimuli", "codebook"]
 
 
 def _iso(value: datetime | None) -> str | None:
@@ -158,24 +185,35 @@ def frames_for(session: Session, study: Study) -> dict[str, pd.DataFrame]:
             "finished_at": _iso(person.finished_at),
             "lease_expires_at": _iso(person.lease_expires_at),
             "comments": person.comments,
-            "post_answers": json.dumps(person.post_answers) if person.post_answers else None,
+            # Readable UTF-8 like comments beside it, not \u escapes.
+            "post_answers": (
+                json.dumps(person.post_answers, ensure_ascii=False) if person.post_answers else None
+            ),
             "simulated": int(person.simulated),
             "progress": person.progress,
         })
     ints = {"rt_ms", "trial_index", "replays", "playback_errors", "simulated"}
     ints |= {c.name for kind in TRIAL_TYPES.values() for c in kind.columns if c.type == "integer"}
+    # Only the study's own answer file: an empty file of another kind misleads readers.
+    own = {trial_type(study.kind).export_name} | {name for name, got in answers.items() if got}
     frames = {}
     for name, columns in ANSWER_COLUMNS.items():
-        frame = pd.DataFrame(answers[name], columns=columns)
-        frames[name] = frame.astype({c: "Int64" for c in columns if c in ints})
+        if name in own:
+            frame = pd.DataFrame(answers[name], columns=columns)
+            frames[name] = frame.astype({c: "Int64" for c in columns if c in ints})
+    people_frame = pd.DataFrame(rows, columns=PARTICIPANT_COLUMNS).astype(
+        {"row": "Int64", "age": "Int64", "answers": "Int64", "simulated": "Int64",
+         "progress": "Int64"}
+    )
+    for column in FREE_TEXT_COLUMNS:
+        people_frame[column] = people_frame[column].map(spreadsheet_safe)
+    files = {f"{name}.csv" for name in [*frames, "participants", "stimuli"]}
+    codebook = [row for row in CODEBOOK if row[0] in files]
     return {
         **frames,
-        "participants": pd.DataFrame(rows, columns=PARTICIPANT_COLUMNS).astype(
-            {"row": "Int64", "age": "Int64", "answers": "Int64", "simulated": "Int64",
-             "progress": "Int64"}
-        ),
+        "participants": people_frame,
         "stimuli": _stimuli_frame(study),
-        "codebook": pd.DataFrame(CODEBOOK, columns=["file", "column", "type", "description"]),
+        "codebook": pd.DataFrame(codebook, columns=["file", "column", "type", "description"]),
     }
 
 
@@ -199,8 +237,8 @@ def study_settings(study: Study) -> dict[str, Any]:
 
 
 def export_frames(database_url: str, slug: str) -> dict[str, Any]:
-    """Return the export frames of a study (ratings, recognition, participants, stimuli,
-    codebook) and, under "study", its settings."""
+    """Return a study's export frames (its answer file, participants, stimuli, codebook)
+    and, under "study", its settings."""
     with session_factory(database_url, write=False)() as session:
         study = find_study(session, slug)
         return {**frames_for(session, study), "study": study_settings(study)}

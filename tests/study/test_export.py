@@ -1,0 +1,101 @@
+"""Exports a lab can open safely: neutralised formulas, plain UTF-8, one answer file."""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from flask.testing import FlaskClient
+from sqlalchemy import text
+
+from study.db import get_engine
+from study.export import FORMULA_STARTS, export_frames, spreadsheet_safe, write_export
+
+API = "/api/v1"
+FORMULA = '=HYPERLINK("http://example.org/x?"&A1, "click")'
+ANSWERS = ["+1 it was fine", "ünïcødé — 重い箱を持ち上げた", "@SUM(A1:A9)"]
+
+
+def session_with(client: FlaskClient, slug: str, comments: str, answers: list[str],
+                 **join: Any) -> None:
+    """Walk one participant through every step over the API, ending with these answers."""
+    r = client.post(f"{API}/studies/{slug}/participants", json=join)
+    assert r.status_code == 201, r.get_json()
+    base = f"{API}/participants/{r.get_json()['token']}"
+    assert client.post(f"{base}/consent", json={"agree": True}).status_code == 200
+    assert client.post(f"{base}/demographics", json={"age": 40, "gender": "other"}).status_code == 200
+    assert client.post(f"{base}/instructions", json={}).status_code == 200
+    while True:
+        trial = client.get(f"{base}/trials/next").get_json()
+        if trial.get("done"):
+            break
+        time.sleep(trial["answerable_in_ms"] / 1000)  # the server counts the clip
+        body = {"rating": 1} if trial["kind"] == "rating" else {"chosen": trial["choices"][0]}
+        r = client.post(f"{base}/trials/{trial['index']}", json=body)
+        assert r.status_code == 201, r.get_json()
+    r = client.post(f"{base}/post", json={"comments": comments, "answers": answers})
+    assert r.status_code == 200, r.get_json()
+
+
+def read_rows(path: Path) -> list[dict[str, str]]:
+    """Read a CSV file as a spreadsheet importer would, as UTF-8."""
+    with path.open(encoding="utf-8", newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_spreadsheet_safe_prefixes_only_formula_starts():
+    for start in FORMULA_STARTS:
+        assert spreadsheet_safe(f"{start}x") == f"'{start}x"
+    assert spreadsheet_safe("fine =1+1") == "fine =1+1"
+    assert spreadsheet_safe("") == "" and spreadsheet_safe(None) is None
+    assert spreadsheet_safe(-3) == -3  # numbers are data, not text
+
+
+def test_free_text_is_neutralised_and_post_answers_read_back_as_utf8(
+    client, db_url, new_study, rating_manifest, tmp_path
+):
+    slug = new_study("rating", rating_manifest)
+    session_with(client, slug, FORMULA, ANSWERS, external_id="-cmd|calc")
+    session_with(client, slug, "\tindented", ["plain"])
+    # Stored as readable UTF-8 in the database itself, not as \u escapes.
+    with get_engine(db_url).connect() as connection:
+        raw = connection.execute(
+            text("SELECT CAST(post_answers AS TEXT) FROM participants ORDER BY id")
+        ).scalars().all()
+    assert "ünïcødé — 重い箱を持ち上げた" in raw[0] and "\\u" not in raw[0]
+    out = tmp_path / "export"
+    write_export(export_frames(db_url, slug), out)
+    first, second = read_rows(out / "participants.csv")
+    assert first["comments"] == "'" + FORMULA
+    assert first["external_id"] == "'-cmd|calc"
+    assert second["comments"] == "'\tindented"
+    assert second["post_answers"] == '["plain"]'
+    # One leading ' neutralises the cell; the JSON inside is the answers as typed.
+    assert json.loads(first["post_answers"]) == ANSWERS
+    assert "\\u" not in (out / "participants.csv").read_text(encoding="utf-8")
+    # Ratings stay numbers: a negative rating is data, not a formula.
+    assert {row["rating"] for row in read_rows(out / "ratings.csv")} == {"1"}
+    codebook = {(r["file"], r["column"]): r["description"] for r in read_rows(out / "codebook.csv")}
+    assert "OWASP" in codebook[("participants.csv", "comments")]
+    assert "UTF-8" in codebook[("participants.csv", "post_answers")]
+
+
+def test_an_export_carries_only_its_own_answer_file(
+    client, db_url, new_study, rating_manifest, small_recognition_manifest, tmp_path
+):
+    for kind, manifest, own, other in (
+        ("rating", rating_manifest, "ratings", "recognition"),
+        ("recognition", small_recognition_manifest, "recognition", "ratings"),
+    ):
+        slug = new_study(kind, manifest)
+        session_with(client, slug, "ok", [])
+        out = tmp_path / kind
+        names = {path.name for path in write_export(export_frames(db_url, slug), out)}
+        assert f"{own}.csv" in names and f"{other}.csv" not in names
+        assert names == {p.name for p in out.iterdir()}
+        files = {row["file"] for row in read_rows(out / "codebook.csv")}
+        assert files == {f"{own}.csv", "participants.csv", "stimuli.csv"}
+        assert len(read_rows(out / f"{own}.csv")) >= 1
