@@ -26,7 +26,8 @@ def session_with(client: FlaskClient, slug: str, comments: str, answers: list[st
     assert r.status_code == 201, r.get_json()
     base = f"{API}/participants/{r.get_json()['token']}"
     assert client.post(f"{base}/consent", json={"agree": True}).status_code == 200
-    assert client.post(f"{base}/demographics", json={"age": 40, "gender": "other"}).status_code == 200
+    r = client.post(f"{base}/demographics", json={"age": 40, "gender": "other"})
+    assert r.status_code == 200
     assert client.post(f"{base}/instructions", json={}).status_code == 200
     while True:
         trial = client.get(f"{base}/trials/next").get_json()
