@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -13,6 +14,7 @@ from planner.files import FileFormatError, did_you_mean
 from planner.files import read_json as read_versioned_json
 from planner.holds import INITIAL_HOLD, SAME, leaves
 from planner.instance import DATA_DIR
+from planner.method import PROPERTIES
 
 CATALOGUE_PATH = DATA_DIR / "catalogue.json"
 SCHEMA_VERSION = 1
@@ -93,6 +95,17 @@ class Catalogue:
     default_sequence: tuple[str, ...]
     motions: tuple[Motion, ...]
     transitions: tuple[Transition, ...]
+    #: Cautionary categories: group name -> member properties (e.g. temperature: hot, cold).
+    groups: Mapping[str, tuple[str, ...]] = dataclasses.field(
+        default_factory=lambda: MappingProxyType({}))
+
+    def group(self, name: str) -> tuple[str, ...]:
+        """Return the member properties of a property group."""
+        if name not in self.groups:
+            raise CatalogueError(f"Unknown property group {name!r} in {self.path}."
+                                 + (did_you_mean(name, self.groups) if self.groups
+                                    else " The catalogue declares no groups."))
+        return self.groups[name]
 
     def motion(self, name_or_id: str) -> Motion:
         """Return the motion with this Table II name or snake_case id."""
@@ -195,6 +208,36 @@ def _motion(path: Path, index: int, raw: Any, holds: Mapping[str, str],
     )
 
 
+def _groups(path: Path, raw: Any) -> dict[str, tuple[str, ...]]:
+    """Parse and check the property groups: two or more of the eight, none in two groups."""
+    if raw is None:
+        return {}
+    if not isinstance(raw, dict):
+        raise CatalogueError(f"{path}: top level, field 'groups': must be an object of "
+                             f"group name -> list of properties, got {json.dumps(raw)}")
+    owner: dict[str, str] = {}
+    out: dict[str, tuple[str, ...]] = {}
+    for name, members in raw.items():
+        where = f"{path}: groups[{name!r}]"
+        if not name or name in PROPERTIES:
+            raise CatalogueError(f"{where}: a group needs a name that is not a property")
+        if not isinstance(members, list) or not all(isinstance(m, str) for m in members):
+            raise CatalogueError(f"{where}: must be a list of property names")
+        if len(set(members)) != len(members) or len(members) < 2:
+            raise CatalogueError(f"{where}: needs at least two distinct properties, "
+                                 f"got {members}")
+        for m in members:
+            if m not in PROPERTIES:
+                raise CatalogueError(f"{where}: unknown property {m!r}."
+                                     + did_you_mean(m, PROPERTIES))
+            if m in owner:
+                raise CatalogueError(f"{where}: {m!r} is already in group {owner[m]!r}; "
+                                     f"a property belongs to one group at most")
+            owner[m] = name
+        out[name] = tuple(members)
+    return out
+
+
 def load_catalogue(path: Path | str | None = None) -> Catalogue:
     """Load and check the catalogue (the packaged one by default)."""
     path = Path(path) if path is not None else CATALOGUE_PATH
@@ -228,8 +271,9 @@ def load_catalogue(path: Path | str | None = None) -> Catalogue:
                 r.fail(field, f"must be a held state, got {hold!r}."
                        + did_you_mean(hold, [h for h in holds if h != INITIAL_HOLD]))
         transitions.append(Transition(id=r.get("id", str), from_hold=src, to_hold=dst))
+    groups = _groups(path, data.get("groups"))
     return Catalogue(
-        path=path, robot=str(data.get("robot", "")),
+        path=path, robot=str(data.get("robot", "")), groups=MappingProxyType(groups),
         hold_states=MappingProxyType(dict(holds)), stages=stages, max_repetitions=max_reps,
         default_sequence=default_sequence, motions=motions, transitions=tuple(transitions),
     )

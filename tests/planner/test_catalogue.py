@@ -111,3 +111,35 @@ def test_unreadable_catalogue(tmp_path: Path) -> None:
         load_catalogue(bad)
     with pytest.raises(CatalogueError, match="missing.json: no such file"):
         load_catalogue(tmp_path / "missing.json")
+
+
+def test_the_packaged_catalogue_declares_the_temperature_group() -> None:
+    cat = load_catalogue()
+    assert cat.group("temperature") == ("hot", "cold")
+    with pytest.raises(CatalogueError, match="Unknown property group 'temprature'.*temperature"):
+        cat.group("temprature")
+
+
+def test_a_catalogue_without_groups_still_loads(tmp_path: Path) -> None:
+    path = edited(tmp_path, "catalogue", lambda d: d.pop("groups", None))
+    cat = load_catalogue(path)
+    assert dict(cat.groups) == {}
+    with pytest.raises(CatalogueError, match="declares no groups"):
+        cat.group("temperature")
+
+
+@pytest.mark.parametrize(("groups", "message"), [
+    (["hot", "cold"], "must be an object"),
+    ({"temperature": ["hot", "warm"]}, "unknown property 'warm'"),
+    ({"temperature": ["hot"]}, "at least two distinct"),
+    ({"temperature": ["hot", "hot"]}, "at least two distinct"),
+    ({"temperature": "hot"}, "list of property names"),
+    ({"temperature": ["hot", "cold"], "feel": ["cold", "sticky"]},
+     "'cold' is already in group 'temperature'"),
+    ({"hot": ["hot", "cold"]}, "not a property"),
+])
+def test_malformed_groups_are_refused(tmp_path: Path, groups: object, message: str) -> None:
+    path = edited(tmp_path, "catalogue", lambda d: d.update(groups=groups))
+    with pytest.raises(CatalogueError, match=message) as info:
+        load_catalogue(path)
+    assert str(path) in str(info.value)
