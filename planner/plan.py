@@ -26,6 +26,13 @@ TRANSITION_MODES = ("measured", "none")
 NO_TRANSITIONS_NOTE = ("planned without transitions: durations exclude the regrasps sim "
                        "inserts where an element starts from another hold than the last left")
 PLAN_STAGES = (*STAGES, TRANSITION)
+#: utility: the published objective, the highest summed utility; recognition: the highest
+#: probability a recognition model predicts that the viewer chooses the target.
+OBJECTIVES = ("utility", "recognition")
+#: How a plan for a property group scores utilities (stated in the plan JSON and the help).
+CATEGORY_RULE = ("utility of a group = the mean over its members of each element's utility "
+                 "(an element a member's table does not rate counts 0, the neutral point); "
+                 "recognition of a group = the sum of its members' probabilities")
 #: Box on the table in front of the robot and the handover spot, as x y z qx qy qz qw.
 DEFAULT_INITIAL_POSE = (0.65, 0.0, 0.8, 0.0, 0.0, 0.0, 1.0)
 DEFAULT_GOAL_POSE = (0.65, 0.45, 1.0, 0.0, 0.0, 0.0, 1.0)
@@ -90,6 +97,15 @@ class Plan:
     goal_pose: tuple[float, ...]
     elements: tuple[PlanElement, ...]
     transitions: str = "measured"
+    objective: str = "utility"
+    #: The property group planned for (then `property` is the group's name), else None.
+    category: str | None = None
+    members: tuple[str, ...] = ()
+    #: Probability the model predicts that the target (or any member) is chosen.
+    predicted_recognition: float | None = None
+    #: The two likeliest other choices and their probabilities, likeliest first.
+    confusions: tuple[tuple[str, float], ...] = ()
+    recognition_model: str | None = None
 
     def key_elements(self) -> tuple[PlanElement, ...]:
         """Return the elements that are not transitions."""
@@ -111,6 +127,15 @@ class Plan:
                        "goal_pose": list(self.goal_pose)},
             "elements": [e.to_dict() for e in self.elements],
         }
+        out.update({
+            "objective": self.objective, "category": self.category,
+            "predicted_recognition": self.predicted_recognition,
+            "confusions": [{"property": p, "probability": v} for p, v in self.confusions],
+            "recognition_model": self.recognition_model,
+        })
+        if self.category is not None:
+            out["members"] = list(self.members)
+            out["category_rule"] = CATEGORY_RULE
         if self.transitions == "none":
             out["note"] = NO_TRANSITIONS_NOTE
         return out
@@ -193,6 +218,20 @@ def load_plan(path_or_dict: Path | str | dict[str, Any],
     mode = top.get("transitions", str, optional=True) or "measured"
     if mode not in TRANSITION_MODES:
         top.fail("transitions", f"must be one of {list(TRANSITION_MODES)}, got {mode!r}")
+    objective = top.get("objective", str, optional=True) or "utility"
+    if objective not in OBJECTIVES:
+        top.fail("objective", f"must be one of {list(OBJECTIVES)}, got {objective!r}")
+    category = top.get("category", str, optional=True)
+    members = tuple(top.get("members", list, optional=True) or ())
+    if not all(isinstance(m, str) for m in members):
+        top.fail("members", "must be a list of property names")
+    predicted = top.get("predicted_recognition", float, optional=True)
+    if predicted is not None and not 0.0 <= predicted <= 1.0:
+        top.fail("predicted_recognition", f"must be a probability, got {predicted}")
+    confusions = []
+    for j, raw in enumerate(top.get("confusions", list, optional=True) or ()):
+        c = _Fields(source, f"confusions[{j}]", raw)
+        confusions.append((c.get("property", str), c.get("probability", float)))
     obj = _Fields(source, "object", top.get("object", dict))
     limit = (catalogue or load_catalogue()).max_repetitions
     elements = tuple(_element(source, i, e, limit)
@@ -206,7 +245,9 @@ def load_plan(path_or_dict: Path | str | dict[str, Any],
         utilities_source=top.get("utilities_source", str),
         timings_status=top.get("timings_status", str),
         initial_pose=obj.pose("initial_pose"), goal_pose=obj.pose("goal_pose"),
-        elements=elements, transitions=mode,
+        elements=elements, transitions=mode, objective=objective, category=category,
+        members=members, predicted_recognition=predicted, confusions=tuple(confusions),
+        recognition_model=top.get("recognition_model", str, optional=True),
     )
     total = math.fsum(e.duration_s for e in elements)
     if abs(total - plan.duration_s) > _SUM_TOLERANCE:
