@@ -1,0 +1,301 @@
+"""Motions exported for the real TIAGo++: limits, timings, play_motion2 YAML, MCAP, CSV."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import xml.etree.ElementTree as ET
+from importlib.metadata import distribution
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from click.testing import CliRunner
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from planner.catalogue import load_catalogue
+from planner.cli import main
+from planner.generator import plan_sequence
+from planner.plan import TRANSITION, Plan
+from planner.timings import load_timings
+from sim.execute import Executor
+from sim.export_motion import (
+    DECIMALS,
+    MotionExporter,
+    MotionExportError,
+    RobotMotion,
+    _slew,
+    check_limits,
+    motion_csv,
+    motion_mcap,
+    play_motion2_yaml,
+    robot_joints,
+    urdf_limits,
+)
+
+#: Timings are stored to four decimals, so a duration matches its timing within half of one.
+TIMING_PRECISION = 0.5e-4
+#: Written values are rounded to DECIMALS places.
+WRITTEN = 0.5 * 10.0 ** -DECIMALS
+
+
+def _urdf() -> dict[str, tuple[float, float, float]]:
+    """Return (lower, upper, velocity) per joint, read here from example-robot-data's file."""
+    dist = distribution("example-robot-data")
+    path = next(f for f in dist.files or () if str(f).endswith(
+        "tiago_description/robots/tiago_dual.urdf"))
+    root = ET.parse(Path(str(dist.locate_file(path)))).getroot()
+    out = {}
+    for joint in root.findall("joint"):
+        lim = joint.find("limit")
+        if lim is not None and joint.get("type") in ("revolute", "prismatic"):
+            out[str(joint.get("name"))] = (float(lim.get("lower", 0)), float(lim.get("upper", 0)),
+                                           float(lim.get("velocity", 0)))
+    return out
+
+
+URDF = _urdf()
+
+
+@pytest.fixture(scope="module")
+def exporter(executor: Executor) -> MotionExporter:
+    """Return an exporter over the session's simulator."""
+    return MotionExporter(executor, load_catalogue())
+
+
+@pytest.fixture(scope="module")
+def element(exporter: MotionExporter) -> RobotMotion:
+    """Return one repeatable element at two repetitions."""
+    return exporter.element("fan", 2)
+
+
+@pytest.fixture(scope="module")
+def plan() -> Plan:
+    """Return the shortest plan for hot (a two-handed grasp from the middle, then a move)."""
+    return plan_sequence("hot", 1.0)
+
+
+@pytest.fixture(scope="module")
+def plan_motion(exporter: MotionExporter, plan: Plan) -> RobotMotion:
+    """Return the plan exported as one motion."""
+    return exporter.plan(plan)
+
+
+def _motions(text: str) -> dict[str, dict]:
+    """Return the motions of play_motion2 YAML."""
+    return yaml.safe_load(text)["/play_motion2"]["ros__parameters"]["motions"]
+
+
+def _assert_within_limits(joints: list[str], times: np.ndarray, pos: np.ndarray,
+                          slack: float = 0.0) -> None:
+    """Assert every position, and every velocity between points, is within the URDF's."""
+    vel = np.abs(np.diff(pos, axis=0)) / np.diff(times)[:, None]
+    for j, name in enumerate(joints):
+        lower, upper, velocity = URDF[name]
+        assert pos[:, j].min() >= lower - slack, name
+        assert pos[:, j].max() <= upper + slack, name
+        # Rounding both ends of a step can add up to 2 * slack per step.
+        assert (vel[:, j] <= velocity + 2 * slack / np.diff(times) + 1e-9).all(), name
+
+
+def test_joints_are_the_models_drivable_joints() -> None:
+    joints = robot_joints()
+    assert len(joints) == len(set(joints)) == 23
+    assert all(name in URDF for name in joints)
+    assert {"torso_lift_joint", "head_1_joint", "arm_right_7_joint",
+            "hand_left_thumb_joint", "hand_right_mrl_joint"} <= set(joints)
+    lim = urdf_limits()["arm_left_4_joint"]
+    assert (lim.lower, lim.upper, lim.velocity) == pytest.approx(URDF["arm_left_4_joint"])
+
+
+def test_yaml_has_the_play_motion2_structure(element: RobotMotion,
+                                             plan_motion: RobotMotion) -> None:
+    motions = _motions(play_motion2_yaml([element, plan_motion]))
+    assert set(motions) == {element.key, plan_motion.key}
+    for key, m in motions.items():
+        assert key.replace("_", "").isalnum() and key == key.lower()
+        joints, positions, times = m["joints"], m["positions"], m["times_from_start"]
+        assert all(isinstance(j, str) and j in URDF for j in joints)
+        # play_motion2 takes only double arrays: every value must be read as a float.
+        assert all(type(v) is float for v in positions + times)
+        assert len(positions) == len(times) * len(joints)
+        assert times[0] == 0.0 and all(b > a for a, b in zip(times, times[1:], strict=False))
+        assert set(m["meta"]) == {"name", "usage", "description"}
+        assert all(isinstance(v, str) and v for v in m["meta"].values())
+
+
+def test_yaml_is_subsampled_and_keeps_the_exact_end(element: RobotMotion) -> None:
+    m = _motions(play_motion2_yaml([element], rate_hz=10.0))[element.key]
+    times = np.array(m["times_from_start"])
+    steps = np.diff(times)
+    # Points every 0.1 s; the last one is dropped when it would come within 0.05 s of the end.
+    assert steps[:-1] == pytest.approx(0.1, abs=1e-5)
+    assert 0.05 - 1e-5 <= steps[-1] <= 0.15 + 1e-5
+    assert times[-1] == pytest.approx(element.duration_s, abs=WRITTEN)
+    # The last row is the last simulated configuration.
+    last = np.array(m["positions"][-len(m["joints"]):])
+    assert last == pytest.approx(element.positions[-1], abs=WRITTEN)
+
+
+def test_every_exported_position_and_velocity_is_within_the_urdf(
+        element: RobotMotion, plan_motion: RobotMotion) -> None:
+    for motion in (element, plan_motion):
+        _assert_within_limits(list(motion.joints), motion.times, motion.positions)
+        m = _motions(play_motion2_yaml([motion]))[motion.key]
+        pos = np.array(m["positions"]).reshape(len(m["times_from_start"]), -1)
+        _assert_within_limits(m["joints"], np.array(m["times_from_start"]), pos, WRITTEN)
+        vel = motion.velocities()
+        for j, name in enumerate(motion.joints):
+            assert np.abs(vel[:, j]).max() <= URDF[name][2] + 1e-9, name
+
+
+def test_hands_open_and_close_through_the_hey5_actuators(executor: Executor,
+                                                         plan_motion: RobotMotion) -> None:
+    closure = np.concatenate([
+        executor.run_motion(p.motion, p.repetitions, p.hold_in).trajectory.positions[:, -2:]
+        for p in plan_motion.parts])
+    for s, side in enumerate(("left", "right")):
+        for actuator in ("thumb", "index", "mrl"):
+            name = f"hand_{side}_{actuator}_joint"
+            x = plan_motion.positions[:, plan_motion.joints.index(name)]
+            upper = URDF[name][1]
+            # Closure 1 is the actuator's upper limit; the grasp holds long enough to get there.
+            assert x.max() == pytest.approx(closure[:, s].max() * upper)
+            assert x[0] == pytest.approx(closure[0, s] * upper)
+            assert x[-1] == pytest.approx(closure[-1, s] * upper)
+    assert plan_motion.hand_lag_s > 0
+    assert "trail" in plan_motion.description
+
+
+def test_durations_equal_the_measured_timings(element: RobotMotion, plan: Plan,
+                                              plan_motion: RobotMotion) -> None:
+    timings = load_timings()
+    assert element.duration_s == pytest.approx(timings.duration("fan", 2), abs=TIMING_PRECISION)
+    assert [p.motion for p in plan_motion.parts if not p.transition] == [
+        e.element for e in plan.elements if e.stage != TRANSITION]
+    expected = [timings.transitions[(p.hold_in, p.hold_out)] if p.transition
+                else timings.duration(p.motion, p.repetitions) for p in plan_motion.parts]
+    for part, seconds in zip(plan_motion.parts, expected, strict=True):
+        assert part.duration_s == pytest.approx(seconds, abs=TIMING_PRECISION)
+    total = math.fsum(expected)
+    assert plan_motion.duration_s == pytest.approx(total, abs=len(expected) * TIMING_PRECISION)
+    times = _motions(play_motion2_yaml([plan_motion]))[plan_motion.key]["times_from_start"]
+    assert times[-1] == pytest.approx(plan_motion.duration_s, abs=WRITTEN)
+
+
+def test_plan_pieces_join_without_a_jump(plan_motion: RobotMotion) -> None:
+    boundary = plan_motion.parts[1].start_s
+    i = int(np.searchsorted(plan_motion.times, boundary))
+    step = np.abs(plan_motion.positions[i + 1] - plan_motion.positions[i - 1]).max()
+    typical = np.abs(np.diff(plan_motion.positions, axis=0)).max()
+    assert step <= 2 * typical
+
+
+def test_mcap_round_trip(plan_motion: RobotMotion, tmp_path: Path) -> None:
+    path = tmp_path / "plan.mcap"
+    path.write_bytes(motion_mcap(plan_motion))
+    with path.open("rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        assert reader.get_header().profile == "ros2"
+        states, times = [], []
+        for schema, channel, message, decoded in reader.iter_decoded_messages(
+                topics=["/joint_states"]):
+            assert schema is not None and schema.name == "sensor_msgs/msg/JointState"
+            assert channel.message_encoding == "cdr"
+            states.append(decoded)
+            times.append(message.log_time)
+    assert len(states) == len(plan_motion.times)
+    assert all(list(s.name) == list(plan_motion.joints) for s in states)
+    pos = np.array([s.position for s in states])
+    assert pos == pytest.approx(plan_motion.positions, abs=1e-12)
+    stamps = np.array([s.header.stamp.sec + s.header.stamp.nanosec * 1e-9 for s in states])
+    assert stamps == pytest.approx(plan_motion.times, abs=1e-9)
+    assert np.all(np.diff(times) > 0)
+    vel = np.array([s.velocity for s in states])
+    for j, name in enumerate(plan_motion.joints):
+        assert np.abs(vel[:, j]).max() <= URDF[name][2] + 1e-9, name
+    with path.open("rb") as f:
+        plans = [json.loads(m.data) for _, c, m in make_reader(f).iter_messages(
+            topics=["/propcomm/plan"])]
+    assert len(plans) == 1
+    assert plans[0]["key"] == plan_motion.key
+    assert plans[0]["plan"]["property"] == "hot"
+    assert [p["motion"] for p in plans[0]["parts"]] == [p.motion for p in plan_motion.parts]
+
+
+def test_csv_has_time_then_one_column_per_joint(element: RobotMotion) -> None:
+    rows = list(csv.reader(io.StringIO(motion_csv(element))))
+    assert rows[0] == ["time_s", *element.joints]
+    assert len(rows) == len(element.times) + 1
+    values = np.array(rows[1:], dtype=float)
+    assert values[:, 0] == pytest.approx(element.times, abs=WRITTEN)
+    assert values[:, 1:] == pytest.approx(element.positions, abs=WRITTEN)
+
+
+def test_slew_limits_the_rate_and_ends_exactly() -> None:
+    t = np.linspace(0.0, 4.0, 121)
+    step = np.where(t > 1.0, 6.0, 0.0)
+    out = _slew(step, t, rate=3.0)
+    assert (np.abs(np.diff(out)) <= 3.0 * np.diff(t) + 1e-12).all()
+    # It trails a step but catches up: 6 at 3 per second takes two seconds.
+    assert out[t.searchsorted(2.0)] < 6.0 and out[t.searchsorted(3.2)] == 6.0
+    # A change too late to follow is anticipated, so the last value is still exact.
+    late = np.where((t > 1.0) & (t < 3.5), 6.0, 0.0)
+    out = _slew(late, t, rate=3.0)
+    assert (np.abs(np.diff(out)) <= 3.0 * np.diff(t) + 1e-12).all()
+    assert out[0] == late[0] and out[-1] == late[-1]
+    assert (np.abs(out - late[-1]) <= 3.0 * (t[-1] - t) + 1e-12).all()
+    slow = np.linspace(0.0, 1.0, 121)
+    assert _slew(slow, t, rate=3.0) == pytest.approx(slow)
+
+
+def test_a_motion_outside_the_limits_is_refused(element: RobotMotion) -> None:
+    j = element.joints.index("arm_left_4_joint")
+    pos = element.positions.copy()
+    pos[len(pos) // 2, j] = URDF["arm_left_4_joint"][1] + 0.01
+    bad = RobotMotion(element.key, element.title, element.description, element.joints,
+                      element.times, pos, element.parts)
+    with pytest.raises(MotionExportError, match="arm_left_4_joint"):
+        check_limits(bad, urdf_limits())
+
+
+def test_cli_writes_a_play_motion2_file(tmp_path: Path) -> None:
+    out = tmp_path / "smelly.yaml"
+    result = CliRunner().invoke(main, ["export", "motion", "--property", "smelly", "--ratio",
+                                       "2", "--format", "play_motion2", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    motions = _motions(out.read_text())
+    assert list(motions) == ["propcomm_smelly_ratio_2"]
+    m = motions["propcomm_smelly_ratio_2"]
+    assert m["joints"] == list(robot_joints())
+    expected = plan_sequence("smelly", 2.0).duration_s
+    assert m["times_from_start"][-1] == pytest.approx(expected, abs=1e-3)
+
+
+@pytest.mark.parametrize(("args", "named"), [
+    (["--property", "smely", "--ratio", "2"], "'smely'"),
+    (["--property", "smelly", "--ratio", "0.5"], "0.5"),
+    (["--property", "smelly", "--ratio", "2", "--joints", "arm_left_8_joint"],
+     "'arm_left_8_joint'"),
+    (["--property", "smelly", "--ratio", "2", "--rate", "0"], "rate"),
+])
+def test_bad_input_gets_a_one_line_error_and_writes_nothing(
+        tmp_path: Path, args: list[str], named: str) -> None:
+    out = tmp_path / "motion.yaml"
+    result = CliRunner().invoke(main, ["export", "motion", *args, "--format", "play_motion2",
+                                       "-o", str(out)])
+    assert result.exit_code != 0
+    message = result.output.strip()
+    assert len(message.splitlines()) == 1 and named in message, message
+    assert not out.exists()
+
+
+def test_joints_can_be_chosen(executor: Executor) -> None:
+    arm = [f"arm_right_{i}_joint" for i in range(1, 8)]
+    motion = MotionExporter(executor, load_catalogue(), joints=arm[::-1]).element("move")
+    assert list(motion.joints) == arm
+    assert motion.positions.shape == (len(motion.times), 7)
