@@ -201,6 +201,8 @@ class Walker:
     created: bool | None = None
     #: Why the last walk stopped without a reply (server gone, timed out), else None.
     interrupted: str | None = None
+    #: The next trial the last answer's reply carried, and when it arrived (monotonic).
+    handed: tuple[dict[str, Any], float] | None = None
 
     def __post_init__(self) -> None:
         unknown = set(self.must_fail) - set(MUST_FAIL)
@@ -273,19 +275,24 @@ class Walker:
 
     def _trials(self) -> Generator[Call | Wait, Reply | None, bool]:
         """Answer trials until none is left; return whether the walk may go on."""
+        self.handed = None
         while True:
             if self.stop is not None and self.stop():
                 return False
             if self.max_answers is not None and len(self.acked) >= self.max_answers:
                 return False
-            shown = yield from self._call(Call("next", "GET", f"{self.base}/trials/next"))
-            if shown is None:
-                return False
-            trial = shown.body
+            handed, self.handed = self.handed, None
+            if handed is not None:
+                # The answer's reply carried the next trial: no GET trials/next needed.
+                trial, served = handed
+            else:
+                shown = yield from self._call(Call("next", "GET", f"{self.base}/trials/next"))
+                if shown is None:
+                    return False
+                trial, served = shown.body, time.monotonic()
             if trial.get("done"):
                 return True
             index = int(trial["index"])
-            served = time.monotonic()
             body = self.answers.answer(trial)
             instructed = catch_answer(trial)
             if instructed is not None:
@@ -321,6 +328,7 @@ class Walker:
                 return False
             if reply.status != 422:
                 self.acked[index] = body
+                self._take_next(reply)
                 return True
             if reply.field("field") != "timing":
                 self._refuse("answer", reply)
@@ -329,6 +337,14 @@ class Walker:
             yield Wait(int(reply.field("retry_after_ms", 100)) / 1000, "viewing rule")
         self._refuse("answer", Reply(422, f"still too early after {_MAX_RETRIES} tries"))
         return False
+
+    def _take_next(self, reply: Reply) -> None:
+        """Keep the next trial an answer's reply carries (a server from before sends none)."""
+        if "next_trial" not in (reply.body if isinstance(reply.body, dict) else {}):
+            return
+        handed = reply.field("next_trial")
+        # None: that was the last trial; the session moves on to its post-study step.
+        self.handed = (handed if handed is not None else {"done": True}, time.monotonic())
 
     def _post(self) -> Generator[Call | Wait, Reply | None, None]:
         """Answer the post-study questions (once) and keep the completion code."""
@@ -391,6 +407,11 @@ class Walker:
                                           body), ok=(200,))
         if same is None:
             return False
+        handed = self.handed
+        self._take_next(same)
+        if handed is not None and self.handed is not None:
+            # The replay hands out the same next trial, served when the answer was.
+            self.handed = (self.handed[0], handed[1])
         call = Call("must-fail replay", "POST", f"{self.base}/trials/{index}",
                     _other_answer(body, trial))
         ok = yield from self._must_fail("replay", call, index + 1)

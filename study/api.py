@@ -12,6 +12,7 @@ from flask import Blueprint, current_app, jsonify, request, url_for
 from flask.typing import ResponseReturnValue
 from sqlalchemy import select
 from sqlalchemy.orm import Session
+from sqlalchemy.orm.attributes import set_committed_value
 
 from study import assignment, schemas, service, stimuli
 from study.design import Trial
@@ -88,10 +89,31 @@ def clip_url(study: Study, clip_id: str, poster: bool = False) -> str | None:
     return url_for(endpoint, slug=study.slug, clip_id=name)
 
 
+# The fixed part of each trial body, by study version, design row, trial index, script
+# root and clip prefix: a study's trials never change, and the three URLs cost more CPU
+# to build than the rest of the answer. Bounded like the design cache.
+_BODIES: dict[tuple[Any, ...], dict[str, Any]] = {}
+_MAX_BODIES = 50_000
+
+
 def _trial_body(
-    study: Study, trial: Trial, after: Trial | None, answerable_in_ms: int
+    study: Study, trial: Trial, after: Trial | None, answerable_in_ms: int, row: int = -1
 ) -> dict[str, Any]:
-    """Describe one trial for the page."""
+    """Describe one trial for the page (the fixed part cached once per study version)."""
+    key = (study.id, study.slug, study.created_at, row, trial.index, request.script_root,
+           current_app.config.get("CLIP_URL_PREFIX"))
+    fixed = _BODIES.get(key) if row >= 0 else None
+    if fixed is None:
+        fixed = _fixed_trial_body(study, trial, after)
+        if row >= 0:
+            if len(_BODIES) >= _MAX_BODIES:
+                _BODIES.clear()
+            _BODIES[key] = fixed
+    return {**fixed, "answerable_in_ms": answerable_in_ms}
+
+
+def _fixed_trial_body(study: Study, trial: Trial, after: Trial | None) -> dict[str, Any]:
+    """Describe one trial for the page, all but the wait before it may be answered."""
     body: dict[str, Any] = {
         "index": trial.index,
         "kind": trial.kind,
@@ -103,7 +125,6 @@ def _trial_body(
         "next_clip_url": clip_url(study, after.clip_id) if after else None,
         "trial_count": study.trial_count,
         "duration_s": service.clip_duration(study, trial),
-        "answerable_in_ms": answerable_in_ms,
     }
     body.update(trial_type(study.kind).page_fields(study, trial))
     if trial.catch_expected is not None:
@@ -225,7 +246,7 @@ def next_trial(token: str) -> ResponseReturnValue:
         now = utcnow()
         since = service.served_at(participant, trial.index)
         wait_ms = service.answerable_in_ms(participant.study, trial, since, now)
-        body = _trial_body(participant.study, trial, after, wait_ms)
+        body = _trial_body(participant.study, trial, after, wait_ms, participant.row)
         # Writing only on the first serving keeps reloads and polls read-only.
         stamp = since is None
         if stamp and session.get_bind().dialect.name != "sqlite":
@@ -250,9 +271,32 @@ def answer(token: str, index: str) -> ResponseReturnValue:
     with transaction() as session:
         participant = service.lock_participant(session, token)
         body = json_body(schemas.ANSWERS[participant.study.kind])
-        created = service.answer(session, participant, int(index), body)
-        reply = {"index": int(index), **service.state_body(participant)}
+        created = service.answer(session, participant, int(index), body, serve_next=True)
+        reply = {"index": int(index), **service.state_body(participant),
+                 "next_trial": _serve_next(session, participant)}
     return jsonify(reply), 201 if created else 200
+
+
+def _serve_next(session: Session, participant: Any) -> dict[str, Any] | None:
+    """Return the participant's next trial body, stamped as served, or None after the last.
+
+    The answer's reply carries it, so a participant makes one request per trial; the
+    caller holds the participant's row lock in a write transaction.
+    """
+    if participant.state != "trials":
+        return None
+    trial, after = service.next_trial(participant)
+    if trial is None:
+        return None
+    now = utcnow()
+    since = service.served_at(participant, trial.index)
+    if since is None:
+        # A replay of an older answer, or one whose next trial was never handed out.
+        service.mark_served(session, participant.id, trial.index, now)
+        set_committed_value(participant, "served_index", trial.index)
+        set_committed_value(participant, "served_at", now)
+    wait_ms = service.answerable_in_ms(participant.study, trial, since, now)
+    return _trial_body(participant.study, trial, after, wait_ms, participant.row)
 
 
 @bp.post("/participants/<token>/post")

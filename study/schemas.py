@@ -185,17 +185,18 @@ def openapi_document() -> dict[str, Any]:
         # The API reads at most nine digits, so say so rather than let clients find out.
         "schema": {"type": "integer", "minimum": 0, "maximum": 999_999_999},
     }
+    state_fields: dict[str, Any] = {
+        "state": {"type": "string", "enum": list(PARTICIPANT_STATES)},
+        "next_index": {"type": "integer", "minimum": 0},
+        "trial_count": {"type": "integer", "minimum": 1},
+        "completion_code": {"type": ["string", "null"]},
+        "row": {"type": "integer", "minimum": 0},
+        "completion_url": {"type": ["string", "null"]},
+    }
     state = {
         "type": "object",
         "required": ["state", "next_index", "trial_count", "completion_code"],
-        "properties": {
-            "state": {"type": "string", "enum": list(PARTICIPANT_STATES)},
-            "next_index": {"type": "integer", "minimum": 0},
-            "trial_count": {"type": "integer", "minimum": 1},
-            "completion_code": {"type": ["string", "null"]},
-            "row": {"type": "integer", "minimum": 0},
-            "completion_url": {"type": ["string", "null"]},
-        },
+        "properties": state_fields,
     }
     trial = {
         "type": "object",
@@ -208,7 +209,8 @@ def openapi_document() -> dict[str, Any]:
             "poster_url": {"type": ["string", "null"]},
             "next_clip_url": {"type": ["string", "null"]},
             "property": {"type": "string", "enum": list(PROPERTIES)},
-            "choices": {"type": "array", "items": {"type": "string", "enum": list(PROPERTIES)}},
+            # Properties, and for some types "none" or group names (C11, C12).
+            "choices": {"type": "array", "items": {"type": "string"}},
             "plausible": {"type": "boolean"},
             "trial_count": {"type": "integer"},
             "duration_s": {"type": "number", "minimum": 0},
@@ -219,7 +221,16 @@ def openapi_document() -> dict[str, Any]:
             "catch_expected": {"type": "string"},
         },
     }
-    stored = {"type": "object", "required": ["index"], "properties": {"index": {"type": "integer"}}}
+    stored = {
+        "type": "object",
+        "required": ["index", "next_trial"],
+        "properties": {
+            "index": {"type": "integer"},
+            **state_fields,
+            # One round trip per trial: the next trial, already served (null after the last).
+            "next_trial": {**trial, "type": ["object", "null"]},
+        },
+    }
     code = {
         "type": "object",
         "required": ["completion_code"],

@@ -205,8 +205,15 @@ def answerable_in_ms(study: Study, trial: Trial, since: datetime | None, now: da
     return math.ceil(viewing_wait_s(study, trial, since, now) * 1000)
 
 
-def answer(session: Session, participant: Participant, index: int, body: dict[str, Any]) -> bool:
-    """Store the answer to trial `index`; return False when it replays the stored one."""
+def answer(
+    session: Session, participant: Participant, index: int, body: dict[str, Any],
+    *, serve_next: bool = False,
+) -> bool:
+    """Store the answer to trial `index`; return False when it replays the stored one.
+
+    With `serve_next`, the next trial is recorded as served at the answer's time (the
+    caller hands it out in the same reply).
+    """
     study = participant.study
     kind = trial_type(study.kind)
     kind.check_answer(study, body)
@@ -282,6 +289,10 @@ def answer(session: Session, participant: Participant, index: int, body: dict[st
         values["lease_expires_at"] = now + timedelta(minutes=study.lease_minutes)
     if index + 1 == study.trial_count:
         values["trials_completed_at"] = now  # progress is now the post-study step
+    elif serve_next:
+        # The reply carries the next trial, so it is served now: stamping it in the same
+        # UPDATE saves the conditional one GET trials/next would send.
+        values["served_index"], values["served_at"] = index + 1, now
     _write(session, participant, **values)
     return True
 

@@ -65,6 +65,10 @@
   async function nextTrial() {
     const { status, data } = await call("GET", "/trials/next");
     if (status !== 200) return fail(data.error || "Could not load the next video.");
+    return showTrial(data);
+  }
+
+  function showTrial(data) {
     if (data.done) return route();
     trial = data;
     metrics = { endedAt: null, maxTime: 0, replays: 0, errors: 0 };
@@ -148,6 +152,9 @@
     if (status === 201 || status === 200 || status === 409) {
       $("error").hidden = true;
       if (data.state && data.state !== "trials") return route();
+      // The answer's reply carries the next trial (already served), so no second request;
+      // the page still waits for that clip's end before it lets the participant answer.
+      if (data.next_trial) return showTrial(data.next_trial);
       return nextTrial();
     }
     $("submit-answer").disabled = false;

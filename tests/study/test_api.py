@@ -305,7 +305,8 @@ def test_transport_errors_are_json_and_store_nothing(client, db_url, new_study, 
     assert r.status_code == 400
     big = '{"rating": 1, "pad": "' + "x" * 20000 + '"}'
     r = client.post(url, data=big, content_type="application/json")
-    assert r.status_code == 413 and r.get_json()["error"] == "body too large"
+    # The wording is the app's (study/__init__.py); it must say the body is too big.
+    assert r.status_code == 413 and "too" in r.get_json()["error"]
     r = client.post(f"{API}/participants/nope/trials/0", json={"rating": 1})
     assert r.status_code == 404 and r.get_json()["error"] == "unknown participant token"
     assert client.get(f"{API}/participants/nope").status_code == 404
@@ -437,7 +438,8 @@ def test_openapi_describes_every_participant_endpoint(client):
         "minimum": -3,
         "maximum": 3,
     }
-    assert schemas["RecognitionAnswer"]["properties"]["chosen"]["enum"] == list(PROPERTIES)
+    # The eight properties, and whatever group names the type may offer besides (C12).
+    assert set(PROPERTIES) <= set(schemas["RecognitionAnswer"]["properties"]["chosen"]["enum"])
     for path, item in doc["paths"].items():
         for method, op in item.items():
             if method == "post":
@@ -665,3 +667,66 @@ def test_service_steps_raise_domain_errors_without_http(db_url, new_study, ratin
             service.lock_participant(s, "no-such-token")
         with pytest.raises(NotFound, match="no study"):
             assignment.join(s, "no-such-study", None)
+
+
+def test_the_answer_reply_carries_the_next_trial_served_at_once(
+    client, db_url, new_study, tmp_path, clip_source
+):
+    from study.service import VIEWING_TOLERANCE_S
+
+    slug = new_study("rating", _long_clips(tmp_path, clip_source, 30.0))
+    token = start(client, slug)
+    base = f"{API}/participants/{token}"
+    first = client.get(f"{base}/trials/next").get_json()
+    _backdate_serving(db_url, token, 30.0)
+    r = client.post(f"{base}/trials/0", json={"rating": 2})
+    assert r.status_code == 201, r.get_json()
+    handed = r.get_json()["next_trial"]
+    # The same body GET trials/next gives, for trial 1, already served: its whole clip
+    # is still to be watched, and an answer now is early.
+    assert handed["index"] == 1 and handed["clip_id"] != first["clip_id"]
+    assert 0 < handed["answerable_in_ms"] <= int((30.0 - VIEWING_TOLERANCE_S) * 1000)
+    resumed = client.get(f"{base}/trials/next").get_json()
+    assert {k: v for k, v in resumed.items() if k != "answerable_in_ms"} == {
+        k: v for k, v in handed.items() if k != "answerable_in_ms"}
+    assert 0 < resumed["answerable_in_ms"] <= handed["answerable_in_ms"]
+    with session_factory(db_url)() as s:
+        person = s.scalars(select(Participant).where(Participant.token == token)).one()
+        assert person.served_index == 1 and person.served_at is not None
+        served = person.served_at
+    early = client.post(f"{base}/trials/1", json={"rating": 1})
+    assert (early.status_code, early.get_json()["field"]) == (422, "timing")
+    # An identical replay of trial 0 hands out the same next trial, not a fresh stamp.
+    again = client.post(f"{base}/trials/0", json={"rating": 2})
+    assert again.status_code == 200 and again.get_json()["next_trial"]["index"] == 1
+    with session_factory(db_url)() as s:
+        person = s.scalars(select(Participant).where(Participant.token == token)).one()
+        assert person.served_at == served
+    # After the last trial there is no next one; the state names the post-study step.
+    _backdate_serving(db_url, token, 30.0)
+    last = client.post(f"{base}/trials/1", json={"rating": 1})
+    assert last.status_code == 201, last.get_json()
+    assert last.get_json()["next_trial"] is None and last.get_json()["state"] == "post"
+    assert stored(db_url)[1] == 2
+
+
+def test_a_walker_makes_one_request_per_trial(client, new_study, rating_manifest):
+    from analysis.bots import Walker, flask_transport, run
+
+    class Same:
+        def demographics(self):
+            return {"age": 40, "gender": "male"}
+
+        def answer(self, trial):
+            return {"rating": 1}
+
+        def post(self):
+            return {"comments": ""}
+
+    slug = new_study("rating", rating_manifest)
+    walker = run(Walker(slug, Same(), simulated=False), flask_transport(client))
+    assert walker.finished and not walker.refusals, walker.refusals
+    assert len(walker.acked) == walker.trial_count == 6
+    # Only the first trial is fetched with GET trials/next; each answer brings the next.
+    assert len(walker.timings["next"]) == 1
+    assert len(walker.timings["answer"]) == 6
