@@ -13,6 +13,27 @@ from werkzeug.exceptions import HTTPException
 from werkzeug.middleware.proxy_fix import ProxyFix
 
 SECRET_KEY_FILE = "secret_key"
+#: Request body limit of every endpoint but the post-study answers (bytes).
+MAX_CONTENT_LENGTH = 16 * 1024
+#: JSON.stringify writes at most 6 bytes per UTF-16 code unit (a control character as
+#: \u001f); 3 are enough for any script, but the bound makes every body the post-study
+#: schema accepts fit, whatever was pasted into the form.
+JSON_BYTES_PER_CHAR = 6
+
+
+def post_body_limit() -> int:
+    """Return the byte limit of the post-study request: every answer at full length fits."""
+    from study.schemas import MAX_TEXT
+    from study.studies import MAX_PROMPTS
+
+    # The answers to up to MAX_PROMPTS prompts, the comments, and room for the JSON around.
+    return (MAX_PROMPTS + 1) * MAX_TEXT * JSON_BYTES_PER_CHAR + 4096
+
+
+def _is_post_study(path: str) -> bool:
+    """Tell whether a request path is the post-study answers of some participant."""
+    parts = path.strip("/").split("/")
+    return len(parts) == 5 and parts[:3] == ["api", "v1", "participants"] and parts[4] == "post"
 
 
 def _secret_key(instance: Path) -> str:
@@ -85,7 +106,18 @@ def _api_errors(app: Flask) -> None:
     @app.errorhandler(HTTPException)
     def _http_error(exc: HTTPException) -> ResponseReturnValue:
         if request.path.startswith("/api/"):
-            messages = {413: "body too large", 429: "too many requests; try again shortly"}
+            if exc.code == 413:
+                # The page shows this to the participant as is, and keeps their text.
+                limit = request.max_content_length or 0
+                return jsonify(
+                    error=(
+                        f"What you wrote is too large to send (the limit is {limit // 1024} KiB "
+                        "in all). Your text is still in the form: please shorten it and "
+                        "send it again."
+                    ),
+                    field="body", max_bytes=limit,
+                ), 413
+            messages = {429: "too many requests; try again shortly"}
             error = messages.get(exc.code or 500, exc.description or exc.name)
             return jsonify(error=error), exc.code or 500
         return error_page(exc)
@@ -102,7 +134,8 @@ def create_app(test_config: dict[str, Any] | None = None) -> Flask:
     app = Flask(__name__, instance_path=str(instance), instance_relative_config=True)
     app.config.from_mapping(
         DATABASE_URL=default_database_url(),
-        MAX_CONTENT_LENGTH=16 * 1024,
+        MAX_CONTENT_LENGTH=MAX_CONTENT_LENGTH,
+        POST_MAX_CONTENT_LENGTH=post_body_limit(),
         JOIN_RATE_LIMIT=os.environ.get("PROPCOMM_JOIN_RATE_LIMIT", "30 per minute"),
         # memory:// counts per worker; a redis:// or memcached:// URI shares the count.
         RATELIMIT_STORAGE_URI=os.environ.get("PROPCOMM_RATELIMIT_STORAGE_URI", "memory://"),
@@ -149,6 +182,12 @@ def create_app(test_config: dict[str, Any] | None = None) -> Flask:
     landing.init_app(app)
     _api_errors(app)
     app.after_request(lambda response: _security_headers(app, response))
+
+    @app.before_request
+    def _post_study_limit() -> None:
+        # Only the post-study answers may be long; every other body keeps the small limit.
+        if request.method == "POST" and _is_post_study(request.path):
+            request.max_content_length = app.config["POST_MAX_CONTENT_LENGTH"]
 
     @app.get("/healthz")
     def healthz() -> ResponseReturnValue:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
 from pathlib import Path
 
 from flask import Blueprint, abort, current_app, render_template, send_file
@@ -10,7 +12,9 @@ from sqlalchemy import select
 
 from study import stimuli
 from study.api import clip_url, transaction
+from study.design_cache import design_of
 from study.models import Participant, Study
+from study.schemas import MAX_TEXT
 from study.service import clip_record
 from study.trial_types import trial_type
 from study.trial_types.rating import RATING
@@ -19,6 +23,69 @@ bp = Blueprint("participant", __name__)
 
 #: Kept for callers of the old name; the rating type declares its anchors.
 RATING_ANCHORS = RATING.anchors
+#: Time the join page allows for answering each trial once its clip has ended (seconds).
+ANSWER_ALLOWANCE_S = 15
+#: Time it allows for the steps around the trials: consent, two questions about the
+#: participant, the instructions and the closing questions (seconds).
+FIXED_STEPS_S = 180
+
+
+@dataclass(frozen=True)
+class StudyDuration:
+    """What the join page promises: whole minutes, and what they are made of."""
+
+    minutes: int
+    video_s: float
+    trials: int
+    answer_allowance_s: int = ANSWER_ALLOWANCE_S
+    fixed_steps_s: int = FIXED_STEPS_S
+
+    @property
+    def minutes_text(self) -> str:
+        """Return the promise in words, e.g. "7 minutes" or "1 minute"."""
+        return plural(self.minutes, "minute")
+
+    @property
+    def video_text(self) -> str:
+        """Return the length of all the videos in words, rounded up to whole seconds."""
+        seconds = math.ceil(self.video_s)
+        if seconds < 60:
+            return plural(seconds, "second")
+        minutes, rest = divmod(seconds, 60)
+        return plural(minutes, "minute") + (f" {plural(rest, 'second')}" if rest else "")
+
+
+def plural(count: int, unit: str) -> str:
+    """Return a count with its unit in the singular or the plural."""
+    return f"{count} {unit}" if count == 1 else f"{count} {unit}s"
+
+
+def expected_duration(study: Study) -> StudyDuration:
+    """Return how long a participant needs: the longest design row's clips played once,
+    the familiarisation clips, an answer allowance per trial and the fixed steps."""
+    design = design_of(study)
+
+    def seconds(clip_id: str) -> float:
+        clip = design.clip(clip_id)
+        return float(clip.get("duration_s") or 0.0) if clip else 0.0
+
+    # Rows may show different clips (recognition squares): promise the longest one.
+    rows = [design.trials(row) for row in range(max(1, study.rows))]
+    trial_s = max(sum(seconds(t.clip_id) for t in trials) for trials in rows)
+    familiar_s = sum(float(c.get("duration_s") or 0.0) for c in study.familiarisation)
+    trials = max(len(t) for t in rows)
+    total = trial_s + familiar_s + trials * ANSWER_ALLOWANCE_S + FIXED_STEPS_S
+    # Rounded up: recruiters pay by the promised time, so it must not run over.
+    return StudyDuration(minutes=math.ceil(total / 60), video_s=trial_s + familiar_s,
+                         trials=trials)
+
+
+def clip_aspect(study: Study) -> str:
+    """Return the clips' width / height for the player's box (16 / 9 if not recorded)."""
+    for clip in study.clips:
+        if clip.get("width") and clip.get("height"):
+            return f"{int(clip['width'])} / {int(clip['height'])}"
+    return "16 / 9"
 
 
 def _study(slug: str) -> Study:
@@ -33,7 +100,12 @@ def _study(slug: str) -> Study:
 @bp.get("/s/<slug>")
 def join_page(slug: str) -> ResponseReturnValue:
     """Show the study's landing page; the script joins and moves on to the session."""
-    return render_template("participant/join.html", study=_study(slug))
+    with transaction(write=False) as session:
+        study = session.scalars(select(Study).where(Study.slug == slug)).first()
+        if study is None:
+            abort(404)
+        duration = expected_duration(study) if study.state == "open" else None
+    return render_template("participant/join.html", study=study, duration=duration)
 
 
 @bp.get("/p/<token>")
@@ -48,12 +120,17 @@ def session_page(token: str) -> ResponseReturnValue:
             {"id": stimuli.public_name(study, c["id"]), "url": clip_url(study, c["id"])}
             for c in study.familiarisation
         ]
+        aspect = clip_aspect(study)
     return render_template(
         "participant/session.html",
         study=study,
         token=token,
         familiarisation=familiarisation,
         trial_type=trial_type(study.kind),
+        max_text=MAX_TEXT,
+        post_max_bytes=current_app.config.get("POST_MAX_CONTENT_LENGTH")
+        or current_app.config["MAX_CONTENT_LENGTH"],
+        clip_aspect=aspect,
     )
 
 

@@ -23,6 +23,7 @@ from study.auth import create_user
 from study.db import session_factory
 from study.design import PROPERTIES
 from study.models import Participant, utcnow
+from study.participant import ANSWER_ALLOWANCE_S, FIXED_STEPS_S
 from study.service import VIEWING_TOLERANCE_S
 from study.stimuli import public_id
 from study.studies import StudySettings, create_study
@@ -344,6 +345,34 @@ def test_rating_session_in_chromium(served, sqlite_url, page_for, rating_set):
     assert errors == []
 
 
+@pytest.mark.parametrize("seconds", [[1.0] * 6, [7.5, 12.0, 9.25, 30.0, 16.0, 22.0]])
+def test_the_join_page_promises_the_time_the_clips_and_answers_take(
+    served, sqlite_url, page_for, tmp_path, scene, seconds
+):
+    clips = [
+        entry(f"rating-{p}-{e.replace(' ', '_')}-r{r}", "rating", property=p, element=e,
+              repetitions=r, duration_s=d)
+        for (p, e, r), d in zip(RATING_CLIPS, seconds, strict=True)
+    ]
+    clips.append(entry("familiarisation-default", "familiarisation", duration_s=4.5))
+    manifest = write_manifest(tmp_path / "timed", "rating", clips, scene)
+    new_study(sqlite_url, "rating", manifest, "timed")
+    page = page_for()
+    page.goto(f"{served.url}/s/timed")
+    video_s = sum(seconds) + 4.5
+    total_s = video_s + len(seconds) * ANSWER_ALLOWANCE_S + FIXED_STEPS_S
+    minutes = -int(-total_s // 60)  # rounded up: the study must not run over the promise
+    assert minutes * 60 >= total_s > (minutes - 1) * 60
+    text = page.locator("#join").inner_text()
+    assert f"takes about {minutes} minutes:" in text
+    assert f"watch {len(seconds)} short videos" in text
+    whole = int(-(-video_s // 1))
+    spoken = f"{whole} seconds" if whole < 60 else f"{whole // 60} minute"
+    assert f"That is {spoken}" in text and f"up to {ANSWER_ALLOWANCE_S} seconds" in text
+    assert "1 minutes" not in text
+    assert page.errors == []
+
+
 def test_scale_is_locked_until_the_clip_ends(served, sqlite_url, page_for, rating_set):
     new_study(sqlite_url, "rating", rating_set, "lock")
     page = page_for()
@@ -627,8 +656,7 @@ def test_experimenter_creates_monitors_and_exports(live_server, sqlite_url, page
     assert sorted(archive.namelist()) == [
         "codebook.csv",
         "participants.csv",
-        "ratings.csv",
-        "recognition.csv",
+        "ratings.csv",  # a rating study's export has no (empty) recognition.csv
         "stimuli.csv",
         "study.json",
     ]
