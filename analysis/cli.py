@@ -251,6 +251,150 @@ def analyze_recognition(
     click.echo(f"wrote {out}")
 
 
+def run_elements(
+    answers: pd.DataFrame, out: Path, policy: ExclusionPolicy | None = None,
+    n_boot: int = N_BOOT, seed: int = 0,
+) -> list[str]:
+    """Write element_confusion.csv, its matrix, the heatmap and exclusions.json into `out`."""
+    from analysis.elements import catalogue_groups, element_choices, element_confusion, top_answers
+    from analysis.figures import element_heatmap, png_bytes
+
+    screening = _screened(answers, policy, "chosen")
+    choices = element_choices(load_vocabulary(), {})
+    extra = [c for c in dict.fromkeys(screening.kept["chosen"]) if c not in choices]
+    results = element_confusion(screening.kept, (*choices, *extra), n_boot=n_boot, seed=seed)
+    groups = catalogue_groups()
+    with staged_dir(out) as stage:
+        results.table.to_csv(stage / "element_confusion.csv", index=False)
+        results.matrix().to_csv(stage / "element_matrix.csv")
+        (stage / "element_heatmap.png").write_bytes(png_bytes(element_heatmap(results.matrix())))
+        write_json(stage / "exclusions.json", screening.to_dict())
+    lines = [*screening.lines(), results.note(), "most chosen answers per key element:",
+             *top_answers(results)]
+    if extra and groups:
+        lines.append(f"group answers counted as their own columns: {', '.join(extra)}")
+    if screening.simulated_participants:
+        lines.append(f"SIMULATED: {screening.simulated_participants} of "
+                     f"{screening.participants_kept} participants were simulated")
+    return lines
+
+
+@analyze.command("elements")
+@click.option("--responses", "responses_file", type=click.Path(path_type=Path), default=None,
+              help="element_recognition.csv from `propcomm study export`.")
+@click.option("--study", "slug", default=None,
+              help="Read the answers of this element-recognition study.")
+@database_option
+@click.option("--out", type=click.Path(path_type=Path, file_okay=False), required=True)
+@click.option("--n-boot", type=click.IntRange(min=100), default=N_BOOT, show_default=True,
+              help="Resamples of the participant bootstrap.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@no_exclusions_option
+def analyze_elements(
+    responses_file: Path | None, slug: str | None, database_url: str | None, out: Path,
+    n_boot: int, seed: int, no_exclusions: bool,
+) -> None:
+    """Write P(chosen | element, repetitions) with participant-bootstrap CIs and a heatmap."""
+    from analysis.elements import load_element_answers, study_element_answers
+
+    if (responses_file is None) == (slug is None):
+        raise click.UsageError("give exactly one of --responses FILE or --study SLUG")
+    try:
+        answers = (load_element_answers(responses_file) if responses_file is not None
+                   else study_element_answers(database_url or default_database_url(),
+                                              str(slug)))
+        lines = run_elements(answers.frame, out, _policy(answers, no_exclusions),
+                             n_boot=n_boot, seed=seed)
+    except InputError as exc:
+        raise click.ClickException(str(exc)) from exc
+    for line in lines:
+        click.echo(line)
+    click.echo(f"wrote {out / 'element_confusion.csv'} and {out / 'element_heatmap.png'}")
+
+
+def _lambdas(text: str | None) -> tuple[float, ...]:
+    """Parse --lambdas, naming a bad value."""
+    from analysis.recognition_model import LAMBDA_GRID
+
+    if text is None:
+        return LAMBDA_GRID
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise click.BadParameter(f"{text!r} is not a comma-separated list of numbers",
+                                 param_hint="--lambdas") from None
+    if not values or any(not v > 0 for v in values):
+        raise click.BadParameter("give positive penalties", param_hint="--lambdas")
+    return values
+
+
+@analyze.command("recognition-model")
+@click.option("--responses", "responses_file", type=click.Path(path_type=Path), default=None,
+              help="recognition.csv (sequence recognition); needs a `sequence` column or "
+                   "--clips.")
+@click.option("--clips", "manifest", type=click.Path(path_type=Path, dir_okay=False),
+              default=None, help="The recognition clip manifest: each clip's plan gives the "
+                                 "sequence its answers saw.")
+@click.option("--elements", "elements_file", type=click.Path(path_type=Path), default=None,
+              help="element_recognition.csv (element recognition).")
+@click.option("--utilities", "utilities_path", type=click.Path(path_type=Path, dir_okay=False),
+              default=None, help="Table of the utility baseline (default: the active one).")
+@click.option("--out", type=click.Path(path_type=Path, file_okay=False), required=True)
+@click.option("--folds", type=click.IntRange(min=2), default=5, show_default=True,
+              help="Cross-validation folds (whole participants held out).")
+@click.option("--lambdas", default=None,
+              help="L2 penalties to choose from (default 0.03,0.1,0.3,1,3,10,30).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@no_exclusions_option
+def analyze_recognition_model(
+    responses_file: Path | None, manifest: Path | None, elements_file: Path | None,
+    utilities_path: Path | None, out: Path, folds: int, lambdas: str | None, seed: int,
+    no_exclusions: bool,
+) -> None:
+    """Fit recognition_model.json by penalised maximum likelihood; print CV against baselines."""
+    from analysis.elements import load_element_answers
+    from analysis.recognition_model import (
+        fit_recognition_model,
+        sequences_from_manifest,
+        write_model,
+    )
+
+    if responses_file is None and elements_file is None:
+        raise click.UsageError("give --responses FILE, --elements FILE, or both")
+    grid = _lambdas(lambdas)
+    try:
+        lines: list[str] = []
+        element_frame = sequence_frame = None
+        sources = []
+        if elements_file is not None:
+            answers = load_element_answers(elements_file)
+            screening = _screened(answers.frame, _policy(answers, no_exclusions), "chosen")
+            element_frame = screening.kept
+            lines += [f"element answers ({elements_file}):", *screening.lines()]
+            sources.append(str(elements_file))
+        if responses_file is not None:
+            answers = load_recognition_answers(responses_file)
+            screening = _screened(answers.frame, _policy(answers, no_exclusions),
+                                  "chosen_property")
+            sequence_frame = screening.kept
+            if manifest is not None:
+                sequence_frame = sequences_from_manifest(sequence_frame, manifest)
+            lines += [f"recognition answers ({responses_file}):", *screening.lines()]
+            sources.append(str(responses_file))
+        table = load_utilities(utilities_path)
+        result = fit_recognition_model(element_frame, sequence_frame, utilities=table,
+                                       lambdas=grid, folds=folds, seed=seed,
+                                       source=" + ".join(sources))
+        path = write_model(result, out)
+    except (InputError, UtilityError) as exc:
+        raise click.ClickException(str(exc)) from exc
+    for line in [*lines, *result.notes, *result.cv.lines()]:
+        click.echo(line)
+    if result.model.simulated:
+        click.echo("SIMULATED: the model's provenance says so (provenance.simulated)")
+    click.echo(f"wrote {path} and {out / 'cv.json'}")
+
+
 @click.command()
 @click.option("--study", "slugs", multiple=True,
               help="Study to include (repeat for a rating and a recognition study).")

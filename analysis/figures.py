@@ -113,6 +113,27 @@ def confusion_heatmaps(confusions: Mapping[float, pd.DataFrame]) -> Figure:
     return fig
 
 
+def element_heatmap(matrix: pd.DataFrame) -> Figure:
+    """Return P(chosen | element, repetitions) as a heatmap: rows clips, columns answers."""
+    labels = [f"{e} ×{r}" if int(r) > 1 else str(e) for e, r in matrix.index]
+    values = matrix.to_numpy(dtype=float)
+    fig, ax = plt.subplots(figsize=(1.2 + 0.55 * values.shape[1],
+                                    1.2 + 0.22 * max(1, values.shape[0])))
+    image = ax.imshow(values, cmap="Blues", vmin=0.0, vmax=1.0, aspect="auto")
+    ax.set_xticks(np.arange(values.shape[1]), list(matrix.columns), rotation=60, fontsize=7)
+    ax.set_yticks(np.arange(values.shape[0]), labels, fontsize=7)
+    for (i, j), rate in np.ndenumerate(values):
+        if rate >= 0.05:
+            # Print only visible shares; the rest would be noise on the colour.
+            ax.text(j, i, f"{rate:.0%}".rstrip("%"), ha="center", va="center", fontsize=6,
+                    color="white" if rate > 0.5 else "black")
+    ax.set_xlabel("chosen")
+    ax.set_ylabel("key element shown (repetitions)")
+    fig.colorbar(image, ax=ax, fraction=0.04, label="share of answers (%)")
+    fig.tight_layout()
+    return fig
+
+
 def analysis_figures(
     utilities: pd.DataFrame | None = None,
     rates: pd.DataFrame | None = None,
