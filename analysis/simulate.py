@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -96,3 +97,165 @@ def simulate_ratings(
             )
     return pd.DataFrame(rows, columns=["participant", "property", "element", "repetitions",
                                        "rating"])
+
+
+#: The answer "none of these" in element-recognition trials (study.design.NONE_CHOICE).
+NONE = "none"
+#: The study kind of element-recognition trials (study.design.ELEMENT_RECOGNITION).
+ELEMENT_KIND = "element-recognition"
+
+
+@dataclass(frozen=True)
+class ElementRecognitionModel:
+    """The bots' true perception of one rating clip in an element-recognition trial.
+
+    Each of the eight properties gets the logit sharpness x the clip's utility in that
+    property's table (its element at its repetitions; 0, neutral, where the table has no
+    entry), "none of these" the fixed logit `none_logit`; the choice is drawn from their
+    softmax. An element rated well for two properties (fan: hot and smelly) is confused
+    between them in proportion, and a clip no table rates well is often called none.
+    """
+
+    sharpness: float = 1.5
+    none_logit: float = 0.5
+
+    def probabilities(
+        self, element: str, repetitions: int,
+        utility: Mapping[str, Mapping[str, Sequence[float | None]]], choices: Sequence[str],
+    ) -> dict[str, float]:
+        """Return the choice probability of each offered answer for one clip."""
+        properties = [c for c in choices if c != NONE]
+        evidence = plan_evidence([(element, repetitions)], utility, properties)
+        logits = np.array([self.none_logit if c == NONE else self.sharpness * evidence[c]
+                           for c in choices], dtype=float)
+        weights = np.exp(logits - logits.max())
+        return dict(zip(choices, weights / weights.sum(), strict=True))
+
+    def choose(
+        self, element: str, repetitions: int,
+        utility: Mapping[str, Mapping[str, Sequence[float | None]]], choices: Sequence[str],
+        rng: np.random.Generator,
+    ) -> str:
+        """Draw one answer for one clip."""
+        probs = self.probabilities(element, repetitions, utility, choices)
+        return str(rng.choice(list(probs), p=list(probs.values())))
+
+
+def element_recognition_answer(
+    bot: Any, trial: Mapping[str, Any], clip_id: str, clip: Mapping[str, Any],
+    rng: np.random.Generator,
+) -> dict[str, Any]:
+    """Answer an element-recognition trial as `bot` (an analysis.bots.Bot) perceives the clip.
+
+    The same signature as Bot._rate and Bot._recognise with the bot first, for
+    `Bot._by_kind["element-recognition"]`; the model is the bot's `element_model` if it
+    has one, else ElementRecognitionModel().
+    """
+    model = getattr(bot, "element_model", None) or ElementRecognitionModel()
+    choices = [str(c) for c in trial["choices"]]
+    chosen = model.choose(str(clip["element"]), int(clip["repetitions"]), bot.utilities.rows,
+                          choices, rng)
+    return {"chosen": chosen}
+
+
+def simulate_element_answers(
+    utility: Mapping[str, Mapping[str, Sequence[float | None]]],
+    clips: Sequence[Clip], participants: int, seed: int,
+    model: ElementRecognitionModel | None = None,
+) -> pd.DataFrame:
+    """Return tidy element-recognition answers (the export's leading columns) of bots.
+
+    `utility` is the true table as property -> element -> per-repetition values
+    (planner.utilities.UtilityTable.rows).
+    """
+    from planner.method import PROPERTIES
+
+    model = model or ElementRecognitionModel()
+    choices = [*PROPERTIES, NONE]
+    rng = np.random.default_rng(seed)
+    out = []
+    for p in range(participants):
+        for index, (prop, element, reps) in enumerate(clips):
+            out.append({"participant": f"sim{p:03d}", "trial_index": index, "property": prop,
+                        "element": element, "repetitions": reps,
+                        "chosen": model.choose(element, reps, utility, choices, rng)})
+    return pd.DataFrame(out, columns=["participant", "trial_index", "property", "element",
+                                      "repetitions", "chosen"])
+
+
+
+def element_bot(*args: Any, element_model: ElementRecognitionModel | None = None,
+                **kwargs: Any) -> Any:
+    """Return an analysis.bots.Bot that also answers element-recognition trials.
+
+    Until Bot registers element_recognition_answer itself, it is added here to the
+    bot's answerers (one per trial type); one that Bot brings is kept.
+    """
+    from functools import partial
+
+    from analysis.bots import Bot
+
+    bot = Bot(*args, **kwargs)
+    bot.element_model = element_model or ElementRecognitionModel()  # type: ignore[attr-defined]
+    bot._by_kind.setdefault(ELEMENT_KIND, partial(element_recognition_answer, bot))
+    return bot
+
+
+
+def run_element_bots(
+    url: str, slug: str, n: int, clips: Mapping[str, Mapping[str, Any]], utilities: Any,
+    seed: int = 0, element_model: ElementRecognitionModel | None = None,
+    progress: bool = True, stimuli: Mapping[str, str] | None = None,
+    database_url: str | None = None, concurrency: int = 8, must_fail: Sequence[str] = (),
+    must_fail_participants: int | None = None,
+) -> Any:
+    """Run `n` simulated participants through an element-recognition study over HTTP.
+
+    As analysis.bots.run_bots (join one after another, then walk concurrently, each
+    watching every clip to its end), with bots from `element_bot`; returns a BotSummary.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    import httpx
+    from tqdm import tqdm
+
+    from analysis.bots import (
+        BotSummary,
+        Walker,
+        check_refusals,
+        check_walkers,
+        httpx_transport,
+        run,
+        study_stimuli,
+    )
+
+    if stimuli is None and database_url:
+        stimuli = study_stimuli(database_url, slug)
+    bots = [element_bot(slug, seed, number, clips, utilities, RatingModel(),
+                        RecognitionModel(), stimuli, element_model=element_model)
+            for number in range(n)]
+    checked = n if must_fail_participants is None else must_fail_participants
+    walkers = [Walker(slug, bot, number=number, external_id=f"bot-{seed}-{number}",
+                      must_fail=tuple(must_fail) if number < checked else ())
+               for number, bot in enumerate(bots)]
+    base = url.rstrip("/")
+    with httpx.Client(base_url=base, timeout=60.0) as client:
+        for walker in walkers:
+            run(walker, httpx_transport(client), until="ready")
+            check_refusals(walker)
+    with tqdm(total=n, desc=f"bots {slug}", unit="participant", disable=not progress) as bar:
+
+        def walk(walker: Any) -> Any:
+            with httpx.Client(base_url=base, timeout=60.0) as client:
+                run(walker, httpx_transport(client))
+            bar.update(1)
+            return walker
+
+        with ThreadPoolExecutor(max_workers=max(1, min(concurrency, n))) as pool:
+            list(pool.map(walk, walkers))
+    check_walkers(walkers)
+    return BotSummary(
+        participants=n, answers=sum(len(w.acked) for w in walkers),
+        completion_codes=tuple(w.completion_code for w in walkers if w.completion_code),
+        checks=tuple(sorted({name for w in walkers for name in w.checks})),
+        unflagged=sum(not w.flagged for w in walkers))

@@ -37,10 +37,12 @@ from study.export import frames_for, participant_label, study_settings
 from study.figure_cache import Figure, FigureCache, answer_stamp, answer_summary
 from study.models import Participant, Study, utcnow
 from study.studies import StudyError, StudySettings, create_study, find_study, planned_n_warning
-from study.trial_types import answer_text
+from study.trial_types import TRIAL_TYPES, answer_text, trial_type
 
 bp = Blueprint("dashboard", __name__, url_prefix="/dashboard")
-EXPORTS = ("ratings", "recognition", "participants", "stimuli", "codebook")
+#: Every export table a study may have: each trial type's answer file, then the common ones.
+EXPORTS = (*(kind.export_name for kind in TRIAL_TYPES.values()), "participants", "stimuli",
+           "codebook")
 MAX_ROWS_SHOWN = 60
 FIGURES = "propcomm.figures"
 
@@ -63,6 +65,10 @@ class StudyForm(FlaskForm):
         validators=[Optional(), Length(max=200)],
     )
     plausible = BooleanField("Also ask for every plausible property (recognition)")
+    offer_groups = BooleanField(
+        "Also offer the catalogue's property groups, e.g. \"hot or cold\", as answers "
+        "(recognition)"
+    )
     completion_url = StringField(
         "Completion URL (redirect when done; {code} becomes the participant's code)",
         validators=[Optional(), URL(require_tld=False)],
@@ -82,6 +88,11 @@ class RowProgress:
     completed: int
     active: int
     abandoned: int
+
+
+def study_exports(study: Study) -> list[str]:
+    """Return the export tables of one study: its own answer file and the common ones."""
+    return [trial_type(study.kind).export_name, "participants", "stimuli", "codebook"]
 
 
 def progress(study: Study) -> list[RowProgress]:
@@ -182,6 +193,7 @@ def new_study() -> ResponseReturnValue:
             planned_n=form.planned_n.data,
             lease_minutes=form.lease_minutes.data or 60,
             plausible=bool(form.plausible.data),
+            offer_groups=bool(form.offer_groups.data),
             completion_url=form.completion_url.data or None,
             consent_text=form.consent_text.data or None,
             post_prompts=tuple((form.post_prompts.data or "").splitlines()),
@@ -231,7 +243,7 @@ def study_page(slug: str) -> ResponseReturnValue:
             "dashboard/study.html", study=study, rows=rows, people=people, link=link,
             prolific=prolific, warning=warning, figures=shown.figures if shown else [],
             figure_set=shown, figures_fresh=fresh, answers=stamp.answers, simulated=simulated,
-            form=ActionForm(), exports=EXPORTS, now=utcnow(),
+            form=ActionForm(), exports=study_exports(study), now=utcnow(),
         )
 
 
@@ -322,7 +334,10 @@ def export_csv(slug: str, name: str) -> ResponseReturnValue:
     if name not in EXPORTS:
         abort(404)
     with transaction(write=False) as session:
-        frame = frames_for(session, _study_or_404(session, slug))[name]
+        study = _study_or_404(session, slug)
+        if name not in study_exports(study):
+            abort(404)  # another trial type's answer file: this study has none
+        frame = frames_for(session, study)[name]
     data = io.BytesIO(frame.to_csv(index=False).encode("utf-8"))
     return send_file(data, mimetype="text/csv", as_attachment=True, download_name=f"{name}.csv")
 
@@ -335,10 +350,12 @@ def export_zip(slug: str) -> ResponseReturnValue:
         study = _study_or_404(session, slug)
         frames = frames_for(session, study)
         settings = study_settings(study)
+        names = study_exports(study)
     data = io.BytesIO()
     with zipfile.ZipFile(data, "w", zipfile.ZIP_DEFLATED) as archive:
-        for name, frame in frames.items():
-            archive.writestr(f"{name}.csv", frame.to_csv(index=False))
+        # Only the study's own answer file: an empty file of another kind misleads readers.
+        for name in names:
+            archive.writestr(f"{name}.csv", frames[name].to_csv(index=False))
         # The same study.json as `propcomm study export`: the settings analysis reads.
         archive.writestr("study.json", json.dumps(settings, indent=2, ensure_ascii=False) + "\n")
     data.seek(0)

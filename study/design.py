@@ -1,4 +1,4 @@
-"""Balanced Latin squares (Williams) and the per-row trial lists of both study kinds.
+"""Balanced Latin squares (Williams) and the per-row trial lists of every study kind.
 
 Each study kind declares its design as data: a function giving the number of design
 rows for a clip set and a function giving one row's ordered trials. `design_rows` and
@@ -7,6 +7,7 @@ rows for a clip set and a function giving one row's ordered trials. `design_rows
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 import random
@@ -17,6 +18,8 @@ from typing import Any
 from planner.method import PROPERTIES, RATING_SCALE
 
 __all__ = [
+    "ELEMENT_RECOGNITION",
+    "NONE_CHOICE",
     "balance_unit",
     "DESIGNS",
     "KINDS",
@@ -24,6 +27,10 @@ __all__ = [
     "KindDesign",
     "Trial",
     "design_rows",
+    "element_recognition_balance_unit",
+    "element_recognition_choices",
+    "element_recognition_rows",
+    "element_recognition_trials",
     "kind_design",
     "mirrored_williams",
     "rating_balance_unit",
@@ -226,6 +233,56 @@ def _recognition_catch(rng: random.Random, clip: Clip) -> tuple[str, str]:
 
 CatchAnswer = Callable[[random.Random, Clip], tuple[str, str]]
 
+#: The kind name of element-recognition studies and of their trials (CONTRACTS C11).
+ELEMENT_RECOGNITION = "element-recognition"
+#: The answer meaning that the clip conveyed none of the eight properties.
+NONE_CHOICE = "none"
+
+
+def element_recognition_choices() -> list[str]:
+    """Return the answers offered in an element-recognition study: the eight, then none."""
+    return [*PROPERTIES, NONE_CHOICE]
+
+
+def _element_base(clips: Sequence[Clip]) -> list[Clip]:
+    """Return the rating clips in the fixed scrambled base order the square permutes."""
+    # One block over every clip, never blocks by property as in a rating study: there the
+    # question names the property, here it is the answer, and a run of clips sharing it
+    # would give it away. The scramble keeps one element's repetitions from sitting a
+    # fixed distance apart in monotone order, as it does for the rating blocks.
+    return sorted(clips, key=lambda c: (_scrambled(c), c["id"]))
+
+
+def element_recognition_rows(clips: Sequence[Clip]) -> int:
+    """Return the number of design rows of an element-recognition study over these clips."""
+    return 2 * len(clips)
+
+
+def element_recognition_balance_unit(clips: Sequence[Clip]) -> int:
+    """Return the arrival count whose multiples put every clip at mean position 0.5."""
+    # Each row is followed by its reverse (mirrored_williams): two arrivals balance.
+    return 2
+
+
+def _element_catch(rng: random.Random, clip: Clip) -> tuple[str, str]:
+    """Pick the instructed answer of an element-recognition catch trial and its instruction."""
+    # As in recognition: never the clip's own property, so answering from the video fails.
+    choice = rng.choice([c for c in element_recognition_choices() if c != clip["property"]])
+    shown = "none of these" if choice == NONE_CHOICE else choice
+    return choice, f'Attention check: whatever the video shows, choose "{shown}" for this clip.'
+
+
+def element_recognition_trials(clips: Sequence[Clip], row: int, catch_trials: int = 0
+                               ) -> list[Trial]:
+    """Return the ordered trials of one element-recognition design row."""
+    base = _element_base(clips)
+    square = mirrored_williams(len(base))
+    ordered = [base[i] for i in square[row % len(square)]]
+    trials = _with_catch_trials(ordered, row, catch_trials, "kind", _element_catch)
+    # The clips are rating clips; the trials are this kind's, which is what the answer
+    # stores and the export and the bots look the trial type up by.
+    return [dataclasses.replace(t, kind=ELEMENT_RECOGNITION) for t in trials]
+
 
 def _with_catch_trials(
     ordered: list[Clip], row: int, count: int, block_field: str, answer: CatchAnswer
@@ -295,6 +352,10 @@ DESIGNS: dict[str, KindDesign] = {
     "recognition": KindDesign(
         rows=recognition_rows, trials=recognition_trials, block="time_ratio",
         balance_unit=recognition_balance_unit,
+    ),
+    ELEMENT_RECOGNITION: KindDesign(
+        rows=element_recognition_rows, trials=element_recognition_trials, block="kind",
+        balance_unit=element_recognition_balance_unit,
     ),
 }
 

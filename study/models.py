@@ -70,13 +70,14 @@ class User(UserMixin, Base):
 
 
 class Study(Base):
-    """A rating or recognition study over a fixed snapshot of a clip manifest."""
+    """A study of one trial type over a fixed snapshot of a clip manifest."""
 
     __tablename__ = "studies"
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     slug: Mapped[str] = mapped_column(String(64), unique=True)
-    kind: Mapped[str] = mapped_column(String(16))
+    # 32 since migration 0005: "element-recognition" needs 19.
+    kind: Mapped[str] = mapped_column(String(32))
     title: Mapped[str] = mapped_column(String(200))
     state: Mapped[str] = mapped_column(String(16), default="open")
     manifest_path: Mapped[str] = mapped_column(Text)
@@ -96,6 +97,9 @@ class Study(Base):
     # The declared exclusion policy (study.studies.EXCLUSION_DEFAULTS); analysis applies it.
     exclusion_policy: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     catch_trials: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    # The property groups a recognition study offers as answers ({name: [members]}, a
+    # snapshot of the catalogue's groups at creation), or None when it offers none.
+    offer_groups: Mapped[dict[str, list[str]] | None] = mapped_column(JSON, nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
     participants: Mapped[list[Participant]] = relationship(
@@ -171,7 +175,7 @@ class Response(Base):
     )
     trial_index: Mapped[int] = mapped_column(Integer)
     clip_id: Mapped[str] = mapped_column(String(128))
-    kind: Mapped[str] = mapped_column(String(16))
+    kind: Mapped[str] = mapped_column(String(32))
     shown_property: Mapped[str] = mapped_column(String(16))
     element: Mapped[str | None] = mapped_column(String(128), nullable=True)
     repetitions: Mapped[int | None] = mapped_column(Integer, nullable=True)
@@ -179,7 +183,8 @@ class Response(Base):
     # The instructed answer of a catch trial (None for an ordinary trial).
     catch_expected: Mapped[str | None] = mapped_column(String(32), nullable=True)
     rating: Mapped[int | None] = mapped_column(Integer, nullable=True)
-    chosen: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    # A property, "none" (element recognition) or an offered group's name.
+    chosen: Mapped[str | None] = mapped_column(String(32), nullable=True)
     plausible: Mapped[list[str] | None] = mapped_column(JSON, nullable=True)
     rt_ms: Mapped[int | None] = mapped_column(Integer, nullable=True)
     watched_fraction: Mapped[float | None] = mapped_column(Float, nullable=True)

@@ -94,6 +94,8 @@ class StudySettings:
     post_prompts: tuple[str, ...] = ()
     exclusion_policy: dict[str, Any] | None = None
     catch_trials: int = 0
+    #: Offer the catalogue's property groups (e.g. "hot or cold") as answers (recognition).
+    offer_groups: bool = False
 
 
 def check_exclusion_policy(policy: Any, source: str = "exclusion_policy") -> dict[str, Any]:
@@ -195,6 +197,7 @@ def validate_settings(session: Session, s: StudySettings) -> dict[str, Any]:
         raise StudyError("clips", str(exc)) from exc
     rows = kind.rows(clips)
     return {
+        "offer_groups": _offered_groups(kind, s.offer_groups),
         "slug": s.slug,
         "kind": s.kind,
         "title": s.title or f"{s.kind.capitalize()} study {s.slug}",
@@ -214,6 +217,31 @@ def validate_settings(session: Session, s: StudySettings) -> dict[str, Any]:
         "exclusion_policy": policy,
         "catch_trials": s.catch_trials,
     }
+
+
+def _offered_groups(kind: TrialType, offer: bool) -> dict[str, list[str]] | None:
+    """Return the catalogue's groups a study offers as answers (None when it offers none)."""
+    if not offer:
+        return None
+    if not getattr(kind, "offers_groups", False):
+        able = [k for k in KINDS if getattr(trial_type(k), "offers_groups", False)]
+        raise StudyError(
+            "offer_groups", f"a {kind.name} study cannot offer property groups as answers "
+            f"(only {', '.join(able)} studies can)"
+        )
+    from study.trial_types.recognition import catalogue_groups
+
+    try:
+        groups = catalogue_groups()
+    except ValueError as exc:  # the catalogue's own error names the file and the group
+        raise StudyError("offer_groups", str(exc)) from exc
+    if not groups:
+        raise StudyError(
+            "offer_groups", "the planner catalogue declares no property groups (\"groups\")"
+        )
+    # A snapshot: the study keeps offering the groups it started with if the catalogue
+    # changes later.
+    return groups
 
 
 def create_study(session: Session, settings: StudySettings) -> Study:

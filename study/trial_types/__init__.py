@@ -158,5 +158,8 @@ def answer_text(response: Response) -> str:
 from study.trial_types import rating as _rating  # noqa: E402
 from study.trial_types import recognition as _recognition  # noqa: E402
 
+# isort: split
+from study.trial_types import element_recognition as _element_recognition  # noqa: E402
+
 KINDS: tuple[str, ...] = tuple(TRIAL_TYPES)
-del _rating, _recognition
+del _rating, _recognition, _element_recognition

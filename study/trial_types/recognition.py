@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 from collections import Counter
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 from planner.method import PROPERTIES
@@ -14,30 +16,75 @@ if TYPE_CHECKING:
     from study.models import Response, Study
 
 
+def _raw_groups() -> Mapping[str, Any]:
+    """Return the "groups" key of the catalogue file as written (unchecked)."""
+    from planner.catalogue import CATALOGUE_PATH
+
+    try:
+        groups = json.loads(CATALOGUE_PATH.read_text(encoding="utf-8")).get("groups")
+    except (OSError, ValueError, AttributeError):
+        return {}
+    return groups if isinstance(groups, dict) else {}
+
+
+def catalogue_groups() -> dict[str, list[str]]:
+    """Return the planner catalogue's property groups ({name: members}; CONTRACTS C12)."""
+    from planner.catalogue import load_catalogue
+
+    # The catalogue's loader checks the groups (members among the eight, two or more, no
+    # property in two groups); a loader from before groups leaves the file's key to read.
+    groups = getattr(load_catalogue(), "groups", None)
+    if groups is None:
+        groups = _raw_groups()
+    return {str(name): [str(m) for m in members] for name, members in groups.items()}
+
+
+def group_label(members: list[str]) -> str:
+    """Return how the page words a group answer: its members joined by "or"."""
+    return " or ".join(members)
+
+
+def offered_choices(study: Study) -> list[str]:
+    """Return a recognition study's answers: the eight properties, then any offered groups."""
+    return [*recognition_choices(), *(study.offer_groups or {})]
+
+
+# The answer schema is built once: it admits the group names in the catalogue file, and
+# each answer is then checked against the groups its own study offers (check_answer). The
+# file is read unchecked here so that a catalogue mid-edit cannot stop the study server.
+_SCHEMA_CHOICES = [*PROPERTIES, *(str(g) for g in _raw_groups() if g not in PROPERTIES)]
+
+
 class Recognition(TrialType):
     """One planned sequence per property and time ratio; the shown property is hidden."""
 
     name = "recognition"
     export_name = "recognition"
     answer_fields = {
-        "chosen": {"type": "string", "enum": list(PROPERTIES)},
+        "chosen": {"type": "string", "enum": _SCHEMA_CHOICES},
         "plausible": {
             "type": "array",
-            "items": {"type": "string", "enum": list(PROPERTIES)},
+            "items": {"type": "string", "enum": _SCHEMA_CHOICES},
             "uniqueItems": True,
-            "maxItems": len(PROPERTIES),
+            "maxItems": len(_SCHEMA_CHOICES),
         },
     }
     required_fields = ("chosen",)
     columns = (
         Column("time_ratio", "number", "allowed duration / default sequence duration"),
         Column("shown_property", "string", "property the plan was made for"),
-        Column("chosen_property", "string", "property the participant chose as best"),
-        Column("plausible", "string", "properties also judged plausible, joined by ';'"),
+        Column("chosen_property", "string",
+               "property the participant chose as best; in a study that offered property "
+               "groups (study.json offer_groups) it may instead be a group's name, e.g. "
+               "temperature for the answer \"hot or cold\""),
+        Column("plausible", "string",
+               "properties (or offered group names) also judged plausible, joined by ';'"),
     )
     script = "types/recognition.js"
     template = "participant/types/recognition.html"
     asks_plausible = True
+    #: Studies of this type may offer the catalogue's property groups as answers.
+    offers_groups = True
 
     def check_clips(self, clips: list[dict[str, Any]], source: str) -> None:
         """Require exactly one clip per (time ratio, property) cell."""
@@ -56,11 +103,16 @@ class Recognition(TrialType):
 
     def page_fields(self, study: Study, trial: Trial) -> dict[str, Any]:
         """Offer all eight properties alike; never say which one the clip was made for."""
-        return {"choices": recognition_choices(), "plausible": study.plausible}
+        fields: dict[str, Any] = {"choices": offered_choices(study), "plausible": study.plausible}
+        if study.offer_groups:
+            fields["choice_labels"] = {
+                name: group_label(members) for name, members in study.offer_groups.items()
+            }
+        return fields
 
     def check_answer(self, study: Study, body: dict[str, Any]) -> None:
         """Refuse a choice outside the offered ones, and plausible ones the study did not ask."""
-        choices = recognition_choices()
+        choices = offered_choices(study)
         if body["chosen"] not in choices:
             raise InvalidAnswer(f"chosen must be one of: {', '.join(choices)}", field="chosen")
         plausible = body.get("plausible") or []

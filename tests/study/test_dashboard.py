@@ -288,7 +288,6 @@ def test_csv_and_zip_export(url, lab, make_study, rating_manifest):
         "codebook.csv",
         "participants.csv",
         "ratings.csv",
-        "recognition.csv",
         "stimuli.csv",
         "study.json",
     ]

@@ -109,7 +109,8 @@ def test_first_twenty_arrivals_see_every_clip_mid_block(catalogue_rating: list[d
 def test_positions_are_exact_at_multiples_of_the_balance_unit(
     kind: str, catalogue_rating: list[dict], recognition_manifest: Path
 ) -> None:
-    clips = catalogue_rating if kind == "rating" else _clips(recognition_manifest, kind)
+    # Element-recognition studies show the rating clips.
+    clips = catalogue_rating if kind != "recognition" else _clips(recognition_manifest, kind)
     unit, rows = balance_unit(kind, clips), design_rows(kind, clips)
     assert rows % unit == 0
     arrivals = [trial_list(kind, clips, row) for row in arrival_rows(rows, 2 * unit + 1)]
@@ -251,7 +252,7 @@ def test_unknown_kind_is_named(rating_manifest: Path) -> None:
 
 
 def test_kinds_are_a_table_not_branches() -> None:
-    assert set(DESIGNS) == set(KINDS) == {"rating", "recognition"}
+    assert set(DESIGNS) == set(KINDS) == {"rating", "recognition", "element-recognition"}
     source = Path(__file__).parents[2].joinpath("study", "design.py").read_text()
     assert "kind ==" not in source and "kind !=" not in source
     assert recognition_choices() == list(PROPERTIES)
@@ -266,7 +267,8 @@ def _ordinary(trials: list[Trial]) -> list[Trial]:
 def test_catch_trials_are_spread_and_vary_by_row(
     kind: str, catalogue_rating: list[dict], recognition_manifest: Path
 ) -> None:
-    clips = catalogue_rating if kind == "rating" else _clips(recognition_manifest, kind)
+    # Element-recognition studies show the rating clips.
+    clips = catalogue_rating if kind != "recognition" else _clips(recognition_manifest, kind)
     block = DESIGNS[kind].block
     k = 3
     positions, answers = set(), set()
@@ -297,9 +299,13 @@ def test_catch_trials_are_spread_and_vary_by_row(
             if kind == "rating":
                 assert int(t.catch_expected or "") in set(RATING_SCALE) - {0}
                 assert f"{int(t.catch_expected or ''):+d}" in t.catch_instruction
-            else:
+            elif kind == "recognition":
                 assert t.catch_expected in PROPERTIES and t.catch_expected != t.property
                 assert f'"{t.catch_expected}"' in t.catch_instruction
+            else:  # element recognition also offers "none of these"
+                assert t.catch_expected in [*PROPERTIES, "none"]
+                assert t.catch_expected != t.property
+                assert f'"{t.catch_expected}' in t.catch_instruction
         assert all(t.catch_instruction is None for t in _ordinary(trials))
         assert trial_list(kind, clips, row, catch_trials=k) == trials
         positions.add(where)

@@ -23,7 +23,7 @@ LOOKERS = [
 
 
 def test_every_type_declares_design_schema_columns_script_and_template():
-    assert KINDS == tuple(TRIAL_TYPES) == ("rating", "recognition")
+    assert KINDS == tuple(TRIAL_TYPES) == ("rating", "recognition", "element-recognition")
     documented = {(f, c) for f, c, _t, _d in CODEBOOK}
     doc = schemas.openapi_document()["components"]["schemas"]
     for name, kind in TRIAL_TYPES.items():
@@ -35,7 +35,8 @@ def test_every_type_declares_design_schema_columns_script_and_template():
         assert [c.name for c in kind.columns] == columns[1:1 + len(kind.columns)]
         assert {(f"{kind.export_name}.csv", c) for c in columns} <= documented
         # The script registers the renderer under the type's name.
-        assert f"types.{name} = " in (STUDY / "static" / kind.script).read_text()
+        script = (STUDY / "static" / kind.script).read_text()
+        assert f"types.{name} = " in script or f'types["{name}"] = ' in script
 
 
 def test_unknown_kind_is_named():

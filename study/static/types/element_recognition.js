@@ -1,0 +1,26 @@
+// Element-recognition trials: the eight properties and "none of these", one to pick (see trial.js).
+"use strict";
+(function () {
+  const types = (window.propcommTrialTypes = window.propcommTrialTypes || {});
+  types["element-recognition"] = {
+    fieldsets: ["element-chosen-set"],
+    show(data, $) {
+      const container = $("element-choices");
+      const labels = data.choice_labels || {};
+      container.replaceChildren();
+      for (const value of data.choices) {
+        const label = document.createElement("label");
+        const input = document.createElement("input");
+        input.type = "radio"; input.name = "chosen"; input.value = value; input.required = true;
+        label.append(input, document.createTextNode(" " + (labels[value] || value)));
+        container.append(label);
+      }
+    },
+    picked(form) {
+      return form.querySelector("input[name=chosen]:checked") !== null;
+    },
+    answer(form) {
+      return { chosen: form.querySelector("input[name=chosen]:checked").value };
+    },
+  };
+})();

@@ -1,0 +1,323 @@
+"""Element-recognition studies: which property a rating clip's key element conveys, if any."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import Counter
+from itertools import pairwise
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from flask.testing import FlaskClient
+from sqlalchemy import func, select
+
+from analysis.bots import Walker, flask_transport, load_clips, run
+from analysis.simulate import (
+    ElementRecognitionModel,
+    element_bot,
+    element_recognition_answer,
+    simulate_element_answers,
+)
+from planner.utilities import TABLE2_PATH, load_utilities
+from study.db import session_factory
+from study.design import (
+    ELEMENT_RECOGNITION,
+    PROPERTIES,
+    design_rows,
+    element_recognition_choices,
+    trial_list,
+)
+from study.export import CODEBOOK, export_frames
+from study.models import Response, Study
+from study.stimuli import study_stimulus_map
+from study.studies import StudyError
+from study.trial_types import answer_text, trial_type
+from study.trial_types import recognition as recognition_type
+
+from .conftest import RATING_CLIPS
+from .manifests import entry, recognition_entries, write_manifest
+from .test_blind import Recorder, everything, walk_session, words
+
+API = "/api/v1"
+CHOICES = [*PROPERTIES, "none"]
+#: The export columns CONTRACTS C11 names, in their relative order.
+C11_COLUMNS = ["participant", "trial_index", "property", "element", "repetitions", "chosen",
+               "rt_ms", "watched_fraction", "replays", "clip_id", "answered_at",
+               "playback_errors", "served_at", "catch_expected", "simulated"]
+
+
+def _clips(url: str, slug: str) -> list[dict[str, Any]]:
+    with session_factory(url)() as s:
+        study = s.scalars(select(Study).where(Study.slug == slug)).one()
+        return list(study.clips)
+
+
+def _fixed_bot(manifest: Path, url: str, slug: str, number: int = 0) -> Any:
+    """A bot over Table II with the rating and recognition models left at their defaults."""
+    from analysis.simulate import RatingModel, RecognitionModel
+
+    return element_bot(slug, 7, number, load_clips(manifest), load_utilities(TABLE2_PATH),
+                       RatingModel(), RecognitionModel(), study_stimulus_map(url, slug))
+
+
+def test_design_shows_every_rating_clip_once_in_balanced_orders(rating_manifest: Path) -> None:
+    from study.manifest import clip_record, load_manifest
+
+    clips = [clip_record(c) for c in load_manifest(rating_manifest).clips if c.kind == "rating"]
+    rows = design_rows(ELEMENT_RECOGNITION, clips)
+    assert rows == 2 * len(clips)
+    orders = [trial_list(ELEMENT_RECOGNITION, clips, row) for row in range(rows)]
+    for trials in orders:
+        assert sorted(t.clip_id for t in trials) == sorted(c["id"] for c in clips)
+        assert {t.kind for t in trials} == {ELEMENT_RECOGNITION}
+    # Every clip stands at every position equally often over the whole design, and a row
+    # and the next one (its mirror) give every clip the middle position on average.
+    n = len(clips)
+    for clip in clips:
+        places = [next(t.index for t in trials if t.clip_id == clip["id"]) for trials in orders]
+        assert sorted(places) == sorted(list(range(n)) * 2)
+        assert (places[0] + places[1]) / 2 == pytest.approx((n - 1) / 2)
+    # Row 2k + 1 is row 2k reversed, and the rows meet every ordered pair of neighbours
+    # equally often (first-order carryover balance).
+    for even, odd in zip(orders[::2], orders[1::2], strict=True):
+        assert [t.clip_id for t in odd] == [t.clip_id for t in reversed(even)]
+    pairs = Counter((a.clip_id, b.clip_id) for trials in orders for a, b in pairwise(trials))
+    assert len(pairs) == n * (n - 1) and len(set(pairs.values())) == 1
+
+
+def test_a_session_over_the_api_is_stored_and_exported_with_the_c11_columns(
+    client: FlaskClient, db_url: str, new_study, rating_manifest: Path
+) -> None:
+    slug = new_study(ELEMENT_RECOGNITION, rating_manifest, slug="elements", catch_trials=1)
+    n_clips = len(RATING_CLIPS)
+    with session_factory(db_url)() as s:
+        study = s.scalars(select(Study).where(Study.slug == slug)).one()
+        assert (study.kind, study.trial_count, study.rows) == (ELEMENT_RECOGNITION,
+                                                               n_clips + 1, 2 * n_clips)
+    walkers = []
+    for number in range(2):
+        bot = _fixed_bot(rating_manifest, db_url, slug, number)
+        walker = Walker(slug, bot, number=number)
+        # Stop after two answers, then resume with the same token: the walk goes on there.
+        walker.max_answers = 2
+        run(walker, flask_transport(client))
+        assert walker.refusals == [] and len(walker.acked) == 2 and not walker.finished
+        walker.max_answers = None
+        run(walker, flask_transport(client))
+        assert walker.refusals == [] and walker.finished, walker.refusals
+        walkers.append(walker)
+    frames = export_frames(db_url, slug)
+    table = frames["element_recognition"]
+    # C11's order, but for trial_index, which the export puts with the trial columns.
+    placed = [c for c in C11_COLUMNS if c != "trial_index"]
+    assert [c for c in table.columns if c in placed] == placed
+    assert set(C11_COLUMNS) <= set(table.columns)
+    assert len(table) == 2 * (n_clips + 1)
+    ordinary = table[table["catch_expected"].isna()]
+    # Each clip's own condition is exported beside the answer.
+    by_clip = {c["id"]: c for c in _clips(db_url, slug)}
+    for row in ordinary.itertuples():
+        clip = by_clip[row.clip_id]
+        assert (row.property, row.element, row.repetitions) == (
+            clip["property"], clip["element"], clip["repetitions"])
+        assert row.chosen in CHOICES
+    assert sorted(ordinary["clip_id"]) == sorted(list(by_clip) * 2)
+    # The catch trial was answered as instructed.
+    catch = table[table["catch_expected"].notna()]
+    assert len(catch) == 2 and (catch["chosen"] == catch["catch_expected"]).all()
+    # Stored answers are exactly the acknowledged ones.
+    answers = {(w.number, i): body["chosen"] for w in walkers for i, body in w.acked.items()}
+    people = sorted(table["participant"].unique())
+    for number, person in enumerate(people):
+        mine = table[table["participant"] == person]
+        assert {(number, int(i)): c for i, c in zip(mine["trial_index"], mine["chosen"],
+                                                    strict=True)} == {
+            k: v for k, v in answers.items() if k[0] == number}
+    documented = {c for f, c, _t, _d in CODEBOOK if f == "element_recognition.csv"}
+    assert set(C11_COLUMNS) <= documented
+    assert frames["study"]["study_kind"] == ELEMENT_RECOGNITION
+    assert set(table["simulated"]) == {1}
+
+
+def test_a_choice_outside_the_nine_is_refused_and_nothing_stored(
+    client: FlaskClient, db_url: str, new_study, rating_manifest: Path
+) -> None:
+    slug = new_study(ELEMENT_RECOGNITION, rating_manifest, slug="elements-bad")
+    token = client.post(f"{API}/studies/{slug}/participants", json={}).get_json()["token"]
+    base = f"{API}/participants/{token}"
+    client.post(f"{base}/consent", json={"agree": True})
+    client.post(f"{base}/demographics", json={"age": 30, "gender": "female"})
+    client.post(f"{base}/instructions", json={})
+    trial = client.get(f"{base}/trials/next").get_json()
+    assert trial["kind"] == ELEMENT_RECOGNITION and trial["choices"] == CHOICES
+    time.sleep(trial["answerable_in_ms"] / 1000)
+    for bad in ("warm", "temperature", "rating"):
+        r = client.post(f"{base}/trials/0", json={"chosen": bad})
+        assert r.status_code in (400, 422), r.get_json()
+        assert "chosen" in json.dumps(r.get_json())
+    r = client.post(f"{base}/trials/0", json={"rating": 2})
+    assert r.status_code in (400, 422)
+    with session_factory(db_url)() as s:
+        assert s.scalar(select(func.count()).select_from(Response)) == 0
+    r = client.post(f"{base}/trials/0", json={"chosen": "none", "rt_ms": 900})
+    assert r.status_code == 201, r.get_json()
+    with session_factory(db_url)() as s:
+        [stored] = s.scalars(select(Response)).all()
+        assert (stored.kind, stored.chosen, stored.rating) == (ELEMENT_RECOGNITION, "none", None)
+        assert answer_text(stored) == "none of these"
+
+
+def test_the_browser_never_learns_the_property_or_element(
+    client: FlaskClient, db_url: str, new_study, rating_manifest: Path
+) -> None:
+    slug = new_study(ELEMENT_RECOGNITION, rating_manifest, slug="elements-blind")
+    browser = Recorder(client)
+    trials = walk_session(browser, slug, lambda t: {"chosen": "none"})
+    assert len(trials) == len(RATING_CLIPS)
+    for trial in trials:
+        assert trial["choices"] == CHOICES
+        assert not {"property", "element", "repetitions", "time_ratio"} & set(trial)
+    text = everything(browser, drop_choices=True).replace(',"none"', "")
+    assert "choices" in text and words(text, list(PROPERTIES)) == []
+    elements = sorted({e for _p, e, _r in RATING_CLIPS})
+    assert words(text, elements) == []
+    assert words(text, [e.replace(" ", "_") for e in elements]) == []
+    assert [c["id"] for c in _clips(db_url, slug) if c["id"] in text] == []
+
+
+def test_a_study_needs_rating_clips_with_elements(
+    db_url: str, new_study, tmp_path: Path, clip_source: Path
+) -> None:
+    recognition = write_manifest(tmp_path / "r", "recognition",
+                                 recognition_entries((1.0,), ("hot", "cold")), clip_source)
+    with pytest.raises(StudyError, match="no element-recognition clips"):
+        new_study(ELEMENT_RECOGNITION, recognition, slug="no-rating-clips")
+    doubled = [entry("rating-hot-fan-r1", "rating", property="hot", element="fan",
+                     repetitions=1),
+               entry("rating-hot-fan-r1-again", "rating", property="hot", element="fan",
+                     repetitions=1)]
+    with pytest.raises(StudyError, match="more than one clip for"):
+        new_study(ELEMENT_RECOGNITION, write_manifest(tmp_path / "d", "rating", doubled,
+                                                      clip_source), slug="doubled")
+    with pytest.raises(StudyError, match="cannot offer property groups"):
+        new_study(ELEMENT_RECOGNITION, write_manifest(tmp_path / "ok", "rating", doubled[:1],
+                                                      clip_source), slug="groups",
+                  offer_groups=True)
+    with session_factory(db_url)() as s:
+        assert s.scalar(select(func.count()).select_from(Study)) == 0
+
+
+def test_bots_answer_by_the_stated_element_model() -> None:
+    table = load_utilities(TABLE2_PATH)
+    model = ElementRecognitionModel()
+    probs = model.probabilities("fan", 2, table.rows, CHOICES)
+    assert sum(probs.values()) == pytest.approx(1.0) and list(probs) == CHOICES
+    # Every logit follows the stated formula: sharpness x utility, none fixed.
+    for prop in PROPERTIES:
+        row = table.rows.get(prop, {}).get("fan")
+        utility = row[1] if row and row[1] is not None else 0.0
+        assert np.log(probs[prop] / probs["none"]) == pytest.approx(
+            model.sharpness * utility - model.none_logit)
+    clips = [("hot", "fan", 2), ("cold", "rub", 1)]
+    answers = simulate_element_answers(table.rows, clips, participants=4000, seed=1)
+    for _prop, element, reps in clips:
+        chosen = answers[(answers["element"] == element) & (answers["repetitions"] == reps)]
+        expected = model.probabilities(element, reps, table.rows, CHOICES)
+        shares = chosen["chosen"].value_counts(normalize=True)
+        for choice, p in expected.items():
+            # Four standard errors of a share from 4000 draws.
+            assert abs(shares.get(choice, 0.0) - p) < 4 * np.sqrt(p * (1 - p) / 4000) + 1e-9
+
+
+def test_the_answerer_has_the_bot_signature_and_is_seeded(rating_manifest: Path) -> None:
+    from analysis.bots import Bot
+    from analysis.simulate import RatingModel, RecognitionModel
+
+    bot = Bot("x", 3, 0, load_clips(rating_manifest), load_utilities(TABLE2_PATH),
+              RatingModel(), RecognitionModel())
+    clip = load_clips(rating_manifest)["rating-hot-fan-r2"]
+    trial = {"kind": ELEMENT_RECOGNITION, "choices": CHOICES}
+    draws = [element_recognition_answer(bot, trial, "rating-hot-fan-r2", clip,
+                                        np.random.default_rng(5)) for _ in range(2)]
+    assert draws[0] == draws[1] and draws[0]["chosen"] in CHOICES and set(draws[0]) == {"chosen"}
+
+
+def test_offer_groups_snapshots_the_catalogue_and_offers_the_group(
+    client: FlaskClient, db_url: str, new_study, tmp_path: Path, clip_source: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    manifest = write_manifest(tmp_path / "g", "recognition",
+                              recognition_entries((1.0, 2.0), ("hot", "cold")), clip_source)
+    monkeypatch.setattr(recognition_type, "catalogue_groups",
+                        lambda: {"temperature": ["hot", "cold"]})
+    slug = new_study("recognition", manifest, slug="groups", offer_groups=True)
+    plain = new_study("recognition", manifest, slug="no-groups")
+    with session_factory(db_url)() as s:
+        stored = {st.slug: st.offer_groups for st in s.scalars(select(Study))}
+    assert stored == {"groups": {"temperature": ["hot", "cold"]}, "no-groups": None}
+    bodies = {}
+    for name in (slug, plain):
+        token = client.post(f"{API}/studies/{name}/participants", json={}).get_json()["token"]
+        base = f"{API}/participants/{token}"
+        client.post(f"{base}/consent", json={"agree": True})
+        client.post(f"{base}/demographics", json={"age": 30, "gender": "female"})
+        client.post(f"{base}/instructions", json={})
+        bodies[name] = (base, client.get(f"{base}/trials/next").get_json())
+    base, trial = bodies[slug]
+    assert trial["choices"] == [*PROPERTIES, "temperature"]
+    assert trial["choice_labels"] == {"temperature": "hot or cold"}
+    plain_base, plain_trial = bodies[plain]
+    assert plain_trial["choices"] == list(PROPERTIES) and "choice_labels" not in plain_trial
+    time.sleep(max(trial["answerable_in_ms"], plain_trial["answerable_in_ms"]) / 1000)
+    # A study that offers no groups refuses a group answer, whatever the schema admits.
+    r = client.post(f"{plain_base}/trials/0", json={"chosen": "temperature"})
+    assert r.status_code in (400, 422) and "chosen" in json.dumps(r.get_json())
+    if "temperature" not in trial_type("recognition").answer_fields["chosen"]["enum"]:
+        pytest.skip("the catalogue file declares no temperature group yet (planner, C12)")
+    r = client.post(f"{base}/trials/0", json={"chosen": "temperature"})
+    assert r.status_code == 201, r.get_json()
+    table = export_frames(db_url, slug)["recognition"]
+    assert table["chosen_property"].tolist() == ["temperature"]
+
+
+def test_offer_groups_is_refused_when_the_catalogue_has_none(
+    db_url: str, new_study, tmp_path: Path, clip_source: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    manifest = write_manifest(tmp_path / "g", "recognition",
+                              recognition_entries((1.0,), ("hot", "cold")), clip_source)
+    monkeypatch.setattr(recognition_type, "catalogue_groups", dict)
+    with pytest.raises(StudyError, match="declares no property groups"):
+        new_study("recognition", manifest, slug="groups", offer_groups=True)
+    codebook = {c: d for f, c, _t, d in CODEBOOK if f == "recognition.csv"}
+    assert "group" in codebook["chosen_property"]
+
+
+def test_choices_come_from_one_place() -> None:
+    assert element_recognition_choices() == CHOICES
+    assert trial_type(ELEMENT_RECOGNITION).answer_fields["chosen"]["enum"] == CHOICES
+
+
+def test_migration_0005_widens_the_kind_and_downgrades(db_url: str) -> None:
+    from alembic import command
+    from sqlalchemy import inspect
+
+    from study.db import alembic_config, get_engine, upgrade
+
+    engine = get_engine(db_url)
+    columns = {c["name"]: c for c in inspect(engine).get_columns("studies")}
+    assert "offer_groups" in columns
+    if engine.dialect.name != "sqlite":  # SQLite keeps no VARCHAR length to check
+        assert columns["kind"]["type"].length == 32
+    command.downgrade(alembic_config(db_url), "0004")
+    try:
+        engine = get_engine(db_url)
+        columns = {c["name"]: c for c in inspect(engine).get_columns("studies")}
+        assert "offer_groups" not in columns
+        if engine.dialect.name != "sqlite":
+            assert columns["kind"]["type"].length == 16
+    finally:
+        upgrade(db_url)
+    assert "offer_groups" in {c["name"] for c in inspect(get_engine(db_url)).get_columns("studies")}
