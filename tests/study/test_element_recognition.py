@@ -38,8 +38,11 @@ from study.trial_types import answer_text, trial_type
 from study.trial_types import recognition as recognition_type
 
 from .conftest import RATING_CLIPS
-from .manifests import entry, recognition_entries, write_manifest
+from .manifests import entry, rating_entries, recognition_entries, write_manifest
 from .test_blind import Recorder, everything, walk_session, words
+
+# The Chromium fixtures of the page tests (imported, so pytest finds them here too).
+from .test_browser import browser, page_for, scene  # noqa: F401
 
 API = "/api/v1"
 CHOICES = [*PROPERTIES, "none"]
@@ -174,13 +177,13 @@ def test_the_browser_never_learns_the_property_or_element(
     client: FlaskClient, db_url: str, new_study, rating_manifest: Path
 ) -> None:
     slug = new_study(ELEMENT_RECOGNITION, rating_manifest, slug="elements-blind")
-    browser = Recorder(client)
-    trials = walk_session(browser, slug, lambda t: {"chosen": "none"})
+    seen = Recorder(client)
+    trials = walk_session(seen, slug, lambda t: {"chosen": "none"})
     assert len(trials) == len(RATING_CLIPS)
     for trial in trials:
         assert trial["choices"] == CHOICES
         assert not {"property", "element", "repetitions", "time_ratio"} & set(trial)
-    text = everything(browser, drop_choices=True).replace(',"none"', "")
+    text = everything(seen, drop_choices=True).replace(',"none"', "")
     assert "choices" in text and words(text, list(PROPERTIES)) == []
     elements = sorted({e for _p, e, _r in RATING_CLIPS})
     assert words(text, elements) == []
@@ -321,3 +324,41 @@ def test_migration_0005_widens_the_kind_and_downgrades(db_url: str) -> None:
     finally:
         upgrade(db_url)
     assert "offer_groups" in {c["name"] for c in inspect(get_engine(db_url)).get_columns("studies")}
+
+
+@pytest.mark.slow
+@pytest.mark.browser
+def test_one_element_trial_in_chromium(
+    sqlite_url: str, live_server: Any, tmp_path: Path,
+    browser: Any, page_for: Any, scene: Path,  # noqa: F811 - the fixtures imported above
+) -> None:
+    from . import test_browser as b
+
+    clips = rating_entries([("hot", "fan", 1)], b.entry)
+    manifest = write_manifest(tmp_path / "one", "rating", clips, scene)
+    b.new_study(sqlite_url, ELEMENT_RECOGNITION, manifest, "one-element")
+    served = b.serve(live_server, sqlite_url)
+    page = page_for()
+    page.goto(f"{served.url}/s/one-element")
+    page.click("#start")
+    b.consent_and_demographics(page, "voluntary")
+    b.wait_for_trial(page, 1)
+    b.wait_until_answerable(page, "chosen-set")
+    values = page.eval_on_selector_all("#choices input", "xs => xs.map(x => x.value)")
+    assert values == CHOICES
+    labels = page.locator("#choices label").all_inner_texts()
+    assert [t.strip().lower() for t in labels] == [*PROPERTIES, "none of these"]
+    assert page.locator("#submit-answer").is_disabled()  # a choice is required
+    page.check("#choices input[value='none']")
+    b.screenshot(page, "element-recognition-trial")
+    page.click("#submit-answer")
+    code = b.post_questions(page)
+    # The choices were still locked when the clip ended (the page's probe saw it).
+    ended = page.evaluate("window.__ended.filter(e => e.id === 'clip')")
+    assert len(ended) == 1 and ended[0]["locked"] is True
+    [person] = b.participant_rows(sqlite_url)
+    assert person.completion_code == code and person.state == "done"
+    [answer] = person.responses
+    assert (answer.kind, answer.chosen, answer.element) == (ELEMENT_RECOGNITION, "none", "fan")
+    assert answer.watched_fraction == 1.0
+    assert page.errors == []

@@ -3,9 +3,9 @@
 (function () {
   const types = (window.propcommTrialTypes = window.propcommTrialTypes || {});
   types["element-recognition"] = {
-    fieldsets: ["element-chosen-set"],
+    fieldsets: ["chosen-set"],
     show(data, $) {
-      const container = $("element-choices");
+      const container = $("choices");
       const labels = data.choice_labels || {};
       container.replaceChildren();
       for (const value of data.choices) {
