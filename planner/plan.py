@@ -14,6 +14,7 @@ from planner.files import FileFormatError, check_header, read_json, write_json
 from planner.method import DEFAULT_RATIOS
 
 if TYPE_CHECKING:
+    from planner.recognition import RecognitionModel
     from planner.timings import Timings
     from planner.utilities import UtilityTable
 
@@ -269,13 +270,16 @@ def plan_all(properties: Sequence[str] | None = None,
              ratios: Sequence[float] = DEFAULT_RATIOS,
              utilities: UtilityTable | Path | str | None = None,
              transitions: str = "measured", algorithm: str = "exact", *,
-             catalogue: Catalogue | None = None, timings: Timings | None = None) -> list[Plan]:
+             catalogue: Catalogue | None = None, timings: Timings | None = None,
+             objective: str = "utility", model: RecognitionModel | None = None,
+             category: str | None = None) -> list[Plan]:
     """Return one plan per property x ratio, property by property, ratios in the order given.
 
     `properties` defaults to every property of the table; `utilities` is a table, a path,
-    or None for the active installed table (else Table II).
+    or None for the active installed table (else Table II). With `category`, one plan per
+    ratio for that property group instead (`properties` must then be None).
     """
-    from planner.generator import plan_sequence
+    from planner.generator import PlanningError, plan_sequence
     from planner.timings import load_timings
     from planner.utilities import UtilityTable, load_utilities
 
@@ -283,11 +287,15 @@ def plan_all(properties: Sequence[str] | None = None,
     timings = timings or load_timings()
     table = utilities if isinstance(utilities, UtilityTable) \
         else load_utilities(utilities, catalogue)
-    props = list(properties) if properties is not None else list(table.properties)
-    requests = [(p, float(r)) for p in props for r in ratios]
+    if category is not None and properties is not None:
+        raise PlanningError("Plan either properties or a category, not both")
+    targets: list[str | None] = [None] if category is not None else \
+        list(properties if properties is not None else table.properties)
+    requests = [(p, float(r)) for p in targets for r in ratios]
     # Largest ratio first: exact then answers the smaller ones from its cached front.
     made = {q: plan_sequence(q[0], q[1], algorithm=algorithm, catalogue=catalogue,
-                             timings=timings, utilities=table, transitions=transitions)
+                             timings=timings, utilities=table, transitions=transitions,
+                             objective=objective, model=model, category=category)
             for q in sorted(set(requests), key=lambda q: -q[1])}
     return [made[q] for q in requests]
 
