@@ -15,7 +15,9 @@ from planner.generator import ALGORITHMS, plan_sequence
 from planner.holds import INITIAL_HOLD
 from planner.method import DEFAULT_RATIOS as RATIOS
 from planner.plan import (
+    CATEGORY_RULE,
     NO_TRANSITIONS_NOTE,
+    OBJECTIVES,
     TRANSITION_MODES,
     Plan,
     PlanChange,
@@ -23,6 +25,7 @@ from planner.plan import (
     plan_all,
     plan_changes,
 )
+from planner.recognition import RecognitionModel, load_recognition_model
 from planner.timings import Timings, load_timings
 from planner.utilities import (
     TABLE2_PATH,
@@ -74,10 +77,19 @@ def _table_from(spec: str | None, catalogue: Catalogue) -> UtilityTable:
 def _plan_rows(plan: Plan) -> str:
     """Return a plan as a readable table."""
     mode = "" if plan.transitions == "measured" else ", transitions none"
-    lines = [f"{plan.property} at ratio {plan.time_ratio:g}: utility {plan.utility:.2f}, "
+    target = plan.property if plan.category is None \
+        else f"{plan.property} ({' or '.join(plan.members)})"
+    objective = "" if plan.objective == "utility" else ", objective recognition"
+    lines = [f"{target} at ratio {plan.time_ratio:g}: utility {plan.utility:.2f}, "
              f"{plan.duration_s:.2f} s of {plan.time_limit_s:.2f} s "
              f"({plan.algorithm}, utilities {plan.utilities_source}, "
-             f"timings {plan.timings_status}{mode})"]
+             f"timings {plan.timings_status}{mode}{objective})"]
+    if plan.predicted_recognition is not None:
+        confusions = ", ".join(f"{p} {v:.1%}" for p, v in plan.confusions) or "none"
+        lines.append(f"  predicted recognition {plan.predicted_recognition:.1%} "
+                     f"(model {plan.recognition_model}); top confusions: {confusions}")
+    if plan.category is not None:
+        lines.append(f"  ({CATEGORY_RULE})")
     if plan.transitions == "none":
         lines.append(f"  ({NO_TRANSITIONS_NOTE})")
     lines.append(f"  {'#':>2}  {'element':<34} {'stage':<10} {'reps':>4} {'utility':>8} "
@@ -108,6 +120,29 @@ def transitions_option(func: Callable[..., Any]) -> Callable[..., Any]:
              "regrasps when rendering).")(func)
 
 
+def objective_options(func: Callable[..., Any]) -> Callable[..., Any]:
+    """Add --objective utility|recognition and --model FILE (CONTRACTS C10) to a command."""
+    func = click.option(
+        "--model", "model_path", metavar="FILE",
+        help="Recognition model JSON (analyze recognition-model's recognition_model.json). "
+             "Required by --objective recognition; with either objective, plans then show "
+             "the predicted recognition and the top two confusions.")(func)
+    return click.option(
+        "--objective", type=click.Choice(OBJECTIVES), default="utility", show_default=True,
+        help="utility: the published objective, the highest summed utility; recognition: "
+             "the highest probability the model predicts that the target is chosen "
+             "(branch and bound, proven optimal).")(func)
+
+
+def load_model_option(objective: str, model_path: str | None,
+                      catalogue: Catalogue) -> RecognitionModel | None:
+    """Return the --model file's model, refusing --objective recognition without one."""
+    if objective == "recognition" and model_path is None:
+        raise click.UsageError("--objective recognition needs --model FILE (a recognition "
+                               "model, e.g. from `propcomm analyze recognition-model`).")
+    return None if model_path is None else load_recognition_model(model_path, catalogue)
+
+
 def _mode_differences(plans: list[Plan], others: list[Plan]) -> list[str]:
     """Return lines naming the plans whose sequence differs between the two modes."""
     lines = []
@@ -123,38 +158,57 @@ def _mode_differences(plans: list[Plan], others: list[Plan]) -> list[str]:
 
 @click.command("plan")
 @click.option("--property", "property_", metavar="NAME", help="Property to convey, e.g. hot.")
+@click.option("--category", metavar="GROUP",
+              help="Plan for a property group of the catalogue instead, e.g. temperature "
+                   "(hot or cold). Under --objective utility an element's utility for the "
+                   "group is the mean over the members (unrated counts 0): the expected "
+                   "utility when the hazard is any member, and additive, so the plan is "
+                   "still proven optimal; under --objective recognition the group's "
+                   "probability is the sum of its members'.")
 @click.option("--ratio", type=float, help="Time ratio (allowed / default duration), >= 1.")
-@click.option("--all", "all_", is_flag=True, help="Plan every property at every ratio.")
+@click.option("--all", "all_", is_flag=True,
+              help="Plan every property (or the --category) at every ratio.")
 @click.option("--ratios", default=DEFAULT_RATIOS, show_default=True,
               help="Ratios for --all, comma-separated.")
-@click.option("--algorithm", type=click.Choice(ALGORITHMS), default="exact", show_default=True)
+@click.option("--algorithm", type=click.Choice(ALGORITHMS), default="exact", show_default=True,
+              help="exact: the fast search (branch and bound under --objective recognition); "
+                   "dfs: enumerate every sequence that fits (the reference).")
 @click.option("--utilities", "utilities", metavar="FILE",
               help="Utility table JSON (default: the active installed table, else Table II).")
 @transitions_option
+@objective_options
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
-def plan(property_: str | None, ratio: float | None, all_: bool, ratios: str, algorithm: str,
-         utilities: str | None, transitions: str, as_json: bool) -> None:
-    """Plan the highest-utility key-element sequence for a property and time ratio."""
+def plan(property_: str | None, category: str | None, ratio: float | None, all_: bool,
+         ratios: str, algorithm: str, utilities: str | None, transitions: str, objective: str,
+         model_path: str | None, as_json: bool) -> None:
+    """Plan the best key-element sequence for a property (or a group) and time ratio."""
+    if property_ and category:
+        raise click.UsageError("Give --property or --category, not both.")
     if all_ and (property_ or ratio is not None):
         raise click.UsageError("--all plans every property and ratio; "
                                "drop --property/--ratio or drop --all.")
-    if not all_ and (property_ is None or ratio is None):
-        raise click.UsageError("Give --property and --ratio, or --all.")
+    if not all_ and ((property_ is None and category is None) or ratio is None):
+        raise click.UsageError("Give --property and --ratio, or --all "
+                               "(--category GROUP instead of --property plans a group).")
     with _clear_errors():
         catalogue, timings, table = _context(utilities)
+        model = load_model_option(objective, model_path, catalogue)
         if all_:
             values = _ratios(ratios)
             plans = plan_all(None, values, table, transitions, algorithm,
-                             catalogue=catalogue, timings=timings)
+                             catalogue=catalogue, timings=timings, objective=objective,
+                             model=model, category=category)
         else:
-            assert property_ is not None and ratio is not None
+            assert ratio is not None
             plans = [plan_sequence(property_, ratio, algorithm=algorithm, catalogue=catalogue,
-                                   timings=timings, utilities=table, transitions=transitions)]
+                                   timings=timings, utilities=table, transitions=transitions,
+                                   objective=objective, model=model, category=category)]
         differences: list[str] = []
         if all_ and not as_json:
             other = next(m for m in TRANSITION_MODES if m != transitions)
             differences = _mode_differences(plans, plan_all(
-                None, values, table, other, algorithm, catalogue=catalogue, timings=timings))
+                None, values, table, other, algorithm, catalogue=catalogue, timings=timings,
+                objective=objective, model=model, category=category))
     if as_json:
         payload: Any = [p.to_dict() for p in plans] if all_ else plans[0].to_dict()
         click.echo(json.dumps(payload, indent=2))

@@ -270,3 +270,72 @@ def test_utilities_diff_lists_utility_only_changes_apart(tmp_path: Path) -> None
     for p, r in utility_only:
         assert f"  {p} at ratio {r:g}: " in listed
     assert "relies on carried-over (not measured) utilities: " + used.element in out
+
+
+def _demo_model(path: Path) -> Path:
+    """Write a model whose evidence is 1.5 x Table II's utilities (shared elements confuse)."""
+    from planner.method import PROPERTIES
+    from planner.recognition import RecognitionModel, save_recognition_model
+
+    table = load_utilities(TABLE2_PATH)
+    evidence: dict[tuple[str, int], dict[str, float]] = {}
+    for p in table.properties:
+        for name, values in table.elements(p).items():
+            for k, u in enumerate(values):
+                if u is not None:
+                    evidence.setdefault((name, k + 1), {})[p] = 1.5 * u
+    model = RecognitionModel(PROPERTIES, dict.fromkeys(PROPERTIES, 0.0), -1.0, evidence,
+                             {"source": "test", "date": "2026-12-16", "simulated": True})
+    return save_recognition_model(model, path)
+
+
+def test_plan_objective_recognition_json_has_the_c10_fields(tmp_path: Path) -> None:
+    model = _demo_model(tmp_path / "model.json")
+    code, out = run("plan", "--property", "cold", "--ratio", "2", "--objective",
+                    "recognition", "--model", str(model), "--json")
+    assert code == 0
+    plan = json.loads(out)
+    assert plan["objective"] == "recognition" and plan["category"] is None
+    assert 0 < plan["predicted_recognition"] <= 1
+    assert len(plan["confusions"]) == 2
+    assert all(c["property"] != "cold" for c in plan["confusions"])
+    code, out = run("plan", "--property", "cold", "--ratio", "2", "--model", str(model),
+                    "--json")
+    utility_plan = json.loads(out)
+    assert utility_plan["objective"] == "utility"
+    assert plan["predicted_recognition"] >= utility_plan["predicted_recognition"]
+
+
+def test_plan_text_shows_prediction_and_confusions(tmp_path: Path) -> None:
+    model = _demo_model(tmp_path / "model.json")
+    code, out = run("plan", "--all", "--ratios", "1,2", "--model", str(model))
+    assert code == 0
+    assert out.count("predicted recognition") == 16
+    assert "top confusions:" in out
+
+
+def test_plan_recognition_needs_a_model_and_a_valid_one(tmp_path: Path) -> None:
+    code, out = run("plan", "--property", "hot", "--ratio", "2", "--objective", "recognition")
+    assert code == 2 and "needs --model FILE" in out
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"kind": "propcomm.plan", "schema_version": 1}))
+    code, out = run("plan", "--property", "hot", "--ratio", "2", "--model", str(bad))
+    assert code == 1 and "kind must be 'propcomm.recognition-model'" in out
+
+
+def test_plan_category_plans_the_group(tmp_path: Path) -> None:
+    model = _demo_model(tmp_path / "model.json")
+    code, out = run("plan", "--category", "temperature", "--all", "--ratios", "1,2",
+                    "--objective", "recognition", "--model", str(model), "--json")
+    assert code == 0
+    plans = json.loads(out)
+    assert [(p["property"], p["time_ratio"]) for p in plans] == [("temperature", 1.0),
+                                                                 ("temperature", 2.0)]
+    assert all(p["category"] == "temperature" and p["members"] == ["hot", "cold"]
+               for p in plans)
+    code, out = run("plan", "--category", "temperature", "--ratio", "2")
+    assert code == 0 and "temperature (hot or cold)" in out and "mean over its members" in out
+    code, out = run("plan", "--category", "temperature", "--property", "hot", "--ratio", "2")
+    assert code == 2 and "not both" in out
+    code, out = run("plan", "--category", "warmth", "--ratio", "2")
+    assert code == 1 and "Unknown property group 'warmth'" in out
