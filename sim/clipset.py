@@ -21,6 +21,7 @@ from sim.segments import KeyContext, RenderSettings, SegmentCache, SegmentSpec
 if TYPE_CHECKING:
     from planner.catalogue import Catalogue
     from planner.plan import Plan
+    from planner.recognition import RecognitionModel
     from planner.timings import Timings
     from planner.utilities import UtilityTable
 
@@ -195,23 +196,30 @@ def recognition_set(out: Path | str, *, ratios: Sequence[float] = DEFAULT_RATIOS
                     properties: Sequence[str] | None = None,
                     utilities: UtilityTable | Path | str | None = None,
                     transitions: str = "measured", algorithm: str = "exact",
+                    objective: str = "utility",
+                    model: RecognitionModel | Path | str | None = None,
                     plans: Sequence[Plan] | None = None,
                     settings: RenderSettings | None = None, workers: int | None = None,
                     scheduler: str | None = None, cache: SegmentCache | None = None,
                     allow_missing: bool = False, progress: bool = True) -> SetResult:
     """Render the familiarisation clip and each planned sequence into `out`.
 
-    The plans are made for every property x ratio (or given as `plans`); the result
-    carries them, so a caller can see which properties share a sequence.
+    The plans are made for every property x ratio (or given as `plans`) under `objective`
+    ("recognition" needs `model`, a recognition model or its file); the result carries
+    them, so a caller can see which properties share a sequence.
     """
     from planner.plan import plan_all
+    from planner.recognition import RecognitionModel, load_recognition_model
     from sim.clips import familiarisation_job, recognition_job
     from sim.segments import default_settings
 
     catalogue, timings, table = _inputs(utilities)
+    if model is not None and not isinstance(model, RecognitionModel):
+        model = load_recognition_model(model, catalogue)
     if plans is None:
         plans = plan_all(properties, ratios, table, transitions, algorithm,
-                         catalogue=catalogue, timings=timings)
+                         catalogue=catalogue, timings=timings, objective=objective,
+                         model=model)
     jobs = [familiarisation_job(catalogue, timings),
             *(recognition_job(catalogue, plan) for plan in plans)]
     result = build_set(jobs, Path(out), "recognition", settings or default_settings(), workers,

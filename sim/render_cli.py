@@ -12,7 +12,7 @@ from typing import Any
 import click
 
 from planner.method import DEFAULT_RATIOS as RATIOS
-from planner.plan import TRANSITION_MODES
+from planner.plan import OBJECTIVES, TRANSITION_MODES
 
 DEFAULT_RATIOS = ",".join(f"{r:g}" for r in RATIOS)
 
@@ -187,10 +187,17 @@ def _shared(plans: Any) -> list[str]:
 @click.option("--utilities", metavar="FILE",
               help="Utility table the planner uses (default: active, else Table II).")
 @_transitions_option
+@click.option("--objective", type=click.Choice(OBJECTIVES), default="utility",
+              show_default=True,
+              help="What the plans maximise: utility (published) or recognition, the "
+                   "probability the --model predicts that the property is chosen.")
+@click.option("--model", "model_path", metavar="FILE",
+              help="Recognition model JSON; required by --objective recognition.")
 @_speed_option
 @_render_options
 def recognition_set(out: Path, ratios: str, properties: str | None, utilities: str | None,
-                    transitions: str, playback_speed: float, width: int | None,
+                    transitions: str, objective: str, model_path: str | None,
+                    playback_speed: float, width: int | None,
                     height: int | None, fps: int | None, renderer: str | None,
                     workers: int | None, scheduler: str | None, allow_missing: bool,
                     quiet: bool) -> None:
@@ -200,15 +207,24 @@ def recognition_set(out: Path, ratios: str, properties: str | None, utilities: s
     values = _numbers(ratios, float, "--ratios")
     if not values:
         raise click.BadParameter("give at least one ratio", param_hint="--ratios")
+    if objective == "recognition" and model_path is None:
+        raise click.UsageError("--objective recognition needs --model FILE.")
     with _errors():
         settings = _settings(width, height, fps, renderer, workers, scheduler, playback_speed)
         result = build_recognition_set(out, ratios=values,
                                        properties=_split(properties) or None,
                                        utilities=utilities, transitions=transitions,
+                                       objective=objective, model=model_path,
                                        settings=settings, workers=workers,
                                        scheduler=scheduler, allow_missing=allow_missing,
                                        progress=not quiet)
     _summary("recognition set", result)
+    predicted = [p.predicted_recognition for p in result.plans
+                 if p.predicted_recognition is not None]
+    if predicted:
+        click.echo(f"  objective {objective}: predicted recognition "
+                   f"{min(predicted):.1%} to {max(predicted):.1%} "
+                   f"(mean {sum(predicted) / len(predicted):.1%}) over {len(predicted)} plans")
     shared = _shared(result.plans)
     if shared:
         click.echo("  properties sharing one sequence (their clips look alike):")
