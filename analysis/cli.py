@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import shutil
 from pathlib import Path
 
 import click
@@ -27,7 +28,7 @@ from analysis.outputs import (
     write_json,
     write_utility_table,
 )
-from analysis.quality import ExclusionPolicy, Screening, screen
+from analysis.quality import ExclusionPolicy, Screening, screen, simulated_participants
 from analysis.recognition import N_BOOT, RecognitionResults, analyse_recognition, ratio_label
 from analysis.report import (
     ReportInputs,
@@ -39,7 +40,7 @@ from analysis.report import (
     utility_changes,
     write_report,
 )
-from analysis.utilities import estimate_utilities
+from analysis.utilities import GroupUtilities, estimate_utilities
 from planner.instance import instance_dir
 from planner.utilities import UtilityError, UtilityTable, load_utilities
 
@@ -71,6 +72,29 @@ def _responses(file: Path | None, slug: str | None, database_url: str | None) ->
     if file is not None:
         return load_recognition_answers(file)
     return study_recognition_answers(database_url or default_database_url(), str(slug))
+
+
+def _participants(
+    ratings_file: Path | None, participants_file: Path | None, slug: str | None,
+    database_url: str | None,
+) -> pd.DataFrame | None:
+    """Return the export's participants table for --by (None when there is none)."""
+    if participants_file is None and ratings_file is not None:
+        beside = ratings_file.parent / "participants.csv"
+        participants_file = beside if beside.is_file() else None
+    if participants_file is not None:
+        try:
+            frame = pd.read_csv(participants_file, dtype=str, keep_default_na=False,
+                                na_values=[""])
+        except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
+            raise InputError(f"{participants_file}: not a readable CSV ({exc})") from exc
+        if "participant" not in frame.columns:
+            raise InputError(f"{participants_file}: missing column participant")
+        return frame
+    if slug is not None:
+        frames, _ = study_export(database_url or default_database_url(), slug)
+        return frames.get("participants")
+    return None
 
 
 def _policy(answers: Answers, no_exclusions: bool) -> ExclusionPolicy:
@@ -122,6 +146,60 @@ def run_utilities(
                         "were simulated; the table says so (provenance.simulated) and "
                         "`propcomm utilities update` installs it only with --allow-simulated")
     return messages
+
+
+def estimate_groups(
+    ratings: pd.DataFrame, participants: pd.DataFrame | None, by: str, min_group: int,
+    policy: ExclusionPolicy | None = None,
+) -> tuple[pd.DataFrame, pd.Series, GroupUtilities]:
+    """Return the kept answers, each participant's group and the per-group utilities."""
+    from analysis.utilities import estimate_group_utilities, participant_groups
+
+    kept = _screened(ratings, policy, "rating").kept
+    groups = participant_groups(kept, participants, by)
+    return kept, groups, estimate_group_utilities(kept, groups, by, min_participants=min_group)
+
+
+def run_group_utilities(
+    ratings: pd.DataFrame, participants: pd.DataFrame | None, by: str, out: Path,
+    source: str, base_path: Path | None, use_base: bool, min_group: int,
+    policy: ExclusionPolicy | None = None,
+) -> list[str]:
+    """Write DIR/groups/<value>/utilities.csv and utility_table.json per group; return lines."""
+    from dataclasses import replace as replace_fields
+    from types import MappingProxyType
+
+    from analysis.utilities import POOLING_NOTE, group_folder
+
+    kept, groups, result = estimate_groups(ratings, participants, by, min_group, policy)
+    base = load_utilities(base_path) if use_base else None
+    folders: dict[str, str] = {}
+    if (out / "groups").is_dir():
+        # Group values change between runs; stale group folders must not survive.
+        shutil.rmtree(out / "groups")
+    with staged_dir(out / "groups") as stage:
+        for value, table in result.tables.items():
+            folder = group_folder(value)
+            if folder in folders.values():
+                folder = f"{folder}-{len(folders)}"
+            folders[value] = folder
+            members = groups[groups == value].index
+            answers = kept[kept["participant"].astype(str).isin(members)]
+            utility_table = build_utility_table(
+                table, source=f"{source}, {by}={value}", participants=len(members), base=base,
+                simulated_participants=simulated_participants(answers))
+            extra = {**utility_table.provenance.extra, "group_by": by, "group": value,
+                     "pooling": POOLING_NOTE}
+            utility_table = replace_fields(utility_table, provenance=replace_fields(
+                utility_table.provenance, method="partially pooled mean rating "
+                                                 "(empirical Bayes, spike-and-slab)",
+                extra=MappingProxyType(extra)))
+            (stage / folder).mkdir()
+            table.to_csv(stage / folder / "utilities.csv", index=False)
+            write_utility_table(utility_table, stage / folder / "utility_table.json")
+        result.differences.to_csv(stage / "differences.csv", index=False)
+        write_json(stage / "summary.json", {**result.summary(), "folders": folders})
+    return [*result.lines(), f"wrote {len(result.tables)} group tables under {out / 'groups'}"]
 
 
 def _percent(value: object) -> str:
@@ -208,17 +286,38 @@ def analyze() -> None:
 @click.option("--n-boot", type=click.IntRange(min=100), default=2000, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
 @no_exclusions_option
+@click.option("--by", "by", default=None, metavar="COLUMN",
+              help="Also write one partially pooled table per value of this participant "
+                   "column (a demographic answer, age_band, a recruiter field) under "
+                   "OUT/groups/.")
+@click.option("--participants", "participants_file",
+              type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="participants.csv for --by (default: the one beside --ratings).")
+@click.option("--min-group", type=click.IntRange(min=2), default=5, show_default=True,
+              help="Groups with fewer participants are refused, not estimated.")
 def analyze_utilities(
     ratings_file: Path | None, slug: str | None, database_url: str | None, out: Path,
     base_path: Path | None, no_base: bool, n_boot: int, seed: int, no_exclusions: bool,
+    by: str | None, participants_file: Path | None, min_group: int,
 ) -> None:
     """Estimate utilities (mean, bootstrap CI, MixedLM) and write a utility table."""
+    from analysis.utilities import GroupingError
+
     try:
         answers = _ratings(ratings_file, slug, database_url)
         source = f"study {slug}" if slug else str(ratings_file)
+        policy = _policy(answers, no_exclusions)
+        participants = None
+        if by is not None:
+            participants = _participants(ratings_file, participants_file, slug, database_url)
+            # Refuse a bad grouping before anything is written.
+            estimate_groups(answers.frame, participants, by, min_group, policy)
         messages = run_utilities(answers.frame, out, source, base_path, not no_base, n_boot,
-                                 seed, policy=_policy(answers, no_exclusions))
-    except (InputError, UtilityError) as exc:
+                                 seed, policy=policy)
+        if by is not None:
+            messages += run_group_utilities(answers.frame, participants, by, out, source,
+                                            base_path, not no_base, min_group, policy)
+    except (InputError, UtilityError, GroupingError) as exc:
         raise click.ClickException(str(exc)) from exc
     for line in messages:
         click.echo(line)
