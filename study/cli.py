@@ -37,15 +37,51 @@ def db_upgrade(database_url: str | None, revision: str) -> None:
     click.echo(f"database at revision {revision}")
 
 
+def check_rate_limit(value: str) -> str:
+    """Return a join rate limit ("30 per minute", "5/second; 100/hour") if it parses."""
+    from limits import parse_many
+
+    try:
+        parsed = parse_many(value)
+    except ValueError:
+        parsed = []
+    if not parsed:
+        raise click.BadParameter(
+            f"{value!r} is not a rate limit; write e.g. '30 per minute' or '5/second; 200/hour'",
+            param_hint="--join-rate-limit (env PROPCOMM_JOIN_RATE_LIMIT)",
+        )
+    return value
+
+
+def _worker_classes() -> list[str]:
+    """Return the gunicorn worker classes this install can run."""
+    import importlib.util
+
+    return ["gthread", *(["gevent"] if importlib.util.find_spec("gevent") else [])]
+
+
 @click.command("serve")
 @click.option("--host", default="127.0.0.1", show_default=True)
 @click.option("--port", default=8000, show_default=True, type=int)
-@click.option("--workers", default=2, show_default=True, type=int)
-def serve(host: str, port: int, workers: int) -> None:
+@click.option("--workers", default=2, show_default=True, type=click.IntRange(min=1))
+@click.option("--threads", default=4, show_default=True, type=click.IntRange(min=1),
+              help="Threads per gthread worker (gevent: connections per worker x 250).")
+@click.option("--worker-class", type=click.Choice(_worker_classes()), default="gthread",
+              show_default=True, help="gunicorn worker class (see docs/production.md).")
+@click.option("--join-rate-limit", envvar="PROPCOMM_JOIN_RATE_LIMIT", default="30 per minute",
+              show_default=True, show_envvar=True,
+              help="Joins allowed per client address, per worker (a lab behind one address "
+                   "or a load test raises it).")
+@click.option("--access-log/--no-access-log", default=True, show_default=True,
+              help="Log every request to standard output.")
+def serve(host: str, port: int, workers: int, threads: int, worker_class: str,
+          join_rate_limit: str, access_log: bool) -> None:
     """Run the study platform under gunicorn (apply `propcomm db upgrade` first)."""
     from gunicorn.app.base import BaseApplication
 
     from study import create_app
+
+    limit = check_rate_limit(join_rate_limit)
 
     class _Server(BaseApplication):  # type: ignore[misc]
         """Gunicorn application serving the Flask app."""
@@ -53,13 +89,18 @@ def serve(host: str, port: int, workers: int) -> None:
         def load_config(self) -> None:
             self.cfg.set("bind", f"{host}:{port}")
             self.cfg.set("workers", workers)
-            self.cfg.set("threads", 4)
-            self.cfg.set("accesslog", "-")
+            self.cfg.set("worker_class", worker_class)
+            self.cfg.set("threads", threads)
+            if worker_class == "gevent":
+                self.cfg.set("worker_connections", 250 * threads)
+            if access_log:
+                self.cfg.set("accesslog", "-")
 
         def load(self) -> Any:
-            return create_app()
+            return create_app({"JOIN_RATE_LIMIT": limit})
 
-    click.echo(f"serving on http://{host}:{port} with {workers} workers")
+    click.echo(f"serving on http://{host}:{port} with {workers} {worker_class} workers; "
+               f"joins limited to {limit} per client address")
     _Server().run()
 
 

@@ -103,11 +103,15 @@ class Server:
 
     def command(self) -> list[str]:
         """Return `propcomm serve`, or gunicorn with its settings on a configured factory."""
-        if self.config is None:
-            return [PROPCOMM, "serve", "--host", "127.0.0.1", "--port", str(self.port),
-                    "--workers", str(self.workers)]
-        # `propcomm serve` cannot change the app's config (e.g. the per-address join limit,
-        # which every loopback bot shares), so run its gunicorn settings on the factory.
+        serve = [PROPCOMM, "serve", "--host", "127.0.0.1", "--port", str(self.port),
+                 "--workers", str(self.workers)]
+        config = dict(self.config or {})
+        if "JOIN_RATE_LIMIT" in config:
+            # Every loopback bot shares one address: serve's own option raises the limit.
+            serve += ["--join-rate-limit", str(config.pop("JOIN_RATE_LIMIT"))]
+        if not config:
+            return serve
+        # Other app settings have no serve option: run its gunicorn settings on the factory.
         return [str(Path(sys.executable).with_name("gunicorn")), "--bind",
                 f"127.0.0.1:{self.port}", "--workers", str(self.workers), "--threads", "4",
                 f"study:create_app({self.config!r})"]

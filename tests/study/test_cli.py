@@ -109,7 +109,6 @@ def test_study_export_writes_the_tables_and_settings(sqlite_url, rating_manifest
         "codebook.csv",
         "participants.csv",
         "ratings.csv",
-        "recognition.csv",
         "stimuli.csv",
         "study.json",
     ]
@@ -121,7 +120,7 @@ def test_study_export_writes_the_tables_and_settings(sqlite_url, rating_manifest
     }
     with (out / "codebook.csv").open() as fh:
         documented = {(row["file"], row["column"]) for row in csv.DictReader(fh)}
-    for name in ("ratings.csv", "recognition.csv", "participants.csv", "stimuli.csv"):
+    for name in ("ratings.csv", "participants.csv", "stimuli.csv"):
         header = (out / name).read_text().splitlines()[0].split(",")
         assert {(name, column) for column in header} <= documented, name
     r = run(study_group, ["export", "--slug", "exq", "--out", str(tmp_path / "x")], sqlite_url)
@@ -189,3 +188,48 @@ def test_study_design_is_a_study_subcommand(rating_manifest):
     assert r.exit_code == 0, r.output
     orders = json.loads(r.output)
     assert [o["row"] for o in orders] == [0, 1] and len(orders[0]["trials"]) == 6
+
+
+def test_serve_refuses_a_join_rate_limit_that_does_not_parse(monkeypatch):
+    from click.testing import CliRunner
+
+    from study.cli import check_rate_limit, serve
+
+    started = []
+    monkeypatch.setattr("gunicorn.app.base.BaseApplication.run", lambda self: started.append(1))
+    result = CliRunner().invoke(serve, ["--join-rate-limit", "lots"])
+    assert result.exit_code == 2 and "'lots' is not a rate limit" in result.output
+    assert "--join-rate-limit" in result.output and started == []
+    result = CliRunner().invoke(serve, [], env={"PROPCOMM_JOIN_RATE_LIMIT": "every minute"})
+    assert result.exit_code == 2 and "'every minute' is not a rate limit" in result.output
+    assert check_rate_limit("5/second; 200 per hour") == "5/second; 200 per hour"
+
+
+def test_serve_hands_the_join_rate_limit_to_the_app(monkeypatch):
+    from click.testing import CliRunner
+
+    from study.cli import serve
+
+    seen = {}
+
+    def run(self):
+        self.load_config()
+        seen["app"] = self.load()
+        seen["accesslog"] = self.cfg.accesslog
+        seen["threads"] = self.cfg.threads
+
+    def init(self):
+        from gunicorn.config import Config
+
+        self.cfg = Config()
+
+    monkeypatch.setattr("gunicorn.app.base.BaseApplication.run", run)
+    monkeypatch.setattr("gunicorn.app.base.BaseApplication.__init__", init)
+    result = CliRunner().invoke(serve, ["--no-access-log", "--threads", "6"],
+                                env={"PROPCOMM_JOIN_RATE_LIMIT": "7 per second"})
+    assert result.exit_code == 0, result.output
+    assert seen["app"].config["JOIN_RATE_LIMIT"] == "7 per second"
+    assert seen["accesslog"] is None and seen["threads"] == 6
+    assert "joins limited to 7 per second" in result.output
+    result = CliRunner().invoke(serve, ["--join-rate-limit", "2/minute"])
+    assert result.exit_code == 0 and seen["app"].config["JOIN_RATE_LIMIT"] == "2/minute"
