@@ -79,6 +79,10 @@ def motion_cmd(property_: str | None, ratio: float | None, plan_file: Path | Non
                + (f"{motions[0].key} {motions[0].duration_s:.2f} s" if len(motions) == 1
                   else f"{sum(m.duration_s for m in motions):.1f} s in all")
                + (f"; hands trail the simulation by up to {lag:.2f} s" if lag else ""))
+    for m in motions:
+        if m.clamped:
+            click.echo(f"  {m.key}: held at the limit of " + ", ".join(
+                f"{n} (overshot by {v:.4f})" for n, v in m.clamped.items()), err=True)
 
 
 def _plan(property_: str | None, ratio: float | None, plan_file: Path | None,

@@ -40,7 +40,10 @@ DEFAULT_RATE_HZ = 10.0
 HAND_ACTUATORS = ("thumb", "index", "mrl")
 #: Decimal places of positions and times in YAML and CSV (a micro-radian, a microsecond).
 DECIMALS = 6
-#: A simulated position may overshoot a limit by this much (solver round-off) ...
+#: The simulator's arm tracking may overshoot a joint limit by this much (rad or m); the
+#: export holds such a joint at its limit and reports it, and refuses a larger overshoot.
+CLAMP_TOLERANCE = 0.01
+#: A written position may overshoot a limit by this much (round-off) ...
 POSITION_SLACK = 1e-6
 #: ... and a velocity by this share.
 VELOCITY_SLACK = 1e-6
@@ -168,6 +171,10 @@ class RobotMotion:
     plan: dict[str, Any] | None = None
     #: How far (s) the hand actuators trail the simulated closure at worst.
     hand_lag_s: float = 0.0
+    #: Joints held at a limit the simulation overshot, and by how much at most.
+    clamped: dict[str, float] = field(default_factory=dict)
+    #: Hand joints the motion is too short to bring to the simulated end, and by how much.
+    hand_short: dict[str, float] = field(default_factory=dict)
     model_hash: str = field(default="")
 
     @property
@@ -200,7 +207,9 @@ class RobotMotion:
         return {"key": self.key, "name": self.title, "description": self.description,
                 "duration_s": self.duration_s, "joints": list(self.joints),
                 "parts": [p.to_dict() for p in self.parts], "plan": self.plan,
-                "hand_lag_s": self.hand_lag_s, "model_hash": self.model_hash}
+                "hand_lag_s": self.hand_lag_s, "clamped": self.clamped,
+                "hand_short": self.hand_short,
+                "model_hash": self.model_hash}
 
 
 def check_property(prop: str) -> str:
@@ -231,16 +240,20 @@ def _slew(target: np.ndarray, times: np.ndarray, rate: float) -> np.ndarray:
     """Follow target at most `rate` per second, reaching its last value at the last time.
 
     Besides the rate limit, each value stays within reach of the final one, so the end is
-    exact; both bounds move at `rate`, so clamping to them keeps the rate limit.
+    exact; both bounds move at `rate`, so clamping to them keeps the rate limit. Where the
+    final value is out of reach from the first, the end is left where the rate allows.
     """
     out = np.empty_like(target)
     out[0] = target[0]
     end, last = target[-1], times[-1]
+    pin = abs(end - target[0]) <= rate * (last - times[0])
     for i in range(1, len(target)):
         step = rate * (times[i] - times[i - 1])
         y = min(max(target[i], out[i - 1] - step), out[i - 1] + step)
-        left = rate * (last - times[i])
-        out[i] = min(max(y, end - left), end + left)
+        if pin:
+            left = rate * (last - times[i])
+            y = min(max(y, end - left), end + left)
+        out[i] = y
     return out
 
 
@@ -369,26 +382,53 @@ class MotionExporter:
         keep = np.concatenate([[True], np.diff(all_t) > 1e-9])
         all_t = all_t[keep]
         full = self.robot_positions(np.concatenate(rows)[keep])
-        lag = 0.0
+        lag, short = 0.0, {}
         for j, name in enumerate(robot_joints()):
             if name.startswith("hand_"):
                 rate = self.limits[name].velocity
                 target = full[:, j].copy()
-                if abs(target[-1] - target[0]) > rate * all_t[-1]:
-                    raise MotionExportError(f"{key}: {name} cannot reach its final position "
-                                            f"within the motion at {rate} rad/s")
                 full[:, j] = _slew(target, all_t, rate)
                 lag = max(lag, float(np.abs(full[:, j] - target).max()) / rate)
+                if abs(full[-1, j] - target[-1]) > 1e-9 and name in self.joints:
+                    short[name] = round(float(abs(full[-1, j] - target[-1])), 4)
         names = robot_joints()
         cols = [names.index(n) for n in self.joints]
+        clamped = self._clamp(key, full, all_t, cols)
+        if clamped:
+            description += (" Held at a joint limit the simulation overshot: " + ", ".join(
+                f"{n} (by {v:.4f})" for n, v in clamped.items()) + ".")
         lag = round(lag, 2)
         if lag and any(n.startswith("hand_") for n in self.joints):
             description += (f" The Hey5 actuators are slower than the simulated hand: "
                             f"fingers trail it by up to {lag:.2f} s.")
+        if short:
+            description += (" Too short for the hand to get there: " + ", ".join(
+                f"{n} ends {v:.2f} rad short" for n, v in short.items())
+                + " (play_motion2's approach to the next motion closes the gap).")
         motion = RobotMotion(key, title, description, self.joints, all_t, full[:, cols],
-                             tuple(p for _, p in pieces), plan, lag, self.model_hash)
+                             tuple(p for _, p in pieces), plan, lag, clamped, short,
+                             self.model_hash)
         check_limits(motion, self.limits)
         return motion
+
+
+    def _clamp(self, key: str, full: np.ndarray, times: np.ndarray,
+               cols: list[int]) -> dict[str, float]:
+        """Hold exported joints inside their limits where the simulation overshot slightly."""
+        names, out = robot_joints(), {}
+        for j in cols:
+            lim, x = self.limits[names[j]], full[:, j]
+            over = np.maximum(lim.lower - x, x - lim.upper)
+            worst = int(np.argmax(over))
+            if over[worst] > CLAMP_TOLERANCE:
+                raise MotionExportError(
+                    f"{key}: {names[j]} at {x[worst]:.4f} leaves the model's limits "
+                    f"[{lim.lower:.4f}, {lim.upper:.4f}] at {times[worst]:.2f} s")
+            if over[worst] > 0:
+                # Clipping to a constant bound never makes a step longer: velocities hold.
+                full[:, j] = np.clip(x, lim.lower, lim.upper)
+                out[names[j]] = round(float(over[worst]), 5)
+        return out
 
 
 def check_limits(motion: RobotMotion, limits: dict[str, JointLimit]) -> None:

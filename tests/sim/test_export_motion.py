@@ -25,6 +25,7 @@ from planner.timings import load_timings
 from sim.execute import Executor
 from sim.export_motion import (
     DECIMALS,
+    JointLimit,
     MotionExporter,
     MotionExportError,
     RobotMotion,
@@ -98,8 +99,10 @@ def _assert_within_limits(joints: list[str], times: np.ndarray, pos: np.ndarray,
         lower, upper, velocity = URDF[name]
         assert pos[:, j].min() >= lower - slack, name
         assert pos[:, j].max() <= upper + slack, name
-        # Rounding both ends of a step can add up to 2 * slack per step.
-        assert (vel[:, j] <= velocity + 2 * slack / np.diff(times) + 1e-9).all(), name
+        # Rounding both ends of a step, in position and in time, can add 2 * slack to each.
+        step = np.diff(times)
+        assert (vel[:, j] <= velocity * (step + 2 * slack) / step + 2 * slack / step
+                + 1e-9).all(), name
 
 
 def test_joints_are_the_models_drivable_joints() -> None:
@@ -249,6 +252,10 @@ def test_slew_limits_the_rate_and_ends_exactly() -> None:
     assert (np.abs(np.diff(out)) <= 3.0 * np.diff(t) + 1e-12).all()
     assert out[0] == late[0] and out[-1] == late[-1]
     assert (np.abs(out - late[-1]) <= 3.0 * (t[-1] - t) + 1e-12).all()
+    # An end out of reach is approached at full rate and missed by what is left.
+    far = np.full_like(t, 20.0)
+    far[0] = 0.0
+    assert _slew(far, t, rate=3.0)[-1] == pytest.approx(12.0)
     slow = np.linspace(0.0, 1.0, 121)
     assert _slew(slow, t, rate=3.0) == pytest.approx(slow)
 
@@ -299,3 +306,42 @@ def test_joints_can_be_chosen(executor: Executor) -> None:
     motion = MotionExporter(executor, load_catalogue(), joints=arm[::-1]).element("move")
     assert list(motion.joints) == arm
     assert motion.positions.shape == (len(motion.times), 7)
+
+
+@pytest.mark.slow
+def test_all_writes_every_element_and_regrasp_with_its_timing(tmp_path: Path) -> None:
+    out = tmp_path / "motions"
+    result = CliRunner().invoke(main, ["export", "motion", "--all", "--format", "csv",
+                                       "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    catalogue, timings = load_catalogue(), load_timings()
+    expected = {f"{m.name} r{r}": timings.duration(m.name, r) for m in catalogue.motions
+                for r in range(1, m.max_repetitions + 1)}
+    expected |= {f"regrasp {t.from_hold} to {t.to_hold}": timings.transitions[
+        (t.from_hold, t.to_hold)] for t in catalogue.transitions}
+    files = {p.stem: p for p in out.glob("*.csv")}
+    assert len(files) == len(expected)
+    for name, seconds in expected.items():
+        key = "propcomm_" + "_".join("".join(c if c.isalnum() else " " for c in name).split())
+        rows = list(csv.reader(files[key.lower()].open()))
+        values = np.array(rows[1:], dtype=float)
+        assert values[-1, 0] == pytest.approx(seconds, abs=TIMING_PRECISION + WRITTEN), name
+        _assert_within_limits(rows[0][1:], values[:, 0], values[:, 1:], WRITTEN)
+
+
+def test_a_slight_overshoot_is_held_at_the_limit_and_reported(
+        executor: Executor, element: RobotMotion) -> None:
+    limits = urdf_limits()
+    lim = limits["arm_left_4_joint"]
+    x = element.positions[:, element.joints.index("arm_left_4_joint")]
+    # Narrow the joint's range so the simulated motion overshoots it by 5 mrad.
+    tight = dict(limits)
+    tight["arm_left_4_joint"] = JointLimit(lim.lower, float(x.max()) - 0.005, lim.velocity)
+    motion = MotionExporter(executor, load_catalogue(), limits=tight).element("fan", 2)
+    held = motion.positions[:, motion.joints.index("arm_left_4_joint")]
+    assert held.max() == tight["arm_left_4_joint"].upper
+    assert motion.clamped == {"arm_left_4_joint": pytest.approx(0.005, abs=1e-5)}
+    assert "arm_left_4_joint" in motion.description
+    tight["arm_left_4_joint"] = JointLimit(lim.lower, float(x.max()) - 0.05, lim.velocity)
+    with pytest.raises(MotionExportError, match="arm_left_4_joint .* leaves the model's limits"):
+        MotionExporter(executor, load_catalogue(), limits=tight).element("fan", 2)
