@@ -29,12 +29,18 @@ def _database_url(value: str | None) -> str:
 
 def study_manifest_path(database_url: str, slug: str) -> Path:
     """Return the manifest file a study was created from."""
+    return study_source(database_url, slug)[0]
+
+
+def study_source(database_url: str, slug: str) -> tuple[Path, str]:
+    """Return the manifest file a study was created from and the study's kind."""
     from study.db import session_factory
     from study.studies import StudyError, find_study
 
     try:
         with session_factory(database_url)() as session:
-            return Path(find_study(session, slug).manifest_path)
+            study = find_study(session, slug)
+            return Path(study.manifest_path), str(study.kind)
     except StudyError as exc:
         raise click.ClickException(str(exc)) from exc
 
@@ -66,20 +72,27 @@ def bots_command(
     the clip's true utility + a participant offset (SD 0.5) + noise (SD 0.8), rounded and
     clipped to -3..3; recognition picks a property by a softmax (sharpness 1.5) over the
     summed utilities each property gives the plan's elements. Seeded: the same seed gives
-    the same answers.
+    the same answers. Element recognition picks one of the eight properties or none by a
+    softmax over sharpness 1.5 x the clip's utility for each property (0 where a table has
+    none) and a fixed logit 0.5 for none.
     """
+    from analysis.simulate import ELEMENT_KIND, run_element_bots
+
     steps = [s.strip() for s in must_fail.split(",") if s.strip()]
     unknown = [s for s in steps if s not in MUST_FAIL]
     if unknown:
         raise click.BadParameter(f"unknown {', '.join(map(repr, unknown))}; valid: "
                                  f"{', '.join(MUST_FAIL)}", param_hint="--must-fail")
     database = _database_url(database_url)
-    manifest = manifest or study_manifest_path(database, slug)
+    made_from, kind = study_source(database, slug)
+    manifest = manifest or made_from
+    # Bots answer element-recognition trials through analysis.simulate's answerer.
+    runner = run_element_bots if kind == ELEMENT_KIND else run_bots
     try:
         table = load_utilities(utilities_path or TABLE2_PATH)
         clips = load_clips(manifest)
-        summary = run_bots(url, slug, n, clips, table, seed=seed, database_url=database,
-                           concurrency=concurrency, must_fail=steps)
+        summary = runner(url, slug, n, clips, table, seed=seed, database_url=database,
+                         concurrency=concurrency, must_fail=steps)
     except (UtilityError, BotError, httpx.HTTPError) as exc:
         raise click.ClickException(str(exc)) from exc
     click.echo(summary.message())
@@ -184,13 +197,27 @@ def check_name(name: str | None) -> str:
               help="Render processes (default: the renderer's).")
 @click.option("--allow-missing", is_flag=True,
               help="Build the clip sets without clips whose segments fail to render.")
+@click.option("--element-study", is_flag=True,
+              help="Also run an element-recognition study over the rating clips (which "
+                   "property each key element conveys, or none) and fit a recognition "
+                   "model on its answers.")
+@click.option("--objective", type=click.Choice(["utility", "recognition"]), default="utility",
+              show_default=True,
+              help="Replan for the highest utility (published), or for the highest "
+                   "predicted recognition with the recognition model (needs --element-study "
+                   "or --model).")
+@click.option("--model", "model_path", type=click.Path(path_type=Path, dir_okay=False,
+              exists=True), default=None,
+              help="Recognition model file to replan with (default: the one --element-study "
+                   "fits).")
 @database_option
 def loop_command(
     out: Path | None, name: str | None, properties: str, elements: str | None,
     repetitions: str, ratios: str, n: int, width: int, height: int, fps: int,
     playback_speed: float | None, transitions: str, seed: int, n_boot: int,
     start_table: Path | None, truth: Path | None, wait: bool, concurrency: int, host: str,
-    port: int, workers: int | None, allow_missing: bool, database_url: str | None,
+    port: int, workers: int | None, allow_missing: bool, element_study: bool, objective: str,
+    model_path: Path | None, database_url: str | None,
 ) -> None:
     """Run the research loop: rate, estimate, update the planner, replan, recognise, report.
 
@@ -198,7 +225,9 @@ def loop_command(
     HTTP, or real ones with --wait) -> utilities -> install the new table -> replan ->
     render the recognition set -> recognition study -> answers -> analysis -> report.
     A table estimated from simulated participants is installed with allow_simulated, and
-    the loop says so.
+    the loop says so. With --element-study the rating clips also go to an
+    element-recognition study whose answers fit a recognition model; --objective
+    recognition replans with it and lists the plans that differ from the utility ones.
     """
     from analysis.loop import LoopError, LoopSettings, run_loop
     from planner.instance import instance_dir
@@ -217,6 +246,7 @@ def loop_command(
             start_table=start_table, truth=truth, wait=wait, host=host, port=port,
             workers=workers, allow_missing=allow_missing, transitions=transitions,
             playback_speed=playback_speed, concurrency=concurrency,
+            element_study=element_study, objective=objective, model=model_path,
         )
     except LoopError as exc:
         raise click.UsageError(str(exc)) from exc
@@ -227,8 +257,10 @@ def loop_command(
     except (LoopError, BotError, RenderFailed, ValueError, OSError) as exc:
         raise click.ClickException(str(exc)) from exc
     changed = len(result.changed_plans)
+    model = f"; recognition model: {result.recognition_model}" if result.recognition_model \
+        else ""
     click.echo(f"loop {name} finished: {changed} plan(s) changed their sequence; "
-               f"report: {result.report}")
+               f"report: {result.report}{model}")
 
 
 #: The old name, for callers that imported the command from analysis.loop.

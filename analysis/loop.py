@@ -25,6 +25,7 @@ from planner.utilities import TABLE2_PATH, active_utilities_path, load_utilities
 if TYPE_CHECKING:
     from analysis.bots import BotSummary
     from planner.plan import Plan, PlanChange
+    from planner.recognition import RecognitionModel
 
 STAGES: tuple[str, ...] = (
     "Plan with the current utility table",
@@ -40,6 +41,14 @@ STAGES: tuple[str, ...] = (
     "Analyse recognition",
     "Write the report",
 )
+#: The stages `--element-study` adds after the rating answers (CONTRACTS C11, C9).
+ELEMENT_STAGES: tuple[str, ...] = (
+    "Create the element-recognition study",
+    "Collect element-recognition answers",
+    "Fit the recognition model",
+)
+#: Planning objectives of the replan (CONTRACTS C10).
+OBJECTIVES = ("utility", "recognition")
 #: Join limit of the loop's private server when only its own bots take part.
 _BOT_JOIN_LIMIT = "100000 per minute"
 #: Seconds between checks of the database while waiting for real participants.
@@ -81,11 +90,22 @@ class LoopSettings:
     #: Clip time over real time; None: BOT_PLAYBACK_SPEED with bots, 1 with real people.
     playback_speed: float | None = None
     concurrency: int = 8
+    #: Also run an element-recognition study over the rating clips and fit a model on it.
+    element_study: bool = False
+    #: The replan's objective: "utility" (published) or "recognition" (needs a model).
+    objective: str = "utility"
+    #: A recognition model file to replan with instead of (or before) fitting one.
+    model: Path | None = None
 
     def __post_init__(self) -> None:
         if self.wait and self.speed != 1:
             raise LoopError(f"playback speed {self.speed:g}: real participants (--wait) "
                             "watch the clips in real time; leave the speed at 1")
+        if self.objective not in OBJECTIVES:
+            raise LoopError(f"objective {self.objective!r}: choose one of {', '.join(OBJECTIVES)}")
+        if self.objective == "recognition" and not (self.element_study or self.model):
+            raise LoopError("the recognition objective plans with a recognition model: run "
+                            "the element study (--element-study) or give one (--model FILE)")
 
     @property
     def speed(self) -> float:
@@ -109,6 +129,19 @@ class LoopSettings:
         """Return the recognition study's slug."""
         return f"{self.name}-recognition"
 
+    @property
+    def elements_slug(self) -> str:
+        """Return the element-recognition study's slug."""
+        return f"{self.name}-elements"
+
+    @property
+    def stages(self) -> tuple[str, ...]:
+        """Return the stages this run goes through, in order."""
+        if not self.element_study:
+            return STAGES
+        at = STAGES.index("Collect rating answers") + 1
+        return (*STAGES[:at], *ELEMENT_STAGES, *STAGES[at:])
+
 
 @dataclass
 class LoopRecord:
@@ -126,6 +159,10 @@ class LoopRecord:
     stages_done: list[str] = field(default_factory=list)
     paths: dict[str, str] = field(default_factory=dict)
     answers: dict[str, int] = field(default_factory=dict)
+    objective: str = "utility"
+    recognition_model: str | None = None
+    #: Plans whose sequence the recognition objective changes from the utility one.
+    objective_changes: int | None = None
     finished: str | None = None
 
 
@@ -142,6 +179,8 @@ class LoopResult:
     changes: list[PlanChange]
     report: Path
     bots: dict[str, BotSummary] = field(default_factory=dict)
+    #: The recognition model the replan used (fitted by the element study, or given).
+    recognition_model: Path | None = None
 
     @property
     def changed_plans(self) -> list[PlanChange]:
@@ -163,11 +202,35 @@ def _quiet_echo(text: str) -> None:
 
 # --- stages, each returning what it made ------------------------------------------------------
 
-def make_plans(s: LoopSettings, table: Path) -> list[Plan]:
-    """Return one plan per loop property x ratio with `table`."""
+def make_plans(s: LoopSettings, table: Path, objective: str = "utility",
+               model: RecognitionModel | None = None) -> list[Plan]:
+    """Return one plan per loop property x ratio with `table` (and the objective's model)."""
     from planner.plan import plan_all
 
-    return plan_all(s.properties, s.ratios, table, s.transitions)
+    if objective == "utility" and model is None:
+        return plan_all(s.properties, s.ratios, table, s.transitions)
+    return plan_all(s.properties, s.ratios, table, s.transitions, objective=objective,
+                    model=model)
+
+
+def plan_keys(plan: Plan) -> tuple[tuple[str, int], ...]:
+    """Return a plan's key elements as (element, repetitions), transitions left out."""
+    return tuple((e["element"], int(e["repetitions"])) for e in plan.to_dict()["elements"]
+                 if e.get("stage") != "transition")
+
+
+def _keys_text(plan: Plan) -> str:
+    """Return a plan's key elements as one line (element xN when repeated)."""
+    return ", ".join(e if r == 1 else f"{e} x{r}" for e, r in plan_keys(plan)) or "(none)"
+
+
+def objective_changes(utility_plans: Sequence[Plan], recognition_plans: Sequence[Plan]
+                      ) -> list[tuple[Plan, Plan]]:
+    """Return the (utility, recognition) plan pairs whose key-element sequences differ."""
+    by_cell = {(p.property, p.time_ratio): p for p in utility_plans}
+    return [(by_cell[(p.property, p.time_ratio)], p) for p in recognition_plans
+            if (p.property, p.time_ratio) in by_cell
+            and plan_keys(by_cell[(p.property, p.time_ratio)]) != plan_keys(p)]
 
 
 def save_plans(plans: Sequence[Plan], target: Path) -> Path:
@@ -221,21 +284,54 @@ def create_study(s: LoopSettings, kind: str, slug: str, manifest: Path,
 
 
 def collect(s: LoopSettings, slug: str, manifest: Path, base_url: str,
-            echo: Callable[[str], None] = _quiet_echo) -> BotSummary | None:
+            echo: Callable[[str], None] = _quiet_echo, kind: str = "") -> BotSummary | None:
     """Get `n` completed participants: bots over HTTP, or real ones with `wait`."""
     from analysis.bots import MUST_FAIL, load_clips, run_bots
+    from analysis.simulate import ELEMENT_KIND, run_element_bots
 
     if s.wait:
         wait_for_participants(s.database_url, slug, s.n, f"{base_url}/s/{slug}", echo)
         return None
     # The first bot also sends the steps the server must refuse, so every loop checks that
     # a changed replay, an early answer and a wrong token are refused with nothing stored.
-    summary = run_bots(base_url, slug, s.n, load_clips(manifest),
-                       load_utilities(s.truth or TABLE2_PATH), seed=s.seed, progress=False,
-                       database_url=s.database_url, concurrency=s.concurrency,
-                       must_fail=tuple(MUST_FAIL), must_fail_participants=1)
+    runner = run_element_bots if kind == ELEMENT_KIND else run_bots
+    summary = runner(base_url, slug, s.n, load_clips(manifest),
+                     load_utilities(s.truth or TABLE2_PATH), seed=s.seed, progress=False,
+                     database_url=s.database_url, concurrency=s.concurrency,
+                     must_fail=tuple(MUST_FAIL), must_fail_participants=1)
     echo(f"  {summary.message()}")
     return summary
+
+
+def fit_model(s: LoopSettings, folder: Path, baseline: Path,
+              echo: Callable[[str], None] = _quiet_echo) -> Path:
+    """Fit the recognition model on the element study's answers; return the model file.
+
+    The study's declared exclusion policy is applied first; `baseline` is the utility
+    table of the softmax-of-utilities baseline the cross-validation compares against.
+    """
+    from analysis.elements import study_element_answers
+    from analysis.inputs import InputError
+    from analysis.quality import screen
+    from analysis.recognition_model import fit_recognition_model, write_model
+
+    try:
+        answers = study_element_answers(s.database_url, s.elements_slug)
+        screening = screen(answers.frame, answers.settings.policy, "chosen")
+        if screening.kept.empty:
+            raise LoopError(f"no element-recognition answers of {s.elements_slug!r} are left "
+                            "after the exclusion policy")
+        result = fit_recognition_model(screening.kept, None,
+                                       utilities=load_utilities(baseline),
+                                       seed=s.seed, source=f"study {s.elements_slug}")
+    except InputError as exc:
+        raise LoopError(f"cannot fit the recognition model: {exc}") from exc
+    for line in [*screening.lines(), *result.notes, *result.cv.lines()]:
+        echo(f"  {line}")
+    path = write_model(result, folder)
+    if result.model.simulated:
+        echo(f"  {path.name} comes from SIMULATED participants (its provenance says so)")
+    return path
 
 
 def estimate(s: LoopSettings, previous: Path, folder: Path,
@@ -377,15 +473,17 @@ class Loop:
         )
         self.previous = settings.start_table or active_utilities_path() or TABLE2_PATH
         self._stage = 0
+        self.fitted_model: Path | None = None
 
     def _begin(self) -> None:
         """Announce the next stage."""
         self._stage += 1
-        self.echo(f"[{self._stage}/{len(STAGES)}] {STAGES[self._stage - 1]}")
+        stages = self.s.stages
+        self.echo(f"[{self._stage}/{len(stages)}] {stages[self._stage - 1]}")
 
     def _done(self, **paths: Path) -> None:
         """Record the finished stage and its outputs, and save the record."""
-        self.record.stages_done.append(STAGES[self._stage - 1])
+        self.record.stages_done.append(self.s.stages[self._stage - 1])
         self.record.paths.update({k: str(v) for k, v in paths.items()})
         self.out.mkdir(parents=True, exist_ok=True)
         write_json(self.out / "loop.json", asdict(self.record))
@@ -418,6 +516,8 @@ class Loop:
             self._begin()
             self._collected(bots, s.rating_slug, collect(s, s.rating_slug, rating_manifest,
                                                          base_url, self.echo))
+            if s.element_study:
+                self.element_study(rating_manifest, base_url, bots)
             updated, utilities_dir, changes, plans_after = self.update_planner()
 
             self._begin()
@@ -433,8 +533,10 @@ class Loop:
                             collect(s, s.recognition_slug, recognition_manifest, base_url,
                                     self.echo))
         report = self.finish(updated, utilities_dir)
+        model = self.fitted_model or s.model
         return LoopResult(plans_before, plans_after, rating_manifest, recognition_manifest,
-                          Path(self.previous), updated, changes, report, bots)
+                          Path(self.previous), updated, changes, report, bots,
+                          recognition_model=Path(model) if model else None)
 
     def _collected(self, bots: dict[str, BotSummary], slug: str,
                    summary: BotSummary | None) -> None:
@@ -443,6 +545,36 @@ class Loop:
             bots[slug] = summary
             self.record.answers[slug] = summary.answers
         self._done()
+
+    def element_study(self, rating_manifest: Path, base_url: str,
+                      bots: dict[str, BotSummary]) -> Path:
+        """Run the element-recognition study over the rating clips and fit the model."""
+        from analysis.simulate import ELEMENT_KIND
+
+        s = self.s
+        self._begin()
+        create_study(s, ELEMENT_KIND, s.elements_slug, rating_manifest)
+        self._done()
+        self._begin()
+        self._collected(bots, s.elements_slug, collect(s, s.elements_slug, rating_manifest,
+                                                       base_url, self.echo, ELEMENT_KIND))
+        self._begin()
+        model = fit_model(s, self.out / "analysis" / "recognition_model", Path(self.previous),
+                          self.echo)
+        self.fitted_model = model
+        self.record.recognition_model = str(model)
+        self._done(recognition_model=model)
+        return model
+
+    def recognition_model(self) -> RecognitionModel | None:
+        """Return the model the replan uses: the fitted one, else --model, else none."""
+        from planner.recognition import load_recognition_model
+
+        path = self.fitted_model or self.s.model
+        if path is None:
+            return None
+        self.record.recognition_model = str(path)
+        return load_recognition_model(path)
 
     def update_planner(self) -> tuple[Path, Path, list[PlanChange], list[Plan]]:
         """Estimate, install, replan; return the new table, the analysis, changes, plans."""
@@ -461,8 +593,17 @@ class Loop:
         self._done(updated_table=updated)
 
         self._begin()
-        plans_after = make_plans(s, updated)
+        model = self.recognition_model()
+        plans_after = make_plans(s, updated, s.objective, model)
         changes = replan(s, Path(self.previous), updated)
+        self.record.objective = s.objective
+        if s.objective == "recognition":
+            differ = objective_changes(make_plans(s, updated), plans_after)
+            self.record.objective_changes = len(differ)
+            self.echo(f"  planned for recognition with {self.record.recognition_model}: "
+                      f"{len(differ)} plan(s) differ from the utility objective's"
+                      + "".join(f"\n    {u.property} at ratio {u.time_ratio:g}: "
+                                f"{_keys_text(u)} -> {_keys_text(r)}" for u, r in differ))
         text = self.out / "plans" / "changes.txt"
         text.write_text(format_changes(changes) + "\n", encoding="utf-8")
         groups = by_kind(changes)

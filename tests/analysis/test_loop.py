@@ -219,3 +219,160 @@ def test_bots_driven_loop_changes_the_planner_and_the_report_shows_it(tmp_path: 
     for prop in PROPERTIES:
         assert f"{prop} at ratio 2" in changes and f"{prop} at ratio 2" in document
     assert "Confusion matrix, time ratio 2" in document
+
+
+# --- the element study and the recognition objective ---------------------------------------
+
+#: Rating clips of the element study: fan is rated for both hot and smelly in Table II.
+ELEMENT_CLIPS: tuple[Clip, ...] = (
+    ("hot", "fan", 1), ("hot", "fan", 2), ("smelly", "fan", 1), ("cold", "rub", 1),
+    ("heavy", "fail", 1),
+)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--objective", "recognition"], "--element-study"),
+        (["--objective", "fastest"], "'fastest' is not one of"),
+    ],
+)
+def test_the_recognition_objective_needs_a_model(tmp_path: Path, args: list[str],
+                                                  message: str) -> None:
+    out = tmp_path / "loop"
+    result = CliRunner().invoke(loop_command, ["--out", str(out), *args])
+    assert result.exit_code == 2 and message in result.output
+    assert not out.exists()
+
+
+def test_element_stages_sit_after_the_rating_answers(tmp_path: Path) -> None:
+    plain, with_elements = _settings(tmp_path), _settings(tmp_path, element_study=True)
+    assert len(plain.stages) == 12 and len(with_elements.stages) == 15
+    at = with_elements.stages.index("Collect rating answers")
+    assert with_elements.stages[at + 1:at + 4] == (
+        "Create the element-recognition study", "Collect element-recognition answers",
+        "Fit the recognition model")
+    assert [s for s in with_elements.stages if s in plain.stages] == list(plain.stages)
+
+
+def _needs_the_recognition_model() -> None:
+    """Skip until the model fit (analysis, C9) and the recognition objective (C10) exist."""
+    import inspect
+
+    pytest.importorskip("analysis.recognition_model")
+    pytest.importorskip("analysis.elements")
+    from planner.plan import plan_all
+
+    if "objective" not in inspect.signature(plan_all).parameters:
+        pytest.skip("planner.plan.plan_all has no recognition objective yet (C10)")
+
+
+def _element_answers(database: str, slug: str) -> pd.DataFrame:
+    from study.export import export_frames
+
+    return export_frames(database, slug)["element_recognition"]
+
+
+def test_element_study_bots_fit_a_model_the_planner_uses(
+    tmp_path: Path, rating_manifest: Callable[[Path, tuple[Clip, ...]], Path],
+) -> None:
+    from analysis.loop import collect, create_study, fit_model, objective_changes, plan_keys
+    from analysis.simulate import ELEMENT_KIND
+    from planner.recognition import load_recognition_model
+    from study.db import upgrade
+
+    _needs_the_recognition_model()
+    n = 6
+    database = f"sqlite:///{tmp_path / 'elements.db'}"
+    settings = LoopSettings(out=tmp_path / "loop", database_url=database, name="el",
+                            properties=("hot", "smelly"), ratios=(1.0, 2.0), n=n,
+                            element_study=True, objective="recognition", concurrency=6)
+    manifest = rating_manifest(tmp_path / "clips", ELEMENT_CLIPS)
+    upgrade(database)
+    create_study(settings, ELEMENT_KIND, settings.elements_slug, manifest)
+    lines: list[str] = []
+    with serve_study(database, "127.0.0.1", 0, bots_only=True) as url:
+        summary = collect(settings, settings.elements_slug, manifest, url, lines.append,
+                          ELEMENT_KIND)
+    assert summary is not None and summary.answers == n * len(ELEMENT_CLIPS)
+    # The first bot checked the steps the server must refuse.
+    assert "refused as they must be: " in lines[0]
+    answers = _element_answers(database, settings.elements_slug)
+    assert len(answers) == n * len(ELEMENT_CLIPS) and set(answers["simulated"]) == {1}
+    assert set(answers["chosen"]) <= {"hot", "cold", "heavy", "light", "slippery", "sticky",
+                                      "fragile", "smelly", "none"}
+
+    path = fit_model(settings, tmp_path / "model", TABLE2_PATH, lines.append)
+    model = load_recognition_model(path)
+    assert model.simulated
+    assert model.provenance["fitted_on"] == ["element-recognition"]
+    assert model.provenance["participants"] == n
+    assert any("SIMULATED" in line for line in lines)
+
+    plans = make_plans(settings, TABLE2_PATH, "recognition", model)
+    assert len(plans) == 2 * 2
+    for plan in plans:
+        data = plan.to_dict()
+        assert data["objective"] == "recognition"
+        assert 0.0 < data["predicted_recognition"] <= 1.0
+    # The utility plans with the model carry its predictions too; the comparison pairs
+    # plans of one cell and keeps only those whose key elements differ.
+    utility_plans = make_plans(settings, TABLE2_PATH, "utility", model)
+    assert all(p.to_dict()["predicted_recognition"] is not None for p in utility_plans)
+    changed = objective_changes(utility_plans, plans)
+    assert {(u.property, u.time_ratio) for u, _ in changed} <= {
+        (p.property, p.time_ratio) for p in plans}
+    assert all(plan_keys(u) != plan_keys(r) for u, r in changed)
+    assert objective_changes(plans, plans) == []
+
+
+def test_a_whole_loop_with_the_element_study_replans_for_recognition(
+    tmp_path: Path, rating_manifest: Callable[[Path, tuple[Clip, ...]], Path],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # Placeholder clips stand in for rendering: the stages, studies, bots, fit and replan
+    # are the real ones.
+    import analysis.loop as loop_module
+    from sim.manifest import ClipRecord, write_manifest
+    from sim.render import sha256_file
+
+    _needs_the_recognition_model()
+    manifest = rating_manifest(tmp_path / "clips", ELEMENT_CLIPS)
+    monkeypatch.setattr(loop_module, "render_rating", lambda s, table, folder: manifest)
+
+    def fake_recognition(s: LoopSettings, plans: list, folder: Path) -> Path:
+        folder.mkdir(parents=True)
+        records = []
+        for plan in plans:
+            clip_id = f"recognition-{plan.property}-t{plan.time_ratio:g}"
+            (folder / f"{clip_id}.mp4").write_bytes(b"\x00")
+            records.append(ClipRecord(
+                id=clip_id, kind="recognition", property=plan.property, element=None,
+                repetitions=None, time_ratio=plan.time_ratio, plan=plan.to_dict(),
+                duration_s=1.0, width=16, height=16, fps=4,
+                sha256=sha256_file(folder / f"{clip_id}.mp4"), path=f"{clip_id}.mp4",
+                poster=None))
+        return write_manifest(folder / "manifest.json", "recognition", records)
+
+    monkeypatch.setattr(loop_module, "render_recognition", fake_recognition)
+    out, n = tmp_path / "loop", 6
+    result = CliRunner().invoke(loop_command, [
+        "--out", str(out), "--name", "rec", "--database-url",
+        f"sqlite:///{tmp_path / 'loop.db'}", "--properties", "hot,smelly",
+        "--ratios", "1,2", "--n", str(n), "--n-boot", "200", "--seed", "2",
+        "--element-study", "--objective", "recognition",
+    ])
+    assert result.exit_code == 0, result.output
+    record = json.loads((out / "loop.json").read_text())
+    assert record["finished"] and len(record["stages_done"]) == 15
+    assert record["objective"] == "recognition"
+    assert record["answers"]["rec-elements"] == n * len(ELEMENT_CLIPS)
+    model = out / "analysis" / "recognition_model" / "recognition_model.json"
+    assert record["recognition_model"] == str(model) and model.is_file()
+    assert f"recognition model: {model}" in result.output
+    assert "planned for recognition with" in result.output
+    after = json.loads((out / "plans" / "after.json").read_text())
+    assert {p["objective"] for p in after} == {"recognition"}
+    assert all(p["predicted_recognition"] is not None for p in after)
+    planned = json.loads((out / "clips" / "recognition" / "manifest.json").read_text())
+    assert [c["plan"]["objective"] for c in planned["clips"]] == ["recognition"] * len(after)
