@@ -1,13 +1,17 @@
-"""Load-test the production server with simulated participants on PostgreSQL and SQLite.
+"""Load-test `propcomm serve` with simulated participants on PostgreSQL and SQLite.
 
 Loopback only. For each database this starts a throwaway server (`propcomm serve
---workers N`), creates one rating study per load level from a generated tiny manifest,
-and ramps N participants: arrivals spread over a few seconds, each one answering a trial
-every 2 s (jittered) through a whole session. It prints throughput, p50/p95/p99 of trial
-submission and errors per level, searches for the largest N holding p99 <= 100 ms with no
-errors (stopping after two misses in a row, then bisecting between the last level held
-and the first missed), and checks afterwards that every acknowledged answer is stored
-exactly once.
+--workers N --join-rate-limit ...`, the production settings otherwise), then measures in
+one run: the floor (app CPU per request of the minimal endpoint /healthz), the cost per
+answer (app CPU per answer over whole sessions answered as fast as the viewing rule
+allows) and its ratio to the floor, and the largest N held. For each load level it
+creates one rating study of 1.5 s clips and ramps N participants, each an outside
+client: one thread per participant, a new connection per request, an answer every 2 s
+(jittered) through a whole session (one request per trial: the answer's reply carries
+the next trial). It prints throughput, p50/p95/p99 of trial submission and errors per
+level, searches for the largest N holding p99 <= 100 ms with no errors (stopping after
+two misses in a row, then bisecting between the last level held and the first missed),
+and checks afterwards that every acknowledged answer is stored exactly once.
 
     .venv/bin/python bench/load.py                 # both databases, default levels
     .venv/bin/python bench/load.py --db sqlite --levels 50,100 --workers 3
@@ -16,9 +20,10 @@ exactly once.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import contextlib
 import hashlib
+import http.client
+import json
 import os
 import random
 import signal
@@ -27,11 +32,13 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections import Counter
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pandas as pd
@@ -44,6 +51,10 @@ PROPCOMM = str(Path(sys.executable).with_name("propcomm"))
 P99_LIMIT_MS = 100.0
 PG_PORT = 55433
 PG_DIR = "/tmp/propcomm-pg-bench"
+#: Load studies' clips: no longer than 1.5 s, so a 2 s pace respects the viewing rule.
+CLIP_S = 1.5
+#: The cost phase's clips: no longer than the viewing tolerance, so answers go at once.
+INSTANT_CLIP_S = 0.2
 
 
 @dataclass
@@ -70,13 +81,13 @@ class LevelResult:
     def capacity(self, pace_s: float) -> int:
         """Estimate how many participants this machine's cores could hold at full use.
 
-        From CPU time per request (not wall time), so it does not depend on what else the
-        machine was doing; each participant makes about two requests per answer.
+        From CPU time per answer, every request of the sessions included (not wall time),
+        so it does not depend on what else the machine was doing.
         """
-        per_request = self.cpu_ms_per_request() / 1000
-        if per_request <= 0:
+        per_answer = (self.server_cpu_s + self.database_cpu_s) / max(len(self.submit_ms), 1)
+        if per_answer <= 0:
             return 0
-        return int((os.cpu_count() or 1) / per_request / (2 / pace_s))
+        return int((os.cpu_count() or 1) / per_answer * pace_s)
 
     def percentile(self, q: float) -> float:
         """Return the q-th percentile of trial-submission latency in ms."""
@@ -214,28 +225,15 @@ def postgres_server() -> Iterator[str]:
 
 
 @contextlib.contextmanager
-def app_server(env: dict[str, str], workers: int) -> Iterator[tuple[str, int]]:
-    """Serve the app with gunicorn as `propcomm serve` does; yield its URL.
-
-    `propcomm serve` keys the join rate limit (30 per minute) on the client address and
-    offers no way to raise it, while every simulated participant arrives from loopback; so
-    the bench runs the same gunicorn settings (workers, 4 threads) on the app factory with
-    only JOIN_RATE_LIMIT raised.
-    """
+def app_server(env: dict[str, str], workers: int, worker_class: str = "gthread",
+               threads: int = 4) -> Iterator[tuple[str, int]]:
+    """Run `propcomm serve` with the join limit raised (all clients share loopback)."""
     port = free_port()
     log = open(Path(env["PROPCOMM_INSTANCE"]) / f"serve-{port}.log", "w")  # noqa: SIM115
-    factory = "study:create_app({'JOIN_RATE_LIMIT': '1000000 per minute'})"
     proc = subprocess.Popen(
-        [
-            str(Path(sys.executable).with_name("gunicorn")),
-            "--bind",
-            f"127.0.0.1:{port}",
-            "--workers",
-            str(workers),
-            "--threads",
-            "4",
-            factory,
-        ],
+        [PROPCOMM, "serve", "--host", "127.0.0.1", "--port", str(port),
+         "--workers", str(workers), "--threads", str(threads), "--worker-class", worker_class,
+         "--join-rate-limit", "1000000 per minute"],
         env=env,
         cwd=ROOT,
         stdout=log,
@@ -249,7 +247,7 @@ def app_server(env: dict[str, str], workers: int) -> Iterator[tuple[str, int]]:
             if proc.poll() is not None:
                 raise SystemExit(f"server exited early; see {log.name}")
             with contextlib.suppress(httpx.HTTPError):
-                if httpx.get(f"{url}/api/v1/openapi.json", timeout=2).status_code == 200:
+                if httpx.get(f"{url}/healthz", timeout=2).status_code == 200:
                     break
             if time.monotonic() > deadline:
                 raise SystemExit(f"server did not answer within 60 s; see {log.name}")
@@ -264,6 +262,33 @@ def app_server(env: dict[str, str], workers: int) -> Iterator[tuple[str, int]]:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
         log.close()
+
+
+def connection_transport(url: str) -> Any:
+    """Return a walker transport that opens a new connection for every request."""
+    from analysis.bots import Call, Reply, _reply
+
+    parts = httpx.URL(url)
+
+    def send(call: Call) -> Reply:
+        started = time.perf_counter()
+        conn = http.client.HTTPConnection(parts.host, parts.port, timeout=30)
+        try:
+            headers = {"Connection": "close", **call.headers}
+            body = None
+            if call.body is not None:
+                body = json.dumps(call.body).encode()
+                headers["Content-Type"] = "application/json"
+            conn.request(call.method, call.path, body=body, headers=headers)
+            response = conn.getresponse()
+            content = response.read()
+        except (OSError, http.client.HTTPException) as exc:
+            return Reply(0, error=f"{type(exc).__name__}: {exc}")
+        finally:
+            conn.close()
+        return _reply(response.status, content, dict(response.getheaders()), started)
+
+    return send
 
 
 class LoadAnswers:
@@ -286,66 +311,103 @@ class LoadAnswers:
         return {"comments": "load test"}
 
 
-async def participant(
-    client: httpx.AsyncClient,
-    slug: str,
-    number: int,
-    start_at: float,
-    pace_s: float,
-    result: LevelResult,
-    rng: random.Random,
-) -> None:
+def participant(url: str, slug: str, number: int, start_at: float, pace_s: float,
+                result: LevelResult, rng: random.Random, lock: threading.Lock) -> None:
     """Walk one participant through a whole session (analysis.bots), recording what it got."""
-    from analysis.bots import Walker, arun
+    from analysis.bots import Walker, run
 
-    await asyncio.sleep(max(0.0, start_at - time.monotonic()))
+    time.sleep(max(0.0, start_at - time.monotonic()))
     walker = Walker(
         slug, LoadAnswers(number, pace_s, rng), number=number,
         external_id=f"load-{number}", simulated=False,
-        # Each participant looks like its own client behind the reverse proxy.
-        headers={"X-Forwarded-For":
-                 f"10.{number // 65536 % 256}.{number // 256 % 256}.{number % 256}"},
         # An answer comes pace_s (jittered) after its trial, or when the clip has ended.
         pace_s=lambda: pace_s * rng.uniform(0.75, 1.25),
     )
-    await arun(walker, client)
-    result.requests += walker.requests
-    result.submit_ms += walker.timings.get("answer", [])
-    for refusal in walker.refusals:
-        result.errors[f"{refusal.step} {refusal.status}"] += 1
-    if walker.interrupted:
-        result.errors[walker.interrupted.split(":")[0]] += 1
-    if walker.token:
-        result.acknowledged[walker.token] = len(walker.acked)
-    result.finished += walker.finished
+    run(walker, connection_transport(url))
+    with lock:
+        result.requests += walker.requests
+        result.submit_ms += walker.timings.get("answer", [])
+        for refusal in walker.refusals:
+            result.errors[f"{refusal.step} {refusal.status}"] += 1
+        if walker.interrupted:
+            result.errors[walker.interrupted.split(":")[0]] += 1
+        if walker.token:
+            result.acknowledged[walker.token] = len(walker.acked)
+        result.finished += walker.finished
 
 
-async def run_level(
+def run_level(
     url: str, slug: str, n: int, ramp_s: float, pace_s: float, seed: int
 ) -> LevelResult:
-    """Drive n participants against one study and return what they measured."""
+    """Drive n participants (one thread each) against one study; return what they measured."""
     result = LevelResult(participants=n)
     rng = random.Random(seed)
-    limits = httpx.Limits(max_connections=n, max_keepalive_connections=n)
-    async with httpx.AsyncClient(base_url=url, limits=limits, timeout=30) as client:
-        start = time.monotonic() + 0.5
-        t0 = time.perf_counter()
-        await asyncio.gather(
-            *(
-                participant(
-                    client,
-                    slug,
-                    i,
-                    start + ramp_s * i / n,
-                    pace_s,
-                    result,
-                    random.Random(rng.random()),
-                )
-                for i in range(n)
-            )
-        )
-        result.wall_s = time.perf_counter() - t0
+    lock = threading.Lock()
+    start = time.monotonic() + 0.5
+    t0 = time.perf_counter()
+    threads = [
+        threading.Thread(target=participant, daemon=True, args=(
+            url, slug, i, start + ramp_s * i / n, pace_s, result, random.Random(rng.random()),
+            lock))
+        for i in range(n)
+    ]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    result.wall_s = time.perf_counter() - t0
     return result
+
+
+def _in_threads(count: int, work: Any, items: list[Any]) -> None:
+    """Run work(item) for every item on `count` threads."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=count) as pool:
+        list(pool.map(work, items))
+
+
+def floor_ms(url: str, server_pid: int, requests: int, clients: int) -> float:
+    """Return the app CPU per request of the minimal endpoint (/healthz), in ms."""
+    from analysis.bots import Call
+
+    send = connection_transport(url)
+    healthz = Call("floor", "GET", "/healthz")
+    for _ in range(20):
+        send(healthz)  # warm every worker a little
+    before = tree_cpu_s(server_pid)
+    _in_threads(clients, lambda _i: send(healthz), list(range(requests)))
+    return 1000 * (tree_cpu_s(server_pid) - before) / requests
+
+
+def answer_cost_ms(env: dict[str, str], url: str, server_pid: int, name: str, folder: Path,
+                   sessions: int, trials: int, clients: int) -> tuple[float, int]:
+    """Return the app CPU per answer over whole trial phases, and the answers counted.
+
+    Participants are first brought to their first trial (not counted); then, measured,
+    each fetches it and answers every trial as soon as the viewing rule allows (clips
+    within the tolerance), and sends the post-study answers: one GET trials/next, the
+    answers and one POST post per participant, all charged to the answers.
+    """
+    from analysis.bots import Walker, run
+
+    manifest = write_tiny_manifest(folder / "cost-clips", trials, duration_s=INSTANT_CLIP_S)
+    slug = f"cost-{name}"
+    propcomm(env, "study", "create", "--kind", "rating", "--slug", slug, "--clips",
+             str(manifest))
+    walkers = [Walker(slug, LoadAnswers(i, 0.0, random.Random(i)), number=i,
+                      external_id=f"cost-{i}", simulated=False) for i in range(sessions)]
+    send = connection_transport(url)
+    _in_threads(clients, lambda w: run(w, send, until="ready"), walkers)
+    before = tree_cpu_s(server_pid)
+    _in_threads(clients, lambda w: run(w, send), walkers)
+    used = tree_cpu_s(server_pid) - before
+    broken = [w for w in walkers if w.refusals or not w.finished]
+    if broken:
+        raise SystemExit(f"cost phase: participant {broken[0].number} failed: "
+                         f"{broken[0].refusals or broken[0].interrupted}")
+    answers = sum(len(w.acked) for w in walkers)
+    return 1000 * used / answers, answers
 
 
 def verify_stored(env: dict[str, str], url: str, slug: str, result: LevelResult, out: Path) -> None:
@@ -382,20 +444,28 @@ def bench_database(
         else:
             env.pop("DATABASE_URL", None)
         Path(env["PROPCOMM_INSTANCE"]).mkdir()
-        manifest = write_tiny_manifest(Path(tmp) / "clips", args.trials)
+        manifest = write_tiny_manifest(Path(tmp) / "clips", args.trials, duration_s=args.clip_s)
         propcomm(env, "db", "upgrade")
         levels = [int(x) for x in args.levels.split(",")]
         results: list[LevelResult] = []
         started = time.monotonic()
         database_pid = postmaster_pid() if database_url else None
-        with app_server(env, args.workers) as (url, server_pid):
+        with app_server(env, args.workers, args.worker_class, args.threads) as (url,
+                                                                                server_pid):
+            floor = floor_ms(url, server_pid, args.floor_requests, 8)
+            cost, answers = answer_cost_ms(env, url, server_pid, name, Path(tmp),
+                                           args.cost_sessions, args.cost_trials, 8)
+            print(f"  [{name}] floor (GET /healthz): app CPU {floor:.2f} ms per request; "
+                  f"cost per answer: app CPU {cost:.2f} ms = {cost / floor:.1f}x the floor "
+                  f"({answers} answers, {args.cost_trials} trials per session; "
+                  f"load avg {os.getloadavg()[0]:.1f})", flush=True)
 
             def measure(n: int) -> LevelResult:
                 slug = f"load-{name}-{n}"
                 propcomm(env, "study", "create", "--kind", "rating", "--slug", slug,
                          "--clips", str(manifest))
                 cpu = tree_cpu_s(server_pid), tree_cpu_s(database_pid)
-                result = asyncio.run(run_level(url, slug, n, args.ramp_s, args.pace_s, args.seed))
+                result = run_level(url, slug, n, args.ramp_s, args.pace_s, args.seed)
                 result.server_cpu_s = tree_cpu_s(server_pid) - cpu[0]
                 result.database_cpu_s = tree_cpu_s(database_pid) - cpu[1]
                 result.load_average = os.getloadavg()[0]
@@ -441,14 +511,18 @@ def bench_database(
                 if last
                 else ""
             )
-            + f"; {args.workers} workers, pace {args.pace_s:g} s, {args.trials} trials/session"
+            + f"; {args.workers} {args.worker_class} workers, pace {args.pace_s:g} s, "
+            f"{args.clip_s:g} s clips, {args.trials} trials/session; floor {floor:.2f} ms, "
+            f"cost per answer {cost:.2f} ms ({cost / floor:.1f}x)"
         )
         print(summary, flush=True)
         if results:
             biggest = max(results, key=lambda r: r.participants)
             print(
                 f"{name}: CPU per request {biggest.cpu_ms_per_request():.1f} ms (app + database,"
-                f" at N={biggest.participants}); {os.cpu_count()} cores fully used would hold"
+                f" at N={biggest.participants}, "
+                f"{biggest.requests / max(len(biggest.submit_ms), 1):.2f} requests per answer);"
+                f" {os.cpu_count()} cores fully used would hold"
                 f" about {biggest.capacity(args.pace_s)} participants at this pace"
                 + (" (SQLite also serialises writers, so it holds fewer)"
                    if database_url is None else ""),
@@ -476,12 +550,27 @@ def main() -> None:
         default=150.0,
         help="per database: start no new level after this many seconds",
     )
+    parser.add_argument("--clip-s", type=float, default=CLIP_S,
+                        help="clip duration of the load studies (the viewing rule applies)")
+    parser.add_argument("--worker-class", default="gthread", help="propcomm serve --worker-class")
+    parser.add_argument("--threads", type=int, default=4, help="propcomm serve --threads")
+    parser.add_argument("--floor-requests", type=int, default=2000,
+                        help="GET /healthz requests measuring the floor")
+    parser.add_argument("--cost-sessions", type=int, default=40,
+                        help="sessions measuring the cost per answer")
+    parser.add_argument("--cost-trials", type=int, default=24,
+                        help="trials per session of the cost measurement")
     parser.add_argument("--seed", type=int, default=6)
     parser.add_argument("--refine", type=int, default=2,
                         help="extra levels bisecting between the last held and first missed N")
     parser.add_argument("--every-level", action="store_true",
                         help="run every level even after misses (within the time budget)")
     args = parser.parse_args()
+    if args.clip_s > 1.5:
+        parser.error(f"--clip-s {args.clip_s:g}: load studies use clips of at most 1.5 s, so "
+                     "a 2 s pace respects the viewing rule")
+    # One thread per participant: keep their stacks small.
+    threading.stack_size(512 * 1024)
     # Turn SIGTERM into an exit so the servers this bench started are stopped on the way out.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     if args.db in ("both", "postgres"):
