@@ -396,7 +396,7 @@ class MotionExporter:
         clamped = self._clamp(key, full, all_t, cols)
         if clamped:
             description += (" Held at a joint limit the simulation overshot: " + ", ".join(
-                f"{n} (by {v:.4f})" for n, v in clamped.items()) + ".")
+                f"{n} (by {v:.2g})" for n, v in clamped.items()) + ".")
         lag = round(lag, 2)
         if lag and any(n.startswith("hand_") for n in self.joints):
             description += (f" The Hey5 actuators are slower than the simulated hand: "
@@ -563,6 +563,9 @@ def write_motions(motions: Sequence[RobotMotion], fmt: str, output: Path,
     check_rate(rate_hz)
     if not motions:
         raise MotionExportError("nothing to export")
+    one_file = fmt == "play_motion2" or len(motions) == 1
+    if one_file and output.is_dir():
+        raise MotionExportError(f"{output} is a folder; give a file name to write")
     if fmt == "play_motion2":
         text = play_motion2_yaml(motions, rate_hz if rate_hz else DEFAULT_RATE_HZ, limits)
         return [atomic_write_text(output, text)]

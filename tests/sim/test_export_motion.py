@@ -345,3 +345,25 @@ def test_a_slight_overshoot_is_held_at_the_limit_and_reported(
     tight["arm_left_4_joint"] = JointLimit(lim.lower, float(x.max()) - 0.05, lim.velocity)
     with pytest.raises(MotionExportError, match="arm_left_4_joint .* leaves the model's limits"):
         MotionExporter(executor, load_catalogue(), limits=tight).element("fan", 2)
+
+
+def test_cli_exports_a_plan_file_as_mcap(tmp_path: Path, plan: Plan) -> None:
+    from planner.plan import save_plan
+
+    plan_file = save_plan(plan, tmp_path / "plan.json")
+    out = tmp_path / "plan.mcap"
+    result = CliRunner().invoke(main, ["export", "motion", "--plan", str(plan_file),
+                                       "--format", "mcap", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    with out.open("rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        assert summary is not None
+        topics = {c.topic: c.message_encoding for c in summary.channels.values()}
+        counts = summary.statistics.channel_message_counts if summary.statistics else {}
+        by_topic = {summary.channels[i].topic: n for i, n in counts.items()}
+        last = max(m.log_time for _, _, m in reader.iter_messages(topics=["/joint_states"]))
+    assert topics == {"/joint_states": "cdr", "/propcomm/plan": "json"}
+    assert by_topic["/propcomm/plan"] == 1 and by_topic["/joint_states"] > 100
+    assert last * 1e-9 == pytest.approx(math.fsum(
+        e.duration_s for e in plan.elements), abs=len(plan.elements) * TIMING_PRECISION)
