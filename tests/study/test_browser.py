@@ -306,7 +306,7 @@ def test_rating_session_in_chromium(served, sqlite_url, page_for, rating_set):
         given[index] = index % 7 - 3 if index != 2 else 2
         page.check(f"#rating-set input[value='{given[index]}']")
         if index == 2:
-            screenshot(page, "rating-trial", readme="screenshot-trial.png")
+            screenshot(page, "rating-trial")  # the README's is a demo clip (docs/walkthrough.md)
         page.click("#submit-answer")
     page.locator("#step-post").wait_for(state="visible")
     ended = page.evaluate("window.__ended.filter(e => e.id === 'clip').map(e => e.locked)")

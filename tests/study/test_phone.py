@@ -96,7 +96,7 @@ def test_a_whole_session_on_a_phone_keeps_clip_and_answer_in_view(
         assert_in_view(phone, "#submit-answer")
         assert_in_view(phone, "#clip")  # still there with the answer given, beside Next
         if index == 1 and kind == "rating":
-            screenshot(phone, "phone-trial", readme="screenshot-phone.png")
+            screenshot(phone, "phone-trial")
         elif index == 1:
             screenshot(phone, "phone-recognition-trial")
         phone.tap("#submit-answer")
