@@ -3,7 +3,9 @@
 P(p | S) = softmax over the properties of bias[p] + sum over (e, r) in S of evidence[e, r][p]
 (element-recognition trials add "none" with logit `none_logit`). The fit is penalised
 maximum likelihood: the multinomial logit's log-likelihood minus lambda/2 times the sum of
-squared evidence values (a Gaussian prior of variance 1/lambda on every evidence value;
+squared departures of the evidence from its prior centre (a Gaussian prior of variance
+1/lambda on every evidence value, centred on T x the element's utility for the property,
+T fitted, or on zero;
 bias and none_logit get a tiny fixed penalty only so that a choice nobody made stays
 finite). Lambda is chosen from a grid by cross-validation that holds out whole
 participants, so the held-out log-loss measures prediction for new people.
@@ -200,15 +202,15 @@ def _aggregate(data: Answers, n_props: int) -> _Table:
     return _Table(data.counts[first], data.allow_none[first], answers)
 
 
-def _objective(theta: np.ndarray, table: _Table, n_props: int,
-               lam: float) -> tuple[float, np.ndarray]:
+def _objective(theta: np.ndarray, table: _Table, n_props: int, lam: float,
+               mean: np.ndarray) -> tuple[float, np.ndarray]:
     """Return the penalised negative log-likelihood and its gradient."""
     logp = _log_softmax(_logits(theta, table.counts, table.allow_none, n_props))
     # Impossible answers (none where it was not offered) have count 0 and logp -inf.
     safe = np.where(table.answers > 0, logp, 0.0)
     nll = -float((table.answers * safe).sum())
     residual = table.answers.sum(axis=1, keepdims=True) * np.exp(logp) - table.answers
-    evidence = theta[n_props + 1:]
+    evidence = theta[n_props + 1:] - mean
     grad = np.concatenate([
         residual[:, :n_props].sum(axis=0),
         [residual[:, n_props].sum()],
@@ -222,7 +224,7 @@ def _objective(theta: np.ndarray, table: _Table, n_props: int,
 
 
 def _hessian_product(theta: np.ndarray, vector: np.ndarray, table: _Table, n_props: int,
-                     lam: float) -> np.ndarray:
+                     lam: float, mean: np.ndarray) -> np.ndarray:
     """Return the Hessian of the penalised loss times `vector`, without forming the Hessian."""
     prob = np.exp(_log_softmax(_logits(theta, table.counts, table.allow_none, n_props)))
     change = _logits(vector, table.counts, table.allow_none, n_props)
@@ -239,13 +241,12 @@ def _hessian_product(theta: np.ndarray, vector: np.ndarray, table: _Table, n_pro
     return out
 
 
-def _fit_theta(data: Answers, n_props: int, lam: float,
+def _fit_theta(data: Answers, n_props: int, lam: float, mean: np.ndarray,
                start: np.ndarray | None = None) -> np.ndarray:
     """Return the penalised maximum-likelihood parameters (trust-region Newton-CG; convex)."""
     table = _aggregate(data, n_props)
-    size = n_props + 1 + data.counts.shape[1] * n_props
-    theta0 = np.zeros(size) if start is None else start
-    result = minimize(_objective, theta0, args=(table, n_props, lam), jac=True,
+    theta0 = np.concatenate([np.zeros(n_props + 1), mean]) if start is None else start
+    result = minimize(_objective, theta0, args=(table, n_props, lam, mean), jac=True,
                       hessp=_hessian_product, method="trust-ncg",
                       options={"gtol": 1e-6, "maxiter": 500})
     return np.asarray(result.x)
@@ -316,11 +317,12 @@ class CvSummary:
     utility: dict[str, float] | None
     utility_temperature: float | None = None
     notes: tuple[str, ...] = field(default_factory=tuple)
+    prior: str = "zero"
 
     def to_dict(self) -> dict[str, Any]:
         """Return the summary as JSON-ready data."""
         return {"folds": self.folds, "participants": self.participants, "trials": self.trials,
-                "penalty": {"kind": "l2", "lambda": self.penalty},
+                "penalty": {"kind": "l2", "lambda": self.penalty, "toward": self.prior},
                 "cv_log_loss_by_lambda": self.grid, "model": self.model,
                 "uniform": self.uniform, "utility_softmax": self.utility,
                 "utility_temperature": self.utility_temperature, "notes": list(self.notes)}
@@ -334,7 +336,7 @@ class CvSummary:
         out = [f"{self.folds}-fold cross-validation by participant ({self.participants} "
                f"participants, {self.trials} answers); L2 penalty lambda {self.penalty:g} "
                "(chosen by the same cross-validation over "
-               + ", ".join(f"{float(k):g}" for k in self.grid) + ")",
+               + ", ".join(f"{float(k):g}" for k in self.grid) + f"), toward {self.prior}",
                row("recognition model", self.model),
                row("uniform guess", self.uniform),
                row("softmax of summed utilities"
@@ -370,20 +372,46 @@ def _model_from_theta(theta: np.ndarray, data: Answers, properties: Sequence[str
     )
 
 
+#: Centres of the L2 penalty: T x the utility table (T fitted), or zero.
+PRIORS = ("utilities", "zero")
+
+
+def item_utilities(items: Sequence[Key], table: UtilityTable,
+                   properties: Sequence[str]) -> np.ndarray:
+    """Return items x properties: the table's utility of each (element, repetitions)."""
+    out = np.zeros((len(items), len(properties)))
+    for k, prop in enumerate(properties):
+        row = table.rows.get(prop, {})
+        for j, (element, reps) in enumerate(items):
+            values = row.get(element)
+            if values is not None and reps <= len(values) and values[reps - 1] is not None:
+                out[j, k] = float(values[reps - 1])  # type: ignore[arg-type]
+    return out
+
+
 def fit_recognition_model(
     elements: pd.DataFrame | None, sequences: pd.DataFrame | None, *,
     utilities: UtilityTable | None = None, lambdas: Sequence[float] = LAMBDA_GRID,
     folds: int = FOLDS, seed: int = 0, source: str = "analysis",
     properties: Sequence[str] = PROPERTIES, catalogue: Catalogue | None = None,
+    prior: str | None = None,
 ) -> FitResult:
     """Fit the model by penalised maximum likelihood; return it with the CV summary.
 
     `elements`: validated element-recognition answers (participant, element, repetitions,
     chosen); `sequences`: validated recognition answers with a `sequence` column. Catch
-    trials are left out. `utilities` is the table of the utility baseline.
+    trials are left out. `utilities` is the table of the utility baseline. `prior` is where
+    the L2 penalty pulls the evidence: "utilities" (default with a table) pulls it toward
+    T x utility, T the baseline's temperature fitted on the same training answers, so
+    that an element few answers speak about keeps what its utility says; "zero" toward 0.
     """
     if not lambdas or any(not (v > 0 and math.isfinite(v)) for v in lambdas):
         raise InputError(f"penalty grid must be positive numbers, got {list(lambdas)}")
+    prior = prior or ("utilities" if utilities is not None else "zero")
+    if prior not in PRIORS:
+        raise InputError(f"prior must be one of {', '.join(PRIORS)}, got {prior!r}")
+    if prior == "utilities" and utilities is None:
+        raise InputError("prior 'utilities' needs a utility table")
     data, notes = build_answers(elements, sequences, properties, catalogue)
     n_props = len(properties)
     masks = _folds(data.participants, folds, seed)
@@ -391,6 +419,30 @@ def fit_recognition_model(
         raise InputError("cross-validation by participant needs answers of at least two "
                          "participants")
     n = len(data.chosen)
+    per_item = (item_utilities(data.items, utilities, properties).ravel()
+                if utilities is not None else np.zeros(len(data.items) * n_props))
+    utility_scores = None
+    temperature = None
+    fold_params: list[np.ndarray | None] = [None] * len(masks)
+    if utilities is not None:
+        evidence = utility_evidence(data, utilities, properties)
+        loss = hits = 0.0
+        for f, test in enumerate(masks):
+            params = _fit_utility_baseline(evidence[~test], data.chosen[~test],
+                                           data.allow_none[~test])
+            fold_params[f] = params
+            fold_loss, fold_hits = _scores(
+                _utility_logits(params, evidence[test], data.allow_none[test]),
+                data.chosen[test])
+            loss, hits = loss + fold_loss, hits + fold_hits
+        utility_scores = {"log_loss": loss / n, "accuracy": hits / n}
+        temperature = float(_fit_utility_baseline(evidence, data.chosen, data.allow_none)[0])
+
+    def centre(params: np.ndarray | None) -> np.ndarray:
+        if prior == "zero" or params is None:
+            return np.zeros_like(per_item)
+        return float(params[0]) * per_item
+
     grid: dict[str, float] = {}
     held: dict[float, tuple[float, float]] = {}
     starts: list[np.ndarray | None] = [None] * len(masks)
@@ -399,7 +451,7 @@ def fit_recognition_model(
         loss = hits = 0.0
         for f, test in enumerate(masks):
             train = data.subset(~test)
-            theta = _fit_theta(train, n_props, lam, starts[f])
+            theta = _fit_theta(train, n_props, lam, centre(fold_params[f]), starts[f])
             starts[f] = theta
             held_out = data.subset(test)
             fold_loss, fold_hits = _scores(
@@ -411,21 +463,8 @@ def fit_recognition_model(
     choices = np.where(data.allow_none, n_props + 1, n_props)
     uniform = {"log_loss": float(np.mean(np.log(choices))),
                "accuracy": float(np.mean(1.0 / choices))}
-    utility_scores = None
-    temperature = None
-    if utilities is not None:
-        evidence = utility_evidence(data, utilities, properties)
-        loss = hits = 0.0
-        for test in masks:
-            params = _fit_utility_baseline(evidence[~test], data.chosen[~test],
-                                           data.allow_none[~test])
-            fold_loss, fold_hits = _scores(
-                _utility_logits(params, evidence[test], data.allow_none[test]),
-                data.chosen[test])
-            loss, hits = loss + fold_loss, hits + fold_hits
-        utility_scores = {"log_loss": loss / n, "accuracy": hits / n}
-        temperature = float(_fit_utility_baseline(evidence, data.chosen, data.allow_none)[0])
-    theta = _fit_theta(data, n_props, best)
+    final_centre = centre(None if temperature is None else np.array([temperature, 0.0]))
+    theta = _fit_theta(data, n_props, best, final_centre)
     kinds = [name for name, frame in (("element-recognition", elements),
                                       ("recognition", sequences))
              if frame is not None and len(frame)]
@@ -434,11 +473,14 @@ def fit_recognition_model(
     cv_notes = ("uniform accuracy is the expected hit rate of a random guess (1/8, or 1/9 "
                 "with none)", "the CV figures of the chosen lambda are slightly optimistic: "
                 "the same folds chose it")
+    toward = (f"T x utility table ({utilities.source_label}), T = {temperature:.4g} fitted "
+              "as the utility baseline's temperature" if prior == "utilities"
+              and utilities is not None and temperature is not None else "zero")
     provenance = {
         "source": source, "date": datetime.now(UTC).date().isoformat(),
         "fitted_on": kinds, "participants": int(len(set(data.participants.tolist()))),
         "answers": int(n), "simulated": simulated > 0, "simulated_participants": int(simulated),
-        "penalty": {"kind": "l2", "lambda": best,
+        "penalty": {"kind": "l2", "lambda": best, "toward": toward,
                     "chosen_by": f"{len(masks)}-fold cross-validation by participant "
                                  f"(held-out log-loss) over {sorted(lambdas)}",
                     "bias_penalty": _BIAS_PENALTY},
@@ -453,7 +495,7 @@ def fit_recognition_model(
         penalty=best, grid=grid,
         model={"log_loss": held[best][0], "accuracy": held[best][1]},
         uniform=uniform, utility=utility_scores, utility_temperature=temperature,
-        notes=cv_notes)
+        notes=cv_notes, prior=toward)
     return FitResult(model, summary, tuple(notes))
 
 
