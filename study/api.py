@@ -6,19 +6,18 @@ import json
 import re
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from typing import Any
+from typing import Any, cast
 
 from flask import Blueprint, current_app, jsonify, request, url_for
 from flask.typing import ResponseReturnValue
-from sqlalchemy import select
+from sqlalchemy import Connection, select
 from sqlalchemy.orm import Session
-from sqlalchemy.orm.attributes import set_committed_value
 
 from study import assignment, schemas, service, stimuli
 from study.design import Trial
 from study.errors import ApiError, InvalidAnswer, NotFound, NotOpen, OutOfOrder, StudyFlowError
 from study.extensions import limiter
-from study.models import Study, utcnow
+from study.models import Participant, Study, utcnow
 from study.trial_types import trial_type
 
 bp = Blueprint("api", __name__, url_prefix="/api/v1")
@@ -268,16 +267,28 @@ def answer(token: str, index: str) -> ResponseReturnValue:
         raise ApiError(415, "send the body as application/json")
     if not _INDEX.match(index):
         raise ApiError(422, "index must be a non-negative integer", field="index")
-    with transaction() as session:
-        participant = service.lock_participant(session, token)
+    # SQLAlchemy Core on one connection: loading the participant as an ORM object and the
+    # session's unit of work cost about half of an answer's CPU.
+    with core_transaction() as connection:
+        # The same columns as a Participant (and its Study) hold, read as plain values.
+        participant = cast(Participant, service.lock_participant_row(connection, token))
         body = json_body(schemas.ANSWERS[participant.study.kind])
-        created = service.answer(session, participant, int(index), body, serve_next=True)
+        created = service.answer(connection, participant, int(index), body, serve_next=True)
         reply = {"index": int(index), **service.state_body(participant),
-                 "next_trial": _serve_next(session, participant)}
+                 "next_trial": _serve_next(connection, participant)}
     return jsonify(reply), 201 if created else 200
 
 
-def _serve_next(session: Session, participant: Any) -> dict[str, Any] | None:
+@contextmanager
+def core_transaction() -> Iterator[Connection]:
+    """Yield a connection inside one write transaction, committed only if nothing failed."""
+    factory = current_app.extensions["propcomm.sessions"]
+    # The write sessions' engine carries the option that makes SQLite take its write lock.
+    with factory.kw["bind"].begin() as connection:
+        yield connection
+
+
+def _serve_next(session: Any, participant: Participant) -> dict[str, Any] | None:
     """Return the participant's next trial body, stamped as served, or None after the last.
 
     The answer's reply carries it, so a participant makes one request per trial; the
@@ -293,8 +304,8 @@ def _serve_next(session: Session, participant: Any) -> dict[str, Any] | None:
     if since is None:
         # A replay of an older answer, or one whose next trial was never handed out.
         service.mark_served(session, participant.id, trial.index, now)
-        set_committed_value(participant, "served_index", trial.index)
-        set_committed_value(participant, "served_at", now)
+        service.mirror(participant, "served_index", trial.index)
+        service.mirror(participant, "served_at", now)
     wait_ms = service.answerable_in_ms(participant.study, trial, since, now)
     return _trial_body(participant.study, trial, after, wait_ms, participant.row)
 

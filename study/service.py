@@ -57,6 +57,98 @@ _MARK_SERVED = (
 )
 
 
+_STUDIES: Table = Study.__table__  # type: ignore[assignment]
+#: The clip lists (read only by the design cache) and the long consent text stay behind.
+_BULKY = frozenset({"clips", "familiarisation", "consent_text"})
+#: The study columns the answer path reads with the participant: all but the bulky ones, so
+#: a trial type may read any setting of its study.
+_STUDY_FIELDS = tuple(c.name for c in _STUDIES.c if c.name not in _BULKY)
+#: The participant columns the answer path reads.
+_PARTICIPANT_FIELDS = ("id", "token", "row", "progress", "served_index", "served_at",
+                       "trials_completed_at", "finished_at", "completion_code",
+                       "lease_expires_at")
+
+
+class StudyRow:
+    """The columns of a study that participant requests read, from one Core row.
+
+    The clip lists load, with one more query, only if the design cache has not seen the
+    study (`design_of`).
+    """
+
+    id: int
+    trial_count: int
+
+    def __init__(self, values: dict[str, Any], connection: Any) -> None:
+        self.__dict__.update(values)
+        self._connection = connection
+
+    def __getattr__(self, name: str) -> Any:
+        """Read a column left behind (only when the design cache has not seen the study)."""
+        if name.startswith("_") or name not in _STUDIES.c:
+            raise AttributeError(name)
+        value = self._connection.execute(
+            select(_STUDIES.c[name]).where(_STUDIES.c.id == self.id)
+        ).scalar_one()
+        self.__dict__[name] = value
+        return value
+
+
+class ParticipantRow:
+    """A participant read with SQLAlchemy Core for the answer path, its study attached.
+
+    `state` and `answered` follow the same progress index as the model's properties.
+    """
+
+    progress: int
+    finished_at: datetime | None
+
+    def __init__(self, values: dict[str, Any], study: StudyRow) -> None:
+        self.__dict__.update(values)
+        self.study = study
+
+    @property
+    def state(self) -> str:
+        """Return the step the participant is at, from the progress index."""
+        return steps.state_of(self.progress, self.study.trial_count)
+
+    @property
+    def answered(self) -> int:
+        """Return how many trials are answered (the index of the next trial)."""
+        return max(self.progress - steps.FIRST_TRIAL - (self.finished_at is not None), 0)
+
+
+_CORE_BY_TOKEN = (
+    select(*(_PARTICIPANTS.c[name] for name in _PARTICIPANT_FIELDS),
+           *(_STUDIES.c[name].label(f"study_{name}") for name in _STUDY_FIELDS))
+    .select_from(_PARTICIPANTS.join(_STUDIES, _STUDIES.c.id == _PARTICIPANTS.c.study_id))
+    .where(_PARTICIPANTS.c.token == bindparam("token"))
+    .with_for_update(of=_PARTICIPANTS)
+)
+_STORED_ANSWER = select(_RESPONSES).where(
+    _RESPONSES.c.participant_id == bindparam("pid"),
+    _RESPONSES.c.trial_index == bindparam("index"),
+)
+
+
+def lock_participant_row(connection: Any, token: str) -> ParticipantRow:
+    """Read a participant by token with Core and hold its row lock for the transaction."""
+    row = connection.execute(_CORE_BY_TOKEN, {"token": token}).first()
+    if row is None:
+        raise NotFound("unknown participant token")
+    values = row._asdict()
+    study = StudyRow({name: values.pop(f"study_{name}") for name in _STUDY_FIELDS}, connection)
+    return ParticipantRow(values, study)
+
+
+def mirror(participant: Any, key: str, value: Any) -> None:
+    """Set a column value on a loaded participant as committed (ORM object or Core row)."""
+    if isinstance(participant, ParticipantRow):
+        setattr(participant, key, value)
+    else:
+        set_committed_value(participant, key, value)
+
+
 def lock_participant(session: Session, token: str) -> Participant:
     """Load a participant by token and hold its row lock for the transaction."""
     participant = session.scalars(_LOCK_BY_TOKEN, {"token": token}).first()
@@ -73,13 +165,13 @@ def find_participant(session: Session, token: str) -> Participant:
     return participant
 
 
-def _write(session: Session, participant: Participant, **values: Any) -> None:
+def _write(session: Any, participant: Any, **values: Any) -> None:
     """Update a participant's columns with one UPDATE and mirror them on the loaded object."""
     # A core UPDATE skips the unit of work, which cost a third of an answer's CPU; the
     # object gets the same values as committed ones, so nothing is flushed again.
     session.execute(_UPDATE_PARTICIPANT, {"pid": participant.id, **values})
     for key, value in values.items():
-        set_committed_value(participant, key, value)
+        mirror(participant, key, value)
 
 
 def trials_of(participant: Participant) -> tuple[Trial, ...]:
@@ -168,7 +260,7 @@ def next_trial(participant: Participant) -> tuple[Trial | None, Trial | None]:
 
 
 def mark_served(
-    session: Session, participant_id: int, index: int, now: datetime | None = None
+    session: Any, participant_id: int, index: int, now: datetime | None = None
 ) -> None:
     """Record when trial `index` was first served, unless it was answered meanwhile."""
     # One conditional UPDATE: it takes the row lock itself, and the WHERE clause is
@@ -206,7 +298,7 @@ def answerable_in_ms(study: Study, trial: Trial, since: datetime | None, now: da
 
 
 def answer(
-    session: Session, participant: Participant, index: int, body: dict[str, Any],
+    session: Any, participant: Any, index: int, body: dict[str, Any],
     *, serve_next: bool = False,
 ) -> bool:
     """Store the answer to trial `index`; return False when it replays the stored one.
@@ -219,10 +311,9 @@ def answer(
     kind.check_answer(study, body)
     next_index = answered(participant)
     # Only an index behind the count can have a stored answer (they form a prefix).
-    stored = None if index >= next_index else session.scalars(
-        select(Response).where(
-            Response.participant_id == participant.id, Response.trial_index == index
-        )
+    # A Core row: the trial types read its columns by name, as on a Response.
+    stored = None if index >= next_index else session.execute(
+        _STORED_ANSWER, {"pid": participant.id, "index": index}
     ).first()
     if stored is not None:
         if kind.same_answer(stored, body):
