@@ -320,7 +320,7 @@ class MotionExporter:
             if spec.transition:
                 t = next(t for t in self.catalogue.transitions if t.id == spec.motion)
                 ex = self.executor.run_transition(t.from_hold, t.to_hold)
-                name = f"regrasp {t.from_hold} -> {t.to_hold}"
+                name = t.id
             else:
                 ex = self.executor.run_motion(spec.motion, spec.repetitions, spec.hold_in)
                 name = self.catalogue.motion(spec.motion).name
@@ -384,12 +384,12 @@ class MotionExporter:
         full = self.robot_positions(np.concatenate(rows)[keep])
         lag, short = 0.0, {}
         for j, name in enumerate(robot_joints()):
-            if name.startswith("hand_"):
+            if name.startswith("hand_") and name in self.joints:
                 rate = self.limits[name].velocity
                 target = full[:, j].copy()
                 full[:, j] = _slew(target, all_t, rate)
                 lag = max(lag, float(np.abs(full[:, j] - target).max()) / rate)
-                if abs(full[-1, j] - target[-1]) > 1e-9 and name in self.joints:
+                if abs(full[-1, j] - target[-1]) > 1e-9:
                     short[name] = round(float(abs(full[-1, j] - target[-1])), 4)
         names = robot_joints()
         cols = [names.index(n) for n in self.joints]
@@ -398,7 +398,7 @@ class MotionExporter:
             description += (" Held at a joint limit the simulation overshot: " + ", ".join(
                 f"{n} (by {v:.2g})" for n, v in clamped.items()) + ".")
         lag = round(lag, 2)
-        if lag and any(n.startswith("hand_") for n in self.joints):
+        if lag:
             description += (f" The Hey5 actuators are slower than the simulated hand: "
                             f"fingers trail it by up to {lag:.2f} s.")
         if short:
@@ -410,7 +410,6 @@ class MotionExporter:
                              self.model_hash)
         check_limits(motion, self.limits)
         return motion
-
 
     def _clamp(self, key: str, full: np.ndarray, times: np.ndarray,
                cols: list[int]) -> dict[str, float]:

@@ -288,6 +288,8 @@ def test_cli_writes_a_play_motion2_file(tmp_path: Path) -> None:
     (["--property", "smelly", "--ratio", "0.5"], "0.5"),
     (["--property", "smelly", "--ratio", "2", "--joints", "arm_left_8_joint"],
      "'arm_left_8_joint'"),
+    (["--property", "smelly", "--ratio", "2", "--joints", "torso_lift_joint,wheel_left_joint"],
+     "'wheel_left_joint'"),
     (["--property", "smelly", "--ratio", "2", "--rate", "0"], "rate"),
 ])
 def test_bad_input_gets_a_one_line_error_and_writes_nothing(
@@ -306,6 +308,7 @@ def test_joints_can_be_chosen(executor: Executor) -> None:
     motion = MotionExporter(executor, load_catalogue(), joints=arm[::-1]).element("move")
     assert list(motion.joints) == arm
     assert motion.positions.shape == (len(motion.times), 7)
+    assert motion.hand_lag_s == 0 and "Hey5" not in motion.description
 
 
 @pytest.mark.slow
