@@ -43,6 +43,7 @@ from .test_blind import Recorder, everything, walk_session, words
 
 # The Chromium fixtures of the page tests (imported, so pytest finds them here too).
 from .test_browser import browser, page_for, scene  # noqa: F401
+from .test_dashboard import anon, lab, url  # noqa: F401 - the logged-in dashboard client
 
 API = "/api/v1"
 CHOICES = [*PROPERTIES, "none"]
@@ -52,18 +53,18 @@ C11_COLUMNS = ["participant", "trial_index", "property", "element", "repetitions
                "playback_errors", "served_at", "catch_expected", "simulated"]
 
 
-def _clips(url: str, slug: str) -> list[dict[str, Any]]:
-    with session_factory(url)() as s:
+def _clips(database: str, slug: str) -> list[dict[str, Any]]:
+    with session_factory(database)() as s:
         study = s.scalars(select(Study).where(Study.slug == slug)).one()
         return list(study.clips)
 
 
-def _fixed_bot(manifest: Path, url: str, slug: str, number: int = 0) -> Any:
+def _fixed_bot(manifest: Path, database: str, slug: str, number: int = 0) -> Any:
     """A bot over Table II with the rating and recognition models left at their defaults."""
     from analysis.simulate import RatingModel, RecognitionModel
 
     return element_bot(slug, 7, number, load_clips(manifest), load_utilities(TABLE2_PATH),
-                       RatingModel(), RecognitionModel(), study_stimulus_map(url, slug))
+                       RatingModel(), RecognitionModel(), study_stimulus_map(database, slug))
 
 
 def test_design_shows_every_rating_clip_once_in_balanced_orders(rating_manifest: Path) -> None:
@@ -362,3 +363,54 @@ def test_one_element_trial_in_chromium(
     assert (answer.kind, answer.chosen, answer.element) == (ELEMENT_RECOGNITION, "none", "fan")
     assert answer.watched_fraction == 1.0
     assert page.errors == []
+
+
+def test_the_dashboard_shows_and_exports_an_element_study(
+    url: str, lab: FlaskClient, make_study, rating_manifest: Path,  # noqa: F811 - fixtures
+) -> None:
+    import csv
+    import io
+    import zipfile
+
+    slug = make_study(url, ELEMENT_RECOGNITION, rating_manifest, slug="el-dash")
+    walker = Walker(slug, _fixed_bot(rating_manifest, url, slug))
+    run(walker, flask_transport(lab))
+    assert walker.finished and not walker.refusals
+    page = lab.get(f"/dashboard/studies/{slug}").get_data(as_text=True)
+    assert f"/dashboard/studies/{slug}/export/element_recognition.csv" in page
+    assert "export/ratings.csv" not in page and "export/recognition.csv" not in page
+    r = lab.get(f"/dashboard/studies/{slug}/export/element_recognition.csv")
+    assert r.status_code == 200
+    rows = list(csv.DictReader(io.StringIO(r.get_data(as_text=True))))
+    assert len(rows) == len(RATING_CLIPS)
+    assert [row["chosen"] for row in sorted(rows, key=lambda x: int(x["trial_index"]))] == [
+        walker.acked[i]["chosen"] for i in range(len(RATING_CLIPS))]
+    # Another type's answer file is no table of this study.
+    assert lab.get(f"/dashboard/studies/{slug}/export/ratings.csv").status_code == 404
+    archive = zipfile.ZipFile(io.BytesIO(lab.get(f"/dashboard/studies/{slug}/export.zip").data))
+    assert sorted(archive.namelist()) == ["codebook.csv", "element_recognition.csv",
+                                          "participants.csv", "stimuli.csv", "study.json"]
+    with session_factory(url)() as s:
+        person = s.scalars(select(Study).where(Study.slug == slug)).one().participants[0]
+        pid, first = person.id, answer_text(person.responses[0])
+    shown = lab.get(f"/dashboard/studies/{slug}/participants/{pid}").get_data(as_text=True)
+    assert first in shown
+
+
+def test_study_create_on_the_command_line(tmp_path: Path, rating_manifest: Path) -> None:
+    from click.testing import CliRunner
+
+    from planner.cli import main
+
+    database = f"sqlite:///{tmp_path / 'cli.db'}"
+    runner = CliRunner()
+    assert runner.invoke(main, ["db", "upgrade", "--database-url", database]).exit_code == 0
+    result = runner.invoke(main, ["study", "create", "--kind", ELEMENT_RECOGNITION, "--slug",
+                                  "el-cli", "--clips", str(rating_manifest),
+                                  "--database-url", database])
+    assert result.exit_code == 0, result.output
+    assert "/s/el-cli" in result.output
+    result = runner.invoke(main, ["study", "create", "--kind", "element-recogniton", "--slug",
+                                  "el-typo", "--clips", str(rating_manifest),
+                                  "--database-url", database])
+    assert result.exit_code != 0 and "did you mean 'element-recognition'" in result.output
