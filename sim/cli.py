@@ -82,7 +82,7 @@ def motion_cmd(property_: str | None, ratio: float | None, plan_file: Path | Non
     for m in motions:
         if m.clamped:
             click.echo(f"  {m.key}: held at the limit of " + ", ".join(
-                f"{n} (overshot by {v:.4f})" for n, v in m.clamped.items()), err=True)
+                f"{n} (overshot by {v:.2g})" for n, v in m.clamped.items()), err=True)
 
 
 def _plan(property_: str | None, ratio: float | None, plan_file: Path | None,
