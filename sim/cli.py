@@ -83,6 +83,9 @@ def motion_cmd(property_: str | None, ratio: float | None, plan_file: Path | Non
         if m.clamped:
             click.echo(f"  {m.key}: held at the limit of " + ", ".join(
                 f"{n} (overshot by {v:.2g})" for n, v in m.clamped.items()), err=True)
+        if m.hand_short:
+            click.echo(f"  {m.key}: too short for the Hey5 to follow: " + ", ".join(
+                f"{n} ends {v:.2f} rad short" for n, v in m.hand_short.items()), err=True)
 
 
 def _plan(property_: str | None, ratio: float | None, plan_file: Path | None,
