@@ -241,23 +241,44 @@ def recognition_lines(results: RecognitionResults) -> list[str]:
     return lines
 
 
+def group_lines(results: RecognitionResults) -> list[str]:
+    """Return the printed group-level rates (each group's rows and columns merged)."""
+    if not results.groups:
+        return []
+    names = ", ".join(f"{g} = {' or '.join(m)}" for g, m in results.groups.items())
+    lines = [f"group level ({names}; a member chosen for another member, or the group "
+             "name, counts as right):"]
+    rows = results.group_rates
+    for row in rows[rows["group"].isin(list(results.groups))].itertuples(index=False):
+        scope = "all ratios" if row.time_ratio == "all" else f"ratio {float(str(row.time_ratio)):g}"
+        lines.append(f"  {row.group} {scope}: {row.correct}/{row.n} ({_percent(row.rate)}); "
+                     f"Wilson {_percent(row.ci_low)}-{_percent(row.ci_high)}; cluster "
+                     f"bootstrap {_percent(row.cluster_low)}-{_percent(row.cluster_high)}")
+    return lines
+
+
 def run_recognition(
     responses: pd.DataFrame, out: Path, policy: ExclusionPolicy | None = None,
     n_boot: int = N_BOOT, seed: int = 0,
 ) -> list[str]:
     """Write confusion matrices, rates, Hu, trend.json and exclusions.json into `out`."""
     screening = _screened(responses, policy, "chosen_property")
-    results = analyse_recognition(screening.kept, load_vocabulary().properties,
-                                  n_boot=n_boot, seed=seed)
+    vocabulary = load_vocabulary()
+    results = analyse_recognition(screening.kept, vocabulary.properties,
+                                  n_boot=n_boot, seed=seed, groups=vocabulary.groups)
     with staged_dir(out) as stage:
         for ratio, matrix in results.confusions.items():
             matrix.to_csv(stage / f"confusion_{ratio_label(ratio)}.csv")
+        for ratio, matrix in results.group_confusions.items():
+            matrix.to_csv(stage / f"group_confusion_{ratio_label(ratio)}.csv")
+        if results.groups:
+            results.group_rates.to_csv(stage / "group_rates.csv", index=False)
         results.rates.to_csv(stage / "recognition_rates.csv", index=False)
         results.property_rates.to_csv(stage / "property_rates.csv", index=False)
         results.unbiased_hit_rates.to_csv(stage / "unbiased_hit_rates.csv", index=False)
         write_json(stage / "trend.json", results.trend)
         write_json(stage / "exclusions.json", screening.to_dict())
-    lines = [*screening.lines(), *recognition_lines(results)]
+    lines = [*screening.lines(), *recognition_lines(results), *group_lines(results)]
     if screening.simulated_participants:
         lines.append(f"SIMULATED: {screening.simulated_participants} of "
                      f"{screening.participants_kept} participants were simulated")
@@ -443,12 +464,15 @@ def _lambdas(text: str | None) -> tuple[float, ...]:
               help="Cross-validation folds (whole participants held out).")
 @click.option("--lambdas", default=None,
               help="L2 penalties to choose from (default 0.03,0.1,0.3,1,3,10,30).")
+@click.option("--prior", type=click.Choice(["utilities", "zero"]), default="utilities",
+              show_default=True,
+              help="Centre of the L2 penalty: T x the utility table (T fitted) or zero.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @no_exclusions_option
 def analyze_recognition_model(
     responses_file: Path | None, manifest: Path | None, elements_file: Path | None,
-    utilities_path: Path | None, out: Path, folds: int, lambdas: str | None, seed: int,
-    no_exclusions: bool,
+    utilities_path: Path | None, out: Path, folds: int, lambdas: str | None, prior: str,
+    seed: int, no_exclusions: bool,
 ) -> None:
     """Fit recognition_model.json by penalised maximum likelihood; print CV against baselines."""
     from analysis.elements import load_element_answers
@@ -482,7 +506,7 @@ def analyze_recognition_model(
             sources.append(str(responses_file))
         table = load_utilities(utilities_path)
         result = fit_recognition_model(element_frame, sequence_frame, utilities=table,
-                                       lambdas=grid, folds=folds, seed=seed,
+                                       lambdas=grid, folds=folds, seed=seed, prior=prior,
                                        source=" + ".join(sources))
         path = write_model(result, out)
     except (InputError, UtilityError) as exc:

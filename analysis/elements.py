@@ -29,11 +29,11 @@ from analysis.inputs import (
     _require_columns,
     _rows_message,
     _settings_of,
+    catalogue_groups,
     load_vocabulary,
     study_export,
 )
 from analysis.quality import drop_catch
-from planner.catalogue import Catalogue, load_catalogue
 
 #: The answer "none of these" in an element-recognition trial.
 NONE = "none"
@@ -45,13 +45,6 @@ EXPORT_NAME = "element_recognition"
 TABLE_COLUMNS: list[str] = ["element", "repetitions", "chosen", "n", "count", "rate",
                             "ci_low", "ci_high", "participants"]
 N_BOOT = 2000
-
-
-def catalogue_groups(catalogue: Catalogue | None = None) -> dict[str, tuple[str, ...]]:
-    """Return the catalogue's property groups (none before the catalogue declares any)."""
-    catalogue = catalogue or load_catalogue()
-    groups = getattr(catalogue, "groups", None) or {}
-    return {str(name): tuple(members) for name, members in dict(groups).items()}
 
 
 def element_choices(vocabulary: Vocabulary, groups: Mapping[str, Sequence[str]]) -> tuple[str, ...]:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -10,7 +10,7 @@ from typing import Any
 import pandas as pd
 
 from analysis.quality import PolicyError, StudySettings, catch_mask, settings_beside, study_settings
-from planner.catalogue import load_catalogue
+from planner.catalogue import Catalogue, load_catalogue
 from planner.files import did_you_mean
 from planner.method import PROPERTIES, RATING_MAX, RATING_MIN
 from planner.utilities import TABLE2_PATH, load_utilities
@@ -38,6 +38,15 @@ class Vocabulary:
     elements: tuple[str, ...]
     repeatable: frozenset[str]
     max_repetitions: int
+    #: The catalogue's property groups (C12); a recognition answer may name one.
+    groups: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+
+
+def catalogue_groups(catalogue: Catalogue | None = None) -> dict[str, tuple[str, ...]]:
+    """Return the catalogue's property groups (none before the catalogue declares any)."""
+    catalogue = catalogue or load_catalogue()
+    groups = getattr(catalogue, "groups", None) or {}
+    return {str(name): tuple(members) for name, members in dict(groups).items()}
 
 
 def load_vocabulary() -> Vocabulary:
@@ -52,6 +61,7 @@ def load_vocabulary() -> Vocabulary:
         elements=tuple(m.name for m in catalogue.motions),
         repeatable=frozenset(m.name for m in catalogue.motions if m.repeatable),
         max_repetitions=int(catalogue.max_repetitions),
+        groups=catalogue_groups(catalogue),
     )
 
 
@@ -202,9 +212,12 @@ def validate_recognition(
     catch = _quality_columns(df, source, errors)
     for column in ("shown_property", "chosen_property"):
         df[column] = df[column].astype(str).str.strip()
-        # The property chosen must be one of the answers even on a catch trial.
+        # The property chosen must be one of the answers even on a catch trial; it may
+        # name a property group when the study offered groups (offer_groups).
         skip = catch if column == "shown_property" else None
-        _check_names(df, column, vocab.properties, source, errors, skip=skip)
+        valid = vocab.properties if column == "shown_property" else (
+            *vocab.properties, *vocab.groups)
+        _check_names(df, column, valid, source, errors, skip=skip)
     ratio = pd.to_numeric(df["time_ratio"], errors="coerce")
     bad_ratio = (ratio.isna() & ~catch) | (ratio <= 0)
     if bad_ratio.any():

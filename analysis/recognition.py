@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import pandas as pd
@@ -74,7 +74,9 @@ def confusion_matrix(
     """Return counts with columns the property shown and rows the property chosen."""
     subset = responses[responses["time_ratio"] == time_ratio]
     table = pd.crosstab(subset["chosen_property"], subset["shown_property"])
-    table = table.reindex(index=list(properties), columns=list(properties), fill_value=0)
+    # A group answer ("temperature", when the study offered groups) gets its own row.
+    extra = sorted(set(responses["chosen_property"]) - set(properties))
+    table = table.reindex(index=[*properties, *extra], columns=list(properties), fill_value=0)
     table.index.name = "chosen_property"
     table.columns.name = "shown_property"
     return table.astype(int)
@@ -412,6 +414,13 @@ class RecognitionResults:
         default_factory=lambda: pd.DataFrame(columns=HU_COLUMNS))
     n_boot: int = N_BOOT
     seed: int = 0
+    #: The catalogue's property groups, and the results with each group's rows and columns
+    #: merged (a group answer counts as right for every member shown).
+    groups: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    group_confusions: dict[float, pd.DataFrame] = field(default_factory=dict)
+    group_rates: pd.DataFrame = field(
+        default_factory=lambda: pd.DataFrame(columns=["time_ratio", "group", "members",
+                                                      *RATE_COLUMNS]))
 
     def intervals_note(self) -> str:
         """Return the sentence saying which interval is which."""
@@ -422,15 +431,47 @@ class RecognitionResults:
         return HU_NOTE.format(n_perm=self.n_boot, seed=self.seed)
 
 
+def merge_groups(responses: pd.DataFrame,
+                 groups: Mapping[str, Sequence[str]]) -> pd.DataFrame:
+    """Return the answers with each group's members (shown and chosen) named by the group."""
+    label = {m: g for g, members in groups.items() for m in members}
+    merged = responses.copy()
+    merged["shown_property"] = merged["shown_property"].map(lambda p: label.get(p, p))
+    merged["chosen_property"] = merged["chosen_property"].map(lambda p: label.get(p, p))
+    merged["correct"] = (merged["shown_property"] == merged["chosen_property"]).astype(int)
+    return merged
+
+
+def group_level(
+    responses: pd.DataFrame, properties: Sequence[str], groups: Mapping[str, Sequence[str]],
+    n_boot: int = N_BOOT, seed: int = 0,
+) -> tuple[dict[float, pd.DataFrame], pd.DataFrame]:
+    """Return confusion matrices and rates with each group's rows and columns merged."""
+    merged = merge_groups(responses, groups)
+    label = {m: g for g, members in groups.items() for m in members}
+    units = list(dict.fromkeys(label.get(p, p) for p in properties))
+    ratios = sorted(float(r) for r in merged["time_ratio"].unique())
+    confusions = {r: confusion_matrix(merged, r, units) for r in ratios}
+    rates = property_rates(merged, units, n_boot, seed).rename(columns={"property": "group"})
+    members = {u: ";".join(groups.get(u, (u,))) for u in units}
+    rates.insert(2, "members", rates["group"].map(members))
+    return confusions, rates
+
+
 def analyse_recognition(
-    responses: pd.DataFrame, properties: Sequence[str], n_boot: int = N_BOOT, seed: int = 0
+    responses: pd.DataFrame, properties: Sequence[str], n_boot: int = N_BOOT, seed: int = 0,
+    groups: Mapping[str, Sequence[str]] | None = None,
 ) -> RecognitionResults:
-    """Compute confusion matrices, rates, per-property rates, Hu and trend tests."""
+    """Compute confusion matrices, rates, per-property rates, Hu and trend tests.
+
+    With `groups` (the catalogue's property groups), also the group-level matrices and
+    rates; a chosen group name is wrong at the property level.
+    """
     # Instructed-response (catch) trials say nothing about recognition.
     responses = drop_catch(responses)
     ratios = sorted(float(r) for r in responses["time_ratio"].unique())
     rates = recognition_rates(responses, n_boot, seed)
-    return RecognitionResults(
+    results = RecognitionResults(
         confusions={r: confusion_matrix(responses, r, properties) for r in ratios},
         rates=rates,
         property_rates=property_rates(responses, properties, n_boot, seed),
@@ -439,6 +480,11 @@ def analyse_recognition(
         n_boot=n_boot,
         seed=seed,
     )
+    if not groups:
+        return results
+    group_confusions, group_rates = group_level(responses, properties, groups, n_boot, seed)
+    return replace(results, groups={g: tuple(m) for g, m in groups.items()},
+                   group_confusions=group_confusions, group_rates=group_rates)
 
 
 def ratio_label(ratio: float) -> str:

@@ -144,9 +144,11 @@ def test_cli_recognition_on_files(tmp_path: Path) -> None:
     assert "cluster bootstrap 95% CI" in result.output and "unbiased hit rate Hu" in result.output
     assert "bias-reduced sandwich (Mancl and DeRouen 2001)" in result.output
     names = sorted(p.name for p in out.iterdir())
+    # The catalogue declares property groups, so group-level tables come beside them.
     assert names == sorted([f"confusion_{r:g}.csv" for r in RATIOS]
+                           + [f"group_confusion_{r:g}.csv" for r in RATIOS]
                            + ["recognition_rates.csv", "property_rates.csv", "trend.json",
-                              "unbiased_hit_rates.csv", "exclusions.json"])
+                              "unbiased_hit_rates.csv", "exclusions.json", "group_rates.csv"])
     rates = pd.read_csv(out / "recognition_rates.csv")
     assert list(rates.columns) == ["time_ratio", "n", "correct", "rate", "ci_low", "ci_high",
                                    "p_vs_chance", "participants", "cluster_low",
@@ -352,3 +354,41 @@ def test_gee_uses_the_bias_reduced_sandwich() -> None:
     reduced = model.fit(cov_type="bias_reduced").bse["time_ratio"]
     assert gee.std_error == pytest.approx(reduced)
     assert reduced > robust
+
+
+def test_group_level_rates_merge_rows_and_columns(tmp_path) -> None:
+    """Hot shown and cold (or the group name) chosen is right at the temperature level."""
+    from click.testing import CliRunner
+
+    from planner.cli import main
+
+    rows = []
+    answers = {"hot": ["hot", "cold", "temperature", "smelly"],
+               "cold": ["cold", "hot", "hot", "sticky"],
+               "heavy": ["heavy", "heavy", "light", "heavy"]}
+    for shown, chosen in answers.items():
+        for p, answer in enumerate(chosen):
+            rows.append({"participant": f"p{p}", "time_ratio": 1.0, "shown_property": shown,
+                         "chosen_property": answer})
+    path = tmp_path / "recognition.csv"
+    pd.DataFrame(rows).to_csv(path, index=False)
+    out = tmp_path / "out"
+    result = CliRunner().invoke(main, ["analyze", "recognition", "--responses", str(path),
+                                       "--out", str(out), "--n-boot", "200",
+                                       "--no-exclusions"])
+    assert result.exit_code == 0, result.output
+    groups = pd.read_csv(out / "group_rates.csv")
+    temperature = groups[(groups["group"] == "temperature") & (groups["time_ratio"] == "1.0")]
+    # 3 of 4 hot answers and 3 of 4 cold answers are a temperature answer.
+    assert temperature["correct"].item() == 6 and temperature["n"].item() == 8
+    assert temperature["members"].item() == "hot;cold"
+    heavy = groups[(groups["group"] == "heavy") & (groups["time_ratio"] == "1.0")]
+    assert heavy["correct"].item() == 3
+    properties = pd.read_csv(out / "property_rates.csv")
+    hot = properties[(properties["property"] == "hot") & (properties["time_ratio"] == "1.0")]
+    assert hot["correct"].item() == 1
+    matrix = pd.read_csv(out / "confusion_1.csv", index_col=0)
+    assert matrix.loc["temperature", "hot"] == 1
+    merged = pd.read_csv(out / "group_confusion_1.csv", index_col=0)
+    assert merged.loc["temperature", "temperature"] == 6
+    assert "temperature" in result.output and "6/8" in result.output
