@@ -30,10 +30,14 @@ gap at least as much.
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
 
 from planner.generator.exact import _completion
 from planner.generator.problem import SCALE, Compiled, Problem, compile_problem, is_set_stage
@@ -66,12 +70,37 @@ def objective(logits: Sequence[int], members: Sequence[int], rivals: Sequence[in
 
 
 def _bound(gaps: Sequence[int], members: int, rivals: int) -> float:
-    """Return F for pair gaps laid out rival-major (gap[q * members + g])."""
+    """Return F for pair gaps laid out rival-major (gap[q * members + g]).
+
+    Every step is monotone in floating point (exp, a sum in fixed order, 1/x), so larger
+    gaps never give a larger F, and equal gaps give bit-equal F.
+    """
+    if members == 1:
+        try:
+            return sum(math.exp(-v / SCALE) for v in gaps)
+        except OverflowError:
+            # A rival over 709 logits ahead: the target is as good as never chosen.
+            return math.inf
     total = 0.0
     for q in range(rivals):
-        row = gaps[q * members:(q + 1) * members]
-        total += 1.0 / math.fsum(math.exp(v / SCALE) for v in row)
+        # Clamping (monotone) keeps exp finite; a member 700 logits ahead leaves ~0.
+        inner = sum(math.exp(min(v / SCALE, 700.0))
+                    for v in gaps[q * members:(q + 1) * members])
+        total += 1.0 / inner if inner > 0.0 else math.inf
     return total
+
+
+@dataclass(frozen=True)
+class _Table:
+    """One set-stage class's options from one hold: arrays to filter a node's children."""
+
+    owner: Any
+    #: Regrasp + option duration + the least time still needed after it (inf: cannot).
+    total: Any
+    dominator: Any
+    pointless: Any
+    owner_list: list[int]
+    option_list: list[int]
 
 
 class _Search:
@@ -94,12 +123,113 @@ class _Search:
                 gains = tuple(vec[g] - vec[q] for g, q in pairs)
                 raw.append((o.repetitions, o.duration, vec, gains))
             self.options.append(_undominated(raw))
+        self._drop_beaten_one_of()
         self.completion = _completion(cp)
         self.gaps0 = tuple(bias[g] - bias[q] for g, q in pairs)
         self.logits0 = tuple(bias)
         self._prepare_bounds()
+        self._find_dominators()
+        self._tables: dict[tuple[int, int, str], _Table] = {}
+        self._seen: dict[tuple[int, str, tuple[int, ...] | None],
+                         list[tuple[tuple[int, ...], tuple[Any, ...]]]] = {}
         self.best: tuple[float, int, int, tuple[str, ...], tuple[int, ...]] | None = None
         self.best_logits: tuple[int, ...] = ()
+        # F is convex in the gaps only for a single target (a sum of exp(-gap)).
+        self.tangent = _Tangent(self) if self.m == 1 and self.r > 1 else None
+
+    def _groups(self, stage: tuple[int, ...]) -> list[list[int]]:
+        """Return a stage's candidates with options, grouped by hold behaviour, by name."""
+        cp = self.cp
+        groups: defaultdict[tuple[frozenset[str], str], list[int]] = defaultdict(list)
+        for i in stage:
+            if self.options[i]:
+                groups[(cp.accepts[i], cp.leave[i])].append(i)
+        return [sorted(g, key=lambda i: cp.names[i]) for g in groups.values()]
+
+    def _rows(self, members: list[int]) -> tuple[Any, Any, Any]:
+        """Return gains, durations and member positions of the members' options as arrays."""
+        gains = [o[3] for i in members for o in self.options[i]]
+        durations = [o[1] for i in members for o in self.options[i]]
+        owner = [j for j, i in enumerate(members) for _ in self.options[i]]
+        return (np.array(gains, dtype=np.int64).reshape(len(gains), self.npairs),
+                np.array(durations, dtype=np.int64), np.array(owner, dtype=np.intp))
+
+    def _table(self, stage: int, c: int, hold: str) -> _Table:
+        """Return (cached) the option rows of one set-stage class as seen from `hold`."""
+        key = (stage, c, hold)
+        table = self._tables.get(key)
+        if table is None:
+            members = self.classes[stage][c]
+            row_of = self.cp.connect[hold]
+            need = self.completion[stage]
+            owner, option, total, dominator, pointless = [], [], [], [], []
+            never = float("inf")
+            for j, i in enumerate(members):
+                link = row_of[i]
+                for k, (_, dur, _, gain) in enumerate(self.options[i]):
+                    owner.append(j)
+                    option.append(k)
+                    dominator.append(self.dominator[i][k])
+                    if link is None:
+                        total.append(never)
+                        pointless.append(True)
+                        continue
+                    total.append(float(link.cost + dur + need.get(link.after, never)))
+                    pointless.append(link.cost == 0 and link.after == hold
+                                     and max(gain, default=0) <= 0)
+            table = _Table(np.array(owner, dtype=np.intp), np.array(total, dtype=np.float64),
+                           np.array(dominator, dtype=np.intp),
+                           np.array(pointless, dtype=bool), owner, option)
+            self._tables[key] = table
+        return table
+
+    def _drop_beaten_one_of(self) -> None:
+        """Drop a one-of stage's options another candidate's option beats.
+
+        Option A beats option B of another candidate with the same hold behaviour when it
+        is no longer, grows every gap at least as much, and is shorter or sorts first by
+        name: putting A in B's place never loses in the tie-break order.
+        """
+        for index, stage in enumerate(self.cp.stages):
+            if is_set_stage(index):
+                continue
+            for members in self._groups(stage):
+                if len(members) < 2:
+                    continue
+                gains, durations, owner = self._rows(members)
+                beats = ((gains[:, None, :] >= gains[None, :, :]).all(axis=2)
+                         & (durations[:, None] <= durations[None, :])
+                         & ((durations[:, None] < durations[None, :])
+                            | (owner[:, None] < owner[None, :])))
+                beaten = beats.any(axis=0)
+                row = 0
+                for i in members:
+                    kept = []
+                    for o in self.options[i]:
+                        if not beaten[row]:
+                            kept.append(o)
+                        row += 1
+                    self.options[i] = kept
+
+    def _find_dominators(self) -> None:
+        """Record, per set-stage option, the last earlier class member that beats it.
+
+        If a member A earlier in B's class (so first by name) has an option no longer than
+        B's that grows every gap at least as much, a sequence that skipped A and took B
+        loses to the same sequence with A in B's place, so that branch is not searched.
+        """
+        self.dominator: dict[int, list[int]] = {}
+        for classes in self.classes:
+            for members in classes:
+                gains, durations, owner = self._rows(members)
+                beats = ((gains[:, None, :] >= gains[None, :, :]).all(axis=2)
+                         & (durations[:, None] <= durations[None, :])
+                         & (owner[:, None] < owner[None, :]))
+                last = np.where(beats, owner[:, None], -1).max(axis=0) if len(owner) else []
+                row = 0
+                for i in members:
+                    self.dominator[i] = [int(v) for v in last[row:row + len(self.options[i])]]
+                    row += len(self.options[i])
 
     def _prepare_bounds(self) -> None:
         """Precompute per stage the gap growth later stages and each class can give."""
@@ -108,17 +238,12 @@ class _Search:
         # Set stages: classes of candidates with equal hold behaviour, in name order.
         self.classes: list[list[list[int]]] = []
         self.class_suffix: list[list[list[tuple[int, ...]]]] = []
-        self.rate: list[tuple[float, ...]] = []
         for index, stage in enumerate(stages):
             if not is_set_stage(index):
                 self.classes.append([])
                 self.class_suffix.append([])
                 continue
-            groups: defaultdict[tuple[frozenset[str], str], list[int]] = defaultdict(list)
-            for i in stage:
-                if self.options[i]:
-                    groups[(cp.accepts[i], cp.leave[i])].append(i)
-            classes = [sorted(g, key=lambda i: cp.names[i]) for g in groups.values()]
+            classes = self._groups(stage)
             self.classes.append(classes)
             suffixes = []
             for members in classes:
@@ -129,26 +254,27 @@ class _Search:
                     acc.append(tuple(a + b for a, b in zip(acc[-1], best, strict=True)))
                 suffixes.append(list(reversed(acc)))
             self.class_suffix.append(suffixes)
-        # From stage s on (s included): best gain per unit of time of any set option,
-        # the most the one-of stages add, and their shortest total duration.
+        # From stage s on (s included): what the one-of stages add at most and their
+        # shortest total duration, what the set stages add at most, and per pair a
+        # fractional knapsack over the set stages' options.
         inf = float("inf")
         self.later_oneof: list[tuple[int, ...]] = [(0,) * n] * (len(stages) + 1)
         self.later_min: list[int] = [0] * (len(stages) + 1)
         self.later_set: list[tuple[int, ...]] = [(0,) * n] * (len(stages) + 1)
-        rates: list[tuple[float, ...]] = [(0.0,) * n] * (len(stages) + 1)
+        hulls: list[list[list[tuple[int, int]]]] = [[[] for _ in range(n)]]
         for index in range(len(stages) - 1, -1, -1):
             live = [i for i in stages[index] if self.options[i]]
             if is_set_stage(index):
                 total = tuple(sum(s[0][k] for s in self.class_suffix[index]) for k in range(n))
-                rate = tuple(max([0.0, *(o[3][k] / o[1] for i in live
-                                         for o in self.options[i] if o[1] > 0)])
-                             for k in range(n))
                 self.later_set[index] = tuple(
                     a + b for a, b in zip(self.later_set[index + 1], total, strict=True))
-                rates[index] = tuple(max(a, b) for a, b in
-                                     zip(rates[index + 1], rate, strict=True))
                 self.later_oneof[index] = self.later_oneof[index + 1]
                 self.later_min[index] = self.later_min[index + 1]
+                steps = [list(h) for h in hulls[0]]
+                for i in live:
+                    for k in range(n):
+                        steps[k].extend(_hull([(o[1], o[3][k]) for o in self.options[i]]))
+                hulls.insert(0, steps)
             else:
                 most = tuple(max([-(10 ** 30), *(o[3][k] for i in live
                                                  for o in self.options[i])])
@@ -159,32 +285,37 @@ class _Search:
                 self.later_min[index] = (self.later_min[index + 1] + int(shortest)
                                          if shortest < inf else 10 ** 30)
                 self.later_set[index] = self.later_set[index + 1]
-                rates[index] = rates[index + 1]
-        self.rates = rates
+                hulls.insert(0, hulls[0])
+        self.knapsacks = [[_Knapsack(h) for h in per_pair] for per_pair in hulls]
 
-    def lower(self, gaps: tuple[int, ...], stage: int, set_extra: tuple[int, ...] | None,
-              d: int) -> float:
-        """Return a value of F no completion of this node beats.
+    def point(self, gaps: tuple[int, ...], stage: int, set_extra: tuple[int, ...] | None,
+              d: int) -> list[int] | None:
+        """Return, per pair, the most a completion of this node can make its gap; None if none fits.
 
         `set_extra` is what the current set stage may still add (None at a one-of stage);
         `stage` is the first stage not yet closed.
         """
-        n = self.npairs
         room = self.limit - d - self.later_min[stage]
         if room < 0:
-            return float("inf")
+            return None
         oneof = self.later_oneof[stage]
         later = self.later_set[stage + 1] if set_extra is not None else self.later_set[stage]
-        rate = self.rates[stage]
+        knapsacks = self.knapsacks[stage]
         grown = []
-        for k in range(n):
+        for k in range(self.npairs):
             set_gain = later[k] + (set_extra[k] if set_extra is not None else 0)
             if set_gain > 0:
-                cap = rate[k] * room
+                cap = knapsacks[k].most(room)
                 if cap < set_gain:
-                    set_gain = math.floor(cap) + 1
+                    set_gain = cap
             grown.append(gaps[k] + oneof[k] + set_gain)
-        return _bound(grown, self.m, self.r)
+        return grown
+
+    def lower(self, gaps: tuple[int, ...], stage: int, set_extra: tuple[int, ...] | None,
+              d: int) -> float:
+        """Return a value of F no completion of this node beats (pairs bounded one by one)."""
+        grown = self.point(gaps, stage, set_extra, d)
+        return float("inf") if grown is None else _bound(grown, self.m, self.r)
 
     def offer(self, f: float, d: int, names: tuple[str, ...], reps: tuple[int, ...],
               logits: tuple[int, ...]) -> None:
@@ -199,6 +330,29 @@ class _Search:
             return False
         best_f, best_d = self.best[0], self.best[1]
         return bound > best_f or (bound == best_f and d + need > best_d)
+
+    def beaten(self, stage: int, hold: str, pos: tuple[int, ...] | None,
+               gaps: tuple[int, ...], d: int, names: tuple[str, ...],
+               reps: tuple[int, ...]) -> bool:
+        """Return whether a node seen before with the same future beats this one.
+
+        Nodes with the same stage, hold and class positions can be completed by the same
+        suffixes. One with every gap at least as large, no longer, no more elements and
+        first in the tie-break order wins with every suffix, so this node is not expanded
+        (whether the other was expanded or cut: its completions all lose to the best).
+        """
+        key = (stage, hold, pos)
+        labels = self._seen.setdefault(key, [])
+        order = (d, len(names), names, reps)
+        for other_gaps, other in labels:
+            if other[0] <= d and other[1] <= order[1] and other < order \
+                    and all(a >= b for a, b in zip(other_gaps, gaps, strict=True)):
+                return True
+        labels[:] = [(g, o) for g, o in labels
+                     if not (d <= o[0] and order[1] <= o[1] and order < o
+                             and all(a >= b for a, b in zip(gaps, g, strict=True)))]
+        labels.append((gaps, order))
+        return False
 
     def run(self) -> Found | None:
         """Search every executable sequence that fits, cutting by the bound."""
@@ -219,6 +373,11 @@ class _Search:
         setstage = is_set_stage(stage)
         if setstage and pos is None:
             pos = (0,) * len(self.classes[stage])
+        if self.beaten(stage, hold, pos if setstage else None, gaps, d, names, reps):
+            return
+        if self.tangent is not None and self.best is not None \
+                and self.tangent.cut(self, stage, pos if setstage else None, gaps, d):
+            return
         children: list[Child] = []
         link_row = cp.connect[hold]
         if setstage:
@@ -226,30 +385,37 @@ class _Search:
             # Closing the stage here: the next stage starts from this hold.
             children.append((self.lower(gaps, stage + 1, None, d), 0, stage + 1, hold, d,
                              gaps, logits, names, reps, None))
-            here = self.completion[stage]
+            suffix = self.class_suffix[stage]
+            n = self.npairs
+            # What the stage's classes may still add from here; a child moves one class on.
+            base = [sum(suffix[k][pos[k]][p] for k in range(len(pos))) for p in range(n)]
+            room = self.limit - d
             for c, members in enumerate(self.classes[stage]):
-                for j in range(pos[c], len(members)):
+                own, start = suffix[c], pos[c]
+                table = self._table(stage, c, hold)
+                # The options that fit, are not beaten by a skipped member, and are not
+                # pointless (no regrasp, no hold change, no gap grown), in one sweep.
+                fits = np.flatnonzero((table.owner >= start) & (table.total <= room)
+                                      & (table.dominator < start) & ~table.pointless)
+                previous = -1
+                extra: tuple[int, ...] = ()
+                for row in fits.tolist():
+                    j = table.owner_list[row]
                     i = members[j]
                     link = link_row[i]
-                    if link is None:
-                        continue
-                    free = link.cost == 0 and link.after == hold
-                    npos = (*pos[:c], j + 1, *pos[c + 1:])
-                    extra = tuple(sum(self.class_suffix[stage][k][npos[k]][p]
-                                      for k in range(len(npos)))
-                                  for p in range(self.npairs))
-                    need = here.get(link.after, float("inf"))
-                    for r, dur, vec, gain in self.options[i]:
-                        if free and max(gain, default=0) <= 0:
-                            continue
-                        nd = d + link.cost + dur
-                        if nd + need > self.limit:
-                            continue
-                        ngaps = tuple(a + b for a, b in zip(gaps, gain, strict=True))
-                        bound = self.lower(ngaps, stage, extra, nd)
-                        children.append((bound, 1, stage, link.after, nd, ngaps,
-                                         tuple(a + b for a, b in zip(logits, vec, strict=True)),
-                                         (*names, cp.names[i]), (*reps, r), npos))
+                    assert link is not None
+                    r, dur, vec, gain = self.options[i][table.option_list[row]]
+                    if j != previous:
+                        previous = j
+                        extra = tuple(base[p] - own[start][p] + own[j + 1][p]
+                                      for p in range(n))
+                        npos = (*pos[:c], j + 1, *pos[c + 1:])
+                    nd = d + link.cost + dur
+                    ngaps = tuple(a + b for a, b in zip(gaps, gain, strict=True))
+                    bound = self.lower(ngaps, stage, extra, nd)
+                    children.append((bound, 1, stage, link.after, nd, ngaps,
+                                     tuple(a + b for a, b in zip(logits, vec, strict=True)),
+                                     (*names, cp.names[i]), (*reps, r), npos))
         else:
             after_need = self.completion[stage]
             for i in cp.stages[stage]:
@@ -260,7 +426,7 @@ class _Search:
                 for r, dur, vec, gain in self.options[i]:
                     nd = d + link.cost + dur
                     if nd + need > self.limit:
-                        continue
+                        break  # options are sorted by duration
                     ngaps = tuple(a + b for a, b in zip(gaps, gain, strict=True))
                     bound = self.lower(ngaps, stage + 1, None, nd)
                     children.append((bound, 1, stage + 1, link.after, nd, ngaps,
@@ -283,6 +449,137 @@ class _Search:
         return table.get(hold, float("inf"))
 
 
+class _Tangent:
+    """A second bound for a single target: F lies above its tangent plane (F is convex).
+
+    At the point p of per-pair maxima, F(g + D) >= F(p) - w . (D - Dp) with w the slope
+    of -F at p; the most w . D any completion reaches is bounded by the best weighted gain
+    per one-of stage plus a fractional knapsack, within the seconds left, over each
+    remaining set-stage candidate's best weighted gain at its shortest duration. Unlike the
+    pairwise bound, one candidate must then serve every rival at once.
+    """
+
+    #: Relative slack for rounding in the float arithmetic of this bound.
+    SLACK = 1e-9
+
+    def __init__(self, search: _Search) -> None:
+        cp, n = search.cp, search.npairs
+        self.stages: list[tuple[Any, Any, Any, Any, list[tuple[int, int]]]] = []
+        for index, stage in enumerate(cp.stages):
+            if is_set_stage(index):
+                order = [(c, j, i) for c, members in enumerate(search.classes[index])
+                         for j, i in enumerate(members)]
+            else:
+                order = [(0, 0, i) for i in stage if search.options[i]]
+            rows: list[tuple[int, ...]] = []
+            starts: list[int] = []
+            shortest: list[int] = []
+            for _, _, i in order:
+                starts.append(len(rows))
+                rows.extend(o[3] for o in search.options[i])
+                shortest.append(min(o[1] for o in search.options[i]))
+            gains = np.array(rows, dtype=np.float64).reshape(len(rows), n)
+            self.stages.append((gains, np.array(starts, dtype=np.intp),
+                                np.array(shortest, dtype=np.float64),
+                                np.array([c for c, _, _ in order], dtype=np.intp),
+                                [(c, j) for c, j, _ in order]))
+        self.class_index = [np.array([j for _, j in st[4]], dtype=np.intp) for st in self.stages]
+
+    def cut(self, search: _Search, stage: int, pos: tuple[int, ...] | None,
+            gaps: tuple[int, ...], d: int) -> bool:
+        """Return whether the tangent bound at this node already exceeds the best F."""
+        assert search.best is not None
+        if pos is not None:
+            suffix = search.class_suffix[stage]
+            extra = tuple(sum(suffix[k][pos[k]][p] for k in range(len(pos)))
+                          for p in range(search.npairs))
+            point = search.point(gaps, stage, extra, d)
+        else:
+            point = search.point(gaps, stage, None, d)
+        if point is None:
+            return True
+        x = np.array(point, dtype=np.float64) / SCALE
+        weights = np.exp(-x)
+        f_point = float(weights.sum())
+        room = float(search.limit - d - search.later_min[stage])
+        reach = 0.0
+        items_gain, items_time = [], []
+        for index in range(stage, len(search.cp.stages)):
+            gains, starts, shortest, classes, _ = self.stages[index]
+            if not len(starts):
+                continue
+            per_option = gains @ weights
+            best = np.maximum.reduceat(per_option, starts)
+            if not is_set_stage(index):
+                reach += float(best.max())
+                continue
+            if index == stage and pos is not None:
+                keep = self.class_index[index] >= np.asarray(pos, dtype=np.intp)[classes]
+                best, shortest = best[keep], shortest[keep]
+            useful = best > 0
+            items_gain.append(best[useful])
+            items_time.append(shortest[useful])
+        if items_gain:
+            gain = np.concatenate(items_gain)
+            time = np.concatenate(items_time)
+            if len(gain):
+                order = np.argsort(-gain / time)
+                gain, time = gain[order], time[order]
+                filled = np.cumsum(time)
+                whole = int(np.searchsorted(filled, room, side="right"))
+                reach += float(gain[:whole].sum())
+                if whole < len(gain):
+                    used = filled[whole - 1] if whole else 0.0
+                    reach += float(gain[whole] * (room - used) / time[whole])
+        # w . Dp at the point, in the same units as the gains.
+        at_point = float(weights @ (np.array(point, dtype=np.float64)
+                                    - np.array(gaps, dtype=np.float64)))
+        bound = max(f_point, f_point + (at_point - reach) / SCALE)
+        # F >= 0; the slack keeps float rounding from cutting a tie or a near-tie.
+        return bound * (1.0 - self.SLACK) > search.best[0]
+
+
+def _hull(points: list[tuple[int, int]]) -> list[tuple[int, int]]:
+    """Return the (duration, gain) steps of the upper concave hull from (0, 0), gains > 0.
+
+    Taking one option of a candidate, the most a fraction of its time can earn lies on
+    this hull, so its steps (slopes falling) can be packed greedily as separate items.
+    """
+    hull = [(0, 0)]
+    for dur, gain in sorted(p for p in points if p[1] > 0 and p[0] > 0):
+        while len(hull) >= 2:
+            (d0, g0), (d1, g1) = hull[-2], hull[-1]
+            # Drop the last corner when it lies on or under the chord to the new point.
+            if (g1 - g0) * (dur - d0) <= (gain - g0) * (d1 - d0):
+                hull.pop()
+            else:
+                break
+        if gain > hull[-1][1]:
+            hull.append((dur, gain))
+    return [(b[0] - a[0], b[1] - a[1]) for a, b in zip(hull, hull[1:], strict=False)]
+
+
+class _Knapsack:
+    """The fractional knapsack over hull steps: an upper bound on gain within a time budget."""
+
+    def __init__(self, steps: list[tuple[int, int]]) -> None:
+        steps = sorted(steps, key=lambda s: -s[1] / s[0])
+        self.durations, self.gains, self.slopes = [0], [0], []
+        for dur, gain in steps:
+            self.durations.append(self.durations[-1] + dur)
+            self.gains.append(self.gains[-1] + gain)
+            self.slopes.append(gain / dur)
+
+    def most(self, budget: int) -> int:
+        """Return an integer no packing of whole options within `budget` units exceeds."""
+        at = bisect.bisect_right(self.durations, budget)
+        if at == len(self.durations):
+            return self.gains[-1]
+        # Whole steps before `at`, then the fitting fraction of the next (rounded up).
+        return self.gains[at - 1] + math.floor(
+            self.slopes[at - 1] * (budget - self.durations[at - 1])) + 1
+
+
 def _undominated(options: list[tuple[int, int, tuple[int, ...], tuple[int, ...]]],
                  ) -> list[tuple[int, int, tuple[int, ...], tuple[int, ...]]]:
     """Drop repetition counts another count of the same candidate beats.
@@ -298,7 +595,7 @@ def _undominated(options: list[tuple[int, int, tuple[int, ...], tuple[int, ...]]
             for j in options)
         if not beaten:
             kept.append(k)
-    return kept
+    return sorted(kept, key=lambda o: (o[1], o[0]))
 
 
 def solve(problem: Problem, limit: int, evidence: Evidence, bias: Sequence[int],
