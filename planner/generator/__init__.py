@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 from planner.catalogue import Catalogue, CatalogueError, Motion, load_catalogue
 from planner.generator import dfs, exact, recognition
@@ -173,6 +174,16 @@ def build_recognition_problem(catalogue: Catalogue, timings: Timings, model: Rec
                    charge_transitions=transitions == "measured")
 
 
+#: Integer forms of recently used models, so plan --all converts a model once.
+_MODEL_CACHE: dict[tuple[int, tuple[str, ...]], tuple[RecognitionModel, Any]] = {}
+_MODEL_CACHE_SIZE = 8
+
+
+def clear_model_cache() -> None:
+    """Forget the integer forms of models (the benchmark times cold queries with it)."""
+    _MODEL_CACHE.clear()
+
+
 def model_inputs(model: RecognitionModel, members: Sequence[str],
                  ) -> tuple[recognition.Evidence, tuple[int, ...], tuple[int, ...],
                             tuple[int, ...]]:
@@ -182,12 +193,23 @@ def model_inputs(model: RecognitionModel, members: Sequence[str],
         if m not in props:
             raise PlanningError(f"The recognition model {model.source_label} has no property "
                                 f"{m!r}; it covers {list(props)}")
+    key = (id(model), tuple(members))
+    cached = _MODEL_CACHE.get(key)
+    # The id alone could be reused by a new model once the old one is gone.
+    if cached is not None and cached[0] is model:
+        result: tuple[recognition.Evidence, tuple[int, ...], tuple[int, ...],
+                      tuple[int, ...]] = cached[1]
+        return result
     evidence = {key: tuple(units(vec.get(p, 0.0)) for p in props)
                 for key, vec in model.evidence.items()}
     bias = tuple(units(model.bias.get(p, 0.0)) for p in props)
     member_idx = tuple(props.index(m) for m in members)
     rival_idx = tuple(i for i, p in enumerate(props) if p not in members)
-    return evidence, bias, member_idx, rival_idx
+    result = (evidence, bias, member_idx, rival_idx)
+    if len(_MODEL_CACHE) >= _MODEL_CACHE_SIZE:
+        _MODEL_CACHE.pop(next(iter(_MODEL_CACHE)))
+    _MODEL_CACHE[key] = (model, result)
+    return result
 
 
 def predict(model: RecognitionModel, sequence: Sequence[tuple[str, int]],
@@ -203,10 +225,10 @@ def predict(model: RecognitionModel, sequence: Sequence[tuple[str, int]],
 def solve_recognition(problem: Problem, limit_s: float, model: RecognitionModel,
                       members: Sequence[str], algorithm: str = "exact") -> Solution | None:
     """Return the sequence fitting `limit_s` the model predicts is recognised best."""
-    evidence, bias, member_idx, rival_idx = model_inputs(model, members)
-    search = recognition.solve if algorithm == "exact" else recognition.brute_force
     if algorithm not in ALGORITHMS:
         raise PlanningError(f"Unknown algorithm {algorithm!r}; choose one of {list(ALGORITHMS)}")
+    evidence, bias, member_idx, rival_idx = model_inputs(model, members)
+    search = recognition.solve if algorithm == "exact" else recognition.brute_force
     found = search(problem, limit_units(limit_s), evidence, bias, member_idx, rival_idx)
     if found is None:
         return None

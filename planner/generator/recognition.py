@@ -10,22 +10,29 @@ pair gaps L_g - L_q, and falls whenever any gap grows. Each option (a candidate 
 repetition count) adds a fixed vector of gap changes; gaps are integers in units of 1e-9
 so that equal multisets of options give bit-equal F whatever the order of summation.
 
-Bound: from a node, a completion can grow gap (g, q) by at most the sum over the stages
-still open of the most any one candidate of a one-of stage adds, plus what the set stages
-may still add: the sum of their remaining candidates' positive gains, and no more than the
-best gain per second of any of those options times the seconds left once the one-of
-stages' shortest options are paid for (a fractional knapsack bound). Putting these maxima
-into F gives a value no completion beats, so a node whose bound exceeds the best F found
-is cut. Ties are broken as the utility planner breaks them (shorter, fewer elements, names
-in order, repetitions), so a node is also cut when its bound only equals the best F but
-it is already longer than the best sequence.
+Bound: from a node, a completion can grow gap (g, q) by at most the most any one option of
+each one-of stage still open adds, plus what the set stages may still add: no more than
+the sum of their remaining candidates' positive gains, and no more than a fractional
+knapsack over the upper concave hulls of the set-stage candidates' (duration, gain)
+options within the seconds left once the one-of stages' shortest options are paid for.
+Putting these maxima into F gives a value no completion beats (every step of F is
+monotone in floating point too), so a node whose bound exceeds the best F found is cut.
+Ties are broken as the utility planner breaks them (shorter, fewer elements, names in
+order, repetitions), so a node is also cut when its bound only equals the best F but it
+is already longer than the best sequence.
 
-Like the exact utility planner, within a set stage candidates with the same hold_in and
-hold_out are taken in name order only (swapping two changes neither F nor duration, and
-name order wins the tie-break); an option that leaves the hold alone at no regrasp cost
-and grows no gap is never added (skipping it is shorter and no worse); and a repetition
-count is dropped when another count of the same candidate is no longer and grows every
-gap at least as much.
+Cuts that keep an optimum:
+- within a set stage, candidates with the same hold_in and hold_out are taken in name
+  order only (swapping two changes neither F nor duration, and name order wins ties);
+- an option that leaves the hold alone at no regrasp cost and grows no gap is not added;
+- a repetition count is dropped when another count of the same candidate is no longer
+  and grows every gap at least as much; in a one-of stage, so is an option another
+  candidate with the same holds beats that way (and is shorter or first by name);
+- in a set stage, an option is not taken when a class member this branch skipped (so
+  first by name) has an option that beats it that way: swapping them wins;
+- a node is dropped when one seen earlier with the same future (stage, hold, class
+  positions) has every gap at least as large, is no longer, has no more elements and
+  comes first in the tie-break order.
 """
 
 from __future__ import annotations
@@ -134,8 +141,6 @@ class _Search:
                          list[tuple[tuple[int, ...], tuple[Any, ...]]]] = {}
         self.best: tuple[float, int, int, tuple[str, ...], tuple[int, ...]] | None = None
         self.best_logits: tuple[int, ...] = ()
-        # F is convex in the gaps only for a single target (a sum of exp(-gap)).
-        self.tangent = _Tangent(self) if self.m == 1 and self.r > 1 else None
 
     def _groups(self, stage: tuple[int, ...]) -> list[list[int]]:
         """Return a stage's candidates with options, grouped by hold behaviour, by name."""
@@ -375,9 +380,6 @@ class _Search:
             pos = (0,) * len(self.classes[stage])
         if self.beaten(stage, hold, pos if setstage else None, gaps, d, names, reps):
             return
-        if self.tangent is not None and self.best is not None \
-                and self.tangent.cut(self, stage, pos if setstage else None, gaps, d):
-            return
         children: list[Child] = []
         link_row = cp.connect[hold]
         if setstage:
@@ -447,96 +449,6 @@ class _Search:
         table = self.completion[stage] if in_set else (
             self.completion[stage - 1] if stage > 0 else self.completion[0])
         return table.get(hold, float("inf"))
-
-
-class _Tangent:
-    """A second bound for a single target: F lies above its tangent plane (F is convex).
-
-    At the point p of per-pair maxima, F(g + D) >= F(p) - w . (D - Dp) with w the slope
-    of -F at p; the most w . D any completion reaches is bounded by the best weighted gain
-    per one-of stage plus a fractional knapsack, within the seconds left, over each
-    remaining set-stage candidate's best weighted gain at its shortest duration. Unlike the
-    pairwise bound, one candidate must then serve every rival at once.
-    """
-
-    #: Relative slack for rounding in the float arithmetic of this bound.
-    SLACK = 1e-9
-
-    def __init__(self, search: _Search) -> None:
-        cp, n = search.cp, search.npairs
-        self.stages: list[tuple[Any, Any, Any, Any, list[tuple[int, int]]]] = []
-        for index, stage in enumerate(cp.stages):
-            if is_set_stage(index):
-                order = [(c, j, i) for c, members in enumerate(search.classes[index])
-                         for j, i in enumerate(members)]
-            else:
-                order = [(0, 0, i) for i in stage if search.options[i]]
-            rows: list[tuple[int, ...]] = []
-            starts: list[int] = []
-            shortest: list[int] = []
-            for _, _, i in order:
-                starts.append(len(rows))
-                rows.extend(o[3] for o in search.options[i])
-                shortest.append(min(o[1] for o in search.options[i]))
-            gains = np.array(rows, dtype=np.float64).reshape(len(rows), n)
-            self.stages.append((gains, np.array(starts, dtype=np.intp),
-                                np.array(shortest, dtype=np.float64),
-                                np.array([c for c, _, _ in order], dtype=np.intp),
-                                [(c, j) for c, j, _ in order]))
-        self.class_index = [np.array([j for _, j in st[4]], dtype=np.intp) for st in self.stages]
-
-    def cut(self, search: _Search, stage: int, pos: tuple[int, ...] | None,
-            gaps: tuple[int, ...], d: int) -> bool:
-        """Return whether the tangent bound at this node already exceeds the best F."""
-        assert search.best is not None
-        if pos is not None:
-            suffix = search.class_suffix[stage]
-            extra = tuple(sum(suffix[k][pos[k]][p] for k in range(len(pos)))
-                          for p in range(search.npairs))
-            point = search.point(gaps, stage, extra, d)
-        else:
-            point = search.point(gaps, stage, None, d)
-        if point is None:
-            return True
-        x = np.array(point, dtype=np.float64) / SCALE
-        weights = np.exp(-x)
-        f_point = float(weights.sum())
-        room = float(search.limit - d - search.later_min[stage])
-        reach = 0.0
-        items_gain, items_time = [], []
-        for index in range(stage, len(search.cp.stages)):
-            gains, starts, shortest, classes, _ = self.stages[index]
-            if not len(starts):
-                continue
-            per_option = gains @ weights
-            best = np.maximum.reduceat(per_option, starts)
-            if not is_set_stage(index):
-                reach += float(best.max())
-                continue
-            if index == stage and pos is not None:
-                keep = self.class_index[index] >= np.asarray(pos, dtype=np.intp)[classes]
-                best, shortest = best[keep], shortest[keep]
-            useful = best > 0
-            items_gain.append(best[useful])
-            items_time.append(shortest[useful])
-        if items_gain:
-            gain = np.concatenate(items_gain)
-            time = np.concatenate(items_time)
-            if len(gain):
-                order = np.argsort(-gain / time)
-                gain, time = gain[order], time[order]
-                filled = np.cumsum(time)
-                whole = int(np.searchsorted(filled, room, side="right"))
-                reach += float(gain[:whole].sum())
-                if whole < len(gain):
-                    used = filled[whole - 1] if whole else 0.0
-                    reach += float(gain[whole] * (room - used) / time[whole])
-        # w . Dp at the point, in the same units as the gains.
-        at_point = float(weights @ (np.array(point, dtype=np.float64)
-                                    - np.array(gaps, dtype=np.float64)))
-        bound = max(f_point, f_point + (at_point - reach) / SCALE)
-        # F >= 0; the slack keeps float rounding from cutting a tie or a near-tie.
-        return bound * (1.0 - self.SLACK) > search.best[0]
 
 
 def _hull(points: list[tuple[int, int]]) -> list[tuple[int, int]]:
