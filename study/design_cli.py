@@ -199,7 +199,9 @@ def _recognition_set(ratios: Sequence[float] | None, utilities: str | None) -> l
 
 
 #: How each kind's render set is composed (sim's own job builders, nothing rendered).
-RENDER_SETS = {"rating": _rating_set, "recognition": _recognition_set}
+RENDER_SETS = {"rating": _rating_set, "recognition": _recognition_set,
+               # Element-recognition studies show the rating set's clips.
+               "element-recognition": _rating_set}
 
 
 def catalogue_clips(kind: str, ratios: Sequence[float] | None = None,
