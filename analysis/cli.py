@@ -544,6 +544,11 @@ def analyze_recognition_model(
 @click.option("--n-boot", type=click.IntRange(min=100), default=N_BOOT, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
 @no_exclusions_option
+@click.option("--by", "by", multiple=True, metavar="COLUMN",
+              help="A section of per-group utilities for this participant column (repeat "
+                   "for several groupings; as `analyze utilities --by`).")
+@click.option("--min-group", type=click.IntRange(min=2), default=5, show_default=True,
+              help="Groups with fewer participants are refused, not estimated.")
 @click.option("--title", default="propcomm analysis report", show_default=True)
 @click.option("--out", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="HTML file (default: <instance>/reports/<name>.html).")
@@ -551,10 +556,12 @@ def report(
     slugs: tuple[str, ...], database_url: str | None, ratings_file: Path | None,
     responses_file: Path | None, utilities_dir: Path | None, previous_path: Path | None,
     updated_path: Path | None, plan_changes_path: Path | None, ratios: str | None,
-    transitions: str, n_boot: int, seed: int, no_exclusions: bool, title: str,
-    out: Path | None,
+    transitions: str, n_boot: int, seed: int, no_exclusions: bool, by: tuple[str, ...],
+    min_group: int, title: str, out: Path | None,
 ) -> None:
     """Write one self-contained HTML report with figures and tables."""
+    from analysis.utilities import GroupingError
+
     if not (slugs or ratings_file or responses_file or utilities_dir):
         raise click.UsageError("give --study SLUG and/or --ratings FILE / --responses FILE")
     if (previous_path is None) != (updated_path is None):
@@ -564,8 +571,8 @@ def report(
             slugs, database_url, ratings_file, responses_file, previous_path, updated_path,
             plan_changes_path, title, utilities_dir=utilities_dir,
             ratios=_report_ratios(ratios), n_boot=n_boot, seed=seed,
-            no_exclusions=no_exclusions, transitions=transitions)
-    except (InputError, UtilityError, FileNotFoundError) as exc:
+            no_exclusions=no_exclusions, transitions=transitions, by=by, min_group=min_group)
+    except (InputError, UtilityError, FileNotFoundError, GroupingError) as exc:
         raise click.ClickException(str(exc)) from exc
     name = "-".join(slugs) or "report"
     target = out or instance_dir() / "reports" / f"{name}.html"
@@ -628,14 +635,24 @@ def collect_report_inputs(
     responses_file: Path | None, previous_path: Path | None, updated_path: Path | None,
     plan_changes_path: Path | None, title: str, *, utilities_dir: Path | None = None,
     ratios: tuple[float, ...] | None = None, n_boot: int = N_BOOT, seed: int = 0,
-    no_exclusions: bool = False, transitions: str = "measured",
+    no_exclusions: bool = False, transitions: str = "measured", by: tuple[str, ...] = (),
+    min_group: int = 5,
 ) -> ReportInputs:
     """Load everything a report shows from files and studies."""
+    from analysis.report import Grouping
+
     ratings = [load_rating_answers(ratings_file)] if ratings_file else []
+    people: list[pd.DataFrame] = []
+    if by and ratings_file is not None:
+        beside = _participants(ratings_file, None, None, None)
+        if beside is not None:
+            people.append(beside)
     responses = [load_recognition_answers(responses_file)] if responses_file else []
     url = database_url or default_database_url()
     for slug in slugs:
         frames, settings = study_export(url, slug)
+        if by and frames.get("participants") is not None:
+            people.append(frames["participants"])
         if frames.get("ratings") is not None and len(frames["ratings"]):
             source = f"study {slug!r}"
             ratings.append(Answers(validate_ratings(frames["ratings"], source=source),
@@ -661,8 +678,20 @@ def collect_report_inputs(
         results = read_utility_results(utilities_dir)
     elif updated is not None:
         results = _installed_from(updated)
+    groupings = []
+    if by:
+        if rating_frame is None:
+            raise InputError("--by needs rating answers (--ratings FILE or a rating study)")
+        participants = (pd.concat(people, ignore_index=True).astype({"participant": str})
+                        if people else None)
+        for column in by:
+            _, _, grouped = estimate_groups(rating_frame, participants, column, min_group,
+                                            rating_screening.policy if rating_screening
+                                            else None)
+            groupings.append(Grouping.from_result(grouped))
     files = [f for f in (ratings_file, responses_file) if f is not None]
     return ReportInputs(
+        groupings=tuple(groupings),
         title=title,
         sources=report_sources(files, slugs),
         ratings=rating_frame,

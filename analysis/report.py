@@ -18,7 +18,7 @@ from analysis.inputs import load_vocabulary
 from analysis.outputs import CARRIED_OVER, MEASURED, EntryKey
 from analysis.quality import ExclusionPolicy, Screening, screen, simulated_participants
 from analysis.recognition import GEE_COVARIANCE, N_BOOT, analyse_recognition
-from analysis.utilities import estimate_utilities
+from analysis.utilities import GroupUtilities, estimate_utilities
 from planner.files import atomic_write_text
 from planner.method import DEFAULT_RATIOS
 from planner.utilities import UtilityTable, load_utilities
@@ -102,6 +102,39 @@ class ReportInputs:
     utility_results: UtilityResults | None = None
     n_boot: int = N_BOOT
     seed: int = 0
+    #: Utilities per group of participants (`analyze utilities --by`), one per grouping.
+    groupings: tuple[Grouping, ...] = ()
+
+
+@dataclass(frozen=True)
+class Grouping:
+    """One grouping's per-group utilities, as the report shows them."""
+
+    by: str
+    summary: Mapping[str, Any]
+    differences: pd.DataFrame
+    tables: Mapping[str, pd.DataFrame]
+    lines: tuple[str, ...] = ()
+
+    @classmethod
+    def from_result(cls, result: GroupUtilities) -> Grouping:
+        """Return the report's view of a fresh estimate."""
+        return cls(result.by, result.summary(), result.differences, dict(result.tables),
+                   tuple(result.lines()))
+
+
+def read_grouping(folder: Path | str) -> Grouping | None:
+    """Read the groups/ folder `analyze utilities --by` wrote (None when there is none)."""
+    groups = Path(folder) / "groups"
+    summary_path = groups / "summary.json"
+    if not summary_path.is_file():
+        return None
+    summary = json.loads(summary_path.read_text(encoding="utf-8"))
+    tables = {value: pd.read_csv(groups / name / "utilities.csv")
+              for value, name in summary.get("folders", {}).items()
+              if (groups / name / "utilities.csv").is_file()}
+    return Grouping(str(summary.get("by")), summary, pd.read_csv(groups / "differences.csv"),
+                    tables)
 
 
 def read_utility_results(folder: Path | str) -> UtilityResults:
@@ -305,11 +338,47 @@ def _fit_message(fit: Mapping[str, Any] | None) -> str | None:
     return text
 
 
+def _grouping_section(grouping: Grouping) -> str:
+    """Return one grouping's section: groups, pooling, credible differences and tables."""
+    summary = grouping.summary
+    groups = summary.get("groups", {})
+    parts = [f"<h2>Utilities by {html.escape(grouping.by)}</h2>",
+             "<p>Groups: " + ", ".join(f"{html.escape(str(g))} ({n} participants)"
+                                       for g, n in groups.items()) + ".</p>"]
+    refused = summary.get("refused", {})
+    if refused:
+        parts.append("<p>Refused, not estimated (fewer than "
+                     f"{summary.get('min_participants')} participants): "
+                     + ", ".join(f"{html.escape(str(g))} ({n})" for g, n in refused.items())
+                     + ".</p>")
+    parts.append(f'<p class="note">{html.escape(str(summary.get("method", "")))}</p>')
+    levels = summary.get("levels", {})
+    if levels:
+        parts.append("<p>Overall level of each group (mean departure from the pooled "
+                     "utilities): " + ", ".join(f"{html.escape(str(g))} {v:+.2f}"
+                                                for g, v in levels.items())
+                     + f"; spread of clip-specific differences tau = "
+                     f"{float(summary.get('tau', 0.0)):.2f}.</p>")
+    credible = grouping.differences[grouping.differences["credible"].astype(bool)]
+    if credible.empty:
+        parts.append("<p>No clip differs credibly between the groups: every group's table "
+                     "is the pooled one plus its overall level.</p>")
+    else:
+        parts += [f"<h3>Clips that differ credibly ({len(credible)})</h3>",
+                  _table(credible.drop(columns=["credible"]))]
+    for value, table in grouping.tables.items():
+        parts.append(f"<details><summary>Utilities for {html.escape(grouping.by)} = "
+                     f"{html.escape(str(value))}</summary>{_table(table)}</details>")
+    return "\n".join(parts)
+
+
 def _recognition_section(inputs: ReportInputs, screening: Screening) -> str:
     """Return the recognition section: curve, heatmaps, both intervals, Hu and trend tests."""
     responses = screening.kept
-    results = analyse_recognition(responses, load_vocabulary().properties,
-                                  n_boot=inputs.n_boot, seed=inputs.seed)
+    vocabulary = load_vocabulary()
+    results = analyse_recognition(responses, vocabulary.properties,
+                                  n_boot=inputs.n_boot, seed=inputs.seed,
+                                  groups=vocabulary.groups)
     parts = ["<h2>Recognition</h2>",
              f"<p>{responses['participant'].nunique()} participants, {len(responses)} answers. "
              "p_vs_chance is the exact one-sided binomial test against 1/8 (answers treated "
@@ -340,6 +409,16 @@ def _recognition_section(inputs: ReportInputs, screening: Screening) -> str:
     for ratio, matrix in results.confusions.items():
         parts.append(f"<h3>Confusion matrix, time ratio {ratio:g}</h3>")
         parts.append(matrix.to_html(border=0))
+    if results.groups:
+        names = ", ".join(f"{g} = {' or '.join(m)}" for g, m in results.groups.items())
+        parts += ["<h3>Recognition at the group level</h3>",
+                  f"<p>Property groups of the catalogue ({html.escape(names)}): each group's "
+                  "rows and columns are merged, so choosing a member (or the group's name) "
+                  "for any member shown counts as right. Intervals as above.</p>",
+                  _table(results.group_rates)]
+        for ratio, matrix in results.group_confusions.items():
+            parts.append(f"<h3>Group-level confusion matrix, time ratio {ratio:g}</h3>")
+            parts.append(matrix.to_html(border=0))
     return "\n".join(parts)
 
 
@@ -437,6 +516,13 @@ def render_report(inputs: ReportInputs) -> str:
     if (recognition_screening is None and inputs.responses is not None
             and len(inputs.responses)):
         recognition_screening = screen(inputs.responses, ExclusionPolicy(), "chosen_property")
+    groupings = list(inputs.groupings)
+    if inputs.utility_results is not None:
+        recorded = read_grouping(inputs.utility_results.folder)
+        if recorded is not None and recorded.by not in {g.by for g in groupings}:
+            groupings.append(recorded)
+    for grouping in groupings:
+        body.append(_grouping_section(grouping))
     if recognition_screening is not None and len(recognition_screening.kept):
         body.append(_recognition_section(inputs, recognition_screening))
         has_answers = True

@@ -118,3 +118,31 @@ def test_cli_by_writes_one_table_per_group(tmp_path: Path, make_utilities) -> No
     assert result.exit_code != 0
     assert "needs at least two groups of 25" in result.output
     assert not (tmp_path / "x").exists()
+
+
+def test_report_has_a_section_per_grouping(tmp_path: Path, make_utilities) -> None:
+    true = make_utilities(4)
+    ratings, people = two_groups(true, list(true)[:3], seed=17)
+    people["recruiter"] = np.where(people.index % 2 == 0, "panel-a", "panel-b")
+    ratings.to_csv(tmp_path / "ratings.csv", index=False)
+    people.to_csv(tmp_path / "participants.csv", index=False)
+    target = tmp_path / "report.html"
+    result = CliRunner().invoke(main, ["report", "--ratings", str(tmp_path / "ratings.csv"),
+                                       "--by", "gender", "--by", "recruiter",
+                                       "--n-boot", "100", "--out", str(target)])
+    assert result.exit_code == 0, result.output
+    document = target.read_text()
+    assert "<h2>Utilities by gender</h2>" in document
+    assert "<h2>Utilities by recruiter</h2>" in document
+    assert "Clips that differ credibly" in document
+    assert "spike-and-slab" in document
+    # The folder `analyze utilities --by` wrote brings its grouping into the report too.
+    out = tmp_path / "analysis"
+    result = CliRunner().invoke(main, ["analyze", "utilities", "--ratings",
+                                       str(tmp_path / "ratings.csv"), "--out", str(out),
+                                       "--n-boot", "100", "--by", "gender", "--no-base"])
+    assert result.exit_code == 0, result.output
+    result = CliRunner().invoke(main, ["report", "--utilities", str(out), "--out",
+                                       str(tmp_path / "second.html")])
+    assert result.exit_code == 0, result.output
+    assert "<h2>Utilities by gender</h2>" in (tmp_path / "second.html").read_text()
