@@ -464,6 +464,9 @@ def _lambdas(text: str | None) -> tuple[float, ...]:
               help="Cross-validation folds (whole participants held out).")
 @click.option("--lambdas", default=None,
               help="L2 penalties to choose from (default 0.03,0.1,0.3,1,3,10,30).")
+@click.option("--penalty", type=click.Choice(["l2", "l1"]), default="l2", show_default=True,
+              help="l2: Gaussian prior on each evidence value; l1: smoothed absolute value "
+                   "(few values leave the prior centre).")
 @click.option("--prior", type=click.Choice(["utilities", "zero"]), default="utilities",
               show_default=True,
               help="Centre of the L2 penalty: T x the utility table (T fitted) or zero.")
@@ -471,8 +474,8 @@ def _lambdas(text: str | None) -> tuple[float, ...]:
 @no_exclusions_option
 def analyze_recognition_model(
     responses_file: Path | None, manifest: Path | None, elements_file: Path | None,
-    utilities_path: Path | None, out: Path, folds: int, lambdas: str | None, prior: str,
-    seed: int, no_exclusions: bool,
+    utilities_path: Path | None, out: Path, folds: int, lambdas: str | None, penalty: str,
+    prior: str, seed: int, no_exclusions: bool,
 ) -> None:
     """Fit recognition_model.json by penalised maximum likelihood; print CV against baselines."""
     from analysis.elements import load_element_answers
@@ -507,7 +510,7 @@ def analyze_recognition_model(
         table = load_utilities(utilities_path)
         result = fit_recognition_model(element_frame, sequence_frame, utilities=table,
                                        lambdas=grid, folds=folds, seed=seed, prior=prior,
-                                       source=" + ".join(sources))
+                                       penalty=penalty, source=" + ".join(sources))
         path = write_model(result, out)
     except (InputError, UtilityError) as exc:
         raise click.ClickException(str(exc)) from exc

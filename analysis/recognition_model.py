@@ -40,6 +40,9 @@ Key = tuple[str, int]
 LAMBDA_GRID: tuple[float, ...] = (0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)
 #: Fixed penalty on bias and none_logit (identification only, about a N(0, 30^2) prior).
 _BIAS_PENALTY = 1e-3
+#: Width of the smoothed absolute value of the "l1" penalty (evidence units).
+_L1_SMOOTHING = 0.05
+PENALTIES = ("l2", "l1")
 FOLDS = 5
 _SEQUENCE_ITEM = re.compile(r"^(?P<name>.+?)(?:\s+x(?P<reps>\d+))?$")
 
@@ -203,7 +206,7 @@ def _aggregate(data: Answers, n_props: int) -> _Table:
 
 
 def _objective(theta: np.ndarray, table: _Table, n_props: int, lam: float,
-               mean: np.ndarray) -> tuple[float, np.ndarray]:
+               mean: np.ndarray, l1: bool = False) -> tuple[float, np.ndarray]:
     """Return the penalised negative log-likelihood and its gradient."""
     logp = _log_softmax(_logits(theta, table.counts, table.allow_none, n_props))
     # Impossible answers (none where it was not offered) have count 0 and logp -inf.
@@ -217,14 +220,21 @@ def _objective(theta: np.ndarray, table: _Table, n_props: int, lam: float,
         (table.counts.T @ residual[:, :n_props]).ravel(),
     ])
     head = theta[:n_props + 1]
-    penalty = 0.5 * lam * float(evidence @ evidence) + 0.5 * _BIAS_PENALTY * float(head @ head)
-    grad[n_props + 1:] += lam * evidence
+    if l1:
+        # Smoothed absolute value: few evidence values leave their centre, most stay on it.
+        root = np.sqrt(evidence**2 + _L1_SMOOTHING**2)
+        penalty = lam * float(np.sum(root - _L1_SMOOTHING))
+        grad[n_props + 1:] += lam * evidence / root
+    else:
+        penalty = 0.5 * lam * float(evidence @ evidence)
+        grad[n_props + 1:] += lam * evidence
+    penalty += 0.5 * _BIAS_PENALTY * float(head @ head)
     grad[:n_props + 1] += _BIAS_PENALTY * head
     return nll + penalty, grad
 
 
 def _hessian_product(theta: np.ndarray, vector: np.ndarray, table: _Table, n_props: int,
-                     lam: float, mean: np.ndarray) -> np.ndarray:
+                     lam: float, mean: np.ndarray, l1: bool = False) -> np.ndarray:
     """Return the Hessian of the penalised loss times `vector`, without forming the Hessian."""
     prob = np.exp(_log_softmax(_logits(theta, table.counts, table.allow_none, n_props)))
     change = _logits(vector, table.counts, table.allow_none, n_props)
@@ -237,16 +247,21 @@ def _hessian_product(theta: np.ndarray, vector: np.ndarray, table: _Table, n_pro
         (table.counts.T @ applied[:, :n_props]).ravel(),
     ])
     out[:n_props + 1] += _BIAS_PENALTY * vector[:n_props + 1]
-    out[n_props + 1:] += lam * vector[n_props + 1:]
+    if l1:
+        departure = theta[n_props + 1:] - mean
+        curvature = _L1_SMOOTHING**2 / (departure**2 + _L1_SMOOTHING**2) ** 1.5
+        out[n_props + 1:] += lam * curvature * vector[n_props + 1:]
+    else:
+        out[n_props + 1:] += lam * vector[n_props + 1:]
     return out
 
 
 def _fit_theta(data: Answers, n_props: int, lam: float, mean: np.ndarray,
-               start: np.ndarray | None = None) -> np.ndarray:
+               start: np.ndarray | None = None, l1: bool = False) -> np.ndarray:
     """Return the penalised maximum-likelihood parameters (trust-region Newton-CG; convex)."""
     table = _aggregate(data, n_props)
     theta0 = np.concatenate([np.zeros(n_props + 1), mean]) if start is None else start
-    result = minimize(_objective, theta0, args=(table, n_props, lam, mean), jac=True,
+    result = minimize(_objective, theta0, args=(table, n_props, lam, mean, l1), jac=True,
                       hessp=_hessian_product, method="trust-ncg",
                       options={"gtol": 1e-6, "maxiter": 500})
     return np.asarray(result.x)
@@ -318,11 +333,12 @@ class CvSummary:
     utility_temperature: float | None = None
     notes: tuple[str, ...] = field(default_factory=tuple)
     prior: str = "zero"
+    kind: str = "l2"
 
     def to_dict(self) -> dict[str, Any]:
         """Return the summary as JSON-ready data."""
         return {"folds": self.folds, "participants": self.participants, "trials": self.trials,
-                "penalty": {"kind": "l2", "lambda": self.penalty, "toward": self.prior},
+                "penalty": {"kind": self.kind, "lambda": self.penalty, "toward": self.prior},
                 "cv_log_loss_by_lambda": self.grid, "model": self.model,
                 "uniform": self.uniform, "utility_softmax": self.utility,
                 "utility_temperature": self.utility_temperature, "notes": list(self.notes)}
@@ -334,7 +350,8 @@ class CvSummary:
                 return f"  {name:<34} (no utility table)"
             return f"  {name:<34} log-loss {s['log_loss']:.3f}  accuracy {s['accuracy']:.1%}"
         out = [f"{self.folds}-fold cross-validation by participant ({self.participants} "
-               f"participants, {self.trials} answers); L2 penalty lambda {self.penalty:g} "
+               f"participants, {self.trials} answers); {self.kind.upper()} penalty lambda "
+               f"{self.penalty:g} "
                "(chosen by the same cross-validation over "
                + ", ".join(f"{float(k):g}" for k in self.grid) + f"), toward {self.prior}",
                row("recognition model", self.model),
@@ -394,7 +411,7 @@ def fit_recognition_model(
     utilities: UtilityTable | None = None, lambdas: Sequence[float] = LAMBDA_GRID,
     folds: int = FOLDS, seed: int = 0, source: str = "analysis",
     properties: Sequence[str] = PROPERTIES, catalogue: Catalogue | None = None,
-    prior: str | None = None,
+    prior: str | None = None, penalty: str = "l2",
 ) -> FitResult:
     """Fit the model by penalised maximum likelihood; return it with the CV summary.
 
@@ -407,6 +424,9 @@ def fit_recognition_model(
     """
     if not lambdas or any(not (v > 0 and math.isfinite(v)) for v in lambdas):
         raise InputError(f"penalty grid must be positive numbers, got {list(lambdas)}")
+    if penalty not in PENALTIES:
+        raise InputError(f"penalty must be one of {', '.join(PENALTIES)}, got {penalty!r}")
+    l1 = penalty == "l1"
     prior = prior or ("utilities" if utilities is not None else "zero")
     if prior not in PRIORS:
         raise InputError(f"prior must be one of {', '.join(PRIORS)}, got {prior!r}")
@@ -451,7 +471,7 @@ def fit_recognition_model(
         loss = hits = 0.0
         for f, test in enumerate(masks):
             train = data.subset(~test)
-            theta = _fit_theta(train, n_props, lam, centre(fold_params[f]), starts[f])
+            theta = _fit_theta(train, n_props, lam, centre(fold_params[f]), starts[f], l1)
             starts[f] = theta
             held_out = data.subset(test)
             fold_loss, fold_hits = _scores(
@@ -464,7 +484,7 @@ def fit_recognition_model(
     uniform = {"log_loss": float(np.mean(np.log(choices))),
                "accuracy": float(np.mean(1.0 / choices))}
     final_centre = centre(None if temperature is None else np.array([temperature, 0.0]))
-    theta = _fit_theta(data, n_props, best, final_centre)
+    theta = _fit_theta(data, n_props, best, final_centre, l1=l1)
     kinds = [name for name, frame in (("element-recognition", elements),
                                       ("recognition", sequences))
              if frame is not None and len(frame)]
@@ -480,7 +500,8 @@ def fit_recognition_model(
         "source": source, "date": datetime.now(UTC).date().isoformat(),
         "fitted_on": kinds, "participants": int(len(set(data.participants.tolist()))),
         "answers": int(n), "simulated": simulated > 0, "simulated_participants": int(simulated),
-        "penalty": {"kind": "l2", "lambda": best, "toward": toward,
+        "penalty": {"kind": penalty, "lambda": best, "toward": toward,
+                    **({"smoothing": _L1_SMOOTHING} if l1 else {}),
                     "chosen_by": f"{len(masks)}-fold cross-validation by participant "
                                  f"(held-out log-loss) over {sorted(lambdas)}",
                     "bias_penalty": _BIAS_PENALTY},
@@ -495,7 +516,7 @@ def fit_recognition_model(
         penalty=best, grid=grid,
         model={"log_loss": held[best][0], "accuracy": held[best][1]},
         uniform=uniform, utility=utility_scores, utility_temperature=temperature,
-        notes=cv_notes, prior=toward)
+        notes=cv_notes, prior=toward, kind=penalty)
     return FitResult(model, summary, tuple(notes))
 
 

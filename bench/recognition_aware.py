@@ -34,6 +34,13 @@ from planner.recognition import RecognitionModel, rating_sequence  # noqa: E402
 from planner.utilities import TABLE2_PATH, UtilityTable, load_utilities  # noqa: E402
 
 RATIOS = (1.0, 1.5, 2.0)
+import os  # noqa: E402
+
+#: The fit's penalty (BENCH_PENALTY=l2 for the analysis default). The bench uses l1: the
+#: stated world departs from "evidence = utility" on a few elements only, and an L1 penalty
+#: leaves most evidence on its utility-based centre while letting those few move.
+PENALTY = os.environ.get("BENCH_PENALTY", "l1")
+LAMBDAS = {"l2": (0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0), "l1": (0.3, 1.0, 3.0, 10.0, 30.0)}
 #: Sizes of the one simulated element study the model is fitted on.
 FIT_SIZES = (40, 200)
 EVAL_PARTICIPANTS = 100
@@ -195,7 +202,8 @@ def run(confusions: bool, table: UtilityTable, seed: int,
     answers = element_study(world, table, seed, participants)
     start = time.perf_counter()
     fit = fit_recognition_model(answers, None, utilities=table, seed=seed,
-                                source="simulated element study (bench)")
+                                source="simulated element study (bench)", penalty=PENALTY,
+                                lambdas=LAMBDAS[PENALTY])
     fit_s = time.perf_counter() - start
     start = time.perf_counter()
     plans = {

@@ -178,3 +178,27 @@ def test_cli_elements_and_model(tmp_path: Path) -> None:
     assert result.exit_code != 0
     assert "'rubb' is unknown" in result.output
     assert not (tmp_path / "bad").exists()
+
+
+def test_l1_penalty_keeps_most_evidence_on_its_utility_centre() -> None:
+    """Evidence equal to utility except one element: L1 moves that one, leaves the rest."""
+    table = load_utilities()
+    evidence = {}
+    for prop, row in table.rows.items():
+        for element, values in row.items():
+            for k, value in enumerate(values):
+                if value is not None:
+                    evidence.setdefault((element, k + 1), {})[prop] = float(value)
+    # rub x2 reads as sticky, which its utility row does not say.
+    evidence[("rub", 2)] = {"sticky": 2.0}
+    truth = RecognitionModel(PROPERTIES, MappingProxyType({p: 0.0 for p in PROPERTIES}), 0.5,
+                             MappingProxyType({k: MappingProxyType(v)
+                                               for k, v in evidence.items()}))
+    answers = validate_elements(simulate_element_answers(truth, ELEMENT_CLIPS, 60, seed=9))
+    fit = fit_recognition_model(answers, None, utilities=table, penalty="l1",
+                                lambdas=(1.0, 3.0, 10.0))
+    assert fit.model.provenance["penalty"]["kind"] == "l1"
+    rub = fit.model.evidence[("rub", 2)]
+    assert rub["sticky"] > rub["cold"] + 0.5
+    with pytest.raises(InputError, match="penalty must be one of l2, l1"):
+        fit_recognition_model(answers, None, penalty="l3")
