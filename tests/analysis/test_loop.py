@@ -376,3 +376,24 @@ def test_a_whole_loop_with_the_element_study_replans_for_recognition(
     assert all(p["predicted_recognition"] is not None for p in after)
     planned = json.loads((out / "clips" / "recognition" / "manifest.json").read_text())
     assert [c["plan"]["objective"] for c in planned["clips"]] == ["recognition"] * len(after)
+
+
+def test_the_bots_command_answers_an_element_study(
+    tmp_path: Path, rating_manifest: Callable[[Path, tuple[Clip, ...]], Path],
+) -> None:
+    from analysis.loop import create_study
+    from analysis.simulate import ELEMENT_KIND
+    from study.db import upgrade
+
+    database = f"sqlite:///{tmp_path / 'bots.db'}"
+    manifest = rating_manifest(tmp_path / "clips", ELEMENT_CLIPS[:2])
+    upgrade(database)
+    settings = LoopSettings(out=tmp_path / "loop", database_url=database, name="b")
+    create_study(settings, ELEMENT_KIND, "b-elements", manifest)
+    with serve_study(database, "127.0.0.1", 0, bots_only=True) as url:
+        result = CliRunner().invoke(bots_command, ["--study", "b-elements", "--n", "2",
+                                                   "--url", url, "--database-url", database])
+    assert result.exit_code == 0, result.output
+    assert "2 simulated participants gave 4 answers" in result.output
+    answers = _element_answers(database, "b-elements")
+    assert len(answers) == 4 and set(answers["element"]) == {"fan"}
