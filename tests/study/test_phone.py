@@ -67,18 +67,20 @@ def assert_in_view(page: Any, selector: str) -> dict[str, float]:
     return b
 
 
-@pytest.mark.parametrize("kind", ["rating", "recognition"])
+@pytest.mark.parametrize("kind", ["rating", "recognition", "element-recognition"])
 def test_a_whole_session_on_a_phone_keeps_clip_and_answer_in_view(
     kind, served, sqlite_url, phone, rating_set, recognition_set  # noqa: F811
 ):
-    manifest = rating_set if kind == "rating" else recognition_set
+    manifest = recognition_set if kind == "recognition" else rating_set
     # Recognition with the plausible ticks is the tallest trial page there is.
-    new_study(sqlite_url, kind, manifest, "phone", plausible=kind == "recognition")
+    settings = {"plausible": True} if kind == "recognition" else {}
+    new_study(sqlite_url, kind, manifest, "phone", **settings)
     phone.goto(f"{served.url}/s/phone")
     phone.click("#start")
     consent_and_demographics(phone, "voluntary")
-    fieldsets = ["#rating-set"] if kind == "rating" else ["#chosen-set", "#plausible-set"]
-    trials = 6 if kind == "rating" else 4
+    fieldsets = {"rating": ["#rating-set"], "recognition": ["#chosen-set", "#plausible-set"],
+                 "element-recognition": ["#chosen-set"]}[kind]
+    trials = 4 if kind == "recognition" else 6
     for index in range(trials):
         wait_for_trial(phone, index + 1)
         wait_until_answerable(phone, fieldsets[0][1:])
@@ -92,13 +94,14 @@ def test_a_whole_session_on_a_phone_keeps_clip_and_answer_in_view(
             phone.tap("#rating-set input[value='1']")
         else:
             phone.tap("#choices input[value='heavy']")
+        if kind == "recognition":
             phone.tap("#plausible-choices input[value='light']")
         assert_in_view(phone, "#submit-answer")
         assert_in_view(phone, "#clip")  # still there with the answer given, beside Next
         if index == 1 and kind == "rating":
             screenshot(phone, "phone-trial")
         elif index == 1:
-            screenshot(phone, "phone-recognition-trial")
+            screenshot(phone, f"phone-{kind}-trial")
         phone.tap("#submit-answer")
     phone.locator("#step-post").wait_for(state="visible")
     [person] = participant_rows(sqlite_url)
