@@ -1,4 +1,9 @@
-"""Time the planner's dfs and exact per query on Table II, and exact on a 10x catalogue."""
+"""Time the planner's dfs and exact per query on Table II, and exact on a 10x catalogue.
+
+The recognition objective (branch and bound) is timed the same way beside the utility
+objective, on a model whose evidence is Table II's utilities x1.5 (an element rated for two
+properties raises both, so plans face confusions), and checked against brute force.
+"""
 
 from __future__ import annotations
 
@@ -8,16 +13,26 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 # Run as a script, bench/ leads sys.path and this file's name would shadow the package.
 _HERE = Path(__file__).resolve().parent
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 
 from planner.catalogue import load_catalogue  # noqa: E402
-from planner.generator import build_problem, exact, solve  # noqa: E402
+from planner.generator import (  # noqa: E402
+    build_problem,
+    build_recognition_problem,
+    clear_model_cache,
+    exact,
+    solve,
+    solve_recognition,
+)
 from planner.generator.problem import Candidate, Problem, Solution, compile_problem  # noqa: E402
+from planner.method import PROPERTIES  # noqa: E402
+from planner.recognition import RecognitionModel  # noqa: E402
 from planner.timings import load_timings  # noqa: E402
-from planner.utilities import TABLE2_PATH, load_utilities  # noqa: E402
+from planner.utilities import TABLE2_PATH, UtilityTable, load_utilities  # noqa: E402
 
 RATIOS = (1.0, 1.5, 2.0, 2.5, 3.0, 5.0)
 SCALE = 10
@@ -29,6 +44,11 @@ DFS_CAP_S = 20.0
 TARGET_SPEEDUP_AT_3 = 1000.0
 TARGET_EXACT_S = 1e-3
 TARGET_SCALED_S = 10e-3
+#: Recognition objective targets (issue 12), at the study's ratios 1..3.
+TARGET_RECOGNITION_S = 10e-3
+TARGET_RECOGNITION_SCALED_S = 100e-3
+#: Brute force (every sequence) checks branch and bound up to this ratio.
+BRUTE_MAX_RATIO = 2.0
 
 
 def cold(problem: Problem, limit_s: float, algorithm: str) -> Solution | None:
@@ -67,6 +87,122 @@ def scaled(problem: Problem, factor: int, seed: str) -> Problem:
                       for u in c.utilities)))
     return Problem(tuple(candidates), problem.transitions, problem.initial_hold,
                    problem.charge_transitions)
+
+
+def table_model(table: UtilityTable, scale: float = 1.5) -> RecognitionModel:
+    """Return a model whose evidence for p is `scale` x p's utility of each rated element."""
+    evidence: dict[tuple[str, int], dict[str, float]] = {}
+    for p in table.properties:
+        for name, values in table.elements(p).items():
+            for k, u in enumerate(values):
+                if u is not None:
+                    evidence.setdefault((name, k + 1), {})[p] = scale * u
+    return RecognitionModel(PROPERTIES, dict.fromkeys(PROPERTIES, 0.0), -1.0, evidence,
+                            {"source": f"Table II utilities x{scale:g}", "simulated": True})
+
+
+def scaled_recognition(problem: Problem, model: RecognitionModel, factor: int,
+                       seed: str) -> tuple[Problem, RecognitionModel]:
+    """Return the 10x problem and a model giving each variant its element's evidence +-0.3."""
+    rng = random.Random(seed)
+    candidates = list(problem.candidates)
+    evidence = {k: dict(v) for k, v in model.evidence.items()}
+    for c in problem.candidates:
+        for k in range(1, factor):
+            stretch = rng.uniform(0.8, 1.25)
+            name = f"{c.name} #{k}"
+            candidates.append(Candidate(name, c.stage, c.hold_in, c.hold_out,
+                                        tuple(round(d * stretch, 3) for d in c.durations),
+                                        c.utilities))
+            for reps in range(1, len(c.durations) + 1):
+                if (c.name, reps) in model.evidence:
+                    evidence[(name, reps)] = {
+                        p: round(v + rng.uniform(-0.3, 0.3), 3)
+                        for p, v in model.evidence[(c.name, reps)].items()}
+    return (Problem(tuple(candidates), problem.transitions, problem.initial_hold,
+                    problem.charge_transitions),
+            RecognitionModel(model.properties, model.bias, model.none_logit, evidence,
+                             model.provenance))
+
+
+def recognition_time(problem: Problem, limit_s: float, model: RecognitionModel, prop: str,
+                     algorithm: str = "exact", repeat: bool = True) -> tuple[float, Any]:
+    """Return the median CPU seconds of cold recognition queries and the answer."""
+    times: list[float] = []
+    answer = None
+    spent = 0.0
+    while not times or (repeat and spent < REPEAT_BUDGET_S and len(times) < MAX_REPEATS):
+        compile_problem.cache_clear()
+        clear_model_cache()
+        start = time.process_time()
+        answer = solve_recognition(problem, limit_s, model, (prop,), algorithm)
+        times.append(time.process_time() - start)
+        spent += times[-1]
+    return statistics.median(times), answer
+
+
+def recognition_section(catalogue: Any, timings: Any, table: UtilityTable,
+                        problems: dict[str, Problem], default_s: float) -> tuple[int, float,
+                                                                                 float]:
+    """Print the recognition objective's timings; return mismatches and the worst figures."""
+    model = table_model(table)
+    print(f"\nRecognition objective (branch and bound), model: {model.provenance['source']} "
+          f"as evidence; cold = compile and model caches emptied; utility = exact cold on "
+          f"the same property (baseline); brute = every sequence (ratios <= "
+          f"{BRUTE_MAX_RATIO:g}):")
+    print(f"{'ratio':>5} {'property':<9} {'utility ms':>10} {'recog ms':>10} {'brute ms':>10}"
+          f"  same  predicted")
+    recognition = {m: build_recognition_problem(catalogue, timings, model, m)
+                   for m in ("measured", "none")}
+    mismatches, worst = 0, 0.0
+    for ratio in RATIOS:
+        limit = ratio * default_s
+        for prop in PROPERTIES:
+            t_util, _, _ = median_time(cold, problems[prop], limit, "exact")
+            t_rec, found = recognition_time(recognition["measured"], limit, model, prop)
+            if ratio <= 3:
+                worst = max(worst, t_rec)
+            brute, same = "", ""
+            if ratio <= BRUTE_MAX_RATIO:
+                t_brute, reference = recognition_time(recognition["measured"], limit, model,
+                                                      prop, "dfs", repeat=False)
+                ok = found == reference
+                mismatches += not ok
+                brute, same = ms(t_brute), "yes" if ok else "NO"
+            p = model.probabilities(found.steps)[prop] if found else float("nan")
+            print(f"{ratio:>5g} {prop:<9} {ms(t_util)} {ms(t_rec)} {brute:>10}  {same:<4}  "
+                  f"{p:9.1%}")
+    free_worst, free_mismatches = 0.0, 0
+    for ratio in RATIOS:
+        for prop in PROPERTIES:
+            limit = ratio * default_s
+            t_rec, found = recognition_time(recognition["none"], limit, model, prop)
+            free_worst = max(free_worst, t_rec) if ratio <= 3 else free_worst
+            if ratio <= BRUTE_MAX_RATIO:
+                _, reference = recognition_time(recognition["none"], limit, model, prop, "dfs",
+                                                repeat=False)
+                free_mismatches += found != reference
+    mismatches += free_mismatches
+    print(f"--transitions none: slowest cold recognition query (ratios 1..3) "
+          f"{free_worst * 1e3:.3f} ms; branch and bound == brute force: "
+          f"{'yes' if not free_mismatches else f'NO ({free_mismatches} differ)'}")
+
+    big, big_model = scaled_recognition(recognition["measured"], model, SCALE, "recognition")
+    print(f"\nRecognition objective on the {SCALE}x catalogue (variants' evidence +-0.3), "
+          f"cold, beside the utility objective's exact on its {SCALE}x catalogue:")
+    print(f"{'ratio':>5} {'median ms':>10} {'max ms':>10} {'slowest':<9}")
+    scaled_worst = 0.0
+    for ratio in RATIOS:
+        limit = ratio * default_s
+        # Beyond the study's ratios one query can take seconds: time each once.
+        times = {p: recognition_time(big, limit, big_model, p, repeat=ratio <= 3)[0]
+                 for p in PROPERTIES}
+        slowest = max(times, key=lambda p: times[p])
+        if ratio <= 3:
+            scaled_worst = max(scaled_worst, times[slowest])
+        print(f"{ratio:>5g} {ms(statistics.median(times.values()))} {ms(times[slowest])} "
+              f"{slowest:<9}{'' if ratio <= 3 else ' (timed once)'}")
+    return mismatches, worst, scaled_worst
 
 
 def ms(seconds: float) -> str:
@@ -152,6 +288,10 @@ def main() -> int:
         print(f"{ratio:>5g} {ms(statistics.median(times.values()))} {ms(times[slowest])} "
               f"{slowest:<9}")
 
+    rec_mismatches, rec_worst, rec_scaled = recognition_section(
+        catalogue, timings, table, problems, default_s)
+    mismatches += rec_mismatches
+
     dfs3, cold3, warm3 = summary[3.0]
     worst_exact = max(t for _, c, _ in summary.values() for t in c)
     print("\nTargets:")
@@ -167,7 +307,12 @@ def main() -> int:
           f"{worst_exact * 1e3:.3f} ms")
     print(f"  exact <= {TARGET_SCALED_S * 1e3:g} ms on the {SCALE}x catalogue (ratios 1..3): "
           f"slowest property median {scaled_worst * 1e3:.3f} ms")
-    print(f"  identical utilities: {'yes' if not mismatches else f'NO ({mismatches} differ)'}")
+    print(f"  recognition <= {TARGET_RECOGNITION_S * 1e3:g} ms per query (ratios 1..3): "
+          f"slowest cold query {rec_worst * 1e3:.3f} ms")
+    print(f"  recognition <= {TARGET_RECOGNITION_SCALED_S * 1e3:g} ms on the {SCALE}x catalogue "
+          f"(ratios 1..3): slowest property median {rec_scaled * 1e3:.3f} ms")
+    print(f"  identical answers (utilities; recognition vs brute force): "
+          f"{'yes' if not mismatches else f'NO ({mismatches} differ)'}")
     return 1 if mismatches else 0
 
 

@@ -200,7 +200,8 @@ def model_inputs(model: RecognitionModel, members: Sequence[str],
         result: tuple[recognition.Evidence, tuple[int, ...], tuple[int, ...],
                       tuple[int, ...]] = cached[1]
         return result
-    evidence = {key: tuple(units(vec.get(p, 0.0)) for p in props)
+    # units() inlined: a 10x model has some 10^5 numbers to convert.
+    evidence = {key: tuple([round(vec[p] * SCALE) if p in vec else 0 for p in props])
                 for key, vec in model.evidence.items()}
     bias = tuple(units(model.bias.get(p, 0.0)) for p in props)
     member_idx = tuple(props.index(m) for m in members)
