@@ -237,8 +237,7 @@ def study_settings(study: Study) -> dict[str, Any]:
 
 
 def export_frames(database_url: str, slug: str) -> dict[str, Any]:
-    """Return a study's export frames (its answer file, participants, stimuli, codebook)
-    and, under "study", its settings."""
+    """Return a study's export frames (own answer file, participants, stimuli, codebook, study)."""
     with session_factory(database_url, write=False)() as session:
         study = find_study(session, slug)
         return {**frames_for(session, study), "study": study_settings(study)}

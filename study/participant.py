@@ -61,8 +61,9 @@ def plural(count: int, unit: str) -> str:
 
 
 def expected_duration(study: Study) -> StudyDuration:
-    """Return how long a participant needs: the longest design row's clips played once,
-    the familiarisation clips, an answer allowance per trial and the fixed steps."""
+    """Return how long a participant needs, from the clips, the allowance and fixed steps."""
+    # The longest design row's clips played once, the familiarisation clips, an answer
+    # allowance per trial and the steps around the trials.
     design = design_of(study)
 
     def seconds(clip_id: str) -> float:
