@@ -12,6 +12,8 @@
         const label = document.createElement("label");
         const input = document.createElement("input");
         input.type = "radio"; input.name = "chosen"; input.value = value; input.required = true;
+        // A worded answer ("none of these") is a phrase, not a property name to capitalise.
+        if (labels[value]) label.classList.add("phrase");
         label.append(input, document.createTextNode(" " + (labels[value] || value)));
         container.append(label);
       }
