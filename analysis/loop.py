@@ -45,7 +45,7 @@ STAGES: tuple[str, ...] = (
 ELEMENT_STAGES: tuple[str, ...] = (
     "Create the element-recognition study",
     "Collect element-recognition answers",
-    "Fit the recognition model",
+    "Analyse element recognition and fit the recognition model",
 )
 #: Planning objectives of the replan (CONTRACTS C10).
 OBJECTIVES = ("utility", "recognition")
@@ -301,6 +301,19 @@ def collect(s: LoopSettings, slug: str, manifest: Path, base_url: str,
                      must_fail=tuple(MUST_FAIL), must_fail_participants=1)
     echo(f"  {summary.message()}")
     return summary
+
+
+def analyse_elements(s: LoopSettings, folder: Path,
+                     echo: Callable[[str], None] = _quiet_echo) -> Path:
+    """Write the element study's confusion table and heatmap into `folder`; return the table."""
+    from analysis.cli import run_elements
+    from analysis.elements import study_element_answers
+
+    answers = study_element_answers(s.database_url, s.elements_slug)
+    for line in run_elements(answers.frame, folder, answers.settings.policy, n_boot=s.n_boot,
+                             seed=s.seed):
+        echo(f"  {line}")
+    return folder / "element_confusion.csv"
 
 
 def fit_model(s: LoopSettings, folder: Path, baseline: Path,
@@ -559,11 +572,12 @@ class Loop:
         self._collected(bots, s.elements_slug, collect(s, s.elements_slug, rating_manifest,
                                                        base_url, self.echo, ELEMENT_KIND))
         self._begin()
+        confusion = analyse_elements(s, self.out / "analysis" / "elements", self.echo)
         model = fit_model(s, self.out / "analysis" / "recognition_model", Path(self.previous),
                           self.echo)
         self.fitted_model = model
         self.record.recognition_model = str(model)
-        self._done(recognition_model=model)
+        self._done(recognition_model=model, element_confusion=confusion)
         return model
 
     def recognition_model(self) -> RecognitionModel | None:

@@ -251,7 +251,7 @@ def test_element_stages_sit_after_the_rating_answers(tmp_path: Path) -> None:
     at = with_elements.stages.index("Collect rating answers")
     assert with_elements.stages[at + 1:at + 4] == (
         "Create the element-recognition study", "Collect element-recognition answers",
-        "Fit the recognition model")
+        "Analyse element recognition and fit the recognition model")
     assert [s for s in with_elements.stages if s in plain.stages] == list(plain.stages)
 
 
@@ -370,6 +370,9 @@ def test_a_whole_loop_with_the_element_study_replans_for_recognition(
     model = out / "analysis" / "recognition_model" / "recognition_model.json"
     assert record["recognition_model"] == str(model) and model.is_file()
     assert f"recognition model: {model}" in result.output
+    confusion = pd.read_csv(out / "analysis" / "elements" / "element_confusion.csv")
+    assert set(confusion["element"]) == {e for _p, e, _r in ELEMENT_CLIPS}
+    assert record["paths"]["element_confusion"].endswith("element_confusion.csv")
     assert "planned for recognition with" in result.output
     after = json.loads((out / "plans" / "after.json").read_text())
     assert {p["objective"] for p in after} == {"recognition"}
