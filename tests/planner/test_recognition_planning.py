@@ -153,6 +153,7 @@ def test_recognition_plans_are_at_least_as_recognisable(data) -> None:
             r = plan_sequence(prop, ratio, catalogue=cat, timings=timings, utilities=table,
                               objective="recognition", model=model)
             assert r.objective == "recognition" and u.objective == "utility"
+            assert r.predicted_recognition is not None and u.predicted_recognition is not None
             assert r.predicted_recognition >= u.predicted_recognition - 1e-12
             assert r.duration_s <= r.time_limit_s + 1e-9
             assert r.predicted_recognition == pytest.approx(
@@ -224,6 +225,7 @@ def test_category_recognition_sums_the_members(data, transitions) -> None:
                                    utilities=table, transitions=transitions,
                                    objective="recognition", model=model)
             single_probs = model.probabilities(single.sequence())
+            assert group.predicted_recognition is not None
             assert group.predicted_recognition >= \
                 single_probs["hot"] + single_probs["cold"] - 1e-12
 

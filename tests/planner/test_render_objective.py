@@ -46,4 +46,5 @@ def test_recognition_set_renders_the_recognition_plans(tmp_path: Path) -> None:
     m = load_manifest(tmp_path / "rec" / "manifest.json")
     shown = {(c.property, c.time_ratio): c.plan for c in m.clips if c.kind == "recognition"}
     assert shown == {(p.property, p.time_ratio): p.to_dict() for p in plans}
-    assert all(plan["objective"] == "recognition" for plan in shown.values())
+    assert all(plan is not None and plan["objective"] == "recognition"
+               for plan in shown.values())
