@@ -202,3 +202,26 @@ def test_l1_penalty_keeps_most_evidence_on_its_utility_centre() -> None:
     assert rub["sticky"] > rub["cold"] + 0.5
     with pytest.raises(InputError, match="penalty must be one of l2, l1"):
         fit_recognition_model(answers, None, penalty="l3")
+
+
+def test_cli_fits_on_sequence_recognition_answers(tmp_path: Path) -> None:
+    truth = known_model(8)
+    sequences = [(("fan", 2), ("grasp from top", 1), ("move", 1)),
+                 (("slip", 1), ("grasp from middle", 1), ("jitter while move", 1))]
+    drawn = simulate_choices(truth, sequences, 10, seed=4)
+    frame = pd.DataFrame({
+        "participant": drawn["participant"], "time_ratio": 1.0 + drawn["trial"],
+        "shown_property": ["hot" if t == 0 else "slippery" for t in drawn["trial"]],
+        "chosen_property": drawn["chosen"],
+        "sequence": [" + ".join(f"{e} x{r}" for e, r in sequences[t]) for t in drawn["trial"]]})
+    path = tmp_path / "recognition.csv"
+    frame.to_csv(path, index=False)
+    out = tmp_path / "model"
+    result = CliRunner().invoke(main, ["analyze", "recognition-model", "--responses", str(path),
+                                       "--out", str(out), "--no-exclusions",
+                                       "--lambdas", "1,10", "--prior", "zero"])
+    assert result.exit_code == 0, result.output
+    model = load_recognition_model(out / "recognition_model.json")
+    assert model.provenance["fitted_on"] == ["recognition"]
+    assert model.provenance["penalty"]["toward"] == "zero"
+    assert ("jitter while move", 1) in model.evidence
