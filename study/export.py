@@ -29,7 +29,10 @@ TRIAL_COLUMNS = [
 ]
 #: The columns of each trial type's answer file, by file name (e.g. "ratings").
 ANSWER_COLUMNS: dict[str, list[str]] = {
-    kind.export_name: ["participant", *(c.name for c in kind.columns), *TRIAL_COLUMNS]
+    kind.export_name: [
+        "participant", *kind.leading_trial_columns, *(c.name for c in kind.columns),
+        *(c for c in TRIAL_COLUMNS if c not in kind.leading_trial_columns),
+    ]
     for kind in TRIAL_TYPES.values()
 }
 RATING_COLUMNS = ANSWER_COLUMNS["ratings"]
@@ -57,7 +60,8 @@ _TRIAL_DOC = [
     ("playback_errors", "integer", "times the browser failed to play the clip"),
     ("served_at", "datetime", "when the server first handed out the trial (UTC, ISO-8601)"),
     ("catch_expected", "string", "instructed answer of a catch trial (rating: e.g. 2; "
-     "recognition: a property); empty for an ordinary trial. Analyses leave catch trials out"),
+     "recognition: a property; element recognition: a property or none); "
+     "empty for an ordinary trial. Analyses leave catch trials out"),
     ("simulated", "integer", "1 if the participant was a bot (propcomm bots), 0 for a person"),
 ]
 CODEBOOK = [
@@ -68,8 +72,11 @@ CODEBOOK = [
         for row in [
             (f"{kind.export_name}.csv", "participant", "string",
              "opaque participant id (not the token)"),
+            *((f"{kind.export_name}.csv", *doc) for doc in _TRIAL_DOC
+              if doc[0] in kind.leading_trial_columns),
             *((f"{kind.export_name}.csv", c.name, c.type, c.description) for c in kind.columns),
-            *((f"{kind.export_name}.csv", *doc) for doc in _TRIAL_DOC),
+            *((f"{kind.export_name}.csv", *doc) for doc in _TRIAL_DOC
+              if doc[0] not in kind.leading_trial_columns),
         ]
     ],
     ("participants.csv", "participant", "string", "opaque participant id"),
@@ -233,6 +240,7 @@ def study_settings(study: Study) -> dict[str, Any]:
         "viewing_tolerance_s": VIEWING_TOLERANCE_S,
         "exclusion_policy": exclusion_policy_of(study),
         "catch_trials": int(study.catch_trials or 0),
+        "offer_groups": study.offer_groups,
     }
 
 

@@ -62,6 +62,8 @@ class TrialType:
     template: ClassVar[str]
     #: Whether studies of this type may also ask for every plausible property.
     asks_plausible: ClassVar[bool] = False
+    #: Common trial columns this type's export puts right after "participant".
+    leading_trial_columns: ClassVar[tuple[str, ...]] = ()
 
     @property
     def design(self) -> KindDesign:

@@ -21,6 +21,8 @@ class ElementRecognition(TrialType):
 
     name = ELEMENT_RECOGNITION
     export_name = "element_recognition"
+    # The column order: participant, trial_index, property, element, ...
+    leading_trial_columns = ("trial_index",)
     answer_fields = {"chosen": {"type": "string", "enum": element_recognition_choices()}}
     required_fields = ("chosen",)
     columns = (

@@ -115,10 +115,8 @@ def test_a_session_over_the_api_is_stored_and_exported_with_the_c11_columns(
         walkers.append(walker)
     frames = export_frames(db_url, slug)
     table = frames["element_recognition"]
-    # C11's order, but for trial_index, which the export puts with the trial columns.
-    placed = [c for c in C11_COLUMNS if c != "trial_index"]
-    assert [c for c in table.columns if c in placed] == placed
-    assert set(C11_COLUMNS) <= set(table.columns)
+    # The issue's leading columns, in its order; the common trial columns follow.
+    assert list(table.columns[:len(C11_COLUMNS)]) == C11_COLUMNS
     assert len(table) == 2 * (n_clips + 1)
     ordinary = table[table["catch_expected"].isna()]
     # Each clip's own condition is exported beside the answer.

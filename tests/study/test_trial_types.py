@@ -32,7 +32,9 @@ def test_every_type_declares_design_schema_columns_script_and_template():
         assert (STUDY / "templates" / kind.template).is_file(), kind.template
         assert doc[f"{name.capitalize()}Answer"] == kind.answer_schema() == schemas.ANSWERS[name]
         columns = ANSWER_COLUMNS[kind.export_name]
-        assert [c.name for c in kind.columns] == columns[1:1 + len(kind.columns)]
+        lead = 1 + len(kind.leading_trial_columns)
+        assert columns[1:lead] == list(kind.leading_trial_columns)
+        assert [c.name for c in kind.columns] == columns[lead:lead + len(kind.columns)]
         assert {(f"{kind.export_name}.csv", c) for c in columns} <= documented
         # The script registers the renderer under the type's name.
         script = (STUDY / "static" / kind.script).read_text()

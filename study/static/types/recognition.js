@@ -2,22 +2,28 @@
 "use strict";
 (function () {
   const types = (window.propcommTrialTypes = window.propcommTrialTypes || {});
-  function choiceList(container, name, type, choices) {
+  function choiceList(container, name, type, choices, labels) {
     container.replaceChildren();
     for (const value of choices) {
       const label = document.createElement("label");
       const input = document.createElement("input");
       input.type = type; input.name = name; input.value = value;
       if (type === "radio") input.required = true;
-      label.append(input, document.createTextNode(" " + value));
+      // A group answer ("temperature") is shown by its label ("hot or cold").
+      const text = labels[value] || value;
+      if (labels[value]) label.className = "phrase";
+      label.append(input, document.createTextNode(" " + text));
       container.append(label);
     }
   }
   types.recognition = {
     fieldsets: ["chosen-set", "plausible-set"],
     show(data, $) {
-      choiceList($("choices"), "chosen", "radio", data.choices);
-      if ($("plausible-choices")) choiceList($("plausible-choices"), "plausible", "checkbox", data.choices);
+      const labels = data.choice_labels || {};
+      choiceList($("choices"), "chosen", "radio", data.choices, labels);
+      // Plausible properties are single properties; groups are offered only as the answer.
+      const single = data.choices.filter((c) => !(c in labels));
+      if ($("plausible-choices")) choiceList($("plausible-choices"), "plausible", "checkbox", single, labels);
     },
     picked(form) {
       return form.querySelector("input[name=chosen]:checked") !== null;
