@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
 import shutil
 from pathlib import Path
 
@@ -46,8 +45,10 @@ from planner.utilities import UtilityError, UtilityTable, load_utilities
 
 
 def default_database_url() -> str:
-    """Return DATABASE_URL, else the instance's SQLite database (as the study uses)."""
-    return os.environ.get("DATABASE_URL") or f"sqlite:///{instance_dir() / 'propcomm.db'}"
+    """Return the study database the study package itself would use."""
+    from study.db import default_database_url as study_default
+
+    return study_default()
 
 
 database_option = click.option(

@@ -10,7 +10,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from planner.catalogue import Catalogue, Motion
-from planner.motion import (
+from planner.trajectory import (
     CollisionDetected,
     JointTrajectory,
     Limits,

@@ -31,10 +31,10 @@ class MeasureError(RuntimeError):
 def model_hash() -> str:
     """Return the sha256 over the reduced robot model, the scene and the motion data."""
     from sim.motions import load_motion_data
-    from sim.robot import model_hash as robot_hash
+    from sim.robot import urdf_hash
     from sim.scene import load_scene
 
-    parts = (robot_hash(), load_scene().digest(), load_motion_data().digest())
+    parts = (urdf_hash(), load_scene().digest(), load_motion_data().digest())
     return hashlib.sha256("\n".join(parts).encode()).hexdigest()
 
 
@@ -61,7 +61,7 @@ def _executor() -> Executor:
 
 def run_job(job: Job) -> tuple[Job, float]:
     """Execute one job and return its duration in seconds; raise MeasureError on failure."""
-    from planner.motion import MotionPlanningError
+    from planner.trajectory import MotionPlanningError
     from sim.motions import MotionDataError
 
     ex = _executor()

@@ -291,7 +291,7 @@ def plan_clip(property_: str | None, ratio: float | None, plan_file: Path | None
               help="Width of each frame in the sheet.")
 def contact_sheet_cmd(manifest: Path, output: Path, frames: int, thumb_width: int) -> None:
     """Write a PNG grid: one labelled row per clip, frames sampled across it."""
-    from sim.contact import contact_sheet
+    from sim.contact_sheet import contact_sheet
 
     with _errors():
         rows = contact_sheet(manifest, output, frames, thumb_width)

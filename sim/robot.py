@@ -66,8 +66,8 @@ def reduced_urdf_text() -> str:
     return ET.tostring(root, encoding="unicode")
 
 
-def model_hash() -> str:
-    """Return the sha256 of the reduced robot model."""
+def urdf_hash() -> str:
+    """Return the sha256 of the reduced robot model (the URDF alone)."""
     return hashlib.sha256(reduced_urdf_text().encode()).hexdigest()
 
 

@@ -28,7 +28,7 @@ TAIL_S = 0.5
 MAX_PLAYBACK_SPEED = 100.0
 #: Code (besides the data) that decides what a segment shows.
 _CODE = ("sim/execute.py", "sim/motions.py", "sim/kinematics.py", "sim/robot.py",
-         "planner/motion.py", "sim/view.py", "sim/render_model.py")
+         "planner/trajectory.py", "sim/view.py", "sim/render_model.py")
 _ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -125,12 +125,12 @@ class KeyContext:
     @cached_property
     def shared(self) -> str:
         """Return the hash of the inputs every segment shares."""
-        from sim.robot import model_hash
+        from sim.robot import urdf_hash
 
         code = {name: hashlib.sha256((_ROOT / name).read_bytes()).hexdigest()
                 for name in _CODE if (_ROOT / name).exists()}
         s = self.settings
-        shared = {"version": RENDER_VERSION, "robot": model_hash(),
+        shared = {"version": RENDER_VERSION, "robot": urdf_hash(),
                   "scene": self.scene.digest(), "code": code,
                   "size": [s.width, s.height], "fps": s.fps, "renderer": s.renderer,
                   "mesh": [MESH_VERSION, CELL_M]}

@@ -221,7 +221,7 @@ def test_concatenation_keeps_frame_counts(local_set: tuple[Path, object]) -> Non
 @pytest.mark.slow
 @pytest.mark.render
 def test_rating_clip_names_the_frames_of_its_element(local_set: tuple[Path, object]) -> None:
-    from sim.contact import sample_frames
+    from sim.contact_sheet import sample_frames
 
     m, segs = _built(local_set)
     rating = m.clip("rating-light-tap-r1")
@@ -234,7 +234,7 @@ def test_rating_clip_names_the_frames_of_its_element(local_set: tuple[Path, obje
 
 
 def test_frame_picks_spread_over_the_span() -> None:
-    from sim.contact import frame_picks
+    from sim.contact_sheet import frame_picks
 
     assert frame_picks(100, 3) == [0, 50, 99]
     assert frame_picks(100, 3, (20, 41)) == [20, 30, 40]

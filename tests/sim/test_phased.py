@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from planner.catalogue import load_catalogue
-from planner.motion import MotionPlanningError
+from planner.trajectory import MotionPlanningError
 from sim.execute import Execution, Executor
 from sim.kinematics import INDEX, arm_slice
 from sim.motions import MotionData, MotionDataError, load_motion_data

@@ -10,7 +10,7 @@ from PIL import Image
 
 from sim.clips import ClipJob
 from sim.clipset import build_set
-from sim.contact import BACKGROUND, LABEL_WIDTH, contact_sheet
+from sim.contact_sheet import BACKGROUND, LABEL_WIDTH, contact_sheet
 from sim.segments import RenderSettings, SegmentCache, SegmentSpec
 
 ROTATE = SegmentSpec("rotate", 1, "left", "left")
