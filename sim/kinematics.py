@@ -56,6 +56,41 @@ def pose_to_xyzq(tf: np.ndarray) -> tuple[list[float], list[float]]:
 
 
 @dataclass
+class _ArmChain:
+    """One arm's joint ids, Jacobian columns and grasp offset for an IK loop."""
+
+    body: int
+    client: int
+    link: int
+    arm_ids: list[int]
+    cols: list[int]
+    offset: np.ndarray
+    joints: list[float]
+    zeros: list[float]
+    sl: slice
+    lo: np.ndarray
+    hi: np.ndarray
+
+    def hand_at(self, q_arm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Move the arm to q_arm and return the grasping frame's position and rotation."""
+        for ji, col, value in zip(self.arm_ids, self.cols, q_arm, strict=True):
+            p.resetJointState(self.body, ji, float(value), physicsClientId=self.client)
+            self.joints[col] = float(value)
+        s = p.getLinkState(self.body, self.link, computeForwardKinematics=True,
+                           physicsClientId=self.client)
+        link_rot = np.array(p.getMatrixFromQuaternion(s[5])).reshape(3, 3)
+        return np.array(s[4]) + link_rot @ self.offset[:3, 3], link_rot @ self.offset[:3, :3]
+
+    def jacobian(self) -> np.ndarray:
+        """Return the 6x7 Jacobian of the grasping frame at the current arm joints."""
+        # PyBullet's localPosition is in the link frame (checked against finite differences).
+        jl, ja = p.calculateJacobian(self.body, self.link, self.offset[:3, 3].tolist(),
+                                     self.joints, self.zeros, self.zeros,
+                                     physicsClientId=self.client)
+        return np.vstack([np.array(jl)[:, self.cols], np.array(ja)[:, self.cols]])
+
+
+@dataclass
 class Kinematics:
     """One PyBullet client with the robot and scene loaded, used for IK, FK and collisions."""
 
@@ -136,31 +171,29 @@ class Kinematics:
         return (np.array([self.robot.lower[n] for n in names]),
                 np.array([self.robot.upper[n] for n in names]))
 
+    def _arm_chain(self, side: str, q: np.ndarray) -> _ArmChain:
+        """Set the state to q and gather what one arm's IK iterations read and write."""
+        movable = list(self.robot.joint_index)
+        self.set_state(q)
+        joints = [p.getJointState(self.robot.body, self.robot.joint_index[n],
+                                  physicsClientId=self.client)[0] for n in movable]
+        lo, hi = self.limits(side)
+        return _ArmChain(
+            body=self.robot.body, client=self.client, link=self.robot.ee_link(side),
+            arm_ids=[self.robot.joint_index[n] for n in self.robot.arm_joints(side)],
+            cols=[movable.index(n) for n in self.robot.arm_joints(side)],
+            offset=self.robot.grasp_offset[side], joints=joints, zeros=[0.0] * len(movable),
+            sl=arm_slice(side), lo=lo, hi=hi)
+
     def solve_arm(self, side: str, target: np.ndarray, q: np.ndarray, rest: np.ndarray,
                   iterations: int = 120, rot_weight: float = 0.6) -> tuple[np.ndarray, float]:
         """Damped least squares IK of one arm with the rest pose in the null space."""
         q = q.copy()
-        sl = arm_slice(side)
-        lo, hi = self.limits(side)
-        body, c = self.robot.body, self.client
-        link = self.robot.ee_link(side)
-        movable = list(self.robot.joint_index)
-        arm_ids = [self.robot.joint_index[n] for n in self.robot.arm_joints(side)]
-        cols = [movable.index(n) for n in self.robot.arm_joints(side)]
-        offset = self.robot.grasp_offset[side]
-        self.set_state(q)
-        joints = [p.getJointState(body, self.robot.joint_index[n], physicsClientId=c)[0]
-                  for n in movable]
-        zeros = [0.0] * len(movable)
+        chain = self._arm_chain(side, q)
+        sl = chain.sl
         best, best_err = q.copy(), np.inf
         for _ in range(iterations):
-            for ji, col, value in zip(arm_ids, cols, q[sl], strict=True):
-                p.resetJointState(body, ji, float(value), physicsClientId=c)
-                joints[col] = float(value)
-            s = p.getLinkState(body, link, computeForwardKinematics=True, physicsClientId=c)
-            link_rot = np.array(p.getMatrixFromQuaternion(s[5])).reshape(3, 3)
-            cur_rot = link_rot @ offset[:3, :3]
-            cur_pos = np.array(s[4]) + link_rot @ offset[:3, 3]
+            cur_pos, cur_rot = chain.hand_at(q[sl])
             dp = target[:3, 3] - cur_pos
             dr = Rotation.from_matrix(target[:3, :3] @ cur_rot.T).as_rotvec()
             err = float(np.linalg.norm(dp) + rot_weight / 6 * np.linalg.norm(dr))
@@ -168,10 +201,7 @@ class Kinematics:
                 best, best_err = q.copy(), err
             if np.linalg.norm(dp) < 0.002 and np.linalg.norm(dr) < 0.02:
                 break
-            # PyBullet's localPosition is in the link frame (checked against finite differences).
-            jl, ja = p.calculateJacobian(body, link, offset[:3, 3].tolist(), joints, zeros,
-                                         zeros, physicsClientId=c)
-            jac = np.vstack([np.array(jl)[:, cols], np.array(ja)[:, cols]])
+            jac = chain.jacobian()
             e = np.concatenate([dp, rot_weight * dr])
             lam = 0.05
             jinv = jac.T @ np.linalg.inv(jac @ jac.T + lam**2 * np.eye(6))
@@ -182,7 +212,7 @@ class Kinematics:
             norm = np.linalg.norm(step)
             if norm > 0.3:
                 step *= 0.3 / norm
-            q[sl] = np.clip(q[sl] + step, lo, hi)
+            q[sl] = np.clip(q[sl] + step, chain.lo, chain.hi)
         return best, best_err
 
     def track_arm(self, side: str, target: np.ndarray, q: np.ndarray, iterations: int = 30,
@@ -195,33 +225,16 @@ class Kinematics:
         least squares until the weighted error is below a micrometre.
         """
         q = q.copy()
-        sl = arm_slice(side)
-        lo, hi = self.limits(side)
-        body, c = self.robot.body, self.client
-        link = self.robot.ee_link(side)
-        movable = list(self.robot.joint_index)
-        arm_ids = [self.robot.joint_index[n] for n in self.robot.arm_joints(side)]
-        cols = [movable.index(n) for n in self.robot.arm_joints(side)]
-        offset = self.robot.grasp_offset[side]
-        self.set_state(q)
-        joints = [p.getJointState(body, self.robot.joint_index[n], physicsClientId=c)[0]
-                  for n in movable]
-        zeros = [0.0] * len(movable)
+        chain = self._arm_chain(side, q)
+        sl, lo, hi = chain.sl, chain.lo, chain.hi
         weight = np.array([1.0, 1.0, 1.0, rot_weight, rot_weight, rot_weight])
         for it in range(iterations):
-            for ji, col, value in zip(arm_ids, cols, q[sl], strict=True):
-                p.resetJointState(body, ji, float(value), physicsClientId=c)
-                joints[col] = float(value)
-            s = p.getLinkState(body, link, computeForwardKinematics=True, physicsClientId=c)
-            link_rot = np.array(p.getMatrixFromQuaternion(s[5])).reshape(3, 3)
-            cur_pos = np.array(s[4]) + link_rot @ offset[:3, 3]
-            dr = Rotation.from_matrix(target[:3, :3] @ (link_rot @ offset[:3, :3]).T).as_rotvec()
+            cur_pos, cur_rot = chain.hand_at(q[sl])
+            dr = Rotation.from_matrix(target[:3, :3] @ cur_rot.T).as_rotvec()
             e = np.concatenate([target[:3, 3] - cur_pos, dr]) * weight
             if np.linalg.norm(e) < 1e-6:
                 break
-            jl, ja = p.calculateJacobian(body, link, offset[:3, 3].tolist(), joints, zeros,
-                                         zeros, physicsClientId=c)
-            jac = np.vstack([np.array(jl)[:, cols], np.array(ja)[:, cols]]) * weight[:, None]
+            jac = chain.jacobian() * weight[:, None]
             step = jac.T @ np.linalg.solve(jac @ jac.T + 1e-6 * np.eye(6), e)
             if it == 0:
                 # Once per call, so the drift is a smooth function of the previous sample:
