@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from sim.scene import read_sim_file
+
 MOTIONS_PATH = Path(__file__).resolve().parent / "data" / "motions.json"
 MOTIONS_KIND = "propcomm.motions"
 SIDE_KEYS = ("left", "right", "both")
@@ -245,13 +247,7 @@ class MotionData:
 def load_motion_data(path: Path | None = None) -> MotionData:
     """Load and check motions.json."""
     path = Path(path) if path else MOTIONS_PATH
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise MotionDataError(f"{path}: cannot read motion data: {exc}") from exc
-    if data.get("schema_version") != 1 or data.get("kind") != MOTIONS_KIND:
-        raise MotionDataError(f"{path}: expected kind {MOTIONS_KIND!r} schema_version 1")
-    for key in ("rest", "home", "sites", "approach", "holds", "subgoals"):
-        if key not in data:
-            raise MotionDataError(f"{path}: missing {key!r}")
+    data = read_sim_file(path, MOTIONS_KIND,
+                         ("rest", "home", "sites", "approach", "holds", "subgoals"),
+                         "motion data", MotionDataError)
     return MotionData(data, path)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -52,18 +53,25 @@ class Scene:
 REQUIRED = ("robot", "floor", "table", "object", "camera", "light", "render", "limits", "collision")
 
 
-def load_scene(path: Path | None = None) -> Scene:
-    """Load and check the scene file."""
-    path = Path(path) if path else SCENE_PATH
+def read_sim_file(path: Path, kind: str, required: Iterable[str], what: str,
+                  error: type[ValueError]) -> dict[str, Any]:
+    """Read a schema-1 JSON file of one kind with these sections, or raise `error`."""
     try:
         data = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as exc:
-        raise SceneError(f"{path}: cannot read scene: {exc}") from exc
-    if data.get("schema_version") != 1 or data.get("kind") != SCENE_KIND:
-        raise SceneError(f"{path}: expected kind {SCENE_KIND!r} schema_version 1")
-    missing = [k for k in REQUIRED if k not in data]
+        raise error(f"{path}: cannot read {what}: {exc}") from exc
+    if not isinstance(data, dict) or data.get("schema_version") != 1 or data.get("kind") != kind:
+        raise error(f"{path}: expected kind {kind!r} schema_version 1")
+    missing = [k for k in required if k not in data]
     if missing:
-        raise SceneError(f"{path}: missing section(s) {', '.join(missing)}")
+        raise error(f"{path}: missing section(s) {', '.join(missing)}")
+    return data
+
+
+def load_scene(path: Path | None = None) -> Scene:
+    """Load and check the scene file."""
+    path = Path(path) if path else SCENE_PATH
+    data = read_sim_file(path, SCENE_KIND, REQUIRED, "scene", SceneError)
     return Scene(data, path)
 
 
