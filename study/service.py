@@ -58,11 +58,10 @@ _MARK_SERVED = (
 
 
 _STUDIES: Table = Study.__table__  # type: ignore[assignment]
-#: The clip lists (read only by the design cache) and the long consent text stay behind.
-_BULKY = frozenset({"clips", "familiarisation", "consent_text"})
-#: The study columns the answer path reads with the participant: all but the bulky ones, so
-#: a trial type may read any setting of its study.
-_STUDY_FIELDS = tuple(c.name for c in _STUDIES.c if c.name not in _BULKY)
+#: What a cached study leaves out: the long consent text, and its open/closed state,
+#: which can change (every other column is fixed when the study is created).
+_UNCACHED = frozenset({"consent_text", "state"})
+_STUDY_FIELDS = tuple(c.name for c in _STUDIES.c if c.name not in _UNCACHED)
 #: The participant columns the answer path reads.
 _PARTICIPANT_FIELDS = ("id", "token", "row", "progress", "served_index", "served_at",
                        "trials_completed_at", "finished_at", "completion_code",
@@ -70,28 +69,37 @@ _PARTICIPANT_FIELDS = ("id", "token", "row", "progress", "served_index", "served
 
 
 class StudyRow:
-    """The columns of a study that participant requests read, from one Core row.
+    """A study's fixed columns, read once per process with Core (clip lists included).
 
-    The clip lists load, with one more query, only if the design cache has not seen the
-    study (`design_of`).
+    A study's settings never change after creation (only its state, left out here), so
+    the answer path reads only the participant row and the study's id and creation time.
     """
 
     id: int
     trial_count: int
 
-    def __init__(self, values: dict[str, Any], connection: Any) -> None:
+    def __init__(self, values: dict[str, Any]) -> None:
         self.__dict__.update(values)
-        self._connection = connection
 
-    def __getattr__(self, name: str) -> Any:
-        """Read a column left behind (only when the design cache has not seen the study)."""
-        if name.startswith("_") or name not in _STUDIES.c:
-            raise AttributeError(name)
-        value = self._connection.execute(
-            select(_STUDIES.c[name]).where(_STUDIES.c.id == self.id)
-        ).scalar_one()
-        self.__dict__[name] = value
-        return value
+
+_study_rows: dict[tuple[int, datetime], StudyRow] = {}
+_MAX_STUDY_ROWS = 64
+
+
+def _study_row(connection: Any, study_id: int, created_at: datetime) -> StudyRow:
+    """Return a study's fixed columns, read on the first request of this process."""
+    key = (study_id, created_at)
+    study = _study_rows.get(key)
+    if study is None:
+        row = connection.execute(
+            select(*(_STUDIES.c[name] for name in _STUDY_FIELDS))
+            .where(_STUDIES.c.id == study_id)
+        ).one()
+        study = StudyRow(row._asdict())
+        if len(_study_rows) >= _MAX_STUDY_ROWS:
+            _study_rows.clear()
+        _study_rows[key] = study
+    return study
 
 
 class ParticipantRow:
@@ -120,7 +128,7 @@ class ParticipantRow:
 
 _CORE_BY_TOKEN = (
     select(*(_PARTICIPANTS.c[name] for name in _PARTICIPANT_FIELDS),
-           *(_STUDIES.c[name].label(f"study_{name}") for name in _STUDY_FIELDS))
+           _STUDIES.c.id.label("study_id"), _STUDIES.c.created_at.label("study_created_at"))
     .select_from(_PARTICIPANTS.join(_STUDIES, _STUDIES.c.id == _PARTICIPANTS.c.study_id))
     .where(_PARTICIPANTS.c.token == bindparam("token"))
     .with_for_update(of=_PARTICIPANTS)
@@ -137,7 +145,8 @@ def lock_participant_row(connection: Any, token: str) -> ParticipantRow:
     if row is None:
         raise NotFound("unknown participant token")
     values = row._asdict()
-    study = StudyRow({name: values.pop(f"study_{name}") for name in _STUDY_FIELDS}, connection)
+    # A deleted study's reused id comes with a new created_at, so the key is never stale.
+    study = _study_row(connection, values.pop("study_id"), values.pop("study_created_at"))
     return ParticipantRow(values, study)
 
 
