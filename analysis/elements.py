@@ -19,15 +19,15 @@ from analysis.inputs import (
     Answers,
     InputError,
     Vocabulary,
+    _check_duplicates,
     _check_names,
+    _check_participants,
+    _check_repetitions,
     _integer_column,
-    _line,
-    _positions,
     _quality_columns,
     _raise,
     _read_csv,
     _require_columns,
-    _rows_message,
     _settings_of,
     catalogue_groups,
     load_vocabulary,
@@ -65,10 +65,7 @@ def validate_elements(
     if df.empty:
         raise InputError(f"{source}: no element-recognition rows")
     errors: list[str] = []
-    missing_pid = df["participant"].isna() | (df["participant"].astype(str).str.strip() == "")
-    if missing_pid.any():
-        errors.append(_rows_message(source, "missing participant", [
-            f"line {_line(i)}: participant is empty" for i in _positions(missing_pid)]))
+    _check_participants(df, source, errors)
     catch = _quality_columns(df, source, errors)
     for column in ("property", "element", "chosen"):
         df[column] = df[column].astype(str).str.strip()
@@ -76,25 +73,11 @@ def validate_elements(
     _check_names(df, "element", vocab.elements, source, errors, skip=catch)
     _check_names(df, "chosen", element_choices(vocab, groups), source, errors)
     reps = _integer_column(df, "repetitions", source, errors, optional=catch)
-    bad_reps = []
-    for i, (r, element) in enumerate(zip(reps.tolist(), df["element"].tolist(), strict=True)):
-        if pd.isna(r) or element not in vocab.elements or catch.iloc[i]:
-            continue
-        limit = vocab.max_repetitions if element in vocab.repeatable else 1
-        if not 1 <= float(r) <= limit:
-            bad_reps.append(
-                f"line {_line(i)}: repetitions {int(r)} for {element!r} (allowed 1..{limit})")
-    if bad_reps:
-        errors.append(_rows_message(source, "repetitions out of range", bad_reps))
+    _check_repetitions(df, reps, catch, vocab, source, errors)
     df["participant"] = df["participant"].astype(str)
-    key = ["participant", "property", "element", "repetitions"]
-    dup = pd.Series(False, index=df.index)
-    dup[~catch] = df[~catch].assign(repetitions=reps[~catch]).duplicated(subset=key, keep=False)
-    if dup.any():
-        errors.append(_rows_message(source, "duplicate (participant, clip) answers", [
-            f"line {_line(i)}: participant={df['participant'][i]}, property="
-            f"{df['property'][i]}, element={df['element'][i]}, repetitions={reps[i]}"
-            for i in _positions(dup)]))
+    # The key compares repetitions as parsed numbers, so "2" and "2.0" are one clip.
+    _check_duplicates(df.assign(repetitions=reps), ["participant", "property", "element",
+                                                    "repetitions"], source, errors, catch)
     _raise(errors)
     df["repetitions"] = reps.astype(int) if reps.notna().all() else reps.astype("Int64")
     return df

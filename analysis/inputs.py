@@ -130,6 +130,32 @@ def _integer_column(
     return numeric
 
 
+def _check_participants(df: pd.DataFrame, source: str, errors: list[str]) -> None:
+    """Collect rows whose participant is empty."""
+    missing_pid = df["participant"].isna() | (df["participant"].astype(str).str.strip() == "")
+    if missing_pid.any():
+        bad = [f"line {_line(i)}: participant is empty" for i in _positions(missing_pid)]
+        errors.append(_rows_message(source, "missing participant", bad))
+
+
+def _check_repetitions(
+    df: pd.DataFrame, reps: pd.Series, catch: pd.Series, vocab: Vocabulary, source: str,
+    errors: list[str],
+) -> None:
+    """Collect rows whose repetitions exceed what their key element allows."""
+    bad_reps = []
+    for i, (r, element) in enumerate(zip(reps.tolist(), df["element"].tolist(), strict=True)):
+        if pd.isna(r) or element not in vocab.elements or catch.iloc[i]:
+            continue
+        limit = vocab.max_repetitions if element in vocab.repeatable else 1
+        if not 1 <= float(r) <= limit:
+            bad_reps.append(
+                f"line {_line(i)}: repetitions {int(r)} for {element!r} (allowed 1..{limit})"
+            )
+    if bad_reps:
+        errors.append(_rows_message(source, "repetitions out of range", bad_reps))
+
+
 def _check_duplicates(
     df: pd.DataFrame, key: list[str], source: str, errors: list[str], catch: pd.Series
 ) -> None:
@@ -162,10 +188,7 @@ def validate_ratings(
     errors: list[str] = []
     if df.empty:
         raise InputError(f"{source}: no rating rows")
-    missing_pid = df["participant"].isna() | (df["participant"].astype(str).str.strip() == "")
-    if missing_pid.any():
-        bad = [f"line {_line(i)}: participant is empty" for i in _positions(missing_pid)]
-        errors.append(_rows_message(source, "missing participant", bad))
+    _check_participants(df, source, errors)
     catch = _quality_columns(df, source, errors)
     df["property"] = df["property"].astype(str).str.strip()
     df["element"] = df["element"].astype(str).str.strip()
@@ -179,17 +202,7 @@ def validate_ratings(
         bad = [f"line {_line(i)}: rating {raw[i]!r}" for i in _positions(out_of_range)]
         errors.append(_rows_message(source, f"rating outside {RATING_MIN}..{RATING_MAX}", bad))
     reps = _integer_column(df, "repetitions", source, errors, optional=catch)
-    bad_reps = []
-    for i, (r, element) in enumerate(zip(reps.tolist(), df["element"].tolist(), strict=True)):
-        if pd.isna(r) or element not in vocab.elements or catch.iloc[i]:
-            continue
-        limit = vocab.max_repetitions if element in vocab.repeatable else 1
-        if not 1 <= float(r) <= limit:
-            bad_reps.append(
-                f"line {_line(i)}: repetitions {int(r)} for {element!r} (allowed 1..{limit})"
-            )
-    if bad_reps:
-        errors.append(_rows_message(source, "repetitions out of range", bad_reps))
+    _check_repetitions(df, reps, catch, vocab, source, errors)
     df["participant"] = df["participant"].astype(str)
     _check_duplicates(df, ["participant", "property", "element", "repetitions"], source, errors,
                       catch)
