@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 import click
@@ -30,7 +31,9 @@ from analysis.outputs import (
 from analysis.quality import ExclusionPolicy, Screening, screen, simulated_participants
 from analysis.recognition import N_BOOT, RecognitionResults, analyse_recognition, ratio_label
 from analysis.report import (
+    Grouping,
     ReportInputs,
+    UtilityChanges,
     UtilityResults,
     read_utility_results,
     render_report,
@@ -57,6 +60,17 @@ database_option = click.option(
 )
 
 
+def _one_source(file: Path | None, slug: str | None, database_url: str | None,
+                from_file: Callable[[Path], Answers],
+                from_study: Callable[[str, str], Answers]) -> Answers:
+    """Load answers (and settings) from exactly one of --responses FILE or --study SLUG."""
+    if (file is None) == (slug is None):
+        raise click.UsageError("give exactly one of --responses FILE or --study SLUG")
+    if file is not None:
+        return from_file(file)
+    return from_study(database_url or default_database_url(), str(slug))
+
+
 def _ratings(file: Path | None, slug: str | None, database_url: str | None) -> Answers:
     """Load ratings (and the study's settings) from exactly one of a CSV file or a study."""
     if (file is None) == (slug is None):
@@ -68,11 +82,8 @@ def _ratings(file: Path | None, slug: str | None, database_url: str | None) -> A
 
 def _responses(file: Path | None, slug: str | None, database_url: str | None) -> Answers:
     """Load recognition answers (and settings) from exactly one of a CSV file or a study."""
-    if (file is None) == (slug is None):
-        raise click.UsageError("give exactly one of --responses FILE or --study SLUG")
-    if file is not None:
-        return load_recognition_answers(file)
-    return study_recognition_answers(database_url or default_database_url(), str(slug))
+    return _one_source(file, slug, database_url, load_recognition_answers,
+                       study_recognition_answers)
 
 
 def _participants(
@@ -346,16 +357,34 @@ def analyze_utilities(
     click.echo(f"wrote {out / 'utilities.csv'} and {out / 'utility_table.json'}")
 
 
+def _confusion_options(
+    export_file: str, study_help: str, boot_help: str,
+) -> Callable[[Callable[..., None]], Callable[..., None]]:
+    """Return the options of a command that bootstraps answers read from a file or a study."""
+    options = [
+        click.option("--responses", "responses_file", type=click.Path(path_type=Path),
+                     default=None, help=f"{export_file} from `propcomm study export`."),
+        click.option("--study", "slug", default=None, help=study_help),
+        database_option,
+        click.option("--out", type=click.Path(path_type=Path, file_okay=False), required=True),
+        click.option("--n-boot", type=click.IntRange(min=100), default=N_BOOT,
+                     show_default=True, help=boot_help),
+        click.option("--seed", type=int, default=0, show_default=True),
+        no_exclusions_option,
+    ]
+
+    def apply(command: Callable[..., None]) -> Callable[..., None]:
+        # Click lists options in decorator order, so apply the last one first.
+        for option in reversed(options):
+            command = option(command)
+        return command
+
+    return apply
+
+
 @analyze.command("recognition")
-@click.option("--responses", "responses_file", type=click.Path(path_type=Path), default=None,
-              help="recognition.csv from `propcomm study export`.")
-@click.option("--study", "slug", default=None, help="Read the answers of this study.")
-@database_option
-@click.option("--out", type=click.Path(path_type=Path, file_okay=False), required=True)
-@click.option("--n-boot", type=click.IntRange(min=100), default=N_BOOT, show_default=True,
-              help="Resamples of the participant (cluster) bootstrap.")
-@click.option("--seed", type=int, default=0, show_default=True)
-@no_exclusions_option
+@_confusion_options("recognition.csv", "Read the answers of this study.",
+                    "Resamples of the participant (cluster) bootstrap.")
 def analyze_recognition(
     responses_file: Path | None, slug: str | None, database_url: str | None, out: Path,
     n_boot: int, seed: int, no_exclusions: bool,
@@ -401,16 +430,9 @@ def run_elements(
 
 
 @analyze.command("elements")
-@click.option("--responses", "responses_file", type=click.Path(path_type=Path), default=None,
-              help="element_recognition.csv from `propcomm study export`.")
-@click.option("--study", "slug", default=None,
-              help="Read the answers of this element-recognition study.")
-@database_option
-@click.option("--out", type=click.Path(path_type=Path, file_okay=False), required=True)
-@click.option("--n-boot", type=click.IntRange(min=100), default=N_BOOT, show_default=True,
-              help="Resamples of the participant bootstrap.")
-@click.option("--seed", type=int, default=0, show_default=True)
-@no_exclusions_option
+@_confusion_options("element_recognition.csv",
+                    "Read the answers of this element-recognition study.",
+                    "Resamples of the participant bootstrap.")
 def analyze_elements(
     responses_file: Path | None, slug: str | None, database_url: str | None, out: Path,
     n_boot: int, seed: int, no_exclusions: bool,
@@ -418,12 +440,9 @@ def analyze_elements(
     """Write P(chosen | element, repetitions) with participant-bootstrap CIs and a heatmap."""
     from analysis.elements import load_element_answers, study_element_answers
 
-    if (responses_file is None) == (slug is None):
-        raise click.UsageError("give exactly one of --responses FILE or --study SLUG")
     try:
-        answers = (load_element_answers(responses_file) if responses_file is not None
-                   else study_element_answers(database_url or default_database_url(),
-                                              str(slug)))
+        answers = _one_source(responses_file, slug, database_url, load_element_answers,
+                              study_element_answers)
         lines = run_elements(answers.frame, out, _policy(answers, no_exclusions),
                              n_boot=n_boot, seed=seed)
     except InputError as exc:
@@ -634,17 +653,11 @@ def _sum_rules(screenings: list[Screening]) -> list:
     return out
 
 
-def collect_report_inputs(
+def _report_answers(
     slugs: tuple[str, ...], database_url: str | None, ratings_file: Path | None,
-    responses_file: Path | None, previous_path: Path | None, updated_path: Path | None,
-    plan_changes_path: Path | None, title: str, *, utilities_dir: Path | None = None,
-    ratios: tuple[float, ...] | None = None, n_boot: int = N_BOOT, seed: int = 0,
-    no_exclusions: bool = False, transitions: str = "measured", by: tuple[str, ...] = (),
-    min_group: int = 5,
-) -> ReportInputs:
-    """Load everything a report shows from files and studies."""
-    from analysis.report import Grouping
-
+    responses_file: Path | None, *, by: bool,
+) -> tuple[list[Answers], list[Answers], list[pd.DataFrame]]:
+    """Return the rating and recognition answers of files and studies, and their people."""
     ratings = [load_rating_answers(ratings_file)] if ratings_file else []
     people: list[pd.DataFrame] = []
     if by and ratings_file is not None:
@@ -665,24 +678,30 @@ def collect_report_inputs(
             source = f"study {slug!r}"
             responses.append(Answers(validate_recognition(frames["recognition"],
                                                           source=source), settings, source))
-    rating_frame, rating_screening = _combined(ratings, "rating", no_exclusions)
-    response_frame, recognition_screening = _combined(responses, "chosen_property",
-                                                      no_exclusions)
-    changes = None
-    updated = None
-    if previous_path is not None and updated_path is not None:
-        plan_text = plan_changes_path.read_text() if plan_changes_path else None
-        updated = load_utilities(updated_path)
-        if ratios is None and response_frame is not None:
-            ratios = tuple(sorted({float(r) for r in response_frame["time_ratio"].dropna()}))
-        changes = utility_changes(load_utilities(previous_path), updated, plan_text,
-                                  ratios=ratios, transitions=transitions)
-    results = None
-    if utilities_dir is not None:
-        results = read_utility_results(utilities_dir)
-    elif updated is not None:
-        results = _installed_from(updated)
-    groupings = []
+    return ratings, responses, people
+
+
+def _report_changes(
+    previous_path: Path, updated_path: Path, plan_changes_path: Path | None,
+    response_frame: pd.DataFrame | None, ratios: tuple[float, ...] | None, transitions: str,
+) -> tuple[UtilityChanges, UtilityTable]:
+    """Return how the utility update changed the table and the plans, and the new table."""
+    plan_text = plan_changes_path.read_text() if plan_changes_path else None
+    updated = load_utilities(updated_path)
+    if ratios is None and response_frame is not None:
+        # Without ratios given, the plans are compared at the ratios the study showed.
+        ratios = tuple(sorted({float(r) for r in response_frame["time_ratio"].dropna()}))
+    changes = utility_changes(load_utilities(previous_path), updated, plan_text,
+                              ratios=ratios, transitions=transitions)
+    return changes, updated
+
+
+def _report_groupings(
+    rating_frame: pd.DataFrame | None, rating_screening: Screening | None,
+    people: list[pd.DataFrame], by: tuple[str, ...], min_group: int,
+) -> list[Grouping]:
+    """Return one utility grouping per --by column."""
+    groupings: list[Grouping] = []
     if by:
         if rating_frame is None:
             raise InputError("--by needs rating answers (--ratings FILE or a rating study)")
@@ -693,6 +712,34 @@ def collect_report_inputs(
                                             rating_screening.policy if rating_screening
                                             else None)
             groupings.append(Grouping.from_result(grouped))
+    return groupings
+
+
+def collect_report_inputs(
+    slugs: tuple[str, ...], database_url: str | None, ratings_file: Path | None,
+    responses_file: Path | None, previous_path: Path | None, updated_path: Path | None,
+    plan_changes_path: Path | None, title: str, *, utilities_dir: Path | None = None,
+    ratios: tuple[float, ...] | None = None, n_boot: int = N_BOOT, seed: int = 0,
+    no_exclusions: bool = False, transitions: str = "measured", by: tuple[str, ...] = (),
+    min_group: int = 5,
+) -> ReportInputs:
+    """Load everything a report shows from files and studies."""
+    ratings, responses, people = _report_answers(slugs, database_url, ratings_file,
+                                                 responses_file, by=bool(by))
+    rating_frame, rating_screening = _combined(ratings, "rating", no_exclusions)
+    response_frame, recognition_screening = _combined(responses, "chosen_property",
+                                                      no_exclusions)
+    changes = None
+    updated = None
+    if previous_path is not None and updated_path is not None:
+        changes, updated = _report_changes(previous_path, updated_path, plan_changes_path,
+                                           response_frame, ratios, transitions)
+    results = None
+    if utilities_dir is not None:
+        results = read_utility_results(utilities_dir)
+    elif updated is not None:
+        results = _installed_from(updated)
+    groupings = _report_groupings(rating_frame, rating_screening, people, by, min_group)
     files = [f for f in (ratings_file, responses_file) if f is not None]
     return ReportInputs(
         groupings=tuple(groupings),
