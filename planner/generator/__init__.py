@@ -50,6 +50,11 @@ def _check_mode(transitions: str) -> None:
                             f"{list(TRANSITION_MODES)}")
 
 
+def _links(catalogue: Catalogue, timings: Timings) -> tuple[tuple[str, str, float], ...]:
+    """Return the timed regrasps between hold states as (hold out, hold in, seconds)."""
+    return tuple((a, b, d) for (a, b), d in regrasp_costs(catalogue, timings).items())
+
+
 def build_problem(property: str, catalogue: Catalogue, timings: Timings,
                   utilities: UtilityTable, transitions: str = "measured") -> Problem:
     """Return the abstract problem: the property's candidates and the transitions."""
@@ -63,7 +68,7 @@ def build_problem(property: str, catalogue: Catalogue, timings: Timings,
         candidates.append(Candidate(
             name=m.name, stage=m.stage, hold_in=m.hold_in, hold_out=m.hold_out,
             durations=timings.motions[m.name], utilities=rows[m.name]))
-    links = tuple((a, b, d) for (a, b), d in regrasp_costs(catalogue, timings).items())
+    links = _links(catalogue, timings)
     return Problem(tuple(candidates), links, charge_transitions=transitions == "measured")
 
 
@@ -169,7 +174,7 @@ def build_recognition_problem(catalogue: Catalogue, timings: Timings, model: Rec
                        for k in counts)
         if any(v is not None for v in values):
             rows[m.name] = values
-    links = tuple((a, b, d) for (a, b), d in regrasp_costs(catalogue, timings).items())
+    links = _links(catalogue, timings)
     return Problem(_candidates(catalogue, timings, rows), links,
                    charge_transitions=transitions == "measured")
 
@@ -236,6 +241,73 @@ def solve_recognition(problem: Problem, limit_s: float, model: RecognitionModel,
     return Solution(found.steps, 0, found.duration)
 
 
+def _check_request(algorithm: str, transitions: str, objective: str,
+                   model: RecognitionModel | None, time_ratio: float) -> None:
+    """Raise PlanningError naming the first unknown or out-of-range planning option."""
+    if algorithm not in ALGORITHMS:
+        raise PlanningError(f"Unknown algorithm {algorithm!r}; choose one of {list(ALGORITHMS)}")
+    _check_mode(transitions)
+    _check_objective(objective, model)
+    if not (isinstance(time_ratio, int | float) and math.isfinite(time_ratio)) or time_ratio < 1:
+        raise PlanningError(f"Time ratio must be a number >= 1 (1 = the default sequence's "
+                            f"duration), got {time_ratio!r}")
+
+
+def _target(property: str | None, category: str | None,
+            catalogue: Catalogue) -> tuple[tuple[str, ...], str]:
+    """Return the properties a plan is for and the name it is planned under."""
+    if category is not None:
+        if property is not None and property != category:
+            raise PlanningError(f"Plan either property {property!r} or category "
+                                f"{category!r}, not both")
+        try:
+            members = catalogue.group(category)
+        except CatalogueError as exc:
+            raise PlanningError(str(exc)) from None
+        return members, category
+    if property is None:
+        raise PlanningError("Name a property or a category to plan for")
+    return (property,), property
+
+
+def _poses(initial_pose: Sequence[float] | None,
+           goal_pose: Sequence[float] | None) -> list[tuple[float, ...]]:
+    """Return the initial and goal poses (defaults filled in), checked as 7 finite numbers."""
+    poses: list[tuple[float, ...]] = []
+    for label, pose, default in (("initial_pose", initial_pose, DEFAULT_INITIAL_POSE),
+                                 ("goal_pose", goal_pose, DEFAULT_GOAL_POSE)):
+        values = tuple(float(v) for v in (pose if pose is not None else default))
+        if len(values) != 7 or not all(math.isfinite(v) for v in values):
+            raise PlanningError(f"{label} must be 7 finite numbers (x y z qx qy qz qw), "
+                                f"got {list(values)}")
+        poses.append(values)
+    return poses
+
+
+def _utility_of(rows: Mapping[str, tuple[float | None, ...]]) -> Callable[[str, int], float]:
+    """Return the lookup of an element's utility at a repetition count in `rows`."""
+    def utility_of(name: str, repetitions: int) -> float:
+        values = rows.get(name, ())
+        value = values[repetitions - 1] if repetitions <= len(values) else None
+        # Under the recognition objective an element the table does not rate adds 0.
+        return 0.0 if value is None else value
+
+    return utility_of
+
+
+def _nothing_fits(problem: Problem, target: str, time_ratio: float,
+                  limit_s: float) -> PlanningError:
+    """Return the error saying why no sequence fits: none is executable, or none is short."""
+    shortest = exact.shortest(problem)
+    if shortest is None:
+        return PlanningError(f"No executable sequence exists for {target!r}: check the "
+                             f"catalogue's hold states and transitions")
+    return PlanningError(
+        f"Nothing fits for {target!r} at ratio {time_ratio}: the limit is "
+        f"{limit_s:.3f} s, the shortest executable sequence takes "
+        f"{shortest / SCALE:.3f} s")
+
+
 def plan_sequence(property: str | None, time_ratio: float, *, algorithm: str = "exact",
                   catalogue: Catalogue | None = None, timings: Timings | None = None,
                   utilities: UtilityTable | None = None,
@@ -253,37 +325,12 @@ def plan_sequence(property: str | None, time_ratio: float, *, algorithm: str = "
     duration is the sum of the key elements' times. With `category`, the plan is for a
     catalogue group: see planner.plan.CATEGORY_RULE.
     """
-    if algorithm not in ALGORITHMS:
-        raise PlanningError(f"Unknown algorithm {algorithm!r}; choose one of {list(ALGORITHMS)}")
-    _check_mode(transitions)
-    _check_objective(objective, model)
-    if not (isinstance(time_ratio, int | float) and math.isfinite(time_ratio)) or time_ratio < 1:
-        raise PlanningError(f"Time ratio must be a number >= 1 (1 = the default sequence's "
-                            f"duration), got {time_ratio!r}")
+    _check_request(algorithm, transitions, objective, model, time_ratio)
     catalogue = catalogue or load_catalogue()
     timings = timings or load_timings()
     utilities = utilities or load_utilities(catalogue=catalogue)
-    if category is not None:
-        if property is not None and property != category:
-            raise PlanningError(f"Plan either property {property!r} or category "
-                                f"{category!r}, not both")
-        try:
-            members = catalogue.group(category)
-        except CatalogueError as exc:
-            raise PlanningError(str(exc)) from None
-        target = category
-    elif property is None:
-        raise PlanningError("Name a property or a category to plan for")
-    else:
-        members, target = (property,), property
-    poses = []
-    for label, pose, default in (("initial_pose", initial_pose, DEFAULT_INITIAL_POSE),
-                                 ("goal_pose", goal_pose, DEFAULT_GOAL_POSE)):
-        values = tuple(float(v) for v in (pose if pose is not None else default))
-        if len(values) != 7 or not all(math.isfinite(v) for v in values):
-            raise PlanningError(f"{label} must be 7 finite numbers (x y z qx qy qz qw), "
-                                f"got {list(values)}")
-        poses.append(values)
+    members, target = _target(property, category, catalogue)
+    poses = _poses(initial_pose, goal_pose)
     rows = dict(utilities.elements(members[0])) if category is None \
         else group_utilities(utilities, members)
     default_s = timings.default_duration(catalogue.default_sequence)
@@ -297,27 +344,13 @@ def plan_sequence(property: str | None, time_ratio: float, *, algorithm: str = "
             problem = build_problem(target, catalogue, timings, utilities, transitions)
         else:
             timings.check(catalogue)
-            links = tuple((a, b, d) for (a, b), d in regrasp_costs(catalogue, timings).items())
-            problem = Problem(_candidates(catalogue, timings, rows), links,
+            problem = Problem(_candidates(catalogue, timings, rows), _links(catalogue, timings),
                               charge_transitions=transitions == "measured")
         solution = solve(problem, limit_s, algorithm)
     if solution is None:
-        shortest = exact.shortest(problem)
-        if shortest is None:
-            raise PlanningError(f"No executable sequence exists for {target!r}: check the "
-                                f"catalogue's hold states and transitions")
-        raise PlanningError(
-            f"Nothing fits for {target!r} at ratio {time_ratio}: the limit is "
-            f"{limit_s:.3f} s, the shortest executable sequence takes "
-            f"{shortest / SCALE:.3f} s")
+        raise _nothing_fits(problem, target, time_ratio, limit_s)
 
-    def utility_of(name: str, repetitions: int) -> float:
-        values = rows.get(name, ())
-        value = values[repetitions - 1] if repetitions <= len(values) else None
-        # Under the recognition objective an element the table does not rate adds 0.
-        return 0.0 if value is None else value
-
-    elements = _elements(solution, catalogue, timings, utility_of, transitions)
+    elements = _elements(solution, catalogue, timings, _utility_of(rows), transitions)
     predicted, confusions = (None, ()) if model is None else \
         predict(model, [(e.element, e.repetitions) for e in elements
                         if e.stage != TRANSITION], members)
