@@ -380,60 +380,11 @@ class _Search:
             pos = (0,) * len(self.classes[stage])
         if self.beaten(stage, hold, pos if setstage else None, gaps, d, names, reps):
             return
-        children: list[Child] = []
-        link_row = cp.connect[hold]
         if setstage:
             assert pos is not None
-            # Closing the stage here: the next stage starts from this hold.
-            children.append((self.lower(gaps, stage + 1, None, d), 0, stage + 1, hold, d,
-                             gaps, logits, names, reps, None))
-            suffix = self.class_suffix[stage]
-            n = self.npairs
-            # What the stage's classes may still add from here; a child moves one class on.
-            base = [sum(suffix[k][pos[k]][p] for k in range(len(pos))) for p in range(n)]
-            room = self.limit - d
-            for c, members in enumerate(self.classes[stage]):
-                own, start = suffix[c], pos[c]
-                table = self._table(stage, c, hold)
-                # The options that fit, are not beaten by a skipped member, and are not
-                # pointless (no regrasp, no hold change, no gap grown), in one sweep.
-                fits = np.flatnonzero((table.owner >= start) & (table.total <= room)
-                                      & (table.dominator < start) & ~table.pointless)
-                previous = -1
-                extra: tuple[int, ...] = ()
-                for row in fits.tolist():
-                    j = table.owner_list[row]
-                    i = members[j]
-                    link = link_row[i]
-                    assert link is not None
-                    r, dur, vec, gain = self.options[i][table.option_list[row]]
-                    if j != previous:
-                        previous = j
-                        extra = tuple(base[p] - own[start][p] + own[j + 1][p]
-                                      for p in range(n))
-                        npos = (*pos[:c], j + 1, *pos[c + 1:])
-                    nd = d + link.cost + dur
-                    ngaps = tuple(a + b for a, b in zip(gaps, gain, strict=True))
-                    bound = self.lower(ngaps, stage, extra, nd)
-                    children.append((bound, 1, stage, link.after, nd, ngaps,
-                                     tuple(a + b for a, b in zip(logits, vec, strict=True)),
-                                     (*names, cp.names[i]), (*reps, r), npos))
+            children = self._set_children(stage, hold, d, gaps, logits, names, reps, pos)
         else:
-            after_need = self.completion[stage]
-            for i in cp.stages[stage]:
-                link = link_row[i]
-                if link is None:
-                    continue
-                need = after_need.get(link.after, float("inf"))
-                for r, dur, vec, gain in self.options[i]:
-                    nd = d + link.cost + dur
-                    if nd + need > self.limit:
-                        break  # options are sorted by duration
-                    ngaps = tuple(a + b for a, b in zip(gaps, gain, strict=True))
-                    bound = self.lower(ngaps, stage + 1, None, nd)
-                    children.append((bound, 1, stage + 1, link.after, nd, ngaps,
-                                     tuple(a + b for a, b in zip(logits, vec, strict=True)),
-                                     (*names, cp.names[i]), (*reps, r), None))
+            children = self._stage_children(stage, hold, d, gaps, logits, names, reps)
         # Most promising first, so a good sequence is found early and cuts the rest.
         children.sort(key=lambda ch: (ch[0], ch[4]))
         for bound, _, nstage, nhold, nd, ngaps, nlogits, nnames, nreps, cpos in children:
@@ -441,6 +392,73 @@ class _Search:
             if self.cut(bound, nd, need):
                 continue
             self.visit(nstage, nhold, nd, ngaps, nlogits, nnames, nreps, cpos)
+
+    def _set_children(self, stage: int, hold: str, d: int, gaps: tuple[int, ...],
+                      logits: tuple[int, ...], names: tuple[str, ...], reps: tuple[int, ...],
+                      pos: tuple[int, ...]) -> list[Child]:
+        """Return a set-stage node's children: close the stage, or move one class on."""
+        cp = self.cp
+        link_row = cp.connect[hold]
+        children: list[Child] = []
+        # Closing the stage here: the next stage starts from this hold.
+        children.append((self.lower(gaps, stage + 1, None, d), 0, stage + 1, hold, d,
+                         gaps, logits, names, reps, None))
+        suffix = self.class_suffix[stage]
+        n = self.npairs
+        # What the stage's classes may still add from here; a child moves one class on.
+        base = [sum(suffix[k][pos[k]][p] for k in range(len(pos))) for p in range(n)]
+        room = self.limit - d
+        for c, members in enumerate(self.classes[stage]):
+            own, start = suffix[c], pos[c]
+            table = self._table(stage, c, hold)
+            # The options that fit, are not beaten by a skipped member, and are not
+            # pointless (no regrasp, no hold change, no gap grown), in one sweep.
+            fits = np.flatnonzero((table.owner >= start) & (table.total <= room)
+                                  & (table.dominator < start) & ~table.pointless)
+            previous = -1
+            extra: tuple[int, ...] = ()
+            for row in fits.tolist():
+                j = table.owner_list[row]
+                i = members[j]
+                link = link_row[i]
+                assert link is not None
+                r, dur, vec, gain = self.options[i][table.option_list[row]]
+                if j != previous:
+                    previous = j
+                    extra = tuple(base[p] - own[start][p] + own[j + 1][p]
+                                  for p in range(n))
+                    npos = (*pos[:c], j + 1, *pos[c + 1:])
+                nd = d + link.cost + dur
+                ngaps = tuple(a + b for a, b in zip(gaps, gain, strict=True))
+                bound = self.lower(ngaps, stage, extra, nd)
+                children.append((bound, 1, stage, link.after, nd, ngaps,
+                                 tuple(a + b for a, b in zip(logits, vec, strict=True)),
+                                 (*names, cp.names[i]), (*reps, r), npos))
+        return children
+
+    def _stage_children(self, stage: int, hold: str, d: int, gaps: tuple[int, ...],
+                        logits: tuple[int, ...], names: tuple[str, ...],
+                        reps: tuple[int, ...]) -> list[Child]:
+        """Return an ordered stage's children: each option that fits, one stage on."""
+        cp = self.cp
+        link_row = cp.connect[hold]
+        children: list[Child] = []
+        after_need = self.completion[stage]
+        for i in cp.stages[stage]:
+            link = link_row[i]
+            if link is None:
+                continue
+            need = after_need.get(link.after, float("inf"))
+            for r, dur, vec, gain in self.options[i]:
+                nd = d + link.cost + dur
+                if nd + need > self.limit:
+                    break  # options are sorted by duration
+                ngaps = tuple(a + b for a, b in zip(gaps, gain, strict=True))
+                bound = self.lower(ngaps, stage + 1, None, nd)
+                children.append((bound, 1, stage + 1, link.after, nd, ngaps,
+                                 tuple(a + b for a, b in zip(logits, vec, strict=True)),
+                                 (*names, cp.names[i]), (*reps, r), None))
+        return children
 
     def _need(self, stage: int, hold: str, in_set: bool) -> float:
         """Return a lower bound on the time a node still needs."""
