@@ -149,6 +149,20 @@ def _clip(where: str, raw: Any, folder: Path, max_repetitions: int) -> ClipRecor
     if kind not in CLIP_KINDS:
         raise c.fail("kind", f"{kind!r} is not one of {list(CLIP_KINDS)}."
                      + did_you_mean(kind, CLIP_KINDS, list_valid=False))
+    prop, element, reps, ratio, plan = _clip_content(c, kind, max_repetitions)
+    duration, size, digest, path, poster = _clip_video(c, folder)
+    segments, frames, span, speed = _clip_timing(c, raw, kind)
+    return ClipRecord(clip_id, kind, prop, element, reps,
+                      float(ratio) if ratio is not None else None, plan, duration,
+                      size["width"], size["height"], size["fps"], digest, path, poster,
+                      tuple(segments), frames, span,
+                      float(speed))
+
+
+def _clip_content(
+    c: _Clip, kind: str, max_repetitions: int,
+) -> tuple[str | None, str | None, int | None, float | None, dict[str, Any] | None]:
+    """Check what a clip shows: property, and element and repetitions or ratio and plan."""
     prop = c.get("property", (str,), nullable=kind == "familiarisation")
     element = c.get("element", (str,), nullable=kind != "rating")
     reps = c.get("repetitions", (int,), nullable=kind != "rating")
@@ -166,6 +180,13 @@ def _clip(where: str, raw: Any, folder: Path, max_repetitions: int) -> ClipRecor
         raise c.fail("time_ratio", f"must be positive, got {ratio}")
     if plan is not None and (plan.get("property") != prop or plan.get("kind") != "propcomm.plan"):
         raise c.fail("plan", f"must be a propcomm.plan for property {prop!r}")
+    return prop, element, reps, ratio, plan
+
+
+def _clip_video(
+    c: _Clip, folder: Path,
+) -> tuple[float, dict[str, int], str, str, str | None]:
+    """Check a clip's duration, frame size and rate, files and checksum."""
     duration = float(c.get("duration_s", (int, float)))
     if duration <= 0:
         raise c.fail("duration_s", f"must be positive, got {duration}")
@@ -183,6 +204,13 @@ def _clip(where: str, raw: Any, folder: Path, max_repetitions: int) -> ClipRecor
     actual = sha256_file(folder / path)
     if actual != digest:
         raise c.fail("sha256", f"{folder / path} has sha256 {actual}, the manifest says {digest}")
+    return duration, size, digest, path, poster
+
+
+def _clip_timing(
+    c: _Clip, raw: dict[str, Any], kind: str,
+) -> tuple[list[str], int | None, tuple[int, int] | None, float]:
+    """Check a clip's optional segments, frame count, element span and playback speed."""
     segments = raw.get("segments", [])
     if not isinstance(segments, list) or not all(isinstance(s, str) for s in segments):
         raise c.fail("segments", "must be a list of segment keys")
@@ -201,11 +229,7 @@ def _clip(where: str, raw: Any, folder: Path, max_repetitions: int) -> ClipRecor
     if isinstance(speed, bool) or not isinstance(speed, int | float) or not (
             math.isfinite(speed) and speed > 0):
         raise c.fail("playback_speed", f"must be a positive number, got {speed!r}")
-    return ClipRecord(clip_id, kind, prop, element, reps,
-                      float(ratio) if ratio is not None else None, plan, duration,
-                      size["width"], size["height"], size["fps"], digest, path, poster,
-                      tuple(segments), frames, tuple(span) if span is not None else None,
-                      float(speed))
+    return segments, frames, (span[0], span[1]) if span is not None else None, speed
 
 
 def _parse(path: Path, data: Any, folder: Path) -> Manifest:
