@@ -5,6 +5,7 @@ from __future__ import annotations
 import difflib
 import json
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -13,6 +14,7 @@ from urllib.parse import urlsplit
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from sim.manifest import Manifest
 from study.design import PROPERTIES
 from study.manifest import clip_record, load_manifest
 from study.models import Study, new_stimulus_key
@@ -147,12 +149,17 @@ def _trial_count(kind: TrialType, clips: list[dict[str, Any]], catch_trials: int
         raise StudyError("catch_trials", str(exc)) from exc
 
 
-def validate_settings(session: Session, s: StudySettings) -> dict[str, Any]:
-    """Check the settings and the manifest; return the column values of the new study."""
+def _hint(name: str, valid: Sequence[str]) -> str:
+    """Return "; did you mean 'x'?" for the closest valid name, or nothing."""
+    close = difflib.get_close_matches(name, valid, n=1)
+    return f"; did you mean {close[0]!r}?" if close else ""
+
+
+def _check_fields(session: Session, s: StudySettings) -> None:
+    """Raise StudyError naming the first setting that is unknown, taken or out of range."""
     if s.kind not in KINDS:
-        close = difflib.get_close_matches(s.kind, KINDS, n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise StudyError("kind", f"{s.kind!r} is not a study kind ({', '.join(KINDS)}){hint}")
+        raise StudyError("kind", f"{s.kind!r} is not a study kind ({', '.join(KINDS)})"
+                                 f"{_hint(s.kind, KINDS)}")
     if not SLUG.match(s.slug):
         raise StudyError("slug", f"{s.slug!r} must be 2-64 of a-z, 0-9 and '-'")
     if session.scalars(select(Study).where(Study.slug == s.slug)).first() is not None:
@@ -165,14 +172,15 @@ def validate_settings(session: Session, s: StudySettings) -> dict[str, Any]:
         raise StudyError("completion_url", "must be an http(s) URL")
     for prop in s.properties:
         if prop not in PROPERTIES:
-            close = difflib.get_close_matches(prop, PROPERTIES, n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise StudyError("properties", f"{prop!r} is not a property{hint}")
+            raise StudyError("properties", f"{prop!r} is not a property{_hint(prop, PROPERTIES)}")
     if not 0 <= s.catch_trials <= MAX_CATCH_TRIALS:
         raise StudyError(
             "catch_trials", f"must be from 0 to {MAX_CATCH_TRIALS}, not {s.catch_trials}"
         )
-    policy = check_exclusion_policy(s.exclusion_policy)
+
+
+def _post_prompts(s: StudySettings) -> list[str]:
+    """Return the post-study prompts (the defaults when none is given), checked for size."""
     prompts = [p.strip() for p in s.post_prompts if p.strip()] or list(DEFAULT_PROMPTS)
     if len(prompts) > MAX_PROMPTS:
         raise StudyError(
@@ -180,11 +188,15 @@ def validate_settings(session: Session, s: StudySettings) -> dict[str, Any]:
         )
     if any(len(p) > MAX_PROMPT_CHARS for p in prompts):
         raise StudyError("post_prompts", f"a prompt may have at most {MAX_PROMPT_CHARS} characters")
+    return prompts
+
+
+def _study_clips(s: StudySettings, kind: TrialType) -> tuple[Manifest, list[dict[str, Any]]]:
+    """Return the manifest and the records of the clips this study shows, checked."""
     try:
         manifest = load_manifest(s.manifest)
     except ValueError as exc:
         raise StudyError("clips", str(exc)) from exc
-    kind = trial_type(s.kind)
     clips = [
         clip_record(c) for c in manifest.clips
         if kind.shows(c) and (not s.properties or c.property in s.properties)
@@ -195,6 +207,16 @@ def validate_settings(session: Session, s: StudySettings) -> dict[str, Any]:
         kind.check_clips(clips, str(manifest.path))
     except ValueError as exc:
         raise StudyError("clips", str(exc)) from exc
+    return manifest, clips
+
+
+def validate_settings(session: Session, s: StudySettings) -> dict[str, Any]:
+    """Check the settings and the manifest; return the column values of the new study."""
+    _check_fields(session, s)
+    policy = check_exclusion_policy(s.exclusion_policy)
+    prompts = _post_prompts(s)
+    kind = trial_type(s.kind)
+    manifest, clips = _study_clips(s, kind)
     rows = kind.rows(clips)
     return {
         "offer_groups": _offered_groups(kind, s.offer_groups),
