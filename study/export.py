@@ -156,6 +156,52 @@ def _trial_fields(response: Response, simulated: bool) -> dict[str, object]:
     }
 
 
+def _participant_row(person: Participant, label: str, now: datetime) -> dict[str, object]:
+    """Return one participant's row of participants.csv."""
+    return {
+        "participant": label,
+        "token_hash": hashlib.sha256(person.token.encode()).hexdigest(),
+        "row": person.row,
+        "external_id": person.external_id,
+        "recruiter_study_id": person.recruiter_study_id,
+        "recruiter_session_id": person.recruiter_session_id,
+        "state": person.state,
+        "abandoned": person.trials_completed_at is None and person.lease_expires_at <= now,
+        "answers": len(person.responses),
+        "age": person.age,
+        "gender": person.gender,
+        "joined_at": _iso(person.joined_at),
+        "consented_at": _iso(person.consented_at),
+        "demographics_at": _iso(person.demographics_at),
+        "trials_completed_at": _iso(person.trials_completed_at),
+        "finished_at": _iso(person.finished_at),
+        "lease_expires_at": _iso(person.lease_expires_at),
+        "comments": person.comments,
+        # Readable UTF-8 like comments beside it, not \u escapes.
+        "post_answers": (
+            json.dumps(person.post_answers, ensure_ascii=False) if person.post_answers else None
+        ),
+        "simulated": int(person.simulated),
+        "progress": person.progress,
+    }
+
+
+def _answer_frames(
+    study: Study, answers: dict[str, list[dict[str, object]]],
+) -> dict[str, pd.DataFrame]:
+    """Return the answer tables to export, integer columns typed as nullable integers."""
+    ints = {"rt_ms", "trial_index", "replays", "playback_errors", "simulated"}
+    ints |= {c.name for kind in TRIAL_TYPES.values() for c in kind.columns if c.type == "integer"}
+    # Only the study's own answer file: an empty file of another kind misleads readers.
+    own = {trial_type(study.kind).export_name} | {name for name, got in answers.items() if got}
+    frames = {}
+    for name, columns in ANSWER_COLUMNS.items():
+        if name in own:
+            frame = pd.DataFrame(answers[name], columns=columns)
+            frames[name] = frame.astype({c: "Int64" for c in columns if c in ints})
+    return frames
+
+
 def frames_for(session: Session, study: Study) -> dict[str, pd.DataFrame]:
     """Build the export tables of one study from an open session."""
     now = utcnow()
@@ -173,41 +219,8 @@ def frames_for(session: Session, study: Study) -> dict[str, pd.DataFrame]:
             answers[kind.export_name].append({
                 "participant": label, **kind.export_row(r), **_trial_fields(r, person.simulated),
             })
-        rows.append({
-            "participant": label,
-            "token_hash": hashlib.sha256(person.token.encode()).hexdigest(),
-            "row": person.row,
-            "external_id": person.external_id,
-            "recruiter_study_id": person.recruiter_study_id,
-            "recruiter_session_id": person.recruiter_session_id,
-            "state": person.state,
-            "abandoned": person.trials_completed_at is None and person.lease_expires_at <= now,
-            "answers": len(person.responses),
-            "age": person.age,
-            "gender": person.gender,
-            "joined_at": _iso(person.joined_at),
-            "consented_at": _iso(person.consented_at),
-            "demographics_at": _iso(person.demographics_at),
-            "trials_completed_at": _iso(person.trials_completed_at),
-            "finished_at": _iso(person.finished_at),
-            "lease_expires_at": _iso(person.lease_expires_at),
-            "comments": person.comments,
-            # Readable UTF-8 like comments beside it, not \u escapes.
-            "post_answers": (
-                json.dumps(person.post_answers, ensure_ascii=False) if person.post_answers else None
-            ),
-            "simulated": int(person.simulated),
-            "progress": person.progress,
-        })
-    ints = {"rt_ms", "trial_index", "replays", "playback_errors", "simulated"}
-    ints |= {c.name for kind in TRIAL_TYPES.values() for c in kind.columns if c.type == "integer"}
-    # Only the study's own answer file: an empty file of another kind misleads readers.
-    own = {trial_type(study.kind).export_name} | {name for name, got in answers.items() if got}
-    frames = {}
-    for name, columns in ANSWER_COLUMNS.items():
-        if name in own:
-            frame = pd.DataFrame(answers[name], columns=columns)
-            frames[name] = frame.astype({c: "Int64" for c in columns if c in ints})
+        rows.append(_participant_row(person, label, now))
+    frames = _answer_frames(study, answers)
     people_frame = pd.DataFrame(rows, columns=PARTICIPANT_COLUMNS).astype(
         {"row": "Int64", "age": "Int64", "answers": "Int64", "simulated": "Int64",
          "progress": "Int64"}
