@@ -406,6 +406,108 @@ def item_utilities(items: Sequence[Key], table: UtilityTable,
     return out
 
 
+def _check_fit_options(lambdas: Sequence[float], penalty: str, prior: str | None,
+                       utilities: UtilityTable | None) -> str:
+    """Return the prior the fit uses, raising InputError for a bad grid, penalty or prior."""
+    if not lambdas or any(not (v > 0 and math.isfinite(v)) for v in lambdas):
+        raise InputError(f"penalty grid must be positive numbers, got {list(lambdas)}")
+    if penalty not in PENALTIES:
+        raise InputError(f"penalty must be one of {', '.join(PENALTIES)}, got {penalty!r}")
+    prior = prior or ("utilities" if utilities is not None else "zero")
+    if prior not in PRIORS:
+        raise InputError(f"prior must be one of {', '.join(PRIORS)}, got {prior!r}")
+    if prior == "utilities" and utilities is None:
+        raise InputError("prior 'utilities' needs a utility table")
+    return prior
+
+
+def _utility_baseline_cv(
+    data: Answers, utilities: UtilityTable, properties: Sequence[str],
+    masks: list[np.ndarray],
+) -> tuple[dict[str, float], float, list[np.ndarray | None]]:
+    """Return the utility baseline's held-out scores, its temperature and each fold's fit."""
+    n = len(data.chosen)
+    evidence = utility_evidence(data, utilities, properties)
+    fold_params: list[np.ndarray | None] = [None] * len(masks)
+    loss = hits = 0.0
+    for f, test in enumerate(masks):
+        params = _fit_utility_baseline(evidence[~test], data.chosen[~test],
+                                       data.allow_none[~test])
+        fold_params[f] = params
+        fold_loss, fold_hits = _scores(
+            _utility_logits(params, evidence[test], data.allow_none[test]),
+            data.chosen[test])
+        loss, hits = loss + fold_loss, hits + fold_hits
+    temperature = float(_fit_utility_baseline(evidence, data.chosen, data.allow_none)[0])
+    return {"log_loss": loss / n, "accuracy": hits / n}, temperature, fold_params
+
+
+def _penalty_cv(
+    data: Answers, masks: list[np.ndarray], lambdas: Sequence[float], n_props: int,
+    centres: list[np.ndarray], l1: bool,
+) -> tuple[dict[float, tuple[float, float]], dict[str, float]]:
+    """Return each penalty's held-out (log-loss, accuracy) and its log-loss by label."""
+    n = len(data.chosen)
+    grid: dict[str, float] = {}
+    held: dict[float, tuple[float, float]] = {}
+    starts: list[np.ndarray | None] = [None] * len(masks)
+    # Strongest penalty first: its fit is a good start for the next, weaker one.
+    for lam in sorted(lambdas, reverse=True):
+        loss = hits = 0.0
+        for f, test in enumerate(masks):
+            train = data.subset(~test)
+            theta = _fit_theta(train, n_props, lam, centres[f], starts[f], l1)
+            starts[f] = theta
+            held_out = data.subset(test)
+            fold_loss, fold_hits = _scores(
+                _logits(theta, held_out.counts, held_out.allow_none, n_props), held_out.chosen)
+            loss, hits = loss + fold_loss, hits + fold_hits
+        held[lam] = (loss / n, hits / n)
+        grid[f"{lam:g}"] = round(loss / n, 6)
+    return held, grid
+
+
+_CV_NOTES = ("uniform accuracy is the expected hit rate of a random guess (1/8, or 1/9 "
+             "with none)", "the CV figures of the chosen lambda are slightly optimistic: "
+             "the same folds chose it")
+
+
+def _toward(prior: str, utilities: UtilityTable | None, temperature: float | None) -> str:
+    """Return what the penalty pulls the evidence toward, in words."""
+    return (f"T x utility table ({utilities.source_label}), T = {temperature:.4g} fitted "
+            "as the utility baseline's temperature" if prior == "utilities"
+            and utilities is not None and temperature is not None else "zero")
+
+
+def _fit_provenance(
+    source: str, data: Answers, frames: tuple[pd.DataFrame | None, pd.DataFrame | None],
+    penalty: str, best: float, toward: str, n_folds: int, lambdas: Sequence[float],
+    best_scores: tuple[float, float], uniform: dict[str, float],
+    utility_scores: dict[str, float] | None,
+) -> dict[str, Any]:
+    """Return the model file's provenance: answers, penalty chosen and its CV figures."""
+    elements, sequences = frames
+    kinds = [name for name, frame in (("element-recognition", elements),
+                                      ("recognition", sequences))
+             if frame is not None and len(frame)]
+    simulated = sum(simulated_participants(f) for f in frames if f is not None and len(f))
+    return {
+        "source": source, "date": datetime.now(UTC).date().isoformat(),
+        "fitted_on": kinds, "participants": int(len(set(data.participants.tolist()))),
+        "answers": int(len(data.chosen)), "simulated": simulated > 0,
+        "simulated_participants": int(simulated),
+        "penalty": {"kind": penalty, "lambda": best, "toward": toward,
+                    **({"smoothing": _L1_SMOOTHING} if penalty == "l1" else {}),
+                    "chosen_by": f"{n_folds}-fold cross-validation by participant "
+                                 f"(held-out log-loss) over {sorted(lambdas)}",
+                    "bias_penalty": _BIAS_PENALTY},
+        "cv": {"log_loss": round(best_scores[0], 6), "accuracy": round(best_scores[1], 6),
+               "uniform_log_loss": round(uniform["log_loss"], 6),
+               "utility_log_loss": None if utility_scores is None
+               else round(utility_scores["log_loss"], 6)},
+    }
+
+
 def fit_recognition_model(
     elements: pd.DataFrame | None, sequences: pd.DataFrame | None, *,
     utilities: UtilityTable | None = None, lambdas: Sequence[float] = LAMBDA_GRID,
@@ -422,16 +524,8 @@ def fit_recognition_model(
     T x utility, T the baseline's temperature fitted on the same training answers, so
     that an element few answers speak about keeps what its utility says; "zero" toward 0.
     """
-    if not lambdas or any(not (v > 0 and math.isfinite(v)) for v in lambdas):
-        raise InputError(f"penalty grid must be positive numbers, got {list(lambdas)}")
-    if penalty not in PENALTIES:
-        raise InputError(f"penalty must be one of {', '.join(PENALTIES)}, got {penalty!r}")
+    prior = _check_fit_options(lambdas, penalty, prior, utilities)
     l1 = penalty == "l1"
-    prior = prior or ("utilities" if utilities is not None else "zero")
-    if prior not in PRIORS:
-        raise InputError(f"prior must be one of {', '.join(PRIORS)}, got {prior!r}")
-    if prior == "utilities" and utilities is None:
-        raise InputError("prior 'utilities' needs a utility table")
     data, notes = build_answers(elements, sequences, properties, catalogue)
     n_props = len(properties)
     masks = _folds(data.participants, folds, seed)
@@ -445,78 +539,33 @@ def fit_recognition_model(
     temperature = None
     fold_params: list[np.ndarray | None] = [None] * len(masks)
     if utilities is not None:
-        evidence = utility_evidence(data, utilities, properties)
-        loss = hits = 0.0
-        for f, test in enumerate(masks):
-            params = _fit_utility_baseline(evidence[~test], data.chosen[~test],
-                                           data.allow_none[~test])
-            fold_params[f] = params
-            fold_loss, fold_hits = _scores(
-                _utility_logits(params, evidence[test], data.allow_none[test]),
-                data.chosen[test])
-            loss, hits = loss + fold_loss, hits + fold_hits
-        utility_scores = {"log_loss": loss / n, "accuracy": hits / n}
-        temperature = float(_fit_utility_baseline(evidence, data.chosen, data.allow_none)[0])
+        utility_scores, temperature, fold_params = _utility_baseline_cv(
+            data, utilities, properties, masks)
 
     def centre(params: np.ndarray | None) -> np.ndarray:
         if prior == "zero" or params is None:
             return np.zeros_like(per_item)
         return float(params[0]) * per_item
 
-    grid: dict[str, float] = {}
-    held: dict[float, tuple[float, float]] = {}
-    starts: list[np.ndarray | None] = [None] * len(masks)
-    # Strongest penalty first: its fit is a good start for the next, weaker one.
-    for lam in sorted(lambdas, reverse=True):
-        loss = hits = 0.0
-        for f, test in enumerate(masks):
-            train = data.subset(~test)
-            theta = _fit_theta(train, n_props, lam, centre(fold_params[f]), starts[f], l1)
-            starts[f] = theta
-            held_out = data.subset(test)
-            fold_loss, fold_hits = _scores(
-                _logits(theta, held_out.counts, held_out.allow_none, n_props), held_out.chosen)
-            loss, hits = loss + fold_loss, hits + fold_hits
-        held[lam] = (loss / n, hits / n)
-        grid[f"{lam:g}"] = round(loss / n, 6)
+    held, grid = _penalty_cv(data, masks, lambdas, n_props,
+                             [centre(p) for p in fold_params], l1)
     best = min(held, key=lambda lam: (held[lam][0], -lam))
     choices = np.where(data.allow_none, n_props + 1, n_props)
     uniform = {"log_loss": float(np.mean(np.log(choices))),
                "accuracy": float(np.mean(1.0 / choices))}
     final_centre = centre(None if temperature is None else np.array([temperature, 0.0]))
     theta = _fit_theta(data, n_props, best, final_centre, l1=l1)
-    kinds = [name for name, frame in (("element-recognition", elements),
-                                      ("recognition", sequences))
-             if frame is not None and len(frame)]
-    frames = [f for f in (elements, sequences) if f is not None and len(f)]
-    simulated = sum(simulated_participants(f) for f in frames)
-    cv_notes = ("uniform accuracy is the expected hit rate of a random guess (1/8, or 1/9 "
-                "with none)", "the CV figures of the chosen lambda are slightly optimistic: "
-                "the same folds chose it")
-    toward = (f"T x utility table ({utilities.source_label}), T = {temperature:.4g} fitted "
-              "as the utility baseline's temperature" if prior == "utilities"
-              and utilities is not None and temperature is not None else "zero")
-    provenance = {
-        "source": source, "date": datetime.now(UTC).date().isoformat(),
-        "fitted_on": kinds, "participants": int(len(set(data.participants.tolist()))),
-        "answers": int(n), "simulated": simulated > 0, "simulated_participants": int(simulated),
-        "penalty": {"kind": penalty, "lambda": best, "toward": toward,
-                    **({"smoothing": _L1_SMOOTHING} if l1 else {}),
-                    "chosen_by": f"{len(masks)}-fold cross-validation by participant "
-                                 f"(held-out log-loss) over {sorted(lambdas)}",
-                    "bias_penalty": _BIAS_PENALTY},
-        "cv": {"log_loss": round(held[best][0], 6), "accuracy": round(held[best][1], 6),
-               "uniform_log_loss": round(uniform["log_loss"], 6),
-               "utility_log_loss": None if utility_scores is None
-               else round(utility_scores["log_loss"], 6)},
-    }
+    toward = _toward(prior, utilities, temperature)
+    provenance = _fit_provenance(
+        source, data, (elements, sequences), penalty, best, toward, len(masks), lambdas,
+        held[best], uniform, utility_scores)
     model = _model_from_theta(theta, data, properties, provenance)
     summary = CvSummary(
         folds=len(masks), participants=int(len(set(data.participants.tolist()))), trials=n,
         penalty=best, grid=grid,
         model={"log_loss": held[best][0], "accuracy": held[best][1]},
         uniform=uniform, utility=utility_scores, utility_temperature=temperature,
-        notes=cv_notes, prior=toward, kind=penalty)
+        notes=_CV_NOTES, prior=toward, kind=penalty)
     return FitResult(model, summary, tuple(notes))
 
 
