@@ -430,16 +430,9 @@ def _dl_terms(means: np.ndarray, variances: np.ndarray) -> tuple[float, float, f
     return q, float(len(means) - 1), float(np.sum(w) - np.sum(w**2) / np.sum(w))
 
 
-def estimate_group_utilities(
-    ratings: pd.DataFrame, groups: pd.Series, by: str,
-    min_participants: int = MIN_GROUP_PARTICIPANTS, level: float = 0.95,
-) -> GroupUtilities:
-    """Return partially pooled utilities per group (empirical Bayes; see POOLING_NOTE)."""
-    from scipy import stats
-
-    ratings = drop_catch(ratings)
-    ratings = ratings.assign(participant=ratings["participant"].astype(str))
-    labels = ratings["participant"].map(groups)
+def _kept_groups(groups: pd.Series, by: str,
+                 min_participants: int) -> tuple[dict[str, int], dict[str, int]]:
+    """Return participants per group kept and per group refused as too small."""
     sizes = groups.dropna().groupby(groups.dropna()).size().sort_index()
     kept = {str(g): int(n) for g, n in sizes.items() if n >= min_participants}
     refused = {str(g): int(n) for g, n in sizes.items() if n < min_participants}
@@ -447,8 +440,13 @@ def estimate_group_utilities(
         detail = ", ".join(f"{g}: {n}" for g, n in sizes.items()) or "no values"
         raise GroupingError(f"--by {by}: needs at least two groups of {min_participants} or "
                             f"more participants; participants per group: {detail}")
-    data = ratings[labels.isin(list(kept))].assign(group=labels[labels.isin(list(kept))])
-    pooled = clip_means(data).rename(columns={"mean": "pooled_mean", "n": "pooled_n"})
+    return kept, refused
+
+
+def _group_cells(
+    data: pd.DataFrame, pooled: pd.DataFrame,
+) -> tuple[pd.DataFrame, dict[str, float], dict[str, float]]:
+    """Return one row per (clip, group) with its departure from pooled + level, and levels."""
     cell = data.groupby([*CLIP_KEY, "group"], sort=True)["rating"].agg(
         n="count", raw_mean="mean").reset_index()
     cell["people"] = data.groupby([*CLIP_KEY, "group"], sort=True)["participant"].nunique(
@@ -473,6 +471,11 @@ def estimate_group_utilities(
     spread = (cell["share"] ** 2 * cell["se2"]).groupby(
         [cell[k] for k in CLIP_KEY]).transform("sum")
     cell["v0"] = (cell["se2"] * (1 - 2 * cell["share"]) + spread).clip(lower=1e-9)
+    return cell, level_of, level_se
+
+
+def _shrink(cell: pd.DataFrame) -> tuple[float, float]:
+    """Add each cell's shrunk estimate and posterior variance; return pi and tau^2."""
     pi, tau2, posterior = _spike_and_slab(cell)
     cell["p_differs"] = posterior
     cell["weight"] = tau2 / (tau2 + cell["v0"])
@@ -481,7 +484,12 @@ def estimate_group_utilities(
     mixture_var = (cell["p_differs"] * (cell["weight"] * cell["v0"] + slab**2)
                    - (cell["p_differs"] * slab) ** 2)
     cell["post_var"] = mixture_var + cell["s2"] / cell["pooled_n"]
-    z = float(stats.norm.ppf(0.5 + level / 2))
+    return pi, tau2
+
+
+def _group_tables(cell: pd.DataFrame, kept: dict[str, int],
+                  z: float) -> dict[str, pd.DataFrame]:
+    """Return each kept group's utility table with its credible intervals."""
     tables: dict[str, pd.DataFrame] = {}
     for group in kept:
         part = cell[cell["group"] == group]
@@ -497,8 +505,13 @@ def estimate_group_utilities(
             "p_differs": part["p_differs"].to_numpy(float),
             "participants": part["people"].to_numpy(int),
         }, columns=GROUP_COLUMNS)
+    return tables
+
+
+def _group_differences(cell: pd.DataFrame, names: list[str], level_of: dict[str, float],
+                       z: float, level: float) -> pd.DataFrame:
+    """Return each clip's difference between every pair of groups, level and specific."""
     rows = []
-    names = list(kept)
     columns = ["estimate", "weight", "specific_raw", "v0", "p_differs", "raw_mean"]
     for key, clip in cell.groupby(CLIP_KEY, sort=True):
         values: dict[str, dict[str, float]] = {
@@ -522,7 +535,27 @@ def estimate_group_utilities(
                              "raw_difference": va["raw_mean"] - vb["raw_mean"],
                              "credible": bool(va["p_differs"] >= level and sd > 0
                                               and (low > 0 or high < 0))})
-    differences = pd.DataFrame(rows, columns=DIFFERENCE_COLUMNS)
+    return pd.DataFrame(rows, columns=DIFFERENCE_COLUMNS)
+
+
+def estimate_group_utilities(
+    ratings: pd.DataFrame, groups: pd.Series, by: str,
+    min_participants: int = MIN_GROUP_PARTICIPANTS, level: float = 0.95,
+) -> GroupUtilities:
+    """Return partially pooled utilities per group (empirical Bayes; see POOLING_NOTE)."""
+    from scipy import stats
+
+    ratings = drop_catch(ratings)
+    ratings = ratings.assign(participant=ratings["participant"].astype(str))
+    labels = ratings["participant"].map(groups)
+    kept, refused = _kept_groups(groups, by, min_participants)
+    data = ratings[labels.isin(list(kept))].assign(group=labels[labels.isin(list(kept))])
+    pooled = clip_means(data).rename(columns={"mean": "pooled_mean", "n": "pooled_n"})
+    cell, level_of, level_se = _group_cells(data, pooled)
+    pi, tau2 = _shrink(cell)
+    z = float(stats.norm.ppf(0.5 + level / 2))
+    tables = _group_tables(cell, kept, z)
+    differences = _group_differences(cell, list(kept), level_of, z, level)
     pooled_table = pooled.rename(columns={"pooled_mean": "mean", "pooled_n": "n"})
     return GroupUtilities(
         by=by, tables=tables, pooled=pooled_table, differences=differences, tau2=tau2,
