@@ -19,6 +19,7 @@ from analysis.inputs import (
     Answers,
     InputError,
     Vocabulary,
+    _answer_rows,
     _check_duplicates,
     _check_names,
     _check_participants,
@@ -27,7 +28,6 @@ from analysis.inputs import (
     _quality_columns,
     _raise,
     _read_csv,
-    _require_columns,
     _settings_of,
     catalogue_groups,
     load_vocabulary,
@@ -60,10 +60,7 @@ def validate_elements(
     """Return a clean copy of element-recognition answers, or raise InputError naming rows."""
     vocab = vocabulary or load_vocabulary()
     groups = catalogue_groups() if groups is None else groups
-    _require_columns(df, ELEMENT_COLUMNS, source)
-    df = df.reset_index(drop=True).copy()
-    if df.empty:
-        raise InputError(f"{source}: no element-recognition rows")
+    df = _answer_rows(df, ELEMENT_COLUMNS, source, "element-recognition")
     errors: list[str] = []
     _check_participants(df, source, errors)
     catch = _quality_columns(df, source, errors)

@@ -172,6 +172,16 @@ def _check_duplicates(
         errors.append(_rows_message(source, "duplicate (participant, clip) answers", bad))
 
 
+def _answer_rows(df: pd.DataFrame, columns: Iterable[str], source: str,
+                 what: str) -> pd.DataFrame:
+    """Return a renumbered copy of answers that has `columns` and at least one row."""
+    _require_columns(df, columns, source)
+    df = df.reset_index(drop=True).copy()
+    if df.empty:
+        raise InputError(f"{source}: no {what} rows")
+    return df
+
+
 def _raise(errors: list[str]) -> None:
     """Raise one InputError with every collected problem."""
     if errors:
@@ -183,11 +193,8 @@ def validate_ratings(
 ) -> pd.DataFrame:
     """Return a clean copy of rating answers, or raise InputError naming the bad rows."""
     vocab = vocabulary or load_vocabulary()
-    _require_columns(df, RATING_COLUMNS, source)
-    df = df.reset_index(drop=True).copy()
+    df = _answer_rows(df, RATING_COLUMNS, source, "rating")
     errors: list[str] = []
-    if df.empty:
-        raise InputError(f"{source}: no rating rows")
     _check_participants(df, source, errors)
     catch = _quality_columns(df, source, errors)
     df["property"] = df["property"].astype(str).str.strip()
@@ -217,11 +224,8 @@ def validate_recognition(
 ) -> pd.DataFrame:
     """Return a clean copy of recognition answers, or raise InputError naming the bad rows."""
     vocab = vocabulary or load_vocabulary()
-    _require_columns(df, RECOGNITION_COLUMNS, source)
-    df = df.reset_index(drop=True).copy()
+    df = _answer_rows(df, RECOGNITION_COLUMNS, source, "recognition")
     errors: list[str] = []
-    if df.empty:
-        raise InputError(f"{source}: no recognition rows")
     catch = _quality_columns(df, source, errors)
     for column in ("shown_property", "chosen_property"):
         df[column] = df[column].astype(str).str.strip()
