@@ -62,10 +62,10 @@ database_option = click.option(
 
 def _one_source(file: Path | None, slug: str | None, database_url: str | None,
                 from_file: Callable[[Path], Answers],
-                from_study: Callable[[str, str], Answers]) -> Answers:
-    """Load answers (and settings) from exactly one of --responses FILE or --study SLUG."""
+                from_study: Callable[[str, str], Answers], flag: str = "--responses") -> Answers:
+    """Load answers (and settings) from exactly one of a CSV file (`flag`) or a study."""
     if (file is None) == (slug is None):
-        raise click.UsageError("give exactly one of --responses FILE or --study SLUG")
+        raise click.UsageError(f"give exactly one of {flag} FILE or --study SLUG")
     if file is not None:
         return from_file(file)
     return from_study(database_url or default_database_url(), str(slug))
@@ -73,11 +73,8 @@ def _one_source(file: Path | None, slug: str | None, database_url: str | None,
 
 def _ratings(file: Path | None, slug: str | None, database_url: str | None) -> Answers:
     """Load ratings (and the study's settings) from exactly one of a CSV file or a study."""
-    if (file is None) == (slug is None):
-        raise click.UsageError("give exactly one of --ratings FILE or --study SLUG")
-    if file is not None:
-        return load_rating_answers(file)
-    return study_rating_answers(database_url or default_database_url(), str(slug))
+    return _one_source(file, slug, database_url, load_rating_answers, study_rating_answers,
+                       flag="--ratings")
 
 
 def _responses(file: Path | None, slug: str | None, database_url: str | None) -> Answers:
