@@ -31,7 +31,7 @@ from analysis.inputs import (
     _settings_of,
     catalogue_groups,
     load_vocabulary,
-    study_export,
+    study_answers,
 )
 from analysis.quality import drop_catch
 
@@ -94,12 +94,8 @@ def load_element_answers(path: str | Path) -> Answers:
 
 def study_element_answers(database_url: str, slug: str) -> Answers:
     """Load an element-recognition study's answers and settings from its database."""
-    frames, settings = study_export(database_url, slug)
-    frame = frames.get(EXPORT_NAME)
-    if frame is None or frame.empty:
-        raise InputError(f"study {slug!r}: no element-recognition answers")
-    source = f"study {slug!r} element recognition"
-    return Answers(validate_elements(frame, source=source), settings, source)
+    return study_answers(database_url, slug, EXPORT_NAME, "element-recognition",
+                         "element recognition", validate_elements)
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -383,24 +383,26 @@ def study_frames(database_url: str, slug: str) -> dict[str, pd.DataFrame]:
     return study_export(database_url, slug)[0]
 
 
+def study_answers(database_url: str, slug: str, table: str, what: str, label: str,
+                  validate: Callable[..., pd.DataFrame]) -> Answers:
+    """Load a study's answer `table` validated, as source "study 'slug' <label>"."""
+    frames, settings = study_export(database_url, slug)
+    frame = frames.get(table)
+    if frame is None or frame.empty:
+        raise InputError(f"study {slug!r}: no {what} answers")
+    source = f"study {slug!r} {label}"
+    return Answers(validate(frame, source=source), settings, source)
+
+
 def study_rating_answers(database_url: str, slug: str) -> Answers:
     """Load a rating study's answers and settings from its database."""
-    frames, settings = study_export(database_url, slug)
-    frame = frames.get("ratings")
-    if frame is None or frame.empty:
-        raise InputError(f"study {slug!r}: no rating answers")
-    source = f"study {slug!r} ratings"
-    return Answers(validate_ratings(frame, source=source), settings, source)
+    return study_answers(database_url, slug, "ratings", "rating", "ratings", validate_ratings)
 
 
 def study_recognition_answers(database_url: str, slug: str) -> Answers:
     """Load a recognition study's answers and settings from its database."""
-    frames, settings = study_export(database_url, slug)
-    frame = frames.get("recognition")
-    if frame is None or frame.empty:
-        raise InputError(f"study {slug!r}: no recognition answers")
-    source = f"study {slug!r} recognition"
-    return Answers(validate_recognition(frame, source=source), settings, source)
+    return study_answers(database_url, slug, "recognition", "recognition", "recognition",
+                         validate_recognition)
 
 
 def study_ratings(database_url: str, slug: str) -> pd.DataFrame:
