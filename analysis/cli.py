@@ -379,6 +379,19 @@ def _confusion_options(
     return apply
 
 
+def _analyse_and_echo(load: Callable[[], Answers], run: Callable[..., list[str]], out: Path,
+                      n_boot: int, seed: int, no_exclusions: bool) -> None:
+    """Load answers, run one bootstrapped analysis into `out` and print what it says."""
+    try:
+        answers = load()
+        lines = run(answers.frame, out, _policy(answers, no_exclusions), n_boot=n_boot,
+                    seed=seed)
+    except InputError as exc:
+        raise click.ClickException(str(exc)) from exc
+    for line in lines:
+        click.echo(line)
+
+
 @analyze.command("recognition")
 @_confusion_options("recognition.csv", "Read the answers of this study.",
                     "Resamples of the participant (cluster) bootstrap.")
@@ -387,14 +400,8 @@ def analyze_recognition(
     n_boot: int, seed: int, no_exclusions: bool,
 ) -> None:
     """Write confusion matrices, rates (Wilson and cluster-bootstrap CIs), Hu and trends."""
-    try:
-        answers = _responses(responses_file, slug, database_url)
-        lines = run_recognition(answers.frame, out, _policy(answers, no_exclusions),
-                                n_boot=n_boot, seed=seed)
-    except InputError as exc:
-        raise click.ClickException(str(exc)) from exc
-    for line in lines:
-        click.echo(line)
+    _analyse_and_echo(lambda: _responses(responses_file, slug, database_url), run_recognition,
+                      out, n_boot, seed, no_exclusions)
     click.echo(f"wrote {out}")
 
 
@@ -437,15 +444,9 @@ def analyze_elements(
     """Write P(chosen | element, repetitions) with participant-bootstrap CIs and a heatmap."""
     from analysis.elements import load_element_answers, study_element_answers
 
-    try:
-        answers = _one_source(responses_file, slug, database_url, load_element_answers,
-                              study_element_answers)
-        lines = run_elements(answers.frame, out, _policy(answers, no_exclusions),
-                             n_boot=n_boot, seed=seed)
-    except InputError as exc:
-        raise click.ClickException(str(exc)) from exc
-    for line in lines:
-        click.echo(line)
+    _analyse_and_echo(lambda: _one_source(responses_file, slug, database_url,
+                                          load_element_answers, study_element_answers),
+                      run_elements, out, n_boot, seed, no_exclusions)
     click.echo(f"wrote {out / 'element_confusion.csv'} and {out / 'element_heatmap.png'}")
 
 
