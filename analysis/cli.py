@@ -450,17 +450,22 @@ def analyze_elements(
     click.echo(f"wrote {out / 'element_confusion.csv'} and {out / 'element_heatmap.png'}")
 
 
+def _numbers(text: str, flag: str) -> tuple[float, ...]:
+    """Parse a comma-separated list of numbers given to `flag`, naming a bad one."""
+    try:
+        return tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise click.BadParameter(f"{text!r} is not a comma-separated list of numbers",
+                                 param_hint=flag) from None
+
+
 def _lambdas(text: str | None) -> tuple[float, ...]:
     """Parse --lambdas, naming a bad value."""
     from analysis.recognition_model import LAMBDA_GRID
 
     if text is None:
         return LAMBDA_GRID
-    try:
-        values = tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise click.BadParameter(f"{text!r} is not a comma-separated list of numbers",
-                                 param_hint="--lambdas") from None
+    values = _numbers(text, "--lambdas")
     if not values or any(not v > 0 for v in values):
         raise click.BadParameter("give positive penalties", param_hint="--lambdas")
     return values
@@ -607,11 +612,7 @@ def _report_ratios(text: str | None) -> tuple[float, ...] | None:
     """Parse --ratios of the report, naming a bad value."""
     if text is None:
         return None
-    try:
-        values = tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise click.BadParameter(f"{text!r} is not a comma-separated list of numbers",
-                                 param_hint="--ratios") from None
+    values = _numbers(text, "--ratios")
     if not values or any(v < 1 for v in values):
         raise click.BadParameter("give time ratios >= 1", param_hint="--ratios")
     return values
