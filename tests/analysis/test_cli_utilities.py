@@ -15,6 +15,19 @@ from planner.cli import main
 from planner.utilities import TABLE2_PATH, load_utilities
 
 
+def _analyze(source: Path, out: Path, *options: str) -> str:
+    """Run `analyze utilities` on a ratings file; return its output after checking it passed."""
+    result = CliRunner().invoke(main, ["analyze", "utilities", "--ratings", str(source),
+                                       "--out", str(out), *options])
+    assert result.exit_code == 0, result.output
+    return result.output
+
+
+def _table(out: Path) -> dict:
+    """Return the utility table JSON the command wrote."""
+    return json.loads((out / "utility_table.json").read_text())
+
+
 def _ratings_file(tmp_path: Path, truth: dict[Clip, float]) -> Path:
     path = tmp_path / "ratings.csv"
     simulate_ratings(truth, participants=20, seed=8).to_csv(path, index=False)
@@ -26,10 +39,8 @@ def test_cli_writes_utilities_fit_and_table(
 ) -> None:
     source = _ratings_file(tmp_path, true_utilities)
     out = tmp_path / "utilities"
-    result = CliRunner().invoke(main, ["analyze", "utilities", "--ratings", str(source),
-                                       "--out", str(out), "--n-boot", "500"])
-    assert result.exit_code == 0, result.output
-    assert "MixedLM: fitted with" in result.output
+    output = _analyze(source, out, "--n-boot", "500")
+    assert "MixedLM: fitted with" in output
     table = pd.read_csv(out / "utilities.csv")
     assert list(table.columns) == ["property", "element", "repetitions", "n", "mean",
                                    "ci_low", "ci_high", "mixed_estimate"]
@@ -61,10 +72,8 @@ def test_cli_no_base_writes_only_rated_entries(
 ) -> None:
     source = _ratings_file(tmp_path, true_utilities)
     out = tmp_path / "utilities"
-    result = CliRunner().invoke(main, ["analyze", "utilities", "--ratings", str(source),
-                                       "--out", str(out), "--no-base", "--n-boot", "200"])
-    assert result.exit_code == 0, result.output
-    data = json.loads((out / "utility_table.json").read_text())
+    _analyze(source, out, "--no-base", "--n-boot", "200")
+    data = _table(out)
     assert data["kind"] == "propcomm.utilities" and data["schema_version"] == 1
     assert len(data["utilities"]) == len(true_utilities)
 
@@ -84,11 +93,9 @@ def test_table_provenance_counts_simulated_participants_and_entries_say_their_so
     source = tmp_path / "ratings.csv"
     ratings.to_csv(source, index=False)
     out = tmp_path / "utilities"
-    result = CliRunner().invoke(main, ["analyze", "utilities", "--ratings", str(source),
-                                       "--out", str(out), "--n-boot", "200"])
-    assert result.exit_code == 0, result.output
-    assert "SIMULATED: 3 of 20 participants were simulated" in result.output
-    data = json.loads((out / "utility_table.json").read_text())
+    output = _analyze(source, out, "--n-boot", "200")
+    assert "SIMULATED: 3 of 20 participants were simulated" in output
+    data = _table(out)
     assert data["provenance"]["simulated"] is True
     assert data["provenance"]["simulated_participants"] == 3
     sources = {(e["property"], e["element"], e["repetitions"]): e["source"]
@@ -105,11 +112,9 @@ def test_real_participants_give_a_table_that_is_not_simulated(
 ) -> None:
     source = _ratings_file(tmp_path, true_utilities)
     out = tmp_path / "utilities"
-    result = CliRunner().invoke(main, ["analyze", "utilities", "--ratings", str(source),
-                                       "--out", str(out), "--n-boot", "200", "--no-base"])
-    assert result.exit_code == 0, result.output
-    assert "SIMULATED" not in result.output
-    data = json.loads((out / "utility_table.json").read_text())
+    output = _analyze(source, out, "--n-boot", "200", "--no-base")
+    assert "SIMULATED" not in output
+    data = _table(out)
     assert data["provenance"]["simulated"] is False
     assert data["provenance"]["simulated_participants"] == 0
     assert {e["source"] for e in data["utilities"]} == {"measured"}
@@ -126,10 +131,8 @@ def test_excluded_simulated_participants_do_not_count(
     source = tmp_path / "ratings.csv"
     ratings.to_csv(source, index=False)
     out = tmp_path / "utilities"
-    result = CliRunner().invoke(main, ["analyze", "utilities", "--ratings", str(source),
-                                       "--out", str(out), "--n-boot", "200"])
-    assert result.exit_code == 0, result.output
-    provenance = json.loads((out / "utility_table.json").read_text())["provenance"]
+    _analyze(source, out, "--n-boot", "200")
+    provenance = _table(out)["provenance"]
     assert provenance["n"] == 5
     assert provenance["simulated"] is False and provenance["simulated_participants"] == 0
 
@@ -141,11 +144,9 @@ def test_output_folder_and_files_follow_the_umask(
     out = tmp_path / "utilities"
     old = os.umask(0o022)
     try:
-        result = CliRunner().invoke(main, ["analyze", "utilities", "--ratings", str(source),
-                                           "--out", str(out), "--n-boot", "100"])
+        _analyze(source, out, "--n-boot", "100")
     finally:
         os.umask(old)
-    assert result.exit_code == 0, result.output
     assert stat.S_IMODE(out.stat().st_mode) == 0o755
     for name in ("utilities.csv", "utility_table.json", "fit.json", "exclusions.json"):
         assert stat.S_IMODE((out / name).stat().st_mode) == 0o644, name
