@@ -110,11 +110,9 @@ def test_a_whole_session_on_a_phone_keeps_clip_and_answer_in_view(
     assert phone.errors == []
 
 
-def test_post_study_answers_at_full_length_in_a_wide_script_are_kept(
-    served, sqlite_url, phone, rating_set  # noqa: F811
-):
-    new_study(sqlite_url, "rating", rating_set, "long")
-    phone.goto(f"{served.url}/s/long")
+def rate_every_trial(phone: Any, link: str) -> None:
+    """Join a six-clip rating study at `link`, rate every clip 0 and reach the post-study step."""
+    phone.goto(link)
     phone.click("#start")
     consent_and_demographics(phone, "voluntary")
     for index in range(6):
@@ -123,6 +121,13 @@ def test_post_study_answers_at_full_length_in_a_wide_script_are_kept(
         phone.tap("#rating-set input[value='0']")
         phone.tap("#submit-answer")
     phone.locator("#step-post").wait_for(state="visible")
+
+
+def test_post_study_answers_at_full_length_in_a_wide_script_are_kept(
+    served, sqlite_url, phone, rating_set  # noqa: F811
+):
+    new_study(sqlite_url, "rating", rating_set, "long")
+    rate_every_trial(phone, f"{served.url}/s/long")
     boxes = ["#prompt-0", "#prompt-1", "#comments"]
     assert phone.locator("textarea.prompt").count() == 2
     for i, selector in enumerate(boxes):
@@ -158,15 +163,7 @@ def test_a_body_over_the_limit_is_refused_in_words_and_the_form_keeps_the_text(
     # a sentence, and the answers stay in the form to be shortened.
     small = serve(live_server, sqlite_url, POST_MAX_CONTENT_LENGTH=2048)
     new_study(sqlite_url, "rating", rating_set, "tight")
-    phone.goto(f"{small.url}/s/tight")
-    phone.click("#start")
-    consent_and_demographics(phone, "voluntary")
-    for index in range(6):
-        wait_for_trial(phone, index + 1)
-        wait_until_answerable(phone, "rating-set")
-        phone.tap("#rating-set input[value='0']")
-        phone.tap("#submit-answer")
-    phone.locator("#step-post").wait_for(state="visible")
+    rate_every_trial(phone, f"{small.url}/s/tight")
     # The page's own check knows the limit too; bypass it to see the server's reply.
     phone.eval_on_selector("#post-form", "f => { f.dataset.maxBytes = ''; }")
     phone.fill("#comments", WIDE * 1000)
