@@ -25,6 +25,13 @@ def _write(tmp_path: Path, text: str, name: str = "ratings.csv") -> Path:
     return path
 
 
+def _ratings_refusal(tmp_path: Path, text: str) -> str:
+    """Return the message load_ratings refuses a ratings.csv of `text` with."""
+    with pytest.raises(InputError) as err:
+        load_ratings(_write(tmp_path, text))
+    return str(err.value)
+
+
 def test_good_ratings_load_as_integers(tmp_path: Path) -> None:
     df = load_ratings(_write(tmp_path, GOOD_RATINGS))
     assert df["rating"].tolist() == [2, 3, -1]
@@ -33,9 +40,7 @@ def test_good_ratings_load_as_integers(tmp_path: Path) -> None:
 
 def test_unknown_property_and_element_name_rows_and_suggest(tmp_path: Path) -> None:
     text = GOOD_RATINGS + "p3,ligth,rotate,1,1\np3,light,rotat,1,1\n"
-    with pytest.raises(InputError) as err:
-        load_ratings(_write(tmp_path, text))
-    message = str(err.value)
+    message = _ratings_refusal(tmp_path, text)
     assert "line 5: property 'ligth' is unknown. Did you mean 'light'?" in message
     assert "line 6: element 'rotat' is unknown. Did you mean 'rotate'" in message
     assert "ratings.csv" in message
@@ -43,26 +48,21 @@ def test_unknown_property_and_element_name_rows_and_suggest(tmp_path: Path) -> N
 
 def test_rating_out_of_range_and_non_integer(tmp_path: Path) -> None:
     text = GOOD_RATINGS + "p3,light,rotate,1,4\np3,light,rotate,2,1.5\np3,light,rotate,3,x\n"
-    with pytest.raises(InputError) as err:
-        load_ratings(_write(tmp_path, text))
-    message = str(err.value)
+    message = _ratings_refusal(tmp_path, text)
     assert "rating outside -3..3" in message and "line 5: rating '4'" in message
     assert "line 6: rating '1.5'" in message and "line 7: rating 'x'" in message
 
 
 def test_repetitions_beyond_an_unrepeatable_element(tmp_path: Path) -> None:
     text = GOOD_RATINGS + "p3,smelly,cover while grasp,2,1\np3,light,rotate,5,1\n"
-    with pytest.raises(InputError) as err:
-        load_ratings(_write(tmp_path, text))
-    assert "line 5: repetitions 2 for 'cover while grasp' (allowed 1..1)" in str(err.value)
-    assert "line 6: repetitions 5 for 'rotate' (allowed 1..4)" in str(err.value)
+    message = _ratings_refusal(tmp_path, text)
+    assert "line 5: repetitions 2 for 'cover while grasp' (allowed 1..1)" in message
+    assert "line 6: repetitions 5 for 'rotate' (allowed 1..4)" in message
 
 
 def test_duplicate_participant_clip_rows_are_named(tmp_path: Path) -> None:
     text = GOOD_RATINGS + "p2,light,rotate,1,2\n"
-    with pytest.raises(InputError) as err:
-        load_ratings(_write(tmp_path, text))
-    message = str(err.value)
+    message = _ratings_refusal(tmp_path, text)
     assert "duplicate (participant, clip)" in message
     assert "line 4:" in message and "line 5:" in message and "line 2:" not in message
 
