@@ -633,7 +633,8 @@ class Bot:
         # One answerer per trial type; the trial body names its type.
         self._by_kind: dict[str, Callable[[Mapping[str, Any], str, Mapping[str, Any],
                                            np.random.Generator], dict[str, Any]]] = {
-            "rating": self._rate, "recognition": self._recognise}
+            "rating": self._rate, "recognition": self._recognise,
+            "element-recognition": self._recognise_element}
 
     def _rng(self, clip_id: str) -> np.random.Generator:
         """Return randomness tied to this bot and clip, so answers ignore trial order."""
@@ -695,6 +696,14 @@ class Bot:
         if trial.get("plausible"):
             body["plausible"] = sorted(plausible)
         return body
+
+    def _recognise_element(self, trial: Mapping[str, Any], clip_id: str,
+                           clip: Mapping[str, Any], rng: np.random.Generator) -> dict[str, Any]:
+        """Name the property one key element conveys, or none (analysis.simulate's model)."""
+        # Imported here: the walker half of this file loads without the packages.
+        from analysis.simulate import element_recognition_answer
+
+        return element_recognition_answer(self, trial, clip_id, clip, rng)
 
 
 def check_walkers(walkers: Collection[Walker]) -> None:

@@ -76,22 +76,18 @@ def bots_command(
     softmax over sharpness 1.5 x the clip's utility for each property (0 where a table has
     none) and a fixed logit 0.5 for none.
     """
-    from analysis.simulate import ELEMENT_KIND, run_element_bots
-
     steps = [s.strip() for s in must_fail.split(",") if s.strip()]
     unknown = [s for s in steps if s not in MUST_FAIL]
     if unknown:
         raise click.BadParameter(f"unknown {', '.join(map(repr, unknown))}; valid: "
                                  f"{', '.join(MUST_FAIL)}", param_hint="--must-fail")
     database = _database_url(database_url)
-    made_from, kind = study_source(database, slug)
+    made_from, _kind = study_source(database, slug)
     manifest = manifest or made_from
-    # Bots answer element-recognition trials through analysis.simulate's answerer.
-    runner = run_element_bots if kind == ELEMENT_KIND else run_bots
     try:
         table = load_utilities(utilities_path or TABLE2_PATH)
         clips = load_clips(manifest)
-        summary = runner(url, slug, n, clips, table, seed=seed, database_url=database,
+        summary = run_bots(url, slug, n, clips, table, seed=seed, database_url=database,
                          concurrency=concurrency, must_fail=steps)
     except (UtilityError, BotError, httpx.HTTPError) as exc:
         raise click.ClickException(str(exc)) from exc

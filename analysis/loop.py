@@ -287,15 +287,13 @@ def collect(s: LoopSettings, slug: str, manifest: Path, base_url: str,
             echo: Callable[[str], None] = _quiet_echo, kind: str = "") -> BotSummary | None:
     """Get `n` completed participants: bots over HTTP, or real ones with `wait`."""
     from analysis.bots import MUST_FAIL, load_clips, run_bots
-    from analysis.simulate import ELEMENT_KIND, run_element_bots
 
     if s.wait:
         wait_for_participants(s.database_url, slug, s.n, f"{base_url}/s/{slug}", echo)
         return None
     # The first bot also sends the steps the server must refuse, so every loop checks that
     # a changed replay, an early answer and a wrong token are refused with nothing stored.
-    runner = run_element_bots if kind == ELEMENT_KIND else run_bots
-    summary = runner(base_url, slug, s.n, load_clips(manifest),
+    summary = run_bots(base_url, slug, s.n, load_clips(manifest),
                      load_utilities(s.truth or TABLE2_PATH), seed=s.seed, progress=False,
                      database_url=s.database_url, concurrency=s.concurrency,
                      must_fail=tuple(MUST_FAIL), must_fail_participants=1)

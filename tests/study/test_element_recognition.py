@@ -17,7 +17,6 @@ from sqlalchemy import func, select
 from analysis.bots import Walker, flask_transport, load_clips, run
 from analysis.simulate import (
     ElementRecognitionModel,
-    element_bot,
     element_recognition_answer,
     simulate_element_answers,
 )
@@ -61,10 +60,11 @@ def _clips(database: str, slug: str) -> list[dict[str, Any]]:
 
 def _fixed_bot(manifest: Path, database: str, slug: str, number: int = 0) -> Any:
     """A bot over Table II with the rating and recognition models left at their defaults."""
+    from analysis.bots import Bot
     from analysis.simulate import RatingModel, RecognitionModel
 
-    return element_bot(slug, 7, number, load_clips(manifest), load_utilities(TABLE2_PATH),
-                       RatingModel(), RecognitionModel(), study_stimulus_map(database, slug))
+    return Bot(slug, 7, number, load_clips(manifest), load_utilities(TABLE2_PATH),
+               RatingModel(), RecognitionModel(), study_stimulus_map(database, slug))
 
 
 def test_design_shows_every_rating_clip_once_in_balanced_orders(rating_manifest: Path) -> None:
