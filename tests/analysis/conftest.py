@@ -9,8 +9,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from click.testing import CliRunner
 
 from analysis.simulate import Clip
+from planner.cli import main
 
 #: Rated clips spanning repeatable and unrepeatable elements of several properties.
 CLIPS: tuple[Clip, ...] = (
@@ -28,6 +30,17 @@ def known_utilities(seed: int) -> dict[Clip, float]:
     """Return made-up true utilities, away from the -3/+3 clipping."""
     rng = np.random.default_rng(1000 + seed)
     return {clip: float(rng.uniform(-1.5, 2.0)) for clip in CLIPS}
+
+
+@pytest.fixture
+def cli() -> Callable[[list[str]], str]:
+    """Return a runner of `propcomm` commands that checks each passed and returns its output."""
+    def run(args: list[str]) -> str:
+        result = CliRunner().invoke(main, args)
+        assert result.exit_code == 0, result.output
+        return result.output
+
+    return run
 
 
 @pytest.fixture

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -90,17 +91,18 @@ def test_age_band_is_derived_from_age() -> None:
         "18-29", "18-29", "30-44", "45-64", "65+", None, None]
 
 
-def test_cli_by_writes_one_table_per_group(tmp_path: Path, make_utilities) -> None:
+def test_cli_by_writes_one_table_per_group(
+    tmp_path: Path, make_utilities, cli: Callable[[list[str]], str],
+) -> None:
     true = make_utilities(2)
     ratings, people = two_groups(true, list(true)[:2], seed=7)
     ratings.to_csv(tmp_path / "ratings.csv", index=False)
     people.to_csv(tmp_path / "participants.csv", index=False)
     out = tmp_path / "out"
-    result = CliRunner().invoke(main, ["analyze", "utilities", "--ratings",
-                                       str(tmp_path / "ratings.csv"), "--out", str(out),
-                                       "--n-boot", "100", "--by", "age_band", "--no-base"])
-    assert result.exit_code == 0, result.output
-    assert "groups by age_band: 18-29 (20 participants), 45-64 (20 participants)" in result.output
+    output = cli(["analyze", "utilities", "--ratings",
+                  str(tmp_path / "ratings.csv"), "--out", str(out),
+                  "--n-boot", "100", "--by", "age_band", "--no-base"])
+    assert "groups by age_band: 18-29 (20 participants), 45-64 (20 participants)" in output
     pooled = pd.read_csv(out / "utilities.csv")
     for band in ("18-29", "45-64"):
         table = pd.read_csv(out / "groups" / band / "utilities.csv")
@@ -120,17 +122,18 @@ def test_cli_by_writes_one_table_per_group(tmp_path: Path, make_utilities) -> No
     assert not (tmp_path / "x").exists()
 
 
-def test_report_has_a_section_per_grouping(tmp_path: Path, make_utilities) -> None:
+def test_report_has_a_section_per_grouping(
+    tmp_path: Path, make_utilities, cli: Callable[[list[str]], str],
+) -> None:
     true = make_utilities(4)
     ratings, people = two_groups(true, list(true)[:3], seed=17)
     people["recruiter"] = np.where(people.index % 2 == 0, "panel-a", "panel-b")
     ratings.to_csv(tmp_path / "ratings.csv", index=False)
     people.to_csv(tmp_path / "participants.csv", index=False)
     target = tmp_path / "report.html"
-    result = CliRunner().invoke(main, ["report", "--ratings", str(tmp_path / "ratings.csv"),
-                                       "--by", "gender", "--by", "recruiter",
-                                       "--n-boot", "100", "--out", str(target)])
-    assert result.exit_code == 0, result.output
+    cli(["report", "--ratings", str(tmp_path / "ratings.csv"),
+         "--by", "gender", "--by", "recruiter",
+         "--n-boot", "100", "--out", str(target)])
     document = target.read_text()
     assert "<h2>Utilities by gender</h2>" in document
     assert "<h2>Utilities by recruiter</h2>" in document
@@ -138,11 +141,9 @@ def test_report_has_a_section_per_grouping(tmp_path: Path, make_utilities) -> No
     assert "spike-and-slab" in document
     # The folder `analyze utilities --by` wrote brings its grouping into the report too.
     out = tmp_path / "analysis"
-    result = CliRunner().invoke(main, ["analyze", "utilities", "--ratings",
-                                       str(tmp_path / "ratings.csv"), "--out", str(out),
-                                       "--n-boot", "100", "--by", "gender", "--no-base"])
-    assert result.exit_code == 0, result.output
-    result = CliRunner().invoke(main, ["report", "--utilities", str(out), "--out",
-                                       str(tmp_path / "second.html")])
-    assert result.exit_code == 0, result.output
+    cli(["analyze", "utilities", "--ratings",
+         str(tmp_path / "ratings.csv"), "--out", str(out),
+         "--n-boot", "100", "--by", "gender", "--no-base"])
+    cli(["report", "--utilities", str(out), "--out",
+         str(tmp_path / "second.html")])
     assert "<h2>Utilities by gender</h2>" in (tmp_path / "second.html").read_text()

@@ -6,6 +6,7 @@ import base64
 import os
 import re
 import stat
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from types import MappingProxyType
@@ -13,7 +14,6 @@ from types import MappingProxyType
 import numpy as np
 import pandas as pd
 import pytest
-from click.testing import CliRunner
 
 from analysis.figures import analysis_figures
 from analysis.inputs import METHOD_PROPERTIES, validate_ratings
@@ -21,7 +21,6 @@ from analysis.report import ReportInputs, plan_changes, render_report, write_rep
 from analysis.simulate import Clip, simulate_ratings
 from analysis.utilities import estimate_utilities
 from planner.catalogue import load_catalogue
-from planner.cli import main
 from planner.generator import plan_sequence
 from planner.utilities import TABLE2_PATH, UtilityTable, install_utilities, load_utilities
 
@@ -60,21 +59,19 @@ def test_figures_are_pngs(true_utilities: dict[Clip, float]) -> None:
 
 
 def test_report_from_files_has_figures_tables_and_changes(
-    tmp_path: Path, true_utilities: dict[Clip, float]
+    tmp_path: Path, true_utilities: dict[Clip, float],
+    cli: Callable[[list[str]], str],
 ) -> None:
     ratings, responses = _ratings(tmp_path, true_utilities), _responses(tmp_path)
-    runner = CliRunner()
-    result = runner.invoke(main, ["analyze", "utilities", "--ratings", str(ratings),
-                                  "--out", str(tmp_path / "u"), "--n-boot", "200"])
-    assert result.exit_code == 0, result.output
+    cli(["analyze", "utilities", "--ratings", str(ratings),
+         "--out", str(tmp_path / "u"), "--n-boot", "200"])
     out = tmp_path / "report.html"
-    result = runner.invoke(main, [
+    output = cli([
         "report", "--ratings", str(ratings), "--responses", str(responses),
         "--previous", str(TABLE2_PATH), "--updated", str(tmp_path / "u" / "utility_table.json"),
         "--out", str(out), "--title", "Loop report",
     ])
-    assert result.exit_code == 0, result.output
-    assert f"report: {out}" in result.output
+    assert f"report: {out}" in output
     document = out.read_text()
     images = _images(document)
     assert len(images) == 3 and all(i.startswith(PNG_MAGIC) for i in images)
@@ -143,23 +140,21 @@ def test_report_shows_the_simulated_banner_only_when_participants_were_simulated
 
 
 def test_report_reads_the_utilities_it_is_given_instead_of_estimating_again(
-    tmp_path: Path, true_utilities: dict[Clip, float]
+    tmp_path: Path, true_utilities: dict[Clip, float],
+    cli: Callable[[list[str]], str],
 ) -> None:
     ratings = _ratings(tmp_path, true_utilities)
-    runner = CliRunner()
     folder = tmp_path / "u"
-    result = runner.invoke(main, ["analyze", "utilities", "--ratings", str(ratings),
-                                  "--out", str(folder), "--n-boot", "200"])
-    assert result.exit_code == 0, result.output
+    cli(["analyze", "utilities", "--ratings", str(ratings),
+         "--out", str(folder), "--n-boot", "200"])
     written = pd.read_csv(folder / "utilities.csv")
     # A value no estimate from these ratings would give: the report must show this one.
     written.loc[0, ["ci_low", "mean", "ci_high"]] = [2.5, 2.71828, 2.9]
     written.to_csv(folder / "utilities.csv", index=False)
     out = tmp_path / "report.html"
-    result = runner.invoke(main, ["report", "--ratings", str(ratings), "--previous",
-                                  str(TABLE2_PATH), "--updated",
-                                  str(folder / "utility_table.json"), "--out", str(out)])
-    assert result.exit_code == 0, result.output
+    cli(["report", "--ratings", str(ratings), "--previous",
+         str(TABLE2_PATH), "--updated",
+         str(folder / "utility_table.json"), "--out", str(out)])
     document = out.read_text()
     assert f"Read from {folder}" in document and "<td>2.72</td>" in document
     # Entries the study did not rate are counted, and plans using them say so.
@@ -171,17 +166,17 @@ def test_report_reads_the_utilities_it_is_given_instead_of_estimating_again(
     assert "plan(s) change their sequence of key elements" in document
 
     alone = tmp_path / "alone.html"
-    result = runner.invoke(main, ["report", "--ratings", str(ratings), "--out", str(alone)])
-    assert result.exit_code == 0, result.output
+    cli(["report", "--ratings", str(ratings), "--out", str(alone)])
     assert "Estimated for this report" in alone.read_text()
     assert "<td>2.72</td>" not in alone.read_text()
 
 
-def test_report_names_both_intervals_hu_and_the_gee_correction(tmp_path: Path) -> None:
+def test_report_names_both_intervals_hu_and_the_gee_correction(
+    tmp_path: Path, cli: Callable[[list[str]], str],
+) -> None:
     out = tmp_path / "report.html"
-    result = CliRunner().invoke(main, ["report", "--responses", str(_responses(tmp_path)),
-                                       "--out", str(out), "--n-boot", "200"])
-    assert result.exit_code == 0, result.output
+    cli(["report", "--responses", str(_responses(tmp_path)),
+         "--out", str(out), "--n-boot", "200"])
     document = out.read_text()
     assert "treats every answer as independent" in document
     assert "resamples whole participants (200 resamples, seed 0" in document
@@ -200,24 +195,22 @@ def test_report_file_follows_the_umask(tmp_path: Path) -> None:
 
 
 def test_report_on_an_installed_table_reads_the_analysis_it_was_installed_from(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, true_utilities: dict[Clip, float]
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, true_utilities: dict[Clip, float],
+    cli: Callable[[list[str]], str],
 ) -> None:
     monkeypatch.setenv("PROPCOMM_INSTANCE", str(tmp_path / "instance"))
     ratings = _ratings(tmp_path, true_utilities)
     folder = tmp_path / "u"
-    runner = CliRunner()
-    result = runner.invoke(main, ["analyze", "utilities", "--ratings", str(ratings),
-                                  "--out", str(folder), "--n-boot", "200", "--seed", "3"])
-    assert result.exit_code == 0, result.output
+    cli(["analyze", "utilities", "--ratings", str(ratings),
+         "--out", str(folder), "--n-boot", "200", "--seed", "3"])
     installed = install_utilities(folder / "utility_table.json")
     # The install keeps which entries were measured.
     assert load_utilities(installed).sources == load_utilities(
         folder / "utility_table.json").sources
     out = tmp_path / "report.html"
-    result = runner.invoke(main, ["report", "--ratings", str(ratings), "--previous",
-                                  str(TABLE2_PATH), "--updated", str(installed),
-                                  "--out", str(out)])
-    assert result.exit_code == 0, result.output
+    cli(["report", "--ratings", str(ratings), "--previous",
+         str(TABLE2_PATH), "--updated", str(installed),
+         "--out", str(out)])
     document = out.read_text()
     assert f"Read from {folder}" in document
     assert f"{len(true_utilities)} were measured in this study" in document

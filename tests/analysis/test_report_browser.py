@@ -4,16 +4,15 @@ from __future__ import annotations
 
 import os
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
-from click.testing import CliRunner
 
 from analysis.inputs import METHOD_PROPERTIES
 from analysis.simulate import Clip, simulate_ratings
-from planner.cli import main
 from planner.utilities import TABLE2_PATH
 
 CHROMIUM = os.environ.get("PROPCOMM_CHROMIUM", "/usr/bin/chromium")
@@ -37,23 +36,21 @@ def _responses(tmp_path: Path) -> Path:
 @pytest.mark.slow
 @pytest.mark.browser
 def test_report_opens_in_chromium_with_its_figures(
-    tmp_path: Path, true_utilities: dict[Clip, float]
+    tmp_path: Path, true_utilities: dict[Clip, float],
+    cli: Callable[[list[str]], str],
 ) -> None:
     if not (Path(CHROMIUM).is_file() or shutil.which(CHROMIUM)):
         pytest.skip(f"no Chromium at {CHROMIUM}")
     sync_api = pytest.importorskip("playwright.sync_api")
     ratings = tmp_path / "ratings.csv"
     simulate_ratings(true_utilities, participants=12, seed=2).to_csv(ratings, index=False)
-    runner = CliRunner()
-    result = runner.invoke(main, ["analyze", "utilities", "--ratings", str(ratings),
-                                  "--out", str(tmp_path / "u"), "--n-boot", "200"])
-    assert result.exit_code == 0, result.output
+    cli(["analyze", "utilities", "--ratings", str(ratings),
+         "--out", str(tmp_path / "u"), "--n-boot", "200"])
     out = tmp_path / "report.html"
-    result = runner.invoke(main, [
+    cli([
         "report", "--ratings", str(ratings), "--responses", str(_responses(tmp_path)),
         "--previous", str(TABLE2_PATH), "--updated", str(tmp_path / "u" / "utility_table.json"),
         "--title", "Browser check", "--out", str(out)])
-    assert result.exit_code == 0, result.output
 
     with sync_api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
