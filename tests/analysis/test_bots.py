@@ -42,6 +42,12 @@ def _clip(clip_id: str, kind: str, **fields: Any) -> dict[str, Any]:
     return record | fields
 
 
+def _rating_clips() -> list[dict[str, Any]]:
+    """Return one rating clip for each clip of TRUE."""
+    return [_clip(f"rating-{p}-{e}-r{r}", "rating", property=p, element=e, repetitions=r)
+            for p, e, r in TRUE]
+
+
 def _manifest(folder: Path, clip_set: str, clips: list[dict[str, Any]]) -> Path:
     from sim.manifest import ClipRecord, write_manifest
     from sim.render import sha256_file
@@ -109,8 +115,7 @@ def test_rating_bots_follow_the_response_model(
     tmp_path: Path, served: tuple[str, str], true_table: Path
 ) -> None:
     base, db = served
-    clips = [_clip(f"rating-{p}-{e}-r{r}", "rating", property=p, element=e, repetitions=r)
-             for p, e, r in TRUE]
+    clips = _rating_clips()
     manifest = _manifest(tmp_path / "rating", "rating", clips)
     for slug in ("r1", "r2"):
         _create(db, "rating", slug, manifest)
@@ -195,8 +200,7 @@ def test_a_manifest_whose_clip_changed_is_refused_by_name(tmp_path: Path) -> Non
 # --- the session walker -------------------------------------------------------------------
 
 def _rating_study(tmp_path: Path, db: str, slug: str) -> Path:
-    clips = [_clip(f"rating-{p}-{e}-r{r}", "rating", property=p, element=e, repetitions=r)
-             for p, e, r in TRUE]
+    clips = _rating_clips()
     manifest = _manifest(tmp_path / slug, "rating", clips)
     _create(db, "rating", slug, manifest)
     return manifest
@@ -398,8 +402,7 @@ def test_bots_follow_the_catch_trials_of_a_real_study(
     tmp_path: Path, served: tuple[str, str], true_table: Path
 ) -> None:
     base, db = served
-    clips = [_clip(f"rating-{p}-{e}-r{r}", "rating", property=p, element=e, repetitions=r)
-             for p, e, r in TRUE]
+    clips = _rating_clips()
     _create(db, "rating", "catch", _manifest(tmp_path / "catch", "rating", clips),
             "--catch-trials", "1")
     _bots(base, db, "catch", true_table, 4, 0)
