@@ -132,13 +132,17 @@ def study_group() -> None:
 
 
 @study_group.command("create")
-@click.option("--kind", required=True, help="rating or recognition")
+@click.option("--kind", required=True, help="rating, recognition or element-recognition")
 @click.option("--slug", required=True)
 @click.option("--clips", "manifest", required=True, help="clip manifest JSON")
 @click.option("--title", default=None)
 @click.option("--planned-n", type=int, default=None)
 @click.option("--lease-minutes", type=int, default=60, show_default=True)
 @click.option("--plausible", is_flag=True, help="also ask for every plausible property")
+@click.option(
+    "--offer-groups", is_flag=True,
+    help="recognition: also offer the catalogue's property groups (e.g. 'hot or cold')",
+)
 @click.option("--completion-url", default=None)
 @click.option("--consent-file", type=click.Path(exists=True, dir_okay=False), default=None)
 @click.option("--properties", default="", help="comma-separated subset of properties")
@@ -157,7 +161,8 @@ def study_group() -> None:
 @url_option
 def study_create(
     kind: str, slug: str, manifest: str, title: str | None, planned_n: int | None,
-    lease_minutes: int, plausible: bool, completion_url: str | None, consent_file: str | None,
+    lease_minutes: int, plausible: bool, offer_groups: bool, completion_url: str | None,
+    consent_file: str | None,
     properties: str, prompts: tuple[str, ...], policy_file: str | None, catch_trials: int,
     base_url: str, database_url: str | None,
 ) -> None:
@@ -178,7 +183,7 @@ def study_create(
             consent_text=consent_from_file(consent_file),
             properties=tuple(p.strip() for p in properties.split(",") if p.strip()),
             post_prompts=prompts, exclusion_policy=exclusion_policy_from_file(policy_file),
-            catch_trials=catch_trials,
+            catch_trials=catch_trials, offer_groups=offer_groups,
         )
         with session_factory(_url(database_url))() as session, session.begin():
             study = create_study(session, settings)

@@ -36,6 +36,7 @@ _BY_TOKEN: Select[Participant] = (
         joinedload(Participant.study, innerjoin=True).load_only(
             Study.slug, Study.kind, Study.created_at, Study.trial_count, Study.lease_minutes,
             Study.plausible, Study.completion_url, Study.stimulus_key, Study.catch_trials,
+            Study.offer_groups,
         )
     )
 )

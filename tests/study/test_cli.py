@@ -116,7 +116,7 @@ def test_study_export_writes_the_tables_and_settings(sqlite_url, rating_manifest
     assert settings == {
         "schema_version": 1, "kind": "propcomm.study-export", "slug": "exp",
         "study_kind": "rating", "viewing_tolerance_s": VIEWING_TOLERANCE_S,
-        "exclusion_policy": EXCLUSION_DEFAULTS, "catch_trials": 0,
+        "exclusion_policy": EXCLUSION_DEFAULTS, "catch_trials": 0, "offer_groups": None,
     }
     with (out / "codebook.csv").open() as fh:
         documented = {(row["file"], row["column"]) for row in csv.DictReader(fh)}
@@ -233,3 +233,19 @@ def test_serve_hands_the_join_rate_limit_to_the_app(monkeypatch):
     assert "joins limited to 7 per second" in result.output
     result = CliRunner().invoke(serve, ["--join-rate-limit", "2/minute"])
     assert result.exit_code == 0 and seen["app"].config["JOIN_RATE_LIMIT"] == "2/minute"
+
+
+def test_study_create_offers_groups_only_where_they_can_be_answered(
+    sqlite_url, recognition_manifest, rating_manifest
+):
+    r = run(study_group, ["create", "--kind", "recognition", "--slug", "grouped", "--clips",
+                          str(recognition_manifest), "--offer-groups"], sqlite_url)
+    assert r.exit_code == 0, r.output
+    with session_factory(sqlite_url)() as s:
+        stored = s.scalars(select(Study).where(Study.slug == "grouped")).one().offer_groups
+    assert stored == {"temperature": ["hot", "cold"]}
+    # A rating study has no property to choose, so groups are refused by name.
+    r = run(study_group, ["create", "--kind", "rating", "--slug", "nogroups", "--clips",
+                          str(rating_manifest), "--offer-groups"], sqlite_url)
+    assert r.exit_code != 0 and "offer_groups" in r.output
+    assert studies(sqlite_url) == 1
