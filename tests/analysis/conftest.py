@@ -44,6 +44,17 @@ def cli() -> Callable[[list[str]], str]:
 
 
 @pytest.fixture
+def refused() -> Callable[[list[str]], str]:
+    """Return a runner of `propcomm` commands that checks each failed and returns its output."""
+    def run(args: list[str]) -> str:
+        result = CliRunner().invoke(main, args)
+        assert result.exit_code != 0, result.output
+        return result.output
+
+    return run
+
+
+@pytest.fixture
 def true_utilities() -> dict[Clip, float]:
     """Return one seeded set of known utilities."""
     return known_utilities(0)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import stat
+from collections.abc import Callable
 from pathlib import Path
 
 import pandas as pd
@@ -78,10 +79,11 @@ def test_cli_no_base_writes_only_rated_entries(
     assert len(data["utilities"]) == len(true_utilities)
 
 
-def test_cli_needs_exactly_one_source(tmp_path: Path) -> None:
-    result = CliRunner().invoke(main, ["analyze", "utilities", "--out", str(tmp_path / "o")])
-    assert result.exit_code != 0
-    assert "exactly one of --ratings FILE or --study SLUG" in result.output
+def test_cli_needs_exactly_one_source(
+    tmp_path: Path, refused: Callable[[list[str]], str],
+) -> None:
+    output = refused(["analyze", "utilities", "--out", str(tmp_path / "o")])
+    assert "exactly one of --ratings FILE or --study SLUG" in output
 
 
 def test_table_provenance_counts_simulated_participants_and_entries_say_their_source(

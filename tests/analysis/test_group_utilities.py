@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from click.testing import CliRunner
 
 from analysis.simulate import simulate_ratings
 from analysis.utilities import (
@@ -18,7 +17,6 @@ from analysis.utilities import (
     estimate_group_utilities,
     participant_groups,
 )
-from planner.cli import main
 from planner.utilities import load_utilities
 
 
@@ -93,6 +91,7 @@ def test_age_band_is_derived_from_age() -> None:
 
 def test_cli_by_writes_one_table_per_group(
     tmp_path: Path, make_utilities, cli: Callable[[list[str]], str],
+    refused: Callable[[list[str]], str],
 ) -> None:
     true = make_utilities(2)
     ratings, people = two_groups(true, list(true)[:2], seed=7)
@@ -113,12 +112,11 @@ def test_cli_by_writes_one_table_per_group(
     summary = json.loads((out / "groups" / "summary.json").read_text())
     assert summary["by"] == "age_band" and summary["folders"] == {"18-29": "18-29",
                                                                   "45-64": "45-64"}
-    result = CliRunner().invoke(main, ["analyze", "utilities", "--ratings",
-                                       str(tmp_path / "ratings.csv"), "--out",
-                                       str(tmp_path / "x"), "--by", "gender",
-                                       "--min-group", "25", "--no-base"])
-    assert result.exit_code != 0
-    assert "needs at least two groups of 25" in result.output
+    output = refused(["analyze", "utilities", "--ratings",
+                      str(tmp_path / "ratings.csv"), "--out",
+                      str(tmp_path / "x"), "--by", "gender",
+                      "--min-group", "25", "--no-base"])
+    assert "needs at least two groups of 25" in output
     assert not (tmp_path / "x").exists()
 
 

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import pandas as pd
 import pytest
-from click.testing import CliRunner
 
 from analysis.inputs import InputError, load_ratings, load_recognition, validate_ratings
-from planner.cli import main
 
 GOOD_RATINGS = (
     "participant,property,element,repetitions,rating\n"
@@ -98,13 +97,14 @@ def test_recognition_marks_correct_answers(tmp_path: Path) -> None:
     assert df["time_ratio"].tolist() == [1.0, 1.0, 2.0]
 
 
-def test_cli_bad_input_writes_nothing(tmp_path: Path) -> None:
+def test_cli_bad_input_writes_nothing(
+    tmp_path: Path, refused: Callable[[list[str]], str],
+) -> None:
     bad = _write(tmp_path, GOOD_RATINGS + "p2,light,rotate,2,9\n")
     out = tmp_path / "out"
-    result = CliRunner().invoke(main, ["analyze", "utilities", "--ratings", str(bad),
-                                       "--out", str(out)])
-    assert result.exit_code != 0
-    assert "line 5: rating '9'" in result.output
+    output = refused(["analyze", "utilities", "--ratings", str(bad),
+                      "--out", str(out)])
+    assert "line 5: rating '9'" in output
     assert not out.exists()
     assert list(tmp_path.iterdir()) == [bad]
 

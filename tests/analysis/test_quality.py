@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import pandas as pd
@@ -205,27 +206,29 @@ def test_cli_applies_the_declared_policy_and_can_switch_it_off(tmp_path: Path) -
     assert (pd.read_csv(out / "utilities.csv")["n"] == 5).all()
 
 
-def test_cli_refuses_a_bad_study_json_and_writes_nothing(tmp_path: Path) -> None:
+def test_cli_refuses_a_bad_study_json_and_writes_nothing(
+    tmp_path: Path, refused: Callable[[list[str]], str],
+) -> None:
     source = tmp_path / "ratings.csv"
     _ratings().to_csv(source, index=False)
     _study_json(tmp_path, {"min_rt_ms": -5})
     out = tmp_path / "u"
-    result = CliRunner().invoke(main, ["analyze", "utilities", "--ratings", str(source),
-                                       "--out", str(out)])
-    assert result.exit_code != 0
-    assert "exclusion_policy.min_rt_ms must not be negative" in result.output
+    output = refused(["analyze", "utilities", "--ratings", str(source),
+                      "--out", str(out)])
+    assert "exclusion_policy.min_rt_ms must not be negative" in output
     assert not out.exists()
 
 
-def test_cli_refuses_when_the_policy_leaves_no_answer(tmp_path: Path) -> None:
+def test_cli_refuses_when_the_policy_leaves_no_answer(
+    tmp_path: Path, refused: Callable[[list[str]], str],
+) -> None:
     source = tmp_path / "ratings.csv"
     _ratings().assign(rt_ms=10).to_csv(source, index=False)
     out = tmp_path / "u"
-    result = CliRunner().invoke(main, ["analyze", "utilities", "--ratings", str(source),
-                                       "--out", str(out)])
-    assert result.exit_code != 0
-    assert "no answers are left after the exclusion policy" in result.output
-    assert "--no-exclusions" in result.output and not out.exists()
+    output = refused(["analyze", "utilities", "--ratings", str(source),
+                      "--out", str(out)])
+    assert "no answers are left after the exclusion policy" in output
+    assert "--no-exclusions" in output and not out.exists()
 
 
 def _fake_export(monkeypatch: pytest.MonkeyPatch, frames: dict) -> None:
