@@ -5,29 +5,44 @@ from __future__ import annotations
 import json
 
 from alembic import command
-from sqlalchemy import inspect, text
+from sqlalchemy import Connection, inspect, text
 
 from study.db import alembic_config, get_engine, upgrade
 from study.studies import EXCLUSION_DEFAULTS
+
+
+def _insert_study(conn: Connection, slug: str, now: str, trial_count: int = 1,
+                  catch_trials: bool = False) -> int:
+    """Insert a rating study as the schemas before 0004 hold it (with catch_trials from 0003)."""
+    columns = ", catch_trials" if catch_trials else ""
+    values = ", 0" if catch_trials else ""
+    conn.execute(text(
+        "INSERT INTO studies (slug, kind, title, state, manifest_path, clips, "
+        "familiarisation, rows, trial_count, lease_minutes, plausible, consent_text, "
+        f"post_prompts, created_at{columns}) VALUES (:slug, 'rating', 't', 'open', 'm', '[]', "
+        f"'[]', 1, :trials, 60, false, 'c', '[]', :now{values})"
+    ), {"slug": slug, "trials": trial_count, "now": now})
+    return int(conn.execute(text("SELECT id FROM studies WHERE slug = :slug"),
+                            {"slug": slug}).scalar_one())
+
+
+def _insert_participant(conn: Connection, sid: int, token: str, state: str, answered: int,
+                        now: str) -> None:
+    """Insert a participant with the state and answered columns of the schemas before 0004."""
+    conn.execute(text(
+        "INSERT INTO participants (study_id, token, row, state, completion_code, "
+        "joined_at, lease_expires_at, answered) VALUES (:sid, :tok, 0, :state, 'C', "
+        ":now, :now, :answered)"
+    ), {"sid": sid, "tok": token, "state": state, "now": now, "answered": answered})
 
 
 def _seed_study_at_0002(url: str) -> None:
     """Insert two studies, a participant and an answer with the 0002 schema."""
     now = "2026-12-01 10:00:00"
     with get_engine(url).begin() as conn:
-        for slug in ("old-a", "old-b"):
-            conn.execute(text(
-                "INSERT INTO studies (slug, kind, title, state, manifest_path, clips, "
-                "familiarisation, rows, trial_count, lease_minutes, plausible, consent_text, "
-                "post_prompts, created_at) VALUES (:slug, 'rating', 't', 'open', 'm', '[]', "
-                "'[]', 1, 1, 60, false, 'c', '[]', :now)"
-            ), {"slug": slug, "now": now})
-        sid = conn.execute(text("SELECT id FROM studies WHERE slug = 'old-a'")).scalar_one()
-        conn.execute(text(
-            "INSERT INTO participants (study_id, token, row, state, completion_code, "
-            "joined_at, lease_expires_at, answered) VALUES (:sid, 'tok', 0, 'trials', 'C', "
-            ":now, :now, 1)"
-        ), {"sid": sid, "now": now})
+        sid = _insert_study(conn, "old-a", now)
+        _insert_study(conn, "old-b", now)
+        _insert_participant(conn, sid, "tok", "trials", 1, now)
         pid = conn.execute(text("SELECT id FROM participants")).scalar_one()
         conn.execute(text(
             "INSERT INTO responses (participant_id, trial_index, clip_id, kind, shown_property, "
@@ -72,20 +87,9 @@ def test_migration_0004_derives_progress_and_downgrades(db_url):
     try:
         now = "2026-12-01 10:00:00"
         with get_engine(db_url).begin() as conn:
-            conn.execute(text(
-                "INSERT INTO studies (slug, kind, title, state, manifest_path, clips, "
-                "familiarisation, rows, trial_count, lease_minutes, plausible, consent_text, "
-                "post_prompts, created_at, catch_trials) VALUES ('s', 'rating', 't', 'open', "
-                "'m', '[]', '[]', 1, 6, 60, false, 'c', '[]', :now, 0)"
-            ), {"now": now})
-            sid = conn.execute(text("SELECT id FROM studies")).scalar_one()
+            sid = _insert_study(conn, "s", now, trial_count=6, catch_trials=True)
             for i, (state, answered) in enumerate(people):
-                conn.execute(text(
-                    "INSERT INTO participants (study_id, token, row, state, completion_code, "
-                    "joined_at, lease_expires_at, answered) VALUES (:sid, :tok, 0, :state, "
-                    "'C', :now, :now, :answered)"
-                ), {"sid": sid, "tok": f"t{i}", "state": state, "now": now,
-                    "answered": answered})
+                _insert_participant(conn, sid, f"t{i}", state, answered, now)
         upgrade(db_url)
         with get_engine(db_url).connect() as conn:
             got = conn.execute(text("SELECT progress FROM participants ORDER BY token")).all()
