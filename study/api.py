@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import re
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -10,6 +9,7 @@ from typing import Any, cast
 
 from flask import Blueprint, current_app, jsonify, request, url_for
 from flask.typing import ResponseReturnValue
+from msgspec import Struct
 from sqlalchemy import Connection, select
 from sqlalchemy.orm import Session
 
@@ -51,22 +51,15 @@ def transaction(write: bool = True) -> Iterator[Session]:
         yield session
 
 
-def _reject_constant(name: str) -> Any:
-    """Refuse NaN and Infinity, which are not JSON."""
-    raise ValueError(f"{name} is not valid JSON")
-
-
-def json_body(schema: dict[str, Any]) -> dict[str, Any]:
-    """Return the request's JSON object after checking type, size and schema."""
+def json_body(struct: type[Struct]) -> dict[str, Any]:
+    """Return the request's JSON object after checking type, size and its Struct."""
     if request.mimetype != "application/json":
         raise ApiError(415, "send the body as application/json")
-    raw = request.get_data(cache=True)
     try:
-        data = json.loads(raw or b"null", parse_constant=_reject_constant)
-    except (ValueError, UnicodeDecodeError) as exc:
+        # NaN and Infinity are not JSON: msgspec refuses them as it decodes, hence 400.
+        return schemas.validate(struct, request.get_data(cache=True))
+    except schemas.BodyNotJson as exc:
         raise ApiError(400, f"body is not valid JSON: {exc}") from exc
-    try:
-        return schemas.validate(schema, data)
     except schemas.SchemaError as exc:
         raise ApiError(422, exc.message, field=exc.field) from exc
 
@@ -177,7 +170,7 @@ def get_study(slug: str) -> ResponseReturnValue:
 @limiter.limit(_join_limit)
 def join(slug: str) -> ResponseReturnValue:
     """Admit a participant to the least-filled row, or return a known one."""
-    body = json_body(schemas.JOIN)
+    body = json_body(schemas.Join)
     with transaction() as session:
         participant, created = assignment.join(
             session, slug, body.get("external_id"), body.get("study_id"), body.get("session_id"),
@@ -212,14 +205,14 @@ bp.add_url_rule("/participants/<token>", "participant", _participant_view(), met
 @bp.post("/participants/<token>/consent")
 def consent(token: str) -> ResponseReturnValue:
     """Record the participant's consent."""
-    json_body(schemas.CONSENT)
+    json_body(schemas.Consent)
     return _participant_view(lambda _s, p: service.give_consent(p))(token)
 
 
 @bp.post("/participants/<token>/demographics")
 def demographics(token: str) -> ResponseReturnValue:
     """Record age and gender."""
-    body = json_body(schemas.DEMOGRAPHICS)
+    body = json_body(schemas.Demographics)
     return _participant_view(
         lambda _s, p: service.give_demographics(p, int(body["age"]), body["gender"])
     )(token)
@@ -228,7 +221,7 @@ def demographics(token: str) -> ResponseReturnValue:
 @bp.post("/participants/<token>/instructions")
 def instructions(token: str) -> ResponseReturnValue:
     """Record that the instructions (and familiarisation) were seen; the trials begin."""
-    json_body(schemas.INSTRUCTIONS)
+    json_body(schemas.Instructions)
     return _participant_view(lambda _s, p: service.begin_trials(p))(token)
 
 
@@ -272,7 +265,7 @@ def answer(token: str, index: str) -> ResponseReturnValue:
     with core_transaction() as connection:
         # The same columns as a Participant (and its Study) hold, read as plain values.
         participant = cast(Participant, service.lock_participant_row(connection, token))
-        body = json_body(schemas.ANSWERS[participant.study.kind])
+        body = json_body(schemas.answer_struct(participant.study.kind))
         created = service.answer(connection, participant, int(index), body, serve_next=True)
         reply = {"index": int(index), **service.state_body(participant),
                  "next_trial": _serve_next(connection, participant)}
@@ -313,7 +306,7 @@ def _serve_next(session: Any, participant: Participant) -> dict[str, Any] | None
 @bp.post("/participants/<token>/post")
 def post_study(token: str) -> ResponseReturnValue:
     """Record the post-study answers and hand out the completion code."""
-    body = json_body(schemas.POST)
+    body = json_body(schemas.Post)
     with transaction() as session:
         participant = service.lock_participant(session, token)
         service.finish(participant, body["comments"], body.get("answers"))

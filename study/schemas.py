@@ -1,63 +1,229 @@
-"""JSON request schemas of API v1, their validator, and the OpenAPI 3.1 document."""
+"""Request and reply bodies of API v1 declared once as msgspec Structs; the OpenAPI document."""
 
 from __future__ import annotations
 
-from typing import Any
+import re
+import types
+import typing
+from functools import cache
+from typing import Annotated, Any, Literal, Union
+
+import msgspec
+from msgspec import UNSET, Meta, Struct, UnsetType
 
 from study.design import PROPERTIES
 from study.progress import STATES
-from study.trial_types import KINDS, TRIAL_TYPES
+from study.trial_types import KINDS, TRIAL_EXTRAS, TRIAL_TYPES
 
 PARTICIPANT_STATES = STATES
 
 GENDERS = ("female", "male", "non-binary", "other", "prefer not to say")
 MAX_TEXT = 5000
-_ID_STRING = {"type": "string", "minLength": 1, "maxLength": 128, "pattern": r"^[\x21-\x7e]+$"}
-JOIN: dict[str, Any] = {
-    "type": "object",
-    "additionalProperties": False,
-    "properties": {
-        "external_id": _ID_STRING, "study_id": _ID_STRING, "session_id": _ID_STRING,
-        # Set by bots (analysis.bots) so simulated answers never pass as a person's.
-        "simulated": {"type": "boolean"},
-    },
-}
-INSTRUCTIONS: dict[str, Any] = {"type": "object", "additionalProperties": False, "properties": {}}
-CONSENT: dict[str, Any] = {
-    "type": "object",
-    "additionalProperties": False,
-    "required": ["agree"],
-    "properties": {"agree": {"type": "boolean", "const": True}},
-}
-DEMOGRAPHICS: dict[str, Any] = {
-    "type": "object",
-    "additionalProperties": False,
-    "required": ["age", "gender"],
-    "properties": {
-        "age": {"type": "integer", "minimum": 18, "maximum": 120},
-        "gender": {"type": "string", "enum": list(GENDERS)},
-    },
-}
-#: The answer schema of each trial type, by study kind (declared by the type).
-ANSWERS: dict[str, dict[str, Any]] = {
-    name: kind.answer_schema() for name, kind in TRIAL_TYPES.items()
-}
-# Kept for callers that name the two built-in types' schemas.
-RATING_ANSWER = ANSWERS["rating"]
-RECOGNITION_ANSWER = ANSWERS["recognition"]
-POST: dict[str, Any] = {
-    "type": "object",
-    "additionalProperties": False,
-    "required": ["comments"],
-    "properties": {
-        "comments": {"type": "string", "maxLength": MAX_TEXT},
-        "answers": {
-            "type": "array",
-            "maxItems": 10,
-            "items": {"type": "string", "maxLength": MAX_TEXT},
-        },
-    },
-}
+_REF = "#/components/schemas/{name}"
+
+IdString = Annotated[str, Meta(min_length=1, max_length=128, pattern=r"^[\x21-\x7e]+$")]
+Count = Annotated[int, Meta(ge=0)]
+Text = Annotated[str, Meta(max_length=MAX_TEXT)]
+
+
+class Request(Struct, forbid_unknown_fields=True, kw_only=True):
+    """A request body: strict types, unknown fields refused."""
+
+
+class Join(Request):
+    """Join a study, optionally naming the recruiting platform's ids."""
+
+    external_id: IdString | UnsetType = UNSET
+    study_id: IdString | UnsetType = UNSET
+    session_id: IdString | UnsetType = UNSET
+    # Set by bots (analysis.bots) so simulated answers never pass as a person's.
+    simulated: bool | UnsetType = UNSET
+
+
+class Consent(Request):
+    """Agree to take part (only true is accepted)."""
+
+    agree: Annotated[bool, Meta(extra_json_schema={"const": True})]
+
+
+class Demographics(Request):
+    """Give age and gender."""
+
+    age: Annotated[int, Meta(ge=18, le=120)]
+    gender: Literal[GENDERS]  # type: ignore[valid-type]
+
+
+class Instructions(Request):
+    """Confirm the instructions were read (an empty object)."""
+
+
+class Post(Request):
+    """Give the post-study comments and answers."""
+
+    comments: Text
+    answers: Annotated[list[Text], Meta(max_length=10)] | UnsetType = UNSET
+
+
+def _field_type(schema: dict[str, Any]) -> Any:
+    """Return the msgspec annotation of one answer field declared as JSON Schema."""
+    json_type = schema["type"]
+    if "enum" in schema:
+        return Literal[tuple(schema["enum"])]
+    meta: dict[str, Any] = {
+        "ge": schema.get("minimum"), "le": schema.get("maximum"),
+        "min_length": schema.get("minLength", schema.get("minItems")),
+        "max_length": schema.get("maxLength", schema.get("maxItems")),
+        "pattern": schema.get("pattern"),
+        # msgspec has no unique-items check: declared here, enforced by _after_decode.
+        "extra_json_schema": {"uniqueItems": True} if schema.get("uniqueItems") else None,
+    }
+    base: Any = {"integer": int, "number": float, "string": str, "boolean": bool}.get(json_type)
+    if json_type == "array":
+        base = list[_field_type(schema["items"])]  # type: ignore[misc]
+    if base is None:
+        raise ValueError(f"answer field of type {json_type!r} has no msgspec type")
+    given = {k: v for k, v in meta.items() if v is not None}
+    return Annotated[base, Meta(**given)] if given else base
+
+
+def _answer_name(kind: str) -> str:
+    """Return the Struct (and OpenAPI component) name of a trial type's answer."""
+    return f"{kind.capitalize()}Answer"
+
+
+def answer_struct(kind: str) -> type[Struct]:
+    """Return the answer Struct of a trial type, built from its declared fields."""
+    return ANSWER_STRUCTS[kind]
+
+
+def _build_answer(kind: str) -> type[Struct]:
+    """Build a trial type's answer Struct: its fields plus the trial metrics."""
+    declared = TRIAL_TYPES[kind]
+    fields: list[Any] = []
+    for name, schema in {**declared.answer_fields, **TRIAL_EXTRAS}.items():
+        if name in declared.required_fields:
+            fields.append((name, _field_type(schema)))
+        else:
+            fields.append((name, _field_type(schema) | UnsetType, UNSET))
+    return msgspec.defstruct(_answer_name(kind), fields, bases=(Request,), module=__name__,
+                             kw_only=True)
+
+
+#: The answer Struct of each trial type, by study kind.
+ANSWER_STRUCTS: dict[str, type[Struct]] = {kind: _build_answer(kind) for kind in TRIAL_TYPES}
+
+
+# Replies. They are not strict (clients must ignore fields they do not know), so their
+# schemas leave additional properties open.
+class StudyInfo(Struct, kw_only=True):
+    """A study as its participants see it."""
+
+    slug: str
+    kind: Literal[KINDS]  # type: ignore[valid-type]
+    title: str
+    state: Literal["open", "closed"]
+    trial_count: int
+    rows: int
+
+
+class Joined(Struct, kw_only=True):
+    """The reply to a join: the participant's token and design row."""
+
+    token: str
+    row: Count
+    trial_count: Annotated[int, Meta(ge=1)]
+
+
+class ParticipantState(Struct, kw_only=True):
+    """Where the participant stands in the session."""
+
+    state: Literal[PARTICIPANT_STATES]  # type: ignore[valid-type]
+    next_index: Count
+    trial_count: Annotated[int, Meta(ge=1)]
+    completion_code: str | None
+    row: Count | UnsetType = UNSET
+    completion_url: str | None | UnsetType = UNSET
+
+
+class TrialBody(Struct, kw_only=True):
+    """One trial for the page, or {"done": true} after the last."""
+
+    done: bool | UnsetType = UNSET
+    index: Count | UnsetType = UNSET
+    kind: Literal[KINDS] | UnsetType = UNSET  # type: ignore[valid-type]
+    clip_id: str | UnsetType = UNSET
+    clip_url: str | UnsetType = UNSET
+    poster_url: str | None | UnsetType = UNSET
+    next_clip_url: str | None | UnsetType = UNSET
+    property: Literal[PROPERTIES] | UnsetType = UNSET  # type: ignore[valid-type]
+    # Properties, and for some types "none" or group names (C11, C12).
+    choices: list[str] | UnsetType = UNSET
+    choice_labels: dict[str, str] | UnsetType = UNSET
+    plausible: bool | UnsetType = UNSET
+    trial_count: int | UnsetType = UNSET
+    duration_s: Annotated[float, Meta(ge=0)] | UnsetType = UNSET
+    answerable_in_ms: Count | UnsetType = UNSET
+    # Only on an instructed-response (catch) trial: what to answer, in words and as the
+    # value itself.
+    catch_instruction: str | UnsetType = UNSET
+    catch_expected: str | UnsetType = UNSET
+
+
+class AnswerStored(Struct, kw_only=True):
+    """The reply to an answer: the participant's state and the next trial, already served."""
+
+    index: int
+    next_trial: TrialBody | None
+    state: Literal[PARTICIPANT_STATES] | UnsetType = UNSET  # type: ignore[valid-type]
+    next_index: Count | UnsetType = UNSET
+    trial_count: Annotated[int, Meta(ge=1)] | UnsetType = UNSET
+    completion_code: str | None | UnsetType = UNSET
+    row: Count | UnsetType = UNSET
+    completion_url: str | None | UnsetType = UNSET
+
+
+class Finished(Struct, kw_only=True):
+    """The reply to the post-study answers: the completion code."""
+
+    completion_code: str
+    completion_url: str | None | UnsetType = UNSET
+
+
+class Error(Struct, kw_only=True):
+    """A refused request: what was wrong and, where one is at fault, which field."""
+
+    error: str
+    field: str | UnsetType = UNSET
+    # With field "timing": how long to wait before sending the same answer again.
+    retry_after_ms: Count | UnsetType = UNSET
+
+
+class Conflict(Error, kw_only=True):
+    """A request out of order: the index or step the participant is at."""
+
+    expected_index: int | UnsetType = UNSET
+    state: Literal[PARTICIPANT_STATES] | UnsetType = UNSET  # type: ignore[valid-type]
+
+
+#: Every body the OpenAPI document declares, in its order.
+REQUESTS: tuple[type[Struct], ...] = (Join, Consent, Demographics, Instructions,
+                                      *ANSWER_STRUCTS.values(), Post)
+REPLIES: tuple[type[Struct], ...] = (StudyInfo, Joined, ParticipantState, TrialBody,
+                                     AnswerStored, Finished, Error, Conflict)
+
+
+@cache
+def components() -> dict[str, dict[str, Any]]:
+    """Return the OpenAPI component schemas generated from the Structs."""
+    _refs, found = msgspec.json.schema_components([*REQUESTS, *REPLIES], ref_template=_REF)
+    # A title repeats the component's name; the document keys say it already.
+    return {name: {k: v for k, v in schema.items() if k != "title"}
+            for name, schema in found.items()}
+
+
+def answer_component(kind: str) -> dict[str, Any]:
+    """Return the JSON Schema of a trial type's answer body (an OpenAPI component)."""
+    return components()[_answer_name(kind)]
 
 
 class SchemaError(ValueError):
@@ -69,309 +235,202 @@ class SchemaError(ValueError):
         self.message = message
 
 
-_TYPES: dict[str, Any] = {
-    "object": lambda v: isinstance(v, dict),
-    "array": lambda v: isinstance(v, list),
-    "string": lambda v: isinstance(v, str),
-    "boolean": lambda v: isinstance(v, bool),
-    # JSON Schema counts 2.0 as an integer; booleans are never numbers.
-    "integer": lambda v: not isinstance(v, bool)
-    and (isinstance(v, int) or (isinstance(v, float) and v.is_integer())),
-    "number": lambda v: not isinstance(v, bool) and isinstance(v, int | float),
-}
+class BodyNotJson(ValueError):
+    """A request body that is not JSON at all (NaN and Infinity included)."""
 
 
-def _check(schema: dict[str, Any], value: Any, field: str) -> None:
-    """Check one value against the subset of JSON Schema the API uses."""
-    import re
+@cache
+def _decoder(struct: type[Struct]) -> msgspec.json.Decoder[Any]:
+    """Return the one JSON decoder of a Struct."""
+    return msgspec.json.Decoder(struct)
 
+
+def _hint(struct: type[Struct], field: str) -> Any:
+    """Return a Struct field's annotation as declared (Literal values in their order)."""
+    return typing.get_type_hints(struct, include_extras=True).get(field)
+
+
+def _choices(hint: Any) -> tuple[Any, ...]:
+    """Return the Literal values inside an annotation, however wrapped."""
+    origin = typing.get_origin(hint)
+    if origin is Literal:
+        return typing.get_args(hint)
+    if origin in (Annotated, Union, list, types.UnionType):
+        args = typing.get_args(hint)
+        return next((c for c in map(_choices, args[:1] if origin is Annotated else args) if c),
+                    ())
+    return ()
+
+
+_TYPE_WORDS = {"int": "integer", "float": "number", "str": "string", "bool": "boolean"}
+_AT = re.compile(r" - at `\$(?:\.(?P<field>[^.\[`]+))?[^`]*`$")
+_MESSAGES: list[tuple[re.Pattern[str], str]] = [
+    (re.compile(r"Expected `\w+` >= (.+)"), "{name} must be at least {0}"),
+    (re.compile(r"Expected `\w+` <= (.+)"), "{name} must be at most {0}"),
+    (re.compile(r"Expected `str` of length >= (\d+)"), "{name} must have at least {0} characters"),
+    (re.compile(r"Expected `str` of length <= (\d+)"), "{name} must have at most {0} characters"),
+    (re.compile(r"Expected `array` of length >= (\d+)"), "{name} must have at least {0} items"),
+    (re.compile(r"Expected `array` of length <= (\d+)"), "{name} must have at most {0} items"),
+    (re.compile(r"Expected `str` matching regex"),
+     "{name} contains characters that are not allowed"),
+    (re.compile(r"Number out of range"), "{name} is out of range"),
+]
+
+
+def _schema_error(struct: type[Struct], error: msgspec.ValidationError) -> SchemaError:
+    """Word a msgspec validation error as the API's 422 message, naming the field."""
+    text = str(error)
+    at = _AT.search(text)
+    field = (at.group("field") or "") if at else ""
+    what = text[: at.start()] if at else text
+    unknown = re.fullmatch(r"Object contains unknown field `(.+)`", what)
+    if unknown and not field:
+        valid = ", ".join(struct.__struct_fields__) or "none (send {})"
+        return SchemaError(unknown[1], f"{unknown[1]} is not a field here; valid: {valid}")
+    missing = re.fullmatch(r"Object missing required field `(.+)`", what)
+    if missing and not field:
+        return SchemaError(missing[1], f"{missing[1]} is required")
     name = field or "body"
-    expected = schema.get("type")
-    if expected and not _TYPES[expected](value):
-        raise SchemaError(field, f"{name} must be of type {expected}")
-    if "const" in schema and value != schema["const"]:
-        raise SchemaError(field, f"{name} must be {schema['const']!r}")
-    if "enum" in schema and value not in schema["enum"]:
-        raise SchemaError(field, f"{name} must be one of: {', '.join(map(str, schema['enum']))}")
-    if "minimum" in schema and value < schema["minimum"]:
-        raise SchemaError(field, f"{name} must be at least {schema['minimum']}")
-    if "maximum" in schema and value > schema["maximum"]:
-        raise SchemaError(field, f"{name} must be at most {schema['maximum']}")
-    if "minLength" in schema and len(value) < schema["minLength"]:
-        raise SchemaError(field, f"{name} must have at least {schema['minLength']} characters")
-    if "maxLength" in schema and len(value) > schema["maxLength"]:
-        raise SchemaError(field, f"{name} must have at most {schema['maxLength']} characters")
-    if "pattern" in schema and not re.search(schema["pattern"], value):
-        raise SchemaError(field, f"{name} contains characters that are not allowed")
-    if expected == "array":
-        if "maxItems" in schema and len(value) > schema["maxItems"]:
-            raise SchemaError(field, f"{name} must have at most {schema['maxItems']} items")
-        if schema.get("uniqueItems") and len({repr(v) for v in value}) != len(value):
-            raise SchemaError(field, f"{name} must not repeat an item")
-        for item in value:
-            _check(schema.get("items", {}), item, field)
-    if expected == "object":
-        props = schema.get("properties", {})
-        # Unknown fields first: a rating sent to a recognition trial names "rating".
-        for key in value:
-            if key not in props and schema.get("additionalProperties") is False:
-                valid = ", ".join(props) or "none (send {})"
-                raise SchemaError(key, f"{key} is not a field here; valid: {valid}")
-        for key in schema.get("required", []):
-            if key not in value:
-                raise SchemaError(key, f"{key} is required")
-        for key, item in value.items():
-            if key not in props:
-                continue
-            _check(props[key], item, field or key)
+    if what.startswith("Invalid enum value"):
+        choices = _choices(_hint(struct, field)) if field else ()
+        return SchemaError(field, f"{name} must be one of: {', '.join(map(str, choices))}")
+    expected = re.fullmatch(r"Expected `(\w+)`, got `\w+`", what)
+    if expected:
+        word = _TYPE_WORDS.get(expected[1], expected[1])
+        return SchemaError(field, f"{name} must be of type {word}")
+    for pattern, message in _MESSAGES:
+        found = pattern.match(what)
+        if found:
+            return SchemaError(field, message.format(*found.groups(), name=name))
+    return SchemaError(field, f"{name}: {what}")
 
 
-def validate(schema: dict[str, Any], value: Any) -> dict[str, Any]:
-    """Return the body if it satisfies the schema, else raise SchemaError."""
-    _check(schema, value, "")
+@cache
+def _extra_checks(struct: type[Struct]) -> tuple[tuple[str, dict[str, Any]], ...]:
+    """Return the fields of a Struct whose schema asks what msgspec does not check."""
+    return tuple((field, schema)
+                 for field, schema in components()[struct.__name__]["properties"].items()
+                 if "const" in schema or schema.get("uniqueItems"))
+
+
+def _after_decode(struct: type[Struct], value: Struct) -> None:
+    """Apply the declared checks msgspec does not make: const values and unique items."""
+    for field, schema in _extra_checks(struct):
+        given = getattr(value, field)
+        if given is UNSET:
+            continue
+        if "const" in schema and given != schema["const"]:
+            raise SchemaError(field, f"{field} must be {schema['const']!r}")
+        if schema.get("uniqueItems") and len({repr(v) for v in given}) != len(given):
+            raise SchemaError(field, f"{field} must not repeat an item")
+
+
+def decode(struct: type[Struct], raw: bytes) -> Struct:
+    """Decode raw JSON into a request Struct; BodyNotJson or SchemaError if it is not one."""
+    try:
+        value = _decoder(struct).decode(raw or b"null")
+    except msgspec.ValidationError as exc:
+        raise _schema_error(struct, exc) from exc
+    except msgspec.DecodeError as exc:
+        raise BodyNotJson(str(exc)) from exc
+    _after_decode(struct, value)
     return value
 
 
-def _answer_name(kind: str) -> str:
-    """Return the OpenAPI component name of a trial type's answer schema."""
-    return f"{kind.capitalize()}Answer"
+def validate(struct: type[Struct], raw: bytes) -> dict[str, Any]:
+    """Return a request body as a dict of the fields it gave, else raise SchemaError."""
+    return msgspec.to_builtins(decode(struct, raw))  # type: ignore[no-any-return]
 
 
-def _error_schema(extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Return the schema of a JSON error body."""
-    props: dict[str, Any] = {
-        "error": {"type": "string"},
-        "field": {"type": "string"},
-        # With field "timing": how long to wait before sending the same answer again.
-        "retry_after_ms": {"type": "integer", "minimum": 0},
-    }
-    props.update(extra or {})
-    return {"type": "object", "required": ["error"], "properties": props}
+#: The answer schema of each trial type, by study kind, as the document declares it.
+ANSWERS: dict[str, dict[str, Any]] = {kind: answer_component(kind) for kind in TRIAL_TYPES}
+# Kept for callers that name the two built-in types' schemas.
+RATING_ANSWER = ANSWERS["rating"]
+RECOGNITION_ANSWER = ANSWERS["recognition"]
+
+
+_ERRORS = {
+    403: "Study not open",
+    404: "Unknown study, participant or trial",
+    409: "Out of order or conflicting with a stored answer",
+    413: "Body too large",
+    415: "Body is not application/json",
+    422: "Invalid value, or (field timing) an answer before the clip could have ended",
+    429: "Too many joins",
+}
+_ANSWER_BODY = {"oneOf": [{"$ref": _REF.format(name=_answer_name(k))} for k in KINDS]}
+# One row per operation: path, method, operationId, path parameters, request body, success
+# replies {status: (description, reply component)}, error statuses (400 always added).
+_OPERATIONS: tuple[tuple[str, str, str, tuple[str, ...], Any, dict[str, tuple[str, str]],
+                         tuple[int, ...]], ...] = (
+    ("/api/v1/studies/{slug}", "get", "getStudy", ("slug",), None,
+     {"200": ("The study", "StudyInfo")}, (404,)),
+    ("/api/v1/studies/{slug}/participants", "post", "join", ("slug",), "Join",
+     {"201": ("Joined", "Joined"), "200": ("Rejoined", "Joined")},
+     (403, 404, 413, 415, 422, 429)),
+    ("/api/v1/participants/{token}", "get", "getParticipant", ("token",), None,
+     {"200": ("Where the participant is", "ParticipantState")}, (404,)),
+    ("/api/v1/participants/{token}/consent", "post", "consent", ("token",), "Consent",
+     {"200": ("Consent recorded", "ParticipantState")}, (404, 413, 415, 422)),
+    ("/api/v1/participants/{token}/demographics", "post", "demographics", ("token",),
+     "Demographics", {"200": ("Demographics recorded", "ParticipantState")},
+     (404, 409, 413, 415, 422)),
+    ("/api/v1/participants/{token}/instructions", "post", "instructions", ("token",),
+     "Instructions", {"200": ("Instructions read; the trials begin", "ParticipantState")},
+     (404, 409, 413, 415, 422)),
+    ("/api/v1/participants/{token}/trials/next", "get", "nextTrial", ("token",), None,
+     {"200": ("The next trial, or done", "TrialBody")}, (404, 409)),
+    ("/api/v1/participants/{token}/trials/{index}", "post", "answerTrial", ("token", "index"),
+     _ANSWER_BODY,
+     {"201": ("Answer stored", "AnswerStored"), "200": ("Same answer again", "AnswerStored")},
+     (404, 409, 413, 415, 422)),
+    ("/api/v1/participants/{token}/post", "post", "postStudy", ("token",), "Post",
+     {"200": ("Finished", "Finished")}, (404, 409, 413, 415, 422)),
+)
+_PARAMETERS: dict[str, dict[str, Any]] = {
+    "token": {"type": "string"},
+    "slug": {"type": "string"},
+    # The API reads at most nine digits, so say so rather than let clients find out.
+    "index": {"type": "integer", "minimum": 0, "maximum": 999_999_999},
+}
 
 
 def _json(schema: dict[str, Any] | str) -> dict[str, Any]:
     """Wrap a schema (or a component name) as an application/json content block."""
-    ref = {"$ref": f"#/components/schemas/{schema}"} if isinstance(schema, str) else schema
+    ref = {"$ref": _REF.format(name=schema)} if isinstance(schema, str) else schema
     return {"content": {"application/json": {"schema": ref}}}
-
-
-def _responses(ok: dict[str, tuple[str, dict[str, Any]]], *errors: int) -> dict[str, Any]:
-    """Build an operation's responses from its success bodies and error codes."""
-    out: dict[str, Any] = {code: {"description": d, **_json(s)} for code, (d, s) in ok.items()}
-    names = {
-        403: "Study not open",
-        404: "Unknown study, participant or trial",
-        409: "Out of order or conflicting with a stored answer",
-        413: "Body too large",
-        415: "Body is not application/json",
-        422: "Invalid value, or (field timing) an answer before the clip could have ended",
-        429: "Too many joins",
-    }
-    for code in errors:
-        schema = "Conflict" if code == 409 else "Error"
-        out[str(code)] = {"description": names[code], **_json(schema)}
-    out["400"] = {"description": "Body is not valid JSON", **_json("Error")}
-    return out
 
 
 def openapi_document() -> dict[str, Any]:
     """Return the OpenAPI 3.1 description of the participant API."""
-    token = {"name": "token", "in": "path", "required": True, "schema": {"type": "string"}}
-    slug = {"name": "slug", "in": "path", "required": True, "schema": {"type": "string"}}
-    index = {
-        "name": "index",
-        "in": "path",
-        "required": True,
-        # The API reads at most nine digits, so say so rather than let clients find out.
-        "schema": {"type": "integer", "minimum": 0, "maximum": 999_999_999},
-    }
-    state_fields: dict[str, Any] = {
-        "state": {"type": "string", "enum": list(PARTICIPANT_STATES)},
-        "next_index": {"type": "integer", "minimum": 0},
-        "trial_count": {"type": "integer", "minimum": 1},
-        "completion_code": {"type": ["string", "null"]},
-        "row": {"type": "integer", "minimum": 0},
-        "completion_url": {"type": ["string", "null"]},
-    }
-    state = {
-        "type": "object",
-        "required": ["state", "next_index", "trial_count", "completion_code"],
-        "properties": state_fields,
-    }
-    trial = {
-        "type": "object",
-        "properties": {
-            "done": {"type": "boolean"},
-            "index": {"type": "integer", "minimum": 0},
-            "kind": {"type": "string", "enum": list(KINDS)},
-            "clip_id": {"type": "string"},
-            "clip_url": {"type": "string"},
-            "poster_url": {"type": ["string", "null"]},
-            "next_clip_url": {"type": ["string", "null"]},
-            "property": {"type": "string", "enum": list(PROPERTIES)},
-            # Properties, and for some types "none" or group names (C11, C12).
-            "choices": {"type": "array", "items": {"type": "string"}},
-            "plausible": {"type": "boolean"},
-            "trial_count": {"type": "integer"},
-            "duration_s": {"type": "number", "minimum": 0},
-            "answerable_in_ms": {"type": "integer", "minimum": 0},
-            # Only on an instructed-response (catch) trial: what to answer, in words and as
-            # the value itself.
-            "catch_instruction": {"type": "string"},
-            "catch_expected": {"type": "string"},
-        },
-    }
-    stored = {
-        "type": "object",
-        "required": ["index", "next_trial"],
-        "properties": {
-            "index": {"type": "integer"},
-            **state_fields,
-            # One round trip per trial: the next trial, already served (null after the last).
-            "next_trial": {**trial, "type": ["object", "null"]},
-        },
-    }
-    code = {
-        "type": "object",
-        "required": ["completion_code"],
-        "properties": {
-            "completion_code": {"type": "string"},
-            "completion_url": {"type": ["string", "null"]},
-        },
-    }
-    joined = {
-        "type": "object",
-        "required": ["token", "row", "trial_count"],
-        "properties": {
-            "token": {"type": "string"},
-            "row": {"type": "integer", "minimum": 0},
-            "trial_count": {"type": "integer", "minimum": 1},
-        },
-    }
-    study_info = {
-        "type": "object",
-        "required": ["slug", "kind", "title", "state", "trial_count", "rows"],
-        "properties": {
-            "slug": {"type": "string"},
-            "kind": {"type": "string", "enum": list(KINDS)},
-            "title": {"type": "string"},
-            "state": {"type": "string", "enum": ["open", "closed"]},
-            "trial_count": {"type": "integer"},
-            "rows": {"type": "integer"},
-        },
-    }
-
-    def body(name: str) -> dict[str, Any]:
-        return {"required": True, **_json(name)}
-
+    paths: dict[str, dict[str, Any]] = {}
+    for path, method, op_id, params, body, ok, errors in _OPERATIONS:
+        responses: dict[str, Any] = {
+            code: {"description": text, **_json(reply)} for code, (text, reply) in ok.items()
+        }
+        for code in errors:
+            reply = "Conflict" if code == 409 else "Error"
+            responses[str(code)] = {"description": _ERRORS[code], **_json(reply)}
+        responses["400"] = {"description": "Body is not valid JSON", **_json("Error")}
+        operation: dict[str, Any] = {
+            "operationId": op_id,
+            "parameters": [{"name": p, "in": "path", "required": True,
+                            "schema": _PARAMETERS[p]} for p in params],
+            "responses": responses,
+        }
+        if body is not None:
+            operation["requestBody"] = {"required": True, **_json(body)}
+        paths.setdefault(path, {})[method] = operation
     return {
         "openapi": "3.1.0",
         "info": {"title": "propcomm study platform", "version": "1"},
-        "paths": {
-            "/api/v1/studies/{slug}": {
-                "get": {
-                    "operationId": "getStudy",
-                    "parameters": [slug],
-                    "responses": _responses({"200": ("The study", study_info)}, 404),
-                }
-            },
-            "/api/v1/studies/{slug}/participants": {
-                "post": {
-                    "operationId": "join",
-                    "parameters": [slug],
-                    "requestBody": body("Join"),
-                    "responses": _responses(
-                        {"201": ("Joined", joined), "200": ("Rejoined", joined)},
-                        403, 404, 413, 415, 422, 429,
-                    ),
-                }
-            },
-            "/api/v1/participants/{token}": {
-                "get": {
-                    "operationId": "getParticipant",
-                    "parameters": [token],
-                    "responses": _responses({"200": ("Where the participant is", state)}, 404),
-                }
-            },
-            "/api/v1/participants/{token}/consent": {
-                "post": {
-                    "operationId": "consent",
-                    "parameters": [token],
-                    "requestBody": body("Consent"),
-                    "responses": _responses(
-                        {"200": ("Consent recorded", state)}, 404, 413, 415, 422
-                    ),
-                }
-            },
-            "/api/v1/participants/{token}/demographics": {
-                "post": {
-                    "operationId": "demographics",
-                    "parameters": [token],
-                    "requestBody": body("Demographics"),
-                    "responses": _responses(
-                        {"200": ("Demographics recorded", state)}, 404, 409, 413, 415, 422
-                    ),
-                }
-            },
-            "/api/v1/participants/{token}/instructions": {
-                "post": {
-                    "operationId": "instructions",
-                    "parameters": [token],
-                    "requestBody": body("Instructions"),
-                    "responses": _responses(
-                        {"200": ("Instructions read; the trials begin", state)},
-                        404, 409, 413, 415, 422,
-                    ),
-                }
-            },
-            "/api/v1/participants/{token}/trials/next": {
-                "get": {
-                    "operationId": "nextTrial",
-                    "parameters": [token],
-                    "responses": _responses({"200": ("The next trial, or done", trial)}, 404, 409),
-                }
-            },
-            "/api/v1/participants/{token}/trials/{index}": {
-                "post": {
-                    "operationId": "answerTrial",
-                    "parameters": [token, index],
-                    "requestBody": {
-                        "required": True,
-                        **_json({"oneOf": [
-                            {"$ref": f"#/components/schemas/{_answer_name(kind)}"}
-                            for kind in KINDS
-                        ]}),
-                    },
-                    "responses": _responses(
-                        {"201": ("Answer stored", stored), "200": ("Same answer again", stored)},
-                        404, 409, 413, 415, 422,
-                    ),
-                }
-            },
-            "/api/v1/participants/{token}/post": {
-                "post": {
-                    "operationId": "postStudy",
-                    "parameters": [token],
-                    "requestBody": body("Post"),
-                    "responses": _responses(
-                        {"200": ("Finished", code)}, 404, 409, 413, 415, 422
-                    ),
-                }
-            },
-        },
-        "components": {
-            "schemas": {
-                "Join": JOIN,
-                "Consent": CONSENT,
-                "Demographics": DEMOGRAPHICS,
-                "Instructions": INSTRUCTIONS,
-                **{_answer_name(kind): ANSWERS[kind] for kind in KINDS},
-                "Post": POST,
-                "Error": _error_schema(),
-                "Conflict": _error_schema({
-                    "expected_index": {"type": "integer"},
-                    "state": {"type": "string", "enum": list(PARTICIPANT_STATES)},
-                }),
-            }
-        },
+        "paths": paths,
+        "components": {"schemas": components()},
     }
+
+
+# The request schemas under the names they had before the Structs (for readers of the
+# schema itself; validate now takes the Struct).
+JOIN, CONSENT, DEMOGRAPHICS, INSTRUCTIONS, POST = (
+    components()[name] for name in ("Join", "Consent", "Demographics", "Instructions", "Post")
+)

@@ -51,7 +51,7 @@ class TrialType:
     name: ClassVar[str]
     #: The export file of its answers, without ".csv" (e.g. "ratings").
     export_name: ClassVar[str]
-    #: JSON Schema of an answer body (trial metrics are added by study.schemas).
+    #: The answer fields as JSON Schema (study.schemas builds a Struct with the trial metrics).
     answer_fields: ClassVar[dict[str, Any]]
     required_fields: ClassVar[tuple[str, ...]]
     #: The leading columns of the export file (after "participant", before the trial ones).
@@ -111,12 +111,11 @@ class TrialType:
 
     def answer_schema(self) -> dict[str, Any]:
         """Return the JSON Schema of an answer body, trial metrics included."""
-        return {
-            "type": "object",
-            "additionalProperties": False,
-            "required": list(self.required_fields),
-            "properties": {**self.answer_fields, **TRIAL_EXTRAS},
-        }
+        # study.schemas builds the answer's msgspec Struct from the fields declared here;
+        # the schema is generated from that Struct, so what is checked is what is shown.
+        from study.schemas import answer_component
+
+        return answer_component(self.name)
 
 
 TRIAL_TYPES: dict[str, TrialType] = {}
