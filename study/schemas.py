@@ -264,6 +264,9 @@ def _choices(hint: Any) -> tuple[Any, ...]:
 
 _TYPE_WORDS = {"int": "integer", "float": "number", "str": "string", "bool": "boolean"}
 _AT = re.compile(r" - at `\$(?:\.(?P<field>[^.\[`]+))?[^`]*`$")
+_UNKNOWN = re.compile(r"Object contains unknown field `(.+)`")
+_MISSING = re.compile(r"Object missing required field `(.+)`")
+_WRONG_TYPE = re.compile(r"Expected `(\w+)`, got `\w+`")
 _MESSAGES: list[tuple[re.Pattern[str], str]] = [
     (re.compile(r"Expected `\w+` >= (.+)"), "{name} must be at least {0}"),
     (re.compile(r"Expected `\w+` <= (.+)"), "{name} must be at most {0}"),
@@ -283,18 +286,18 @@ def _schema_error(struct: type[Struct], error: msgspec.ValidationError) -> Schem
     at = _AT.search(text)
     field = (at.group("field") or "") if at else ""
     what = text[: at.start()] if at else text
-    unknown = re.fullmatch(r"Object contains unknown field `(.+)`", what)
+    unknown = _UNKNOWN.fullmatch(what)
     if unknown and not field:
         valid = ", ".join(struct.__struct_fields__) or "none (send {})"
         return SchemaError(unknown[1], f"{unknown[1]} is not a field here; valid: {valid}")
-    missing = re.fullmatch(r"Object missing required field `(.+)`", what)
+    missing = _MISSING.fullmatch(what)
     if missing and not field:
         return SchemaError(missing[1], f"{missing[1]} is required")
     name = field or "body"
     if what.startswith("Invalid enum value"):
         choices = _choices(_hint(struct, field)) if field else ()
         return SchemaError(field, f"{name} must be one of: {', '.join(map(str, choices))}")
-    expected = re.fullmatch(r"Expected `(\w+)`, got `\w+`", what)
+    expected = _WRONG_TYPE.fullmatch(what)
     if expected:
         word = _TYPE_WORDS.get(expected[1], expected[1])
         return SchemaError(field, f"{name} must be of type {word}")
