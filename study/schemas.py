@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import re
 import types
 import typing
@@ -428,7 +429,8 @@ def openapi_document() -> dict[str, Any]:
         "openapi": "3.1.0",
         "info": {"title": "propcomm study platform", "version": "1"},
         "paths": paths,
-        "components": {"schemas": components()},
+        # A copy: the cached components also serve the answer schemas and must not change.
+        "components": {"schemas": copy.deepcopy(components())},
     }
 
 
