@@ -149,9 +149,7 @@ class Participant(Base):
     @property
     def answered(self) -> int:
         """Return how many trials are answered (always a prefix): the next trial's index."""
-        # Past the trials the index is post (3 + n) or done (4 + n, the only step with
-        # finished_at): so the count needs no study row, even on a detached participant.
-        return max(self.progress - steps.FIRST_TRIAL - (self.finished_at is not None), 0)
+        return steps.answered_count(self.progress, self.finished_at is not None)
 
     responses: Mapped[list[Response]] = relationship(
         back_populates="participant",

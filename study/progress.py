@@ -44,6 +44,16 @@ def answered_of(progress: int, trial_count: int) -> int:
     return min(max(progress - FIRST_TRIAL, 0), trial_count)
 
 
+def answered_count(progress: int, finished: bool) -> int:
+    """Return how many trials are answered, from the index and whether the session is done.
+
+    Past the trials the index is post (first trial + n) or done (one more, the only step
+    with a finish time), so the count needs no trial count: a detached participant or a
+    Core row can tell it without its study.
+    """
+    return max(progress - FIRST_TRIAL - finished, 0)
+
+
 def before(state: str, progress: int, trial_count: int) -> bool:
     """Tell whether the participant has not yet reached the step named `state`."""
     return STATES.index(state_of(progress, trial_count)) < STATES.index(state)

@@ -124,7 +124,7 @@ class ParticipantRow:
     @property
     def answered(self) -> int:
         """Return how many trials are answered (the index of the next trial)."""
-        return max(self.progress - steps.FIRST_TRIAL - (self.finished_at is not None), 0)
+        return steps.answered_count(self.progress, self.finished_at is not None)
 
 
 _CORE_BY_TOKEN = (
