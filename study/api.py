@@ -66,7 +66,7 @@ def json_body(struct: type[Struct]) -> dict[str, Any]:
 
 def clip_url(study: Study, clip_id: str, poster: bool = False) -> str | None:
     """Return where the browser fetches a clip, named only by its opaque public name."""
-    clip = service.clip_record(study, clip_id)
+    clip = service.study_clip(study, clip_id)
     if clip is None:
         return None
     if poster and not clip.get("poster"):

@@ -15,7 +15,7 @@ from study.api import clip_url, transaction
 from study.design_cache import design_of
 from study.models import Participant, Study
 from study.schemas import MAX_TEXT
-from study.service import clip_record
+from study.service import study_clip
 from study.trial_types import trial_type
 from study.trial_types.rating import RATING
 
@@ -141,7 +141,7 @@ def _send_clip(slug: str, public: str, poster: bool) -> ResponseReturnValue:
     # Only public names resolve: a readable clip id in the address is a 404, so a browser
     # can neither see nor probe the condition a clip shows (CONTRACTS C3).
     clip_id = stimuli.clip_for(study, public)
-    clip = clip_record(study, clip_id) if clip_id else None
+    clip = study_clip(study, clip_id) if clip_id else None
     name = clip and (clip.get("poster") if poster else clip.get("path"))
     if not clip or not name:
         abort(404)

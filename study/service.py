@@ -252,7 +252,7 @@ def begin_trials(participant: Participant) -> None:
         _touch(participant)
 
 
-def clip_record(study: Study, clip_id: str) -> dict[str, Any] | None:
+def study_clip(study: Study, clip_id: str) -> dict[str, Any] | None:
     """Return a study clip (trial or familiarisation) by id."""
     return design_of(study).clip(clip_id)
 
