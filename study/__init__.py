@@ -126,7 +126,7 @@ def _api_errors(app: Flask) -> None:
 def create_app(test_config: dict[str, Any] | None = None) -> Flask:
     """Build the study platform application."""
     from planner.instance import instance_dir
-    from study import api, auth, dashboard, landing, participant
+    from study import api, auth, dashboard, lab, landing, participant
     from study.db import default_database_url, session_factory
     from study.extensions import csrf, limiter, login_manager
 
@@ -179,6 +179,7 @@ def create_app(test_config: dict[str, Any] | None = None) -> Flask:
     app.register_blueprint(participant.bp)
     app.register_blueprint(auth.bp)
     app.register_blueprint(dashboard.bp)
+    app.register_blueprint(lab.bp)
     landing.init_app(app)
     _api_errors(app)
     app.after_request(lambda response: _security_headers(app, response))

@@ -174,7 +174,7 @@ def join(slug: str) -> ResponseReturnValue:
     with transaction() as session:
         participant, created = assignment.join(
             session, slug, body.get("external_id"), body.get("study_id"), body.get("session_id"),
-            simulated=bool(body.get("simulated", False)),
+            simulated=bool(body.get("simulated", False)), language=body.get("language"),
         )
         reply = {
             "token": participant.token,
@@ -240,7 +240,8 @@ def next_trial(token: str) -> ResponseReturnValue:
         wait_ms = service.answerable_in_ms(participant.study, trial, since, now)
         body = _trial_body(participant.study, trial, after, wait_ms, participant.row)
         # Writing only on the first serving keeps reloads and polls read-only.
-        stamp = since is None
+        # A lab participant's trial is served by the experimenter's release (study.lab).
+        stamp = since is None and not participant.lab
         if stamp and session.get_bind().dialect.name != "sqlite":
             # PostgreSQL: the conditional UPDATE takes the row lock itself, so it may join
             # this transaction. SQLite must not turn a read into a write mid-transaction
@@ -294,7 +295,7 @@ def _serve_next(session: Any, participant: Participant) -> dict[str, Any] | None
         return None
     now = utcnow()
     since = service.served_at(participant, trial.index)
-    if since is None:
+    if since is None and not participant.lab:
         # A replay of an older answer, or one whose next trial was never handed out.
         service.mark_served(session, participant.id, trial.index, now)
         service.mirror(participant, "served_index", trial.index)

@@ -50,6 +50,8 @@ def join(
     recruiter_study_id: str | None = None,
     recruiter_session_id: str | None = None,
     simulated: bool = False,
+    language: str | None = None,
+    lab: bool = False,
 ) -> tuple[Participant, bool]:
     """Return the participant for an arrival (created or returning); caller commits."""
     study = lock_study(session, slug)
@@ -78,6 +80,8 @@ def join(
         recruiter_study_id=recruiter_study_id,
         recruiter_session_id=recruiter_session_id,
         simulated=simulated,
+        language=language or study.language,
+        lab=lab,
         completion_code=secrets.token_hex(4).upper(),
         joined_at=now,
         lease_expires_at=now + lease,

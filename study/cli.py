@@ -157,6 +157,14 @@ def study_group() -> None:
     "--catch-trials", type=int, default=0, show_default=True,
     help="instructed-response trials per participant",
 )
+@click.option(
+    "--language", default="en", show_default=True,
+    help="language of participant pages (en, ja); ?lang= overrides it per participant",
+)
+@click.option(
+    "--interview", "interview", multiple=True,
+    help="a lab session's interview question (repeat, in the order asked)",
+)
 @click.option("--base-url", default="http://127.0.0.1:8000", show_default=True)
 @url_option
 def study_create(
@@ -164,7 +172,7 @@ def study_create(
     lease_minutes: int, plausible: bool, offer_groups: bool, completion_url: str | None,
     consent_file: str | None,
     properties: str, prompts: tuple[str, ...], policy_file: str | None, catch_trials: int,
-    base_url: str, database_url: str | None,
+    language: str, interview: tuple[str, ...], base_url: str, database_url: str | None,
 ) -> None:
     """Create a study from a clip manifest and print its participant link."""
     from study.studies import (
@@ -183,7 +191,8 @@ def study_create(
             consent_text=consent_from_file(consent_file),
             properties=tuple(p.strip() for p in properties.split(",") if p.strip()),
             post_prompts=prompts, exclusion_policy=exclusion_policy_from_file(policy_file),
-            catch_trials=catch_trials, offer_groups=offer_groups,
+            catch_trials=catch_trials, offer_groups=offer_groups, language=language,
+            interview_questions=interview,
         )
         with session_factory(_url(database_url))() as session, session.begin():
             study = create_study(session, settings)

@@ -100,6 +100,13 @@ class Study(Base):
     # The property groups a recognition study offers as answers ({name: [members]}, a
     # snapshot of the catalogue's groups at creation), or None when it offers none.
     offer_groups: Mapped[dict[str, list[str]] | None] = mapped_column(JSON, nullable=True)
+    # The language of the platform's own text on participant pages (study.studies
+    # LANGUAGES); a participant may override it with ?lang= (migration 0006).
+    language: Mapped[str] = mapped_column(String(16), default="en", server_default="en")
+    # The semi-structured interview questions a lab session's console asks afterwards.
+    interview_questions: Mapped[list[str]] = mapped_column(
+        JSON, default=list, server_default="[]"
+    )
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
     participants: Mapped[list[Participant]] = relationship(
@@ -130,6 +137,11 @@ class Participant(Base):
     post_answers: Mapped[list[str] | None] = mapped_column(JSON, nullable=True)
     # Created by a bot (analysis.bots), never a person: kept apart in every export.
     simulated: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+    # The language the participant's pages were shown in (None before migration 0006).
+    language: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    # In a lab session (study.lab): a trial is served when the experimenter releases it
+    # (performed on the robot, or its clip ended on the display), never by the API.
+    lab: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
     served_index: Mapped[int | None] = mapped_column(Integer, nullable=True)
     served_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     joined_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)

@@ -13,6 +13,7 @@ import msgspec
 from msgspec import UNSET, Meta, Struct, UnsetType
 
 from study.design import PROPERTIES
+from study.languages import LANGUAGES
 from study.progress import STATES
 from study.trial_types import KINDS, TRIAL_EXTRAS, TRIAL_TYPES
 
@@ -39,6 +40,8 @@ class Join(Request):
     session_id: IdString | UnsetType = UNSET
     # Set by bots (analysis.bots) so simulated answers never pass as a person's.
     simulated: bool | UnsetType = UNSET
+    # The language the pages are shown in (?lang= on the join page); the study's otherwise.
+    language: Literal[LANGUAGES] | UnsetType = UNSET  # type: ignore[valid-type]
 
 
 class Consent(Request):

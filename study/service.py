@@ -66,7 +66,7 @@ _STUDY_FIELDS = tuple(c.name for c in _STUDIES.c if c.name not in _UNCACHED)
 #: The participant columns the answer path reads.
 _PARTICIPANT_FIELDS = ("id", "token", "row", "progress", "served_index", "served_at",
                        "trials_completed_at", "finished_at", "completion_code",
-                       "lease_expires_at")
+                       "lease_expires_at", "lab")
 
 
 class StudyRow:
@@ -287,6 +287,11 @@ def clip_duration(study: Study, trial: Trial) -> float:
     return float(clip["duration_s"]) if clip else 0.0
 
 
+def release(session: Any, participant_id: int, index: int, now: datetime | None = None) -> None:
+    """Serve trial `index` of a lab participant: the demonstration is over (study.lab)."""
+    mark_served(session, participant_id, index, now)
+
+
 def served_at(participant: Participant, index: int) -> datetime | None:
     """Return when trial `index` was first served to the participant, if it was."""
     return participant.served_at if participant.served_index == index else None
@@ -352,9 +357,17 @@ def answer(
     trial = trials[index]
     now = utcnow()
     since = served_at(participant, index)
+    if participant.lab:
+        # In the lab the experimenter's release (performed on the robot, or the clip
+        # ended on the display) serves a trial: that is its viewing rule.
+        if since is None:
+            raise TooEarly(
+                f"trial {index} was not released yet: the experimenter releases it once "
+                "the demonstration is over", retry_after_ms=1000,
+            )
     # A page that reported a playback error may answer early: the clip could not play,
     # and the stored playback_errors let the analysis exclude the answer.
-    if int(body.get("playback_errors", 0)) < 1:
+    elif int(body.get("playback_errors", 0)) < 1:
         wait_ms = answerable_in_ms(study, trial, since, now)
         if wait_ms > 0:
             reason = (
@@ -390,7 +403,7 @@ def answer(
         values["lease_expires_at"] = now + timedelta(minutes=study.lease_minutes)
     if index + 1 == study.trial_count:
         values["trials_completed_at"] = now  # progress is now the post-study step
-    elif serve_next:
+    elif serve_next and not participant.lab:
         # The reply carries the next trial, so it is served now: stamping it in the same
         # UPDATE saves the conditional one GET trials/next would send.
         values["served_index"], values["served_at"] = index + 1, now

@@ -16,6 +16,7 @@ from sqlalchemy.orm import Session
 
 from sim.manifest import Manifest
 from study.design import PROPERTIES
+from study.languages import DEFAULT_LANGUAGE, LANGUAGES
 from study.manifest import clip_record, load_manifest
 from study.models import Study, new_stimulus_key
 from study.trial_types import KINDS, TrialType, is_familiarisation, trial_type
@@ -98,6 +99,10 @@ class StudySettings:
     catch_trials: int = 0
     #: Offer the catalogue's property groups (e.g. "hot or cold") as answers (recognition).
     offer_groups: bool = False
+    #: The language of the platform's text on participant pages (study.languages).
+    language: str = DEFAULT_LANGUAGE
+    #: The semi-structured interview questions of lab sessions, asked in this order.
+    interview_questions: tuple[str, ...] = ()
 
 
 def check_exclusion_policy(policy: Any, source: str = "exclusion_policy") -> dict[str, Any]:
@@ -238,7 +243,31 @@ def validate_settings(session: Session, s: StudySettings) -> dict[str, Any]:
         "stimulus_key": new_stimulus_key(),
         "exclusion_policy": policy,
         "catch_trials": s.catch_trials,
+        "language": _language(s),
+        "interview_questions": _interview_questions(s),
     }
+
+
+def _language(s: StudySettings) -> str:
+    """Return the study's language, refusing one without a shipped catalogue."""
+    if s.language not in LANGUAGES:
+        raise StudyError(
+            "language", f"no catalogue for language {s.language!r}{_hint(s.language, LANGUAGES)}"
+            f" (shipped: {', '.join(LANGUAGES)})"
+        )
+    return s.language
+
+
+def _interview_questions(s: StudySettings) -> list[str]:
+    """Return the interview questions, blank ones dropped, checked for number and size."""
+    questions = [q.strip() for q in s.interview_questions if q.strip()]
+    if len(questions) > MAX_PROMPTS:
+        raise StudyError("interview_questions",
+                         f"at most {MAX_PROMPTS} interview questions, not {len(questions)}")
+    if any(len(q) > MAX_PROMPT_CHARS for q in questions):
+        raise StudyError("interview_questions",
+                         f"a question may have at most {MAX_PROMPT_CHARS} characters")
+    return questions
 
 
 def _offered_groups(kind: TrialType, offer: bool) -> dict[str, list[str]] | None:
