@@ -126,7 +126,7 @@ def _api_errors(app: Flask) -> None:
 def create_app(test_config: dict[str, Any] | None = None) -> Flask:
     """Build the study platform application."""
     from planner.instance import instance_dir
-    from study import api, auth, dashboard, lab, landing, participant
+    from study import api, auth, dashboard, i18n, lab, landing, participant
     from study.db import default_database_url, session_factory
     from study.extensions import csrf, limiter, login_manager
 
@@ -174,6 +174,7 @@ def create_app(test_config: dict[str, Any] | None = None) -> Flask:
     csrf.init_app(app)
     limiter.init_app(app)
     login_manager.init_app(app)
+    i18n.init_app(app)
     app.register_blueprint(api.bp)
     csrf.exempt(api.bp)  # token-in-path JSON API: no cookies, and non-JSON bodies get 415
     app.register_blueprint(participant.bp)
