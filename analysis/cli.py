@@ -44,6 +44,7 @@ from analysis.report import (
 )
 from analysis.utilities import GroupUtilities, estimate_utilities
 from planner.instance import instance_dir
+from planner.options import number_list
 from planner.utilities import UtilityError, UtilityTable, load_utilities
 
 
@@ -450,22 +451,13 @@ def analyze_elements(
     click.echo(f"wrote {out / 'element_confusion.csv'} and {out / 'element_heatmap.png'}")
 
 
-def _numbers(text: str, flag: str) -> tuple[float, ...]:
-    """Parse a comma-separated list of numbers given to `flag`, naming a bad one."""
-    try:
-        return tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise click.BadParameter(f"{text!r} is not a comma-separated list of numbers",
-                                 param_hint=flag) from None
-
-
 def _lambdas(text: str | None) -> tuple[float, ...]:
     """Parse --lambdas, naming a bad value."""
     from analysis.recognition_model import LAMBDA_GRID
 
     if text is None:
         return LAMBDA_GRID
-    values = _numbers(text, "--lambdas")
+    values = tuple(number_list(text, "--lambdas"))
     if not values or any(not v > 0 for v in values):
         raise click.BadParameter("give positive penalties", param_hint="--lambdas")
     return values
@@ -612,7 +604,7 @@ def _report_ratios(text: str | None) -> tuple[float, ...] | None:
     """Parse --ratios of the report, naming a bad value."""
     if text is None:
         return None
-    values = _numbers(text, "--ratios")
+    values = tuple(number_list(text, "--ratios"))
     if not values or any(v < 1 for v in values):
         raise click.BadParameter("give time ratios >= 1", param_hint="--ratios")
     return values

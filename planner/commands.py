@@ -14,6 +14,7 @@ from planner.catalogue import Catalogue, load_catalogue
 from planner.generator import ALGORITHMS, plan_sequence
 from planner.holds import INITIAL_HOLD
 from planner.method import DEFAULT_RATIOS as RATIOS
+from planner.options import number_list
 from planner.plan import (
     CATEGORY_RULE,
     NO_TRANSITIONS_NOTE,
@@ -47,18 +48,6 @@ def _clear_errors() -> Iterator[None]:
         yield
     except (ValueError, OSError) as exc:
         raise click.ClickException(str(exc)) from None
-
-
-def _ratios(text: str) -> list[float]:
-    """Parse a comma-separated list of time ratios."""
-    try:
-        ratios = [float(part) for part in text.split(",") if part.strip()]
-    except ValueError:
-        raise click.BadParameter(f"must be numbers separated by commas, got {text!r}",
-                                 param_hint="--ratios") from None
-    if not ratios:
-        raise click.BadParameter("must name at least one ratio", param_hint="--ratios")
-    return ratios
 
 
 def _table_from(spec: str | None, catalogue: Catalogue) -> UtilityTable:
@@ -194,7 +183,7 @@ def plan(property_: str | None, category: str | None, ratio: float | None, all_:
         catalogue, timings, table = _context(utilities)
         model = load_model_option(objective, model_path, catalogue)
         if all_:
-            values = _ratios(ratios)
+            values = number_list(ratios, "--ratios", required=True, what="ratio")
             plans = plan_all(None, values, table, transitions, algorithm,
                              catalogue=catalogue, timings=timings, objective=objective,
                              model=model, category=category)
@@ -373,7 +362,8 @@ def diff(old: str, new: str, ratios: str, transitions: str) -> None:
     with _clear_errors():
         catalogue, timings = load_catalogue(), load_timings()
         tables = [_table_from(spec, catalogue) for spec in (old, new)]
-        changes = plan_changes(tables[0], tables[1], _ratios(ratios), transitions=transitions,
+        values = number_list(ratios, "--ratios", required=True, what="ratio")
+        changes = plan_changes(tables[0], tables[1], values, transitions=transitions,
                                catalogue=catalogue, timings=timings, include_unchanged=True)
     click.echo(format_changes(changes))
 

@@ -12,6 +12,7 @@ from typing import Any
 import click
 
 from planner.method import DEFAULT_RATIOS as RATIOS
+from planner.options import number_list
 from planner.plan import OBJECTIVES, TRANSITION_MODES
 
 DEFAULT_RATIOS = ",".join(f"{r:g}" for r in RATIOS)
@@ -20,15 +21,6 @@ DEFAULT_RATIOS = ",".join(f"{r:g}" for r in RATIOS)
 def _split(text: str | None) -> list[str]:
     """Split a comma-separated option into stripped, non-empty items."""
     return [t.strip() for t in (text or "").split(",") if t.strip()]
-
-
-def _numbers(text: str | None, kind: type, option: str) -> list[Any]:
-    """Parse a comma-separated list of numbers, naming the option on failure."""
-    try:
-        return [kind(t) for t in _split(text)]
-    except ValueError:
-        raise click.BadParameter(f"{text!r} is not a comma-separated list of "
-                                 f"{kind.__name__}s", param_hint=option) from None
 
 
 @contextlib.contextmanager
@@ -154,7 +146,7 @@ def rating_set(out: Path, properties: str | None, elements: str | None,
     """Render one clip per property x key element x repetition count, as published."""
     from sim.clipset import rating_set as build_rating_set
 
-    reps = _numbers(repetitions, int, "--repetitions")
+    reps = number_list(repetitions, "--repetitions", int)
     with _errors():
         settings = _settings(width, height, fps, renderer, workers, scheduler, playback_speed)
         result = build_rating_set(out, properties=_split(properties) or None,
@@ -204,9 +196,7 @@ def recognition_set(out: Path, ratios: str, properties: str | None, utilities: s
     """Render the planned sequence for every property x time ratio, plus familiarisation."""
     from sim.clipset import recognition_set as build_recognition_set
 
-    values = _numbers(ratios, float, "--ratios")
-    if not values:
-        raise click.BadParameter("give at least one ratio", param_hint="--ratios")
+    values = number_list(ratios, "--ratios", required=True, what="ratio")
     if objective == "recognition" and model_path is None:
         raise click.UsageError("--objective recognition needs --model FILE.")
     with _errors():

@@ -11,6 +11,7 @@ from typing import Any
 
 import click
 
+from planner.options import number_list
 from study.assignment import least_filled_row
 from study.design import (
     KINDS,
@@ -211,21 +212,6 @@ def catalogue_clips(kind: str, ratios: Sequence[float] | None = None,
     return [{name: getattr(job, name) for name in DESIGN_FIELDS} for job in jobs]
 
 
-def _ratios(text: str | None) -> list[float] | None:
-    """Parse --ratios (comma-separated numbers), naming the option on failure."""
-    if text is None:
-        return None
-    items = [t.strip() for t in text.split(",") if t.strip()]
-    try:
-        values = [float(t) for t in items]
-    except ValueError:
-        raise click.BadParameter(f"{text!r} is not a comma-separated list of numbers",
-                                 param_hint="--ratios") from None
-    if not values:
-        raise click.BadParameter("give at least one ratio", param_hint="--ratios")
-    return values
-
-
 def summary_lines(kind: str, clips: Sequence[Clip], arrivals: Sequence[Arrival],
                   result: Balance, catch_trials: int) -> list[str]:
     """Return the plain-text balance summary of a design's first arrivals."""
@@ -284,7 +270,8 @@ def design_command(kind: str, manifest: Path | None, from_catalogue: bool, ratio
         raise click.UsageError("Give --clips MANIFEST or --from-catalogue.")
     if manifest is not None and (ratios is not None or utilities is not None):
         raise click.UsageError("--ratios and --utilities go with --from-catalogue.")
-    values = _ratios(ratios)
+    values = (None if ratios is None
+              else number_list(ratios, "--ratios", required=True, what="ratio"))
     try:
         clips = (manifest_clips(manifest, kind) if manifest is not None
                  else catalogue_clips(kind, values, utilities))
