@@ -1,19 +1,250 @@
-"""Participant-page languages through gettext (Flask-Babel)."""
+"""Participant-page languages through gettext (Flask-Babel).
+
+The catalogues ship as .po files under study/translations and are compiled in memory when
+the app starts, so no generated .mo file is kept in the repository or the wheel.
+"""
 
 from __future__ import annotations
 
-from flask import Flask, request
-from flask_babel import Babel
+import functools
+import io
+from pathlib import Path
+from typing import Any
 
-from study.languages import DEFAULT_LANGUAGE, LANGUAGES
+from babel import Locale
+from babel.messages.mofile import write_mo
+from babel.messages.pofile import read_po
+from babel.support import Translations
+from flask import Flask, g, request
+from flask_babel import Babel, Domain, get_locale, get_translations, gettext
+
+from study.languages import DEFAULT_LANGUAGE, LANGUAGE_NAMES, LANGUAGES
+
+#: Where the catalogues live: <lang>/LC_MESSAGES/messages.po, and messages.pot.
+TRANSLATIONS = Path(__file__).resolve().parent / "translations"
+DOMAIN = "messages"
+#: The language of the API's own error texts: a page in another language shows its own.
+API_LANGUAGE = "en"
+#: Endpoints (or blueprints) for the experimenter, which stay in English whatever is asked.
+EXPERIMENTER_BLUEPRINTS = frozenset({"dashboard", "auth"})
+EXPERIMENTER_ENDPOINTS = frozenset({"lab.console"})
+
+
+def catalogue_path(language: str) -> Path:
+    """Return the .po file of one language."""
+    return TRANSLATIONS / language / "LC_MESSAGES" / f"{DOMAIN}.po"
+
+
+def compile_catalogue(path: Path) -> Translations:
+    """Return the translations of a .po file, compiled in memory."""
+    with path.open("rb") as fh:
+        catalogue = read_po(fh, domain=DOMAIN)
+    buffer = io.BytesIO()
+    write_mo(buffer, catalogue)
+    buffer.seek(0)
+    return Translations(buffer, domain=DOMAIN)
+
+
+@functools.cache
+def catalogues() -> dict[str, Translations]:
+    """Return every shipped language's compiled catalogue (read once per process)."""
+    found: dict[str, Translations] = {}
+    for language in LANGUAGES:
+        path = catalogue_path(language)
+        if not path.is_file():
+            # A wheel without its .po files would show every page in English unnoticed.
+            raise RuntimeError(f"the {language!r} catalogue is missing: {path}")
+        found[language] = compile_catalogue(path)
+    return found
+
+
+class CatalogueDomain(Domain):
+    """Flask-Babel's domain, answered from the catalogues compiled at startup."""
+
+    def get_translations(self) -> Translations:
+        """Return the current request's catalogue (English when none is selected)."""
+        locale = get_locale()
+        shipped = catalogues()
+        return shipped.get(str(locale), shipped[DEFAULT_LANGUAGE])
+
+
+class _Babel(Babel):
+    """Flask-Babel with the in-memory catalogues as its one domain."""
+
+    @functools.cached_property
+    def domain_instance(self) -> Domain:  # type: ignore[override]
+        """Return the domain every gettext call of the app goes through."""
+        return CatalogueDomain(domain=DOMAIN)
+
+
+def shipped(code: str | None) -> str | None:
+    """Return the shipped language a code names (ja, JA, ja-JP), or None."""
+    if not code:
+        return None
+    code = code.strip().lower().replace("_", "-")
+    if code in LANGUAGES:
+        return code
+    primary = code.split("-", 1)[0]
+    return primary if primary in LANGUAGES else None
+
+
+def asked_language() -> str | None:
+    """Return the shipped language ?lang= asks for, or None (absent or unknown)."""
+    # An unknown code is ignored rather than refused: a link with a mistyped or
+    # unsupported ?lang= still leads the participant into the study.
+    return shipped(request.args.get("lang"))
+
+
+def use_language(participant: str | None = None, study: str | None = None) -> None:
+    """Tell select_locale the participant's recorded language and the study's."""
+    g.participant_language = participant
+    g.study_language = study
 
 
 def select_locale() -> str:
-    """Return the language of this request: ?lang= when shipped, else the default."""
-    asked = request.args.get("lang")
-    return asked if asked in LANGUAGES else DEFAULT_LANGUAGE
+    """Return this request's language: ?lang=, the participant's, the study's, the browser's."""
+    if request.blueprint in EXPERIMENTER_BLUEPRINTS or request.endpoint in EXPERIMENTER_ENDPOINTS:
+        return DEFAULT_LANGUAGE
+    for choice in (asked_language(), g.get("participant_language"), g.get("study_language")):
+        if shipped(choice):
+            return str(shipped(choice))
+    # No study behind the page (the front page, a mistyped link): the browser's preference.
+    best = request.accept_languages.best_match(LANGUAGES)
+    return best or DEFAULT_LANGUAGE
+
+
+def page_language() -> str:
+    """Return the language this page is shown in."""
+    return str(get_locale() or DEFAULT_LANGUAGE)
+
+
+def lang_args() -> dict[str, str]:
+    """Return the ?lang= to keep on links between participant pages (empty when none)."""
+    asked = asked_language()
+    return {"lang": asked} if asked else {}
+
+
+def language_links() -> list[dict[str, Any]]:
+    """Return a link per shipped language to this page, keeping the rest of its query."""
+    here = page_language()
+    links = []
+    for code in LANGUAGES:
+        query = {**request.args.to_dict(), "lang": code}
+        links.append({"code": code, "name": LANGUAGE_NAMES[code], "current": code == here,
+                      "query": query})
+    return links
+
+
+def property_label(name: str) -> str:
+    """Return how a page shows one of the eight properties (the API keeps the name)."""
+    labels = {
+        "hot": gettext("hot"),
+        "cold": gettext("cold"),
+        "heavy": gettext("heavy"),
+        "light": gettext("light"),
+        "slippery": gettext("slippery"),
+        "sticky": gettext("sticky"),
+        "fragile": gettext("fragile"),
+        "smelly": gettext("smelly"),
+    }
+    return labels.get(name, name)
+
+
+def property_labels() -> dict[str, str]:
+    """Return every property's label on this page, by property name."""
+    from planner.method import PROPERTIES
+
+    return {name: property_label(name) for name in PROPERTIES}
+
+
+def group_label(members: list[str]) -> str:
+    """Return how a page shows a group answer: its members' labels joined by "or"."""
+    labels = [property_label(m) for m in members]
+    text = labels[0] if labels else ""
+    for label in labels[1:]:
+        text = gettext("%(first)s or %(second)s", first=text, second=label)
+    return text
+
+
+def plural_forms(singular: str, plural: str) -> dict[str, str]:
+    """Return a plural message in each plural category of the page's language (CLDR tags).
+
+    The page's script picks the form with Intl.PluralRules, which uses the same CLDR rules
+    the catalogue's Plural-Forms come from; `%(num)s` stays for the script to fill in.
+    """
+    locale = Locale.parse(page_language())
+    forms: dict[str, str] = {}
+    for n in range(200):
+        tag = locale.plural_form(n)
+        if tag not in forms:
+            # Unformatted: the script fills %(num)s in with the count it has.
+            forms[tag] = get_translations().ungettext(singular, plural, n)
+    return forms
+
+
+def page_text(offer_groups: dict[str, list[str]] | None = None) -> dict[str, Any]:
+    """Return every text the participant pages' scripts show, in the page's language."""
+    from study.design import NONE_CHOICE
+
+    labels: dict[str, str] = {**property_labels(), NONE_CHOICE: gettext("none of these")}
+    for name, members in (offer_groups or {}).items():
+        labels[name] = group_label(members)
+    return {
+        "language": page_language(),
+        "api_language": API_LANGUAGE,
+        "labels": labels,
+        "loading": gettext("Loading…"),
+        "invalid_link": gettext("This link is not valid."),
+        "no_connection": gettext("No connection to the server; please try again."),
+        "no_questions": gettext(
+            "This page could not load the questions for this study; please reload."
+        ),
+        "video_number": gettext("Video %(number)s"),
+        "next_failed": gettext("Could not load the next video."),
+        "answer_failed": gettext("Your answer could not be saved; please try again."),
+        "consent_failed": gettext("Could not record consent."),
+        "demographics_failed": gettext("Please check your answers."),
+        "begin_failed": gettext("Could not start the videos; please try again."),
+        "post_failed": gettext("Could not send your answers."),
+        "join_failed": gettext("Could not join the study."),
+        "catch_rating": gettext(
+            "Attention check: whatever the video shows, answer %(answer)s for this clip."
+        ),
+        "catch_choice": gettext(
+            'Attention check: whatever the video shows, choose "%(answer)s" for this clip.'
+        ),
+        "answer_too_long": gettext(
+            "This answer has %(length)s; the limit is %(max)s. Please shorten it by "
+            "%(over)s; nothing has been sent yet."
+        ),
+        "too_large": gettext(
+            "What you wrote is too large to send. Your text is still in the form: please "
+            "shorten it and send it again."
+        ),
+        "characters": plural_forms("%(num)s character", "%(num)s characters"),
+        "characters_left": plural_forms("%(num)s character left.", "%(num)s characters left."),
+        "answers_too_long": gettext(
+            "Your answers are too long to send together (%(size)s, the limit is %(max)s). "
+            "Please shorten them; nothing has been sent yet."
+        ),
+        "bytes": plural_forms("%(num)s byte", "%(num)s bytes"),
+    }
+
+
+def _template_globals() -> dict[str, Any]:
+    """Give every template the page's language and the ?lang= its links keep."""
+    if not request:
+        return {}
+    return {
+        "page_language": page_language(),
+        "lang_args": lang_args(),
+        "language_links": language_links,
+        "property_label": property_label,
+    }
 
 
 def init_app(app: Flask) -> None:
     """Install gettext in the app and its templates (`_`, `ngettext` in Jinja)."""
-    Babel(app, locale_selector=select_locale)
+    catalogues()  # a missing or broken catalogue stops the app here, not on a page
+    _Babel(app, locale_selector=select_locale)
+    app.context_processor(_template_globals)

@@ -8,9 +8,10 @@ from pathlib import Path
 
 from flask import Blueprint, abort, current_app, render_template, send_file
 from flask.typing import ResponseReturnValue
-from sqlalchemy import select
+from flask_babel import ngettext
+from sqlalchemy import select, update
 
-from study import stimuli
+from study import i18n, stimuli
 from study.api import clip_url, transaction
 from study.design_cache import design_of
 from study.models import Participant, Study
@@ -43,20 +44,44 @@ class StudyDuration:
     @property
     def minutes_text(self) -> str:
         """Return the promise in words, e.g. "7 minutes" or "1 minute"."""
-        return plural(self.minutes, "minute")
+        return minutes_text(self.minutes)
 
     @property
     def video_text(self) -> str:
         """Return the length of all the videos in words, rounded up to whole seconds."""
         seconds = math.ceil(self.video_s)
         if seconds < 60:
-            return plural(seconds, "second")
+            return seconds_text(seconds)
         minutes, rest = divmod(seconds, 60)
-        return plural(minutes, "minute") + (f" {plural(rest, 'second')}" if rest else "")
+        if not rest:
+            return minutes_text(minutes)
+        return str(ngettext("%(num)s minute", "%(num)s minutes", minutes)) + " " + (
+            seconds_text(rest)
+        )
+
+    @property
+    def answer_text(self) -> str:
+        """Return the time allowed for answering each video in words."""
+        return seconds_text(self.answer_allowance_s)
+
+    @property
+    def fixed_steps_text(self) -> str:
+        """Return the time of the steps around the trials in words, in whole minutes."""
+        return minutes_text(math.ceil(self.fixed_steps_s / 60))
+
+
+def minutes_text(count: int) -> str:
+    """Return a number of minutes in words, in the page's language."""
+    return str(ngettext("%(num)s minute", "%(num)s minutes", count))
+
+
+def seconds_text(count: int) -> str:
+    """Return a number of seconds in words, in the page's language."""
+    return str(ngettext("%(num)s second", "%(num)s seconds", count))
 
 
 def plural(count: int, unit: str) -> str:
-    """Return a count with its unit in the singular or the plural."""
+    """Return a count with an English unit in the singular or the plural (no catalogue)."""
     return f"{count} {unit}" if count == 1 else f"{count} {unit}s"
 
 
@@ -106,7 +131,17 @@ def join_page(slug: str) -> ResponseReturnValue:
         if study is None:
             abort(404)
         duration = expected_duration(study) if study.state == "open" else None
-    return render_template("participant/join.html", study=study, duration=duration)
+    i18n.use_language(study=study.language)
+    return render_template("participant/join.html", study=study, duration=duration,
+                           page_text=i18n.page_text())
+
+
+def record_language(participant_id: int, language: str) -> None:
+    """Store the language a participant's page is shown in (one UPDATE)."""
+    with transaction() as session:
+        session.execute(
+            update(Participant).where(Participant.id == participant_id).values(language=language)
+        )
 
 
 @bp.get("/p/<token>")
@@ -122,6 +157,12 @@ def session_page(token: str) -> ResponseReturnValue:
             for c in study.familiarisation
         ]
         aspect = clip_aspect(study)
+        i18n.use_language(participant.language, study.language)
+    shown = i18n.page_language()
+    if participant.language != shown:
+        # ?lang= changed the language (or it predates migration 0006): the export must say
+        # what the participant saw, so the page's language is recorded; unchanged, no write.
+        record_language(participant.id, shown)
     return render_template(
         "participant/session.html",
         study=study,
@@ -132,6 +173,7 @@ def session_page(token: str) -> ResponseReturnValue:
         post_max_bytes=current_app.config.get("POST_MAX_CONTENT_LENGTH")
         or current_app.config["MAX_CONTENT_LENGTH"],
         clip_aspect=aspect,
+        page_text=i18n.page_text(study.offer_groups),
     )
 
 

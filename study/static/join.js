@@ -8,11 +8,17 @@
   const key = "propcomm:" + slug;
   const errorBox = document.getElementById("join-error");
   const query = new URLSearchParams(window.location.search);
-  const go = (token) => { window.location.assign(box.dataset.session.replace("TOKEN", encodeURIComponent(token))); };
+  const text = JSON.parse(document.getElementById("page-text").textContent);
+  // The session page keeps an explicit ?lang= (it also knows the language recorded here).
+  const lang = query.get("lang") ? "?lang=" + encodeURIComponent(query.get("lang")) : "";
+  const go = (token) => {
+    window.location.assign(box.dataset.session.replace("TOKEN", encodeURIComponent(token)) + lang);
+  };
 
   async function join() {
     start.disabled = true;
-    const body = {};
+    // The language this page is shown in is the one the participant's pages keep.
+    const body = { language: text.language };
     // Prolific (and similar recruiters) pass their ids in the link.
     const pid = query.get("PROLIFIC_PID") || query.get("external_id");
     if (pid) body.external_id = pid;
@@ -31,7 +37,7 @@
       window.localStorage.setItem(key, data.token);
       return go(data.token);
     }
-    errorBox.textContent = data.error || "Could not join the study.";
+    errorBox.textContent = (text.api_language === text.language && data.error) || text.join_failed;
     errorBox.hidden = false;
     start.disabled = false;
   }

@@ -7,7 +7,14 @@
   const form = document.getElementById("post-form");
   if (!form) return;
   const boxes = [...form.querySelectorAll("textarea[data-max-chars]")];
-  const number = (n) => n.toLocaleString("en");
+  // The texts and the number format are the page's language (study.i18n.page_text).
+  const text = JSON.parse(document.getElementById("page-text").textContent);
+  const number = (n) => n.toLocaleString(text.language);
+  const format = (template, values) =>
+    template.replace(/%\((\w+)\)s/g, (whole, name) => (name in values ? String(values[name]) : whole));
+  const rules = new Intl.PluralRules(text.language);
+  // A count with its noun in the right plural form (the forms come from the catalogue).
+  const counted = (forms, n) => format(forms[rules.select(n)] || forms.other, { num: number(n) });
 
   function noteFor(box) {
     return document.getElementById(box.id + "-limit");
@@ -18,13 +25,15 @@
     const note = noteFor(box);
     let message = "";
     if (length > max) {
-      message = "This answer has " + number(length) + " characters; the limit is " + number(max) +
-        ". Please shorten it by " + number(length - max) + " characters; nothing has been sent yet.";
+      message = format(text.answer_too_long, {
+        length: counted(text.characters, length), max: number(max),
+        over: counted(text.characters, length - max),
+      });
     }
     box.setCustomValidity(message);
     note.classList.toggle("error", message !== "");
     // Count down near the limit, so nobody meets it by surprise.
-    note.textContent = message || (length >= max * 0.9 ? number(max - length) + " characters left." : "");
+    note.textContent = message || (length >= max * 0.9 ? counted(text.characters_left, max - length) : "");
     note.hidden = note.textContent === "";
     return message === "";
   }
@@ -36,8 +45,9 @@
     const last = boxes[boxes.length - 1];
     const maxBytes = Number(form.dataset.maxBytes);  // read now: a page may be told less
     if (!maxBytes || size <= maxBytes) return true;
-    last.setCustomValidity("Your answers are too long to send together (" + number(size) +
-      " bytes, the limit is " + number(maxBytes) + "). Please shorten them; nothing has been sent yet.");
+    last.setCustomValidity(format(text.answers_too_long, {
+      size: counted(text.bytes, size), max: counted(text.bytes, maxBytes),
+    }));
     noteFor(last).textContent = last.validationMessage;
     noteFor(last).classList.add("error");
     noteFor(last).hidden = false;

@@ -9,6 +9,14 @@
   const api = root.dataset.api;
   const kindUi = (window.propcommTrialTypes || {})[root.dataset.kind];
   const $ = (id) => document.getElementById(id);
+  // Every text this script shows comes from the page, in the page's language (study.i18n).
+  const text = JSON.parse($("page-text").textContent);
+  const format = (template, values) =>
+    template.replace(/%\((\w+)\)s/g, (whole, name) => (name in values ? String(values[name]) : whole));
+  // The API's own messages are in one language; a page in another shows its own sentence.
+  const apiSpeaksPage = text.api_language === text.language;
+  // (The offline message is the page's own.)
+  const said = (data, own) => ((apiSpeaksPage || data.offline) && data.error) || own;
   const steps = ["consent", "demographics", "instructions", "trial", "post", "done"];
   let trial = null;
   let metrics = null;
@@ -35,7 +43,7 @@
     } catch (error) {
       // Offline or the reply was lost: report status 0 so the step can be retried; the
       // server treats the same answer sent again as a replay, never as a second answer.
-      return { status: 0, data: { error: "No connection to the server; please try again." } };
+      return { status: 0, data: { error: text.no_connection, offline: true } };
     }
     const data = await response.json().catch(() => ({}));
     return { status: response.status, data };
@@ -43,7 +51,7 @@
 
   async function route() {
     const { status, data } = await call("GET", "");
-    if (status !== 200) return fail(data.error || "This link is not valid.");
+    if (status !== 200) return fail(said(data, text.invalid_link));
     // The server keeps every step, the instructions included, so a reload resumes there.
     if (data.state === "trials") return nextTrial();
     if (data.state === "done") return done(data.completion_code, data.completion_url);
@@ -64,7 +72,7 @@
 
   async function nextTrial() {
     const { status, data } = await call("GET", "/trials/next");
-    if (status !== 200) return fail(data.error || "Could not load the next video.");
+    if (status !== 200) return fail(said(data, text.next_failed));
     return showTrial(data);
   }
 
@@ -74,12 +82,13 @@
     metrics = { endedAt: null, maxTime: 0, replays: 0, errors: 0 };
     $("playback-note").hidden = true;
     $("answer-form").reset();
-    $("trial-number").textContent = "Video " + (data.index + 1);
+    $("trial-number").textContent = format(text.video_number, { number: data.index + 1 });
     // An attention check says in plain words which answer to give for this clip.
-    $("catch-instruction").textContent = data.catch_instruction || "";
-    $("catch-instruction").hidden = !data.catch_instruction;
+    const instruction = catchInstruction(data);
+    $("catch-instruction").textContent = instruction;
+    $("catch-instruction").hidden = !instruction;
     $("trial-progress").value = data.index;
-    kindUi.show(data, $);
+    kindUi.show(data, $, text);
     setAnswerEnabled(false);
     $("playback-error").hidden = true;
     show("trial");
@@ -89,6 +98,18 @@
     video.play().catch(() => { video.controls = true; });  // autoplay refused: let them press play
     // Fetch the next clip while this one plays, so it starts without a wait.
     if (data.next_clip_url) { $("preload").src = data.next_clip_url; $("preload").load(); }
+  }
+
+  function catchInstruction(data) {
+    // Worded here from the expected answer, so it is in the page's language; the API's
+    // catch_instruction is the same sentence in English.
+    if (data.catch_expected === undefined || data.catch_expected === null) return "";
+    const expected = String(data.catch_expected);
+    if (/^[+-]?\d+$/.test(expected)) {
+      const value = Number(expected);
+      return format(text.catch_rating, { answer: value > 0 ? "+" + value : String(value) });
+    }
+    return format(text.catch_choice, { answer: text.labels[expected] || expected });
   }
 
   const video = $("clip");
@@ -158,14 +179,14 @@
       return nextTrial();
     }
     $("submit-answer").disabled = false;
-    fail(data.error || "Your answer could not be saved; please try again.");
+    fail(said(data, text.answer_failed));
   });
 
   $("consent-form").addEventListener("submit", async (event) => {
     event.preventDefault();
     const { status, data } = await call("POST", "/consent", { agree: $("agree").checked });
     if (status === 200) return route();
-    fail(data.error || "Could not record consent.");
+    fail(said(data, text.consent_failed));
   });
   $("demographics-form").addEventListener("submit", async (event) => {
     event.preventDefault();
@@ -173,20 +194,21 @@
       age: Number($("age").value), gender: $("gender").value,
     });
     if (status === 200) return route();
-    fail(data.error || "Please check your answers.");
+    fail(said(data, text.demographics_failed));
   });
   $("begin").addEventListener("click", async () => {
     for (const v of document.querySelectorAll("video.familiarisation")) v.pause();
     const { status, data } = await call("POST", "/instructions", {});
     if (status === 200) return route();
-    fail(data.error || "Could not start the videos; please try again.");
+    fail(said(data, text.begin_failed));
   });
   $("post-form").addEventListener("submit", async (event) => {
     event.preventDefault();
     const answers = [...document.querySelectorAll("textarea.prompt")].map((t) => t.value);
     const { status, data } = await call("POST", "/post", { comments: $("comments").value, answers });
     if (status === 200) return done(data.completion_code, data.completion_url);
-    fail(data.error || "Could not send your answers.");
+    if (status === 413) return fail(said(data, text.too_large));
+    fail(said(data, text.post_failed));
   });
 
   function done(code, url) {
@@ -199,6 +221,6 @@
     }
   }
 
-  if (!kindUi) return fail("This page could not load the questions for this study; please reload.");
+  if (!kindUi) return fail(text.no_questions);
   route().catch((e) => fail(String(e)));
 })();

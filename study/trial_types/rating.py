@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
+from flask_babel import lazy_gettext
+
 from planner.method import RATING_MAX, RATING_MIN
 from study.design import Trial
 from study.trial_types import Column, TrialType, register
@@ -25,8 +27,10 @@ class Rating(TrialType):
         Column("repetitions", "integer", "repetitions of the element, 1..4"),
         Column("rating", "integer", "-3 hindered recognition .. 0 neutral .. +3 helped"),
     )
-    #: The words under the scale points (the rest stay bare numbers).
-    anchors = {RATING_MIN: "hindered recognition", 0: "neutral", RATING_MAX: "helped recognition"}
+    #: The words under the scale points (the rest stay bare numbers); each page shows them
+    #: in its own language, and outside a request they read as the English here.
+    anchors = {RATING_MIN: lazy_gettext("hindered recognition"), 0: lazy_gettext("neutral"),
+               RATING_MAX: lazy_gettext("helped recognition")}
     script = "types/rating.js"
     template = "participant/types/rating.html"
 

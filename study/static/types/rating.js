@@ -4,8 +4,10 @@
   const types = (window.propcommTrialTypes = window.propcommTrialTypes || {});
   types.rating = {
     fieldsets: ["rating-set"],
-    show(data, $) {
-      $("property-name").textContent = String(data.property).toUpperCase();
+    show(data, $, text) {
+      // The API names the property; the page shows its label in the page's language.
+      const label = (text && text.labels[data.property]) || String(data.property);
+      $("property-name").textContent = label.toUpperCase();
     },
     picked(form) {
       return form.querySelector("input[name=rating]:checked") !== null;

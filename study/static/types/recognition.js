@@ -2,15 +2,16 @@
 "use strict";
 (function () {
   const types = (window.propcommTrialTypes = window.propcommTrialTypes || {});
-  function choiceList(container, name, type, choices, labels) {
+  function choiceList(container, name, type, choices, labels, shown) {
     container.replaceChildren();
     for (const value of choices) {
       const label = document.createElement("label");
       const input = document.createElement("input");
       input.type = type; input.name = name; input.value = value;
       if (type === "radio") input.required = true;
-      // A group answer ("temperature") is shown by its label ("hot or cold").
-      const text = labels[value] || value;
+      // A group answer ("temperature") is shown by its label ("hot or cold"); every
+      // answer by its label in the page's language, while the value sent stays the name.
+      const text = shown[value] || labels[value] || value;
       if (labels[value]) label.className = "phrase";
       label.append(input, document.createTextNode(" " + text));
       container.append(label);
@@ -18,12 +19,13 @@
   }
   types.recognition = {
     fieldsets: ["chosen-set", "plausible-set"],
-    show(data, $) {
+    show(data, $, text) {
       const labels = data.choice_labels || {};
-      choiceList($("choices"), "chosen", "radio", data.choices, labels);
+      const shown = (text && text.labels) || {};
+      choiceList($("choices"), "chosen", "radio", data.choices, labels, shown);
       // Plausible properties are single properties; groups are offered only as the answer.
       const single = data.choices.filter((c) => !(c in labels));
-      if ($("plausible-choices")) choiceList($("plausible-choices"), "plausible", "checkbox", single, labels);
+      if ($("plausible-choices")) choiceList($("plausible-choices"), "plausible", "checkbox", single, labels, shown);
     },
     picked(form) {
       return form.querySelector("input[name=chosen]:checked") !== null;
