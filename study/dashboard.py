@@ -29,20 +29,23 @@ from flask_wtf import FlaskForm
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 from wtforms import BooleanField, IntegerField, SelectField, StringField, TextAreaField
+from wtforms.fields.choices import SelectChoice
 from wtforms.validators import URL, DataRequired, Length, NumberRange, Optional
 
 from study.api import transaction
 from study.design import KINDS
-from study.export import frames_for, participant_label, study_settings
+from study.export import export_names, frames_for, participant_label, study_settings
 from study.figure_cache import Figure, FigureCache, answer_stamp, answer_summary
+from study.lab import StartLabForm, lab_sessions
+from study.languages import DEFAULT_LANGUAGE, LANGUAGE_NAMES, LANGUAGES
 from study.models import Participant, Study, utcnow
 from study.studies import StudyError, StudySettings, create_study, find_study, planned_n_warning
-from study.trial_types import TRIAL_TYPES, answer_text, trial_type
+from study.trial_types import TRIAL_TYPES, answer_text
 
 bp = Blueprint("dashboard", __name__, url_prefix="/dashboard")
 #: Every export table a study may have: each trial type's answer file, then the common ones.
 EXPORTS = (*(kind.export_name for kind in TRIAL_TYPES.values()), "participants", "stimuli",
-           "codebook")
+           "interview", "lab_events", "codebook")
 MAX_ROWS_SHOWN = 60
 FIGURES = "propcomm.figures"
 
@@ -77,6 +80,16 @@ class StudyForm(FlaskForm):
     post_prompts = TextAreaField(
         "Post-study questions, one per line (blank: default)", validators=[Length(max=6000)]
     )
+    language = SelectField(
+        "Language of the participant pages (?lang= overrides it per participant)",
+        choices=[SelectChoice(code, f"{LANGUAGE_NAMES.get(code, code)} ({code})")
+                 for code in LANGUAGES],
+        default=DEFAULT_LANGUAGE,
+    )
+    interview_questions = TextAreaField(
+        "Interview questions of lab sessions, one per line (blank: none)",
+        validators=[Length(max=6000)],
+    )
 
 
 @dataclass(frozen=True)
@@ -91,8 +104,8 @@ class RowProgress:
 
 
 def study_exports(study: Study) -> list[str]:
-    """Return the export tables of one study: its own answer file and the common ones."""
-    return [trial_type(study.kind).export_name, "participants", "stimuli", "codebook"]
+    """Return the export tables of one study: its own answer file, the common ones, lab ones."""
+    return export_names(study)
 
 
 def progress(study: Study) -> list[RowProgress]:
@@ -200,6 +213,8 @@ def new_study() -> ResponseReturnValue:
             properties=tuple(
                 p.strip().lower() for p in (form.properties.data or "").split(",") if p.strip()
             ),
+            language=form.language.data or DEFAULT_LANGUAGE,
+            interview_questions=tuple((form.interview_questions.data or "").splitlines()),
         )
         try:
             with transaction() as session:
@@ -244,6 +259,8 @@ def study_page(slug: str) -> ResponseReturnValue:
             prolific=prolific, warning=warning, figures=shown.figures if shown else [],
             figure_set=shown, figures_fresh=fresh, answers=stamp.answers, simulated=simulated,
             form=ActionForm(), exports=study_exports(study), now=utcnow(),
+            lab_form=StartLabForm(), labs=[(participant_label(lab.participant), lab, counts.get(
+                lab.participant_id, 0)) for lab in lab_sessions(session, study)],
         )
 
 

@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session
 
 from planner.files import write_json
 from study.db import session_factory
-from study.models import Participant, Response, Study, utcnow
+from study.models import InterviewNote, LabEvent, LabSession, Participant, Response, Study, utcnow
 from study.service import VIEWING_TOLERANCE_S
 from study.stimuli import stimulus_map
 from study.studies import exclusion_policy_of, find_study
@@ -41,7 +41,12 @@ PARTICIPANT_COLUMNS = [
     "participant", "token_hash", "row", "external_id", "recruiter_study_id",
     "recruiter_session_id", "state", "abandoned", "answers", "age", "gender", "joined_at",
     "consented_at", "demographics_at", "trials_completed_at", "finished_at",
-    "lease_expires_at", "comments", "post_answers", "simulated", "progress",
+    "lease_expires_at", "comments", "post_answers", "simulated", "progress", "language", "lab",
+]
+INTERVIEW_COLUMNS = ["participant", "question_index", "question", "note", "updated_at"]
+LAB_EVENT_COLUMNS = [
+    "participant", "trial_index", "clip_id", "released_at", "how", "released_by",
+    "performed_at", "play_requested_at", "plays", "clip_ended_at", "answered_at",
 ]
 STIMULI_COLUMNS = ["public_id", "clip_id"]
 #: Columns whose text comes from participants or their links (free text and recruiter ids).
@@ -52,13 +57,16 @@ FREE_TEXT_COLUMNS = (
 FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
 _TRIAL_DOC = [
     ("trial_index", "integer", "position of the trial in the participant's order, from 0"),
-    ("rt_ms", "integer", "milliseconds from the clip's end to the answer (browser clock)"),
+    ("rt_ms", "integer", "milliseconds from the clip's end to the answer (browser clock); for a "
+     "lab participant (participants.csv lab) from the trial's release: performed on the "
+     "robot, or the clip's end on the display (lab_events.csv)"),
     ("watched_fraction", "number", "largest fraction of the clip played, 0..1"),
     ("replays", "integer", "times the participant replayed the clip"),
     ("clip_id", "string", "clip id in the study's clip manifest"),
     ("answered_at", "datetime", "when the server stored the answer (UTC, ISO-8601)"),
     ("playback_errors", "integer", "times the browser failed to play the clip"),
-    ("served_at", "datetime", "when the server first handed out the trial (UTC, ISO-8601)"),
+    ("served_at", "datetime", "when the server first handed out the trial (UTC, ISO-8601); "
+     "for a lab participant, when the experimenter released it"),
     ("catch_expected", "string", "instructed answer of a catch trial (rating: e.g. 2; "
      "recognition: a property; element recognition: a property or none); "
      "empty for an ordinary trial. Analyses leave catch trials out"),
@@ -112,6 +120,41 @@ CODEBOOK = [
     ("participants.csv", "progress", "integer",
      "step reached: 0 consent, 1 demographics, 2 instructions, 3 + i trial i, "
      "3 + trials post-study, 4 + trials done"),
+    ("participants.csv", "language", "string",
+     "language code of the participant pages as the participant saw them (en, ja); empty for "
+     "participants from before languages were recorded"),
+    ("participants.csv", "lab", "boolean",
+     "True for a lab session (answers on a tablet, each trial released by the experimenter), "
+     "False for an online session"),
+    ("interview.csv", "participant", "string", "opaque participant id (participants.csv)"),
+    ("interview.csv", "question_index", "integer",
+     "position of the interview question in study.json interview_questions, from 0"),
+    ("interview.csv", "question", "string", "the interview question as the study declares it"),
+    ("interview.csv", "note", "string",
+     "the experimenter's notes on the participant's answer, UTF-8; spreadsheet-safe like "
+     "participants.csv comments"),
+    ("interview.csv", "updated_at", "datetime", "when the note was last saved (UTC)"),
+    ("lab_events.csv", "participant", "string", "opaque participant id (a lab participant)"),
+    ("lab_events.csv", "trial_index", "integer", "position of the trial, as in the answer file"),
+    ("lab_events.csv", "clip_id", "string",
+     "clip id in the study's clip manifest (the demonstration's condition)"),
+    ("lab_events.csv", "released_at", "datetime",
+     "when the trial was released, i.e. its question unlocked on the tablet (UTC); equals "
+     "the answer's served_at; empty if never released"),
+    ("lab_events.csv", "how", "string",
+     "how it was released: performed (the experimenter pressed Performed on the robot) or "
+     "display (the display reported the clip's end)"),
+    ("lab_events.csv", "released_by", "string",
+     "who released it: the experimenter's email, or display"),
+    ("lab_events.csv", "performed_at", "datetime",
+     "when Performed on the robot was pressed (UTC); empty if not"),
+    ("lab_events.csv", "play_requested_at", "datetime",
+     "when the console first asked the display to play the clip (UTC); empty if never"),
+    ("lab_events.csv", "plays", "integer", "times the console asked the display to play it"),
+    ("lab_events.csv", "clip_ended_at", "datetime",
+     "when the display first reported the clip's end (UTC); empty if never"),
+    ("lab_events.csv", "answered_at", "datetime",
+     "when the answer was stored (UTC); empty if not answered"),
     ("stimuli.csv", "public_id", "string",
      "opaque name the participant's browser saw for the clip (URLs, trial bodies)"),
     ("stimuli.csv", "clip_id", "string", "clip id in the study's clip manifest"),
@@ -132,7 +175,12 @@ def spreadsheet_safe(value: object) -> object:
 
 def export_names(study: Study) -> list[str]:
     """Return the names of the tables a study's export holds (its own answer file only)."""
-    return [trial_type(study.kind).export_name, "participants", "stimuli", "codebook"]
+    names = [trial_type(study.kind).export_name, "participants", "stimuli"]
+    if study.interview_questions:
+        names.append("interview")
+    if any(p.lab for p in study.participants):
+        names.append("lab_events")
+    return [*names, "codebook"]
 
 
 def _iso(value: datetime | None) -> str | None:
@@ -183,6 +231,8 @@ def _participant_row(person: Participant, label: str, now: datetime) -> dict[str
         ),
         "simulated": int(person.simulated),
         "progress": person.progress,
+        "language": person.language,
+        "lab": bool(person.lab),
     }
 
 
@@ -227,14 +277,88 @@ def frames_for(session: Session, study: Study) -> dict[str, pd.DataFrame]:
     )
     for column in FREE_TEXT_COLUMNS:
         people_frame[column] = people_frame[column].map(spreadsheet_safe)
-    files = {f"{name}.csv" for name in [*frames, "participants", "stimuli"]}
+    names = export_names(study)
+    extra: dict[str, pd.DataFrame] = {}
+    if "interview" in names:
+        extra["interview"] = _interview_frame(session, study, people)
+    if "lab_events" in names:
+        extra["lab_events"] = _lab_events_frame(session, people)
+    files = {f"{name}.csv" for name in [*frames, "participants", "stimuli", *extra]}
     codebook = [row for row in CODEBOOK if row[0] in files]
     return {
         **frames,
         "participants": people_frame,
         "stimuli": _stimuli_frame(study),
+        **extra,
         "codebook": pd.DataFrame(codebook, columns=["file", "column", "type", "description"]),
     }
+
+
+def _interview_frame(session: Session, study: Study, people: list[Participant]) -> pd.DataFrame:
+    """List every saved interview note: one row per participant and question."""
+    questions = list(study.interview_questions or [])
+    labels = {p.id: participant_label(p) for p in people}
+    notes = session.scalars(
+        select(InterviewNote).where(InterviewNote.participant_id.in_(labels))
+        .order_by(InterviewNote.participant_id, InterviewNote.question_index)
+    )
+    rows = [{
+        "participant": labels[n.participant_id],
+        "question_index": n.question_index,
+        "question": spreadsheet_safe(
+            questions[n.question_index] if n.question_index < len(questions) else None),
+        "note": spreadsheet_safe(n.text),
+        "updated_at": _iso(n.updated_at),
+    } for n in notes]
+    return pd.DataFrame(rows, columns=INTERVIEW_COLUMNS).astype({"question_index": "Int64"})
+
+
+def _lab_events_frame(session: Session, people: list[Participant]) -> pd.DataFrame:
+    """Summarise each lab trial's events: its release, performance, plays and clip ends."""
+    by_id = {p.id: p for p in people if p.lab}
+    labs = list(session.scalars(
+        select(LabSession).where(LabSession.participant_id.in_(by_id))
+        .order_by(LabSession.participant_id)
+    ))
+    rows = []
+    for lab in labs:
+        person = by_id[lab.participant_id]
+        answers = {r.trial_index: r for r in person.responses}
+        trials: dict[int, list[LabEvent]] = {}
+        for event in lab.events:
+            trials.setdefault(event.trial_index, []).append(event)
+        for index in sorted(trials):
+            events = trials[index]
+
+            def first(kind: str, events: list[LabEvent] = events) -> LabEvent | None:
+                return next((e for e in events if e.event == kind), None)
+
+            released, performed = first("released"), first("performed")
+            asked, ended = first("play_requested"), first("clip_ended")
+            answer = answers.get(index)
+            rows.append({
+                "participant": participant_label(person),
+                "trial_index": index,
+                "clip_id": answer.clip_id if answer else _trial_clip(person, index),
+                "released_at": _iso(released.at if released else None),
+                "how": released.how if released else None,
+                "released_by": released.by if released else None,
+                "performed_at": _iso(performed.at if performed else None),
+                "play_requested_at": _iso(asked.at if asked else None),
+                "plays": sum(1 for e in events if e.event == "play_requested"),
+                "clip_ended_at": _iso(ended.at if ended else None),
+                "answered_at": _iso(answer.answered_at if answer else None),
+            })
+    return pd.DataFrame(rows, columns=LAB_EVENT_COLUMNS).astype(
+        {"trial_index": "Int64", "plays": "Int64"})
+
+
+def _trial_clip(person: Participant, index: int) -> str | None:
+    """Return the clip id of a participant's trial (its design row's order)."""
+    from study.service import trials_of
+
+    trials = trials_of(person)
+    return trials[index].clip_id if 0 <= index < len(trials) else None
 
 
 def _stimuli_frame(study: Study) -> pd.DataFrame:
@@ -254,11 +378,13 @@ def study_settings(study: Study) -> dict[str, Any]:
         "exclusion_policy": exclusion_policy_of(study),
         "catch_trials": int(study.catch_trials or 0),
         "offer_groups": study.offer_groups,
+        "language": study.language,
+        "interview_questions": list(study.interview_questions or []),
     }
 
 
 def export_frames(database_url: str, slug: str) -> dict[str, Any]:
-    """Return a study's export frames (own answer file, participants, stimuli, codebook, study)."""
+    """Return a study's export frames: answer file, participants, stimuli, lab tables, codebook."""
     with session_factory(database_url, write=False)() as session:
         study = find_study(session, slug)
         return {**frames_for(session, study), "study": study_settings(study)}

@@ -204,3 +204,67 @@ class Response(Base):
     answered_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
     participant: Mapped[Participant] = relationship(back_populates="responses")
+
+
+class LabSession(Base):
+    """A lab session: one participant's tablet, the experimenter's console and a display."""
+
+    __tablename__ = "lab_sessions"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    # The pages' own url-safe key (study.lab), never the participant's token.
+    key: Mapped[str] = mapped_column(String(64), unique=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    participant_id: Mapped[int] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), unique=True
+    )
+    # The experimenter who started it (their email: kept if the account is removed).
+    created_by: Mapped[str | None] = mapped_column(String(254), nullable=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    closed_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+
+    participant: Mapped[Participant] = relationship()
+    events: Mapped[list[LabEvent]] = relationship(
+        back_populates="lab_session", cascade="all, delete-orphan", passive_deletes=True,
+        order_by="LabEvent.id",
+    )
+
+
+class LabEvent(Base):
+    """One thing that happened to a lab trial: a play asked for, a clip ended, a release."""
+
+    __tablename__ = "lab_events"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    lab_session_id: Mapped[int] = mapped_column(
+        ForeignKey("lab_sessions.id", ondelete="CASCADE"), index=True
+    )
+    trial_index: Mapped[int] = mapped_column(Integer)
+    # study.lab.EVENTS: play_requested, clip_ended, performed, released.
+    event: Mapped[str] = mapped_column(String(32))
+    # Who caused it: the experimenter's email, or "display" for the second screen.
+    by: Mapped[str | None] = mapped_column(String(254), nullable=True)
+    # For a release: how the demonstration was given ("performed" or "display").
+    how: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+    lab_session: Mapped[LabSession] = relationship(back_populates="events")
+
+
+class InterviewNote(Base):
+    """The experimenter's notes on one interview question for one participant."""
+
+    __tablename__ = "interview_notes"
+    __table_args__ = (
+        UniqueConstraint("participant_id", "question_index", name="uq_interview_note"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    participant_id: Mapped[int] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), index=True
+    )
+    # The position of the question in Study.interview_questions.
+    question_index: Mapped[int] = mapped_column(Integer)
+    text: Mapped[str] = mapped_column(Text, default="")
+    updated_by: Mapped[str | None] = mapped_column(String(254), nullable=True)
+    updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)

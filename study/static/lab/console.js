@@ -1,0 +1,162 @@
+// The experimenter's console of a lab session: polls the session's state, shows the next
+// demonstration, releases trials ("Performed on the robot", or "Play clip on the display",
+// which releases once the display reports the clip's end) and saves the interview notes.
+"use strict";
+(function () {
+  const root = document.getElementById("console");
+  if (!root) return;
+  const $ = (id) => document.getElementById(id);
+  const base = root.dataset.root;
+  const csrf = root.dataset.csrf;
+  const count = Number(root.dataset.trialCount);
+  const poll = Number(root.dataset.poll) || 1000;
+  let state = null;
+  let busy = false;
+
+  async function post(path, body) {
+    let response;
+    try {
+      response = await fetch(base + path, {
+        method: "POST",
+        headers: { "Content-Type": "application/json", "X-CSRFToken": csrf },
+        body: JSON.stringify(body || {}),
+      });
+    } catch (error) {
+      return { status: 0, data: { error: "No connection to the server; try again." } };
+    }
+    const data = await response.json().catch(() => ({ error: "HTTP " + response.status }));
+    return { status: response.status, data };
+  }
+  function fail(message) {
+    $("lab-error").textContent = message || "";
+    $("lab-error").hidden = !message;
+  }
+
+  function shownDemo(s) {
+    if (s.trial_index !== null) return s.trial_index;
+    // Before the trials, the first demonstration is the one to get ready.
+    if (["consent", "demographics", "instructions"].includes(s.state)) return 0;
+    return null;
+  }
+
+  function render(s) {
+    state = s;
+    $("lab-step").textContent = s.state;
+    $("lab-trial").textContent = s.trial_index !== null ? String(s.trial_index + 1) : "–";
+    $("lab-answered").textContent = String(s.answered);
+    $("lab-closed-badge").hidden = !s.closed;
+    const index = shownDemo(s);
+    for (const demo of document.querySelectorAll(".demo")) {
+      demo.hidden = Number(demo.dataset.index) !== index;
+    }
+    $("next-none").hidden = index !== null;
+    $("next-title").textContent = s.trial_index === null && index === 0
+      ? "First demonstration (the participant is at the " + s.state + " step)"
+      : "Next demonstration";
+    const live = s.state === "trials" && !s.closed && !busy;
+    $("performed").disabled = !live || s.released;
+    $("play-display").disabled = !live;
+    $("play-display").textContent = s.released ? "Play again on the display" : "Play clip on the display";
+    let note = "";
+    if (s.closed) note = "The lab session is closed.";
+    else if (s.state === "trials") {
+      if (s.released) {
+        note = "Trial " + (s.trial_index + 1) + " of " + count + " released (" +
+          (s.released_how === "display" ? "clip ended on the display" : "performed on the robot") +
+          "); waiting for the participant's answer.";
+      } else if (s.play) note = "The display is playing the clip; the question opens when it ends.";
+      else note = "Give the demonstration, then press one of the buttons.";
+    } else if (s.state === "post" || s.state === "done") {
+      note = s.state === "done" ? "The participant has finished." : "The participant is answering the closing questions.";
+    } else note = "The participant is at the " + s.state + " step on the tablet.";
+    $("lab-release").textContent = note;
+    if (s.answers) {
+      $("answers-hidden").hidden = true;
+      $("answers").hidden = false;
+      $("answer-rows").replaceChildren(...s.answers.map((a) => {
+        const tr = document.createElement("tr");
+        const how = a.how === "display" ? "display" : a.how === "performed" ? "robot" : "";
+        for (const value of [a.trial_index + 1, a.clip_id, a.property, a.time_ratio ?? "",
+          a.element ?? "", a.answer, a.rt_ms ?? "", how]) {
+          const td = document.createElement("td");
+          td.textContent = String(value);
+          tr.append(td);
+        }
+        return tr;
+      }));
+    }
+  }
+
+  async function refresh() {
+    const response = await fetch(root.dataset.stateUrl, { headers: { Accept: "application/json" } });
+    if (!response.ok) return;  // logged out or gone: keep what is shown
+    render(await response.json());
+  }
+
+  async function act(path, body) {
+    if (!state || state.trial_index === null) return;
+    busy = true;
+    render(state);
+    const { status, data } = await post("/trials/" + state.trial_index + path, body);
+    busy = false;
+    if (status === 200) {
+      fail("");
+      await refresh();
+    } else {
+      fail(data.error || "The server refused (HTTP " + status + ").");
+      await refresh().catch(() => {});
+    }
+  }
+  $("performed").addEventListener("click", () => { act("/performed"); });
+  $("play-display").addEventListener("click", () => { act("/play"); });
+
+  $("close-lab").addEventListener("click", async () => {
+    const { status, data } = await post("/close");
+    if (status !== 200) return fail(data.error || "Could not close the session.");
+    $("close-lab").disabled = true;
+    $("close-status").textContent = "closed " + new Date().toLocaleTimeString();
+    render(Object.assign({}, state, data));
+  });
+
+  // Interview notes: saved after a pause in typing, on leaving the box, and with Save.
+  const timers = {};
+  const max = Number(root.dataset.maxNote);
+  async function save(question) {
+    const box = $("note-" + question);
+    const status = $("note-" + question + "-status");
+    clearTimeout(timers[question]);
+    if (box.value.length > max) {
+      status.textContent = "Too long: " + box.value.length + " characters, the limit is " + max + "; not saved.";
+      status.classList.add("error");
+      return;
+    }
+    status.textContent = "saving…";
+    const sent = box.value;
+    const { status: code, data } = await post("/notes/" + question, { text: sent });
+    status.classList.toggle("error", code !== 200);
+    if (code === 200) {
+      box.dataset.saved = sent;
+      status.textContent = "saved " + new Date(data.saved_at).toLocaleTimeString();
+    } else status.textContent = data.error || "Not saved (HTTP " + code + ").";
+  }
+  for (const box of document.querySelectorAll("textarea.note-text")) {
+    const question = box.dataset.question;
+    box.dataset.saved = box.value;
+    box.addEventListener("input", () => {
+      $("note-" + question + "-status").textContent = "not saved yet";
+      clearTimeout(timers[question]);
+      timers[question] = setTimeout(() => { save(question); }, 1200);
+    });
+    box.addEventListener("blur", () => { if (box.value !== box.dataset.saved) save(question); });
+  }
+  for (const button of document.querySelectorAll("button.save-note")) {
+    button.addEventListener("click", () => { save(button.dataset.question); });
+  }
+  window.addEventListener("beforeunload", (event) => {
+    const unsaved = [...document.querySelectorAll("textarea.note-text")].some((b) => b.value !== b.dataset.saved);
+    if (unsaved) event.preventDefault();
+  });
+
+  refresh().catch(() => {});
+  setInterval(() => { if (!busy) refresh().catch(() => {}); }, poll);
+})();

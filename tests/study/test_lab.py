@@ -1,0 +1,423 @@
+"""Lab sessions: started from the dashboard, trials released by the console, notes exported."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import re
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import pytest
+from flask.testing import FlaskClient
+from sqlalchemy import func, select
+
+from study.auth import create_user
+from study.db import session_factory
+from study.lab import MAX_NOTE_CHARS
+from study.models import InterviewNote, LabEvent, LabSession, Participant, Response, Study
+
+from .manifests import entry, rating_entries, write_manifest
+
+API = "/api/v1"
+EMAIL, PASSWORD = "lab@example.org", "correct horse battery"
+QUESTIONS = ("Which demonstrations were clearest?", "=What confused you?")
+CELLS = [("hot", "fan", 1), ("cold", "rub", 1), ("heavy", "jitter while move", 1)]
+
+
+def long_entry(clip_id: str, kind: str, **fields: Any) -> dict[str, Any]:
+    """Return a manifest record of a minute-long clip: an online answer would wait for it."""
+    return entry(clip_id, kind, **{**fields, "duration_s": 60.0})
+
+
+@pytest.fixture
+def long_manifest(tmp_path: Path, clip_source: Path) -> Path:
+    """Return a rating manifest whose clips last a minute each."""
+    return write_manifest(tmp_path / "long", "rating", rating_entries(CELLS, long_entry),
+                          clip_source)
+
+
+def csrf_of(client: FlaskClient, path: str) -> str:
+    """Return the CSRF token a page carries (a form field or the lab pages' data-csrf)."""
+    html = client.get(path).get_data(as_text=True)
+    match = (re.search(r'name="csrf_token" type="hidden" value="([^"]+)"', html)
+             or re.search(r'name="csrf_token" value="([^"]+)"', html)
+             or re.search(r'data-csrf="([^"]+)"', html))
+    assert match, html[:500]
+    return match.group(1)
+
+
+@pytest.fixture
+def lab(db_url: str, client: FlaskClient) -> FlaskClient:
+    """Return a client logged in as an experimenter."""
+    with session_factory(db_url)() as s, s.begin():
+        create_user(s, EMAIL, PASSWORD)
+    token = csrf_of(client, "/dashboard/login")
+    r = client.post("/dashboard/login",
+                    data={"email": EMAIL, "password": PASSWORD, "csrf_token": token})
+    assert r.status_code == 302
+    return client
+
+
+def count(url: str, model: type, *where: Any) -> int:
+    """Count the rows of a table (matching the conditions)."""
+    with session_factory(url)() as s:
+        return int(s.scalar(select(func.count()).select_from(model).where(*where)) or 0)
+
+
+def start(client: FlaskClient, slug: str, label: str = "", language: str = "") -> Any:
+    """Press "Start lab session" on the study page; return the response."""
+    token = csrf_of(client, "/dashboard/")
+    return client.post(f"/lab/studies/{slug}/start",
+                       data={"label": label, "language": language, "csrf_token": token})
+
+
+def started(client: FlaskClient, slug: str, label: str = "") -> str:
+    """Start a lab session and return its key."""
+    r = start(client, slug, label)
+    assert r.status_code == 302, r.get_data(as_text=True)[:300]
+    match = re.fullmatch(r".*/lab/([^/]+)/console", r.headers["Location"])
+    assert match, r.headers["Location"]
+    return match.group(1)
+
+
+class Lab:
+    """One lab session driven over HTTP: the console's actions and the tablet's API calls."""
+
+    def __init__(self, client: FlaskClient, key: str, url: str) -> None:
+        self.client, self.key, self.url = client, key, url
+        self.csrf = csrf_of(client, f"/lab/{key}/console")
+        with session_factory(url)() as s:
+            lab = s.scalars(select(LabSession).where(LabSession.key == key)).one()
+            self.token = lab.participant.token
+        self.api = f"{API}/participants/{self.token}"
+
+    def post(self, path: str, body: dict[str, Any] | None = None, csrf: bool = True) -> Any:
+        headers = {"X-CSRFToken": self.csrf} if csrf else {}
+        return self.client.post(f"/lab/{self.key}{path}", json=body or {}, headers=headers)
+
+    def state(self) -> dict[str, Any]:
+        r = self.client.get(f"/lab/{self.key}/state")
+        assert r.status_code == 200
+        return dict(r.get_json())
+
+    def console(self) -> dict[str, Any]:
+        return dict(self.client.get(f"/lab/{self.key}/console.json").get_json())
+
+    def to_trials(self) -> None:
+        """Pass consent, demographics and instructions on the tablet."""
+        assert self.client.post(f"{self.api}/consent", json={"agree": True}).status_code == 200
+        r = self.client.post(f"{self.api}/demographics", json={"age": 30, "gender": "female"})
+        assert r.status_code == 200
+        assert self.client.post(f"{self.api}/instructions", json={}).status_code == 200
+
+    def answer(self, index: int, rating: int = 1) -> Any:
+        return self.client.post(f"{self.api}/trials/{index}", json={"rating": rating, "rt_ms": 900})
+
+    def served_index(self) -> int | None:
+        with session_factory(self.url)() as s:
+            return s.scalars(select(Participant.served_index)
+                             .where(Participant.token == self.token)).one()
+
+
+def released_events(url: str) -> list[tuple[int, str | None]]:
+    """Return every release as (trial, how), oldest first."""
+    with session_factory(url)() as s:
+        return [(e.trial_index, e.how) for e in s.scalars(
+            select(LabEvent).where(LabEvent.event == "released").order_by(LabEvent.id))]
+
+
+def test_a_lab_session_starts_from_the_study_page_and_resumes_by_label(
+    lab, db_url, new_study, rating_manifest
+):
+    slug = new_study("rating", rating_manifest, interview_questions=QUESTIONS)
+    page = lab.get(f"/dashboard/studies/{slug}").get_data(as_text=True)
+    assert "Start lab session" in page and "No lab sessions yet." in page
+    r = lab.post(f"/lab/studies/{slug}/start", data={"label": "L01"})  # no CSRF token
+    assert r.status_code == 400 and count(db_url, LabSession) == 0
+    key = started(lab, slug, "L01")
+    assert started(lab, slug, "L01") == key  # the same label resumes the same session
+    other = started(lab, slug)  # no label: one is made up
+    assert other != key
+    with session_factory(db_url)() as s:
+        labs = list(s.scalars(select(LabSession).order_by(LabSession.id)))
+        assert [lab_.created_by for lab_ in labs] == [EMAIL, EMAIL]
+        people = [lab_.participant for lab_ in labs]
+        assert [p.lab for p in people] == [True, True]
+        assert people[0].external_id == "L01" and re.fullmatch(r"lab-[0-9a-f]{6}",
+                                                               people[1].external_id)
+        # Same design rows as online participants: the second arrival takes the next row.
+        assert [p.row for p in people] == [0, 1]
+        assert len(key) >= 20 and key != people[0].token
+    page = lab.get(f"/dashboard/studies/{slug}").get_data(as_text=True)
+    for name in ("console", "tablet", "display"):
+        assert f'href="/lab/{key}/{name}"' in page and f'href="/lab/{other}/{name}"' in page
+
+
+def test_a_label_of_an_online_participant_or_a_closed_study_starts_nothing(
+    lab, db_url, new_study, rating_manifest
+):
+    slug = new_study("rating", rating_manifest)
+    assert lab.post(f"{API}/studies/{slug}/participants",
+                    json={"external_id": "P-77"}).status_code == 201
+    r = start(lab, slug, "P-77")
+    assert r.status_code == 302 and r.headers["Location"].endswith(f"/dashboard/studies/{slug}")
+    assert "already the id of an online participant" in lab.get(
+        r.headers["Location"]).get_data(as_text=True)
+    r = start(lab, slug, "bad label!")
+    assert "letters, digits" in lab.get(r.headers["Location"]).get_data(as_text=True)
+    token = csrf_of(lab, f"/dashboard/studies/{slug}")
+    lab.post(f"/dashboard/studies/{slug}/close", data={"csrf_token": token})
+    r = start(lab, slug, "L02")
+    assert "the study is closed" in lab.get(r.headers["Location"]).get_data(as_text=True)
+    assert count(db_url, LabSession) == 0 and count(db_url, Participant) == 1
+    assert start(lab, "no-such-study").status_code == 404
+
+
+def test_an_answer_waits_for_the_release_and_then_for_no_clip(
+    lab, db_url, new_study, long_manifest
+):
+    slug = new_study("rating", long_manifest)
+    run = Lab(lab, started(lab, slug, "L01"), db_url)
+    r = run.post("/trials/0/performed")
+    assert r.status_code == 409 and "consent step" in r.get_json()["error"]
+    run.to_trials()
+    trial = lab.get(f"{run.api}/trials/next").get_json()
+    assert trial["index"] == 0 and run.served_index() is None  # a lab GET never serves
+    assert run.state()["released"] is False
+    r = run.answer(0)
+    assert r.status_code == 422 and r.get_json()["field"] == "timing"
+    assert count(db_url, Response) == 0
+    r = run.post("/trials/1/performed")
+    assert r.status_code == 409
+    assert r.get_json()["error"] == (
+        "trial 1 is not the next one: the next demonstration is trial 0 (1 of 3)")
+    assert r.get_json()["expected_index"] == 0 and released_events(db_url) == []
+    r = run.post("/trials/0/performed")
+    assert r.status_code == 200 and r.get_json()["released"] is True
+    assert r.get_json()["changed"] is True
+    again = run.post("/trials/0/performed")  # a second release changes nothing
+    assert again.status_code == 200 and again.get_json()["changed"] is False
+    assert released_events(db_url) == [(0, "performed")]
+    # Released: accepted at once, though the clip lasts a minute.
+    r = run.answer(0, rating=2)
+    assert r.status_code == 201, r.get_json()
+    reply = r.get_json()
+    assert reply["next_trial"]["index"] == 1 and run.served_index() == 0  # not served
+    assert run.state()["trial_index"] == 1 and run.state()["released"] is False
+    assert run.answer(1).status_code == 422 and count(db_url, Response) == 1
+    with session_factory(db_url)() as s:
+        [answer] = s.scalars(select(Response)).all()
+        [event] = s.scalars(select(LabEvent).where(LabEvent.event == "released")).all()
+        # served_at is the release: performed on the robot.
+        assert answer.served_at == event.at and answer.rating == 2 and answer.rt_ms == 900
+
+
+def test_a_clip_played_on_the_display_releases_the_trial_when_it_ends(
+    lab, db_url, new_study, long_manifest
+):
+    slug = new_study("rating", long_manifest)
+    run = Lab(lab, started(lab, slug), db_url)
+    run.to_trials()
+    assert run.state()["play"] is None
+    r = run.post("/trials/0/play")
+    assert r.status_code == 200
+    play = r.get_json()["play"]
+    assert play["id"] == r.get_json()["play_id"]
+    # The display gets the clip by its opaque name only: nothing names the condition.
+    assert lab.get(play["clip_url"]).status_code == 200
+    assert not re.search(r"rating|hot|cold|heavy|fan|rub", play["clip_url"].rsplit("/", 1)[1])
+    assert run.state()["play"] == play  # a reloaded display plays the same request again
+    assert run.answer(0).status_code == 422  # playing is not released
+    r = run.post("/trials/0/ended", {"play": play["id"] + 99})
+    assert r.status_code == 409 and "no play request" in r.get_json()["error"]
+    r = run.post("/trials/0/ended", {"play": "x"})
+    assert r.status_code == 422 and r.get_json()["field"] == "play"
+    assert run.post("/trials/0/ended", {"play": play["id"]}, csrf=False).status_code == 400
+    assert released_events(db_url) == []
+    r = run.post("/trials/0/ended", {"play": play["id"]})
+    assert r.status_code == 200 and r.get_json()["changed"] is True
+    state = run.state()
+    assert state["released"] is True and state["play"] is None
+    assert state["released_ago_ms"] >= 0
+    assert run.post("/trials/0/ended", {"play": play["id"]}).get_json()["changed"] is False
+    assert released_events(db_url) == [(0, "display")]
+    assert run.answer(0).status_code == 201
+    console = run.console()
+    assert console["trial_index"] == 1 and console["answered"] == 1
+
+
+def test_reloads_resume_where_the_session_is(lab, db_url, new_study, rating_manifest):
+    slug = new_study("rating", rating_manifest)
+    run = Lab(lab, started(lab, slug, "L03"), db_url)
+    tablet = lab.get(f"/lab/{run.key}/tablet")
+    assert tablet.status_code == 200 and run.token in tablet.get_data(as_text=True)
+    run.to_trials()
+    for index in range(2):
+        assert run.post(f"/trials/{index}/performed").status_code == 200
+        assert run.answer(index).status_code == 201
+    assert run.post("/trials/2/play").status_code == 200
+    # Every page asked again (a reload) finds trial 2 waiting for the display's clip.
+    assert lab.get(f"/lab/{run.key}/tablet").status_code == 200
+    assert lab.get(f"/lab/{run.key}/display").status_code == 200
+    state = run.state()
+    assert (state["state"], state["trial_index"], state["released"]) == ("trials", 2, False)
+    assert state["play"] is not None
+    assert lab.get(f"{run.api}/trials/next").get_json()["index"] == 2
+    console = lab.get(f"/lab/{run.key}/console").get_data(as_text=True)
+    assert 'id="demo-2"' in console and "Performed on the robot" in console
+    assert run.console()["plays"] == 1
+    # A replayed answer to an earlier trial is the API's replay, not a new answer.
+    assert run.answer(1).status_code == 200 and count(db_url, Response) == 2
+
+
+def test_the_console_shows_the_plan_and_hides_answers_until_the_end(
+    lab, db_url, new_study, rating_manifest
+):
+    slug = new_study("rating", rating_manifest, properties=("hot",))
+    run = Lab(lab, started(lab, slug), db_url)
+    page = lab.get(f"/lab/{run.key}/console").get_data(as_text=True)
+    # Rating clips carry no plan: the console shows the element with the catalogue's stage.
+    assert "fan" in page and "prepare" in page and "touch and withdraw" in page
+    run.to_trials()
+    with session_factory(db_url)() as s:
+        trials = s.scalars(select(Study.trial_count)).one()
+    for index in range(trials):
+        assert run.console()["answers"] is None
+        assert run.post(f"/trials/{index}/performed").status_code == 200
+        assert run.answer(index, rating=index - 1).status_code == 201
+    answers = run.console()["answers"]
+    assert [a["answer"] for a in answers] == [f"{i - 1:+d}" if i != 1 else "0"
+                                              for i in range(trials)]
+    assert {a["how"] for a in answers} == {"performed"}
+    r = run.post(f"/trials/{trials}/performed")
+    assert r.status_code == 409 and "every trial is answered" in r.get_json()["error"]
+
+
+def test_notes_are_saved_checked_and_exported(lab, db_url, new_study, rating_manifest):
+    slug = new_study("rating", rating_manifest, interview_questions=QUESTIONS)
+    run = Lab(lab, started(lab, slug, "L04"), db_url)
+    r = run.post("/notes/0", {"text": "The fanning, 扇ぐ動作."})
+    assert r.status_code == 200 and r.get_json()["characters"] == len("The fanning, 扇ぐ動作.")
+    assert run.post("/notes/1", {"text": "first"}).status_code == 200
+    assert run.post("/notes/1", {"text": "-the rubbing"}).status_code == 200  # replaces it
+    long = run.post("/notes/1", {"text": "x" * (MAX_NOTE_CHARS + 1)})
+    assert long.status_code == 422 and long.get_json()["field"] == "text"
+    assert "at most 20,000 characters" in long.get_json()["error"]
+    assert run.post("/notes/1", {"text": "é" * MAX_NOTE_CHARS}).status_code == 200  # > 16 KiB
+    assert run.post("/notes/1", {"text": "-the rubbing"}).status_code == 200
+    assert run.post("/notes/2", {"text": "no such question"}).status_code == 404
+    assert run.post("/notes/0", {"text": 3}).status_code == 422
+    assert run.post("/notes/0", {"text": "no token"}, csrf=False).status_code == 400
+    anonymous = lab.application.test_client()
+    r = anonymous.post(f"/lab/{run.key}/notes/0", json={"text": "anonymous"},
+                       headers={"X-CSRFToken": run.csrf})
+    assert r.status_code == 302 and "/dashboard/login" in r.headers["Location"]
+    assert count(db_url, InterviewNote) == 2
+    assert run.console()["notes"]["1"]["text"] == "-the rubbing"
+    archive = zipfile.ZipFile(io.BytesIO(lab.get(f"/dashboard/studies/{slug}/export.zip").data))
+    rows = list(csv.DictReader(io.StringIO(archive.read("interview.csv").decode())))
+    assert [(r["participant"], r["question_index"], r["question"], r["note"]) for r in rows] == [
+        ("P0001", "0", QUESTIONS[0], "The fanning, 扇ぐ動作."),
+        # Spreadsheet-safe like the comments: a leading ' keeps them from running.
+        ("P0001", "1", "'" + QUESTIONS[1], "'-the rubbing"),
+    ]
+    settings = json.loads(archive.read("study.json"))
+    assert settings["interview_questions"] == list(QUESTIONS) and settings["language"] == "en"
+    r = lab.get(f"/dashboard/studies/{slug}/export/interview.csv")
+    assert r.status_code == 200 and r.get_data(as_text=True) == archive.read(
+        "interview.csv").decode()
+
+
+def test_lab_events_and_new_participant_columns_are_exported_with_a_codebook(
+    lab, db_url, new_study, rating_manifest
+):
+    slug = new_study("rating", rating_manifest, properties=("cold",), language="ja")
+    run = Lab(lab, started(lab, slug, "L05"), db_url)
+    run.to_trials()
+    assert run.post("/trials/0/play").status_code == 200
+    assert run.post("/trials/0/performed").status_code == 200  # the robot was quicker
+    assert run.answer(0).status_code == 201
+    play = run.post("/trials/1/play").get_json()["play_id"]
+    assert run.post("/trials/1/play").status_code == 200  # asked twice
+    assert run.post("/trials/1/ended", {"play": play + 1}).status_code == 200
+    assert lab.post(f"{API}/studies/{slug}/participants", json={}).status_code == 201
+    archive = zipfile.ZipFile(io.BytesIO(lab.get(f"/dashboard/studies/{slug}/export.zip").data))
+    names = set(archive.namelist())
+    assert "lab_events.csv" in names and "interview.csv" not in names  # no questions declared
+    events = list(csv.DictReader(io.StringIO(archive.read("lab_events.csv").decode())))
+    assert [(e["trial_index"], e["how"], e["plays"], e["released_by"]) for e in events] == [
+        ("0", "performed", "1", EMAIL), ("1", "display", "2", "display")]
+    first, second = events
+    assert first["performed_at"] == first["released_at"] and first["play_requested_at"]
+    assert first["clip_ended_at"] == "" and first["answered_at"]
+    assert second["clip_ended_at"] == second["released_at"] and second["answered_at"] == ""
+    ratings = list(csv.DictReader(io.StringIO(archive.read("ratings.csv").decode())))
+    assert ratings[0]["served_at"] == first["released_at"]
+    assert ratings[0]["clip_id"] == first["clip_id"]
+    people = list(csv.DictReader(io.StringIO(archive.read("participants.csv").decode())))
+    assert [(p["lab"], p["language"]) for p in people] == [("True", "ja"), ("False", "ja")]
+    codebook = {(r["file"], r["column"]) for r in csv.DictReader(
+        io.StringIO(archive.read("codebook.csv").decode()))}
+    for name in names - {"study.json", "codebook.csv"}:
+        header = next(csv.reader(io.StringIO(archive.read(name).decode())))
+        missing = [c for c in header if (name, c) not in codebook]
+        assert not missing, (name, missing)
+    assert json.loads(archive.read("study.json"))["language"] == "ja"
+
+
+def test_unknown_keys_and_anonymous_experimenter_pages(lab, db_url, new_study, rating_manifest):
+    slug = new_study("rating", rating_manifest)
+    run = Lab(lab, started(lab, slug), db_url)
+    for path in ("state", "tablet", "display", "console", "console.json"):
+        assert lab.get(f"/lab/not-a-key/{path}").status_code == 404, path
+    r = lab.post("/lab/not-a-key/trials/0/performed", json={},
+                 headers={"X-CSRFToken": run.csrf})
+    assert r.status_code == 404 and r.get_json()["error"] == "unknown lab session key"
+    anonymous = lab.application.test_client()
+    for path in ("console", "console.json"):
+        r = anonymous.get(f"/lab/{run.key}/{path}")
+        assert r.status_code == 302 and "/dashboard/login" in r.headers["Location"]
+    r = anonymous.post(f"/lab/{run.key}/trials/0/performed", json={})
+    assert r.status_code == 302
+    # The tablet and the display need no login; the state they poll names no condition.
+    assert anonymous.get(f"/lab/{run.key}/tablet").status_code == 200
+    assert anonymous.get(f"/lab/{run.key}/display").status_code == 200
+    state = json.dumps(anonymous.get(f"/lab/{run.key}/state").get_json())
+    assert not re.search(r"hot|cold|heavy|fan|rub", state)
+
+
+def test_a_closed_lab_session_refuses_releases_but_keeps_notes(
+    lab, db_url, new_study, rating_manifest
+):
+    slug = new_study("rating", rating_manifest, interview_questions=QUESTIONS[:1])
+    run = Lab(lab, started(lab, slug), db_url)
+    run.to_trials()
+    r = run.post("/close")
+    assert r.status_code == 200 and r.get_json()["closed"] is True
+    r = run.post("/trials/0/performed")
+    assert r.status_code == 409 and r.get_json()["error"] == "this lab session is closed"
+    assert run.post("/trials/0/play").status_code == 409
+    assert released_events(db_url) == [] and count(db_url, LabEvent) == 0
+    assert run.post("/notes/0", {"text": "after the session"}).status_code == 200
+
+
+def test_the_new_study_form_takes_the_language_and_interview_questions(
+    lab, db_url, rating_manifest
+):
+    form = {"kind": "rating", "slug": "lab-ja", "manifest": str(rating_manifest),
+            "lease_minutes": "60", "language": "ja",
+            "interview_questions": "What did the robot convey?\n\n  Was anything unclear? \n",
+            "csrf_token": csrf_of(lab, "/dashboard/studies/new")}
+    assert lab.post("/dashboard/studies/new", data=form).status_code == 302
+    with session_factory(db_url)() as s:
+        study = s.scalars(select(Study)).one()
+        assert study.language == "ja"
+        assert study.interview_questions == ["What did the robot convey?",
+                                             "Was anything unclear?"]
+    form.update(slug="lab-xx", language="xx", csrf_token=csrf_of(lab, "/dashboard/studies/new"))
+    r = lab.post("/dashboard/studies/new", data=form)
+    assert r.status_code == 200 and "Not a valid choice" in r.get_data(as_text=True)
+    assert count(db_url, Study) == 1
