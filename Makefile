@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: install test demo bench check clean distclean
+.PHONY: install test demo bench check translations clean distclean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -26,6 +26,16 @@ bench: $(STAMP)
 check: $(STAMP)
 	$(BIN)/ruff check planner sim study analysis tests bench
 	$(BIN)/mypy
+
+# translations: the participant pages' texts extracted again (babel.cfg) into the .pot, and
+# the en and ja catalogues updated from it; translate what is new in the ja .po by hand.
+# The .po files are compiled in memory when the app starts (study.i18n), never to .mo here.
+translations: $(STAMP)
+	$(BIN)/pybabel extract -F babel.cfg -k N_ -k lazy_gettext -k plural_forms:1,2 \
+		--no-location --sort-output --project propcomm --copyright-holder "propcomm authors" \
+		-o study/translations/messages.pot .
+	$(BIN)/pybabel update -D messages -i study/translations/messages.pot -d study/translations \
+		--no-fuzzy-matching --ignore-obsolete
 
 # clean: what runs and builds leave behind (the instance folder: databases, clips, caches);
 # the installed environment stays. distclean: that too, so the next target reinstalls.

@@ -16,9 +16,11 @@ from flask import (
     url_for,
 )
 from flask.typing import ResponseReturnValue
+from flask_babel import gettext
 from sqlalchemy import select
 from werkzeug.exceptions import HTTPException
 
+from study import i18n
 from study.models import Participant, Study
 
 bp = Blueprint("landing", __name__)
@@ -29,6 +31,11 @@ _STUDY_LINK = re.compile(r"^/s/(?P<slug>[^/]+?)[/.,;:!)\]]*$")
 _SESSION_LINK = re.compile(r"^/p/(?P<token>[^/]+)/+$")
 
 
+def N_(message: str) -> str:
+    """Mark a message for the catalogue; it is translated when the page is rendered."""
+    return message
+
+
 @dataclass(frozen=True)
 class ErrorPage:
     """What a person is told: a heading, what happened, and what to do next."""
@@ -37,47 +44,52 @@ class ErrorPage:
     happened: str
     todo: tuple[str, ...]
 
+    def translated(self) -> ErrorPage:
+        """Return the page in the request's language (texts outside the catalogue as they are)."""
+        return ErrorPage(gettext(self.title), gettext(self.happened),
+                         tuple(gettext(step) for step in self.todo))
+
 
 STUDY_NOT_FOUND = ErrorPage(
-    "We could not find this study",
-    "The link you followed does not lead to a study on this server. It may have been "
-    "mistyped, or cut short when it was copied.",
+    N_("We could not find this study"),
+    N_("The link you followed does not lead to a study on this server. It may have been "
+       "mistyped, or cut short when it was copied."),
     (
-        "Open the link again from the invitation you received, copied whole (everything "
-        "after /s/ belongs to it).",
-        "If it still does not work, contact the researcher who invited you. If a "
-        "recruitment site such as Prolific sent you here, return there and report the problem.",
+        N_("Open the link again from the invitation you received, copied whole (everything "
+           "after /s/ belongs to it)."),
+        N_("If it still does not work, contact the researcher who invited you. If a "
+           "recruitment site such as Prolific sent you here, return there and report the problem."),
     ),
 )
 SESSION_NOT_FOUND = ErrorPage(
-    "This session link is not valid",
-    "Addresses that start with /p/ belong to one person's session, and this one is not "
-    "known here: it may be incomplete, or the session was removed.",
+    N_("This session link is not valid"),
+    N_("Addresses that start with /p/ belong to one person's session, and this one is not "
+       "known here: it may be incomplete, or the session was removed."),
     (
-        "To start or continue, open the study link from your invitation again (it starts "
-        "with /s/); in the same browser it takes you back to where you were.",
-        "If you had already finished, there is nothing more to do. If you are unsure, contact "
-        "the researcher who invited you.",
+        N_("To start or continue, open the study link from your invitation again (it starts "
+           "with /s/); in the same browser it takes you back to where you were."),
+        N_("If you had already finished, there is nothing more to do. If you are unsure, contact "
+           "the researcher who invited you."),
     ),
 )
 STUDY_CLOSED = ErrorPage(
-    "This study is closed",
-    "The study is not taking new participants at the moment: it may be full or finished. "
-    "Opening this link recorded nothing about you.",
+    N_("This study is closed"),
+    N_("The study is not taking new participants at the moment: it may be full or finished. "
+       "Opening this link recorded nothing about you."),
     (
-        "If you had already started, go back to your session page (its address starts with "
-        "/p/) to finish; your answers so far are kept.",
-        "If a recruitment site such as Prolific sent you here, return the study there and "
-        "say that it was closed; you do not need a completion code. Questions go to the "
-        "researcher who invited you.",
+        N_("If you had already started, go back to your session page (its address starts with "
+           "/p/) to finish; your answers so far are kept."),
+        N_("If a recruitment site such as Prolific sent you here, return the study there and "
+           "say that it was closed; you do not need a completion code. Questions go to the "
+           "researcher who invited you."),
     ),
 )
 PAGE_NOT_FOUND = ErrorPage(
-    "Page not found",
-    "There is no page at this address.",
+    N_("Page not found"),
+    N_("There is no page at this address."),
     (
-        "If you are taking part in a study, open the link from your invitation again.",
-        "If you run studies here, go to the experimenter login.",
+        N_("If you are taking part in a study, open the link from your invitation again."),
+        N_("If you run studies here, go to the experimenter login."),
     ),
 )
 
@@ -87,29 +99,42 @@ def _generic(exc: HTTPException) -> ErrorPage:
     code = exc.code or 500
     if code >= 500:
         return ErrorPage(
-            "Something went wrong on our side",
-            "The server could not complete this request. Your earlier answers are kept.",
-            ("Wait a moment and reload the page.",
-             "If it keeps happening, contact the researcher who invited you."),
+            N_("Something went wrong on our side"),
+            N_("The server could not complete this request. Your earlier answers are kept."),
+            (N_("Wait a moment and reload the page."),
+             N_("If it keeps happening, contact the researcher who invited you.")),
         )
     if code == 429:
         return ErrorPage(
-            "Too many requests",
-            "This address was asked for too often in a short time.",
-            ("Wait a minute, then reload the page.",),
+            N_("Too many requests"),
+            N_("This address was asked for too often in a short time."),
+            (N_("Wait a minute, then reload the page."),),
         )
     return ErrorPage(
-        exc.name,
-        "The server could not accept this request.",
-        ("Go back and try again; if it keeps happening, contact the researcher who invited you.",),
+        _TITLES.get(code, exc.name),
+        N_("The server could not accept this request."),
+        (N_("Go back and try again; if it keeps happening, contact the researcher who "
+            "invited you."),),
     )
+
+
+#: Headings of the other errors a person may meet (Werkzeug's names are English only).
+_TITLES = {
+    400: N_("The request could not be read"),
+    403: N_("Access denied"),
+    405: N_("This address does not accept that request"),
+    410: N_("This page is gone"),
+    413: N_("What was sent is too large"),
+    415: N_("The request could not be read"),
+}
 
 
 def render_error(
     page: ErrorPage, status: int, headers: list[tuple[str, str]] | None = None
 ) -> ResponseReturnValue:
     """Render an error page with its HTTP status (and headers such as Allow or Retry-After)."""
-    return render_template("errors/page.html", page=page, status=status), status, headers or []
+    shown = page.translated()
+    return render_template("errors/page.html", page=shown, status=status), status, headers or []
 
 
 def _redirect_keeping_query(location: str) -> ResponseReturnValue:
@@ -171,6 +196,7 @@ def _closed_study_page() -> ResponseReturnValue | None:
         return None
     study = _study_by_slug(str(request.view_args.get("slug", "")))
     if study is not None and study.state != "open":
+        i18n.use_language(study=study.language)
         return render_error(STUDY_CLOSED, 403)
     return None
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from flask import Blueprint, abort, current_app, render_template, send_file
 from flask.typing import ResponseReturnValue
-from flask_babel import ngettext
+from flask_babel import gettext, ngettext
 from sqlalchemy import select, update
 
 from study import i18n, stimuli
@@ -55,9 +55,8 @@ class StudyDuration:
         minutes, rest = divmod(seconds, 60)
         if not rest:
             return minutes_text(minutes)
-        return str(ngettext("%(num)s minute", "%(num)s minutes", minutes)) + " " + (
-            seconds_text(rest)
-        )
+        return gettext("%(minutes)s %(seconds)s", minutes=minutes_text(minutes),
+                       seconds=seconds_text(rest))
 
     @property
     def answer_text(self) -> str:
