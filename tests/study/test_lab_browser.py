@@ -1,0 +1,240 @@
+"""Playwright drives one lab session's console, tablet and display together in Chromium."""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from sqlalchemy import select
+
+from planner.plan import plan_all
+from study import create_app
+from study.auth import create_user
+from study.db import session_factory
+from study.design import PROPERTIES
+from study.models import InterviewNote, LabEvent, LabSession, Participant
+from study.studies import StudySettings, create_study
+
+from .conftest import write_clip
+from .manifests import recognition_entries, write_manifest
+
+pytestmark = [pytest.mark.slow, pytest.mark.browser]
+
+EMAIL, PASSWORD = "lab@example.org", "correct horse battery"
+CONSOLE_VIEW = {"width": 1280, "height": 900}
+TABLET_VIEW = {"width": 1024, "height": 768}
+DISPLAY_VIEW = {"width": 640, "height": 360}
+QUESTIONS = ("Which demonstrations were easiest to read?", "Did more motion make it clearer?")
+RATIOS, SHOWN = (1.0, 3.0), ("heavy", "light")
+
+
+def chromium_path() -> str:
+    """Return the Chromium to drive; skip when there is none, fail when one is misnamed."""
+    chosen = os.environ.get("PROPCOMM_CHROMIUM")
+    if chosen:
+        found = chosen if Path(chosen).exists() else shutil.which(chosen)
+        if not found:
+            pytest.fail(f"PROPCOMM_CHROMIUM={chosen} does not exist")
+        return found
+    if not Path("/usr/bin/chromium").exists():
+        pytest.skip("no Chromium: PROPCOMM_CHROMIUM is unset and /usr/bin/chromium is missing")
+    return "/usr/bin/chromium"
+
+
+def screenshot(page: Any, name: str, docs: str | None = None, full_page: bool = False) -> None:
+    """Save a screenshot as an artifact, and as the docs' image when asked to refresh it."""
+    folder = Path(os.environ.get("PROPCOMM_ARTIFACTS") or "test-artifacts")
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{name}.png"
+    page.screenshot(path=str(path), full_page=full_page)
+    if docs and os.environ.get("PROPCOMM_UPDATE_SCREENSHOTS") == "1":
+        target = Path(__file__).resolve().parents[2] / "docs" / docs
+        target.write_bytes(path.read_bytes())
+
+
+@pytest.fixture(scope="module")
+def planned_set(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Return a recognition manifest of tiny clips that carry the planner's real plans."""
+    folder = tmp_path_factory.mktemp("lab-recog")
+    source = folder / "source.mp4"
+    write_clip(source, size=(160, 90), frames=8)  # 0.8 s at 10 fps
+    plans = {(p.property, p.time_ratio): p.to_dict() for p in plan_all(SHOWN, RATIOS)}
+    clips = recognition_entries(RATIOS, SHOWN)
+    for clip in clips:
+        clip.update(plan=plans[(clip["property"], clip["time_ratio"])], duration_s=0.8,
+                    width=160, height=90)
+    return write_manifest(folder, "recognition", clips, source)
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    """Launch headless Chromium once for the module."""
+    executable = chromium_path()
+    sync_playwright = pytest.importorskip("playwright.sync_api").sync_playwright
+    with sync_playwright() as pw:
+        instance = pw.chromium.launch(executable_path=executable)
+        yield instance
+        instance.close()
+
+
+@pytest.fixture
+def page_for(browser: Any) -> Iterator[Any]:
+    """Return a function opening a page in its own context (its own device) that records errors."""
+    contexts: list[Any] = []
+
+    def open_page(viewport: dict[str, int]) -> Any:
+        context = browser.new_context(viewport=viewport)
+        contexts.append(context)
+        page = context.new_page()
+        page.set_default_timeout(20000)
+        page.errors = []  # type: ignore[attr-defined]
+        page.on("console", lambda m: m.type == "error" and page.errors.append(m.text))
+        page.on("pageerror", lambda e: page.errors.append(str(e)))
+        page.on("response", lambda r: r.status >= 400 and page.errors.append(f"{r.status} {r.url}"))
+        return page
+
+    yield open_page
+    for context in contexts:
+        context.close()
+
+
+def locked(page: Any) -> bool:
+    """Tell whether the tablet's answer is locked."""
+    return bool(page.eval_on_selector("#chosen-set", "f => f.disabled"))
+
+
+@pytest.mark.parametrize("mode", ["performed", "display"])
+def test_a_lab_session_runs_on_console_tablet_and_display(
+    sqlite_url, live_server, page_for, planned_set, mode
+):
+    with session_factory(sqlite_url)() as s, s.begin():
+        create_user(s, EMAIL, PASSWORD)
+        create_study(s, StudySettings(kind="recognition", slug="lab", manifest=str(planned_set),
+                                      title="Recognition in the lab",
+                                      interview_questions=QUESTIONS))
+    served = live_server(create_app({
+        "SECRET_KEY": "lab-browser", "DATABASE_URL": sqlite_url, "LAB_POLL_MS": 200,
+        "LAB_CONSOLE_POLL_MS": 300, "JOIN_RATE_LIMIT": "1000 per minute",
+    }))
+    console = page_for(CONSOLE_VIEW)
+    console.goto(f"{served.url}/dashboard/login")
+    console.fill("input[name=email]", EMAIL)
+    console.fill("input[name=password]", PASSWORD)
+    console.click("form button[type=submit]")
+    console.wait_for_url("**/dashboard/")
+    console.goto(f"{served.url}/dashboard/studies/lab")
+    console.fill("#start-lab input[name=label]", "L01")
+    console.click("#start-lab-button")
+    console.wait_for_url("**/lab/*/console")
+    tablet_url = console.locator("#tablet-link").get_attribute("href")
+    display_url = console.locator("#display-link").get_attribute("href")
+    assert tablet_url and display_url and "/lab/" in tablet_url
+
+    display = page_for(DISPLAY_VIEW)
+    display.goto(display_url)
+    tablet = page_for(TABLET_VIEW)
+    tablet.goto(tablet_url)
+    # Before the trials the console shows the first demonstration to prepare; no release.
+    console.locator("#demo-0").wait_for(state="visible")
+    assert console.locator("#performed").is_disabled()
+    tablet.locator("#step-consent").wait_for(state="visible")
+    tablet.check("#agree")
+    tablet.click("#consent-form button[type=submit]")
+    tablet.locator("#step-demographics").wait_for(state="visible")
+    tablet.fill("#age", "41")
+    tablet.select_option("#gender", "male")
+    tablet.click("#demographics-form button[type=submit]")
+    tablet.locator("#step-instructions").wait_for(state="visible")
+    assert tablet.locator("video").count() == 0  # no familiarisation videos in the lab
+    tablet.click("#begin")
+
+    chosen: dict[int, str] = {}
+    for index in range(4):
+        tablet.locator("#step-trial").wait_for(state="visible")
+        tablet.wait_for_function(
+            "(n) => document.getElementById('trial-number').textContent"
+            ".startsWith('Demonstration ' + n)", arg=index + 1)
+        assert locked(tablet) and tablet.locator("#submit-answer").is_disabled()
+        assert tablet.locator("#lab-wait-title").inner_text() == "Please watch the robot."
+        console.wait_for_selector(f"#demo-{index}:not([hidden])")
+        demo = console.locator(f"#demo-{index}").inner_text()
+        assert "From the clip manifest's plan" in demo and "grasp" in demo
+        if index == 1 and mode == "performed":
+            screenshot(console, "lab-console", docs="screenshot-lab-console.png",
+                       full_page=True)
+        if mode == "performed":
+            console.click("#performed:not([disabled])")
+        else:
+            assert display.locator("#display-clip").is_hidden()
+            console.click("#play-display:not([disabled])")
+            display.wait_for_selector("#display-clip:not([hidden])")
+            assert locked(tablet)  # the clip is still playing
+        tablet.wait_for_function("() => !document.getElementById('chosen-set').disabled")
+        if mode == "display":
+            display.wait_for_selector("#display-clip", state="hidden")
+        assert tablet.locator("#lab-wait-title").inner_text() == "Please answer now."
+        values = tablet.eval_on_selector_all("#choices input", "xs => xs.map(x => x.value)")
+        assert values == list(PROPERTIES)
+        chosen[index] = PROPERTIES[(index * 3) % 8]
+        tablet.check(f"#choices input[value='{chosen[index]}']")
+        if index == 1 and mode == "performed":
+            screenshot(tablet, "lab-tablet", docs="screenshot-lab-tablet.png")
+        tablet.click("#submit-answer")
+        if index == 1:
+            # A reload of each page resumes where the session is: trial 3, locked.
+            third = "() => document.getElementById('trial-number').textContent" \
+                    ".startsWith('Demonstration 3')"
+            tablet.wait_for_function(third)
+            tablet.reload()
+            tablet.wait_for_function(third)
+            assert locked(tablet)
+            console.reload()
+            console.wait_for_selector("#demo-2:not([hidden])")
+            display.reload()
+    # The answers appear on the console only now, after the last trial.
+    tablet.locator("#step-post").wait_for(state="visible")
+    console.wait_for_selector("#answers:not([hidden])")
+    assert console.locator("#answer-rows tr").count() == 4
+    console.fill("#note-0", "The light ones: raise and lower.")
+    saved = "(id) => document.getElementById(id).textContent.startsWith('saved')"
+    console.wait_for_function(saved, arg="note-0-status")
+    console.fill("#note-1", "Not always.")
+    console.click("button.save-note[data-question='1']")
+    console.wait_for_function(saved, arg="note-1-status")
+    prompts = tablet.locator("textarea.prompt")
+    for i in range(prompts.count()):
+        prompts.nth(i).fill(f"answer {i}")
+    tablet.click("#post-form button[type=submit]")
+    tablet.locator("#step-done").wait_for(state="visible")
+    console.wait_for_function("() => document.getElementById('lab-step').textContent === 'done'")
+    console.click("#close-lab")
+    console.locator("#lab-closed-badge").wait_for(state="visible")
+
+    with session_factory(sqlite_url)() as s:
+        lab = s.scalars(select(LabSession)).one()
+        person: Participant = lab.participant
+        assert lab.closed_at is not None and person.lab and person.state == "done"
+        releases = {e.trial_index: e for e in lab.events if e.event == "released"}
+        assert sorted(releases) == [0, 1, 2, 3]
+        assert {e.how for e in releases.values()} == {mode}
+        kinds = [e.event for e in lab.events]
+        if mode == "display":
+            assert kinds.count("play_requested") == 4 and kinds.count("clip_ended") == 4
+        else:
+            assert kinds.count("performed") == 4 and "play_requested" not in kinds
+        for r in person.responses:
+            assert r.chosen == chosen[r.trial_index]
+            assert r.served_at == releases[r.trial_index].at  # served at the release
+            assert r.rt_ms is not None and r.rt_ms >= 0 and r.answered_at >= r.served_at
+        notes = [n.text for n in s.scalars(select(InterviewNote)
+                                           .order_by(InterviewNote.question_index))]
+        assert notes == ["The light ones: raise and lower.", "Not always."]
+        assert s.scalars(select(LabEvent)).first() is not None
+    for page in (console, tablet, display):
+        assert page.errors == [], page.errors
+    assert re.search(r"/lab/[^/]+/tablet$", tablet_url)
