@@ -28,7 +28,7 @@ from flask import (
     url_for,
 )
 from flask.typing import ResponseReturnValue
-from flask_babel import force_locale, gettext
+from flask_babel import gettext
 from flask_login import current_user, login_required
 from flask_wtf import FlaskForm
 from flask_wtf.csrf import validate_csrf
@@ -38,7 +38,7 @@ from wtforms import SelectField, StringField
 from wtforms.fields.choices import SelectChoice
 from wtforms.validators import Length, Optional, Regexp, ValidationError
 
-from study import assignment, service
+from study import assignment, i18n, service
 from study.api import clip_url, transaction
 from study.design import Trial
 from study.design_cache import design_of
@@ -602,31 +602,16 @@ def state(key: str) -> ResponseReturnValue:
         return jsonify(state_of(session, find_lab(session, key)))
 
 
-def page_language(participant: Participant) -> str:
-    """Return a lab page's language: ?lang=, else the participant's, else the study's."""
-    asked = request.args.get("lang")
-    if asked in LANGUAGES:
-        return str(asked)
-    return participant.language or participant.study.language or LANGUAGES[0]
-
-
-def tablet_text() -> dict[str, str]:
+def tablet_text(offer_groups: dict[str, list[str]] | None) -> dict[str, Any]:
     """Return the tablet script's words in the page's language (CONTRACTS5 L3)."""
     return {
-        "loading": gettext("Loading…"),
+        # The session page's texts (post.js and the trial types' scripts read them too).
+        **i18n.page_text(offer_groups),
         "watch": gettext("Please watch the robot."),
         "watch_note": gettext("The question unlocks when the demonstration is over."),
         "answer_now": gettext("Please answer now."),
-        "trial": gettext("Demonstration %(number)s", number="{number}"),
-        "invalid_link": gettext("This link is not valid."),
-        "no_connection": gettext("No connection to the server; please try again."),
-        "not_saved": gettext("Your answer could not be saved; please try again."),
-        "consent_failed": gettext("Could not record consent."),
-        "check_answers": gettext("Please check your answers."),
-        "start_failed": gettext("Could not start; please try again."),
-        "send_failed": gettext("Could not send your answers."),
-        "no_questions": gettext(
-            "This page could not load the questions for this study; please reload."),
+        "demonstration_number": gettext("Demonstration %(number)s"),
+        "lab_begin_failed": gettext("Could not start; please try again."),
     }
 
 
@@ -637,18 +622,19 @@ def tablet(key: str) -> ResponseReturnValue:
         lab = _page_or_404(session, key)
         participant = lab.participant
         study = participant.study
-        language = page_language(participant)
+        # ?lang=, else the participant's recorded language, else the study's (CONTRACTS5 L6).
+        i18n.use_language(participant.language, study.language)
+        language = i18n.page_language()
         if participant.language != language:
             participant.language = language  # the export records what the participant saw
-        with force_locale(language):
-            return render_template(
-                "lab/tablet.html", lab=lab, study=study, token=participant.token,
-                trial_type=trial_type(study.kind), max_text=MAX_TEXT, language=language,
-                post_max_bytes=current_app.config.get("POST_MAX_CONTENT_LENGTH")
-                or current_app.config["MAX_CONTENT_LENGTH"],
-                familiarisation=[], page_text=tablet_text(),
-                poll_ms=current_app.config.get("LAB_POLL_MS", 500),
-            )
+        return render_template(
+            "lab/tablet.html", lab=lab, study=study, token=participant.token,
+            trial_type=trial_type(study.kind), max_text=MAX_TEXT, language=language,
+            post_max_bytes=current_app.config.get("POST_MAX_CONTENT_LENGTH")
+            or current_app.config["MAX_CONTENT_LENGTH"],
+            page_text=tablet_text(study.offer_groups),
+            poll_ms=current_app.config.get("LAB_POLL_MS", 500),
+        )
 
 
 @bp.get("/<key>/display")
@@ -656,13 +642,12 @@ def display(key: str) -> ResponseReturnValue:
     """Show the second screen: it plays the current clip when asked and nothing else."""
     with transaction(write=False) as session:
         lab = _page_or_404(session, key)
-        language = page_language(lab.participant)
-        with force_locale(language):
-            return render_template(
-                "lab/display.html", lab=lab, language=language,
-                page_text={"error": gettext("The video could not be played.")},
-                poll_ms=current_app.config.get("LAB_POLL_MS", 500),
-            )
+        i18n.use_language(lab.participant.language, lab.participant.study.language)
+        return render_template(
+            "lab/display.html", lab=lab, language=i18n.page_language(),
+            page_text={"error": gettext("The video could not be played.")},
+            poll_ms=current_app.config.get("LAB_POLL_MS", 500),
+        )
 
 
 def _reply(session: Session, lab: LabSession, **extra: Any) -> ResponseReturnValue:

@@ -421,3 +421,76 @@ def test_the_new_study_form_takes_the_language_and_interview_questions(
     r = lab.post("/dashboard/studies/new", data=form)
     assert r.status_code == 200 and "Not a valid choice" in r.get_data(as_text=True)
     assert count(db_url, Study) == 1
+
+
+def test_the_tablet_speaks_the_language_asked_and_records_it(
+    lab, db_url, new_study, rating_manifest
+):
+    slug = new_study("rating", rating_manifest, language="en")
+    r = start(lab, slug, "L06", language="ja")
+    key = r.headers["Location"].split("/lab/")[1].split("/")[0]
+    anonymous = lab.application.test_client()
+
+    def shown(path: str) -> tuple[str, dict[str, Any]]:
+        html = anonymous.get(path).get_data(as_text=True)
+        text = re.search(r'<script type="application/json" id="page-text">(.*?)</script>', html,
+                         re.S)
+        assert text, html[:300]
+        return re.search(r'<html lang="([a-z]+)"', html).group(1), json.loads(text.group(1))
+
+    def recorded() -> str | None:
+        with session_factory(db_url)() as s:
+            return s.scalars(select(Participant.language)
+                             .where(Participant.external_id == "L06")).one()
+
+    assert recorded() == "ja"  # chosen when the session was started
+    lang, text = shown(f"/lab/{key}/tablet")
+    assert lang == "ja" and text["language"] == "ja" and text["labels"]["hot"] != "hot"
+    assert {"watch", "answer_now", "demonstration_number"} <= set(text)
+    lang, _ = shown(f"/lab/{key}/tablet?lang=en")  # ?lang= wins, and is recorded
+    assert lang == "en" and recorded() == "en"
+    assert shown(f"/lab/{key}/display")[0] == "en"
+    # The console stays English whatever the participant's language.
+    assert '<html lang="en">' in lab.get(f"/lab/{key}/console?lang=ja").get_data(as_text=True)
+
+
+def test_the_console_lists_a_recognition_plan_from_the_manifest(
+    lab, db_url, new_study, tmp_path, clip_source
+):
+    plan = {"kind": "propcomm.plan", "property": "light", "time_ratio": 2.0,
+            "time_limit_s": 23.28, "duration_s": 18.75, "utility": 3.38,
+            "elements": [
+                {"element": "grasp with one hand", "stage": "grasp", "repetitions": 1,
+                 "duration_s": 6.85, "subgoals": [{"name": "left_reach_side"}]},
+                {"element": "raise and lower", "stage": "handle", "repetitions": 2,
+                 "duration_s": 7.11, "subgoals": [{"name": "raise_high"}, {"name": "lower"}]},
+            ]}
+    clips = [entry(f"recognition-{p}-t2.0", "recognition", property=p, time_ratio=2.0,
+                   plan={**plan, "property": p}) for p in ("light", "heavy")]
+    manifest = write_manifest(tmp_path / "planned", "recognition", clips, clip_source)
+    slug = new_study("recognition", manifest)
+    key = started(lab, slug)
+    page = lab.get(f"/lab/{key}/console").get_data(as_text=True)
+    assert page.count("raise and lower") == 2 and "raise_high, lower" in page
+    assert "plan 18.75 s of 23.28 s allowed" in page and "utility 3.38" in page
+    assert "time ratio <strong>2</strong>" in page and "the clip manifest&#39;s plan" in page
+    # Gone from disk: the console still shows what the study's clip record has.
+    manifest.unlink()
+    page = lab.get(f"/lab/{key}/console").get_data(as_text=True)
+    assert "raise and lower" not in page and "study&#39;s clip record" in page
+
+
+def test_migration_0007_adds_and_drops_the_lab_tables(db_url):
+    from alembic import command
+    from sqlalchemy import inspect
+
+    from study.db import alembic_config, get_engine, upgrade
+
+    tables = {"lab_sessions", "lab_events", "interview_notes"}
+    assert tables <= set(inspect(get_engine(db_url)).get_table_names())
+    command.downgrade(alembic_config(db_url), "0006")
+    try:
+        assert not tables & set(inspect(get_engine(db_url)).get_table_names())
+    finally:
+        upgrade(db_url)
+    assert tables <= set(inspect(get_engine(db_url)).get_table_names())

@@ -8,9 +8,13 @@
   const root = document.getElementById("session");
   if (!root) return;
   const api = root.dataset.api;
+  // Every text this script shows comes from the page, in the page's language (study.i18n).
   const text = JSON.parse(document.getElementById("page-text").textContent);
+  const format = (template, values) =>
+    template.replace(/%\((\w+)\)s/g, (whole, name) => (name in values ? String(values[name]) : whole));
+  // The API's own messages are in one language; a page in another shows its own sentence.
+  const said = (data, own) => ((text.api_language === text.language || data.offline) && data.error) || own;
   const kindUi = (window.propcommTrialTypes || {})[root.dataset.kind];
-  const count = Number(root.dataset.trialCount);
   const poll = Number(root.dataset.poll) || 500;
   const $ = (id) => document.getElementById(id);
   const steps = ["consent", "demographics", "instructions", "trial", "post", "done"];
@@ -37,7 +41,7 @@
     try {
       response = await fetch(url, init);
     } catch (error) {
-      return { status: 0, data: { error: text.no_connection } };
+      return { status: 0, data: { error: text.no_connection, offline: true } };
     }
     const data = await response.json().catch(() => ({}));
     return { status: response.status, data };
@@ -45,7 +49,7 @@
 
   async function route() {
     const { status, data } = await call("GET", api);
-    if (status !== 200) return fail(data.error || text.invalid_link);
+    if (status !== 200) return fail(said(data, text.invalid_link));
     // The server keeps every step, so a reload resumes where the session is.
     if (data.state === "trials") return nextTrial();
     show(data.state);
@@ -65,7 +69,7 @@
 
   async function nextTrial() {
     const { status, data } = await call("GET", api + "/trials/next");
-    if (status !== 200) return fail(data.error || text.invalid_link);
+    if (status !== 200) return fail(said(data, text.invalid_link));
     return showTrial(data);
   }
 
@@ -74,14 +78,26 @@
     trial = data;
     releasedAt = null;
     $("answer-form").reset();
-    $("trial-number").textContent = text.trial.replace("{number}", String(data.index + 1)) + " / " + count;
-    $("catch-instruction").textContent = data.catch_instruction || "";
-    $("catch-instruction").hidden = !data.catch_instruction;
+    $("trial-number").textContent = format(text.demonstration_number, { number: data.index + 1 });
+    const instruction = catchInstruction(data);
+    $("catch-instruction").textContent = instruction;
+    $("catch-instruction").hidden = !instruction;
     $("trial-progress").value = data.index;
-    kindUi.show(data, $);
+    kindUi.show(data, $, text);
     setLocked(true);
     show("trial");
     waitForRelease(data.index);
+  }
+
+  function catchInstruction(data) {
+    // Worded from the expected answer in the page's language, as on the session page.
+    if (data.catch_expected === undefined || data.catch_expected === null) return "";
+    const expected = String(data.catch_expected);
+    if (/^[+-]?\d+$/.test(expected)) {
+      const value = Number(expected);
+      return format(text.catch_rating, { answer: value > 0 ? "+" + value : String(value) });
+    }
+    return format(text.catch_choice, { answer: text.labels[expected] || expected });
   }
 
   function waitForRelease(index) {
@@ -131,14 +147,14 @@
       return nextTrial();
     }
     $("submit-answer").disabled = false;
-    fail(data.error || text.not_saved);
+    fail(said(data, text.answer_failed));
   });
 
   $("consent-form").addEventListener("submit", async (event) => {
     event.preventDefault();
     const { status, data } = await call("POST", api + "/consent", { agree: $("agree").checked });
     if (status === 200) return route();
-    fail(data.error || text.consent_failed);
+    fail(said(data, text.consent_failed));
   });
   $("demographics-form").addEventListener("submit", async (event) => {
     event.preventDefault();
@@ -146,19 +162,19 @@
       age: Number($("age").value), gender: $("gender").value,
     });
     if (status === 200) return route();
-    fail(data.error || text.check_answers);
+    fail(said(data, text.demographics_failed));
   });
   $("begin").addEventListener("click", async () => {
     const { status, data } = await call("POST", api + "/instructions", {});
     if (status === 200) return route();
-    fail(data.error || text.start_failed);
+    fail(said(data, text.lab_begin_failed));
   });
   $("post-form").addEventListener("submit", async (event) => {
     event.preventDefault();
     const answers = [...document.querySelectorAll("textarea.prompt")].map((t) => t.value);
     const { status, data } = await call("POST", api + "/post", { comments: $("comments").value, answers });
     if (status === 200) return show("done");
-    fail(data.error || text.send_failed);
+    fail(said(data, text.post_failed));
   });
 
   if (!kindUi) return fail(text.no_questions);
