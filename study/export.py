@@ -60,7 +60,8 @@ _TRIAL_DOC = [
     ("rt_ms", "integer", "milliseconds from the clip's end to the answer (browser clock); for a "
      "lab participant (participants.csv lab) from the trial's release: performed on the "
      "robot, or the clip's end on the display (lab_events.csv)"),
-    ("watched_fraction", "number", "largest fraction of the clip played, 0..1"),
+    ("watched_fraction", "number", "largest fraction of the clip played, 0..1; empty for a lab "
+     "participant, whose tablet plays no clip"),
     ("replays", "integer", "times the participant replayed the clip"),
     ("clip_id", "string", "clip id in the study's clip manifest"),
     ("answered_at", "datetime", "when the server stored the answer (UTC, ISO-8601)"),

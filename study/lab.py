@@ -236,6 +236,23 @@ class Demonstration:
     steps: tuple[PlanStep, ...]
     catch_instruction: str | None
     source: str
+    #: The play_motion2 motion `propcomm export motion` writes for it (what the robot plays).
+    motion_name: str | None = None
+
+
+def motion_name(trial: Trial) -> str | None:
+    """Return the play_motion2 motion name `propcomm export motion` gives a trial's motion."""
+    # The same rule as sim.export_motion.motion_key (a test checks they agree); sim itself
+    # is not imported here, since the study server never needs the simulator.
+    def key(text: str) -> str:
+        return "propcomm_" + "_".join("".join(c if c.isalnum() else " " for c in text.lower())
+                                      .split())
+
+    if trial.time_ratio is not None:
+        return key(f"{trial.property} ratio {trial.time_ratio:g}")
+    if trial.element:
+        return key(f"{trial.element} r{trial.repetitions or 1}")
+    return None
 
 
 _manifest_clips: dict[tuple[str, int], dict[str, dict[str, Any]]] = {}
@@ -322,6 +339,7 @@ def demonstration(study: Study, trial: Trial) -> Demonstration:
         time_limit_s=_float(plan.get("time_limit_s")) if plan else None,
         utility=_float(plan.get("utility")) if plan else None,
         steps=tuple(steps), catch_instruction=trial.catch_instruction, source=source,
+        motion_name=motion_name(trial),
     )
 
 

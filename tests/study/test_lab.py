@@ -474,6 +474,7 @@ def test_the_console_lists_a_recognition_plan_from_the_manifest(
     assert page.count("raise and lower") == 2 and "raise_high, lower" in page
     assert "plan 18.75 s of 23.28 s allowed" in page and "utility 3.38" in page
     assert "time ratio <strong>2</strong>" in page and "the clip manifest&#39;s plan" in page
+    assert "propcomm_light_ratio_2</code>" in page
     # Gone from disk: the console still shows what the study's clip record has.
     manifest.unlink()
     page = lab.get(f"/lab/{key}/console").get_data(as_text=True)
@@ -494,3 +495,16 @@ def test_migration_0007_adds_and_drops_the_lab_tables(db_url):
     finally:
         upgrade(db_url)
     assert tables <= set(inspect(get_engine(db_url)).get_table_names())
+
+
+def test_the_console_names_the_motions_propcomm_export_motion_writes():
+    from sim.export_motion import motion_key
+    from study.design import Trial
+    from study.lab import motion_name
+
+    for ratio in (1.0, 1.5, 2.5):
+        trial = Trial(0, "c", "recognition", "light", None, None, ratio)
+        assert motion_name(trial) == motion_key(f"light ratio {ratio:g}")
+    trial = Trial(0, "c", "rating", "hot", "touch and withdraw", 2, None)
+    assert motion_name(trial) == motion_key("touch and withdraw r2") == (
+        "propcomm_touch_and_withdraw_r2")
