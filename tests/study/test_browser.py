@@ -248,8 +248,10 @@ def consent_and_demographics(
 def wait_for_trial(page: Any, number: int) -> None:
     """Wait until the trial with this 1-based number is on screen."""
     page.locator("#step-trial").wait_for(state="visible")
+    # "Video n" in the page's language (its page-text block says how).
     page.wait_for_function(
-        "(n) => document.getElementById('trial-number').textContent === 'Video ' + n",
+        "(n) => document.getElementById('trial-number').textContent === JSON.parse("
+        "document.getElementById('page-text').textContent).video_number.replace('%(number)s', n)",
         arg=number,
     )
 
@@ -290,6 +292,7 @@ def test_rating_session_in_chromium(served, sqlite_url, page_for, rating_set):
     preloads: dict[int, str] = {}
     for index in range(len(RATING_CLIPS)):
         wait_for_trial(page, index + 1)
+        assert page.locator(".progress").inner_text() == f"Video {index + 1} of {len(RATING_CLIPS)}"
         shown[index] = page.locator("#property-name").inner_text()
         preloads[index] = page.eval_on_selector("#preload", "v => v.getAttribute('src') || ''")
         wait_until_answerable(page, "rating-set")

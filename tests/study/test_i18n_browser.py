@@ -1,0 +1,184 @@
+"""Whole sessions in Chromium in English and in Japanese: what is shown, sent and exported."""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+import pytest
+
+from study.design import PROPERTIES
+from study.export import export_frames
+
+from .test_browser import (
+    RATING_CLIPS,
+    browser,  # noqa: F401 - fixture
+    consent_and_demographics,
+    new_study,
+    page_for,  # noqa: F401 - fixture
+    participant_rows,
+    post_questions,
+    rating_set,  # noqa: F401 - fixture
+    recognition_set,  # noqa: F401 - fixture
+    scene,  # noqa: F401 - fixture
+    screenshot,
+    served,  # noqa: F401 - fixture
+    wait_for_trial,
+    wait_until_answerable,
+)
+
+pytestmark = [pytest.mark.slow, pytest.mark.browser]
+
+#: The Japanese labels of the properties (the catalogue's choice; see the report of issue 13).
+JAPANESE = {"hot": "熱い", "cold": "冷たい", "heavy": "重い", "light": "軽い",
+            "slippery": "滑りやすい", "sticky": "べたべたする", "fragile": "壊れやすい",
+            "smelly": "臭い"}
+#: Kana or kanji: text a page shows in Japanese.
+KANA_KANJI = re.compile(r"[\u3040-\u30ff\u4e00-\u9fff]")
+CONSENT_JA = "この研究への参加は任意です。"
+
+
+def language_of(page: Any) -> str:
+    """Return the language the page declares."""
+    return str(page.eval_on_selector("html", "h => h.lang"))
+
+
+def check_language(page: Any, language: str) -> None:
+    """Check that the page is declared and worded in the language (English has no kana)."""
+    assert language_of(page) == language
+    body = page.locator("main").inner_text()
+    assert bool(KANA_KANJI.search(body)) == (language == "ja"), body[:200]
+
+
+def exported_language(url: str, slug: str) -> list[str]:
+    """Return the participants.csv language column of a study's export."""
+    people = export_frames(url, slug)["participants"]
+    return [str(v) for v in people["language"]]
+
+
+@pytest.mark.parametrize(
+    ("study_language", "link_lang", "shown"),
+    [("en", None, "en"), ("ja", None, "ja"), ("en", "ja", "ja")],
+    ids=["english-study", "japanese-study", "english-study-lang-ja"],
+)
+def test_a_rating_session_in_each_language(
+    served, sqlite_url, page_for, rating_set, study_language, link_lang, shown  # noqa: F811
+):
+    slug = f"rate-{study_language}-{link_lang or 'none'}"
+    consent = CONSENT_JA if study_language == "ja" else "We record ratings only."
+    new_study(sqlite_url, "rating", rating_set, slug, language=study_language,
+              consent_text=consent, catch_trials=1)
+    page = page_for()
+    page.goto(f"{served.url}/s/{slug}" + (f"?lang={link_lang}" if link_lang else ""))
+    check_language(page, shown)
+    page.click("#start")
+    page.locator("#step-consent").wait_for(state="visible")
+    check_language(page, shown)
+    # The experimenter's consent text is theirs, shown as written; the heading is ours.
+    assert page.locator("#step-consent h1").inner_text() == (
+        "研究参加への同意" if shown == "ja" else "Consent")
+    consent_and_demographics(page, consent)
+    catch_seen = []
+    for index in range(len(RATING_CLIPS) + 1):  # and one catch trial
+        wait_for_trial(page, index + 1)
+        wait_until_answerable(page, "rating-set")
+        check_language(page, shown)
+        label = page.locator("#property-name").inner_text()
+        expected = set(JAPANESE.values()) if shown == "ja" else {p.upper() for p in PROPERTIES}
+        assert label in expected
+        anchors = [a for a in page.locator("#rating-set .anchor").all_inner_texts() if a]
+        assert anchors == (["認識を妨げた", "どちらでもない", "認識に役立った"] if shown == "ja"
+                           else ["hindered recognition", "neutral", "helped recognition"])
+        value = "0"
+        note = page.locator("#catch-instruction")
+        if note.is_visible():
+            text = note.inner_text()
+            catch_seen.append(text)
+            assert text.startswith("注意確認" if shown == "ja" else "Attention check")
+            value = str(int(re.search(r"[+-]\d", text).group(0)))
+        page.check(f"#rating-set input[value='{value}']")
+        if shown == "ja" and link_lang is None and index == 1:
+            screenshot(page, "rating-trial-ja", readme="screenshot-trial-ja.png")
+        page.click("#submit-answer")
+    assert len(catch_seen) == 1
+    post_questions(page)
+    check_language(page, shown)
+    [person] = participant_rows(sqlite_url)
+    assert person.language == shown and person.state == "done"
+    assert person.gender == "female"  # the stored code, whatever the label said
+    caught = [r for r in person.responses if r.catch_expected]
+    assert caught and str(caught[0].rating) == str(int(caught[0].catch_expected))
+    assert exported_language(sqlite_url, slug) == [shown]
+    assert page.errors == []
+
+
+def test_a_recognition_session_in_japanese_on_an_english_study(
+    served, sqlite_url, page_for, recognition_set  # noqa: F811
+):
+    new_study(sqlite_url, "recognition", recognition_set, "recog-ja", plausible=True,
+              offer_groups=True)
+    page = page_for()
+    page.goto(f"{served.url}/s/recog-ja?lang=ja&PROLIFIC_PID=pp-ja")
+    page.click("#start")
+    page.wait_for_url("**/p/*?lang=ja")  # the link between the steps keeps ?lang=
+    consent_and_demographics(page, "voluntary")
+    picks = {}
+    for index in range(4):
+        wait_for_trial(page, index + 1)
+        wait_until_answerable(page, "chosen-set")
+        check_language(page, "ja")
+        values = page.eval_on_selector_all("#choices input", "xs => xs.map(x => x.value)")
+        labels = page.eval_on_selector_all(
+            "#choices label", "ls => ls.map(l => l.textContent.trim())")
+        # Sent by name (language-neutral), shown by the Japanese label.
+        assert values == [*PROPERTIES, "temperature"]
+        assert labels == [*(JAPANESE[p] for p in PROPERTIES), "熱いか冷たい"]
+        chosen = PROPERTIES[index]
+        page.check(f"#choices input[value='{chosen}']")
+        page.check("#plausible-choices input[value='smelly']")
+        picks[index] = chosen
+        page.click("#submit-answer")
+    post_questions(page)
+    assert "完了コード" in page.locator("#step-done").inner_text()
+    [person] = participant_rows(sqlite_url)
+    assert person.language == "ja" and person.external_id == "pp-ja"
+    assert [(r.chosen, r.plausible) for r in person.responses] == [
+        (picks[i], sorted({"smelly"})) for i in range(4)]
+    assert exported_language(sqlite_url, "recog-ja") == ["ja"]
+    # The same participant back on the session page in English: recorded as what they saw.
+    page.goto(page.url.replace("lang=ja", "lang=en"))
+    page.locator("#step-done").wait_for(state="visible")
+    check_language(page, "en")
+    assert participant_rows(sqlite_url)[0].language == "en"
+    assert page.errors == []
+
+
+def test_a_post_answer_over_the_limit_is_said_in_japanese(
+    served, sqlite_url, page_for, rating_set  # noqa: F811
+):
+    from study.schemas import MAX_TEXT
+
+    new_study(sqlite_url, "rating", rating_set, "long-ja", language="ja", consent_text=CONSENT_JA)
+    page = page_for()
+    page.goto(f"{served.url}/s/long-ja")
+    page.click("#start")
+    consent_and_demographics(page, CONSENT_JA)
+    for index in range(len(RATING_CLIPS)):
+        wait_for_trial(page, index + 1)
+        wait_until_answerable(page, "rating-set")
+        page.check("#rating-set input[value='1']")
+        page.click("#submit-answer")
+    page.locator("#step-post").wait_for(state="visible")
+    assert f"{MAX_TEXT:,}文字まで" in page.locator("#step-post .status").inner_text()
+    page.fill("#comments", "重" * (MAX_TEXT + 2))
+    page.click("#post-form button[type=submit]")
+    note = page.locator("#comments-limit")
+    note.wait_for(state="visible")
+    assert note.inner_text() == (
+        f"この回答は{MAX_TEXT + 2:,}文字あり、上限の{MAX_TEXT:,}文字を超えています。"
+        "2文字短くしてください。まだ何も送信されていません。"
+    )
+    page.fill("#comments", "重" * (MAX_TEXT - 1))
+    assert note.inner_text() == "残り1文字です。"
+    assert participant_rows(sqlite_url)[0].comments is None
+    assert page.errors == []
