@@ -636,16 +636,16 @@ def tablet_text(offer_groups: dict[str, list[str]] | None) -> dict[str, Any]:
 @bp.get("/<key>/tablet")
 def tablet(key: str) -> ResponseReturnValue:
     """Show the participant's tablet: the session's steps, each trial locked until released."""
-    with transaction() as session:
+    from study.participant import record_language
+
+    with transaction(write=False) as session:
         lab = _page_or_404(session, key)
         participant = lab.participant
         study = participant.study
         # ?lang=, else the participant's recorded language, else the study's (CONTRACTS5 L6).
         i18n.use_language(participant.language, study.language)
         language = i18n.page_language()
-        if participant.language != language:
-            participant.language = language  # the export records what the participant saw
-        return render_template(
+        page = render_template(
             "lab/tablet.html", lab=lab, study=study, token=participant.token,
             trial_type=trial_type(study.kind), max_text=MAX_TEXT, language=language,
             post_max_bytes=current_app.config.get("POST_MAX_CONTENT_LENGTH")
@@ -653,6 +653,11 @@ def tablet(key: str) -> ResponseReturnValue:
             page_text=tablet_text(study.offer_groups),
             poll_ms=current_app.config.get("LAB_POLL_MS", 500),
         )
+        changed = participant.language != language
+        participant_id = participant.id
+    if changed:
+        record_language(participant_id, language)  # the export says what the participant saw
+    return page
 
 
 @bp.get("/<key>/display")

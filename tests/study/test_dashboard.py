@@ -111,6 +111,7 @@ def test_experimenter_routes_refuse_anonymous(url, anon, make_study, rating_mani
     for path in [
         f"/dashboard/studies/{slug}/close",
         f"/dashboard/studies/{slug}/participants/1/delete",
+        f"/lab/studies/{slug}/start",
     ]:
         r = anon.post(path, data={"csrf_token": csrf(anon, "/dashboard/login")})
         assert r.status_code == 302 and "/dashboard/login" in r.headers["Location"], path

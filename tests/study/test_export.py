@@ -100,3 +100,29 @@ def test_an_export_carries_only_its_own_answer_file(
         files = {row["file"] for row in read_rows(out / "codebook.csv")}
         assert files == {f"{own}.csv", "participants.csv", "stimuli.csv"}
         assert len(read_rows(out / f"{own}.csv")) >= 1
+
+
+def test_every_exported_column_has_a_codebook_row_and_online_people_are_not_lab(
+    client, db_url, new_study, rating_manifest, tmp_path
+):
+    slug = new_study("rating", rating_manifest, language="ja",
+                     interview_questions=("What did you notice?",))
+    session_with(client, slug, "ok", [])
+    session_with(client, slug, "ok", [], language="en")
+    out = tmp_path / "export"
+    written = write_export(export_frames(db_url, slug), out)
+    names = {p.name for p in written}
+    # A study with interview questions has interview.csv (empty here: nobody was in the
+    # lab), and one without lab sessions no lab_events.csv.
+    assert "interview.csv" in names and "lab_events.csv" not in names
+    assert read_rows(out / "interview.csv") == []
+    codebook = {(r["file"], r["column"]) for r in read_rows(out / "codebook.csv")}
+    for name in names - {"codebook.csv", "study.json"}:
+        with (out / name).open(encoding="utf-8", newline="") as fh:
+            header = next(csv.reader(fh))
+        assert [c for c in header if (name, c) not in codebook] == [], name
+    people = read_rows(out / "participants.csv")
+    assert [(p["language"], p["lab"]) for p in people] == [("ja", "False"), ("en", "False")]
+    settings = json.loads((out / "study.json").read_text(encoding="utf-8"))
+    assert settings["language"] == "ja"
+    assert settings["interview_questions"] == ["What did you notice?"]

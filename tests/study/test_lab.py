@@ -508,3 +508,25 @@ def test_the_console_names_the_motions_propcomm_export_motion_writes():
     trial = Trial(0, "c", "rating", "hot", "touch and withdraw", 2, None)
     assert motion_name(trial) == motion_key("touch and withdraw r2") == (
         "propcomm_touch_and_withdraw_r2")
+
+
+def test_deleting_a_lab_participant_deletes_the_session_events_and_notes(
+    lab, db_url, new_study, rating_manifest
+):
+    slug = new_study("rating", rating_manifest, interview_questions=QUESTIONS[:1])
+    assert lab.get(f"/dashboard/studies/{slug}/export/lab_events.csv").status_code == 404
+    assert lab.get(f"/dashboard/studies/{slug}/export/interview.csv").status_code == 200
+    run = Lab(lab, started(lab, slug), db_url)
+    run.to_trials()
+    assert run.post("/trials/0/play").status_code == 200
+    assert run.post("/notes/0", {"text": "a note"}).status_code == 200
+    assert lab.get(f"/dashboard/studies/{slug}/export/lab_events.csv").status_code == 200
+    with session_factory(db_url)() as s:
+        pid = s.scalars(select(Participant.id)).one()
+    token = csrf_of(lab, f"/dashboard/studies/{slug}/participants/{pid}")
+    r = lab.post(f"/dashboard/studies/{slug}/participants/{pid}/delete",
+                 data={"csrf_token": token})
+    assert r.status_code == 302
+    for model in (Participant, LabSession, LabEvent, InterviewNote):
+        assert count(db_url, model) == 0, model
+    assert lab.get(f"/lab/{run.key}/state").status_code == 404
