@@ -53,7 +53,10 @@ def catalogues() -> dict[str, Translations]:
         path = catalogue_path(language)
         if not path.is_file():
             # A wheel without its .po files would show every page in English unnoticed.
-            raise RuntimeError(f"the {language!r} catalogue is missing: {path}")
+            raise RuntimeError(
+                f"the {language!r} catalogue is missing: {path} (an install whose package "
+                "data leaves out study/translations?)"
+            )
         found[language] = compile_catalogue(path)
     return found
 
@@ -135,9 +138,9 @@ def language_links() -> list[dict[str, Any]]:
     return links
 
 
-def property_label(name: str) -> str:
-    """Return how a page shows one of the eight properties (the API keeps the name)."""
-    labels = {
+def property_labels() -> dict[str, str]:
+    """Return how this page shows each of the eight properties, by name (the API's value)."""
+    return {
         "hot": gettext("hot"),
         "cold": gettext("cold"),
         "heavy": gettext("heavy"),
@@ -147,21 +150,19 @@ def property_label(name: str) -> str:
         "fragile": gettext("fragile"),
         "smelly": gettext("smelly"),
     }
-    return labels.get(name, name)
 
 
-def property_labels() -> dict[str, str]:
-    """Return every property's label on this page, by property name."""
-    from planner.method import PROPERTIES
-
-    return {name: property_label(name) for name in PROPERTIES}
+def property_label(name: str) -> str:
+    """Return how this page shows one property (a name it does not know as it is)."""
+    return property_labels().get(name, name)
 
 
-def group_label(members: list[str]) -> str:
+def group_label(members: list[str], labels: dict[str, str] | None = None) -> str:
     """Return how a page shows a group answer: its members' labels joined by "or"."""
-    labels = [property_label(m) for m in members]
-    text = labels[0] if labels else ""
-    for label in labels[1:]:
+    labels = labels or property_labels()
+    shown = [labels.get(m, m) for m in members]
+    text = shown[0] if shown else ""
+    for label in shown[1:]:
         text = gettext("%(first)s or %(second)s", first=text, second=label)
     return text
 
@@ -172,23 +173,30 @@ def plural_forms(singular: str, plural: str) -> dict[str, str]:
     The page's script picks the form with Intl.PluralRules, which uses the same CLDR rules
     the catalogue's Plural-Forms come from; `%(num)s` stays for the script to fill in.
     """
-    locale = Locale.parse(page_language())
-    forms: dict[str, str] = {}
+    translations = get_translations()
+    # Unformatted: the script fills %(num)s in with the count it has.
+    return {tag: translations.ungettext(singular, plural, n)
+            for tag, n in _plural_samples(page_language()).items()}
+
+
+@functools.cache
+def _plural_samples(language: str) -> dict[str, int]:
+    """Return a count in each CLDR plural category of a language (e.g. one: 1, other: 0)."""
+    locale = Locale.parse(language)
+    samples: dict[str, int] = {}
     for n in range(200):
-        tag = locale.plural_form(n)
-        if tag not in forms:
-            # Unformatted: the script fills %(num)s in with the count it has.
-            forms[tag] = get_translations().ungettext(singular, plural, n)
-    return forms
+        samples.setdefault(locale.plural_form(n), n)
+    return samples
 
 
 def page_text(offer_groups: dict[str, list[str]] | None = None) -> dict[str, Any]:
     """Return every text the participant pages' scripts show, in the page's language."""
     from study.design import NONE_CHOICE
 
-    labels: dict[str, str] = {**property_labels(), NONE_CHOICE: gettext("none of these")}
+    properties = property_labels()
+    labels: dict[str, str] = {**properties, NONE_CHOICE: gettext("none of these")}
     for name, members in (offer_groups or {}).items():
-        labels[name] = group_label(members)
+        labels[name] = group_label(members, properties)
     return {
         "language": page_language(),
         "api_language": API_LANGUAGE,
