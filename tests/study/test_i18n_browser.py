@@ -71,13 +71,15 @@ def test_a_rating_session_in_each_language(
     page = page_for()
     page.goto(f"{served.url}/s/{slug}" + (f"?lang={link_lang}" if link_lang else ""))
     check_language(page, shown)
+    shots = f"i18n-{slug}"
+    screenshot(page, f"{shots}-0-join")
     page.click("#start")
     page.locator("#step-consent").wait_for(state="visible")
     check_language(page, shown)
     # The experimenter's consent text is theirs, shown as written; the heading is ours.
     assert page.locator("#step-consent h1").inner_text() == (
         "研究参加への同意" if shown == "ja" else "Consent")
-    consent_and_demographics(page, consent)
+    consent_and_demographics(page, consent, shots=shots)
     catch_seen = []
     for index in range(len(RATING_CLIPS) + 1):  # and one catch trial
         wait_for_trial(page, index + 1)
