@@ -36,9 +36,9 @@ from study.api import transaction
 from study.design import KINDS
 from study.export import export_names, frames_for, participant_label, study_settings
 from study.figure_cache import Figure, FigureCache, answer_stamp, answer_summary
-from study.lab import StartLabForm, lab_sessions
+from study.lab import StartLabForm, lab_sessions, notes_of
 from study.languages import DEFAULT_LANGUAGE, LANGUAGE_NAMES, LANGUAGES
-from study.models import Participant, Study, utcnow
+from study.models import LabSession, Participant, Study, utcnow
 from study.studies import StudyError, StudySettings, create_study, find_study, planned_n_warning
 from study.trial_types import TRIAL_TYPES, answer_text
 
@@ -325,9 +325,13 @@ def participant_page(slug: str, pid: int) -> ResponseReturnValue:
     """Show one participant's answers."""
     with transaction(write=False) as session:
         person = _participant_or_404(session, slug, pid)
+        lab = session.scalars(
+            select(LabSession).where(LabSession.participant_id == person.id)
+        ).first() if person.lab else None
         return render_template(
             "dashboard/participant.html", study=person.study, person=person,
             label=participant_label(person), form=ActionForm(), answer_text=answer_text,
+            lab=lab, notes=notes_of(session, person) if person.lab else [],
         )
 
 

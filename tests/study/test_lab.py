@@ -317,6 +317,12 @@ def test_notes_are_saved_checked_and_exported(lab, db_url, new_study, rating_man
     assert r.status_code == 302 and "/dashboard/login" in r.headers["Location"]
     assert count(db_url, InterviewNote) == 2
     assert run.console()["notes"]["1"]["text"] == "-the rubbing"
+    with session_factory(db_url)() as s:
+        pid = s.scalars(select(Participant.id)).one()
+    page = lab.get(f"/dashboard/studies/{slug}/participants/{pid}").get_data(as_text=True)
+    assert f'href="/lab/{run.key}/console"' in page
+    assert re.search(r"Which demonstrations were clearest\?</p>\s*"
+                     r'<blockquote class="interview-note">The fanning', page)
     archive = zipfile.ZipFile(io.BytesIO(lab.get(f"/dashboard/studies/{slug}/export.zip").data))
     rows = list(csv.DictReader(io.StringIO(archive.read("interview.csv").decode())))
     assert [(r["participant"], r["question_index"], r["question"], r["note"]) for r in rows] == [
