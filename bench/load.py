@@ -226,12 +226,13 @@ def postgres_server() -> Iterator[str]:
 
 @contextlib.contextmanager
 def app_server(env: dict[str, str], workers: int, worker_class: str = "gthread",
-               threads: int = 4) -> Iterator[tuple[str, int]]:
+               threads: int = 4, server: str = "gunicorn") -> Iterator[tuple[str, int]]:
     """Run `propcomm serve` with the join limit raised (all clients share loopback)."""
     port = free_port()
     log = open(Path(env["PROPCOMM_INSTANCE"]) / f"serve-{port}.log", "w")  # noqa: SIM115
+    choice = [] if server == "gunicorn" else ["--server", server]
     proc = subprocess.Popen(
-        [PROPCOMM, "serve", "--host", "127.0.0.1", "--port", str(port),
+        [PROPCOMM, "serve", "--host", "127.0.0.1", "--port", str(port), *choice,
          "--workers", str(workers), "--threads", str(threads), "--worker-class", worker_class,
          "--join-rate-limit", "1000000 per minute"],
         env=env,
@@ -245,7 +246,8 @@ def app_server(env: dict[str, str], workers: int, worker_class: str = "gthread",
         deadline = time.monotonic() + 60
         while True:
             if proc.poll() is not None:
-                raise SystemExit(f"server exited early; see {log.name}")
+                log.flush()
+                raise SystemExit(f"server exited early:\n{Path(log.name).read_text()[-3000:]}")
             with contextlib.suppress(httpx.HTTPError):
                 if httpx.get(f"{url}/healthz", timeout=2).status_code == 200:
                     break
@@ -373,15 +375,15 @@ def floor_ms(url: str, server_pid: int, requests: int, clients: int) -> float:
 
     send = connection_transport(url)
     healthz = Call("floor", "GET", "/healthz")
-    for _ in range(20):
-        send(healthz)  # warm every worker a little
+    _in_threads(clients, lambda _i: send(healthz), list(range(200)))  # warm every worker
     before = tree_cpu_s(server_pid)
     _in_threads(clients, lambda _i: send(healthz), list(range(requests)))
     return 1000 * (tree_cpu_s(server_pid) - before) / requests
 
 
 def answer_cost_ms(env: dict[str, str], url: str, server_pid: int, name: str, folder: Path,
-                   sessions: int, trials: int, clients: int) -> tuple[float, int]:
+                   sessions: int, trials: int, clients: int, warm: int = 20,
+                   ) -> tuple[float, int]:
     """Return the app CPU per answer over whole trial phases, and the answers counted.
 
     Participants are first brought to their first trial (not counted); then, measured,
@@ -396,8 +398,13 @@ def answer_cost_ms(env: dict[str, str], url: str, server_pid: int, name: str, fo
     propcomm(env, "study", "create", "--kind", "rating", "--slug", slug, "--clips",
              str(manifest))
     walkers = [Walker(slug, LoadAnswers(i, 0.0, random.Random(i)), number=i,
-                      external_id=f"cost-{i}", simulated=False) for i in range(sessions)]
+                      external_id=f"cost-{i}", simulated=False)
+               for i in range(warm + sessions)]
     send = connection_transport(url)
+    # Whole sessions first, not counted: every worker compiles its statements and fills
+    # its caches on its first requests, which a running server has long done.
+    _in_threads(clients, lambda w: run(w, send), walkers[:warm])
+    walkers = walkers[warm:]
     _in_threads(clients, lambda w: run(w, send, until="ready"), walkers)
     before = tree_cpu_s(server_pid)
     _in_threads(clients, lambda w: run(w, send), walkers)
@@ -450,8 +457,8 @@ def bench_database(
         results: list[LevelResult] = []
         started = time.monotonic()
         database_pid = postmaster_pid() if database_url else None
-        with app_server(env, args.workers, args.worker_class, args.threads) as (url,
-                                                                                server_pid):
+        with app_server(env, args.workers, args.worker_class, args.threads,
+                        args.server) as (url, server_pid):
             floor = floor_ms(url, server_pid, args.floor_requests, 8)
             cost, answers = answer_cost_ms(env, url, server_pid, name, Path(tmp),
                                            args.cost_sessions, args.cost_trials, 8)
@@ -480,7 +487,7 @@ def bench_database(
                 print(f"  [{name}] time budget {args.budget_s:.0f} s used; stopping before N={n}")
                 return True
 
-            for n in levels:
+            for n in [] if args.cost_only else levels:
                 if over_budget(n):
                     break
                 measure(n)
@@ -511,7 +518,8 @@ def bench_database(
                 if last
                 else ""
             )
-            + f"; {args.workers} {args.worker_class} workers, pace {args.pace_s:g} s, "
+            + f"; {args.server} {args.workers} x {args.threads}"
+            f"{' ' + args.worker_class if args.server == 'gunicorn' else ''}, pace {args.pace_s:g} s, "
             f"{args.clip_s:g} s clips, {args.trials} trials/session; floor {floor:.2f} ms, "
             f"cost per answer {cost:.2f} ms ({cost / floor:.1f}x)"
         )
@@ -552,6 +560,7 @@ def main() -> None:
     )
     parser.add_argument("--clip-s", type=float, default=CLIP_S,
                         help="clip duration of the load studies (the viewing rule applies)")
+    parser.add_argument("--server", default="gunicorn", help="propcomm serve --server")
     parser.add_argument("--worker-class", default="gthread", help="propcomm serve --worker-class")
     parser.add_argument("--threads", type=int, default=4, help="propcomm serve --threads")
     parser.add_argument("--floor-requests", type=int, default=2000,
@@ -563,6 +572,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=6)
     parser.add_argument("--refine", type=int, default=2,
                         help="extra levels bisecting between the last held and first missed N")
+    parser.add_argument("--cost-only", action="store_true",
+                        help="measure the floor and the cost per answer, no load levels")
     parser.add_argument("--every-level", action="store_true",
                         help="run every level even after misses (within the time budget)")
     args = parser.parse_args()

@@ -7,11 +7,15 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any, cast
 
-from flask import Blueprint, current_app, jsonify, request, url_for
+import msgspec
+from flask import Blueprint, Flask, Response, current_app, jsonify, request, url_for
 from flask.typing import ResponseReturnValue
 from msgspec import Struct
 from sqlalchemy import Connection, select
 from sqlalchemy.orm import Session
+from werkzeug.exceptions import InternalServerError
+from werkzeug.http import HTTP_STATUS_CODES
+from werkzeug.middleware.proxy_fix import ProxyFix
 
 from study import assignment, schemas, service, stimuli
 from study.design import Trial
@@ -81,42 +85,67 @@ def clip_url(study: Study, clip_id: str, poster: bool = False) -> str | None:
     return url_for(endpoint, slug=study.slug, clip_id=name)
 
 
-# The fixed part of each trial body, by study version, design row, trial index, script
-# root and clip prefix: a study's trials never change, and the three URLs cost more CPU
-# to build than the rest of the answer. Bounded like the design cache.
-_BODIES: dict[tuple[Any, ...], dict[str, Any]] = {}
-_MAX_BODIES = 50_000
+# What a trial body says of one clip (public name, clip and poster URLs, duration), by
+# study version, clip, script root and clip prefix: a study's clips never change, and
+# the URLs cost more CPU to build than the rest of the answer. Per clip, not per design
+# row and trial, so a process fills it within its first few sessions. Bounded like the
+# design cache.
+_CLIPS: dict[tuple[Any, ...], dict[str, Any]] = {}
+_MAX_CLIPS = 50_000
+
+
+def _clip_key(app: Flask, study: Study, clip_id: str, script_root: str) -> tuple[Any, ...]:
+    """Return the cache key of a clip's part of trial bodies."""
+    return (study.id, study.slug, study.created_at, clip_id, script_root,
+            app.config.get("CLIP_URL_PREFIX"))
+
+
+def _clip_fields(app: Flask, study: Study, clip_id: str, script_root: str,
+                 build: bool = True) -> dict[str, Any] | None:
+    """Return a clip's part of trial bodies, built (in a request context) on a miss.
+
+    With `build=False` a miss returns None instead.
+    """
+    key = _clip_key(app, study, clip_id, script_root)
+    fields = _CLIPS.get(key)
+    if fields is None and build:
+        fields = {
+            # The browser sees only the opaque name (CONTRACTS C3): the readable id names
+            # the condition, which in a recognition study is the answer.
+            "clip_id": stimuli.public_name(study, clip_id),
+            "clip_url": clip_url(study, clip_id),
+            "poster_url": clip_url(study, clip_id, poster=True),
+            "duration_s": float((service.study_clip(study, clip_id) or {}).get("duration_s")
+                                or 0.0),
+        }
+        if len(_CLIPS) >= _MAX_CLIPS:
+            _CLIPS.clear()
+        _CLIPS[key] = fields
+    return fields
 
 
 def _trial_body(
-    study: Study, trial: Trial, after: Trial | None, answerable_in_ms: int, row: int = -1
-) -> dict[str, Any]:
-    """Describe one trial for the page (the fixed part cached once per study version)."""
-    key = (study.id, study.slug, study.created_at, row, trial.index, request.script_root,
-           current_app.config.get("CLIP_URL_PREFIX"))
-    fixed = _BODIES.get(key) if row >= 0 else None
-    if fixed is None:
-        fixed = _fixed_trial_body(study, trial, after)
-        if row >= 0:
-            if len(_BODIES) >= _MAX_BODIES:
-                _BODIES.clear()
-            _BODIES[key] = fixed
-    return {**fixed, "answerable_in_ms": answerable_in_ms}
+    study: Study, trial: Trial, after: Trial | None, answerable_in_ms: int, row: int = -1,
+    script_root: str | None = None, app: Flask | None = None,
+) -> dict[str, Any] | None:
+    """Describe one trial for the page (its clips' URLs cached once per study version).
 
-
-def _fixed_trial_body(study: Study, trial: Trial, after: Trial | None) -> dict[str, Any]:
-    """Describe one trial for the page, all but the wait before it may be answered."""
+    Outside a request context (`app` given), None if a clip's URLs are not cached yet.
+    """
+    build = app is None
+    if app is None:
+        app = cast(Flask, current_app._get_current_object())  # type: ignore[attr-defined]
+    root = request.script_root if script_root is None else script_root
+    clip = _clip_fields(app, study, trial.clip_id, root, build)
+    coming = _clip_fields(app, study, after.clip_id, root, build) if after else None
+    if clip is None or (after is not None and coming is None):
+        return None
     body: dict[str, Any] = {
         "index": trial.index,
         "kind": trial.kind,
-        # The browser sees only the opaque name (CONTRACTS C3): the readable id names the
-        # condition, which in a recognition study is the answer.
-        "clip_id": stimuli.public_name(study, trial.clip_id),
-        "clip_url": clip_url(study, trial.clip_id),
-        "poster_url": clip_url(study, trial.clip_id, poster=True),
-        "next_clip_url": clip_url(study, after.clip_id) if after else None,
+        **clip,
+        "next_clip_url": coming["clip_url"] if coming else None,
         "trial_count": study.trial_count,
-        "duration_s": service.clip_duration(study, trial),
     }
     body.update(trial_type(study.kind).page_fields(study, trial))
     if trial.catch_expected is not None:
@@ -124,6 +153,7 @@ def _fixed_trial_body(study: Study, trial: Trial, after: Trial | None) -> dict[s
         # states the expected answer in plain words, so the answer is no secret here.
         body["catch_instruction"] = trial.catch_instruction
         body["catch_expected"] = trial.catch_expected
+    body["answerable_in_ms"] = answerable_in_ms
     return body
 
 
@@ -171,118 +201,166 @@ def get_study(slug: str) -> ResponseReturnValue:
 def join(slug: str) -> ResponseReturnValue:
     """Admit a participant to the least-filled row, or return a known one."""
     body = json_body(schemas.Join)
-    with transaction() as session:
-        participant, created = assignment.join(
-            session, slug, body.get("external_id"), body.get("study_id"), body.get("session_id"),
-            simulated=bool(body.get("simulated", False)), language=body.get("language"),
+    with _connection(current_app) as connection:
+        joined = assignment.join_row(
+            connection, slug, body.get("external_id"), body.get("study_id"),
+            body.get("session_id"), simulated=bool(body.get("simulated", False)),
+            language=body.get("language"),
         )
-        reply = {
-            "token": participant.token,
-            "row": participant.row,
-            "trial_count": participant.study.trial_count,
-        }
-    return jsonify(reply), 201 if created else 200
+    reply = {"token": joined.token, "row": joined.row, "trial_count": joined.trial_count}
+    return _json_reply(reply, 201 if joined.created else 200)
 
 
-def _participant_view(
-    step: Callable[[Session, Any], Any] | None = None,
-) -> Callable[[str], ResponseReturnValue]:
-    """Build a handler that locks the participant, applies a step, and reports state."""
-
-    def view(token: str) -> ResponseReturnValue:
-        with transaction(write=step is not None) as session:
-            participant = service.lock_participant(session, token)
-            if step is not None:
-                step(session, participant)
-            return jsonify(service.state_body(participant))
-
-    return view
+# --- participant requests -------------------------------------------------------------
+# Each participant request is one handler below, over an `Exchange` (what the request
+# sent), run by its Flask view or, skipping Flask's request machinery, by `FastPath`:
+# the same code and the same replies either way. They read and write with SQLAlchemy
+# Core (participant and study as plain rows, prebuilt statements): loading ORM objects
+# and the session's unit of work cost about half of a request's CPU.
 
 
-bp.add_url_rule("/participants/<token>", "participant", _participant_view(), methods=["GET"])
+class Exchange:
+    """What one participant request sent, read from Flask's request or a WSGI environ."""
+
+    def __init__(self, app: Flask, environ: dict[str, Any], read: Callable[[], bytes],
+                 content_type: str, in_flask: bool) -> None:
+        self.app, self.environ, self.read, self.in_flask = app, environ, read, in_flask
+        # As werkzeug's Request.mimetype: the type before any parameters, lower case.
+        self.mimetype = content_type.split(";", 1)[0].strip().lower()
+        self.script_root = environ.get("SCRIPT_NAME", "").rstrip("/")
+
+    @classmethod
+    def of_request(cls) -> Exchange:
+        """Describe the current Flask request (its body limit applies as it is read)."""
+        return cls(cast(Flask, current_app._get_current_object()),  # type: ignore[attr-defined]
+                   request.environ, lambda: request.get_data(cache=True),
+                   request.content_type or "", in_flask=True)
+
+    def body(self, struct: type[Struct]) -> dict[str, Any]:
+        """Return the JSON object sent after checking its type and its Struct."""
+        if self.mimetype != "application/json":
+            raise ApiError(415, "send the body as application/json")
+        try:
+            # NaN and Infinity are not JSON: msgspec refuses them as it decodes, hence 400.
+            return schemas.validate(struct, self.read())
+        except schemas.BodyNotJson as exc:
+            raise ApiError(400, f"body is not valid JSON: {exc}") from exc
+        except schemas.SchemaError as exc:
+            raise ApiError(422, exc.message, field=exc.field) from exc
+
+    def trial_body(self, study: Study, trial: Trial, after: Trial | None, wait_ms: int,
+                   row: int) -> dict[str, Any]:
+        """Describe one trial; outside Flask, URLs not cached are built in a request context."""
+        if not self.in_flask:
+            body = _trial_body(study, trial, after, wait_ms, row, self.script_root, self.app)
+            if body is not None:
+                return body
+            # A miss (once per clip of a study version in each process): url_for needs
+            # the request's URL adapter, which a request context of this environ has.
+            with self.app.request_context(self.environ):
+                return _built(_trial_body(study, trial, after, wait_ms, row, self.script_root))
+        return _built(_trial_body(study, trial, after, wait_ms, row, self.script_root))
 
 
-@bp.post("/participants/<token>/consent")
-def consent(token: str) -> ResponseReturnValue:
-    """Record the participant's consent."""
-    json_body(schemas.Consent)
-    return _participant_view(lambda _s, p: service.give_consent(p))(token)
-
-
-@bp.post("/participants/<token>/demographics")
-def demographics(token: str) -> ResponseReturnValue:
-    """Record age and gender."""
-    body = json_body(schemas.Demographics)
-    return _participant_view(
-        lambda _s, p: service.give_demographics(p, int(body["age"]), body["gender"])
-    )(token)
-
-
-@bp.post("/participants/<token>/instructions")
-def instructions(token: str) -> ResponseReturnValue:
-    """Record that the instructions (and familiarisation) were seen; the trials begin."""
-    json_body(schemas.Instructions)
-    return _participant_view(lambda _s, p: service.begin_trials(p))(token)
-
-
-@bp.get("/participants/<token>/trials/next")
-def next_trial(token: str) -> ResponseReturnValue:
-    """Return the first unanswered trial, or that all are done."""
-    with transaction(write=False) as session:
-        participant = service.find_participant(session, token)
-        trial, after = service.next_trial(participant)
-        if trial is None:
-            return jsonify(done=True)
-        # One clock reading for the stamp and the wait it implies, so a client that waits
-        # answerable_in_ms is never early by the time the stamp took.
-        now = utcnow()
-        since = service.served_at(participant, trial.index)
-        wait_ms = service.answerable_in_ms(participant.study, trial, since, now)
-        body = _trial_body(participant.study, trial, after, wait_ms, participant.row)
-        # Writing only on the first serving keeps reloads and polls read-only.
-        # A lab participant's trial is served by the experimenter's release (study.lab).
-        stamp = since is None and not participant.lab
-        if stamp and session.get_bind().dialect.name != "sqlite":
-            # PostgreSQL: the conditional UPDATE takes the row lock itself, so it may join
-            # this transaction. SQLite must not turn a read into a write mid-transaction
-            # (it can fail as busy), so there it gets a write transaction of its own.
-            service.mark_served(session, participant.id, trial.index, now)
-            stamp = False
-    if stamp:
-        with transaction() as session:
-            service.mark_served(session, participant.id, trial.index, now)
-    return jsonify(body)
-
-
-@bp.post("/participants/<token>/trials/<index>")
-def answer(token: str, index: str) -> ResponseReturnValue:
-    """Store one answer; a replay of the same answer is accepted once, silently."""
-    if request.mimetype != "application/json":
-        raise ApiError(415, "send the body as application/json")
-    if not _INDEX.match(index):
-        raise ApiError(422, "index must be a non-negative integer", field="index")
-    # SQLAlchemy Core on one connection: loading the participant as an ORM object and the
-    # session's unit of work cost about half of an answer's CPU.
-    with core_transaction() as connection:
-        # The same columns as a Participant (and its Study) hold, read as plain values.
-        participant = cast(Participant, service.lock_participant_row(connection, token))
-        body = json_body(schemas.answer_struct(participant.study.kind))
-        created = service.answer(connection, participant, int(index), body, serve_next=True)
-        reply = {"index": int(index), **service.state_body(participant),
-                 "next_trial": _serve_next(connection, participant)}
-    return jsonify(reply), 201 if created else 200
+def _built(body: dict[str, Any] | None) -> dict[str, Any]:
+    """Return a trial body built in a request context (which never misses)."""
+    assert body is not None, "a trial body is always built inside a request context"
+    return body
 
 
 @contextmanager
-def core_transaction() -> Iterator[Connection]:
-    """Yield a connection inside one write transaction, committed only if nothing failed."""
-    factory = current_app.extensions["propcomm.sessions"]
+def _connection(app: Flask, write: bool = True) -> Iterator[Connection]:
+    """Yield a connection inside one transaction, committed only if nothing failed."""
+    factory = app.extensions["propcomm.sessions" if write else "propcomm.read_sessions"]
     # The write sessions' engine carries the option that makes SQLite take its write lock.
     with factory.kw["bind"].begin() as connection:
         yield connection
 
 
-def _serve_next(session: Any, participant: Participant) -> dict[str, Any] | None:
+@contextmanager
+def core_transaction() -> Iterator[Connection]:
+    """Yield a connection inside one write transaction, committed only if nothing failed."""
+    with _connection(current_app) as connection:
+        yield connection
+
+
+def _participant_state(x: Exchange, token: str) -> tuple[dict[str, Any], int]:
+    """Report where the participant is (read only)."""
+    with _connection(x.app, write=False) as connection:
+        participant = cast(Participant,
+                           service.lock_participant_row(connection, token, lock=False))
+        return service.state_body(participant), 200
+
+
+def _pre_trial_step(name: str) -> Callable[[Exchange, str], tuple[dict[str, Any], int]]:
+    """Build the handler of one pre-trial step: check its body, apply it, report state."""
+    structs: dict[str, type[Struct]] = {
+        "consent": schemas.Consent, "demographics": schemas.Demographics,
+        "instructions": schemas.Instructions}
+    struct = structs[name]
+
+    def handle(x: Exchange, token: str) -> tuple[dict[str, Any], int]:
+        body = x.body(struct)
+        with _connection(x.app) as connection:
+            participant = cast(Participant, service.lock_participant_row(connection, token))
+            if name == "consent":
+                service.give_consent(participant, connection=connection)
+            elif name == "demographics":
+                service.give_demographics(participant, int(body["age"]), body["gender"],
+                                          connection=connection)
+            else:
+                service.begin_trials(participant, connection=connection)
+            return service.state_body(participant), 200
+
+    return handle
+
+
+def _next_trial(x: Exchange, token: str) -> tuple[dict[str, Any], int]:
+    """Return the first unanswered trial (stamped as served the first time), or done."""
+    with _connection(x.app, write=False) as connection:
+        participant = cast(Participant,
+                           service.lock_participant_row(connection, token, lock=False))
+        trial, after = service.next_trial(participant)
+        if trial is None:
+            return {"done": True}, 200
+        # One clock reading for the stamp and the wait it implies, so a client that waits
+        # answerable_in_ms is never early by the time the stamp took.
+        now = utcnow()
+        since = service.served_at(participant, trial.index)
+        wait_ms = service.answerable_in_ms(participant.study, trial, since, now)
+        body = x.trial_body(participant.study, trial, after, wait_ms, participant.row)
+        # Writing only on the first serving keeps reloads and polls read-only.
+        # A lab participant's trial is served by the experimenter's release (study.lab).
+        stamp = since is None and not participant.lab
+        if stamp and connection.dialect.name != "sqlite":
+            # PostgreSQL: the conditional UPDATE takes the row lock itself, so it may join
+            # this transaction. SQLite must not turn a read into a write mid-transaction
+            # (it can fail as busy), so there it gets a write transaction of its own.
+            service.mark_served(connection, participant.id, trial.index, now)
+            stamp = False
+    if stamp:
+        with _connection(x.app) as connection:
+            service.mark_served(connection, participant.id, trial.index, now)
+    return body, 200
+
+
+def _answer(x: Exchange, token: str, index: str) -> tuple[dict[str, Any], int]:
+    """Store one answer; a replay of the same answer is accepted once, silently."""
+    if x.mimetype != "application/json":
+        raise ApiError(415, "send the body as application/json")
+    if not _INDEX.match(index):
+        raise ApiError(422, "index must be a non-negative integer", field="index")
+    with _connection(x.app) as connection:
+        # The same columns as a Participant (and its Study) hold, read as plain values.
+        participant = cast(Participant, service.lock_participant_row(connection, token))
+        body = x.body(schemas.answer_struct(participant.study.kind))
+        created = service.answer(connection, participant, int(index), body, serve_next=True)
+        reply = {"index": int(index), **service.state_body(participant),
+                 "next_trial": _serve_next(x, connection, participant)}
+    return reply, 201 if created else 200
+
+
+def _serve_next(x: Exchange, connection: Any, participant: Participant) -> dict[str, Any] | None:
     """Return the participant's next trial body, stamped as served, or None after the last.
 
     The answer's reply carries it, so a participant makes one request per trial; the
@@ -297,21 +375,157 @@ def _serve_next(session: Any, participant: Participant) -> dict[str, Any] | None
     since = service.served_at(participant, trial.index)
     if since is None and not participant.lab:
         # A replay of an older answer, or one whose next trial was never handed out.
-        service.mark_served(session, participant.id, trial.index, now)
+        service.mark_served(connection, participant.id, trial.index, now)
         service.mirror(participant, "served_index", trial.index)
         service.mirror(participant, "served_at", now)
     wait_ms = service.answerable_in_ms(participant.study, trial, since, now)
-    return _trial_body(participant.study, trial, after, wait_ms, participant.row)
+    return x.trial_body(participant.study, trial, after, wait_ms, participant.row)
 
 
-@bp.post("/participants/<token>/post")
-def post_study(token: str) -> ResponseReturnValue:
+def _post_study(x: Exchange, token: str) -> tuple[dict[str, Any], int]:
     """Record the post-study answers and hand out the completion code."""
-    body = json_body(schemas.Post)
-    with transaction() as session:
-        participant = service.lock_participant(session, token)
-        service.finish(participant, body["comments"], body.get("answers"))
-        return jsonify(
-            completion_code=participant.completion_code,
-            completion_url=service.completion_url(participant),
-        )
+    body = x.body(schemas.Post)
+    with _connection(x.app) as connection:
+        participant = cast(Participant, service.lock_participant_row(connection, token))
+        service.finish(participant, body["comments"], body.get("answers"),
+                       connection=connection)
+        return {"completion_code": participant.completion_code,
+                "completion_url": service.completion_url(participant)}, 200
+
+
+def _json_reply(payload: Any, status: int) -> Response:
+    """Return a JSON reply encoded with msgspec (a third of the CPU of Flask's jsonify)."""
+    return current_app.response_class(_encode(payload), status=status,
+                                      mimetype="application/json")
+
+
+_encode = msgspec.json.Encoder().encode
+
+
+def _flask_view(handler: Callable[..., tuple[dict[str, Any], int]]) -> Callable[..., Response]:
+    """Wrap a participant handler as a Flask view (domain errors reach the error handlers)."""
+
+    def view(**args: str) -> Response:
+        return _json_reply(*handler(Exchange.of_request(), **args))
+
+    view.__doc__ = handler.__doc__
+    return view
+
+
+_STEPS = {name: _pre_trial_step(name) for name in ("consent", "demographics", "instructions")}
+_PARTICIPANT = "/participants/<token>"
+bp.add_url_rule(_PARTICIPANT, "participant", _flask_view(_participant_state), methods=["GET"])
+for _name, _handler in _STEPS.items():
+    bp.add_url_rule(f"{_PARTICIPANT}/{_name}", _name, _flask_view(_handler), methods=["POST"])
+bp.add_url_rule(f"{_PARTICIPANT}/trials/next", "next_trial", _flask_view(_next_trial),
+                methods=["GET"])
+bp.add_url_rule(f"{_PARTICIPANT}/trials/<index>", "answer", _flask_view(_answer),
+                methods=["POST"])
+bp.add_url_rule(f"{_PARTICIPANT}/post", "post_study", _flask_view(_post_study),
+                methods=["POST"])
+
+
+# --- the fast path ------------------------------------------------------------------------
+
+#: The participant routes FastPath serves itself: (method, path pattern, handler).
+_FAST_ROUTES: tuple[tuple[str, re.Pattern[str], Callable[..., tuple[dict[str, Any], int]]],
+                    ...] = (
+    ("POST", re.compile(r"^/api/v1/participants/(?P<token>[^/]+)/trials/(?P<index>[^/]+)$"),
+     _answer),
+    ("GET", re.compile(r"^/api/v1/participants/(?P<token>[^/]+)/trials/next$"), _next_trial),
+    ("GET", re.compile(r"^/api/v1/participants/(?P<token>[^/]+)$"), _participant_state),
+    *(("POST", re.compile(rf"^/api/v1/participants/(?P<token>[^/]+)/{name}$"), handler)
+      for name, handler in _STEPS.items()),
+    ("POST", re.compile(r"^/api/v1/participants/(?P<token>[^/]+)/post$"), _post_study),
+)
+
+
+def _fast_route(method: str | None, path: str,
+                ) -> tuple[Callable[..., tuple[dict[str, Any], int]], dict[str, str]] | None:
+    """Return the handler of a participant request and its path arguments, if one fits."""
+    for route_method, pattern, handler in _FAST_ROUTES:
+        match = pattern.match(path) if route_method == method else None
+        if match is not None:
+            return handler, match.groupdict()
+    return None
+
+
+class FastPath:
+    """WSGI middleware serving the participant requests without Flask's request machinery.
+
+    The participant API needs no session, cookie, CSRF check, login, locale or rate
+    limit (only the join has one, and Flask still serves it); those hooks, the request
+    context and the response object cost as much CPU as the answer itself. A request
+    this serves runs the same handler as its Flask view and gets the same reply, with
+    the app's security headers. Anything else, and any request it cannot serve exactly
+    as Flask would (no Content-Length, a body over the limit, another method or path),
+    goes on to the app unchanged. `API_FAST_PATH = False` in the config turns it off.
+    """
+
+    def __init__(self, app: Flask, inner: Callable[..., Any]) -> None:
+        self.app, self.inner = app, inner
+        self._headers: dict[bool, list[tuple[str, str]]] = {}
+
+    def __call__(self, environ: dict[str, Any], start_response: Callable[..., Any]) -> Any:
+        """Serve a participant request, or hand the request on to the app."""
+        method = environ.get("REQUEST_METHOD")
+        path = environ.get("PATH_INFO", "")
+        if not path.startswith("/api/v1/participants/") or not self.app.config.get(
+                "API_FAST_PATH", True):
+            return self.inner(environ, start_response)
+        route = _fast_route(method, path)
+        if route is None:
+            # Another method (Flask answers 405 with Allow, or HEAD and OPTIONS) or path.
+            return self.inner(environ, start_response)
+        handler, args = route
+        data = b""
+        if method == "POST":
+            length = environ.get("CONTENT_LENGTH") or ""
+            if not length.isdigit() or int(length) > self.app.config["MAX_CONTENT_LENGTH"]:
+                # Chunked, or larger than most bodies may be: Flask applies the limits.
+                return self.inner(environ, start_response)
+            data = environ["wsgi.input"].read(int(length))
+        x = Exchange(self.app, environ, lambda: data, environ.get("CONTENT_TYPE", ""),
+                     in_flask=False)
+        try:
+            payload, status = handler(x, **args)
+        except ApiError as exc:
+            payload, status = exc.payload, exc.status
+        except StudyFlowError as exc:
+            payload, status = exc.payload, status_of(exc)
+        except Exception:
+            if self.app.testing or self.app.config.get("PROPAGATE_EXCEPTIONS"):
+                raise
+            self.app.logger.exception("participant request %s %s failed", method, path)
+            payload, status = {"error": InternalServerError.description}, 500
+        body = _encode(payload)
+        headers = [("Content-Type", "application/json"), ("Content-Length", str(len(body))),
+                   *self._security_headers(environ.get("wsgi.url_scheme") == "https")]
+        start_response(f"{status} {HTTP_STATUS_CODES.get(status, '')}", headers)
+        return [body]
+
+    def _security_headers(self, secure: bool) -> list[tuple[str, str]]:
+        """Return the headers the app adds to every response (read once from the app)."""
+        headers = self._headers.get(secure)
+        if headers is None:
+            from study import _security_headers
+
+            scheme = "https" if secure else "http"
+            with self.app.test_request_context("/", base_url=f"{scheme}://localhost"):
+                sample = _security_headers(self.app, self.app.response_class())
+            skip = {"content-type", "content-length"}
+            headers = [(k, v) for k, v in sample.headers.items() if k.lower() not in skip]
+            self._headers[secure] = headers
+        return headers
+
+
+@bp.record_once
+def _install_fast_path(state: Any) -> None:
+    """Put FastPath in front of the app's WSGI callable (inside ProxyFix, if any)."""
+    app = state.app
+    wrapped = app.wsgi_app
+    if isinstance(wrapped, ProxyFix):
+        # Behind proxies the fast path must see the client's scheme and prefix too.
+        wrapped.app = FastPath(app, wrapped.app)
+    else:
+        app.wsgi_app = FastPath(app, wrapped)

@@ -60,12 +60,42 @@ def _worker_classes() -> list[str]:
     return ["gthread", *(["gevent"] if importlib.util.find_spec("gevent") else [])]
 
 
+def _servers() -> list[str]:
+    """Return the WSGI servers this install can run (docs/production.md compares them)."""
+    import importlib.util
+
+    return ["gunicorn", *(["granian"] if importlib.util.find_spec("granian") else [])]
+
+
+def granian_app() -> Any:
+    """Build the app in a granian worker (the join limit comes through the environment)."""
+    from study import create_app
+
+    return create_app()
+
+
+def _run_granian(host: str, port: int, workers: int, threads: int, access_log: bool) -> None:
+    """Serve the app with granian's WSGI interface: Rust HTTP, `threads` per worker."""
+    from granian import Granian
+    from granian.constants import Interfaces
+
+    Granian(
+        "study.cli:granian_app", factory=True, interface=Interfaces.WSGI, address=host,
+        port=port, workers=workers, blocking_threads=threads, log_access=access_log,
+        # As gunicorn's arbiter does: a worker that dies is started again.
+        respawn_failed_workers=True, respawn_interval=0.5,
+    ).serve()
+
+
 @click.command("serve")
 @click.option("--host", default="127.0.0.1", show_default=True)
 @click.option("--port", default=8000, show_default=True, type=int)
+@click.option("--server", type=click.Choice(_servers()), default="gunicorn", show_default=True,
+              envvar="PROPCOMM_SERVER", show_envvar=True,
+              help="WSGI server: gunicorn, or granian (see docs/production.md, section 7).")
 @click.option("--workers", default=2, show_default=True, type=click.IntRange(min=1))
 @click.option("--threads", default=4, show_default=True, type=click.IntRange(min=1),
-              help="Threads per gthread worker (gevent: connections per worker x 250).")
+              help="Threads per worker (gunicorn gevent: connections per worker x 250).")
 @click.option("--worker-class", type=click.Choice(_worker_classes()), default="gthread",
               show_default=True, help="gunicorn worker class (see docs/production.md).")
 @click.option("--join-rate-limit", envvar="PROPCOMM_JOIN_RATE_LIMIT", default="30 per minute",
@@ -74,14 +104,26 @@ def _worker_classes() -> list[str]:
                    "or a load test raises it).")
 @click.option("--access-log/--no-access-log", default=True, show_default=True,
               help="Log every request to standard output.")
-def serve(host: str, port: int, workers: int, threads: int, worker_class: str,
+def serve(host: str, port: int, server: str, workers: int, threads: int, worker_class: str,
           join_rate_limit: str, access_log: bool) -> None:
-    """Run the study platform under gunicorn (apply `propcomm db upgrade` first)."""
+    """Run the study platform under gunicorn or granian (apply `propcomm db upgrade` first)."""
+    limit = check_rate_limit(join_rate_limit)
+    if server == "granian":
+        if worker_class != "gthread":
+            raise click.BadParameter("granian runs its own threads; --worker-class is "
+                                     "gunicorn's", param_hint="--worker-class")
+        # The workers build the app from the environment, as create_app reads it.
+        import os
+
+        os.environ["PROPCOMM_JOIN_RATE_LIMIT"] = limit
+        click.echo(f"serving on http://{host}:{port} with {workers} granian workers x "
+                   f"{threads} threads; joins limited to {limit} per client address")
+        _run_granian(host, port, workers, threads, access_log)
+        return
+
     from gunicorn.app.base import BaseApplication
 
     from study import create_app
-
-    limit = check_rate_limit(join_rate_limit)
 
     class _Server(BaseApplication):  # type: ignore[misc]
         """Gunicorn application serving the Flask app."""

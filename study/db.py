@@ -6,17 +6,24 @@ import importlib.resources
 import json
 import os
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
+from sqlalchemy.exc import DisconnectionError
 from sqlalchemy.orm import Session, sessionmaker
 
 import study
 from planner.instance import instance_dir
 
 WRITE_OPTION = "propcomm_write"
+#: A pooled server connection unused for longer than this is pinged before it is handed
+#: out; one in steady use is not (see _ping_when_idle).
+PING_AFTER_IDLE_S = 10.0
+#: Server connections older than this are replaced at checkout, whatever their use.
+POOL_RECYCLE_S = 1800
 _engines: dict[str, Engine] = {}
 _lock = threading.Lock()
 
@@ -70,6 +77,35 @@ def _configure_sqlite(engine: Engine) -> None:
         connection.exec_driver_sql("BEGIN IMMEDIATE" if write else "BEGIN")
 
 
+def _ping_when_idle(engine: Engine) -> None:
+    """Ping a pooled connection at checkout only if it sat unused for a while.
+
+    pool_pre_ping pings before every checkout, one more round trip per request (about
+    a twentieth of an answer's CPU). A connection in steady use was working a moment
+    ago; one idle past PING_AFTER_IDLE_S may have been dropped by a database restart or
+    a firewall, so it is pinged, and a dead one is replaced before any statement runs
+    (DisconnectionError makes the pool connect afresh). A connection that dies while in
+    use fails that request before its commit (nothing acknowledged, the client sends
+    again) and SQLAlchemy invalidates the pool's older connections with it.
+    """
+
+    @event.listens_for(engine, "checkin")
+    def _on_checkin(_dbapi_connection: Any, record: Any) -> None:
+        record.info["idle_since"] = time.monotonic()
+
+    @event.listens_for(engine, "checkout")
+    def _on_checkout(dbapi_connection: Any, record: Any, _proxy: Any) -> None:
+        since = record.info.pop("idle_since", None)
+        if since is None or time.monotonic() - since <= PING_AFTER_IDLE_S:
+            return
+        try:
+            alive = engine.dialect.do_ping(dbapi_connection)
+        except Exception as exc:
+            raise DisconnectionError("pooled connection failed its ping") from exc
+        if not alive:
+            raise DisconnectionError("pooled connection failed its ping")
+
+
 def _json_text(value: Any) -> str:
     """Serialise a JSON column as readable UTF-8 (no \\u escapes for non-ASCII text)."""
     return json.dumps(value, ensure_ascii=False)
@@ -91,9 +127,10 @@ def get_engine(url: str) -> Engine:
                 _configure_sqlite(engine)
             else:
                 engine = create_engine(
-                    url, pool_pre_ping=True, pool_size=10, max_overflow=20,
+                    url, pool_size=10, max_overflow=20, pool_recycle=POOL_RECYCLE_S,
                     json_serializer=_json_text,
                 )
+                _ping_when_idle(engine)
             _engines[url] = engine
         return engine
 

@@ -63,10 +63,10 @@ _STUDIES: Table = Study.__table__  # type: ignore[assignment]
 #: which can change (every other column is fixed when the study is created).
 _UNCACHED = frozenset({"consent_text", "state"})
 _STUDY_FIELDS = tuple(c.name for c in _STUDIES.c if c.name not in _UNCACHED)
-#: The participant columns the answer path reads.
+#: The participant columns the Core request paths read (every step but the join).
 _PARTICIPANT_FIELDS = ("id", "token", "row", "progress", "served_index", "served_at",
                        "trials_completed_at", "finished_at", "completion_code",
-                       "lease_expires_at", "lab")
+                       "lease_expires_at", "lab", "age", "gender", "comments", "post_answers")
 
 
 class StudyRow:
@@ -127,22 +127,26 @@ class ParticipantRow:
         return steps.answered_count(self.progress, self.finished_at is not None)
 
 
-_CORE_BY_TOKEN = (
+_CORE_READ_BY_TOKEN = (
     select(*(_PARTICIPANTS.c[name] for name in _PARTICIPANT_FIELDS),
            _STUDIES.c.id.label("study_id"), _STUDIES.c.created_at.label("study_created_at"))
     .select_from(_PARTICIPANTS.join(_STUDIES, _STUDIES.c.id == _PARTICIPANTS.c.study_id))
     .where(_PARTICIPANTS.c.token == bindparam("token"))
-    .with_for_update(of=_PARTICIPANTS)
 )
+_CORE_BY_TOKEN = _CORE_READ_BY_TOKEN.with_for_update(of=_PARTICIPANTS)
 _STORED_ANSWER = select(_RESPONSES).where(
     _RESPONSES.c.participant_id == bindparam("pid"),
     _RESPONSES.c.trial_index == bindparam("index"),
 )
 
 
-def lock_participant_row(connection: Any, token: str) -> ParticipantRow:
-    """Read a participant by token with Core and hold its row lock for the transaction."""
-    row = connection.execute(_CORE_BY_TOKEN, {"token": token}).first()
+def lock_participant_row(connection: Any, token: str, lock: bool = True) -> ParticipantRow:
+    """Read a participant by token with Core and hold its row lock for the transaction.
+
+    With `lock=False` the row is only read (GET requests, no write to follow).
+    """
+    statement = _CORE_BY_TOKEN if lock else _CORE_READ_BY_TOKEN
+    row = connection.execute(statement, {"token": token}).first()
     if row is None:
         raise NotFound("unknown participant token")
     values = row._asdict()
@@ -175,6 +179,22 @@ def find_participant(session: Session, token: str) -> Participant:
     return participant
 
 
+def _apply(connection: Any | None, participant: Any, values: dict[str, Any]) -> None:
+    """Store a step's column values: on the ORM object, or with one Core UPDATE."""
+    if connection is None:
+        for key, value in values.items():
+            setattr(participant, key, value)  # the session flushes them on commit
+    else:
+        _write(connection, participant, **values)
+
+
+def _lease(participant: Any, now: datetime) -> dict[str, Any]:
+    """Return the lease extension of a participant who is still working (else nothing)."""
+    if participant.trials_completed_at is not None:
+        return {}
+    return {"lease_expires_at": now + timedelta(minutes=participant.study.lease_minutes)}
+
+
 def _write(session: Any, participant: Any, **values: Any) -> None:
     """Update a participant's columns with one UPDATE and mirror them on the loaded object."""
     # A core UPDATE skips the unit of work, which cost a third of an answer's CPU; the
@@ -192,14 +212,6 @@ def trials_of(participant: Participant) -> tuple[Trial, ...]:
 def answered(participant: Participant) -> int:
     """Return how many trials the participant has answered (always a prefix)."""
     return participant.answered
-
-
-def _touch(participant: Participant) -> None:
-    """Extend the lease of a participant who is still working."""
-    if participant.trials_completed_at is None:
-        participant.lease_expires_at = utcnow() + timedelta(
-            minutes=participant.study.lease_minutes
-        )
 
 
 def completion_url(participant: Participant) -> str | None:
@@ -221,15 +233,22 @@ def state_body(participant: Participant) -> dict[str, Any]:
     }
 
 
-def give_consent(participant: Participant) -> None:
+# The steps below take an ORM Participant (then the session flushes what they set) or,
+# with `connection`, a ParticipantRow under its row lock (then one Core UPDATE stores it).
+
+
+def give_consent(participant: Participant, connection: Any | None = None) -> None:
     """Record consent (a repeat is a no-op)."""
     if participant.state == "consent":
-        participant.progress = steps.PRE_TRIAL.index("demographics")
-        participant.consented_at = utcnow()
-        _touch(participant)
+        now = utcnow()
+        _apply(connection, participant, {
+            "progress": steps.PRE_TRIAL.index("demographics"), "consented_at": now,
+            **_lease(participant, now)})
 
 
-def give_demographics(participant: Participant, age: int, gender: str) -> None:
+def give_demographics(
+    participant: Participant, age: int, gender: str, connection: Any | None = None
+) -> None:
     """Record demographics once; the same values again are a no-op."""
     if participant.state == "consent":
         raise OutOfOrder("consent comes before demographics", state=participant.state)
@@ -237,19 +256,19 @@ def give_demographics(participant: Participant, age: int, gender: str) -> None:
         if (participant.age, participant.gender) != (age, gender):
             raise OutOfOrder("demographics were already recorded", state=participant.state)
         return
-    participant.age, participant.gender = age, gender
-    participant.demographics_at = utcnow()
-    participant.progress = steps.PRE_TRIAL.index("instructions")
-    _touch(participant)
+    now = utcnow()
+    _apply(connection, participant, {
+        "age": age, "gender": gender, "demographics_at": now,
+        "progress": steps.PRE_TRIAL.index("instructions"), **_lease(participant, now)})
 
 
-def begin_trials(participant: Participant) -> None:
+def begin_trials(participant: Participant, connection: Any | None = None) -> None:
     """Record that the instructions were read and the trials begin (a repeat is a no-op)."""
     if steps.before("instructions", participant.progress, participant.study.trial_count):
         raise OutOfOrder(f"finish the {participant.state} step first", state=participant.state)
     if participant.state == "instructions":
-        participant.progress = steps.FIRST_TRIAL
-        _touch(participant)
+        _apply(connection, participant, {"progress": steps.FIRST_TRIAL,
+                                         **_lease(participant, utcnow())})
 
 
 def study_clip(study: Study, clip_id: str) -> dict[str, Any] | None:
@@ -398,9 +417,7 @@ def answer(
             answered_at=now,
         ),
     )
-    values: dict[str, Any] = {"progress": steps.trial_step(index + 1)}
-    if participant.trials_completed_at is None:  # as _touch: a working participant's lease
-        values["lease_expires_at"] = now + timedelta(minutes=study.lease_minutes)
+    values: dict[str, Any] = {"progress": steps.trial_step(index + 1), **_lease(participant, now)}
     if index + 1 == study.trial_count:
         values["trials_completed_at"] = now  # progress is now the post-study step
     elif serve_next and not participant.lab:
@@ -411,7 +428,10 @@ def answer(
     return True
 
 
-def finish(participant: Participant, comments: str, answers: list[str] | None) -> bool:
+def finish(
+    participant: Participant, comments: str, answers: list[str] | None,
+    connection: Any | None = None,
+) -> bool:
     """Record the post-study answers; return False when they were already recorded."""
     if steps.before("post", participant.progress, participant.study.trial_count):
         raise OutOfOrder("answer every trial first", state=participant.state)
@@ -419,7 +439,7 @@ def finish(participant: Participant, comments: str, answers: list[str] | None) -
         if participant.comments != comments or (participant.post_answers or []) != (answers or []):
             raise OutOfOrder("the post-study answers were already recorded", state="done")
         return False
-    participant.comments, participant.post_answers = comments, answers or []
-    participant.progress = steps.done_step(participant.study.trial_count)
-    participant.finished_at = utcnow()
+    _apply(connection, participant, {
+        "comments": comments, "post_answers": answers or [],
+        "progress": steps.done_step(participant.study.trial_count), "finished_at": utcnow()})
     return True
