@@ -21,7 +21,7 @@ from study.models import InterviewNote, LabEvent, LabSession, Participant
 from study.studies import StudySettings, create_study
 
 from .conftest import write_clip
-from .manifests import recognition_entries, write_manifest
+from .manifests import rating_entries, recognition_entries, write_manifest
 
 pytestmark = [pytest.mark.slow, pytest.mark.browser]
 
@@ -72,6 +72,19 @@ def planned_set(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
+def rating_set(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Return a rating manifest of four tiny clips (no plans: rating clips carry none)."""
+    folder = tmp_path_factory.mktemp("lab-rating")
+    source = folder / "source.mp4"
+    write_clip(source, size=(160, 90), frames=8)
+    clips = rating_entries([("hot", "fan", 1), ("hot", "fan", 2), ("light", "raise and lower", 1),
+                            ("light", "rotate", 1)])
+    for clip in clips:
+        clip.update(duration_s=0.8, width=160, height=90)
+    return write_manifest(folder, "rating", clips, source)
+
+
+@pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
     """Launch headless Chromium once for the module."""
     executable = chromium_path()
@@ -103,19 +116,26 @@ def page_for(browser: Any) -> Iterator[Any]:
         context.close()
 
 
-def locked(page: Any) -> bool:
+#: Each study kind's answer fieldset on the tablet.
+FIELDSET = {"recognition": "chosen-set", "rating": "rating-set"}
+
+
+def locked(page: Any, kind: str) -> bool:
     """Tell whether the tablet's answer is locked."""
-    return bool(page.eval_on_selector("#chosen-set", "f => f.disabled"))
+    return bool(page.eval_on_selector(f"#{FIELDSET[kind]}", "f => f.disabled"))
 
 
-@pytest.mark.parametrize("mode", ["performed", "display"])
+@pytest.mark.parametrize(("kind", "mode"), [("recognition", "performed"),
+                                            ("recognition", "display"),
+                                            ("rating", "display")])
 def test_a_lab_session_runs_on_console_tablet_and_display(
-    sqlite_url, live_server, page_for, planned_set, mode
+    sqlite_url, live_server, page_for, planned_set, rating_set, kind, mode
 ):
+    manifest = planned_set if kind == "recognition" else rating_set
     with session_factory(sqlite_url)() as s, s.begin():
         create_user(s, EMAIL, PASSWORD)
-        create_study(s, StudySettings(kind="recognition", slug="lab", manifest=str(planned_set),
-                                      title="Recognition in the lab",
+        create_study(s, StudySettings(kind=kind, slug="lab", manifest=str(manifest),
+                                      title=f"{kind.capitalize()} in the lab",
                                       interview_questions=QUESTIONS))
     served = live_server(create_app({
         "SECRET_KEY": "lab-browser", "DATABASE_URL": sqlite_url, "LAB_POLL_MS": 200,
@@ -159,12 +179,15 @@ def test_a_lab_session_runs_on_console_tablet_and_display(
         tablet.wait_for_function(
             "(n) => document.getElementById('trial-number').textContent"
             ".startsWith('Demonstration ' + n)", arg=index + 1)
-        assert locked(tablet) and tablet.locator("#submit-answer").is_disabled()
+        assert locked(tablet, kind) and tablet.locator("#submit-answer").is_disabled()
         assert tablet.locator("#lab-wait-title").inner_text() == "Please watch the robot."
         console.wait_for_selector(f"#demo-{index}:not([hidden])")
         demo = console.locator(f"#demo-{index}").inner_text()
-        assert "From the clip manifest's plan" in demo and "grasp" in demo
-        if index == 1 and mode == "performed":
+        if kind == "recognition":
+            assert "From the clip manifest's plan" in demo and "grasp" in demo
+        else:  # the rated element, with its stage from the catalogue
+            assert "From the catalogue" in demo and re.search(r"prepare|handle", demo)
+        if index == 1 and mode == "performed" and kind == "recognition":
             screenshot(console, "lab-console", docs="screenshot-lab-console.png",
                        full_page=True)
         if mode == "performed":
@@ -173,16 +196,22 @@ def test_a_lab_session_runs_on_console_tablet_and_display(
             assert display.locator("#display-clip").is_hidden()
             console.click("#play-display:not([disabled])")
             display.wait_for_selector("#display-clip:not([hidden])")
-            assert locked(tablet)  # the clip is still playing
-        tablet.wait_for_function("() => !document.getElementById('chosen-set').disabled")
+            assert locked(tablet, kind)  # the clip is still playing
+        tablet.wait_for_function("(id) => !document.getElementById(id).disabled",
+                                 arg=FIELDSET[kind])
         if mode == "display":
             display.wait_for_selector("#display-clip", state="hidden")
         assert tablet.locator("#lab-wait-title").inner_text() == "Please answer now."
-        values = tablet.eval_on_selector_all("#choices input", "xs => xs.map(x => x.value)")
-        assert values == list(PROPERTIES)
-        chosen[index] = PROPERTIES[(index * 3) % 8]
-        tablet.check(f"#choices input[value='{chosen[index]}']")
-        if index == 1 and mode == "performed":
+        if kind == "recognition":
+            values = tablet.eval_on_selector_all("#choices input", "xs => xs.map(x => x.value)")
+            assert values == list(PROPERTIES)
+            chosen[index] = PROPERTIES[(index * 3) % 8]
+            tablet.check(f"#choices input[value='{chosen[index]}']")
+        else:
+            assert tablet.locator("#property-name").inner_text() in ("HOT", "LIGHT")
+            chosen[index] = str(index - 1)
+            tablet.check(f"#rating-set input[value='{chosen[index]}']")
+        if index == 1 and mode == "performed" and kind == "recognition":
             screenshot(tablet, "lab-tablet", docs="screenshot-lab-tablet.png")
         tablet.click("#submit-answer")
         if index == 1:
@@ -192,7 +221,7 @@ def test_a_lab_session_runs_on_console_tablet_and_display(
             tablet.wait_for_function(third)
             tablet.reload()
             tablet.wait_for_function(third)
-            assert locked(tablet)
+            assert locked(tablet, kind)
             console.reload()
             console.wait_for_selector("#demo-2:not([hidden])")
             display.reload()
@@ -228,7 +257,7 @@ def test_a_lab_session_runs_on_console_tablet_and_display(
         else:
             assert kinds.count("performed") == 4 and "play_requested" not in kinds
         for r in person.responses:
-            assert r.chosen == chosen[r.trial_index]
+            assert (r.chosen if kind == "recognition" else str(r.rating)) == chosen[r.trial_index]
             assert r.served_at == releases[r.trial_index].at  # served at the release
             assert r.rt_ms is not None and r.rt_ms >= 0 and r.answered_at >= r.served_at
         notes = [n.text for n in s.scalars(select(InterviewNote)
