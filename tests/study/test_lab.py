@@ -536,3 +536,24 @@ def test_deleting_a_lab_participant_deletes_the_session_events_and_notes(
     for model in (Participant, LabSession, LabEvent, InterviewNote):
         assert count(db_url, model) == 0, model
     assert lab.get(f"/lab/{run.key}/state").status_code == 404
+
+
+@pytest.mark.parametrize(("kind", "answer"), [("recognition", {"chosen": "light"}),
+                                              ("element-recognition", {"chosen": "none"})])
+def test_every_study_kind_runs_in_the_lab(
+    lab, db_url, new_study, rating_manifest, small_recognition_manifest, kind, answer
+):
+    manifest = small_recognition_manifest if kind == "recognition" else rating_manifest
+    slug = new_study(kind, manifest)
+    run = Lab(lab, started(lab, slug), db_url)
+    assert lab.get(f"/lab/{run.key}/tablet").status_code == 200
+    run.to_trials()
+    with session_factory(db_url)() as s:
+        trials = s.scalars(select(Study.trial_count)).one()
+    for index in range(trials):
+        r = lab.post(f"{run.api}/trials/{index}", json=answer)
+        assert r.status_code == 422 and r.get_json()["field"] == "timing"
+        assert run.post(f"/trials/{index}/performed").status_code == 200
+        assert lab.post(f"{run.api}/trials/{index}", json=answer).status_code == 201
+    assert run.state()["state"] == "post" and count(db_url, Response) == trials
+    assert released_events(db_url) == [(i, "performed") for i in range(trials)]
