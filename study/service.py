@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import math
-from datetime import datetime, timedelta
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
 from sqlalchemy import Select, Table, bindparam, insert, select, update
+from sqlalchemy.dialects import postgresql
 from sqlalchemy.orm import Session, joinedload
 from sqlalchemy.orm.attributes import set_committed_value
 
@@ -119,7 +120,11 @@ class ParticipantRow:
     @property
     def state(self) -> str:
         """Return the step the participant is at, from the progress index."""
-        return steps.state_of(self.progress, self.study.trial_count)
+        # Read several times per request: kept until the progress changes.
+        if self.__dict__.get("_state_at") != self.progress:
+            self._state_at = self.progress
+            self._state = steps.state_of(self.progress, self.study.trial_count)
+        return self._state
 
     @property
     def answered(self) -> int:
@@ -140,16 +145,52 @@ _STORED_ANSWER = select(_RESPONSES).where(
 )
 
 
+_PG_DIALECT = postgresql.psycopg.dialect()
+#: The participant reads as SQL text for psycopg, compiled once (locking, and not).
+_PG_BY_TOKEN = {lock: str(statement.compile(dialect=_PG_DIALECT))
+                for lock, statement in ((True, _CORE_BY_TOKEN), (False, _CORE_READ_BY_TOKEN))}
+_PG_COLUMNS = (*_PARTICIPANT_FIELDS, "study_id", "study_created_at")
+#: The timestamp columns of that read, handed back in UTC as UTCDateTime does.
+_PG_TIMES = ("served_at", "trials_completed_at", "finished_at", "lease_expires_at",
+             "study_created_at")
+
+
+def _read_participant_pg(connection: Any, token: str, lock: bool) -> dict[str, Any] | None:
+    """Read a participant's row with psycopg's cursor in the connection's transaction.
+
+    The hottest statement of every request: executing it through SQLAlchemy's execution
+    context and result processing cost about as much CPU as psycopg's own work. Every
+    column type here comes back from psycopg as the model's type would hand it (integers,
+    text, booleans, JSON parsed); timestamps are turned to UTC as UTCDateTime does.
+    """
+    cursor = connection.connection.dbapi_connection.cursor()
+    try:
+        cursor.execute(_PG_BY_TOKEN[lock], {"token": token})
+        row = cursor.fetchone()
+    finally:
+        cursor.close()
+    if row is None:
+        return None
+    values = dict(zip(_PG_COLUMNS, row, strict=True))
+    for name in _PG_TIMES:
+        if values[name] is not None:
+            values[name] = values[name].astimezone(UTC)
+    return values
+
+
 def lock_participant_row(connection: Any, token: str, lock: bool = True) -> ParticipantRow:
     """Read a participant by token with Core and hold its row lock for the transaction.
 
     With `lock=False` the row is only read (GET requests, no write to follow).
     """
-    statement = _CORE_BY_TOKEN if lock else _CORE_READ_BY_TOKEN
-    row = connection.execute(statement, {"token": token}).first()
-    if row is None:
+    if connection.dialect.name == "postgresql":
+        values = _read_participant_pg(connection, token, lock)
+    else:
+        statement = _CORE_BY_TOKEN if lock else _CORE_READ_BY_TOKEN
+        row = connection.execute(statement, {"token": token}).first()
+        values = None if row is None else row._asdict()
+    if values is None:
         raise NotFound("unknown participant token")
-    values = row._asdict()
     # A deleted study's reused id comes with a new created_at, so the key is never stale.
     study = _study_row(connection, values.pop("study_id"), values.pop("study_created_at"))
     return ParticipantRow(values, study)
@@ -396,9 +437,7 @@ def answer(
                 f"send the answer again in {wait_ms} ms"
             )
             raise TooEarly(reason, retry_after_ms=wait_ms)
-    session.execute(
-        _INSERT_RESPONSE,
-        dict(
+    stored_row = dict(
             participant_id=participant.id,
             trial_index=index,
             clip_id=trial.clip_id,
@@ -415,7 +454,6 @@ def answer(
             playback_errors=int(body.get("playback_errors", 0)),
             served_at=since,
             answered_at=now,
-        ),
     )
     values: dict[str, Any] = {"progress": steps.trial_step(index + 1), **_lease(participant, now)}
     if index + 1 == study.trial_count:
@@ -424,8 +462,47 @@ def answer(
         # The reply carries the next trial, so it is served now: stamping it in the same
         # UPDATE saves the conditional one GET trials/next would send.
         values["served_index"], values["served_at"] = index + 1, now
-    _write(session, participant, **values)
+    if _dialect(session) == "postgresql":
+        # One statement stores the answer and the progress: a round trip and a statement
+        # execution fewer (PostgreSQL runs a data-modifying WITH once, to completion).
+        params = {f"r_{key}": value for key, value in stored_row.items()}
+        params.update({f"p_{key}": value for key, value in values.items()}, pid=participant.id)
+        session.execute(_store_answer(tuple(stored_row), tuple(values)), params)
+        for key, value in values.items():
+            mirror(participant, key, value)
+    else:
+        session.execute(_INSERT_RESPONSE, stored_row)
+        _write(session, participant, **values)
     return True
+
+
+def _dialect(executor: Any) -> str:
+    """Return the database dialect's name of a Connection or a Session."""
+    dialect = getattr(executor, "dialect", None) or executor.get_bind().dialect
+    return str(dialect.name)
+
+
+_STORE_ANSWER: dict[tuple[tuple[str, ...], tuple[str, ...]], Any] = {}
+
+
+def _store_answer(stored: tuple[str, ...], progress: tuple[str, ...]) -> Any:
+    """Return the INSERT of an answer inside the UPDATE of its participant (PostgreSQL).
+
+    Built once per set of columns (a handful: the last trial, a lab participant).
+    """
+    statement = _STORE_ANSWER.get((stored, progress))
+    if statement is None:
+        insert_answer = insert(_RESPONSES).values(
+            {key: bindparam(f"r_{key}", type_=_RESPONSES.c[key].type) for key in stored}
+        ).cte("stored_answer")
+        statement = _STORE_ANSWER[(stored, progress)] = (
+            update(_PARTICIPANTS)
+            .where(_PARTICIPANTS.c.id == bindparam("pid"))
+            .values({key: bindparam(f"p_{key}", type_=_PARTICIPANTS.c[key].type)
+                     for key in progress})
+            .add_cte(insert_answer)
+        )
+    return statement
 
 
 def finish(
