@@ -18,7 +18,7 @@ STUDY = Path(__file__).resolve().parents[2] / "study"
 LOOKERS = [
     "api.py", "service.py", "export.py", "studies.py", "manifest.py", "participant.py",
     "assignment.py", "schemas.py", "static/trial.js", "templates/participant/session.html",
-    "templates/participant/join.html",
+    "templates/participant/join.html", "templates/participant/steps.html",
 ]
 
 
