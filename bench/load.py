@@ -1,19 +1,24 @@
 """Load-test `propcomm serve` with simulated participants on PostgreSQL and SQLite.
 
 Loopback only. For each database this starts a throwaway server (`propcomm serve
---workers N --join-rate-limit ...`, the production settings otherwise), then measures in
+--server granian --workers N --join-rate-limit ...`, the production settings otherwise:
+docs/production.md), then measures in
 one run: the floor (app CPU per request of the minimal endpoint /healthz), the cost per
 answer (app CPU per answer over whole sessions answered as fast as the viewing rule
 allows) and its ratio to the floor, and the largest N held. For each load level it
 creates one rating study of 1.5 s clips and ramps N participants, each an outside
 client: one thread per participant, a new connection per request, an answer every 2 s
 (jittered) through a whole session (one request per trial: the answer's reply carries
-the next trial). It prints throughput, p50/p95/p99 of trial submission and errors per
+the next trial). Arrivals are spread over 60 s, as a recruiting site fills its places
+over minutes, and sessions of 48 trials outlast the ramp, so all N answer at once; one
+more level at the largest N held lets them arrive within 5 s, to show the limit a
+burst sets. It prints throughput, p50/p95/p99 of trial submission and errors per
 level, searches for the largest N holding p99 <= 100 ms with no errors (stopping after
 two misses in a row, then bisecting between the last level held and the first missed),
 and checks afterwards that every acknowledged answer is stored exactly once.
 
     .venv/bin/python bench/load.py                 # both databases, default levels
+    .venv/bin/python bench/load.py --db postgres --cost-only --server gunicorn
     .venv/bin/python bench/load.py --db sqlite --levels 50,100 --workers 3
 """
 
@@ -23,6 +28,7 @@ import argparse
 import contextlib
 import hashlib
 import http.client
+import importlib.util
 import json
 import os
 import random
@@ -53,6 +59,8 @@ PG_PORT = 55433
 PG_DIR = "/tmp/propcomm-pg-bench"
 #: Load studies' clips: no longer than 1.5 s, so a 2 s pace respects the viewing rule.
 CLIP_S = 1.5
+#: The server docs/production.md recommends, where it is installed.
+DEFAULT_SERVER = "granian" if importlib.util.find_spec("granian") else "gunicorn"
 #: The cost phase's clips: no longer than the viewing tolerance, so answers go at once.
 INSTANT_CLIP_S = 0.2
 
@@ -467,18 +475,22 @@ def bench_database(
                   f"({answers} answers, {args.cost_trials} trials per session; "
                   f"load avg {os.getloadavg()[0]:.1f})", flush=True)
 
-            def measure(n: int) -> LevelResult:
-                slug = f"load-{name}-{n}"
+            def measure(n: int, ramp_s: float = args.ramp_s, label: str = "") -> LevelResult:
+                slug = f"load-{name}-{n}{label}"
                 propcomm(env, "study", "create", "--kind", "rating", "--slug", slug,
                          "--clips", str(manifest))
                 cpu = tree_cpu_s(server_pid), tree_cpu_s(database_pid)
-                result = run_level(url, slug, n, args.ramp_s, args.pace_s, args.seed)
+                load_before = os.getloadavg()[0]
+                result = run_level(url, slug, n, ramp_s, args.pace_s, args.seed)
                 result.server_cpu_s = tree_cpu_s(server_pid) - cpu[0]
                 result.database_cpu_s = tree_cpu_s(database_pid) - cpu[1]
                 result.load_average = os.getloadavg()[0]
-                verify_stored(env, url, slug, result, Path(tmp) / f"export-{n}")
-                results.append(result)
-                print(f"  [{name}] {result.line()}", flush=True)
+                verify_stored(env, url, slug, result, Path(tmp) / f"export-{n}{label}")
+                if not label:
+                    results.append(result)
+                print(f"  [{name}]{' ' + label if label else ''} {result.line()}  "
+                      f"(arrivals over {ramp_s:g} s, load avg before {load_before:.1f}, "
+                      f"{time.strftime('%H:%M:%S', time.gmtime())} UTC)", flush=True)
                 return result
 
             def over_budget(n: int) -> bool:
@@ -508,6 +520,11 @@ def bench_database(
                 if n in {r.participants for r in results} or over_budget(n):
                     break
                 measure(n)
+            if args.burst_ramp_s > 0 and not args.cost_only:
+                # The same study filled in a burst: where the arrival schedule sets the limit.
+                held = [r.participants for r in results if r.held]
+                burst_n = args.burst_n or max(held, default=levels[-1])
+                measure(burst_n, args.burst_ramp_s, "burst")
         best = max((r.participants for r in results if r.held), default=0)
         last = next((r for r in results if r.participants == best), None)
         summary = (
@@ -519,8 +536,9 @@ def bench_database(
                 else ""
             )
             + f"; {args.server} {args.workers} x {args.threads}"
-            f"{' ' + args.worker_class if args.server == 'gunicorn' else ''}, pace {args.pace_s:g} s, "
-            f"{args.clip_s:g} s clips, {args.trials} trials/session; floor {floor:.2f} ms, "
+            f"{' ' + args.worker_class if args.server == 'gunicorn' else ''}, "
+            f"pace {args.pace_s:g} s, arrivals over {args.ramp_s:g} s, {args.clip_s:g} s clips, "
+            f"{args.trials} trials/session; floor {floor:.2f} ms, "
             f"cost per answer {cost:.2f} ms ({cost / floor:.1f}x)"
         )
         print(summary, flush=True)
@@ -545,22 +563,32 @@ def main() -> None:
     parser.add_argument("--db", choices=["both", "postgres", "sqlite"], default="both")
     parser.add_argument(
         "--levels",
-        default="25,50,100,200,350,500",
+        default="250,500",
         help="participant counts to try, ascending (stops after two misses in a row)",
     )
     parser.add_argument("--workers", type=int, default=2 * (os.cpu_count() or 1) + 1)
-    parser.add_argument("--trials", type=int, default=8, help="clips (trials) per session")
+    parser.add_argument("--trials", type=int, default=48,
+                        help="clips (trials) per session (48 at 2 s outlast a 60 s ramp)")
     parser.add_argument("--pace-s", type=float, default=2.0, help="seconds between answers")
-    parser.add_argument("--ramp-s", type=float, default=5.0, help="arrivals spread over this")
+    parser.add_argument(
+        "--ramp-s", type=float, default=60.0,
+        help="arrivals spread over this many seconds (a recruiting site fills its places "
+             "over minutes); sessions should outlast it, so every participant is active at once")
+    parser.add_argument("--burst-ramp-s", type=float, default=5.0,
+                        help="then one burst level: arrivals over this many seconds (0: none)")
+    parser.add_argument("--burst-n", type=int, default=0,
+                        help="participants of the burst level (default: the largest N held)")
     parser.add_argument(
         "--budget-s",
         type=float,
-        default=150.0,
+        default=600.0,
         help="per database: start no new level after this many seconds",
     )
     parser.add_argument("--clip-s", type=float, default=CLIP_S,
                         help="clip duration of the load studies (the viewing rule applies)")
-    parser.add_argument("--server", default="gunicorn", help="propcomm serve --server")
+    parser.add_argument("--server", default=DEFAULT_SERVER,
+                        help="propcomm serve --server (granian where installed: "
+                             "docs/production.md section 7)")
     parser.add_argument("--worker-class", default="gthread", help="propcomm serve --worker-class")
     parser.add_argument("--threads", type=int, default=4, help="propcomm serve --threads")
     parser.add_argument("--floor-requests", type=int, default=2000,

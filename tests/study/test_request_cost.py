@@ -189,3 +189,183 @@ def test_migration_0002_backfills_and_downgrades(db_url):
             assert conn.execute(text("SELECT count(*) FROM responses")).scalar_one() == 3
     finally:
         upgrade(db_url)
+
+
+# --- the Core paths, the fast path and the connection ping --------------------------------
+
+
+@contextmanager
+def statements(url: str) -> Iterator[list[str]]:
+    """Collect the statements SQLAlchemy sends while the block runs (first word, upper).
+
+    SQLite's BEGIN (sent as a statement, see study.db) is left out.
+    """
+    seen: list[str] = []
+
+    def record(_conn, _cursor, statement, *_args) -> None:
+        word = statement.lstrip().split(None, 1)[0].upper()
+        if word != "BEGIN":
+            seen.append(word)
+
+    engine = get_engine(url)
+    event.listen(engine, "before_cursor_execute", record)
+    try:
+        yield seen
+    finally:
+        event.remove(engine, "before_cursor_execute", record)
+
+
+def test_each_participant_step_is_one_write(client, db_url, new_study, rating_manifest):
+    slug = new_study("rating", rating_manifest)
+    postgres = db_url.startswith("postgresql")
+    with statements(db_url) as join:
+        token = client.post(f"{API}/studies/{slug}/participants", json={}).get_json()["token"]
+    assert join.count("INSERT") == 1 and "UPDATE" not in join
+    base = f"{API}/participants/{token}"
+    with statements(db_url) as state:
+        assert client.get(base).get_json()["state"] == "consent"
+    assert not {"INSERT", "UPDATE", "WITH"} & set(state)
+    for step, body in (("consent", {"agree": True}), ("demographics",
+                       {"age": 30, "gender": "male"}), ("instructions", {})):
+        with statements(db_url) as sent:
+            assert client.post(f"{base}/{step}", json=body).status_code == 200
+        assert sent.count("UPDATE") == 1 and "INSERT" not in sent, (step, sent)
+    trial = client.get(f"{base}/trials/next").get_json()
+    watch(trial)
+    with statements(db_url) as answer:
+        r = client.post(f"{base}/trials/0", json={"rating": 1, "rt_ms": 700})
+    assert r.status_code == 201 and r.get_json()["next_trial"]["index"] == 1
+    # PostgreSQL: the participant read goes through psycopg's cursor, and the answer and
+    # the progress are one statement; SQLite: a read, an INSERT and an UPDATE.
+    assert answer == (["WITH"] if postgres else ["SELECT", "INSERT", "UPDATE"])
+    with session_factory(db_url)() as session:
+        stored = session.scalars(select(Response)).one()
+        person = session.scalars(select(Participant).where(Participant.token == token)).one()
+    assert (stored.trial_index, stored.rating, stored.rt_ms) == (0, 1, 700)
+    assert stored.plausible is None and stored.chosen is None
+    assert person.progress == 4 and person.served_index == 1 and person.age == 30
+
+
+def _walk(client, slug: str) -> tuple[list[tuple[str, int, object]], set[tuple[str, str]]]:
+    """Drive one session with good and refused requests; return its replies and headers."""
+    varying = {"token", "completion_code", "clip_id", "clip_url", "poster_url",
+               "next_clip_url", "answerable_in_ms", "retry_after_ms"}
+
+    def plain(value):
+        if isinstance(value, dict):
+            return {k: plain(v) for k, v in value.items() if k not in varying}
+        return value
+
+    replies: list[tuple[str, int, object]] = []
+    headers: set[tuple[str, str]] = set()
+
+    def send(name, method, path, **kw):
+        r = client.open(path, method=method, **kw)
+        replies.append((name, r.status_code, plain(r.get_json(silent=True))))
+        headers.update((k, v) for k, v in r.headers.items()
+                       if k.lower() not in ("content-length", "vary", "set-cookie", "date"))
+        return r
+
+    token = send("join", "POST", f"{API}/studies/{slug}/participants", json={}).get_json()["token"]
+    base = f"{API}/participants/{token}"
+    send("state", "GET", base)
+    send("early demographics", "POST", f"{base}/demographics", json={"age": 30, "gender": "x"})
+    send("consent", "POST", f"{base}/consent", json={"agree": True})
+    send("not json", "POST", f"{base}/demographics", data="age=30",
+         content_type="application/x-www-form-urlencoded")
+    send("broken json", "POST", f"{base}/demographics", data="{", content_type="application/json")
+    send("bad age", "POST", f"{base}/demographics", json={"age": "old", "gender": "male"})
+    send("demographics", "POST", f"{base}/demographics", json={"age": 30, "gender": "male"})
+    send("instructions", "POST", f"{base}/instructions", json={})
+    send("too early", "POST", f"{base}/trials/0", json={"rating": 1})
+    trial = send("next", "GET", f"{base}/trials/next").get_json()
+    send("bad index", "POST", f"{base}/trials/x", json={"rating": 1})
+    send("out of order", "POST", f"{base}/trials/3", json={"rating": 1})
+    send("bad rating", "POST", f"{base}/trials/0", json={"rating": 9})
+    watch(trial)
+    send("answer", "POST", f"{base}/trials/0", json={"rating": 2, "rt_ms": 800})
+    send("replay", "POST", f"{base}/trials/0", json={"rating": 2, "rt_ms": 800})
+    send("changed replay", "POST", f"{base}/trials/0", json={"rating": -2})
+    send("post too soon", "POST", f"{base}/post", json={"comments": ""})
+    send("wrong method", "PUT", f"{base}/trials/1", json={"rating": 1})
+    send("too large", "POST", f"{base}/trials/1", data=b'{"rating": 1, "x": "' + b"a" * 20000
+         + b'"}', content_type="application/json")
+    send("unknown token", "POST", f"{API}/participants/nobody/trials/0", json={"rating": 1})
+    send("unknown state", "GET", f"{API}/participants/nobody")
+    return replies, headers
+
+
+def test_the_fast_path_replies_as_the_flask_views(app_for, db_url, make_study, rating_manifest):
+    runs = []
+    for fast in (True, False):
+        app = app_for(db_url, API_FAST_PATH=fast)
+        calls = []
+        for endpoint in ("api.answer", "api.consent", "api.participant"):
+            view = app.view_functions[endpoint]
+            app.view_functions[endpoint] = (
+                lambda *a, _view=view, _e=endpoint, **kw: calls.append(_e) or _view(*a, **kw))
+        slug = make_study(db_url, "rating", rating_manifest, slug=f"fast-{str(fast).lower()}")
+        runs.append(_walk(app.test_client(), slug))
+        # The fast path served these itself but for the body over the limit, which it
+        # hands on to Flask; without it, Flask's views served every one.
+        if fast:
+            assert calls == ["api.answer"], calls
+        else:
+            assert calls.count("api.answer") == 9 and "api.participant" in calls, calls
+    (fast_replies, fast_headers), (flask_replies, flask_headers) = runs
+    assert fast_replies == flask_replies
+    assert fast_headers == flask_headers
+    statuses = {name: status for name, status, _ in fast_replies}
+    assert statuses["answer"] == 201 and statuses["replay"] == 200
+    assert statuses["changed replay"] == 409 and statuses["too early"] == 422
+    assert statuses["not json"] == 415 and statuses["broken json"] == 400
+    assert statuses["too large"] == 413 and statuses["wrong method"] == 405
+    assert statuses["unknown token"] == 404
+    assert ("Content-Security-Policy", make_app_csp(db_url)) in fast_headers
+
+
+def make_app_csp(url: str) -> str:
+    """Return the CSP header an app over `url` sends."""
+    from tests.study.conftest import make_app
+
+    return str(make_app(url).config["CSP"])
+
+
+def test_a_dead_pooled_connection_is_replaced_after_idling(
+    app_for, db_url, new_study, rating_manifest, monkeypatch
+):
+    if not db_url.startswith("postgresql"):
+        return  # SQLite has no server connection to lose
+    import study.db
+
+    client = app_for(db_url).test_client()
+    slug = new_study("rating", rating_manifest)
+    token = start(client, slug)
+
+    def kill_pooled_connections() -> None:
+        from sqlalchemy import create_engine
+
+        admin = create_engine(db_url, poolclass=__import__("sqlalchemy.pool").pool.NullPool)
+        with admin.connect() as conn:
+            conn.execute(text("SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                              "WHERE datname = current_database() AND pid <> pg_backend_pid()"))
+            conn.commit()
+        admin.dispose()
+
+    # In steady use (idle less than the threshold) there is no ping, so a connection the
+    # server dropped fails the request, before anything was written.
+    monkeypatch.setattr(study.db, "PING_AFTER_IDLE_S", 3600.0)
+    kill_pooled_connections()
+    failed = False
+    try:
+        client.get(f"{API}/participants/{token}")
+    except Exception:  # noqa: BLE001 - TESTING propagates the driver's error
+        failed = True
+    assert failed
+    # Idle past the threshold, a pooled connection is pinged first and replaced if dead.
+    assert client.get(f"{API}/participants/{token}").status_code == 200  # pool refilled
+    monkeypatch.setattr(study.db, "PING_AFTER_IDLE_S", 0.0)
+    kill_pooled_connections()
+    for _ in range(3):
+        assert client.get(f"{API}/participants/{token}").status_code == 200
+    assert client.get(f"{API}/participants/{token}/trials/next").status_code == 200
