@@ -303,7 +303,8 @@ def test_the_fast_path_replies_as_the_flask_views(app_for, db_url, make_study, r
         for endpoint in ("api.answer", "api.consent", "api.participant"):
             view = app.view_functions[endpoint]
             app.view_functions[endpoint] = (
-                lambda *a, _view=view, _e=endpoint, **kw: calls.append(_e) or _view(*a, **kw))
+                lambda *a, _view=view, _e=endpoint, _calls=calls, **kw:
+                _calls.append(_e) or _view(*a, **kw))
         slug = make_study(db_url, "rating", rating_manifest, slug=f"fast-{str(fast).lower()}")
         runs.append(_walk(app.test_client(), slug))
         # The fast path served these itself but for the body over the limit, which it
