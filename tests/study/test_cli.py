@@ -117,6 +117,7 @@ def test_study_export_writes_the_tables_and_settings(sqlite_url, rating_manifest
         "schema_version": 1, "kind": "propcomm.study-export", "slug": "exp",
         "study_kind": "rating", "viewing_tolerance_s": VIEWING_TOLERANCE_S,
         "exclusion_policy": EXCLUSION_DEFAULTS, "catch_trials": 0, "offer_groups": None,
+        "language": "en", "interview_questions": [],
     }
     with (out / "codebook.csv").open() as fh:
         documented = {(row["file"], row["column"]) for row in csv.DictReader(fh)}
