@@ -80,6 +80,7 @@ class LevelResult:
     storage_note: str = ""
     server_cpu_s: float = 0.0
     database_cpu_s: float = 0.0
+    client_cpu_s: float = 0.0
     load_average: float = 0.0
 
     def cpu_ms_per_request(self) -> float:
@@ -127,8 +128,9 @@ class LevelResult:
             f"p99={self.percentile(99):6.1f} ms  errors={self.error_count}"
             f"{' ' + dict(self.errors).__repr__() if self.errors else ''}  "
             f"finished={self.finished}/{self.participants}  "
-            f"cpu/request: app {1000 * self.server_cpu_s / max(self.requests, 1):.1f} ms"
-            f" + db {1000 * self.database_cpu_s / max(self.requests, 1):.1f} ms  "
+            f"cpu/request: app {1000 * self.server_cpu_s / max(self.requests, 1):.2f} ms"
+            f" + db {1000 * self.database_cpu_s / max(self.requests, 1):.2f} ms"
+            f" (client {1000 * self.client_cpu_s / max(self.requests, 1):.2f} ms)  "
             f"load avg {self.load_average:.1f}  "
             f"stored-once={'yes' if self.stored_ok else 'NO' if self.stored_ok is False else '?'}"
             f"{' (' + self.storage_note + ')' if self.storage_note else ''}"
@@ -346,25 +348,53 @@ def participant(url: str, slug: str, number: int, start_at: float, pace_s: float
         result.finished += walker.finished
 
 
-def run_level(
-    url: str, slug: str, n: int, ramp_s: float, pace_s: float, seed: int
-) -> LevelResult:
-    """Drive n participants (one thread each) against one study; return what they measured."""
+def _run_participants(url: str, slug: str, numbers: list[int], starts: list[float],
+                      seeds: list[float], n: int, pace_s: float) -> LevelResult:
+    """Drive some participants of a level, one thread each, in this process."""
     result = LevelResult(participants=n)
-    rng = random.Random(seed)
     lock = threading.Lock()
-    start = time.monotonic() + 0.5
-    t0 = time.perf_counter()
     threads = [
         threading.Thread(target=participant, daemon=True, args=(
-            url, slug, i, start + ramp_s * i / n, pace_s, result, random.Random(rng.random()),
-            lock))
-        for i in range(n)
+            url, slug, number, start_at, pace_s, result, random.Random(seed), lock))
+        for number, start_at, seed in zip(numbers, starts, seeds, strict=True)
     ]
     for thread in threads:
         thread.start()
     for thread in threads:
         thread.join()
+    result.client_cpu_s = time.process_time()
+    return result
+
+
+def run_level(
+    url: str, slug: str, n: int, ramp_s: float, pace_s: float, seed: int, processes: int = 1
+) -> LevelResult:
+    """Drive n participants (one thread each) against one study; return what they measured.
+
+    The threads are shared out over `processes` client processes: in one process, 500
+    threads wait for one interpreter lock, and that wait would count as server latency.
+    """
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    rng = random.Random(seed)
+    seeds = [rng.random() for _ in range(n)]
+    start = time.monotonic() + 1.0  # CLOCK_MONOTONIC is shared by forked processes
+    starts = [start + ramp_s * i / n for i in range(n)]
+    t0 = time.perf_counter()
+    shares = [list(range(k, n, processes)) for k in range(processes)]
+    with ProcessPoolExecutor(max_workers=processes, mp_context=get_context("fork")) as pool:
+        parts = list(pool.map(_run_participants, *zip(*[
+            (url, slug, share, [starts[i] for i in share], [seeds[i] for i in share], n,
+             pace_s) for share in shares if share], strict=True)))
+    result = LevelResult(participants=n)
+    for part in parts:
+        result.requests += part.requests
+        result.submit_ms += part.submit_ms
+        result.errors.update(part.errors)
+        result.acknowledged.update(part.acknowledged)
+        result.finished += part.finished
+        result.client_cpu_s += part.client_cpu_s
     result.wall_s = time.perf_counter() - t0
     return result
 
@@ -481,7 +511,8 @@ def bench_database(
                          "--clips", str(manifest))
                 cpu = tree_cpu_s(server_pid), tree_cpu_s(database_pid)
                 load_before = os.getloadavg()[0]
-                result = run_level(url, slug, n, ramp_s, args.pace_s, args.seed)
+                result = run_level(url, slug, n, ramp_s, args.pace_s, args.seed,
+                                   args.client_processes)
                 result.server_cpu_s = tree_cpu_s(server_pid) - cpu[0]
                 result.database_cpu_s = tree_cpu_s(database_pid) - cpu[1]
                 result.load_average = os.getloadavg()[0]
@@ -574,6 +605,8 @@ def main() -> None:
         "--ramp-s", type=float, default=60.0,
         help="arrivals spread over this many seconds (a recruiting site fills its places "
              "over minutes); sessions should outlast it, so every participant is active at once")
+    parser.add_argument("--client-processes", type=int, default=4,
+                        help="client processes sharing the participants' threads")
     parser.add_argument("--burst-ramp-s", type=float, default=5.0,
                         help="then one burst level: arrivals over this many seconds (0: none)")
     parser.add_argument("--burst-n", type=int, default=0,

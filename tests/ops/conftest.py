@@ -95,6 +95,8 @@ class Server:
     port: int = 0
     config: dict[str, Any] | None = None
     proc: subprocess.Popen[bytes] | None = None
+    #: `propcomm serve --server`: gunicorn, or granian (docs/production.md, section 7).
+    server: str = "gunicorn"
 
     @property
     def url(self) -> str:
@@ -104,13 +106,14 @@ class Server:
     def command(self) -> list[str]:
         """Return `propcomm serve`, or gunicorn with its settings on a configured factory."""
         serve = [PROPCOMM, "serve", "--host", "127.0.0.1", "--port", str(self.port),
-                 "--workers", str(self.workers)]
+                 "--workers", str(self.workers), "--server", self.server]
         config = dict(self.config or {})
         if "JOIN_RATE_LIMIT" in config:
             # Every loopback bot shares one address: serve's own option raises the limit.
             serve += ["--join-rate-limit", str(config.pop("JOIN_RATE_LIMIT"))]
         if not config:
             return serve
+        assert self.server == "gunicorn", "app settings without a serve option need gunicorn"
         # Other app settings have no serve option: run its gunicorn settings on the factory.
         return [str(Path(sys.executable).with_name("gunicorn")), "--bind",
                 f"127.0.0.1:{self.port}", "--workers", str(self.workers), "--threads", "4",
@@ -155,10 +158,11 @@ def serve() -> Iterator[Callable[..., Server]]:
     started: list[Server] = []
 
     def start(env: dict[str, str], workers: int = 2, port: int = 0,
-              config: dict[str, Any] | None = None) -> Server:
-        server = Server(env=env, workers=workers, port=port, config=config).start()
-        started.append(server)
-        return server
+              config: dict[str, Any] | None = None, server: str = "gunicorn") -> Server:
+        server_ = Server(env=env, workers=workers, port=port, config=config,
+                         server=server).start()
+        started.append(server_)
+        return server_
 
     yield start
     for server in started:

@@ -99,12 +99,14 @@ async def run_to_the_end(ops: Any, url: str, walkers: list[Any]) -> None:
         await asyncio.gather(*(finish(client, w) for w in walkers))
 
 
+@pytest.mark.parametrize("server_name", ["granian", "gunicorn"])
 @pytest.mark.parametrize("database", backends("postgres", "sqlite"), indirect=True)
 def test_acknowledged_answers_survive_sigkill(ops: Any, ops_env: dict[str, str], database: str,
-                                              serve: Any, tmp_path: Path) -> None:
+                                              serve: Any, tmp_path: Path,
+                                              server_name: str) -> None:
     env = {**ops_env, "DATABASE_URL": database}
     slug = make_study(ops, env, tmp_path, ("hot", "cold", "heavy", "light"))
-    server = serve(env, workers=3)
+    server = serve(env, workers=3, server=server_name)
     walkers = [ops.walker(n, slug) for n in range(PARTICIPANTS)]
 
     asyncio.run(run_until_killed(ops, server, slug, walkers))

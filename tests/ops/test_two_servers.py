@@ -47,7 +47,9 @@ def test_two_servers_share_one_balanced_assignment(ops: Any, ops_env: dict[str, 
     ops.propcomm(env, "db", "upgrade")
     ops.propcomm(env, "study", "create", "--kind", "rating", "--slug", "two",
                  "--clips", str(manifest))
-    servers = [serve(env, workers=2, config=NO_JOIN_LIMIT) for _ in range(2)]
+    # The two servers docs/production.md names, side by side on one database.
+    servers = [serve(env, workers=2, config=NO_JOIN_LIMIT, server=name)
+               for name in ("gunicorn", "granian")]
     assert servers[0].proc and servers[1].proc and servers[0].port != servers[1].port
 
     replies = asyncio.run(arrive(ops, [s.url for s in servers], "two"))
