@@ -12,7 +12,9 @@ samples and by inclusive samples, and the app CPU per request read from /proc.
     .venv/bin/python bench/profile_server.py --db postgres --server gunicorn
     .venv/bin/python bench/profile_server.py --server granian --top 25
 
-py-spy (`pip install py-spy`) must be able to attach to the workers (ptrace).
+py-spy (`pip install py-spy`) must be able to attach to the workers (ptrace); samples are
+taken only from threads holding the interpreter lock (`--gil`), so waits for the
+database or the network do not count, as they cost no CPU.
 """
 
 from __future__ import annotations
@@ -166,6 +168,10 @@ def main() -> None:
     parser.add_argument("--rate", type=int, default=200, help="py-spy samples per second")
     parser.add_argument("--top", type=int, default=20)
     args = parser.parse_args()
+    if shutil.which("py-spy", path=str(Path(sys.executable).parent)) is None:
+        # `make bench` runs every bench; this one needs the profiler installed.
+        print("py-spy is not installed in this environment (pip install py-spy); skipped")
+        return
     bench = _load_bench()
     from analysis.bots import Walker, run
 
