@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import json
 import secrets
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime
+from functools import wraps
 from pathlib import Path
 from typing import Any
 
@@ -514,6 +516,23 @@ def _who() -> str | None:
     return getattr(current_user, "email", None)
 
 
+def experimenter_json(
+    view: Callable[..., ResponseReturnValue],
+) -> Callable[..., ResponseReturnValue]:
+    """Refuse a console request without a login with a JSON 401, not the login page."""
+    # login_required would redirect to the login form, which fetch() follows to a 200 HTML
+    # page: the console would take an unsaved note for a saved one.
+    @wraps(view)
+    def checked(*args: Any, **kwargs: Any) -> ResponseReturnValue:
+        if not current_user.is_authenticated:
+            raise LabError(401, "you are logged out: log in again in another tab (this page "
+                                "keeps what you typed) and retry; nothing was saved",
+                           field="login")
+        return view(*args, **kwargs)
+
+    return checked
+
+
 def _check_csrf() -> None:
     """Refuse a lab POST whose X-CSRFToken header is missing or wrong."""
     try:
@@ -606,7 +625,7 @@ def console(key: str) -> ResponseReturnValue:
 
 
 @bp.get("/<key>/console.json")
-@login_required
+@experimenter_json
 def console_json(key: str) -> ResponseReturnValue:
     """Report what the console shows, which it polls."""
     with transaction(write=False) as session:
@@ -682,7 +701,7 @@ def _reply(session: Session, lab: LabSession, **extra: Any) -> ResponseReturnVal
 
 
 @bp.post("/<key>/trials/<int:index>/performed")
-@login_required
+@experimenter_json
 def performed_view(key: str, index: int) -> ResponseReturnValue:
     """Record "Performed on the robot" for trial `index`: it is released at once."""
     _check_csrf()
@@ -693,7 +712,7 @@ def performed_view(key: str, index: int) -> ResponseReturnValue:
 
 
 @bp.post("/<key>/trials/<int:index>/play")
-@login_required
+@experimenter_json
 def play_view(key: str, index: int) -> ResponseReturnValue:
     """Ask the display to play trial `index`'s clip; the trial opens when it has ended."""
     _check_csrf()
@@ -718,7 +737,7 @@ def ended_view(key: str, index: int) -> ResponseReturnValue:
 
 
 @bp.post("/<key>/notes/<int:question>")
-@login_required
+@experimenter_json
 def note_view(key: str, question: int) -> ResponseReturnValue:
     """Save the experimenter's note on one interview question."""
     # Notes may be long: this request alone may carry more than the app's 16 KiB.
@@ -735,7 +754,7 @@ def note_view(key: str, question: int) -> ResponseReturnValue:
 
 
 @bp.post("/<key>/close")
-@login_required
+@experimenter_json
 def close_view(key: str) -> ResponseReturnValue:
     """Close the lab session: no more releases or plays (notes stay editable)."""
     _check_csrf()

@@ -314,7 +314,9 @@ def test_notes_are_saved_checked_and_exported(lab, db_url, new_study, rating_man
     anonymous = lab.application.test_client()
     r = anonymous.post(f"/lab/{run.key}/notes/0", json={"text": "anonymous"},
                        headers={"X-CSRFToken": run.csrf})
-    assert r.status_code == 302 and "/dashboard/login" in r.headers["Location"]
+    # A JSON refusal, not the login page: the console must not take it for a save.
+    assert r.status_code == 401 and r.get_json()["field"] == "login"
+    assert "nothing was saved" in r.get_json()["error"]
     assert count(db_url, InterviewNote) == 2
     assert run.console()["notes"]["1"]["text"] == "-the rubbing"
     with session_factory(db_url)() as s:
@@ -383,11 +385,16 @@ def test_unknown_keys_and_anonymous_experimenter_pages(lab, db_url, new_study, r
                  headers={"X-CSRFToken": run.csrf})
     assert r.status_code == 404 and r.get_json()["error"] == "unknown lab session key"
     anonymous = lab.application.test_client()
-    for path in ("console", "console.json"):
-        r = anonymous.get(f"/lab/{run.key}/{path}")
-        assert r.status_code == 302 and "/dashboard/login" in r.headers["Location"]
-    r = anonymous.post(f"/lab/{run.key}/trials/0/performed", json={})
-    assert r.status_code == 302
+    r = anonymous.get(f"/lab/{run.key}/console")
+    assert r.status_code == 302 and "/dashboard/login" in r.headers["Location"]
+    # What the console's script calls answers 401 in JSON: fetch() would follow a redirect
+    # to the login form and read its 200 as success.
+    for path in ("console.json", "trials/0/performed", "trials/0/play", "notes/0", "close"):
+        call = anonymous.get if path == "console.json" else anonymous.post
+        r = call(f"/lab/{run.key}/{path}", json={}, headers={"X-CSRFToken": run.csrf})
+        assert r.status_code == 401 and r.get_json()["field"] == "login", path
+    assert count(db_url, LabEvent) == 0
+    assert count(db_url, LabSession, LabSession.closed_at.is_not(None)) == 0
     # The tablet and the display need no login; the state they poll names no condition.
     assert anonymous.get(f"/lab/{run.key}/tablet").status_code == 200
     assert anonymous.get(f"/lab/{run.key}/display").status_code == 200

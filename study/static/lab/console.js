@@ -24,7 +24,12 @@
     } catch (error) {
       return { status: 0, data: { error: "No connection to the server; try again." } };
     }
-    const data = await response.json().catch(() => ({ error: "HTTP " + response.status }));
+    // A reply that is not the lab's JSON (say, a proxy's error page) never counts as done.
+    const data = await response.json().catch(() => null);
+    if (data === null || response.redirected) {
+      return { status: -1, data: { error: "The server's reply was not understood (HTTP " +
+        response.status + "); nothing was saved. Reload the page." } };
+    }
     return { status: response.status, data };
   }
   function fail(message) {
@@ -89,7 +94,7 @@
 
   async function refresh() {
     const response = await fetch(root.dataset.stateUrl, { headers: { Accept: "application/json" } });
-    if (!response.ok) return;  // logged out or gone: keep what is shown
+    if (!response.ok || response.redirected) return;  // logged out or gone: keep what is shown
     render(await response.json());
   }
 
