@@ -478,6 +478,15 @@ def clip_ended(session: Session, lab: LabSession, index: int, play_id: int) -> b
     if any(e.event == "clip_ended" and e.id > asked.id for e in events):
         return False  # a reload reported the same end again
     now = utcnow()
+    # The display's report is anonymous (the key is its only credential, and the tablet
+    # has the key too): an end sooner than the clip could have played is not believed, as
+    # the online answer path's viewing rule would not believe it either.
+    trial = service.trials_of(participant)[index]
+    wait_ms = service.answerable_in_ms(participant.study, trial, asked.at, now)
+    if wait_ms > 0:
+        raise LabError(409, f"the clip of play request {play_id} cannot have ended yet: it "
+                            f"lasts {service.clip_duration(participant.study, trial):g} s "
+                            f"(wait {wait_ms} ms more); nothing was released", field="play")
     session.add(LabEvent(lab_session_id=lab.id, trial_index=index, event="clip_ended",
                          by=DISPLAY, at=now))
     return release(session, lab, index, "display", DISPLAY, now)

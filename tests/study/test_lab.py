@@ -7,6 +7,7 @@ import io
 import json
 import re
 import zipfile
+from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
@@ -120,6 +121,13 @@ class Lab:
         with session_factory(self.url)() as s:
             return s.scalars(select(Participant.served_index)
                              .where(Participant.token == self.token)).one()
+
+
+def clips_played_out(url: str) -> None:
+    """Move every play request two minutes back, as if each clip had played to its end."""
+    with session_factory(url)() as s, s.begin():
+        for event in s.scalars(select(LabEvent).where(LabEvent.event == "play_requested")):
+            event.at -= timedelta(minutes=2)
 
 
 def released_events(url: str) -> list[tuple[int, str | None]]:
@@ -236,7 +244,14 @@ def test_a_clip_played_on_the_display_releases_the_trial_when_it_ends(
     r = run.post("/trials/0/ended", {"play": "x"})
     assert r.status_code == 422 and r.get_json()["field"] == "play"
     assert run.post("/trials/0/ended", {"play": play["id"]}, csrf=False).status_code == 400
-    assert released_events(db_url) == []
+    # Anyone with the key may report the end (the tablet has it too), but not before the
+    # minute-long clip could have played: an early report releases nothing.
+    r = run.post("/trials/0/ended", {"play": play["id"]})
+    refused = r.get_json()
+    assert r.status_code == 409 and refused["field"] == "play"
+    assert "cannot have ended yet" in refused["error"] and "lasts 60 s" in refused["error"]
+    assert released_events(db_url) == [] and run.state()["play"] == play
+    clips_played_out(db_url)
     r = run.post("/trials/0/ended", {"play": play["id"]})
     assert r.status_code == 200 and r.get_json()["changed"] is True
     state = run.state()
@@ -350,6 +365,7 @@ def test_lab_events_and_new_participant_columns_are_exported_with_a_codebook(
     assert run.answer(0).status_code == 201
     play = run.post("/trials/1/play").get_json()["play_id"]
     assert run.post("/trials/1/play").status_code == 200  # asked twice
+    clips_played_out(db_url)
     assert run.post("/trials/1/ended", {"play": play + 1}).status_code == 200
     assert lab.post(f"{API}/studies/{slug}/participants", json={}).status_code == 201
     archive = zipfile.ZipFile(io.BytesIO(lab.get(f"/dashboard/studies/{slug}/export.zip").data))
