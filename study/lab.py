@@ -492,8 +492,26 @@ def clip_ended(session: Session, lab: LabSession, index: int, play_id: int) -> b
     return release(session, lab, index, "display", DISPLAY, now)
 
 
+#: A save that does not say which version of the note it replaces (it replaces any).
+ANY_BASE = object()
+
+
+def _base_time(base: Any) -> datetime | None:
+    """Return the save time a note's `base` names (None: the console saw no note)."""
+    if base is None:
+        return None
+    if isinstance(base, str):
+        try:
+            return datetime.fromisoformat(base)
+        except ValueError:
+            pass
+    raise LabError(422, "base must be null or the saved_at of the note this text replaces",
+                   field="base")
+
+
 def save_note(
     session: Session, lab: LabSession, question: int, text: Any, by: str | None,
+    base: Any = ANY_BASE,
 ) -> InterviewNote:
     """Store the experimenter's note on one interview question (replacing the last one)."""
     questions = lab.participant.study.interview_questions or []
@@ -510,6 +528,14 @@ def save_note(
                                     InterviewNote.question_index == question)
         .with_for_update()
     ).first()
+    # `base` is the saved_at the console last saw (None: no note): a note another console,
+    # or a later request of this one, saved meanwhile is never overwritten by older text.
+    if base is not ANY_BASE and (note.updated_at if note else None) != _base_time(base):
+        raise LabError(
+            409, "this note was saved meanwhile (in another console, or by a later save): "
+                 "nothing was saved; copy your text and reload the page to see the saved one",
+            field="base", text=note.text if note else None,
+            saved_at=note.updated_at.isoformat() if note else None)
     if note is None:
         note = InterviewNote(participant_id=lab.participant_id, question_index=question)
         session.add(note)
@@ -757,7 +783,8 @@ def note_view(key: str, question: int) -> ResponseReturnValue:
         raise LabError(422, "send the note as {\"text\": ...}", field="text")
     with transaction() as session:
         lab = find_lab(session, key)
-        note = save_note(session, lab, question, body["text"], _who())
+        note = save_note(session, lab, question, body["text"], _who(),
+                         body.get("base", ANY_BASE))
         return jsonify(question=question, saved_at=note.updated_at.isoformat(),
                        characters=len(note.text))
 

@@ -354,6 +354,35 @@ def test_notes_are_saved_checked_and_exported(lab, db_url, new_study, rating_man
         "interview.csv").decode()
 
 
+def test_a_note_saved_meanwhile_is_never_overwritten_by_older_text(
+    lab, db_url, new_study, rating_manifest
+):
+    slug = new_study("rating", rating_manifest, interview_questions=QUESTIONS[:1])
+    run = Lab(lab, started(lab, slug), db_url)
+    page = lab.get(f"/lab/{run.key}/console").get_data(as_text=True)
+    assert 'data-question="0" data-base=""' in page  # no note yet: the console's base is null
+    first = run.post("/notes/0", {"text": "console A", "base": None})
+    assert first.status_code == 200
+    # A second console that also saw no note, or an autosave sent before a later one that
+    # already landed: refused, and the stored text stays.
+    r = run.post("/notes/0", {"text": "console B", "base": None})
+    assert r.status_code == 409 and r.get_json()["field"] == "base"
+    assert r.get_json()["text"] == "console A"
+    assert r.get_json()["saved_at"] == first.get_json()["saved_at"]
+    second = run.post("/notes/0", {"text": "console A, more", "base": first.get_json()["saved_at"]})
+    assert second.status_code == 200
+    stale = run.post("/notes/0", {"text": "console A", "base": first.get_json()["saved_at"]})
+    assert stale.status_code == 409
+    assert run.post("/notes/0", {"text": "x", "base": "yesterday"}).status_code == 422
+    assert run.console()["notes"]["0"] == {"text": "console A, more",
+                                           "updated_at": second.get_json()["saved_at"]}
+    page = lab.get(f"/lab/{run.key}/console").get_data(as_text=True)
+    assert f'data-base="{second.get_json()["saved_at"]}"' in page
+    # Save pressed on the refused text names the version it now replaces.
+    r = run.post("/notes/0", {"text": "console B", "base": second.get_json()["saved_at"]})
+    assert r.status_code == 200 and run.console()["notes"]["0"]["text"] == "console B"
+
+
 def test_lab_events_and_new_participant_columns_are_exported_with_a_codebook(
     lab, db_url, new_study, rating_manifest
 ):

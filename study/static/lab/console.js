@@ -75,6 +75,7 @@
       note = s.state === "done" ? "The participant has finished." : "The participant is answering the closing questions.";
     } else note = "The participant is at the " + s.state + " step on the tablet.";
     $("lab-release").textContent = note;
+    adoptNotes(s.notes);
     if (s.answers) {
       $("answers-hidden").hidden = true;
       $("answers").hidden = false;
@@ -124,12 +125,26 @@
   });
 
   // Interview notes: saved after a pause in typing, on leaving the box, and with Save.
+  // One save of a note at a time, each naming the version it replaces (base), so that an
+  // older text never lands over a newer one, from this console or another.
   const timers = {};
+  const saving = {};
+  const conflict = {};  // the other version's saved_at, while this box's text was refused
   const max = Number(root.dataset.maxNote);
-  async function save(question) {
+  async function save(question, pressed) {
     const box = $("note-" + question);
     const status = $("note-" + question + "-status");
     clearTimeout(timers[question]);
+    if (question in conflict) {
+      // Only Save replaces a version saved elsewhere, never a pause in typing.
+      if (!pressed) return;
+      box.dataset.base = conflict[question] || "";
+      delete conflict[question];
+    }
+    if (saving[question]) {
+      saving[question] = "again";  // saved once the one under way has its answer
+      return;
+    }
     if (box.value.length > max) {
       status.textContent = "Too long: " + box.value.length + " characters, the limit is " + max + "; not saved.";
       status.classList.add("error");
@@ -137,17 +152,39 @@
     }
     status.textContent = "saving…";
     const sent = box.value;
-    const { status: code, data } = await post("/notes/" + question, { text: sent });
+    saving[question] = true;
+    const { status: code, data } = await post("/notes/" + question, { text: sent, base: box.dataset.base || null });
+    const again = saving[question] === "again";
+    saving[question] = false;
     status.classList.toggle("error", code !== 200);
     if (code === 200) {
       box.dataset.saved = sent;
+      box.dataset.base = data.saved_at;
       status.textContent = "saved " + new Date(data.saved_at).toLocaleTimeString();
+      if (again && box.value !== sent) save(question);
+    } else if (code === 409 && data.field === "base") {
+      conflict[question] = data.saved_at;
+      status.textContent = "Not saved: another console saved this note at " +
+        new Date(data.saved_at).toLocaleTimeString() + ". Save replaces it with the text here; " +
+        "reload the page to see theirs.";
     } else status.textContent = data.error || "Not saved (HTTP " + code + ").";
+  }
+  function adoptNotes(notes) {
+    // Another console's save shows here too, unless this box holds text of its own.
+    for (const [question, note] of Object.entries(notes || {})) {
+      const box = $("note-" + question);
+      if (!box || saving[question] || question in conflict || box.value !== box.dataset.saved) continue;
+      if (note.updated_at === box.dataset.base) continue;
+      box.value = box.dataset.saved = note.text;
+      box.dataset.base = note.updated_at;
+      $("note-" + question + "-status").textContent = "saved " + new Date(note.updated_at).toLocaleTimeString();
+    }
   }
   for (const box of document.querySelectorAll("textarea.note-text")) {
     const question = box.dataset.question;
     box.dataset.saved = box.value;
     box.addEventListener("input", () => {
+      if (question in conflict) return;  // its message stays until Save or a reload
       $("note-" + question + "-status").textContent = "not saved yet";
       clearTimeout(timers[question]);
       timers[question] = setTimeout(() => { save(question); }, 1200);
@@ -155,7 +192,7 @@
     box.addEventListener("blur", () => { if (box.value !== box.dataset.saved) save(question); });
   }
   for (const button of document.querySelectorAll("button.save-note")) {
-    button.addEventListener("click", () => { save(button.dataset.question); });
+    button.addEventListener("click", () => { save(button.dataset.question, true); });
   }
   window.addEventListener("beforeunload", (event) => {
     const unsaved = [...document.querySelectorAll("textarea.note-text")].some((b) => b.value !== b.dataset.saved);
