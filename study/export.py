@@ -146,7 +146,8 @@ CODEBOOK = [
      "how it was released: performed (the experimenter pressed Performed on the robot) or "
      "display (the display reported the clip's end)"),
     ("lab_events.csv", "released_by", "string",
-     "who released it: the experimenter's email, or display"),
+     "who released it: the experimenter's email (spreadsheet-safe like participants.csv "
+     "comments), or display"),
     ("lab_events.csv", "performed_at", "datetime",
      "when Performed on the robot was pressed (UTC); empty if not"),
     ("lab_events.csv", "play_requested_at", "datetime",
@@ -343,7 +344,8 @@ def _lab_events_frame(session: Session, people: list[Participant]) -> pd.DataFra
                 "clip_id": answer.clip_id if answer else _trial_clip(person, index),
                 "released_at": _iso(released.at if released else None),
                 "how": released.how if released else None,
-                "released_by": released.by if released else None,
+                # An experimenter's email may start with "=" or "+": a login, not a formula.
+                "released_by": spreadsheet_safe(released.by) if released else None,
                 "performed_at": _iso(performed.at if performed else None),
                 "play_requested_at": _iso(asked.at if asked else None),
                 "plays": sum(1 for e in events if e.event == "play_requested"),

@@ -421,6 +421,23 @@ def test_lab_events_and_new_participant_columns_are_exported_with_a_codebook(
     assert json.loads(archive.read("study.json"))["language"] == "ja"
 
 
+def test_an_experimenter_email_is_exported_spreadsheet_safe(db_url, client, new_study,
+                                                           rating_manifest):
+    email = "=hyperlink@example.org"  # an address create_user accepts
+    with session_factory(db_url)() as s, s.begin():
+        create_user(s, email, PASSWORD)
+    r = client.post("/dashboard/login", data={"email": email, "password": PASSWORD,
+                                              "csrf_token": csrf_of(client, "/dashboard/login")})
+    assert r.status_code == 302
+    slug = new_study("rating", rating_manifest)
+    run = Lab(client, started(client, slug), db_url)
+    run.to_trials()
+    assert run.post("/trials/0/performed").status_code == 200
+    exported = client.get(f"/dashboard/studies/{slug}/export/lab_events.csv")
+    [event] = list(csv.DictReader(io.StringIO(exported.get_data(as_text=True))))
+    assert event["released_by"] == "'" + email
+
+
 def test_unknown_keys_and_anonymous_experimenter_pages(lab, db_url, new_study, rating_manifest):
     slug = new_study("rating", rating_manifest)
     run = Lab(lab, started(lab, slug), db_url)
