@@ -464,6 +464,72 @@ def test_unknown_keys_and_anonymous_experimenter_pages(lab, db_url, new_study, r
     assert not re.search(r"hot|cold|heavy|fan|rub", state)
 
 
+def test_nothing_the_tablet_or_display_receives_names_the_condition(
+    lab, db_url, new_study, tmp_path, clip_source
+):
+    plan = {"kind": "propcomm.plan", "time_ratio": 3.0, "utility": 2.5, "elements": [
+        {"element": "raise and lower", "stage": "handle", "repetitions": 2,
+         "subgoals": [{"name": "raise_high"}]}]}
+    clips = [entry(f"recognition-{p}-t{r}", "recognition", property=p, time_ratio=r,
+                   plan={**plan, "property": p, "time_ratio": r})
+             for r in (1.0, 3.0) for p in ("light", "heavy")]
+    slug = new_study("recognition", write_manifest(tmp_path / "plans", "recognition", clips,
+                                                   clip_source))
+    run = Lab(lab, started(lab, slug, "L07"), db_url)
+    # The console (logged in) may name the condition; the tablet and display may not.
+    assert "recognition-light-t1.0" in lab.get(f"/lab/{run.key}/console").get_data(as_text=True)
+    forbidden = re.compile(r"recognition-(light|heavy)-t|raise and lower|raise_high|propcomm_|"
+                           r"time.?ratio|utility|repetitions|plan", re.I)
+    device = lab.application.test_client()  # the tablet and the display: no login
+    seen: list[str] = []
+
+    def fetch(method: str, path: str, **kw: Any) -> Any:
+        r = getattr(device, method)(path, **kw)
+        assert r.status_code < 400, (path, r.status_code, r.get_data(as_text=True)[:200])
+        seen.append(f"{path} {r.status_code} {sorted(r.headers.items())} "
+                    f"{r.get_data(as_text=True)}")
+        return r
+
+    def poll() -> dict[str, Any]:
+        state = fetch("get", f"/lab/{run.key}/state").get_json()
+        # The state names no property at all (the tablet's choices offer all of them alike).
+        assert not re.search("light|heavy", json.dumps(state)), state
+        return dict(state)
+
+    def pages() -> None:
+        for name in ("tablet", "display"):
+            fetch("get", f"/lab/{run.key}/{name}")
+        fetch("get", run.api)
+        poll()
+
+    pages()
+    csrf = re.search(r'data-csrf="([^"]+)"', fetch("get", f"/lab/{run.key}/display")
+                     .get_data(as_text=True)).group(1)
+    fetch("post", f"{run.api}/consent", json={"agree": True})
+    fetch("post", f"{run.api}/demographics", json={"age": 30, "gender": "female"})
+    fetch("post", f"{run.api}/instructions", json={})
+    with session_factory(db_url)() as s:
+        trials = s.scalars(select(Study.trial_count)).one()
+    for index in range(trials):
+        pages()
+        fetch("get", f"{run.api}/trials/next")
+        if index % 2:
+            assert run.post(f"/trials/{index}/performed").status_code == 200
+        else:
+            play = run.post(f"/trials/{index}/play").get_json()["play_id"]
+            assert poll()["play"]["id"] == play
+            pages()
+            clips_played_out(db_url)
+            fetch("post", f"/lab/{run.key}/trials/{index}/ended", json={"play": play},
+                  headers={"X-CSRFToken": csrf})
+        assert poll()["released"] is True
+        pages()
+        fetch("post", f"{run.api}/trials/{index}", json={"chosen": "light", "rt_ms": 800})
+    pages()
+    leaks = [text[:300] for text in seen if forbidden.search(text)]
+    assert not leaks, leaks
+
+
 def test_a_closed_lab_session_refuses_releases_but_keeps_notes(
     lab, db_url, new_study, rating_manifest
 ):
