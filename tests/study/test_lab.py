@@ -530,18 +530,40 @@ def test_nothing_the_tablet_or_display_receives_names_the_condition(
     assert not leaks, leaks
 
 
+def test_a_key_acts_only_on_its_own_session(lab, db_url, new_study, rating_manifest):
+    slug = new_study("rating", rating_manifest)
+    mine, other = (Lab(lab, started(lab, slug, label), db_url) for label in ("L08", "L09"))
+    for run in (mine, other):
+        run.to_trials()
+    play = mine.post("/trials/0/play").get_json()["play_id"]
+    clips_played_out(db_url)
+    # The other session's key with this session's play request: refused, nothing released.
+    r = other.post("/trials/0/ended", {"play": play})
+    assert r.status_code == 409 and "no play request" in r.get_json()["error"]
+    assert released_events(db_url) == [] and other.state()["released"] is False
+    assert mine.state()["play"]["id"] == play
+    # A playback error reported by the tablet does not stand in for the release either.
+    r = lab.post(f"{mine.api}/trials/0", json={"rating": 1, "rt_ms": 5, "playback_errors": 1})
+    assert r.status_code == 422 and r.get_json()["field"] == "timing"
+    assert mine.post("/trials/0/ended", {"play": play}).get_json()["changed"] is True
+    assert (mine.state()["released"], other.state()["released"]) == (True, False)
+
+
 def test_a_closed_lab_session_refuses_releases_but_keeps_notes(
     lab, db_url, new_study, rating_manifest
 ):
     slug = new_study("rating", rating_manifest, interview_questions=QUESTIONS[:1])
     run = Lab(lab, started(lab, slug), db_url)
     run.to_trials()
+    play = run.post("/trials/0/play").get_json()["play_id"]
     r = run.post("/close")
     assert r.status_code == 200 and r.get_json()["closed"] is True
     r = run.post("/trials/0/performed")
     assert r.status_code == 409 and r.get_json()["error"] == "this lab session is closed"
     assert run.post("/trials/0/play").status_code == 409
-    assert released_events(db_url) == [] and count(db_url, LabEvent) == 0
+    clips_played_out(db_url)
+    assert run.post("/trials/0/ended", {"play": play}).status_code == 409  # the display too
+    assert released_events(db_url) == [] and count(db_url, LabEvent) == 1
     assert run.post("/notes/0", {"text": "after the session"}).status_code == 200
 
 
