@@ -658,6 +658,31 @@ def test_migration_0007_adds_and_drops_the_lab_tables(db_url):
     finally:
         upgrade(db_url)
     assert tables <= set(inspect(get_engine(db_url)).get_table_names())
+    # The migrated tables are the models' (columns, types, indexes, unique constraints).
+    from alembic.autogenerate import compare_metadata
+    from alembic.migration import MigrationContext
+
+    from study.models import Base
+
+    with get_engine(db_url).connect() as connection:
+        differences = compare_metadata(MigrationContext.configure(connection), Base.metadata)
+    lab_tables = [d for d in differences if tables & set(map(str, _tables_named(d)))]
+    assert not lab_tables, lab_tables
+
+
+def _tables_named(difference: Any) -> list[Any]:
+    """Return the table names and tables an alembic difference mentions, however nested."""
+    if isinstance(difference, list):
+        return [name for item in difference for name in _tables_named(item)]
+    found = []
+    for part in difference:
+        if isinstance(part, str):
+            found.append(part)
+        elif hasattr(part, "table") and hasattr(part.table, "name"):
+            found.append(part.table.name)
+        elif hasattr(part, "name") and hasattr(part, "columns"):
+            found.append(part.name)
+    return found
 
 
 def test_the_console_names_the_motions_propcomm_export_motion_writes():
