@@ -125,6 +125,136 @@ def locked(page: Any, kind: str) -> bool:
     return bool(page.eval_on_selector(f"#{FIELDSET[kind]}", "f => f.disabled"))
 
 
+def start_session(console: Any, url: str) -> tuple[str, str]:
+    """Log in, start a lab session from the study page; return the tablet and display URLs."""
+    console.goto(f"{url}/dashboard/login")
+    console.fill("input[name=email]", EMAIL)
+    console.fill("input[name=password]", PASSWORD)
+    console.click("form button[type=submit]")
+    console.wait_for_url("**/dashboard/")
+    console.goto(f"{url}/dashboard/studies/lab")
+    console.fill("#start-lab input[name=label]", "L01")
+    console.click("#start-lab-button")
+    console.wait_for_url("**/lab/*/console")
+    tablet_url = console.locator("#tablet-link").get_attribute("href")
+    display_url = console.locator("#display-link").get_attribute("href")
+    assert tablet_url and display_url and "/lab/" in tablet_url
+    return tablet_url, display_url
+
+
+def pass_pre_trial_steps(tablet: Any) -> None:
+    """Give consent, the two questions and begin on the tablet."""
+    tablet.locator("#step-consent").wait_for(state="visible")
+    tablet.check("#agree")
+    tablet.click("#consent-form button[type=submit]")
+    tablet.locator("#step-demographics").wait_for(state="visible")
+    tablet.fill("#age", "41")
+    tablet.select_option("#gender", "male")
+    tablet.click("#demographics-form button[type=submit]")
+    tablet.locator("#step-instructions").wait_for(state="visible")
+    assert tablet.locator("video").count() == 0  # no familiarisation videos in the lab
+    tablet.click("#begin")
+
+
+def check_demonstration(console: Any, kind: str, index: int) -> None:
+    """Check that the console shows trial `index`'s demonstration with its plan's source."""
+    console.wait_for_selector(f"#demo-{index}:not([hidden])")
+    demo = console.locator(f"#demo-{index}").inner_text()
+    if kind == "recognition":
+        assert "From the clip manifest's plan" in demo and "grasp" in demo
+    else:  # the rated element, with its stage from the catalogue
+        assert "From the catalogue" in demo and re.search(r"prepare|handle", demo)
+
+
+def release(console: Any, tablet: Any, display: Any, kind: str, mode: str) -> None:
+    """Release the shown trial by the mode's button and wait until the tablet unlocks."""
+    if mode == "performed":
+        console.click("#performed:not([disabled])")
+    else:
+        assert display.locator("#display-clip").is_hidden()
+        console.click("#play-display:not([disabled])")
+        display.wait_for_selector("#display-clip:not([hidden])")
+        assert locked(tablet, kind)  # the clip is still playing
+    tablet.wait_for_function("(id) => !document.getElementById(id).disabled",
+                             arg=FIELDSET[kind])
+    if mode == "display":
+        display.wait_for_selector("#display-clip", state="hidden")
+    assert tablet.locator("#lab-wait-title").inner_text() == "Please answer now."
+
+
+def pick_answer(tablet: Any, kind: str, index: int) -> str:
+    """Choose trial `index`'s answer on the tablet; return it as stored."""
+    if kind == "recognition":
+        values = tablet.eval_on_selector_all("#choices input", "xs => xs.map(x => x.value)")
+        assert values == list(PROPERTIES)
+        chosen = PROPERTIES[(index * 3) % 8]
+        tablet.check(f"#choices input[value='{chosen}']")
+        return chosen
+    assert tablet.locator("#property-name").inner_text() in ("HOT", "LIGHT")
+    chosen = str(index - 1)
+    tablet.check(f"#rating-set input[value='{chosen}']")
+    return chosen
+
+
+def reload_every_page(console: Any, tablet: Any, display: Any, kind: str) -> None:
+    """Reload the three pages after trial 2's answer: each resumes at trial 3, locked."""
+    third = "() => document.getElementById('trial-number').textContent" \
+            ".startsWith('Demonstration 3')"
+    tablet.wait_for_function(third)
+    tablet.reload()
+    tablet.wait_for_function(third)
+    assert locked(tablet, kind)
+    console.reload()
+    console.wait_for_selector("#demo-2:not([hidden])")
+    display.reload()
+
+
+def interview_and_close(console: Any, tablet: Any) -> None:
+    """Write the interview notes, finish the closing questions and close the session."""
+    console.fill("#note-0", "The light ones: raise and lower.")
+    saved = "(id) => document.getElementById(id).textContent.startsWith('saved')"
+    console.wait_for_function(saved, arg="note-0-status")
+    console.fill("#note-1", "Not always.")
+    console.click("button.save-note[data-question='1']")
+    console.wait_for_function(saved, arg="note-1-status")
+    prompts = tablet.locator("textarea.prompt")
+    for i in range(prompts.count()):
+        prompts.nth(i).fill(f"answer {i}")
+    tablet.click("#post-form button[type=submit]")
+    tablet.locator("#step-done").wait_for(state="visible")
+    console.wait_for_function("() => document.getElementById('lab-step').textContent === 'done'")
+    console.click("#close-lab")
+    console.locator("#lab-closed-badge").wait_for(state="visible")
+
+
+def check_stored(url: str, kind: str, mode: str, chosen: dict[int, str]) -> None:
+    """Check the stored session: releases by the mode, answers, reaction times and notes."""
+    with session_factory(url)() as s:
+        lab = s.scalars(select(LabSession)).one()
+        person: Participant = lab.participant
+        assert lab.closed_at is not None and person.lab and person.state == "done"
+        releases = {e.trial_index: e for e in lab.events if e.event == "released"}
+        assert sorted(releases) == [0, 1, 2, 3]
+        assert {e.how for e in releases.values()} == {mode}
+        kinds = [e.event for e in lab.events]
+        if mode == "display":
+            assert kinds.count("play_requested") == 4 and kinds.count("clip_ended") == 4
+        else:
+            assert kinds.count("performed") == 4 and "play_requested" not in kinds
+        for r in person.responses:
+            assert (r.chosen if kind == "recognition" else str(r.rating)) == chosen[r.trial_index]
+            assert r.served_at == releases[r.trial_index].at  # served at the release
+            # Measured from the release, so never longer than the server saw from the
+            # release to the answer (1 ms for the tablet's rounding); a tablet counting
+            # from when it showed the locked question would report more.
+            span_ms = (r.answered_at - r.served_at).total_seconds() * 1000
+            assert r.rt_ms is not None and 0 <= r.rt_ms <= span_ms + 1, (r.rt_ms, span_ms)
+        notes = [n.text for n in s.scalars(select(InterviewNote)
+                                           .order_by(InterviewNote.question_index))]
+        assert notes == ["The light ones: raise and lower.", "Not always."]
+        assert s.scalars(select(LabEvent)).first() is not None
+
+
 @pytest.mark.parametrize(("kind", "mode"), [("recognition", "performed"),
                                             ("recognition", "display"),
                                             ("rating", "display")])
@@ -142,19 +272,7 @@ def test_a_lab_session_runs_on_console_tablet_and_display(
         "LAB_CONSOLE_POLL_MS": 300, "JOIN_RATE_LIMIT": "1000 per minute",
     }))
     console = page_for(CONSOLE_VIEW)
-    console.goto(f"{served.url}/dashboard/login")
-    console.fill("input[name=email]", EMAIL)
-    console.fill("input[name=password]", PASSWORD)
-    console.click("form button[type=submit]")
-    console.wait_for_url("**/dashboard/")
-    console.goto(f"{served.url}/dashboard/studies/lab")
-    console.fill("#start-lab input[name=label]", "L01")
-    console.click("#start-lab-button")
-    console.wait_for_url("**/lab/*/console")
-    tablet_url = console.locator("#tablet-link").get_attribute("href")
-    display_url = console.locator("#display-link").get_attribute("href")
-    assert tablet_url and display_url and "/lab/" in tablet_url
-
+    tablet_url, display_url = start_session(console, served.url)
     display = page_for(DISPLAY_VIEW)
     display.goto(display_url)
     tablet = page_for(TABLET_VIEW)
@@ -162,17 +280,8 @@ def test_a_lab_session_runs_on_console_tablet_and_display(
     # Before the trials the console shows the first demonstration to prepare; no release.
     console.locator("#demo-0").wait_for(state="visible")
     assert console.locator("#performed").is_disabled()
-    tablet.locator("#step-consent").wait_for(state="visible")
-    tablet.check("#agree")
-    tablet.click("#consent-form button[type=submit]")
-    tablet.locator("#step-demographics").wait_for(state="visible")
-    tablet.fill("#age", "41")
-    tablet.select_option("#gender", "male")
-    tablet.click("#demographics-form button[type=submit]")
-    tablet.locator("#step-instructions").wait_for(state="visible")
-    assert tablet.locator("video").count() == 0  # no familiarisation videos in the lab
-    tablet.click("#begin")
-
+    pass_pre_trial_steps(tablet)
+    shots = mode == "performed" and kind == "recognition"
     chosen: dict[int, str] = {}
     for index in range(4):
         tablet.locator("#step-trial").wait_for(state="visible")
@@ -181,89 +290,23 @@ def test_a_lab_session_runs_on_console_tablet_and_display(
             ".startsWith('Demonstration ' + n)", arg=index + 1)
         assert locked(tablet, kind) and tablet.locator("#submit-answer").is_disabled()
         assert tablet.locator("#lab-wait-title").inner_text() == "Please watch the robot."
-        console.wait_for_selector(f"#demo-{index}:not([hidden])")
-        demo = console.locator(f"#demo-{index}").inner_text()
-        if kind == "recognition":
-            assert "From the clip manifest's plan" in demo and "grasp" in demo
-        else:  # the rated element, with its stage from the catalogue
-            assert "From the catalogue" in demo and re.search(r"prepare|handle", demo)
-        if index == 1 and mode == "performed" and kind == "recognition":
+        check_demonstration(console, kind, index)
+        if index == 1 and shots:
             screenshot(console, "lab-console", docs="screenshot-lab-console.png",
                        full_page=True)
-        if mode == "performed":
-            console.click("#performed:not([disabled])")
-        else:
-            assert display.locator("#display-clip").is_hidden()
-            console.click("#play-display:not([disabled])")
-            display.wait_for_selector("#display-clip:not([hidden])")
-            assert locked(tablet, kind)  # the clip is still playing
-        tablet.wait_for_function("(id) => !document.getElementById(id).disabled",
-                                 arg=FIELDSET[kind])
-        if mode == "display":
-            display.wait_for_selector("#display-clip", state="hidden")
-        assert tablet.locator("#lab-wait-title").inner_text() == "Please answer now."
-        if kind == "recognition":
-            values = tablet.eval_on_selector_all("#choices input", "xs => xs.map(x => x.value)")
-            assert values == list(PROPERTIES)
-            chosen[index] = PROPERTIES[(index * 3) % 8]
-            tablet.check(f"#choices input[value='{chosen[index]}']")
-        else:
-            assert tablet.locator("#property-name").inner_text() in ("HOT", "LIGHT")
-            chosen[index] = str(index - 1)
-            tablet.check(f"#rating-set input[value='{chosen[index]}']")
-        if index == 1 and mode == "performed" and kind == "recognition":
+        release(console, tablet, display, kind, mode)
+        chosen[index] = pick_answer(tablet, kind, index)
+        if index == 1 and shots:
             screenshot(tablet, "lab-tablet", docs="screenshot-lab-tablet.png")
         tablet.click("#submit-answer")
         if index == 1:
-            # A reload of each page resumes where the session is: trial 3, locked.
-            third = "() => document.getElementById('trial-number').textContent" \
-                    ".startsWith('Demonstration 3')"
-            tablet.wait_for_function(third)
-            tablet.reload()
-            tablet.wait_for_function(third)
-            assert locked(tablet, kind)
-            console.reload()
-            console.wait_for_selector("#demo-2:not([hidden])")
-            display.reload()
+            reload_every_page(console, tablet, display, kind)
     # The answers appear on the console only now, after the last trial.
     tablet.locator("#step-post").wait_for(state="visible")
     console.wait_for_selector("#answers:not([hidden])")
     assert console.locator("#answer-rows tr").count() == 4
-    console.fill("#note-0", "The light ones: raise and lower.")
-    saved = "(id) => document.getElementById(id).textContent.startsWith('saved')"
-    console.wait_for_function(saved, arg="note-0-status")
-    console.fill("#note-1", "Not always.")
-    console.click("button.save-note[data-question='1']")
-    console.wait_for_function(saved, arg="note-1-status")
-    prompts = tablet.locator("textarea.prompt")
-    for i in range(prompts.count()):
-        prompts.nth(i).fill(f"answer {i}")
-    tablet.click("#post-form button[type=submit]")
-    tablet.locator("#step-done").wait_for(state="visible")
-    console.wait_for_function("() => document.getElementById('lab-step').textContent === 'done'")
-    console.click("#close-lab")
-    console.locator("#lab-closed-badge").wait_for(state="visible")
-
-    with session_factory(sqlite_url)() as s:
-        lab = s.scalars(select(LabSession)).one()
-        person: Participant = lab.participant
-        assert lab.closed_at is not None and person.lab and person.state == "done"
-        releases = {e.trial_index: e for e in lab.events if e.event == "released"}
-        assert sorted(releases) == [0, 1, 2, 3]
-        assert {e.how for e in releases.values()} == {mode}
-        kinds = [e.event for e in lab.events]
-        if mode == "display":
-            assert kinds.count("play_requested") == 4 and kinds.count("clip_ended") == 4
-        else:
-            assert kinds.count("performed") == 4 and "play_requested" not in kinds
-        for r in person.responses:
-            assert (r.chosen if kind == "recognition" else str(r.rating)) == chosen[r.trial_index]
-            assert r.served_at == releases[r.trial_index].at  # served at the release
-            assert r.rt_ms is not None and r.rt_ms >= 0 and r.answered_at >= r.served_at
-        notes = [n.text for n in s.scalars(select(InterviewNote)
-                                           .order_by(InterviewNote.question_index))]
-        assert notes == ["The light ones: raise and lower.", "Not always."]
-        assert s.scalars(select(LabEvent)).first() is not None
+    interview_and_close(console, tablet)
+    check_stored(sqlite_url, kind, mode, chosen)
     for page in (console, tablet, display):
         assert page.errors == [], page.errors
     assert re.search(r"/lab/[^/]+/tablet$", tablet_url)
