@@ -59,7 +59,8 @@ _TRIAL_DOC = [
     ("trial_index", "integer", "position of the trial in the participant's order, from 0"),
     ("rt_ms", "integer", "milliseconds from the clip's end to the answer (browser clock); for a "
      "lab participant (participants.csv lab) from the trial's release: performed on the "
-     "robot, or the clip's end on the display (lab_events.csv)"),
+     "robot, or the clip's end on the display (lab_events.csv), including the tablet's poll "
+     "until it unlocked the question (at most one poll interval)"),
     ("watched_fraction", "number", "largest fraction of the clip played, 0..1; empty for a lab "
      "participant, whose tablet plays no clip"),
     ("replays", "integer", "times the participant replayed the clip"),

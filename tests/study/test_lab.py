@@ -637,6 +637,8 @@ def test_the_console_lists_a_recognition_plan_from_the_manifest(
     assert page.count("raise and lower") == 2 and "raise_high, lower" in page
     assert "plan 18.75 s of 23.28 s allowed" in page and "utility 3.38" in page
     assert "time ratio <strong>2</strong>" in page and "the clip manifest&#39;s plan" in page
+    # The method's names: key elements and their repetitions.
+    assert "<th>Key element</th><th>Stage</th><th>Repetitions</th>" in page
     assert "propcomm_light_ratio_2</code>" in page
     # Gone from disk: the console still shows what the study's clip record has.
     manifest.unlink()
