@@ -421,9 +421,29 @@ def _check_next(lab: LabSession, participant: Participant, index: int) -> None:
             state=state, expected_index=expected)
 
 
-def _locked(session: Session, lab: LabSession) -> Participant:
-    """Lock the lab session's participant row for a change and return it."""
-    return service.lock_participant(session, lab.participant.token)
+def _locked_next(session: Session, lab: LabSession, index: int) -> Participant:
+    """Lock the session's participant, read afresh, and refuse unless `index` is its next trial."""
+    # populate_existing: the participant may already be loaded (lab.participant) from
+    # before the lock waited for an answer; its stale progress would misjudge the trial.
+    participant = session.scalars(
+        select(Participant).where(Participant.id == lab.participant_id)
+        .with_for_update(of=Participant).execution_options(populate_existing=True)
+    ).one()
+    _check_next(lab, participant, index)
+    return participant
+
+
+def _released(
+    session: Session, lab: LabSession, participant: Participant, index: int, how: str,
+    by: str | None, now: datetime,
+) -> bool:
+    """Serve a checked, locked trial and record how; False if it already was."""
+    if service.served_at(participant, index) is not None:
+        return False
+    service.release(session, participant.id, index, now)
+    session.add(LabEvent(lab_session_id=lab.id, trial_index=index, event="released",
+                         how=how, by=by, at=now))
+    return True
 
 
 def release(
@@ -433,33 +453,24 @@ def release(
     """Release trial `index` (serve it: answers are accepted); False if it already was."""
     if how not in HOW:
         raise ValueError(f"how must be one of {', '.join(HOW)}, not {how!r}")
-    participant = _locked(session, lab)
-    _check_next(lab, participant, index)
-    if service.served_at(participant, index) is not None:
-        return False
-    now = now or utcnow()
-    service.release(session, participant.id, index, now)
-    session.add(LabEvent(lab_session_id=lab.id, trial_index=index, event="released",
-                         how=how, by=by, at=now))
-    return True
+    participant = _locked_next(session, lab, index)
+    return _released(session, lab, participant, index, how, by, now or utcnow())
 
 
 def performed(session: Session, lab: LabSession, index: int, by: str | None) -> bool:
     """Record that the robot performed trial `index` and release it at once."""
-    participant = _locked(session, lab)
-    _check_next(lab, participant, index)
+    participant = _locked_next(session, lab, index)
     if service.served_at(participant, index) is not None:
         return False  # a second press changes nothing
     now = utcnow()
     session.add(LabEvent(lab_session_id=lab.id, trial_index=index, event="performed",
                          by=by, at=now))
-    return release(session, lab, index, "performed", by, now)
+    return _released(session, lab, participant, index, "performed", by, now)
 
 
 def request_play(session: Session, lab: LabSession, index: int, by: str | None) -> LabEvent:
     """Ask the display to play trial `index`'s clip (again, after a release)."""
-    participant = _locked(session, lab)
-    _check_next(lab, participant, index)
+    _locked_next(session, lab, index)
     event = LabEvent(lab_session_id=lab.id, trial_index=index, event="play_requested",
                      by=by, at=utcnow())
     session.add(event)
@@ -469,8 +480,7 @@ def request_play(session: Session, lab: LabSession, index: int, by: str | None) 
 
 def clip_ended(session: Session, lab: LabSession, index: int, play_id: int) -> bool:
     """Record the display's report that a requested clip ended; release the trial."""
-    participant = _locked(session, lab)
-    _check_next(lab, participant, index)
+    participant = _locked_next(session, lab, index)
     events = _events_of(session, lab, index)
     asked = next((e for e in events if e.id == play_id and e.event == "play_requested"), None)
     if asked is None:
@@ -489,7 +499,7 @@ def clip_ended(session: Session, lab: LabSession, index: int, play_id: int) -> b
                             f"(wait {wait_ms} ms more); nothing was released", field="play")
     session.add(LabEvent(lab_session_id=lab.id, trial_index=index, event="clip_ended",
                          by=DISPLAY, at=now))
-    return release(session, lab, index, "display", DISPLAY, now)
+    return _released(session, lab, participant, index, "display", DISPLAY, now)
 
 
 #: A save that does not say which version of the note it replaces (it replaces any).

@@ -223,6 +223,26 @@ def test_an_answer_waits_for_the_release_and_then_for_no_clip(
         assert answer.served_at == event.at and answer.rating == 2 and answer.rt_ms == 900
 
 
+def test_a_release_judges_the_participant_as_locked_not_as_loaded_before(
+    lab, db_url, new_study, rating_manifest
+):
+    if db_url.startswith("sqlite"):
+        pytest.skip("SQLite serialises whole write transactions: no answer can land meanwhile")
+    from study.lab import find_lab, performed
+
+    slug = new_study("rating", rating_manifest)
+    run = Lab(lab, started(lab, slug), db_url)
+    run.to_trials()
+    assert run.post("/trials/0/performed").status_code == 200
+    with session_factory(db_url)() as s, s.begin():
+        loaded = find_lab(s, run.key, lock=True)
+        assert loaded.participant.answered == 0  # read before the answer below
+        assert run.answer(0).status_code == 201  # another connection commits it meanwhile
+        # Trial 1 is the next one now: the release sees that under its lock.
+        assert performed(s, loaded, 1, EMAIL) is True
+    assert run.state()["released"] is True and released_events(db_url)[-1] == (1, "performed")
+
+
 def test_a_clip_played_on_the_display_releases_the_trial_when_it_ends(
     lab, db_url, new_study, long_manifest
 ):
