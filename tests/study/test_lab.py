@@ -484,69 +484,82 @@ def test_unknown_keys_and_anonymous_experimenter_pages(lab, db_url, new_study, r
     assert not re.search(r"hot|cold|heavy|fan|rub", state)
 
 
-def test_nothing_the_tablet_or_display_receives_names_the_condition(
-    lab, db_url, new_study, tmp_path, clip_source
-):
+@pytest.fixture
+def planned_recognition(tmp_path: Path, clip_source: Path) -> Path:
+    """Return a recognition manifest whose readable clip ids and plans name the condition."""
     plan = {"kind": "propcomm.plan", "time_ratio": 3.0, "utility": 2.5, "elements": [
         {"element": "raise and lower", "stage": "handle", "repetitions": 2,
          "subgoals": [{"name": "raise_high"}]}]}
     clips = [entry(f"recognition-{p}-t{r}", "recognition", property=p, time_ratio=r,
                    plan={**plan, "property": p, "time_ratio": r})
              for r in (1.0, 3.0) for p in ("light", "heavy")]
-    slug = new_study("recognition", write_manifest(tmp_path / "plans", "recognition", clips,
-                                                   clip_source))
-    run = Lab(lab, started(lab, slug, "L07"), db_url)
-    # The console (logged in) may name the condition; the tablet and display may not.
-    assert "recognition-light-t1.0" in lab.get(f"/lab/{run.key}/console").get_data(as_text=True)
-    forbidden = re.compile(r"recognition-(light|heavy)-t|raise and lower|raise_high|propcomm_|"
-                           r"time.?ratio|utility|repetitions|plan", re.I)
-    device = lab.application.test_client()  # the tablet and the display: no login
-    seen: list[str] = []
+    return write_manifest(tmp_path / "plans", "recognition", clips, clip_source)
 
-    def fetch(method: str, path: str, **kw: Any) -> Any:
-        r = getattr(device, method)(path, **kw)
+
+class Device:
+    """A tablet or display without a login: every reply it receives is kept for checking."""
+
+    def __init__(self, run: Lab) -> None:
+        self.run, self.client = run, run.client.application.test_client()
+        self.seen: list[str] = []
+
+    def fetch(self, method: str, path: str, **kw: Any) -> Any:
+        """Send one request as the device; keep its status, headers and body."""
+        r = getattr(self.client, method)(path, **kw)
         assert r.status_code < 400, (path, r.status_code, r.get_data(as_text=True)[:200])
-        seen.append(f"{path} {r.status_code} {sorted(r.headers.items())} "
-                    f"{r.get_data(as_text=True)}")
+        self.seen.append(f"{path} {r.status_code} {sorted(r.headers.items())} "
+                         f"{r.get_data(as_text=True)}")
         return r
 
-    def poll() -> dict[str, Any]:
-        state = fetch("get", f"/lab/{run.key}/state").get_json()
+    def poll(self) -> dict[str, Any]:
+        """Poll the state as the tablet and display do; it must name no property."""
+        state = self.fetch("get", f"/lab/{self.run.key}/state").get_json()
         # The state names no property at all (the tablet's choices offer all of them alike).
         assert not re.search("light|heavy", json.dumps(state)), state
         return dict(state)
 
-    def pages() -> None:
+    def pages(self) -> None:
+        """Load the tablet and display pages, the participant's state and the lab state."""
         for name in ("tablet", "display"):
-            fetch("get", f"/lab/{run.key}/{name}")
-        fetch("get", run.api)
-        poll()
+            self.fetch("get", f"/lab/{self.run.key}/{name}")
+        self.fetch("get", self.run.api)
+        self.poll()
 
-    pages()
-    csrf = re.search(r'data-csrf="([^"]+)"', fetch("get", f"/lab/{run.key}/display")
+
+def test_nothing_the_tablet_or_display_receives_names_the_condition(
+    lab, db_url, new_study, planned_recognition
+):
+    run = Lab(lab, started(lab, new_study("recognition", planned_recognition), "L07"), db_url)
+    # The console (logged in) may name the condition; the tablet and display may not.
+    assert "recognition-light-t1.0" in lab.get(f"/lab/{run.key}/console").get_data(as_text=True)
+    device = Device(run)
+    device.pages()
+    csrf = re.search(r'data-csrf="([^"]+)"', device.fetch("get", f"/lab/{run.key}/display")
                      .get_data(as_text=True)).group(1)
-    fetch("post", f"{run.api}/consent", json={"agree": True})
-    fetch("post", f"{run.api}/demographics", json={"age": 30, "gender": "female"})
-    fetch("post", f"{run.api}/instructions", json={})
+    device.fetch("post", f"{run.api}/consent", json={"agree": True})
+    device.fetch("post", f"{run.api}/demographics", json={"age": 30, "gender": "female"})
+    device.fetch("post", f"{run.api}/instructions", json={})
     with session_factory(db_url)() as s:
         trials = s.scalars(select(Study.trial_count)).one()
     for index in range(trials):
-        pages()
-        fetch("get", f"{run.api}/trials/next")
+        device.pages()
+        device.fetch("get", f"{run.api}/trials/next")
         if index % 2:
             assert run.post(f"/trials/{index}/performed").status_code == 200
         else:
             play = run.post(f"/trials/{index}/play").get_json()["play_id"]
-            assert poll()["play"]["id"] == play
-            pages()
+            assert device.poll()["play"]["id"] == play
+            device.pages()
             clips_played_out(db_url)
-            fetch("post", f"/lab/{run.key}/trials/{index}/ended", json={"play": play},
-                  headers={"X-CSRFToken": csrf})
-        assert poll()["released"] is True
-        pages()
-        fetch("post", f"{run.api}/trials/{index}", json={"chosen": "light", "rt_ms": 800})
-    pages()
-    leaks = [text[:300] for text in seen if forbidden.search(text)]
+            device.fetch("post", f"/lab/{run.key}/trials/{index}/ended", json={"play": play},
+                         headers={"X-CSRFToken": csrf})
+        assert device.poll()["released"] is True
+        device.pages()
+        device.fetch("post", f"{run.api}/trials/{index}", json={"chosen": "light", "rt_ms": 800})
+    device.pages()
+    forbidden = re.compile(r"recognition-(light|heavy)-t|raise and lower|raise_high|propcomm_|"
+                           r"time.?ratio|utility|repetitions|plan", re.I)
+    leaks = [text[:300] for text in device.seen if forbidden.search(text)]
     assert not leaks, leaks
 
 
