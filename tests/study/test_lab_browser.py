@@ -310,3 +310,44 @@ def test_a_lab_session_runs_on_console_tablet_and_display(
     for page in (console, tablet, display):
         assert page.errors == [], page.errors
     assert re.search(r"/lab/[^/]+/tablet$", tablet_url)
+
+
+def test_the_display_reports_a_clip_end_until_the_network_lets_it_through(
+    sqlite_url, live_server, page_for, rating_set
+):
+    with session_factory(sqlite_url)() as s, s.begin():
+        create_user(s, EMAIL, PASSWORD)
+        create_study(s, StudySettings(kind="rating", slug="lab", manifest=str(rating_set)))
+    served = live_server(create_app({
+        "SECRET_KEY": "lab-browser", "DATABASE_URL": sqlite_url, "LAB_POLL_MS": 200,
+        "LAB_CONSOLE_POLL_MS": 300,
+    }))
+    console = page_for(CONSOLE_VIEW)
+    tablet_url, display_url = start_session(console, served.url)
+    display = page_for(DISPLAY_VIEW)
+    # The first reports are lost (a lab network down for longer than ten seconds).
+    lost: list[str] = []
+
+    def drop_some(route: Any) -> None:
+        if len(lost) < 21:
+            lost.append(route.request.url)
+            route.abort()
+        else:
+            route.continue_()
+
+    display.route("**/trials/0/ended", drop_some)
+    display.goto(display_url)
+    tablet = page_for(TABLET_VIEW)
+    tablet.goto(tablet_url)
+    pass_pre_trial_steps(tablet)
+    tablet.locator("#step-trial").wait_for(state="visible")
+    console.click("#play-display:not([disabled])")
+    tablet.wait_for_function("(id) => !document.getElementById(id).disabled",
+                             arg=FIELDSET["rating"], timeout=40000)
+    assert len(lost) == 21
+    with session_factory(sqlite_url)() as s:
+        events = [e.event for e in s.scalars(select(LabEvent).order_by(LabEvent.id))]
+    assert events == ["play_requested", "clip_ended", "released"]
+    display.errors.clear()  # the aborted requests, as the browser logs them
+    for page in (console, tablet):
+        assert page.errors == [], page.errors

@@ -11,10 +11,12 @@
   const poll = Number(root.dataset.poll) || 500;
   let playing = null;  // {id, index} of the play request on screen
   let reported = new Set();
+  let pending = null;  // the id of the play request the last poll still showed open
 
   async function report(play) {
-    // Sent until the server has it: a lost report would leave the trial locked.
-    for (let tries = 0; tries < 20; tries++) {
+    // Sent until the server has it, however long the network is down, while the play
+    // request is still open: a lost report would leave the trial locked.
+    for (;;) {
       try {
         const response = await fetch(root.dataset.root + "/trials/" + play.index + "/ended", {
           method: "POST",
@@ -24,6 +26,7 @@
         if (response.ok || response.status === 409) return;
       } catch (e) { /* offline for a moment: try again */ }
       await new Promise((resolve) => setTimeout(resolve, 500));
+      if (pending !== play.id) return;  // released, answered or asked again meanwhile
     }
   }
   function blank() {
@@ -51,6 +54,7 @@
     if (!response.ok) return;
     const state = await response.json();
     const play = state.play;
+    pending = play ? play.id : null;
     if (play && !reported.has(play.id) && (!playing || playing.id !== play.id)) {
       // A new request, or one a reload of this page left unplayed: play it from the start.
       playing = { id: play.id, index: state.trial_index };
