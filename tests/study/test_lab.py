@@ -18,7 +18,15 @@ from sqlalchemy import func, select
 from study.auth import create_user
 from study.db import session_factory
 from study.lab import MAX_NOTE_CHARS
-from study.models import InterviewNote, LabEvent, LabSession, Participant, Response, Study
+from study.models import (
+    InterviewNote,
+    LabEvent,
+    LabSession,
+    Participant,
+    Response,
+    Study,
+    utcnow,
+)
 
 from .manifests import entry, rating_entries, write_manifest
 
@@ -276,7 +284,16 @@ def test_a_clip_played_on_the_display_releases_the_trial_when_it_ends(
     assert r.status_code == 200 and r.get_json()["changed"] is True
     state = run.state()
     assert state["released"] is True and state["play"] is None
-    assert state["released_ago_ms"] >= 0
+    # How long ago the release was, by the server's clock: a release moved 5 s back is
+    # at least 5 s old, and no older than the time since then.
+    with session_factory(db_url)() as s, s.begin():
+        person = s.scalars(select(Participant)).one()
+        person.served_at -= timedelta(seconds=5)
+        released_at = person.served_at
+    before = utcnow()
+    ago = run.state()["released_ago_ms"]
+    assert 5000 <= ago <= (utcnow() - released_at).total_seconds() * 1000
+    assert ago >= (before - released_at).total_seconds() * 1000 - 1
     assert run.post("/trials/0/ended", {"play": play["id"]}).get_json()["changed"] is False
     assert released_events(db_url) == [(0, "display")]
     assert run.answer(0).status_code == 201
