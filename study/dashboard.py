@@ -36,7 +36,8 @@ from study.api import transaction
 from study.design import KINDS
 from study.export import export_names, frames_for, participant_label, study_settings
 from study.figure_cache import Figure, FigureCache, answer_stamp, answer_summary
-from study.lab import StartLabForm, lab_sessions, notes_of
+from study.lab import StartLabForm
+from study.lab_sessions import lab_sessions, notes_of
 from study.languages import DEFAULT_LANGUAGE, LANGUAGE_NAMES, LANGUAGES
 from study.models import LabSession, Participant, Study, utcnow
 from study.studies import StudyError, StudySettings, create_study, find_study, planned_n_warning

@@ -1,21 +1,14 @@
-"""Lab sessions: the experimenter's console, the participant's tablet and the display.
+"""Lab pages: the experimenter's console, the participant's tablet and the display.
 
-One lab session wraps one participant (CONTRACTS5 L1): the participant answers on the
-tablet through the ordinary API, and a trial opens only when the experimenter releases
-it, either by pressing "Performed on the robot" or when the display reports that the clip
-it was asked to play has ended. The three pages keep in step by short polling of
-GET /lab/<key>/state (docs/walkthrough.md says why not server-sent events).
+The three pages keep in step by short polling of GET /lab/<key>/state
+(docs/walkthrough.md says why not server-sent events); the rules live in study.lab_sessions.
 """
 
 from __future__ import annotations
 
 import json
-import secrets
 from collections.abc import Callable
-from dataclasses import dataclass
-from datetime import datetime
 from functools import wraps
-from pathlib import Path
 from typing import Any
 
 from flask import (
@@ -34,62 +27,48 @@ from flask_babel import gettext
 from flask_login import current_user, login_required
 from flask_wtf import FlaskForm
 from flask_wtf.csrf import validate_csrf
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 from wtforms import SelectField, StringField
 from wtforms.fields.choices import SelectChoice
 from wtforms.validators import Length, Optional, Regexp, ValidationError
 
-from study import assignment, i18n, service
-from study.api import clip_url, transaction
-from study.design import Trial
-from study.design_cache import design_of
+from study import i18n, service
+from study.api import transaction
+from study.demonstration import demonstration
 from study.errors import NotFound, NotOpen, StudyFlowError
 from study.extensions import csrf
+from study.lab_sessions import (
+    ANY_BASE,
+    MAX_LABEL,
+    MAX_NOTE_CHARS,
+    LabError,
+    clip_ended,
+    console_state,
+    find_lab,
+    notes_of,
+    participant_label,
+    performed,
+    request_play,
+    save_note,
+    start,
+    state_of,
+)
 from study.languages import LANGUAGE_NAMES, LANGUAGES
-from study.models import InterviewNote, LabEvent, LabSession, Participant, Study, utcnow
+from study.models import LabSession, utcnow
 from study.schemas import MAX_TEXT
-from study.trial_types import answer_text, trial_type
+from study.trial_types import trial_type
 
 bp = Blueprint("lab", __name__, url_prefix="/lab")
 
-#: What a lab event records (LabEvent.event).
-EVENTS = ("play_requested", "clip_ended", "performed", "released")
-#: How a trial was released (LabEvent.how on a "released" event).
-HOW = ("performed", "display")
-#: The longest interview note per question, in characters.
-MAX_NOTE_CHARS = 20_000
+
 #: A note's request body may carry every character JSON-escaped (6 bytes each).
 NOTE_BODY_BYTES = MAX_NOTE_CHARS * 6 + 1024
-#: The longest participant label (Participant.external_id holds 128).
-MAX_LABEL = 64
-#: Who a display's report is recorded as.
-DISPLAY = "display"
-
-
-class LabError(Exception):
-    """A lab request that cannot be carried out, with its HTTP status and what it names."""
-
-    def __init__(self, status: int, error: str, **extra: Any) -> None:
-        super().__init__(error)
-        self.status = status
-        self.payload: dict[str, Any] = {"error": error, **extra}
 
 
 @bp.errorhandler(LabError)
 def _lab_error(error: LabError) -> ResponseReturnValue:
     """Answer a refused lab request as JSON; nothing was stored."""
     return jsonify(error.payload), error.status
-
-
-def new_lab_key() -> str:
-    """Return a random url-safe key naming one lab session's pages."""
-    return secrets.token_urlsafe(18)
-
-
-def _generated_label() -> str:
-    """Return a participant label for a lab session started without one."""
-    return f"lab-{secrets.token_hex(3)}"
 
 
 class StartLabForm(FlaskForm):
@@ -108,453 +87,6 @@ class StartLabForm(FlaskForm):
         validators=[Optional()],
     )
 
-
-def start(
-    session: Session, slug: str, label: str | None, created_by: str | None,
-    language: str | None = None,
-) -> tuple[LabSession, bool]:
-    """Return the lab session of a label in a study (created, or the one it has); caller commits."""
-    label = (label or "").strip() or _generated_label()
-    if language is not None and language not in LANGUAGES:
-        raise LabError(422, f"no catalogue for language {language!r} (shipped: "
-                            f"{', '.join(LANGUAGES)})", field="language")
-    # The same design rows, leases and resume as online participants (CONTRACTS5 L1).
-    participant, _created = assignment.join(session, slug, label, lab=True, language=language)
-    if not participant.lab:
-        raise LabError(409, f"{label!r} is already the id of an online participant of this "
-                            "study; choose another label", field="label")
-    known = session.scalars(
-        select(LabSession).where(LabSession.participant_id == participant.id)
-    ).first()
-    if known is not None:
-        return known, False
-    lab = LabSession(key=new_lab_key(), study_id=participant.study_id,
-                     participant_id=participant.id, created_by=created_by,
-                     created_at=utcnow())
-    session.add(lab)
-    session.flush()
-    return lab, True
-
-
-def find_lab(session: Session, key: str, lock: bool = False) -> LabSession:
-    """Return the lab session of a key, or answer 404."""
-    query = select(LabSession).where(LabSession.key == key)
-    lab = session.scalars(query.with_for_update() if lock else query).first()
-    if lab is None:
-        raise LabError(404, "unknown lab session key")
-    return lab
-
-
-def lab_sessions(session: Session, study: Study) -> list[LabSession]:
-    """Return a study's lab sessions, newest first."""
-    return list(session.scalars(
-        select(LabSession).where(LabSession.study_id == study.id)
-        .order_by(LabSession.created_at.desc(), LabSession.id.desc())
-    ))
-
-
-# --- what each page is told --------------------------------------------------------------
-
-def _events_of(session: Session, lab: LabSession, index: int | None = None) -> list[LabEvent]:
-    """Return the lab session's events (of one trial), oldest first."""
-    query = select(LabEvent).where(LabEvent.lab_session_id == lab.id)
-    if index is not None:
-        query = query.where(LabEvent.trial_index == index)
-    return list(session.scalars(query.order_by(LabEvent.id)))
-
-
-def _pending_play(events: list[LabEvent]) -> LabEvent | None:
-    """Return the last play request of a trial that no clip end has answered yet."""
-    last_play = next((e for e in reversed(events) if e.event == "play_requested"), None)
-    if last_play is None:
-        return None
-    ended = any(e.event == "clip_ended" and e.id > last_play.id for e in events)
-    return None if ended else last_play
-
-
-def _current_index(participant: Participant) -> int | None:
-    """Return the index of the participant's next trial, None outside the trials."""
-    return participant.answered if participant.state == "trials" else None
-
-
-def state_of(session: Session, lab: LabSession, now: datetime | None = None) -> dict[str, Any]:
-    """Return the session's state as the tablet and the display read it (no condition named)."""
-    now = now or utcnow()
-    participant = lab.participant
-    study = participant.study
-    index = _current_index(participant)
-    body: dict[str, Any] = {
-        "state": participant.state,
-        "trial_count": study.trial_count,
-        "next_index": participant.answered,
-        "trial_index": index,
-        "released": False,
-        "released_ago_ms": None,
-        "play": None,
-        "closed": lab.closed_at is not None,
-    }
-    if index is None:
-        return body
-    since = service.served_at(participant, index)
-    if since is not None:
-        body["released"] = True
-        # The tablet measures reaction time from the release itself, not from when its
-        # poll happened to see it: it subtracts this from its own clock.
-        body["released_ago_ms"] = max(0, int((now - since).total_seconds() * 1000))
-    pending = _pending_play(_events_of(session, lab, index))
-    if pending is not None:
-        trial = service.trials_of(participant)[index]
-        # The display gets the clip by the study's opaque public name only.
-        body["play"] = {"id": pending.id, "clip_url": clip_url(study, trial.clip_id)}
-    return body
-
-
-@dataclass(frozen=True)
-class PlanStep:
-    """One row of a demonstration's plan as the console lists it."""
-
-    element: str
-    stage: str
-    repetitions: int | None
-    duration_s: float | None
-    subgoals: str
-
-
-@dataclass(frozen=True)
-class Demonstration:
-    """What the console shows the experimenter about one trial's demonstration."""
-
-    index: int
-    clip_id: str
-    kind: str
-    property: str
-    time_ratio: float | None
-    element: str | None
-    repetitions: int | None
-    duration_s: float | None
-    plan_duration_s: float | None
-    time_limit_s: float | None
-    utility: float | None
-    steps: tuple[PlanStep, ...]
-    catch_instruction: str | None
-    source: str
-    #: The play_motion2 motion `propcomm export motion` writes for it (what the robot plays).
-    motion_name: str | None = None
-
-
-def motion_name(trial: Trial) -> str | None:
-    """Return the play_motion2 motion name `propcomm export motion` gives a trial's motion."""
-    # The same rule as sim.export_motion.motion_key (a test checks they agree); sim itself
-    # is not imported here, since the study server never needs the simulator.
-    def key(text: str) -> str:
-        return "propcomm_" + "_".join("".join(c if c.isalnum() else " " for c in text.lower())
-                                      .split())
-
-    if trial.time_ratio is not None:
-        return key(f"{trial.property} ratio {trial.time_ratio:g}")
-    if trial.element:
-        return key(f"{trial.element} r{trial.repetitions or 1}")
-    return None
-
-
-_manifest_clips: dict[tuple[str, int], dict[str, dict[str, Any]]] = {}
-
-
-def _manifest_records(path: str) -> dict[str, dict[str, Any]]:
-    """Return the clip records of a manifest file by id (empty if it cannot be read)."""
-    try:
-        stamp = Path(path).stat().st_mtime_ns
-    except OSError:
-        return {}
-    key = (path, stamp)
-    found = _manifest_clips.get(key)
-    if found is None:
-        try:
-            data = json.loads(Path(path).read_text(encoding="utf-8"))
-            found = {str(c["id"]): c for c in data.get("clips", []) if isinstance(c, dict)}
-        except (OSError, ValueError, KeyError, TypeError, AttributeError):
-            found = {}
-        if len(_manifest_clips) > 32:
-            _manifest_clips.clear()
-        _manifest_clips[key] = found
-    return found
-
-
-def _subgoal_names(raw: Any) -> str:
-    """Return a plan element's or a motion's sub-goal pose names, in order, as one line."""
-    if isinstance(raw, list):
-        return ", ".join(str(g.get("name", g)) if isinstance(g, dict) else str(g) for g in raw)
-    if isinstance(raw, dict):  # the catalogue's {"enter": [...], "cycle": [...], "exit": [...]}
-        parts = [f"{part}: {', '.join(map(str, raw.get(part) or []))}"
-                 for part in ("enter", "cycle", "exit") if raw.get(part)]
-        return "; ".join(parts)
-    return ""
-
-
-def _motion_step(element: str, repetitions: int | None, duration: float | None) -> PlanStep:
-    """Return the catalogue's stage and sub-goals of a rated key element."""
-    try:
-        from planner.catalogue import load_catalogue
-
-        motion = load_catalogue().motion(element)
-    except (ValueError, OSError):
-        return PlanStep(element, "", repetitions, duration, "")
-    goals = motion.subgoals
-    names = {"enter": list(goals.enter), "cycle": list(goals.cycle), "exit": list(goals.exit)}
-    return PlanStep(element, motion.stage, repetitions, duration, _subgoal_names(names))
-
-
-def _float(value: Any) -> float | None:
-    """Return a number from a record, None when it has none."""
-    try:
-        return None if value is None else float(value)
-    except (TypeError, ValueError):
-        return None
-
-
-def demonstration(study: Study, trial: Trial) -> Demonstration:
-    """Describe the demonstration of one trial from the study's clip record and the manifest."""
-    record = design_of(study).clip(trial.clip_id) or {}
-    # The study stores only a clip's condition; the plan (elements, sub-goals) is in the
-    # manifest file beside the clips, when it is still there.
-    full = _manifest_records(study.manifest_path).get(trial.clip_id, {})
-    plan = full.get("plan") if isinstance(full.get("plan"), dict) else None
-    steps: list[PlanStep] = []
-    if plan and isinstance(plan.get("elements"), list):
-        for e in plan["elements"]:
-            if isinstance(e, dict):
-                steps.append(PlanStep(
-                    str(e.get("element") or e.get("motion") or "?"), str(e.get("stage") or ""),
-                    e.get("repetitions"), _float(e.get("duration_s")),
-                    _subgoal_names(e.get("subgoals")),
-                ))
-    elif trial.element:
-        steps.append(_motion_step(trial.element, trial.repetitions, None))
-    source = ("the clip manifest's plan" if steps and plan else
-              "the catalogue (the manifest carries no plan)" if steps else
-              "the study's clip record (the manifest carries no plan)")
-    return Demonstration(
-        index=trial.index, clip_id=trial.clip_id, kind=trial.kind, property=trial.property,
-        time_ratio=trial.time_ratio, element=trial.element, repetitions=trial.repetitions,
-        duration_s=_float(record.get("duration_s")),
-        plan_duration_s=_float(plan.get("duration_s")) if plan else None,
-        time_limit_s=_float(plan.get("time_limit_s")) if plan else None,
-        utility=_float(plan.get("utility")) if plan else None,
-        steps=tuple(steps), catch_instruction=trial.catch_instruction, source=source,
-        motion_name=motion_name(trial),
-    )
-
-
-def _release_of(events: list[LabEvent]) -> dict[int, LabEvent]:
-    """Return each trial's release event by trial index."""
-    return {e.trial_index: e for e in events if e.event == "released"}
-
-
-def console_state(session: Session, lab: LabSession) -> dict[str, Any]:
-    """Return what the console polls: the shared state, progress, notes and, at the end, answers."""
-    participant = lab.participant
-    body = state_of(session, lab)
-    events = _events_of(session, lab)
-    releases = _release_of(events)
-    index = body["trial_index"]
-    plays = [e for e in events if e.event == "play_requested" and e.trial_index == index]
-    ended = [e for e in events if e.event == "clip_ended" and e.trial_index == index]
-    release = releases.get(index) if index is not None else None
-    body.update({
-        "participant": participant_label(participant),
-        "answered": participant.answered,
-        "plays": len(plays),
-        "clip_ends": len(ended),
-        "released_how": release.how if release else None,
-        "released_at": release.at.isoformat() if release else None,
-        "released_trials": len(releases),
-        # The answers stay hidden until every trial is answered (docs/walkthrough.md).
-        "answers": None,
-        "notes": {str(n.question_index): {"text": n.text, "updated_at": n.updated_at.isoformat()}
-                  for n in notes_of(session, participant)},
-    })
-    if participant.trials_completed_at is not None:
-        body["answers"] = [
-            {"trial_index": r.trial_index, "clip_id": r.clip_id, "property": r.shown_property,
-             "time_ratio": r.time_ratio, "element": r.element, "repetitions": r.repetitions,
-             "answer": answer_text(r), "rt_ms": r.rt_ms,
-             "how": releases[r.trial_index].how if r.trial_index in releases else None}
-            for r in participant.responses
-        ]
-    return body
-
-
-def participant_label(participant: Participant) -> str:
-    """Return a participant's opaque export id (as study.export names them)."""
-    from study.export import participant_label as label
-
-    return label(participant)
-
-
-def notes_of(session: Session, participant: Participant) -> list[InterviewNote]:
-    """Return a participant's interview notes by question."""
-    return list(session.scalars(
-        select(InterviewNote).where(InterviewNote.participant_id == participant.id)
-        .order_by(InterviewNote.question_index)
-    ))
-
-
-# --- what the console and the display change -----------------------------------------------
-
-def _check_next(lab: LabSession, participant: Participant, index: int) -> None:
-    """Refuse to act on a trial that is not the participant's next one (409)."""
-    if lab.closed_at is not None:
-        raise LabError(409, "this lab session is closed", state=participant.state)
-    state = participant.state
-    if state in ("post", "done"):
-        raise LabError(409, f"every trial is answered; the participant is at the {state} step",
-                       state=state, expected_index=None)
-    if state != "trials":
-        raise LabError(
-            409, f"the participant is at the {state} step: trial {index} can be released "
-                 "once the tablet shows it", state=state, expected_index=0)
-    expected = participant.answered
-    if index != expected:
-        raise LabError(
-            409, f"trial {index} is not the next one: the next demonstration is trial "
-                 f"{expected} ({expected + 1} of {participant.study.trial_count})",
-            state=state, expected_index=expected)
-
-
-def _locked_next(session: Session, lab: LabSession, index: int) -> Participant:
-    """Lock the session's participant, read afresh, and refuse unless `index` is its next trial."""
-    # populate_existing: the participant may already be loaded (lab.participant) from
-    # before the lock waited for an answer; its stale progress would misjudge the trial.
-    participant = session.scalars(
-        select(Participant).where(Participant.id == lab.participant_id)
-        .with_for_update(of=Participant).execution_options(populate_existing=True)
-    ).one()
-    _check_next(lab, participant, index)
-    return participant
-
-
-def _released(
-    session: Session, lab: LabSession, participant: Participant, index: int, how: str,
-    by: str | None, now: datetime,
-) -> bool:
-    """Serve a checked, locked trial and record how; False if it already was."""
-    if service.served_at(participant, index) is not None:
-        return False
-    service.release(session, participant.id, index, now)
-    session.add(LabEvent(lab_session_id=lab.id, trial_index=index, event="released",
-                         how=how, by=by, at=now))
-    return True
-
-
-def release(
-    session: Session, lab: LabSession, index: int, how: str, by: str | None,
-    now: datetime | None = None,
-) -> bool:
-    """Release trial `index` (serve it: answers are accepted); False if it already was."""
-    if how not in HOW:
-        raise ValueError(f"how must be one of {', '.join(HOW)}, not {how!r}")
-    participant = _locked_next(session, lab, index)
-    return _released(session, lab, participant, index, how, by, now or utcnow())
-
-
-def performed(session: Session, lab: LabSession, index: int, by: str | None) -> bool:
-    """Record that the robot performed trial `index` and release it at once."""
-    participant = _locked_next(session, lab, index)
-    if service.served_at(participant, index) is not None:
-        return False  # a second press changes nothing
-    now = utcnow()
-    session.add(LabEvent(lab_session_id=lab.id, trial_index=index, event="performed",
-                         by=by, at=now))
-    return _released(session, lab, participant, index, "performed", by, now)
-
-
-def request_play(session: Session, lab: LabSession, index: int, by: str | None) -> LabEvent:
-    """Ask the display to play trial `index`'s clip (again, after a release)."""
-    _locked_next(session, lab, index)
-    event = LabEvent(lab_session_id=lab.id, trial_index=index, event="play_requested",
-                     by=by, at=utcnow())
-    session.add(event)
-    session.flush()
-    return event
-
-
-def clip_ended(session: Session, lab: LabSession, index: int, play_id: int) -> bool:
-    """Record the display's report that a requested clip ended; release the trial."""
-    participant = _locked_next(session, lab, index)
-    events = _events_of(session, lab, index)
-    asked = next((e for e in events if e.id == play_id and e.event == "play_requested"), None)
-    if asked is None:
-        raise LabError(409, f"no play request {play_id} for trial {index}", field="play")
-    if any(e.event == "clip_ended" and e.id > asked.id for e in events):
-        return False  # a reload reported the same end again
-    now = utcnow()
-    # The display's report is anonymous (the key is its only credential, and the tablet
-    # has the key too): an end sooner than the clip could have played is not believed, as
-    # the online answer path's viewing rule would not believe it either.
-    trial = service.trials_of(participant)[index]
-    wait_ms = service.answerable_in_ms(participant.study, trial, asked.at, now)
-    if wait_ms > 0:
-        raise LabError(409, f"the clip of play request {play_id} cannot have ended yet: it "
-                            f"lasts {service.clip_duration(participant.study, trial):g} s "
-                            f"(wait {wait_ms} ms more); nothing was released", field="play")
-    session.add(LabEvent(lab_session_id=lab.id, trial_index=index, event="clip_ended",
-                         by=DISPLAY, at=now))
-    return _released(session, lab, participant, index, "display", DISPLAY, now)
-
-
-#: A save that does not say which version of the note it replaces (it replaces any).
-ANY_BASE = object()
-
-
-def _base_time(base: Any) -> datetime | None:
-    """Return the save time a note's `base` names (None: the console saw no note)."""
-    if base is None:
-        return None
-    if isinstance(base, str):
-        try:
-            return datetime.fromisoformat(base)
-        except ValueError:
-            pass
-    raise LabError(422, "base must be null or the saved_at of the note this text replaces",
-                   field="base")
-
-
-def save_note(
-    session: Session, lab: LabSession, question: int, text: Any, by: str | None,
-    base: Any = ANY_BASE,
-) -> InterviewNote:
-    """Store the experimenter's note on one interview question (replacing the last one)."""
-    questions = lab.participant.study.interview_questions or []
-    if not 0 <= question < len(questions):
-        raise LabError(404, f"the study has no interview question {question} (it has "
-                            f"{len(questions)})", field="question")
-    if not isinstance(text, str):
-        raise LabError(422, "text must be a string", field="text")
-    if len(text) > MAX_NOTE_CHARS:
-        raise LabError(422, f"a note may have at most {MAX_NOTE_CHARS:,} characters, this one "
-                            f"has {len(text):,}; nothing was saved", field="text")
-    note = session.scalars(
-        select(InterviewNote).where(InterviewNote.participant_id == lab.participant_id,
-                                    InterviewNote.question_index == question)
-        .with_for_update()
-    ).first()
-    # `base` is the saved_at the console last saw (None: no note): a note another console,
-    # or a later request of this one, saved meanwhile is never overwritten by older text.
-    if base is not ANY_BASE and (note.updated_at if note else None) != _base_time(base):
-        raise LabError(
-            409, "this note was saved meanwhile (in another console, or by a later save): "
-                 "nothing was saved; copy your text and reload the page to see the saved one",
-            field="base", text=note.text if note else None,
-            saved_at=note.updated_at.isoformat() if note else None)
-    if note is None:
-        note = InterviewNote(participant_id=lab.participant_id, question_index=question)
-        session.add(note)
-    note.text, note.updated_by, note.updated_at = text, by, utcnow()
-    session.flush()
-    return note
-
-
-# --- routes ---------------------------------------------------------------------------------
 
 def _who() -> str | None:
     """Return the logged-in experimenter's email."""

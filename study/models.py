@@ -240,7 +240,7 @@ class LabEvent(Base):
         ForeignKey("lab_sessions.id", ondelete="CASCADE"), index=True
     )
     trial_index: Mapped[int] = mapped_column(Integer)
-    # study.lab.EVENTS: play_requested, clip_ended, performed, released.
+    # study.lab_sessions.EVENTS: play_requested, clip_ended, performed, released.
     event: Mapped[str] = mapped_column(String(32))
     # Who caused it: the experimenter's email, or "display" for the second screen.
     by: Mapped[str | None] = mapped_column(String(254), nullable=True)
