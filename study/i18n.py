@@ -13,7 +13,7 @@ from typing import Any
 
 from babel import Locale
 from babel.messages.mofile import write_mo
-from babel.messages.pofile import read_po
+from babel.messages.pofile import PoFileError, read_po
 from babel.support import Translations
 from flask import Flask, g, request
 from flask_babel import Babel, Domain, get_locale, get_translations, gettext
@@ -35,10 +35,28 @@ def catalogue_path(language: str) -> Path:
     return TRANSLATIONS / language / "LC_MESSAGES" / f"{DOMAIN}.po"
 
 
+class CatalogueError(RuntimeError):
+    """A shipped .po file that cannot be read or would fail a page that shows it."""
+
+
 def compile_catalogue(path: Path) -> Translations:
     """Return the translations of a .po file, compiled in memory."""
-    with path.open("rb") as fh:
-        catalogue = read_po(fh, domain=DOMAIN)
+    # Babel skips a line it cannot read with a warning, so a hand edit gone wrong would
+    # silently show that message in English; a startup that stops names the file instead.
+    try:
+        with path.open("rb") as fh:
+            catalogue = read_po(fh, domain=DOMAIN, abort_invalid=True)
+    except PoFileError as error:
+        # Babel counts lines from 0; an editor, from 1.
+        raise CatalogueError(
+            f"{path}:{error.lineno + 1}: not a .po line Babel can read: {error.line.strip()!r}"
+        ) from error
+    # A placeholder the msgid lacks (a typo in %(name)s) raises KeyError on every page
+    # showing that message; the translator learns of it here, with the line to fix.
+    problems = [f"{path}:{message.lineno}: {message.id!r}: {error}"
+                for message, errors in catalogue.check() for error in errors]
+    if problems:
+        raise CatalogueError("; ".join(problems))
     buffer = io.BytesIO()
     write_mo(buffer, catalogue)
     buffer.seek(0)
@@ -53,7 +71,7 @@ def catalogues() -> dict[str, Translations]:
         path = catalogue_path(language)
         if not path.is_file():
             # A wheel without its .po files would show every page in English unnoticed.
-            raise RuntimeError(
+            raise CatalogueError(
                 f"the {language!r} catalogue is missing: {path} (an install whose package "
                 "data leaves out study/translations?)"
             )

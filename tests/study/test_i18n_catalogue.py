@@ -11,7 +11,7 @@ from babel.messages.extract import DEFAULT_KEYWORDS, extract_from_dir
 from babel.messages.pofile import read_po
 from jinja2 import Environment, nodes
 
-from study.i18n import TRANSLATIONS, catalogue_path
+from study.i18n import TRANSLATIONS, CatalogueError, catalogue_path, compile_catalogue
 from study.languages import LANGUAGES
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -228,3 +228,32 @@ def test_the_eight_properties_read_as_in_the_japanese_study():
 def test_no_compiled_catalogue_is_kept():
     # The .po files are compiled in memory at startup (study.i18n); a stale .mo would not be.
     assert list(TRANSLATIONS.rglob("*.mo")) == []
+
+
+def _edited_japanese(tmp_path: Path, old: str, new: str) -> Path:
+    """Write the Japanese catalogue with one passage replaced, and return its path."""
+    text = catalogue_path("ja").read_text(encoding="utf-8")
+    assert old in text
+    path = tmp_path / "messages.po"
+    path.write_text(text.replace(old, new, 1), encoding="utf-8")
+    return path
+
+
+def test_the_shipped_catalogues_compile_and_translate():
+    assert compile_catalogue(catalogue_path("ja")).gettext("Video %(number)s") == "動画 %(number)s"
+
+
+def test_a_catalogue_line_babel_cannot_read_stops_the_compile_naming_the_file(tmp_path):
+    path = _edited_japanese(tmp_path, 'msgid "Begin"\n', 'msgid "Begin"\nnot a po line\n')
+    with pytest.raises(CatalogueError, match=re.escape(str(path))) as raised:
+        compile_catalogue(path)
+    line = path.read_text(encoding="utf-8").splitlines().index("not a po line") + 1
+    assert f":{line}: " in str(raised.value) and "not a po line" in str(raised.value)
+
+
+def test_a_mistyped_placeholder_stops_the_compile_naming_the_file_and_message(tmp_path):
+    path = _edited_japanese(tmp_path, 'msgstr "動画 %(number)s"', 'msgstr "動画 %(nmber)s"')
+    with pytest.raises(CatalogueError) as raised:
+        compile_catalogue(path)
+    assert str(path) in str(raised.value)
+    assert "Video %(number)s" in str(raised.value) and "nmber" in str(raised.value)
