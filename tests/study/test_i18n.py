@@ -215,3 +215,20 @@ def test_durations_are_said_with_the_right_plural_in_each_language(app):
     with app.test_request_context("/?lang=ja"):
         assert (one.minutes_text, one.video_text) == ("1分", "1分1秒")
         assert (two.minutes_text, two.video_text, two.answer_text) == ("2分", "2分1秒", "15秒")
+
+
+@pytest.mark.parametrize("lab", [False, True])
+def test_the_instructions_say_what_unlocks_the_question_online_and_in_the_lab(app, lab):
+    from flask import render_template_string
+
+    from study.trial_types import trial_type
+
+    online = "The answer buttons unlock once a video has played to the end."
+    in_lab = "Here the robot itself shows each demonstration in front of you."
+    source = ('{% import "participant/steps.html" as steps %}'
+              "{{ steps.instructions(study, kind, [], lab=lab) }}")
+    with app.test_request_context("/?lang=en"):
+        shown = render_template_string(source, study=Study(kind="rating", plausible=False),
+                                       kind=trial_type("rating"), lab=lab)
+    assert (in_lab in shown, online in shown) == (lab, not lab)
+    assert 'id="step-instructions"' in shown and 'id="begin"' in shown

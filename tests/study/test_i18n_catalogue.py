@@ -29,7 +29,8 @@ PARTICIPANT_TEMPLATES = sorted(
     }
 )
 #: The scripts of the participant pages, whose texts come from the page-text block.
-PARTICIPANT_SCRIPTS = ["trial.js", "post.js", "join.js", "player.js",
+PARTICIPANT_SCRIPTS = ["trial.js", "post.js", "join.js", "player.js", "lab/tablet.js",
+                       "lab/display.js",
                        *(f"types/{p.name}" for p in (STATIC / "types").glob("*.js"))]
 #: Names that are the same in every language (the product's).
 NAMES = {"propcomm"}
