@@ -149,10 +149,12 @@ def language_links() -> list[dict[str, Any]]:
     """Return a link per shipped language to this page, keeping the rest of its query."""
     here = page_language()
     links = []
+    # Every value of a repeated key kept (to_dict would keep the first only); the page's
+    # urlencode filter quotes each pair, so a crafted value cannot leave the href.
+    rest = [(key, value) for key, value in request.args.items(multi=True) if key != "lang"]
     for code in LANGUAGES:
-        query = {**request.args.to_dict(), "lang": code}
         links.append({"code": code, "name": LANGUAGE_NAMES[code], "current": code == here,
-                      "query": query})
+                      "query": [*rest, ("lang", code)]})
     return links
 
 

@@ -6,6 +6,7 @@ import json
 import re
 from collections.abc import Iterator
 from contextlib import contextmanager
+from urllib.parse import parse_qsl
 
 import pytest
 from sqlalchemy import event, select
@@ -232,3 +233,16 @@ def test_the_instructions_say_what_unlocks_the_question_online_and_in_the_lab(ap
                                        kind=trial_type("rating"), lab=lab)
     assert (in_lab in shown, online in shown) == (lab, not lab)
     assert 'id="step-instructions"' in shown and 'id="begin"' in shown
+
+
+def test_the_language_links_keep_a_repeated_key_and_quote_a_crafted_value(
+    client, new_study, rating_manifest
+):
+    slug = new_study("rating", rating_manifest)
+    crafted = '"><script>alert(1)</script>'
+    page = client.get(f"/s/{slug}", query_string=[("tag", "a"), ("tag", "b"), ("x", crafted),
+                                                   ("lang", "en")]).get_data(as_text=True)
+    assert "<script>alert(1)" not in page
+    href = dict(re.findall(r'<a lang="(\w+)" hreflang="\w+" href="([^"]+)"', page))["ja"]
+    assert parse_qsl(href.replace("&amp;", "&").lstrip("?")) == [
+        ("tag", "a"), ("tag", "b"), ("x", crafted), ("lang", "ja")]
