@@ -179,7 +179,7 @@ def test_offered_groups_are_labelled_in_the_page_language(
         groups = s.scalar(select(Study.offer_groups).where(Study.slug == slug))
     assert groups == {"temperature": ["hot", "cold"]}  # the catalogue's one group
     labels = page_text(client.get(f"/p/{token}").get_data(as_text=True))["labels"]
-    assert labels["temperature"] == "熱いか冷たい"
+    assert labels["temperature"] == "熱いまたは冷たい"
     english = page_text(client.get(f"/p/{token}?lang=en").get_data(as_text=True))["labels"]
     assert english["temperature"] == "hot or cold"
 

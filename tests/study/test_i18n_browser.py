@@ -134,7 +134,7 @@ def test_a_recognition_session_in_japanese_on_an_english_study(
             "#choices label", "ls => ls.map(l => l.textContent.trim())")
         # Sent by name (language-neutral), shown by the Japanese label.
         assert values == [*PROPERTIES, "temperature"]
-        assert labels == [*(JAPANESE[p] for p in PROPERTIES), "熱いか冷たい"]
+        assert labels == [*(JAPANESE[p] for p in PROPERTIES), "熱いまたは冷たい"]
         chosen = PROPERTIES[index]
         page.check(f"#choices input[value='{chosen}']")
         page.check("#plausible-choices input[value='smelly']")

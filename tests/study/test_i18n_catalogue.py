@@ -258,3 +258,34 @@ def test_a_mistyped_placeholder_stops_the_compile_naming_the_file_and_message(tm
         compile_catalogue(path)
     assert str(path) in str(raised.value)
     assert "Video %(number)s" in str(raised.value) and "nmber" in str(raised.value)
+
+
+#: One Japanese term for each English one, as the study's method texts use them.
+GLOSSARY = {"demonstration": "デモンストレーション", "propert": "性質", "rate": "評価",
+            "video": "動画", "consent": "同意", "attention check": "注意確認"}
+
+
+def _english_and_japanese():
+    """Yield each message's English text (placeholders taken out) and its Japanese one."""
+    for message in _catalogue(catalogue_path("ja")):
+        if not message.id:
+            continue
+        english = message.id if isinstance(message.id, str) else message.id[-1]
+        japanese = message.string if isinstance(message.string, str) else message.string[0]
+        yield re.sub(r"%\(\w+\)s", "", english).lower(), japanese
+
+
+@pytest.mark.parametrize("english", sorted(GLOSSARY))
+def test_the_japanese_catalogue_says_each_term_one_way(english):
+    term = GLOSSARY[english]
+    missing = [e for e, j in _english_and_japanese() if english in e and term not in j]
+    assert missing == []
+
+
+def test_the_japanese_catalogue_says_video_only_where_the_english_does():
+    # 動画 for a demonstration the robot gives (or for "each one") blurs what a participant
+    # judges: the robot's demonstration, shown in a video.
+    extra = [e for e, j in _english_and_japanese()
+             if j.count("動画") > len(re.findall(r"\bvideos?\b|\bclips?\b", e))]
+    assert extra == []
+
