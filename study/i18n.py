@@ -188,11 +188,9 @@ def group_label(members: list[str], labels: dict[str, str] | None = None) -> str
 
 
 def plural_forms(singular: str, plural: str) -> dict[str, str]:
-    """Return a plural message in each plural category of the page's language (CLDR tags).
-
-    The page's script picks the form with Intl.PluralRules, which uses the same CLDR rules
-    the catalogue's Plural-Forms come from; `%(num)s` stays for the script to fill in.
-    """
+    """Return a plural message in each plural category of the page's language (CLDR tags)."""
+    # The page's script picks the form with Intl.PluralRules, which follows the same CLDR
+    # rules the catalogue's Plural-Forms come from.
     translations = get_translations()
     # Unformatted: the script fills %(num)s in with the count it has.
     return {tag: translations.ungettext(singular, plural, n)

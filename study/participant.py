@@ -91,6 +91,7 @@ def expected_duration(study: Study) -> StudyDuration:
     design = design_of(study)
 
     def seconds(clip_id: str) -> float:
+        """Return a clip's length in seconds (0 when the manifest does not say)."""
         clip = design.clip(clip_id)
         return float(clip.get("duration_s") or 0.0) if clip else 0.0
 

@@ -289,3 +289,14 @@ def test_the_japanese_catalogue_says_video_only_where_the_english_does():
              if j.count("動画") > len(re.findall(r"\bvideos?\b|\bclips?\b", e))]
     assert extra == []
 
+
+@pytest.mark.parametrize("module", ["i18n.py", "participant.py", "landing.py"])
+def test_each_function_of_the_participant_modules_has_a_one_line_docstring(module):
+    import ast
+
+    tree = ast.parse((ROOT / "study" / module).read_text(encoding="utf-8"))
+    functions = [n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef | ast.ClassDef)]
+    assert functions
+    wrong = [n.name for n in functions
+             if len((ast.get_docstring(n) or "").strip().splitlines()) != 1]
+    assert wrong == []
