@@ -246,3 +246,25 @@ def test_the_language_links_keep_a_repeated_key_and_quote_a_crafted_value(
     href = dict(re.findall(r'<a lang="(\w+)" hreflang="\w+" href="([^"]+)"', page))["ja"]
     assert parse_qsl(href.replace("&amp;", "&").lstrip("?")) == [
         ("tag", "a"), ("tag", "b"), ("x", crafted), ("lang", "ja")]
+
+
+@pytest.mark.parametrize(("kind", "plausible"), [("rating", False), ("element-recognition", False),
+                                                 ("recognition", False), ("recognition", True)])
+@pytest.mark.parametrize("language", ["en", "ja"])
+def test_the_lab_instructions_never_speak_of_a_video(app, kind, plausible, language):
+    from flask import render_template_string
+
+    from study.trial_types import trial_type
+
+    # In the lab the robot performs each trial in the room: no video is shown anywhere.
+    source = ('{% import "participant/steps.html" as steps %}'
+              "{{ steps.instructions(study, kind, [], lab=lab) }}")
+    shown = {}
+    for lab in (False, True):
+        with app.test_request_context(f"/?lang={language}"):
+            html = render_template_string(source, study=Study(kind=kind, plausible=plausible),
+                                          kind=trial_type(kind), lab=lab)
+        shown[lab] = re.sub(r"<[^>]+>", " ", html)
+    video = "動画" if language == "ja" else "video"
+    assert video in shown[False] and video not in shown[True].lower()
+    assert ("デモンストレーション" if language == "ja" else "demonstration") in shown[True]
