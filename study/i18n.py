@@ -15,7 +15,7 @@ from babel import Locale
 from babel.messages.mofile import write_mo
 from babel.messages.pofile import PoFileError, read_po
 from babel.support import Translations
-from flask import Flask, g, request
+from flask import Flask, Response, g, request
 from flask_babel import Babel, Domain, get_locale, get_translations, gettext
 
 from study.languages import DEFAULT_LANGUAGE, LANGUAGE_NAMES, LANGUAGES
@@ -130,6 +130,7 @@ def select_locale() -> str:
         if shipped(choice):
             return str(shipped(choice))
     # No study behind the page (the front page, a mistyped link): the browser's preference.
+    g.language_from_browser = True
     best = request.accept_languages.best_match(LANGUAGES)
     return best or DEFAULT_LANGUAGE
 
@@ -269,8 +270,17 @@ def _template_globals() -> dict[str, Any]:
     }
 
 
+def _vary_by_browser_language(response: Response) -> Response:
+    """Mark a page whose language came from Accept-Language as varying by it."""
+    # Otherwise a shared cache could hand the Japanese front page to an English browser.
+    if g.get("language_from_browser"):
+        response.vary.add("Accept-Language")
+    return response
+
+
 def init_app(app: Flask) -> None:
     """Install gettext in the app and its templates (`_`, `ngettext` in Jinja)."""
     catalogues()  # a missing or broken catalogue stops the app here, not on a page
     _Babel(app, locale_selector=select_locale)
     app.context_processor(_template_globals)
+    app.after_request(_vary_by_browser_language)

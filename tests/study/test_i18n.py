@@ -268,3 +268,14 @@ def test_the_lab_instructions_never_speak_of_a_video(app, kind, plausible, langu
     video = "動画" if language == "ja" else "video"
     assert video in shown[False] and video not in shown[True].lower()
     assert ("デモンストレーション" if language == "ja" else "demonstration") in shown[True]
+
+
+def test_a_page_in_the_browsers_language_says_it_varies_by_it(client, new_study, rating_manifest):
+    front = client.get("/", headers={"Accept-Language": "ja"})
+    assert html_lang(front.get_data(as_text=True)) == "ja"
+    assert "Accept-Language" in front.headers.get("Vary", "")
+    # A study's page follows ?lang= and the study, never the browser: nothing to vary by.
+    slug = new_study("rating", rating_manifest, language="ja")
+    join_page = client.get(f"/s/{slug}", headers={"Accept-Language": "en"})
+    assert html_lang(join_page.get_data(as_text=True)) == "ja"
+    assert "Accept-Language" not in join_page.headers.get("Vary", "")
