@@ -287,6 +287,34 @@ def test_rating_session_in_chromium(served, sqlite_url, page_for, rating_set):
     page.goto(f"{served.url}/s/{slug}?PROLIFIC_PID=pp-1&STUDY_ID=st-1&SESSION_ID=se-1")
     page.click("#start")
     consent_and_demographics(page, "We record ratings only.", shots="rating")
+    given, shown, preloads = answer_rating_trials(page)
+    page.locator("#step-post").wait_for(state="visible")
+    ended = page.evaluate("window.__ended.filter(e => e.id === 'clip').map(e => e.locked)")
+    # Each clip's first end found the scale locked; only the replay of trial 2 did not.
+    assert ended == [True, True, False, True, True, True, True]
+    code = post_questions(page)
+    screenshot(page, "rating-5-done")
+    errors = list(page.errors)  # the recruiter's page is not ours: it may lack a favicon
+    page.wait_for_url(f"**/healthz?cc={code}", timeout=15000)  # the recruiter redirect
+    [person] = participant_rows(sqlite_url)
+    assert (person.external_id, person.recruiter_study_id, person.recruiter_session_id) == (
+        "pp-1",
+        "st-1",
+        "se-1",
+    )
+    assert (person.age, person.gender, person.state, person.completion_code) == (
+        34,
+        "female",
+        "done",
+        code,
+    )
+    assert person.comments == "smooth motions" and person.post_answers == ["answer 0", "answer 1"]
+    check_rating_responses(person, slug, given, shown, preloads)
+    assert errors == []
+
+
+def answer_rating_trials(page: Any) -> tuple[dict[int, int], dict[int, str], dict[int, str]]:
+    """Answer every rating trial (trial 1 watched twice); return ratings, properties, preloads."""
     given: dict[int, int] = {}
     shown: dict[int, str] = {}
     preloads: dict[int, str] = {}
@@ -311,27 +339,12 @@ def test_rating_session_in_chromium(served, sqlite_url, page_for, rating_set):
         if index == 2:
             screenshot(page, "rating-trial")  # the README's is a demo clip (docs/walkthrough.md)
         page.click("#submit-answer")
-    page.locator("#step-post").wait_for(state="visible")
-    ended = page.evaluate("window.__ended.filter(e => e.id === 'clip').map(e => e.locked)")
-    # Each clip's first end found the scale locked; only the replay of trial 2 did not.
-    assert ended == [True, True, False, True, True, True, True]
-    code = post_questions(page)
-    screenshot(page, "rating-5-done")
-    errors = list(page.errors)  # the recruiter's page is not ours: it may lack a favicon
-    page.wait_for_url(f"**/healthz?cc={code}", timeout=15000)  # the recruiter redirect
-    [person] = participant_rows(sqlite_url)
-    assert (person.external_id, person.recruiter_study_id, person.recruiter_session_id) == (
-        "pp-1",
-        "st-1",
-        "se-1",
-    )
-    assert (person.age, person.gender, person.state, person.completion_code) == (
-        34,
-        "female",
-        "done",
-        code,
-    )
-    assert person.comments == "smooth motions" and person.post_answers == ["answer 0", "answer 1"]
+    return given, shown, preloads
+
+
+def check_rating_responses(person: Any, slug: str, given: dict[int, int],
+                           shown: dict[int, str], preloads: dict[int, str]) -> None:
+    """Check the stored responses against what the page showed, was given and preloaded."""
     assert [r.trial_index for r in person.responses] == list(range(len(RATING_CLIPS)))
     key = person.study.stimulus_key
     clip_urls = {c["id"]: f"/clips/{slug}/{public_id(key, c['id'])}" for c in person.study.clips}
@@ -345,7 +358,6 @@ def test_rating_session_in_chromium(served, sqlite_url, page_for, rating_set):
         if r.trial_index > 0:  # the previous trial preloaded this one's clip
             assert preloads[r.trial_index - 1] == clip_urls[r.clip_id]
     assert preloads[len(RATING_CLIPS) - 1] in ("", preloads[len(RATING_CLIPS) - 2])
-    assert errors == []
 
 
 @pytest.mark.parametrize("seconds", [[1.0] * 6, [7.5, 12.0, 9.25, 30.0, 16.0, 22.0]])
@@ -579,54 +591,13 @@ def test_experimenter_creates_monitors_and_exports(live_server, sqlite_url, page
     with session_factory(sqlite_url)() as s, s.begin():
         create_user(s, EMAIL, PASSWORD)
     page = page_for()
-    page.goto(f"{served.url}/dashboard/")
-    assert "/dashboard/login" in page.url
-    page.fill("input[name=email]", EMAIL)
-    page.fill("input[name=password]", "wrong password")
-    page.click("form button[type=submit]")
-    assert "Wrong email or password" in page.content()
-    page.fill("input[name=email]", EMAIL)
-    page.fill("input[name=password]", PASSWORD)
-    page.click("form button[type=submit]")
-    page.wait_for_url("**/dashboard/")
-    page.goto(f"{served.url}/dashboard/studies/new")
-    page.select_option("select[name=kind]", "rating")
-    page.fill("input[name=slug]", "pilot")
-    page.fill("input[name=title]", "Hot, cold and heavy: rating pilot")
-    page.fill("input[name=manifest]", str(rating_set))
-    page.fill("input[name=planned_n]", "20")
-    page.click("form.card button[type=submit]")
-    page.wait_for_url("**/dashboard/studies/pilot")
-    assert "is not a multiple of the design" in page.locator(".warning").inner_text()
-    assert page.locator("#participant-link").inner_text() == f"{public}/s/pilot"
-    assert page.locator("#prolific-link").inner_text() == (
-        f"{public}/s/pilot?PROLIFIC_PID={{{{%PROLIFIC_PID%}}}}&STUDY_ID={{{{%STUDY_ID%}}}}"
-        "&SESSION_ID={{%SESSION_ID%}}"
-    )
+    log_in_and_create_the_pilot(page, served.url, rating_set, public)
     page.click("#toggle-state")  # close ...
     page.wait_for_selector(".badge-closed")
     page.click("#toggle-state")  # ... and open again
     page.wait_for_selector(".badge-open")
 
-    api = page.context.request
-    tokens = []
-    for answers in (6, 3, 1, 0):
-        reply = api.post(
-            f"{served.url}/api/v1/studies/pilot/participants",
-            data={"external_id": f"prolific-{answers:02d}"},
-        )
-        token = reply.json()["token"]
-        tokens.append(token)
-        base = f"{served.url}/api/v1/participants/{token}"
-        api.post(f"{base}/consent", data={"agree": True})
-        api.post(f"{base}/demographics", data={"age": 25 + answers, "gender": "male"})
-        api.post(f"{base}/instructions", data={})
-        for i in range(answers):
-            shown = api.get(f"{base}/trials/next").json()
-            time.sleep(shown["answerable_in_ms"] / 1000)  # the server counts the clip
-            assert api.post(f"{base}/trials/{i}", data={"rating": i % 7 - 3}).status == 201
-        if answers == 6:
-            assert api.post(f"{base}/post", data={"comments": "ok"}).ok
+    participants_at(page.context.request, served.url, (6, 3, 1, 0))
     with session_factory(sqlite_url)() as s, s.begin():
         s.execute(update(Participant).where(Participant.row == 2).values(lease_expires_at=utcnow()))
     # The page polls: the table updates without a reload.
@@ -655,7 +626,63 @@ def test_experimenter_creates_monitors_and_exports(live_server, sqlite_url, page
     page.go_back()
     with page.expect_download() as info:
         page.click("text=all (zip)")
-    archive = zipfile.ZipFile(Path(info.value.path()))
+    check_the_pilot_export(zipfile.ZipFile(Path(info.value.path())))
+    assert page.errors == []
+
+
+def log_in_and_create_the_pilot(page: Any, url: str, manifest: Path, public: str) -> None:
+    """Log in (a wrong password first), create the rating pilot and check its links."""
+    page.goto(f"{url}/dashboard/")
+    assert "/dashboard/login" in page.url
+    page.fill("input[name=email]", EMAIL)
+    page.fill("input[name=password]", "wrong password")
+    page.click("form button[type=submit]")
+    assert "Wrong email or password" in page.content()
+    page.fill("input[name=email]", EMAIL)
+    page.fill("input[name=password]", PASSWORD)
+    page.click("form button[type=submit]")
+    page.wait_for_url("**/dashboard/")
+    page.goto(f"{url}/dashboard/studies/new")
+    page.select_option("select[name=kind]", "rating")
+    page.fill("input[name=slug]", "pilot")
+    page.fill("input[name=title]", "Hot, cold and heavy: rating pilot")
+    page.fill("input[name=manifest]", str(manifest))
+    page.fill("input[name=planned_n]", "20")
+    page.click("form.card button[type=submit]")
+    page.wait_for_url("**/dashboard/studies/pilot")
+    assert "is not a multiple of the design" in page.locator(".warning").inner_text()
+    assert page.locator("#participant-link").inner_text() == f"{public}/s/pilot"
+    assert page.locator("#prolific-link").inner_text() == (
+        f"{public}/s/pilot?PROLIFIC_PID={{{{%PROLIFIC_PID%}}}}&STUDY_ID={{{{%STUDY_ID%}}}}"
+        "&SESSION_ID={{%SESSION_ID%}}"
+    )
+
+
+def participants_at(api: Any, url: str, answered: tuple[int, ...]) -> list[str]:
+    """Join one participant per count through the API, answer that many trials; return tokens."""
+    tokens = []
+    for answers in answered:
+        reply = api.post(
+            f"{url}/api/v1/studies/pilot/participants",
+            data={"external_id": f"prolific-{answers:02d}"},
+        )
+        token = reply.json()["token"]
+        tokens.append(token)
+        base = f"{url}/api/v1/participants/{token}"
+        api.post(f"{base}/consent", data={"agree": True})
+        api.post(f"{base}/demographics", data={"age": 25 + answers, "gender": "male"})
+        api.post(f"{base}/instructions", data={})
+        for i in range(answers):
+            shown = api.get(f"{base}/trials/next").json()
+            time.sleep(shown["answerable_in_ms"] / 1000)  # the server counts the clip
+            assert api.post(f"{base}/trials/{i}", data={"rating": i % 7 - 3}).status == 201
+        if answers == 6:
+            assert api.post(f"{base}/post", data={"comments": "ok"}).ok
+    return tokens
+
+
+def check_the_pilot_export(archive: zipfile.ZipFile) -> None:
+    """Check the pilot's zip: its files, the ratings' columns and the participants."""
     assert sorted(archive.namelist()) == [
         "codebook.csv",
         "participants.csv",
@@ -687,4 +714,3 @@ def test_experimenter_creates_monitors_and_exports(live_server, sqlite_url, page
         "prolific-01",
         "prolific-00",
     ]
-    assert page.errors == []

@@ -300,3 +300,15 @@ def test_each_function_of_the_participant_modules_has_a_one_line_docstring(modul
     wrong = [n.name for n in functions
              if len((ast.get_docstring(n) or "").strip().splitlines()) != 1]
     assert wrong == []
+
+
+@pytest.mark.parametrize("path", ["study/i18n.py", "study/participant.py", "study/landing.py",
+                                  "tests/study/test_browser.py", "tests/study/test_i18n.py",
+                                  "tests/study/test_i18n_browser.py", "tests/study/test_phone.py"])
+def test_no_function_of_the_participant_code_is_over_60_lines(path):
+    import ast
+
+    tree = ast.parse((ROOT / path).read_text(encoding="utf-8"))
+    long = [(n.name, n.end_lineno - n.lineno + 1) for n in ast.walk(tree)
+            if isinstance(n, ast.FunctionDef) and n.end_lineno - n.lineno + 1 > 60]
+    assert long == []
