@@ -41,5 +41,9 @@
     errorBox.hidden = false;
     start.disabled = false;
   }
-  start.addEventListener("click", () => { join().catch((e) => { errorBox.textContent = String(e); errorBox.hidden = false; start.disabled = false; }); });
+  start.addEventListener("click", () => {
+    // A thrown error is the browser's own English (offline: "Failed to fetch"); say the
+    // page's sentence instead.
+    join().catch(() => { errorBox.textContent = text.no_connection; errorBox.hidden = false; start.disabled = false; });
+  });
 })();

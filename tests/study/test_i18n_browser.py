@@ -184,3 +184,18 @@ def test_a_post_answer_over_the_limit_is_said_in_japanese(
     assert note.inner_text() == "残り1文字です。"
     assert participant_rows(sqlite_url)[0].comments is None
     assert page.errors == []
+
+
+def test_a_join_without_a_connection_says_so_in_the_page_language(
+    served, sqlite_url, page_for, rating_set  # noqa: F811
+):
+    new_study(sqlite_url, "rating", rating_set, "offline-ja", language="ja")
+    page = page_for()
+    page.goto(f"{served.url}/s/offline-ja")
+    page.route("**/api/v1/studies/*/participants", lambda route: route.abort())
+    page.click("#start")
+    error = page.locator("#join-error")
+    error.wait_for(state="visible")
+    assert error.inner_text() == "サーバーに接続できません。もう一度お試しください。"
+    assert page.locator("#start").is_enabled()
+    page.errors.clear()  # the aborted request is the browser's console error, not the page's
