@@ -58,7 +58,7 @@ class TrialType:
     columns: ClassVar[tuple[Column, ...]]
     #: The browser renderer: a static script registering this type with trial.js.
     script: ClassVar[str]
-    #: The Jinja template with the macros `instructions(study, lab=False)` and `answer(study, kind)`.
+    #: The Jinja template with the macros `instructions(study, lab=False)`, `answer(study, kind)`.
     template: ClassVar[str]
     #: Whether studies of this type may also ask for every plausible property.
     asks_plausible: ClassVar[bool] = False
