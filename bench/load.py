@@ -236,11 +236,14 @@ def postgres_server() -> Iterator[str]:
 
 @contextlib.contextmanager
 def app_server(env: dict[str, str], workers: int, worker_class: str = "gthread",
-               threads: int = 4, server: str = "gunicorn") -> Iterator[tuple[str, int]]:
+               threads: int = 4, server: str = "gunicorn",
+               access_log: bool = True) -> Iterator[tuple[str, int]]:
     """Run `propcomm serve` with the join limit raised (all clients share loopback)."""
     port = free_port()
     log = open(Path(env["PROPCOMM_INSTANCE"]) / f"serve-{port}.log", "w")  # noqa: SIM115
     choice = [] if server == "gunicorn" else ["--server", server]
+    if not access_log:
+        choice.append("--no-access-log")
     proc = subprocess.Popen(
         [PROPCOMM, "serve", "--host", "127.0.0.1", "--port", str(port), *choice,
          "--workers", str(workers), "--threads", str(threads), "--worker-class", worker_class,
@@ -496,7 +499,7 @@ def bench_database(
         started = time.monotonic()
         database_pid = postmaster_pid() if database_url else None
         with app_server(env, args.workers, args.worker_class, args.threads,
-                        args.server) as (url, server_pid):
+                        args.server, args.access_log) as (url, server_pid):
             floor = floor_ms(url, server_pid, args.floor_requests, 8)
             cost, answers = answer_cost_ms(env, url, server_pid, name, Path(tmp),
                                            args.cost_sessions, args.cost_trials, 8)
@@ -624,6 +627,8 @@ def main() -> None:
                              "docs/production.md section 7)")
     parser.add_argument("--worker-class", default="gthread", help="propcomm serve --worker-class")
     parser.add_argument("--threads", type=int, default=4, help="propcomm serve --threads")
+    parser.add_argument("--access-log", action=argparse.BooleanOptionalAction, default=True,
+                        help="propcomm serve --access-log (its default, as in production)")
     parser.add_argument("--floor-requests", type=int, default=2000,
                         help="GET /healthz requests measuring the floor")
     parser.add_argument("--cost-sessions", type=int, default=40,
