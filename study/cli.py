@@ -64,6 +64,7 @@ def _servers() -> list[str]:
     """Return the WSGI servers this install can run (docs/production.md compares them)."""
     import importlib.util
 
+    # The last is the default: granian when installed (a pinned dependency), as measured.
     return ["gunicorn", *(["granian"] if importlib.util.find_spec("granian") else [])]
 
 
@@ -90,9 +91,10 @@ def _run_granian(host: str, port: int, workers: int, threads: int, access_log: b
 @click.command("serve")
 @click.option("--host", default="127.0.0.1", show_default=True)
 @click.option("--port", default=8000, show_default=True, type=int)
-@click.option("--server", type=click.Choice(_servers()), default="gunicorn", show_default=True,
-              envvar="PROPCOMM_SERVER", show_envvar=True,
-              help="WSGI server: gunicorn, or granian (see docs/production.md, section 7).")
+@click.option("--server", type=click.Choice(_servers()), default=_servers()[-1],
+              show_default=True, envvar="PROPCOMM_SERVER", show_envvar=True,
+              help="WSGI server: granian (measured leaner, docs/production.md section 7) "
+                   "or gunicorn.")
 @click.option("--workers", default=2, show_default=True, type=click.IntRange(min=1))
 @click.option("--threads", default=4, show_default=True, type=click.IntRange(min=1),
               help="Threads per worker (gunicorn gevent: connections per worker x 250).")

@@ -198,6 +198,7 @@ def test_serve_refuses_a_join_rate_limit_that_does_not_parse(monkeypatch):
 
     started = []
     monkeypatch.setattr("gunicorn.app.base.BaseApplication.run", lambda self: started.append(1))
+    monkeypatch.setattr("study.cli._run_granian", lambda *args: started.append(2))
     result = CliRunner().invoke(serve, ["--join-rate-limit", "lots"])
     assert result.exit_code == 2 and "'lots' is not a rate limit" in result.output
     assert "--join-rate-limit" in result.output and started == []
@@ -226,14 +227,33 @@ def test_serve_hands_the_join_rate_limit_to_the_app(monkeypatch):
 
     monkeypatch.setattr("gunicorn.app.base.BaseApplication.run", run)
     monkeypatch.setattr("gunicorn.app.base.BaseApplication.__init__", init)
-    result = CliRunner().invoke(serve, ["--no-access-log", "--threads", "6"],
+    result = CliRunner().invoke(serve, ["--server", "gunicorn", "--no-access-log",
+                                        "--threads", "6"],
                                 env={"PROPCOMM_JOIN_RATE_LIMIT": "7 per second"})
     assert result.exit_code == 0, result.output
     assert seen["app"].config["JOIN_RATE_LIMIT"] == "7 per second"
     assert seen["accesslog"] is None and seen["threads"] == 6
     assert "joins limited to 7 per second" in result.output
-    result = CliRunner().invoke(serve, ["--join-rate-limit", "2/minute"])
+    result = CliRunner().invoke(serve, ["--server", "gunicorn", "--join-rate-limit", "2/minute"])
     assert result.exit_code == 0 and seen["app"].config["JOIN_RATE_LIMIT"] == "2/minute"
+
+
+def test_serve_runs_granian_by_default_and_its_workers_get_the_join_limit(monkeypatch):
+    from click.testing import CliRunner
+
+    from study.cli import granian_app, serve
+
+    runs = []
+    monkeypatch.setattr("study.cli._run_granian", lambda *args: runs.append(args))
+    monkeypatch.delenv("PROPCOMM_JOIN_RATE_LIMIT", raising=False)
+    monkeypatch.delenv("PROPCOMM_SERVER", raising=False)
+    result = CliRunner().invoke(serve, ["--workers", "3", "--threads", "5", "--no-access-log",
+                                        "--join-rate-limit", "9 per second"])
+    assert result.exit_code == 0, result.output
+    assert runs == [("127.0.0.1", 8000, 3, 5, False)]
+    assert "granian workers" in result.output
+    # granian's workers build the app themselves, from the environment serve set.
+    assert granian_app().config["JOIN_RATE_LIMIT"] == "9 per second"
 
 
 def test_study_create_offers_groups_only_where_they_can_be_answered(
