@@ -481,8 +481,13 @@ class FastPath:
         data = b""
         if method == "POST":
             length = environ.get("CONTENT_LENGTH") or ""
-            if not length.isdigit() or int(length) > self.app.config["MAX_CONTENT_LENGTH"]:
-                # Chunked, or larger than most bodies may be: Flask applies the limits.
+            # The post-study answers have their own limit, which a deployment may set
+            # lower than the general one (study._post_study_limit applies it in Flask).
+            limit = self.app.config[
+                "POST_MAX_CONTENT_LENGTH" if handler is _post_study else "MAX_CONTENT_LENGTH"
+            ] or self.app.config["MAX_CONTENT_LENGTH"]
+            if not length.isdigit() or int(length) > limit:
+                # Chunked, or larger than this body may be: Flask applies the limits.
                 return self.inner(environ, start_response)
             data = environ["wsgi.input"].read(int(length))
         x = Exchange(self.app, environ, lambda: data, environ.get("CONTENT_TYPE", ""),
