@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import time
 from pathlib import Path
@@ -84,6 +85,23 @@ def words(text: str, names: list[str]) -> list[str]:
     return [n for n in names if re.search(rf"(?<![a-z0-9]){re.escape(n)}(?![a-z0-9])", text, re.I)]
 
 
+_PAGE_TEXT = re.compile(r'(<script type="application/json" id="page-text">)(.*?)(</script>)', re.S)
+
+
+def _without_labels(body: str) -> str:
+    """Take the page text's answer labels out of a page, once checked to name all eight."""
+
+    def drop(match: re.Match[str]) -> str:
+        text = json.loads(match.group(2))
+        labels = text.pop("labels", {})
+        # Every page of a study lists the same labels: all eight properties, whatever the
+        # clips show, so they tell nothing about a trial.
+        assert set(PROPERTIES) <= set(labels), labels
+        return match.group(1) + json.dumps(text) + match.group(3)
+
+    return _PAGE_TEXT.sub(drop, body)
+
+
 def everything(browser: Recorder, drop_choices: bool) -> str:
     """Join every address, header and body the browser received into one text."""
     parts = []
@@ -92,6 +110,7 @@ def everything(browser: Recorder, drop_choices: bool) -> str:
             # The eight choices are offered alike on every trial; take them out once checked.
             body = body.replace(", ".join(f'"{p}"' for p in PROPERTIES), "")
             body = body.replace(",".join(f'"{p}"' for p in PROPERTIES), "")
+            body = _without_labels(body)
         parts += [url, *(f"{k}: {v}" for k, v in headers.items()), body]
     return "\n".join(parts)
 
