@@ -12,9 +12,13 @@ from werkzeug.routing import Rule
 from werkzeug.routing.converters import AnyConverter, IntegerConverter
 
 from analysis.bots import study_stimuli
+from study.lab_sessions import start as start_lab
 
 #: Routes anyone may call; every other route must refuse a visitor who is not logged in.
-PUBLIC_ENDPOINTS = {"static", "healthz", "auth.login", "auth.logout"}
+PUBLIC_ENDPOINTS = {"static", "healthz", "auth.login", "auth.logout",
+                    # A lab session's tablet and display pages, addressed by its key as a
+                    # participant's pages are by their token (tests/study/test_lab.py).
+                    "lab.state", "lab.tablet", "lab.display", "lab.ended_view"}
 PUBLIC_BLUEPRINTS = {"api", "participant", "landing"}
 
 
@@ -346,7 +350,9 @@ def test_every_experimenter_route_refuses_a_visitor_who_is_not_logged_in(platfor
     slug = platform.study("rating")
     client = platform.app.test_client()
     platform.join(client, slug, external_id="visible-pid")
-    known = {"slug": slug, "pid": 1, "name": "participants"}
+    with platform.app.extensions["propcomm.sessions"]() as session, session.begin():
+        lab_key = start_lab(session, slug, "lab-visible", None)[0].key
+    known = {"slug": slug, "pid": 1, "name": "participants", "key": lab_key}
     rules = _experimenter_rules(platform)
     assert len(rules) >= 8, [r.rule for r in rules]
     before = platform.rows()
