@@ -372,31 +372,26 @@ def answerable_in_ms(study: Study, trial: Trial, since: datetime | None, now: da
     return math.ceil(viewing_wait_s(study, trial, since, now) * 1000)
 
 
-def answer(
-    session: Any, participant: Any, index: int, body: dict[str, Any],
-    *, serve_next: bool = False,
-) -> bool:
-    """Store the answer to trial `index`; return False when it replays the stored one.
-
-    With `serve_next`, the next trial is recorded as served at the answer's time (the
-    caller hands it out in the same reply).
-    """
-    study = participant.study
-    kind = trial_type(study.kind)
-    kind.check_answer(study, body)
-    next_index = answered(participant)
+def _replayed(session: Any, participant: Any, index: int, body: dict[str, Any],
+              next_index: int) -> bool:
+    """Tell whether the answer replays the stored one; refuse a different one."""
     # Only an index behind the count can have a stored answer (they form a prefix).
     # A Core row: the trial types read its columns by name, as on a Response.
-    stored = None if index >= next_index else session.execute(
-        _STORED_ANSWER, {"pid": participant.id, "index": index}
-    ).first()
-    if stored is not None:
-        if kind.same_answer(stored, body):
-            return False
-        raise OutOfOrder(
-            f"trial {index} already has a different answer",
-            expected_index=next_index, state=participant.state,
-        )
+    if index >= next_index:
+        return False
+    stored = session.execute(_STORED_ANSWER, {"pid": participant.id, "index": index}).first()
+    if stored is None:
+        return False
+    if trial_type(participant.study.kind).same_answer(stored, body):
+        return True
+    raise OutOfOrder(
+        f"trial {index} already has a different answer",
+        expected_index=next_index, state=participant.state,
+    )
+
+
+def _next_to_answer(participant: Any, index: int, next_index: int) -> Trial:
+    """Return trial `index` if it is the one to answer now; refuse any other."""
     if participant.state in steps.PRE_TRIAL:
         raise OutOfOrder(
             f"finish the {participant.state} step first",
@@ -414,47 +409,78 @@ def answer(
             f"trial {index} is not the next one; answer trial {next_index}",
             expected_index=next_index, state=participant.state,
         )
-    trial = trials[index]
-    now = utcnow()
-    since = served_at(participant, index)
+    return trials[index]
+
+
+def _check_viewing(participant: Any, trial: Trial, body: dict[str, Any],
+                   since: datetime | None, now: datetime) -> None:
+    """Refuse an answer that comes before its clip could have ended (or its release)."""
     if participant.lab:
         # In the lab the experimenter's release (performed on the robot, or the clip
         # ended on the display) serves a trial: that is its viewing rule.
         if since is None:
             raise TooEarly(
-                f"trial {index} was not released yet: the experimenter releases it once "
-                "the demonstration is over", retry_after_ms=1000,
+                f"trial {trial.index} was not released yet: the experimenter releases it "
+                "once the demonstration is over", retry_after_ms=1000,
             )
+        return
     # A page that reported a playback error may answer early: the clip could not play,
     # and the stored playback_errors let the analysis exclude the answer.
-    elif int(body.get("playback_errors", 0)) < 1:
-        wait_ms = answerable_in_ms(study, trial, since, now)
-        if wait_ms > 0:
-            reason = (
-                f"trial {index} was not served yet: fetch it with GET trials/next and answer "
-                "after its clip has played" if since is None else
-                f"trial {index} is answered before its clip could have ended; "
-                f"send the answer again in {wait_ms} ms"
-            )
-            raise TooEarly(reason, retry_after_ms=wait_ms)
-    stored_row = dict(
-            participant_id=participant.id,
-            trial_index=index,
-            clip_id=trial.clip_id,
-            kind=trial.kind,
-            shown_property=trial.property,
-            element=trial.element,
-            repetitions=trial.repetitions,
-            time_ratio=trial.time_ratio,
-            catch_expected=trial.catch_expected,
-            **kind.stored(body),
-            rt_ms=int(body["rt_ms"]) if "rt_ms" in body else None,
-            watched_fraction=body.get("watched_fraction"),
-            replays=int(body.get("replays", 0)),
-            playback_errors=int(body.get("playback_errors", 0)),
-            served_at=since,
-            answered_at=now,
+    if int(body.get("playback_errors", 0)) >= 1:
+        return
+    wait_ms = answerable_in_ms(participant.study, trial, since, now)
+    if wait_ms > 0:
+        reason = (
+            f"trial {trial.index} was not served yet: fetch it with GET trials/next and "
+            "answer after its clip has played" if since is None else
+            f"trial {trial.index} is answered before its clip could have ended; "
+            f"send the answer again in {wait_ms} ms"
+        )
+        raise TooEarly(reason, retry_after_ms=wait_ms)
+
+
+def _answer_row(participant: Any, trial: Trial, body: dict[str, Any],
+                since: datetime | None, now: datetime) -> dict[str, Any]:
+    """Return the responses row of an accepted answer."""
+    return dict(
+        participant_id=participant.id,
+        trial_index=trial.index,
+        clip_id=trial.clip_id,
+        kind=trial.kind,
+        shown_property=trial.property,
+        element=trial.element,
+        repetitions=trial.repetitions,
+        time_ratio=trial.time_ratio,
+        catch_expected=trial.catch_expected,
+        **trial_type(participant.study.kind).stored(body),
+        rt_ms=int(body["rt_ms"]) if "rt_ms" in body else None,
+        watched_fraction=body.get("watched_fraction"),
+        replays=int(body.get("replays", 0)),
+        playback_errors=int(body.get("playback_errors", 0)),
+        served_at=since,
+        answered_at=now,
     )
+
+
+def answer(
+    session: Any, participant: Any, index: int, body: dict[str, Any],
+    *, serve_next: bool = False,
+) -> bool:
+    """Store the answer to trial `index`; return False when it replays the stored one.
+
+    With `serve_next`, the next trial is recorded as served at the answer's time (the
+    caller hands it out in the same reply).
+    """
+    study = participant.study
+    trial_type(study.kind).check_answer(study, body)
+    next_index = answered(participant)
+    if _replayed(session, participant, index, body, next_index):
+        return False
+    trial = _next_to_answer(participant, index, next_index)
+    now = utcnow()
+    since = served_at(participant, index)
+    _check_viewing(participant, trial, body, since, now)
+    stored_row = _answer_row(participant, trial, body, since, now)
     values: dict[str, Any] = {"progress": steps.trial_step(index + 1), **_lease(participant, now)}
     if index + 1 == study.trial_count:
         values["trials_completed_at"] = now  # progress is now the post-study step

@@ -262,8 +262,10 @@ def _walk(client, slug: str) -> tuple[list[tuple[str, int, object]], set[tuple[s
     def send(name, method, path, **kw):
         r = client.open(path, method=method, **kw)
         replies.append((name, r.status_code, plain(r.get_json(silent=True))))
+        # The join's rate-limit reset is a clock time: the two runs may straddle a second.
         headers.update((k, v) for k, v in r.headers.items()
-                       if k.lower() not in ("content-length", "vary", "set-cookie", "date"))
+                       if k.lower() not in ("content-length", "vary", "set-cookie", "date",
+                                            "x-ratelimit-reset"))
         return r
 
     token = send("join", "POST", f"{API}/studies/{slug}/participants", json={}).get_json()["token"]
