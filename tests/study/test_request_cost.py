@@ -7,6 +7,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime
 
+import pytest
 from alembic import command
 from sqlalchemy import event, inspect, select, text
 
@@ -335,11 +336,15 @@ def make_app_csp(url: str) -> str:
 
 
 def test_a_dead_pooled_connection_is_replaced_after_idling(
-    app_for, db_url, new_study, rating_manifest, monkeypatch
+    app_for, db_url, new_study, rating_manifest, monkeypatch, request
 ):
     if not db_url.startswith("postgresql"):
-        return  # SQLite has no server connection to lose
+        pytest.skip("SQLite has no server connection to lose")
     import study.db
+
+    # The engine is shared per URL in this process: later tests must not get the dead
+    # connections this one leaves in its pool.
+    request.addfinalizer(lambda: study.db.dispose_engine(db_url))
 
     client = app_for(db_url).test_client()
     slug = new_study("rating", rating_manifest)
