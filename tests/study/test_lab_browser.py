@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import re
-import shutil
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -22,6 +21,7 @@ from study.studies import StudySettings, create_study
 
 from .conftest import write_clip
 from .manifests import rating_entries, recognition_entries, write_manifest
+from .test_browser import browser  # noqa: F401 - fixture (one Chromium per module)
 
 pytestmark = [pytest.mark.slow, pytest.mark.browser]
 
@@ -31,19 +31,6 @@ TABLET_VIEW = {"width": 1024, "height": 768}
 DISPLAY_VIEW = {"width": 640, "height": 360}
 QUESTIONS = ("Which demonstrations were easiest to read?", "Did more motion make it clearer?")
 RATIOS, SHOWN = (1.0, 3.0), ("heavy", "light")
-
-
-def chromium_path() -> str:
-    """Return the Chromium to drive; skip when there is none, fail when one is misnamed."""
-    chosen = os.environ.get("PROPCOMM_CHROMIUM")
-    if chosen:
-        found = chosen if Path(chosen).exists() else shutil.which(chosen)
-        if not found:
-            pytest.fail(f"PROPCOMM_CHROMIUM={chosen} does not exist")
-        return found
-    if not Path("/usr/bin/chromium").exists():
-        pytest.skip("no Chromium: PROPCOMM_CHROMIUM is unset and /usr/bin/chromium is missing")
-    return "/usr/bin/chromium"
 
 
 def screenshot(page: Any, name: str, docs: str | None = None, full_page: bool = False) -> None:
@@ -84,19 +71,8 @@ def rating_set(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_manifest(folder, "rating", clips, source)
 
 
-@pytest.fixture(scope="module")
-def browser() -> Iterator[Any]:
-    """Launch headless Chromium once for the module."""
-    executable = chromium_path()
-    sync_playwright = pytest.importorskip("playwright.sync_api").sync_playwright
-    with sync_playwright() as pw:
-        instance = pw.chromium.launch(executable_path=executable)
-        yield instance
-        instance.close()
-
-
 @pytest.fixture
-def page_for(browser: Any) -> Iterator[Any]:
+def page_for(browser: Any) -> Iterator[Any]:  # noqa: F811 - the imported fixture
     """Return a function opening a page in its own context (its own device) that records errors."""
     contexts: list[Any] = []
 
