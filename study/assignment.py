@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import secrets
 from dataclasses import dataclass
-from datetime import datetime, timedelta
+from datetime import timedelta
 from typing import Any
 
 from sqlalchemy import Table, bindparam, func, insert, or_, select, update
@@ -17,27 +17,6 @@ from study.models import Participant, Study, utcnow
 def new_token() -> str:
     """Return a 128-bit URL-safe participant token."""
     return secrets.token_urlsafe(16)
-
-
-def lock_study(session: Session, slug: str) -> Study:
-    """Load a study and hold its row lock (FOR UPDATE; SQLite holds its write lock)."""
-    study = session.scalars(select(Study).where(Study.slug == slug).with_for_update()).first()
-    if study is None:
-        raise NotFound(f"no study {slug!r}")
-    return study
-
-
-def row_fill(session: Session, study: Study, now: datetime) -> dict[int, int]:
-    """Count, per design row, completed participants plus unexpired leases."""
-    query = (
-        select(Participant.row, func.count())
-        .where(
-            Participant.study_id == study.id,
-            or_(Participant.trials_completed_at.is_not(None), Participant.lease_expires_at > now),
-        )
-        .group_by(Participant.row)
-    )
-    return {row: count for row, count in session.execute(query).all()}
 
 
 def least_filled_row(fill: dict[int, int], rows: int) -> int:
@@ -55,47 +34,21 @@ def join(
     language: str | None = None,
     lab: bool = False,
 ) -> tuple[Participant, bool]:
-    """Return the participant for an arrival (created or returning); caller commits."""
-    study = lock_study(session, slug)
-    now = utcnow()
-    lease = timedelta(minutes=study.lease_minutes)
-    if external_id is not None:
-        known = session.scalars(
-            select(Participant).where(
-                Participant.study_id == study.id, Participant.external_id == external_id
-            )
-        ).first()
-        if known is not None:
-            # A returning participant keeps their row even if the lease had lapsed.
-            if known.trials_completed_at is None:
-                known.lease_expires_at = now + lease
-            return known, False
-    if study.state != "open":
-        raise NotOpen(f"study {slug!r} is not open")
-    row = least_filled_row(row_fill(session, study, now), study.rows)
-    participant = Participant(
-        study_id=study.id,
-        token=new_token(),
-        row=row,
-        progress=0,  # the consent step
-        external_id=external_id,
-        recruiter_study_id=recruiter_study_id,
-        recruiter_session_id=recruiter_session_id,
-        simulated=simulated,
-        language=language or study.language,
-        lab=lab,
-        completion_code=secrets.token_hex(4).upper(),
-        joined_at=now,
-        lease_expires_at=now + lease,
-    )
-    session.add(participant)
-    session.flush()
-    return participant, True
+    """Return the participant for an arrival (created or returning) as an ORM object."""
+    # The one assignment rule is join_row's; this runs it in the session's transaction
+    # and loads the participant for callers that work with models (the lab sessions).
+    joined = join_row(session.connection(), slug, external_id, recruiter_study_id,
+                      recruiter_session_id, simulated=simulated, language=language, lab=lab)
+    participant = session.scalars(
+        # Afresh: join_row may have just extended the lease of one loaded before.
+        select(Participant).where(Participant.token == joined.token)
+        .execution_options(populate_existing=True)
+    ).one()
+    return participant, joined.created
 
 
-# The join of the API on SQLAlchemy Core: the same statements as `join` (study row lock,
-# returning participant, row fill, insert), without loading ORM objects, whose unit of
-# work cost most of a join's CPU. `join` stays for callers that want the Participant.
+# The join on SQLAlchemy Core (study row lock, returning participant, row fill, insert),
+# without loading ORM objects, whose unit of work cost most of a join's CPU.
 _STUDIES: Table = Study.__table__  # type: ignore[assignment]
 _PARTICIPANTS: Table = Participant.__table__  # type: ignore[assignment]
 _LOCK_STUDY = (
