@@ -141,7 +141,7 @@ def catch_answer(trial: Mapping[str, Any]) -> dict[str, Any] | None:
     if found is None:
         raise BotError(f"cannot read the instructed rating from {source!r}")
     value = int(found.group(2)) * (-1 if found.group(1) in ("-", "\u2212") else 1)
-    from planner.method import RATING_MAX, RATING_MIN
+    from planner.common.method import RATING_MAX, RATING_MIN
 
     if not RATING_MIN <= value <= RATING_MAX:
         raise BotError(f"the instructed rating {value} is outside {RATING_MIN}..{RATING_MAX}")
@@ -151,7 +151,7 @@ def catch_answer(trial: Mapping[str, Any]) -> dict[str, Any] | None:
 def _other_answer(body: Mapping[str, Any], trial: Mapping[str, Any]) -> dict[str, Any]:
     """Return an answer to the same trial that differs from `body` (for a replay check)."""
     if "rating" in body:
-        from planner.method import RATING_MIN
+        from planner.common.method import RATING_MIN
 
         rating = int(body["rating"])
         return {**body, "rating": rating - 1 if rating > RATING_MIN else rating + 1}

@@ -43,8 +43,8 @@ from analysis.report import (
     write_report,
 )
 from analysis.utilities import GroupUtilities, estimate_utilities
-from planner.instance import instance_dir
-from planner.options import number_list
+from planner.common.instance import instance_dir
+from planner.common.options import number_list
 from planner.utilities import UtilityError, UtilityTable, load_utilities
 
 

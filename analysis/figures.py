@@ -16,7 +16,7 @@ import pandas as pd  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from analysis.recognition import CHANCE  # noqa: E402
-from planner.method import RATING_MAX, RATING_MIN  # noqa: E402
+from planner.common.method import RATING_MAX, RATING_MIN  # noqa: E402
 
 
 def png_bytes(fig: Figure, dpi: int = 110) -> bytes:

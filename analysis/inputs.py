@@ -11,8 +11,8 @@ import pandas as pd
 
 from analysis.quality import PolicyError, StudySettings, catch_mask, settings_beside, study_settings
 from planner.catalogue import Catalogue, load_catalogue
-from planner.files import did_you_mean
-from planner.method import PROPERTIES, RATING_MAX, RATING_MIN
+from planner.common.files import did_you_mean
+from planner.common.method import PROPERTIES, RATING_MAX, RATING_MIN
 from planner.utilities import TABLE2_PATH, load_utilities
 
 #: The method's eight property categories (METHOD.md); extended by the planner's tables.

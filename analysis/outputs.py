@@ -16,7 +16,7 @@ from typing import Any
 
 import pandas as pd
 
-from planner.files import atomic_write_text
+from planner.common.files import atomic_write_text
 from planner.utilities import Provenance, UtilityTable, load_utilities, save_utilities
 
 #: Where a utility-table entry comes from (C5): rated in this study, or from the base table.

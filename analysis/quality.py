@@ -10,7 +10,7 @@ from typing import Any
 
 import pandas as pd
 
-from planner.files import FileFormatError, did_you_mean, read_json
+from planner.common.files import FileFormatError, did_you_mean, read_json
 
 #: The kind and schema of the `study.json` a study export writes beside its CSVs.
 STUDY_EXPORT_KIND = "propcomm.study-export"

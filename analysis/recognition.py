@@ -21,7 +21,7 @@ from scipy import stats
 from statsmodels.stats.proportion import proportion_confint
 
 from analysis.quality import drop_catch
-from planner.method import PROPERTIES
+from planner.common.method import PROPERTIES
 
 #: Guessing one of the method's eight properties at random.
 CHANCE = 1.0 / len(PROPERTIES)

@@ -30,8 +30,8 @@ from analysis.elements import NONE
 from analysis.inputs import InputError, Vocabulary, load_vocabulary
 from analysis.quality import drop_catch, simulated_participants
 from planner.catalogue import Catalogue, load_catalogue
-from planner.files import did_you_mean
-from planner.method import PROPERTIES
+from planner.common.files import did_you_mean
+from planner.common.method import PROPERTIES
 from planner.recognition import RecognitionModel, rating_sequence, save_recognition_model
 from planner.utilities import UtilityTable
 

@@ -19,8 +19,8 @@ from analysis.outputs import CARRIED_OVER, MEASURED, EntryKey
 from analysis.quality import ExclusionPolicy, Screening, screen, simulated_participants
 from analysis.recognition import GEE_COVARIANCE, N_BOOT, analyse_recognition
 from analysis.utilities import GroupUtilities, estimate_utilities
-from planner.files import atomic_write_text
-from planner.method import DEFAULT_RATIOS
+from planner.common.files import atomic_write_text
+from planner.common.method import DEFAULT_RATIOS
 from planner.utilities import UtilityTable, load_utilities
 
 _STYLE = """

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from planner.method import RATING_MAX, RATING_MIN
+from planner.common.method import RATING_MAX, RATING_MIN
 
 Clip = tuple[str, str, int]
 
@@ -168,7 +168,7 @@ def simulate_element_answers(
     `utility` is the true table as property -> element -> per-repetition values
     (planner.utilities.UtilityTable.rows).
     """
-    from planner.method import PROPERTIES
+    from planner.common.method import PROPERTIES
 
     model = model or ElementRecognitionModel()
     choices = [*PROPERTIES, NONE]

@@ -294,7 +294,7 @@ def participant_groups(
     else:
         columns = sorted({*ratings.columns, *(participants.columns
                                               if participants is not None else [])})
-        from planner.files import did_you_mean
+        from planner.common.files import did_you_mean
 
         raise GroupingError(f"no participant column {by!r} in the export."
                             + did_you_mean(by, columns) + " (age_band is derived from age)")

@@ -22,7 +22,7 @@ from analysis.recognition import analyse_recognition  # noqa: E402
 from analysis.simulate import simulate_ratings  # noqa: E402
 from analysis.utilities import bootstrap_ci, fit_mixed  # noqa: E402
 from planner.catalogue import load_catalogue  # noqa: E402
-from planner.method import DEFAULT_RATIOS, PROPERTIES  # noqa: E402
+from planner.common.method import DEFAULT_RATIOS, PROPERTIES  # noqa: E402
 from planner.utilities import TABLE2_PATH, load_utilities  # noqa: E402
 
 TARGET_S = 5.0

@@ -112,8 +112,8 @@ def main() -> None:
         os.environ["PROPCOMM_INSTANCE"] = str(folder / "instance")
         from analysis.bots import Walker, flask_transport, run
         from study import create_app
-        from study.auth import create_user
-        from study.dashboard import FIGURES, compute_figures
+        from study.dashboard.auth import create_user
+        from study.dashboard.views import FIGURES, compute_figures
         from study.db import session_factory, upgrade
         from study.studies import StudySettings, create_study
 

@@ -28,7 +28,7 @@ import numpy as np  # noqa: E402
 from analysis.elements import validate_elements  # noqa: E402
 from analysis.recognition_model import fit_recognition_model  # noqa: E402
 from planner.catalogue import load_catalogue  # noqa: E402
-from planner.method import PROPERTIES  # noqa: E402
+from planner.common.method import PROPERTIES  # noqa: E402
 from planner.plan import Plan, plan_all  # noqa: E402
 from planner.recognition import RecognitionModel, rating_sequence  # noqa: E402
 from planner.utilities import TABLE2_PATH, UtilityTable, load_utilities  # noqa: E402

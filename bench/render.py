@@ -15,7 +15,7 @@ _HERE = Path(__file__).resolve().parent
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 
 from planner.catalogue import load_catalogue  # noqa: E402
-from planner.files import write_json  # noqa: E402
+from planner.common.files import write_json  # noqa: E402
 from planner.generator import PlanningError, plan_sequence  # noqa: E402
 from planner.timings import load_timings  # noqa: E402
 from planner.utilities import load_utilities, utilities_to_dict  # noqa: E402

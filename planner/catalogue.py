@@ -10,11 +10,11 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
-from planner.files import FileFormatError, did_you_mean
-from planner.files import read_json as read_versioned_json
+from planner.common.files import FileFormatError, did_you_mean
+from planner.common.files import read_json as read_versioned_json
+from planner.common.instance import DATA_DIR
+from planner.common.method import PROPERTIES
 from planner.holds import INITIAL_HOLD, SAME, leaves
-from planner.instance import DATA_DIR
-from planner.method import PROPERTIES
 
 CATALOGUE_PATH = DATA_DIR / "catalogue.json"
 SCHEMA_VERSION = 1

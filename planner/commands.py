@@ -11,10 +11,10 @@ from typing import Any
 import click
 
 from planner.catalogue import Catalogue, load_catalogue
+from planner.common.method import DEFAULT_RATIOS as RATIOS
+from planner.common.options import number_list
 from planner.generator import ALGORITHMS, plan_sequence
 from planner.holds import INITIAL_HOLD
-from planner.method import DEFAULT_RATIOS as RATIOS
-from planner.options import number_list
 from planner.plan import (
     CATEGORY_RULE,
     NO_TRANSITIONS_NOTE,

@@ -10,8 +10,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from planner.catalogue import SCHEMA_VERSION, STAGES, Catalogue, load_catalogue
-from planner.files import FileFormatError, check_header, read_json, write_json
-from planner.method import DEFAULT_RATIOS
+from planner.common.files import FileFormatError, check_header, read_json, write_json
+from planner.common.method import DEFAULT_RATIOS
 
 if TYPE_CHECKING:
     from planner.recognition import RecognitionModel

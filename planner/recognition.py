@@ -18,8 +18,8 @@ from types import MappingProxyType
 from typing import Any
 
 from planner.catalogue import Catalogue, load_catalogue
-from planner.files import FileFormatError, check_header, did_you_mean, read_json, write_json
-from planner.method import PROPERTIES
+from planner.common.files import FileFormatError, check_header, did_you_mean, read_json, write_json
+from planner.common.method import PROPERTIES
 
 KIND = "propcomm.recognition-model"
 SCHEMA_VERSION = 1

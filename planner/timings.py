@@ -17,7 +17,7 @@ from planner.catalogue import (
     did_you_mean,
     read_json,
 )
-from planner.instance import DATA_DIR
+from planner.common.instance import DATA_DIR
 
 TIMINGS_PATH = DATA_DIR / "timings.json"
 KIND = "propcomm.timings"

@@ -19,9 +19,9 @@ from planner.catalogue import (
     load_catalogue,
     read_json,
 )
-from planner.files import atomic_write_text, did_you_mean, write_json
-from planner.instance import DATA_DIR, instance_dir
-from planner.method import RATING_MAX, RATING_MIN
+from planner.common.files import atomic_write_text, did_you_mean, write_json
+from planner.common.instance import DATA_DIR, instance_dir
+from planner.common.method import RATING_MAX, RATING_MIN
 
 TABLE2_PATH = DATA_DIR / "utilities" / "table2.json"
 KIND = "propcomm.utilities"

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from planner.catalogue import DEFAULT_SEQUENCE, Catalogue, CatalogueError
-from planner.files import did_you_mean
+from planner.common.files import did_you_mean
 from planner.holds import INITIAL_HOLD, HoldError, regrasp_costs
 from planner.holds import chain as chain_steps
 from planner.plan import TRANSITION, Plan

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 from tqdm import tqdm
 
-from planner.method import DEFAULT_RATIOS
+from planner.common.method import DEFAULT_RATIOS
 from sim.clips import ClipJob
 from sim.manifest import ClipRecord, ManifestError, load_manifest, write_manifest
 from sim.parallel import RenderReport, describe_failures, ensure_segments

@@ -10,14 +10,6 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from planner.catalogue import Catalogue, Motion
-from planner.trajectory import (
-    CollisionDetected,
-    JointTrajectory,
-    Limits,
-    MotionPlanningError,
-    UnreachableSubgoal,
-    plan_motion,
-)
 from sim.kinematics import DOF, INDEX, Kinematics, arm_slice, pose
 from sim.motions import (
     HandTarget,
@@ -28,6 +20,14 @@ from sim.motions import (
     mirror,
 )
 from sim.robot import ARMS
+from sim.trajectory import (
+    CollisionDetected,
+    JointTrajectory,
+    Limits,
+    MotionPlanningError,
+    UnreachableSubgoal,
+    plan_motion,
+)
 
 #: A hand target is reached within this distance (m) ...
 POS_TOLERANCE = 0.006

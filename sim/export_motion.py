@@ -25,8 +25,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from planner.catalogue import Catalogue
-from planner.files import atomic_write_bytes, atomic_write_text, did_you_mean
-from planner.method import PROPERTIES
+from planner.common.files import atomic_write_bytes, atomic_write_text, did_you_mean
+from planner.common.method import PROPERTIES
 from sim.robot import ARMS
 
 if TYPE_CHECKING:
@@ -585,7 +585,7 @@ def open_exporter(joints: Sequence[str] | None = None) -> tuple[MotionExporter, 
     # Checked before the simulator starts, so a typo costs nothing.
     check_joints(list(joints) if joints else robot_joints(), limits)
     from planner.catalogue import load_catalogue
-    from planner.instance import instance_dir
+    from planner.common.instance import instance_dir
     from sim.execute import Executor
     from sim.kinematics import Kinematics
     from sim.measure import model_hash

@@ -19,6 +19,8 @@ HEAD = ("head_1_joint", "head_2_joint")
 LIMIT_MARGIN = 0.25
 #: ... moving back by this share of the intrusion per sample.
 LIMIT_GAIN = 0.3
+#: Deepest contact (m) a robot link may have with the table top (PyBullet's contact slop).
+TABLE_PENETRATION = 0.002
 #: Finger flexion at closure 1 (the Hey5 flex joints' upper limit is 0.785 rad).
 FINGER_CLOSED = 0.78
 
@@ -166,10 +168,11 @@ class Kinematics:
         return self.link_pose(f"arm_{side}_7_link") @ self.robot.grasp_offset[side]
 
     def limits(self, side: str) -> tuple[np.ndarray, np.ndarray]:
-        """Return lower and upper limits of one arm's joints."""
+        """Return the soft (safety-controller) lower and upper limits of one arm's joints."""
         names = self.robot.arm_joints(side)
-        return (np.array([self.robot.lower[n] for n in names]),
-                np.array([self.robot.upper[n] for n in names]))
+        soft = self.robot.description
+        return (np.array([soft[n].soft_lower for n in names]),
+                np.array([soft[n].soft_upper for n in names]))
 
     def _arm_chain(self, side: str, q: np.ndarray) -> _ArmChain:
         """Set the state to q and gather what one arm's IK iterations read and write."""
@@ -277,9 +280,8 @@ class Kinematics:
             if pair not in self.allowed_pairs and ct[8] < -depth:
                 return f"self-collision {names[ct[3]]} / {names[ct[4]]}"
         for ct in p.getContactPoints(body, self.world.table, physicsClientId=c):
-            # A palm or finger may rest on the table top (hands slide under the box there).
-            hand = names[ct[3]].startswith("hand_") or names[ct[3]].endswith("_7_link")
-            if ct[8] < (-0.01 if hand else -0.002):
+            # A palm or finger may rest on the table top, never sink into it.
+            if ct[8] < -TABLE_PENETRATION:
                 return f"{names[ct[3]]} hits the table"
         holding = set(object_held) if isinstance(object_held, set) else set(
             ARMS if object_held else ())

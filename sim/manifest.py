@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from planner.catalogue import load_catalogue
-from planner.files import atomic_write_text, did_you_mean
+from planner.common.files import atomic_write_text, did_you_mean
 from sim.render import sha256_file
 
 KIND = "propcomm.clip-manifest"

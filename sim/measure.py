@@ -61,8 +61,8 @@ def _executor() -> Executor:
 
 def run_job(job: Job) -> tuple[Job, float]:
     """Execute one job and return its duration in seconds; raise MeasureError on failure."""
-    from planner.trajectory import MotionPlanningError
     from sim.motions import MotionDataError
+    from sim.trajectory import MotionPlanningError
 
     ex = _executor()
     kind, a, b = job

@@ -11,8 +11,8 @@ from typing import Any
 
 import click
 
-from planner.method import DEFAULT_RATIOS as RATIOS
-from planner.options import number_list
+from planner.common.method import DEFAULT_RATIOS as RATIOS
+from planner.common.options import number_list
 from planner.plan import OBJECTIVES, TRANSITION_MODES
 
 DEFAULT_RATIOS = ",".join(f"{r:g}" for r in RATIOS)

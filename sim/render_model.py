@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from planner.files import atomic_write_bytes
+from planner.common.files import atomic_write_bytes
 from sim.robot import (
     PACKAGE_PREFIX,
     RobotModel,

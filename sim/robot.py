@@ -30,6 +30,13 @@ KEEP_JOINTS = re.compile(
     r"|^hand_(left|right)_(thumb|index|middle|ring|little)_flex_[123]_joint$"
 )
 ARMS = ("left", "right")
+#: Each Hey5 actuator's position at hand closure 1: the values PAL's own close_both motion
+#: commands (tiago_dual_bringup's motions file), short of the description's upper limits
+#: (6.28, 6.81, 9.25 rad) so a closed hand is never driven into its end stop.
+HEY5_CLOSED = {"thumb": 6.2, "index": 6.8, "mrl": 9.2}
+#: Share of the Hey5 actuators' velocity limits the simulated hand closes at, so the
+#: real motors keep a margin instead of running pinned at their limit.
+HEY5_SPEED_SHARE = 0.9
 #: Fixed joints from the last arm link to the Hey5 grasping frame (merged away at load).
 GRASP_CHAIN = (
     "arm_{side}_tool_joint",
@@ -129,6 +136,50 @@ def quiet_stdout() -> Iterator[None]:
 
 
 @dataclass(frozen=True)
+class JointLimit:
+    """One joint's limits in the description: hard range, safety-controller range, speed."""
+
+    lower: float
+    upper: float
+    velocity: float
+    soft_lower: float
+    soft_upper: float
+
+
+def description_limits(path: Path | None = None) -> dict[str, JointLimit]:
+    """Return every revolute and prismatic joint's limits as the full description states them.
+
+    The soft range is the safety controller's (PAL keeps arm joints 1-4 and the head 0.07
+    rad inside the hard range); a joint without one gets its hard range.
+    """
+    root = ET.parse(path or _find_robots_dir() / SOURCE_URDF).getroot()
+    out = {}
+    for joint in root.findall("joint"):
+        limit = joint.find("limit")
+        if joint.get("type") not in ("revolute", "prismatic") or limit is None:
+            continue
+        lo, hi = float(limit.get("lower", "0")), float(limit.get("upper", "0"))
+        safety = joint.find("safety_controller")
+        soft_lo, soft_hi = lo, hi
+        if safety is not None:
+            soft_lo = max(lo, float(safety.get("soft_lower_limit", lo)))
+            soft_hi = min(hi, float(safety.get("soft_upper_limit", hi)))
+        out[str(joint.get("name"))] = JointLimit(lo, hi, float(limit.get("velocity", "0")),
+                                                 soft_lo, soft_hi)
+    return out
+
+
+def hand_closure_rate(limits: dict[str, JointLimit], side: str = "left") -> float:
+    """Return the fastest hand closure (per second) that keeps every Hey5 actuator in its limit.
+
+    Closure c puts actuator a at c * HEY5_CLOSED[a], so the slowest actuator relative to its
+    closed position sets the pace (middle-ring-little: 3.56 rad/s over 9.2 rad).
+    """
+    return HEY5_SPEED_SHARE * min(limits[f"hand_{side}_{a}_joint"].velocity / closed
+                                  for a, closed in HEY5_CLOSED.items())
+
+
+@dataclass(frozen=True)
 class RobotModel:
     """A loaded reduced TIAGo++: body id and the indices of its movable joints."""
 
@@ -140,6 +191,8 @@ class RobotModel:
     upper: dict[str, float]
     velocity: dict[str, float]
     grasp_offset: dict[str, np.ndarray]
+    #: The description's limits by joint name (soft ranges and the Hey5 actuators too).
+    description: dict[str, JointLimit]
 
     def arm_joints(self, side: str) -> list[str]:
         """Return the 7 arm joint names of one side, shoulder first."""
@@ -178,6 +231,5 @@ def describe_robot(client: int, body: int) -> RobotModel:
         if info[2] in (p.JOINT_REVOLUTE, p.JOINT_PRISMATIC):
             joint_index[name] = i
             lower[name], upper[name], velocity[name] = info[8], info[9], info[11]
-    return RobotModel(
-        client, body, joint_index, link_index, lower, upper, velocity, grasp_offsets()
-    )
+    return RobotModel(client, body, joint_index, link_index, lower, upper, velocity,
+                      grasp_offsets(), description_limits())

@@ -14,8 +14,8 @@ from typing import Any
 import numpy as np
 
 from planner.catalogue import Catalogue, load_catalogue
-from planner.files import atomic_write_bytes, atomic_write_text
-from planner.instance import instance_dir
+from planner.common.files import atomic_write_bytes, atomic_write_text
+from planner.common.instance import instance_dir
 from sim.motions import MotionData, load_motion_data
 from sim.render_model import CELL_M, MESH_VERSION
 from sim.scene import Scene, load_scene
@@ -28,7 +28,7 @@ TAIL_S = 0.5
 MAX_PLAYBACK_SPEED = 100.0
 #: Code (besides the data) that decides what a segment shows.
 _CODE = ("sim/execute.py", "sim/motions.py", "sim/kinematics.py", "sim/robot.py",
-         "planner/trajectory.py", "sim/view.py", "sim/render_model.py")
+         "sim/trajectory.py", "sim/view.py", "sim/render_model.py")
 _ROOT = Path(__file__).resolve().parent.parent
 
 

@@ -135,10 +135,15 @@ def _api_errors(app: Flask) -> None:
 
 def create_app(test_config: dict[str, Any] | None = None) -> Flask:
     """Build the study platform application."""
-    from planner.instance import instance_dir
-    from study import api, auth, dashboard, i18n, lab, landing, participant
+    from planner.common.instance import instance_dir
+    from study import i18n, landing
+    from study.dashboard import auth
+    from study.dashboard import views as dashboard
     from study.db import default_database_url, session_factory
     from study.extensions import csrf, limiter, login_manager
+    from study.lab import pages as lab
+    from study.participant import api
+    from study.participant import pages as participant
 
     instance = instance_dir()
     app = Flask(__name__, instance_path=str(instance), instance_relative_config=True)

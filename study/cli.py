@@ -158,7 +158,7 @@ def user_group() -> None:
 @url_option
 def user_create(email: str, database_url: str | None) -> None:
     """Create an experimenter; the password is read from stdin."""
-    from study.auth import create_user
+    from study.dashboard.auth import create_user
 
     password = sys.stdin.readline().rstrip("\r\n")
     try:

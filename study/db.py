@@ -16,7 +16,7 @@ from sqlalchemy.exc import DisconnectionError
 from sqlalchemy.orm import Session, sessionmaker
 
 import study
-from planner.instance import instance_dir
+from planner.common.instance import instance_dir
 
 WRITE_OPTION = "propcomm_write"
 #: A pooled server connection unused for longer than this is pinged before it is handed

@@ -15,7 +15,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from planner.method import PROPERTIES, RATING_SCALE
+from planner.common.method import PROPERTIES, RATING_SCALE
 
 __all__ = [
     "ELEMENT_RECOGNITION",

@@ -11,8 +11,7 @@ from typing import Any
 
 import click
 
-from planner.options import number_list
-from study.assignment import least_filled_row
+from planner.common.options import number_list
 from study.design import (
     KINDS,
     PROPERTIES,
@@ -22,6 +21,7 @@ from study.design import (
     kind_design,
     trial_list,
 )
+from study.participant.assignment import least_filled_row
 
 Clip = dict[str, Any]
 
@@ -182,8 +182,8 @@ def _rating_set(ratios: Sequence[float] | None, utilities: str | None) -> list[A
 def _recognition_set(ratios: Sequence[float] | None, utilities: str | None) -> list[Any]:
     """Return the recognition-set clip jobs: the planned sequence per property x ratio."""
     from planner.catalogue import load_catalogue
+    from planner.common.method import DEFAULT_RATIOS
     from planner.generator import plan_sequence
-    from planner.method import DEFAULT_RATIOS
     from planner.timings import load_timings
     from planner.utilities import load_utilities
     from sim.clips import recognition_job

@@ -3,7 +3,7 @@
 The service, assignment and trial types raise the domain errors below, which say what
 went wrong in the participant's progress and name the field or the expected step; they
 know nothing of HTTP, so the CLI and the demo can call the same functions. Only the API
-(study.api) maps them to statuses; ApiError is what its own request checks raise.
+(study.participant.api) maps them to statuses; ApiError is what its own request checks raise.
 """
 
 from __future__ import annotations

@@ -12,10 +12,10 @@ import pandas as pd
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from planner.files import write_json
+from planner.common.files import write_json
 from study.db import session_factory
 from study.models import InterviewNote, LabEvent, LabSession, Participant, Response, Study, utcnow
-from study.service import VIEWING_TOLERANCE_S
+from study.participant.service import VIEWING_TOLERANCE_S
 from study.stimuli import stimulus_map
 from study.studies import exclusion_policy_of, find_study
 from study.trial_types import TRIAL_TYPES, trial_type
@@ -359,7 +359,7 @@ def _lab_events_frame(session: Session, people: list[Participant]) -> pd.DataFra
 
 def _trial_clip(person: Participant, index: int) -> str | None:
     """Return the clip id of a participant's trial (its design row's order)."""
-    from study.service import trials_of
+    from study.participant.service import trials_of
 
     trials = trials_of(person)
     return trials[index].clip_id if 0 <= index < len(trials) else None

@@ -139,7 +139,7 @@ class Participant(Base):
     simulated: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
     # The language the participant's pages were shown in (None before migration 0006).
     language: Mapped[str | None] = mapped_column(String(16), nullable=True)
-    # In a lab session (study.lab): a trial is served when the experimenter releases it
+    # In a lab session (study.lab.pages): a trial is served when the experimenter releases it
     # (performed on the robot, or its clip ended on the display), never by the API.
     lab: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
     served_index: Mapped[int | None] = mapped_column(Integer, nullable=True)
@@ -212,7 +212,7 @@ class LabSession(Base):
     __tablename__ = "lab_sessions"
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    # The pages' own url-safe key (study.lab), never the participant's token.
+    # The pages' own url-safe key (study.lab.pages), never the participant's token.
     key: Mapped[str] = mapped_column(String(64), unique=True)
     study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
     participant_id: Mapped[int] = mapped_column(
@@ -240,7 +240,7 @@ class LabEvent(Base):
         ForeignKey("lab_sessions.id", ondelete="CASCADE"), index=True
     )
     trial_index: Mapped[int] = mapped_column(Integer)
-    # study.lab_sessions.EVENTS: play_requested, clip_ended, performed, released.
+    # study.lab.sessions.EVENTS: play_requested, clip_ended, performed, released.
     event: Mapped[str] = mapped_column(String(32))
     # Who caused it: the experimenter's email, or "display" for the second screen.
     by: Mapped[str | None] = mapped_column(String(254), nullable=True)

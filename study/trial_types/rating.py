@@ -6,7 +6,7 @@ from typing import TYPE_CHECKING, Any
 
 from flask_babel import lazy_gettext
 
-from planner.method import RATING_MAX, RATING_MIN
+from planner.common.method import RATING_MAX, RATING_MIN
 from study.design import Trial
 from study.trial_types import Column, TrialType, register
 

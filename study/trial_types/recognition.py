@@ -7,7 +7,7 @@ from collections import Counter
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
-from planner.method import PROPERTIES
+from planner.common.method import PROPERTIES
 from study.design import Trial, recognition_choices
 from study.errors import InvalidAnswer
 from study.trial_types import Column, TrialType, register

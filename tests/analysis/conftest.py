@@ -12,7 +12,7 @@ import pytest
 from click.testing import CliRunner
 
 from analysis.simulate import Clip
-from planner.cli import main
+from planner.common.cli import main
 
 #: Rated clips spanning repeatable and unrepeatable elements of several properties.
 CLIPS: tuple[Clip, ...] = (
@@ -94,7 +94,7 @@ def create_rating_study(database: str, slug: str, manifest: Path) -> None:
     """Upgrade a database and create a rating study over a manifest, through the CLI."""
     from click.testing import CliRunner
 
-    from planner.cli import main
+    from planner.common.cli import main
 
     for args in (["db", "upgrade", "--database-url", database],
                  ["study", "create", "--kind", "rating", "--slug", slug, "--clips",

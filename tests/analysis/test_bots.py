@@ -15,10 +15,10 @@ from click.testing import CliRunner
 from werkzeug.serving import make_server
 
 from analysis.bots import Bot, Call, Reply, Walker, catch_answer, httpx_transport, run
-from analysis.bots_cli import bots_command
 from analysis.inputs import load_vocabulary, study_frames
+from analysis.orchestrate.commands import bots_command
 from analysis.simulate import RatingModel, RecognitionModel, plan_evidence
-from planner.cli import main
+from planner.common.cli import main
 from planner.utilities import load_utilities
 from study import create_app
 from study.db import dispose_engine, upgrade

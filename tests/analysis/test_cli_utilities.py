@@ -12,7 +12,7 @@ import pandas as pd
 from click.testing import CliRunner
 
 from analysis.simulate import Clip, simulate_ratings
-from planner.cli import main
+from planner.common.cli import main
 from planner.utilities import TABLE2_PATH, load_utilities
 
 

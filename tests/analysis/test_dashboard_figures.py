@@ -8,9 +8,9 @@ from pathlib import Path
 from click.testing import CliRunner
 
 from analysis.figures import dashboard_figures
-from analysis.loop import serve_study
+from analysis.orchestrate.loop import serve_study
 from analysis.simulate import Clip
-from planner.cli import main
+from planner.common.cli import main
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

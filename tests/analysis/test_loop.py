@@ -10,9 +10,9 @@ import pandas as pd
 import pytest
 from click.testing import CliRunner
 
-from analysis.bots_cli import bots_command, loop_command
 from analysis.inputs import study_ratings
-from analysis.loop import (
+from analysis.orchestrate.commands import bots_command, loop_command
+from analysis.orchestrate.loop import (
     LoopError,
     LoopSettings,
     completed_participants,
@@ -276,7 +276,13 @@ def _element_answers(database: str, slug: str) -> pd.DataFrame:
 def test_element_study_bots_fit_a_model_the_planner_uses(
     tmp_path: Path, rating_manifest: Callable[[Path, tuple[Clip, ...]], Path],
 ) -> None:
-    from analysis.loop import collect, create_study, fit_model, objective_changes, plan_keys
+    from analysis.orchestrate.loop import (
+        collect,
+        create_study,
+        fit_model,
+        objective_changes,
+        plan_keys,
+    )
     from analysis.simulate import ELEMENT_KIND
     from planner.recognition import load_recognition_model
     from study.db import upgrade
@@ -332,7 +338,7 @@ def test_a_whole_loop_with_the_element_study_replans_for_recognition(
 ) -> None:
     # Placeholder clips stand in for rendering: the stages, studies, bots, fit and replan
     # are the real ones.
-    import analysis.loop as loop_module
+    import analysis.orchestrate.loop as loop_module
     from sim.manifest import ClipRecord, write_manifest
     from sim.render import sha256_file
 
@@ -384,7 +390,7 @@ def test_a_whole_loop_with_the_element_study_replans_for_recognition(
 def test_the_bots_command_answers_an_element_study(
     tmp_path: Path, rating_manifest: Callable[[Path, tuple[Clip, ...]], Path],
 ) -> None:
-    from analysis.loop import create_study
+    from analysis.orchestrate.loop import create_study
     from analysis.simulate import ELEMENT_KIND
     from study.db import upgrade
 

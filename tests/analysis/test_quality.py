@@ -14,8 +14,8 @@ from analysis.inputs import InputError, validate_ratings, validate_recognition
 from analysis.quality import ExclusionPolicy, PolicyError, screen, study_settings
 from analysis.recognition import analyse_recognition
 from analysis.utilities import estimate_utilities
-from planner.cli import main
-from planner.method import PROPERTIES
+from planner.common.cli import main
+from planner.common.method import PROPERTIES
 
 CLIPS = (("light", "rotate", 1), ("light", "rotate", 2), ("heavy", "fail", 1))
 

@@ -28,7 +28,7 @@ from analysis.recognition import (
     unbiased_hit_rates,
     wilson_interval,
 )
-from planner.cli import main
+from planner.common.cli import main
 
 RATIOS = (1.0, 1.5, 2.0, 2.5, 3.0)
 
@@ -360,7 +360,7 @@ def test_group_level_rates_merge_rows_and_columns(tmp_path) -> None:
     """Hot shown and cold (or the group name) chosen is right at the temperature level."""
     from click.testing import CliRunner
 
-    from planner.cli import main
+    from planner.common.cli import main
 
     rows = []
     answers = {"hot": ["hot", "cold", "temperature", "smelly"],

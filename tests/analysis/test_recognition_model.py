@@ -19,8 +19,8 @@ from analysis.recognition_model import (
     simulate_element_answers,
 )
 from planner.catalogue import load_catalogue
-from planner.cli import main
-from planner.method import PROPERTIES
+from planner.common.cli import main
+from planner.common.method import PROPERTIES
 from planner.recognition import RecognitionModel, load_recognition_model, rating_sequence
 from planner.utilities import load_utilities
 

@@ -11,9 +11,9 @@ import pytest
 from click.testing import CliRunner
 from sqlalchemy import text
 
-from analysis.loop import serve_study
+from analysis.orchestrate.loop import serve_study
 from analysis.simulate import Clip
-from planner.cli import main
+from planner.common.cli import main
 from study.db import dispose_engine, session_factory
 
 CLIPS: tuple[Clip, ...] = (("light", "rotate", 1), ("light", "rotate", 2),

@@ -199,7 +199,7 @@ class Platform:
 
     def user(self, email: str = "lab@example.org", password: str = "correct horse") -> str:
         """Create an experimenter account and return its email."""
-        from study.auth import create_user
+        from study.dashboard.auth import create_user
 
         with self.app.extensions["propcomm.sessions"]() as session, session.begin():
             create_user(session, email, password)

@@ -12,7 +12,7 @@ from werkzeug.routing import Rule
 from werkzeug.routing.converters import AnyConverter, IntegerConverter
 
 from analysis.bots import study_stimuli
-from study.lab_sessions import start as start_lab
+from study.lab.sessions import start as start_lab
 
 #: Routes anyone may call; every other route must refuse a visitor who is not logged in.
 PUBLIC_ENDPOINTS = {"static", "healthz", "auth.login", "auth.logout",

@@ -10,7 +10,7 @@ import pytest
 from click.testing import CliRunner
 
 from planner.catalogue import load_catalogue
-from planner.cli import main
+from planner.common.cli import main
 from planner.generator import plan_sequence
 from planner.plan import plan_all, plan_changes
 from planner.timings import load_timings
@@ -274,7 +274,7 @@ def test_utilities_diff_lists_utility_only_changes_apart(tmp_path: Path) -> None
 
 def _demo_model(path: Path) -> Path:
     """Write a model whose evidence is 1.5 x Table II's utilities (shared elements confuse)."""
-    from planner.method import PROPERTIES
+    from planner.common.method import PROPERTIES
     from planner.recognition import RecognitionModel, save_recognition_model
 
     table = load_utilities(TABLE2_PATH)

@@ -10,6 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from planner.catalogue import SAME, STAGES, load_catalogue
+from planner.common.method import DEFAULT_RATIOS
 from planner.generator import (
     ALGORITHMS,
     PlanningError,
@@ -26,7 +27,6 @@ from planner.generator.problem import (
     limit_units,
     units,
 )
-from planner.method import DEFAULT_RATIOS
 from planner.plan import load_plan
 from planner.timings import load_timings
 from planner.utilities import load_utilities

@@ -6,8 +6,8 @@ import click
 import pytest
 from click.testing import CliRunner
 
-from planner.cli import main
-from planner.options import number_list
+from planner.common.cli import main
+from planner.common.options import number_list
 
 
 def test_numbers_are_parsed_in_order_and_blanks_skipped() -> None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import pytest
 
 from planner.catalogue import load_catalogue
-from planner.method import DEFAULT_RATIOS, PROPERTIES
+from planner.common.method import DEFAULT_RATIOS, PROPERTIES
 from planner.plan import TRANSITION_MODES, Plan, plan_all
 from planner.timings import load_timings
 from planner.utilities import TABLE2_PATH, load_utilities

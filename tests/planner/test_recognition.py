@@ -11,7 +11,7 @@ from typing import Any
 import pytest
 
 from planner.catalogue import load_catalogue
-from planner.method import PROPERTIES
+from planner.common.method import PROPERTIES
 from planner.recognition import (
     NONE,
     RecognitionModel,

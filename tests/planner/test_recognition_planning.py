@@ -12,6 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from planner.catalogue import STAGES, load_catalogue
+from planner.common.method import DEFAULT_RATIOS, PROPERTIES
 from planner.generator import (
     PlanningError,
     group_utilities,
@@ -19,7 +20,6 @@ from planner.generator import (
     solve_recognition,
 )
 from planner.generator.problem import Problem, limit_units
-from planner.method import DEFAULT_RATIOS, PROPERTIES
 from planner.plan import CATEGORY_RULE, PlanFormatError, load_plan, plan_all, save_plan
 from planner.recognition import RecognitionModel
 from planner.timings import load_timings

@@ -98,8 +98,8 @@ def test_variants_take_no_longer_than_the_default_they_replace() -> None:
 
 def _plans(ratio: float) -> dict[str, tuple[tuple[str, int], ...]]:
     """Return property -> planned (element, repetitions) steps at a ratio, shipped data."""
+    from planner.common.method import PROPERTIES
     from planner.generator import plan_sequence
-    from planner.method import PROPERTIES
 
     return {p: tuple((e.element, e.repetitions) for e in plan_sequence(p, ratio).key_elements())
             for p in PROPERTIES}

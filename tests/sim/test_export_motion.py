@@ -18,7 +18,7 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from planner.catalogue import load_catalogue
-from planner.cli import main
+from planner.common.cli import main
 from planner.generator import plan_sequence
 from planner.plan import TRANSITION, Plan
 from planner.timings import load_timings

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from planner.catalogue import load_catalogue
-from planner.trajectory import UnreachableSubgoal
 from sim.execute import Execution, Executor
 from sim.motions import MotionData
+from sim.trajectory import UnreachableSubgoal
 
 CATALOGUE = load_catalogue()
 RUNS = [pytest.param(m.id, r, id=f"{m.id}-r{r}") for m in CATALOGUE.motions
@@ -115,8 +115,8 @@ def test_bad_repetitions_and_hold_are_refused(executor: Executor) -> None:
 
 
 def test_motion_planner_does_not_import_pybullet() -> None:
-    """planner.trajectory takes IK and collision as functions and never loads a simulator."""
-    code = "import sys, planner.trajectory; print('pybullet' in sys.modules)"
+    """sim.trajectory takes IK and collision as functions and never loads a simulator."""
+    code = "import sys, sim.trajectory; print('pybullet' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
     assert out.stdout.strip() == "False"

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from planner.catalogue import load_catalogue
-from planner.trajectory import MotionPlanningError
 from sim.execute import Execution, Executor
 from sim.kinematics import INDEX, arm_slice
 from sim.motions import MotionData, MotionDataError, load_motion_data
+from sim.trajectory import MotionPlanningError
 
 CATALOGUE = load_catalogue()
 DATA = load_motion_data()

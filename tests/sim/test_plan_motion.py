@@ -1,4 +1,4 @@
-"""planner.trajectory on a toy world: a point robot in the plane, a wall, and a way around it."""
+"""sim.trajectory on a toy world: a point robot in the plane, a wall, and a way around it."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from planner.trajectory import (
+from sim.trajectory import (
     CollisionDetected,
     Limits,
     UnreachableSubgoal,

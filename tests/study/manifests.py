@@ -11,7 +11,7 @@ from sim.manifest import ClipRecord
 from sim.manifest import write_manifest as write_clip_manifest
 
 #: Clip length of the test manifests: short, since the server accepts an answer only after
-#: the clip (less study.service.VIEWING_TOLERANCE_S) has had time to play (CONTRACTS C2).
+#: the clip (less study.participant.service.VIEWING_TOLERANCE_S) has had time to play.
 CLIP_S = 0.3
 
 

@@ -485,7 +485,7 @@ def _backdate_serving(url: str, token: str, seconds: float) -> None:
 def test_an_answer_before_the_clip_could_end_is_refused(
     client, db_url, new_study, tmp_path, clip_source
 ):
-    from study.service import VIEWING_TOLERANCE_S
+    from study.participant.service import VIEWING_TOLERANCE_S
 
     slug = new_study("rating", _long_clips(tmp_path, clip_source, 30.0))
     token = start(client, slug)
@@ -527,7 +527,7 @@ def test_an_answer_before_the_clip_could_end_is_refused(
 
 
 def test_waiting_answerable_in_ms_is_enough(client, db_url, new_study, rating_manifest):
-    from study.service import VIEWING_TOLERANCE_S
+    from study.participant.service import VIEWING_TOLERANCE_S
 
     from .manifests import CLIP_S
 
@@ -653,8 +653,8 @@ def test_one_progress_index_walks_every_step_instructions_included(
 def test_service_steps_raise_domain_errors_without_http(db_url, new_study, rating_manifest):
     import pytest
 
-    from study import assignment, service
     from study.errors import NotFound, OutOfOrder
+    from study.participant import assignment, service
 
     slug = new_study("rating", rating_manifest)
     with session_factory(db_url)() as s, s.begin():
@@ -672,7 +672,7 @@ def test_service_steps_raise_domain_errors_without_http(db_url, new_study, ratin
 def test_the_answer_reply_carries_the_next_trial_served_at_once(
     client, db_url, new_study, tmp_path, clip_source
 ):
-    from study.service import VIEWING_TOLERANCE_S
+    from study.participant.service import VIEWING_TOLERANCE_S
 
     slug = new_study("rating", _long_clips(tmp_path, clip_source, 30.0))
     token = start(client, slug)

@@ -19,12 +19,12 @@ import pytest
 from sqlalchemy import select, update
 
 from study import create_app
-from study.auth import create_user
+from study.dashboard.auth import create_user
 from study.db import session_factory
 from study.design import PROPERTIES
 from study.models import Participant, utcnow
-from study.participant import ANSWER_ALLOWANCE_S, FIXED_STEPS_S
-from study.service import VIEWING_TOLERANCE_S
+from study.participant.pages import ANSWER_ALLOWANCE_S, FIXED_STEPS_S
+from study.participant.service import VIEWING_TOLERANCE_S
 from study.stimuli import public_id
 from study.studies import StudySettings, create_study
 

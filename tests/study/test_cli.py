@@ -12,7 +12,7 @@ from sqlalchemy import func, select
 from study.cli import study_group, user_group
 from study.db import session_factory
 from study.models import Study, User
-from study.service import VIEWING_TOLERANCE_S
+from study.participant.service import VIEWING_TOLERANCE_S
 from study.studies import EXCLUSION_DEFAULTS
 
 

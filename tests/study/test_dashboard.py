@@ -18,10 +18,10 @@ from flask.testing import FlaskClient
 from sqlalchemy import func, select, update
 
 from analysis.bots import Walker, flask_transport, run
-from study import dashboard
-from study.auth import create_user
+from study.dashboard import views as dashboard
+from study.dashboard.auth import create_user
+from study.dashboard.figure_cache import FigureCache
 from study.db import session_factory
-from study.figure_cache import FigureCache
 from study.models import Participant, Response, Study, utcnow
 
 API = "/api/v1"

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from planner.method import RATING_SCALE
+from planner.common.method import RATING_SCALE
 from study.design import (
     DESIGNS,
     KINDS,

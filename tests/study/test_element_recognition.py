@@ -398,7 +398,7 @@ def test_the_dashboard_shows_and_exports_an_element_study(
 def test_study_create_on_the_command_line(tmp_path: Path, rating_manifest: Path) -> None:
     from click.testing import CliRunner
 
-    from planner.cli import main
+    from planner.common.cli import main
 
     database = f"sqlite:///{tmp_path / 'cli.db'}"
     runner = CliRunner()

@@ -206,7 +206,7 @@ def test_the_experimenter_pages_stay_english(client):
 
 
 def test_durations_are_said_with_the_right_plural_in_each_language(app):
-    from study.participant import StudyDuration
+    from study.participant.pages import StudyDuration
 
     one, two = StudyDuration(minutes=1, video_s=61, trials=1), StudyDuration(2, 120.5, 2)
     with app.test_request_context("/?lang=en"):

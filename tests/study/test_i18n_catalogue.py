@@ -290,7 +290,7 @@ def test_the_japanese_catalogue_says_video_only_where_the_english_does():
     assert extra == []
 
 
-@pytest.mark.parametrize("module", ["i18n.py", "participant.py", "landing.py"])
+@pytest.mark.parametrize("module", ["i18n.py", "participant/pages.py", "landing.py"])
 def test_each_function_of_the_participant_modules_has_a_one_line_docstring(module):
     import ast
 
@@ -302,7 +302,7 @@ def test_each_function_of_the_participant_modules_has_a_one_line_docstring(modul
     assert wrong == []
 
 
-@pytest.mark.parametrize("path", ["study/i18n.py", "study/participant.py", "study/landing.py",
+@pytest.mark.parametrize("path", ["study/i18n.py", "study/participant/pages.py", "study/landing.py",
                                   "tests/study/test_browser.py", "tests/study/test_i18n.py",
                                   "tests/study/test_i18n_browser.py", "tests/study/test_phone.py"])
 def test_no_function_of_the_participant_code_is_over_60_lines(path):

@@ -15,9 +15,9 @@ import pytest
 from flask.testing import FlaskClient
 from sqlalchemy import func, select
 
-from study.auth import create_user
+from study.dashboard.auth import create_user
 from study.db import session_factory
-from study.lab_sessions import MAX_NOTE_CHARS
+from study.lab.sessions import MAX_NOTE_CHARS
 from study.models import (
     InterviewNote,
     LabEvent,
@@ -236,7 +236,7 @@ def test_a_release_judges_the_participant_as_locked_not_as_loaded_before(
 ):
     if db_url.startswith("sqlite"):
         pytest.skip("SQLite serialises whole write transactions: no answer can land meanwhile")
-    from study.lab_sessions import find_lab, performed
+    from study.lab.sessions import find_lab, performed
 
     slug = new_study("rating", rating_manifest)
     run = Lab(lab, started(lab, slug), db_url)
@@ -739,8 +739,8 @@ def _tables_named(difference: Any) -> list[Any]:
 
 def test_the_console_names_the_motions_propcomm_export_motion_writes():
     from sim.export_motion import motion_key
-    from study.demonstration import motion_name
     from study.design import Trial
+    from study.lab.demonstration import motion_name
 
     for ratio in (1.0, 1.5, 2.5):
         trial = Trial(0, "c", "recognition", "light", None, None, ratio)

@@ -13,7 +13,7 @@ from sqlalchemy import select
 
 from planner.plan import plan_all
 from study import create_app
-from study.auth import create_user
+from study.dashboard.auth import create_user
 from study.db import session_factory
 from study.design import PROPERTIES
 from study.models import InterviewNote, LabEvent, LabSession, Participant

@@ -8,7 +8,7 @@ import math
 import pytest
 
 from study import MAX_CONTENT_LENGTH, post_body_limit
-from study.participant import FIXED_STEPS_S, StudyDuration, plural
+from study.participant.pages import FIXED_STEPS_S, StudyDuration, plural
 from study.schemas import MAX_TEXT
 
 API = "/api/v1"

@@ -14,7 +14,7 @@ from sqlalchemy import event, inspect, select, text
 from analysis.bots import Walker, flask_transport, run, study_stimuli
 from study.db import alembic_config, get_engine, session_factory, upgrade
 from study.models import Participant, Response, Study
-from study.service import mark_served
+from study.participant.service import mark_served
 
 API = "/api/v1"
 

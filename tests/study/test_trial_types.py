@@ -16,8 +16,9 @@ from study.trial_types import KINDS, TRIAL_TYPES, answer_text, trial_type
 STUDY = Path(__file__).resolve().parents[2] / "study"
 # The files that look trial types up (the trial-type modules themselves excepted).
 LOOKERS = [
-    "api.py", "service.py", "export.py", "studies.py", "manifest.py", "participant.py",
-    "assignment.py", "schemas.py", "static/trial.js", "templates/participant/session.html",
+    "participant/api.py", "participant/service.py", "export.py", "studies.py", "manifest.py",
+    "participant/pages.py", "participant/assignment.py", "schemas.py", "static/trial.js",
+    "templates/participant/session.html",
     "templates/participant/join.html", "templates/participant/steps.html",
 ]
 

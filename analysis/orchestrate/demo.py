@@ -11,7 +11,7 @@ from pathlib import Path
 
 import click
 
-from planner.instance import instance_dir
+from planner.common.instance import instance_dir
 
 DEMO_EMAIL = "demo@example.org"
 # Two contrasting properties, each with its best-rated key element (Table II).
@@ -118,7 +118,7 @@ def _studies(database_url: str, manifests: dict[str, Path]) -> list[tuple[DemoSt
 
 def _account(database_url: str) -> str:
     """Create the demo experimenter, or reset its password; return the new password."""
-    from study.auth import ensure_user
+    from study.dashboard.auth import ensure_user
     from study.db import session_factory
 
     password = secrets.token_urlsafe(12)

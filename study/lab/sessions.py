@@ -15,10 +15,10 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from study import assignment, service
-from study.api import clip_url
 from study.languages import LANGUAGES
 from study.models import InterviewNote, LabEvent, LabSession, Participant, Study, utcnow
+from study.participant import assignment, service
+from study.participant.api import clip_url
 from study.trial_types import answer_text
 
 #: What a lab event records (LabEvent.event).

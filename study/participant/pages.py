@@ -12,11 +12,11 @@ from flask_babel import gettext, ngettext
 from sqlalchemy import select, update
 
 from study import i18n, stimuli
-from study.api import clip_url, transaction
 from study.design_cache import design_of
 from study.models import Participant, Study
+from study.participant.api import clip_url, transaction
+from study.participant.service import study_clip
 from study.schemas import MAX_TEXT
-from study.service import study_clip
 from study.trial_types import trial_type
 from study.trial_types.rating import RATING
 

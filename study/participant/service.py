@@ -348,7 +348,7 @@ def clip_duration(study: Study, trial: Trial) -> float:
 
 
 def release(session: Any, participant_id: int, index: int, now: datetime | None = None) -> None:
-    """Serve trial `index` of a lab participant: the demonstration is over (study.lab)."""
+    """Serve trial `index` of a lab participant: the demonstration is over (study.lab.pages)."""
     mark_served(session, participant_id, index, now)
 
 

@@ -1,7 +1,7 @@
 """Lab pages: the experimenter's console, the participant's tablet and the display.
 
 The three pages keep in step by short polling of GET /lab/<key>/state
-(docs/walkthrough.md says why not server-sent events); the rules live in study.lab_sessions.
+(docs/walkthrough.md says why not server-sent events); the rules live in study.lab.sessions.
 """
 
 from __future__ import annotations
@@ -32,12 +32,11 @@ from wtforms import SelectField, StringField
 from wtforms.fields.choices import SelectChoice
 from wtforms.validators import Length, Optional, Regexp, ValidationError
 
-from study import i18n, service
-from study.api import transaction
-from study.demonstration import demonstration
+from study import i18n
 from study.errors import NotFound, NotOpen, StudyFlowError
 from study.extensions import csrf
-from study.lab_sessions import (
+from study.lab.demonstration import demonstration
+from study.lab.sessions import (
     ANY_BASE,
     MAX_LABEL,
     MAX_NOTE_CHARS,
@@ -55,6 +54,8 @@ from study.lab_sessions import (
 )
 from study.languages import LANGUAGE_NAMES, LANGUAGES
 from study.models import LabSession, utcnow
+from study.participant import service
+from study.participant.api import transaction
 from study.schemas import MAX_TEXT
 from study.trial_types import trial_type
 
@@ -137,7 +138,7 @@ def _json() -> dict[str, Any]:
 @bp.errorhandler(StudyFlowError)
 def _flow_error(error: StudyFlowError) -> ResponseReturnValue:
     """Answer a domain error of the participant's progress as the API does."""
-    from study.api import status_of
+    from study.participant.api import status_of
 
     return jsonify(error.payload), status_of(error)
 
@@ -232,7 +233,7 @@ def tablet_text(offer_groups: dict[str, list[str]] | None) -> dict[str, Any]:
 @bp.get("/<key>/tablet")
 def tablet(key: str) -> ResponseReturnValue:
     """Show the participant's tablet: the session's steps, each trial locked until released."""
-    from study.participant import record_language
+    from study.participant.pages import record_language
 
     with transaction(write=False) as session:
         lab = _page_or_404(session, key)

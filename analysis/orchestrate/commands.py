@@ -10,8 +10,8 @@ import click
 import httpx
 
 from analysis.bots import MUST_FAIL, BotError, load_clips, run_bots
-from analysis.loop import BOT_PLAYBACK_SPEED
-from planner.method import DEFAULT_RATIOS, PROPERTIES
+from analysis.orchestrate.loop import BOT_PLAYBACK_SPEED
+from planner.common.method import DEFAULT_RATIOS, PROPERTIES
 from planner.utilities import TABLE2_PATH, UtilityError, load_utilities
 
 database_option = click.option(
@@ -110,7 +110,7 @@ def _hint(text: str) -> str:
 
 def parse_properties(value: str) -> tuple[str, ...]:
     """Return the properties of --properties, refusing unknown names."""
-    from planner.files import did_you_mean
+    from planner.common.files import did_you_mean
 
     names = _split(value, "--properties")
     unknown = [n for n in names if n not in PROPERTIES]
@@ -225,8 +225,8 @@ def loop_command(
     element-recognition study whose answers fit a recognition model; --objective
     recognition replans with it and lists the plans that differ from the utility ones.
     """
-    from analysis.loop import LoopError, LoopSettings, run_loop
-    from planner.instance import instance_dir
+    from analysis.orchestrate.loop import LoopError, LoopSettings, run_loop
+    from planner.common.instance import instance_dir
 
     name = check_name(name)
     try:
@@ -258,8 +258,5 @@ def loop_command(
     click.echo(f"loop {name} finished: {changed} plan(s) changed their sequence; "
                f"report: {result.report}{model}")
 
-
-#: The old name, for callers that imported the command from analysis.loop.
-loop = loop_command
 
 commands: list[click.Command] = [bots_command, loop_command]

@@ -17,11 +17,12 @@ from werkzeug.exceptions import InternalServerError
 from werkzeug.http import HTTP_STATUS_CODES
 from werkzeug.middleware.proxy_fix import ProxyFix
 
-from study import assignment, schemas, service, stimuli
+from study import schemas, stimuli
 from study.design import Trial
 from study.errors import ApiError, InvalidAnswer, NotFound, NotOpen, OutOfOrder, StudyFlowError
 from study.extensions import limiter
 from study.models import Participant, Study, utcnow
+from study.participant import assignment, service
 from study.trial_types import trial_type
 
 bp = Blueprint("api", __name__, url_prefix="/api/v1")
@@ -330,7 +331,7 @@ def _next_trial(x: Exchange, token: str) -> tuple[dict[str, Any], int]:
         wait_ms = service.answerable_in_ms(participant.study, trial, since, now)
         body = x.trial_body(participant.study, trial, after, wait_ms, participant.row)
         # Writing only on the first serving keeps reloads and polls read-only.
-        # A lab participant's trial is served by the experimenter's release (study.lab).
+        # A lab participant's trial is served by the experimenter's release (study.lab.pages).
         stamp = since is None and not participant.lab
         if stamp and connection.dialect.name != "sqlite":
             # PostgreSQL: the conditional UPDATE takes the row lock itself, so it may join

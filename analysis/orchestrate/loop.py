@@ -3,7 +3,7 @@ recognise, report.
 
 Each stage is a function over the other packages' public functions that returns what it
 made (plans, manifests, tables, the list of changed plans); `Loop.run` chains them and
-`propcomm loop` (analysis.bots_cli) is a thin layer over it. Nothing here builds argv
+`propcomm loop` (analysis.orchestrate.commands) is a thin layer over it. Nothing here builds argv
 lists or reads text printed for people.
 """
 
@@ -18,8 +18,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from planner.files import write_json
-from planner.method import DEFAULT_RATIOS, PROPERTIES
+from planner.common.files import write_json
+from planner.common.method import DEFAULT_RATIOS, PROPERTIES
 from planner.utilities import TABLE2_PATH, active_utilities_path, load_utilities
 
 if TYPE_CHECKING:
@@ -650,12 +650,3 @@ def run_loop(settings: LoopSettings,
              echo: Callable[[str], None] = _quiet_echo) -> LoopResult:
     """Run the whole loop with `settings`; return its plans, manifests, tables and report."""
     return Loop(settings, echo).run()
-
-
-def __getattr__(name: str) -> Any:
-    """Serve `loop`, the click command, from analysis.bots_cli (where it moved)."""
-    if name == "loop":
-        from analysis.bots_cli import loop_command
-
-        return loop_command
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -20,6 +20,7 @@ _HERE = Path(__file__).resolve().parent
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 
 from planner.catalogue import load_catalogue  # noqa: E402
+from planner.common.method import PROPERTIES  # noqa: E402
 from planner.generator import (  # noqa: E402
     build_problem,
     build_recognition_problem,
@@ -29,7 +30,6 @@ from planner.generator import (  # noqa: E402
     solve_recognition,
 )
 from planner.generator.problem import Candidate, Problem, Solution, compile_problem  # noqa: E402
-from planner.method import PROPERTIES  # noqa: E402
 from planner.recognition import RecognitionModel  # noqa: E402
 from planner.timings import load_timings  # noqa: E402
 from planner.utilities import TABLE2_PATH, UtilityTable, load_utilities  # noqa: E402

@@ -17,7 +17,7 @@ from typing import Any
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from planner.files import FileFormatError, atomic_write_text, check_header
+from planner.common.files import FileFormatError, atomic_write_text, check_header
 from study.models import Participant, Response, Study
 
 # (title, base64 PNG or None, error message or None), as the study page shows them.

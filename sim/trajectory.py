@@ -52,6 +52,16 @@ class Limits:
     velocity: np.ndarray
     acceleration: np.ndarray
     jerk: np.ndarray
+    #: Joints a sub-goal's speed share leaves at their full limits (slow actuators such as
+    #: a hand, whose own limit already sets its pace); None: every joint is scaled.
+    unscaled: np.ndarray | None = None
+
+    def scaled(self, speed: float) -> Limits:
+        """Return the limits a sub-goal moving at this share of them uses."""
+        share = np.full(len(self.velocity), float(speed))
+        if self.unscaled is not None:
+            share[self.unscaled] = 1.0
+        return Limits(self.velocity * share, self.acceleration * share, self.jerk * share)
 
 
 @dataclass(frozen=True)
@@ -82,9 +92,10 @@ def _segment(start: np.ndarray, goal: np.ndarray, limits: Limits, speed: float,
     inp = InputParameter(dof)
     inp.current_position = start.tolist()
     inp.target_position = goal.tolist()
-    inp.max_velocity = (limits.velocity * speed).tolist()
-    inp.max_acceleration = (limits.acceleration * speed).tolist()
-    inp.max_jerk = (limits.jerk * speed).tolist()
+    scaled = limits.scaled(speed)
+    inp.max_velocity = scaled.velocity.tolist()
+    inp.max_acceleration = scaled.acceleration.tolist()
+    inp.max_jerk = scaled.jerk.tolist()
     traj = RuckigTrajectory(dof)
     result = Ruckig(dof).calculate(inp, traj)
     if result not in (Result.Working, Result.Finished):
@@ -111,8 +122,8 @@ class PathSegment:
         s = np.linspace(0.0, 1.0, 400)
         d1 = np.abs(self.spline(s, 1)).max(axis=0) + 1e-9
         d2 = np.abs(self.spline(s, 2)).max(axis=0) + 1e-9
-        vel, acc, jerk = (limits.velocity * speed, limits.acceleration * speed,
-                          limits.jerk * speed)
+        scaled = limits.scaled(speed)
+        vel, acc, jerk = scaled.velocity, scaled.acceleration, scaled.jerk
         # |q'| s' <= v and |q''| s'^2 + |q'| |s''| <= a, half of a for each term.
         sd = float(min((vel / d1).min(), np.sqrt(0.5 * acc / d2).min()))
         sdd = float((0.5 * acc / d1).min())

@@ -32,14 +32,14 @@ from wtforms import BooleanField, IntegerField, SelectField, StringField, TextAr
 from wtforms.fields.choices import SelectChoice
 from wtforms.validators import URL, DataRequired, Length, NumberRange, Optional
 
-from study.api import transaction
+from study.dashboard.figure_cache import Figure, FigureCache, answer_stamp, answer_summary
 from study.design import KINDS
 from study.export import export_names, frames_for, participant_label, study_settings
-from study.figure_cache import Figure, FigureCache, answer_stamp, answer_summary
-from study.lab import StartLabForm
-from study.lab_sessions import lab_sessions, notes_of
+from study.lab.pages import StartLabForm
+from study.lab.sessions import lab_sessions, notes_of
 from study.languages import DEFAULT_LANGUAGE, LANGUAGE_NAMES, LANGUAGES
 from study.models import LabSession, Participant, Study, utcnow
+from study.participant.api import transaction
 from study.studies import StudyError, StudySettings, create_study, find_study, planned_n_warning
 from study.trial_types import TRIAL_TYPES, answer_text
 

@@ -6,7 +6,7 @@ import os
 from pathlib import Path
 
 #: Folder of data shipped with the planner (catalogue, published utilities, timings).
-DATA_DIR = Path(__file__).resolve().parent / "data"
+DATA_DIR = Path(__file__).resolve().parents[1] / "data"
 
 
 def instance_dir(create: bool = True) -> Path:

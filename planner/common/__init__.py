@@ -1,0 +1,1 @@
+"""Shared floor of all four packages: method constants, versioned files, instance, CLI root."""

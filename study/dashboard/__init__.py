@@ -1,0 +1,1 @@
+"""Experimenter room: dashboard pages, accounts and the dashboard figures."""

@@ -1,0 +1,1 @@
+"""Participant room: the join and session pages, the JSON API and the participant flow."""
