@@ -66,6 +66,9 @@ class User(UserMixin, Base):
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     email: Mapped[str] = mapped_column(String(254), unique=True)
     password_hash: Mapped[str] = mapped_column(String(255))
+    # Part of every session cookie's identity: logout, a password change or a reset bumps
+    # it, which ends every session the user has open anywhere (migration 0008).
+    session_generation: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 
@@ -107,11 +110,45 @@ class Study(Base):
     interview_questions: Mapped[list[str]] = mapped_column(
         JSON, default=list, server_default="[]"
     )
+    # The experimenter who owns the study; members see it too (study_members). None only
+    # for a study made before any account existed (migration 0008).
+    owner_id: Mapped[int | None] = mapped_column(
+        ForeignKey("users.id", ondelete="SET NULL"), nullable=True
+    )
+    # An adaptive rating study's settings ({"clips_per_participant": K}), else None.
+    adaptive: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
     participants: Mapped[list[Participant]] = relationship(
         back_populates="study", cascade="all, delete-orphan", passive_deletes=True
     )
+
+
+class StudyMember(Base):
+    """An experimenter other than the owner who may see and run a study."""
+
+    __tablename__ = "study_members"
+
+    study_id: Mapped[int] = mapped_column(
+        ForeignKey("studies.id", ondelete="CASCADE"), primary_key=True
+    )
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id", ondelete="CASCADE"),
+                                         primary_key=True)
+    added_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class BotCredential(Base):
+    """A secret the CLI issues so simulated participants can join as such (hash stored only)."""
+
+    __tablename__ = "bot_credentials"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    # SHA-256 hex of the secret; the secret itself is shown once, to the CLI that issued it.
+    secret_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    issued_by: Mapped[str | None] = mapped_column(String(254), nullable=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    revoked_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
 
 
 class Participant(Base):
@@ -137,6 +174,14 @@ class Participant(Base):
     post_answers: Mapped[list[str] | None] = mapped_column(JSON, nullable=True)
     # Created by a bot (analysis.bots), never a person: kept apart in every export.
     simulated: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+    # The bot credential a simulated participant joined with (the server's record of why
+    # it is simulated); None for a person.
+    bot_credential_id: Mapped[int | None] = mapped_column(
+        ForeignKey("bot_credentials.id", ondelete="SET NULL"), nullable=True
+    )
+    # An adaptive rating study's clips for this participant, fixed at enrolment (ids in
+    # the study's clip list, in design order); None when the study is not adaptive.
+    clip_ids: Mapped[list[str] | None] = mapped_column(JSON, nullable=True)
     # The language the participant's pages were shown in (None before migration 0006).
     language: Mapped[str | None] = mapped_column(String(16), nullable=True)
     # In a lab session (study.lab.pages): a trial is served when the experimenter releases it
