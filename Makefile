@@ -26,6 +26,7 @@ bench: $(STAMP)
 check: $(STAMP)
 	$(BIN)/ruff check planner sim study analysis tests bench
 	$(BIN)/mypy
+	$(BIN)/lint-imports
 
 # translations: the participant pages' texts extracted again (babel.cfg) into the .pot, and
 # the en and ja catalogues updated from it; translate what is new in the ja .po by hand.
