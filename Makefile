@@ -17,8 +17,10 @@ install: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
+# demo: `make demo PORT=5001` serves on another port (one already in use is refused).
+PORT ?= 5000
 demo: $(STAMP)
-	$(BIN)/propcomm demo
+	$(BIN)/propcomm demo --port $(PORT)
 
 bench: $(STAMP)
 	@for b in bench/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done

@@ -1,18 +1,19 @@
 """The one client that walks a study session over the HTTP API v1.
 
-A `Walker` is one participant: join (flagged as simulated) -> consent -> demographics ->
-instructions (when the API has that step) -> trials -> post-study. The walk is written
-once, as a generator of `Call`s and `Wait`s that a driver sends over a transport
-(`run` over httpx or Flask's test client, `arun` over an asyncio httpx client), so the
-bots, the operations tests, the benchmarks and the loop all share it. Steps that must
-fail (a changed replay, an early answer, a wrong token) are sent when asked for and
-checked to be refused with nothing stored, as oTree's SubmissionMustFail.
+A `Walker` is one participant: join (with a bot credential, when it has one) -> consent
+-> demographics -> instructions -> trials -> post-study. The walk is written once, as a
+generator of `Call`s and `Wait`s that a driver sends over a transport (`run` over httpx
+or Flask's test client, `arun` over an asyncio httpx client), so the bots, the tests,
+the benchmarks and the loop all share it. What each kind of trial is answered with (a
+catch trial's instructed answer, a changed or an invalid one) comes from its trial type
+(study.trial_types). Requests that must fail are declared as data (`MustFail`, as oTree's
+SubmissionMustFail): sent at their step, checked to be refused as declared, and checked
+to have stored nothing, by the participant's state and by reading the answers back.
 """
 
 from __future__ import annotations
 
 import asyncio
-import re
 import time
 import zlib
 from collections.abc import Callable, Collection, Generator, Mapping
@@ -24,28 +25,31 @@ from typing import TYPE_CHECKING, Any, Protocol
 import httpx
 import numpy as np
 
-if TYPE_CHECKING:
-    from analysis.simulate import RatingModel, RecognitionModel
-    from planner.utilities import UtilityTable
+from study.trial_types import ANSWER_COLUMNS, answer_columns, trial_type
 
-# The walker itself needs only the standard library and httpx, so the request benchmark
-# can load this file by path into an interpreter whose packages come from an older tree;
-# the response model and the method's constants are imported where the bots use them.
+if TYPE_CHECKING:
+    from planner.utilities import UtilityTable
 
 API = "/api/v1"
 #: Give up on a step refused for rate or timing this many times in a row.
 _MAX_RETRIES = 20
-#: Steps that must fail, with the status the server must refuse them with.
-MUST_FAIL: dict[str, int] = {"replay": 409, "early": 422, "wrong-token": 404}
 #: What each pre-trial state of a participant posts to move on (path suffix).
 _PRE_TRIAL_STEPS = ("consent", "demographics", "instructions")
 #: Where a walk may stop: after joining, after a pre-trial step, before the first trial
 #: ("ready"), or at the end.
 UNTIL = ("joined", *_PRE_TRIAL_STEPS, "ready", "done")
+#: Where a must-fail request is sent: just before a pre-trial step's own request, just
+#: before a trial's answer ("answer"), just after it is acknowledged ("answered"), or
+#: just before the post-study answers ("post").
+MUST_FAIL_STEPS = (*_PRE_TRIAL_STEPS, "answer", "answered", "post")
 
 
 class BotError(RuntimeError):
     """The study refused a simulated participant; the message has the server's reply."""
+
+
+#: The join header carrying a bot credential (study.participant.credentials.HEADER).
+BOT_CREDENTIAL_HEADER = "X-Propcomm-Bot-Credential"
 
 
 @dataclass(frozen=True)
@@ -116,56 +120,111 @@ class Answers(Protocol):
         """Return the post-study body."""
 
 
-def catch_answer(trial: Mapping[str, Any]) -> dict[str, Any] | None:
-    """Return the instructed answer to a catch trial, or None for an ordinary trial.
+@dataclass(frozen=True)
+class Attempt:
+    """Where a must-fail request is sent from: the participant, and the step's own request."""
 
-    Uses `catch_expected` when the server sends it, else reads the instruction: a rating
-    trial names the rating to give, a recognition trial names one of its choices.
+    token: str
+    #: The step's own path and body (at "answered": the answer just acknowledged).
+    path: str
+    body: Any
+    #: At the answer steps: the trial and its index.
+    trial: Mapping[str, Any] | None = None
+    index: int | None = None
+
+
+#: What a must-fail field is given as: a value, or a function of the Attempt.
+Given = Callable[[Attempt], Any]
+
+
+@dataclass(frozen=True)
+class MustFail:
+    """A request the server must refuse, declared as data (as oTree's SubmissionMustFail).
+
+    It is sent once per walk, at the first `step` (MUST_FAIL_STEPS) where `applies`
+    holds: `body` and `path` are values or functions of the Attempt (by default the
+    step's own). The server must answer `status`, naming `field` when one is declared;
+    then the participant must stand where it stood, and what the server stored (read
+    back through the walker's `readback`) must be exactly the answers acknowledged.
     """
-    expected = trial.get("catch_expected")
-    instruction = str(trial.get("catch_instruction") or "")
-    if expected in (None, "") and not instruction:
-        return None
-    choices = [str(c) for c in trial.get("choices") or []]
-    if choices:
-        if expected not in (None, "") and str(expected) in choices:
-            return {"chosen": str(expected)}
-        named = [c for c in choices if re.search(rf"\b{re.escape(c)}\b", instruction, re.I)]
-        if len(named) != 1:
-            raise BotError(f"cannot tell which choice the catch instruction asks for: "
-                           f"{instruction!r}")
-        return {"chosen": named[0]}
-    source = str(expected) if expected not in (None, "") else instruction
-    # Allow the typographic minus the page may print.
-    found = re.search(r"([+\-\u2212]?)\s*(\d)", source)
-    if found is None:
-        raise BotError(f"cannot read the instructed rating from {source!r}")
-    value = int(found.group(2)) * (-1 if found.group(1) in ("-", "\u2212") else 1)
-    from planner.common.method import RATING_MAX, RATING_MIN
 
-    if not RATING_MIN <= value <= RATING_MAX:
-        raise BotError(f"the instructed rating {value} is outside {RATING_MIN}..{RATING_MAX}")
-    return {"rating": value}
+    name: str
+    step: str
+    status: int
+    body: Any | Given = None
+    field: str | Given | None = None
+    path: str | Given | None = None
+    applies: Callable[[Attempt], bool] | None = None
 
+    def __post_init__(self) -> None:
+        if self.step not in MUST_FAIL_STEPS:
+            raise ValueError(f"must-fail {self.name!r}: step must be one of "
+                             f"{', '.join(MUST_FAIL_STEPS)}, got {self.step!r}")
 
-def _other_answer(body: Mapping[str, Any], trial: Mapping[str, Any]) -> dict[str, Any]:
-    """Return an answer to the same trial that differs from `body` (for a replay check)."""
-    if "rating" in body:
-        from planner.common.method import RATING_MIN
-
-        rating = int(body["rating"])
-        return {**body, "rating": rating - 1 if rating > RATING_MIN else rating + 1}
-    choices = [str(c) for c in trial.get("choices") or []]
-    other = next(c for c in choices if c != body.get("chosen"))
-    changed = {**body, "chosen": other}
-    if "plausible" in changed:
-        changed["plausible"] = [other]
-    return changed
+    def given(self, value: Any, attempt: Attempt, default: Any) -> Any:
+        """Return a declared value for this attempt (the step's own when none is declared)."""
+        if value is None:
+            return default
+        return value(attempt) if callable(value) else value
 
 
 def _wrong(token: str) -> str:
     """Return a token that differs from `token` in its last character."""
     return token[:-1] + ("A" if token[-1:] != "A" else "B")
+
+
+def _kind(attempt: Attempt) -> str:
+    """Return the trial type's name of an answer step's trial."""
+    return str((attempt.trial or {}).get("kind"))
+
+
+def _changed(attempt: Attempt) -> dict[str, Any]:
+    """Return the acknowledged answer changed, as its trial type changes it."""
+    return trial_type(_kind(attempt)).changed_answer(attempt.body, attempt.trial or {})
+
+
+def _invalid(attempt: Attempt) -> dict[str, Any]:
+    """Return the answer with the fields its trial type declares invalid."""
+    fields, _name = trial_type(_kind(attempt)).invalid_answer(attempt.trial or {})
+    return {**attempt.body, **fields}
+
+
+def _invalid_field(attempt: Attempt) -> str:
+    """Return the field the server must name when refusing the invalid answer."""
+    return trial_type(_kind(attempt)).invalid_answer(attempt.trial or {})[1]
+
+
+def _next_with_wrong_token(attempt: Attempt) -> str:
+    """Return the next trial's answer path under a token one character off."""
+    return f"{API}/participants/{_wrong(attempt.token)}/trials/{(attempt.index or 0) + 1}"
+
+
+#: The must-fail requests the bots and the loop know by name (`--must-fail`).
+MUST_FAIL: dict[str, MustFail] = {m.name: m for m in (
+    # Before the clip can have ended: refused, naming the viewing rule.
+    MustFail("early", "answer", 422, field="timing",
+             applies=lambda a: int((a.trial or {}).get("answerable_in_ms") or 0) > 0),
+    MustFail("invalid", "answer", 422, body=_invalid, field=_invalid_field),
+    # A different answer to a trial already answered.
+    MustFail("replay", "answered", 409, body=_changed),
+    MustFail("wrong-token", "answered", 404, path=_next_with_wrong_token),
+    MustFail("no-consent", "consent", 422, body={"agree": False}, field="agree"),
+    MustFail("underage", "demographics", 422, body={"age": 17, "gender": "female"},
+             field="age"),
+)}
+
+
+def _must_fail_of(declared: Collection[str | MustFail]) -> tuple[MustFail, ...]:
+    """Return must-fail declarations, looking names up in MUST_FAIL."""
+    unknown = sorted(str(d) for d in declared if isinstance(d, str) and d not in MUST_FAIL)
+    if unknown:
+        raise ValueError(f"unknown must-fail step(s) {unknown}; known: {', '.join(MUST_FAIL)}")
+    return tuple(MUST_FAIL[d] if isinstance(d, str) else d for d in declared)
+
+
+#: Reads back what the server stored for a participant token: {trial index: answer
+#: columns} (`database_readback` reads the study database).
+Readback = Callable[[str], Mapping[int, Mapping[str, Any]]]
 
 
 @dataclass
@@ -178,10 +237,17 @@ class Walker:
     external_id: str | None = None
     simulated: bool = True
     headers: Mapping[str, str] = field(default_factory=dict)
+    #: The bot credential (`propcomm bots` issues one) the join sends so the server marks
+    #: this participant simulated; without one a simulated walker joins unflagged.
+    bot_credential: str | None = None
     #: Seconds a trial takes at least (thinking, or a load test's pace); watching the clip
     #: to its end (`answerable_in_ms`) is always waited for.
     pace_s: Callable[[], float] | float = 0.0
-    must_fail: Collection[str] = ()
+    #: Requests the server must refuse: MustFail declarations, or names in MUST_FAIL.
+    must_fail: Collection[str | MustFail] = ()
+    #: How to read back the stored answers, so a refused request is checked to have
+    #: stored nothing; without it only the participant's state is checked.
+    readback: Readback | None = None
     stop: Callable[[], bool] | None = None
     max_answers: int | None = None
     token: str = ""
@@ -189,6 +255,8 @@ class Walker:
     trial_count: int = 0
     state: str = ""
     acked: dict[int, dict[str, Any]] = field(default_factory=dict)
+    #: The trial type of each acknowledged answer.
+    kinds: dict[int, str] = field(default_factory=dict)
     in_flight: dict[int, dict[str, Any]] = field(default_factory=dict)
     finished: bool = False
     completion_code: str | None = None
@@ -205,10 +273,7 @@ class Walker:
     handed: tuple[dict[str, Any], float] | None = None
 
     def __post_init__(self) -> None:
-        unknown = set(self.must_fail) - set(MUST_FAIL)
-        if unknown:
-            raise ValueError(f"unknown must-fail step(s) {sorted(unknown)}; "
-                             f"known: {', '.join(MUST_FAIL)}")
+        self.must_fail = _must_fail_of(self.must_fail)
 
     @property
     def base(self) -> str:
@@ -248,23 +313,19 @@ class Walker:
         """Post the body that moves the participant past one pre-trial step."""
         fixed: dict[str, dict[str, Any]] = {"consent": {"agree": True}, "instructions": {}}
         body = fixed[state] if state in fixed else self.answers.demographics()
-        return (yield from self._call(Call(state, "POST", f"{self.base}/{state}", body)))
+        path = f"{self.base}/{state}"
+        if not (yield from self._refused_at(state, Attempt(self.token, path, body))):
+            return None
+        return (yield from self._call(Call(state, "POST", path, body)))
 
     def _join(self) -> Generator[Call | Wait, Reply | None, bool]:
         """Join the study; return whether it worked."""
         body: dict[str, Any] = {"external_id": self.external_id} if self.external_id else {}
-        if self.simulated:
-            body["simulated"] = True
+        headers = ({BOT_CREDENTIAL_HEADER: self.bot_credential}
+                   if self.simulated and self.bot_credential else {})
+        self.flagged = bool(headers) or not self.simulated
         path = f"{API}/studies/{self.slug}/participants"
-        reply = yield from self._call(Call("join", "POST", path, body), ok=(200, 201, 422))
-        if reply is not None and reply.status == 422:
-            if reply.field("field") != "simulated":
-                self._refuse("join", reply)
-                return False
-            # A server from before the simulated flag (CONTRACTS C1) cannot store it.
-            self.flagged = False
-            body.pop("simulated")
-            reply = yield from self._call(Call("join", "POST", path, body))
+        reply = yield from self._call(Call("join", "POST", path, body, headers=headers))
         if reply is None:
             return False
         self.created = reply.status == 201
@@ -272,6 +333,21 @@ class Walker:
         self.row = int(reply.field("row", -1))
         self.trial_count = int(reply.field("trial_count", 0))
         return True
+
+    def _shown(self) -> Generator[Call | Wait, Reply | None, tuple[dict[str, Any], float] | None]:
+        """Return the next trial and when it was served: handed by the last answer, or GET."""
+        handed, self.handed = self.handed, None
+        if handed is not None:
+            return handed
+        shown = yield from self._call(Call("next", "GET", f"{self.base}/trials/next"))
+        return None if shown is None else (shown.body, time.monotonic())
+
+    def _body(self, trial: Mapping[str, Any]) -> dict[str, Any]:
+        """Return the answer to a trial: the participant's, or what a catch trial instructs."""
+        body = self.answers.answer(trial)
+        instructed = trial_type(str(trial.get("kind"))).instructed(trial)
+        # A catch trial: give the instructed answer, watched and timed as any other.
+        return body if instructed is None else {**body, **instructed}
 
     def _trials(self) -> Generator[Call | Wait, Reply | None, bool]:
         """Answer trials until none is left; return whether the walk may go on."""
@@ -281,42 +357,30 @@ class Walker:
                 return False
             if self.max_answers is not None and len(self.acked) >= self.max_answers:
                 return False
-            handed, self.handed = self.handed, None
-            if handed is not None:
-                # The answer's reply carried the next trial: no GET trials/next needed.
-                trial, served = handed
-            else:
-                shown = yield from self._call(Call("next", "GET", f"{self.base}/trials/next"))
-                if shown is None:
-                    return False
-                trial, served = shown.body, time.monotonic()
+            shown = yield from self._shown()
+            if shown is None:
+                return False
+            trial, served = shown
             if trial.get("done"):
                 return True
             index = int(trial["index"])
-            body = self.answers.answer(trial)
-            instructed = catch_answer(trial)
-            if instructed is not None:
-                # A catch trial: give the instructed answer, watched and timed as any other.
-                body = {**body, **instructed}
-                if "plausible" in body:
-                    body["plausible"] = [body["chosen"]]
-            if self._wants("early") and not (yield from self._early(trial, index, body)):
+            body = self._body(trial)
+            path = f"{self.base}/trials/{index}"
+            attempt = Attempt(self.token, path, body, trial, index)
+            if not (yield from self._refused_at("answer", attempt)):
                 return False
             viewing = max(0, int(trial.get("answerable_in_ms") or 0)) / 1000
             pace = self.pace_s() if callable(self.pace_s) else float(self.pace_s)
             left = max(viewing, pace) - (time.monotonic() - served)
             if left > 0:
                 yield Wait(left, "watch the clip" if viewing >= pace else "pace")
-            if not (yield from self._answer(index, body)):
+            if not (yield from self._answer(index, body, str(trial.get("kind")))):
                 return False
-            if self._wants("replay") and not (yield from self._replay(trial, index, body)):
-                return False
-            if self._wants("wrong-token") and not (yield from self._wrong_token(index + 1,
-                                                                                  body)):
+            if not (yield from self._refused_at("answered", attempt)):
                 return False
 
-    def _answer(self, index: int, body: dict[str, Any]) -> Generator[Call | Wait, Reply | None,
-                                                                      bool]:
+    def _answer(self, index: int, body: dict[str, Any], kind: str,
+                ) -> Generator[Call | Wait, Reply | None, bool]:
         """Submit one answer, waiting out a timing refusal; record what was acknowledged."""
         call = Call("answer", "POST", f"{self.base}/trials/{index}", body)
         for _ in range(_MAX_RETRIES):
@@ -327,7 +391,7 @@ class Walker:
                     self.in_flight[index] = body
                 return False
             if reply.status != 422:
-                self.acked[index] = body
+                self.acked[index], self.kinds[index] = body, kind
                 self._take_next(reply)
                 return True
             if reply.field("field") != "timing":
@@ -339,9 +403,9 @@ class Walker:
         return False
 
     def _take_next(self, reply: Reply) -> None:
-        """Keep the next trial an answer's reply carries (a server from before sends none)."""
+        """Keep the next trial an answer's reply carries, so no GET trials/next is needed."""
         if "next_trial" not in (reply.body if isinstance(reply.body, dict) else {}):
-            return
+            return  # nothing handed: the walk asks with GET trials/next
         handed = reply.field("next_trial")
         # None: that was the last trial; the session moves on to its post-study step.
         self.handed = (handed if handed is not None else {"done": True}, time.monotonic())
@@ -349,8 +413,11 @@ class Walker:
     def _post(self) -> Generator[Call | Wait, Reply | None, None]:
         """Answer the post-study questions (once) and keep the completion code."""
         if self.state != "done":
-            reply = yield from self._call(Call("post", "POST", f"{self.base}/post",
-                                               self.answers.post()))
+            body = self.answers.post()
+            path = f"{self.base}/post"
+            if not (yield from self._refused_at("post", Attempt(self.token, path, body))):
+                return
+            reply = yield from self._call(Call("post", "POST", path, body))
             if reply is None:
                 return
             self.completion_code = reply.field("completion_code")
@@ -362,68 +429,72 @@ class Walker:
         self.state = "done"
         self.finished = True
 
-    # --- steps that must fail -------------------------------------------------------------
+    # --- requests that must fail ----------------------------------------------------------
 
-    def _wants(self, name: str) -> bool:
-        """Return whether this walk still has to send the must-fail step `name`."""
-        return name in self.must_fail and name not in self.checks
+    def _refused_at(self, step: str, attempt: Attempt
+                    ) -> Generator[Call | Wait, Reply | None, bool]:
+        """Send the must-fail requests due at this step; return whether all were refused."""
+        for declared in self.must_fail:
+            assert isinstance(declared, MustFail)
+            if declared.step != step or declared.name in self.checks:
+                continue
+            if declared.applies is not None and not declared.applies(attempt):
+                continue
+            if not (yield from self._must_fail(declared, attempt)):
+                return False
+        return True
 
-    def _must_fail(self, name: str, call: Call, next_index: int,
+    def _must_fail(self, declared: MustFail, attempt: Attempt
                    ) -> Generator[Call | Wait, Reply | None, bool]:
-        """Send a call the server must refuse; check it did and that nothing moved."""
+        """Send one request the server must refuse; check it did and that nothing moved."""
+        step = f"must-fail {declared.name}"
+        call = Call(step, "POST", declared.given(declared.path, attempt, attempt.path),
+                    declared.given(declared.body, attempt, attempt.body))
         reply = yield from self._send(call)
         if reply.lost:
             self.interrupted = reply.error
             return False
-        expected = MUST_FAIL[name]
-        wrong_field = name == "early" and reply.field("field") != "timing"
-        if reply.status != expected or wrong_field:
-            self._refuse(call.step, reply, f"must fail with {expected}: {reply.text()}")
+        wanted = declared.given(declared.field, attempt, None)
+        if reply.status != declared.status or (wanted and reply.field("field") != wanted):
+            named = f" naming field {wanted!r}" if wanted else ""
+            self._refuse(step, reply, f"must fail with {declared.status}{named}: {reply.text()}")
             return False
         state = yield from self._call(Call("state", "GET", self.base))
         if state is None:
             return False
-        if state.field("next_index") != next_index:
-            self._refuse(call.step, state, f"a refused {name} moved the participant to "
-                                           f"{state.field('next_index')}, not {next_index}")
+        moved = self._moved(declared.step, attempt, state)
+        if moved is None:
+            moved = self._stored_otherwise()
+        if moved is not None:
+            self._refuse(step, state, f"a refused {declared.name} {moved}")
             return False
-        self.checks[name] = f"refused with {reply.status}, nothing stored"
+        read = "answers read back" if self.readback else "state"
+        self.checks[declared.name] = f"refused with {reply.status}, nothing stored ({read})"
         return True
 
-    def _early(self, trial: Mapping[str, Any], index: int, body: dict[str, Any],
-               ) -> Generator[Call | Wait, Reply | None, bool]:
-        """Answer before the clip can have ended: must be refused (422, field timing)."""
-        if int(trial.get("answerable_in_ms") or 0) <= 0:
-            # Nothing to test: the server has no viewing rule, or this clip is too short.
-            return True
-        call = Call("must-fail early", "POST", f"{self.base}/trials/{index}", body)
-        ok = yield from self._must_fail("early", call, index)
-        return ok
+    def _moved(self, step: str, attempt: Attempt, state: Reply) -> str | None:
+        """Say how the participant moved from where the step left it, else None."""
+        if step in _PRE_TRIAL_STEPS or step == "post":
+            if state.field("state") != step:
+                return f"moved the participant to step {state.field('state')!r}, not {step!r}"
+            return None
+        expected = (attempt.index or 0) + (1 if step == "answered" else 0)
+        if state.field("next_index") != expected:
+            return f"moved the participant to {state.field('next_index')}, not {expected}"
+        return None
 
-    def _replay(self, trial: Mapping[str, Any], index: int, body: dict[str, Any],
-                ) -> Generator[Call | Wait, Reply | None, bool]:
-        """Replay the same answer (accepted, 200) and a changed one (refused, 409)."""
-        same = yield from self._call(Call("replay", "POST", f"{self.base}/trials/{index}",
-                                          body), ok=(200,))
-        if same is None:
-            return False
-        handed = self.handed
-        self._take_next(same)
-        if handed is not None and self.handed is not None:
-            # The replay hands out the same next trial, served when the answer was.
-            self.handed = (self.handed[0], handed[1])
-        call = Call("must-fail replay", "POST", f"{self.base}/trials/{index}",
-                    _other_answer(body, trial))
-        ok = yield from self._must_fail("replay", call, index + 1)
-        return ok
-
-    def _wrong_token(self, next_index: int, body: dict[str, Any],
-                     ) -> Generator[Call | Wait, Reply | None, bool]:
-        """Answer with a token one character off: must be unknown (404)."""
-        call = Call("must-fail wrong-token", "POST",
-                    f"{API}/participants/{_wrong(self.token)}/trials/{next_index}", body)
-        ok = yield from self._must_fail("wrong-token", call, next_index)
-        return ok
+    def _stored_otherwise(self) -> str | None:
+        """Say how the stored answers differ from the acknowledged ones, else None."""
+        if self.readback is None:
+            return None
+        stored = {int(i): {c: row.get(c) for c in ANSWER_COLUMNS}
+                  for i, row in self.readback(self.token).items()}
+        sent = {i: answer_columns(self.kinds[i], body) for i, body in self.acked.items()}
+        if stored == sent:
+            return None
+        extra = sorted(set(stored) - set(sent))
+        changed = sorted(i for i in set(stored) & set(sent) if stored[i] != sent[i])
+        return f"left answers stored that were never acknowledged: {extra}, changed: {changed}"
 
     # --- sending --------------------------------------------------------------------------
 
@@ -570,8 +641,8 @@ class BotSummary:
         if self.checks:
             text += f"; refused as they must be: {', '.join(self.checks)}"
         if self.unflagged:
-            text += (f"; the server could not flag {self.unflagged} of them as simulated "
-                     "(it predates the flag)")
+            text += (f"; {self.unflagged} of them joined UNFLAGGED, as people (no bot "
+                     "credential was given)")
         return text
 
 
@@ -587,54 +658,54 @@ def load_clips(manifest: Path) -> dict[str, dict[str, Any]]:
 
 
 def study_stimuli(database_url: str, slug: str) -> dict[str, str]:
-    """Return a study's opaque stimulus names -> clip ids (empty if the study has none)."""
-    try:
-        from study.stimuli import study_stimulus_map  # type: ignore[import-not-found,unused-ignore]
-    except ImportError:
-        return {}  # a study package from before blind stimuli names clips by their ids
+    """Return a study's opaque stimulus names -> clip ids."""
+    from study.stimuli import study_stimulus_map
+
     return dict(study_stimulus_map(database_url, slug))
 
 
-def _get(clip: Any, key: str) -> Any:
-    """Read a field of a record, dict or dataclass."""
-    return clip[key] if isinstance(clip, Mapping) else getattr(clip, key)
+def database_readback(database_url: str) -> Readback:
+    """Return a Readback of the answers a study database holds for a participant token."""
+    from sqlalchemy import select
 
+    from study.db import session_factory
+    from study.models import Participant, Response
 
-def _plan_elements(plan: Any) -> list[tuple[str, int]]:
-    """Return (element, repetitions) of a plan's key elements, transitions left out."""
-    if plan is None:
-        return []
-    elements = plan["elements"] if isinstance(plan, Mapping) else plan.elements
-    out = []
-    for item in elements:
-        stage = _get(item, "stage")
-        if stage != "transition":
-            out.append((str(_get(item, "element")), int(_get(item, "repetitions"))))
-    return out
+    factory = session_factory(database_url, write=False)
+
+    def read(token: str) -> dict[int, dict[str, Any]]:
+        columns = [getattr(Response, c) for c in ANSWER_COLUMNS]
+        with factory() as session:
+            rows = session.execute(
+                select(Response.trial_index, *columns).join(Participant)
+                .where(Participant.token == token)
+            ).all()
+        return {int(r[0]): dict(zip(ANSWER_COLUMNS, r[1:], strict=True)) for r in rows}
+
+    return read
 
 
 class Bot:
-    """One simulated participant's answers, drawn from the stated response model."""
+    """One simulated participant's answers, drawn from each trial type's response model."""
 
     def __init__(
         self, slug: str, seed: int, number: int, clips: Mapping[str, Mapping[str, Any]],
-        utilities: UtilityTable, rating_model: RatingModel,
-        recognition_model: RecognitionModel, stimuli: Mapping[str, str] | None = None,
+        utilities: UtilityTable, models: Mapping[str, Any] | None = None,
+        stimuli: Mapping[str, str] | None = None,
     ) -> None:
         self.slug, self.seed, self.number = slug, seed, number
         self.clips, self.utilities = clips, utilities
         self.stimuli = dict(stimuli or {})
-        self.rating_model, self.recognition_model = rating_model, recognition_model
+        #: Response models by study kind; a trial type uses its default where none is given.
+        self.models: Mapping[str, Any] = dict(models or {})
         rng = np.random.default_rng([seed, number])
-        self.offset = rating_model.participant_offset(rng)
+        # One lenient/strict offset per participant, drawn as the rating model draws it.
+        from study.trial_types.rating.bots import RatingModel
+
+        self.offset = (self.models.get("rating") or RatingModel()).participant_offset(rng)
         self.age = int(rng.integers(18, 69))
         self.gender = ("female", "male")[number % 2]
         self.unknown: list[str] = []
-        # One answerer per trial type; the trial body names its type.
-        self._by_kind: dict[str, Callable[[Mapping[str, Any], str, Mapping[str, Any],
-                                           np.random.Generator], dict[str, Any]]] = {
-            "rating": self._rate, "recognition": self._recognise,
-            "element-recognition": self._recognise_element}
 
     def _rng(self, clip_id: str) -> np.random.Generator:
         """Return randomness tied to this bot and clip, so answers ignore trial order."""
@@ -659,118 +730,16 @@ class Bot:
         return clip_id, clip
 
     def answer(self, trial: Mapping[str, Any]) -> dict[str, Any]:
-        """Return the answer the response model gives to one trial."""
+        """Return the answer the trial type's response model gives to one trial."""
         clip_id, clip = self.clip_of(trial)
         rng = self._rng(clip_id)
         extras = {"watched_fraction": 1.0, "rt_ms": int(rng.lognormal(7.3, 0.4)),
                   "replays": 0, "playback_errors": 0}
-        kind = str(trial.get("kind"))
-        if kind not in self._by_kind:
-            raise BotError(f"bots cannot answer a {kind!r} trial; they know "
-                           f"{', '.join(self._by_kind)}")
-        return {**self._by_kind[kind](trial, clip_id, clip, rng), **extras}
-
-    def _rate(self, trial: Mapping[str, Any], clip_id: str, clip: Mapping[str, Any],
-              rng: np.random.Generator) -> dict[str, Any]:
-        """Rate a clip: its true utility + this bot's offset + noise."""
-        from planner.utilities import UtilityError
-
-        prop = str(trial.get("property") or clip["property"])
         try:
-            utility = self.utilities.utility(prop, str(clip["element"]),
-                                             int(clip["repetitions"]))
-        except UtilityError:
-            self.unknown.append(clip_id)
-            utility = 0.0
-        return {"rating": self.rating_model.rate(utility, self.offset, rng)}
-
-    def _recognise(self, trial: Mapping[str, Any], clip_id: str, clip: Mapping[str, Any],
-                   rng: np.random.Generator) -> dict[str, Any]:
-        """Choose a property by the evidence the clip's plan gives each choice."""
-        from analysis.simulate import plan_evidence
-
-        choices = [str(c) for c in trial["choices"]]
-        evidence = plan_evidence(_plan_elements(clip.get("plan")), self.utilities.rows, choices)
-        chosen, plausible = self.recognition_model.choose(evidence, rng)
-        body: dict[str, Any] = {"chosen": chosen}
-        if trial.get("plausible"):
-            body["plausible"] = sorted(plausible)
-        return body
-
-    def _recognise_element(self, trial: Mapping[str, Any], clip_id: str,
-                           clip: Mapping[str, Any], rng: np.random.Generator) -> dict[str, Any]:
-        """Name the property one key element conveys, or none (analysis.simulate's model)."""
-        # Imported here: the walker half of this file loads without the packages.
-        from analysis.simulate import element_recognition_answer
-
-        return element_recognition_answer(self, trial, clip_id, clip, rng)
-
-
-def check_walkers(walkers: Collection[Walker]) -> None:
-    """Raise BotError naming the first participant the server refused unexpectedly."""
-    for walker in walkers:
-        if walker.refusals:
-            raise BotError(f"participant {walker.number} of {walker.slug!r}: "
-                           f"{walker.refusals[0]}")
-        if walker.interrupted:
-            raise BotError(f"participant {walker.number} of {walker.slug!r}: no reply from "
-                           f"the server ({walker.interrupted})")
-        if not walker.finished:
-            raise BotError(f"participant {walker.number} of {walker.slug!r} did not finish")
-
-
-def run_bots(
-    url: str, slug: str, n: int, clips: Mapping[str, Mapping[str, Any]],
-    utilities: UtilityTable, seed: int = 0, rating_model: RatingModel | None = None,
-    recognition_model: RecognitionModel | None = None, progress: bool = True,
-    stimuli: Mapping[str, str] | None = None, database_url: str | None = None,
-    concurrency: int = 8, must_fail: Collection[str] = (),
-    must_fail_participants: int | None = None,
-) -> BotSummary:
-    """Run `n` simulated participants through a study, `concurrency` at a time.
-
-    They join one after another (so rows follow bot numbers and a seed gives the same
-    answers), then walk concurrently, each watching every clip to its end. Opaque clip
-    names are mapped through `stimuli`, else the study's map read from `database_url`.
-    The first `must_fail_participants` (default: all) also send the `must_fail` steps.
-    """
-    from tqdm import tqdm
-
-    from analysis.simulate import RatingModel, RecognitionModel
-
-    rating_model = rating_model or RatingModel()
-    recognition_model = recognition_model or RecognitionModel()
-    if stimuli is None and database_url:
-        stimuli = study_stimuli(database_url, slug)
-    bots = [Bot(slug, seed, number, clips, utilities, rating_model, recognition_model,
-                stimuli) for number in range(n)]
-    checked = n if must_fail_participants is None else must_fail_participants
-    walkers = [Walker(slug, bot, number=number, external_id=f"bot-{seed}-{number}",
-                      must_fail=must_fail if number < checked else ())
-               for number, bot in enumerate(bots)]
-    base = url.rstrip("/")
-    with httpx.Client(base_url=base, timeout=60.0) as client:
-        for walker in walkers:
-            run(walker, httpx_transport(client), until="ready")
-            check_refusals(walker)
-    with tqdm(total=n, desc=f"bots {slug}", unit="participant", disable=not progress) as bar:
-
-        def walk(walker: Walker) -> Walker:
-            # httpx clients are not shared across threads here: one per walk.
-            with httpx.Client(base_url=base, timeout=60.0) as client:
-                run(walker, httpx_transport(client))
-            bar.update(1)
-            return walker
-
-        with ThreadPoolExecutor(max_workers=max(1, min(concurrency, n))) as pool:
-            list(pool.map(walk, walkers))
-    check_walkers(walkers)
-    checks = sorted({name for w in walkers for name in w.checks})
-    return BotSummary(
-        participants=n, answers=sum(len(w.acked) for w in walkers),
-        completion_codes=tuple(w.completion_code for w in walkers if w.completion_code),
-        unknown_utilities=tuple(sorted({c for b in bots for c in b.unknown})),
-        checks=tuple(checks), unflagged=sum(not w.flagged for w in walkers))
+            declared = trial_type(str(trial.get("kind")))
+        except ValueError as exc:
+            raise BotError(f"bots cannot answer this trial: {exc}") from None
+        return {**declared.simulate(self, trial, clip_id, clip, rng), **extras}
 
 
 def check_refusals(walker: Walker) -> None:
@@ -780,3 +749,69 @@ def check_refusals(walker: Walker) -> None:
     if walker.interrupted:
         raise BotError(f"participant {walker.number} of {walker.slug!r}: no reply from the "
                        f"server ({walker.interrupted})")
+
+
+def check_walkers(walkers: Collection[Walker]) -> None:
+    """Raise BotError naming the first participant the server refused unexpectedly."""
+    for walker in walkers:
+        check_refusals(walker)
+        if not walker.finished:
+            raise BotError(f"participant {walker.number} of {walker.slug!r} did not finish")
+
+
+def _walk_all(base: str, walkers: list[Walker], concurrency: int, progress: bool) -> None:
+    """Join the walkers one after another, then walk them `concurrency` at a time."""
+    from tqdm import tqdm
+
+    with httpx.Client(base_url=base, timeout=60.0) as client:
+        for walker in walkers:
+            run(walker, httpx_transport(client), until="ready")
+            check_refusals(walker)
+    slug = walkers[0].slug if walkers else ""
+    with tqdm(total=len(walkers), desc=f"bots {slug}", unit="participant",
+              disable=not progress) as bar:
+
+        def walk(walker: Walker) -> Walker:
+            # httpx clients are not shared across threads here: one per walk.
+            with httpx.Client(base_url=base, timeout=60.0) as client:
+                run(walker, httpx_transport(client))
+            bar.update(1)
+            return walker
+
+        with ThreadPoolExecutor(max_workers=max(1, min(concurrency, len(walkers)))) as pool:
+            list(pool.map(walk, walkers))
+
+
+def run_bots(
+    url: str, slug: str, n: int, clips: Mapping[str, Mapping[str, Any]],
+    utilities: UtilityTable, seed: int = 0, models: Mapping[str, Any] | None = None,
+    progress: bool = True, stimuli: Mapping[str, str] | None = None,
+    database_url: str | None = None, concurrency: int = 8,
+    must_fail: Collection[str | MustFail] = (), must_fail_participants: int | None = None,
+    bot_credential: str | None = None,
+) -> BotSummary:
+    """Run `n` simulated participants through a study, `concurrency` at a time.
+
+    They join one after another (so rows follow bot numbers and a seed gives the same
+    answers), then walk concurrently, each watching every clip to its end. Opaque clip
+    names are mapped through `stimuli`, else the study's map read from `database_url`,
+    which also reads the answers back after every must-fail request. The first
+    `must_fail_participants` (default: all) also send the `must_fail` requests.
+    """
+    if stimuli is None and database_url:
+        stimuli = study_stimuli(database_url, slug)
+    readback = database_readback(database_url) if database_url else None
+    bots = [Bot(slug, seed, number, clips, utilities, models, stimuli) for number in range(n)]
+    checked = n if must_fail_participants is None else must_fail_participants
+    walkers = [Walker(slug, bot, number=number, external_id=f"bot-{seed}-{number}",
+                      must_fail=must_fail if number < checked else (), readback=readback,
+                      bot_credential=bot_credential)
+               for number, bot in enumerate(bots)]
+    _walk_all(url.rstrip("/"), walkers, concurrency, progress)
+    check_walkers(walkers)
+    return BotSummary(
+        participants=n, answers=sum(len(w.acked) for w in walkers),
+        completion_codes=tuple(w.completion_code for w in walkers if w.completion_code),
+        unknown_utilities=tuple(sorted({c for b in bots for c in b.unknown})),
+        checks=tuple(sorted({name for w in walkers for name in w.checks})),
+        unflagged=sum(not w.flagged for w in walkers))

@@ -28,6 +28,7 @@ from analysis.outputs import (
     write_json,
     write_utility_table,
 )
+from analysis.power import design
 from analysis.quality import ExclusionPolicy, Screening, screen, simulated_participants
 from analysis.recognition import N_BOOT, RecognitionResults, analyse_recognition, ratio_label
 from analysis.report import (
@@ -434,6 +435,54 @@ def run_elements(
     return lines
 
 
+@analyze.command("plan-stability")
+@click.option("--ratings", "ratings_file", type=click.Path(path_type=Path), default=None,
+              help="ratings.csv from `propcomm study export`.")
+@click.option("--study", "slug", default=None, help="Read the answers of this rating study.")
+@database_option
+@click.option("--method", type=click.Choice(["posterior", "bootstrap"]), default="posterior",
+              show_default=True,
+              help="posterior: draws of the mixed model with rater offsets; bootstrap: "
+                   "participants resampled, mean ratings.")
+@click.option("--draws", type=int, default=1000, show_default=True)
+@click.option("--threshold", type=float, default=0.05, show_default=True,
+              help="The plans are stable when the chance that any changes is below this.")
+@click.option("--tolerance", type=float, default=0.0, show_default=True,
+              help="Count a change only if the new plan is better by more than this utility.")
+@click.option("--ratios", default=None, help="Time ratios [default: 1,1.5,2,2.5,3].")
+@click.option("--transitions", type=click.Choice(["measured", "none"]), default="measured",
+              show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--out", type=click.Path(path_type=Path, file_okay=False), default=None,
+              help="Also write plan_stability.csv and plan_stability.json here.")
+@no_exclusions_option
+def analyze_plan_stability(
+    ratings_file: Path | None, slug: str | None, database_url: str | None, method: str,
+    draws: int, threshold: float, tolerance: float, ratios: str | None, transitions: str,
+    seed: int, out: Path | None, no_exclusions: bool,
+) -> None:
+    """Say how likely more participants would change each plan, and any plan."""
+    from analysis.stability import StabilityRequest, assess, stability_lines, write_stability
+    from planner.common.method import DEFAULT_RATIOS
+
+    try:
+        request = StabilityRequest(
+            method, draws, seed, threshold, tolerance,
+            DEFAULT_RATIOS if ratios is None else tuple(number_list(ratios, "--ratios")),
+            transitions)
+        request.check()
+        answers = _ratings(ratings_file, slug, database_url)
+        screening = _screened(answers.frame, _policy(answers, no_exclusions), "rating")
+        result = assess(screening.kept, request)
+    except (InputError, ValueError) as exc:
+        raise click.ClickException(str(exc)) from exc
+    for line in [*screening.lines(), *stability_lines(result)]:
+        click.echo(line)
+    if out is not None:
+        write_stability(result, out)
+        click.echo(f"wrote {out}")
+
+
 @analyze.command("elements")
 @_confusion_options("element_recognition.csv",
                     "Read the answers of this element-recognition study.",
@@ -759,4 +808,4 @@ def _installed_from(table: UtilityTable) -> UtilityResults | None:
     return None
 
 
-commands: list[click.Command] = [analyze, report]
+commands: list[click.Command] = [analyze, report, design]

@@ -7,7 +7,7 @@ on the current tree and on a baseline commit (checked out with `git worktree add
 one run, and the ratios are printed. PostgreSQL's own CPU is not in the app figure; the
 statement count is the guide to it. Usage:
 
-    .venv/bin/python bench/study_requests.py --baseline c02a69a --db both
+    .venv/bin/python bench/study_requests.py --baseline df2db30 --db both
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_BASELINE = "c02a69a"  # the study platform before the request-cost work
+DEFAULT_BASELINE = "df2db30"  # the participant request path before it became one app
 
 
 def _load_file(name: str, path: Path) -> Any:
@@ -43,22 +43,9 @@ def _load_manifest_writer() -> Any:
     return _load_file("bench_load", ROOT / "bench" / "load.py").write_tiny_manifest
 
 
-def _load_walker() -> Any:
-    """Import this checkout's session walker, so both trees are driven by the same client."""
-    return _load_file("propcomm_walker", ROOT / "analysis" / "bots.py")
-
-
-class _Answers:
-    """The same answer to every trial."""
-
-    def demographics(self) -> dict[str, Any]:
-        return {"age": 30, "gender": "female"}
-
-    def answer(self, trial: Any) -> dict[str, Any]:
-        return {"rating": 1, "rt_ms": 900}
-
-    def post(self) -> dict[str, Any]:
-        return {"comments": "bench"}
+def _load_client() -> Any:
+    """Import the bench's frozen participant client, so both trees are driven alike."""
+    return _load_file("propcomm_baseline_client", ROOT / "bench" / "baseline_client.py")
 
 
 def _database(kind: str, folder: Path) -> tuple[str, Any]:
@@ -122,8 +109,8 @@ def measure(db: str, participants: int, clips: int) -> dict[str, Any]:
             event.listen(get_engine(url), "before_cursor_execute", count)
             totals = {"next": [0.0, 0], "answer": [0.0, 0]}
             calls = {"next": 0, "answer": 0}
-            walker = _load_walker()
-            send = walker.flask_transport(client)
+            client_module = _load_client()
+            send = client_module.flask_transport(client)
 
             def timed(call: Any) -> Any:
                 """Send a call; add its CPU time and statements to its step's totals."""
@@ -136,10 +123,8 @@ def measure(db: str, participants: int, clips: int) -> dict[str, Any]:
                 return reply
 
             for number in tqdm(range(participants), desc=f"{db} sessions", file=sys.stderr):
-                session = walker.Walker("bench", _Answers(), number=number, simulated=False)
-                walker.run(session, timed)
-                if session.refusals or not session.finished:
-                    raise SystemExit(f"session {number} failed: {session.refusals}")
+                if client_module.walk(timed, "bench", number) != clips:
+                    raise SystemExit(f"session {number} did not answer every trial")
         finally:
             drop()
     return {

@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING
 
 import click
 
+from sim.filmed import clips
 from sim.measure import timings
 from sim.render_cli import render
 
@@ -41,9 +42,12 @@ def export() -> None:
 @click.option("--rate", "rate_hz", type=float, default=None, metavar="HZ",
               help="Points per second for play_motion2 (default 10) and csv (default: every "
                    "simulated sample); mcap always has every sample.")
+@click.option("--approach-and-reset", "bracket", is_flag=True,
+              help="With a plan: also write propcomm_approach (from PAL's home pose) before "
+                   "it and the reset after it (--all always writes them).")
 def motion_cmd(property_: str | None, ratio: float | None, plan_file: Path | None,
                every: bool, fmt: str, output: Path, utilities: str | None, transitions: str,
-               joints: str | None, rate_hz: float | None) -> None:
+               joints: str | None, rate_hz: float | None, bracket: bool) -> None:
     """Write a plan (or every element) as robot joint trajectories."""
     from sim import export_motion as em
 
@@ -65,27 +69,39 @@ def motion_cmd(property_: str | None, ratio: float | None, plan_file: Path | Non
             if every:
                 motions = exporter.every_element()
             else:
-                motions = [exporter.plan(_plan(property_, ratio, plan_file, utilities,
-                                               transitions))]
+                plan = _plan(property_, ratio, plan_file, utilities, transitions)
+                motions = (exporter.plan_with_approach_and_reset(plan) if bracket
+                           else [exporter.plan(plan)])
             paths = em.write_motions(motions, fmt, output, rate_hz, exporter.limits)
         finally:
             kin.close()
     except (em.MotionExportError, ValueError) as exc:
         raise click.ClickException(f"nothing written: {exc}") from None
-    lag = max(m.hand_lag_s for m in motions)
     where = paths[0] if len(paths) == 1 else f"{len(paths)} files in {output}"
     click.echo(f"{where}: {len(motions)} motion{'s' if len(motions) > 1 else ''}, "
                f"{len(motions[0].joints)} joints, "
                + (f"{motions[0].key} {motions[0].duration_s:.2f} s" if len(motions) == 1
-                  else f"{sum(m.duration_s for m in motions):.1f} s in all")
-               + (f"; hands trail the simulation by up to {lag:.2f} s" if lag else ""))
+                  else f"{sum(m.duration_s for m in motions):.1f} s in all"))
     for m in motions:
         if m.clamped:
-            click.echo(f"  {m.key}: held at the limit of " + ", ".join(
+            click.echo(f"  {m.key}: held at the soft limit of " + ", ".join(
                 f"{n} (overshot by {v:.2g})" for n, v in m.clamped.items()), err=True)
-        if m.hand_short:
-            click.echo(f"  {m.key}: too short for the Hey5 to follow: " + ", ".join(
-                f"{n} ends {v:.2f} rad short" for n, v in m.hand_short.items()), err=True)
+
+
+@export.command("scene")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="MoveIt .scene file to write (table and box in base_footprint).")
+def scene_cmd(output: Path) -> None:
+    """Write the table and the box as a MoveIt scene, in the robot's base_footprint frame."""
+    from planner.common.files import atomic_write_text
+    from sim.export_motion import moveit_scene
+
+    if output.suffix != ".scene":
+        raise click.ClickException(f"nothing written: {output} must end in .scene (MoveIt's "
+                                   f"scene text format)")
+    path = atomic_write_text(output, moveit_scene())
+    click.echo(f"{path}: table and box in base_footprint (see docs/robot.md to place the "
+               f"robot relative to the table)")
 
 
 def _plan(property_: str | None, ratio: float | None, plan_file: Path | None,
@@ -106,4 +122,4 @@ def _plan(property_: str | None, ratio: float | None, plan_file: Path | None,
                          transitions=transitions)
 
 
-commands = [timings, render, export]
+commands = [timings, render, export, clips]

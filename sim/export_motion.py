@@ -4,10 +4,11 @@ The simulator plans every motion on the reduced model (sim/models/README.md), wh
 configuration is the torso, the head, both 7-DoF arms and one closure value (0..1) per
 Hey5 hand. A real TIAGo++ takes the same torso, head and arm joints, and drives each Hey5
 hand through three actuated joints (thumb, index, and middle-ring-little), so the export
-maps a hand's closure onto those: 0 is the open hand, 1 each actuator's upper limit in the
-description (the fully closed hand). The real actuators are slower than the simulated
-closure, so hand joints follow it as fast as the description's velocity limits allow,
-arriving at the final value exactly; how far they trail is reported as `hand_lag_s`.
+maps a hand's closure onto those: 0 is the open hand, 1 the position PAL's own close
+motion commands (sim.robot.HEY5_CLOSED). The simulator already closes the hand no faster
+than the slowest actuator allows, so the export writes what it simulated, and refuses a
+motion that leaves the description's soft limits, drives a joint faster than its limit, or
+moves a carried box while a carrying hand is still closing.
 """
 
 from __future__ import annotations
@@ -16,7 +17,6 @@ import csv
 import io
 import json
 import math
-import xml.etree.ElementTree as ET
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,11 +27,14 @@ import numpy as np
 from planner.catalogue import Catalogue
 from planner.common.files import atomic_write_bytes, atomic_write_text, did_you_mean
 from planner.common.method import PROPERTIES
-from sim.robot import ARMS
+from sim.execute import SAFE_SPEED
+from sim.robot import ARMS, HEY5_CLOSED, JointLimit, description_limits
 
 if TYPE_CHECKING:
     from planner.plan import Plan
-    from sim.execute import Execution, Executor
+    from sim.execute import Executor
+    from sim.execution import Execution
+    from sim.scene import Scene
 
 FORMATS = ("play_motion2", "mcap", "csv")
 #: Points per second in a play_motion2 motion (the controller interpolates between them).
@@ -40,17 +43,23 @@ DEFAULT_RATE_HZ = 10.0
 HAND_ACTUATORS = ("thumb", "index", "mrl")
 #: Decimal places of positions and times in YAML and CSV (a micro-radian, a microsecond).
 DECIMALS = 6
-#: The simulator's arm tracking may overshoot a joint limit by this much (rad or m); the
-#: export holds such a joint at its limit and reports it, and refuses a larger overshoot.
+#: The simulator's spline through waypoints may overshoot a soft limit by this much (rad
+#: or m); the export holds such a joint at the soft limit and reports it, and refuses more.
 CLAMP_TOLERANCE = 0.01
-#: A written position may overshoot a limit by this much (round-off) ...
-POSITION_SLACK = 1e-6
-#: ... and a velocity by this share.
+#: A position may pass a soft limit by this much (round-off) ...
+POSITION_SLACK = 1e-9
+#: ... and a velocity its limit by this share.
 VELOCITY_SLACK = 1e-6
+#: A carrying hand counts as closed within this much of its grip closure (0..1) ...
+GRIP_SLACK = 1e-6
+#: ... and a box as moving once it shifts this far (m) between samples.
+BOX_STILL_M = 1e-6
 #: Consecutive segments must meet within this distance (rad or m), or the robot would jump.
 JOIN_TOLERANCE = 1e-6
 #: Key prefix of every exported motion, so they stand apart from the robot's own motions.
 KEY_PREFIX = "propcomm_"
+#: The motion from PAL's home pose to where every plan starts.
+APPROACH_KEY = KEY_PREFIX + "approach"
 #: ROS 2 message definition of sensor_msgs/msg/JointState with its dependencies.
 JOINT_STATE_MSGDEF = """\
 std_msgs/Header header
@@ -67,21 +76,78 @@ MSG: builtin_interfaces/Time
 int32 sec
 uint32 nanosec
 """
+_HEADER_MSGDEF = """\
+================================================================================
+MSG: std_msgs/Header
+builtin_interfaces/Time stamp
+string frame_id
+================================================================================
+MSG: builtin_interfaces/Time
+int32 sec
+uint32 nanosec
+"""
+_POSE_MSGDEF = """\
+================================================================================
+MSG: geometry_msgs/Point
+float64 x
+float64 y
+float64 z
+================================================================================
+MSG: geometry_msgs/Quaternion
+float64 x
+float64 y
+float64 z
+float64 w
+"""
+#: geometry_msgs/msg/PoseStamped and tf2_msgs/msg/TFMessage with their dependencies.
+POSE_STAMPED_MSGDEF = """\
+std_msgs/Header header
+geometry_msgs/Pose pose
+================================================================================
+MSG: geometry_msgs/Pose
+geometry_msgs/Point position
+geometry_msgs/Quaternion orientation
+""" + _POSE_MSGDEF + _HEADER_MSGDEF
+TF_MESSAGE_MSGDEF = """\
+geometry_msgs/TransformStamped[] transforms
+================================================================================
+MSG: geometry_msgs/TransformStamped
+std_msgs/Header header
+string child_frame_id
+geometry_msgs/Transform transform
+================================================================================
+MSG: geometry_msgs/Transform
+geometry_msgs/Vector3 translation
+geometry_msgs/Quaternion rotation
+================================================================================
+MSG: geometry_msgs/Vector3
+float64 x
+float64 y
+float64 z
+================================================================================
+MSG: geometry_msgs/Quaternion
+float64 x
+float64 y
+float64 z
+float64 w
+""" + _HEADER_MSGDEF
 JOINT_STATES_TOPIC = "/joint_states"
 PLAN_TOPIC = "/propcomm/plan"
+BOX_POSE_TOPIC = "/propcomm/box_pose"
+TF_TOPIC = "/tf"
+#: The robot's root frame (the world origin of the simulated scene) and the box's frame.
+BASE_FRAME = "base_footprint"
+BOX_FRAME = "propcomm_box"
+MCAP_TOPICS = {JOINT_STATES_TOPIC: ("sensor_msgs/msg/JointState", JOINT_STATE_MSGDEF),
+               BOX_POSE_TOPIC: ("geometry_msgs/msg/PoseStamped", POSE_STAMPED_MSGDEF),
+               TF_TOPIC: ("tf2_msgs/msg/TFMessage", TF_MESSAGE_MSGDEF)}
+#: MCAP stamps count from this instant (time 0 of the motion), not from 1970.
+STAMP_EPOCH = "2025-01-01T00:00:00Z"
+STAMP_EPOCH_NS = 1_735_689_600 * 1_000_000_000
 
 
 class MotionExportError(ValueError):
     """A motion cannot be exported (bad input or a motion the robot could not follow)."""
-
-
-@dataclass(frozen=True)
-class JointLimit:
-    """One joint's limits from the robot description."""
-
-    lower: float
-    upper: float
-    velocity: float
 
 
 def description_path() -> Path:
@@ -92,16 +158,8 @@ def description_path() -> Path:
 
 
 def urdf_limits(path: Path | None = None) -> dict[str, JointLimit]:
-    """Return every revolute and prismatic joint's limits as the description states them."""
-    root = ET.parse(path or description_path()).getroot()
-    out = {}
-    for joint in root.findall("joint"):
-        limit = joint.find("limit")
-        if joint.get("type") in ("revolute", "prismatic") and limit is not None:
-            out[str(joint.get("name"))] = JointLimit(
-                float(limit.get("lower", "0")), float(limit.get("upper", "0")),
-                float(limit.get("velocity", "0")))
-    return out
+    """Return every revolute and prismatic joint's hard and soft limits and speed."""
+    return description_limits(path or description_path())
 
 
 def robot_joints() -> tuple[str, ...]:
@@ -169,13 +227,11 @@ class RobotMotion:
     positions: np.ndarray
     parts: tuple[Part, ...]
     plan: dict[str, Any] | None = None
-    #: How far (s) the hand actuators trail the simulated closure at worst.
-    hand_lag_s: float = 0.0
-    #: Joints held at a limit the simulation overshot, and by how much at most.
+    #: Joints held at a soft limit the simulation overshot, and by how much at most.
     clamped: dict[str, float] = field(default_factory=dict)
-    #: Hand joints the motion is too short to bring to the simulated end, and by how much.
-    hand_short: dict[str, float] = field(default_factory=dict)
     model_hash: str = field(default="")
+    #: The box's pose in base_footprint at every sample: x, y, z, then an xyzw quaternion.
+    box: np.ndarray | None = None
 
     @property
     def duration_s(self) -> float:
@@ -207,9 +263,7 @@ class RobotMotion:
         return {"key": self.key, "name": self.title, "description": self.description,
                 "duration_s": self.duration_s, "joints": list(self.joints),
                 "parts": [p.to_dict() for p in self.parts], "plan": self.plan,
-                "hand_lag_s": self.hand_lag_s, "clamped": self.clamped,
-                "hand_short": self.hand_short,
-                "model_hash": self.model_hash}
+                "clamped": self.clamped, "model_hash": self.model_hash}
 
 
 def check_property(prop: str) -> str:
@@ -234,27 +288,6 @@ def check_rate(rate_hz: float | None) -> float | None:
         raise MotionExportError(f"rate must be a positive number of points per second, "
                                 f"got {rate_hz!r}")
     return rate_hz
-
-
-def _slew(target: np.ndarray, times: np.ndarray, rate: float) -> np.ndarray:
-    """Follow target at most `rate` per second, reaching its last value at the last time.
-
-    Besides the rate limit, each value stays within reach of the final one, so the end is
-    exact; both bounds move at `rate`, so clamping to them keeps the rate limit. Where the
-    final value is out of reach from the first, the end is left where the rate allows.
-    """
-    out = np.empty_like(target)
-    out[0] = target[0]
-    end, last = target[-1], times[-1]
-    pin = abs(end - target[0]) <= rate * (last - times[0])
-    for i in range(1, len(target)):
-        step = rate * (times[i] - times[i - 1])
-        y = min(max(target[i], out[i - 1] - step), out[i - 1] + step)
-        if pin:
-            left = rate * (last - times[i])
-            y = min(max(y, end - left), end + left)
-        out[i] = y
-    return out
 
 
 class MotionExporter:
@@ -308,6 +341,16 @@ class MotionExporter:
 
     def plan(self, plan: Plan) -> RobotMotion:
         """Return a whole plan, its regrasps included, as one motion."""
+        return self._plan_motion(plan, self._plan_pieces(plan))
+
+    def plan_with_approach_and_reset(self, plan: Plan) -> list[RobotMotion]:
+        """Return the approach from PAL's home, the plan, and the reset after it."""
+        pieces = self._plan_pieces(plan)
+        motion = self._plan_motion(plan, pieces)
+        return [self.approach(), motion, self._reset(motion.key, *pieces[-1])]
+
+    def _plan_pieces(self, plan: Plan) -> list[tuple[Execution, Part]]:
+        """Execute a plan's elements and regrasps in order."""
         from sim.clips import CompositionError, plan_segments
 
         try:
@@ -315,7 +358,6 @@ class MotionExporter:
         except CompositionError as exc:
             raise MotionExportError(str(exc)) from None
         pieces, start = [], 0.0
-        names = []
         for spec in specs:
             if spec.transition:
                 t = next(t for t in self.catalogue.transitions if t.id == spec.motion)
@@ -324,22 +366,57 @@ class MotionExporter:
             else:
                 ex = self.executor.run_motion(spec.motion, spec.repetitions, spec.hold_in)
                 name = self.catalogue.motion(spec.motion).name
-                names.append(name + (f" x{spec.repetitions}" if spec.repetitions > 1 else ""))
             pieces.append((ex, Part(name, spec.repetitions, spec.hold_in, spec.hold_out,
                                     spec.transition, start, float(ex.duration_s))))
             start += float(ex.duration_s)
+        return pieces
+
+    def _plan_motion(self, plan: Plan, pieces: list[tuple[Execution, Part]]) -> RobotMotion:
+        """Return a plan's executed pieces as one motion."""
+        names = [p.motion + (f" x{p.repetitions}" if p.repetitions > 1 else "")
+                 for _, p in pieces if not p.transition]
         ratio = f"{plan.time_ratio:g}"
         return self._assemble(
             motion_key(f"{plan.property} ratio {ratio}"),
             f"{plan.property} at time ratio {ratio}",
             f"propcomm plan communicating {plan.property!r} at time ratio {ratio}: "
-            f"{', '.join(names)}. Starts in hold {specs[0].hold_in!r} (the first point).",
-            pieces, plan=plan.to_dict())
+            f"{', '.join(names)}. Starts in hold {pieces[0][1].hold_in!r} (the first point), "
+            f"where propcomm_approach ends.", pieces, plan=plan.to_dict())
+
+    def approach(self) -> RobotMotion:
+        """Return the slow approach from PAL's home pose to the pose every plan starts from."""
+        ex = self.executor.approach()
+        part = Part("approach", 1, "none", "none", False, 0.0, float(ex.duration_s))
+        return self._assemble(
+            APPROACH_KEY, "approach from home",
+            "propcomm approach: from PAL's home pose (arms tucked, torso 0.15 m) to the pose "
+            "every propcomm plan starts from, the box on the table; no joint faster than "
+            f"{SAFE_SPEED} rad/s. Play it once before the first plan.", [(ex, part)])
+
+    def _reset(self, after_key: str, ex: Execution, part: Part) -> RobotMotion:
+        """Return the reset following an executed piece that ends with the box carried."""
+        reset = self.executor.reset(ex, part.hold_out)
+        what = after_key.removeprefix(KEY_PREFIX)
+        return self._assemble(
+            motion_key(f"reset after {what}"), f"reset after {what}",
+            f"propcomm reset after {after_key}: puts the box back on the table where it "
+            f"started, opens the hands and retreats to the pose every plan starts from "
+            f"(where propcomm_approach ends); no joint faster than {SAFE_SPEED} rad/s.",
+            [(reset, Part(reset.motion, 1, part.hold_out, "none", False, 0.0,
+                          float(reset.duration_s)))])
 
     def every_element(self) -> list[RobotMotion]:
-        """Return every catalogue motion at every repetition count, then every regrasp."""
-        out = [self.element(m.name, r) for m in self.catalogue.motions
-               for r in range(1, m.max_repetitions + 1)]
+        """Return the approach, every element at every repetition count, resets and regrasps."""
+        out = [self.approach()]
+        for m in self.catalogue.motions:
+            for r in range(1, m.max_repetitions + 1):
+                out.append(self.element(m.name, r))
+                if m.stage == "transport":
+                    hold = m.hold_in[0]
+                    ex = self.executor.run_motion(m, r, hold)
+                    part = Part(m.name, r, hold, m.leaves(hold), False, 0.0,
+                                float(ex.duration_s))
+                    out.append(self._reset(out[-1].key, ex, part))
         out += [self.transition(t.from_hold, t.to_hold) for t in self.catalogue.transitions]
         return out
 
@@ -352,8 +429,8 @@ class MotionExporter:
         cols = []
         for name in robot_joints():
             if name.startswith("hand_"):
-                side = name.split("_")[1]
-                cols.append(q[:, INDEX[f"hand_{side}"]] * self.limits[name].upper)
+                side, actuator = name.split("_")[1:3]
+                cols.append(q[:, INDEX[f"hand_{side}"]] * HEY5_CLOSED[actuator])
             else:
                 cols.append(q[:, INDEX[name]])
         return np.column_stack(cols)
@@ -362,86 +439,102 @@ class MotionExporter:
                   pieces: list[tuple[Execution, Part]],
                   plan: dict[str, Any] | None = None) -> RobotMotion:
         """Join executed pieces end to end, map them onto the robot's joints and check them."""
+        times, rows, boxes = self._join(key, pieces)
+        check_grips(key, pieces)
+        full = self.robot_positions(rows)
+        names = robot_joints()
+        cols = [names.index(n) for n in self.joints]
+        clamped = self._clamp(key, full, times, cols)
+        if clamped:
+            description += (" Held at a soft limit the simulation overshot: " + ", ".join(
+                f"{n} (by {v:.2g})" for n, v in clamped.items()) + ".")
+        motion = RobotMotion(key, title, description, self.joints, times, full[:, cols],
+                             tuple(p for _, p in pieces), plan, clamped, self.model_hash,
+                             boxes)
+        check_limits(motion, self.limits)
+        return motion
+
+    @staticmethod
+    def _join(key: str, pieces: list[tuple[Execution, Part]]
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Return the pieces' times, configurations and box poses end to end."""
+        from sim.kinematics import pose_to_xyzq
+
         times: list[np.ndarray] = []
         rows: list[np.ndarray] = []
+        boxes: list[np.ndarray] = []
         offset = 0.0
         for i, (ex, part) in enumerate(pieces):
             traj = ex.trajectory
             t, q = np.asarray(traj.times, float), np.asarray(traj.positions, float)
+            box = np.array([np.concatenate(pose_to_xyzq(tf)) for tf in ex.object_poses])
             if rows:
                 gap = float(np.abs(q[0] - rows[-1][-1]).max())
                 if gap > JOIN_TOLERANCE:
                     raise MotionExportError(
                         f"{key}: piece {i} ({part.motion}) starts {gap:.3g} away from where "
                         f"the piece before ended; the robot would jump")
-                t, q = t[1:], q[1:]
+                t, q, box = t[1:], q[1:], box[1:]
             times.append(t + offset)
             rows.append(q)
+            boxes.append(box)
             offset += float(ex.duration_s)
         all_t = np.concatenate(times)
         keep = np.concatenate([[True], np.diff(all_t) > 1e-9])
-        all_t = all_t[keep]
-        full = self.robot_positions(np.concatenate(rows)[keep])
-        lag, short = 0.0, {}
-        for j, name in enumerate(robot_joints()):
-            if name.startswith("hand_") and name in self.joints:
-                rate = self.limits[name].velocity
-                target = full[:, j].copy()
-                full[:, j] = _slew(target, all_t, rate)
-                lag = max(lag, float(np.abs(full[:, j] - target).max()) / rate)
-                if abs(full[-1, j] - target[-1]) > 1e-9:
-                    short[name] = round(float(abs(full[-1, j] - target[-1])), 4)
-        names = robot_joints()
-        cols = [names.index(n) for n in self.joints]
-        clamped = self._clamp(key, full, all_t, cols)
-        if clamped:
-            description += (" Held at a joint limit the simulation overshot: " + ", ".join(
-                f"{n} (by {v:.2g})" for n, v in clamped.items()) + ".")
-        lag = round(lag, 2)
-        if lag:
-            description += (f" The Hey5 actuators are slower than the simulated hand: "
-                            f"fingers trail it by up to {lag:.2f} s.")
-        if short:
-            description += (" Too short for the hand to get there: " + ", ".join(
-                f"{n} ends {v:.2f} rad short" for n, v in short.items())
-                + " (play_motion2's approach to the next motion closes the gap).")
-        motion = RobotMotion(key, title, description, self.joints, all_t, full[:, cols],
-                             tuple(p for _, p in pieces), plan, lag, clamped, short,
-                             self.model_hash)
-        check_limits(motion, self.limits)
-        return motion
+        return all_t[keep], np.concatenate(rows)[keep], np.concatenate(boxes)[keep]
 
     def _clamp(self, key: str, full: np.ndarray, times: np.ndarray,
                cols: list[int]) -> dict[str, float]:
-        """Hold exported joints inside their limits where the simulation overshot slightly."""
+        """Hold exported joints inside their soft limits where the simulation overshot slightly."""
         names, out = robot_joints(), {}
         for j in cols:
             lim, x = self.limits[names[j]], full[:, j]
-            over = np.maximum(lim.lower - x, x - lim.upper)
+            over = np.maximum(lim.soft_lower - x, x - lim.soft_upper)
             worst = int(np.argmax(over))
             if over[worst] > CLAMP_TOLERANCE:
                 raise MotionExportError(
-                    f"{key}: {names[j]} at {x[worst]:.4f} leaves the model's limits "
-                    f"[{lim.lower:.4f}, {lim.upper:.4f}] at {times[worst]:.2f} s")
+                    f"{key}: {names[j]} at {x[worst]:.4f} leaves the model's soft limits "
+                    f"[{lim.soft_lower:.4f}, {lim.soft_upper:.4f}] at {times[worst]:.2f} s")
             if over[worst] > 0:
                 # Clipping to a constant bound never makes a step longer: velocities hold.
-                full[:, j] = np.clip(x, lim.lower, lim.upper)
+                full[:, j] = np.clip(x, lim.soft_lower, lim.soft_upper)
                 out[names[j]] = round(float(over[worst]), 5)
         return out
 
 
+def check_grips(key: str, pieces: list[tuple[Execution, Part]]) -> None:
+    """Fail, naming motion, hand and time, where a carried box moves before its grip closed."""
+    from sim.kinematics import INDEX
+
+    offset = 0.0
+    for ex, part in pieces:
+        traj = ex.trajectory
+        box = ex.object_poses[:, :3, 3]
+        moved = np.linalg.norm(np.diff(box, axis=0), axis=1) > BOX_STILL_M
+        for i in np.flatnonzero(moved) + 1:
+            for side, closure in (ex.carried_by[i] if ex.carried_by else {}).items():
+                now = float(traj.positions[i, INDEX[f"hand_{side}"]])
+                if now < closure - GRIP_SLACK:
+                    raise MotionExportError(
+                        f"{key}: in {part.motion!r} the box moves at "
+                        f"{offset + float(traj.times[i]):.2f} s while the {side} hand carrying "
+                        f"it is {now:.0%} closed, short of its grip ({closure:.0%})")
+        offset += float(ex.duration_s)
+
+
 def check_limits(motion: RobotMotion, limits: dict[str, JointLimit]) -> None:
-    """Fail, naming the joint and time, where a motion leaves the description's limits."""
+    """Fail, naming the joint and time, where a motion leaves the soft limits or a speed."""
     vel = np.abs(np.diff(motion.positions, axis=0)) / np.diff(motion.times)[:, None] if len(
         motion.times) > 1 else np.zeros((0, len(motion.joints)))
     for j, name in enumerate(motion.joints):
         lim, x = limits[name], motion.positions[:, j]
-        bad = np.flatnonzero((x < lim.lower - POSITION_SLACK) | (x > lim.upper + POSITION_SLACK))
+        bad = np.flatnonzero((x < lim.soft_lower - POSITION_SLACK)
+                             | (x > lim.soft_upper + POSITION_SLACK))
         if bad.size:
             i = int(bad[0])
             raise MotionExportError(
-                f"{motion.key}: {name} at {x[i]:.4f} leaves the model's limits "
-                f"[{lim.lower:.4f}, {lim.upper:.4f}] at {motion.times[i]:.2f} s")
+                f"{motion.key}: {name} at {x[i]:.4f} leaves the model's soft limits "
+                f"[{lim.soft_lower:.4f}, {lim.soft_upper:.4f}] at {motion.times[i]:.2f} s")
         fast = np.flatnonzero(vel[:, j] > lim.velocity * (1 + VELOCITY_SLACK))
         if fast.size:
             i = int(fast[0])
@@ -461,13 +554,16 @@ def _num(value: float) -> str:
 
 def _clamped(motion: RobotMotion, idx: np.ndarray,
              limits: dict[str, JointLimit] | None) -> np.ndarray:
-    """Return the kept samples, rounded as written and held inside the limits."""
+    """Return the kept samples rounded as written, never past a soft limit after rounding."""
     pos = np.round(motion.positions[idx], DECIMALS)
     if limits:
-        lo = np.array([limits[n].lower for n in motion.joints])
-        hi = np.array([limits[n].upper for n in motion.joints])
-        # Rounding to the written precision must not step over a limit.
-        pos = np.clip(pos, lo, hi)
+        unit = 10.0 ** -DECIMALS
+        # The nearest written values inside each soft range: rounding must not step out.
+        lo = np.array([math.ceil(round(limits[n].soft_lower / unit, 3)) * unit
+                       for n in motion.joints])
+        hi = np.array([math.floor(round(limits[n].soft_upper / unit, 3)) * unit
+                       for n in motion.joints])
+        pos = np.round(np.clip(pos, lo, hi), DECIMALS)
     return pos
 
 
@@ -516,37 +612,76 @@ def motion_csv(motion: RobotMotion, rate_hz: float | None = None,
     return buf.getvalue()
 
 
+def _qos(durability: int) -> str:
+    """Return rosbag2's offered_qos_profiles YAML: reliable, keep last, the given durability.
+
+    Durability 2 is volatile, 1 transient local (a late subscriber still gets the message).
+    """
+    forever = "    sec: 2147483647\n    nsec: 4294967295\n"
+    return ("- history: 1\n  depth: 10\n  reliability: 1\n"
+            f"  durability: {durability}\n  deadline:\n{forever}  lifespan:\n{forever}"
+            f"  liveliness: 1\n  liveliness_lease_duration:\n{forever}"
+            "  avoid_ros_namespace_conventions: false\n")
+
+
+def _stamp(ns: int) -> dict[str, int]:
+    """Return a builtin_interfaces/Time for nanoseconds since the Unix epoch."""
+    return {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
+
+
 def motion_mcap(motion: RobotMotion) -> bytes:
-    """Return a ROS 2 MCAP: JointState on /joint_states at every sample, the plan as JSON."""
+    """Return a ROS 2 MCAP: joint states, the box's pose and TF at every sample, the plan.
+
+    Time 0 of the motion is STAMP_EPOCH_NS (2025-01-01T00:00:00Z), so stamps read as dates
+    rather than as 1970; every channel carries the QoS rosbag2 would record.
+    """
     from mcap.writer import Writer
     from mcap_ros2._dynamic import serialize_dynamic
 
     buf = io.BytesIO()
     writer = Writer(buf)
     writer.start(profile="ros2", library="propcomm export motion")
-    schema = writer.register_schema("sensor_msgs/msg/JointState", "ros2msg",
-                                    JOINT_STATE_MSGDEF.encode())
-    states = writer.register_channel(JOINT_STATES_TOPIC, "cdr", schema)
-    encode = serialize_dynamic("sensor_msgs/msg/JointState", JOINT_STATE_MSGDEF)[
-        "sensor_msgs/msg/JointState"]
+    volatile = {"offered_qos_profiles": _qos(2)}
+    channels, encoders = {}, {}
+    for topic, (kind, msgdef) in MCAP_TOPICS.items():
+        schema = writer.register_schema(kind, "ros2msg", msgdef.encode())
+        channels[topic] = writer.register_channel(topic, "cdr", schema, volatile)
+        encoders[topic] = serialize_dynamic(kind, msgdef)[kind]
     plan_schema = writer.register_schema("propcomm.motion", "jsonschema", json.dumps(
         {"type": "object", "title": "propcomm exported motion"}).encode())
-    plan_channel = writer.register_channel(PLAN_TOPIC, "json", plan_schema)
-    writer.add_message(plan_channel, 0, json.dumps(motion.summary()).encode(), 0)
+    plan_channel = writer.register_channel(PLAN_TOPIC, "json", plan_schema,
+                                           {"offered_qos_profiles": _qos(1)})
+    writer.add_message(plan_channel, STAMP_EPOCH_NS, json.dumps(motion.summary()).encode(),
+                       STAMP_EPOCH_NS)
     vel = motion.velocities()
-    names = list(motion.joints)
     for i, t in enumerate(motion.times):
-        ns = int(round(float(t) * 1e9))
-        msg = {"header": {"stamp": {"sec": ns // 1_000_000_000,
-                                    "nanosec": ns % 1_000_000_000}, "frame_id": ""},
-               "name": names, "position": motion.positions[i].tolist(),
-               "velocity": vel[i].tolist(), "effort": []}
-        writer.add_message(states, ns, encode(msg), ns, sequence=i)
+        ns = STAMP_EPOCH_NS + int(round(float(t) * 1e9))
+        for topic, msg in _messages(motion, vel, i, ns).items():
+            writer.add_message(channels[topic], ns, encoders[topic](msg), ns, sequence=i)
     writer.add_metadata("propcomm", {"key": motion.key, "name": motion.title,
                                      "duration_s": repr(motion.duration_s),
-                                     "model_hash": motion.model_hash})
+                                     "model_hash": motion.model_hash,
+                                     "stamp_epoch": STAMP_EPOCH})
     writer.finish()
     return buf.getvalue()
+
+
+def _messages(motion: RobotMotion, vel: np.ndarray, i: int, ns: int) -> dict[str, Any]:
+    """Return sample i's messages by topic: joint states, and the box's pose and TF."""
+    header = {"stamp": _stamp(ns), "frame_id": ""}
+    out: dict[str, Any] = {JOINT_STATES_TOPIC: {
+        "header": header, "name": list(motion.joints),
+        "position": motion.positions[i].tolist(), "velocity": vel[i].tolist(), "effort": []}}
+    if motion.box is not None:
+        x, y, z, qx, qy, qz, qw = (float(v) for v in motion.box[i])
+        frame = {"stamp": _stamp(ns), "frame_id": BASE_FRAME}
+        rotation = {"x": qx, "y": qy, "z": qz, "w": qw}
+        out[BOX_POSE_TOPIC] = {"header": frame, "pose": {
+            "position": {"x": x, "y": y, "z": z}, "orientation": rotation}}
+        out[TF_TOPIC] = {"transforms": [{"header": frame, "child_frame_id": BOX_FRAME,
+                                         "transform": {"translation": {"x": x, "y": y, "z": z},
+                                                       "rotation": rotation}}]}
+    return out
 
 
 def write_motions(motions: Sequence[RobotMotion], fmt: str, output: Path,
@@ -595,3 +730,44 @@ def open_exporter(joints: Sequence[str] | None = None) -> tuple[MotionExporter, 
     kin = Kinematics.create(instance_dir() / "cache" / "models")
     executor = Executor(kin, load_motion_data(), catalogue)
     return MotionExporter(executor, catalogue, joints, limits, model_hash()), kin
+
+
+def moveit_scene(scene: Scene | None = None, name: str = "propcomm") -> str:
+    """Return the table and the box (at its start pose) in MoveIt's .scene text format.
+
+    Poses are in the planning frame, the robot's base_footprint: the simulator's robot
+    stands at the scene's base_xyz, so every pose is taken relative to it. The format is
+    MoveIt's newer one (object pose, shapes with their own poses, subframes), which
+    PlanningScene::loadGeometryFromStream reads in ROS 1 and ROS 2.
+    """
+    from sim.scene import load_scene
+
+    scene = scene or load_scene()
+    base = np.asarray(scene.data["robot"]["base_xyz"], float)
+    t = scene.data["table"]
+    (cx, cy), (sx, sy) = t["center_xy"], t["size"]
+    top = float(t["top_thickness"])
+    table = [("box", (sx, sy, top), (0.0, 0.0, 0.0), t["rgba"])]
+    legs = float(t["height"]) - top
+    for dx in (-1, 1):
+        for dy in (-1, 1):
+            table.append(("box", (0.05, 0.05, legs), (dx * (sx / 2 - 0.05),
+                                                       dy * (sy / 2 - 0.05), -(top + legs) / 2),
+                          t.get("leg_rgba", t["rgba"])))
+    objects = [("table", np.array([cx, cy, float(t["height"]) - top / 2]) - base, table),
+               ("box", scene.object_xyz("initial") - base,
+                [("box", tuple(scene.object_size), (0.0, 0.0, 0.0),
+                  scene.data["object"]["rgba"])])]
+    lines = [name]
+    for object_id, xyz, shapes in objects:
+        lines += [f"* {object_id}", _xyz(xyz), "0 0 0 1", str(len(shapes))]
+        for kind, size, offset, rgba in shapes:
+            lines += [kind, _xyz(size), _xyz(offset), "0 0 0 1",
+                      " ".join(f"{float(c):g}" for c in rgba)]
+        lines.append("0")
+    return "\n".join([*lines, "."]) + "\n"
+
+
+def _xyz(values: Sequence[float] | np.ndarray) -> str:
+    """Return three numbers separated by spaces, as the .scene format writes them."""
+    return " ".join(f"{float(v):.6g}" for v in values)

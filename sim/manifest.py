@@ -17,6 +17,8 @@ from sim.render import sha256_file
 KIND = "propcomm.clip-manifest"
 SCHEMA_VERSION = 1
 CLIP_KINDS = ("rating", "recognition", "familiarisation")
+#: Where a clip comes from: rendered by propcomm, or filmed of a real robot and imported.
+SOURCES = ("rendered", "filmed")
 SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 FIELDS = ("id", "kind", "property", "element", "repetitions", "time_ratio", "plan",
           "duration_s", "width", "height", "fps", "sha256", "path", "poster")
@@ -52,11 +54,14 @@ class ClipRecord:
     element_span: tuple[int, int] | None = None
     #: Optional: how many times faster than the robot moves the clip plays (1: real time).
     playback_speed: float = 1.0
+    #: Rendered by propcomm or filmed of a real robot (`propcomm clips import`).
+    source: str = "rendered"
 
     def to_dict(self) -> dict[str, Any]:
         """Return the JSON form."""
         out = {f: getattr(self, f) for f in FIELDS}
         out["playback_speed"] = self.playback_speed
+        out["source"] = self.source
         if self.segments:
             out["segments"] = list(self.segments)
         if self.frames is not None:
@@ -136,6 +141,18 @@ class _Clip:
         return value
 
 
+def _source(c: _Clip, raw: dict[str, Any]) -> str:
+    """Check a clip's source; a manifest written before sources existed is all rendered."""
+    # An optional field, so older manifests (all rendered) read unchanged.
+    if "source" not in raw:
+        return "rendered"
+    source = c.get("source", (str,))
+    if source not in SOURCES:
+        raise c.fail("source", f"{source!r} is not one of {list(SOURCES)}."
+                     + did_you_mean(source, SOURCES, list_valid=False))
+    return str(source)
+
+
 def _clip(where: str, raw: Any, folder: Path, max_repetitions: int) -> ClipRecord:
     """Check one clip entry, its file and checksum."""
     if not isinstance(raw, dict):
@@ -152,11 +169,12 @@ def _clip(where: str, raw: Any, folder: Path, max_repetitions: int) -> ClipRecor
     prop, element, reps, ratio, plan = _clip_content(c, kind, max_repetitions)
     duration, size, digest, path, poster = _clip_video(c, folder)
     segments, frames, span, speed = _clip_timing(c, raw, kind)
+    source = _source(c, raw)
     return ClipRecord(clip_id, kind, prop, element, reps,
                       float(ratio) if ratio is not None else None, plan, duration,
                       size["width"], size["height"], size["fps"], digest, path, poster,
                       tuple(segments), frames, span,
-                      float(speed))
+                      float(speed), source)
 
 
 def _clip_content(

@@ -18,6 +18,13 @@ from sim.trajectory import Limits
 POS_TOLERANCE = 0.006
 #: ... and this orientation error (rad); a hand spec may allow more with "slack_rad".
 ROT_TOLERANCE = 0.12
+#: Gesture targets (not grasp sites) only need to look right: 1 cm and about 17 degrees.
+GESTURE_POS_TOLERANCE = 0.01
+GESTURE_ROT_TOLERANCE = 0.3
+#: A held box may tilt this much (rad) from its target where the wrists cannot follow ...
+HELD_ROT_TOLERANCE = 0.45
+#: ... and miss its target position by this much (m).
+HELD_POS_TOLERANCE = 0.015
 IK_SEEDS = 6
 #: Hand closure of a grip: a fully closed hand around the sides or top, and a half-closed
 #: one under the box (the fingers would dig into the table).

@@ -16,7 +16,7 @@ import numpy as np
 import pybullet as p
 
 from sim.robot import quiet_stdout
-from sim.scene import Scene
+from sim.scene import Look, Scene
 
 
 @dataclass
@@ -63,15 +63,15 @@ def enable_egl(client: int) -> bool:
     return bool(plugin >= 0)
 
 
-def make_camera(client: int, scene: Scene, width: int, height: int, egl: bool) -> Camera:
-    """Set up the participant's-eye camera on EGL if loaded, else TinyRenderer."""
-    cam = scene.data["camera"]
+def make_camera(client: int, look: Look, width: int, height: int, egl: bool) -> Camera:
+    """Set up the look's participant's-eye camera on EGL if loaded, else TinyRenderer."""
+    cam = look.camera
     view = p.computeViewMatrix(cam["eye"], cam["target"], cam["up"], physicsClientId=client)
     proj = p.computeProjectionMatrixFOV(cam["fov_deg"], width / height, cam["near"], cam["far"],
                                         physicsClientId=client)
     renderer = p.ER_BULLET_HARDWARE_OPENGL if egl else p.ER_TINY_RENDERER
     return Camera(client, width, height, list(view), list(proj), renderer,
-                  "egl" if egl else "tiny", dict(scene.data["light"]))
+                  "egl" if egl else "tiny", look.key)
 
 
 def encoder_params(scene: Scene) -> list[str]:

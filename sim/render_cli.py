@@ -44,6 +44,8 @@ def _render_options(func: Callable[..., Any]) -> Callable[..., Any]:
                      help="fast: TinyRenderer over a cached background; egl: PyBullet's EGL "
                           "plugin; tiny: TinyRenderer (default: PROPCOMM_RENDERER, else the "
                           "scene's, auto = fast)."),
+        click.option("--look", help="The scene's look: room (default) or plain (no room, "
+                                    "no cast shadows); see sim/data/scene.json."),
         click.option("--workers", type=int, help="Local render processes (default: CPUs)."),
         click.option("--scheduler", metavar="tcp://HOST:PORT",
                      help="Render segments on this Dask distributed scheduler."),
@@ -75,7 +77,7 @@ def _transitions_option(func: Callable[..., Any]) -> Callable[..., Any]:
 
 def _settings(width: int | None, height: int | None, fps: int | None, renderer: str | None,
               workers: int | None, scheduler: str | None,
-              playback_speed: float = 1.0) -> Any:
+              playback_speed: float = 1.0, look: str | None = None) -> Any:
     """Check the common options and return render settings."""
     from sim.segments import default_settings
 
@@ -87,7 +89,8 @@ def _settings(width: int | None, height: int | None, fps: int | None, renderer: 
         raise click.BadParameter(f"{scheduler!r} is not tcp://HOST:PORT",
                                  param_hint="--scheduler")
     try:
-        return default_settings(width, height, fps, renderer, playback_speed=playback_speed)
+        return default_settings(width, height, fps, renderer, playback_speed=playback_speed,
+                                look=look)
     except ValueError as exc:
         if "playback_speed" in str(exc):
             raise click.BadParameter(str(exc), param_hint="--playback-speed") from None
@@ -141,14 +144,14 @@ def render() -> None:
 def rating_set(out: Path, properties: str | None, elements: str | None,
                repetitions: str | None, utilities: str | None, playback_speed: float,
                width: int | None, height: int | None, fps: int | None, renderer: str | None,
-               workers: int | None, scheduler: str | None, allow_missing: bool,
+               look: str | None, workers: int | None, scheduler: str | None, allow_missing: bool,
                quiet: bool) -> None:
     """Render one clip per property x key element x repetition count, as published."""
     from sim.clipset import rating_set as build_rating_set
 
     reps = number_list(repetitions, "--repetitions", int)
     with _errors():
-        settings = _settings(width, height, fps, renderer, workers, scheduler, playback_speed)
+        settings = _settings(width, height, fps, renderer, workers, scheduler, playback_speed, look)
         result = build_rating_set(out, properties=_split(properties) or None,
                                   elements=_split(elements) or None,
                                   repetitions=reps or None, utilities=utilities,
@@ -191,8 +194,8 @@ def recognition_set(out: Path, ratios: str, properties: str | None, utilities: s
                     transitions: str, objective: str, model_path: str | None,
                     playback_speed: float, width: int | None,
                     height: int | None, fps: int | None, renderer: str | None,
-                    workers: int | None, scheduler: str | None, allow_missing: bool,
-                    quiet: bool) -> None:
+                    look: str | None, workers: int | None, scheduler: str | None,
+                    allow_missing: bool, quiet: bool) -> None:
     """Render the planned sequence for every property x time ratio, plus familiarisation."""
     from sim.clipset import recognition_set as build_recognition_set
 
@@ -200,7 +203,7 @@ def recognition_set(out: Path, ratios: str, properties: str | None, utilities: s
     if objective == "recognition" and model_path is None:
         raise click.UsageError("--objective recognition needs --model FILE.")
     with _errors():
-        settings = _settings(width, height, fps, renderer, workers, scheduler, playback_speed)
+        settings = _settings(width, height, fps, renderer, workers, scheduler, playback_speed, look)
         result = build_recognition_set(out, ratios=values,
                                        properties=_split(properties) or None,
                                        utilities=utilities, transitions=transitions,
@@ -237,8 +240,8 @@ def recognition_set(out: Path, ratios: str, properties: str | None, utilities: s
 def plan_clip(property_: str | None, ratio: float | None, plan_file: Path | None,
               output: Path, utilities: str | None, transitions: str, width: int | None,
               height: int | None,
-              fps: int | None, renderer: str | None, workers: int | None, scheduler: str | None,
-              allow_missing: bool, quiet: bool) -> None:
+              fps: int | None, renderer: str | None, look: str | None, workers: int | None,
+              scheduler: str | None, allow_missing: bool, quiet: bool) -> None:
     """Render one planned sequence into an MP4 (and a poster PNG beside it)."""
     from planner.generator import plan_sequence
     from planner.plan import load_plan
@@ -250,7 +253,7 @@ def plan_clip(property_: str | None, ratio: float | None, plan_file: Path | None
     if output.suffix.lower() != ".mp4":
         raise click.BadParameter(f"{output} must end in .mp4", param_hint="--output")
     with _errors():
-        settings = _settings(width, height, fps, renderer, workers, scheduler)
+        settings = _settings(width, height, fps, renderer, workers, scheduler, look=look)
         catalogue, timings, table = _context(utilities)
         if plan_file is not None:
             plan = load_plan(plan_file)

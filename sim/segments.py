@@ -64,6 +64,8 @@ class RenderSettings:
     catalogue_path: str | None = None
     #: Clip seconds per motion second, inverted: 2 shows the same motion in half the time.
     playback_speed: float = 1.0
+    #: The scene's look (room, camera, lights); None: the scene's default.
+    look: str | None = None
 
     def __post_init__(self) -> None:
         for name in ("width", "height", "fps"):
@@ -91,7 +93,7 @@ class RenderSettings:
 def default_settings(width: int | None = None, height: int | None = None,
                      fps: int | None = None, renderer: str | None = None,
                      scene: Scene | None = None,
-                     playback_speed: float = 1.0) -> RenderSettings:
+                     playback_speed: float = 1.0, look: str | None = None) -> RenderSettings:
     """Return render settings, filling what is not given from the scene's render section."""
     from sim.view import chosen_renderer
 
@@ -99,7 +101,7 @@ def default_settings(width: int | None = None, height: int | None = None,
     r = scene.render
     return RenderSettings(int(width or r["width"]), int(height or r["height"]),
                           int(fps or r["fps"]), chosen_renderer(scene, renderer),
-                          playback_speed=float(playback_speed))
+                          playback_speed=float(playback_speed), look=scene.look(look).name)
 
 
 def _sha(obj: Any) -> str:
@@ -130,8 +132,10 @@ class KeyContext:
         code = {name: hashlib.sha256((_ROOT / name).read_bytes()).hexdigest()
                 for name in _CODE if (_ROOT / name).exists()}
         s = self.settings
+        # The look (room, lights, camera, shadows) decides every pixel: it is in the key.
         shared = {"version": RENDER_VERSION, "robot": urdf_hash(),
-                  "scene": self.scene.digest(), "code": code,
+                  "scene": self.scene.digest(), "look": self.scene.look(s.look).digest(),
+                  "code": code,
                   "size": [s.width, s.height], "fps": s.fps, "renderer": s.renderer,
                   "mesh": [MESH_VERSION, CELL_M]}
         # Only a changed speed enters the key, so segments cached at normal speed stay valid.
@@ -241,7 +245,7 @@ class SegmentRenderer:
         self.kin = Kinematics.create(models, self.ctx.scene)
         self.executor = Executor(self.kin, self.ctx.motions, self.ctx.catalogue)
         self.view = open_view(self.ctx.scene, settings.width, settings.height,
-                              settings.renderer, models)
+                              settings.renderer, models, settings.look)
 
     @property
     def renderer_name(self) -> str:

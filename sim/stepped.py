@@ -11,9 +11,11 @@ from scipy.spatial.transform import Rotation, Slerp
 from sim.execution import Execution, Step
 from sim.kinematics import INDEX, arm_slice, pose
 from sim.motions import HandTarget, StepSpec
-from sim.poses import GESTURE_POS_TOLERANCE as GESTURE_POS_TOLERANCE
 from sim.poses import (
+    GESTURE_POS_TOLERANCE,
     GESTURE_ROT_TOLERANCE,
+    HELD_POS_TOLERANCE,
+    HELD_ROT_TOLERANCE,
     HOME_CLOSURE,
     POS_TOLERANCE,
     ROT_TOLERANCE,
@@ -21,12 +23,8 @@ from sim.poses import (
     Poses,
 )
 from sim.robot import ARMS
-from sim.trajectory import JointTrajectory, UnreachableSubgoal, plan_motion
+from sim.trajectory import JointTrajectory, Limits, UnreachableSubgoal, plan_motion
 
-#: A held box may tilt this much (rad) from its target where the wrists cannot follow.
-HELD_ROT_TOLERANCE = 0.45
-#: ... and miss its target position by this much (m).
-HELD_POS_TOLERANCE = 0.015
 #: Straight-line hand moves get a waypoint every this many metres or radians.
 LINE_STEP_M = 0.08
 LINE_STEP_RAD = 0.5
@@ -64,12 +62,13 @@ class SteppedEngine:
         self.poses, self.kin = poses, poses.kin
 
     def run(self, name: str, specs: list[StepSpec], start: Canonical, hold: str,
-            repetitions: int) -> Execution:
+            repetitions: int, limits: Limits | None = None) -> Execution:
         """Plan a list of steps from a start state.
 
         Every step's inverse kinematics is solved first, in order (each starts where the
         previous ended); the motion planner then times the configurations and checks the
-        way between them against what each step says holds or touches the box.
+        way between them against what each step says holds or touches the box. `limits`
+        replaces the robot's joint limits (a slower motion).
         """
         q, grips, obj = start.q, dict(start.grips), start.obj.copy()
         closures = dict(start.closures)
@@ -79,7 +78,7 @@ class SteppedEngine:
             solved.append(step)
             q, grips, obj = step.end, step.grips_after, step.obj_after
             closures = step.closures_after
-        traj = self._plan(name, specs, solved, start.q)
+        traj = self._plan(name, specs, solved, start.q, limits or self.poses.limits)
         objs = np.empty((len(traj.times), 4, 4))
         for i, qi in enumerate(traj.positions):
             s = solved[traj.subgoal_index[i]]
@@ -91,7 +90,7 @@ class SteppedEngine:
                          tuple(sp.contact for sp in specs), carried_by=carried)
 
     def _plan(self, name: str, specs: list[StepSpec], solved: list[Solved],
-              start: np.ndarray) -> JointTrajectory:
+              start: np.ndarray, limits: Limits) -> JointTrajectory:
         """Time the solved steps into one trajectory, checked against the scene."""
         steps = [Step(sp.name, sp.speed or self.poses.default_speed, sp.pause_s, i)
                  for i, sp in enumerate(specs)]
@@ -108,7 +107,7 @@ class SteppedEngine:
         def detour(step: Any, q0: np.ndarray, q1: np.ndarray) -> list[np.ndarray]:
             return self.detours(q0, q1, set(solved[step.index].grips_during))
 
-        return plan_motion(name, steps, start, ik, collision, self.poses.limits,
+        return plan_motion(name, steps, start, ik, collision, limits,
                            dt=self.poses.dt, detour=detour, check_every=2)
 
     def solve_step(self, motion: str, spec: StepSpec, q: np.ndarray,

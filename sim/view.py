@@ -14,7 +14,7 @@ import pybullet as p
 from sim.kinematics import Kinematics
 from sim.render import Camera, enable_egl, make_camera
 from sim.render_model import load_render_robot
-from sim.scene import Scene, World, build_world
+from sim.scene import Look, Scene, World, build_world
 
 #: auto = fast where it can run; egl = PyBullet's EGL plugin (Mesa's software OpenGL here);
 #: tiny = TinyRenderer drawing everything; fast = TinyRenderer drawing only the robot and
@@ -61,12 +61,17 @@ def _quat_matrices(quats: np.ndarray) -> np.ndarray:
     ], -2)
 
 
-def _local_bounds(geometry: int, dims: np.ndarray, mesh_file: str) -> np.ndarray:
-    """Return the 8 corners of a visual shape's box in its own frame."""
+def _local_bounds(geometry: int, dims: np.ndarray, mesh_file: str,
+                  hull: bool = False) -> np.ndarray:
+    """Return the 8 corners of a visual shape's box in its own frame (a mesh's hull if asked)."""
     if geometry == p.GEOM_MESH:
+        from scipy.spatial import ConvexHull
+
         from sim.render_model import read_stl
 
         verts = read_stl(Path(mesh_file)).reshape(-1, 3) * dims
+        if hull and len(verts) >= 4:
+            return np.asarray(verts[ConvexHull(verts).vertices])
         lo, hi = verts.min(axis=0), verts.max(axis=0)
     elif geometry == p.GEOM_BOX:
         lo, hi = -dims / 2, dims / 2
@@ -82,6 +87,12 @@ def _local_bounds(geometry: int, dims: np.ndarray, mesh_file: str) -> np.ndarray
                       hi[2] if k & 4 else lo[2]] for k in range(8)])
 
 
+#: Points kept per visual shape's convex hull for shadows (a spread subset of its vertices).
+HULL_POINTS = 48
+#: Directions a shadow outline is traced in: its vertices are the hull's extreme points.
+OUTLINE_DIRECTIONS = 24
+
+
 @dataclass
 class BodyBounds:
     """Corners of every visual shape of one body, in the frames of the links carrying them."""
@@ -93,22 +104,31 @@ class BodyBounds:
     row: np.ndarray
     corners: np.ndarray
 
+    #: Where each visual shape's points start in `corners` (and, last, their count).
+    starts: np.ndarray = field(default_factory=lambda: np.zeros(1, int))
+
     @classmethod
-    def of(cls, client: int, body: int) -> BodyBounds:
-        """Collect the visual shapes' corners from PyBullet's visual shape data."""
+    def of(cls, client: int, body: int, hull: bool = False) -> BodyBounds:
+        """Collect the visual shapes' corners (or convex hull points) from PyBullet."""
         links, corners = [], []
         for shape in p.getVisualShapeData(body, physicsClientId=client):
             link, geometry, dims, mesh, xyz, quat = shape[1:7]
             name = mesh.decode() if isinstance(mesh, bytes) else str(mesh)
-            local = _local_bounds(geometry, np.asarray(dims, float), name)
+            local = _local_bounds(geometry, np.asarray(dims, float), name, hull)
+            if hull:
+                # The same count for every shape, so shadow outlines are found in one go.
+                pick = np.linspace(0, len(local) - 1, HULL_POINTS).round().astype(int)
+                local = local[pick]
             rot = _quat_matrices(np.asarray([quat], float))[0]
             corners.append(local @ rot.T + np.asarray(xyz))
-            links.append(np.full(8, link))
+            links.append(np.full(len(local), link))
         if not corners:
             return cls(body, (), np.zeros(0, int), np.zeros((0, 3)))
         every = np.concatenate(links)
         ids, row = np.unique(every, return_inverse=True)
-        return cls(body, tuple(int(i) for i in ids), row.ravel(), np.concatenate(corners))
+        starts = np.cumsum([0, *(len(c) for c in corners)])
+        return cls(body, tuple(int(i) for i in ids), row.ravel(), np.concatenate(corners),
+                   starts)
 
     def world(self, client: int) -> np.ndarray:
         """Return the corners in world coordinates in the body's current state."""
@@ -128,6 +148,138 @@ class BodyBounds:
         return np.einsum("nij,nj->ni", rot[self.row], self.corners) + pos[self.row]
 
 
+def _pixels(clip_from_world: np.ndarray, pts: np.ndarray, width: float,
+            height: float) -> tuple[np.ndarray, np.ndarray]:
+    """Return pixel coordinates (n, 2) of world points and which lie in front of the eye."""
+    clip = clip_from_world @ np.c_[pts, np.ones(len(pts))].T
+    front = clip[3] > 1e-6
+    w = np.where(front, clip[3], 1.0)
+    return np.c_[(clip[0] / w + 1) / 2 * width, (1 - clip[1] / w) / 2 * height], front
+
+
+@dataclass
+class Shadows:
+    """Soft shadows of bodies on the floor and table top, cast along the key light.
+
+    Each visual shape's convex hull is projected along the light onto each receiving plane,
+    seen by the camera at `scale` of the frame size, filled, blurred and darkens the
+    background where that plane is what the camera sees.
+    """
+
+    clip_from_world: np.ndarray
+    width: int
+    height: int
+    #: Unit vector from a surface towards the key light.
+    light: np.ndarray
+    #: (plane height, pixels where the camera sees that plane) per receiver.
+    planes: tuple[tuple[float, np.ndarray], ...]
+    scale: float
+    blur_px: float
+    strength: float
+    casters: tuple[BodyBounds, ...] = ()
+
+    def _outlines(self, pts: np.ndarray, z: float, size: tuple[int, int]) -> np.ndarray:
+        """Return (shapes, directions, 2) pixel outlines of the shapes' shadows on plane z."""
+        # What lies below the plane casts nothing on it: it is moved up onto the plane.
+        above = np.maximum(pts[:, 2] - z, 0.0)
+        flat = pts - np.outer(above / self.light[2], self.light)
+        flat[:, 2] = z
+        pix, front = _pixels(self.clip_from_world, flat, *size)
+        shapes = pix.reshape(-1, HULL_POINTS, 2)
+        keep = (above.reshape(-1, HULL_POINTS).max(axis=1) > 0) & front.reshape(
+            -1, HULL_POINTS).all(axis=1)
+        shapes = shapes[keep]
+        angles = np.linspace(0, 2 * np.pi, OUTLINE_DIRECTIONS, endpoint=False)
+        dirs = np.stack([np.cos(angles), np.sin(angles)])
+        best = np.argmax(shapes @ dirs, axis=1)
+        return np.take_along_axis(shapes, best[:, :, None], axis=1)
+
+    def masks(self, client: int) -> tuple[np.ndarray, tuple[int, int, int, int]] | None:
+        """Return the shadow coverage (0..1) of a frame's region and that region, or None."""
+        from PIL import Image, ImageDraw, ImageFilter
+
+        sw, sh = int(round(self.width * self.scale)), int(round(self.height * self.scale))
+        pts = np.concatenate([b.world(client) for b in self.casters])
+        layers, boxes = [], []
+        for z, _ in self.planes:
+            img = Image.new("L", (sw, sh), 0)
+            draw = ImageDraw.Draw(img)
+            for ring in self._outlines(pts, z, (sw, sh)):
+                draw.polygon(ring.ravel().tolist(), fill=255)
+            layers.append(img)
+            boxes.append(img.getbbox())
+        found = [b for b in boxes if b]
+        if not found:
+            return None
+        pad = int(np.ceil(self.blur_px * self.scale * 2.5)) + 1
+        x0, y0 = max(0, min(b[0] for b in found) - pad), max(0, min(b[1] for b in found) - pad)
+        x1, y1 = min(sw, max(b[2] for b in found) + pad), min(sh, max(b[3] for b in found) + pad)
+        fx0, fy0 = int(x0 / self.scale), int(y0 / self.scale)
+        fx1, fy1 = min(self.width, int(np.ceil(x1 / self.scale))), min(
+            self.height, int(np.ceil(y1 / self.scale)))
+        out = np.zeros((fy1 - fy0, fx1 - fx0), np.float32)
+        blur = ImageFilter.GaussianBlur(self.blur_px * self.scale)
+        for img, box, (_, seen) in zip(layers, boxes, self.planes, strict=True):
+            if not box:
+                continue
+            soft = img.crop((x0, y0, x1, y1)).filter(blur).resize(
+                (fx1 - fx0, fy1 - fy0), Image.Resampling.BILINEAR,
+                box=(fx0 * self.scale - x0, fy0 * self.scale - y0,
+                     fx1 * self.scale - x0, fy1 * self.scale - y0))
+            cover = np.asarray(soft, np.float32) / 255.0
+            np.maximum(out, cover * seen[fy0:fy1, fx0:fx1], out=out)
+        return out, (fx0, fy0, fx1, fy1)
+
+
+def _edge_blend(img: np.ndarray, threshold: float = 28.0) -> None:
+    """Soften stair-stepped edges in place: blend high-contrast pixels with their neighbours."""
+    if img.shape[0] < 3 or img.shape[1] < 3:
+        return
+    f = img.astype(np.float32)
+    luma = f @ np.array([0.299, 0.587, 0.114], np.float32)
+    gx = np.abs(luma[1:-1, 2:] - luma[1:-1, :-2])
+    gy = np.abs(luma[2:, 1:-1] - luma[:-2, 1:-1])
+    edge = np.maximum(gx, gy) > threshold
+    if not edge.any():
+        return
+    inner = f[1:-1, 1:-1]
+    around = (f[:-2, 1:-1] + f[2:, 1:-1] + f[1:-1, :-2] + f[1:-1, 2:]) * 0.125
+    blended = inner * 0.5 + around
+    np.copyto(img[1:-1, 1:-1], blended.astype(np.uint8), where=edge[:, :, None])
+
+
+@dataclass
+class Fill:
+    """A fill light on the moving bodies, shaded from normals the depth buffer gives."""
+
+    #: Unit vector towards the fill light, in camera coordinates.
+    direction: np.ndarray
+    strength: float
+    near: float
+    far: float
+    #: tan of half the field of view, horizontally and vertically.
+    tan_xy: tuple[float, float]
+
+    def apply(self, rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray,
+              size: tuple[int, int]) -> None:
+        """Brighten the masked pixels of rgb (a crop of a frame of size) in place."""
+        if rgb.shape[0] < 3 or rgb.shape[1] < 3 or not mask.any():
+            return
+        z = self.far * self.near / (self.far - (self.far - self.near) * depth)
+        zv, zu = np.gradient(z)
+        # Locally the view is nearly parallel: the normal is (dz/dx, -dz/dy, 1) in camera
+        # coordinates, with x and y the metres one pixel spans at that depth.
+        a = zu / (z * (2 * self.tan_xy[0] / size[0]))
+        b = -zv / (z * (2 * self.tan_xy[1] / size[1]))
+        d = self.direction
+        lit = (a * d[0] + b * d[1] + d[2]) / np.sqrt(a * a + b * b + 1)
+        # Steps across a silhouette give no surface: leave those pixels as the key light lit.
+        smooth = mask & (np.abs(zu) < 0.03) & (np.abs(zv) < 0.03)
+        gain = 1.0 + self.strength * np.clip(np.where(smooth, lit, 0.0), 0.0, 1.0)
+        np.copyto(rgb, np.minimum(rgb * gain[..., None], 255).astype(np.uint8),
+                  where=smooth[..., None])
+
+
 @dataclass
 class CompositeCamera:
     """TinyRenderer on the moving bodies, merged by depth over a background drawn once."""
@@ -139,6 +291,13 @@ class CompositeCamera:
     kwargs: dict[str, object] = field(repr=False)
     #: Visual bounds of the moving bodies; empty draws the whole frame every time.
     bounds: tuple[BodyBounds, ...] = ()
+    #: The look's extras: cast shadows, fill light, edge smoothing.
+    shadows: Shadows | None = None
+    #: The background before shadows, float (height, width, 3), and its static shadows.
+    lit: np.ndarray | None = field(default=None, repr=False)
+    static: np.ndarray | None = field(default=None, repr=False)
+    fill: Fill | None = None
+    smooth_edges: bool = False
 
     @cached_property
     def _clip_from_world(self) -> np.ndarray:
@@ -152,12 +311,10 @@ class CompositeCamera:
         if not self.bounds:
             return None
         pts = np.concatenate([b.world(c.client) for b in self.bounds])
-        clip = self._clip_from_world @ np.c_[pts, np.ones(len(pts))].T
-        if np.any(clip[3] <= 1e-6):
+        pix, front = _pixels(self._clip_from_world, pts, c.width, c.height)
+        if not front.all():
             return None  # something at or behind the eye: draw the whole frame
-        ndc = clip[:2] / clip[3]
-        cols = (ndc[0] + 1) / 2 * c.width
-        rows = (1 - ndc[1]) / 2 * c.height
+        cols, rows = pix[:, 0], pix[:, 1]
         x0 = max(0, int(np.floor(cols.min())) - CROP_MARGIN_PX)
         x1 = min(c.width, int(np.ceil(cols.max())) + CROP_MARGIN_PX)
         y0 = max(0, int(np.floor(rows.min())) - CROP_MARGIN_PX)
@@ -166,12 +323,26 @@ class CompositeCamera:
             return (0, 0, 0, 0)
         return x0, y0, x1, y1
 
+    def _backdrop(self) -> np.ndarray:
+        """Return the background with the moving bodies' shadows on floor and table."""
+        out = self.background.copy()
+        if self.shadows is None or self.lit is None or self.static is None:
+            return out
+        found = self.shadows.masks(self.fg.client)
+        if found is None:
+            return out
+        cover, (x0, y0, x1, y1) = found
+        dark = np.maximum(self.static[y0:y1, x0:x1], cover) * self.shadows.strength
+        out[y0:y1, x0:x1] = np.clip(self.lit[y0:y1, x0:x1] * (1.0 - dark[..., None]) + 0.5,
+                                    0, 255).astype(np.uint8)
+        return out
+
     def frame(self) -> np.ndarray:
         """Render the robot and box and put them in front of the background where nearer."""
         c = self.fg
         rect = self.crop()
         x0, y0, x1, y1 = rect if rect is not None else (0, 0, c.width, c.height)
-        out = self.background.copy()
+        out = self._backdrop()
         w, h = x1 - x0, y1 - y0
         if w == 0 or h == 0:
             return out
@@ -187,7 +358,15 @@ class CompositeCamera:
         rgba = np.reshape(np.asarray(img[2], np.uint8), (h, w, 4))
         depth = np.reshape(np.asarray(img[3], np.float32), (h, w))
         near = depth < self.depth[y0:y1, x0:x1]
-        np.copyto(out[y0:y1, x0:x1], rgba[:, :, :3], where=near[:, :, None])
+        rgb = rgba[:, :, :3]
+        if self.fill is not None:
+            rgb = rgb.copy()
+            self.fill.apply(rgb, depth, near, (c.width, c.height))
+        np.copyto(out[y0:y1, x0:x1], rgb, where=near[:, :, None])
+        if self.smooth_edges:
+            # One pixel beyond the rectangle, so the silhouette's outer edge is included.
+            a, b = max(0, y0 - 1), min(c.height, y1 + 1)
+            _edge_blend(out[a:b, max(0, x0 - 1):min(c.width, x1 + 1)])
         return out
 
 
@@ -212,47 +391,138 @@ class View:
             p.disconnect(c)
 
 
-def _robot_client(scene: Scene, model_dir: Path, egl: bool,
+def _robot_client(scene: Scene, look: Look, model_dir: Path, egl: bool,
                   part: str = "all") -> tuple[Kinematics, bool]:
     """Connect a client with the simplified robot and the scene (EGL loaded first if asked)."""
     client = p.connect(p.DIRECT)
     # The EGL plugin only draws bodies created after it is loaded.
     loaded = enable_egl(client) if egl else False
     robot = load_render_robot(client, model_dir, part=part)
-    world = build_world(client, scene)
+    world = build_world(client, scene, look, model_dir)
     return Kinematics(scene, client, robot, world, frozenset(), loaded), loaded
 
 
+def _draw(camera: Camera, kwargs: dict[str, object], scale: int = 1,
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return colour (float, box-filtered down from `scale` times the size), depth and ids."""
+    w, h = camera.width * scale, camera.height * scale
+    img = p.getCameraImage(w, h, camera.view, camera.projection, renderer=p.ER_TINY_RENDERER,
+                           physicsClientId=camera.client, **kwargs)
+    rgb = np.reshape(np.asarray(img[2], np.uint8), (h, w, 4))[:, :, :3].astype(np.float32)
+    rgb = rgb.reshape(camera.height, scale, camera.width, scale, 3).mean(axis=(1, 3))
+    depth = np.reshape(np.asarray(img[3], np.float32), (h, w))[::scale, ::scale].copy()
+    ids = np.reshape(np.asarray(img[4], np.int32), (h, w))[::scale, ::scale].copy()
+    return rgb, depth, ids
+
+
+def _world_z(camera: Camera, depth: np.ndarray) -> np.ndarray:
+    """Return the world height of the surface each pixel of a depth image shows."""
+    h, w = depth.shape
+    clip_from_world = (np.asarray(camera.projection, float).reshape(4, 4).T
+                       @ np.asarray(camera.view, float).reshape(4, 4).T)
+    xs = 2 * (np.arange(w) + 0.5) / w - 1
+    ys = 1 - 2 * (np.arange(h) + 0.5) / h
+    ndc = np.stack(np.broadcast_arrays(xs[None, :], ys[:, None], 2 * depth - 1.0,
+                                       np.ones_like(depth)), axis=-1)
+    world = ndc.reshape(-1, 4) @ np.linalg.inv(clip_from_world).T
+    return (world[:, 2] / world[:, 3]).reshape(h, w)
+
+
+def _background(scene: Scene, look: Look, width: int, height: int, model_dir: Path,
+                ) -> tuple[Camera, np.ndarray, np.ndarray, np.ndarray, World, int]:
+    """Draw the static scene (with the fill light if any); return colour, depth and ids."""
+    back = p.connect(p.DIRECT)
+    world = build_world(back, scene, look, model_dir)
+    p.removeBody(world.obj, physicsClientId=back)
+    # The base, wheels and lower torso never move: they belong to the background.
+    static = load_render_robot(back, model_dir, part="static")
+    cam = make_camera(back, look, width, height, False)
+    # Cast shadows come from the look's own pass (TinyRenderer's would miss the robot).
+    kwargs = _light_kwargs(cam, shadow=False)
+    aa = look.antialias or {}
+    scale = int(aa.get("background_supersample", 1))
+    rgb, depth, ids = _draw(cam, kwargs, scale)
+    fill = look.fill
+    if fill:
+        only = {**kwargs, "lightDirection": fill["direction"], "lightAmbientCoeff": 0.0,
+                "lightDiffuseCoeff": 1.0, "lightSpecularCoeff": 0.0}
+        rgb = rgb + float(fill["strength"]) * _draw(cam, only, scale)[0]
+    return cam, rgb, depth, ids, world, static.body
+
+
+def _shadows(look: Look, scene: Scene, cam: Camera, depth: np.ndarray, ids: np.ndarray,
+             world: World) -> Shadows | None:
+    """Return the look's shadow caster over a background's depth and body ids, or None."""
+    conf = look.shadows
+    if not conf:
+        return None
+    z = _world_z(cam, depth)
+    top = float(scene.data["table"]["height"])
+    seen = {"floor": (0.0, (ids == world.floor) & (np.abs(z) < 0.02)),
+            "table": (top, (ids == world.table) & (np.abs(z - top) < 0.01))}
+    light = np.asarray(look.key["direction"], float)
+    return Shadows(_clip(cam), cam.width, cam.height, light / np.linalg.norm(light),
+                   tuple((seen[r][0], seen[r][1].astype(np.float32))
+                         for r in conf["receivers"]),
+                   float(conf["scale"]), float(conf["softness_px"]), float(conf["strength"]))
+
+
+def _clip(cam: Camera) -> np.ndarray:
+    """Return a camera's projection times view."""
+    return (np.asarray(cam.projection, float).reshape(4, 4).T
+            @ np.asarray(cam.view, float).reshape(4, 4).T)
+
+
+def _fill(look: Look, cam: Camera) -> Fill | None:
+    """Return the look's fill light on the moving bodies, in camera coordinates, or None."""
+    fill = look.fill
+    if not fill:
+        return None
+    view = np.asarray(cam.view, float).reshape(4, 4).T
+    d = view[:3, :3] @ np.asarray(fill["direction"], float)
+    proj = np.asarray(cam.projection, float).reshape(4, 4).T
+    c = look.camera
+    return Fill(d / np.linalg.norm(d), float(fill["strength"]), float(c["near"]),
+                float(c["far"]), (1 / proj[0, 0], 1 / proj[1, 1]))
+
+
 def open_view(scene: Scene, width: int, height: int, renderer: str,
-              model_dir: Path) -> View:
+              model_dir: Path, look: str | None = None) -> View:
     """Open the clients a renderer needs; an EGL plugin that fails to load falls back to tiny."""
+    chosen = scene.look(look)
     if renderer in ("egl", "tiny"):
-        kin, loaded = _robot_client(scene, model_dir, renderer == "egl")
-        cam = make_camera(kin.client, scene, width, height, loaded)
+        kin, loaded = _robot_client(scene, chosen, model_dir, renderer == "egl")
+        cam = make_camera(kin.client, chosen, width, height, loaded)
         return View(cam.renderer_name, kin, cam, (kin.client,))
     if renderer != "fast":
         raise ValueError(f"unknown renderer {renderer!r}; valid: {', '.join(RENDERERS)}")
-    back = p.connect(p.DIRECT)
-    world = build_world(back, scene)
-    p.removeBody(world.obj, physicsClientId=back)
-    # The base, wheels and lower torso never move: they belong to the background.
-    load_render_robot(back, model_dir, part="static")
-    bg_cam = make_camera(back, scene, width, height, False)
-    # Shadows would need the robot in the background pass; the merge draws none.
-    kwargs = _light_kwargs(bg_cam, shadow=False)
-    img = p.getCameraImage(width, height, bg_cam.view, bg_cam.projection,
-                           renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK,
-                           physicsClientId=back, **kwargs)
-    background = np.reshape(np.asarray(img[2], np.uint8), (height, width, 4))[:, :, :3].copy()
-    depth = np.reshape(np.asarray(img[3], np.float32), (height, width)).copy()
-    p.disconnect(back)
-    kin, _ = _robot_client(scene, model_dir, False, part="moving")
+    bg_cam, lit, depth, ids, back_world, static_robot = _background(
+        scene, chosen, width, height, model_dir)
+    shadows = _shadows(chosen, scene, bg_cam, depth, ids, back_world)
+    static = np.zeros((height, width), np.float32)
+    if shadows is not None:
+        shadows.casters = tuple(BodyBounds.of(bg_cam.client, b, hull=True)
+                                for b in (back_world.table, *back_world.scenery, static_robot))
+        found = shadows.masks(bg_cam.client)
+        if found is not None:
+            cover, (x0, y0, x1, y1) = found
+            static[y0:y1, x0:x1] = cover
+    p.disconnect(bg_cam.client)
+    strength = shadows.strength if shadows else 0.0
+    background = np.clip(lit * (1 - strength * static[..., None]) + 0.5, 0, 255).astype(np.uint8)
+    kin, _ = _robot_client(scene, chosen, model_dir, False, part="moving")
     w = kin.world
-    # Keep only the box: floor, table and legs are in the background image.
-    for body in range(w.floor, w.obj):
+    # Keep only the box: floor, walls, table and legs are in the background image.
+    for body in (w.floor, w.table, *w.scenery):
         p.removeBody(body, physicsClientId=kin.client)
     kin.world = World(kin.client, -1, -1, w.obj)
-    fg = make_camera(kin.client, scene, width, height, False)
+    fg = make_camera(kin.client, chosen, width, height, False)
     bounds = (BodyBounds.of(kin.client, kin.robot.body), BodyBounds.of(kin.client, w.obj))
-    return View("fast", kin, CompositeCamera(fg, background, depth, kwargs, bounds),
-                (kin.client,))
+    if shadows is not None:
+        # Per frame only what moves casts: the robot's moving links and the box.
+        shadows.casters = tuple(BodyBounds.of(kin.client, b, hull=True)
+                                for b in (kin.robot.body, w.obj))
+    aa = chosen.antialias or {}
+    camera = CompositeCamera(fg, background, depth, _light_kwargs(bg_cam, shadow=False), bounds,
+                             shadows, lit, static, _fill(chosen, fg), bool(aa.get("edges")))
+    return View("fast", kin, camera, (kin.client,))

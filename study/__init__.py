@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import secrets
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -30,12 +31,6 @@ def post_body_limit() -> int:
     return (MAX_PROMPTS + 1) * MAX_TEXT * JSON_BYTES_PER_CHAR + 4096
 
 
-def _is_post_study(path: str) -> bool:
-    """Tell whether a request path is the post-study answers of some participant."""
-    parts = path.strip("/").split("/")
-    return len(parts) == 5 and parts[:3] == ["api", "v1", "participants"] and parts[4] == "post"
-
-
 def _secret_key(instance: Path) -> str:
     """Return SECRET_KEY from the environment, else the instance file (created once)."""
     if os.environ.get("SECRET_KEY"):
@@ -56,6 +51,9 @@ def _secret_key(instance: Path) -> str:
             pass
         finally:
             own.unlink()
+    from planner.common.instance import PRIVATE_FILE_MODE, restrict_mode
+
+    restrict_mode(path, PRIVATE_FILE_MODE)  # a key written by an older version may be 0644
     return path.read_text().strip()
 
 
@@ -90,46 +88,46 @@ def _csp(app: Flask) -> str:
     )
 
 
-def _security_headers(app: Flask, response: Response) -> Response:
-    """Attach CSP and the other security headers to every response."""
-    response.headers["Content-Security-Policy"] = app.config["CSP"]
-    response.headers["X-Content-Type-Options"] = "nosniff"
-    response.headers["X-Frame-Options"] = "DENY"
-    # Participant tokens live in URLs, so never leak them through the Referer header.
-    response.headers["Referrer-Policy"] = "no-referrer"
-    response.headers["Cross-Origin-Opener-Policy"] = "same-origin"
-    response.headers["Permissions-Policy"] = "camera=(), microphone=(), geolocation=()"
-    if request.is_secure:
-        response.headers["Strict-Transport-Security"] = "max-age=31536000"
+def security_headers(config: Mapping[str, Any], secure: bool) -> list[tuple[str, str]]:
+    """Return the security headers of every response: CSP and the rest (HSTS over https)."""
+    headers = [
+        ("Content-Security-Policy", str(config["CSP"])),
+        ("X-Content-Type-Options", "nosniff"),
+        ("X-Frame-Options", "DENY"),
+        # Participant tokens live in URLs, so never leak them through the Referer header.
+        ("Referrer-Policy", "no-referrer"),
+        ("Cross-Origin-Opener-Policy", "same-origin"),
+        ("Permissions-Policy", "camera=(), microphone=(), geolocation=()"),
+    ]
+    if secure:
+        headers.append(("Strict-Transport-Security", "max-age=31536000"))
+    return headers
+
+
+def _with_security_headers(app: Flask, response: Response) -> Response:
+    """Attach the security headers to a response of the Flask app."""
+    for name, value in security_headers(app.config, request.is_secure):
+        response.headers[name] = value
     return response
 
 
 def _api_errors(app: Flask) -> None:
     """Answer errors on /api/ paths with JSON bodies, and elsewhere with pages for people."""
-    from study.errors import ApiError
+    from study.errors import ApiError, StudyFlowError
     from study.landing import error_page
+    from study.participant.api import error_reply
 
-    @app.errorhandler(ApiError)
-    def _api_error(exc: ApiError) -> ResponseReturnValue:
-        return jsonify(exc.payload), exc.status
+    def _json_error(exc: Exception) -> ResponseReturnValue:
+        payload, status, headers = error_reply(exc, request.max_content_length)
+        return jsonify(payload), status, headers
+
+    app.register_error_handler(ApiError, _json_error)
+    app.register_error_handler(StudyFlowError, _json_error)
 
     @app.errorhandler(HTTPException)
     def _http_error(exc: HTTPException) -> ResponseReturnValue:
         if request.path.startswith("/api/"):
-            if exc.code == 413:
-                # The page shows this to the participant as is, and keeps their text.
-                limit = request.max_content_length or 0
-                return jsonify(
-                    error=(
-                        f"What you wrote is too large to send (the limit is {limit // 1024} KiB "
-                        "in all). Your text is still in the form: please shorten it and "
-                        "send it again."
-                    ),
-                    field="body", max_bytes=limit,
-                ), 413
-            messages = {429: "too many requests; try again shortly"}
-            error = messages.get(exc.code or 500, exc.description or exc.name)
-            return jsonify(error=error), exc.code or 500
+            return _json_error(exc)
         return error_page(exc)
 
 
@@ -140,10 +138,11 @@ def create_app(test_config: dict[str, Any] | None = None) -> Flask:
     from study.dashboard import auth
     from study.dashboard import views as dashboard
     from study.db import default_database_url, session_factory
-    from study.extensions import csrf, limiter, login_manager
+    from study.extensions import csrf, limiter, login_manager, secure_cookies
     from study.lab import pages as lab
     from study.participant import api
     from study.participant import pages as participant
+    from study.trial_types import blueprint as trial_types
 
     instance = instance_dir()
     app = Flask(__name__, instance_path=str(instance), instance_relative_config=True)
@@ -164,6 +163,7 @@ def create_app(test_config: dict[str, Any] | None = None) -> Flask:
         FIGURES_MIN_INTERVAL_S=float(os.environ.get("PROPCOMM_FIGURES_MIN_INTERVAL_S", "30")),
         SESSION_COOKIE_HTTPONLY=True,
         SESSION_COOKIE_SAMESITE="Lax",
+        # Also on whenever PUBLIC_URL or the request is https (study.extensions).
         SESSION_COOKIE_SECURE=os.environ.get("PROPCOMM_SECURE_COOKIES") == "1",
         WTF_CSRF_TIME_LIMIT=None,
         PUBLIC_URL=os.environ.get("PROPCOMM_PUBLIC_URL"),
@@ -175,17 +175,12 @@ def create_app(test_config: dict[str, Any] | None = None) -> Flask:
         app.config["SECRET_KEY"] = _secret_key(instance)
     app.config["CSP"] = _csp(app)
     app.config["PROXY_HOPS"] = hops = proxy_hops(app.config["PROXY_HOPS"])
-    if hops:
-        # Behind N proxies the client is the Nth address from the right of X-Forwarded-For;
-        # anything further left was sent by the client and is not trusted.
-        app.wsgi_app = ProxyFix(  # type: ignore[method-assign]
-            app.wsgi_app, x_for=hops, x_proto=hops, x_host=hops, x_port=hops, x_prefix=hops
-        )
     app.extensions["propcomm.sessions"] = session_factory(app.config["DATABASE_URL"])
     app.extensions["propcomm.read_sessions"] = session_factory(
         app.config["DATABASE_URL"], write=False
     )
 
+    secure_cookies(app)
     csrf.init_app(app)
     limiter.init_app(app)
     login_manager.init_app(app)
@@ -196,15 +191,19 @@ def create_app(test_config: dict[str, Any] | None = None) -> Flask:
     app.register_blueprint(auth.bp)
     app.register_blueprint(dashboard.bp)
     app.register_blueprint(lab.bp)
+    app.register_blueprint(trial_types)
     landing.init_app(app)
     _api_errors(app)
-    app.after_request(lambda response: _security_headers(app, response))
-
-    @app.before_request
-    def _post_study_limit() -> None:
-        # Only the post-study answers may be long; every other body keeps the small limit.
-        if request.method == "POST" and _is_post_study(request.path):
-            request.max_content_length = app.config["POST_MAX_CONTENT_LENGTH"]
+    app.after_request(lambda response: _with_security_headers(app, response))
+    # The participant requests go to their own WSGI app (study.participant.api), which
+    # sees the client's scheme and prefix too: ProxyFix wraps both.
+    api.mount(app)
+    if hops:
+        # Behind N proxies the client is the Nth address from the right of X-Forwarded-For;
+        # anything further left was sent by the client and is not trusted.
+        app.wsgi_app = ProxyFix(  # type: ignore[method-assign]
+            app.wsgi_app, x_for=hops, x_proto=hops, x_host=hops, x_port=hops, x_prefix=hops
+        )
 
     @app.get("/healthz")
     def healthz() -> ResponseReturnValue:

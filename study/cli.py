@@ -15,6 +15,22 @@ def _url(ctx_url: str | None) -> str:
     return ctx_url or default_database_url()
 
 
+#: Where `propcomm serve` and `propcomm demo` listen unless told otherwise.
+DEFAULT_PORT = 5000
+
+
+def _consent_options(command: Any) -> Any:
+    """Add --researcher, --institution, --contact and --retention (the consent's blanks)."""
+    from study.defaults import CONSENT_FIELD_HELP
+
+    for name, wording in reversed(CONSENT_FIELD_HELP.items()):
+        command = click.option(
+            f"--{name}", name, default=None,
+            help=f"fills {{{name}}} in the consent text: {wording}",
+        )(command)
+    return command
+
+
 url_option = click.option(
     "--database-url",
     default=None,
@@ -71,7 +87,9 @@ def _servers() -> list[str]:
 def granian_app() -> Any:
     """Build the app in a granian worker (the join limit comes through the environment)."""
     from study import create_app
+    from study.serving import die_with_server
 
+    die_with_server()
     return create_app()
 
 
@@ -83,14 +101,19 @@ def _run_granian(host: str, port: int, workers: int, threads: int, access_log: b
     Granian(
         "study.cli:granian_app", factory=True, interface=Interfaces.WSGI, address=host,
         port=port, workers=workers, blocking_threads=threads, log_access=access_log,
+        # WSGI has no websockets; asking for none keeps granian from saying so at every start.
+        websockets=False,
         # As gunicorn's arbiter does: a worker that dies is started again.
         respawn_failed_workers=True, respawn_interval=0.5,
     ).serve()
 
 
 @click.command("serve")
-@click.option("--host", default="127.0.0.1", show_default=True)
-@click.option("--port", default=8000, show_default=True, type=int)
+@click.option("--host", default="127.0.0.1", show_default=True,
+              help="Address to listen on (beyond loopback, put https in front: a warning "
+                   "says so otherwise).")
+@click.option("--port", default=DEFAULT_PORT, show_default=True, type=int,
+              help="Port to listen on (the same as `propcomm demo`'s); one in use is refused.")
 @click.option("--server", type=click.Choice(_servers()), default=_servers()[-1],
               show_default=True, envvar="PROPCOMM_SERVER", show_envvar=True,
               help="WSGI server: granian (measured leaner, docs/production.md section 7) "
@@ -109,7 +132,14 @@ def _run_granian(host: str, port: int, workers: int, threads: int, access_log: b
 def serve(host: str, port: int, server: str, workers: int, threads: int, worker_class: str,
           join_rate_limit: str, access_log: bool) -> None:
     """Run the study platform under gunicorn or granian (apply `propcomm db upgrade` first)."""
+    from study.serving import check_port_free, mark_server, plain_http_warning
+
     limit = check_rate_limit(join_rate_limit)
+    check_port_free(host, port)
+    warning = plain_http_warning(host)
+    if warning:
+        click.secho(f"warning: {warning}", fg="yellow", err=True)
+    mark_server()
     if server == "granian":
         if worker_class != "gthread":
             raise click.BadParameter("granian runs its own threads; --worker-class is "
@@ -141,6 +171,9 @@ def serve(host: str, port: int, server: str, workers: int, threads: int, worker_
                 self.cfg.set("accesslog", "-")
 
         def load(self) -> Any:
+            from study.serving import die_with_server
+
+            die_with_server()
             return create_app({"JOIN_RATE_LIMIT": limit})
 
     click.echo(f"serving on http://{host}:{port} with {workers} {worker_class} workers; "
@@ -168,6 +201,22 @@ def user_create(email: str, database_url: str | None) -> None:
     except ValueError as exc:
         raise click.ClickException(str(exc)) from exc
     click.echo(f"created user {created}")
+
+
+@user_group.command("password")
+@click.argument("email")
+@url_option
+def user_password(email: str, database_url: str | None) -> None:
+    """Set an experimenter's password (read from stdin) and end their open sessions."""
+    from study.dashboard.auth import set_password
+
+    password = sys.stdin.readline().rstrip("\r\n")
+    try:
+        with session_factory(_url(database_url))() as session, session.begin():
+            set_password(session, email, password)
+    except ValueError as exc:
+        raise click.ClickException(str(exc)) from exc
+    click.echo(f"new password set for {email.strip().lower()}; their open sessions ended")
 
 
 @click.group("study")
@@ -209,14 +258,25 @@ def study_group() -> None:
     "--interview", "interview", multiple=True,
     help="a lab session's interview question (repeat, in the order asked)",
 )
-@click.option("--base-url", default="http://127.0.0.1:8000", show_default=True)
+@click.option("--owner", default=None,
+              help="email of the experimenter who owns the study (default: the only one; "
+                   "required when there are several)")
+@_consent_options
+@click.option("--draft-consent", is_flag=True,
+              help="allow the consent's blanks unfilled, for a pilot with bots or colleagues "
+                   "(participants would read {researcher} as written)")
+@click.option("--base-url", default=None,
+              help="where participants reach the server, for the printed link (default: "
+                   f"PROPCOMM_PUBLIC_URL, else http://127.0.0.1:{DEFAULT_PORT}, where "
+                   "`propcomm serve` and `propcomm demo` listen by default)")
 @url_option
 def study_create(
     kind: str, slug: str, manifest: str, title: str | None, planned_n: int | None,
     lease_minutes: int, plausible: bool, offer_groups: bool, completion_url: str | None,
     consent_file: str | None,
     properties: str, prompts: tuple[str, ...], policy_file: str | None, catch_trials: int,
-    language: str, interview: tuple[str, ...], base_url: str, database_url: str | None,
+    language: str, interview: tuple[str, ...], owner: str | None, draft_consent: bool,
+    base_url: str | None, database_url: str | None, **consent: str | None,
 ) -> None:
     """Create a study from a clip manifest and print its participant link."""
     from study.studies import (
@@ -226,6 +286,7 @@ def study_create(
         create_study,
         exclusion_policy_from_file,
         planned_n_warning,
+        text_warnings,
     )
 
     try:
@@ -236,7 +297,9 @@ def study_create(
             properties=tuple(p.strip() for p in properties.split(",") if p.strip()),
             post_prompts=prompts, exclusion_policy=exclusion_policy_from_file(policy_file),
             catch_trials=catch_trials, offer_groups=offer_groups, language=language,
-            interview_questions=interview,
+            interview_questions=interview, owner=owner,
+            consent_details={k: v for k, v in consent.items() if v},
+            require_filled_consent=not draft_consent,
         )
         with session_factory(_url(database_url))() as session, session.begin():
             study = create_study(session, settings)
@@ -248,9 +311,33 @@ def study_create(
     click.echo(f"created {kind} study {slug!r}: {trials} trials{catch}, {rows} design rows")
     rules = ", ".join(f"{k} {'off' if v is None else v}" for k, v in policy.items())
     click.echo(f"exclusion policy (analysis applies it; the export keeps every answer): {rules}")
-    if warning:
-        click.echo(f"warning: {warning}", err=True)
-    click.echo(f"{base_url.rstrip('/')}/s/{slug}")
+    for line in ([warning] if warning else []) + text_warnings(settings):
+        click.echo(f"warning: {line}", err=True)
+    click.echo(f"{_base_url(base_url)}/s/{slug}")
+
+
+def _base_url(given: str | None) -> str:
+    """Return the server's address for printed links, without a trailing slash."""
+    import os
+
+    chosen = given or os.environ.get("PROPCOMM_PUBLIC_URL") or f"http://127.0.0.1:{DEFAULT_PORT}"
+    return chosen.rstrip("/")
+
+
+@study_group.command("share")
+@click.option("--slug", required=True)
+@click.option("--with", "email", required=True, help="the experimenter's email")
+@url_option
+def study_share(slug: str, email: str, database_url: str | None) -> None:
+    """Let another experimenter see and run a study in the dashboard."""
+    from study.studies import StudyError, share_study
+
+    try:
+        with session_factory(_url(database_url))() as session, session.begin():
+            done = share_study(session, slug, email)
+    except StudyError as exc:
+        raise click.ClickException(str(exc)) from exc
+    click.echo(done)
 
 
 @study_group.command("list")
@@ -282,20 +369,36 @@ def _set_state(slug: str, state: str, database_url: str | None) -> None:
     click.echo(f"study {slug!r} is {state}")
 
 
+def _slug_argument(command: Any) -> Any:
+    """Take the study as --slug S, as every study command does, or as a bare SLUG."""
+    command = click.argument("slug_arg", metavar="[SLUG]", required=False)(command)
+    return click.option("--slug", default=None, help="the study's slug")(command)
+
+
+def _one_slug(slug: str | None, slug_arg: str | None) -> str:
+    """Return the slug given as --slug or as the argument, refusing neither or two."""
+    if slug and slug_arg and slug != slug_arg:
+        raise click.UsageError(f"two slugs given ({slug_arg!r} and --slug {slug!r}); give one")
+    chosen = slug or slug_arg
+    if not chosen:
+        raise click.UsageError("name the study: --slug SLUG")
+    return chosen
+
+
 @study_group.command("open")
-@click.argument("slug")
+@_slug_argument
 @url_option
-def study_open(slug: str, database_url: str | None) -> None:
+def study_open(slug: str | None, slug_arg: str | None, database_url: str | None) -> None:
     """Open a study to new participants."""
-    _set_state(slug, "open", database_url)
+    _set_state(_one_slug(slug, slug_arg), "open", database_url)
 
 
 @study_group.command("close")
-@click.argument("slug")
+@_slug_argument
 @url_option
-def study_close(slug: str, database_url: str | None) -> None:
+def study_close(slug: str | None, slug_arg: str | None, database_url: str | None) -> None:
     """Close a study to new participants (those already in may finish)."""
-    _set_state(slug, "closed", database_url)
+    _set_state(_one_slug(slug, slug_arg), "closed", database_url)
 
 
 @study_group.command("export")

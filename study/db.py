@@ -7,16 +7,19 @@ import json
 import os
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from flask import current_app
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import DisconnectionError
 from sqlalchemy.orm import Session, sessionmaker
 
 import study
-from planner.common.instance import instance_dir
+from planner.common.instance import instance_dir, private_file
 
 WRITE_OPTION = "propcomm_write"
 #: A pooled server connection unused for longer than this is pinged before it is handed
@@ -119,7 +122,8 @@ def get_engine(url: str) -> Engine:
             parsed = make_url(url)
             if parsed.get_backend_name() == "sqlite":
                 if parsed.database and parsed.database != ":memory:":
-                    Path(parsed.database).parent.mkdir(parents=True, exist_ok=True)
+                    # Tokens, PIDs and password hashes: readable by the owner only.
+                    private_file(Path(parsed.database))
                 engine = create_engine(
                     url, connect_args={"check_same_thread": False, "timeout": 30},
                     json_serializer=_json_text,
@@ -145,10 +149,20 @@ def dispose_engine(url: str) -> None:
 
 def session_factory(url: str, write: bool = True) -> sessionmaker[Session]:
     """Return a session factory; write sessions hold SQLite's write lock from the start."""
-    engine = get_engine(url)
-    if write:
-        engine = engine.execution_options(**{WRITE_OPTION: True})
-    return sessionmaker(engine, expire_on_commit=False)
+    return sessionmaker(write_engine(url) if write else get_engine(url), expire_on_commit=False)
+
+
+def write_engine(url: str) -> Engine:
+    """Return the URL's engine with the option that makes SQLite take its write lock."""
+    return get_engine(url).execution_options(**{WRITE_OPTION: True})
+
+
+@contextmanager
+def transaction(write: bool = True) -> Iterator[Session]:
+    """Yield a session of the current app inside one transaction, committed if nothing failed."""
+    factory = current_app.extensions["propcomm.sessions" if write else "propcomm.read_sessions"]
+    with factory() as session, session.begin():
+        yield session
 
 
 def alembic_config(url: str) -> Any:

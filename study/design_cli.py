@@ -12,16 +12,9 @@ from typing import Any
 import click
 
 from planner.common.options import number_list
-from study.design import (
-    KINDS,
-    PROPERTIES,
-    Trial,
-    balance_unit,
-    design_rows,
-    kind_design,
-    trial_list,
-)
+from study.design import PROPERTIES, Trial
 from study.participant.assignment import least_filled_row
+from study.trial_types import KINDS, trial_type
 
 Clip = dict[str, Any]
 
@@ -64,12 +57,12 @@ class Arrival:
 
 
 def first_arrivals(kind: str, clips: Sequence[Clip], participants: int,
-                   catch_trials: int = 0) -> list[Arrival]:
+                   catch_trials: int = 0, key: str = "") -> list[Arrival]:
     """Return the design row and ordered trials of each of the first arrivals."""
-    rows = design_rows(kind, clips)
+    declared = trial_type(kind)
     return [
-        Arrival(number, row, trial_list(kind, clips, row, catch_trials))
-        for number, row in enumerate(arrival_rows(rows, participants), start=1)
+        Arrival(number, row, declared.trials(clips, row, catch_trials, key))
+        for number, row in enumerate(arrival_rows(declared.rows(clips), participants), start=1)
     ]
 
 
@@ -106,7 +99,7 @@ def _label(value: Any) -> str:
 
 def balance(kind: str, orders: Sequence[Sequence[Trial]]) -> Balance:
     """Measure positions over participants' trial lists, leaving catch trials out."""
-    field = kind_design(kind).block
+    field = trial_type(kind).block
     block_pos: dict[str, list[float]] = defaultdict(list)
     clip_pos: dict[str, list[float]] = defaultdict(list)
     clip_block: dict[str, str] = {}
@@ -154,7 +147,6 @@ def _block_order(field: str, orders: Sequence[Sequence[Trial]]) -> list[str]:
 def manifest_clips(path: str | Path, kind: str) -> list[Clip]:
     """Return the clips of one kind in a clip manifest, as a study would store them."""
     from study.manifest import clip_record, load_manifest
-    from study.trial_types import trial_type
 
     manifest = load_manifest(path)
     clips = [
@@ -166,56 +158,18 @@ def manifest_clips(path: str | Path, kind: str) -> list[Clip]:
     return clips
 
 
-def _rating_set(ratios: Sequence[float] | None, utilities: str | None) -> list[Any]:
-    """Return the rating-set clip jobs: one per property x key element x repetitions."""
-    from planner.catalogue import load_catalogue
-    from planner.timings import load_timings
-    from planner.utilities import load_utilities
-    from sim.clips import rating_jobs
-
-    if ratios:
-        raise ValueError("--ratios applies to recognition clips only")
-    catalogue = load_catalogue()
-    return rating_jobs(catalogue, load_utilities(utilities, catalogue), load_timings())
-
-
-def _recognition_set(ratios: Sequence[float] | None, utilities: str | None) -> list[Any]:
-    """Return the recognition-set clip jobs: the planned sequence per property x ratio."""
-    from planner.catalogue import load_catalogue
-    from planner.common.method import DEFAULT_RATIOS
-    from planner.generator import plan_sequence
-    from planner.timings import load_timings
-    from planner.utilities import load_utilities
-    from sim.clips import recognition_job
-
-    catalogue = load_catalogue()
-    timings = load_timings()
-    table = load_utilities(utilities, catalogue)
-    return [
-        recognition_job(catalogue, plan_sequence(prop, ratio, catalogue=catalogue,
-                                                 timings=timings, utilities=table))
-        for prop in table.properties
-        for ratio in (ratios or DEFAULT_RATIOS)
-    ]
-
-
-#: How each kind's render set is composed (sim's own job builders, nothing rendered).
-RENDER_SETS = {"rating": _rating_set, "recognition": _recognition_set,
-               # Element-recognition studies show the rating set's clips.
-               "element-recognition": _rating_set}
-
-
 def catalogue_clips(kind: str, ratios: Sequence[float] | None = None,
                     utilities: str | None = None) -> list[Clip]:
     """Return the clips the render set of this kind would produce, without rendering."""
-    jobs = RENDER_SETS[kind](ratios, utilities)
+    jobs = trial_type(kind).render_set(ratios, utilities)
     return [{name: getattr(job, name) for name in DESIGN_FIELDS} for job in jobs]
 
 
 def summary_lines(kind: str, clips: Sequence[Clip], arrivals: Sequence[Arrival],
                   result: Balance, catch_trials: int) -> list[str]:
     """Return the plain-text balance summary of a design's first arrivals."""
-    rows = design_rows(kind, clips)
+    declared = trial_type(kind)
+    rows = declared.rows(clips)
     n = len(arrivals)
     used = sorted({a.row for a in arrivals})
     low, high = result.clip_range
@@ -224,7 +178,7 @@ def summary_lines(kind: str, clips: Sequence[Clip], arrivals: Sequence[Arrival],
     lines = [
         f"{kind} design: {len(clips)} clips in {len(result.blocks)} blocks (one per {name}), "
         f"{rows} design rows; blocks and clips sit at mean position 0.50 after every "
-        f"multiple of {balance_unit(kind, clips)} arrivals",
+        f"multiple of {declared.balance_unit(clips)} arrivals",
         f"first {n} arrivals: {len(used)} distinct rows"
         + (f", {catch_trials} catch trials each" if catch_trials else "")
         + f", {len(arrivals[0].trials)} trials per participant",
@@ -258,10 +212,13 @@ def summary_lines(kind: str, clips: Sequence[Clip], arrivals: Sequence[Arrival],
               help="How many arrivals to show (each gets the least-filled design row).")
 @click.option("--catch-trials", default=0, show_default=True, type=click.IntRange(min=0),
               help="Catch trials per participant.")
+@click.option("--stimulus-key", "key", default="", metavar="KEY",
+              help="The study's secret stimulus key, which keys its orders (default: an "
+                   "empty key, whose orders are as balanced as any study's but no study's).")
 @click.option("--json", "as_json", is_flag=True,
               help="Print the trial orders as JSON instead of the balance summary.")
 def design_command(kind: str, manifest: Path | None, from_catalogue: bool, ratios: str | None,
-                   utilities: str | None, participants: int, catch_trials: int,
+                   utilities: str | None, participants: int, catch_trials: int, key: str,
                    as_json: bool) -> None:
     """Show the trial orders the first arrivals of a study would get, and their balance."""
     if manifest is not None and from_catalogue:
@@ -275,7 +232,7 @@ def design_command(kind: str, manifest: Path | None, from_catalogue: bool, ratio
     try:
         clips = (manifest_clips(manifest, kind) if manifest is not None
                  else catalogue_clips(kind, values, utilities))
-        arrivals = first_arrivals(kind, clips, participants, catch_trials)
+        arrivals = first_arrivals(kind, clips, participants, catch_trials, key)
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
     if as_json:

@@ -38,12 +38,28 @@ class NotFound(StudyFlowError):
     """No such study, participant or trial."""
 
 
-class NotOpen(StudyFlowError):
+class Refused(StudyFlowError):
+    """A request the study does not admit from this sender (403)."""
+
+
+class NotOpen(Refused):
     """The study does not admit new participants."""
+
+
+class BadCredential(Refused):
+    """A bot credential that is unknown, revoked or of another study; `header` names it."""
+
+    def __init__(self, error: str, header: str) -> None:
+        super().__init__(error, header=header)
+        self.header = header
 
 
 class OutOfOrder(StudyFlowError):
     """A step out of order, or one that conflicts with what is already stored."""
+
+
+class AlreadyStarted(OutOfOrder):
+    """A known external id sent without proof that the sender is that participant."""
 
 
 class InvalidAnswer(StudyFlowError):

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 import pandas as pd
-from sqlalchemy import select
+from sqlalchemy import JSON, Boolean, DateTime, Integer, Table, select
 from sqlalchemy.orm import Session
 
 from planner.common.files import write_json
@@ -37,18 +37,26 @@ ANSWER_COLUMNS: dict[str, list[str]] = {
 }
 RATING_COLUMNS = ANSWER_COLUMNS["ratings"]
 RECOGNITION_COLUMNS = ANSWER_COLUMNS["recognition"]
-PARTICIPANT_COLUMNS = [
-    "participant", "token_hash", "row", "external_id", "recruiter_study_id",
-    "recruiter_session_id", "state", "abandoned", "answers", "age", "gender", "joined_at",
-    "consented_at", "demographics_at", "trials_completed_at", "finished_at",
-    "lease_expires_at", "comments", "post_answers", "simulated", "progress", "language", "lab",
-]
+_PARTICIPANTS: Table = Participant.__table__  # type: ignore[assignment]
+#: Participant columns participants.csv leaves out, each for a reason: the opaque label
+#: stands for the id; one study per export; the token is a secret (its hash goes out);
+#: the completion code is the recruiter's proof of payment; the serving stamps and the
+#: adaptive clip list are in each answer row; `simulated` says what the credential did.
+_NOT_EXPORTED = frozenset({"id", "study_id", "token", "completion_code", "served_index",
+                           "served_at", "clip_ids", "bot_credential_id"})
+#: Table columns participants.csv carries, in the table's order (models.Participant).
+STORED_COLUMNS = [c.name for c in _PARTICIPANTS.c if c.name not in _NOT_EXPORTED]
+#: Columns computed from the participant rather than stored (after "participant").
+_DERIVED_COLUMNS = ["token_hash", "state", "abandoned", "answers"]
+PARTICIPANT_COLUMNS = ["participant", *_DERIVED_COLUMNS, *STORED_COLUMNS]
+#: Boolean columns exported as 0/1, as the answer files' `simulated` is.
+_AS_INTEGER = frozenset({"simulated"})
 INTERVIEW_COLUMNS = ["participant", "question_index", "question", "note", "updated_at"]
 LAB_EVENT_COLUMNS = [
     "participant", "trial_index", "clip_id", "released_at", "how", "released_by",
     "performed_at", "play_requested_at", "plays", "clip_ended_at", "answered_at",
 ]
-STIMULI_COLUMNS = ["public_id", "clip_id"]
+STIMULI_COLUMNS = ["public_id", "clip_id", "source"]
 #: Columns whose text comes from participants or their links (free text and recruiter ids).
 FREE_TEXT_COLUMNS = (
     "external_id", "recruiter_study_id", "recruiter_session_id", "comments", "post_answers",
@@ -74,6 +82,47 @@ _TRIAL_DOC = [
      "empty for an ordinary trial. Analyses leave catch trials out"),
     ("simulated", "integer", "1 if the participant was a bot (propcomm bots), 0 for a person"),
 ]
+#: The codebook entry (type, description) of every participants.csv column.
+PARTICIPANT_DOC: dict[str, tuple[str, str]] = {
+    "participant": ("string", "opaque participant id"),
+    "token_hash": ("string", "sha256 of the participant token"),
+    "row": ("integer", "design row (Latin-square order) assigned"),
+    "external_id": ("string", "recruiter id, e.g. PROLIFIC_PID (spreadsheet-safe, see comments)"),
+    "recruiter_study_id": ("string", "recruiter STUDY_ID (spreadsheet-safe, see comments)"),
+    "recruiter_session_id": ("string", "recruiter SESSION_ID (spreadsheet-safe, see comments)"),
+    "state": ("string", "consent|demographics|instructions|trials|post|done"),
+    "abandoned": ("boolean", "lease expired before all trials were answered"),
+    "answers": ("integer", "number of committed answers"),
+    "age": ("integer", "age in years"),
+    "gender": ("string", "self-reported gender"),
+    "joined_at": ("datetime", "when the participant joined (UTC)"),
+    "consented_at": ("datetime", "when consent was given (UTC)"),
+    "demographics_at": ("datetime", "when demographics were given (UTC)"),
+    "trials_completed_at": ("datetime", "when the last trial was answered"),
+    "finished_at": ("datetime", "when the post-study questions were sent"),
+    "lease_expires_at": ("datetime", "when the row lease ends (UTC)"),
+    "comments": ("string",
+        "free-text closing comments, UTF-8. Spreadsheet-safe: a text that starts with =, +, -, @,"
+        " a tab or a carriage return is written with a ' in front (OWASP CSV-injection advice), "
+        "so that a spreadsheet shows it as text instead of running it; strip that one ' to get "
+        "what the participant typed"),
+    "post_answers": ("string",
+        'JSON list of the answers to the closing questions, each as {"question": the question as '
+        'study.json post_prompts has it, "answer": what the participant wrote}, in question '
+        "order, as plain UTF-8 (no \\u escapes); spreadsheet-safe like comments"),
+    "simulated": ("integer",
+        "1 if the participant joined with a bot credential (propcomm bots, propcomm loop), 0 for "
+        "a person"),
+    "progress": ("integer",
+        "step reached: 0 consent, 1 demographics, 2 instructions, 3 + i trial i, 3 + trials post-"
+        "study, 4 + trials done"),
+    "language": ("string",
+        "language code of the participant pages as the participant saw them (en, ja); empty for "
+        "participants from before languages were recorded"),
+    "lab": ("boolean",
+        "True for a lab session (answers on a tablet, each trial released by the experimenter), "
+        "False for an online session"),
+}
 CODEBOOK = [
     # Each trial type documents its own columns where it declares them.
     *[
@@ -89,45 +138,7 @@ CODEBOOK = [
               if doc[0] not in kind.leading_trial_columns),
         ]
     ],
-    ("participants.csv", "participant", "string", "opaque participant id"),
-    ("participants.csv", "token_hash", "string", "sha256 of the participant token"),
-    ("participants.csv", "row", "integer", "design row (Latin-square order) assigned"),
-    ("participants.csv", "external_id", "string",
-     "recruiter id, e.g. PROLIFIC_PID (spreadsheet-safe, see comments)"),
-    ("participants.csv", "recruiter_study_id", "string",
-     "recruiter STUDY_ID (spreadsheet-safe, see comments)"),
-    ("participants.csv", "recruiter_session_id", "string",
-     "recruiter SESSION_ID (spreadsheet-safe, see comments)"),
-    ("participants.csv", "state", "string", "consent|demographics|instructions|trials|post|done"),
-    ("participants.csv", "abandoned", "boolean", "lease expired before all trials were answered"),
-    ("participants.csv", "answers", "integer", "number of committed answers"),
-    ("participants.csv", "age", "integer", "age in years"),
-    ("participants.csv", "gender", "string", "self-reported gender"),
-    ("participants.csv", "joined_at", "datetime", "when the participant joined (UTC)"),
-    ("participants.csv", "consented_at", "datetime", "when consent was given (UTC)"),
-    ("participants.csv", "demographics_at", "datetime", "when demographics were given (UTC)"),
-    ("participants.csv", "trials_completed_at", "datetime", "when the last trial was answered"),
-    ("participants.csv", "finished_at", "datetime", "when the post-study questions were sent"),
-    ("participants.csv", "lease_expires_at", "datetime", "when the row lease ends (UTC)"),
-    ("participants.csv", "comments", "string",
-     "free-text closing comments, UTF-8. Spreadsheet-safe: a text that starts with =, +, -, @, "
-     "a tab or a carriage return is written with a ' in front (OWASP CSV-injection advice), "
-     "so that a spreadsheet shows it as text instead of running it; strip that one ' to get "
-     "what the participant typed"),
-    ("participants.csv", "post_answers", "string",
-     "JSON list of the answers to the post-study prompts, in prompt order, as plain UTF-8 "
-     "(no \\u escapes); spreadsheet-safe like comments"),
-    ("participants.csv", "simulated", "integer",
-     "1 if the participant was a bot (propcomm bots), 0 for a person"),
-    ("participants.csv", "progress", "integer",
-     "step reached: 0 consent, 1 demographics, 2 instructions, 3 + i trial i, "
-     "3 + trials post-study, 4 + trials done"),
-    ("participants.csv", "language", "string",
-     "language code of the participant pages as the participant saw them (en, ja); empty for "
-     "participants from before languages were recorded"),
-    ("participants.csv", "lab", "boolean",
-     "True for a lab session (answers on a tablet, each trial released by the experimenter), "
-     "False for an online session"),
+    *(("participants.csv", column, *PARTICIPANT_DOC[column]) for column in PARTICIPANT_COLUMNS),
     ("interview.csv", "participant", "string", "opaque participant id (participants.csv)"),
     ("interview.csv", "question_index", "integer",
      "position of the interview question in study.json interview_questions, from 0"),
@@ -161,6 +172,8 @@ CODEBOOK = [
     ("stimuli.csv", "public_id", "string",
      "opaque name the participant's browser saw for the clip (URLs, trial bodies)"),
     ("stimuli.csv", "clip_id", "string", "clip id in the study's clip manifest"),
+    ("stimuli.csv", "source", "string",
+     "rendered (propcomm's simulation) or filmed (a lab's video, `propcomm clips import`)"),
 ]
 
 
@@ -207,36 +220,46 @@ def _trial_fields(response: Response, simulated: bool) -> dict[str, object]:
     }
 
 
+def _stored_value(person: Participant, column: str) -> object:
+    """Return one stored participant column as participants.csv writes it."""
+    value = getattr(person, column)
+    kind = _PARTICIPANTS.c[column].type
+    if value is None:
+        return None
+    if isinstance(kind, DateTime):
+        return _iso(value)
+    if isinstance(kind, Boolean):
+        return int(value) if column in _AS_INTEGER else bool(value)
+    if column == "post_answers":
+        return json.dumps(post_answers(person), ensure_ascii=False) if value else None
+    if isinstance(kind, JSON):
+        # Readable UTF-8 like the free text beside it, not \u escapes.
+        return json.dumps(value, ensure_ascii=False)
+    return value
+
+
+def post_answers(person: Participant) -> list[dict[str, str | None]]:
+    """Return a participant's post-study answers, each with the question it answers."""
+    questions = list(person.study.post_prompts or [])
+    return [{"question": questions[i] if i < len(questions) else None, "answer": answer}
+            for i, answer in enumerate(person.post_answers or [])]
+
+
 def _participant_row(person: Participant, label: str, now: datetime) -> dict[str, object]:
     """Return one participant's row of participants.csv."""
     return {
         "participant": label,
         "token_hash": hashlib.sha256(person.token.encode()).hexdigest(),
-        "row": person.row,
-        "external_id": person.external_id,
-        "recruiter_study_id": person.recruiter_study_id,
-        "recruiter_session_id": person.recruiter_session_id,
         "state": person.state,
         "abandoned": person.trials_completed_at is None and person.lease_expires_at <= now,
         "answers": len(person.responses),
-        "age": person.age,
-        "gender": person.gender,
-        "joined_at": _iso(person.joined_at),
-        "consented_at": _iso(person.consented_at),
-        "demographics_at": _iso(person.demographics_at),
-        "trials_completed_at": _iso(person.trials_completed_at),
-        "finished_at": _iso(person.finished_at),
-        "lease_expires_at": _iso(person.lease_expires_at),
-        "comments": person.comments,
-        # Readable UTF-8 like comments beside it, not \u escapes.
-        "post_answers": (
-            json.dumps(person.post_answers, ensure_ascii=False) if person.post_answers else None
-        ),
-        "simulated": int(person.simulated),
-        "progress": person.progress,
-        "language": person.language,
-        "lab": bool(person.lab),
+        **{column: _stored_value(person, column) for column in STORED_COLUMNS},
     }
+
+
+#: participants.csv columns read back as nullable integers.
+_INTEGER_COLUMNS = {"answers", *_AS_INTEGER,
+                    *(c for c in STORED_COLUMNS if isinstance(_PARTICIPANTS.c[c].type, Integer))}
 
 
 def _answer_frames(
@@ -275,9 +298,7 @@ def frames_for(session: Session, study: Study) -> dict[str, pd.DataFrame]:
         rows.append(_participant_row(person, label, now))
     frames = _answer_frames(study, answers)
     people_frame = pd.DataFrame(rows, columns=PARTICIPANT_COLUMNS).astype(
-        {"row": "Int64", "age": "Int64", "answers": "Int64", "simulated": "Int64",
-         "progress": "Int64"}
-    )
+        dict.fromkeys(_INTEGER_COLUMNS, "Int64"))
     for column in FREE_TEXT_COLUMNS:
         people_frame[column] = people_frame[column].map(spreadsheet_safe)
     names = export_names(study)
@@ -368,7 +389,11 @@ def _trial_clip(person: Participant, index: int) -> str | None:
 def _stimuli_frame(study: Study) -> pd.DataFrame:
     """List each clip's public name beside its readable id, in clip id order."""
     pairs: list[tuple[str, str]] = sorted(stimulus_map(study).items(), key=lambda kv: kv[1])
-    return pd.DataFrame(pairs, columns=STIMULI_COLUMNS)
+    # Studies stored before clips had a source showed rendered clips only.
+    source = {c["id"]: c.get("source", "rendered")
+              for c in [*(study.clips or []), *(study.familiarisation or [])]}
+    rows = [(name, clip, source.get(clip, "rendered")) for name, clip in pairs]
+    return pd.DataFrame(rows, columns=STIMULI_COLUMNS)
 
 
 def study_settings(study: Study) -> dict[str, Any]:
@@ -384,6 +409,9 @@ def study_settings(study: Study) -> dict[str, Any]:
         "offer_groups": study.offer_groups,
         "language": study.language,
         "interview_questions": list(study.interview_questions or []),
+        # What the participants were asked, as they saw it (the study's language).
+        "consent_text": study.consent_text,
+        "post_prompts": list(study.post_prompts or []),
     }
 
 

@@ -210,7 +210,7 @@ def _plural_samples(language: str) -> dict[str, int]:
 
 def page_text(offer_groups: dict[str, list[str]] | None = None) -> dict[str, Any]:
     """Return every text the participant pages' scripts show, in the page's language."""
-    from study.design import NONE_CHOICE
+    from study.trial_types.element_recognition import NONE_CHOICE
 
     properties = property_labels()
     labels: dict[str, str] = {**properties, NONE_CHOICE: gettext("none of these")}

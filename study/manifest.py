@@ -15,7 +15,7 @@ __all__ = ["Manifest", "ManifestError", "clip_record", "load_manifest"]
 
 #: The fields of a clip a study stores with its design.
 STORED = ("id", "kind", "property", "element", "repetitions", "time_ratio", "duration_s",
-          "path", "poster")
+          "path", "poster", "source")
 
 
 def clip_record(clip: ClipRecord) -> dict[str, Any]:

@@ -15,7 +15,7 @@ from msgspec import UNSET, Meta, Struct, UnsetType
 from study.design import PROPERTIES
 from study.languages import LANGUAGES
 from study.progress import STATES
-from study.trial_types import KINDS, TRIAL_EXTRAS, TRIAL_TYPES
+from study.trial_types import KINDS, TRIAL_TYPES, trial_type
 
 PARTICIPANT_STATES = STATES
 
@@ -23,9 +23,14 @@ GENDERS = ("female", "male", "non-binary", "other", "prefer not to say")
 MAX_TEXT = 5000
 _REF = "#/components/schemas/{name}"
 
+#: Characters no free text may hold: the C0 controls but tab, newline and carriage return
+#: (a pasted Windows line break), DEL and the C1 controls. NUL is what PostgreSQL cannot
+#: store at all; the others are invisible in every export and page.
+CONTROL_CHARACTERS = r"\x00-\x08\x0b\x0c\x0e-\x1f\x7f-\x9f"
+_NO_CONTROL = re.compile(f"[{CONTROL_CHARACTERS}]")
 IdString = Annotated[str, Meta(min_length=1, max_length=128, pattern=r"^[\x21-\x7e]+$")]
 Count = Annotated[int, Meta(ge=0)]
-Text = Annotated[str, Meta(max_length=MAX_TEXT)]
+Text = Annotated[str, Meta(max_length=MAX_TEXT, pattern=f"^[^{CONTROL_CHARACTERS}]*$")]
 
 
 class Request(Struct, forbid_unknown_fields=True, kw_only=True):
@@ -38,8 +43,9 @@ class Join(Request):
     external_id: IdString | UnsetType = UNSET
     study_id: IdString | UnsetType = UNSET
     session_id: IdString | UnsetType = UNSET
-    # Set by bots (analysis.bots) so simulated answers never pass as a person's.
-    simulated: bool | UnsetType = UNSET
+    # The token this browser stored at its first join: with a known external_id, the
+    # proof that the sender is that participant (so is the same session_id).
+    token: IdString | UnsetType = UNSET
     # The language the pages are shown in (?lang= on the join page); the study's otherwise.
     language: Literal[LANGUAGES] | UnsetType = UNSET  # type: ignore[valid-type]
 
@@ -68,53 +74,18 @@ class Post(Request):
     answers: Annotated[list[Text], Meta(max_length=10)] | UnsetType = UNSET
 
 
-def _field_type(schema: dict[str, Any]) -> Any:
-    """Return the msgspec annotation of one answer field declared as JSON Schema."""
-    json_type = schema["type"]
-    if "enum" in schema:
-        return Literal[tuple(schema["enum"])]
-    meta: dict[str, Any] = {
-        "ge": schema.get("minimum"), "le": schema.get("maximum"),
-        "min_length": schema.get("minLength", schema.get("minItems")),
-        "max_length": schema.get("maxLength", schema.get("maxItems")),
-        "pattern": schema.get("pattern"),
-        # msgspec has no unique-items check: declared here, enforced by _after_decode.
-        "extra_json_schema": {"uniqueItems": True} if schema.get("uniqueItems") else None,
-    }
-    base: Any = {"integer": int, "number": float, "string": str, "boolean": bool}.get(json_type)
-    if json_type == "array":
-        base = list[_field_type(schema["items"])]  # type: ignore[misc]
-    if base is None:
-        raise ValueError(f"answer field of type {json_type!r} has no msgspec type")
-    given = {k: v for k, v in meta.items() if v is not None}
-    return Annotated[base, Meta(**given)] if given else base
-
-
 def _answer_name(kind: str) -> str:
-    """Return the Struct (and OpenAPI component) name of a trial type's answer."""
+    """Return the OpenAPI component name of a trial type's answer."""
     return f"{kind.capitalize()}Answer"
 
 
 def answer_struct(kind: str) -> type[Struct]:
-    """Return the answer Struct of a trial type, built from its declared fields."""
-    return ANSWER_STRUCTS[kind]
+    """Return the answer Struct a trial type declares (its folder's `Answer`)."""
+    return trial_type(kind).answer
 
 
-def _build_answer(kind: str) -> type[Struct]:
-    """Build a trial type's answer Struct: its fields plus the trial metrics."""
-    declared = TRIAL_TYPES[kind]
-    fields: list[Any] = []
-    for name, schema in {**declared.answer_fields, **TRIAL_EXTRAS}.items():
-        if name in declared.required_fields:
-            fields.append((name, _field_type(schema)))
-        else:
-            fields.append((name, _field_type(schema) | UnsetType, UNSET))
-    return msgspec.defstruct(_answer_name(kind), fields, bases=(Request,), module=__name__,
-                             kw_only=True)
-
-
-#: The answer Struct of each trial type, by study kind.
-ANSWER_STRUCTS: dict[str, type[Struct]] = {kind: _build_answer(kind) for kind in TRIAL_TYPES}
+#: The answer Struct of each trial type, by study kind, as the trial types declare them.
+ANSWER_STRUCTS: dict[str, type[Struct]] = {kind: t.answer for kind, t in TRIAL_TYPES.items()}
 
 
 # Replies. They are not strict (clients must ignore fields they do not know), so their
@@ -131,10 +102,9 @@ class StudyInfo(Struct, kw_only=True):
 
 
 class Joined(Struct, kw_only=True):
-    """The reply to a join: the participant's token and design row."""
+    """The reply to a join: the participant's token and the study's trial count."""
 
     token: str
-    row: Count
     trial_count: Annotated[int, Meta(ge=1)]
 
 
@@ -198,6 +168,8 @@ class Error(Struct, kw_only=True):
 
     error: str
     field: str | UnsetType = UNSET
+    # A request header at fault (a bot credential), when it is not a body field.
+    header: str | UnsetType = UNSET
     # With field "timing": how long to wait before sending the same answer again.
     retry_after_ms: Count | UnsetType = UNSET
 
@@ -210,19 +182,35 @@ class Conflict(Error, kw_only=True):
 
 
 #: Every body the OpenAPI document declares, in its order.
-REQUESTS: tuple[type[Struct], ...] = (Join, Consent, Demographics, Instructions,
-                                      *ANSWER_STRUCTS.values(), Post)
+REQUESTS: tuple[type[Struct], ...] = (Join, Consent, Demographics, Instructions, Post)
 REPLIES: tuple[type[Struct], ...] = (StudyInfo, Joined, ParticipantState, TrialBody,
                                      AnswerStored, Finished, Error, Conflict)
+
+
+def _untitled(schema: dict[str, Any]) -> dict[str, Any]:
+    """Return a component without its title, which repeats the component's name."""
+    return {k: v for k, v in schema.items() if k != "title"}
 
 
 @cache
 def components() -> dict[str, dict[str, Any]]:
     """Return the OpenAPI component schemas generated from the Structs."""
     _refs, found = msgspec.json.schema_components([*REQUESTS, *REPLIES], ref_template=_REF)
-    # A title repeats the component's name; the document keys say it already.
-    return {name: {k: v for k, v in schema.items() if k != "title"}
-            for name, schema in found.items()}
+    named = {name: _untitled(schema) for name, schema in found.items()}
+    for kind, struct in ANSWER_STRUCTS.items():
+        # Every type names its Struct `Answer`; the document names each by its kind.
+        _ref, own = msgspec.json.schema_components([struct], ref_template=_REF)
+        for name, schema in own.items():
+            named[_answer_name(kind) if name == struct.__name__ else name] = _untitled(schema)
+    return named
+
+
+def component_name(struct: type[Struct]) -> str:
+    """Return the OpenAPI component name of a request or reply Struct."""
+    for kind, answer in ANSWER_STRUCTS.items():
+        if struct is answer:
+            return _answer_name(kind)
+    return struct.__name__
 
 
 def answer_component(kind: str) -> dict[str, Any]:
@@ -278,10 +266,27 @@ _MESSAGES: list[tuple[re.Pattern[str], str]] = [
     (re.compile(r"Expected `str` of length <= (\d+)"), "{name} must have at most {0} characters"),
     (re.compile(r"Expected `array` of length >= (\d+)"), "{name} must have at least {0} items"),
     (re.compile(r"Expected `array` of length <= (\d+)"), "{name} must have at most {0} items"),
+    (re.compile(r"Expected `str` matching regex '\^\[\^"),
+     "{name} contains a control character (NUL or another one; only tab and newline are "
+     "allowed in text)"),
     (re.compile(r"Expected `str` matching regex"),
      "{name} contains characters that are not allowed"),
     (re.compile(r"Number out of range"), "{name} is out of range"),
 ]
+
+
+#: Request fields only the server sets, with what to do instead.
+SERVER_SIDE = {
+    "simulated": "simulated is not a field of the public join: the server marks a "
+                 "participant as simulated only when the join carries a bot credential in "
+                 "the X-Propcomm-Bot-Credential header (`propcomm bots` issues one)",
+}
+
+
+def control_character(text: str) -> str | None:
+    """Return the first control character in a text that free text may not hold, if any."""
+    found = _NO_CONTROL.search(text)
+    return None if found is None else found.group()
 
 
 def _schema_error(struct: type[Struct], error: msgspec.ValidationError) -> SchemaError:
@@ -291,6 +296,8 @@ def _schema_error(struct: type[Struct], error: msgspec.ValidationError) -> Schem
     field = (at.group("field") or "") if at else ""
     what = text[: at.start()] if at else text
     unknown = _UNKNOWN.fullmatch(what)
+    if unknown and not field and unknown[1] in SERVER_SIDE:
+        return SchemaError(unknown[1], SERVER_SIDE[unknown[1]])
     if unknown and not field:
         valid = ", ".join(struct.__struct_fields__) or "none (send {})"
         return SchemaError(unknown[1], f"{unknown[1]} is not a field here; valid: {valid}")
@@ -316,7 +323,7 @@ def _schema_error(struct: type[Struct], error: msgspec.ValidationError) -> Schem
 def _extra_checks(struct: type[Struct]) -> tuple[tuple[str, dict[str, Any]], ...]:
     """Return the fields of a Struct whose schema asks what msgspec does not check."""
     return tuple((field, schema)
-                 for field, schema in components()[struct.__name__]["properties"].items()
+                 for field, schema in components()[component_name(struct)]["properties"].items()
                  if "const" in schema or schema.get("uniqueItems"))
 
 
@@ -332,12 +339,35 @@ def _after_decode(struct: type[Struct], value: Struct) -> None:
             raise SchemaError(field, f"{field} must not repeat an item")
 
 
+def _integral(value: Any) -> Any:
+    """Return a JSON value with every integral number written as a float (35.0) an int."""
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    if isinstance(value, list):
+        return [_integral(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _integral(v) for k, v in value.items()}
+    return value
+
+
+def _decode_integral(struct: type[Struct], raw: bytes) -> Struct:
+    """Decode a body whose integers may be written as integral floats, as JSON Schema allows."""
+    # Only after the strict decoder refused a float: the hot path never comes here. A
+    # number field takes an int as msgspec decodes it, so turning 2.0 into 2 is harmless.
+    try:
+        return msgspec.convert(_integral(msgspec.json.decode(raw)), struct)
+    except msgspec.ValidationError as exc:
+        raise _schema_error(struct, exc) from exc
+
+
 def decode(struct: type[Struct], raw: bytes) -> Struct:
     """Decode raw JSON into a request Struct; BodyNotJson or SchemaError if it is not one."""
     try:
         value = _decoder(struct).decode(raw or b"null")
     except msgspec.ValidationError as exc:
-        raise _schema_error(struct, exc) from exc
+        if "Expected `int`, got `float`" not in str(exc):
+            raise _schema_error(struct, exc) from exc
+        value = _decode_integral(struct, raw)
     except msgspec.DecodeError as exc:
         raise BodyNotJson(str(exc)) from exc
     _after_decode(struct, value)
@@ -351,21 +381,21 @@ def validate(struct: type[Struct], raw: bytes) -> dict[str, Any]:
 
 #: The answer schema of each trial type, by study kind, as the document declares it.
 ANSWERS: dict[str, dict[str, Any]] = {kind: answer_component(kind) for kind in TRIAL_TYPES}
-# Kept for callers that name the two built-in types' schemas.
-RATING_ANSWER = ANSWERS["rating"]
-RECOGNITION_ANSWER = ANSWERS["recognition"]
 
 
 _ERRORS = {
-    403: "Study not open",
+    403: "Study not open, or (header X-Propcomm-Bot-Credential) not a valid bot credential",
     404: "Unknown study, participant or trial",
-    409: "Out of order or conflicting with a stored answer",
+    409: "Out of order, conflicting with a stored answer, or (join) an external id that has "
+         "already started, sent without the participant's token or session id",
     413: "Body too large",
     415: "Body is not application/json",
     422: "Invalid value, or (field timing) an answer before the clip could have ended",
     429: "Too many joins",
 }
-_ANSWER_BODY = {"oneOf": [{"$ref": _REF.format(name=_answer_name(k))} for k in KINDS]}
+#: The answer body of the study-wide document: any type's (a study takes its own kind's
+#: only, which its own document, GET /api/v1/studies/{slug}/openapi.json, declares).
+_ANSWER_BODY = "answer"
 # One row per operation: path, method, operationId, path parameters, request body, success
 # replies {status: (description, reply component)}, error statuses (400 always added).
 _OPERATIONS: tuple[tuple[str, str, str, tuple[str, ...], Any, dict[str, tuple[str, str]],
@@ -374,7 +404,7 @@ _OPERATIONS: tuple[tuple[str, str, str, tuple[str, ...], Any, dict[str, tuple[st
      {"200": ("The study", "StudyInfo")}, (404,)),
     ("/api/v1/studies/{slug}/participants", "post", "join", ("slug",), "Join",
      {"201": ("Joined", "Joined"), "200": ("Rejoined", "Joined")},
-     (403, 404, 413, 415, 422, 429)),
+     (403, 404, 409, 413, 415, 422, 429)),
     ("/api/v1/participants/{token}", "get", "getParticipant", ("token",), None,
      {"200": ("Where the participant is", "ParticipantState")}, (404,)),
     ("/api/v1/participants/{token}/consent", "post", "consent", ("token",), "Consent",
@@ -408,8 +438,42 @@ def _json(schema: dict[str, Any] | str) -> dict[str, Any]:
     return {"content": {"application/json": {"schema": ref}}}
 
 
-def openapi_document() -> dict[str, Any]:
-    """Return the OpenAPI 3.1 description of the participant API."""
+#: The optional header of the join that makes a participant simulated (study.participant.
+#: credentials.HEADER; the credential is issued by `propcomm bots`).
+_CREDENTIAL_HEADER = {
+    "name": "X-Propcomm-Bot-Credential", "in": "header", "required": False,
+    "description": "A bot credential of this study: the participant is marked simulated. "
+                   "An invalid one is refused (403) and nothing is stored.",
+    "schema": {"type": "string"},
+}
+
+
+def _answer_body(kind: str | None) -> dict[str, Any]:
+    """Return the answer body schema: one study kind's, or any kind's."""
+    if kind is not None:
+        return {"$ref": _REF.format(name=_answer_name(kind))}
+    return {"anyOf": [{"$ref": _REF.format(name=_answer_name(k))} for k in KINDS]}
+
+
+def _parameters(params: tuple[str, ...], op_id: str, slug: str | None) -> list[dict[str, Any]]:
+    """Return an operation's parameters; a study's own document names its slug only."""
+    out = []
+    for name in params:
+        schema = dict(_PARAMETERS[name])
+        if name == "slug" and slug is not None:
+            schema["enum"] = [slug]
+        out.append({"name": name, "in": "path", "required": True, "schema": schema})
+    if op_id == "join":
+        out.append(_CREDENTIAL_HEADER)
+    return out
+
+
+def openapi_document(kind: str | None = None, slug: str | None = None) -> dict[str, Any]:
+    """Return the OpenAPI 3.1 description of the participant API.
+
+    With a study's `kind` (and `slug`), the document of that study: its answer body is
+    its own kind's, and the study paths take its slug only.
+    """
     paths: dict[str, dict[str, Any]] = {}
     for path, method, op_id, params, body, ok, errors in _OPERATIONS:
         responses: dict[str, Any] = {
@@ -421,16 +485,17 @@ def openapi_document() -> dict[str, Any]:
         responses["400"] = {"description": "Body is not valid JSON", **_json("Error")}
         operation: dict[str, Any] = {
             "operationId": op_id,
-            "parameters": [{"name": p, "in": "path", "required": True,
-                            "schema": _PARAMETERS[p]} for p in params],
+            "parameters": _parameters(params, op_id, slug),
             "responses": responses,
         }
         if body is not None:
-            operation["requestBody"] = {"required": True, **_json(body)}
+            schema = _answer_body(kind) if body == _ANSWER_BODY else body
+            operation["requestBody"] = {"required": True, **_json(schema)}
         paths.setdefault(path, {})[method] = operation
     return {
         "openapi": "3.1.0",
-        "info": {"title": "propcomm study platform", "version": "1"},
+        "info": {"title": "propcomm study platform" + (f", study {slug}" if slug else ""),
+                 "version": "1"},
         "paths": paths,
         # A copy: the cached components also serve the answer schemas and must not change.
         "components": {"schemas": copy.deepcopy(components())},

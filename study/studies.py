@@ -15,24 +15,20 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from sim.manifest import Manifest
+from study.defaults import (
+    CONSENT_FIELD_HELP,
+    default_texts,
+    fill_consent,
+    looks_japanese,
+    unfilled_blanks,
+)
 from study.design import PROPERTIES
-from study.languages import DEFAULT_LANGUAGE, LANGUAGES
+from study.languages import DEFAULT_LANGUAGE, LANGUAGE_NAMES, LANGUAGES
 from study.manifest import clip_record, load_manifest
-from study.models import Study, new_stimulus_key
+from study.models import Study, StudyMember, User, new_stimulus_key
 from study.trial_types import KINDS, TrialType, is_familiarisation, trial_type
 
 SLUG = re.compile(r"^[a-z0-9][a-z0-9-]{1,63}$")
-DEFAULT_CONSENT = (
-    "You will watch short videos of a robot handing over a box and answer a question about "
-    "each. Taking part is voluntary; you may stop at any time without giving a reason. We "
-    "record your answers, response times, age and gender, stored without your name."
-)
-DEFAULT_PROMPTS = (
-    "Which of the robot's behaviours helped you most, and why?",
-    "Were any behaviours confusing or misleading?",
-)
-
-
 MAX_PROMPTS = 10  # the post-study schema accepts at most ten answers
 MAX_PROMPT_CHARS = 500
 MAX_CATCH_TRIALS = 20
@@ -103,6 +99,13 @@ class StudySettings:
     language: str = DEFAULT_LANGUAGE
     #: The semi-structured interview questions of lab sessions, asked in this order.
     interview_questions: tuple[str, ...] = ()
+    #: The owner's email; None: the only experimenter (several: required; none: the
+    #: first account created claims the study).
+    owner: str | None = None
+    #: What fills the consent's blanks ({researcher}, ...: CONSENT_FIELDS).
+    consent_details: dict[str, str] | None = None
+    #: Refuse a consent text with a blank left unfilled (the CLI and the dashboard do).
+    require_filled_consent: bool = False
 
 
 def check_exclusion_policy(policy: Any, source: str = "exclusion_policy") -> dict[str, Any]:
@@ -186,7 +189,9 @@ def _check_fields(session: Session, s: StudySettings) -> None:
 
 def _post_prompts(s: StudySettings) -> list[str]:
     """Return the post-study prompts (the defaults when none is given), checked for size."""
-    prompts = [p.strip() for p in s.post_prompts if p.strip()] or list(DEFAULT_PROMPTS)
+    prompts = [p.strip() for p in s.post_prompts if p.strip()] or list(
+        default_texts(s.language)["closing_questions"]
+    )
     if len(prompts) > MAX_PROMPTS:
         raise StudyError(
             "post_prompts", f"at most {MAX_PROMPTS} post-study prompts, not {len(prompts)}"
@@ -227,7 +232,7 @@ def validate_settings(session: Session, s: StudySettings) -> dict[str, Any]:
         "offer_groups": _offered_groups(kind, s.offer_groups),
         "slug": s.slug,
         "kind": s.kind,
-        "title": s.title or f"{s.kind.capitalize()} study {s.slug}",
+        "title": s.title or _default_title(s),
         "state": "open",
         "manifest_path": str(manifest.path),
         "clips": clips,
@@ -238,14 +243,99 @@ def validate_settings(session: Session, s: StudySettings) -> dict[str, Any]:
         "lease_minutes": s.lease_minutes,
         "plausible": s.plausible and kind.asks_plausible,
         "completion_url": s.completion_url or None,
-        "consent_text": (s.consent_text or DEFAULT_CONSENT).strip(),
+        "consent_text": _consent(s),
         "post_prompts": prompts,
         "stimulus_key": new_stimulus_key(),
         "exclusion_policy": policy,
         "catch_trials": s.catch_trials,
         "language": _language(s),
         "interview_questions": _interview_questions(s),
+        "owner_id": _owner_id(session, s.owner),
     }
+
+
+def _default_title(s: StudySettings) -> str:
+    """Return the default title in the study's language."""
+    texts = default_texts(s.language)
+    kind = texts["kinds"].get(s.kind, s.kind)
+    return str(texts["title"]).replace("{kind}", kind).replace("{slug}", s.slug)
+
+
+def _consent(s: StudySettings) -> str:
+    """Return the consent text (the language's default when none is given), blanks filled."""
+    text = fill_consent((s.consent_text or default_texts(s.language)["consent"]).strip(),
+                        dict(s.consent_details or {}))
+    missing = unfilled_blanks(text)
+    if missing and s.require_filled_consent:
+        wanted = "; ".join(f"--{name} ({CONSENT_FIELD_HELP[name]})" for name in missing)
+        raise StudyError(
+            "consent_text",
+            f"the consent text leaves {', '.join('{' + m + '}' for m in missing)} unfilled: "
+            f"give {wanted} (in the dashboard, the fields of those names), or write the "
+            "whole text yourself (--consent-file FILE); --draft-consent allows blanks in a pilot",
+        )
+    return text
+
+
+def find_user(session: Session, email: str) -> User:
+    """Return the experimenter with this email, with a did-you-mean on a miss."""
+    email = email.strip().lower()
+    user = session.scalars(select(User).where(User.email == email)).first()
+    if user is None:
+        known = list(session.scalars(select(User.email)))
+        raise StudyError(
+            "owner", f"no experimenter {email!r}{_hint(email, known)}; create the account "
+            "first (propcomm user create EMAIL)"
+        )
+    return user
+
+
+def _owner_id(session: Session, owner: str | None) -> int | None:
+    """Return the owner's id: the named one, else the only experimenter (or none yet)."""
+    if owner:
+        return find_user(session, owner).id
+    users = list(session.scalars(select(User).order_by(User.id).limit(2)))
+    if len(users) > 1:
+        raise StudyError(
+            "owner", "there are several experimenter accounts: name the study's owner "
+            "(--owner EMAIL; `propcomm study share` adds others)"
+        )
+    return users[0].id if users else None
+
+
+def text_warnings(s: StudySettings) -> list[str]:
+    """Warn about each custom text whose script does not match the study's language."""
+    custom = [("title", [s.title or ""]), ("consent text", [s.consent_text or ""]),
+              ("closing questions", list(s.post_prompts)),
+              ("interview questions", list(s.interview_questions))]
+    name = LANGUAGE_NAMES.get(s.language, s.language)
+    out = []
+    for what, texts in custom:
+        texts = [t for t in texts if t.strip()]
+        if not texts:
+            continue
+        japanese = any(looks_japanese(t) for t in texts)
+        if (s.language == "ja") != japanese:
+            seen = "Japanese" if japanese else "not Japanese"
+            out.append(f"the {what} looks {seen}, but the study's language is {name} "
+                       f"({s.language}): participants see it as written")
+    return out
+
+
+def share_study(session: Session, slug: str, email: str) -> str:
+    """Let another experimenter see and run a study; return what was done."""
+    study = find_study(session, slug)
+    user = find_user(session, email)
+    if study.owner_id is None:
+        study.owner_id = user.id
+        return f"{user.email} now owns {slug!r} (it had no owner)"
+    if study.owner_id == user.id:
+        return f"{user.email} already owns {slug!r}"
+    if session.get(StudyMember, (study.id, user.id)) is not None:
+        return f"{user.email} is already a member of {slug!r}"
+    session.add(StudyMember(study_id=study.id, user_id=user.id))
+    session.flush()
+    return f"{user.email} may now see and run {slug!r}"
 
 
 def _language(s: StudySettings) -> str:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import getpass
 import re
 from datetime import UTC, datetime
 from pathlib import Path
@@ -60,21 +61,29 @@ def study_source(database_url: str, slug: str) -> tuple[Path, str]:
 @click.option("--must-fail", "must_fail", default="",
               help="Also send steps the server must refuse (checked to store nothing): "
                    f"comma-separated, of {', '.join(MUST_FAIL)}.")
+@click.option("--credential", default=None, metavar="SECRET", envvar="PROPCOMM_BOT_CREDENTIAL",
+              help="Bot credential the server knows (for a server on another database; "
+                   "default: issue one in --database-url). Also $PROPCOMM_BOT_CREDENTIAL.")
+@click.option("--issue-credential", "issue_only", is_flag=True,
+              help="Only issue a bot credential for the study in --database-url, print its "
+                   "secret (shown once) and exit: for bots run against that server elsewhere.")
 @database_option
 def bots_command(
     slug: str, n: int, url: str, manifest: Path | None, utilities_path: Path | None,
-    seed: int, concurrency: int, must_fail: str, database_url: str | None,
+    seed: int, concurrency: int, must_fail: str, credential: str | None, issue_only: bool,
+    database_url: str | None,
 ) -> None:
     """Run simulated participants over the study's HTTP API.
 
-    Each joins flagged as simulated, watches every clip to its end (the server's viewing
-    rule), follows catch-trial instructions and answers by the response model: rating =
-    the clip's true utility + a participant offset (SD 0.5) + noise (SD 0.8), rounded and
-    clipped to -3..3; recognition picks a property by a softmax (sharpness 1.5) over the
-    summed utilities each property gives the plan's elements. Seeded: the same seed gives
-    the same answers. Element recognition picks one of the eight properties or none by a
-    softmax over sharpness 1.5 x the clip's utility for each property (0 where a table has
-    none) and a fixed logit 0.5 for none.
+    Each joins with a bot credential, so the server marks it simulated (issued in the
+    study's database, or given with --credential), watches every clip to its end (the
+    server's viewing rule), follows catch-trial instructions and answers by the response
+    model: rating = the clip's true utility + a participant offset (SD 0.5) + noise (SD
+    0.8), rounded and clipped to -3..3; recognition picks a property by a softmax (sharpness
+    1.5) over the summed utilities each property gives the plan's elements. Seeded: the same
+    seed gives the same answers. Element recognition picks one of the eight properties or
+    none by a softmax over sharpness 1.5 x the clip's utility for each property (0 where a
+    table has none) and a fixed logit 0.5 for none.
     """
     steps = [s.strip() for s in must_fail.split(",") if s.strip()]
     unknown = [s for s in steps if s not in MUST_FAIL]
@@ -82,16 +91,31 @@ def bots_command(
         raise click.BadParameter(f"unknown {', '.join(map(repr, unknown))}; valid: "
                                  f"{', '.join(MUST_FAIL)}", param_hint="--must-fail")
     database = _database_url(database_url)
+    if issue_only:
+        click.echo(bot_credential(database, slug, "propcomm bots --issue-credential"))
+        return
     made_from, _kind = study_source(database, slug)
     manifest = manifest or made_from
+    credential = credential or bot_credential(database, slug, "propcomm bots")
     try:
         table = load_utilities(utilities_path or TABLE2_PATH)
         clips = load_clips(manifest)
         summary = run_bots(url, slug, n, clips, table, seed=seed, database_url=database,
-                         concurrency=concurrency, must_fail=steps)
+                           concurrency=concurrency, must_fail=steps, bot_credential=credential)
     except (UtilityError, BotError, httpx.HTTPError) as exc:
         raise click.ClickException(str(exc)) from exc
     click.echo(summary.message())
+
+
+def bot_credential(database_url: str, slug: str, issued_by: str) -> str:
+    """Issue a bot credential for a study in its database and return the secret."""
+    from study.participant.credentials import issue_for
+    from study.studies import StudyError
+
+    try:
+        return issue_for(database_url, slug, f"{issued_by} ({getpass.getuser()})")
+    except StudyError as exc:
+        raise click.ClickException(str(exc)) from exc
 
 
 def _split(value: str, option: str) -> list[str]:

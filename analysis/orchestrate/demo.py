@@ -14,6 +14,13 @@ import click
 from planner.common.instance import instance_dir
 
 DEMO_EMAIL = "demo@example.org"
+#: What fills the default consent's blanks in the demo studies (a real study names its own).
+DEMO_CONSENT = {
+    "researcher": "the propcomm demo",
+    "institution": "this computer",
+    "contact": DEMO_EMAIL,
+    "retention": "as long as this demo's instance folder exists",
+}
 # Two contrasting properties, each with its best-rated key element (Table II).
 DEMO_PROPERTIES = ("heavy", "light")
 DEMO_ELEMENTS = ("fail", "raise and lower")
@@ -97,7 +104,7 @@ def _render(clips: Path, size: tuple[int, int], fps: int, again: bool) -> dict[s
 def _studies(database_url: str, manifests: dict[str, Path]) -> list[tuple[DemoStudy, bool]]:
     """Create each demo study unless it exists; return them with whether each is new."""
     from study.db import session_factory
-    from study.studies import StudyError, StudySettings, create_study, find_study
+    from study.studies import StudyError, StudySettings, create_study, find_study, share_study
 
     made = []
     with session_factory(database_url)() as session, session.begin():
@@ -108,10 +115,13 @@ def _studies(database_url: str, manifests: dict[str, Path]) -> list[tuple[DemoSt
                 create_study(session, StudySettings(
                     kind=demo.kind, slug=demo.slug, manifest=str(manifests[demo.clip_set]),
                     title=f"Demo {demo.kind} study",
-                    plausible=demo.plausible,
+                    plausible=demo.plausible, owner=DEMO_EMAIL, consent_details=DEMO_CONSENT,
+                    require_filled_consent=True,
                 ))
                 made.append((demo, True))
             else:
+                # A demo study the demo account cannot see would be no demo at all.
+                share_study(session, demo.slug, DEMO_EMAIL)
                 made.append((demo, False))
     return made
 
@@ -142,7 +152,10 @@ def demo(host: str, port: int, workers: int, no_serve: bool, width: int, height:
          fps: int, rerender: bool) -> None:
     """Build a small clip set, create demo studies and an account, and serve them."""
     from study.db import default_database_url, upgrade
+    from study.serving import check_port_free
 
+    if not no_serve:
+        check_port_free(host, port)  # before minutes of rendering, not after
     database_url = default_database_url()
     base = f"http://{host}:{port}"
     _step(1, "Upgrading the database")
@@ -150,10 +163,10 @@ def demo(host: str, port: int, workers: int, no_serve: bool, width: int, height:
     _step(2, f"Rendering the demo clips at {width}x{height}, {fps} fps "
              "(clips from an earlier run are reused)")
     manifests = _render(instance_dir() / "clips", (width, height), fps, rerender)
-    _step(3, "Creating the demo studies")
-    studies = _studies(database_url, manifests)
-    _step(4, f"Setting a new password for {DEMO_EMAIL}")
+    _step(3, f"Setting a new password for {DEMO_EMAIL}")
     password = _account(database_url)
+    _step(4, f"Creating the demo studies, owned by {DEMO_EMAIL}")
+    studies = _studies(database_url, manifests)
     _step(5, "Ready")
     for study, new in studies:
         state = "created" if new else "reused"

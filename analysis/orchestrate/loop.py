@@ -293,10 +293,13 @@ def collect(s: LoopSettings, slug: str, manifest: Path, base_url: str,
         return None
     # The first bot also sends the steps the server must refuse, so every loop checks that
     # a changed replay, an early answer and a wrong token are refused with nothing stored.
+    from study.participant.credentials import issue_for
+
     summary = run_bots(base_url, slug, s.n, load_clips(manifest),
                      load_utilities(s.truth or TABLE2_PATH), seed=s.seed, progress=False,
                      database_url=s.database_url, concurrency=s.concurrency,
-                     must_fail=tuple(MUST_FAIL), must_fail_participants=1)
+                     must_fail=tuple(MUST_FAIL), must_fail_participants=1,
+                     bot_credential=issue_for(s.database_url, slug, "propcomm loop"))
     echo(f"  {summary.message()}")
     return summary
 
@@ -560,7 +563,7 @@ class Loop:
     def element_study(self, rating_manifest: Path, base_url: str,
                       bots: dict[str, BotSummary]) -> Path:
         """Run the element-recognition study over the rating clips and fit the model."""
-        from analysis.simulate import ELEMENT_KIND
+        from study.trial_types.element_recognition import KIND as ELEMENT_KIND
 
         s = self.s
         self._begin()

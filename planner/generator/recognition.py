@@ -51,10 +51,17 @@ from planner.generator.problem import SCALE, Compiled, Problem, compile_problem,
 
 #: Evidence per candidate name and repetition count, as integer logits per property.
 Evidence = dict[tuple[str, int], tuple[int, ...]]
-#: A node to expand: bound, order, stage, hold, duration, gaps, logits, names, repetitions
-#: and, inside a set stage, how far through each class it is.
-Child = tuple[float, int, int, str, int, tuple[int, ...], tuple[int, ...], tuple[str, ...],
-              tuple[int, ...], "tuple[int, ...] | None"]
+#: A node to expand: bound, order, stage, hold, duration, gaps, names, repetitions, inside
+#: a set stage how far through each class it is, and what the set stage may still add when
+#: the bound was computed in numpy (None: the bound is exact, from `lower`).
+Child = tuple[float, int, int, str, int, tuple[int, ...], tuple[str, ...], tuple[int, ...],
+              "tuple[int, ...] | None", Any]
+#: Numpy and math round exp and sums differently in the last bits; a numpy bound this close
+#: to the best F is recomputed exactly before a cut is decided.
+_SLACK = 1e-9
+_TINY = 1e-300
+#: The sentinel a one-of stage without options adds (it can never complete).
+_NEVER = 10 ** 30
 
 
 @dataclass(frozen=True)
@@ -108,6 +115,12 @@ class _Table:
     pointless: Any
     owner_list: list[int]
     option_list: list[int]
+    #: Per row: the option's gap growth, regrasp + option duration, the hold after it, and
+    #: what its class may still add after its owner (the class suffix one past it).
+    gains: Any
+    step: Any
+    after: list[str]
+    own_next: Any
 
 
 class _Search:
@@ -140,7 +153,6 @@ class _Search:
         self._seen: dict[tuple[int, str, tuple[int, ...] | None],
                          list[tuple[tuple[int, ...], tuple[Any, ...]]]] = {}
         self.best: tuple[float, int, int, tuple[str, ...], tuple[int, ...]] | None = None
-        self.best_logits: tuple[int, ...] = ()
 
     def _groups(self, stage: tuple[int, ...]) -> list[list[int]]:
         """Return a stage's candidates with options, grouped by hold behaviour, by name."""
@@ -167,7 +179,9 @@ class _Search:
             members = self.classes[stage][c]
             row_of = self.cp.connect[hold]
             need = self.completion[stage]
+            own = self.class_suffix[stage][c]
             owner, option, total, dominator, pointless = [], [], [], [], []
+            gains, step, after, own_next = [], [], [], []
             never = float("inf")
             for j, i in enumerate(members):
                 link = row_of[i]
@@ -175,16 +189,26 @@ class _Search:
                     owner.append(j)
                     option.append(k)
                     dominator.append(self.dominator[i][k])
+                    gains.append(gain)
+                    own_next.append(own[j + 1])
                     if link is None:
                         total.append(never)
                         pointless.append(True)
+                        step.append(0)
+                        after.append(hold)
                         continue
                     total.append(float(link.cost + dur + need.get(link.after, never)))
                     pointless.append(link.cost == 0 and link.after == hold
                                      and max(gain, default=0) <= 0)
+                    step.append(link.cost + dur)
+                    after.append(link.after)
+            n = self.npairs
             table = _Table(np.array(owner, dtype=np.intp), np.array(total, dtype=np.float64),
                            np.array(dominator, dtype=np.intp),
-                           np.array(pointless, dtype=bool), owner, option)
+                           np.array(pointless, dtype=bool), owner, option,
+                           np.array(gains, dtype=np.int64).reshape(len(gains), n),
+                           np.array(step, dtype=np.int64), after,
+                           np.array(own_next, dtype=np.int64).reshape(len(own_next), n))
             self._tables[key] = table
         return table
 
@@ -281,17 +305,20 @@ class _Search:
                         steps[k].extend(_hull([(o[1], o[3][k]) for o in self.options[i]]))
                 hulls.insert(0, steps)
             else:
-                most = tuple(max([-(10 ** 30), *(o[3][k] for i in live
+                most = tuple(max([-_NEVER, *(o[3][k] for i in live
                                                  for o in self.options[i])])
                              for k in range(n))
                 shortest = min([inf, *(o[1] for i in live for o in self.options[i])])
                 self.later_oneof[index] = tuple(
                     a + b for a, b in zip(self.later_oneof[index + 1], most, strict=True))
                 self.later_min[index] = (self.later_min[index + 1] + int(shortest)
-                                         if shortest < inf else 10 ** 30)
+                                         if shortest < inf else _NEVER)
                 self.later_set[index] = self.later_set[index + 1]
                 hulls.insert(0, hulls[0])
         self.knapsacks = [[_Knapsack(h) for h in per_pair] for per_pair in hulls]
+        self.oneof_arr = [None if min(v, default=0) <= -_NEVER else np.array(v, dtype=np.int64)
+                          for v in self.later_oneof]
+        self.set_arr = [np.array(v, dtype=np.int64) for v in self.later_set]
 
     def point(self, gaps: tuple[int, ...], stage: int, set_extra: tuple[int, ...] | None,
               d: int) -> list[int] | None:
@@ -322,12 +349,46 @@ class _Search:
         grown = self.point(gaps, stage, set_extra, d)
         return float("inf") if grown is None else _bound(grown, self.m, self.r)
 
-    def offer(self, f: float, d: int, names: tuple[str, ...], reps: tuple[int, ...],
-              logits: tuple[int, ...]) -> None:
+    def lower_many(self, gaps: Any, stage: int, set_extra: Any, d: Any) -> Any:
+        """Return `lower` for many nodes of one set stage at once, to within _SLACK.
+
+        `gaps` and `set_extra` are (nodes, pairs) integer arrays, `d` their durations.
+        """
+        room = self.limit - d - self.later_min[stage]
+        oneof = self.oneof_arr[stage]
+        if oneof is None or self.later_min[stage] >= _NEVER:
+            return np.full(len(d), np.inf)
+        set_gain = self.set_arr[stage + 1][None, :] + set_extra
+        caps = np.empty_like(set_gain)
+        for k, knapsack in enumerate(self.knapsacks[stage]):
+            caps[:, k] = knapsack.most_many(room)
+        set_gain = np.where(set_gain > 0, np.minimum(set_gain, caps), set_gain)
+        grown = gaps + oneof[None, :] + set_gain
+        with np.errstate(over="ignore", divide="ignore"):
+            if self.m == 1:
+                f = np.exp(-grown / SCALE).sum(axis=1)
+            else:
+                inner = np.exp(np.minimum(grown / SCALE, 700.0)) \
+                    .reshape(len(d), self.r, self.m).sum(axis=2)
+                f = np.where(inner > 0, 1.0 / inner, np.inf).sum(axis=1)
+        return np.where(room < 0, np.inf, f)
+
+    def near_best(self, bound: float) -> bool | None:
+        """Return True if an approximate bound surely cuts, None if it needs the exact one."""
+        assert self.best is not None
+        best_f = self.best[0]
+        if best_f == math.inf:
+            return None if bound == math.inf else False
+        margin = _SLACK * abs(best_f) + _TINY
+        if bound > best_f + margin:
+            return True
+        return None if bound >= best_f - margin else False
+
+    def offer(self, f: float, d: int, names: tuple[str, ...], reps: tuple[int, ...]) -> None:
         """Keep a complete sequence if it beats the best in the tie-break order."""
         key = (f, d, len(names), names, reps)
         if self.best is None or key < self.best:
-            self.best, self.best_logits = key, logits
+            self.best = key
 
     def cut(self, bound: float, d: int, need: float) -> bool:
         """Return whether no completion of a node with this bound can beat the best."""
@@ -359,21 +420,26 @@ class _Search:
         labels.append((gaps, order))
         return False
 
-    def run(self) -> Found | None:
+    def run(self, evidence: Evidence) -> Found | None:
         """Search every executable sequence that fits, cutting by the bound."""
-        self.visit(0, self.cp.initial_hold, 0, self.gaps0, self.logits0, (), (), None)
+        self.visit(0, self.cp.initial_hold, 0, self.gaps0, (), (), None)
         if self.best is None:
             return None
         f, d, _, names, reps = self.best
-        return Found(tuple(zip(names, reps, strict=True)), f, d, self.best_logits)
+        steps = tuple(zip(names, reps, strict=True))
+        zero = (0,) * len(self.logits0)
+        logits = self.logits0
+        for step in steps:
+            logits = tuple(a + b for a, b in zip(logits, evidence.get(step, zero), strict=True))
+        return Found(steps, f, d, logits)
 
     def visit(self, stage: int, hold: str, d: int, gaps: tuple[int, ...],
-              logits: tuple[int, ...], names: tuple[str, ...], reps: tuple[int, ...],
+              names: tuple[str, ...], reps: tuple[int, ...],
               pos: tuple[int, ...] | None) -> None:
         """Expand one node: at a set stage `pos` says how far through each class it is."""
         cp = self.cp
         if stage == len(cp.stages):
-            self.offer(_bound(gaps, self.m, self.r), d, names, reps, logits)
+            self.offer(_bound(gaps, self.m, self.r), d, names, reps)
             return
         setstage = is_set_stage(stage)
         if setstage and pos is None:
@@ -382,63 +448,64 @@ class _Search:
             return
         if setstage:
             assert pos is not None
-            children = self._set_children(stage, hold, d, gaps, logits, names, reps, pos)
+            children = self._set_children(stage, hold, d, gaps, names, reps, pos)
         else:
-            children = self._stage_children(stage, hold, d, gaps, logits, names, reps)
+            children = self._stage_children(stage, hold, d, gaps, names, reps)
         # Most promising first, so a good sequence is found early and cuts the rest.
         children.sort(key=lambda ch: (ch[0], ch[4]))
-        for bound, _, nstage, nhold, nd, ngaps, nlogits, nnames, nreps, cpos in children:
+        for bound, _, nstage, nhold, nd, ngaps, nnames, nreps, cpos, extra in children:
             need = self._need(nstage, nhold, cpos is not None)
+            if extra is not None and self.best is not None:
+                sure = self.near_best(bound)
+                if sure:
+                    continue
+                if sure is None:
+                    bound = self.lower(ngaps, nstage, tuple(extra.tolist()), nd)
             if self.cut(bound, nd, need):
                 continue
-            self.visit(nstage, nhold, nd, ngaps, nlogits, nnames, nreps, cpos)
+            self.visit(nstage, nhold, nd, ngaps, nnames, nreps, cpos)
 
     def _set_children(self, stage: int, hold: str, d: int, gaps: tuple[int, ...],
-                      logits: tuple[int, ...], names: tuple[str, ...], reps: tuple[int, ...],
+                      names: tuple[str, ...], reps: tuple[int, ...],
                       pos: tuple[int, ...]) -> list[Child]:
         """Return a set-stage node's children: close the stage, or move one class on."""
         cp = self.cp
-        link_row = cp.connect[hold]
         children: list[Child] = []
         # Closing the stage here: the next stage starts from this hold.
         children.append((self.lower(gaps, stage + 1, None, d), 0, stage + 1, hold, d,
-                         gaps, logits, names, reps, None))
+                         gaps, names, reps, None, None))
         suffix = self.class_suffix[stage]
         n = self.npairs
         # What the stage's classes may still add from here; a child moves one class on.
-        base = [sum(suffix[k][pos[k]][p] for k in range(len(pos))) for p in range(n)]
+        base = np.array([sum(suffix[k][pos[k]][p] for k in range(len(pos))) for p in range(n)],
+                        dtype=np.int64)
+        at = np.array(gaps, dtype=np.int64)
         room = self.limit - d
         for c, members in enumerate(self.classes[stage]):
-            own, start = suffix[c], pos[c]
+            start = pos[c]
             table = self._table(stage, c, hold)
             # The options that fit, are not beaten by a skipped member, and are not
             # pointless (no regrasp, no hold change, no gap grown), in one sweep.
             fits = np.flatnonzero((table.owner >= start) & (table.total <= room)
                                   & (table.dominator < start) & ~table.pointless)
-            previous = -1
-            extra: tuple[int, ...] = ()
-            for row in fits.tolist():
+            if not len(fits):
+                continue
+            nds = d + table.step[fits]
+            grown = at[None, :] + table.gains[fits]
+            extra = base[None, :] - np.array(suffix[c][start], dtype=np.int64)[None, :] \
+                + table.own_next[fits]
+            bounds = self.lower_many(grown, stage, extra, nds).tolist()
+            for k, (row, ngaps) in enumerate(zip(fits.tolist(), grown.tolist(), strict=True)):
                 j = table.owner_list[row]
                 i = members[j]
-                link = link_row[i]
-                assert link is not None
-                r, dur, vec, gain = self.options[i][table.option_list[row]]
-                if j != previous:
-                    previous = j
-                    extra = tuple(base[p] - own[start][p] + own[j + 1][p]
-                                  for p in range(n))
-                    npos = (*pos[:c], j + 1, *pos[c + 1:])
-                nd = d + link.cost + dur
-                ngaps = tuple(a + b for a, b in zip(gaps, gain, strict=True))
-                bound = self.lower(ngaps, stage, extra, nd)
-                children.append((bound, 1, stage, link.after, nd, ngaps,
-                                 tuple(a + b for a, b in zip(logits, vec, strict=True)),
-                                 (*names, cp.names[i]), (*reps, r), npos))
+                r = self.options[i][table.option_list[row]][0]
+                children.append((bounds[k], 1, stage, table.after[row], int(nds[k]),
+                                 tuple(ngaps), (*names, cp.names[i]), (*reps, r),
+                                 (*pos[:c], j + 1, *pos[c + 1:]), extra[k]))
         return children
 
     def _stage_children(self, stage: int, hold: str, d: int, gaps: tuple[int, ...],
-                        logits: tuple[int, ...], names: tuple[str, ...],
-                        reps: tuple[int, ...]) -> list[Child]:
+                        names: tuple[str, ...], reps: tuple[int, ...]) -> list[Child]:
         """Return an ordered stage's children: each option that fits, one stage on."""
         cp = self.cp
         link_row = cp.connect[hold]
@@ -449,15 +516,14 @@ class _Search:
             if link is None:
                 continue
             need = after_need.get(link.after, float("inf"))
-            for r, dur, vec, gain in self.options[i]:
+            for r, dur, _, gain in self.options[i]:
                 nd = d + link.cost + dur
                 if nd + need > self.limit:
                     break  # options are sorted by duration
                 ngaps = tuple(a + b for a, b in zip(gaps, gain, strict=True))
                 bound = self.lower(ngaps, stage + 1, None, nd)
                 children.append((bound, 1, stage + 1, link.after, nd, ngaps,
-                                 tuple(a + b for a, b in zip(logits, vec, strict=True)),
-                                 (*names, cp.names[i]), (*reps, r), None))
+                                 (*names, cp.names[i]), (*reps, r), None, None))
         return children
 
     def _need(self, stage: int, hold: str, in_set: bool) -> float:
@@ -500,6 +566,19 @@ class _Knapsack:
             self.gains.append(self.gains[-1] + gain)
             self.slopes.append(gain / dur)
 
+    def most_many(self, budgets: Any) -> Any:
+        """Return `most` of each budget in an integer array (any value where budget < 0)."""
+        if not hasattr(self, "_arrays"):
+            self._arrays = (np.array(self.durations, dtype=np.int64),
+                            np.array(self.gains, dtype=np.int64),
+                            np.array([*self.slopes, 0.0], dtype=np.float64))
+        durations, gains, slopes = self._arrays
+        at = np.searchsorted(durations, budgets, side="right")
+        below = np.clip(at - 1, 0, len(durations) - 1)
+        partial = gains[below] + np.floor(
+            slopes[below] * (budgets - durations[below]).astype(np.float64)).astype(np.int64) + 1
+        return np.where(at == len(durations), gains[-1], partial)
+
     def most(self, budget: int) -> int:
         """Return an integer no packing of whole options within `budget` units exceeds."""
         at = bisect.bisect_right(self.durations, budget)
@@ -535,7 +614,7 @@ def solve(problem: Problem, limit: int, evidence: Evidence, bias: Sequence[int],
     if not rivals:
         # Every property is a member: P is 1 for every sequence, so the shortest wins.
         rivals = ()
-    return _Search(cp, limit, evidence, bias, members, rivals).run()
+    return _Search(cp, limit, evidence, bias, members, rivals).run(evidence)
 
 
 def brute_force(problem: Problem, limit: int, evidence: Evidence, bias: Sequence[int],

@@ -24,7 +24,7 @@ from flask import (
     url_for,
 )
 from flask.typing import ResponseReturnValue
-from flask_login import login_required
+from flask_login import current_user, login_required
 from flask_wtf import FlaskForm
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
@@ -32,16 +32,23 @@ from wtforms import BooleanField, IntegerField, SelectField, StringField, TextAr
 from wtforms.fields.choices import SelectChoice
 from wtforms.validators import URL, DataRequired, Length, NumberRange, Optional
 
+from study.access import owned_study, visible_studies
 from study.dashboard.figure_cache import Figure, FigureCache, answer_stamp, answer_summary
-from study.design import KINDS
+from study.db import transaction
+from study.defaults import CONSENT_FIELD_HELP
 from study.export import export_names, frames_for, participant_label, study_settings
 from study.lab.pages import StartLabForm
 from study.lab.sessions import lab_sessions, notes_of
 from study.languages import DEFAULT_LANGUAGE, LANGUAGE_NAMES, LANGUAGES
 from study.models import LabSession, Participant, Study, utcnow
-from study.participant.api import transaction
-from study.studies import StudyError, StudySettings, create_study, find_study, planned_n_warning
-from study.trial_types import TRIAL_TYPES, answer_text
+from study.studies import (
+    StudyError,
+    StudySettings,
+    create_study,
+    planned_n_warning,
+    text_warnings,
+)
+from study.trial_types import KINDS, TRIAL_TYPES, answer_text
 
 bp = Blueprint("dashboard", __name__, url_prefix="/dashboard")
 #: Every export table a study may have: each trial type's answer file, then the common ones.
@@ -77,7 +84,19 @@ class StudyForm(FlaskForm):
         "Completion URL (redirect when done; {code} becomes the participant's code)",
         validators=[Optional(), URL(require_tld=False)],
     )
-    consent_text = TextAreaField("Consent text (blank: default)", validators=[Length(max=20000)])
+    consent_text = TextAreaField(
+        "Consent text (blank: the default of the study's language; {researcher}, "
+        "{institution}, {contact} and {retention} are filled from the fields below)",
+        validators=[Length(max=20000)],
+    )
+    researcher = StringField(f"Researcher ({CONSENT_FIELD_HELP['researcher']})",
+                             validators=[Optional(), Length(max=200)])
+    institution = StringField(f"Institution ({CONSENT_FIELD_HELP['institution']})",
+                              validators=[Optional(), Length(max=200)])
+    contact = StringField(f"Contact ({CONSENT_FIELD_HELP['contact']})",
+                          validators=[Optional(), Length(max=200)])
+    retention = StringField(f"Data retention ({CONSENT_FIELD_HELP['retention']})",
+                            validators=[Optional(), Length(max=200)])
     post_prompts = TextAreaField(
         "Post-study questions, one per line (blank: default)", validators=[Length(max=6000)]
     )
@@ -162,11 +181,11 @@ def figure_cache() -> FigureCache:
     return cache
 
 
-def simulated_counts(session: Session) -> dict[int, int]:
-    """Count the simulated participants of every study that has any."""
+def simulated_counts(session: Session, study_ids: list[int]) -> dict[int, int]:
+    """Count the simulated participants of each of these studies that has any."""
     query = (
         select(Participant.study_id, func.count())
-        .where(Participant.simulated.is_(True))
+        .where(Participant.simulated.is_(True), Participant.study_id.in_(study_ids))
         .group_by(Participant.study_id)
     )
     return {sid: int(n) for sid, n in session.execute(query)}
@@ -175,16 +194,20 @@ def simulated_counts(session: Session) -> dict[int, int]:
 @bp.get("/")
 @login_required
 def index() -> ResponseReturnValue:
-    """List every study."""
+    """List the studies the experimenter owns or is a member of."""
     with transaction(write=False) as session:
-        studies = list(session.scalars(select(Study).order_by(Study.created_at.desc())))
+        studies = list(session.scalars(
+            visible_studies(current_user).order_by(Study.created_at.desc())
+        ))
+        ids = [s.id for s in studies]
         joined = {
             sid: int(n)
             for sid, n in session.execute(
-                select(Participant.study_id, func.count()).group_by(Participant.study_id)
+                select(Participant.study_id, func.count())
+                .where(Participant.study_id.in_(ids)).group_by(Participant.study_id)
             )
         }
-        simulated = simulated_counts(session)
+        simulated = simulated_counts(session, ids)
         summary = [(s, int(joined.get(s.id, 0)), simulated.get(s.id, 0)) for s in studies]
         return render_template(
             "dashboard/index.html", studies=summary, form=ActionForm(),
@@ -216,6 +239,9 @@ def new_study() -> ResponseReturnValue:
             ),
             language=form.language.data or DEFAULT_LANGUAGE,
             interview_questions=tuple((form.interview_questions.data or "").splitlines()),
+            owner=current_user.email,
+            consent_details={name: getattr(form, name).data or "" for name in CONSENT_FIELD_HELP},
+            require_filled_consent=True,
         )
         try:
             with transaction() as session:
@@ -229,6 +255,8 @@ def new_study() -> ResponseReturnValue:
                 flash(str(exc), "error")
         else:
             flash(f"Study {slug!r} created and open.", "info")
+            for warning in text_warnings(settings):
+                flash(f"Warning: {warning}.", "error")
             return redirect(url_for("dashboard.study_page", slug=slug))
     return render_template("dashboard/new.html", form=form)
 
@@ -293,12 +321,9 @@ def progress_json(slug: str) -> ResponseReturnValue:
     return jsonify(slug=slug, state=state, rows=rows)
 
 
-def _study_or_404(session: object, slug: str) -> Study:
-    """Return the study or answer 404."""
-    try:
-        return find_study(session, slug)  # type: ignore[arg-type]
-    except StudyError:
-        abort(404)
+def _study_or_404(session: Session, slug: str) -> Study:
+    """Return the study if the experimenter owns or shares it, else answer 404."""
+    return owned_study(session, slug, current_user)
 
 
 @bp.post("/studies/<slug>/<any(open, close):action>")
@@ -311,7 +336,7 @@ def set_state(slug: str, action: str) -> ResponseReturnValue:
     return redirect(url_for("dashboard.study_page", slug=slug))
 
 
-def _participant_or_404(session: object, slug: str, pid: int) -> Participant:
+def _participant_or_404(session: Session, slug: str, pid: int) -> Participant:
     """Return a participant of the study or answer 404."""
     study = _study_or_404(session, slug)
     person = next((p for p in study.participants if p.id == pid), None)

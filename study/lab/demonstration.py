@@ -8,8 +8,8 @@ from pathlib import Path
 from typing import Any
 
 from study.design import Trial
-from study.design_cache import design_of
 from study.models import Study
+from study.snapshot import snapshot_of
 
 # Each manifest's clip records by path and modification time: the console polls often.
 _manifest_clips: dict[tuple[str, int], dict[str, dict[str, Any]]] = {}
@@ -117,7 +117,7 @@ def _float(value: Any) -> float | None:
 
 def demonstration(study: Study, trial: Trial) -> Demonstration:
     """Describe the demonstration of one trial from the study's clip record and the manifest."""
-    record = design_of(study).clip(trial.clip_id) or {}
+    record = snapshot_of(study).clip(trial.clip_id) or {}
     # The study stores only a clip's condition; the plan (elements, sub-goals) is in the
     # manifest file beside the clips, when it is still there.
     full = _manifest_records(study.manifest_path).get(trial.clip_id, {})

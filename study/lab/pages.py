@@ -33,6 +33,8 @@ from wtforms.fields.choices import SelectChoice
 from wtforms.validators import Length, Optional, Regexp, ValidationError
 
 from study import i18n
+from study.access import may_see, owned_study
+from study.db import transaction
 from study.errors import NotFound, NotOpen, StudyFlowError
 from study.extensions import csrf
 from study.lab.demonstration import demonstration
@@ -42,20 +44,22 @@ from study.lab.sessions import (
     MAX_NOTE_CHARS,
     LabError,
     clip_ended,
+    close,
+    closed_state,
     console_state,
     find_lab,
     notes_of,
     participant_label,
     performed,
+    reopen,
     request_play,
     save_note,
     start,
     state_of,
 )
 from study.languages import LANGUAGE_NAMES, LANGUAGES
-from study.models import LabSession, utcnow
+from study.models import LabSession
 from study.participant import service
-from study.participant.api import transaction
 from study.schemas import MAX_TEXT
 from study.trial_types import trial_type
 
@@ -157,9 +161,10 @@ def start_session(slug: str) -> ResponseReturnValue:
         return redirect(url_for("dashboard.study_page", slug=slug))
     try:
         with transaction() as session:
+            owned_study(session, slug, current_user)  # someone else's study: 404
             lab, created = start(session, slug, form.label.data, _who(),
                                  language=form.language.data or None)
-            key, label = lab.key, participant_label(lab.participant)
+            key, label, closed = lab.key, participant_label(lab.participant), lab.closed_at
     except NotOpen:
         flash("No lab session started: the study is closed; open it first.", "error")
         return redirect(url_for("dashboard.study_page", slug=slug))
@@ -171,7 +176,13 @@ def start_session(slug: str) -> ResponseReturnValue:
     except LabError as exc:
         flash(f"No lab session started: {exc.payload['error']}", "error")
         return redirect(url_for("dashboard.study_page", slug=slug))
-    flash(f"Lab session for {label} {'started' if created else 'resumed'}.", "info")
+    if closed is not None:
+        # The label's session is over: say so, and how to go on, rather than "resumed".
+        flash(f"The lab session for {label} was closed at {closed:%H:%M}: reopen it below "
+              "(\"Reopen lab session\") to go on with it, or start a new session with "
+              "another label.", "error")
+    else:
+        flash(f"Lab session for {label} {'started' if created else 'resumed'}.", "info")
     return redirect(url_for("lab.console", key=key))
 
 
@@ -183,12 +194,24 @@ def _page_or_404(session: Session, key: str) -> LabSession:
         abort(404)
 
 
+def _owned(session: Session, key: str, lock: bool = False) -> LabSession:
+    """Return the lab session of a console's key if the experimenter may see its study (404)."""
+    lab = find_lab(session, key, lock=lock)
+    # The same answer as an unknown key, so keys of other experimenters' studies stay private.
+    if not may_see(session, lab.participant.study, current_user):
+        raise LabError(404, "unknown lab session key")
+    return lab
+
+
 @bp.get("/<key>/console")
 @login_required
 def console(key: str) -> ResponseReturnValue:
     """Show the experimenter's console (English): the next demonstration, progress, notes."""
     with transaction(write=False) as session:
-        lab = _page_or_404(session, key)
+        try:
+            lab = _owned(session, key)
+        except LabError:
+            abort(404)
         participant = lab.participant
         study = participant.study
         demos = [demonstration(study, t) for t in service.trials_of(participant)]
@@ -207,18 +230,20 @@ def console(key: str) -> ResponseReturnValue:
 def console_json(key: str) -> ResponseReturnValue:
     """Report what the console shows, which it polls."""
     with transaction(write=False) as session:
-        return jsonify(console_state(session, find_lab(session, key)))
+        return jsonify(console_state(session, _owned(session, key)))
 
 
 @bp.get("/<key>/state")
 def state(key: str) -> ResponseReturnValue:
     """Report the session's state to the tablet and the display (they poll it)."""
     with transaction(write=False) as session:
-        return jsonify(state_of(session, find_lab(session, key)))
+        lab = find_lab(session, key)
+        # A closed session's key tells nothing more than that it has ended.
+        return jsonify(closed_state() if lab.closed_at else state_of(session, lab))
 
 
 def tablet_text(offer_groups: dict[str, list[str]] | None) -> dict[str, Any]:
-    """Return the tablet script's words in the page's language (CONTRACTS5 L3)."""
+    """Return the tablet script's words in the page's language."""
     return {
         # The session page's texts (post.js and the trial types' scripts read them too).
         **i18n.page_text(offer_groups),
@@ -230,6 +255,15 @@ def tablet_text(offer_groups: dict[str, list[str]] | None) -> dict[str, Any]:
     }
 
 
+def _ended_page(lab: LabSession, display: bool = False) -> ResponseReturnValue:
+    """Show a closed session's tablet or display: it has ended; no token, no clip."""
+    i18n.use_language(lab.participant.language, lab.participant.study.language)
+    return render_template(
+        "lab/ended.html", lab=lab, display=display, language=i18n.page_language(),
+        poll_ms=current_app.config.get("LAB_POLL_MS", 500) * 4,
+    )
+
+
 @bp.get("/<key>/tablet")
 def tablet(key: str) -> ResponseReturnValue:
     """Show the participant's tablet: the session's steps, each trial locked until released."""
@@ -237,9 +271,11 @@ def tablet(key: str) -> ResponseReturnValue:
 
     with transaction(write=False) as session:
         lab = _page_or_404(session, key)
+        if lab.closed_at is not None:
+            return _ended_page(lab)
         participant = lab.participant
         study = participant.study
-        # ?lang=, else the participant's recorded language, else the study's (CONTRACTS5 L6).
+        # ?lang=, else the participant's recorded language, else the study's.
         i18n.use_language(participant.language, study.language)
         language = i18n.page_language()
         page = render_template(
@@ -262,6 +298,8 @@ def display(key: str) -> ResponseReturnValue:
     """Show the second screen: it plays the current clip when asked and nothing else."""
     with transaction(write=False) as session:
         lab = _page_or_404(session, key)
+        if lab.closed_at is not None:
+            return _ended_page(lab, display=True)
         i18n.use_language(lab.participant.language, lab.participant.study.language)
         return render_template(
             "lab/display.html", lab=lab, language=i18n.page_language(),
@@ -284,7 +322,7 @@ def performed_view(key: str, index: int) -> ResponseReturnValue:
     """Record "Performed on the robot" for trial `index`: it is released at once."""
     _check_csrf()
     with transaction() as session:
-        lab = find_lab(session, key, lock=True)
+        lab = _owned(session, key, lock=True)
         changed = performed(session, lab, index, _who())
         return _reply(session, lab, changed=changed)
 
@@ -295,7 +333,7 @@ def play_view(key: str, index: int) -> ResponseReturnValue:
     """Ask the display to play trial `index`'s clip; the trial opens when it has ended."""
     _check_csrf()
     with transaction() as session:
-        lab = find_lab(session, key, lock=True)
+        lab = _owned(session, key, lock=True)
         event = request_play(session, lab, index, _who())
         return _reply(session, lab, changed=True, play_id=event.id)
 
@@ -325,7 +363,7 @@ def note_view(key: str, question: int) -> ResponseReturnValue:
     if "text" not in body:
         raise LabError(422, "send the note as {\"text\": ...}", field="text")
     with transaction() as session:
-        lab = find_lab(session, key)
+        lab = _owned(session, key)
         note = save_note(session, lab, question, body["text"], _who(),
                          body.get("base", ANY_BASE))
         return jsonify(question=question, saved_at=note.updated_at.isoformat(),
@@ -335,16 +373,26 @@ def note_view(key: str, question: int) -> ResponseReturnValue:
 @bp.post("/<key>/close")
 @experimenter_json
 def close_view(key: str) -> ResponseReturnValue:
-    """Close the lab session: no more releases or plays (notes stay editable)."""
+    """Close the lab session: its tablet and display say it has ended (notes stay editable)."""
     _check_csrf()
     with transaction() as session:
-        lab = find_lab(session, key, lock=True)
-        if lab.closed_at is None:
-            lab.closed_at = utcnow()
-        return _reply(session, lab, closed_at=lab.closed_at.isoformat())
+        lab = _owned(session, key, lock=True)
+        closed_at = close(lab)
+        return _reply(session, lab, closed_at=closed_at.isoformat())
+
+
+@bp.post("/<key>/reopen")
+@experimenter_json
+def reopen_view(key: str) -> ResponseReturnValue:
+    """Reopen a closed lab session: the tablet and display go on where it stopped."""
+    _check_csrf()
+    with transaction() as session:
+        lab = _owned(session, key, lock=True)
+        reopen(lab)
+        return _reply(session, lab, closed_at=None)
 
 
 # Every lab POST checks its CSRF token itself (_check_csrf), after the note endpoint has
 # raised its body limit: the app-wide check would read the body under the 16 KiB limit.
-for _view in (performed_view, play_view, ended_view, note_view, close_view):
+for _view in (performed_view, play_view, ended_view, note_view, close_view, reopen_view):
     csrf.exempt(_view)

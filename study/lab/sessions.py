@@ -1,6 +1,6 @@
 """Lab sessions: release of trials, the state each page reads, interview notes.
 
-One lab session wraps one participant (CONTRACTS5 L1): the participant answers on the
+One lab session wraps one participant: the participant answers on the
 tablet through the ordinary API, and a trial opens only when the experimenter releases
 it, either by pressing "Performed on the robot" or when the display reports that the clip
 it was asked to play has ended.
@@ -61,7 +61,7 @@ def start(
     if language is not None and language not in LANGUAGES:
         raise LabError(422, f"no catalogue for language {language!r} (shipped: "
                             f"{', '.join(LANGUAGES)})", field="language")
-    # The same design rows, leases and resume as online participants (CONTRACTS5 L1).
+    # The same design rows, leases and resume as online participants.
     participant, _created = assignment.join(session, slug, label, lab=True, language=language)
     if not participant.lab:
         raise LabError(409, f"{label!r} is already the id of an online participant of this "
@@ -77,6 +77,23 @@ def start(
     session.add(lab)
     session.flush()
     return lab, True
+
+
+def close(lab: LabSession) -> datetime:
+    """Close a lab session (once): no more releases or plays; return when it was closed."""
+    if lab.closed_at is None:
+        lab.closed_at = utcnow()
+    return lab.closed_at
+
+
+def reopen(lab: LabSession) -> None:
+    """Reopen a closed lab session: releases, plays and the tablet's pages work again."""
+    lab.closed_at = None
+
+
+def closed_state() -> dict[str, Any]:
+    """Return what a closed session's key still tells the tablet and the display: that it ended."""
+    return {"state": "closed", "closed": True}
 
 
 def find_lab(session: Session, key: str, lock: bool = False) -> LabSession:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hmac
 import secrets
 from dataclasses import dataclass
 from datetime import timedelta
@@ -10,8 +11,9 @@ from typing import Any
 from sqlalchemy import Table, bindparam, func, insert, or_, select, update
 from sqlalchemy.orm import Session
 
-from study.errors import NotFound, NotOpen
+from study.errors import AlreadyStarted, NotFound, NotOpen
 from study.models import Participant, Study, utcnow
+from study.participant import credentials
 
 
 def new_token() -> str:
@@ -30,15 +32,17 @@ def join(
     external_id: str | None,
     recruiter_study_id: str | None = None,
     recruiter_session_id: str | None = None,
-    simulated: bool = False,
     language: str | None = None,
     lab: bool = False,
+    proof: str | None = None,
+    bot_secret: str | None = None,
 ) -> tuple[Participant, bool]:
     """Return the participant for an arrival (created or returning) as an ORM object."""
     # The one assignment rule is join_row's; this runs it in the session's transaction
     # and loads the participant for callers that work with models (the lab sessions).
     joined = join_row(session.connection(), slug, external_id, recruiter_study_id,
-                      recruiter_session_id, simulated=simulated, language=language, lab=lab)
+                      recruiter_session_id, language=language, lab=lab, proof=proof,
+                      bot_secret=bot_secret)
     participant = session.scalars(
         # Afresh: join_row may have just extended the lease of one loaded before.
         select(Participant).where(Participant.token == joined.token)
@@ -58,7 +62,8 @@ _LOCK_STUDY = (
     .with_for_update()
 )
 _KNOWN = select(_PARTICIPANTS.c.id, _PARTICIPANTS.c.token, _PARTICIPANTS.c.row,
-                _PARTICIPANTS.c.trials_completed_at).where(
+                _PARTICIPANTS.c.trials_completed_at, _PARTICIPANTS.c.lab,
+                _PARTICIPANTS.c.recruiter_session_id).where(
     _PARTICIPANTS.c.study_id == bindparam("sid"),
     _PARTICIPANTS.c.external_id == bindparam("eid"),
 )
@@ -86,40 +91,91 @@ class Joined:
     created: bool
 
 
+#: What a known external id without proof is told (nothing of the participant is handed out).
+ALREADY_STARTED = "this participant has already started; contact the researcher"
+
+
+def proves(known: Any, proof: str | None, recruiter_session_id: str | None) -> bool:
+    """Tell whether an arrival proves it is the known participant of its external id.
+
+    Proof is the participant's token (the browser stored it at the first join) or the
+    recruiter session id the participant first arrived with (Prolific's SESSION_ID is
+    new for every person taking the study, and only that person's link carries it).
+    """
+    if proof is not None and hmac.compare_digest(proof.encode(), known.token.encode()):
+        return True
+    stored = known.recruiter_session_id
+    return (stored is not None and recruiter_session_id is not None
+            and hmac.compare_digest(stored.encode(), recruiter_session_id.encode()))
+
+
+def _returning(connection: Any, study: Any, known: Any, lab: bool, proof: str | None,
+               recruiter_session_id: str | None) -> Joined:
+    """Return a known participant to an arrival that proves to be them; refuse any other."""
+    if lab:
+        # The experimenter's console (study.lab.sessions) resumes its own labels and
+        # refuses an online participant's id itself.
+        return Joined(known.token, known.row, study.trial_count, created=False)
+    if known.lab or not proves(known, proof, recruiter_session_id):
+        # A lab participant is never reachable online; anyone else without proof is told
+        # the same, so the reply does not say which of the two the id belongs to.
+        raise AlreadyStarted(ALREADY_STARTED, field="external_id")
+    if known.trials_completed_at is None:
+        # A returning participant keeps their row even if the lease had lapsed.
+        lease = timedelta(minutes=study.lease_minutes)
+        connection.execute(_EXTEND_LEASE, {"pid": known.id, "until": utcnow() + lease})
+    return Joined(known.token, known.row, study.trial_count, created=False)
+
+
 def join_row(
     connection: Any,
     slug: str,
     external_id: str | None,
     recruiter_study_id: str | None = None,
     recruiter_session_id: str | None = None,
-    simulated: bool = False,
     language: str | None = None,
     lab: bool = False,
+    proof: str | None = None,
+    bot_secret: str | None = None,
 ) -> Joined:
-    """Admit an arrival as `join` does, with Core statements on one connection (caller commits)."""
+    """Admit an arrival as `join` does, with Core statements on one connection (caller commits).
+
+    Online (`lab` False) a closed study refuses before anything is looked up; a known
+    external id resumes only with `proof` (see `proves`); `bot_secret` makes the new
+    participant simulated if it is a valid credential of the study, and refuses otherwise.
+    """
     study = connection.execute(_LOCK_STUDY, {"slug": slug}).first()
     if study is None:
         raise NotFound(f"no study {slug!r}")
-    now = utcnow()
-    lease = timedelta(minutes=study.lease_minutes)
+    if study.state != "open" and not lab:
+        raise NotOpen(f"study {slug!r} is not open")
+    credential = None if bot_secret is None else credentials.verify(connection, study.id,
+                                                                    bot_secret)
     if external_id is not None:
         known = connection.execute(_KNOWN, {"sid": study.id, "eid": external_id}).first()
         if known is not None:
-            # A returning participant keeps their row even if the lease had lapsed.
-            if known.trials_completed_at is None:
-                connection.execute(_EXTEND_LEASE, {"pid": known.id, "until": now + lease})
-            return Joined(known.token, known.row, study.trial_count, created=False)
+            return _returning(connection, study, known, lab, proof, recruiter_session_id)
     if study.state != "open":
         raise NotOpen(f"study {slug!r} is not open")
+    now = utcnow()
     fill = {row: count for row, count in connection.execute(_FILL, {"sid": study.id, "now": now})}
     row = least_filled_row(fill, study.rows)
     token = new_token()
     connection.execute(_INSERT_PARTICIPANT, {
         "study_id": study.id, "token": token, "row": row, "progress": 0,
         "external_id": external_id, "recruiter_study_id": recruiter_study_id,
-        "recruiter_session_id": recruiter_session_id, "simulated": simulated,
+        "recruiter_session_id": recruiter_session_id, "simulated": credential is not None,
+        "bot_credential_id": credential,
         "language": language or study.language, "lab": lab,
         "completion_code": secrets.token_hex(4).upper(), "joined_at": now,
-        "lease_expires_at": now + lease,
+        "lease_expires_at": now + timedelta(minutes=study.lease_minutes),
     })
     return Joined(token, row, study.trial_count, created=True)
+
+
+def join_request(connection: Any, slug: str, body: dict[str, Any],
+                 bot_secret: str | None) -> Joined:
+    """Admit the arrival a public join request describes (its checked body and headers)."""
+    return join_row(connection, slug, body.get("external_id"), body.get("study_id"),
+                    body.get("session_id"), language=body.get("language"),
+                    proof=body.get("token"), bot_secret=bot_secret)

@@ -12,11 +12,12 @@ from flask_babel import gettext, ngettext
 from sqlalchemy import select, update
 
 from study import i18n, stimuli
-from study.design_cache import design_of
+from study.db import transaction
 from study.models import Participant, Study
-from study.participant.api import clip_url, transaction
+from study.participant.api import clip_url
 from study.participant.service import study_clip
 from study.schemas import MAX_TEXT
+from study.snapshot import snapshot_of
 from study.trial_types import trial_type
 from study.trial_types.rating import RATING
 
@@ -88,7 +89,7 @@ def expected_duration(study: Study) -> StudyDuration:
     """Return how long a participant needs, from the clips, the allowance and fixed steps."""
     # The longest design row's clips played once, the familiarisation clips, an answer
     # allowance per trial and the steps around the trials.
-    design = design_of(study)
+    design = snapshot_of(study)
 
     def seconds(clip_id: str) -> float:
         """Return a clip's length in seconds (0 when the manifest does not say)."""
@@ -190,11 +191,13 @@ def _send_clip(slug: str, public: str, poster: bool) -> ResponseReturnValue:
     path = Path(study.manifest_path).parent / name
     if not path.is_file():
         abort(404)
-    stat = path.stat()
     response = send_file(
         path, conditional=True, max_age=current_app.config["CLIP_MAX_AGE"],
-        # Werkzeug's own ETag hashes the file's path, which holds the readable name.
-        etag=f"{public}-{'p' if poster else 'v'}-{stat.st_mtime_ns}-{stat.st_size}",
+        # Werkzeug's own validators come from the file's path (which holds the readable
+        # name) and its times (the render order, which is the property order): the ETag
+        # is a keyed hash of the content instead, and every clip of a study has one time.
+        etag=stimuli.content_tag(study.stimulus_key, path),
+        last_modified=stimuli.clips_modified(study),
         # Werkzeug names the file in Content-Disposition; name it by the public name too.
         download_name=stimuli.public_file(public, clip, poster),
     )

@@ -25,6 +25,8 @@
     if (query.get("STUDY_ID")) body.study_id = query.get("STUDY_ID");
     if (query.get("SESSION_ID")) body.session_id = query.get("SESSION_ID");
     const stored = window.localStorage.getItem(key);
+    // A known external id resumes only with proof that this browser joined as it.
+    if (stored) body.token = stored;
     if (stored && !pid) {
       const check = await fetch("/api/v1/participants/" + encodeURIComponent(stored));
       if (check.ok) return go(stored);

@@ -1,17 +1,16 @@
 // The post-study form says in words when an answer is over its length, before anything is
 // sent and without cutting the text (a maxlength attribute would silently drop a long paste).
 // An answer over the limit marks its box invalid, so the browser does not submit the form
-// and trial.js never sends it; the text stays where the participant typed it.
+// and the session script never sends it; the text stays where the participant typed it.
 "use strict";
 (function () {
   const form = document.getElementById("post-form");
-  if (!form) return;
+  if (!form || !window.propcomm) return;
   const boxes = [...form.querySelectorAll("textarea[data-max-chars]")];
   // The texts and the number format are the page's language (study.i18n.page_text).
-  const text = JSON.parse(document.getElementById("page-text").textContent);
+  const { format, characters } = window.propcomm;
+  const text = window.propcomm.text();
   const number = (n) => n.toLocaleString(text.language);
-  const format = (template, values) =>
-    template.replace(/%\((\w+)\)s/g, (whole, name) => (name in values ? String(values[name]) : whole));
   const rules = new Intl.PluralRules(text.language);
   // A count with its noun in the right plural form (the forms come from the catalogue).
   const counted = (forms, n) => format(forms[rules.select(n)] || forms.other, { num: number(n) });
@@ -21,7 +20,7 @@
   }
   function check(box) {
     const max = Number(box.dataset.maxChars);
-    const length = box.value.length;  // UTF-16 units: never fewer than the server counts
+    const length = characters(box.value);  // code points, as the server counts
     const note = noteFor(box);
     let message = "";
     if (length > max) {

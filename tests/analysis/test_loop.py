@@ -283,7 +283,7 @@ def test_element_study_bots_fit_a_model_the_planner_uses(
         objective_changes,
         plan_keys,
     )
-    from analysis.simulate import ELEMENT_KIND
+    from study.trial_types.element_recognition import KIND as ELEMENT_KIND
     from planner.recognition import load_recognition_model
     from study.db import upgrade
 
@@ -391,7 +391,7 @@ def test_the_bots_command_answers_an_element_study(
     tmp_path: Path, rating_manifest: Callable[[Path, tuple[Clip, ...]], Path],
 ) -> None:
     from analysis.orchestrate.loop import create_study
-    from analysis.simulate import ELEMENT_KIND
+    from study.trial_types.element_recognition import KIND as ELEMENT_KIND
     from study.db import upgrade
 
     database = f"sqlite:///{tmp_path / 'bots.db'}"

@@ -1,9 +1,17 @@
-"""Two server processes on one PostgreSQL database keep assignment balanced and unique."""
+"""Two servers: on one PostgreSQL database they share one balanced assignment; on one port
+the second is refused; and a server's workers never outlive it."""
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import itertools
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -14,7 +22,7 @@ from sqlalchemy import create_engine, text
 
 from analysis.bots import arun
 
-pytestmark = [pytest.mark.slow, pytest.mark.postgres]
+pytestmark = [pytest.mark.slow]
 
 ARRIVALS = 120
 NO_JOIN_LIMIT = {"JOIN_RATE_LIMIT": "1000000 per minute"}
@@ -38,6 +46,7 @@ async def arrive(ops: Any, urls: list[str], slug: str) -> list[tuple[int, str, i
             await client.aclose()
 
 
+@pytest.mark.postgres
 def test_two_servers_share_one_balanced_assignment(ops: Any, ops_env: dict[str, str],
                                                    pg_database: str, serve: Any,
                                                    tmp_path: Path) -> None:
@@ -46,7 +55,7 @@ def test_two_servers_share_one_balanced_assignment(ops: Any, ops_env: dict[str, 
                                   properties=("hot", "cold", "heavy", "light"))
     ops.propcomm(env, "db", "upgrade")
     ops.propcomm(env, "study", "create", "--kind", "rating", "--slug", "two",
-                 "--clips", str(manifest))
+                 "--clips", str(manifest), "--draft-consent")
     # The two servers docs/production.md names, side by side on one database.
     servers = [serve(env, workers=2, config=NO_JOIN_LIMIT, server=name)
                for name in ("gunicorn", "granian")]
@@ -80,3 +89,77 @@ def test_two_servers_share_one_balanced_assignment(ops: Any, ops_env: dict[str, 
     fill = Counter(r.row for r in rows)
     counts = [fill.get(row, 0) for row in range(design_rows)]
     assert max(counts) - min(counts) <= 1, counts
+
+
+def refused(env: dict[str, str], *args: str) -> subprocess.CompletedProcess[str]:
+    """Run a propcomm command that should refuse at once; return what it did."""
+    propcomm = str(Path(sys.executable).with_name("propcomm"))
+    return subprocess.run([propcomm, *args], env=env, capture_output=True, text=True,
+                          timeout=120)
+
+
+@pytest.mark.parametrize("server", ["granian", "gunicorn"])
+def test_a_taken_port_is_refused_in_one_line(ops: Any, ops_env: dict[str, str], serve: Any,
+                                             server: str) -> None:
+    ops.propcomm(ops_env, "db", "upgrade")
+    first = serve(ops_env, workers=1, server=server)
+    line = f"port {first.port} is in use — is another propcomm server running?\n"
+    for command in (["serve", "--server", server], ["demo"]):
+        done = refused(ops_env, *command, "--port", str(first.port))
+        assert (done.returncode, done.stderr) == (1, line), done.stderr
+        assert "Listening" not in done.stdout and "Rendering" not in done.stderr
+    # The first server still answers every request: nothing else took connections.
+    for _ in range(20):
+        assert httpx.get(f"{first.url}/healthz", timeout=10).status_code == 200
+
+
+def test_a_port_held_by_another_program_is_refused_in_one_line(ops_env: dict[str, str]) -> None:
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        port = holder.getsockname()[1]
+        done = refused(ops_env, "serve", "--port", str(port))
+    assert done.returncode == 1
+    assert done.stderr == f"port {port} is in use — is another propcomm server running?\n"
+
+
+def children(pid: int) -> set[int]:
+    """Return the ids of the live processes whose parent is `pid`."""
+    out = set()
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        with contextlib.suppress(OSError):
+            fields = Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()
+            if int(fields[1]) == pid and fields[0] != "Z":
+                out.add(int(entry))
+    return out
+
+
+def alive(pid: int) -> bool:
+    """Tell whether a process exists and is not a zombie."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.parametrize("server", ["granian", "gunicorn"])
+def test_workers_die_with_a_server_killed_by_sigkill(ops: Any, ops_env: dict[str, str],
+                                                     serve: Any, server: str) -> None:
+    ops.propcomm(ops_env, "db", "upgrade")
+    running = serve(ops_env, workers=2, server=server)
+    assert running.proc is not None
+    workers = children(running.proc.pid)
+    assert len(workers) >= 2, workers
+    os.kill(running.proc.pid, signal.SIGKILL)  # the server alone, as the OOM killer would
+    running.proc.wait()
+    deadline = time.monotonic() + 60  # a wait for the kernel, not a speed requirement
+    while any(alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not [w for w in workers if alive(w)], "workers outlived their server"
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", running.port))  # free again: nobody answers on it
+    with pytest.raises(httpx.ConnectError):
+        httpx.get(f"{running.url}/healthz", timeout=5)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -19,6 +20,7 @@ from planner.generator import (
     plan_sequence,
     solve,
 )
+from planner.generator import draws as draws_module
 from planner.generator.problem import (
     SCALE,
     Candidate,
@@ -472,3 +474,63 @@ def test_shortest_is_the_first_duration_anything_fits_in(problem: Problem) -> No
     assert best is not None
     # Durations lie on a 0.5 s grid, so a quarter second less leaves nothing that fits.
     assert solve(problem, shortest / SCALE - 0.25, "dfs") is None
+
+
+def _with_utilities(problem: Problem, values: dict[tuple[str, int], float]) -> Problem:
+    """Return `problem` with each offered option's utility replaced from `values`."""
+    cands = tuple(Candidate(c.name, c.stage, c.hold_in, c.hold_out, c.durations,
+                            tuple(None if u is None else values[(c.name, k + 1)]
+                                  for k, u in enumerate(c.utilities)))
+                  for c in problem.candidates)
+    return Problem(cands, problem.transitions, problem.initial_hold, problem.charge_transitions)
+
+
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(problems(), st.lists(st.integers(0, 40).map(lambda x: x / 2), min_size=1, max_size=4),
+       st.lists(st.lists(st.integers(-8, 12).map(lambda x: x / 4), min_size=60, max_size=60),
+                min_size=1, max_size=4))
+def test_draws_pick_what_exact_and_dfs_pick_under_each_draw(problem: Problem,
+                                                            limits: list[float],
+                                                            draws: list[list[float]]) -> None:
+    sequences = draws_module.enumerate_sequences(problem, max(limits))
+    values = np.array([row[:len(sequences.columns)] for row in draws])
+    best = sequences.best(values, limits)
+    for k, row in enumerate(values):
+        edited_problem = _with_utilities(problem, dict(zip(sequences.columns, row, strict=True)))
+        for j, limit_s in enumerate(limits):
+            expected = solve(edited_problem, limit_s, "dfs")
+            assert expected == solve(edited_problem, limit_s, "exact")
+            got = () if best[k, j] < 0 else sequences.steps[best[k, j]]
+            assert got == (() if expected is None else expected.steps)
+
+
+@pytest.mark.parametrize("transitions", MODES)
+def test_draws_on_the_real_catalogue_match_the_planner(data, transitions: str) -> None:
+    cat, timings, table = data
+    default_s = timings.default_duration(cat.default_sequence)
+    rng = np.random.default_rng(3)
+    for prop in table.properties:
+        problem = build_problem(prop, cat, timings, table, transitions)
+        sequences = draws_module.enumerate_sequences(problem, RATIOS[-1] * default_s)
+        point = sequences.point(table.elements(prop))
+        values = np.vstack([point, point + np.round(rng.normal(0, 0.4, (5, len(point))), 2)])
+        best = sequences.best(values, [r * default_s for r in RATIOS])
+        for k, row in enumerate(values):
+            edited_problem = _with_utilities(problem, dict(zip(sequences.columns, row,
+                                                               strict=True)))
+            for j, ratio in enumerate(RATIOS):
+                found = solve(edited_problem, ratio * default_s, "exact")
+                assert found is not None and sequences.steps[best[k, j]] == found.steps
+        # Row 0 is the table itself: the plans `propcomm plan` makes.
+        for j, ratio in enumerate(RATIOS):
+            assert sequences.steps[best[0, j]] == \
+                plan(data, prop, ratio, transitions=transitions).sequence()
+
+
+def test_draws_refuse_a_limit_beyond_the_enumerated_one(data) -> None:
+    cat, timings, table = data
+    sequences = draws_module.enumerate_sequences(build_problem("hot", cat, timings, table), 20.0)
+    with pytest.raises(ValueError, match="beyond the 20.000 s"):
+        sequences.fitting(25.0)
+    with pytest.raises(ValueError, match="columns"):
+        sequences.best(np.zeros((1, len(sequences.columns) + 1)), [10.0])

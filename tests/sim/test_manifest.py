@@ -56,6 +56,8 @@ def _corrupt(tmp_path: Path, change: Any) -> str:
 @pytest.mark.parametrize(("change", "words"), [
     (lambda d: d.update(schema_version=2), ["'schema_version'"]),
     (lambda d: d.update(kind="propcomm.plan"), ["'kind'"]),
+    (lambda d: d["clips"][0].update(source="filmd"), ["'source'", "Did you mean 'filmed'"]),
+    (lambda d: d["clips"][0].update(source=None), ["'source'", "must be str"]),
     (lambda d: d["clips"][0].pop("fps"), ["clips[0]", "rating-hot-fan-r2", "'fps'", "missing"]),
     (lambda d: d["clips"][0].update(repetitions=5), ["'repetitions'", "1..4"]),
     (lambda d: d["clips"][0].update(repetitions=True), ["'repetitions'"]),
@@ -123,3 +125,16 @@ def test_playback_speed_is_recorded_and_defaults_to_real_time(tmp_path: Path) ->
         del c["playback_speed"]
     path.write_text(json.dumps(raw))
     assert {c.playback_speed for c in load_manifest(path).clips} == {1.0}
+
+
+def test_source_is_written_and_a_manifest_without_it_is_all_rendered(tmp_path: Path) -> None:
+    clips = _clips(tmp_path)
+    clips[0] = ClipRecord(**{**clips[0].__dict__, "source": "filmed"})
+    path = write_manifest(tmp_path / "manifest.json", "rating", clips)
+    raw = json.loads(path.read_text())
+    assert [c["source"] for c in raw["clips"]] == ["filmed", "rendered"]
+    assert [c.source for c in load_manifest(path).clips] == ["filmed", "rendered"]
+    for clip in raw["clips"]:
+        del clip["source"]
+    path.write_text(json.dumps(raw))
+    assert {c.source for c in load_manifest(path).clips} == {"rendered"}

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sim.render import macro_block, probe, write_mp4
-from sim.scene import load_scene
+from sim.scene import Scene, load_scene
 from sim.segments import RenderSettings, SegmentCache, SegmentRenderer, SegmentSpec
 
 TAP = SegmentSpec("tap", 1, "left", "left", terminal=True)
@@ -84,19 +84,26 @@ def test_simplified_meshes_keep_their_shape(tmp_path: Path) -> None:
     assert np.allclose(read_stl(tmp_path / "s.stl"), small, atol=1e-5)
 
 
+def _plain_without_shadow() -> Scene:
+    """Return the scene whose plain look has TinyRenderer's own shadows switched off."""
+    scene = load_scene()
+    plain = scene.data["looks"]["plain"]
+    key = {**plain["lights"]["key"], "shadow": False}
+    looks = {**scene.data["looks"], "plain": {**plain, "lights": {**plain["lights"], "key": key}}}
+    return Scene({**scene.data, "looks": looks}, scene.path)
+
+
 @pytest.mark.slow
 @pytest.mark.render
 def test_fast_view_matches_tinyrenderer_drawing_everything(tmp_path: Path) -> None:
     from sim.view import open_view
 
-    scene = load_scene()
-    data = {**scene.data, "light": {**scene.data["light"], "shadow": False}}
-    plain = type(scene)(data, scene.path)
-    renderer = SegmentRenderer(RenderSettings(160, 90, 4))
+    plain = _plain_without_shadow()
+    renderer = SegmentRenderer(RenderSettings(160, 90, 4, look="plain"))
     try:
         state = renderer.executor.canonical("both_middle")
         fast = renderer.view.show(state.q, state.obj)
-        tiny = open_view(plain, 160, 90, "tiny", tmp_path)
+        tiny = open_view(plain, 160, 90, "tiny", tmp_path, "plain")
         try:
             full = tiny.show(state.q, state.obj)
         finally:
@@ -116,11 +123,9 @@ def test_fast_view_matches_tinyrenderer_drawing_everything(tmp_path: Path) -> No
 def test_fast_view_crop_never_cuts_off_a_moving_part(tmp_path: Path, motion: str) -> None:
     from sim.view import CompositeCamera, open_view
 
-    scene = load_scene()
-    data = {**scene.data, "light": {**scene.data["light"], "shadow": False}}
-    plain = type(scene)(data, scene.path)
-    renderer = SegmentRenderer(RenderSettings(160, 90, 4))
-    tiny = open_view(plain, 160, 90, "tiny", tmp_path)
+    plain = _plain_without_shadow()
+    renderer = SegmentRenderer(RenderSettings(160, 90, 4, look="plain"))
+    tiny = open_view(plain, 160, 90, "tiny", tmp_path, "plain")
     try:
         camera = renderer.view.camera
         assert isinstance(camera, CompositeCamera) and camera.bounds
@@ -168,3 +173,115 @@ def test_static_and_moving_parts_split_the_visuals(tmp_path: Path) -> None:
     assert not shaped("moving", "collision") & fixed
     with pytest.raises(ValueError, match="unknown render part 'top'"):
         render_urdf(tmp_path, part="top")
+
+
+def _scene_with(tmp_path: Path, change) -> Path:  # type: ignore[no-untyped-def]
+    """Write the shipped scene with a change applied and return its path."""
+    import json
+
+    data = json.loads(load_scene().path.read_text())
+    change(data)
+    path = tmp_path / "scene.json"
+    path.write_text(json.dumps(data))
+    return path
+
+
+@pytest.mark.parametrize(("change", "words"), [
+    (lambda d: d.update(schema_version=1), "schema_version 2, got schema_version 1"),
+    (lambda d: d["render"].update(look="studio"), "render.look must name one of plain, room"),
+    (lambda d: d["looks"]["room"].pop("camera"), "looks.room: missing camera"),
+    (lambda d: d["looks"]["room"].update(fog=1), "looks.room: unknown fog"),
+    (lambda d: d["looks"]["room"]["shadows"].update(receivers=["wall"]), "receivers"),
+])
+def test_the_scene_file_is_read_strictly(tmp_path: Path, change, words: str) -> None:  # type: ignore[no-untyped-def]
+    from sim.scene import SceneError
+
+    with pytest.raises(SceneError, match=words):
+        load_scene(_scene_with(tmp_path, change))
+
+
+def test_looks_are_named_and_the_motion_digest_ignores_them(tmp_path: Path) -> None:
+    from sim.scene import SceneError
+
+    scene = load_scene()
+    assert scene.looks == ("room", "plain") and scene.look().name == "room"
+    with pytest.raises(SceneError, match="unknown look 'studio'; valid: room, plain"):
+        scene.look("studio")
+    moved = load_scene(_scene_with(tmp_path, lambda d: d["looks"]["room"]["camera"].update(
+        fov_deg=50.0)))
+    # A look decides pixels, not motions: measured timings stay valid when it changes.
+    assert moved.digest() == scene.digest()
+    assert moved.look().digest() != scene.look().digest()
+
+
+def test_edge_blend_softens_a_hard_step() -> None:
+    from sim.view import _edge_blend
+
+    img = np.zeros((6, 8, 3), np.uint8)
+    img[:, 4:] = 200
+    _edge_blend(img)
+    row = img[3, :, 0]
+    assert row[0] == 0 and row[-1] == 200 and 0 < row[3] < row[4] < 200
+
+
+def _robot_rows(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
+    """Return the rows where the robot or box covers the background."""
+    drawn = np.any(np.abs(frame.astype(int) - background.astype(int)) > 12, axis=-1)
+    return np.where(drawn.any(axis=1))[0]
+
+
+@pytest.mark.slow
+@pytest.mark.render
+def test_the_room_frames_robot_and_box_without_cutting_them(tmp_path: Path) -> None:
+    from sim.view import CompositeCamera
+
+    renderer = SegmentRenderer(RenderSettings(320, 180, 4))
+    try:
+        camera = renderer.view.camera
+        assert isinstance(camera, CompositeCamera) and renderer.ctx.scene.look().name == "room"
+        home = renderer.executor.canonical("both_middle")
+        rows = _robot_rows(renderer.view.show(home.q, home.obj), camera.background)
+        assert (rows.max() - rows.min() + 1) / 180 >= 0.6
+        # The motions that lift highest and reach widest never leave the frame.
+        for motion in ("raise_and_lower", "fan", "turn_over_while_move"):
+            ex = renderer.executor.run_motion(motion, 1)
+            for i in np.linspace(0, len(ex.trajectory.times) - 1, 7).astype(int):
+                q, obj = ex.sample(int(i))
+                frame = renderer.view.show(q, obj)
+                rect = camera.crop()
+                assert rect is not None and rect[1] > 0, f"{motion} sample {i}: cut at the top"
+                assert _robot_rows(frame, camera.background).min() > 0
+    finally:
+        renderer.close()
+
+
+@pytest.mark.slow
+@pytest.mark.render
+def test_the_room_casts_soft_shadows_of_robot_and_box(tmp_path: Path) -> None:
+    def no_shadows(d):  # type: ignore[no-untyped-def]
+        d["looks"]["room"]["shadows"] = None
+
+    flat = _scene_with(tmp_path, no_shadows)
+    shaded = SegmentRenderer(RenderSettings(320, 180, 4))
+    unshaded = SegmentRenderer(RenderSettings(320, 180, 4, scene_path=str(flat)))
+    try:
+        home = shaded.executor.canonical("both_middle")
+        a = shaded.view.show(home.q, home.obj).astype(int)
+        b = unshaded.view.show(home.q, home.obj).astype(int)
+        camera = shaded.view.camera
+        assert camera.shadows is not None and camera.static is not None
+        seen = {z: mask for z, mask in camera.shadows.planes}
+        darker = (b - a).sum(axis=-1)
+        table = seen[shaded.ctx.scene.data["table"]["height"]] > 0
+        floor = seen[0.0] > 0
+        # The box held over the table and the robot darken table and floor.
+        assert (darker[table] > 30).sum() > 20 and (darker[floor] > 30).sum() > 20
+        # Soft: the shadow fades through intermediate values rather than a hard edge.
+        levels = darker[table & (darker > 0)]
+        assert ((levels > 3) & (levels < levels.max() * 0.5)).sum() > 10
+        # Shadows only darken (bar edge smoothing beside the robot's silhouette).
+        bare = np.all(b == unshaded.view.camera.background, axis=-1)
+        assert bare.mean() > 0.5 and (darker[bare] < -3).mean() < 0.001
+    finally:
+        shaded.close()
+        unshaded.close()

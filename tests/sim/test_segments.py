@@ -90,6 +90,26 @@ def test_keys_depend_on_content_only(tmp_path: Path) -> None:
     assert changed.key(TAP) == base.key(TAP)
 
 
+def test_keys_cover_the_look_room_lights_and_camera(tmp_path: Path) -> None:
+    from sim.scene import SCENE_PATH
+
+    base = KeyContext(SETTINGS)
+    assert KeyContext(replace(SETTINGS, look="room")).key(ROTATE) == base.key(ROTATE)
+    assert KeyContext(replace(SETTINGS, look="plain")).key(ROTATE) != base.key(ROTATE)
+    data = json.loads(SCENE_PATH.read_text())
+    changes = {"camera": lambda r: r["camera"].update(fov_deg=45.0),
+               "lights": lambda r: r["lights"]["fill"].update(strength=0.5),
+               "room": lambda r: r["walls"].pop()}
+    keys = set()
+    for name, change in changes.items():
+        copy = json.loads(json.dumps(data))
+        change(copy["looks"]["room"])
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps(copy))
+        keys.add(KeyContext(replace(SETTINGS, scene_path=str(path))).key(ROTATE))
+    assert len(keys) == 3 and base.key(ROTATE) not in keys
+
+
 @pytest.mark.slow
 @pytest.mark.render
 def test_second_render_renders_nothing_and_a_changed_motion_only_itself(

@@ -19,10 +19,17 @@ API = "/api/v1"
 
 
 def join(client: FlaskClient, slug: str, **body: Any) -> dict[str, Any]:
-    """Join a study and return the reply body."""
-    r = client.post(f"{API}/studies/{slug}/participants", json=body)
+    """Join a study and return the reply body (`headers` go with the request)."""
+    headers = body.pop("headers", None) or {}
+    r = client.post(f"{API}/studies/{slug}/participants", json=body, headers=headers)
     assert r.status_code in (200, 201), r.get_json()
     return r.get_json()
+
+
+def row_of(url: str, token: str) -> int:
+    """Return the design row a participant holds (the API never says it)."""
+    with session_factory(url)() as s:
+        return s.scalars(select(Participant.row).where(Participant.token == token)).one()
 
 
 def start(client: FlaskClient, slug: str, **body: Any) -> str:
@@ -116,7 +123,7 @@ def test_rating_bot_session_stores_every_answer(client, db_url, new_study, ratin
             "X1",
         )
         assert (p.age, p.gender, p.comments, p.post_answers) == (30, "female", "fine", ["a", "b"])
-        expected = trial_list("rating", p.study.clips, p.row)
+        expected = trial_list("rating", p.study.clips, p.row, key=p.study.stimulus_key)
         assert [r.trial_index for r in p.responses] == list(range(6))
         for r, t, (served, body) in zip(p.responses, expected, given, strict=True):
             assert (r.clip_id, r.shown_property, r.element, r.repetitions) == (
@@ -155,7 +162,8 @@ def test_recognition_bot_sessions_store_every_answer(
         people = list(s.scalars(select(Participant).order_by(Participant.id)))
         assert [p.row for p in people] == [0, 1, 2]
         for p, (_token, given) in zip(people, runs, strict=True):
-            expected = trial_list("recognition", p.study.clips, p.row)
+            expected = trial_list("recognition", p.study.clips, p.row,
+                                  key=p.study.stimulus_key)
             assert len(p.responses) == 40
             for r, t, (served, body) in zip(p.responses, expected, given, strict=True):
                 assert (r.clip_id, r.shown_property, r.time_ratio) == (
@@ -176,9 +184,12 @@ def test_rejoin_by_external_id_keeps_token_and_row(client, db_url, new_study, ra
     slug = new_study("rating", rating_manifest)
     r1 = client.post(f"{API}/studies/{slug}/participants", json={"external_id": "P-42"})
     other = join(client, slug)
-    r2 = client.post(f"{API}/studies/{slug}/participants", json={"external_id": "P-42"})
+    # The stored token is the proof a returning participant sends (tests/study/test_identity).
+    r2 = client.post(f"{API}/studies/{slug}/participants",
+                     json={"external_id": "P-42", "token": r1.get_json()["token"]})
     assert (r1.status_code, r2.status_code) == (201, 200)
-    assert r1.get_json() == r2.get_json() and other["row"] != r1.get_json()["row"]
+    assert r1.get_json() == r2.get_json() and "row" not in r1.get_json()
+    assert row_of(db_url, other["token"]) != row_of(db_url, r1.get_json()["token"])
     assert stored(db_url)[0] == 2
 
 
@@ -205,7 +216,7 @@ def test_identical_replay_is_idempotent(client, db_url, new_study, rating_manife
 
 def test_least_filled_row_and_expired_lease_returns_row(client, db_url, new_study, rating_manifest):
     slug = new_study("rating", rating_manifest, lease_minutes=5)
-    rows = [join(client, slug)["row"] for _ in range(7)]
+    rows = [row_of(db_url, join(client, slug)["token"]) for _ in range(7)]
     assert rows == [0, 1, 2, 3, 4, 5, 0]  # 3 properties -> Williams 6 rows
     with session_factory(db_url)() as s, s.begin():
         # The participant in row 3 walked away an hour ago.
@@ -214,8 +225,8 @@ def test_least_filled_row_and_expired_lease_returns_row(client, db_url, new_stud
             .where(Participant.row == 3)
             .values(lease_expires_at=utcnow() - timedelta(hours=1))
         )
-    assert join(client, slug)["row"] == 3
-    assert join(client, slug)["row"] == 1
+    assert row_of(db_url, join(client, slug)["token"]) == 3
+    assert row_of(db_url, join(client, slug)["token"]) == 1
 
 
 def test_errors_store_nothing(client, db_url, new_study, rating_manifest):
@@ -365,7 +376,9 @@ def test_closed_study_refuses_new_but_lets_returning_finish(
         s.execute(update(Study).values(state="closed"))
     r = client.post(f"{API}/studies/{slug}/participants", json={})
     assert r.status_code == 403 and "not open" in r.get_json()["error"]
-    assert join(client, slug, external_id="back")["token"] == token
+    # The join refuses before any lookup, but the participant's own token goes on.
+    r = client.post(f"{API}/studies/{slug}/participants", json={"external_id": "back"})
+    assert r.status_code == 403 and "token" not in r.get_json()
     assert answer_next(client, token, {"rating": 1}).status_code == 201
     assert stored(db_url)[0] == 1
 
@@ -448,15 +461,21 @@ def test_openapi_describes_every_participant_endpoint(client):
 
 
 def test_participants_created_by_bots_are_flagged(client, db_url, new_study, rating_manifest):
+    from study.participant.credentials import HEADER, issue_for
+
     slug = new_study("rating", rating_manifest)
-    bot = join(client, slug, simulated=True)["token"]
+    secret = issue_for(db_url, slug, "tests")
+    bot = client.post(f"{API}/studies/{slug}/participants", json={},
+                      headers={HEADER: secret}).get_json()["token"]
     person = join(client, slug, external_id="PID-7")["token"]
     before = stored(db_url)
     r = client.post(f"{API}/studies/{slug}/participants", json={"simulated": "yes"})
     assert (r.status_code, r.get_json()["field"]) == (422, "simulated")
     assert stored(db_url) == before
     # A returning participant keeps the flag they joined with.
-    assert join(client, slug, external_id="PID-7", simulated=True)["token"] == person
+    r = client.post(f"{API}/studies/{slug}/participants", headers={HEADER: secret},
+                    json={"external_id": "PID-7", "token": person})
+    assert r.get_json()["token"] == person
     with session_factory(db_url)() as s:
         flags = {p.token: p.simulated for p in s.scalars(select(Participant))}
     assert flags == {bot: True, person: False}
@@ -545,8 +564,10 @@ def test_export_marks_simulated_participants_and_answers(client, db_url, new_stu
                                                          rating_manifest):
     from study.export import CODEBOOK, export_frames
 
+    from study.participant.credentials import HEADER, issue_for
+
     slug = new_study("rating", rating_manifest)
-    walk(client, slug, seed=3, simulated=True)
+    walk(client, slug, seed=3, headers={HEADER: issue_for(db_url, slug, "tests")})
     walk(client, slug, seed=4)
     frames = export_frames(db_url, slug)
     people = frames["participants"]
@@ -653,20 +674,23 @@ def test_one_progress_index_walks_every_step_instructions_included(
 def test_service_steps_raise_domain_errors_without_http(db_url, new_study, rating_manifest):
     import pytest
 
+    from study.db import write_engine
     from study.errors import NotFound, OutOfOrder
-    from study.participant import assignment, service
+    from study.participant import assignment, service, store
 
     slug = new_study("rating", rating_manifest)
-    with session_factory(db_url)() as s, s.begin():
-        person, created = assignment.join(s, slug, None)
-        assert created
+    with write_engine(db_url).begin() as connection:
+        joined = assignment.join_row(connection, slug, None)
+        person = store.read(connection, joined.token)
         with pytest.raises(OutOfOrder, match="consent comes before demographics"):
-            service.give_demographics(person, 30, "male")
-        service.give_consent(person)
+            service.give_demographics(connection, person, 30, "male")
+        service.give_consent(connection, person)
+        assert person.state == "demographics"
+        assert store.read(connection, joined.token).state == "demographics"
         with pytest.raises(NotFound):
-            service.lock_participant(s, "no-such-token")
+            store.read(connection, "no-such-token")
         with pytest.raises(NotFound, match="no study"):
-            assignment.join(s, "no-such-study", None)
+            assignment.join_row(connection, "no-such-study", None)
 
 
 def test_the_answer_reply_carries_the_next_trial_served_at_once(

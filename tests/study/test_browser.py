@@ -714,3 +714,236 @@ def check_the_pilot_export(archive: zipfile.ZipFile) -> None:
         "prolific-01",
         "prolific-00",
     ]
+
+
+#: The screens every participant page must work on: laptops from 1280x720 up, a phone.
+SCREENS = {"1280x720": (1280, 720), "1280x800": (1280, 800), "390x844": (390, 844)}
+#: The answer fieldsets of each study kind (the first holds the first answer).
+FIELDSETS = {"rating": ["#rating-set"], "recognition": ["#chosen-set", "#plausible-set"],
+             "element-recognition": ["#chosen-set"]}
+#: Each text node's lines as shown: the characters of each line box, whitespace left out.
+LINES = """
+(element) => {
+  const lines = new Map();
+  const walker = document.createTreeWalker(element, NodeFilter.SHOW_TEXT);
+  for (let node = walker.nextNode(); node; node = walker.nextNode()) {
+    for (let i = 0; i < node.length; i++) {
+      if (/\\s/.test(node.data[i])) continue;
+      const range = document.createRange();
+      range.setStart(node, i);
+      range.setEnd(node, i + 1);
+      const box = range.getClientRects()[0];
+      if (!box || box.width === 0) continue;
+      const top = Math.round(box.top);
+      const line = [...lines.keys()].find((t) => Math.abs(t - top) < box.height / 2);
+      lines.set(line ?? top, (lines.get(line ?? top) || "") + node.data[i]);
+    }
+  }
+  return [...lines.values()];
+}
+"""
+
+
+def device(browser: Any, size: str, probe: bool = True) -> Any:
+    """Open a page on one of SCREENS (a phone as a phone: touch, mobile viewport rules)."""
+    width, height = SCREENS[size]
+    phone = width < 600
+    context = browser.new_context(viewport={"width": width, "height": height},
+                                  device_scale_factor=2 if phone else 1,
+                                  is_mobile=phone, has_touch=phone)
+    if probe:
+        context.add_init_script(ENDED_PROBE)
+    page = context.new_page()
+    page.set_default_timeout(20000)
+    page.errors = []  # type: ignore[attr-defined]
+    page.on("console", lambda m: m.type == "error" and page.errors.append(m.text))
+    page.on("pageerror", lambda e: page.errors.append(str(e)))
+    return page
+
+
+def at_trials(page: Any, url: str, slug: str, language: str) -> str:
+    """Join through the API, pass the steps before the trials; return the session page URL."""
+    api = page.request
+    token = api.post(f"{url}/api/v1/studies/{slug}/participants",
+                     data={"language": language}).json()["token"]
+    base = f"{url}/api/v1/participants/{token}"
+    assert api.post(f"{base}/consent", data={"agree": True}).ok
+    assert api.post(f"{base}/demographics", data={"age": 30, "gender": "male"}).ok
+    assert api.post(f"{base}/instructions", data={}).ok
+    return f"{url}/p/{token}?lang={language}"
+
+
+def box_of(page: Any, selector: str) -> dict[str, float]:
+    """Return an element's box in viewport coordinates."""
+    return dict(page.eval_on_selector(
+        selector, "e => { const r = e.getBoundingClientRect(); return {top: r.top, "
+                  "bottom: r.bottom, left: r.left, right: r.right, height: r.height}; }"))
+
+
+def check_in_view(page: Any, kind: str) -> float:
+    """Check that clip, question(s) and Next are in the window together; return Next's bottom."""
+    height = page.evaluate("window.innerHeight")
+    width = page.evaluate("window.innerWidth")
+    shown = {"#clip": box_of(page, "#clip"), "#submit-answer": box_of(page, "#submit-answer")}
+    for fieldset in FIELDSETS[kind]:
+        shown[fieldset] = box_of(page, fieldset)
+    for selector, b in shown.items():
+        assert b["height"] > 0, selector
+        assert b["top"] >= 0 and b["bottom"] <= height, (selector, b, height)
+        assert b["left"] >= 0 and b["right"] <= width, (selector, b, width)
+    assert shown["#clip"]["height"] >= 150 or width < 600  # a clip still worth watching
+    return float(shown["#submit-answer"]["bottom"])
+
+
+@pytest.mark.parametrize("language", ["en", "ja"])
+@pytest.mark.parametrize("size", list(SCREENS))
+@pytest.mark.parametrize("kind", list(FIELDSETS))
+def test_clip_question_and_next_fit_in_the_window(
+    served, sqlite_url, browser, rating_set, recognition_set, kind, size, language
+):
+    # Recognition with the plausible ticks and an offered group is the tallest trial.
+    settings = {"plausible": True, "offer_groups": True} if kind == "recognition" else {}
+    manifest = recognition_set if kind == "recognition" else rating_set
+    new_study(sqlite_url, kind, manifest, "fit", **settings)
+    page = device(browser, size)
+    page.goto(at_trials(page, served.url, "fit", language))
+    wait_until_answerable(page, FIELDSETS[kind][0][1:])
+    bottom = check_in_view(page, kind)
+    # An attention check's note makes the trial taller: the layout makes room for it too.
+    page.evaluate("""() => { const note = document.getElementById('catch-instruction');
+        const text = JSON.parse(document.getElementById('page-text').textContent);
+        note.textContent = text.catch_choice.replace('%(answer)s', text.labels.smelly);
+        note.hidden = false; }""")
+    page.wait_for_timeout(100)  # the resize observer's turn
+    check_in_view(page, kind)
+    print(f"{kind} {size} {language}: Next's bottom at {bottom:.0f} px of "
+          f"{SCREENS[size][1]}")
+    assert page.errors == []
+    page.context.close()
+
+
+def check_focus(page: Any, selector: str) -> None:
+    """Wait until the element the selector names has the keyboard focus."""
+    page.wait_for_function(
+        "(s) => document.activeElement === document.querySelector(s)", arg=selector)
+
+
+def check_scale(page: Any) -> None:
+    """Check the rating scale: one minus sign, seven equal columns, the anchors below them."""
+    values = page.locator("#rating-set .value").all_inner_texts()
+    assert values == ["\u22123", "\u22122", "\u22121", "0", "+1", "+2", "+3"]
+    points = page.eval_on_selector_all(
+        "#rating-set .scale-point", "ps => ps.map(p => p.getBoundingClientRect().width)")
+    assert max(points) - min(points) < 1, points  # -3 and +3 as wide as the others
+    bottom = max(box_of(page, f"#rating-set .scale-point:nth-child({i}) .value")["bottom"]
+                 for i in range(1, 8))
+    anchors = page.eval_on_selector_all(
+        "#rating-set .anchor", "as => as.filter(a => a.textContent).map(a => { const r = "
+        "a.getBoundingClientRect(); return [r.left, r.right, r.top]; })")
+    assert len(anchors) == 3
+    assert all(top >= bottom for _, _, top in anchors)  # below the scale
+    assert anchors[0][1] <= anchors[1][0] + 1 and anchors[1][1] <= anchors[2][0] + 1
+
+
+@pytest.mark.parametrize("language", ["en", "ja"])
+@pytest.mark.parametrize("size", ["1280x800", "390x844"])
+def test_focus_moves_to_each_step_and_to_the_answer_when_it_unlocks(
+    served, sqlite_url, browser, tmp_path, scene, language, size
+):
+    clips = [entry(f"rating-hot-fan-r{r}", "rating", property="hot", element="fan",
+                   repetitions=r) for r in (1, 2)]
+    manifest = write_manifest(tmp_path / "focus", "rating", clips, scene)
+    new_study(sqlite_url, "rating", manifest, "focus", catch_trials=1)
+    page = device(browser, size)
+    page.goto(f"{served.url}/s/focus?lang={language}")
+    page.click("#start")
+    check_focus(page, "#step-consent h1")
+    page.keyboard.press("Tab")  # from the heading on: the consent box is the next stop
+    page.keyboard.press("Space")
+    assert page.is_checked("#agree")
+    page.click("#consent-form button[type=submit]")
+    check_focus(page, "#step-demographics h1")
+    page.fill("#age", "30")
+    page.select_option("#gender", "other")
+    page.click("#demographics-form button[type=submit]")
+    check_focus(page, "#step-instructions h1")
+    instructions = page.locator("#step-instructions").inner_text()
+    assert "\u22123" in instructions and not re.search(r"-\d", instructions)
+    page.click("#begin")
+    for number in (1, 2, 3):  # two clips and one attention check
+        wait_for_trial(page, number)
+        wait_until_answerable(page, "rating-set")
+        check_focus(page, "#rating-set input[value='-3']")  # the first answer
+        check_scale(page)
+        note = page.locator("#catch-instruction")
+        told = note.inner_text() if note.is_visible() else ""
+        assert not re.search(r"-\d", told)
+        answer = re.search(r"([\u2212+])(\d)", told)
+        value = 0 if not answer else int(answer.group(2)) * (-1 if answer.group(1) != "+" else 1)
+        # Keyboard only: the arrow keys move along the scale and pick a point; Tab goes
+        # on past "Play again" to Next, and Enter sends the answer.
+        page.keyboard.press("Space")
+        for _ in range(value + 3):
+            page.keyboard.press("ArrowRight")
+        assert page.is_checked(f"#rating-set input[value='{value}']")
+        page.keyboard.press("Tab")
+        page.keyboard.press("Tab")
+        check_focus(page, "#submit-answer")
+        page.keyboard.press("Enter")
+    page.locator("#step-post").wait_for(state="visible")
+    check_focus(page, "#step-post h1")
+    page.click("#post-form button[type=submit]")
+    check_focus(page, "#step-done h1")
+    done = page.locator("#step-done").inner_text()
+    assert ("close this tab" in done) if language == "en" else ("このタブを閉じて" in done)
+    [person] = participant_rows(sqlite_url)
+    assert person.state == "done" and len(person.responses) == 3
+    caught = [r for r in person.responses if r.catch_expected]
+    assert caught and str(caught[0].rating) == str(int(caught[0].catch_expected))
+    assert page.errors == []
+    page.context.close()
+
+
+#: 1,000 characters outside the Basic Multilingual Plane (two UTF-16 units each) and
+#: 4,000 inside it: 5,000 characters as the server counts them, 6,000 units.
+EMOJI_AND_KANA = "\U0001f916" * 1000 + "\u3042" * 4000
+
+
+def check_counted_as_the_server_counts(page: Any, language: str) -> None:
+    """At the post step: 5,000 code points go through, 5,001 are refused in words."""
+    from study.schemas import MAX_TEXT
+
+    assert len(EMOJI_AND_KANA) == MAX_TEXT
+    page.locator("#step-post").wait_for(state="visible")
+    page.fill("#comments", EMOJI_AND_KANA + "\u3042")
+    page.click("#post-form button[type=submit]")
+    note = page.locator("#comments-limit")
+    note.wait_for(state="visible")
+    over = "shorten it by 1 character" if language == "en" else "1文字短くしてください"
+    assert over in note.inner_text()
+    page.fill("#comments", EMOJI_AND_KANA)
+    left = "0 characters left." if language == "en" else "残り0文字です。"
+    assert note.inner_text() == left
+    page.click("#post-form button[type=submit]")
+    page.locator("#step-done").wait_for(state="visible")
+
+
+@pytest.mark.parametrize("language", ["en", "ja"])
+def test_an_answer_is_counted_in_characters_as_the_server_counts_them(
+    served, sqlite_url, browser, rating_set, language
+):
+    new_study(sqlite_url, "rating", rating_set, "count")
+    page = device(browser, "1280x800")
+    page.goto(at_trials(page, served.url, "count", language))
+    for index in range(len(RATING_CLIPS)):
+        wait_until_answerable(page, "rating-set")
+        page.check("#rating-set input[value='1']")
+        page.click("#submit-answer")
+        if index + 1 < len(RATING_CLIPS):
+            page.wait_for_function(
+                "(n) => document.getElementById('trial-progress').value === n", arg=index + 1)
+    check_counted_as_the_server_counts(page, language)
+    [person] = participant_rows(sqlite_url)
+    assert person.comments == EMOJI_AND_KANA and person.state == "done"
+    assert page.errors == []
+    page.context.close()

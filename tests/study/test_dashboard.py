@@ -85,7 +85,11 @@ def walk(
     client: FlaskClient, slug: str, answers: int, finish: bool = False, simulated: bool = False
 ) -> str:
     """Join and answer the first `answers` rating trials, watching each clip to its end."""
-    walker = Walker(slug, FixedAnswers(), simulated=simulated,
+    from study.participant.credentials import issue_for
+
+    credential = (issue_for(client.application.config["DATABASE_URL"], slug, "tests")
+                  if simulated else None)
+    walker = Walker(slug, FixedAnswers(), simulated=simulated, bot_credential=credential,
                     max_answers=None if finish else answers)
     run(walker, flask_transport(client))
     assert not walker.refusals, walker.refusals

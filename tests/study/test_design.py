@@ -11,20 +11,21 @@ import pytest
 
 from planner.common.method import RATING_SCALE
 from study.design import (
-    DESIGNS,
-    KINDS,
     PROPERTIES,
     Trial,
-    balance_unit,
     design_rows,
+    keyed_order,
     mirrored_williams,
-    rating_rows,
-    recognition_choices,
     trial_list,
     williams,
 )
 from study.design_cli import arrival_rows, balance, catalogue_clips
 from study.manifest import Manifest, clip_record, load_manifest
+from study.models import new_stimulus_key
+from study.trial_types import KINDS, trial_type
+
+#: Stimulus keys of several studies made from one manifest (any key must balance alike).
+KEYS = ["", "k1", new_stimulus_key(), new_stimulus_key()]
 
 #: The issue's bound on every clip's mean position within its block over 20 arrivals.
 LOW, HIGH = 0.35, 0.65
@@ -76,28 +77,16 @@ def catalogue_rating() -> list[dict]:
     return catalogue_clips("rating")
 
 
-def _old_rating_walk(clips: list[dict], row: int) -> list[Trial]:
-    """Return a row of the design before the change: rows 0-7 of each block square only."""
-    props = [p for p in PROPERTIES if any(c["property"] == p for c in clips)]
-    square = williams(len(props))
-    ordered: list[dict] = []
-    for p_index in square[row % len(square)]:
-        block = sorted((c for c in clips if c["property"] == props[p_index]),
-                       key=lambda c: (c["element"], c["repetitions"], c["id"]))
-        block_square = williams(len(block))
-        ordered += [block[i] for i in block_square[row % len(block_square)]]
-    return [Trial(i, c["id"], c["kind"], c["property"], c["element"], c["repetitions"], None)
-            for i, c in enumerate(ordered)]
-
-
-def _first_twenty(clips: list[dict]) -> list[list[Trial]]:
-    return [trial_list("rating", clips, row)
+def _first_twenty(clips: list[dict], key: str = "") -> list[list[Trial]]:
+    return [trial_list("rating", clips, row, key=key)
             for row in arrival_rows(design_rows("rating", clips), 20)]
 
 
-def test_first_twenty_arrivals_see_every_clip_mid_block(catalogue_rating: list[dict]) -> None:
+@pytest.mark.parametrize("key", KEYS[:2])
+def test_first_twenty_arrivals_see_every_clip_mid_block(catalogue_rating: list[dict],
+                                                        key: str) -> None:
     assert len(catalogue_rating) > 100 and len({c["property"] for c in catalogue_rating}) == 8
-    orders = _first_twenty(catalogue_rating)
+    orders = _first_twenty(catalogue_rating, key)
     assert len({row for row in arrival_rows(design_rows("rating", catalogue_rating), 20)}) == 20
     result = balance("rating", orders)
     assert set(result.clips) == {c["id"] for c in catalogue_rating}
@@ -105,15 +94,17 @@ def test_first_twenty_arrivals_see_every_clip_mid_block(catalogue_rating: list[d
     assert low >= LOW and high <= HIGH, result.worst_clip
 
 
+@pytest.mark.parametrize("key", KEYS)
 @pytest.mark.parametrize("kind", KINDS)
 def test_positions_are_exact_at_multiples_of_the_balance_unit(
-    kind: str, catalogue_rating: list[dict], recognition_manifest: Path
+    kind: str, key: str, catalogue_rating: list[dict], recognition_manifest: Path
 ) -> None:
     # Element-recognition studies show the rating clips.
     clips = catalogue_rating if kind != "recognition" else _clips(recognition_manifest, kind)
-    unit, rows = balance_unit(kind, clips), design_rows(kind, clips)
+    unit, rows = trial_type(kind).balance_unit(clips), design_rows(kind, clips)
     assert rows % unit == 0
-    arrivals = [trial_list(kind, clips, row) for row in arrival_rows(rows, 2 * unit + 1)]
+    arrivals = [trial_list(kind, clips, row, key=key)
+                for row in arrival_rows(rows, 2 * unit + 1)]
     for n in (unit, 2 * unit):
         result = balance(kind, arrivals[:n])
         for pos in [*result.blocks.values(), *result.clips.values()]:
@@ -123,24 +114,37 @@ def test_positions_are_exact_at_multiples_of_the_balance_unit(
     assert max(abs(p - 0.5) for p in [*result.blocks.values(), *result.clips.values()]) > 0.001
 
 
-def test_old_walk_fails_the_same_bound(catalogue_rating: list[dict]) -> None:
-    # Only 8 rows, so each block walked rows 0-7 of its square: the same measure must fail.
-    old_rows = 8
-    orders = [_old_rating_walk(catalogue_rating, row) for row in arrival_rows(old_rows, 20)]
-    low, high = balance("rating", orders).clip_range
-    assert low < LOW or high > HIGH
+def test_the_same_row_differs_between_studies_of_one_manifest(
+    catalogue_rating: list[dict], recognition_manifest: Path
+) -> None:
+    recognition = _clips(recognition_manifest, "recognition")
+    for kind, clips in (("rating", catalogue_rating), ("recognition", recognition),
+                        ("element-recognition", catalogue_rating)):
+        for row in (0, 3):
+            orders = {tuple(t.clip_id for t in trial_list(kind, clips, row, key=key))
+                      for key in KEYS}
+            assert len(orders) == len(KEYS), (kind, row)
+    # Which property each square position stands for is keyed: the published order
+    # tells nothing of a study's.
+    firsts = Counter(keyed_order(new_stimulus_key(), "properties", PROPERTIES)[0]
+                     for _ in range(400))
+    assert set(firsts) == set(PROPERTIES)
 
 
-def test_block_order_stays_the_property_williams_square(catalogue_rating: list[dict]) -> None:
+@pytest.mark.parametrize("key", KEYS)
+def test_block_order_stays_a_property_williams_square(catalogue_rating: list[dict],
+                                                      key: str) -> None:
     rows = design_rows("rating", catalogue_rating)
     square = williams(8)
     assert rows % len(square) == 0
     assert rows >= 2 * max(Counter(c["property"] for c in catalogue_rating).values())
+    # The square permutes the study's keyed property order.
+    props = keyed_order(key, "properties", PROPERTIES)
     for row in range(rows):
-        trials = trial_list("rating", catalogue_rating, row)
+        trials = trial_list("rating", catalogue_rating, row, key=key)
         assert sorted(t.clip_id for t in trials) == sorted(c["id"] for c in catalogue_rating)
         blocks = [p for p, _ in groupby(t.property for t in trials)]
-        assert blocks == [PROPERTIES[i] for i in square[row % len(square)]]
+        assert blocks == [props[i] for i in square[row % len(square)]]
 
 
 def test_repetition_orders_differ_between_participants(catalogue_rating: list[dict]) -> None:
@@ -163,13 +167,16 @@ def test_repetition_orders_differ_between_participants(catalogue_rating: list[di
     assert monotone < sum(len(o) for o in repeated.values()) / 2
 
 
-def test_rating_list_is_a_pure_function_of_clips_and_row(catalogue_rating: list[dict]) -> None:
-    rows = rating_rows(catalogue_rating)
+def test_rating_list_is_a_pure_function_of_key_clips_and_row(
+    catalogue_rating: list[dict]
+) -> None:
+    rows = design_rows("rating", catalogue_rating)
     shuffled = list(reversed(catalogue_rating))
     for row in (0, 5, rows - 1):
-        trials = trial_list("rating", catalogue_rating, row)
-        assert trial_list("rating", shuffled, row) == trials  # input order does not matter
-        assert trial_list("rating", catalogue_rating, row + rows) == trials
+        trials = trial_list("rating", catalogue_rating, row, key="k1")
+        # Input order does not matter, nor the process: it resumes alike on any worker.
+        assert trial_list("rating", shuffled, row, key="k1") == trials
+        assert trial_list("rating", catalogue_rating, row + rows, key="k1") == trials
 
 
 def test_rating_rows_are_property_blocks_from_squares(rating_manifest: Path) -> None:
@@ -193,14 +200,18 @@ def test_rating_rows_are_property_blocks_from_squares(rating_manifest: Path) -> 
     assert len(hot_orders) == 6  # the 3-clip hot block walks its own square
 
 
-def test_recognition_rows_balance_ratios_and_properties(recognition_manifest: Path) -> None:
+@pytest.mark.parametrize("key", KEYS)
+def test_recognition_rows_balance_ratios_and_properties(recognition_manifest: Path,
+                                                        key: str) -> None:
     clips = _clips(recognition_manifest, "recognition")
     rows = design_rows("recognition", clips)
     assert rows == 40  # lcm(2*5 ratio rows, 8 property rows)
     first_ratio: Counter[float | None] = Counter()
     first_property: Counter[str] = Counter()
+    position: Counter[tuple[str, int]] = Counter()
     for row in range(rows):
-        trials = trial_list("recognition", clips, row)
+        trials = trial_list("recognition", clips, row, key=key)
+        position.update((t.property, t.index % 8) for t in trials)
         assert sorted(t.clip_id for t in trials) == sorted(c["id"] for c in clips)
         for block in range(5):
             chunk = trials[block * 8 : block * 8 + 8]
@@ -209,32 +220,14 @@ def test_recognition_rows_balance_ratios_and_properties(recognition_manifest: Pa
         first_ratio[trials[0].time_ratio] += 1
         first_property[trials[0].property] += 1
     assert set(first_ratio.values()) == {8} and set(first_property.values()) == {5}
+    # Over a whole period every property sits at every place of a block equally often.
+    assert set(position.values()) == {rows * 5 // 8}
 
 
 def test_trial_list_is_deterministic(recognition_manifest: Path) -> None:
     clips = _clips(recognition_manifest, "recognition")
     assert trial_list("recognition", clips, 7) == trial_list("recognition", clips, 7)
     assert trial_list("recognition", clips, 47) == trial_list("recognition", clips, 7)
-
-
-def _old_recognition_walk(clips: list[dict], row: int) -> list[str]:
-    """Return a recognition row as the design before the change built it."""
-    ratios = sorted({float(c["time_ratio"]) for c in clips})
-    props = [p for p in PROPERTIES if any(c["property"] == p for c in clips)]
-    cell = {(float(c["time_ratio"]), c["property"]): c["id"] for c in clips}
-    ratio_square, prop_square = williams(len(ratios)), williams(len(props))
-    out = []
-    for position, r in enumerate(ratio_square[row % len(ratio_square)]):
-        out += [cell[(ratios[r], props[p])]
-                for p in prop_square[(row + position) % len(prop_square)]]
-    return out
-
-
-def test_recognition_design_is_unchanged(recognition_manifest: Path) -> None:
-    clips = _clips(recognition_manifest, "recognition")
-    for row in range(design_rows("recognition", clips)):
-        trials = trial_list("recognition", clips, row)
-        assert [t.clip_id for t in trials] == _old_recognition_walk(clips, row)
 
 
 def test_recognition_needs_the_whole_grid(recognition_manifest: Path) -> None:
@@ -251,12 +244,12 @@ def test_unknown_kind_is_named(rating_manifest: Path) -> None:
         trial_list("ratings", _clips(rating_manifest, "rating"), 0)
 
 
-def test_kinds_are_a_table_not_branches() -> None:
-    assert set(DESIGNS) == set(KINDS) == {"rating", "recognition", "element-recognition"}
+def test_the_design_pieces_know_no_kind() -> None:
+    assert set(KINDS) == {"rating", "recognition", "element-recognition"}
     source = Path(__file__).parents[2].joinpath("study", "design.py").read_text()
     assert "kind ==" not in source and "kind !=" not in source
-    assert recognition_choices() == list(PROPERTIES)
-    assert recognition_choices([{"property": "hot"}]) == list(PROPERTIES)  # old callers
+    for kind in KINDS:
+        assert "def " not in source or kind.replace("-", "_") + "_" not in source
 
 
 def _ordinary(trials: list[Trial]) -> list[Trial]:
@@ -269,12 +262,12 @@ def test_catch_trials_are_spread_and_vary_by_row(
 ) -> None:
     # Element-recognition studies show the rating clips.
     clips = catalogue_rating if kind != "recognition" else _clips(recognition_manifest, kind)
-    block = DESIGNS[kind].block
+    block = trial_type(kind).block
     k = 3
     positions, answers = set(), set()
     for row in range(design_rows(kind, clips)):
-        plain = trial_list(kind, clips, row)
-        trials = trial_list(kind, clips, row, catch_trials=k)
+        plain = trial_list(kind, clips, row, key="k1")
+        trials = trial_list(kind, clips, row, catch_trials=k, key="k1")
         assert len(trials) == len(plain) + k
         assert [t.index for t in trials] == list(range(len(trials)))
         # Without its catch trials the list is the ordinary one, in the same order.
@@ -307,7 +300,7 @@ def test_catch_trials_are_spread_and_vary_by_row(
                 assert t.catch_expected != t.property
                 assert f'"{t.catch_expected}' in t.catch_instruction
         assert all(t.catch_instruction is None for t in _ordinary(trials))
-        assert trial_list(kind, clips, row, catch_trials=k) == trials
+        assert trial_list(kind, clips, row, catch_trials=k, key="k1") == trials
         positions.add(where)
         answers.add(tuple(t.catch_expected for t in catch))
     assert len(positions) > 1 and len(answers) > 1

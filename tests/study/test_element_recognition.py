@@ -31,6 +31,7 @@ from study.design import (
 )
 from study.export import CODEBOOK, export_frames
 from study.models import Response, Study
+from study.participant.credentials import issue_for
 from study.stimuli import study_stimulus_map
 from study.studies import StudyError
 from study.trial_types import answer_text, trial_type
@@ -104,7 +105,8 @@ def test_a_session_over_the_api_is_stored_and_exported_with_the_c11_columns(
     walkers = []
     for number in range(2):
         bot = _fixed_bot(rating_manifest, db_url, slug, number)
-        walker = Walker(slug, bot, number=number)
+        walker = Walker(slug, bot, number=number,
+                        bot_credential=issue_for(db_url, slug, "tests"))
         # Stop after two answers, then resume with the same token: the walk goes on there.
         walker.max_answers = 2
         run(walker, flask_transport(client))

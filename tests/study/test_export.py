@@ -73,9 +73,13 @@ def test_free_text_is_neutralised_and_post_answers_read_back_as_utf8(
     assert first["comments"] == "'" + FORMULA
     assert first["external_id"] == "'-cmd|calc"
     assert second["comments"] == "'\tindented"
-    assert second["post_answers"] == '["plain"]'
-    # One leading ' neutralises the cell; the JSON inside is the answers as typed.
-    assert json.loads(first["post_answers"]) == ANSWERS
+    # Each answer comes with the closing question it answers, as study.json has them.
+    prompts = json.loads((out / "study.json").read_text())["post_prompts"]
+    assert json.loads(second["post_answers"]) == [{"question": prompts[0], "answer": "plain"}]
+    # The JSON inside is the answers as typed (no leading ': a list starts with "[").
+    assert json.loads(first["post_answers"]) == [
+        {"question": prompts[i] if i < len(prompts) else None, "answer": answer}
+        for i, answer in enumerate(ANSWERS)]
     assert "\\u" not in (out / "participants.csv").read_text(encoding="utf-8")
     # Ratings stay numbers: a negative rating is data, not a formula.
     assert {row["rating"] for row in read_rows(out / "ratings.csv")} == {"1"}
@@ -126,3 +130,31 @@ def test_every_exported_column_has_a_codebook_row_and_online_people_are_not_lab(
     settings = json.loads((out / "study.json").read_text(encoding="utf-8"))
     assert settings["language"] == "ja"
     assert settings["interview_questions"] == ["What did you notice?"]
+
+
+def test_study_json_says_what_was_asked(client, db_url, new_study, rating_manifest, tmp_path):
+    slug = new_study("rating", rating_manifest, consent_text="You agree to watch clips.",
+                     post_prompts=("What helped?", "What confused you?"))
+    session_with(client, slug, "ok", ["the arm", "nothing"])
+    out = tmp_path / "export"
+    write_export(export_frames(db_url, slug), out)
+    study = json.loads((out / "study.json").read_text())
+    assert study["consent_text"] == "You agree to watch clips."
+    assert study["post_prompts"] == ["What helped?", "What confused you?"]
+    (person,) = read_rows(out / "participants.csv")
+    assert json.loads(person["post_answers"]) == [
+        {"question": "What helped?", "answer": "the arm"},
+        {"question": "What confused you?", "answer": "nothing"}]
+    codebook = {(r["file"], r["column"]): r["description"] for r in read_rows(out / "codebook.csv")}
+    assert "question" in codebook[("participants.csv", "post_answers")]
+
+
+def test_participant_columns_follow_the_table():
+    from study.export import PARTICIPANT_COLUMNS, PARTICIPANT_DOC, STORED_COLUMNS
+    from study.models import Participant
+
+    table = [c.name for c in Participant.__table__.c]
+    # Every stored column is exported or left out on purpose; secrets never go out.
+    assert STORED_COLUMNS == [c for c in table if c in STORED_COLUMNS]
+    assert {"token", "completion_code", "bot_credential_id"}.isdisjoint(PARTICIPANT_COLUMNS)
+    assert set(PARTICIPANT_DOC) == set(PARTICIPANT_COLUMNS)

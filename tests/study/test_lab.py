@@ -791,3 +791,83 @@ def test_every_study_kind_runs_in_the_lab(
         assert lab.post(f"{run.api}/trials/{index}", json=answer).status_code == 201
     assert run.state()["state"] == "post" and count(db_url, Response) == trials
     assert released_events(db_url) == [(i, "performed") for i in range(trials)]
+
+
+def test_a_closed_session_ends_the_tablet_and_display_and_can_be_reopened(
+    lab, db_url, new_study, rating_manifest
+):
+    slug = new_study("rating", rating_manifest)
+    key = started(lab, slug, "L09")
+    run = Lab(lab, key, db_url)
+    run.to_trials()
+    anonymous = lab.application.test_client()
+    tablet = anonymous.get(f"/lab/{key}/tablet").get_data(as_text=True)
+    assert run.token in tablet  # an open session's tablet holds the participant's session
+    assert run.post("/close").status_code == 200
+    # The key now tells only that the session has ended: no step, trial or release.
+    assert anonymous.get(f"/lab/{key}/state").get_json() == {"state": "closed", "closed": True}
+    for name in ("tablet", "display"):
+        r = anonymous.get(f"/lab/{key}/{name}")
+        page = r.get_data(as_text=True)
+        assert r.status_code == 200 and "This session has ended" in page, name
+        assert "Please ask the experimenter." in page
+        assert run.token not in page and "/api/v1/participants" not in page, name
+    # Starting the same label again says it is closed and how to go on, not "resumed".
+    r = start(lab, slug, "L09")
+    assert r.headers["Location"].endswith(f"/lab/{key}/console")
+    said = lab.get(r.headers["Location"]).get_data(as_text=True)
+    assert "was closed" in said and "Reopen lab session" in said and "resumed" not in said
+    assert run.post("/trials/0/performed").status_code == 409
+    # Reopened by the experimenter: the pages and releases work again, where they stopped.
+    r = run.post("/reopen")
+    assert r.status_code == 200 and r.get_json()["closed"] is False
+    assert anonymous.get(f"/lab/{key}/state").get_json()["trial_index"] == 0
+    assert run.token in anonymous.get(f"/lab/{key}/tablet").get_data(as_text=True)
+    assert run.post("/trials/0/performed").get_json()["released"] is True
+
+
+def test_the_tablet_says_the_session_ended_in_its_language(
+    lab, db_url, new_study, rating_manifest
+):
+    slug = new_study("rating", rating_manifest, language="ja")
+    run = Lab(lab, started(lab, slug), db_url)
+    run.post("/close")
+    page = lab.application.test_client().get(f"/lab/{run.key}/tablet").get_data(as_text=True)
+    assert "このセッションは終了しました" in page and "実験者にお声がけください。" in page
+    assert 'lang="ja"' in page
+
+
+def test_only_the_studys_owner_and_members_reach_its_lab_sessions(
+    lab, db_url, new_study, rating_manifest
+):
+    slug = new_study("rating", rating_manifest, interview_questions=QUESTIONS[:1])
+    run = Lab(lab, started(lab, slug, "L10"), db_url)
+    run.to_trials()
+    with session_factory(db_url)() as s, s.begin():
+        create_user(s, "other@example.org", PASSWORD)
+    other = lab.application.test_client()
+    token = csrf_of(other, "/dashboard/login")
+    other.post("/dashboard/login",
+               data={"email": "other@example.org", "password": PASSWORD, "csrf_token": token})
+    csrf = csrf_of(other, "/dashboard/")
+    # Someone else's study: every console route answers as for an unknown key.
+    assert other.get(f"/lab/{run.key}/console").status_code == 404
+    assert other.get(f"/lab/{run.key}/console.json").status_code == 404
+    for path in ("trials/0/performed", "trials/0/play", "notes/0", "close", "reopen"):
+        r = other.post(f"/lab/{run.key}/{path}", json={"text": "x"}, headers={"X-CSRFToken": csrf})
+        assert r.status_code == 404 and r.get_json()["error"] == "unknown lab session key", path
+    r = other.post(f"/lab/studies/{slug}/start", data={"label": "L11", "csrf_token": csrf})
+    assert r.status_code == 404
+    assert count(db_url, LabEvent) == 0 and count(db_url, InterviewNote) == 0
+    assert count(db_url, LabSession) == 1
+    assert count(db_url, LabSession, LabSession.closed_at.is_not(None)) == 0
+    # A member of the study may run it.
+    from study.models import StudyMember, User
+
+    with session_factory(db_url)() as s, s.begin():
+        study = s.scalars(select(Study).where(Study.slug == slug)).one()
+        user = s.scalars(select(User).where(User.email == "other@example.org")).one()
+        s.add(StudyMember(study_id=study.id, user_id=user.id))
+    assert other.get(f"/lab/{run.key}/console").status_code == 200
+    r = other.post(f"/lab/{run.key}/trials/0/performed", json={}, headers={"X-CSRFToken": csrf})
+    assert r.status_code == 200 and r.get_json()["released"] is True

@@ -93,13 +93,12 @@ def test_a_body_over_the_limit_is_refused_in_words(client, new_study, rating_man
     assert state == ("post" if where == "post" else "consent")  # nothing stored
 
 
-@pytest.mark.parametrize("fast_path", [True, False])
 def test_a_post_study_limit_below_the_general_one_is_applied(
-    app_for, db_url, new_study, rating_manifest, fast_path
+    app_for, db_url, new_study, rating_manifest
 ):
     # A deployment may allow less for the closing answers than for other bodies; the
-    # WSGI fast path must apply that limit as Flask does, not the general one.
-    client = app_for(db_url, POST_MAX_CONTENT_LENGTH=2048, API_FAST_PATH=fast_path).test_client()
+    # participant API applies that limit to the post-study request, not the general one.
+    client = app_for(db_url, POST_MAX_CONTENT_LENGTH=2048).test_client()
     slug = new_study("rating", rating_manifest)
     token = at_post_step(client, slug)
     body = json.dumps({"comments": "x" * 3000})

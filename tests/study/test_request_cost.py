@@ -14,7 +14,8 @@ from sqlalchemy import event, inspect, select, text
 from analysis.bots import Walker, flask_transport, run, study_stimuli
 from study.db import alembic_config, get_engine, session_factory, upgrade
 from study.models import Participant, Response, Study
-from study.participant.service import mark_served
+from study.models import utcnow
+from study.participant.store import mark_served
 
 API = "/api/v1"
 
@@ -110,7 +111,7 @@ def test_a_stale_serving_stamp_is_dropped(client, db_url, new_study, rating_mani
     before = person(db_url, token)
     # A trials/next that read index 0 just before the answer committed must not stamp it.
     with session_factory(db_url)() as session, session.begin():
-        mark_served(session, before.id, 0)
+        mark_served(session, before.id, 0, utcnow())
     after = person(db_url, token)
     assert (after.served_index, after.served_at) == (before.served_index, before.served_at)
 
@@ -236,9 +237,9 @@ def test_each_participant_step_is_one_write(client, db_url, new_study, rating_ma
     with statements(db_url) as answer:
         r = client.post(f"{base}/trials/0", json={"rating": 1, "rt_ms": 700})
     assert r.status_code == 201 and r.get_json()["next_trial"]["index"] == 1
-    # PostgreSQL: the participant read goes through psycopg's cursor, and the answer and
-    # the progress are one statement; SQLite: a read, an INSERT and an UPDATE.
-    assert answer == (["WITH"] if postgres else ["SELECT", "INSERT", "UPDATE"])
+    # The participant read runs on the driver's cursor (study.participant.store); on
+    # PostgreSQL the answer and the progress are one statement, on SQLite two.
+    assert answer == (["WITH"] if postgres else ["INSERT", "UPDATE"])
     with session_factory(db_url)() as session:
         stored = session.scalars(select(Response)).one()
         person = session.scalars(select(Participant).where(Participant.token == token)).one()
@@ -298,34 +299,80 @@ def _walk(client, slug: str) -> tuple[list[tuple[str, int, object]], set[tuple[s
     return replies, headers
 
 
-def test_the_fast_path_replies_as_the_flask_views(app_for, db_url, make_study, rating_manifest):
-    runs = []
-    for fast in (True, False):
-        app = app_for(db_url, API_FAST_PATH=fast)
-        calls = []
-        for endpoint in ("api.answer", "api.consent", "api.participant"):
-            view = app.view_functions[endpoint]
-            app.view_functions[endpoint] = (
-                lambda *a, _view=view, _e=endpoint, _calls=calls, **kw:
-                _calls.append(_e) or _view(*a, **kw))
-        slug = make_study(db_url, "rating", rating_manifest, slug=f"fast-{str(fast).lower()}")
-        runs.append(_walk(app.test_client(), slug))
-        # The fast path served these itself but for the body over the limit, which it
-        # hands on to Flask; without it, Flask's views served every one.
-        if fast:
-            assert calls == ["api.answer"], calls
-        else:
-            assert calls.count("api.answer") == 9 and "api.participant" in calls, calls
-    (fast_replies, fast_headers), (flask_replies, flask_headers) = runs
-    assert fast_replies == flask_replies
-    assert fast_headers == flask_headers
-    statuses = {name: status for name, status, _ in fast_replies}
+def test_one_route_table_serves_every_participant_request(client, db_url, new_study,
+                                                          rating_manifest):
+    from werkzeug.routing import Rule
+
+    from study.participant.api import HANDLERS, MOUNT, ROUTES
+
+    app = client.application
+    flask_rules = [r for r in app.url_map.iter_rules() if r.rule.startswith(MOUNT)]
+    # Flask holds only build-only copies (for url_for), one per participant rule.
+    assert flask_rules and all(r.build_only for r in flask_rules)
+    assert {r.rule for r in flask_rules} == {MOUNT + r.rule for r in ROUTES.iter_rules()}
+    assert {r.endpoint for r in ROUTES.iter_rules()} == set(HANDLERS)
+    flask_only = {"/api/v1/openapi.json", "/api/v1/studies/<slug>",
+                  "/api/v1/studies/<slug>/participants", "/api/v1/studies/<slug>/openapi.json"}
+    served_by_flask = {r.rule for r in app.url_map.iter_rules()
+                       if r.rule.startswith("/api/") and not r.build_only}
+    assert served_by_flask <= flask_only, served_by_flask - flask_only
+    # Every participant operation of the OpenAPI document is one of the table's routes.
+    doc = client.get(f"{API}/openapi.json").get_json()
+    adapter = ROUTES.bind("localhost")
+    for path, item in doc["paths"].items():
+        if not path.startswith(MOUNT):
+            assert Rule(path.replace("{", "<").replace("}", ">")).rule in flask_only, path
+            continue
+        concrete = path.removeprefix(MOUNT).replace("{token}", "t").replace("{index}", "0")
+        for method in item:
+            assert adapter.match(concrete, method.upper())[0] in HANDLERS, (path, method)
+    slug = new_study("rating", rating_manifest)
+    token = start(client, slug)
+    # A Flask request hook never runs for a participant request: it is not Flask's.
+    seen = []
+    app.before_request_funcs.setdefault(None, []).append(lambda: seen.append(1))
+    assert client.get(f"{API}/participants/{token}").status_code == 200 and seen == []
+    assert client.get("/healthz").status_code == 200 and seen == [1]
+
+
+def test_participant_replies_carry_the_apps_headers_and_allow(client, new_study,
+                                                              rating_manifest):
+    slug = new_study("rating", rating_manifest)
+    token = start(client, slug)
+    base = f"{API}/participants/{token}"
+    flask_reply = client.get("/healthz")
+
+    def security(r):
+        return {k: v for k, v in r.headers.items()
+                if k not in ("Content-Type", "Content-Length", "Allow", "Vary")}
+
+    state = client.get(base)
+    assert security(state) == security(flask_reply)
+    assert "Content-Security-Policy" in security(state)
+    wrong = client.put(f"{base}/trials/1", json={"rating": 1})
+    assert wrong.status_code == 405 and wrong.headers["Allow"] == "POST"
+    assert wrong.get_json()["error"] and security(wrong) == security(flask_reply)
+    assert client.delete(base).headers["Allow"] == "GET, HEAD"
+    options = client.options(base)
+    assert options.status_code == 200 and options.headers["Allow"] == "GET, HEAD, OPTIONS"
+    head = client.head(base)
+    assert head.status_code == 200 and head.data == b""
+    assert client.get(f"{API}/participants/{token}/nowhere").status_code == 404
+    assert client.options(f"{API}/participants/{token}/nowhere").status_code == 404
+
+
+def test_a_session_walks_with_every_refusal_named(client, db_url, new_study, rating_manifest):
+    slug = new_study("rating", rating_manifest)
+    replies, headers = _walk(client, slug)
+    statuses = {name: status for name, status, _ in replies}
     assert statuses["answer"] == 201 and statuses["replay"] == 200
     assert statuses["changed replay"] == 409 and statuses["too early"] == 422
     assert statuses["not json"] == 415 and statuses["broken json"] == 400
     assert statuses["too large"] == 413 and statuses["wrong method"] == 405
-    assert statuses["unknown token"] == 404
-    assert ("Content-Security-Policy", make_app_csp(db_url)) in fast_headers
+    assert statuses["unknown token"] == 404 and statuses["unknown state"] == 404
+    assert all(isinstance(body, dict) and (status < 400 or body["error"])
+               for _name, status, body in replies)
+    assert ("Content-Security-Policy", make_app_csp(db_url)) in headers
 
 
 def make_app_csp(url: str) -> str:

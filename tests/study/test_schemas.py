@@ -11,7 +11,7 @@ import pytest
 from flask.testing import FlaskClient
 
 from study import schemas
-from study.trial_types import TRIAL_EXTRAS, TRIAL_TYPES
+from study.trial_types import TRIAL_TYPES, TrialAnswer
 
 API = "/api/v1"
 
@@ -24,19 +24,30 @@ def refused(struct: type[msgspec.Struct], body: Any) -> tuple[str, str]:
     return caught.value.field, caught.value.message
 
 
-def test_answer_structs_are_built_from_the_trial_types_declarations():
+def test_answer_schemas_are_the_trial_types_own_structs():
     for kind, declared in TRIAL_TYPES.items():
-        struct = schemas.answer_struct(kind)
-        assert struct.__struct_fields__ == (*declared.answer_fields, *TRIAL_EXTRAS)
-        component = schemas.answer_component(kind)
-        assert sorted(component["required"]) == sorted(declared.required_fields)
-        assert component["additionalProperties"] is False
-        for name, schema in {**declared.answer_fields, **TRIAL_EXTRAS}.items():
-            got = component["properties"][name]
-            for key in ("minimum", "maximum", "maxItems", "uniqueItems"):
-                assert got.get(key) == schema.get(key), (kind, name, key)
-            if "enum" in schema:
-                assert sorted(got["enum"]) == sorted(schema["enum"])
+        # The document's schema is generated from the Struct the type's folder declares:
+        # what is checked is what is shown, with no copy in between.
+        assert schemas.answer_struct(kind) is declared.answer
+        assert issubclass(declared.answer, TrialAnswer)
+        _ref, own = msgspec.json.schema_components([declared.answer])
+        generated = {k: v for k, v in own[declared.answer.__name__].items() if k != "title"}
+        assert schemas.answer_component(kind) == generated
+        assert generated["additionalProperties"] is False
+        assert set(TrialAnswer.__struct_fields__) <= set(generated["properties"])
+
+
+def test_a_study_document_declares_its_own_kind_of_answer_only():
+    path = "/api/v1/participants/{token}/trials/{index}"
+    body = schemas.openapi_document()["paths"][path]["post"]["requestBody"]
+    union = body["content"]["application/json"]["schema"]["anyOf"]
+    assert len(union) == len(TRIAL_TYPES)
+    for kind in TRIAL_TYPES:
+        doc = schemas.openapi_document(kind, "s-1")
+        schema = doc["paths"][path]["post"]["requestBody"]["content"]["application/json"]
+        assert schema["schema"] == {"$ref": f"#/components/schemas/{kind.capitalize()}Answer"}
+        slug = doc["paths"]["/api/v1/studies/{slug}"]["get"]["parameters"][0]["schema"]
+        assert slug["enum"] == ["s-1"]
 
 
 def test_document_components_are_the_structs_schemas():
@@ -44,7 +55,8 @@ def test_document_components_are_the_structs_schemas():
     _refs, generated = msgspec.json.schema_components(
         [*schemas.REQUESTS, *schemas.REPLIES], ref_template="#/components/schemas/{name}")
     components = doc["components"]["schemas"]
-    assert set(components) == set(generated)
+    answers = {f"{kind.capitalize()}Answer" for kind in TRIAL_TYPES}
+    assert set(components) == set(generated) | answers
     for name, schema in generated.items():
         assert components[name] == {k: v for k, v in schema.items() if k != "title"}, name
     # Every reference in the document names a component it holds.
@@ -62,25 +74,27 @@ def test_document_components_are_the_structs_schemas():
 
     walk(doc)
     assert refs and refs <= set(components)
-    answer = doc["paths"]["/api/v1/participants/{token}/trials/{index}"]["post"]
-    assert len(answer["requestBody"]["content"]["application/json"]["schema"]["oneOf"]) == len(
-        TRIAL_TYPES)
 
 
 @pytest.mark.parametrize(("struct", "body", "field", "words"), [
     (schemas.Join, {"external_id": ""}, "external_id", "at least 1 characters"),
     (schemas.Join, {"external_id": "a b"}, "external_id", "not allowed"),
-    (schemas.Join, {"simulated": "yes"}, "simulated", "of type boolean"),
-    (schemas.Join, {"bad": 1}, "bad", "valid: external_id, study_id, session_id, simulated"),
+    (schemas.Join, {"simulated": True}, "simulated", "X-Propcomm-Bot-Credential header"),
+    (schemas.Join, {"bad": 1}, "bad", "valid: external_id, study_id, session_id, token"),
+    (schemas.Join, {"external_id": "a\u0000"}, "external_id", "not allowed"),
     (schemas.Consent, {"agree": False}, "agree", "must be True"),
     (schemas.Consent, {}, "agree", "agree is required"),
     (schemas.Demographics, {"age": 17, "gender": "male"}, "age", "at least 18"),
-    (schemas.Demographics, {"age": 30.0, "gender": "male"}, "age", "of type integer"),
+    (schemas.Demographics, {"age": 30.5, "gender": "male"}, "age", "of type integer"),
+    (schemas.Demographics, {"age": 17.0, "gender": "male"}, "age", "at least 18"),
     (schemas.Demographics, {"age": 30, "gender": "femal"}, "gender",
      "one of: female, male, non-binary"),
     (schemas.Instructions, {"x": 1}, "x", "valid: none (send {})"),
     (schemas.Post, {"comments": "x" * (schemas.MAX_TEXT + 1)}, "comments", "at most 5000"),
     (schemas.Post, {"comments": "", "answers": ["a"] * 11}, "answers", "at most 10 items"),
+    (schemas.Post, {"comments": "a\u0000b"}, "comments", "control character"),
+    (schemas.Post, {"comments": "ok", "answers": ["fine", "\u007f"]}, "answers",
+     "control character"),
     (schemas.Post, [1], "", "body must be of type object"),
     (schemas.Post, b"", "", "body must be of type object"),
 ])
@@ -93,7 +107,8 @@ def test_request_bodies_are_refused_naming_the_field(struct, body, field, words)
 def test_answers_are_strict():
     rating = schemas.answer_struct("rating")
     for body, field in [
-        ({"rating": 4}, "rating"), ({"rating": 2.0}, "rating"), ({"rating": True}, "rating"),
+        ({"rating": 4}, "rating"), ({"rating": 2.5}, "rating"), ({"rating": True}, "rating"),
+        ({"rating": 4.0}, "rating"),
         ({"rating": "2"}, "rating"), ({"rating": None}, "rating"), ({}, "rating"),
         ({"rating": 1, "chosen": "hot"}, "chosen"),
         ({"rating": 1, "rt_ms": None}, "rt_ms"),
@@ -110,6 +125,31 @@ def test_answers_are_strict():
     # Only the fields given come back: the service tells "not sent" from any value.
     assert schemas.validate(rating, b'{"rating": -3, "watched_fraction": 1}') == {
         "rating": -3, "watched_fraction": 1.0}
+
+
+@pytest.mark.parametrize("char", ["\x00", "\x01", "\x08", "\x0b", "\x0c", "\x1b", "\x1f",
+                                  "\x7f", "\x80", "\x9f"])
+def test_free_text_refuses_control_characters(char):
+    for body, field in [({"comments": f"a{char}b"}, "comments"),
+                        ({"comments": "", "answers": ["ok", f"{char}"]}, "answers")]:
+        got, message = refused(schemas.Post, body)
+        assert got == field and "control character" in message, (char, body)
+    assert schemas.control_character(f"x{char}") == char
+
+
+def test_free_text_keeps_tab_newline_and_any_printable_text():
+    text = "line one\n\tindented\r\nline two: あ 🤖 \u00a0 «»"
+    assert schemas.validate(schemas.Post, json.dumps({"comments": text, "answers": [text]})
+                            .encode()) == {"comments": text, "answers": [text]}
+    assert schemas.control_character(text) is None
+
+
+def test_integral_numbers_are_integers_as_json_schema_says():
+    assert schemas.validate(schemas.Demographics, b'{"age": 35.0, "gender": "male"}') == {
+        "age": 35, "gender": "male"}
+    assert schemas.validate(schemas.answer_struct("rating"),
+                            b'{"rating": -2.0, "rt_ms": 1e3, "watched_fraction": 1}') == {
+        "rating": -2, "rt_ms": 1000, "watched_fraction": 1.0}
 
 
 @pytest.mark.parametrize("raw", [b'{"rating": NaN}', b'{"rating": Infinity}', b'{"rating": 1',

@@ -1,6 +1,7 @@
 // The experimenter's console of a lab session: polls the session's state, shows the next
 // demonstration, releases trials ("Performed on the robot", or "Play clip on the display",
-// which releases once the display reports the clip's end) and saves the interview notes.
+// which releases once the display reports the clip's end), saves the interview notes, and
+// closes the session (after asking) or reopens it.
 "use strict";
 (function () {
   const root = document.getElementById("console");
@@ -50,6 +51,7 @@
     $("lab-trial").textContent = s.trial_index !== null ? String(s.trial_index + 1) : "–";
     $("lab-answered").textContent = String(s.answered);
     $("lab-closed-badge").hidden = !s.closed;
+    showClosed(Boolean(s.closed));
     const index = shownDemo(s);
     for (const demo of document.querySelectorAll(".demo")) {
       demo.hidden = Number(demo.dataset.index) !== index;
@@ -60,7 +62,8 @@
       : "Next demonstration";
     const live = s.state === "trials" && !s.closed && !busy;
     $("performed").disabled = !live || s.released;
-    $("play-display").disabled = !live;
+    // While the display plays a clip, a second press would only start it again.
+    $("play-display").disabled = !live || Boolean(s.play);
     $("play-display").textContent = s.released ? "Play again on the display" : "Play clip on the display";
     let note = "";
     if (s.closed) note = "The lab session is closed.";
@@ -116,11 +119,32 @@
   $("performed").addEventListener("click", () => { act("/performed"); });
   $("play-display").addEventListener("click", () => { act("/play"); });
 
-  $("close-lab").addEventListener("click", async () => {
+  // Closing asks first (the tablet stops at once); reopening lets the session go on.
+  function showClosed(closed) {
+    $("close-lab").hidden = closed;
+    $("reopen-lab").hidden = !closed;
+  }
+  $("close-lab").addEventListener("click", () => {
+    const unfinished = state && state.state !== "done";
+    $("close-confirm-text").textContent = (unfinished
+      ? "The participant has not finished (they are at the " + state.state + " step). " : "") +
+      "The tablet and the display will say that the session has ended, and no further " +
+      "demonstration can be released. You can reopen it afterwards.";
+    $("close-confirm").showModal();
+  });
+  $("close-confirm").addEventListener("close", async () => {
+    if ($("close-confirm").returnValue !== "close") return;
     const { status, data } = await post("/close");
     if (status !== 200) return fail(data.error || "Could not close the session.");
-    $("close-lab").disabled = true;
-    $("close-status").textContent = "closed " + new Date().toLocaleTimeString();
+    showClosed(true);
+    $("close-status").textContent = "closed " + new Date(data.closed_at).toLocaleTimeString();
+    render(Object.assign({}, state, data));
+  });
+  $("reopen-lab").addEventListener("click", async () => {
+    const { status, data } = await post("/reopen");
+    if (status !== 200) return fail(data.error || "Could not reopen the session.");
+    showClosed(false);
+    $("close-status").textContent = "reopened " + new Date().toLocaleTimeString();
     render(Object.assign({}, state, data));
   });
 
@@ -145,8 +169,9 @@
       saving[question] = "again";  // saved once the one under way has its answer
       return;
     }
-    if (box.value.length > max) {
-      status.textContent = "Too long: " + box.value.length + " characters, the limit is " + max + "; not saved.";
+    const length = [...box.value].length;  // code points, as the server counts
+    if (length > max) {
+      status.textContent = "Too long: " + length + " characters, the limit is " + max + "; not saved.";
       status.classList.add("error");
       return;
     }

@@ -1,6 +1,7 @@
 // The lab's second screen: polls the session's state, plays the clip the console asked
 // for and reports its end, which releases the trial on the tablet. No controls, and
-// between clips a blank screen: nothing here names the condition.
+// between clips a blank screen: nothing here names the condition. A closed session's
+// screen says that it has ended.
 "use strict";
 (function () {
   const root = document.getElementById("display");
@@ -53,6 +54,12 @@
     const response = await fetch(root.dataset.stateUrl, { headers: { Accept: "application/json" } });
     if (!response.ok) return;
     const state = await response.json();
+    // A closed session: the screen says it has ended (and nothing plays) until reopened.
+    document.getElementById("display-ended").hidden = !state.closed;
+    if (state.closed && playing) {
+      playing = null;
+      blank();
+    }
     const play = state.play;
     pending = play ? play.id : null;
     if (play && !reported.has(play.id) && (!playing || playing.id !== play.id)) {

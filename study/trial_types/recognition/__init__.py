@@ -3,17 +3,24 @@
 from __future__ import annotations
 
 import json
+import random
 from collections import Counter
-from collections.abc import Mapping
-from typing import TYPE_CHECKING, Any
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Annotated, Any, Literal
+
+from msgspec import UNSET, Meta, UnsetType
 
 from planner.common.method import PROPERTIES
-from study.design import Trial, recognition_choices
+from study.design import Clip, Trial
 from study.errors import InvalidAnswer
-from study.trial_types import Column, TrialType, register
+from study.trial_types import Column, Simulated, TrialAnswer, TrialType
+from study.trial_types.recognition import bots, design
 
 if TYPE_CHECKING:
-    from study.models import Response, Study
+    import numpy as np
+
+    from study.models import Response
+    from study.trial_types import StudyView
 
 
 def _raw_groups() -> Mapping[str, Any]:
@@ -28,15 +35,13 @@ def _raw_groups() -> Mapping[str, Any]:
 
 
 def catalogue_groups() -> dict[str, list[str]]:
-    """Return the planner catalogue's property groups ({name: members}; CONTRACTS C12)."""
+    """Return the planner catalogue's property groups ({name: members})."""
     from planner.catalogue import load_catalogue
 
     # The catalogue's loader checks the groups (members among the eight, two or more, no
-    # property in two groups); a loader from before groups leaves the file's key to read.
-    groups = getattr(load_catalogue(), "groups", None)
-    if groups is None:
-        groups = _raw_groups()
-    return {str(name): [str(m) for m in members] for name, members in groups.items()}
+    # property in two groups).
+    return {str(name): [str(m) for m in members]
+            for name, members in load_catalogue().groups.items()}
 
 
 def group_label(members: list[str]) -> str:
@@ -44,32 +49,36 @@ def group_label(members: list[str]) -> str:
     return " or ".join(members)
 
 
-def offered_choices(study: Study) -> list[str]:
+def offered_choices(study: StudyView) -> list[str]:
     """Return a recognition study's answers: the eight properties, then any offered groups."""
-    return [*recognition_choices(), *(study.offer_groups or {})]
+    return [*design.choices(), *(study.offer_groups or {})]
 
 
 # The answer schema is built once: it admits the group names in the catalogue file, and
 # each answer is then checked against the groups its own study offers (check_answer). The
 # file is read unchecked here so that a catalogue mid-edit cannot stop the study server.
-_SCHEMA_CHOICES = [*PROPERTIES, *(str(g) for g in _raw_groups() if g not in PROPERTIES)]
+SCHEMA_CHOICES = (*PROPERTIES, *(str(g) for g in _raw_groups() if g not in PROPERTIES))
+Choice = Literal[SCHEMA_CHOICES]  # type: ignore[valid-type]
+
+
+class Answer(TrialAnswer, kw_only=True):
+    """A recognition answer: the best property (or offered group), and any plausible ones."""
+
+    chosen: Choice
+    # msgspec has no unique-items check: declared here, enforced by study.schemas.
+    plausible: Annotated[list[Choice], Meta(max_length=len(SCHEMA_CHOICES),
+                                            extra_json_schema={"uniqueItems": True})
+                         ] | UnsetType = UNSET
 
 
 class Recognition(TrialType):
     """One planned sequence per property and time ratio; the shown property is hidden."""
 
-    name = "recognition"
+    name = design.KIND
+    order = 2
     export_name = "recognition"
-    answer_fields = {
-        "chosen": {"type": "string", "enum": _SCHEMA_CHOICES},
-        "plausible": {
-            "type": "array",
-            "items": {"type": "string", "enum": _SCHEMA_CHOICES},
-            "uniqueItems": True,
-            "maxItems": len(_SCHEMA_CHOICES),
-        },
-    }
-    required_fields = ("chosen",)
+    answer = Answer
+    block = "time_ratio"
     columns = (
         Column("time_ratio", "number", "allowed duration / default sequence duration"),
         Column("shown_property", "string", "property the plan was made for"),
@@ -80,13 +89,31 @@ class Recognition(TrialType):
         Column("plausible", "string",
                "properties (or offered group names) also judged plausible, joined by ';'"),
     )
-    script = "types/recognition.js"
-    template = "participant/types/recognition.html"
     asks_plausible = True
-    #: Studies of this type may offer the catalogue's property groups as answers.
     offers_groups = True
 
-    def check_clips(self, clips: list[dict[str, Any]], source: str) -> None:
+    def rows(self, clips: Sequence[Clip]) -> int:
+        """Return the rows: a whole period of the ratio and property squares."""
+        return design.rows(clips)
+
+    def trials(self, clips: Sequence[Clip], row: int, catch_trials: int = 0, key: str = ""
+               ) -> list[Trial]:
+        """Return one row's time-ratio blocks."""
+        return design.trials(clips, row, catch_trials, key)
+
+    def balance_unit(self, clips: Sequence[Clip]) -> int:
+        """Return the whole period: blocks and clips are balanced after every one."""
+        return design.rows(clips)
+
+    def catch(self, rng: random.Random, clip: Clip) -> tuple[str, str]:
+        """Instruct a property the clip does not show."""
+        return design.catch(rng, clip)
+
+    def render_set(self, ratios: Sequence[float] | None, utilities: str | None) -> list[Any]:
+        """Return the recognition set's jobs."""
+        return design.render_set(ratios, utilities)
+
+    def check_clips(self, clips: list[Clip], source: str) -> None:
         """Require exactly one clip per (time ratio, property) cell."""
         cells = Counter((c["time_ratio"], c["property"]) for c in clips)
         doubled = [cell for cell, n in cells.items() if n > 1]
@@ -101,7 +128,7 @@ class Recognition(TrialType):
                 f"and property {missing[0][1]!r} ({len(missing)} cells missing)"
             )
 
-    def page_fields(self, study: Study, trial: Trial) -> dict[str, Any]:
+    def page_fields(self, study: StudyView, trial: Trial) -> dict[str, Any]:
         """Offer all eight properties alike; never say which one the clip was made for."""
         fields: dict[str, Any] = {"choices": offered_choices(study), "plausible": study.plausible}
         if study.offer_groups:
@@ -110,7 +137,7 @@ class Recognition(TrialType):
             }
         return fields
 
-    def check_answer(self, study: Study, body: dict[str, Any]) -> None:
+    def check_answer(self, study: StudyView, body: dict[str, Any]) -> None:
         """Refuse a choice outside the offered ones, and plausible ones the study did not ask."""
         choices = offered_choices(study)
         if body["chosen"] not in choices:
@@ -127,8 +154,7 @@ class Recognition(TrialType):
 
     def stored(self, body: dict[str, Any]) -> dict[str, Any]:
         """Store the best choice and the plausible ones (sorted)."""
-        return {"rating": None, "chosen": body["chosen"],
-                "plausible": sorted(body.get("plausible") or [])}
+        return {"chosen": body["chosen"], "plausible": sorted(body.get("plausible") or [])}
 
     def same_answer(self, stored: Response, body: dict[str, Any]) -> bool:
         """A replay carries the same choice and the same plausible set."""
@@ -147,5 +173,23 @@ class Recognition(TrialType):
         extra = f" ({', '.join(response.plausible)})" if response.plausible else ""
         return f"{response.chosen}{extra}"
 
+    def simulate(self, person: Simulated, trial: Mapping[str, Any], clip_id: str,
+                 clip: Mapping[str, Any], rng: np.random.Generator) -> dict[str, Any]:
+        """Choose by the evidence of the clip's plan."""
+        return bots.simulate(self.name, person, trial, clip, rng)
 
-RECOGNITION = register(Recognition())
+    def instructed(self, trial: Mapping[str, Any]) -> dict[str, Any] | None:
+        """Give the instructed choice."""
+        return bots.instructed(trial)
+
+    def changed_answer(self, body: Mapping[str, Any], trial: Mapping[str, Any]
+                       ) -> dict[str, Any]:
+        """Choose another offered property."""
+        return bots.changed_answer(body, trial)
+
+    def invalid_answer(self, trial: Mapping[str, Any]) -> tuple[dict[str, Any], str]:
+        """Choose a property that does not exist."""
+        return bots.invalid_answer()
+
+
+TRIAL_TYPE = RECOGNITION = Recognition()
