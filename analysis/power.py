@@ -32,7 +32,7 @@ from analysis.inputs import (
     load_recognition_answers,
 )
 from analysis.quality import ExclusionPolicy, screen
-from analysis.simulate import RatingModel, RecognitionModel, plan_evidence
+from analysis.simulate import RatingModel
 from planner.adaptive import (
     STABLE_BELOW,
     Answer,
@@ -44,6 +44,7 @@ from planner.adaptive import (
 )
 from planner.common.method import DEFAULT_RATIOS, PROPERTIES, RATING_MAX, RATING_MIN
 from planner.utilities import TABLE2_PATH, load_utilities
+from study.trial_types.recognition.bots import RecognitionModel, plan_evidence
 
 KINDS = ("recognition", "rating")
 RATES = ("ratio", "property", "overall")

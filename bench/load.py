@@ -436,8 +436,8 @@ def answer_cost_ms(env: dict[str, str], url: str, server_pid: int, name: str, fo
 
     manifest = write_tiny_manifest(folder / "cost-clips", trials, duration_s=INSTANT_CLIP_S)
     slug = f"cost-{name}"
-    propcomm(env, "study", "create", "--kind", "rating", "--slug", slug, "--clips",
-             str(manifest))
+    propcomm(env, "study", "create", "--draft-consent", "--kind", "rating", "--slug", slug,
+             "--clips", str(manifest))
     walkers = [Walker(slug, LoadAnswers(i, 0.0, random.Random(i)), number=i,
                       external_id=f"cost-{i}", simulated=False)
                for i in range(warm + sessions)]
@@ -510,8 +510,8 @@ def bench_database(
 
             def measure(n: int, ramp_s: float = args.ramp_s, label: str = "") -> LevelResult:
                 slug = f"load-{name}-{n}{label}"
-                propcomm(env, "study", "create", "--kind", "rating", "--slug", slug,
-                         "--clips", str(manifest))
+                propcomm(env, "study", "create", "--draft-consent", "--kind", "rating",
+                         "--slug", slug, "--clips", str(manifest))
                 cpu = tree_cpu_s(server_pid), tree_cpu_s(database_pid)
                 load_before = os.getloadavg()[0]
                 result = run_level(url, slug, n, ramp_s, args.pace_s, args.seed,

@@ -187,8 +187,8 @@ def main() -> None:
             bench.propcomm(env, "db", "upgrade")
             manifest = bench.write_tiny_manifest(folder / "clips", args.trials,
                                                  duration_s=bench.INSTANT_CLIP_S)
-            bench.propcomm(env, "study", "create", "--kind", "rating", "--slug", "profile",
-                           "--clips", str(manifest))
+            bench.propcomm(env, "study", "create", "--draft-consent", "--kind", "rating",
+                           "--slug", "profile", "--clips", str(manifest))
             with bench.app_server(env, args.workers, server=args.server,
                                   threads=args.threads) as (base, server_pid):
                 send = bench.connection_transport(base)

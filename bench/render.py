@@ -1,4 +1,4 @@
-"""Time the renderer, the segment pipeline, both clip sets cold, and a warm recognition rebuild."""
+"""Time the looks and renderers, the segment pipeline, both clip sets cold, and a warm rebuild."""
 
 from __future__ import annotations
 
@@ -24,11 +24,13 @@ from sim.clipset import SetResult  # noqa: E402
 from sim.segments import RenderSettings  # noqa: E402
 
 SETS_TARGET_S = 600.0
+#: The room may cost at most this many times the plain look's frame.
+LOOK_BUDGET = 1.5
 REBUILD_TARGET_S = 30.0
 RATIOS = (1.0, 1.5, 2.0, 2.5, 3.0)
 
 
-def raw_fps(settings: RenderSettings, frames: int = 30) -> tuple[float, float, str]:
+def raw_fps(settings: RenderSettings, frames: int = 60) -> tuple[float, float, str]:
     """Return frames/s of bare camera frames (wall and per CPU second) and the renderer."""
     from sim.segments import SegmentRenderer
 
@@ -43,6 +45,25 @@ def raw_fps(settings: RenderSettings, frames: int = 30) -> tuple[float, float, s
         return frames / wall, frames / max(cpu, 1e-9), r.renderer_name
     finally:
         r.close()
+
+
+def compare_looks(width: int, height: int, fps: int) -> None:
+    """Print frames per CPU second of the default room, of plain, of EGL and TinyRenderer."""
+    size = f"{width}x{height}@{fps}"
+    per_cpu: dict[str, float] = {}
+    # The default (room on the fast renderer), today's plain look, and EGL drawing the room.
+    for label, renderer, look in (("room (default)", "fast", "room"),
+                                  ("plain", "fast", "plain"), ("egl room", "egl", "room"),
+                                  ("tiny room", "tiny", "room")):
+        wall, cpu, actual = raw_fps(RenderSettings(width, height, fps,
+                                                   renderer, look=look))
+        per_cpu[label] = cpu
+        print(f"raw frames, {label} (drawn by {actual}, {size}): {wall:.1f} frames/s wall, "
+              f"{cpu:.1f} frames per CPU second")
+    cost = per_cpu["plain"] / per_cpu["room (default)"]
+    print(f"room frame costs {cost:.2f} x plain's (budget {LOOK_BUDGET:.1f} x); EGL draws "
+          f"{per_cpu['egl room'] / per_cpu['room (default)']:.2f} x the default's frames "
+          f"per CPU second")
 
 
 def pipeline_fps(settings: RenderSettings, root: Path) -> tuple[float, int]:
@@ -116,6 +137,7 @@ def main() -> None:
     parser.add_argument("--fps", type=int, default=30)
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--renderer", default="fast", choices=("fast", "egl", "tiny"))
+    parser.add_argument("--look", default="room", help="Look of the pipeline and clip sets.")
     parser.add_argument("--skip-sets", action="store_true",
                         help="Only the renderer and pipeline figures.")
     parser.add_argument("--keep", type=Path, metavar="DIR",
@@ -128,17 +150,12 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="propcomm-bench-") as tmp:
         root = args.keep.resolve() if args.keep else Path(tmp)
         os.environ["PROPCOMM_INSTANCE"] = str(root / "instance")
-        size = f"{args.width}x{args.height}@{args.fps}"
-        raw: dict[str, float] = {}
-        for name in ("egl", "tiny", "fast"):
-            wall, cpu, actual = raw_fps(RenderSettings(args.width, args.height, args.fps, name))
-            raw[name] = wall
-            print(f"raw renderer {name} (drawn by {actual}, {size}): {wall:.1f} frames/s wall, "
-                  f"{cpu:.1f} frames per CPU second = {wall / raw['egl']:.2f} x egl")
-        settings = RenderSettings(args.width, args.height, args.fps, args.renderer)
+        compare_looks(args.width, args.height, args.fps)
+        settings = RenderSettings(args.width, args.height, args.fps, args.renderer,
+                                  look=args.look)
         pipe, frames = pipeline_fps(settings, root)
-        print(f"pipeline ({args.renderer}), one process (plan + render + encode {frames} "
-              f"frames): {pipe:.1f} frames/s = {pipe / raw[args.renderer]:.2f} x raw")
+        print(f"pipeline ({args.renderer}, {args.look}), one process (plan + render + encode "
+              f"{frames} frames): {pipe:.1f} frames/s")
         if args.skip_sets:
             return
         rating, recog = jobs(None)

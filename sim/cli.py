@@ -82,6 +82,8 @@ def motion_cmd(property_: str | None, ratio: float | None, plan_file: Path | Non
                f"{len(motions[0].joints)} joints, "
                + (f"{motions[0].key} {motions[0].duration_s:.2f} s" if len(motions) == 1
                   else f"{sum(m.duration_s for m in motions):.1f} s in all"))
+    for key, reason in exporter.no_reset.items():
+        click.echo(f"  no reset after {key} (put the box back by hand): {reason}", err=True)
     for m in motions:
         if m.clamped:
             click.echo(f"  {m.key}: held at the soft limit of " + ", ".join(

@@ -113,3 +113,45 @@ def contact_sheet(manifest_path: Path, output: Path, frames: int = 6,
     output.parent.mkdir(parents=True, exist_ok=True)
     sheet.save(output)
     return len(rows)
+
+
+def _clip_frames(manifest_folder: Path, clip: ClipRecord, frames: int,
+                 thumb_width: int) -> list[np.ndarray]:
+    """Return a clip's sampled frames (a rating clip's element only, when its span is known)."""
+    total = clip.frames or max(1, int(round(clip.duration_s * clip.fps)))
+    return sample_frames(manifest_folder / clip.path, total, frames, thumb_width,
+                         clip.element_span)
+
+
+def compare_sheet(left: Path, right: Path, output: Path, frames: int = 4,
+                  thumb_width: int = 160, names: tuple[str, str] | None = None) -> int:
+    """Write a PNG with, per clip both manifests hold, its frames from each side by side."""
+    a, b = load_manifest(left), load_manifest(right)
+    others = {c.id: c for c in b.clips}
+    pairs = [(c, others[c.id]) for c in a.clips if c.id in others]
+    if not pairs:
+        raise ValueError(f"{left} and {right} share no clip id")
+    names = names or (a.folder.name, b.folder.name)
+    font = ImageFont.load_default(size=12)
+    rows = [(x, _clip_frames(a.folder, x, frames, thumb_width),
+             _clip_frames(b.folder, y, frames, thumb_width)) for x, y in pairs]
+    thumb_h = max(f.shape[0] for _, fa, fb in rows for f in (*fa, *fb))
+    row_h, gap = max(thumb_h, LINE * 4) + PAD, 3 * PAD
+    half = frames * (thumb_width + PAD)
+    sheet = Image.new("RGB", (LABEL_WIDTH + 2 * half + gap + PAD,
+                              LINE + PAD + len(rows) * row_h + PAD), BACKGROUND)
+    draw = ImageDraw.Draw(sheet)
+    for i, name in enumerate(names):
+        draw.text((LABEL_WIDTH + i * (half + gap), PAD), name, fill=INK, font=font)
+    for r, (clip, fa, fb) in enumerate(rows):
+        y = LINE + 2 * PAD + r * row_h
+        for i, line in enumerate(_label(clip)[: (row_h - PAD) // LINE]):
+            draw.text((PAD, y + 1 + LINE * i), line, fill=INK, font=font)
+        for side, fs in enumerate((fa, fb)):
+            for i, f in enumerate(fs):
+                x = LABEL_WIDTH + side * (half + gap) + i * (thumb_width + PAD)
+                sheet.paste(Image.fromarray(f), (x, y))
+    output = Path(output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    sheet.save(output)
+    return len(rows)

@@ -29,6 +29,7 @@ from planner.common.files import atomic_write_bytes, atomic_write_text, did_you_
 from planner.common.method import PROPERTIES
 from sim.execute import SAFE_SPEED
 from sim.robot import ARMS, HEY5_CLOSED, JointLimit, description_limits
+from sim.trajectory import MotionPlanningError
 
 if TYPE_CHECKING:
     from planner.plan import Plan
@@ -300,6 +301,8 @@ class MotionExporter:
         self.limits = limits or urdf_limits()
         self.joints = check_joints(list(joints) if joints else robot_joints(), self.limits)
         self.model_hash = model_hash
+        #: Motions after which no reset could be planned, with the reason.
+        self.no_reset: dict[str, str] = {}
 
     # -- what to export -------------------------------------------------------------------
 
@@ -416,7 +419,10 @@ class MotionExporter:
                     ex = self.executor.run_motion(m, r, hold)
                     part = Part(m.name, r, hold, m.leaves(hold), False, 0.0,
                                 float(ex.duration_s))
-                    out.append(self._reset(out[-1].key, ex, part))
+                    try:
+                        out.append(self._reset(out[-1].key, ex, part))
+                    except MotionPlanningError as exc:
+                        self.no_reset[out[-1].key] = str(exc)
         out += [self.transition(t.from_hold, t.to_hold) for t in self.catalogue.transitions]
         return out
 

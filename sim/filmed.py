@@ -133,7 +133,8 @@ def read_map(path: Path, utilities: str | None = None) -> list[Row]:
     context = _inputs(utilities)
     catalogue, timings, _ = context
     cost = segment_cost(timings, catalogue)
-    rows, seen = [], {}
+    rows: list[Row] = []
+    seen: dict[str, int] = {}
     for line, cells in enumerate(reader, start=2):
         name = (cells.get("file") or "").strip()
         where = f"{path}:{line} ({name or 'no file'})"
@@ -215,8 +216,8 @@ def import_clips(map_path: Path, out: Path, width: int, height: int, fps: int,
             poster(video, still)
             frames, seconds = imageio_ffmpeg.count_frames_and_secs(str(video))
             records.append((row, frames, seconds))
-        for name in work.iterdir():
-            name.replace(out / name.name)
+        for made in work.iterdir():
+            made.replace(out / made.name)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     clips = [_record(row, frames, seconds, out, width, height, fps, catalogue)

@@ -282,10 +282,18 @@ def plan_clip(property_: str | None, ratio: float | None, plan_file: Path | None
               help="Frames sampled across each clip.")
 @click.option("--thumb-width", type=click.IntRange(32, 640), default=160, show_default=True,
               help="Width of each frame in the sheet.")
-def contact_sheet_cmd(manifest: Path, output: Path, frames: int, thumb_width: int) -> None:
+@click.option("--compare", "other", type=click.Path(dir_okay=False, exists=True,
+                                                    path_type=Path),
+              help="A second manifest (e.g. the same set in another look): each clip both "
+                   "hold gets its frames from both, side by side.")
+def contact_sheet_cmd(manifest: Path, output: Path, frames: int, thumb_width: int,
+                      other: Path | None) -> None:
     """Write a PNG grid: one labelled row per clip, frames sampled across it."""
-    from sim.contact_sheet import contact_sheet
+    from sim.contact_sheet import compare_sheet, contact_sheet
 
     with _errors():
-        rows = contact_sheet(manifest, output, frames, thumb_width)
-    click.echo(f"{output}: {rows} rows x {frames} frames")
+        if other is not None:
+            rows = compare_sheet(manifest, other, output, frames, thumb_width)
+        else:
+            rows = contact_sheet(manifest, output, frames, thumb_width)
+    click.echo(f"{output}: {rows} rows x {frames} frames" + (" per side" if other else ""))

@@ -142,6 +142,7 @@ def create_app(test_config: dict[str, Any] | None = None) -> Flask:
     from study.lab import pages as lab
     from study.participant import api
     from study.participant import pages as participant
+    from study.text_input import NoControlPaths
     from study.trial_types import blueprint as trial_types
 
     instance = instance_dir()
@@ -198,6 +199,9 @@ def create_app(test_config: dict[str, Any] | None = None) -> Flask:
     # The participant requests go to their own WSGI app (study.participant.api), which
     # sees the client's scheme and prefix too: ProxyFix wraps both.
     api.mount(app)
+    # Outside both apps: no route looks a token, slug or key up with a control character.
+    app.wsgi_app = NoControlPaths(  # type: ignore[method-assign]
+        app.wsgi_app, app.config, security_headers)
     if hops:
         # Behind N proxies the client is the Nth address from the right of X-Forwarded-For;
         # anything further left was sent by the client and is not trusted.

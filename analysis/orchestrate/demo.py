@@ -25,7 +25,7 @@ DEMO_CONSENT = {
 DEMO_PROPERTIES = ("heavy", "light")
 DEMO_ELEMENTS = ("fail", "raise and lower")
 DEMO_RATIOS = (1.0, 2.0)
-DEMO_SIZE = (320, 180)
+DEMO_SIZE = (640, 360)
 DEMO_FPS = 12
 
 

@@ -60,6 +60,10 @@ Child = tuple[float, int, int, str, int, tuple[int, ...], tuple[str, ...], tuple
 #: to the best F is recomputed exactly before a cut is decided.
 _SLACK = 1e-9
 _TINY = 1e-300
+#: Below this many children of a class, Python's loop beats numpy's fixed cost per call.
+_VECTOR_MIN = 12
+#: Marks a child of an ordered stage whose bound came from numpy.
+_ONE_OF = object()
 #: The sentinel a one-of stage without options adds (it can never complete).
 _NEVER = 10 ** 30
 
@@ -153,6 +157,7 @@ class _Search:
         self._seen: dict[tuple[int, str, tuple[int, ...] | None],
                          list[tuple[tuple[int, ...], tuple[Any, ...]]]] = {}
         self.best: tuple[float, int, int, tuple[str, ...], tuple[int, ...]] | None = None
+        self._stacks: dict[int, _Knapsacks] = {}
 
     def _groups(self, stage: tuple[int, ...]) -> list[list[int]]:
         """Return a stage's candidates with options, grouped by hold behaviour, by name."""
@@ -316,8 +321,9 @@ class _Search:
                 self.later_set[index] = self.later_set[index + 1]
                 hulls.insert(0, hulls[0])
         self.knapsacks = [[_Knapsack(h) for h in per_pair] for per_pair in hulls]
-        self.oneof_arr = [None if min(v, default=0) <= -_NEVER else np.array(v, dtype=np.int64)
-                          for v in self.later_oneof]
+        # A stage without options makes its sums huge; those nodes can never complete.
+        self.oneof_arr = [None if any(abs(x) >= 2 ** 62 for x in v)
+                          else np.array(v, dtype=np.int64) for v in self.later_oneof]
         self.set_arr = [np.array(v, dtype=np.int64) for v in self.later_set]
 
     def point(self, gaps: tuple[int, ...], stage: int, set_extra: tuple[int, ...] | None,
@@ -350,18 +356,20 @@ class _Search:
         return float("inf") if grown is None else _bound(grown, self.m, self.r)
 
     def lower_many(self, gaps: Any, stage: int, set_extra: Any, d: Any) -> Any:
-        """Return `lower` for many nodes of one set stage at once, to within _SLACK.
+        """Return `lower` for many nodes at once, to within _SLACK.
 
-        `gaps` and `set_extra` are (nodes, pairs) integer arrays, `d` their durations.
+        `gaps` and `set_extra` are (nodes, pairs) integer arrays (`set_extra` None outside a
+        set stage, as for `lower`), `d` their durations.
         """
         room = self.limit - d - self.later_min[stage]
         oneof = self.oneof_arr[stage]
         if oneof is None or self.later_min[stage] >= _NEVER:
             return np.full(len(d), np.inf)
-        set_gain = self.set_arr[stage + 1][None, :] + set_extra
-        caps = np.empty_like(set_gain)
-        for k, knapsack in enumerate(self.knapsacks[stage]):
-            caps[:, k] = knapsack.most_many(room)
+        if set_extra is None:
+            set_gain = np.broadcast_to(self.set_arr[stage], gaps.shape)
+        else:
+            set_gain = self.set_arr[stage + 1][None, :] + set_extra
+        caps = self._stacked(stage).most(room)
         set_gain = np.where(set_gain > 0, np.minimum(set_gain, caps), set_gain)
         grown = gaps + oneof[None, :] + set_gain
         with np.errstate(over="ignore", divide="ignore"):
@@ -372,6 +380,13 @@ class _Search:
                     .reshape(len(d), self.r, self.m).sum(axis=2)
                 f = np.where(inner > 0, 1.0 / inner, np.inf).sum(axis=1)
         return np.where(room < 0, np.inf, f)
+
+    def _stacked(self, stage: int) -> _Knapsacks:
+        """Return (cached) the stage's per-pair knapsacks stacked for numpy."""
+        stacked = self._stacks.get(stage)
+        if stacked is None:
+            stacked = self._stacks[stage] = _Knapsacks(self.knapsacks[stage])
+        return stacked
 
     def near_best(self, bound: float) -> bool | None:
         """Return True if an approximate bound surely cuts, None if it needs the exact one."""
@@ -460,7 +475,8 @@ class _Search:
                 if sure:
                     continue
                 if sure is None:
-                    bound = self.lower(ngaps, nstage, tuple(extra.tolist()), nd)
+                    exact_extra = None if extra is _ONE_OF else tuple(extra.tolist())
+                    bound = self.lower(ngaps, nstage, exact_extra, nd)
             if self.cut(bound, nd, need):
                 continue
             self.visit(nstage, nhold, nd, ngaps, nnames, nreps, cpos)
@@ -490,6 +506,10 @@ class _Search:
                                   & (table.dominator < start) & ~table.pointless)
             if not len(fits):
                 continue
+            if len(fits) < _VECTOR_MIN:
+                children += self._few_children(stage, c, hold, d, gaps, names, reps, pos,
+                                               base, fits.tolist())
+                continue
             nds = d + table.step[fits]
             grown = at[None, :] + table.gains[fits]
             extra = base[None, :] - np.array(suffix[c][start], dtype=np.int64)[None, :] \
@@ -504,27 +524,74 @@ class _Search:
                                  (*pos[:c], j + 1, *pos[c + 1:]), extra[k]))
         return children
 
+    def _few_children(self, stage: int, c: int, hold: str, d: int, gaps: tuple[int, ...],
+                      names: tuple[str, ...], reps: tuple[int, ...], pos: tuple[int, ...],
+                      base: Any, rows: list[int]) -> list[Child]:
+        """Return a class's children one by one with exact bounds (cheaper for a few)."""
+        table = self._table(stage, c, hold)
+        members = self.classes[stage][c]
+        own, start = self.class_suffix[stage][c], pos[c]
+        link_row = self.cp.connect[hold]
+        lead = [int(b) - a for b, a in zip(base.tolist(), own[start], strict=True)]
+        children: list[Child] = []
+        previous = -1
+        extra: tuple[int, ...] = ()
+        npos = pos
+        for row in rows:
+            j = table.owner_list[row]
+            i = members[j]
+            link = link_row[i]
+            assert link is not None
+            r, dur, _, gain = self.options[i][table.option_list[row]]
+            if j != previous:
+                previous = j
+                extra = tuple(a + b for a, b in zip(lead, own[j + 1], strict=True))
+                npos = (*pos[:c], j + 1, *pos[c + 1:])
+            nd = d + link.cost + dur
+            ngaps = tuple(a + b for a, b in zip(gaps, gain, strict=True))
+            children.append((self.lower(ngaps, stage, extra, nd), 1, stage, link.after, nd,
+                             ngaps, (*names, self.cp.names[i]), (*reps, r), npos, None))
+        return children
+
+    def _one_of_rows(self, stage: int, hold: str) -> tuple[Any, ...]:
+        """Return (cached) an ordered stage's options from `hold` as arrays and lists."""
+        key = (stage, -1, hold)
+        rows = self._tables.get(key)
+        if rows is None:
+            cp = self.cp
+            after_need = self.completion[stage]
+            gains, step, need, after, names, reps = [], [], [], [], [], []
+            for i in cp.stages[stage]:
+                link = cp.connect[hold][i]
+                if link is None:
+                    continue
+                for r, dur, _, gain in self.options[i]:
+                    gains.append(gain)
+                    step.append(link.cost + dur)
+                    need.append(float(link.cost + dur) + after_need.get(link.after, math.inf))
+                    after.append(link.after)
+                    names.append(cp.names[i])
+                    reps.append(r)
+            rows = (np.array(gains, dtype=np.int64).reshape(len(gains), self.npairs),
+                    np.array(step, dtype=np.int64), np.array(need, dtype=np.float64), after,
+                    names, reps)
+            self._tables[key] = rows  # type: ignore[assignment]
+        return rows  # type: ignore[return-value]
+
     def _stage_children(self, stage: int, hold: str, d: int, gaps: tuple[int, ...],
                         names: tuple[str, ...], reps: tuple[int, ...]) -> list[Child]:
         """Return an ordered stage's children: each option that fits, one stage on."""
-        cp = self.cp
-        link_row = cp.connect[hold]
-        children: list[Child] = []
-        after_need = self.completion[stage]
-        for i in cp.stages[stage]:
-            link = link_row[i]
-            if link is None:
-                continue
-            need = after_need.get(link.after, float("inf"))
-            for r, dur, _, gain in self.options[i]:
-                nd = d + link.cost + dur
-                if nd + need > self.limit:
-                    break  # options are sorted by duration
-                ngaps = tuple(a + b for a, b in zip(gaps, gain, strict=True))
-                bound = self.lower(ngaps, stage + 1, None, nd)
-                children.append((bound, 1, stage + 1, link.after, nd, ngaps,
-                                 (*names, cp.names[i]), (*reps, r), None, None))
-        return children
+        gains, step, need, after, row_names, row_reps = self._one_of_rows(stage, hold)
+        fits = np.flatnonzero(need <= self.limit - d)
+        if not len(fits):
+            return []
+        nds = d + step[fits]
+        grown = np.array(gaps, dtype=np.int64)[None, :] + gains[fits]
+        bounds = self.lower_many(grown, stage + 1, None, nds).tolist()
+        return [(bounds[k], 1, stage + 1, after[row], int(nds[k]), tuple(ngaps),
+                 (*names, row_names[row]), (*reps, row_reps[row]), None, _ONE_OF)
+                for k, (row, ngaps) in enumerate(zip(fits.tolist(), grown.tolist(),
+                                                     strict=True))]
 
     def _need(self, stage: int, hold: str, in_set: bool) -> float:
         """Return a lower bound on the time a node still needs."""
@@ -566,19 +633,6 @@ class _Knapsack:
             self.gains.append(self.gains[-1] + gain)
             self.slopes.append(gain / dur)
 
-    def most_many(self, budgets: Any) -> Any:
-        """Return `most` of each budget in an integer array (any value where budget < 0)."""
-        if not hasattr(self, "_arrays"):
-            self._arrays = (np.array(self.durations, dtype=np.int64),
-                            np.array(self.gains, dtype=np.int64),
-                            np.array([*self.slopes, 0.0], dtype=np.float64))
-        durations, gains, slopes = self._arrays
-        at = np.searchsorted(durations, budgets, side="right")
-        below = np.clip(at - 1, 0, len(durations) - 1)
-        partial = gains[below] + np.floor(
-            slopes[below] * (budgets - durations[below]).astype(np.float64)).astype(np.int64) + 1
-        return np.where(at == len(durations), gains[-1], partial)
-
     def most(self, budget: int) -> int:
         """Return an integer no packing of whole options within `budget` units exceeds."""
         at = bisect.bisect_right(self.durations, budget)
@@ -587,6 +641,39 @@ class _Knapsack:
         # Whole steps before `at`, then the fitting fraction of the next (rounded up).
         return self.gains[at - 1] + math.floor(
             self.slopes[at - 1] * (budget - self.durations[at - 1])) + 1
+
+
+class _Knapsacks:
+    """Every pair's knapsack of one stage, padded into arrays: `most` for many budgets."""
+
+    def __init__(self, knapsacks: Sequence[_Knapsack]) -> None:
+        width = max((len(k.durations) for k in knapsacks), default=1)
+        pairs = len(knapsacks)
+        # Padding repeats a knapsack's last corner at an unreachable duration.
+        self.durations = np.full((pairs, width), np.iinfo(np.int64).max, dtype=np.int64)
+        self.gains = np.zeros((pairs, width), dtype=np.int64)
+        self.slopes = np.zeros((pairs, width), dtype=np.float64)
+        self.full = np.zeros(pairs, dtype=np.int64)
+        self.count = np.array([len(k.durations) for k in knapsacks], dtype=np.intp)
+        for p, k in enumerate(knapsacks):
+            n = len(k.durations)
+            self.durations[p, :n] = k.durations
+            self.gains[p, :n] = k.gains
+            self.slopes[p, :n - 1] = k.slopes
+            self.full[p] = k.gains[-1]
+
+    def most(self, budgets: Any) -> Any:
+        """Return (budgets, pairs): `_Knapsack.most` of each budget for each pair."""
+        if not len(self.count):
+            return np.zeros((len(budgets), 0), dtype=np.int64)
+        at = (budgets[:, None, None] >= self.durations[None, :, :]).sum(axis=2)
+        below = np.maximum(at - 1, 0)
+        pair = np.arange(len(self.count))[None, :]
+        dur = self.durations[pair, below]
+        partial = self.gains[pair, below] + np.floor(
+            self.slopes[pair, below] * (budgets[:, None] - dur).astype(np.float64)
+        ).astype(np.int64) + 1
+        return np.where(at >= self.count[None, :], self.full[None, :], partial)
 
 
 def _undominated(options: list[tuple[int, int, tuple[int, ...], tuple[int, ...]]],

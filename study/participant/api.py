@@ -39,7 +39,7 @@ from werkzeug.exceptions import (
 )
 from werkzeug.http import HTTP_STATUS_CODES
 from werkzeug.middleware.dispatcher import DispatcherMiddleware
-from werkzeug.routing import Map, MapAdapter, Rule
+from werkzeug.routing import BaseConverter, Map, MapAdapter, Rule
 from werkzeug.wsgi import get_input_stream
 
 from study import schemas, security_headers, stimuli
@@ -391,15 +391,21 @@ def _post_study(exchange: Exchange, token: str) -> Reply:
                 "completion_url": service.completion_url(participant)}, 200
 
 
+class _TrialToAnswer(BaseConverter):
+    """A trial index to answer: any path part but `next`, which is GET only (POST gets 405)."""
+
+    regex = r"(?!next$)[^/]+"
+
+
 #: Every participant request: the one route table (paths below MOUNT).
 ROUTES = Map([
     Rule("/<token>", endpoint="participant", methods=["GET"]),
     *(Rule(f"/<token>/{name}", endpoint=name, methods=["POST"])
       for name in ("consent", "demographics", "instructions")),
     Rule("/<token>/trials/next", endpoint="next_trial", methods=["GET"]),
-    Rule("/<token>/trials/<index>", endpoint="answer", methods=["POST"]),
+    Rule("/<token>/trials/<answerable:index>", endpoint="answer", methods=["POST"]),
     Rule("/<token>/post", endpoint="post_study", methods=["POST"]),
-], merge_slashes=False)
+], merge_slashes=False, converters={"answerable": _TrialToAnswer})
 HANDLERS: dict[str, Callable[..., Reply]] = {
     "participant": _participant_state,
     **{name: _pre_trial_step(name) for name in ("consent", "demographics", "instructions")},
@@ -483,6 +489,7 @@ def mount(app: Flask) -> None:
     """Serve MOUNT with ParticipantApi in front of the Flask app; let url_for build its URLs."""
     app.wsgi_app = DispatcherMiddleware(  # type: ignore[method-assign]
         app.wsgi_app, {MOUNT: ParticipantApi(app)})
+    app.url_map.converters.update(ROUTES.converters)
     for rule in ROUTES.iter_rules():
         # Build-only: templates name the participant API's URLs, Flask never matches them.
         app.url_map.add(Rule(MOUNT + rule.rule, endpoint=f"api.{rule.endpoint}",

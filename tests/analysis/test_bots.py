@@ -14,14 +14,26 @@ import pytest
 from click.testing import CliRunner
 from werkzeug.serving import make_server
 
-from analysis.bots import Bot, Call, Reply, Walker, catch_answer, httpx_transport, run
+from analysis.bots import (
+    MUST_FAIL,
+    Bot,
+    Call,
+    MustFail,
+    Reply,
+    Walker,
+    database_readback,
+    httpx_transport,
+    run,
+)
 from analysis.inputs import load_vocabulary, study_frames
 from analysis.orchestrate.commands import bots_command
-from analysis.simulate import RatingModel, RecognitionModel, plan_evidence
 from planner.common.cli import main
 from planner.utilities import load_utilities
 from study import create_app
 from study.db import dispose_engine, upgrade
+from study.trial_types import trial_type
+from study.trial_types.rating.bots import RatingModel
+from study.trial_types.recognition.bots import RecognitionModel, plan_evidence
 
 #: Known true utilities of the bots' response model (made up, not Table II).
 TRUE = {("light", "rotate", 1): 2.0, ("light", "rotate", 2): -1.0,
@@ -99,7 +111,8 @@ def true_table(tmp_path: Path) -> Path:
 
 def _create(db: str, kind: str, slug: str, manifest: Path, *extra: str) -> None:
     result = CliRunner().invoke(main, ["study", "create", "--kind", kind, "--slug", slug,
-                                       "--clips", str(manifest), "--database-url", db, *extra])
+                                       "--clips", str(manifest), "--database-url", db,
+                                       "--draft-consent", *extra])
     assert result.exit_code == 0, result.output
 
 
@@ -228,24 +241,35 @@ def test_steps_that_must_fail_are_refused_and_store_nothing(
 
     from analysis.bots import load_clips, study_stimuli
 
-    bot = Bot("mf", 0, 0, load_clips(manifest), load_utilities(true_table), RatingModel(),
-              RecognitionModel(), stimuli=study_stimuli(db, "mf"))
-    walker = Walker("mf", bot, must_fail=("replay", "wrong-token", "early"))
+    bot = Bot("mf", 0, 0, load_clips(manifest), load_utilities(true_table),
+              stimuli=study_stimuli(db, "mf"))
+    # Every declared request, and one of the test's own: a post before the last trial.
+    early_post = MustFail("early post", "answer", 409,
+                          path=lambda a: a.path.rsplit("/trials/", 1)[0] + "/post",
+                          body={"comments": "too soon"})
+    walker = Walker("mf", bot, must_fail=(*MUST_FAIL, early_post),
+                    readback=database_readback(db))
     with httpx.Client(base_url=base, timeout=30) as client:
         run(walker, httpx_transport(client))
     assert walker.refusals == [] and walker.finished and walker.completion_code
     # Every step of the session was walked, the server-side instructions step included.
     assert {"join", "consent", "demographics", "instructions", "next", "answer",
             "post"} <= set(walker.timings)
-    assert {"replay", "wrong-token"} <= set(walker.checks)
-    # Exactly the acknowledged answers are stored: no refused step wrote a row.
+    assert set(walker.checks) == {*MUST_FAIL, "early post"}
+    # Each was checked by reading the answers back, not only through the next index.
+    assert all(c.endswith("nothing stored (answers read back)") for c in walker.checks.values())
+    assert walker.checks["early"].startswith("refused with 422")
     stored = _responses(db)
     assert [(i, r) for _, i, r in stored] == [(i, walker.acked[i]["rating"])
                                               for i in range(walker.trial_count)]
-    trial = walker.timings.get("must-fail early")
-    if trial is None:
-        pytest.skip("this server has no viewing rule (answerable_in_ms): early not sent")
-    assert walker.checks["early"].startswith("refused with 422")
+
+
+def test_a_must_fail_step_is_declared_as_data() -> None:
+    with pytest.raises(ValueError, match="step must be one of"):
+        MustFail("late", "afterwards", 409)
+    declared = MUST_FAIL["replay"]
+    assert (declared.step, declared.status) == ("answered", 409)
+    assert MUST_FAIL["invalid"].step == "answer" and MUST_FAIL["early"].field == "timing"
 
 
 def test_bots_join_flagged_and_refused_steps_show_in_the_summary(
@@ -257,9 +281,6 @@ def test_bots_join_flagged_and_refused_steps_show_in_the_summary(
     assert "3 simulated participants gave 12 answers" in output
     assert "refused as they must be: replay, wrong-token" in output
     people = study_frames(db, "flag")["participants"]
-    if "simulated" not in people.columns:
-        assert "could not flag 3 of them" in output
-        pytest.skip("this study package has no simulated flag yet (CONTRACTS C1)")
     assert people["simulated"].astype(bool).all()
 
 
@@ -382,18 +403,22 @@ def test_a_lost_reply_leaves_the_answer_in_flight_not_refused() -> None:
 
 
 def test_catch_trials_are_answered_as_instructed() -> None:
-    assert catch_answer({"kind": "rating"}) is None
-    assert catch_answer({"catch_instruction": "Answer +2 for this clip."}) == {"rating": 2}
-    assert catch_answer({"catch_instruction": "Please answer \u22123 here"}) == {"rating": -3}
-    assert catch_answer({"catch_expected": "-1"}) == {"rating": -1}
+    rating, recognition = trial_type("rating"), trial_type("recognition")
+    assert rating.instructed({"kind": "rating"}) is None
+    assert rating.instructed({"catch_expected": "-1"}) == {"rating": -1}
+    with pytest.raises(ValueError, match="outside -3..3"):
+        rating.instructed({"catch_expected": "5"})
     choices = ["hot", "cold", "heavy", "light"]
-    assert catch_answer({"choices": choices, "catch_instruction": "Choose heavy."}) == {
-        "chosen": "heavy"}
-    assert catch_answer({"choices": choices, "catch_expected": "cold"}) == {"chosen": "cold"}
-    with pytest.raises(Exception, match="which choice"):
-        catch_answer({"choices": choices, "catch_instruction": "Choose whatever you like"})
-    # In a walk, the instruction overrides the response model.
-    study = FakeStudy(catch={1: {"catch_instruction": "answer -2 for this clip"}})
+    assert recognition.instructed({"choices": choices, "catch_expected": "cold"}) == {
+        "chosen": "cold"}
+    assert recognition.instructed({"choices": choices, "catch_expected": "cold",
+                                   "plausible": True}) == {"chosen": "cold",
+                                                           "plausible": ["cold"]}
+    with pytest.raises(ValueError, match="not offered"):
+        recognition.instructed({"choices": choices, "catch_expected": "warm"})
+    # In a walk, the instructed answer overrides the response model.
+    study = FakeStudy(catch={1: {"catch_expected": "-2",
+                                 "catch_instruction": "answer -2 for this clip"}})
     run(Walker("fake", Rater()), study, sleep=study.sleep)
     assert [study.stored[i]["rating"] for i in range(3)] == [1, -2, 1]
 
@@ -418,10 +443,10 @@ def test_bots_map_opaque_stimulus_names_to_manifest_clips(true_table: Path) -> N
                                              property="light", element="rotate",
                                              repetitions=1)}
     table = load_utilities(true_table)
-    bot = Bot("s", 0, 0, clips, table, RatingModel(noise_sd=0, offset_sd=0),
-              RecognitionModel(), stimuli={"s0123": "rating-light-rotate-r1"})
+    bot = Bot("s", 0, 0, clips, table, {"rating": RatingModel(noise_sd=0, offset_sd=0)},
+              stimuli={"s0123": "rating-light-rotate-r1"})
     answer = bot.answer({"kind": "rating", "clip_id": "s0123", "property": "light"})
     assert answer["rating"] == round(TRUE[("light", "rotate", 1)])
-    blind = Bot("s", 0, 0, clips, table, RatingModel(), RecognitionModel())
+    blind = Bot("s", 0, 0, clips, table)
     with pytest.raises(Exception, match="no stimulus map"):
         blind.answer({"kind": "rating", "clip_id": "s0123", "property": "light"})

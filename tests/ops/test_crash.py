@@ -1,8 +1,9 @@
 """Faults: SIGKILL the server mid-session and restart it; abandoned leases return their rows.
 
-Every answer the server acknowledged (2xx) must be stored exactly once, an answer whose
-reply was lost may be stored at most once, and each participant resumes at the first
-trial without a stored answer.
+With 200 participants mid-session on PostgreSQL (40 on SQLite), every answer the server
+acknowledged (2xx) must be stored exactly once, an answer whose reply was lost may be
+stored at most once, and each participant resumes at the first trial without a stored
+answer.
 """
 
 from __future__ import annotations
@@ -20,11 +21,14 @@ from sqlalchemy import create_engine, text
 
 from analysis.bots import arun
 
-#: Below the default join limit (30 a minute per address, per worker), so the real
-#: `propcomm serve` admits everyone although all participants share one address.
-PARTICIPANTS = 28
-#: Answers acknowledged across all participants before the server is killed.
-KILL_AFTER = 80
+#: Participants mid-session when the server is killed, per database: every one of them
+#: comes from loopback, so the server runs with the join limit raised.
+PARTICIPANTS = {"postgres": 200, "sqlite": 40}
+#: Answers acknowledged across all participants before the server is killed, as a share
+#: of all answers: most sessions are then mid-way.
+KILL_AT = 0.3
+#: `propcomm serve --join-rate-limit`: all participants share one address.
+JOIN_LIMIT = {"JOIN_RATE_LIMIT": "100000 per minute"}
 
 pytestmark = pytest.mark.slow
 
@@ -41,7 +45,7 @@ def make_study(ops: Any, env: dict[str, str], folder: Path, properties: tuple[st
     slug = f"crash-{len(properties)}-{lease_minutes}"
     manifest = ops.write_manifest(folder / slug, "rating", properties=properties)
     ops.propcomm(env, "db", "upgrade")
-    ops.propcomm(env, "study", "create", "--kind", "rating", "--slug", slug,
+    ops.propcomm(env, "study", "create", "--draft-consent", "--kind", "rating", "--slug", slug,
                  "--clips", str(manifest), "--lease-minutes", str(lease_minutes))
     return slug
 
@@ -67,7 +71,7 @@ def check_resume(walkers: list[Any], stored: dict[str, list[tuple[int, int]]], u
                 assert shown["index"] == len(pairs), f"participant {w.number}: {shown}"
 
 
-async def run_until_killed(ops: Any, server: Any, slug: str, walkers: list[Any]) -> None:
+async def run_until_killed(ops: Any, server: Any, walkers: list[Any], kill_after: int) -> None:
     """Join everyone, let them answer, and SIGKILL the server group mid-way."""
     async with httpx.AsyncClient(base_url=server.url, timeout=60) as client:
         await asyncio.gather(*(arun(w, client, until="ready") for w in walkers))
@@ -75,7 +79,7 @@ async def run_until_killed(ops: Any, server: Any, slug: str, walkers: list[Any])
         for w in walkers:
             w.pace_s = ops.paced(0.05, seed=w.number)
         tasks = [asyncio.create_task(arun(w, client)) for w in walkers]
-        while sum(len(w.acked) for w in walkers) < KILL_AFTER:
+        while sum(len(w.acked) for w in walkers) < kill_after:
             assert not all(t.done() for t in tasks), "sessions ended before the kill"
             await asyncio.sleep(0.01)
         await asyncio.to_thread(server.kill)
@@ -106,13 +110,15 @@ def test_acknowledged_answers_survive_sigkill(ops: Any, ops_env: dict[str, str],
                                               server_name: str) -> None:
     env = {**ops_env, "DATABASE_URL": database}
     slug = make_study(ops, env, tmp_path, ("hot", "cold", "heavy", "light"))
-    server = serve(env, workers=3, server=server_name)
-    walkers = [ops.walker(n, slug) for n in range(PARTICIPANTS)]
+    server = serve(env, workers=3, server=server_name, config=JOIN_LIMIT)
+    backend = "postgres" if database.startswith("postgresql") else "sqlite"
+    walkers = [ops.walker(n, slug) for n in range(PARTICIPANTS[backend])]
+    trials = 8  # four properties by two repetitions
 
-    asyncio.run(run_until_killed(ops, server, slug, walkers))
+    asyncio.run(run_until_killed(ops, server, walkers, int(KILL_AT * trials * len(walkers))))
     assert not [w.refusals for w in walkers if w.refusals]
     unfinished = [w for w in walkers if len(w.acked) < w.trial_count]
-    assert unfinished, "the kill came after every session had finished"
+    assert len(unfinished) > len(walkers) // 2, "the kill came after most sessions had finished"
 
     acknowledged = sum(len(w.acked) for w in walkers)
     lost_replies = sum(len(w.in_flight) for w in walkers)
@@ -155,6 +161,17 @@ def row_progress(client: httpx.Client, slug: str) -> dict[int, tuple[int, ...]]:
     return {int(r[0]): tuple(int(x) for x in r[1:]) for r in cells}
 
 
+def row_of(database: str, walker: Any) -> int:
+    """Return the design row a walker's participant holds (the API never says it)."""
+    engine = create_engine(database)
+    try:
+        with engine.connect() as conn:
+            return int(conn.execute(text('SELECT "row" FROM participants WHERE token = :t'),
+                                    {"t": walker.token}).scalar_one())
+    finally:
+        engine.dispose()
+
+
 def lease_of(database: str, token: str) -> datetime:
     """Return when a participant's lease ends."""
     engine = create_engine(database)
@@ -193,7 +210,8 @@ def test_an_abandoned_session_returns_its_row_after_the_lease(
     before = datetime.now(UTC)
     asyncio.run(join_and_walk(server.url, [quitter], answers=1))
     after = datetime.now(UTC)
-    assert sorted(w.row for w in [*finishers, quitter]) == [0, 1, 2, 3] and quitter.row == 3
+    assert sorted(row_of(database, w) for w in [*finishers, quitter]) == [0, 1, 2, 3]
+    assert row_of(database, quitter) == 3
     # The lease runs one minute from the quitter's last answer.
     lease = lease_of(database, quitter.token)
     slack = timedelta(seconds=1)
@@ -202,7 +220,7 @@ def test_an_abandoned_session_returns_its_row_after_the_lease(
     # While the quitter's lease holds, every row has one participant: a newcomer gets row 0.
     early = ops.walker(10, slug)
     asyncio.run(join_and_walk(server.url, [early]))
-    assert early.row == 0 and early.finished
+    assert row_of(database, early) == 0 and early.finished
     assert row_progress(dashboard, slug)[3] == (1, 0, 1, 0)
 
     time.sleep(max(0.0, (lease - datetime.now(UTC)).total_seconds()) + 1)
@@ -213,6 +231,6 @@ def test_an_abandoned_session_returns_its_row_after_the_lease(
     # Row 3 is empty again, so the next arrival takes it rather than row 1.
     late = ops.walker(11, slug)
     asyncio.run(join_and_walk(server.url, [late], answers=0))
-    assert late.row == 3
+    assert row_of(database, late) == 3
     assert row_progress(dashboard, slug)[3] == (2, 0, 1, 1)
     dashboard.close()

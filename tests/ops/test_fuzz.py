@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import httpx
 import pytest
 import schemathesis
 from hypothesis import HealthCheck, given, settings
@@ -24,7 +25,7 @@ from schemathesis.specs.openapi.checks import (
 )
 from sqlalchemy import create_engine, inspect, text
 
-from analysis.bots import flask_transport, run
+from analysis.bots import flask_transport, httpx_transport, run
 
 pytestmark = pytest.mark.slow
 
@@ -123,3 +124,69 @@ def test_fuzzed_requests_never_fail_the_server_nor_write_when_refused(
         assert any(c >= 400 for c in codes), (label, codes)
     assert any(c < 300 for codes in seen.values() for c in codes), seen
     print({label: sorted(codes) for label, codes in seen.items()})
+
+
+#: What the CLI run is told beyond the document: one real participant per study, so
+#: the operations reach past 404; and that an answer refused for its timing (422, field
+#: "timing": sent before the clip could have played) is the viewing rule, not a schema
+#: mismatch: a schema-valid answer is accepted once its trial was served and watched.
+SCHEMATHESIS_CONFIG = """
+[parameters]
+token = "{token}"
+
+[[operations]]
+include-name = "POST /api/v1/participants/{{token}}/trials/{{index}}"
+checks.positive_data_acceptance.expected-statuses = ["2xx", "404", "409", "422", "429"]
+"""
+
+
+@pytest.mark.parametrize("backend", ["sqlite", pytest.param("postgres",
+                                                            marks=pytest.mark.postgres)])
+def test_schemathesis_with_every_check_finds_nothing_against_a_live_server(
+        ops: Any, manifest: Any, tmp_path: Path, backend: str, request: Any) -> None:
+    import shutil
+    import subprocess
+    import sys
+    import threading
+
+    from werkzeug.serving import make_server
+
+    from study import create_app
+    from study.db import dispose_engine, upgrade
+    from study.studies import StudySettings, create_study
+
+    url = (f"sqlite:///{tmp_path / 'live.db'}" if backend == "sqlite"
+           else request.getfixturevalue("pg_database"))
+    upgrade(url)
+    app = create_app({"DATABASE_URL": url, "SECRET_KEY": "fuzz",
+                      "JOIN_RATE_LIMIT": "1000000 per minute"})
+    kinds = {"rating": "rating", "recognition": "recognition", "element-recognition": "rating"}
+    with app.extensions["propcomm.sessions"]() as session, session.begin():
+        for kind, clips in kinds.items():
+            create_study(session, StudySettings(
+                kind=kind, slug=f"live-{kind}", plausible=kind == "recognition",
+                manifest=str(manifest(tmp_path / kind, clips))))
+    server = make_server("127.0.0.1", 0, app, threaded=True)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    base = f"http://127.0.0.1:{server.server_port}"
+    st = shutil.which("schemathesis") or str(Path(sys.executable).with_name("schemathesis"))
+    try:
+        documents = ["/api/v1/openapi.json",
+                     *(f"/api/v1/studies/live-{kind}/openapi.json" for kind in kinds)]
+        for number, document in enumerate(documents):
+            slug = document.split("/")[4] if "/studies/" in document else "live-rating"
+            walker = ops.walker(number, slug)
+            with httpx.Client(base_url=base) as client:
+                run(walker, httpx_transport(client), until="consent")
+            config = tmp_path / f"schemathesis-{number}.toml"
+            config.write_text(SCHEMATHESIS_CONFIG.format(token=walker.token))
+            done = subprocess.run(
+                [st, "--config-file", str(config), "run", base + document, "--url", base,
+                 "--checks", "all", "--max-examples", "25", "--seed", "1",
+                 "--no-color"], capture_output=True, text=True, timeout=900, cwd=tmp_path)
+            assert done.returncode == 0, f"{document}:\n{done.stdout[-6000:]}"
+    finally:
+        server.shutdown()
+        thread.join()
+        dispose_engine(url)

@@ -59,3 +59,34 @@ def test_missing_manifest_is_an_error(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="no such clip manifest"):
         contact_sheet(tmp_path / "manifest.json", tmp_path / "sheet.png")
     assert not (tmp_path / "sheet.png").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.render
+def test_a_compare_sheet_puts_two_looks_of_each_clip_side_by_side(tmp_path: Path) -> None:
+    from sim.contact_sheet import compare_sheet
+
+    jobs = [ClipJob("rating-light-rotate-r1", "rating", (ROTATE_END,), property="light",
+                    element="rotate", repetitions=1),
+            ClipJob("rating-light-tap-r1", "rating", (TAP_END,), property="light",
+                    element="tap", repetitions=1)]
+    cache = SegmentCache(tmp_path / "segments")
+    sets = {look: build_set(jobs[: 2 if look == "room" else 1], tmp_path / look, "rating",
+                            RenderSettings(96, 54, 4, look=look), workers=1, cache=cache,
+                            progress=False).manifest for look in ("plain", "room")}
+    out = tmp_path / "compare.png"
+    # Only the clips both sets hold get a row.
+    assert compare_sheet(sets["plain"], sets["room"], out, frames=2, thumb_width=64) == 1
+    sheet = np.asarray(Image.open(out).convert("RGB")).astype(int)
+    y = 14 + 8 + 18  # below the header line, inside the first row's thumbnails
+    half = 2 * (64 + 4)
+    plain = sheet[y, LABEL_WIDTH:LABEL_WIDTH + 64]
+    room = sheet[y, LABEL_WIDTH + half + 12:LABEL_WIDTH + half + 12 + 64]
+    # Both halves show a frame, and the looks differ (walls behind the robot in the room).
+    assert np.any(plain != BACKGROUND) and np.any(room != BACKGROUND)
+    assert np.abs(plain - room).mean() > 5
+    with pytest.raises(ValueError, match="share no clip id"):
+        other = build_set([ClipJob("familiarisation-a", "familiarisation", (TAP_END,))],
+                          tmp_path / "other", "x", RenderSettings(96, 54, 4), workers=1,
+                          cache=cache, progress=False).manifest
+        compare_sheet(sets["plain"], other, tmp_path / "none.png")

@@ -18,18 +18,15 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from planner.catalogue import load_catalogue
-from planner.common.cli import main
 from planner.generator import plan_sequence
 from planner.plan import TRANSITION, Plan
 from planner.timings import load_timings
 from sim.execute import Executor
 from sim.export_motion import (
     DECIMALS,
-    JointLimit,
     MotionExporter,
     MotionExportError,
     RobotMotion,
-    _slew,
     check_limits,
     motion_csv,
     motion_mcap,
@@ -158,20 +155,21 @@ def test_every_exported_position_and_velocity_is_within_the_urdf(
 
 def test_hands_open_and_close_through_the_hey5_actuators(executor: Executor,
                                                          plan_motion: RobotMotion) -> None:
+    from sim.robot import HEY5_CLOSED
+
+    # Pieces join at a shared sample, written once.
     closure = np.concatenate([
-        executor.run_motion(p.motion, p.repetitions, p.hold_in).trajectory.positions[:, -2:]
-        for p in plan_motion.parts])
+        executor.run_motion(p.motion, p.repetitions, p.hold_in).trajectory.positions[
+            int(k > 0):, -2:] for k, p in enumerate(plan_motion.parts)])
     for s, side in enumerate(("left", "right")):
         for actuator in ("thumb", "index", "mrl"):
             name = f"hand_{side}_{actuator}_joint"
             x = plan_motion.positions[:, plan_motion.joints.index(name)]
-            upper = URDF[name][1]
-            # Closure 1 is the actuator's upper limit; the grasp holds long enough to get there.
-            assert x.max() == pytest.approx(closure[:, s].max() * upper)
-            assert x[0] == pytest.approx(closure[0, s] * upper)
-            assert x[-1] == pytest.approx(closure[-1, s] * upper)
-    assert plan_motion.hand_lag_s > 0
-    assert "trail" in plan_motion.description
+            closed = HEY5_CLOSED[actuator]
+            # Closure 1 is PAL's own close value, short of the actuator's upper limit; the
+            # export writes the simulated hand as it is, since it already keeps the Hey5 pace.
+            assert closed < URDF[name][1]
+            assert x == pytest.approx(closure[:, s] * closed)
 
 
 def test_durations_equal_the_measured_timings(element: RobotMotion, plan: Plan,
@@ -215,8 +213,21 @@ def test_mcap_round_trip(plan_motion: RobotMotion, tmp_path: Path) -> None:
     assert all(list(s.name) == list(plan_motion.joints) for s in states)
     pos = np.array([s.position for s in states])
     assert pos == pytest.approx(plan_motion.positions, abs=1e-12)
+    from sim.export_motion import STAMP_EPOCH_NS
+
+    # Stamps count from the documented epoch (2025-01-01), the motion's time 0.
     stamps = np.array([s.header.stamp.sec + s.header.stamp.nanosec * 1e-9 for s in states])
-    assert stamps == pytest.approx(plan_motion.times, abs=1e-9)
+    assert stamps - STAMP_EPOCH_NS * 1e-9 == pytest.approx(plan_motion.times, abs=1e-6)
+    with path.open("rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        channels = reader.get_summary().channels.values()  # type: ignore[union-attr]
+        assert all("offered_qos_profiles" in c.metadata for c in channels)
+        boxes = [d for _, _, _, d in reader.iter_decoded_messages(topics=["/propcomm/box_pose"])]
+    assert len(boxes) == len(plan_motion.times)
+    assert boxes[0].header.frame_id == "base_footprint"
+    assert plan_motion.box is not None
+    assert [boxes[-1].pose.position.x, boxes[-1].pose.position.z] == pytest.approx(
+        plan_motion.box[-1, [0, 2]])
     assert np.all(np.diff(times) > 0)
     vel = np.array([s.velocity for s in states])
     for j, name in enumerate(plan_motion.joints):
@@ -239,27 +250,6 @@ def test_csv_has_time_then_one_column_per_joint(element: RobotMotion) -> None:
     assert values[:, 1:] == pytest.approx(element.positions, abs=WRITTEN)
 
 
-def test_slew_limits_the_rate_and_ends_exactly() -> None:
-    t = np.linspace(0.0, 4.0, 121)
-    step = np.where(t > 1.0, 6.0, 0.0)
-    out = _slew(step, t, rate=3.0)
-    assert (np.abs(np.diff(out)) <= 3.0 * np.diff(t) + 1e-12).all()
-    # It trails a step but catches up: 6 at 3 per second takes two seconds.
-    assert out[t.searchsorted(2.0)] < 6.0 and out[t.searchsorted(3.2)] == 6.0
-    # A change too late to follow is anticipated, so the last value is still exact.
-    late = np.where((t > 1.0) & (t < 3.5), 6.0, 0.0)
-    out = _slew(late, t, rate=3.0)
-    assert (np.abs(np.diff(out)) <= 3.0 * np.diff(t) + 1e-12).all()
-    assert out[0] == late[0] and out[-1] == late[-1]
-    assert (np.abs(out - late[-1]) <= 3.0 * (t[-1] - t) + 1e-12).all()
-    # An end out of reach is approached at full rate and missed by what is left.
-    far = np.full_like(t, 20.0)
-    far[0] = 0.0
-    assert _slew(far, t, rate=3.0)[-1] == pytest.approx(12.0)
-    slow = np.linspace(0.0, 1.0, 121)
-    assert _slew(slow, t, rate=3.0) == pytest.approx(slow)
-
-
 def test_a_motion_outside_the_limits_is_refused(element: RobotMotion) -> None:
     j = element.joints.index("arm_left_4_joint")
     pos = element.positions.copy()
@@ -271,6 +261,8 @@ def test_a_motion_outside_the_limits_is_refused(element: RobotMotion) -> None:
 
 
 def test_cli_writes_a_play_motion2_file(tmp_path: Path) -> None:
+    from planner.common.cli import main
+
     out = tmp_path / "smelly.yaml"
     result = CliRunner().invoke(main, ["export", "motion", "--property", "smelly", "--ratio",
                                        "2", "--format", "play_motion2", "-o", str(out)])
@@ -294,6 +286,8 @@ def test_cli_writes_a_play_motion2_file(tmp_path: Path) -> None:
 ])
 def test_bad_input_gets_a_one_line_error_and_writes_nothing(
         tmp_path: Path, args: list[str], named: str) -> None:
+    from planner.common.cli import main
+
     out = tmp_path / "motion.yaml"
     result = CliRunner().invoke(main, ["export", "motion", *args, "--format", "play_motion2",
                                        "-o", str(out)])
@@ -308,11 +302,13 @@ def test_joints_can_be_chosen(executor: Executor) -> None:
     motion = MotionExporter(executor, load_catalogue(), joints=arm[::-1]).element("move")
     assert list(motion.joints) == arm
     assert motion.positions.shape == (len(motion.times), 7)
-    assert motion.hand_lag_s == 0 and "Hey5" not in motion.description
+    assert "Hey5" not in motion.description
 
 
 @pytest.mark.slow
 def test_all_writes_every_element_and_regrasp_with_its_timing(tmp_path: Path) -> None:
+    from planner.common.cli import main
+
     out = tmp_path / "motions"
     result = CliRunner().invoke(main, ["export", "motion", "--all", "--format", "csv",
                                        "-o", str(out)])
@@ -332,25 +328,29 @@ def test_all_writes_every_element_and_regrasp_with_its_timing(tmp_path: Path) ->
         _assert_within_limits(rows[0][1:], values[:, 0], values[:, 1:], WRITTEN)
 
 
-def test_a_slight_overshoot_is_held_at_the_limit_and_reported(
+def test_a_slight_overshoot_is_held_at_the_soft_limit_and_reported(
         executor: Executor, element: RobotMotion) -> None:
+    from dataclasses import replace
+
     limits = urdf_limits()
     lim = limits["arm_left_4_joint"]
     x = element.positions[:, element.joints.index("arm_left_4_joint")]
-    # Narrow the joint's range so the simulated motion overshoots it by 5 mrad.
+    # Narrow the joint's soft range so the simulated motion overshoots it by 5 mrad.
     tight = dict(limits)
-    tight["arm_left_4_joint"] = JointLimit(lim.lower, float(x.max()) - 0.005, lim.velocity)
+    tight["arm_left_4_joint"] = replace(lim, soft_upper=float(x.max()) - 0.005)
     motion = MotionExporter(executor, load_catalogue(), limits=tight).element("fan", 2)
     held = motion.positions[:, motion.joints.index("arm_left_4_joint")]
-    assert held.max() == tight["arm_left_4_joint"].upper
+    assert held.max() == tight["arm_left_4_joint"].soft_upper
     assert motion.clamped == {"arm_left_4_joint": pytest.approx(0.005, abs=1e-5)}
     assert "arm_left_4_joint" in motion.description
-    tight["arm_left_4_joint"] = JointLimit(lim.lower, float(x.max()) - 0.05, lim.velocity)
-    with pytest.raises(MotionExportError, match="arm_left_4_joint .* leaves the model's limits"):
+    tight["arm_left_4_joint"] = replace(lim, soft_upper=float(x.max()) - 0.05)
+    with pytest.raises(MotionExportError,
+                       match="arm_left_4_joint .* leaves the model's soft limits"):
         MotionExporter(executor, load_catalogue(), limits=tight).element("fan", 2)
 
 
 def test_cli_exports_a_plan_file_as_mcap(tmp_path: Path, plan: Plan) -> None:
+    from planner.common.cli import main
     from planner.plan import save_plan
 
     plan_file = save_plan(plan, tmp_path / "plan.json")
@@ -366,7 +366,157 @@ def test_cli_exports_a_plan_file_as_mcap(tmp_path: Path, plan: Plan) -> None:
         counts = summary.statistics.channel_message_counts if summary.statistics else {}
         by_topic = {summary.channels[i].topic: n for i, n in counts.items()}
         last = max(m.log_time for _, _, m in reader.iter_messages(topics=["/joint_states"]))
-    assert topics == {"/joint_states": "cdr", "/propcomm/plan": "json"}
+    assert topics == {"/joint_states": "cdr", "/propcomm/plan": "json",
+                      "/propcomm/box_pose": "cdr", "/tf": "cdr"}
     assert by_topic["/propcomm/plan"] == 1 and by_topic["/joint_states"] > 100
-    assert last * 1e-9 == pytest.approx(math.fsum(
+    from sim.export_motion import STAMP_EPOCH_NS
+
+    assert (last - STAMP_EPOCH_NS) * 1e-9 == pytest.approx(math.fsum(
         e.duration_s for e in plan.elements), abs=len(plan.elements) * TIMING_PRECISION)
+
+
+# -- the robot's rules, on every motion `export motion --all` writes -----------------------
+
+#: PAL's `home` (tiago_dual_bringup motions file, last point): arm joints 1-7, then torso.
+PAL_HOME = (-1.1, 1.4679, 2.714, 1.7095, -1.5708, 1.3898, 0.0)
+#: Hey5 actuator speed limits in the description (rad/s): thumb, index, middle-ring-little.
+HEY5_SPEED = {"thumb": 3.35, "index": 3.35, "mrl": 3.56}
+
+
+def _soft() -> dict[str, tuple[float, float]]:
+    """Return each joint's safety-controller range, read here from the description."""
+    dist = distribution("example-robot-data")
+    path = next(f for f in dist.files or () if str(f).endswith(
+        "tiago_description/robots/tiago_dual.urdf"))
+    out = {}
+    for joint in ET.parse(Path(str(dist.locate_file(path)))).getroot().findall("joint"):
+        safety, name = joint.find("safety_controller"), str(joint.get("name"))
+        if safety is not None and name in URDF:
+            lo, hi, _ = URDF[name]
+            out[name] = (max(lo, float(safety.get("soft_lower_limit", lo))),
+                         min(hi, float(safety.get("soft_upper_limit", hi))))
+    return out
+
+
+@pytest.fixture(scope="module")
+def every(exporter: MotionExporter) -> list[RobotMotion]:
+    """Return every motion `export motion --all` writes."""
+    return exporter.every_element()
+
+
+@pytest.mark.slow
+def test_every_exported_motion_stays_inside_the_soft_limits_and_hey5_speeds(
+        every: list[RobotMotion]) -> None:
+    soft = _soft()
+    assert soft["arm_left_1_joint"][1] == pytest.approx(URDF["arm_left_1_joint"][1] - 0.07)
+    for motion in every:
+        m = _motions(play_motion2_yaml([motion], limits=urdf_limits()))[motion.key]
+        written = np.array(m["positions"]).reshape(len(m["times_from_start"]), -1)
+        for rows in (motion.positions, written):
+            for j, name in enumerate(motion.joints):
+                lo, hi = soft[name]
+                assert lo <= rows[:, j].min() and rows[:, j].max() <= hi, (motion.key, name)
+        vel = np.abs(np.diff(motion.positions, axis=0)) / np.diff(motion.times)[:, None]
+        for j, name in enumerate(motion.joints):
+            limit = URDF[name][2]
+            if name.startswith("hand_"):
+                limit = HEY5_SPEED[name.split("_")[2]]
+            assert vel[:, j].max() <= limit * (1 + 1e-6), (motion.key, name)
+
+
+@pytest.mark.slow
+def test_the_approach_leaves_pal_home_slowly_and_every_plan_starts_where_it_ends(
+        every: list[RobotMotion], executor: Executor, exporter: MotionExporter) -> None:
+    approach = next(m for m in every if m.key == "propcomm_approach")
+    first = dict(zip(approach.joints, approach.positions[0], strict=True))
+    for side in ("left", "right"):
+        assert [first[f"arm_{side}_{i}_joint"] for i in range(1, 8)] == pytest.approx(PAL_HOME)
+    assert first["torso_lift_joint"] == pytest.approx(0.15)
+    assert np.abs(approach.velocities()).max() <= 0.5
+    ex = executor.approach()
+    for i in range(len(ex.trajectory.times)):
+        q, obj = ex.sample(i)
+        executor.kin.set_object(obj)
+        assert executor.kin.collision(q, set()) is None, ex.trajectory.times[i]
+    start = approach.positions[-1]
+    from_none = [m for m in every if m.parts[0].hold_in == "none" and m.key != approach.key]
+    assert from_none and all(np.abs(m.positions[0] - start).max() < 1e-9 for m in from_none)
+    resets = [m for m in every if m.key.startswith("propcomm_reset_after_")]
+    transports = {f"propcomm_reset_after_{m.key.removeprefix('propcomm_')}" for m in every
+                  if m.parts[0].motion in {x.name for x in load_catalogue().motions
+                                           if x.stage == "transport"}}
+    missing = {f"propcomm_reset_after_{k.removeprefix('propcomm_')}" for k in exporter.no_reset}
+    assert {r.key for r in resets} | missing == transports
+    # Only the box turned over cannot be set down again by the arms (the forearms hit the
+    # table); no plan ends with it.
+    assert set(exporter.no_reset) <= {"propcomm_turn_over_while_move_r1"}
+    for reset in resets:
+        assert np.abs(reset.positions[-1] - start).max() < 1e-9, reset.key
+        assert reset.box is not None
+        put = reset.box[int(np.searchsorted(reset.times, reset.parts[0].duration_s * 0.9))]
+        assert put[:3] == pytest.approx(executor.kin.scene.object_xyz("initial"), abs=0.015)
+        assert np.abs(reset.velocities()).max() <= 0.5
+
+
+def test_plans_start_from_the_empty_hold_where_the_approach_ends() -> None:
+    from planner.common.method import PROPERTIES
+
+    for mode in ("measured", "none"):
+        for prop in PROPERTIES:
+            for ratio in (1.0, 1.5, 2.0, 2.5, 3.0):
+                plan = plan_sequence(prop, ratio, transitions=mode)
+                assert plan.elements[0].hold_in == "none", (mode, prop, ratio)
+
+
+@pytest.mark.slow
+def test_every_carried_box_moves_only_once_its_grips_are_closed(executor: Executor) -> None:
+    from sim.kinematics import INDEX
+
+    catalogue = load_catalogue()
+    runs = [executor.run_motion(m, 1, m.hold_in[0]) for m in catalogue.motions]
+    runs += [executor.run_transition(t.from_hold, t.to_hold) for t in catalogue.transitions]
+    runs.append(executor.reset(executor.run_motion("move"), "both_middle"))
+    for run in runs:
+        box = run.object_poses[:, :3, 3]
+        moving = np.flatnonzero(np.linalg.norm(np.diff(box, axis=0), axis=1) > 1e-6) + 1
+        carried = [i for i in moving if run.carried_by[i]]
+        assert carried or not moving.size or run.motion.startswith("reset"), run.motion
+        for i in carried:
+            for side, grip in run.carried_by[i].items():
+                closure = run.trajectory.positions[i, INDEX[f"hand_{side}"]]
+                assert closure >= grip - 1e-6, (run.motion, side, run.trajectory.times[i])
+
+
+def test_a_box_moving_before_its_grip_closes_is_refused(executor: Executor) -> None:
+    from dataclasses import replace
+
+    from sim.export_motion import Part, check_grips
+    from sim.kinematics import INDEX
+
+    run = executor.run_motion("grasp from middle")
+    q = run.trajectory.positions.copy()
+    lifting = next(i for i in range(1, len(q)) if np.linalg.norm(
+        run.object_poses[i, :3, 3] - run.object_poses[i - 1, :3, 3]) > 1e-6)
+    q[lifting:, INDEX["hand_left"]] = 0.5
+    bad = replace(run, trajectory=replace(run.trajectory, positions=q))
+    part = Part(run.motion, 1, "none", "both_middle", False, 0.0, run.duration_s)
+    with pytest.raises(MotionExportError, match=r"grasp from middle.*left hand.*50% closed"):
+        check_grips("propcomm_test", [(bad, part)])
+
+
+def test_the_scene_file_holds_the_table_and_box_in_base_footprint() -> None:
+    from sim.export_motion import moveit_scene
+    from sim.scene import load_scene
+
+    scene = load_scene()
+    lines = moveit_scene(scene).splitlines()
+    assert lines[0] == "propcomm" and lines[-1] == "."
+    table = lines.index("* table")
+    top = scene.data["table"]["height"] - scene.data["table"]["top_thickness"] / 2
+    assert [float(v) for v in lines[table + 1].split()] == pytest.approx(
+        [*scene.data["table"]["center_xy"], top])
+    box = lines.index("* box")
+    assert [float(v) for v in lines[box + 1].split()] == pytest.approx(
+        list(scene.object_xyz("initial")))
+    assert [float(v) for v in lines[box + 5].split()] == pytest.approx(
+        list(scene.object_size))

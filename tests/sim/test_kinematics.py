@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim.execute import Executor, frame_rotation
+from sim.execute import Executor
+from sim.poses import frame_rotation
 from sim.kinematics import Kinematics, arm_slice, pose
 from sim.robot import KEEP_JOINTS, reduced_urdf_text
 
@@ -23,7 +24,7 @@ def test_reduced_model_keeps_torso_head_arms_and_fingers(kinematics: Kinematics)
 def test_ik_reaches_a_reachable_target_within_limits(executor: Executor) -> None:
     """DLS IK puts the hand on a pose in front of the robot and respects joint limits."""
     target = pose([0.55, 0.2, 0.95], frame_rotation([1, 0, 0], [0, -1, 0]))
-    q, ok, pos, rot = executor._solve("left", target, executor.home)
+    q, ok, pos, rot = executor.poses.solve("left", target, executor.home)
     assert ok and pos < 0.006 and rot < 0.12
     lo, hi = executor.kin.limits("left")
     arm = q[arm_slice("left")]
@@ -35,7 +36,7 @@ def test_ik_reaches_a_reachable_target_within_limits(executor: Executor) -> None
 def test_ik_reports_an_unreachable_target(executor: Executor) -> None:
     """A target 2 m away is reported as not reached rather than silently approximated."""
     target = pose([2.5, 0.2, 1.0], frame_rotation([1, 0, 0], [0, -1, 0]))
-    _, ok, pos, _ = executor._solve("left", target, executor.home)
+    _, ok, pos, _ = executor.poses.solve("left", target, executor.home)
     assert not ok and pos > 1.0
 
 
@@ -46,7 +47,7 @@ def test_collision_flags_a_hand_in_the_table(executor: Executor) -> None:
     assert kin.collision(executor.home, False) is None
     top = kin.scene.data["table"]["height"]
     target = pose([0.75, 0.35, top - 0.03], frame_rotation([1, 0, 0], [0, 0, -1]))
-    q, _, pos, _ = executor._solve("left", target, executor.home, slack=np.pi, reach=0.02)
+    q, _, pos, _ = executor.poses.solve("left", target, executor.home, slack=np.pi, reach=0.02)
     assert pos < 0.02
     hit = kin.collision(q, False)
     assert hit is not None and "table" in hit

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from planner.catalogue import load_catalogue
-from sim.execute import Execution, Executor
+from sim.execute import Executor
+from sim.execution import Execution
 from sim.motions import MotionData
 from sim.trajectory import UnreachableSubgoal
 

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from planner.catalogue import load_catalogue
-from sim.execute import Execution, Executor
+from sim.execute import Executor
+from sim.execution import Execution
 from sim.kinematics import INDEX, arm_slice
 from sim.motions import MotionData, MotionDataError, load_motion_data
 from sim.trajectory import MotionPlanningError

@@ -563,7 +563,6 @@ def test_waiting_answerable_in_ms_is_enough(client, db_url, new_study, rating_ma
 def test_export_marks_simulated_participants_and_answers(client, db_url, new_study,
                                                          rating_manifest):
     from study.export import CODEBOOK, export_frames
-
     from study.participant.credentials import HEADER, issue_for
 
     slug = new_study("rating", rating_manifest)

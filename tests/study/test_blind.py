@@ -3,17 +3,23 @@
 from __future__ import annotations
 
 import json
+import math
+import os
 import re
-import time
+from collections import Counter
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
+import pytest
 from flask.testing import FlaskClient
 
+from analysis.bots import Call, Reply, Walker, run
 from study.db import session_factory
-from study.design import PROPERTIES
+from study.design import PROPERTIES, trial_list
 from study.models import Study
-from study.stimuli import public_id, stimulus_map, study_stimulus_map
+from study.stimuli import copy_public_files, public_id, stimulus_map, study_stimulus_map
+from study.trial_types import trial_type
 
 from .conftest import RATING_CLIPS
 from .manifests import entry, recognition_entries, write_manifest
@@ -40,6 +46,13 @@ class Recorder:
     def post(self, url: str, **kw: Any) -> Any:
         return self._keep(url, self.client.post(url, **kw))
 
+    def send(self, call: Call) -> Reply:
+        """Send a Walker's call as the page script would, and keep the reply."""
+        reply = self._keep(call.path, self.client.open(
+            call.path, method=call.method, json=call.body, headers=dict(call.headers)))
+        body = reply.get_json(silent=True)
+        return Reply(reply.status_code, body, dict(reply.headers))
+
 
 def with_posters(clips: list[dict[str, Any]], folder: Path) -> list[dict[str, Any]]:
     """Give every clip a poster file, so poster addresses and headers are checked too."""
@@ -50,34 +63,41 @@ def with_posters(clips: list[dict[str, Any]], folder: Path) -> list[dict[str, An
     return clips
 
 
+class Page:
+    """What the session page does around each answer: fetch the clips, then answer."""
+
+    def __init__(self, browser: Recorder, answer: Callable[[dict[str, Any]], dict[str, Any]]
+                 ) -> None:
+        self.browser, self.give = browser, answer
+        self.trials: list[dict[str, Any]] = []
+
+    def demographics(self) -> dict[str, Any]:
+        return {"age": 40, "gender": "male"}
+
+    def answer(self, trial: Mapping[str, Any]) -> dict[str, Any]:
+        self.trials.append(dict(trial))
+        for url in (trial["clip_url"], trial["poster_url"], trial["next_clip_url"]):
+            if url:
+                assert self.browser.get(url).status_code == 200, url
+        self.browser.get(trial["clip_url"], headers={"Range": "bytes=0-99"})
+        return self.give(dict(trial))
+
+    def post(self) -> dict[str, Any]:
+        return {"comments": ""}
+
+
 def walk_session(browser: Recorder, slug: str, answer: Any) -> list[dict[str, Any]]:
     """Walk one participant through pages and API as the page script does; return the trials."""
     browser.get(f"/s/{slug}")
-    token = browser.post(f"{API}/studies/{slug}/participants", json={}).get_json()["token"]
-    page = browser.get(f"/p/{token}").get_data(True)
-    for src in re.findall(r'src="(/clips/[^"]+)"', page):
+    page = Page(browser, answer)
+    walker = run(Walker(slug, page, simulated=False), browser.send, until="joined")
+    html = browser.get(f"/p/{walker.token}").get_data(True)
+    for src in re.findall(r'src="(/clips/[^"]+)"', html):
         assert browser.get(src).status_code == 200
-    base = f"{API}/participants/{token}"
-    browser.get(base)
-    browser.post(f"{base}/consent", json={"agree": True})
-    browser.post(f"{base}/demographics", json={"age": 40, "gender": "male"})
-    browser.post(f"{base}/instructions", json={})
-    trials = []
-    while True:
-        trial = browser.get(f"{base}/trials/next").get_json()
-        if trial.get("done"):
-            break
-        trials.append(trial)
-        for url in (trial["clip_url"], trial["poster_url"], trial["next_clip_url"]):
-            if url:
-                assert browser.get(url).status_code == 200, url
-        browser.get(trial["clip_url"], headers={"Range": "bytes=0-99"})
-        time.sleep(trial["answerable_in_ms"] / 1000)
-        r = browser.post(f"{base}/trials/{trial['index']}", json=answer(trial))
-        assert r.status_code == 201, r.get_json()
-    browser.post(f"{base}/post", json={"comments": ""})
-    browser.get(base)
-    return trials
+    run(walker, browser.send)
+    assert walker.refusals == [] and walker.finished, walker.refusals
+    browser.get(walker.base)
+    return page.trials
 
 
 def words(text: str, names: list[str]) -> list[str]:
@@ -170,3 +190,132 @@ def test_public_names_are_keyed_per_study(db_url, new_study, rating_manifest):
         assert stimulus_map(study) == one
         assert all(public_id(study.stimulus_key, clip) == name for name, clip in one.items())
     assert public_id("k", "a") == public_id("k", "a") != public_id("k", "b")
+
+
+# --- the attacker: the public code, and everything the server's replies and headers carry --
+
+ATTACK_RATIOS = (1.0, 2.0)
+#: Fixed stimulus keys, so the walk is deterministic; over keys the attacker's expected
+#: accuracy is exactly chance (a keyed relabelling of a balanced square).
+ATTACK_KEYS = [f"attack-key-{i}" for i in range(8)]
+CHANCE = 1 / len(PROPERTIES)
+
+
+def binomial_bound(n: int, p: float, alpha: float = 0.001) -> float:
+    """Return the accuracy that n guesses at chance p reach with probability below alpha."""
+    tail = 0.0
+    for k in range(n, -1, -1):
+        tail += math.comb(n, k) * p**k * (1 - p) ** (n - k)
+        if tail > alpha:
+            return (k + 1) / n
+    return 0.0
+
+
+def _replied_rows(browser: Recorder) -> set[int]:
+    """Return every design row any JSON reply carried (none, when the server is blind)."""
+    rows: set[int] = set()
+    for _url, _status, _headers, body in browser.seen:
+        for found in re.findall(r'"row":\s*(\d+)', body):
+            rows.add(int(found))
+    return rows
+
+
+def _by_public_code(clips: list[dict[str, Any]], rows: set[int], n: int) -> list[str]:
+    """Guess each trial's property with the public design (the published order, no key)."""
+    candidates = sorted(rows) or range(trial_type("recognition").rows(clips))
+    orders = [trial_list("recognition", clips, row) for row in candidates]
+    return [Counter(order[i].property for order in orders).most_common(1)[0][0]
+            for i in range(n)]
+
+
+def _by_validators(browser: Recorder, trials: list[dict[str, Any]],
+                   clips: list[dict[str, Any]], header: str) -> list[str]:
+    """Guess by sorting the session's clips on a validator and reading them in manifest order."""
+    tags = {url: headers.get(header, "") for url, _s, headers, _b in browser.seen}
+    shown = sorted({t["clip_id"] for t in trials},
+                   key=lambda c: next(v for u, v in tags.items() if f"/{c}." in u or
+                                      u.endswith(f"/{c}")))
+    rank = {clip_id: i for i, clip_id in enumerate(shown)}
+    return [clips[rank[t["clip_id"]]]["property"] for t in trials]
+
+
+@pytest.mark.slow
+def test_an_attacker_with_the_code_and_every_reply_scores_at_chance(
+    client, db_url, new_study, tmp_path, clip_source
+):
+    folder = tmp_path / "attack"
+    clips = with_posters(recognition_entries(ATTACK_RATIOS, PROPERTIES), folder)
+    manifest = write_manifest(folder, "recognition", clips, clip_source)
+    records = [{k: c[k] for k in ("id", "kind", "property", "time_ratio")} for c in clips]
+    hits: Counter[str] = Counter()
+    total = 0
+    for number, key in enumerate(ATTACK_KEYS):
+        slug = new_study("recognition", manifest, slug=f"attack-{number}")
+        with session_factory(db_url)() as s:
+            s.query(Study).filter_by(slug=slug).update({"stimulus_key": key})
+            s.commit()
+        browser = Recorder(client)
+        trials = walk_session(browser, slug, lambda t: {"chosen": "hot"})
+        truth = {name: next(c["property"] for c in clips if c["id"] == clip_id)
+                 for name, clip_id in study_stimulus_map(db_url, slug).items()}
+        actual = [truth[t["clip_id"]] for t in trials]
+        with session_factory(db_url)() as s:
+            row = s.query(Study).filter_by(slug=slug).one().participants[0].row
+        guesses = {
+            "public code": _by_public_code(records, _replied_rows(browser), len(trials)),
+            "ETag order": _by_validators(browser, trials, clips, "ETag"),
+            "Last-Modified order": _by_validators(browser, trials, clips, "Last-Modified"),
+        }
+        # The same attack with the study's key and the participant's row is exact: only
+        # the key (and the row, which no reply carries) stands between the code and the answers.
+        keyed = [t.property for t in trial_list("recognition", records, row, key=key)]
+        assert keyed == actual
+        for name, guess in guesses.items():
+            hits[name] += sum(g == a for g, a in zip(guess, actual, strict=True))
+        total += len(trials)
+    assert total == len(ATTACK_KEYS) * len(ATTACK_RATIOS) * len(PROPERTIES)
+    bound = binomial_bound(total, CHANCE)
+    scores = {name: hit / total for name, hit in hits.items()}
+    assert all(score < bound for score in scores.values()), (scores, bound)
+
+
+def test_clip_validators_come_from_a_keyed_hash_of_the_content(
+    client, db_url, new_study, rating_manifest
+):
+    one = new_study("rating", rating_manifest, slug="tag-one")
+    two = new_study("rating", rating_manifest, slug="tag-two")
+    replies = {}
+    for slug in (one, two):
+        for name, clip_id in study_stimulus_map(db_url, slug).items():
+            r = client.get(f"/clips/{slug}/{name}")
+            assert r.status_code == 200, (slug, name)
+            replies[slug, clip_id] = r
+    for slug in (one, two):
+        mine = [r for (s, _c), r in replies.items() if s == slug]
+        # One time for every clip of a study, so no clip's time tells the render order.
+        assert len({r.headers["Last-Modified"] for r in mine}) == 1
+        # The test clips are copies of one file: one content, one tag within a study.
+        assert len({r.headers["ETag"] for r in mine}) == 1
+        assert all(re.fullmatch(r'"[0-9a-f]{20}"', r.headers["ETag"]) for r in mine)
+    # The same content gets unrelated tags in two studies.
+    assert {r.headers["ETag"] for (s, _c), r in replies.items() if s == one}.isdisjoint(
+        {r.headers["ETag"] for (s, _c), r in replies.items() if s == two})
+    # Touching a file (a copy, a restore) leaves its tag; a revalidation is a 304.
+    some = next(iter(study_stimulus_map(db_url, one)))
+    first = client.get(f"/clips/{one}/{some}")
+    clip_path = Path(rating_manifest).parent / f"{study_stimulus_map(db_url, one)[some]}.mp4"
+    os.utime(clip_path, (1_000_000_000, 1_000_000_000))
+    again = client.get(f"/clips/{one}/{some}",
+                       headers={"If-None-Match": first.headers["ETag"]})
+    assert again.status_code == 304 and again.headers["ETag"] == first.headers["ETag"]
+
+
+def test_study_stimuli_writes_shuffled_files_with_one_time(db_url, new_study, rating_manifest,
+                                                            tmp_path):
+    slug = new_study("rating", rating_manifest, slug="copied")
+    written = copy_public_files(db_url, slug, tmp_path / "out")
+    mapping = study_stimulus_map(db_url, slug)
+    assert sorted(p.stem for p in written) == sorted(mapping)
+    # Written in the order of the public names (a keyed hash), never the manifest's.
+    assert [p.stem for p in written] == sorted(mapping)
+    assert len({p.stat().st_mtime_ns for p in written}) == 1

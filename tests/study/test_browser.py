@@ -808,6 +808,7 @@ def test_clip_question_and_next_fit_in_the_window(
     page = device(browser, size)
     page.goto(at_trials(page, served.url, "fit", language))
     wait_until_answerable(page, FIELDSETS[kind][0][1:])
+    screenshot(page, f"fit-{kind}-{size}-{language}")
     bottom = check_in_view(page, kind)
     # An attention check's note makes the trial taller: the layout makes room for it too.
     page.evaluate("""() => { const note = document.getElementById('catch-instruction');

@@ -16,8 +16,16 @@ from study.participant.service import VIEWING_TOLERANCE_S
 from study.studies import EXCLUSION_DEFAULTS
 
 
+#: What fills the default consent's blanks; `run` adds it to a `study create` without any.
+FILLED = ["--researcher", "Dr Ada Example", "--institution", "Example University",
+          "--contact", "ada@example.org", "--retention", "five years"]
+
+
 def run(group, args: list[str], url: str, stdin: str | None = None):
     """Invoke a command group against a database and return the result."""
+    if group is study_group and args[:1] == ["create"] and not set(args) & {
+            "--researcher", "--draft-consent", "--consent-file"}:
+        args = [*args, *FILLED]
     return CliRunner().invoke(group, [*args, "--database-url", url], input=stdin)
 
 
@@ -113,12 +121,14 @@ def test_study_export_writes_the_tables_and_settings(sqlite_url, rating_manifest
         "study.json",
     ]
     settings = json.loads((out / "study.json").read_text())
-    assert settings == {
+    assert settings.items() >= {
         "schema_version": 1, "kind": "propcomm.study-export", "slug": "exp",
         "study_kind": "rating", "viewing_tolerance_s": VIEWING_TOLERANCE_S,
         "exclusion_policy": EXCLUSION_DEFAULTS, "catch_trials": 0, "offer_groups": None,
         "language": "en", "interview_questions": [],
-    }
+    }.items()
+    # What participants were shown: the default consent with its blanks filled.
+    assert "run by Dr Ada Example at Example University" in json.dumps(settings)
     with (out / "codebook.csv").open() as fh:
         documented = {(row["file"], row["column"]) for row in csv.DictReader(fh)}
     for name in ("ratings.csv", "participants.csv", "stimuli.csv"):
@@ -247,10 +257,11 @@ def test_serve_runs_granian_by_default_and_its_workers_get_the_join_limit(monkey
     monkeypatch.setattr("study.cli._run_granian", lambda *args: runs.append(args))
     monkeypatch.delenv("PROPCOMM_JOIN_RATE_LIMIT", raising=False)
     monkeypatch.delenv("PROPCOMM_SERVER", raising=False)
+    monkeypatch.delenv("PROPCOMM_SERVER_PID", raising=False)
     result = CliRunner().invoke(serve, ["--workers", "3", "--threads", "5", "--no-access-log",
                                         "--join-rate-limit", "9 per second"])
     assert result.exit_code == 0, result.output
-    assert runs == [("127.0.0.1", 8000, 3, 5, False)]
+    assert runs == [("127.0.0.1", 5000, 3, 5, False)]  # the demo's port
     assert "granian workers" in result.output
     # granian's workers build the app themselves, from the environment serve set.
     assert granian_app().config["JOIN_RATE_LIMIT"] == "9 per second"
@@ -270,3 +281,91 @@ def test_study_create_offers_groups_only_where_they_can_be_answered(
                           str(rating_manifest), "--offer-groups"], sqlite_url)
     assert r.exit_code != 0 and "offer_groups" in r.output
     assert studies(sqlite_url) == 1
+
+
+def created(url: str, slug: str) -> Study:
+    """Return a study as stored."""
+    with session_factory(url)() as s:
+        return s.scalars(select(Study).where(Study.slug == slug)).one()
+
+
+def test_the_default_consent_is_refused_with_its_blanks_unfilled(sqlite_url, rating_manifest):
+    for language in ("en", "ja"):
+        base = ["create", "--kind", "rating", "--slug", f"c-{language}", "--clips",
+                str(rating_manifest), "--language", language]
+        r = run(study_group, [*base, "--researcher", "Dr A", "--retention", "a year"],
+                sqlite_url)
+        assert r.exit_code == 1, r.output
+        assert "leaves {institution}, {contact} unfilled" in r.output
+        assert "--institution (the university or company)" in r.output
+        assert "--contact (an email address" in r.output and "--consent-file" in r.output
+        assert studies(sqlite_url) == 0
+    r = run(study_group, ["create", "--kind", "rating", "--slug", "pilot", "--clips",
+                          str(rating_manifest), "--draft-consent"], sqlite_url)
+    assert r.exit_code == 0 and "{researcher}" in created(sqlite_url, "pilot").consent_text
+
+
+def test_a_japanese_study_gets_japanese_defaults_filled(sqlite_url, rating_manifest):
+    r = run(study_group, ["create", "--kind", "rating", "--slug", "jp", "--clips",
+                          str(rating_manifest), "--language", "ja", "--researcher", "山田花子",
+                          "--institution", "例大学", "--contact", "yamada@example.jp",
+                          "--retention", "5年間"], sqlite_url)
+    assert r.exit_code == 0 and "warning" not in r.output, r.output
+    study = created(sqlite_url, "jp")
+    assert study.consent_text.startswith("例大学の山田花子が行う研究")
+    assert "保存期間は5年間です" in study.consent_text and "yamada@example.jp" in study.consent_text
+    assert study.title == "評定の調査 jp"
+    assert len(study.post_prompts) == 2
+    assert all("ロボット" in p or "動き" in p for p in study.post_prompts)
+    r = run(study_group, ["create", "--kind", "rating", "--slug", "en", "--clips",
+                          str(rating_manifest)], sqlite_url)
+    english = created(sqlite_url, "en")
+    assert english.title == "Rating study en" and "Dr Ada Example" in english.consent_text
+    assert english.post_prompts[0].startswith("Which of the robot's behaviours")
+
+
+def test_a_text_in_another_language_than_the_study_is_warned(sqlite_url, rating_manifest,
+                                                            tmp_path):
+    consent = tmp_path / "consent.txt"
+    consent.write_text("Please agree to take part.", encoding="utf-8")
+    r = run(study_group, ["create", "--kind", "rating", "--slug", "mixed", "--clips",
+                          str(rating_manifest), "--language", "ja", "--consent-file",
+                          str(consent), "--prompt", "何が分かりやすかったですか。",
+                          "--title", "Pilot"], sqlite_url)
+    assert r.exit_code == 0, r.output
+    assert "warning: the consent text looks not Japanese, but the study's language is 日本語" \
+        in r.output
+    assert "warning: the title looks not Japanese" in r.output
+    assert "closing questions" not in r.output  # those are Japanese, as the study
+    r = run(study_group, ["create", "--kind", "rating", "--slug", "mixed-en", "--clips",
+                          str(rating_manifest), "--prompt", "何が分かりやすかったですか。"],
+            sqlite_url)
+    assert r.exit_code == 0
+    assert "warning: the closing questions look" not in r.output
+    assert "warning: the closing questions looks Japanese, but the study's language is " \
+           "English (en)" in r.output
+
+
+def test_open_and_close_take_slug_as_an_option_or_an_argument(sqlite_url, rating_manifest):
+    run(study_group, ["create", "--kind", "rating", "--slug", "oc", "--clips",
+                      str(rating_manifest)], sqlite_url)
+    assert run(study_group, ["close", "--slug", "oc"], sqlite_url).output == \
+        "study 'oc' is closed\n"
+    assert created(sqlite_url, "oc").state == "closed"
+    assert run(study_group, ["open", "oc"], sqlite_url).output == "study 'oc' is open\n"
+    r = run(study_group, ["close", "oc", "--slug", "other"], sqlite_url)
+    assert r.exit_code == 2 and "two slugs given" in r.output
+    r = run(study_group, ["close"], sqlite_url)
+    assert r.exit_code == 2 and "name the study: --slug SLUG" in r.output
+    assert created(sqlite_url, "oc").state == "open"
+
+
+def test_the_printed_link_uses_the_public_url_or_the_demo_port(sqlite_url, rating_manifest,
+                                                               monkeypatch):
+    monkeypatch.delenv("PROPCOMM_PUBLIC_URL", raising=False)
+    base = ["create", "--kind", "rating", "--clips", str(rating_manifest)]
+    r = run(study_group, [*base, "--slug", "l1"], sqlite_url)
+    assert r.output.splitlines()[-1] == "http://127.0.0.1:5000/s/l1"
+    monkeypatch.setenv("PROPCOMM_PUBLIC_URL", "https://study.example.org/")
+    r = run(study_group, [*base, "--slug", "l2"], sqlite_url)
+    assert r.output.splitlines()[-1] == "https://study.example.org/s/l2"

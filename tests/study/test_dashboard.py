@@ -264,7 +264,9 @@ def test_progress_answers_delete_and_state(url, lab, make_study, rating_manifest
     assert r.status_code == 302
     assert count(url, Participant) == 2 and count(url, Response) == 7
     # Row 1 is free again, so the next arrival takes it.
-    assert lab.post(f"{API}/studies/{slug}/participants", json={}).get_json()["row"] == 1
+    arrival = lab.post(f"{API}/studies/{slug}/participants", json={}).get_json()["token"]
+    with session_factory(url)() as s:
+        assert s.scalars(select(Participant.row).where(Participant.token == arrival)).one() == 1
     r = lab.post(f"/dashboard/studies/{slug}/close", data={"csrf_token": token})
     assert r.status_code == 302
     assert lab.post(f"{API}/studies/{slug}/participants", json={}).status_code == 403

@@ -248,8 +248,8 @@ def test_the_design_pieces_know_no_kind() -> None:
     assert set(KINDS) == {"rating", "recognition", "element-recognition"}
     source = Path(__file__).parents[2].joinpath("study", "design.py").read_text()
     assert "kind ==" not in source and "kind !=" not in source
-    for kind in KINDS:
-        assert "def " not in source or kind.replace("-", "_") + "_" not in source
+    # Each kind's design lives in its trial type's folder, not here.
+    assert [kind for kind in KINDS if f'"{kind}"' in source] == []
 
 
 def _ordinary(trials: list[Trial]) -> list[Trial]:

@@ -14,21 +14,19 @@ import pytest
 from flask.testing import FlaskClient
 from sqlalchemy import func, select
 
-from analysis.bots import Walker, flask_transport, load_clips, run
-from analysis.simulate import (
-    ElementRecognitionModel,
-    element_recognition_answer,
-    simulate_element_answers,
+from analysis.bots import (
+    Bot,
+    MustFail,
+    Walker,
+    database_readback,
+    flask_transport,
+    load_clips,
+    run,
 )
+from analysis.simulate import ElementRecognitionModel, simulate_element_answers
 from planner.utilities import TABLE2_PATH, load_utilities
 from study.db import session_factory
-from study.design import (
-    ELEMENT_RECOGNITION,
-    PROPERTIES,
-    design_rows,
-    element_recognition_choices,
-    trial_list,
-)
+from study.design import PROPERTIES, design_rows, trial_list
 from study.export import CODEBOOK, export_frames
 from study.models import Response, Study
 from study.participant.credentials import issue_for
@@ -36,6 +34,8 @@ from study.stimuli import study_stimulus_map
 from study.studies import StudyError
 from study.trial_types import answer_text, trial_type
 from study.trial_types import recognition as recognition_type
+from study.trial_types.element_recognition import KIND as ELEMENT_RECOGNITION
+from study.trial_types.element_recognition.design import choices as element_choices
 
 from .conftest import RATING_CLIPS
 from .manifests import entry, rating_entries, recognition_entries, write_manifest
@@ -60,12 +60,33 @@ def _clips(database: str, slug: str) -> list[dict[str, Any]]:
 
 
 def _fixed_bot(manifest: Path, database: str, slug: str, number: int = 0) -> Any:
-    """A bot over Table II with the rating and recognition models left at their defaults."""
-    from analysis.bots import Bot
-    from analysis.simulate import RatingModel, RecognitionModel
-
+    """A bot over Table II with every trial type's response model at its default."""
     return Bot(slug, 7, number, load_clips(manifest), load_utilities(TABLE2_PATH),
-               RatingModel(), RecognitionModel(), study_stimulus_map(database, slug))
+               stimuli=study_stimulus_map(database, slug))
+
+
+class Chooser:
+    """Answers every trial with one choice."""
+
+    def __init__(self, chosen: str) -> None:
+        self.chosen = chosen
+
+    def demographics(self) -> dict[str, Any]:
+        return {"age": 30, "gender": "female"}
+
+    def answer(self, trial: Any) -> dict[str, Any]:
+        return {"chosen": self.chosen, "rt_ms": 900}
+
+    def post(self) -> dict[str, Any]:
+        return {"comments": ""}
+
+
+def _ready(client: FlaskClient, slug: str) -> Walker:
+    """Walk a participant to the first trial."""
+    walker = run(Walker(slug, Chooser("none"), simulated=False), flask_transport(client),
+                 until="ready")
+    assert walker.refusals == [], walker.refusals
+    return walker
 
 
 def test_design_shows_every_rating_clip_once_in_balanced_orders(rating_manifest: Path) -> None:
@@ -146,28 +167,24 @@ def test_a_session_over_the_api_is_stored_and_exported_with_the_c11_columns(
     assert set(table["simulated"]) == {1}
 
 
+def _unoffered(choice: str) -> MustFail:
+    """An answer naming a choice the trial does not offer: refused, naming `chosen`."""
+    return MustFail(f"choose {choice}", "answer", 422,
+                    body=lambda a: {**a.body, "chosen": choice}, field="chosen")
+
+
 def test_a_choice_outside_the_nine_is_refused_and_nothing_stored(
     client: FlaskClient, db_url: str, new_study, rating_manifest: Path
 ) -> None:
     slug = new_study(ELEMENT_RECOGNITION, rating_manifest, slug="elements-bad")
-    token = client.post(f"{API}/studies/{slug}/participants", json={}).get_json()["token"]
-    base = f"{API}/participants/{token}"
-    client.post(f"{base}/consent", json={"agree": True})
-    client.post(f"{base}/demographics", json={"age": 30, "gender": "female"})
-    client.post(f"{base}/instructions", json={})
-    trial = client.get(f"{base}/trials/next").get_json()
-    assert trial["kind"] == ELEMENT_RECOGNITION and trial["choices"] == CHOICES
-    time.sleep(trial["answerable_in_ms"] / 1000)
-    for bad in ("warm", "temperature", "rating"):
-        r = client.post(f"{base}/trials/0", json={"chosen": bad})
-        assert r.status_code in (400, 422), r.get_json()
-        assert "chosen" in json.dumps(r.get_json())
-    r = client.post(f"{base}/trials/0", json={"rating": 2})
-    assert r.status_code in (400, 422)
-    with session_factory(db_url)() as s:
-        assert s.scalar(select(func.count()).select_from(Response)) == 0
-    r = client.post(f"{base}/trials/0", json={"chosen": "none", "rt_ms": 900})
-    assert r.status_code == 201, r.get_json()
+    refused = [_unoffered(bad) for bad in ("warm", "temperature", "rating")]
+    # A rating body is no element-recognition answer.
+    refused.append(MustFail("rating body", "answer", 422, body={"rating": 2}))
+    walker = Walker(slug, Chooser("none"), simulated=False, must_fail=refused,
+                    readback=database_readback(db_url), max_answers=1)
+    run(walker, flask_transport(client))
+    assert walker.refusals == [] and set(walker.checks) == {m.name for m in refused}
+    assert all("answers read back" in c for c in walker.checks.values())
     with session_factory(db_url)() as s:
         [stored] = s.scalars(select(Response)).all()
         assert (stored.kind, stored.chosen, stored.rating) == (ELEMENT_RECOGNITION, "none", None)
@@ -236,17 +253,18 @@ def test_bots_answer_by_the_stated_element_model() -> None:
             assert abs(shares.get(choice, 0.0) - p) < 4 * np.sqrt(p * (1 - p) / 4000) + 1e-9
 
 
-def test_the_answerer_has_the_bot_signature_and_is_seeded(rating_manifest: Path) -> None:
-    from analysis.bots import Bot
-    from analysis.simulate import RatingModel, RecognitionModel
-
-    bot = Bot("x", 3, 0, load_clips(rating_manifest), load_utilities(TABLE2_PATH),
-              RatingModel(), RecognitionModel())
+def test_the_trial_type_simulates_the_bot_seeded(rating_manifest: Path) -> None:
+    bot = Bot("x", 3, 0, load_clips(rating_manifest), load_utilities(TABLE2_PATH))
     clip = load_clips(rating_manifest)["rating-hot-fan-r2"]
     trial = {"kind": ELEMENT_RECOGNITION, "choices": CHOICES}
-    draws = [element_recognition_answer(bot, trial, "rating-hot-fan-r2", clip,
-                                        np.random.default_rng(5)) for _ in range(2)]
+    kind = trial_type(ELEMENT_RECOGNITION)
+    draws = [kind.simulate(bot, trial, "rating-hot-fan-r2", clip, np.random.default_rng(5))
+             for _ in range(2)]
     assert draws[0] == draws[1] and draws[0]["chosen"] in CHOICES and set(draws[0]) == {"chosen"}
+    # A bot given another element model answers by it.
+    sure = Bot("x", 3, 0, load_clips(rating_manifest), load_utilities(TABLE2_PATH),
+               models={ELEMENT_RECOGNITION: ElementRecognitionModel(none_logit=50.0)})
+    assert kind.simulate(sure, trial, "c", clip, np.random.default_rng(5)) == {"chosen": "none"}
 
 
 def test_offer_groups_snapshots_the_catalogue_and_offers_the_group(
@@ -264,11 +282,7 @@ def test_offer_groups_snapshots_the_catalogue_and_offers_the_group(
     assert stored == {"groups": {"temperature": ["hot", "cold"]}, "no-groups": None}
     bodies = {}
     for name in (slug, plain):
-        token = client.post(f"{API}/studies/{name}/participants", json={}).get_json()["token"]
-        base = f"{API}/participants/{token}"
-        client.post(f"{base}/consent", json={"agree": True})
-        client.post(f"{base}/demographics", json={"age": 30, "gender": "female"})
-        client.post(f"{base}/instructions", json={})
+        base = _ready(client, name).base
         bodies[name] = (base, client.get(f"{base}/trials/next").get_json())
     base, trial = bodies[slug]
     assert trial["choices"] == [*PROPERTIES, "temperature"]
@@ -279,7 +293,7 @@ def test_offer_groups_snapshots_the_catalogue_and_offers_the_group(
     # A study that offers no groups refuses a group answer, whatever the schema admits.
     r = client.post(f"{plain_base}/trials/0", json={"chosen": "temperature"})
     assert r.status_code in (400, 422) and "chosen" in json.dumps(r.get_json())
-    if "temperature" not in trial_type("recognition").answer_fields["chosen"]["enum"]:
+    if "temperature" not in recognition_type.SCHEMA_CHOICES:
         pytest.skip("the catalogue file declares no temperature group yet (planner, C12)")
     r = client.post(f"{base}/trials/0", json={"chosen": "temperature"})
     assert r.status_code == 201, r.get_json()
@@ -300,8 +314,9 @@ def test_offer_groups_is_refused_when_the_catalogue_has_none(
 
 
 def test_choices_come_from_one_place() -> None:
-    assert element_recognition_choices() == CHOICES
-    assert trial_type(ELEMENT_RECOGNITION).answer_fields["chosen"]["enum"] == CHOICES
+    assert element_choices() == CHOICES
+    schema = trial_type(ELEMENT_RECOGNITION).answer_schema()
+    assert sorted(schema["properties"]["chosen"]["enum"]) == sorted(CHOICES)
 
 
 def test_migration_0005_widens_the_kind_and_downgrades(db_url: str) -> None:
@@ -406,7 +421,7 @@ def test_study_create_on_the_command_line(tmp_path: Path, rating_manifest: Path)
     runner = CliRunner()
     assert runner.invoke(main, ["db", "upgrade", "--database-url", database]).exit_code == 0
     result = runner.invoke(main, ["study", "create", "--kind", ELEMENT_RECOGNITION, "--slug",
-                                  "el-cli", "--clips", str(rating_manifest),
+                                  "el-cli", "--clips", str(rating_manifest), "--draft-consent",
                                   "--database-url", database])
     assert result.exit_code == 0, result.output
     assert "/s/el-cli" in result.output

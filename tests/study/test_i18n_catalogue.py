@@ -42,7 +42,9 @@ LETTER = re.compile(r"[^\W\d_]")
 #: The catalogue's keywords (as `make translations` extracts): Babel's, Flask-Babel's lazy
 #: one and study.i18n.plural_forms.
 KEYWORDS = {**DEFAULT_KEYWORDS, "lazy_gettext": None, "plural_forms": (1, 2)}
-METHODS = [("study/**.py", "python"), ("study/templates/**.html", "jinja2")]
+#: Where `make translations` extracts from: babel.cfg's sections, [method: pattern].
+METHODS = [(pattern.strip(), method.strip()) for method, pattern in re.findall(
+    r"^\[(\w+):([^\]]+)\]", (ROOT / "babel.cfg").read_text(), flags=re.MULTILINE)]
 
 
 def _prose(text: str) -> bool:

@@ -12,8 +12,8 @@ from flask.testing import FlaskClient
 from sqlalchemy import func, select
 
 from analysis.bots import Walker, flask_transport, run
-from planner.common.cli import main
 from study.access import owned_study, visible_studies
+from study.cli import study_group
 from study.dashboard.auth import create_user
 from study.db import session_factory
 from study.models import InterviewNote, Participant, Study, StudyMember, User
@@ -31,7 +31,7 @@ OPEN_ENDPOINTS = {
     "lab.state": "device, by key", "lab.tablet": "device, by key",
     "lab.display": "device, by key", "lab.ended_view": "device, by key",
 }
-OPEN_PREFIXES = ("api.", "participant.")
+OPEN_PREFIXES = ("api.", "participant.", "trial_types.")
 
 
 class Answers:
@@ -70,7 +70,8 @@ def two(db_url: str, app: Flask, make_study, rating_manifest) -> dict[str, Any]:
     with session_factory(db_url)() as s, s.begin():
         create_user(s, OWNER, PASSWORD)
         create_user(s, OTHER, PASSWORD)
-    slug = make_study(db_url, "rating", rating_manifest, owner=OWNER)
+    slug = make_study(db_url, "rating", rating_manifest, owner=OWNER,
+                      interview_questions=("What did you notice?",))
     owner, other = login(app, OWNER), login(app, OTHER)
     walker = Walker(slug, Answers(), max_answers=1)
     run(walker, flask_transport(app.test_client()))
@@ -120,8 +121,11 @@ def send(client: FlaskClient, method: str, path: str, token: str) -> int:
     """Send one request with the client's CSRF token; return the status."""
     if method == "GET":
         return client.get(path).status_code
-    return client.open(path, method=method, data={"csrf_token": token},
-                       headers={"X-CSRFToken": token}).status_code
+    if path.startswith("/lab/") and not path.startswith("/lab/studies/"):
+        # The console's fetch() calls: JSON bodies, the token in a header.
+        return client.open(path, method=method, json={"text": "probe"},
+                           headers={"X-CSRFToken": token}).status_code
+    return client.open(path, method=method, data={"csrf_token": token}).status_code
 
 
 def test_every_experimenter_route_is_a_404_for_another_experimenter(app, two):
@@ -130,8 +134,8 @@ def test_every_experimenter_route_is_a_404_for_another_experimenter(app, two):
     other, owner = two["other"], two["owner"]
     token = csrf(other, "/dashboard/")
     requests = [pair for rule in rules for pair in concrete(rule, two)]
-    for method, path in requests:
-        assert send(other, method, path, token) == 404, (method, path)
+    answered = {(method, path): send(other, method, path, token) for method, path in requests}
+    assert {mp: code for mp, code in answered.items() if code != 404} == {}
     with session_factory(two["url"])() as s:
         study = s.scalars(select(Study)).one()
         assert study.state == "open"
@@ -163,15 +167,15 @@ def test_the_list_and_new_studies_belong_to_whoever_is_logged_in(app, two, ratin
 
 def test_a_member_sees_a_shared_study_and_outsiders_still_do_not(app, two, db_url):
     runner = CliRunner()
-    r = runner.invoke(main, ["study", "share", "--slug", two["slug"], "--with", OTHER,
+    r = runner.invoke(study_group, ["share", "--slug", two["slug"], "--with", OTHER,
                              "--database-url", db_url])
     assert r.exit_code == 0 and "may now see and run" in r.output, r.output
     assert two["other"].get(f"/dashboard/studies/{two['slug']}").status_code == 200
     assert two["slug"].encode() in two["other"].get("/dashboard/").data
-    again = runner.invoke(main, ["study", "share", "--slug", two["slug"], "--with", OTHER,
+    again = runner.invoke(study_group, ["share", "--slug", two["slug"], "--with", OTHER,
                                  "--database-url", db_url])
     assert again.exit_code == 0 and "already a member" in again.output
-    nobody = runner.invoke(main, ["study", "share", "--slug", two["slug"], "--with",
+    nobody = runner.invoke(study_group, ["share", "--slug", two["slug"], "--with",
                                   "nobody@example.org", "--database-url", db_url])
     assert nobody.exit_code == 1 and "no experimenter 'nobody@example.org'" in nobody.output
     with session_factory(db_url)() as s:
@@ -183,23 +187,23 @@ def test_a_member_sees_a_shared_study_and_outsiders_still_do_not(app, two, db_ur
 
 def test_study_create_names_the_owner_when_there_are_several(db_url, rating_manifest):
     runner = CliRunner()
-    base = ["study", "create", "--kind", "rating", "--clips", str(rating_manifest),
+    base = ["create", "--kind", "rating", "--clips", str(rating_manifest),
             "--draft-consent", "--database-url", db_url]
-    lone = runner.invoke(main, [*base, "--slug", "before-any"])
+    lone = runner.invoke(study_group, [*base, "--slug", "before-any"])
     assert lone.exit_code == 0, lone.output
     with session_factory(db_url)() as s, s.begin():
         first = create_user(s, OWNER, PASSWORD)
         # The first account claims what was made before any account existed.
         assert s.scalars(select(Study.owner_id)).one() == first.id
         create_user(s, OTHER, PASSWORD)
-    r = runner.invoke(main, [*base, "--slug", "no-owner"])
+    r = runner.invoke(study_group, [*base, "--slug", "no-owner"])
     assert r.exit_code == 1 and "several experimenter accounts" in r.output
     assert "--owner EMAIL" in r.output
-    r = runner.invoke(main, [*base, "--slug", "typo", "--owner", "owner@example.com"])
+    r = runner.invoke(study_group, [*base, "--slug", "typo", "--owner", "owner@example.com"])
     assert r.exit_code == 1 and "did you mean 'owner@example.org'" in r.output
-    r = runner.invoke(main, [*base, "--slug", "theirs", "--owner", "Other@Example.org"])
+    r = runner.invoke(study_group, [*base, "--slug", "theirs", "--owner", "Other@Example.org"])
     assert r.exit_code == 0, r.output
     with session_factory(db_url)() as s:
-        owners = dict(s.execute(select(Study.slug, User.email).join(
-            User, User.id == Study.owner_id)).tuples())
+        owners = {slug: email for slug, email in s.execute(
+            select(Study.slug, User.email).join(User, User.id == Study.owner_id))}
     assert owners == {"before-any": OWNER, "theirs": OTHER}

@@ -13,8 +13,7 @@ from sqlalchemy import event, inspect, select, text
 
 from analysis.bots import Walker, flask_transport, run, study_stimuli
 from study.db import alembic_config, get_engine, session_factory, upgrade
-from study.models import Participant, Response, Study
-from study.models import utcnow
+from study.models import Participant, Response, Study, utcnow
 from study.participant.store import mark_served
 
 API = "/api/v1"

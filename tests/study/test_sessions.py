@@ -101,9 +101,9 @@ def test_a_new_password_ends_every_session_of_the_user(app, sqlite_url, how):
     if how == "cli":
         from click.testing import CliRunner
 
-        from planner.common.cli import main
+        from study.cli import user_group
 
-        r = CliRunner().invoke(main, ["user", "password", EMAIL, "--database-url", sqlite_url],
+        r = CliRunner().invoke(user_group, ["password", EMAIL, "--database-url", sqlite_url],
                                input=new_password + "\n")
         assert r.exit_code == 0 and "open sessions ended" in r.output, r.output
     else:
@@ -160,8 +160,9 @@ def session_cookie(client: FlaskClient, base: str = "http://localhost") -> str:
     token = re.search(r'name="csrf_token" (?:type="hidden" )?value="([^"]+)"', html)
     assert token
     # Over https, Flask-WTF also wants a same-origin Referer.
-    r = client.post("/dashboard/login", base_url=base, headers={"Referer": f"{base}/dashboard/login"}, data={
-        "email": EMAIL, "password": PASSWORD, "csrf_token": token.group(1)})
+    r = client.post("/dashboard/login", base_url=base,
+                    headers={"Referer": f"{base}/dashboard/login"},
+                    data={"email": EMAIL, "password": PASSWORD, "csrf_token": token.group(1)})
     cookies = [v for k, v in r.headers.items() if k == "Set-Cookie" and "session=" in v]
     assert cookies, r.headers
     return cookies[-1]
