@@ -255,7 +255,8 @@ def recognition_lines(results: RecognitionResults) -> list[str]:
 def group_lines(results: RecognitionResults) -> list[str]:
     """Return the printed group-level rates (each group's rows and columns merged)."""
     if not results.groups:
-        return []
+        note = results.no_group_note()
+        return [] if note is None else [f"group level: {note}"]
     names = ", ".join(f"{g} = {' or '.join(m)}" for g, m in results.groups.items())
     lines = [f"group level ({names}; a member chosen for another member, or the group "
              "name, counts as right):"]

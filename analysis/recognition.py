@@ -421,6 +421,16 @@ class RecognitionResults:
     group_rates: pd.DataFrame = field(
         default_factory=lambda: pd.DataFrame(columns=["time_ratio", "group", "members",
                                                       *RATE_COLUMNS]))
+    #: The catalogue's groups none of whose members the study showed (left out above).
+    absent_groups: dict[str, tuple[str, ...]] = field(default_factory=dict)
+
+    def no_group_note(self) -> str | None:
+        """Return the sentence saying the study has no group, when the catalogue has some."""
+        if self.groups or not self.absent_groups:
+            return None
+        names = ", ".join(f"{g} = {' or '.join(m)}" for g, m in self.absent_groups.items())
+        return (f"no group in this study: none of the members of the catalogue's groups "
+                f"({names}) was shown")
 
     def intervals_note(self) -> str:
         """Return the sentence saying which interval is which."""
@@ -482,9 +492,15 @@ def analyse_recognition(
     )
     if not groups:
         return results
-    group_confusions, group_rates = group_level(responses, properties, groups, n_boot, seed)
-    return replace(results, groups={g: tuple(m) for g, m in groups.items()},
-                   group_confusions=group_confusions, group_rates=group_rates)
+    shown = set(responses["shown_property"].astype(str))
+    present = {g: tuple(m) for g, m in groups.items() if shown & set(m)}
+    absent = {g: tuple(m) for g, m in groups.items() if g not in present}
+    if not present:
+        # Merging no group would only repeat the property-level tables.
+        return replace(results, absent_groups=absent)
+    group_confusions, group_rates = group_level(responses, properties, present, n_boot, seed)
+    return replace(results, groups=present, group_confusions=group_confusions,
+                   group_rates=group_rates, absent_groups=absent)
 
 
 def ratio_label(ratio: float) -> str:

@@ -419,6 +419,9 @@ def _recognition_section(inputs: ReportInputs, screening: Screening) -> str:
         for ratio, matrix in results.group_confusions.items():
             parts.append(f"<h3>Group-level confusion matrix, time ratio {ratio:g}</h3>")
             parts.append(matrix.to_html(border=0))
+    elif (note := results.no_group_note()) is not None:
+        parts += ["<h3>Recognition at the group level</h3>",
+                  f"<p>{html.escape(note[0].upper() + note[1:])}.</p>"]
     return "\n".join(parts)
 
 

@@ -112,6 +112,7 @@ def adaptive_design(space: PlanSpace, clips: list[dict[str, Any]], truth: dict[s
 def mixed_check(clips: list[dict[str, Any]], model: RatingModel) -> str:
     """Return the MixedLM's offset and noise estimates on one simulated full-design study."""
     import pandas as pd
+    import statsmodels.formula.api as smf
 
     from analysis.utilities import fit_mixed
 
@@ -124,25 +125,20 @@ def mixed_check(clips: list[dict[str, Any]], model: RatingModel) -> str:
                          "element": clip["element"], "repetitions": clip["repetitions"],
                          "rating": model.rate(clip["utility"], offset, rng)})
     frame = pd.DataFrame(rows)
+    # The analysis's fit picks the optimiser; refit with it to read both variances.
     fit = fit_mixed(frame)
-    post = fit_posterior(clips, [Answer(r["participant"], f"{r['property']}|{r['element']}|"
-                                        f"{r['repetitions']}", r["rating"]) for r in rows])
-    return (f"simulated with offset sd {model.offset_sd}, noise sd {model.noise_sd} (before "
-            f"rounding); MixedLM ({fit.optimiser}) on one full study estimates "
-            f"{_mixed_sds(frame)}; the adaptive model's moment estimates: offset sd "
-            f"{post.model.offset_sd:.2f}, noise sd {post.model.noise_sd:.2f}")
-
-
-def _mixed_sds(frame: Any) -> str:
-    """Return the MixedLM's participant and residual standard deviations as text."""
-    import statsmodels.formula.api as smf
-
     frame = frame.assign(clip=frame["property"] + "|" + frame["element"] + "|"
                          + frame["repetitions"].astype(str))
     result = smf.mixedlm("rating ~ 0 + C(clip)", frame, groups=frame["participant"]).fit(
-        method=["lbfgs"], reml=True)
-    return (f"offset sd {float(np.sqrt(np.asarray(result.cov_re).ravel()[0])):.2f}, "
-            f"noise sd {float(np.sqrt(result.scale)):.2f}")
+        method=[fit.optimiser or "powell"], reml=True)
+    offset_sd = float(np.sqrt(np.asarray(result.cov_re).ravel()[0]))
+    post = fit_posterior(clips, [Answer(r["participant"], f"{r['property']}|{r['element']}|"
+                                        f"{r['repetitions']}", r["rating"]) for r in rows])
+    return (f"simulated with offset sd {model.offset_sd}, noise sd {model.noise_sd} (before "
+            f"rounding); MixedLM ({fit.optimiser}) on one full study estimates offset sd "
+            f"{offset_sd:.2f}, noise sd {float(np.sqrt(result.scale)):.2f}; the adaptive "
+            f"model's moment estimates: offset sd {post.model.offset_sd:.2f}, noise sd "
+            f"{post.model.noise_sd:.2f}")
 
 
 def ceiling(space: PlanSpace, clips: list[dict[str, Any]], truth: dict[str, Any],
@@ -200,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--k", type=int, default=39, help="clips per adaptive participant")
-    parser.add_argument("--budget", type=float, default=1.0,
+    parser.add_argument("--budget", type=float, default=0.8,
                         help="adaptive ratings, as a share of the full design's")
     parser.add_argument("--no-plot", action="store_true")
     args = parser.parse_args(argv)

@@ -481,6 +481,106 @@ def verify_stored(env: dict[str, str], url: str, slug: str, result: LevelResult,
     )
 
 
+@dataclass
+class Bench:
+    """One database's bench run: its server, the levels measured, and the options."""
+
+    name: str
+    env: dict[str, str]
+    url: str
+    server_pid: int
+    database_pid: int | None
+    manifest: Path
+    folder: Path
+    args: argparse.Namespace
+    started: float = field(default_factory=time.monotonic)
+    results: list[LevelResult] = field(default_factory=list)
+
+    def measure(self, n: int, ramp_s: float | None = None, label: str = "") -> LevelResult:
+        """Run one level on a fresh study, check its storage and print its line."""
+        args = self.args
+        ramp_s = args.ramp_s if ramp_s is None else ramp_s
+        slug = f"load-{self.name}-{n}{label}"
+        propcomm(self.env, "study", "create", "--draft-consent", "--kind", "rating",
+                 "--slug", slug, "--clips", str(self.manifest))
+        cpu = tree_cpu_s(self.server_pid), tree_cpu_s(self.database_pid)
+        load_before = os.getloadavg()[0]
+        result = run_level(self.url, slug, n, ramp_s, args.pace_s, args.seed,
+                           args.client_processes)
+        result.server_cpu_s = tree_cpu_s(self.server_pid) - cpu[0]
+        result.database_cpu_s = tree_cpu_s(self.database_pid) - cpu[1]
+        result.load_average = os.getloadavg()[0]
+        verify_stored(self.env, self.url, slug, result, self.folder / f"export-{n}{label}")
+        if not label:
+            self.results.append(result)
+        print(f"  [{self.name}]{' ' + label if label else ''} {result.line()}  "
+              f"(arrivals over {ramp_s:g} s, load avg before {load_before:.1f}, "
+              f"{time.strftime('%H:%M:%S', time.gmtime())} UTC)", flush=True)
+        return result
+
+    def over_budget(self, n: int) -> bool:
+        """Tell whether the time budget is used up (and say so) before level n."""
+        if time.monotonic() - self.started <= self.args.budget_s:
+            return False
+        print(f"  [{self.name}] time budget {self.args.budget_s:.0f} s used; stopping before N={n}")
+        return True
+
+    def search(self, levels: list[int]) -> None:
+        """Run the levels (two misses in a row end it), bisect the gap, then the burst."""
+        args, results = self.args, self.results
+        for n in levels:
+            if self.over_budget(n):
+                break
+            self.measure(n)
+            # One miss on a shared machine can be noise; two in a row end the search.
+            if (not args.every_level and len(results) >= 2
+                    and not (results[-1].held or results[-2].held)):
+                break
+        # Narrow the gap between the largest level held and the next one missed.
+        for _ in range(args.refine):
+            held = [r.participants for r in results if r.held]
+            above = [r.participants for r in results
+                     if held and not r.held and r.participants > max(held)]
+            if not above:
+                break
+            n = (max(held) + min(above)) // 2
+            if n in {r.participants for r in results} or self.over_budget(n):
+                break
+            self.measure(n)
+        if args.burst_ramp_s > 0:
+            # The same study filled in a burst: where the arrival schedule sets the limit.
+            held = [r.participants for r in results if r.held]
+            self.measure(args.burst_n or max(held, default=levels[-1]), args.burst_ramp_s,
+                         "burst")
+
+
+def summary(name: str, results: list[LevelResult], args: argparse.Namespace, floor: float,
+            cost: float, sqlite: bool) -> None:
+    """Print the largest N held and the CPU per request of the largest level."""
+    best = max((r.participants for r in results if r.held), default=0)
+    last = next((r for r in results if r.participants == best), None)
+    print(
+        f"{name}: largest N at p99 <= {P99_LIMIT_MS:.0f} ms with 0 errors = {best}"
+        + (f" (p99 {last.percentile(99):.1f} ms, "
+           f"{len(last.submit_ms) / last.wall_s:.1f} answers/s)" if last else "")
+        + f"; {args.server} {args.workers} x {args.threads}"
+        f"{' ' + args.worker_class if args.server == 'gunicorn' else ''}, "
+        f"pace {args.pace_s:g} s, arrivals over {args.ramp_s:g} s, {args.clip_s:g} s clips, "
+        f"{args.trials} trials/session; floor {floor:.2f} ms, "
+        f"cost per answer {cost:.2f} ms ({cost / floor:.1f}x)", flush=True)
+    if results:
+        biggest = max(results, key=lambda r: r.participants)
+        print(
+            f"{name}: CPU per request {biggest.cpu_ms_per_request():.1f} ms (app + database,"
+            f" at N={biggest.participants}, "
+            f"{biggest.requests / max(len(biggest.submit_ms), 1):.2f} requests per answer);"
+            f" {os.cpu_count()} cores fully used would hold"
+            f" about {biggest.capacity(args.pace_s)} participants at this pace"
+            + (" (SQLite also serialises writers, so it holds fewer)" if sqlite else ""),
+            flush=True,
+        )
+
+
 def bench_database(
     name: str, database_url: str | None, args: argparse.Namespace
 ) -> list[LevelResult]:
@@ -494,10 +594,6 @@ def bench_database(
         Path(env["PROPCOMM_INSTANCE"]).mkdir()
         manifest = write_tiny_manifest(Path(tmp) / "clips", args.trials, duration_s=args.clip_s)
         propcomm(env, "db", "upgrade")
-        levels = [int(x) for x in args.levels.split(",")]
-        results: list[LevelResult] = []
-        started = time.monotonic()
-        database_pid = postmaster_pid() if database_url else None
         with app_server(env, args.workers, args.worker_class, args.threads,
                         args.server, args.access_log) as (url, server_pid):
             floor = floor_ms(url, server_pid, args.floor_requests, 8)
@@ -507,92 +603,16 @@ def bench_database(
                   f"cost per answer: app CPU {cost:.2f} ms = {cost / floor:.1f}x the floor "
                   f"({answers} answers, {args.cost_trials} trials per session; "
                   f"load avg {os.getloadavg()[0]:.1f})", flush=True)
-
-            def measure(n: int, ramp_s: float = args.ramp_s, label: str = "") -> LevelResult:
-                slug = f"load-{name}-{n}{label}"
-                propcomm(env, "study", "create", "--draft-consent", "--kind", "rating",
-                         "--slug", slug, "--clips", str(manifest))
-                cpu = tree_cpu_s(server_pid), tree_cpu_s(database_pid)
-                load_before = os.getloadavg()[0]
-                result = run_level(url, slug, n, ramp_s, args.pace_s, args.seed,
-                                   args.client_processes)
-                result.server_cpu_s = tree_cpu_s(server_pid) - cpu[0]
-                result.database_cpu_s = tree_cpu_s(database_pid) - cpu[1]
-                result.load_average = os.getloadavg()[0]
-                verify_stored(env, url, slug, result, Path(tmp) / f"export-{n}{label}")
-                if not label:
-                    results.append(result)
-                print(f"  [{name}]{' ' + label if label else ''} {result.line()}  "
-                      f"(arrivals over {ramp_s:g} s, load avg before {load_before:.1f}, "
-                      f"{time.strftime('%H:%M:%S', time.gmtime())} UTC)", flush=True)
-                return result
-
-            def over_budget(n: int) -> bool:
-                if time.monotonic() - started <= args.budget_s:
-                    return False
-                print(f"  [{name}] time budget {args.budget_s:.0f} s used; stopping before N={n}")
-                return True
-
-            for n in [] if args.cost_only else levels:
-                if over_budget(n):
-                    break
-                measure(n)
-                # One miss on a shared machine can be noise; two in a row end the search.
-                if (not args.every_level and len(results) >= 2
-                        and not (results[-1].held or results[-2].held)):
-                    break
-            # Narrow the gap between the largest level held and the next one missed.
-            for _ in range(args.refine):
-                held = [r.participants for r in results if r.held]
-                if not held:
-                    break
-                above = [r.participants for r in results
-                         if not r.held and r.participants > max(held)]
-                if not above:
-                    break
-                n = (max(held) + min(above)) // 2
-                if n in {r.participants for r in results} or over_budget(n):
-                    break
-                measure(n)
-            if args.burst_ramp_s > 0 and not args.cost_only:
-                # The same study filled in a burst: where the arrival schedule sets the limit.
-                held = [r.participants for r in results if r.held]
-                burst_n = args.burst_n or max(held, default=levels[-1])
-                measure(burst_n, args.burst_ramp_s, "burst")
-        best = max((r.participants for r in results if r.held), default=0)
-        last = next((r for r in results if r.participants == best), None)
-        summary = (
-            f"{name}: largest N at p99 <= {P99_LIMIT_MS:.0f} ms with 0 errors = {best}"
-            + (
-                f" (p99 {last.percentile(99):.1f} ms, "
-                f"{len(last.submit_ms) / last.wall_s:.1f} answers/s)"
-                if last
-                else ""
-            )
-            + f"; {args.server} {args.workers} x {args.threads}"
-            f"{' ' + args.worker_class if args.server == 'gunicorn' else ''}, "
-            f"pace {args.pace_s:g} s, arrivals over {args.ramp_s:g} s, {args.clip_s:g} s clips, "
-            f"{args.trials} trials/session; floor {floor:.2f} ms, "
-            f"cost per answer {cost:.2f} ms ({cost / floor:.1f}x)"
-        )
-        print(summary, flush=True)
-        if results:
-            biggest = max(results, key=lambda r: r.participants)
-            print(
-                f"{name}: CPU per request {biggest.cpu_ms_per_request():.1f} ms (app + database,"
-                f" at N={biggest.participants}, "
-                f"{biggest.requests / max(len(biggest.submit_ms), 1):.2f} requests per answer);"
-                f" {os.cpu_count()} cores fully used would hold"
-                f" about {biggest.capacity(args.pace_s)} participants at this pace"
-                + (" (SQLite also serialises writers, so it holds fewer)"
-                   if database_url is None else ""),
-                flush=True,
-            )
-        return results
+            bench = Bench(name, env, url, server_pid,
+                          postmaster_pid() if database_url else None, manifest, Path(tmp), args)
+            if not args.cost_only:
+                bench.search([int(x) for x in args.levels.split(",")])
+        summary(name, bench.results, args, floor, cost, sqlite=database_url is None)
+        return bench.results
 
 
-def main() -> None:
-    """Parse options and run the bench on the chosen databases."""
+def _parser() -> argparse.ArgumentParser:
+    """Return the bench's command-line options."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--db", choices=["both", "postgres", "sqlite"], default="both")
     parser.add_argument(
@@ -642,6 +662,12 @@ def main() -> None:
                         help="measure the floor and the cost per answer, no load levels")
     parser.add_argument("--every-level", action="store_true",
                         help="run every level even after misses (within the time budget)")
+    return parser
+
+
+def main() -> None:
+    """Parse options and run the bench on the chosen databases."""
+    parser = _parser()
     args = parser.parse_args()
     if args.clip_s > 1.5:
         parser.error(f"--clip-s {args.clip_s:g}: load studies use clips of at most 1.5 s, so "

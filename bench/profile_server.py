@@ -155,6 +155,29 @@ class Spy:
         return self.out.read_text()
 
 
+def _profile_phase(bench: Any, args: argparse.Namespace, server_pid: int, folder: Path,
+                   walkers: list[Any], send: Any, phase: str, until: str) -> None:
+    """Walk every participant to `until` under py-spy; print the phase's CPU and profile."""
+    from analysis.bots import run
+
+    spy = Spy(server_pid, folder / f"{phase}.txt", args.rate)
+    before = bench.tree_cpu_s(server_pid)
+    counted = sum(w.requests for w in walkers)
+    bench._in_threads(args.clients, lambda w: run(w, send, until=until), walkers)
+    used = bench.tree_cpu_s(server_pid) - before
+    requests = sum(w.requests for w in walkers) - counted
+    raw = spy.stop()
+    broken = [w for w in walkers if w.refusals]
+    if broken:
+        raise SystemExit(f"{phase}: {broken[0].refusals}")
+    answers = sum(len(w.acked) for w in walkers) if phase == "trials" else 0
+    per = f"; {1000 * used / answers:.2f} ms per answer ({answers} answers)" if answers else ""
+    print(f"== {args.server} on {args.db}, phase {phase}: {requests} requests,"
+          f" app CPU {1000 * used / max(requests, 1):.2f} ms per request{per};"
+          f" load avg {os.getloadavg()[0]:.1f}", flush=True)
+    print(Profile(raw).report(args.top), flush=True)
+
+
 def main() -> None:
     """Run the two profiled phases and print their reports."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -202,24 +225,7 @@ def main() -> None:
                                   number=i, external_id=f"profile-{i}", simulated=False)
                            for i in range(args.sessions)]
                 for phase, until in (("pre-trial", "ready"), ("trials", "done")):
-                    spy = Spy(server_pid, folder / f"{phase}.txt", args.rate)
-                    before = bench.tree_cpu_s(server_pid)
-                    counted = sum(w.requests for w in walkers)
-                    bench._in_threads(args.clients, lambda w, u=until: run(w, send, until=u),
-                                      walkers)
-                    used = bench.tree_cpu_s(server_pid) - before
-                    requests = sum(w.requests for w in walkers) - counted
-                    raw = spy.stop()
-                    broken = [w for w in walkers if w.refusals]
-                    if broken:
-                        raise SystemExit(f"{phase}: {broken[0].refusals}")
-                    answers = sum(len(w.acked) for w in walkers) if phase == "trials" else 0
-                    per = (f"; {1000 * used / answers:.2f} ms per answer ({answers} answers)"
-                           if answers else "")
-                    print(f"== {args.server} on {args.db}, phase {phase}: {requests} requests,"
-                          f" app CPU {1000 * used / max(requests, 1):.2f} ms per request{per};"
-                          f" load avg {os.getloadavg()[0]:.1f}", flush=True)
-                    print(Profile(raw).report(args.top), flush=True)
+                    _profile_phase(bench, args, server_pid, folder, walkers, send, phase, until)
 
 
 class _no_database:

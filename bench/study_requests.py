@@ -73,14 +73,50 @@ def _database(kind: str, folder: Path) -> tuple[str, Any]:
     return url, drop
 
 
-def measure(db: str, participants: int, clips: int) -> dict[str, Any]:
-    """Run sessions on the importable study package; return per-request figures."""
+def _timed_sessions(client: Any, url: str, participants: int, clips: int
+                    ) -> dict[str, list[float]]:
+    """Walk whole sessions; return per step CPU seconds, statements and requests.
+
+    Statements are those sent through SQLAlchemy: a participant read the tree runs on
+    the driver's cursor (PostgreSQL in both trees, SQLite in the current one) is not
+    counted, so the CPU figures are the ones to compare.
+    """
     from sqlalchemy import event
     from tqdm import tqdm
 
+    from study.db import get_engine
+
+    statements = [0]
+
+    def count(*_args: Any) -> None:
+        statements[0] += 1
+
+    event.listen(get_engine(url), "before_cursor_execute", count)
+    totals = {"next": [0.0, 0, 0], "answer": [0.0, 0, 0]}
+    client_module = _load_client()
+    send = client_module.flask_transport(client)
+
+    def timed(call: Any) -> Any:
+        """Send a call; add its CPU time and statements to its step's totals."""
+        before_s, before_n = time.process_time(), statements[0]
+        reply = send(call)
+        if call.step in totals:
+            totals[call.step][0] += time.process_time() - before_s
+            totals[call.step][1] += statements[0] - before_n
+            totals[call.step][2] += 1
+        return reply
+
+    for number in tqdm(range(participants), desc="sessions", file=sys.stderr):
+        if client_module.walk(timed, "bench", number) != clips:
+            raise SystemExit(f"session {number} did not answer every trial")
+    return totals
+
+
+def measure(db: str, participants: int, clips: int) -> dict[str, Any]:
+    """Run sessions on the importable study package; return per-request figures."""
     import study
     from study import create_app
-    from study.db import get_engine, session_factory, upgrade
+    from study.db import session_factory, upgrade
     from study.studies import StudySettings, create_study
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -100,37 +136,13 @@ def measure(db: str, participants: int, clips: int) -> dict[str, Any]:
                 {"TESTING": True, "SECRET_KEY": "bench", "DATABASE_URL": url,
                  "JOIN_RATE_LIMIT": "1000000 per minute"}
             )
-            client = app.test_client()
-            statements = [0]
-
-            def count(*_args: Any) -> None:
-                statements[0] += 1
-
-            event.listen(get_engine(url), "before_cursor_execute", count)
-            totals = {"next": [0.0, 0], "answer": [0.0, 0]}
-            calls = {"next": 0, "answer": 0}
-            client_module = _load_client()
-            send = client_module.flask_transport(client)
-
-            def timed(call: Any) -> Any:
-                """Send a call; add its CPU time and statements to its step's totals."""
-                before_s, before_n = time.process_time(), statements[0]
-                reply = send(call)
-                if call.step in totals:
-                    totals[call.step][0] += time.process_time() - before_s
-                    totals[call.step][1] += statements[0] - before_n
-                    calls[call.step] += 1
-                return reply
-
-            for number in tqdm(range(participants), desc=f"{db} sessions", file=sys.stderr):
-                if client_module.walk(timed, "bench", number) != clips:
-                    raise SystemExit(f"session {number} did not answer every trial")
+            totals = _timed_sessions(app.test_client(), url, participants, clips)
         finally:
             drop()
     return {
         "tree": str(Path(study.__file__).resolve().parents[1]),
         **{
-            f"{name}_{what}": totals[name][i] / calls[name] * (1000.0 if i == 0 else 1.0)
+            f"{name}_{what}": totals[name][i] / totals[name][2] * (1000.0 if i == 0 else 1.0)
             for name in totals
             for i, what in enumerate(("cpu_ms", "statements"))
         },

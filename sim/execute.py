@@ -13,7 +13,7 @@ from sim.kinematics import INDEX, Kinematics, arm_slice
 from sim.motions import HandTarget, MotionData, ObjectTarget, StepSpec, mirror
 from sim.phased import PhasedEngine
 from sim.poses import HOME_CLOSURE, Canonical, Poses, frame_rotation
-from sim.robot import ARMS
+from sim.robot import ARMS, HEY5_CLOSED
 from sim.stepped import SteppedEngine, transition_steps
 from sim.trajectory import Limits, MotionPlanningError, plan_motion
 
@@ -108,10 +108,15 @@ class Executor:
         q[INDEX["torso_lift_joint"]] = PAL_HOME_TORSO
         return q
 
-    def safe_limits(self) -> Limits:
-        """Return the joint limits of the approach and the reset: every joint slowed."""
+    def safe_limits(self, hands: bool = True) -> Limits:
+        """Return joint limits capped at SAFE_SPEED (Hey5 actuators too, unless hands=False)."""
         lim = self.poses.limits
-        return Limits(np.minimum(lim.velocity, SAFE_SPEED), lim.acceleration, lim.jerk)
+        vel = np.minimum(lim.velocity, SAFE_SPEED)
+        slowest = SAFE_SPEED / max(HEY5_CLOSED.values())
+        for side in ARMS:
+            h = INDEX[f"hand_{side}"]
+            vel[h] = min(lim.velocity[h], slowest) if hands else lim.velocity[h]
+        return Limits(vel, lim.acceleration, lim.jerk)
 
     def approach(self) -> Execution:
         """Plan PAL's home pose → the plans' start pose, slowly and clear of the scene."""
@@ -163,7 +168,7 @@ class Executor:
         start = Canonical(q, grips, obj, dict(carried))
         return self.stepped.run(f"reset after {after.motion}",
                                 self._reset_steps(q, obj, sites), start, hold, 1,
-                                self.safe_limits())
+                                self.safe_limits(hands=False))
 
     def _grip_site(self, side: str, grip: np.ndarray) -> str:
         """Return the grasp site nearest to where a hand grips the box (grip: hand → box)."""

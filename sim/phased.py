@@ -165,7 +165,11 @@ class PhasedEngine:
                 # A key may be written for the left hand, as "both" sub-goals are.
                 target = HandTarget.from_dict(mirror(target) if item.get("mirror") else target)
             hand = item.get("hand")
-            if hand is None:
+            if "open_by" in item:
+                # Opened this much from the hold's grip: a slow hand can only ease off
+                # within a short handover.
+                hand = self._closure(side, "grip", hold, 0.0) - float(item["open_by"])
+            elif hand is None:
                 hand = self._closure(side, target, hold, keys[-1].hand)
             at = None if item.get("at") is None else clock.phase(item["at"])
             speed = float(item.get("speed", 1.0))

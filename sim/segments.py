@@ -26,10 +26,15 @@ RENDER_VERSION = 1
 TAIL_S = 0.5
 #: Fastest playback a clip may be rendered at (simulated participants watch at this pace).
 MAX_PLAYBACK_SPEED = 100.0
-#: Code (besides the data) that decides what a segment shows.
-_CODE = ("sim/execute.py", "sim/motions.py", "sim/kinematics.py", "sim/robot.py",
-         "sim/trajectory.py", "sim/view.py", "sim/render_model.py")
 _ROOT = Path(__file__).resolve().parent.parent
+#: sim modules that only compose, check or write clips and never change a segment's frames;
+#: every other module (execution, kinematics, trajectories, view, scene) enters the key, so
+#: a new module that moves the robot is covered without being listed.
+_NOT_FRAMES = frozenset({"__init__", "cli", "clips", "clipset", "contact_sheet", "filmed",
+                         "manifest", "measure", "parallel", "render_cli", "export_motion",
+                         "segments"})
+_CODE = tuple(sorted(f"sim/{f.name}" for f in (_ROOT / "sim").glob("*.py")
+                     if f.stem not in _NOT_FRAMES))
 
 
 @dataclass(frozen=True)

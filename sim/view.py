@@ -442,6 +442,9 @@ def _background(scene: Scene, look: Look, width: int, height: int, model_dir: Pa
     aa = look.antialias or {}
     scale = int(aa.get("background_supersample", 1))
     rgb, depth, ids = _draw(cam, kwargs, scale)
+    if scale > 1:
+        # The merge compares depths pixel by pixel with the moving parts drawn at 1x.
+        _, depth, ids = _draw(cam, kwargs)
     fill = look.fill
     if fill:
         only = {**kwargs, "lightDirection": fill["direction"], "lightAmbientCoeff": 0.0,

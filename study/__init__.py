@@ -131,23 +131,11 @@ def _api_errors(app: Flask) -> None:
         return error_page(exc)
 
 
-def create_app(test_config: dict[str, Any] | None = None) -> Flask:
-    """Build the study platform application."""
-    from planner.common.instance import instance_dir
-    from study import i18n, landing
-    from study.dashboard import auth
-    from study.dashboard import views as dashboard
-    from study.db import default_database_url, session_factory
-    from study.extensions import csrf, limiter, login_manager, secure_cookies
-    from study.lab import pages as lab
-    from study.participant import api
-    from study.participant import pages as participant
-    from study.text_input import NoControlPaths
-    from study.trial_types import blueprint as trial_types
+def _config_defaults() -> dict[str, Any]:
+    """Return the app's settings before a test config: built-in values and the environment."""
+    from study.db import default_database_url
 
-    instance = instance_dir()
-    app = Flask(__name__, instance_path=str(instance), instance_relative_config=True)
-    app.config.from_mapping(
+    return dict(
         DATABASE_URL=default_database_url(),
         MAX_CONTENT_LENGTH=MAX_CONTENT_LENGTH,
         POST_MAX_CONTENT_LENGTH=post_body_limit(),
@@ -170,16 +158,34 @@ def create_app(test_config: dict[str, Any] | None = None) -> Flask:
         PUBLIC_URL=os.environ.get("PROPCOMM_PUBLIC_URL"),
         PROXY_HOPS=os.environ.get("PROPCOMM_PROXY_HOPS", "0"),
     )
+
+
+def create_app(test_config: dict[str, Any] | None = None) -> Flask:
+    """Build the study platform application."""
+    from planner.common.instance import instance_dir
+    from study import i18n, landing
+    from study.dashboard import auth
+    from study.dashboard import views as dashboard
+    from study.db import session_factory
+    from study.extensions import csrf, limiter, login_manager, secure_cookies
+    from study.lab import pages as lab
+    from study.participant import api
+    from study.participant import pages as participant
+    from study.text_input import NoControlPaths
+    from study.trial_types import blueprint as trial_types
+
+    instance = instance_dir()
+    app = Flask(__name__, instance_path=str(instance), instance_relative_config=True)
+    app.config.from_mapping(_config_defaults())
     if test_config:
         app.config.update(test_config)
     if not app.config.get("SECRET_KEY"):
         app.config["SECRET_KEY"] = _secret_key(instance)
     app.config["CSP"] = _csp(app)
     app.config["PROXY_HOPS"] = hops = proxy_hops(app.config["PROXY_HOPS"])
-    app.extensions["propcomm.sessions"] = session_factory(app.config["DATABASE_URL"])
-    app.extensions["propcomm.read_sessions"] = session_factory(
-        app.config["DATABASE_URL"], write=False
-    )
+    url = app.config["DATABASE_URL"]
+    app.extensions["propcomm.sessions"] = session_factory(url)
+    app.extensions["propcomm.read_sessions"] = session_factory(url, write=False)
 
     secure_cookies(app)
     csrf.init_app(app)

@@ -305,19 +305,19 @@ def _owner_id(session: Session, owner: str | None) -> int | None:
 
 def text_warnings(s: StudySettings) -> list[str]:
     """Warn about each custom text whose script does not match the study's language."""
-    custom = [("title", [s.title or ""]), ("consent text", [s.consent_text or ""]),
-              ("closing questions", list(s.post_prompts)),
-              ("interview questions", list(s.interview_questions))]
+    custom = [("title", "has", [s.title or ""]), ("consent text", "has", [s.consent_text or ""]),
+              ("closing questions", "have", list(s.post_prompts)),
+              ("interview questions", "have", list(s.interview_questions))]
     name = LANGUAGE_NAMES.get(s.language, s.language)
     out = []
-    for what, texts in custom:
+    for what, verb, texts in custom:
         texts = [t for t in texts if t.strip()]
         if not texts:
             continue
         japanese = any(looks_japanese(t) for t in texts)
         if (s.language == "ja") != japanese:
-            seen = "Japanese" if japanese else "not Japanese"
-            out.append(f"the {what} looks {seen}, but the study's language is {name} "
+            seen = "Japanese characters" if japanese else "no Japanese characters"
+            out.append(f"the {what} {verb} {seen}, but the study's language is {name} "
                        f"({s.language}): participants see it as written")
     return out
 

@@ -51,21 +51,10 @@ from planner.generator.problem import SCALE, Compiled, Problem, compile_problem,
 
 #: Evidence per candidate name and repetition count, as integer logits per property.
 Evidence = dict[tuple[str, int], tuple[int, ...]]
-#: A node to expand: bound, order, stage, hold, duration, gaps, names, repetitions, inside
-#: a set stage how far through each class it is, and what the set stage may still add when
-#: the bound was computed in numpy (None: the bound is exact, from `lower`).
-Child = tuple[float, int, int, str, int, tuple[int, ...], tuple[str, ...], tuple[int, ...],
-              "tuple[int, ...] | None", Any]
-#: Numpy and math round exp and sums differently in the last bits; a numpy bound this close
-#: to the best F is recomputed exactly before a cut is decided.
-_SLACK = 1e-9
-_TINY = 1e-300
-#: Below this many children of a class, Python's loop beats numpy's fixed cost per call.
-_VECTOR_MIN = 12
-#: Marks a child of an ordered stage whose bound came from numpy.
-_ONE_OF = object()
-#: The sentinel a one-of stage without options adds (it can never complete).
-_NEVER = 10 ** 30
+#: A node to expand: bound, order, stage, hold, duration, gaps, logits, names, repetitions
+#: and, inside a set stage, how far through each class it is.
+Child = tuple[float, int, int, str, int, tuple[int, ...], tuple[int, ...], tuple[str, ...],
+              tuple[int, ...], "tuple[int, ...] | None"]
 
 
 @dataclass(frozen=True)
@@ -119,12 +108,6 @@ class _Table:
     pointless: Any
     owner_list: list[int]
     option_list: list[int]
-    #: Per row: the option's gap growth, regrasp + option duration, the hold after it, and
-    #: what its class may still add after its owner (the class suffix one past it).
-    gains: Any
-    step: Any
-    after: list[str]
-    own_next: Any
 
 
 class _Search:
@@ -157,7 +140,7 @@ class _Search:
         self._seen: dict[tuple[int, str, tuple[int, ...] | None],
                          list[tuple[tuple[int, ...], tuple[Any, ...]]]] = {}
         self.best: tuple[float, int, int, tuple[str, ...], tuple[int, ...]] | None = None
-        self._stacks: dict[int, _Knapsacks] = {}
+        self.best_logits: tuple[int, ...] = ()
 
     def _groups(self, stage: tuple[int, ...]) -> list[list[int]]:
         """Return a stage's candidates with options, grouped by hold behaviour, by name."""
@@ -184,9 +167,7 @@ class _Search:
             members = self.classes[stage][c]
             row_of = self.cp.connect[hold]
             need = self.completion[stage]
-            own = self.class_suffix[stage][c]
             owner, option, total, dominator, pointless = [], [], [], [], []
-            gains, step, after, own_next = [], [], [], []
             never = float("inf")
             for j, i in enumerate(members):
                 link = row_of[i]
@@ -194,26 +175,16 @@ class _Search:
                     owner.append(j)
                     option.append(k)
                     dominator.append(self.dominator[i][k])
-                    gains.append(gain)
-                    own_next.append(own[j + 1])
                     if link is None:
                         total.append(never)
                         pointless.append(True)
-                        step.append(0)
-                        after.append(hold)
                         continue
                     total.append(float(link.cost + dur + need.get(link.after, never)))
                     pointless.append(link.cost == 0 and link.after == hold
                                      and max(gain, default=0) <= 0)
-                    step.append(link.cost + dur)
-                    after.append(link.after)
-            n = self.npairs
             table = _Table(np.array(owner, dtype=np.intp), np.array(total, dtype=np.float64),
                            np.array(dominator, dtype=np.intp),
-                           np.array(pointless, dtype=bool), owner, option,
-                           np.array(gains, dtype=np.int64).reshape(len(gains), n),
-                           np.array(step, dtype=np.int64), after,
-                           np.array(own_next, dtype=np.int64).reshape(len(own_next), n))
+                           np.array(pointless, dtype=bool), owner, option)
             self._tables[key] = table
         return table
 
@@ -310,21 +281,17 @@ class _Search:
                         steps[k].extend(_hull([(o[1], o[3][k]) for o in self.options[i]]))
                 hulls.insert(0, steps)
             else:
-                most = tuple(max([-_NEVER, *(o[3][k] for i in live
+                most = tuple(max([-(10 ** 30), *(o[3][k] for i in live
                                                  for o in self.options[i])])
                              for k in range(n))
                 shortest = min([inf, *(o[1] for i in live for o in self.options[i])])
                 self.later_oneof[index] = tuple(
                     a + b for a, b in zip(self.later_oneof[index + 1], most, strict=True))
                 self.later_min[index] = (self.later_min[index + 1] + int(shortest)
-                                         if shortest < inf else _NEVER)
+                                         if shortest < inf else 10 ** 30)
                 self.later_set[index] = self.later_set[index + 1]
                 hulls.insert(0, hulls[0])
         self.knapsacks = [[_Knapsack(h) for h in per_pair] for per_pair in hulls]
-        # A stage without options makes its sums huge; those nodes can never complete.
-        self.oneof_arr = [None if any(abs(x) >= 2 ** 62 for x in v)
-                          else np.array(v, dtype=np.int64) for v in self.later_oneof]
-        self.set_arr = [np.array(v, dtype=np.int64) for v in self.later_set]
 
     def point(self, gaps: tuple[int, ...], stage: int, set_extra: tuple[int, ...] | None,
               d: int) -> list[int] | None:
@@ -355,55 +322,12 @@ class _Search:
         grown = self.point(gaps, stage, set_extra, d)
         return float("inf") if grown is None else _bound(grown, self.m, self.r)
 
-    def lower_many(self, gaps: Any, stage: int, set_extra: Any, d: Any) -> Any:
-        """Return `lower` for many nodes at once, to within _SLACK.
-
-        `gaps` and `set_extra` are (nodes, pairs) integer arrays (`set_extra` None outside a
-        set stage, as for `lower`), `d` their durations.
-        """
-        room = self.limit - d - self.later_min[stage]
-        oneof = self.oneof_arr[stage]
-        if oneof is None or self.later_min[stage] >= _NEVER:
-            return np.full(len(d), np.inf)
-        if set_extra is None:
-            set_gain = np.broadcast_to(self.set_arr[stage], gaps.shape)
-        else:
-            set_gain = self.set_arr[stage + 1][None, :] + set_extra
-        caps = self._stacked(stage).most(room)
-        set_gain = np.where(set_gain > 0, np.minimum(set_gain, caps), set_gain)
-        grown = gaps + oneof[None, :] + set_gain
-        with np.errstate(over="ignore", divide="ignore"):
-            if self.m == 1:
-                f = np.exp(-grown / SCALE).sum(axis=1)
-            else:
-                inner = np.exp(np.minimum(grown / SCALE, 700.0)) \
-                    .reshape(len(d), self.r, self.m).sum(axis=2)
-                f = np.where(inner > 0, 1.0 / inner, np.inf).sum(axis=1)
-        return np.where(room < 0, np.inf, f)
-
-    def _stacked(self, stage: int) -> _Knapsacks:
-        """Return (cached) the stage's per-pair knapsacks stacked for numpy."""
-        stacked = self._stacks.get(stage)
-        if stacked is None:
-            stacked = self._stacks[stage] = _Knapsacks(self.knapsacks[stage])
-        return stacked
-
-    def near_best(self, bound: float) -> bool | None:
-        """Return True if an approximate bound surely cuts, None if it needs the exact one."""
-        assert self.best is not None
-        best_f = self.best[0]
-        if best_f == math.inf:
-            return None if bound == math.inf else False
-        margin = _SLACK * abs(best_f) + _TINY
-        if bound > best_f + margin:
-            return True
-        return None if bound >= best_f - margin else False
-
-    def offer(self, f: float, d: int, names: tuple[str, ...], reps: tuple[int, ...]) -> None:
+    def offer(self, f: float, d: int, names: tuple[str, ...], reps: tuple[int, ...],
+              logits: tuple[int, ...]) -> None:
         """Keep a complete sequence if it beats the best in the tie-break order."""
         key = (f, d, len(names), names, reps)
         if self.best is None or key < self.best:
-            self.best = key
+            self.best, self.best_logits = key, logits
 
     def cut(self, bound: float, d: int, need: float) -> bool:
         """Return whether no completion of a node with this bound can beat the best."""
@@ -435,26 +359,21 @@ class _Search:
         labels.append((gaps, order))
         return False
 
-    def run(self, evidence: Evidence) -> Found | None:
+    def run(self) -> Found | None:
         """Search every executable sequence that fits, cutting by the bound."""
-        self.visit(0, self.cp.initial_hold, 0, self.gaps0, (), (), None)
+        self.visit(0, self.cp.initial_hold, 0, self.gaps0, self.logits0, (), (), None)
         if self.best is None:
             return None
         f, d, _, names, reps = self.best
-        steps = tuple(zip(names, reps, strict=True))
-        zero = (0,) * len(self.logits0)
-        logits = self.logits0
-        for step in steps:
-            logits = tuple(a + b for a, b in zip(logits, evidence.get(step, zero), strict=True))
-        return Found(steps, f, d, logits)
+        return Found(tuple(zip(names, reps, strict=True)), f, d, self.best_logits)
 
     def visit(self, stage: int, hold: str, d: int, gaps: tuple[int, ...],
-              names: tuple[str, ...], reps: tuple[int, ...],
+              logits: tuple[int, ...], names: tuple[str, ...], reps: tuple[int, ...],
               pos: tuple[int, ...] | None) -> None:
         """Expand one node: at a set stage `pos` says how far through each class it is."""
         cp = self.cp
         if stage == len(cp.stages):
-            self.offer(_bound(gaps, self.m, self.r), d, names, reps)
+            self.offer(_bound(gaps, self.m, self.r), d, names, reps, logits)
             return
         setstage = is_set_stage(stage)
         if setstage and pos is None:
@@ -463,135 +382,117 @@ class _Search:
             return
         if setstage:
             assert pos is not None
-            children = self._set_children(stage, hold, d, gaps, names, reps, pos)
+            children = self._set_children(stage, hold, d, gaps, logits, names, reps, pos)
         else:
-            children = self._stage_children(stage, hold, d, gaps, names, reps)
+            children = self._stage_children(stage, hold, d, gaps, logits, names, reps)
         # Most promising first, so a good sequence is found early and cuts the rest.
         children.sort(key=lambda ch: (ch[0], ch[4]))
-        for bound, _, nstage, nhold, nd, ngaps, nnames, nreps, cpos, extra in children:
+        for bound, _, nstage, nhold, nd, ngaps, nlogits, nnames, nreps, cpos in children:
             need = self._need(nstage, nhold, cpos is not None)
-            if extra is not None and self.best is not None:
-                sure = self.near_best(bound)
-                if sure:
-                    continue
-                if sure is None:
-                    exact_extra = None if extra is _ONE_OF else tuple(extra.tolist())
-                    bound = self.lower(ngaps, nstage, exact_extra, nd)
             if self.cut(bound, nd, need):
                 continue
-            self.visit(nstage, nhold, nd, ngaps, nnames, nreps, cpos)
+            self.visit(nstage, nhold, nd, ngaps, nlogits, nnames, nreps, cpos)
 
     def _set_children(self, stage: int, hold: str, d: int, gaps: tuple[int, ...],
-                      names: tuple[str, ...], reps: tuple[int, ...],
+                      logits: tuple[int, ...], names: tuple[str, ...], reps: tuple[int, ...],
                       pos: tuple[int, ...]) -> list[Child]:
         """Return a set-stage node's children: close the stage, or move one class on."""
         cp = self.cp
+        link_row = cp.connect[hold]
         children: list[Child] = []
         # Closing the stage here: the next stage starts from this hold.
         children.append((self.lower(gaps, stage + 1, None, d), 0, stage + 1, hold, d,
-                         gaps, names, reps, None, None))
+                         gaps, logits, names, reps, None))
         suffix = self.class_suffix[stage]
         n = self.npairs
         # What the stage's classes may still add from here; a child moves one class on.
-        base = np.array([sum(suffix[k][pos[k]][p] for k in range(len(pos))) for p in range(n)],
-                        dtype=np.int64)
-        at = np.array(gaps, dtype=np.int64)
+        base = [sum(suffix[k][pos[k]][p] for k in range(len(pos))) for p in range(n)]
         room = self.limit - d
         for c, members in enumerate(self.classes[stage]):
-            start = pos[c]
+            own, start = suffix[c], pos[c]
             table = self._table(stage, c, hold)
             # The options that fit, are not beaten by a skipped member, and are not
             # pointless (no regrasp, no hold change, no gap grown), in one sweep.
             fits = np.flatnonzero((table.owner >= start) & (table.total <= room)
                                   & (table.dominator < start) & ~table.pointless)
-            if not len(fits):
-                continue
-            if len(fits) < _VECTOR_MIN:
-                children += self._few_children(stage, c, hold, d, gaps, names, reps, pos,
-                                               base, fits.tolist())
-                continue
-            nds = d + table.step[fits]
-            grown = at[None, :] + table.gains[fits]
-            extra = base[None, :] - np.array(suffix[c][start], dtype=np.int64)[None, :] \
-                + table.own_next[fits]
-            bounds = self.lower_many(grown, stage, extra, nds).tolist()
-            for k, (row, ngaps) in enumerate(zip(fits.tolist(), grown.tolist(), strict=True)):
+            previous = -1
+            extra: tuple[int, ...] = ()
+            for row in fits.tolist():
                 j = table.owner_list[row]
                 i = members[j]
-                r = self.options[i][table.option_list[row]][0]
-                children.append((bounds[k], 1, stage, table.after[row], int(nds[k]),
-                                 tuple(ngaps), (*names, cp.names[i]), (*reps, r),
-                                 (*pos[:c], j + 1, *pos[c + 1:]), extra[k]))
-        return children
-
-    def _few_children(self, stage: int, c: int, hold: str, d: int, gaps: tuple[int, ...],
-                      names: tuple[str, ...], reps: tuple[int, ...], pos: tuple[int, ...],
-                      base: Any, rows: list[int]) -> list[Child]:
-        """Return a class's children one by one with exact bounds (cheaper for a few)."""
-        table = self._table(stage, c, hold)
-        members = self.classes[stage][c]
-        own, start = self.class_suffix[stage][c], pos[c]
-        link_row = self.cp.connect[hold]
-        lead = [int(b) - a for b, a in zip(base.tolist(), own[start], strict=True)]
-        children: list[Child] = []
-        previous = -1
-        extra: tuple[int, ...] = ()
-        npos = pos
-        for row in rows:
-            j = table.owner_list[row]
-            i = members[j]
-            link = link_row[i]
-            assert link is not None
-            r, dur, _, gain = self.options[i][table.option_list[row]]
-            if j != previous:
-                previous = j
-                extra = tuple(a + b for a, b in zip(lead, own[j + 1], strict=True))
-                npos = (*pos[:c], j + 1, *pos[c + 1:])
-            nd = d + link.cost + dur
-            ngaps = tuple(a + b for a, b in zip(gaps, gain, strict=True))
-            children.append((self.lower(ngaps, stage, extra, nd), 1, stage, link.after, nd,
-                             ngaps, (*names, self.cp.names[i]), (*reps, r), npos, None))
-        return children
-
-    def _one_of_rows(self, stage: int, hold: str) -> tuple[Any, ...]:
-        """Return (cached) an ordered stage's options from `hold` as arrays and lists."""
-        key = (stage, -1, hold)
-        rows = self._tables.get(key)
-        if rows is None:
-            cp = self.cp
-            after_need = self.completion[stage]
-            gains, step, need, after, names, reps = [], [], [], [], [], []
-            for i in cp.stages[stage]:
-                link = cp.connect[hold][i]
-                if link is None:
+                link = link_row[i]
+                assert link is not None
+                r, dur, vec, gain = self.options[i][table.option_list[row]]
+                if j != previous:
+                    previous = j
+                    extra = tuple(base[p] - own[start][p] + own[j + 1][p]
+                                  for p in range(n))
+                    npos = (*pos[:c], j + 1, *pos[c + 1:])
+                nd = d + link.cost + dur
+                ngaps = tuple(a + b for a, b in zip(gaps, gain, strict=True))
+                bound = self.lower(ngaps, stage, extra, nd)
+                # The best only improves, so a child cut now would be cut when its turn came.
+                if self.best is not None and self.cut(bound, nd,
+                                                      self._need(stage, link.after, True)):
                     continue
-                for r, dur, _, gain in self.options[i]:
-                    gains.append(gain)
-                    step.append(link.cost + dur)
-                    need.append(float(link.cost + dur) + after_need.get(link.after, math.inf))
-                    after.append(link.after)
-                    names.append(cp.names[i])
-                    reps.append(r)
-            rows = (np.array(gains, dtype=np.int64).reshape(len(gains), self.npairs),
-                    np.array(step, dtype=np.int64), np.array(need, dtype=np.float64), after,
-                    names, reps)
-            self._tables[key] = rows  # type: ignore[assignment]
-        return rows  # type: ignore[return-value]
+                children.append((bound, 1, stage, link.after, nd, ngaps,
+                                 tuple(a + b for a, b in zip(logits, vec, strict=True)),
+                                 (*names, cp.names[i]), (*reps, r), npos))
+        return children
 
     def _stage_children(self, stage: int, hold: str, d: int, gaps: tuple[int, ...],
-                        names: tuple[str, ...], reps: tuple[int, ...]) -> list[Child]:
+                        logits: tuple[int, ...], names: tuple[str, ...],
+                        reps: tuple[int, ...]) -> list[Child]:
         """Return an ordered stage's children: each option that fits, one stage on."""
-        gains, step, need, after, row_names, row_reps = self._one_of_rows(stage, hold)
-        fits = np.flatnonzero(need <= self.limit - d)
-        if not len(fits):
-            return []
-        nds = d + step[fits]
-        grown = np.array(gaps, dtype=np.int64)[None, :] + gains[fits]
-        bounds = self.lower_many(grown, stage + 1, None, nds).tolist()
-        return [(bounds[k], 1, stage + 1, after[row], int(nds[k]), tuple(ngaps),
-                 (*names, row_names[row]), (*reps, row_reps[row]), None, _ONE_OF)
-                for k, (row, ngaps) in enumerate(zip(fits.tolist(), grown.tolist(),
-                                                     strict=True))]
+        cp = self.cp
+        link_row = cp.connect[hold]
+        children: list[Child] = []
+        after_need = self.completion[stage]
+        if stage == len(cp.stages) - 1:
+            self._complete(stage, hold, d, gaps, logits, names, reps)
+            return children
+        for i in cp.stages[stage]:
+            link = link_row[i]
+            if link is None:
+                continue
+            need = after_need.get(link.after, float("inf"))
+            for r, dur, vec, gain in self.options[i]:
+                nd = d + link.cost + dur
+                if nd + need > self.limit:
+                    break  # options are sorted by duration
+                ngaps = tuple(a + b for a, b in zip(gaps, gain, strict=True))
+                bound = self.lower(ngaps, stage + 1, None, nd)
+                if self.best is not None and self.cut(bound, nd,
+                                                      self._need(stage + 1, link.after, False)):
+                    continue
+                children.append((bound, 1, stage + 1, link.after, nd, ngaps,
+                                 tuple(a + b for a, b in zip(logits, vec, strict=True)),
+                                 (*names, cp.names[i]), (*reps, r), None))
+        return children
+
+    def _complete(self, stage: int, hold: str, d: int, gaps: tuple[int, ...],
+                  logits: tuple[int, ...], names: tuple[str, ...],
+                  reps: tuple[int, ...]) -> None:
+        """Offer every option of the last stage that fits: each completes a sequence.
+
+        Visiting them as children would only offer each; offering in any order keeps the
+        least key, so sorting and cutting them first changes nothing.
+        """
+        cp = self.cp
+        link_row = cp.connect[hold]
+        for i in cp.stages[stage]:
+            link = link_row[i]
+            if link is None:
+                continue
+            for r, dur, vec, gain in self.options[i]:
+                nd = d + link.cost + dur
+                if nd > self.limit:
+                    break  # options are sorted by duration
+                f = _bound([a + b for a, b in zip(gaps, gain, strict=True)], self.m, self.r)
+                if self.best is not None and (f, nd) > self.best[:2]:
+                    continue
+                self.offer(f, nd, (*names, cp.names[i]), (*reps, r),
+                           tuple(a + b for a, b in zip(logits, vec, strict=True)))
 
     def _need(self, stage: int, hold: str, in_set: bool) -> float:
         """Return a lower bound on the time a node still needs."""
@@ -643,39 +544,6 @@ class _Knapsack:
             self.slopes[at - 1] * (budget - self.durations[at - 1])) + 1
 
 
-class _Knapsacks:
-    """Every pair's knapsack of one stage, padded into arrays: `most` for many budgets."""
-
-    def __init__(self, knapsacks: Sequence[_Knapsack]) -> None:
-        width = max((len(k.durations) for k in knapsacks), default=1)
-        pairs = len(knapsacks)
-        # Padding repeats a knapsack's last corner at an unreachable duration.
-        self.durations = np.full((pairs, width), np.iinfo(np.int64).max, dtype=np.int64)
-        self.gains = np.zeros((pairs, width), dtype=np.int64)
-        self.slopes = np.zeros((pairs, width), dtype=np.float64)
-        self.full = np.zeros(pairs, dtype=np.int64)
-        self.count = np.array([len(k.durations) for k in knapsacks], dtype=np.intp)
-        for p, k in enumerate(knapsacks):
-            n = len(k.durations)
-            self.durations[p, :n] = k.durations
-            self.gains[p, :n] = k.gains
-            self.slopes[p, :n - 1] = k.slopes
-            self.full[p] = k.gains[-1]
-
-    def most(self, budgets: Any) -> Any:
-        """Return (budgets, pairs): `_Knapsack.most` of each budget for each pair."""
-        if not len(self.count):
-            return np.zeros((len(budgets), 0), dtype=np.int64)
-        at = (budgets[:, None, None] >= self.durations[None, :, :]).sum(axis=2)
-        below = np.maximum(at - 1, 0)
-        pair = np.arange(len(self.count))[None, :]
-        dur = self.durations[pair, below]
-        partial = self.gains[pair, below] + np.floor(
-            self.slopes[pair, below] * (budgets[:, None] - dur).astype(np.float64)
-        ).astype(np.int64) + 1
-        return np.where(at >= self.count[None, :], self.full[None, :], partial)
-
-
 def _undominated(options: list[tuple[int, int, tuple[int, ...], tuple[int, ...]]],
                  ) -> list[tuple[int, int, tuple[int, ...], tuple[int, ...]]]:
     """Drop repetition counts another count of the same candidate beats.
@@ -701,7 +569,7 @@ def solve(problem: Problem, limit: int, evidence: Evidence, bias: Sequence[int],
     if not rivals:
         # Every property is a member: P is 1 for every sequence, so the shortest wins.
         rivals = ()
-    return _Search(cp, limit, evidence, bias, members, rivals).run(evidence)
+    return _Search(cp, limit, evidence, bias, members, rivals).run()
 
 
 def brute_force(problem: Problem, limit: int, evidence: Evidence, bias: Sequence[int],

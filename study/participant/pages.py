@@ -182,7 +182,7 @@ def _send_clip(slug: str, public: str, poster: bool) -> ResponseReturnValue:
     """Send a clip file by its public name from the study's manifest folder."""
     study = _study(slug)
     # Only public names resolve: a readable clip id in the address is a 404, so a browser
-    # can neither see nor probe the condition a clip shows (CONTRACTS C3).
+    # can neither see nor probe the condition a clip shows.
     clip_id = stimuli.clip_for(study, public)
     clip = study_clip(study, clip_id) if clip_id else None
     name = clip and (clip.get("poster") if poster else clip.get("path"))

@@ -16,6 +16,8 @@ from study.lab.sessions import start as start_lab
 
 #: Routes anyone may call; every other route must refuse a visitor who is not logged in.
 PUBLIC_ENDPOINTS = {"static", "healthz", "auth.login", "auth.logout",
+                    # Each trial type's page script, served from its folder as static is.
+                    "trial_types.script",
                     # A lab session's tablet and display pages, addressed by its key as a
                     # participant's pages are by their token (tests/study/test_lab.py).
                     "lab.state", "lab.tablet", "lab.display", "lab.ended_view"}
@@ -244,7 +246,9 @@ def test_experimenter_forms_without_a_csrf_token_change_nothing(platform: Any, t
     before = platform.rows()
     forms = {
         "/dashboard/studies/new": {"kind": "rating", "slug": "sneaky", "manifest": str(fresh),
-                                   "lease_minutes": "60"},
+                                   "lease_minutes": "60", "researcher": "Dr A. Researcher",
+                                   "institution": "Example University",
+                                   "contact": "a@example.org", "retention": "five years"},
         f"/dashboard/studies/{slug}/close": {},
         f"/dashboard/studies/{slug}/participants/1/delete": {},
         "/dashboard/logout": {},

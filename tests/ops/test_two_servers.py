@@ -91,11 +91,14 @@ def test_two_servers_share_one_balanced_assignment(ops: Any, ops_env: dict[str, 
     assert max(counts) - min(counts) <= 1, counts
 
 
-def refused(env: dict[str, str], *args: str) -> subprocess.CompletedProcess[str]:
-    """Run a propcomm command that should refuse at once; return what it did."""
+def refused(env: dict[str, str], *args: str) -> tuple[int, list[str], str]:
+    """Run a propcomm command that should refuse at once; return code, stderr lines, stdout."""
     propcomm = str(Path(sys.executable).with_name("propcomm"))
-    return subprocess.run([propcomm, *args], env=env, capture_output=True, text=True,
+    done = subprocess.run([propcomm, *args], env=env, capture_output=True, text=True,
                           timeout=120)
+    # PyBullet's import banner is the simulator's own line, whatever the command.
+    lines = [ln for ln in done.stderr.splitlines() if not ln.startswith("pybullet build time")]
+    return done.returncode, lines, done.stdout
 
 
 @pytest.mark.parametrize("server", ["granian", "gunicorn"])
@@ -103,11 +106,11 @@ def test_a_taken_port_is_refused_in_one_line(ops: Any, ops_env: dict[str, str], 
                                              server: str) -> None:
     ops.propcomm(ops_env, "db", "upgrade")
     first = serve(ops_env, workers=1, server=server)
-    line = f"port {first.port} is in use — is another propcomm server running?\n"
+    line = f"port {first.port} is in use — is another propcomm server running?"
     for command in (["serve", "--server", server], ["demo"]):
-        done = refused(ops_env, *command, "--port", str(first.port))
-        assert (done.returncode, done.stderr) == (1, line), done.stderr
-        assert "Listening" not in done.stdout and "Rendering" not in done.stderr
+        code, errors, out = refused(ops_env, *command, "--port", str(first.port))
+        assert (code, errors) == (1, [line]), errors
+        assert "Listening" not in out and "serving" not in out
     # The first server still answers every request: nothing else took connections.
     for _ in range(20):
         assert httpx.get(f"{first.url}/healthz", timeout=10).status_code == 200
@@ -118,9 +121,8 @@ def test_a_port_held_by_another_program_is_refused_in_one_line(ops_env: dict[str
         holder.bind(("127.0.0.1", 0))
         holder.listen()
         port = holder.getsockname()[1]
-        done = refused(ops_env, "serve", "--port", str(port))
-    assert done.returncode == 1
-    assert done.stderr == f"port {port} is in use — is another propcomm server running?\n"
+        code, errors, _ = refused(ops_env, "serve", "--port", str(port))
+    assert (code, errors) == (1, [f"port {port} is in use — is another propcomm server running?"])
 
 
 def children(pid: int) -> set[int]:
@@ -160,6 +162,9 @@ def test_workers_die_with_a_server_killed_by_sigkill(ops: Any, ops_env: dict[str
         time.sleep(0.1)
     assert not [w for w in workers if alive(w)], "workers outlived their server"
     with socket.socket() as probe:
-        probe.bind(("127.0.0.1", running.port))  # free again: nobody answers on it
+        # Free again (connections closed a moment ago may linger in TIME_WAIT, which
+        # SO_REUSEADDR passes over; a listening socket would still refuse the bind).
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        probe.bind(("127.0.0.1", running.port))
     with pytest.raises(httpx.ConnectError):
         httpx.get(f"{running.url}/healthz", timeout=5)

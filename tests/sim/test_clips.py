@@ -395,6 +395,8 @@ def _cli(args: list[str]) -> tuple[int, str]:
     (["rating-set", "--out", "{tmp}/r", "--properties", "warm"], ["Unknown property 'warm'"]),
     (["rating-set", "--out", "{tmp}/r", "--repetitions", "1,x"], ["--repetitions"]),
     (["rating-set", "--out", "{tmp}/r", "--width", "97"], ["even width"]),
+    (["rating-set", "--out", "{tmp}/r", "--look", "studio"],
+     ["unknown look 'studio'; valid: room, plain"]),
     (["rating-set", "--out", "{tmp}/r", "--workers", "2", "--scheduler", "tcp://h:1"],
      ["not both"]),
     (["rating-set", "--out", "{tmp}/r", "--scheduler", "http://h"], ["tcp://HOST:PORT"]),

@@ -455,7 +455,8 @@ def test_the_approach_leaves_pal_home_slowly_and_every_plan_starts_where_it_ends
         assert reset.box is not None
         put = reset.box[int(np.searchsorted(reset.times, reset.parts[0].duration_s * 0.9))]
         assert put[:3] == pytest.approx(executor.kin.scene.object_xyz("initial"), abs=0.015)
-        assert np.abs(reset.velocities()).max() <= 0.5
+        arms = [j for j, n in enumerate(reset.joints) if not n.startswith("hand_")]
+        assert np.abs(reset.velocities()[:, arms]).max() <= 0.5
 
 
 def test_plans_start_from_the_empty_hold_where_the_approach_ends() -> None:

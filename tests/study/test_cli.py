@@ -15,7 +15,6 @@ from study.models import Study, User
 from study.participant.service import VIEWING_TOLERANCE_S
 from study.studies import EXCLUSION_DEFAULTS
 
-
 #: What fills the default consent's blanks; `run` adds it to a `study create` without any.
 FILLED = ["--researcher", "Dr Ada Example", "--institution", "Example University",
           "--contact", "ada@example.org", "--retention", "five years"]
@@ -333,17 +332,16 @@ def test_a_text_in_another_language_than_the_study_is_warned(sqlite_url, rating_
                           str(consent), "--prompt", "何が分かりやすかったですか。",
                           "--title", "Pilot"], sqlite_url)
     assert r.exit_code == 0, r.output
-    assert "warning: the consent text looks not Japanese, but the study's language is 日本語" \
-        in r.output
-    assert "warning: the title looks not Japanese" in r.output
+    assert "warning: the consent text has no Japanese characters, but the study's language " \
+        "is 日本語 (ja)" in r.output
+    assert "warning: the title has no Japanese characters" in r.output
     assert "closing questions" not in r.output  # those are Japanese, as the study
     r = run(study_group, ["create", "--kind", "rating", "--slug", "mixed-en", "--clips",
                           str(rating_manifest), "--prompt", "何が分かりやすかったですか。"],
             sqlite_url)
     assert r.exit_code == 0
-    assert "warning: the closing questions look" not in r.output
-    assert "warning: the closing questions looks Japanese, but the study's language is " \
-           "English (en)" in r.output
+    assert "warning: the closing questions have Japanese characters, but the study's " \
+           "language is English (en)" in r.output
 
 
 def test_open_and_close_take_slug_as_an_option_or_an_argument(sqlite_url, rating_manifest):

@@ -1,4 +1,4 @@
-"""Many simultaneous joins over real HTTP: balanced rows, no duplicate leases."""
+"""Many simultaneous joins over real HTTP: balanced rows, one participant per external id."""
 
 from __future__ import annotations
 
@@ -29,13 +29,15 @@ def test_simultaneous_joins_fill_rows_evenly(db_url, app, live_server, new_study
     limits = httpx.Limits(max_connections=16)
     with httpx.Client(timeout=60, limits=limits) as http, ThreadPoolExecutor(16) as pool:
         replies = list(pool.map(arrive, external))
-    assert all(code in (200, 201) for code, _ in replies), replies
-    # The same external id always gets the same token, even when both arrive at once.
-    by_ext: dict[str, set[str]] = {}
-    for ext, (_code, body) in zip(external, replies, strict=True):
+    # The same external id is admitted once, even when both arrive at once; the others
+    # are told it has already started (409), with nothing handed out.
+    by_ext: dict[str, list[int]] = {}
+    for ext, (code, body) in zip(external, replies, strict=True):
+        assert code in ((201, 409) if ext else (201,)), (ext, code, body)
+        assert (code == 201) == ("token" in body), body
         if ext:
-            by_ext.setdefault(ext, set()).add(body["token"])
-    assert all(len(tokens) == 1 for tokens in by_ext.values())
+            by_ext.setdefault(ext, []).append(code)
+    assert all(codes.count(201) == 1 for codes in by_ext.values()), by_ext
     distinct = len({ext for ext in external if ext}) + external.count(None)
     with session_factory(db_url)() as s:
         people = list(s.scalars(select(Participant)))

@@ -26,6 +26,9 @@ from study.models import Participant, Response, Study, utcnow
 
 API = "/api/v1"
 EMAIL, PASSWORD = "lab@example.org", "correct horse battery"
+#: The dashboard form's fields that fill the default consent's blanks.
+CONSENT_FILLED = {"researcher": "Dr Ada Example", "institution": "Example University",
+                  "contact": "ada@example.org", "retention": "five years"}
 
 
 def csrf(client: FlaskClient, path: str) -> str:
@@ -179,6 +182,7 @@ def test_create_a_subset_study_and_read_post_answers(url, lab, rating_manifest):
         "lease_minutes": "60",
         "post_prompts": "What helped?\nWhat confused you?",
         "csrf_token": csrf(lab, "/dashboard/studies/new"),
+        **CONSENT_FILLED,
     }
     assert lab.post("/dashboard/studies/new", data=form).status_code == 302
     with session_factory(url)() as s:
@@ -507,3 +511,23 @@ def test_the_study_page_shows_new_figures_without_a_reload(
     assert page.locator("#figures-status").inner_text() == "From 2 answers"
     assert counting.calls == [2]
     app.extensions[dashboard.FIGURES].wait()
+
+
+def test_the_form_refuses_an_unfilled_default_consent_and_picks_the_language(
+        url, lab, rating_manifest):
+    form = {"kind": "rating", "slug": "jp", "manifest": str(rating_manifest),
+            "lease_minutes": "60", "language": "ja", "researcher": "山田花子",
+            "csrf_token": csrf(lab, "/dashboard/studies/new")}
+    r = lab.post("/dashboard/studies/new", data=form)
+    page = r.get_data(as_text=True)
+    assert r.status_code == 200 and count(url, Study) == 0
+    assert "leaves {institution}, {contact}, {retention} unfilled" in page
+    form.update(institution="例大学", contact="yamada@example.jp", retention="5年間",
+                title="Pilot")
+    r = lab.post("/dashboard/studies/new", data=form, follow_redirects=True)
+    page = r.get_data(as_text=True)
+    assert "Warning: the title has no Japanese characters" in page
+    with session_factory(url)() as s:
+        study = s.scalars(select(Study)).one()
+        assert study.consent_text.startswith("例大学の山田花子が行う研究")
+        assert "ロボット" in study.post_prompts[0]

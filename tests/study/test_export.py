@@ -155,6 +155,6 @@ def test_participant_columns_follow_the_table():
 
     table = [c.name for c in Participant.__table__.c]
     # Every stored column is exported or left out on purpose; secrets never go out.
-    assert STORED_COLUMNS == [c for c in table if c in STORED_COLUMNS]
+    assert [c for c in table if c in STORED_COLUMNS] == STORED_COLUMNS
     assert {"token", "completion_code", "bot_credential_id"}.isdisjoint(PARTICIPANT_COLUMNS)
     assert set(PARTICIPANT_DOC) == set(PARTICIPANT_COLUMNS)

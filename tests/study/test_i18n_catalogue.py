@@ -24,6 +24,7 @@ PARTICIPANT_TEMPLATES = sorted(
         TEMPLATES / "landing.html",
         TEMPLATES / "errors" / "page.html",
         *(TEMPLATES / "participant").rglob("*.html"),
+        *(ROOT / "study" / "trial_types").glob("*/template.html"),
         *(p for p in (TEMPLATES / "lab" / "tablet.html", TEMPLATES / "lab" / "display.html")
           if p.exists()),
     }
@@ -31,7 +32,8 @@ PARTICIPANT_TEMPLATES = sorted(
 #: The scripts of the participant pages, whose texts come from the page-text block.
 PARTICIPANT_SCRIPTS = ["trial.js", "post.js", "join.js", "player.js", "lab/tablet.js",
                        "lab/display.js",
-                       *(f"types/{p.name}" for p in (STATIC / "types").glob("*.js"))]
+                       *(f"../trial_types/{p.parent.name}/{p.name}"
+                         for p in (STATIC.parent / "trial_types").glob("*/script.js"))]
 #: Names that are the same in every language (the product's).
 NAMES = {"propcomm"}
 #: Attributes a person reads (or hears from a screen reader).
@@ -138,13 +140,15 @@ def test_the_prose_check_flags_text_outside_gettext(source, flagged):
     assert prose_outside_catalogue(source) == flagged
 
 
-@pytest.mark.parametrize("path", PARTICIPANT_TEMPLATES, ids=lambda p: str(p.relative_to(TEMPLATES)))
+@pytest.mark.parametrize("path", PARTICIPANT_TEMPLATES,
+                         ids=lambda p: str(p.relative_to(ROOT / "study")))
 def test_a_participant_template_has_no_text_outside_the_catalogue(path):
     assert prose_outside_catalogue(path.read_text(encoding="utf-8")) == []
 
 
 def test_the_lab_pages_are_checked_once_they_exist():
-    names = {str(p.relative_to(TEMPLATES)) for p in PARTICIPANT_TEMPLATES}
+    names = {str(p.relative_to(TEMPLATES)) for p in PARTICIPANT_TEMPLATES
+             if p.is_relative_to(TEMPLATES)}
     assert {"base.html", "participant/session.html", "participant/steps.html"} <= names
     for lab_page in ("lab/tablet.html", "lab/display.html"):
         assert ((TEMPLATES / lab_page).exists()) == (lab_page in names)

@@ -622,6 +622,9 @@ def test_the_new_study_form_takes_the_language_and_interview_questions(
 ):
     form = {"kind": "rating", "slug": "lab-ja", "manifest": str(rating_manifest),
             "lease_minutes": "60", "language": "ja",
+            # The default consent's blanks, which a real study must fill.
+            "researcher": "山田花子", "institution": "東京大学", "contact": "lab@example.org",
+            "retention": "5年間",
             "interview_questions": "What did the robot convey?\n\n  Was anything unclear? \n",
             "csrf_token": csrf_of(lab, "/dashboard/studies/new")}
     assert lab.post("/dashboard/studies/new", data=form).status_code == 302

@@ -151,6 +151,8 @@ def release(console: Any, tablet: Any, display: Any, kind: str, mode: str) -> No
         console.click("#play-display:not([disabled])")
         display.wait_for_selector("#display-clip:not([hidden])")
         assert locked(tablet, kind)  # the clip is still playing
+        # A second press would restart the clip: the button waits for its end.
+        assert console.locator("#play-display").is_disabled()
     tablet.wait_for_function("(id) => !document.getElementById(id).disabled",
                              arg=FIELDSET[kind])
     if mode == "display":
@@ -199,8 +201,34 @@ def interview_and_close(console: Any, tablet: Any) -> None:
     tablet.click("#post-form button[type=submit]")
     tablet.locator("#step-done").wait_for(state="visible")
     console.wait_for_function("() => document.getElementById('lab-step').textContent === 'done'")
+    close_and_reopen(console, tablet)
+
+
+def close_and_reopen(console: Any, tablet: Any) -> None:
+    """Close after the console's question (once kept open), see the tablet end, reopen, close."""
+    token = tablet.eval_on_selector("#session", "s => s.dataset.token")
     console.click("#close-lab")
+    console.locator("#close-confirm").wait_for(state="visible")
+    console.click("#close-cancel")  # asked first: keeping it open changes nothing
+    console.locator("#close-confirm").wait_for(state="hidden")
+    assert console.locator("#lab-closed-badge").is_hidden()
+    console.click("#close-lab")
+    console.click("#close-confirmed")
     console.locator("#lab-closed-badge").wait_for(state="visible")
+    # The tablet says so by itself, and again after a reload, without the session's token.
+    tablet.locator("#step-ended").wait_for(state="visible")
+    assert "This session has ended" in tablet.locator("#step-ended").inner_text()
+    tablet.reload()
+    tablet.locator("#step-ended").wait_for(state="visible")
+    assert token not in tablet.content() and tablet.locator("#session").count() == 0
+    # Reopened, the tablet goes back to where the participant was (its page reloads itself).
+    console.click("#reopen-lab")
+    console.locator("#lab-closed-badge").wait_for(state="hidden")
+    tablet.locator("#step-done").wait_for(state="visible")
+    console.click("#close-lab")
+    console.click("#close-confirmed")
+    console.locator("#lab-closed-badge").wait_for(state="visible")
+    tablet.locator("#step-ended").wait_for(state="visible")
 
 
 def check_stored(url: str, kind: str, mode: str, chosen: dict[int, str]) -> None:
@@ -282,6 +310,7 @@ def test_a_lab_session_runs_on_console_tablet_and_display(
     console.wait_for_selector("#answers:not([hidden])")
     assert console.locator("#answer-rows tr").count() == 4
     interview_and_close(console, tablet)
+    display.locator("#display-ended").wait_for(state="visible")  # the display says so too
     check_stored(sqlite_url, kind, mode, chosen)
     for page in (console, tablet, display):
         assert page.errors == [], page.errors
