@@ -211,14 +211,14 @@ def pilot_recognition_cells(frame: pd.DataFrame) -> tuple[np.ndarray[Any, Any],
     return correct, shown, cells
 
 
-def _rate_groups(rate: str, ratios: Sequence[Any]) -> list[np.ndarray[Any, Any]]:
+def _rate_groups(rate: str, ratios: Any) -> list[np.ndarray[Any, Any]]:
     """Return the cell indices of each rate: per ratio, per cell, or all together."""
-    ratios = np.asarray(ratios)
+    values = np.asarray(ratios)
     if rate == "property":
-        return [np.array([i]) for i in range(len(ratios))]
+        return [np.array([i]) for i in range(len(values))]
     if rate == "overall":
-        return [np.arange(len(ratios))]
-    return [np.flatnonzero(ratios == r) for r in np.unique(ratios)]
+        return [np.arange(len(values))]
+    return [np.flatnonzero(values == r) for r in np.unique(values)]
 
 
 def recognition_power(sizes: Sequence[int], target: float, assurance: float, rate: str,

@@ -417,6 +417,35 @@ HANDLERS: dict[str, Callable[..., Reply]] = {
 BODY_LIMITS = {"post_study": "POST_MAX_CONTENT_LENGTH"}
 
 
+def _method_patterns(routes: Map) -> dict[str, list[tuple[re.Pattern[str], str]]]:
+    """Return each method's rules of a route table as regexes, in the table's order.
+
+    werkzeug's matcher takes a fifth of an answer's own CPU; the table's rules, all made
+    of fixed parts and default (one path segment) arguments, compile to one regex each.
+    `routes.match` still answers what these do not: 404, and 405 with Allow.
+    """
+    patterns: dict[str, list[tuple[re.Pattern[str], str]]] = {}
+    for rule in sorted(routes.iter_rules(), key=lambda r: "<" in r.rule.rsplit("/", 1)[-1]):
+        if set(rule.arguments) != set(re.findall(r"<(\w+)>", rule.rule)):
+            raise ValueError(f"route {rule.rule}: only plain <name> arguments are compiled")
+        regex = re.compile("^" + re.sub(r"<(\w+)>", r"(?P<\1>[^/]+)", rule.rule) + "$")
+        for method in rule.methods or ():
+            patterns.setdefault(method, []).append((regex, str(rule.endpoint)))
+    return patterns
+
+
+_PATTERNS = _method_patterns(ROUTES)
+
+
+def _body(environ: dict[str, Any], limit: int) -> bytes:
+    """Return a request's body, refusing one over `limit` (413) as werkzeug would."""
+    length = environ.get("CONTENT_LENGTH") or ""
+    if length.isdigit() and int(length) <= limit:
+        return bytes(environ["wsgi.input"].read(int(length)))
+    # Chunked, or larger than this route takes: werkzeug's stream applies the limit.
+    return bytes(get_input_stream(environ, max_content_length=limit).read())
+
+
 class ParticipantApi:
     """The WSGI app of the participant requests (what applies to them: module docstring)."""
 
@@ -433,6 +462,14 @@ class ParticipantApi:
         with self.engines[write].begin() as connection:
             yield connection
 
+    def route(self, path: str, method: str) -> tuple[str, dict[str, str]]:
+        """Return the endpoint and arguments of a request (404 or 405 if none fits)."""
+        for regex, endpoint in _PATTERNS.get(method, ()):
+            match = regex.match(path)
+            if match is not None:
+                return endpoint, match.groupdict()
+        return self.routes.match(path, method)
+
     def body_limit(self, endpoint: str) -> int:
         """Return the byte limit of a route's request body."""
         config = self.app.config
@@ -447,11 +484,9 @@ class ParticipantApi:
         try:
             if method == "OPTIONS":
                 return self._options(environ, start_response)
-            endpoint, args = self.routes.match(environ.get("PATH_INFO", ""), method)
+            endpoint, args = self.route(environ.get("PATH_INFO", ""), method)
             limit = self.body_limit(endpoint)
-            data = b""
-            if method == "POST":
-                data = get_input_stream(environ, max_content_length=limit).read()
+            data = _body(environ, limit) if method == "POST" else b""
             payload, status = HANDLERS[endpoint](Exchange(self, environ, data), **args)
         except Exception as exc:  # noqa: BLE001 - every failure gets its JSON reply
             if not isinstance(exc, ApiError | StudyFlowError | HTTPException):

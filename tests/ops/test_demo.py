@@ -56,6 +56,17 @@ def test_the_demo_builds_once_and_reuses_everything(ops: Any, ops_env: dict[str,
     assert re.search(r"^demo-rating\trating\topen\t", listed, re.M), listed
     assert re.search(r"^demo-recognition\trecognition\topen\t", listed, re.M), listed
     assert check_password_hash(password_hash(instance), password)
+    engine = create_engine(f"sqlite:///{instance / 'propcomm.db'}")
+    try:
+        with engine.connect() as conn:
+            studies = conn.execute(text(
+                "SELECT s.consent_text, u.email FROM studies s JOIN users u "
+                "ON u.id = s.owner_id")).all()
+    finally:
+        engine.dispose()
+    # The demo account owns both studies, and their consent has no blank left.
+    assert [email for _, email in studies] == ["demo@example.org"] * 2
+    assert all("{" not in consent and "demo@example.org" in consent for consent, _ in studies)
     rendered = clip_files(instance)
     assert rendered
 

@@ -87,7 +87,8 @@ def test_an_installed_wheel_migrates_creates_a_study_and_serves(
 
     manifest = ops.write_manifest(tmp_path / "clips", "rating")
     out = run(env, tmp_path, propcomm, "study", "create", "--kind", "rating", "--slug",
-              "wheel-rating", "--clips", str(manifest))
+              "wheel-rating", "--clips", str(manifest), "--researcher", "Dr A",
+              "--institution", "A Lab", "--contact", "a@example.org", "--retention", "a year")
     assert "created rating study 'wheel-rating'" in out
 
     port = ops.free_port()
@@ -117,6 +118,8 @@ def test_an_installed_wheel_migrates_creates_a_study_and_serves(
         joined = httpx.post(f"{url}/api/v1/studies/wheel-rating/participants", json={},
                             timeout=10)
         assert joined.status_code == 201, joined.text
+        # granian is asked for no websockets, so it says nothing about them at start.
+        assert "Websockets" not in log_path.read_text()
     finally:
         with contextlib.suppress(ProcessLookupError):
             os.killpg(server.pid, signal.SIGTERM)
@@ -141,3 +144,18 @@ def test_make_clean_keeps_the_environment_and_distclean_removes_it(tmp_path: Pat
     assert (tmp_path / ".venv" / "lib" / "__pycache__").is_dir()  # the environment is left whole
     run(env, tmp_path, "make", "distclean")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["Makefile", "docs", "study"]
+
+
+@pytest.mark.slow
+def test_an_editable_install_gives_no_setuptools_warning(tmp_path: Path) -> None:
+    source = tmp_path / "source"
+    shutil.copytree(ROOT, source, ignore=_left_out)
+    target = tmp_path / "env"
+    venv.EnvBuilder(with_pip=False).create(target)
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    done = subprocess.run([sys.executable, "-m", "pip", "--python", str(target / "bin" / "python"),
+                           "install", "--no-deps", "-v", "-e", str(source)],
+                          env=env, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    out = done.stdout + done.stderr
+    assert done.returncode == 0 and "Successfully installed propcomm" in out, out
+    assert "same name" not in out and "meta path finder" not in out

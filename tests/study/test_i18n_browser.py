@@ -11,8 +11,12 @@ from study.design import PROPERTIES
 from study.export import export_frames
 
 from .test_browser import (
+    LINES,
     RATING_CLIPS,
     browser,  # noqa: F401 - fixture
+    check_focus,
+    check_scale,
+    device,
     consent_and_demographics,
     new_study,
     page_for,  # noqa: F401 - fixture
@@ -199,3 +203,162 @@ def test_a_join_without_a_connection_says_so_in_the_page_language(
     assert error.inner_text() == "サーバーに接続できません。もう一度お試しください。"
     assert page.locator("#start").is_enabled()
     page.errors.clear()  # the aborted request is the browser's console error, not the page's
+
+
+#: What a consent's blanks are filled with in each language (a real study fills them).
+DETAILS = {
+    "en": {"researcher": "Dr Jane Smith", "institution": "the University of Example",
+           "contact": "jane.smith@example.org", "retention": "five years"},
+    "ja": {"researcher": "山田花子", "institution": "東京大学", "contact": "03-1234-5678",
+           "retention": "5年間"},
+}
+#: Latin-script words a Japanese page may show: names, not English sentences.
+LATIN_NAMES = {"Prolific"}
+#: Punctuation that may end a line without counting as a word on it.
+PUNCTUATION = "。、？！?!.,:：）)」』・"
+
+
+def check_wording(page: Any, language: str, slug: str) -> None:
+    """Check the shown step: all in the language (a Japanese page has no English words)."""
+    main = page.locator("main").inner_text() + " " + page.title()
+    if language == "en":
+        assert not KANA_KANJI.search(main), main[:300]
+        return
+    words = set(re.findall(r"[A-Za-z][A-Za-z'-]+", main.replace(slug, " ")))
+    assert words <= LATIN_NAMES, (words, main[:300])
+
+
+def check_japanese_lines(page: Any) -> None:
+    """Check the shown step's Japanese lines: answers whole, no heading line of one character."""
+    for selector in ("main h1:visible", "main h2:visible", "main legend:visible"):
+        for heading in page.locator(selector).all():
+            lines = heading.evaluate(LINES)
+            for line in lines:
+                assert len(line.strip(PUNCTUATION)) > 1 or not line.strip(PUNCTUATION), lines
+    for label in page.locator(".choices label:visible").all():
+        lines = label.evaluate(LINES)
+        assert len(lines) == 1, lines  # 滑りやすい, べたべたする, 壊れやすい: never broken
+    for anchor in page.locator(".scale-point .anchor:visible").all():
+        text = anchor.inner_text()
+        if text:
+            assert all(word in "".join(anchor.evaluate(LINES)) for word in text.split())
+
+
+def walk_a_default_study(page: Any, url: str, slug: str, language: str, kind: str) -> None:
+    """Walk every step of a study made with the defaults, checking each step's wording."""
+    page.goto(f"{url}/s/{slug}")
+    check_wording(page, language, slug)
+    if language == "ja":
+        check_japanese_lines(page)
+    page.click("#start")
+    page.locator("#step-consent").wait_for(state="visible")
+    check_focus(page, "#step-consent h1")
+    for step in ("consent", "demographics", "instructions"):
+        page.locator(f"#step-{step}").wait_for(state="visible")
+        check_wording(page, language, slug)
+        if language == "ja":
+            check_japanese_lines(page)
+        if step == "consent":
+            assert DETAILS[language]["researcher"] in page.locator(".consent-text").inner_text()
+            page.check("#agree")
+            page.click("#consent-form button[type=submit]")
+        elif step == "demographics":
+            page.fill("#age", "30")
+            page.select_option("#gender", "female")
+            page.click("#demographics-form button[type=submit]")
+        else:
+            page.click("#begin")
+    fieldset = "rating-set" if kind == "rating" else "chosen-set"
+    for number in range(1, len(RATING_CLIPS) + 1):
+        wait_for_trial(page, number)
+        wait_until_answerable(page, fieldset)
+        check_focus(page, f"#{fieldset} input")
+        check_wording(page, language, slug)
+        if language == "ja":
+            check_japanese_lines(page)
+        if kind == "rating":
+            check_scale(page)
+            page.check("#rating-set input[value='1']")
+        else:
+            page.check("#choices input[value='heavy']")
+        page.click("#submit-answer")
+    page.locator("#step-post").wait_for(state="visible")
+    check_wording(page, language, slug)
+    assert page.locator("textarea.prompt").count() == 2  # the language's closing questions
+    page.click("#post-form button[type=submit]")
+    page.locator("#step-done").wait_for(state="visible")
+    check_focus(page, "#step-done h1")
+    check_wording(page, language, slug)
+    done = page.locator("#step-done").inner_text()
+    assert ("close this tab" in done) if language == "en" else ("このタブを閉じて" in done)
+
+
+@pytest.mark.parametrize("size", ["1280x800", "390x844"])
+@pytest.mark.parametrize(("language", "kind"), [("en", "rating"), ("ja", "rating"),
+                                                ("ja", "element-recognition")])
+def test_a_study_made_with_the_defaults_speaks_only_its_language(
+    served, sqlite_url, browser, rating_set, language, kind, size  # noqa: F811
+):
+    slug = f"defaults-{language}"
+    new_study(sqlite_url, kind, rating_set, slug, language=language,
+              consent_details=DETAILS[language])
+    page = device(browser, size)
+    walk_a_default_study(page, served.url, slug, language, kind)
+    [person] = participant_rows(sqlite_url)
+    assert person.state == "done" and person.language == language
+    if language == "ja" and kind == "rating":
+        screenshot(page, f"defaults-ja-{size}-done")
+    assert page.errors == []
+    page.context.close()
+
+
+@pytest.mark.parametrize("size", ["1280x800", "390x844"])
+def test_every_participant_page_switches_language_where_it_is(
+    served, sqlite_url, browser, recognition_set, size  # noqa: F811
+):
+    new_study(sqlite_url, "recognition", recognition_set, "switch", plausible=True,
+              offer_groups=True)
+    page = device(browser, size)
+    page.goto(f"{served.url}/s/switch")
+    page.click("#start")
+    page.locator("#step-consent").wait_for(state="visible")
+    check_language(page, "en")
+    page.click("#languages a[lang=ja]")  # the session page has the switch too
+    page.locator("#step-consent").wait_for(state="visible")
+    check_language(page, "ja")
+    assert page.locator("#languages [aria-current]").inner_text() == "日本語"
+    consent_and_demographics(page, "voluntary")
+    wait_for_trial(page, 1)
+    wait_until_answerable(page, "chosen-set")
+    check_japanese_lines(page)  # nine answers and eight ticks, each on one line
+    if size == "390x844":
+        screenshot(page, "phone-recognition-trial-ja")
+    page.click("#languages a[lang=en]")  # mid-trial: the same trial, in English
+    wait_for_trial(page, 1)
+    check_language(page, "en")
+    [person] = participant_rows(sqlite_url)
+    assert person.language == "en" and person.responses == []
+    assert page.errors == []
+    page.context.close()
+
+
+def test_an_answer_is_counted_in_characters_on_a_japanese_phone(
+    served, sqlite_url, browser, rating_set  # noqa: F811
+):
+    from .test_browser import at_trials, check_counted_as_the_server_counts
+
+    new_study(sqlite_url, "rating", rating_set, "count-ja", language="ja",
+              consent_details=DETAILS["ja"])
+    page = device(browser, "390x844")
+    page.goto(at_trials(page, served.url, "count-ja", "ja"))
+    for index in range(len(RATING_CLIPS)):
+        wait_until_answerable(page, "rating-set")
+        page.tap("#rating-set input[value='0']")
+        page.tap("#submit-answer")
+        if index + 1 < len(RATING_CLIPS):
+            page.wait_for_function(
+                "(n) => document.getElementById('trial-progress').value === n", arg=index + 1)
+    check_counted_as_the_server_counts(page, "ja")
+    assert participant_rows(sqlite_url)[0].state == "done"
+    assert page.errors == []
+    page.context.close()

@@ -334,6 +334,27 @@ def test_one_route_table_serves_every_participant_request(client, db_url, new_st
     assert client.get("/healthz").status_code == 200 and seen == [1]
 
 
+def test_the_compiled_routes_match_as_the_route_table_does(app):
+    import pytest
+    from werkzeug.exceptions import HTTPException
+
+    from study.participant.api import ROUTES, ParticipantApi
+
+    api, table = ParticipantApi(app), ROUTES.bind("localhost")
+    paths = ["/tok", "/tok/", "/tok/consent", "/tok/demographics", "/tok/instructions",
+             "/tok/trials/next", "/tok/trials/7", "/tok/trials/x", "/tok/trials/", "/tok/post",
+             "/tok/post/x", "/a/b/c/d", "", "/", "/tok/trials/next/x"]
+    for path in paths:
+        for method in ("GET", "HEAD", "POST", "PUT", "DELETE"):
+            try:
+                expected = table.match(path, method)
+            except HTTPException as exc:
+                with pytest.raises(type(exc)):
+                    api.route(path, method)
+                continue
+            assert api.route(path, method) == expected, (path, method)
+
+
 def test_participant_replies_carry_the_apps_headers_and_allow(client, new_study,
                                                               rating_manifest):
     slug = new_study("rating", rating_manifest)
