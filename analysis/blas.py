@@ -12,8 +12,8 @@ from threadpoolctl import threadpool_info, threadpool_limits
 @contextmanager
 def one_blas_thread() -> Iterator[None]:
     """Limit BLAS to one thread inside the block, then restore its thread counts."""
-    # MixedLM multiplies many ~100x100 matrices; a second BLAS thread only adds
-    # hand-over and spin-wait costs, which grow sharply when the cores are busy.
+    # MixedLM multiplies many small matrices, where a second BLAS thread only adds
+    # hand-over and spin-wait time (bench/analysis.py measures it against BLAS's default).
     with threadpool_limits(limits=1, user_api="blas"):
         yield
 

@@ -22,10 +22,8 @@ from analysis.inputs import (
     _answer_rows,
     _check_duplicates,
     _check_names,
-    _check_participants,
     _check_repetitions,
     _integer_column,
-    _quality_columns,
     _raise,
     _read_csv,
     _settings_of,
@@ -40,7 +38,7 @@ NONE = "none"
 ELEMENT_COLUMNS: tuple[str, ...] = (
     "participant", "property", "element", "repetitions", "chosen",
 )
-#: The export file of the element-recognition study kind (C11).
+#: The export file of the element-recognition study kind (docs/formats.md).
 EXPORT_NAME = "element_recognition"
 TABLE_COLUMNS: list[str] = ["element", "repetitions", "chosen", "n", "count", "rate",
                             "ci_low", "ci_high", "participants"]
@@ -60,10 +58,7 @@ def validate_elements(
     """Return a clean copy of element-recognition answers, or raise InputError naming rows."""
     vocab = vocabulary or load_vocabulary()
     groups = catalogue_groups() if groups is None else groups
-    df = _answer_rows(df, ELEMENT_COLUMNS, source, "element-recognition")
-    errors: list[str] = []
-    _check_participants(df, source, errors)
-    catch = _quality_columns(df, source, errors)
+    df, errors, catch = _answer_rows(df, ELEMENT_COLUMNS, source, "element-recognition")
     for column in ("property", "element", "chosen"):
         df[column] = df[column].astype(str).str.strip()
     _check_names(df, "property", vocab.properties, source, errors, skip=catch)

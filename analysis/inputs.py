@@ -15,7 +15,8 @@ from planner.common.files import did_you_mean
 from planner.common.method import PROPERTIES, RATING_MAX, RATING_MIN
 from planner.utilities import TABLE2_PATH, load_utilities
 
-#: The method's eight property categories (METHOD.md); extended by the planner's tables.
+#: The method's eight property categories (planner.common.method.PROPERTIES); the
+#: vocabulary adds any further property the published utility table rates.
 METHOD_PROPERTIES: tuple[str, ...] = PROPERTIES
 
 RATING_COLUMNS: tuple[str, ...] = ("participant", "property", "element", "repetitions", "rating")
@@ -38,21 +39,20 @@ class Vocabulary:
     elements: tuple[str, ...]
     repeatable: frozenset[str]
     max_repetitions: int
-    #: The catalogue's property groups (C12); a recognition answer may name one.
+    #: The catalogue's property groups; a recognition answer may name one.
     groups: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
 
 
 def catalogue_groups(catalogue: Catalogue | None = None) -> dict[str, tuple[str, ...]]:
-    """Return the catalogue's property groups (none before the catalogue declares any)."""
+    """Return the catalogue's property groups (empty when it declares none)."""
     catalogue = catalogue or load_catalogue()
-    groups = getattr(catalogue, "groups", None) or {}
-    return {str(name): tuple(members) for name, members in dict(groups).items()}
+    return {str(name): tuple(members) for name, members in catalogue.groups.items()}
 
 
 def load_vocabulary() -> Vocabulary:
     """Return the valid names from the planner's catalogue and published utility table."""
     catalogue = load_catalogue()
-    properties = list(METHOD_PROPERTIES)
+    properties = list(PROPERTIES)
     for name in load_utilities(TABLE2_PATH, catalogue).properties:
         if name not in properties:
             properties.append(name)
@@ -173,13 +173,19 @@ def _check_duplicates(
 
 
 def _answer_rows(df: pd.DataFrame, columns: Iterable[str], source: str,
-                 what: str) -> pd.DataFrame:
-    """Return a renumbered copy of answers that has `columns` and at least one row."""
+                 what: str) -> tuple[pd.DataFrame, list[str], pd.Series]:
+    """Return a renumbered copy of answers, the problems found so far and the catch mask.
+
+    The copy has `columns` and at least one row (else InputError); the problems are rows
+    without a participant and bad quality columns, which `_quality_columns` normalises.
+    """
     _require_columns(df, columns, source)
     df = df.reset_index(drop=True).copy()
     if df.empty:
         raise InputError(f"{source}: no {what} rows")
-    return df
+    errors: list[str] = []
+    _check_participants(df, source, errors)
+    return df, errors, _quality_columns(df, source, errors)
 
 
 def _raise(errors: list[str]) -> None:
@@ -193,10 +199,7 @@ def validate_ratings(
 ) -> pd.DataFrame:
     """Return a clean copy of rating answers, or raise InputError naming the bad rows."""
     vocab = vocabulary or load_vocabulary()
-    df = _answer_rows(df, RATING_COLUMNS, source, "rating")
-    errors: list[str] = []
-    _check_participants(df, source, errors)
-    catch = _quality_columns(df, source, errors)
+    df, errors, catch = _answer_rows(df, RATING_COLUMNS, source, "rating")
     df["property"] = df["property"].astype(str).str.strip()
     df["element"] = df["element"].astype(str).str.strip()
     # A catch trial's answer is instructed, so the clip it names need not be a rated one.
@@ -224,9 +227,7 @@ def validate_recognition(
 ) -> pd.DataFrame:
     """Return a clean copy of recognition answers, or raise InputError naming the bad rows."""
     vocab = vocabulary or load_vocabulary()
-    df = _answer_rows(df, RECOGNITION_COLUMNS, source, "recognition")
-    errors: list[str] = []
-    catch = _quality_columns(df, source, errors)
+    df, errors, catch = _answer_rows(df, RECOGNITION_COLUMNS, source, "recognition")
     for column in ("shown_property", "chosen_property"):
         df[column] = df[column].astype(str).str.strip()
         # The property chosen must be one of the answers even on a catch trial; it may
@@ -261,7 +262,7 @@ def validate_recognition(
     return df
 
 
-#: Optional per-answer columns (newer exports) parsed as numbers: (column, whole, low, high).
+#: Per-answer columns parsed as numbers where an export has them: (column, whole, low, high).
 _QUALITY_NUMBERS: tuple[tuple[str, bool, float, float | None], ...] = (
     ("watched_fraction", False, 0.0, 1.0),
     ("playback_errors", True, 0.0, None),
@@ -282,7 +283,7 @@ def _quality_columns(df: pd.DataFrame, source: str, errors: list[str]) -> pd.Ser
                 f"line {_line(i)}: simulated {raw[i]!r}" for i in _positions(bad)]))
         df["simulated"] = text.isin(_TRUE)
     else:
-        # Older exports predate the flag; their participants were created by the platform.
+        # An export without the flag marks no bots: every participant counts as a person.
         df["simulated"] = False
     if "catch_expected" in df.columns:
         values = df["catch_expected"].astype("string").str.strip()

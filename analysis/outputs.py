@@ -19,7 +19,7 @@ import pandas as pd
 from planner.common.files import atomic_write_text
 from planner.utilities import Provenance, UtilityTable, load_utilities, save_utilities
 
-#: Where a utility-table entry comes from (C5): rated in this study, or from the base table.
+#: Where a utility-table entry comes from: rated in this study, or from the base table.
 MEASURED, CARRIED_OVER = "measured", "carried_over"
 EntryKey = tuple[str, str, int]
 

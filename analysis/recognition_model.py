@@ -1,4 +1,4 @@
-"""Fit the recognition model (C9): evidence per key element, a bias per property.
+"""Fit the recognition model (docs/formats.md): evidence per key element, a bias per property.
 
 P(p | S) = softmax over the properties of bias[p] + sum over (e, r) in S of evidence[e, r][p]
 (element-recognition trials add "none" with logit `none_logit`). The fit is penalised
@@ -602,7 +602,7 @@ def simulate_element_answers(
     model: RecognitionModel, clips: Sequence[tuple[str, str, int]], participants: int,
     seed: int, catalogue: Catalogue | None = None, prefix: str = "sim",
 ) -> pd.DataFrame:
-    """Return element-recognition answers (C11 columns) of simulated viewers of rating clips."""
+    """Return element-recognition answers (export columns) of simulated viewers of rating clips."""
     catalogue = catalogue or load_catalogue()
     sequences = [rating_sequence(catalogue, e, r) for _, e, r in clips]
     drawn = simulate_choices(model, sequences, participants, seed, none=True, prefix=prefix)

@@ -644,7 +644,7 @@ def _parser() -> argparse.ArgumentParser:
                         help="clip duration of the load studies (the viewing rule applies)")
     parser.add_argument("--server", default=DEFAULT_SERVER,
                         help="propcomm serve --server (granian where installed: "
-                             "docs/production.md section 7)")
+                             "docs/production.md section 8)")
     parser.add_argument("--worker-class", default="gthread", help="propcomm serve --worker-class")
     parser.add_argument("--threads", type=int, default=4, help="propcomm serve --threads")
     parser.add_argument("--access-log", action=argparse.BooleanOptionalAction, default=True,

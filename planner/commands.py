@@ -100,7 +100,7 @@ def _context(utilities: str | None) -> tuple[Catalogue, Timings, UtilityTable]:
 
 
 def transitions_option(func: Callable[..., Any]) -> Callable[..., Any]:
-    """Add --transitions measured|none (CONTRACTS C6) to a command."""
+    """Add --transitions measured|none to a command."""
     return click.option(
         "--transitions", type=click.Choice(TRANSITION_MODES), default="measured",
         show_default=True,
@@ -110,7 +110,7 @@ def transitions_option(func: Callable[..., Any]) -> Callable[..., Any]:
 
 
 def objective_options(func: Callable[..., Any]) -> Callable[..., Any]:
-    """Add --objective utility|recognition and --model FILE (CONTRACTS C10) to a command."""
+    """Add --objective utility|recognition and --model FILE to a command."""
     func = click.option(
         "--model", "model_path", metavar="FILE",
         help="Recognition model JSON (analyze recognition-model's recognition_model.json). "

@@ -89,7 +89,7 @@ class RecognitionModel:
         return softmax(self.logits(sequence, none=none))
 
     def to_dict(self) -> dict[str, Any]:
-        """Return the JSON form (C9 in the contracts, docs/formats.md)."""
+        """Return the JSON form (the recognition model format, docs/formats.md)."""
         return {
             "schema_version": SCHEMA_VERSION, "kind": KIND,
             "properties": list(self.properties),
@@ -172,7 +172,7 @@ def _check_model(model: RecognitionModel, where: str) -> None:
 def model_from_dict(data: Any, source: str = "recognition model", *,
                     catalogue: Catalogue | None = None,
                     path: Path | None = None) -> RecognitionModel:
-    """Return the model a C9 dict describes, checking names against `catalogue` if given."""
+    """Return the recognition model a dict describes, checking names against `catalogue`."""
     try:
         check_header(data, KIND, SCHEMA_VERSION, source)
     except FileFormatError as exc:

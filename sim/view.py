@@ -88,9 +88,9 @@ def _local_bounds(geometry: int, dims: np.ndarray, mesh_file: str,
 
 
 #: Points kept per visual shape's convex hull for shadows (a spread subset of its vertices).
-HULL_POINTS = 48
+HULL_POINTS = 32
 #: Directions a shadow outline is traced in: its vertices are the hull's extreme points.
-OUTLINE_DIRECTIONS = 24
+OUTLINE_DIRECTIONS = 16
 
 
 @dataclass
@@ -214,9 +214,13 @@ class Shadows:
         pad = int(np.ceil(self.blur_px * self.scale * 2.5)) + 1
         x0, y0 = max(0, min(b[0] for b in found) - pad), max(0, min(b[1] for b in found) - pad)
         x1, y1 = min(sw, max(b[2] for b in found) + pad), min(sh, max(b[3] for b in found) + pad)
-        fx0, fy0 = int(x0 / self.scale), int(y0 / self.scale)
-        fx1, fy1 = min(self.width, int(np.ceil(x1 / self.scale))), min(
-            self.height, int(np.ceil(y1 / self.scale)))
+        # Frame pixels whose whole extent lies inside the mask's region (the blur has faded to
+        # nothing by its padded edge), so the resize box never reaches outside the mask.
+        fx0, fy0 = int(np.ceil(x0 / self.scale)), int(np.ceil(y0 / self.scale))
+        fx1 = min(self.width, int(np.floor(x1 / self.scale)))
+        fy1 = min(self.height, int(np.floor(y1 / self.scale)))
+        if fx1 <= fx0 or fy1 <= fy0:
+            return None
         out = np.zeros((fy1 - fy0, fx1 - fx0), np.float32)
         blur = ImageFilter.GaussianBlur(self.blur_px * self.scale)
         for img, box, (_, seen) in zip(layers, boxes, self.planes, strict=True):
@@ -231,21 +235,22 @@ class Shadows:
         return out, (fx0, fy0, fx1, fy1)
 
 
-def _edge_blend(img: np.ndarray, threshold: float = 28.0) -> None:
+def _edge_blend(img: np.ndarray, threshold: int = 28) -> None:
     """Soften stair-stepped edges in place: blend high-contrast pixels with their neighbours."""
     if img.shape[0] < 3 or img.shape[1] < 3:
         return
-    f = img.astype(np.float32)
-    luma = f @ np.array([0.299, 0.587, 0.114], np.float32)
+    # Integer luma (weights sum to 256) keeps the test cheap; only edge pixels are blended.
+    wide = img.astype(np.int32)
+    luma = (wide[..., 0] * 77 + wide[..., 1] * 150 + wide[..., 2] * 29) >> 8
     gx = np.abs(luma[1:-1, 2:] - luma[1:-1, :-2])
     gy = np.abs(luma[2:, 1:-1] - luma[:-2, 1:-1])
-    edge = np.maximum(gx, gy) > threshold
-    if not edge.any():
+    ys, xs = np.nonzero(np.maximum(gx, gy) > threshold)
+    if not len(ys):
         return
-    inner = f[1:-1, 1:-1]
-    around = (f[:-2, 1:-1] + f[2:, 1:-1] + f[1:-1, :-2] + f[1:-1, 2:]) * 0.125
-    blended = inner * 0.5 + around
-    np.copyto(img[1:-1, 1:-1], blended.astype(np.uint8), where=edge[:, :, None])
+    ys, xs = ys + 1, xs + 1
+    total = (4 * wide[ys, xs] + wide[ys - 1, xs] + wide[ys + 1, xs] + wide[ys, xs - 1]
+             + wide[ys, xs + 1])
+    img[ys, xs] = (total + 4) >> 3
 
 
 @dataclass
@@ -265,19 +270,26 @@ class Fill:
         """Brighten the masked pixels of rgb (a crop of a frame of size) in place."""
         if rgb.shape[0] < 3 or rgb.shape[1] < 3 or not mask.any():
             return
-        z = self.far * self.near / (self.far - (self.far - self.near) * depth)
-        zv, zu = np.gradient(z)
-        # Locally the view is nearly parallel: the normal is (dz/dx, -dz/dy, 1) in camera
-        # coordinates, with x and y the metres one pixel spans at that depth.
-        a = zu / (z * (2 * self.tan_xy[0] / size[0]))
-        b = -zv / (z * (2 * self.tan_xy[1] / size[1]))
-        d = self.direction
-        lit = (a * d[0] + b * d[1] + d[2]) / np.sqrt(a * a + b * b + 1)
+        near, far = np.float32(self.near), np.float32(self.far)
+        z = far * near / (far - (far - near) * depth)
+        zu = np.zeros_like(z)
+        zv = np.zeros_like(z)
+        zu[:, 1:-1] = (z[:, 2:] - z[:, :-2]) * np.float32(0.5)
+        zv[1:-1] = (z[2:] - z[:-2]) * np.float32(0.5)
         # Steps across a silhouette give no surface: leave those pixels as the key light lit.
         smooth = mask & (np.abs(zu) < 0.03) & (np.abs(zv) < 0.03)
-        gain = 1.0 + self.strength * np.clip(np.where(smooth, lit, 0.0), 0.0, 1.0)
-        np.copyto(rgb, np.minimum(rgb * gain[..., None], 255).astype(np.uint8),
-                  where=smooth[..., None])
+        ys, xs = np.nonzero(smooth)
+        if not len(ys):
+            return
+        # Locally the view is nearly parallel: the normal is (dz/dx, -dz/dy, 1) in camera
+        # coordinates, with x and y the metres one pixel spans at that depth.
+        zs = z[ys, xs]
+        a = zu[ys, xs] * np.float32(size[0] / (2 * self.tan_xy[0])) / zs
+        b = -zv[ys, xs] * np.float32(size[1] / (2 * self.tan_xy[1])) / zs
+        d = self.direction.astype(np.float32)
+        lit = (a * d[0] + b * d[1] + d[2]) / np.sqrt(a * a + b * b + 1)
+        gain = 1 + np.float32(self.strength) * np.clip(lit, 0, 1)
+        rgb[ys, xs] = np.minimum(rgb[ys, xs] * gain[:, None], 255).astype(np.uint8)
 
 
 @dataclass

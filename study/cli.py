@@ -116,7 +116,7 @@ def _run_granian(host: str, port: int, workers: int, threads: int, access_log: b
               help="Port to listen on (the same as `propcomm demo`'s); one in use is refused.")
 @click.option("--server", type=click.Choice(_servers()), default=_servers()[-1],
               show_default=True, envvar="PROPCOMM_SERVER", show_envvar=True,
-              help="WSGI server: granian (measured leaner, docs/production.md section 7) "
+              help="WSGI server: granian (measured leaner, docs/production.md section 8) "
                    "or gunicorn.")
 @click.option("--workers", default=2, show_default=True, type=click.IntRange(min=1))
 @click.option("--threads", default=4, show_default=True, type=click.IntRange(min=1),

@@ -25,11 +25,11 @@ __all__ = [
     "Trial",
     "design_rows",
     "keyed_order",
-    "mirrored_williams",
     "ordered_properties",
     "trial_list",
     "williams",
     "williams_rows",
+    "williams_with_reverses",
     "with_catch_trials",
 ]
 
@@ -38,7 +38,7 @@ _T = TypeVar("_T")
 
 
 def williams(n: int) -> list[list[int]]:
-    """Return a Williams square over items 0..n-1 (n rows, or 2n with mirrors for odd n)."""
+    """Return a Williams square over 0..n-1 (n rows; for odd n, 2n with the reversed rows)."""
     if n < 1:
         raise ValueError(f"a Latin square needs at least one item, got {n}")
     first: list[int] = [0]
@@ -62,13 +62,13 @@ def williams_rows(n: int) -> int:
     return n if n % 2 == 0 else 2 * n
 
 
-def mirrored_williams(n: int) -> list[list[int]]:
+def williams_with_reverses(n: int) -> list[list[int]]:
     """Return the n cyclic Williams rows over 0..n-1, each followed by its reverse (2n rows)."""
     # A row and its reverse put every item at positions p and n-1-p, so any even number
     # of consecutive rows gives every item the mean position (n-1)/2 exactly; walking a
     # plain Williams square by arrival order is only balanced after whole squares. The
     # 2n rows hold every ordered pair of neighbours exactly twice (for odd n they are the
-    # Williams square with its mirrors, reordered), so carryover stays balanced too.
+    # Williams square with its reversed rows, reordered), so carryover stays balanced too.
     shifts = williams(n)[:n]
     return [order for row in shifts for order in (row, row[::-1])]
 

@@ -117,8 +117,8 @@ PARTICIPANT_DOC: dict[str, tuple[str, str]] = {
         "step reached: 0 consent, 1 demographics, 2 instructions, 3 + i trial i, 3 + trials post-"
         "study, 4 + trials done"),
     "language": ("string",
-        "language code of the participant pages as the participant saw them (en, ja); empty for "
-        "participants from before languages were recorded"),
+        "language code of the participant pages as the participant saw them (en, ja); empty where "
+        "none was recorded (participants who joined before migration 0006)"),
     "lab": ("boolean",
         "True for a lab session (answers on a tablet, each trial released by the experimenter), "
         "False for an online session"),

@@ -17,8 +17,6 @@ from study.languages import LANGUAGES
 from study.progress import STATES
 from study.trial_types import KINDS, TRIAL_TYPES, trial_type
 
-PARTICIPANT_STATES = STATES
-
 GENDERS = ("female", "male", "non-binary", "other", "prefer not to say")
 MAX_TEXT = 5000
 _REF = "#/components/schemas/{name}"
@@ -111,7 +109,7 @@ class Joined(Struct, kw_only=True):
 class ParticipantState(Struct, kw_only=True):
     """Where the participant stands in the session."""
 
-    state: Literal[PARTICIPANT_STATES]  # type: ignore[valid-type]
+    state: Literal[STATES]  # type: ignore[valid-type]
     next_index: Count
     trial_count: Annotated[int, Meta(ge=1)]
     completion_code: str | None
@@ -130,7 +128,7 @@ class TrialBody(Struct, kw_only=True):
     poster_url: str | None | UnsetType = UNSET
     next_clip_url: str | None | UnsetType = UNSET
     property: Literal[PROPERTIES] | UnsetType = UNSET  # type: ignore[valid-type]
-    # Properties, and for some types "none" or group names (C11, C12).
+    # Properties, and for some types "none" or the catalogue's property group names.
     choices: list[str] | UnsetType = UNSET
     choice_labels: dict[str, str] | UnsetType = UNSET
     plausible: bool | UnsetType = UNSET
@@ -148,7 +146,7 @@ class AnswerStored(Struct, kw_only=True):
 
     index: int
     next_trial: TrialBody | None
-    state: Literal[PARTICIPANT_STATES] | UnsetType = UNSET  # type: ignore[valid-type]
+    state: Literal[STATES] | UnsetType = UNSET  # type: ignore[valid-type]
     next_index: Count | UnsetType = UNSET
     trial_count: Annotated[int, Meta(ge=1)] | UnsetType = UNSET
     completion_code: str | None | UnsetType = UNSET
@@ -178,7 +176,7 @@ class Conflict(Error, kw_only=True):
     """A request out of order: the index or step the participant is at."""
 
     expected_index: int | UnsetType = UNSET
-    state: Literal[PARTICIPANT_STATES] | UnsetType = UNSET  # type: ignore[valid-type]
+    state: Literal[STATES] | UnsetType = UNSET  # type: ignore[valid-type]
 
 
 #: Every body the OpenAPI document declares, in its order.
@@ -500,10 +498,3 @@ def openapi_document(kind: str | None = None, slug: str | None = None) -> dict[s
         # A copy: the cached components also serve the answer schemas and must not change.
         "components": {"schemas": copy.deepcopy(components())},
     }
-
-
-# The request schemas under the names they had before the Structs (for readers of the
-# schema itself; validate now takes the Struct).
-JOIN, CONSENT, DEMOGRAPHICS, INSTRUCTIONS, POST = (
-    components()[name] for name in ("Join", "Consent", "Demographics", "Instructions", "Post")
-)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+import secrets
 from urllib.parse import unquote, urlsplit
 
 from flask import Blueprint, current_app, flash, redirect, render_template, request, url_for
@@ -20,8 +22,6 @@ from study.models import Study, User
 bp = Blueprint("auth", __name__, url_prefix="/dashboard")
 login_manager.login_view = "auth.login"
 MIN_PASSWORD = 8
-#: Checked against when the email is unknown, so a miss costs what a wrong password does.
-_DUMMY_HASH = generate_password_hash("not anyone's password")
 
 
 class LoginForm(FlaskForm):
@@ -46,6 +46,12 @@ def create_user(session: Session, email: str, password: str) -> User:
     # Studies made before any account existed belong to the first one (as migration 0008).
     session.execute(update(Study).where(Study.owner_id.is_(None)).values(owner_id=user.id))
     return user
+
+
+@functools.cache
+def _dummy_hash() -> str:
+    """Return a hash to check when the email is unknown: a miss costs what a wrong password does."""
+    return generate_password_hash(secrets.token_hex(16))
 
 
 def end_sessions(user: User) -> None:
@@ -142,7 +148,7 @@ def login() -> ResponseReturnValue:
             email = (form.email.data or "").strip().lower()
             user = session.scalars(select(User).where(User.email == email)).first()
         # Hashed whether or not the email is known: the reply takes as long either way.
-        good = check_password_hash(user.password_hash if user else _DUMMY_HASH,
+        good = check_password_hash(user.password_hash if user else _dummy_hash(),
                                    form.password.data or "")
         if user is not None and good:
             login_user(_Identity(user))

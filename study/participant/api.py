@@ -22,8 +22,9 @@ objects and the session's unit of work cost about half of a request's CPU.
 from __future__ import annotations
 
 import re
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from contextlib import contextmanager
+from functools import partial
 from typing import Any
 
 import msgspec
@@ -417,20 +418,33 @@ HANDLERS: dict[str, Callable[..., Reply]] = {
 BODY_LIMITS = {"post_study": "POST_MAX_CONTENT_LENGTH"}
 
 
-def _method_patterns(routes: Map) -> dict[str, list[tuple[re.Pattern[str], str]]]:
-    """Return each method's rules of a route table as regexes, in the table's order.
+#: A compiled route: its regex, endpoint, and each argument's converter.
+_Pattern = tuple[re.Pattern[str], str, dict[str, BaseConverter]]
+_ARGUMENT = re.compile(r"<(?:(\w+):)?(\w+)>")
 
-    werkzeug's matcher takes a fifth of an answer's own CPU; the table's rules, all made
-    of fixed parts and default (one path segment) arguments, compile to one regex each.
-    `routes.match` still answers what these do not: 404, and 405 with Allow.
+
+def _group(converters: dict[str, BaseConverter], argument: re.Match[str]) -> str:
+    """Return the regex group of one route argument: its converter's regex, named."""
+    return f"(?P<{argument[2]}>{converters[argument[2]].regex})"
+
+
+def _method_patterns(routes: Map) -> dict[str, list[_Pattern]]:
+    """Return each method's rules of a route table as regexes, fixed paths first.
+
+    werkzeug's matcher takes a fifth of an answer's own CPU; the table's rules (fixed
+    parts and arguments whose converters take no options) compile to one regex each,
+    with each argument's converter's regex. `routes.match` still answers what these do
+    not: 404, and 405 with Allow (a test checks the two agree).
     """
-    patterns: dict[str, list[tuple[re.Pattern[str], str]]] = {}
+    patterns: dict[str, list[_Pattern]] = {}
     for rule in sorted(routes.iter_rules(), key=lambda r: "<" in r.rule.rsplit("/", 1)[-1]):
-        if set(rule.arguments) != set(re.findall(r"<(\w+)>", rule.rule)):
-            raise ValueError(f"route {rule.rule}: only plain <name> arguments are compiled")
-        regex = re.compile("^" + re.sub(r"<(\w+)>", r"(?P<\1>[^/]+)", rule.rule) + "$")
+        converters = {name: routes.converters[kind or "default"](routes)
+                      for kind, name in _ARGUMENT.findall(rule.rule)}
+        if set(converters) != set(rule.arguments):
+            raise ValueError(f"route {rule.rule}: only arguments without options compile")
+        regex = re.compile("^" + _ARGUMENT.sub(partial(_group, converters), rule.rule) + "$")
         for method in rule.methods or ():
-            patterns.setdefault(method, []).append((regex, str(rule.endpoint)))
+            patterns.setdefault(method, []).append((regex, str(rule.endpoint), converters))
     return patterns
 
 
@@ -462,12 +476,13 @@ class ParticipantApi:
         with self.engines[write].begin() as connection:
             yield connection
 
-    def route(self, path: str, method: str) -> tuple[str, dict[str, str]]:
+    def route(self, path: str, method: str) -> tuple[str, Mapping[str, Any]]:
         """Return the endpoint and arguments of a request (404 or 405 if none fits)."""
-        for regex, endpoint in _PATTERNS.get(method, ()):
+        for regex, endpoint, converters in _PATTERNS.get(method, ()):
             match = regex.match(path)
             if match is not None:
-                return endpoint, match.groupdict()
+                return endpoint, {name: converters[name].to_python(value)
+                                  for name, value in match.groupdict().items()}
         return self.routes.match(path, method)
 
     def body_limit(self, endpoint: str) -> int:

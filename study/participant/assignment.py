@@ -26,23 +26,12 @@ def least_filled_row(fill: dict[int, int], rows: int) -> int:
     return min(range(rows), key=lambda r: (fill.get(r, 0), r))
 
 
-def join(
-    session: Session,
-    slug: str,
-    external_id: str | None,
-    recruiter_study_id: str | None = None,
-    recruiter_session_id: str | None = None,
-    language: str | None = None,
-    lab: bool = False,
-    proof: str | None = None,
-    bot_secret: str | None = None,
-) -> tuple[Participant, bool]:
+def join(session: Session, slug: str, external_id: str | None, *,
+         language: str | None = None, lab: bool = False) -> tuple[Participant, bool]:
     """Return the participant for an arrival (created or returning) as an ORM object."""
     # The one assignment rule is join_row's; this runs it in the session's transaction
     # and loads the participant for callers that work with models (the lab sessions).
-    joined = join_row(session.connection(), slug, external_id, recruiter_study_id,
-                      recruiter_session_id, language=language, lab=lab, proof=proof,
-                      bot_secret=bot_secret)
+    joined = join_row(session.connection(), slug, external_id, language=language, lab=lab)
     participant = session.scalars(
         # Afresh: join_row may have just extended the lease of one loaded before.
         select(Participant).where(Participant.token == joined.token)
@@ -52,7 +41,8 @@ def join(
 
 
 # The join on SQLAlchemy Core (study row lock, returning participant, row fill, insert),
-# without loading ORM objects, whose unit of work cost most of a join's CPU.
+# without loading ORM objects: their unit of work is where a join's CPU went
+# (bench/profile_server.py shows it).
 _STUDIES: Table = Study.__table__  # type: ignore[assignment]
 _PARTICIPANTS: Table = Participant.__table__  # type: ignore[assignment]
 _LOCK_STUDY = (

@@ -10,6 +10,7 @@ from flask import Blueprint, abort, current_app, render_template, send_file
 from flask.typing import ResponseReturnValue
 from flask_babel import gettext, ngettext
 from sqlalchemy import select, update
+from sqlalchemy.orm import Session
 
 from study import i18n, stimuli
 from study.db import transaction
@@ -19,12 +20,9 @@ from study.participant.service import study_clip
 from study.schemas import MAX_TEXT
 from study.snapshot import snapshot_of
 from study.trial_types import trial_type
-from study.trial_types.rating import RATING
 
 bp = Blueprint("participant", __name__)
 
-#: Kept for callers of the old name; the rating type declares its anchors.
-RATING_ANCHORS = RATING.anchors
 #: Time the join page allows for answering each trial once its clip has ended (seconds).
 ANSWER_ALLOWANCE_S = 15
 #: Time it allows for the steps around the trials: consent, two questions about the
@@ -115,22 +113,25 @@ def clip_aspect(study: Study) -> str:
     return "16 / 9"
 
 
-def _study(slug: str) -> Study:
-    """Return the study named by the URL, or 404."""
-    with transaction(write=False) as session:
-        study = session.scalars(select(Study).where(Study.slug == slug)).first()
+def _study_named(session: Session, slug: str) -> Study:
+    """Return the study named by the URL, or answer 404."""
+    study = session.scalars(select(Study).where(Study.slug == slug)).first()
     if study is None:
         abort(404)
     return study
+
+
+def _study(slug: str) -> Study:
+    """Return the study named by the URL in a transaction of its own, or answer 404."""
+    with transaction(write=False) as session:
+        return _study_named(session, slug)
 
 
 @bp.get("/s/<slug>")
 def join_page(slug: str) -> ResponseReturnValue:
     """Show the study's landing page; the script joins and moves on to the session."""
     with transaction(write=False) as session:
-        study = session.scalars(select(Study).where(Study.slug == slug)).first()
-        if study is None:
-            abort(404)
+        study = _study_named(session, slug)
         duration = expected_duration(study) if study.state == "open" else None
     i18n.use_language(study=study.language)
     return render_template("participant/join.html", study=study, duration=duration,

@@ -41,7 +41,8 @@ _LOCKED_READ = _READ.with_for_update(of=PARTICIPANTS)
 class ParticipantRow:
     """One participant's columns, read under the request's transaction, with its study.
 
-    `state` and `answered` are read off the progress index, as on the model.
+    `state` and `answered` are read off the progress index, as on the model (once per
+    change: a request reads them several times).
     """
 
     id: int
@@ -70,25 +71,21 @@ class ParticipantRow:
     trials_completed_at: datetime | None
     finished_at: datetime | None
     lease_expires_at: datetime
+    #: The step the participant is at (consent .. done).
+    state: str
+    #: How many trials are answered: the index of the next trial.
+    answered: int
 
     def __init__(self, values: dict[str, Any], study: StudySnapshot) -> None:
         """Hold a participant's column values and its study's snapshot."""
-        self.__dict__.update(values)
         self.study = study
-
-    @property
-    def state(self) -> str:
-        """Return the step the participant is at, from the progress index."""
-        return steps.state_of(self.progress, self.study.trial_count)
-
-    @property
-    def answered(self) -> int:
-        """Return how many trials are answered (the index of the next trial)."""
-        return steps.answered_count(self.progress, self.finished_at is not None)
+        self.stored(values)
 
     def stored(self, values: dict[str, Any]) -> None:
-        """Take on column values that were just written to the database."""
+        """Take on column values that were just written to (or read from) the database."""
         self.__dict__.update(values)
+        self.state = steps.state_of(self.progress, self.study.trial_count)
+        self.answered = steps.answered_count(self.progress, self.finished_at is not None)
 
 
 @dataclass(frozen=True)

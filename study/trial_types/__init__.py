@@ -20,6 +20,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 from pathlib import Path
+from types import ModuleType
 from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Protocol, TypeAlias
 
 import jinja2
@@ -108,6 +109,12 @@ class TrialType:
     leading_trial_columns: ClassVar[tuple[str, ...]] = ()
     #: The folder the type was found in (set by `discover`): template.html, script.js.
     folder: Path
+    #: The folder's design module: `rows`, `trials`, `balance_unit`, `catch` and, for a
+    #: type with a render set, `render_set`, each taking the method's arguments.
+    design_module: ModuleType
+    #: The folder's bots module: `simulate(kind, ...)`, `instructed`, `changed_answer` and
+    #: `invalid_answer`, each taking the method's arguments (`simulate` the kind first).
+    bots_module: ModuleType
 
     @property
     def template(self) -> str:
@@ -118,24 +125,27 @@ class TrialType:
 
     def rows(self, clips: Sequence[Clip]) -> int:
         """Return the number of design rows over these clips."""
-        raise NotImplementedError
+        return self.design_module.rows(clips)
 
     def trials(self, clips: Sequence[Clip], row: int, catch_trials: int = 0, key: str = ""
                ) -> list[Trial]:
         """Return one design row's ordered trials in a study keyed by `key`."""
-        raise NotImplementedError
+        return self.design_module.trials(clips, row, catch_trials, key)
 
     def balance_unit(self, clips: Sequence[Clip]) -> int:
         """Return the arrival count whose multiples put every block and clip at mean 0.5."""
-        raise NotImplementedError
+        return self.design_module.balance_unit(clips)
 
     def catch(self, rng: random.Random, clip: Clip) -> tuple[str, str]:
         """Pick a catch trial's instructed answer and its instruction in plain words."""
-        raise NotImplementedError
+        return self.design_module.catch(rng, clip)
 
     def render_set(self, ratios: Sequence[float] | None, utilities: str | None) -> list[Any]:
         """Return the clip jobs (sim.clips) the type's render set would produce."""
-        raise ValueError(f"{self.name} studies have no render set of their own")
+        make = getattr(self.design_module, "render_set", None)
+        if make is None:
+            raise ValueError(f"{self.name} studies have no render set of their own")
+        return make(ratios, utilities)
 
     # --- clips, page and answers -------------------------------------------------------
 
@@ -180,20 +190,20 @@ class TrialType:
     def simulate(self, person: Simulated, trial: Mapping[str, Any], clip_id: str,
                  clip: Mapping[str, Any], rng: np.random.Generator) -> dict[str, Any]:
         """Return the answer fields a simulated participant gives to one ordinary trial."""
-        raise NotImplementedError
+        return self.bots_module.simulate(self.name, person, trial, clip_id, clip, rng)
 
     def instructed(self, trial: Mapping[str, Any]) -> dict[str, Any] | None:
         """Return the answer fields a catch trial instructs, or None for an ordinary trial."""
-        raise NotImplementedError
+        return self.bots_module.instructed(trial)
 
     def changed_answer(self, body: Mapping[str, Any], trial: Mapping[str, Any]
                        ) -> dict[str, Any]:
         """Return a body for the same trial whose answer differs (a replay that must fail)."""
-        raise NotImplementedError
+        return self.bots_module.changed_answer(body, trial)
 
     def invalid_answer(self, trial: Mapping[str, Any]) -> tuple[dict[str, Any], str]:
         """Return answer fields the server must refuse (422), and the field it must name."""
-        raise NotImplementedError
+        return self.bots_module.invalid_answer(trial)
 
 
 TRIAL_TYPES: dict[str, TrialType] = {}

@@ -232,7 +232,7 @@ def test_cli_refuses_when_the_policy_leaves_no_answer(
 
 
 def _fake_export(monkeypatch: pytest.MonkeyPatch, frames: dict) -> None:
-    """Make `study.export.export_frames` return these frames (C4's shape)."""
+    """Make `study.export.export_frames` return these frames (the responses export's shape)."""
     import study.export
 
     monkeypatch.setattr(study.export, "export_frames", lambda url, slug: frames)

@@ -95,7 +95,7 @@ class Server:
     port: int = 0
     config: dict[str, Any] | None = None
     proc: subprocess.Popen[bytes] | None = None
-    #: `propcomm serve --server`: gunicorn, or granian (docs/production.md, section 7).
+    #: `propcomm serve --server`: gunicorn, or granian (docs/production.md, section 8).
     server: str = "gunicorn"
 
     @property

@@ -159,3 +159,17 @@ def test_an_editable_install_gives_no_setuptools_warning(tmp_path: Path) -> None
     out = done.stdout + done.stderr
     assert done.returncode == 0 and "Successfully installed propcomm" in out, out
     assert "same name" not in out and "meta path finder" not in out
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="no make")
+def test_make_demo_takes_the_port(tmp_path: Path) -> None:
+    shutil.copy(ROOT / "Makefile", tmp_path / "Makefile")
+    (tmp_path / "pyproject.toml").write_text("")
+    (tmp_path / ".venv").mkdir()
+    stamp = tmp_path / ".venv" / ".installed-stamp"
+    stamp.write_text("")
+    os.utime(stamp, (time.time() + 60, time.time() + 60))  # installed after the last change
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MAKE")}
+    assert run(env, tmp_path, "make", "-n", "demo", "PORT=5123").strip() == \
+        ".venv/bin/propcomm demo --port 5123"
+    assert run(env, tmp_path, "make", "-n", "demo").strip() == ".venv/bin/propcomm demo --port 5000"

@@ -15,9 +15,9 @@ from study.design import (
     Trial,
     design_rows,
     keyed_order,
-    mirrored_williams,
     trial_list,
     williams,
+    williams_with_reverses,
 )
 from study.design_cli import arrival_rows, balance, catalogue_clips
 from study.manifest import Manifest, clip_record, load_manifest
@@ -52,14 +52,14 @@ def test_williams_rejects_empty() -> None:
 
 
 @pytest.mark.parametrize("n", range(1, 12))
-def test_mirrored_williams_balances_every_pair_of_rows(n: int) -> None:
-    square = mirrored_williams(n)
+def test_williams_with_reverses_balances_every_pair_of_rows(n: int) -> None:
+    square = williams_with_reverses(n)
     assert len(square) == 2 * n
     for row in square:
         assert sorted(row) == list(range(n))
     for column in zip(*square, strict=True):
         assert Counter(column) == {i: 2 for i in range(n)}  # each item twice per position
-    # Rows 2k and 2k+1 mirror each other, so every even prefix averages to the middle.
+    # Row 2k+1 is row 2k reversed, so every even prefix averages to the middle.
     for k in range(n):
         assert square[2 * k + 1] == square[2 * k][::-1]
     carry = Counter(pair for row in square for pair in pairwise(row))
@@ -182,7 +182,7 @@ def test_rating_list_is_a_pure_function_of_key_clips_and_row(
 def test_rating_rows_are_property_blocks_from_squares(rating_manifest: Path) -> None:
     clips = _clips(rating_manifest, "rating")
     rows = design_rows("rating", clips)
-    assert rows == 6  # three properties: odd, so square plus mirror
+    assert rows == 6  # three properties: odd, so square plus its reversed rows
     block_orders = []
     for row in range(rows):
         trials = trial_list("rating", clips, row)

@@ -47,8 +47,8 @@ from .test_dashboard import anon, lab, url  # noqa: F401 - the logged-in dashboa
 
 API = "/api/v1"
 CHOICES = [*PROPERTIES, "none"]
-#: The export columns CONTRACTS C11 names, in their relative order.
-C11_COLUMNS = ["participant", "trial_index", "property", "element", "repetitions", "chosen",
+#: The element-recognition export's columns (docs/formats.md), in their relative order.
+EXPORT_COLUMNS = ["participant", "trial_index", "property", "element", "repetitions", "chosen",
                "rt_ms", "watched_fraction", "replays", "clip_id", "answered_at",
                "playback_errors", "served_at", "catch_expected", "simulated"]
 
@@ -100,7 +100,7 @@ def test_design_shows_every_rating_clip_once_in_balanced_orders(rating_manifest:
         assert sorted(t.clip_id for t in trials) == sorted(c["id"] for c in clips)
         assert {t.kind for t in trials} == {ELEMENT_RECOGNITION}
     # Every clip stands at every position equally often over the whole design, and a row
-    # and the next one (its mirror) give every clip the middle position on average.
+    # and the next one (its reverse) give every clip the middle position on average.
     n = len(clips)
     for clip in clips:
         places = [next(t.index for t in trials if t.clip_id == clip["id"]) for trials in orders]
@@ -139,7 +139,7 @@ def test_a_session_over_the_api_is_stored_and_exported_with_the_c11_columns(
     frames = export_frames(db_url, slug)
     table = frames["element_recognition"]
     # The leading columns, in its order; the common trial columns follow.
-    assert list(table.columns[:len(C11_COLUMNS)]) == C11_COLUMNS
+    assert list(table.columns[:len(EXPORT_COLUMNS)]) == EXPORT_COLUMNS
     assert len(table) == 2 * (n_clips + 1)
     ordinary = table[table["catch_expected"].isna()]
     # Each clip's own condition is exported beside the answer.
@@ -162,7 +162,7 @@ def test_a_session_over_the_api_is_stored_and_exported_with_the_c11_columns(
                                                     strict=True)} == {
             k: v for k, v in answers.items() if k[0] == number}
     documented = {c for f, c, _t, _d in CODEBOOK if f == "element_recognition.csv"}
-    assert set(C11_COLUMNS) <= documented
+    assert set(EXPORT_COLUMNS) <= documented
     assert frames["study"]["study_kind"] == ELEMENT_RECOGNITION
     assert set(table["simulated"]) == {1}
 
@@ -293,8 +293,6 @@ def test_offer_groups_snapshots_the_catalogue_and_offers_the_group(
     # A study that offers no groups refuses a group answer, whatever the schema admits.
     r = client.post(f"{plain_base}/trials/0", json={"chosen": "temperature"})
     assert r.status_code in (400, 422) and "chosen" in json.dumps(r.get_json())
-    if "temperature" not in recognition_type.SCHEMA_CHOICES:
-        pytest.skip("the catalogue file declares no temperature group yet (planner, C12)")
     r = client.post(f"{base}/trials/0", json={"chosen": "temperature"})
     assert r.status_code == 201, r.get_json()
     table = export_frames(db_url, slug)["recognition"]

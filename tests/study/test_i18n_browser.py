@@ -101,7 +101,9 @@ def test_a_rating_session_in_each_language(
             text = note.inner_text()
             catch_seen.append(text)
             assert text.startswith("注意確認" if shown == "ja" else "Attention check")
-            value = str(int(re.search(r"[+-]\d", text).group(0)))
+            # One minus sign (U+2212) on the page; the answer's value is the number.
+            told = re.search(r"([\u2212+])(\d)", text)
+            value = str(int(told.group(2)) * (-1 if told.group(1) == "\u2212" else 1))
         page.check(f"#rating-set input[value='{value}']")
         if shown == "ja" and link_lang is None and index == 1:
             screenshot(page, "rating-trial-ja", readme="screenshot-trial-ja.png")
@@ -224,6 +226,10 @@ def check_wording(page: Any, language: str, slug: str) -> None:
     if language == "en":
         assert not KANA_KANJI.search(main), main[:300]
         return
+    # The slug (in the default title) and the completion code are names, not words.
+    code = page.locator("#completion-code")
+    if code.count() and code.is_visible():
+        main = main.replace(code.inner_text(), " ")
     words = set(re.findall(r"[A-Za-z][A-Za-z'-]+", main.replace(slug, " ")))
     assert words <= LATIN_NAMES, (words, main[:300])
 

@@ -334,6 +334,30 @@ def test_one_route_table_serves_every_participant_request(client, db_url, new_st
     assert client.get("/healthz").status_code == 200 and seen == [1]
 
 
+def test_the_participant_row_types_every_column_of_the_table(db_url, client, new_study,
+                                                            rating_manifest):
+    import typing
+
+    from study.db import write_engine
+    from study.participant import store
+
+    hints = typing.get_type_hints(store.ParticipantRow)
+    columns = {c.name: c for c in store.PARTICIPANTS.c}
+    assert set(columns) <= set(hints), set(columns) - set(hints)
+    assert set(hints) - set(columns) == {"state", "answered"}
+    token = start(client, new_study("rating", rating_manifest))
+    with write_engine(db_url).begin() as connection:
+        row = store.read(connection, token)
+    orm = person(db_url, token)
+    for name, column in columns.items():
+        value = getattr(row, name)
+        # The same value the ORM hands back, of the column's declared Python type.
+        assert value == getattr(orm, name), name
+        assert value is None or isinstance(value, column.type.python_type), name
+    assert (row.state, row.answered) == ("trials", 0)
+    assert row.joined_at.tzinfo is not None and row.lease_expires_at > row.joined_at
+
+
 def test_the_compiled_routes_match_as_the_route_table_does(app):
     import pytest
     from werkzeug.exceptions import HTTPException

@@ -2,21 +2,16 @@
 
 from __future__ import annotations
 
-import random
 from collections import Counter
-from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any, Literal
 
 from study.design import Clip, Trial
 from study.errors import InvalidAnswer
-from study.trial_types import Column, Simulated, TrialAnswer, TrialType
+from study.trial_types import Column, TrialAnswer, TrialType
 from study.trial_types.element_recognition import bots, design
 from study.trial_types.element_recognition.design import KIND, NONE_CHOICE, NONE_LABEL
-from study.trial_types.recognition import bots as recognition_bots
 
 if TYPE_CHECKING:
-    import numpy as np
-
     from study.models import Response
     from study.trial_types import StudyView
 
@@ -33,6 +28,8 @@ class ElementRecognition(TrialType):
     """Each rating clip once; the participant names its property or none."""
 
     name = KIND
+    design_module = design
+    bots_module = bots
     order = 3
     export_name = "element_recognition"
     # The column order: participant, trial_index, property, element, ...
@@ -48,29 +45,6 @@ class ElementRecognition(TrialType):
                "property the participant thought the robot conveyed, or none "
                "(the answer \"none of these\")"),
     )
-
-    def rows(self, clips: Sequence[Clip]) -> int:
-        """Return the rows: each clip's square row and its reverse."""
-        return design.rows(clips)
-
-    def trials(self, clips: Sequence[Clip], row: int, catch_trials: int = 0, key: str = ""
-               ) -> list[Trial]:
-        """Return one row: every clip once."""
-        return design.trials(clips, row, catch_trials, key)
-
-    def balance_unit(self, clips: Sequence[Clip]) -> int:
-        """Return two: a row and its reverse."""
-        return design.balance_unit(clips)
-
-    def catch(self, rng: random.Random, clip: Clip) -> tuple[str, str]:
-        """Instruct an answer other than the clip's own property."""
-        return design.catch(rng, clip)
-
-    def render_set(self, ratios: Sequence[float] | None, utilities: str | None) -> list[Any]:
-        """Return the rating set's jobs: these studies show the rating clips."""
-        from study.trial_types.rating.design import render_set
-
-        return render_set(ratios, utilities)
 
     def shows(self, clip: Any) -> bool:
         """Show the rating clips of a manifest (one key element inside a pick-and-move)."""
@@ -112,24 +86,6 @@ class ElementRecognition(TrialType):
     def answer_text(self, response: Response) -> str:
         """Show the choice, with none in words."""
         return NONE_LABEL if response.chosen == NONE_CHOICE else str(response.chosen)
-
-    def simulate(self, person: Simulated, trial: Mapping[str, Any], clip_id: str,
-                 clip: Mapping[str, Any], rng: np.random.Generator) -> dict[str, Any]:
-        """Name the property the element conveys, or none."""
-        return bots.simulate(self.name, person, trial, clip, rng)
-
-    def instructed(self, trial: Mapping[str, Any]) -> dict[str, Any] | None:
-        """Give the instructed choice."""
-        return recognition_bots.instructed(trial)
-
-    def changed_answer(self, body: Mapping[str, Any], trial: Mapping[str, Any]
-                       ) -> dict[str, Any]:
-        """Choose another offered answer."""
-        return recognition_bots.changed_answer(body, trial)
-
-    def invalid_answer(self, trial: Mapping[str, Any]) -> tuple[dict[str, Any], str]:
-        """Choose an answer that is not offered."""
-        return recognition_bots.invalid_answer()
 
 
 TRIAL_TYPE = ELEMENT_RECOGNITION_TYPE = ElementRecognition()

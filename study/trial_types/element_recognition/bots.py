@@ -9,7 +9,18 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from study.trial_types.element_recognition.design import NONE_CHOICE
-from study.trial_types.recognition.bots import plan_evidence
+
+# Catch trials and must-fail requests are answered as in recognition: a choice among
+# those offered.
+from study.trial_types.recognition.bots import (
+    changed_answer,
+    instructed,
+    invalid_answer,
+    plan_evidence,
+)
+
+__all__ = ["ElementRecognitionModel", "changed_answer", "instructed", "invalid_answer",
+           "simulate"]
 
 if TYPE_CHECKING:
     from study.trial_types import Simulated
@@ -51,7 +62,7 @@ class ElementRecognitionModel:
         return str(rng.choice(list(probs), p=list(probs.values())))
 
 
-def simulate(kind: str, person: Simulated, trial: Mapping[str, Any],
+def simulate(kind: str, person: Simulated, trial: Mapping[str, Any], clip_id: str,
              clip: Mapping[str, Any], rng: np.random.Generator) -> dict[str, Any]:
     """Name the property the clip's key element conveys to this participant, or none."""
     model = person.models.get(kind) or ElementRecognitionModel()

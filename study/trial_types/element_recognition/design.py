@@ -1,12 +1,13 @@
-"""The element-recognition design: every rating clip once, in one mirrored Williams square."""
+"""The element-recognition design: every rating clip once, in a reversal-paired Williams square."""
 
 from __future__ import annotations
 
 import random
 from collections.abc import Sequence
+from typing import Any
 
 from planner.common.method import PROPERTIES
-from study.design import Clip, Trial, keyed_order, mirrored_williams, with_catch_trials
+from study.design import Clip, Trial, keyed_order, williams_with_reverses, with_catch_trials
 
 #: The kind name of element-recognition studies and of their trials.
 KIND = "element-recognition"
@@ -28,7 +29,7 @@ def rows(clips: Sequence[Clip]) -> int:
 
 def balance_unit(clips: Sequence[Clip]) -> int:
     """Return the arrival count whose multiples put every clip at mean position 0.5."""
-    # Each row is followed by its reverse (mirrored_williams): two arrivals balance.
+    # Each row is followed by its reverse (williams_with_reverses): two arrivals balance.
     return 2
 
 
@@ -39,7 +40,7 @@ def trials(clips: Sequence[Clip], row: int, catch_trials: int = 0, key: str = ""
     # would give it away. Which clip each square position stands for is keyed, so the
     # order says nothing to whoever runs this code without the study's key.
     base = keyed_order(key, "clips", list(clips), name=lambda c: str(c["id"]))
-    square = mirrored_williams(len(base))
+    square = williams_with_reverses(len(base))
     ordered = [base[i] for i in square[row % len(square)]]
     # The clips are rating clips; the trials are this kind's, which is what the answer
     # stores and the export and the bots look the trial type up by.
@@ -52,3 +53,10 @@ def catch(rng: random.Random, clip: Clip) -> tuple[str, str]:
     choice = rng.choice([c for c in choices() if c != clip["property"]])
     shown = NONE_LABEL if choice == NONE_CHOICE else choice
     return choice, f'Attention check: whatever the video shows, choose "{shown}" for this clip.'
+
+
+def render_set(ratios: Sequence[float] | None, utilities: str | None) -> list[Any]:
+    """Return the rating set's clip jobs: these studies show the rating clips."""
+    from study.trial_types.rating.design import render_set as rating_render_set
+
+    return rating_render_set(ratios, utilities)

@@ -60,12 +60,12 @@ def instructed(trial: Mapping[str, Any]) -> dict[str, Any] | None:
     return {"rating": value}
 
 
-def changed_answer(body: Mapping[str, Any]) -> dict[str, Any]:
+def changed_answer(body: Mapping[str, Any], trial: Mapping[str, Any]) -> dict[str, Any]:
     """Return the body with a rating one step away."""
     rating = int(body["rating"])
     return {**body, "rating": rating - 1 if rating > RATING_MIN else rating + 1}
 
 
-def invalid_answer() -> tuple[dict[str, Any], str]:
+def invalid_answer(trial: Mapping[str, Any]) -> tuple[dict[str, Any], str]:
     """Return a rating off the scale, which the answer schema refuses."""
     return {"rating": RATING_MAX + 1}, "rating"

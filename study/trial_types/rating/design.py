@@ -1,4 +1,4 @@
-"""The rating design: one block per property, each a mirrored Williams square of its clips."""
+"""The rating design: one block per property, each a reversal-paired Williams square."""
 
 from __future__ import annotations
 
@@ -12,10 +12,10 @@ from study.design import (
     Clip,
     Trial,
     keyed_order,
-    mirrored_williams,
     ordered_properties,
     williams,
     williams_rows,
+    williams_with_reverses,
     with_catch_trials,
 )
 
@@ -65,7 +65,7 @@ def trials(clips: Sequence[Clip], row: int, catch_trials: int = 0, key: str = ""
     ordered: list[Clip] = []
     for p_index in prop_square[row % len(prop_square)]:
         block = grouped[props[p_index]]
-        square = mirrored_williams(len(block))
+        square = williams_with_reverses(len(block))
         ordered += [block[i] for i in square[row % len(square)]]
     return with_catch_trials(ordered, row, catch_trials, "property", catch, KIND, key)
 

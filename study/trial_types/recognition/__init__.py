@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import json
-import random
 from collections import Counter
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from msgspec import UNSET, Meta, UnsetType
@@ -13,12 +12,10 @@ from msgspec import UNSET, Meta, UnsetType
 from planner.common.method import PROPERTIES
 from study.design import Clip, Trial
 from study.errors import InvalidAnswer
-from study.trial_types import Column, Simulated, TrialAnswer, TrialType
+from study.trial_types import Column, TrialAnswer, TrialType
 from study.trial_types.recognition import bots, design
 
 if TYPE_CHECKING:
-    import numpy as np
-
     from study.models import Response
     from study.trial_types import StudyView
 
@@ -75,6 +72,8 @@ class Recognition(TrialType):
     """One planned sequence per property and time ratio; the shown property is hidden."""
 
     name = design.KIND
+    design_module = design
+    bots_module = bots
     order = 2
     export_name = "recognition"
     answer = Answer
@@ -91,27 +90,6 @@ class Recognition(TrialType):
     )
     asks_plausible = True
     offers_groups = True
-
-    def rows(self, clips: Sequence[Clip]) -> int:
-        """Return the rows: a whole period of the ratio and property squares."""
-        return design.rows(clips)
-
-    def trials(self, clips: Sequence[Clip], row: int, catch_trials: int = 0, key: str = ""
-               ) -> list[Trial]:
-        """Return one row's time-ratio blocks."""
-        return design.trials(clips, row, catch_trials, key)
-
-    def balance_unit(self, clips: Sequence[Clip]) -> int:
-        """Return the whole period: blocks and clips are balanced after every one."""
-        return design.rows(clips)
-
-    def catch(self, rng: random.Random, clip: Clip) -> tuple[str, str]:
-        """Instruct a property the clip does not show."""
-        return design.catch(rng, clip)
-
-    def render_set(self, ratios: Sequence[float] | None, utilities: str | None) -> list[Any]:
-        """Return the recognition set's jobs."""
-        return design.render_set(ratios, utilities)
 
     def check_clips(self, clips: list[Clip], source: str) -> None:
         """Require exactly one clip per (time ratio, property) cell."""
@@ -172,24 +150,6 @@ class Recognition(TrialType):
         """Show the choice, and the plausible ones in brackets."""
         extra = f" ({', '.join(response.plausible)})" if response.plausible else ""
         return f"{response.chosen}{extra}"
-
-    def simulate(self, person: Simulated, trial: Mapping[str, Any], clip_id: str,
-                 clip: Mapping[str, Any], rng: np.random.Generator) -> dict[str, Any]:
-        """Choose by the evidence of the clip's plan."""
-        return bots.simulate(self.name, person, trial, clip, rng)
-
-    def instructed(self, trial: Mapping[str, Any]) -> dict[str, Any] | None:
-        """Give the instructed choice."""
-        return bots.instructed(trial)
-
-    def changed_answer(self, body: Mapping[str, Any], trial: Mapping[str, Any]
-                       ) -> dict[str, Any]:
-        """Choose another offered property."""
-        return bots.changed_answer(body, trial)
-
-    def invalid_answer(self, trial: Mapping[str, Any]) -> tuple[dict[str, Any], str]:
-        """Choose a property that does not exist."""
-        return bots.invalid_answer()
 
 
 TRIAL_TYPE = RECOGNITION = Recognition()

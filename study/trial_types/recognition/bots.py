@@ -69,7 +69,7 @@ def plan_elements(plan: Any) -> list[tuple[str, int]]:
             for item in elements if _get(item, "stage") != "transition"]
 
 
-def simulate(kind: str, person: Simulated, trial: Mapping[str, Any],
+def simulate(kind: str, person: Simulated, trial: Mapping[str, Any], clip_id: str,
              clip: Mapping[str, Any], rng: np.random.Generator) -> dict[str, Any]:
     """Choose by the evidence the clip's plan gives each offered choice."""
     model = person.models.get(kind) or RecognitionModel()
@@ -109,6 +109,6 @@ def changed_answer(body: Mapping[str, Any], trial: Mapping[str, Any]) -> dict[st
 UNOFFERED = "warm"
 
 
-def invalid_answer() -> tuple[dict[str, Any], str]:
+def invalid_answer(trial: Mapping[str, Any]) -> tuple[dict[str, Any], str]:
     """Return a choice outside every offered one, which the answer schema refuses."""
     return {"chosen": UNOFFERED}, "chosen"

@@ -39,6 +39,11 @@ def rows(clips: Sequence[Clip]) -> int:
     return math.lcm(williams_rows(len(ratios)), williams_rows(len(props)))
 
 
+def balance_unit(clips: Sequence[Clip]) -> int:
+    """Return the arrival count whose multiples balance blocks and clips: a whole period."""
+    return rows(clips)
+
+
 def trials(clips: Sequence[Clip], row: int, catch_trials: int = 0, key: str = "") -> list[Trial]:
     """Return the ordered trials of one recognition design row: one block per time ratio."""
     ratios, props = _grid(clips)
