@@ -26,10 +26,10 @@ __all__ = [
     "design_rows",
     "keyed_order",
     "ordered_properties",
+    "reversal_paired_williams",
     "trial_list",
     "williams",
     "williams_rows",
-    "williams_with_reverses",
     "with_catch_trials",
 ]
 
@@ -62,7 +62,7 @@ def williams_rows(n: int) -> int:
     return n if n % 2 == 0 else 2 * n
 
 
-def williams_with_reverses(n: int) -> list[list[int]]:
+def reversal_paired_williams(n: int) -> list[list[int]]:
     """Return the n cyclic Williams rows over 0..n-1, each followed by its reverse (2n rows)."""
     # A row and its reverse put every item at positions p and n-1-p, so any even number
     # of consecutive rows gives every item the mean position (n-1)/2 exactly; walking a

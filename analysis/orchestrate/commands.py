@@ -49,7 +49,7 @@ def study_source(database_url: str, slug: str) -> tuple[Path, str]:
 @click.command("bots")
 @click.option("--study", "slug", required=True, help="Study to take part in.")
 @click.option("--n", "n", type=click.IntRange(min=1), default=20, show_default=True)
-@click.option("--url", default="http://127.0.0.1:8000", show_default=True,
+@click.option("--url", default="http://127.0.0.1:5000", show_default=True,
               help="Base URL of the running study platform.")
 @click.option("--manifest", type=click.Path(path_type=Path, dir_okay=False, exists=True),
               default=None, help="Clip manifest (default: the one the study was made from).")

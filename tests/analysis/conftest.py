@@ -98,7 +98,7 @@ def create_rating_study(database: str, slug: str, manifest: Path) -> None:
 
     for args in (["db", "upgrade", "--database-url", database],
                  ["study", "create", "--kind", "rating", "--slug", slug, "--clips",
-                  str(manifest), "--database-url", database]):
+                  str(manifest), "--draft-consent", "--database-url", database]):
         result = CliRunner().invoke(main, args)
         assert result.exit_code == 0, result.output
 

@@ -82,7 +82,7 @@ def test_both_analyses_read_a_study_from_its_database(
     _invoke(["db", "upgrade", "--database-url", database])
     for kind, manifest in manifests.items():
         _invoke(["study", "create", "--kind", kind, "--slug", f"src-{kind}", "--clips",
-                 str(manifest), "--database-url", database])
+                 str(manifest), "--draft-consent", "--database-url", database])
     with serve_study(database, "127.0.0.1", 0, bots_only=True) as url:
         for kind, manifest in manifests.items():
             _invoke(["bots", "--study", f"src-{kind}", "--n", str(BOTS), "--url", url,

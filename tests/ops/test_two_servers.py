@@ -20,23 +20,24 @@ import httpx
 import pytest
 from sqlalchemy import create_engine, text
 
-from analysis.bots import arun
-
 pytestmark = [pytest.mark.slow]
 
 ARRIVALS = 120
 NO_JOIN_LIMIT = {"JOIN_RATE_LIMIT": "1000000 per minute"}
 
 
-async def arrive(ops: Any, urls: list[str], slug: str) -> list[tuple[int, str, int, int]]:
+async def arrive(urls: list[str], slug: str) -> list[tuple[int, str, int]]:
     """Join every arrival twice at once, once through each server; return what each said."""
     clients = [httpx.AsyncClient(base_url=u, timeout=60) for u in urls]
     try:
-        async def one(number: int, server: int) -> tuple[int, str, int, int]:
-            arrival = await arun(ops.walker(number, slug, external_id=f"arrival-{number}"),
-                                 clients[server], until="joined")
-            assert not arrival.refusals and not arrival.interrupted, arrival.refusals
-            return number, arrival.token, arrival.row, 201 if arrival.created else 200
+        async def one(number: int, server: int) -> tuple[int, str, int]:
+            # The same recruiter session both times: the proof that lets the second
+            # request resume the participant the first one made.
+            body = {"external_id": f"arrival-{number}", "session_id": f"session-{number}"}
+            reply = await clients[server].post(f"/api/v1/studies/{slug}/participants",
+                                               json=body)
+            assert reply.status_code in (200, 201), reply.text
+            return number, reply.json()["token"], reply.status_code
 
         # Alternate which server sees an arrival first, so both create participants.
         order = [(n, (n + k) % 2) for n in range(ARRIVALS) for k in (0, 1)]
@@ -61,12 +62,12 @@ def test_two_servers_share_one_balanced_assignment(ops: Any, ops_env: dict[str, 
                for name in ("gunicorn", "granian")]
     assert servers[0].proc and servers[1].proc and servers[0].port != servers[1].port
 
-    replies = asyncio.run(arrive(ops, [s.url for s in servers], "two"))
+    replies = asyncio.run(arrive([s.url for s in servers], "two"))
 
     # Both replies for one arrival name the same participant, and exactly one created it.
     by_arrival = {n: list(g) for n, g in itertools.groupby(sorted(replies), key=lambda r: r[0])}
     for number, pair in by_arrival.items():
-        assert len({(token, row) for _, token, row, _ in pair}) == 1, (number, pair)
+        assert len({token for _, token, _ in pair}) == 1, (number, pair)
         assert sorted(code for *_, code in pair) == [200, 201], (number, pair)
     created_by = Counter(s for (n, s), (*_, code) in zip(
         [(n, (n + k) % 2) for n in range(ARRIVALS) for k in (0, 1)], replies, strict=True)
@@ -138,6 +139,17 @@ def children(pid: int) -> set[int]:
     return out
 
 
+def listening(port: int) -> bool:
+    """Tell whether any socket on this machine listens on a TCP port."""
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        with contextlib.suppress(OSError):
+            for line in Path(table).read_text().splitlines()[1:]:
+                local, state = line.split()[1], line.split()[3]
+                if state == "0A" and int(local.rsplit(":", 1)[1], 16) == port:
+                    return True
+    return False
+
+
 def alive(pid: int) -> bool:
     """Tell whether a process exists and is not a zombie."""
     try:
@@ -161,10 +173,6 @@ def test_workers_die_with_a_server_killed_by_sigkill(ops: Any, ops_env: dict[str
     while any(alive(w) for w in workers) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not [w for w in workers if alive(w)], "workers outlived their server"
-    with socket.socket() as probe:
-        # Free again (connections closed a moment ago may linger in TIME_WAIT, which
-        # SO_REUSEADDR passes over; a listening socket would still refuse the bind).
-        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        probe.bind(("127.0.0.1", running.port))
+    assert not listening(running.port), "something still listens on the server's port"
     with pytest.raises(httpx.ConnectError):
         httpx.get(f"{running.url}/healthz", timeout=5)

@@ -15,9 +15,9 @@ from study.design import (
     Trial,
     design_rows,
     keyed_order,
+    reversal_paired_williams,
     trial_list,
     williams,
-    williams_with_reverses,
 )
 from study.design_cli import arrival_rows, balance, catalogue_clips
 from study.manifest import Manifest, clip_record, load_manifest
@@ -52,8 +52,8 @@ def test_williams_rejects_empty() -> None:
 
 
 @pytest.mark.parametrize("n", range(1, 12))
-def test_williams_with_reverses_balances_every_pair_of_rows(n: int) -> None:
-    square = williams_with_reverses(n)
+def test_reversal_paired_williams_balances_every_pair_of_rows(n: int) -> None:
+    square = reversal_paired_williams(n)
     assert len(square) == 2 * n
     for row in square:
         assert sorted(row) == list(range(n))

@@ -16,8 +16,8 @@ from .test_browser import (
     browser,  # noqa: F401 - fixture
     check_focus,
     check_scale,
-    device,
     consent_and_demographics,
+    device,
     new_study,
     page_for,  # noqa: F401 - fixture
     participant_rows,

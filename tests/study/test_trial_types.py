@@ -115,7 +115,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from study.design import keyed_order, williams_with_reverses, with_catch_trials
+from study.design import keyed_order, reversal_paired_williams, with_catch_trials
 from study.trial_types import Column, TrialAnswer, TrialType
 
 
@@ -143,7 +143,7 @@ class Toy(TrialType):
 
     def trials(self, clips, row, catch_trials=0, key=""):
         base = keyed_order(key, "clips", list(clips), name=lambda c: c["id"])
-        order = [base[i] for i in williams_with_reverses(len(base))[row % (2 * len(base))]]
+        order = [base[i] for i in reversal_paired_williams(len(base))[row % (2 * len(base))]]
         return with_catch_trials(order, row, catch_trials, "kind", _catch, self.name, key)
 
     def shows(self, clip: Any) -> bool:

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from planner.common.method import PROPERTIES
-from study.design import Clip, Trial, keyed_order, williams_with_reverses, with_catch_trials
+from study.design import Clip, Trial, keyed_order, reversal_paired_williams, with_catch_trials
 
 #: The kind name of element-recognition studies and of their trials.
 KIND = "element-recognition"
@@ -29,7 +29,7 @@ def rows(clips: Sequence[Clip]) -> int:
 
 def balance_unit(clips: Sequence[Clip]) -> int:
     """Return the arrival count whose multiples put every clip at mean position 0.5."""
-    # Each row is followed by its reverse (williams_with_reverses): two arrivals balance.
+    # Each row is followed by its reverse (reversal_paired_williams): two arrivals balance.
     return 2
 
 
@@ -40,7 +40,7 @@ def trials(clips: Sequence[Clip], row: int, catch_trials: int = 0, key: str = ""
     # would give it away. Which clip each square position stands for is keyed, so the
     # order says nothing to whoever runs this code without the study's key.
     base = keyed_order(key, "clips", list(clips), name=lambda c: str(c["id"]))
-    square = williams_with_reverses(len(base))
+    square = reversal_paired_williams(len(base))
     ordered = [base[i] for i in square[row % len(square)]]
     # The clips are rating clips; the trials are this kind's, which is what the answer
     # stores and the export and the bots look the trial type up by.

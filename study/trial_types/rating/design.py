@@ -13,9 +13,9 @@ from study.design import (
     Trial,
     keyed_order,
     ordered_properties,
+    reversal_paired_williams,
     williams,
     williams_rows,
-    williams_with_reverses,
     with_catch_trials,
 )
 
@@ -65,7 +65,7 @@ def trials(clips: Sequence[Clip], row: int, catch_trials: int = 0, key: str = ""
     ordered: list[Clip] = []
     for p_index in prop_square[row % len(prop_square)]:
         block = grouped[props[p_index]]
-        square = williams_with_reverses(len(block))
+        square = reversal_paired_williams(len(block))
         ordered += [block[i] for i in square[row % len(square)]]
     return with_catch_trials(ordered, row, catch_trials, "property", catch, KIND, key)
 
