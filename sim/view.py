@@ -89,6 +89,9 @@ def _local_bounds(geometry: int, dims: np.ndarray, mesh_file: str,
 
 #: Points kept per visual shape's convex hull for shadows (a spread subset of its vertices).
 HULL_POINTS = 32
+#: Shapes smaller than this across (finger links) cast no shadow of their own: blurred, it
+#: would not show, and skipping them halves the work.
+MIN_CASTER_M = 0.05
 #: Directions a shadow outline is traced in: its vertices are the hull's extreme points.
 OUTLINE_DIRECTIONS = 16
 
@@ -116,6 +119,8 @@ class BodyBounds:
             name = mesh.decode() if isinstance(mesh, bytes) else str(mesh)
             local = _local_bounds(geometry, np.asarray(dims, float), name, hull)
             if hull:
+                if np.linalg.norm(np.ptp(local, axis=0)) < MIN_CASTER_M:
+                    continue
                 # The same count for every shape, so shadow outlines are found in one go.
                 pick = np.linspace(0, len(local) - 1, HULL_POINTS).round().astype(int)
                 local = local[pick]
@@ -195,7 +200,7 @@ class Shadows:
         return np.take_along_axis(shapes, best[:, :, None], axis=1)
 
     def masks(self, client: int) -> tuple[np.ndarray, tuple[int, int, int, int]] | None:
-        """Return the shadow coverage (0..1) of a frame's region and that region, or None."""
+        """Return the shadow darkness (uint8, 256ths) of a frame's region and it, or None."""
         from PIL import Image, ImageDraw, ImageFilter
 
         sw, sh = int(round(self.width * self.scale)), int(round(self.height * self.scale))
@@ -221,7 +226,7 @@ class Shadows:
         fy1 = min(self.height, int(np.floor(y1 / self.scale)))
         if fx1 <= fx0 or fy1 <= fy0:
             return None
-        out = np.zeros((fy1 - fy0, fx1 - fx0), np.float32)
+        out = np.zeros((fy1 - fy0, fx1 - fx0), np.uint8)
         blur = ImageFilter.GaussianBlur(self.blur_px * self.scale)
         for img, box, (_, seen) in zip(layers, boxes, self.planes, strict=True):
             if not box:
@@ -230,9 +235,11 @@ class Shadows:
                 (fx1 - fx0, fy1 - fy0), Image.Resampling.BILINEAR,
                 box=(fx0 * self.scale - x0, fy0 * self.scale - y0,
                      fx1 * self.scale - x0, fy1 * self.scale - y0))
-            cover = np.asarray(soft, np.float32) / 255.0
-            np.maximum(out, cover * seen[fy0:fy1, fx0:fx1], out=out)
-        return out, (fx0, fy0, fx1, fy1)
+            cover = np.asarray(soft, np.uint8)
+            np.maximum(out, np.where(seen[fy0:fy1, fx0:fx1], cover, 0), out=out)
+        # Darkness in 256ths: full cover darkens by the look's strength.
+        return ((out.astype(np.uint16) * int(round(self.strength * 256))) >> 8).astype(
+            np.uint8), (fx0, fy0, fx1, fy1)
 
 
 def _edge_blend(img: np.ndarray, threshold: int = 28) -> None:
@@ -305,7 +312,8 @@ class CompositeCamera:
     bounds: tuple[BodyBounds, ...] = ()
     #: The look's extras: cast shadows, fill light, edge smoothing.
     shadows: Shadows | None = None
-    #: The background before shadows, float (height, width, 3), and its static shadows.
+    #: The background before shadows (uint16 values 0..255) and its static shadows' darkness
+    #: in 256ths.
     lit: np.ndarray | None = field(default=None, repr=False)
     static: np.ndarray | None = field(default=None, repr=False)
     fill: Fill | None = None
@@ -344,9 +352,10 @@ class CompositeCamera:
         if found is None:
             return out
         cover, (x0, y0, x1, y1) = found
-        dark = np.maximum(self.static[y0:y1, x0:x1], cover) * self.shadows.strength
-        out[y0:y1, x0:x1] = np.clip(self.lit[y0:y1, x0:x1] * (1.0 - dark[..., None]) + 0.5,
-                                    0, 255).astype(np.uint8)
+        # Integer darkening: (256 - dark) / 256 of the unshadowed background.
+        dark = np.maximum(self.static[y0:y1, x0:x1], cover)
+        keep = 256 - dark.astype(np.uint16)
+        out[y0:y1, x0:x1] = (self.lit[y0:y1, x0:x1] * keep[..., None]) >> 8
         return out
 
     def frame(self) -> np.ndarray:
@@ -477,8 +486,7 @@ def _shadows(look: Look, scene: Scene, cam: Camera, depth: np.ndarray, ids: np.n
             "table": (top, (ids == world.table) & (np.abs(z - top) < 0.01))}
     light = np.asarray(look.key["direction"], float)
     return Shadows(_clip(cam), cam.width, cam.height, light / np.linalg.norm(light),
-                   tuple((seen[r][0], seen[r][1].astype(np.float32))
-                         for r in conf["receivers"]),
+                   tuple((seen[r][0], seen[r][1]) for r in conf["receivers"]),
                    float(conf["scale"]), float(conf["softness_px"]), float(conf["strength"]))
 
 
@@ -514,7 +522,7 @@ def open_view(scene: Scene, width: int, height: int, renderer: str,
     bg_cam, lit, depth, ids, back_world, static_robot = _background(
         scene, chosen, width, height, model_dir)
     shadows = _shadows(chosen, scene, bg_cam, depth, ids, back_world)
-    static = np.zeros((height, width), np.float32)
+    static = np.zeros((height, width), np.uint8)
     if shadows is not None:
         shadows.casters = tuple(BodyBounds.of(bg_cam.client, b, hull=True)
                                 for b in (back_world.table, *back_world.scenery, static_robot))
@@ -523,8 +531,8 @@ def open_view(scene: Scene, width: int, height: int, renderer: str,
             cover, (x0, y0, x1, y1) = found
             static[y0:y1, x0:x1] = cover
     p.disconnect(bg_cam.client)
-    strength = shadows.strength if shadows else 0.0
-    background = np.clip(lit * (1 - strength * static[..., None]) + 0.5, 0, 255).astype(np.uint8)
+    lit8 = np.clip(lit + 0.5, 0, 255).astype(np.uint16)
+    background = ((lit8 * (256 - static[..., None].astype(np.uint16))) >> 8).astype(np.uint8)
     kin, _ = _robot_client(scene, chosen, model_dir, False, part="moving")
     w = kin.world
     # Keep only the box: floor, walls, table and legs are in the background image.
@@ -539,5 +547,5 @@ def open_view(scene: Scene, width: int, height: int, renderer: str,
                                 for b in (kin.robot.body, w.obj))
     aa = chosen.antialias or {}
     camera = CompositeCamera(fg, background, depth, _light_kwargs(bg_cam, shadow=False), bounds,
-                             shadows, lit, static, _fill(chosen, fg), bool(aa.get("edges")))
+                             shadows, lit8, static, _fill(chosen, fg), bool(aa.get("edges")))
     return View("fast", kin, camera, (kin.client,))

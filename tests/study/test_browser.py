@@ -648,6 +648,10 @@ def log_in_and_create_the_pilot(page: Any, url: str, manifest: Path, public: str
     page.fill("input[name=title]", "Hot, cold and heavy: rating pilot")
     page.fill("input[name=manifest]", str(manifest))
     page.fill("input[name=planned_n]", "20")
+    # The default consent's blanks, which the form refuses to leave unfilled.
+    for name, value in (("researcher", "Dr Jane Smith"), ("institution", "Example University"),
+                        ("contact", "jane@example.org"), ("retention", "five years")):
+        page.fill(f"[name={name}]", value)
     page.click("form.card button[type=submit]")
     page.wait_for_url("**/dashboard/studies/pilot")
     assert "is not a multiple of the design" in page.locator(".warning").inner_text()
