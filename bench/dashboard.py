@@ -77,14 +77,17 @@ class Ratings:
         self.number = number
 
     def demographics(self) -> dict[str, Any]:
+        """Return this participant's demographics answers."""
         return {"age": 20 + self.number, "gender": "female"}
 
     def answer(self, trial: dict[str, Any]) -> dict[str, Any]:
+        """Return the answer to one trial."""
         # Watched to the end and answered at a human pace, so no exclusion rule drops it.
         return {"rating": (int(trial["index"]) * 5 + self.number) % 7 - 3, "rt_ms": 1800,
                 "watched_fraction": 1.0, "replays": 0, "playback_errors": 0}
 
     def post(self) -> dict[str, Any]:
+        """Return the post-study questionnaire's answers."""
         return {"comments": "bench"}
 
 

@@ -366,6 +366,3 @@ def diff(old: str, new: str, ratios: str, transitions: str) -> None:
         changes = plan_changes(tables[0], tables[1], values, transitions=transitions,
                                catalogue=catalogue, timings=timings, include_unchanged=True)
     click.echo(format_changes(changes))
-
-
-commands: list[click.Command] = [plan, catalog, utilities]

@@ -1,4 +1,4 @@
-"""Command-line commands contributed by sim."""
+"""`propcomm export`: simulated motions and the scene, for a real robot."""
 
 from __future__ import annotations
 
@@ -6,10 +6,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import click
-
-from sim.filmed import clips
-from sim.measure import timings
-from sim.render_cli import render
 
 if TYPE_CHECKING:
     from planner.plan import Plan
@@ -123,5 +119,3 @@ def _plan(property_: str | None, ratio: float | None, plan_file: Path | None,
                          utilities=load_utilities(utilities, catalogue),
                          transitions=transitions)
 
-
-commands = [timings, render, export, clips]

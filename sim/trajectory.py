@@ -20,13 +20,16 @@ class Subgoal(Protocol):
     """What the planner needs from a sub-goal; the rest is for ik/collision."""
 
     @property
-    def name(self) -> str: ...
+    def name(self) -> str:
+        """The sub-goal's name, for error messages."""
 
     @property
-    def speed(self) -> float: ...
+    def speed(self) -> float:
+        """The fraction of the robot's top speed to move at."""
 
     @property
-    def pause_s(self) -> float: ...
+    def pause_s(self) -> float:
+        """Seconds to hold still at the sub-goal."""
 
 
 class MotionPlanningError(RuntimeError):

@@ -25,7 +25,8 @@ RENDERERS = ("auto", "fast", "egl", "tiny")
 class Frames(Protocol):
     """Something that renders the current state to an RGB array."""
 
-    def frame(self) -> np.ndarray: ...
+    def frame(self) -> np.ndarray:
+        """Render the current state as an RGB array."""
 
 
 def chosen_renderer(scene: Scene, requested: str | None = None) -> str:
@@ -247,8 +248,8 @@ def _edge_blend(img: np.ndarray, threshold: int = 28) -> None:
     if img.shape[0] < 3 or img.shape[1] < 3:
         return
     # Integer luma (weights sum to 256) keeps the test cheap; only edge pixels are blended.
-    wide = img.astype(np.int32)
-    luma = (wide[..., 0] * 77 + wide[..., 1] * 150 + wide[..., 2] * 29) >> 8
+    wide = img.astype(np.uint16)
+    luma = ((wide[..., 0] * 77 + wide[..., 1] * 150 + wide[..., 2] * 29) >> 8).astype(np.int16)
     gx = np.abs(luma[1:-1, 2:] - luma[1:-1, :-2])
     gy = np.abs(luma[2:, 1:-1] - luma[:-2, 1:-1])
     ys, xs = np.nonzero(np.maximum(gx, gy) > threshold)
@@ -275,28 +276,29 @@ class Fill:
     def apply(self, rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray,
               size: tuple[int, int]) -> None:
         """Brighten the masked pixels of rgb (a crop of a frame of size) in place."""
-        if rgb.shape[0] < 3 or rgb.shape[1] < 3 or not mask.any():
+        h, w = depth.shape
+        if h < 6 or w < 6 or not mask.any():
             return
+        # Shading varies slowly across a surface: normals at every other pixel suffice.
         near, far = np.float32(self.near), np.float32(self.far)
-        z = far * near / (far - (far - near) * depth)
+        z = far * near / (far - (far - near) * depth[::2, ::2])
         zu = np.zeros_like(z)
         zv = np.zeros_like(z)
-        zu[:, 1:-1] = (z[:, 2:] - z[:, :-2]) * np.float32(0.5)
-        zv[1:-1] = (z[2:] - z[:-2]) * np.float32(0.5)
-        # Steps across a silhouette give no surface: leave those pixels as the key light lit.
-        smooth = mask & (np.abs(zu) < 0.03) & (np.abs(zv) < 0.03)
-        ys, xs = np.nonzero(smooth)
-        if not len(ys):
-            return
+        zu[:, 1:-1] = (z[:, 2:] - z[:, :-2]) * np.float32(0.25)
+        zv[1:-1] = (z[2:] - z[:-2]) * np.float32(0.25)
         # Locally the view is nearly parallel: the normal is (dz/dx, -dz/dy, 1) in camera
         # coordinates, with x and y the metres one pixel spans at that depth.
-        zs = z[ys, xs]
-        a = zu[ys, xs] * np.float32(size[0] / (2 * self.tan_xy[0])) / zs
-        b = -zv[ys, xs] * np.float32(size[1] / (2 * self.tan_xy[1])) / zs
+        a = zu * np.float32(size[0] / (2 * self.tan_xy[0])) / z
+        b = zv * np.float32(-size[1] / (2 * self.tan_xy[1])) / z
         d = self.direction.astype(np.float32)
         lit = (a * d[0] + b * d[1] + d[2]) / np.sqrt(a * a + b * b + 1)
-        gain = 1 + np.float32(self.strength) * np.clip(lit, 0, 1)
-        rgb[ys, xs] = np.minimum(rgb[ys, xs] * gain[:, None], 255).astype(np.uint8)
+        # Steps across a silhouette give no surface: those pixels keep the key light only.
+        lit[(np.abs(zu) > 0.015) | (np.abs(zv) > 0.015)] = 0
+        # Gain in 128ths, so 255 times it still fits 16 bits (strength up to 1).
+        gain = 128 + (np.clip(lit, 0, 1) * np.float32(self.strength * 128)).astype(np.uint16)
+        full = np.repeat(np.repeat(gain, 2, axis=0), 2, axis=1)[:h, :w]
+        np.copyto(rgb, np.minimum((rgb * full[..., None]) >> 7, 255).astype(np.uint8),
+                  where=mask[..., None])
 
 
 @dataclass

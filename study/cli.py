@@ -7,12 +7,19 @@ from typing import Any
 
 import click
 
-from study.db import default_database_url, session_factory, upgrade
-
 
 def _url(ctx_url: str | None) -> str:
     """Return the database URL from an option or the environment."""
+    from study.db import default_database_url
+
     return ctx_url or default_database_url()
+
+
+def _sessions(ctx_url: str | None) -> Any:
+    """Return the session factory of the database an option (or the environment) names."""
+    from study.db import session_factory
+
+    return session_factory(_url(ctx_url))
 
 
 #: Where `propcomm serve` and `propcomm demo` listen unless told otherwise.
@@ -48,6 +55,8 @@ def db_group() -> None:
 @click.option("--revision", default="head", show_default=True)
 def db_upgrade(database_url: str | None, revision: str) -> None:
     """Apply the Alembic migrations."""
+    from study.db import upgrade
+
     url = _url(database_url)
     upgrade(url, revision)
     click.echo(f"database at revision {revision}")
@@ -195,7 +204,7 @@ def user_create(email: str, database_url: str | None) -> None:
 
     password = sys.stdin.readline().rstrip("\r\n")
     try:
-        with session_factory(_url(database_url))() as session, session.begin():
+        with _sessions(database_url)() as session, session.begin():
             user = create_user(session, email, password)
             created = user.email
     except ValueError as exc:
@@ -212,14 +221,30 @@ def user_password(email: str, database_url: str | None) -> None:
 
     password = sys.stdin.readline().rstrip("\r\n")
     try:
-        with session_factory(_url(database_url))() as session, session.begin():
+        with _sessions(database_url)() as session, session.begin():
             set_password(session, email, password)
     except ValueError as exc:
         raise click.ClickException(str(exc)) from exc
     click.echo(f"new password set for {email.strip().lower()}; their open sessions ended")
 
 
-@click.group("study")
+class _StudyGroup(click.Group):
+    """The study commands, importing `study design` (trial types, NumPy) only when asked for."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        """Return the study commands' names, `design` among them."""
+        return sorted({*self.commands, "design"})
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        """Return the named study command, adding `design` the first time it is asked for."""
+        if cmd_name == "design" and cmd_name not in self.commands:
+            from study.design_cli import design_command
+
+            self.add_command(design_command)
+        return self.commands.get(cmd_name)
+
+
+@click.group("study", cls=_StudyGroup)
 def study_group() -> None:
     """Create, list, open, close and export studies."""
 
@@ -301,7 +326,7 @@ def study_create(
             consent_details={k: v for k, v in consent.items() if v},
             require_filled_consent=not draft_consent,
         )
-        with session_factory(_url(database_url))() as session, session.begin():
+        with _sessions(database_url)() as session, session.begin():
             study = create_study(session, settings)
             rows, trials, warning = study.rows, study.trial_count, planned_n_warning(study)
             policy = dict(study.exclusion_policy or {})
@@ -333,7 +358,7 @@ def study_share(slug: str, email: str, database_url: str | None) -> None:
     from study.studies import StudyError, share_study
 
     try:
-        with session_factory(_url(database_url))() as session, session.begin():
+        with _sessions(database_url)() as session, session.begin():
             done = share_study(session, slug, email)
     except StudyError as exc:
         raise click.ClickException(str(exc)) from exc
@@ -348,7 +373,7 @@ def study_list(database_url: str | None) -> None:
 
     from study.models import Study
 
-    with session_factory(_url(database_url))() as session:
+    with _sessions(database_url)() as session:
         for s in session.scalars(select(Study).order_by(Study.slug)):
             done = sum(p.trials_completed_at is not None for p in s.participants)
             click.echo(
@@ -362,7 +387,7 @@ def _set_state(slug: str, state: str, database_url: str | None) -> None:
     from study.studies import StudyError, set_state
 
     try:
-        with session_factory(_url(database_url))() as session, session.begin():
+        with _sessions(database_url)() as session, session.begin():
             set_state(session, slug, state)
     except StudyError as exc:
         raise click.ClickException(str(exc)) from exc
@@ -441,14 +466,3 @@ def study_stimuli(slug: str, out: str | None, database_url: str | None) -> None:
     if out:
         click.echo(f"copied {len(copied)} files to {out}", err=True)
 
-
-def _add_design_command() -> None:
-    """Register `propcomm study design` (study.design_cli) in the study group."""
-    from study.design_cli import design_command
-
-    study_group.add_command(design_command)
-
-
-_add_design_command()
-
-commands: list[click.Command] = [db_group, serve, user_group, study_group]

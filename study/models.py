@@ -20,7 +20,7 @@ from sqlalchemy import (
     UniqueConstraint,
     false,
 )
-from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+from sqlalchemy.orm import DeclarativeBase, Mapped, MappedColumn, mapped_column, relationship
 
 from study import progress as steps
 
@@ -54,6 +54,21 @@ class UTCDateTime(TypeDecorator[datetime]):
         return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
 
 
+def _key() -> MappedColumn[Any]:
+    """Return an integer primary key column."""
+    return mapped_column(Integer, primary_key=True)
+
+
+def _part_of(table: str, **options: Any) -> MappedColumn[Any]:
+    """Return a column naming a row of `table`; deleting that row deletes this one."""
+    return mapped_column(ForeignKey(f"{table}.id", ondelete="CASCADE"), **options)
+
+
+def _stamp() -> MappedColumn[Any]:
+    """Return a UTC timestamp column set to the time the row is inserted."""
+    return mapped_column(UTCDateTime, default=utcnow)
+
+
 class Base(DeclarativeBase):
     """Declarative base of every table."""
 
@@ -63,13 +78,13 @@ class User(UserMixin, Base):
 
     __tablename__ = "users"
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    id: Mapped[int] = _key()
     email: Mapped[str] = mapped_column(String(254), unique=True)
     password_hash: Mapped[str] = mapped_column(String(255))
     # Part of every session cookie's identity: logout, a password change or a reset bumps
     # it, which ends every session the user has open anywhere (migration 0008).
     session_generation: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
-    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    created_at: Mapped[datetime] = _stamp()
 
 
 class Study(Base):
@@ -77,7 +92,7 @@ class Study(Base):
 
     __tablename__ = "studies"
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    id: Mapped[int] = _key()
     slug: Mapped[str] = mapped_column(String(64), unique=True)
     # 32 since migration 0005: "element-recognition" needs 19.
     kind: Mapped[str] = mapped_column(String(32))
@@ -117,7 +132,7 @@ class Study(Base):
     )
     # An adaptive rating study's settings ({"clips_per_participant": K}), else None.
     adaptive: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
-    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    created_at: Mapped[datetime] = _stamp()
 
     participants: Mapped[list[Participant]] = relationship(
         back_populates="study", cascade="all, delete-orphan", passive_deletes=True
@@ -129,12 +144,9 @@ class StudyMember(Base):
 
     __tablename__ = "study_members"
 
-    study_id: Mapped[int] = mapped_column(
-        ForeignKey("studies.id", ondelete="CASCADE"), primary_key=True
-    )
-    user_id: Mapped[int] = mapped_column(ForeignKey("users.id", ondelete="CASCADE"),
-                                         primary_key=True)
-    added_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    study_id: Mapped[int] = _part_of("studies", primary_key=True)
+    user_id: Mapped[int] = _part_of("users", primary_key=True)
+    added_at: Mapped[datetime] = _stamp()
 
 
 class BotCredential(Base):
@@ -142,12 +154,12 @@ class BotCredential(Base):
 
     __tablename__ = "bot_credentials"
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    id: Mapped[int] = _key()
+    study_id: Mapped[int] = _part_of("studies", index=True)
     # SHA-256 hex of the secret; the secret itself is shown once, to the CLI that issued it.
     secret_hash: Mapped[str] = mapped_column(String(64), unique=True)
     issued_by: Mapped[str | None] = mapped_column(String(254), nullable=True)
-    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    created_at: Mapped[datetime] = _stamp()
     revoked_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
 
 
@@ -157,8 +169,8 @@ class Participant(Base):
     __tablename__ = "participants"
     __table_args__ = (UniqueConstraint("study_id", "external_id", name="uq_participant_external"),)
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    id: Mapped[int] = _key()
+    study_id: Mapped[int] = _part_of("studies", index=True)
     token: Mapped[str] = mapped_column(String(64), unique=True)
     row: Mapped[int] = mapped_column(Integer)
     # The one index into the session's steps (study.progress): consent, demographics,
@@ -189,7 +201,7 @@ class Participant(Base):
     lab: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
     served_index: Mapped[int | None] = mapped_column(Integer, nullable=True)
     served_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
-    joined_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    joined_at: Mapped[datetime] = _stamp()
     consented_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     demographics_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     trials_completed_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
@@ -224,10 +236,8 @@ class Response(Base):
         UniqueConstraint("participant_id", "trial_index", name="uq_response_trial"),
     )
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    participant_id: Mapped[int] = mapped_column(
-        ForeignKey("participants.id", ondelete="CASCADE"), index=True
-    )
+    id: Mapped[int] = _key()
+    participant_id: Mapped[int] = _part_of("participants", index=True)
     trial_index: Mapped[int] = mapped_column(Integer)
     clip_id: Mapped[str] = mapped_column(String(128))
     kind: Mapped[str] = mapped_column(String(32))
@@ -246,7 +256,7 @@ class Response(Base):
     replays: Mapped[int] = mapped_column(Integer, default=0)
     playback_errors: Mapped[int] = mapped_column(Integer, default=0)
     served_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
-    answered_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    answered_at: Mapped[datetime] = _stamp()
 
     participant: Mapped[Participant] = relationship(back_populates="responses")
 
@@ -256,16 +266,14 @@ class LabSession(Base):
 
     __tablename__ = "lab_sessions"
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    id: Mapped[int] = _key()
     # The pages' own url-safe key (study.lab.pages), never the participant's token.
     key: Mapped[str] = mapped_column(String(64), unique=True)
-    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
-    participant_id: Mapped[int] = mapped_column(
-        ForeignKey("participants.id", ondelete="CASCADE"), unique=True
-    )
+    study_id: Mapped[int] = _part_of("studies", index=True)
+    participant_id: Mapped[int] = _part_of("participants", unique=True)
     # The experimenter who started it (their email: kept if the account is removed).
     created_by: Mapped[str | None] = mapped_column(String(254), nullable=True)
-    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    created_at: Mapped[datetime] = _stamp()
     closed_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
 
     participant: Mapped[Participant] = relationship()
@@ -280,10 +288,8 @@ class LabEvent(Base):
 
     __tablename__ = "lab_events"
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    lab_session_id: Mapped[int] = mapped_column(
-        ForeignKey("lab_sessions.id", ondelete="CASCADE"), index=True
-    )
+    id: Mapped[int] = _key()
+    lab_session_id: Mapped[int] = _part_of("lab_sessions", index=True)
     trial_index: Mapped[int] = mapped_column(Integer)
     # study.lab.sessions.EVENTS: play_requested, clip_ended, performed, released.
     event: Mapped[str] = mapped_column(String(32))
@@ -291,7 +297,7 @@ class LabEvent(Base):
     by: Mapped[str | None] = mapped_column(String(254), nullable=True)
     # For a release: how the demonstration was given ("performed" or "display").
     how: Mapped[str | None] = mapped_column(String(16), nullable=True)
-    at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    at: Mapped[datetime] = _stamp()
 
     lab_session: Mapped[LabSession] = relationship(back_populates="events")
 
@@ -304,12 +310,10 @@ class InterviewNote(Base):
         UniqueConstraint("participant_id", "question_index", name="uq_interview_note"),
     )
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    participant_id: Mapped[int] = mapped_column(
-        ForeignKey("participants.id", ondelete="CASCADE"), index=True
-    )
+    id: Mapped[int] = _key()
+    participant_id: Mapped[int] = _part_of("participants", index=True)
     # The position of the question in Study.interview_questions.
     question_index: Mapped[int] = mapped_column(Integer)
     text: Mapped[str] = mapped_column(Text, default="")
     updated_by: Mapped[str | None] = mapped_column(String(254), nullable=True)
-    updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    updated_at: Mapped[datetime] = _stamp()

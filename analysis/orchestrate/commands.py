@@ -281,6 +281,3 @@ def loop_command(
         else ""
     click.echo(f"loop {name} finished: {changed} plan(s) changed their sequence; "
                f"report: {result.report}{model}")
-
-
-commands: list[click.Command] = [bots_command, loop_command]

@@ -5,7 +5,6 @@ from __future__ import annotations
 import hashlib
 import json
 import secrets
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -70,22 +69,25 @@ def _reusable(manifest: Path, size: tuple[int, int], fps: int) -> int:
     return len(clips) if shown == set(DEMO_PROPERTIES) else 0
 
 
-def _render(clips: Path, size: tuple[int, int], fps: int, again: bool) -> dict[str, Path]:
-    """Render the demo clip sets unless an earlier run left them intact; return manifests."""
+def _render_set(name: str, out: Path, size: tuple[int, int], fps: int) -> Path:
+    """Render one demo clip set into `out`; return its manifest."""
+    # sim's renderer loads PyBullet: imported only when a clip set is rendered, not reused.
     from sim.clipset import render_rating_set, render_recognition_set
     from sim.segments import default_settings
 
     settings = default_settings(size[0], size[1], fps)
-    renderers: dict[str, Callable[[Path], Path]] = {
-        "demo-rating": lambda out: render_rating_set(
-            out, properties=list(DEMO_PROPERTIES), elements=list(DEMO_ELEMENTS),
-            repetitions=[1, 2], settings=settings),
-        "demo-recognition": lambda out: render_recognition_set(
-            out, properties=list(DEMO_PROPERTIES), ratios=list(DEMO_RATIOS),
-            settings=settings),
-    }
+    if name == "demo-rating":
+        return render_rating_set(out, properties=list(DEMO_PROPERTIES),
+                                 elements=list(DEMO_ELEMENTS), repetitions=[1, 2],
+                                 settings=settings)
+    return render_recognition_set(out, properties=list(DEMO_PROPERTIES),
+                                  ratios=list(DEMO_RATIOS), settings=settings)
+
+
+def _render(clips: Path, size: tuple[int, int], fps: int, again: bool) -> dict[str, Path]:
+    """Render the demo clip sets unless an earlier run left them intact; return manifests."""
     manifests: dict[str, Path] = {}
-    for name, render in renderers.items():
+    for name in ("demo-rating", "demo-recognition"):
         folder = clips / name
         kept = 0 if again else _reusable(folder / "manifest.json", size, fps)
         if kept:
@@ -94,7 +96,7 @@ def _render(clips: Path, size: tuple[int, int], fps: int, again: bool) -> dict[s
             manifests[name] = folder / "manifest.json"
         else:
             try:
-                manifests[name] = render(folder)
+                manifests[name] = _render_set(name, folder, size, fps)
             except (ValueError, RuntimeError) as exc:
                 raise click.ClickException(f"rendering {name}: {exc}") from exc
             click.echo(f"  {name}: rendered -> {manifests[name]}")
@@ -180,6 +182,3 @@ def demo(host: str, port: int, workers: int, no_serve: bool, width: int, height:
     from study.cli import serve
 
     click.get_current_context().invoke(serve, host=host, port=port, workers=workers)
-
-
-commands: list[click.Command] = [demo]

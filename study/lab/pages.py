@@ -316,26 +316,37 @@ def _reply(session: Session, lab: LabSession, **extra: Any) -> ResponseReturnVal
     return jsonify({**state_of(session, lab), **extra})
 
 
+#: A console action on its locked session; it returns what the reply adds to the state.
+ConsoleAction = Callable[..., dict[str, Any]]
+
+
+def console_action(act: ConsoleAction) -> Callable[..., ResponseReturnValue]:
+    """Make `act(session, lab, **url_values)` a console POST answered with the state after it."""
+    @wraps(act)
+    def view(key: str, **url_values: Any) -> ResponseReturnValue:
+        _check_csrf()
+        with transaction() as session:
+            lab = _owned(session, key, lock=True)
+            return _reply(session, lab, **act(session, lab, **url_values))
+
+    return view
+
+
 @bp.post("/<key>/trials/<int:index>/performed")
 @experimenter_json
-def performed_view(key: str, index: int) -> ResponseReturnValue:
+@console_action
+def performed_view(session: Session, lab: LabSession, index: int) -> dict[str, Any]:
     """Record "Performed on the robot" for trial `index`: it is released at once."""
-    _check_csrf()
-    with transaction() as session:
-        lab = _owned(session, key, lock=True)
-        changed = performed(session, lab, index, _who())
-        return _reply(session, lab, changed=changed)
+    return {"changed": performed(session, lab, index, _who())}
 
 
 @bp.post("/<key>/trials/<int:index>/play")
 @experimenter_json
-def play_view(key: str, index: int) -> ResponseReturnValue:
+@console_action
+def play_view(session: Session, lab: LabSession, index: int) -> dict[str, Any]:
     """Ask the display to play trial `index`'s clip; the trial opens when it has ended."""
-    _check_csrf()
-    with transaction() as session:
-        lab = _owned(session, key, lock=True)
-        event = request_play(session, lab, index, _who())
-        return _reply(session, lab, changed=True, play_id=event.id)
+    event = request_play(session, lab, index, _who())
+    return {"changed": True, "play_id": event.id}
 
 
 @bp.post("/<key>/trials/<int:index>/ended")
@@ -372,24 +383,19 @@ def note_view(key: str, question: int) -> ResponseReturnValue:
 
 @bp.post("/<key>/close")
 @experimenter_json
-def close_view(key: str) -> ResponseReturnValue:
+@console_action
+def close_view(session: Session, lab: LabSession) -> dict[str, Any]:
     """Close the lab session: its tablet and display say it has ended (notes stay editable)."""
-    _check_csrf()
-    with transaction() as session:
-        lab = _owned(session, key, lock=True)
-        closed_at = close(lab)
-        return _reply(session, lab, closed_at=closed_at.isoformat())
+    return {"closed_at": close(lab).isoformat()}
 
 
 @bp.post("/<key>/reopen")
 @experimenter_json
-def reopen_view(key: str) -> ResponseReturnValue:
+@console_action
+def reopen_view(session: Session, lab: LabSession) -> dict[str, Any]:
     """Reopen a closed lab session: the tablet and display go on where it stopped."""
-    _check_csrf()
-    with transaction() as session:
-        lab = _owned(session, key, lock=True)
-        reopen(lab)
-        return _reply(session, lab, closed_at=None)
+    reopen(lab)
+    return {"closed_at": None}
 
 
 # Every lab POST checks its CSRF token itself (_check_csrf), after the note endpoint has

@@ -60,7 +60,7 @@ def _clips(database: str, slug: str) -> list[dict[str, Any]]:
 
 
 def _fixed_bot(manifest: Path, database: str, slug: str, number: int = 0) -> Any:
-    """A bot over Table II with every trial type's response model at its default."""
+    """Make a bot over Table II with every trial type's response model at its default."""
     return Bot(slug, 7, number, load_clips(manifest), load_utilities(TABLE2_PATH),
                stimuli=study_stimulus_map(database, slug))
 
@@ -168,7 +168,7 @@ def test_a_session_over_the_api_is_stored_and_exported_with_the_c11_columns(
 
 
 def _unoffered(choice: str) -> MustFail:
-    """An answer naming a choice the trial does not offer: refused, naming `chosen`."""
+    """Declare an answer naming a choice the trial does not offer: refused, naming `chosen`."""
     return MustFail(f"choose {choice}", "answer", 422,
                     body=lambda a: {**a.body, "chosen": choice}, field="chosen")
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import time
 from pathlib import Path
 from typing import Any
 
@@ -14,7 +13,8 @@ from sqlalchemy import text
 from study.db import get_engine
 from study.export import FORMULA_STARTS, export_frames, spreadsheet_safe, write_export
 
-API = "/api/v1"
+from .walks import Person, walk
+
 FORMULA = '=HYPERLINK("http://example.org/x?"&A1, "click")'
 ANSWERS = ["+1 it was fine", "ünïcødé — 重い箱を持ち上げた", "@SUM(A1:A9)"]
 
@@ -22,23 +22,8 @@ ANSWERS = ["+1 it was fine", "ünïcødé — 重い箱を持ち上げた", "@SU
 def session_with(client: FlaskClient, slug: str, comments: str, answers: list[str],
                  **join: Any) -> None:
     """Walk one participant through every step over the API, ending with these answers."""
-    r = client.post(f"{API}/studies/{slug}/participants", json=join)
-    assert r.status_code == 201, r.get_json()
-    base = f"{API}/participants/{r.get_json()['token']}"
-    assert client.post(f"{base}/consent", json={"agree": True}).status_code == 200
-    r = client.post(f"{base}/demographics", json={"age": 40, "gender": "other"})
-    assert r.status_code == 200
-    assert client.post(f"{base}/instructions", json={}).status_code == 200
-    while True:
-        trial = client.get(f"{base}/trials/next").get_json()
-        if trial.get("done"):
-            break
-        time.sleep(trial["answerable_in_ms"] / 1000)  # the server counts the clip
-        body = {"rating": 1} if trial["kind"] == "rating" else {"chosen": trial["choices"][0]}
-        r = client.post(f"{base}/trials/{trial['index']}", json=body)
-        assert r.status_code == 201, r.get_json()
-    r = client.post(f"{base}/post", json={"comments": comments, "answers": answers})
-    assert r.status_code == 200, r.get_json()
+    walk(client, slug, Person(age=40, gender="other", comments=comments, closing=answers),
+         **join)
 
 
 def read_rows(path: Path) -> list[dict[str, str]]:

@@ -15,6 +15,8 @@ from study.db import get_engine, session_factory
 from study.design import PROPERTIES
 from study.models import Participant, Study
 
+from .walks import Person, walk
+
 API = "/api/v1"
 
 
@@ -153,12 +155,10 @@ def test_the_answers_and_the_api_stay_language_neutral(client, new_study, rating
     # The gender codes stored are the same in every language; only the labels differ.
     assert '<option value="female">女性</option>' in page
     assert '<option value="prefer not to say">回答しない</option>' in page
-    base = f"{API}/participants/{token}"
-    client.post(f"{base}/consent", json={"agree": True})
-    answered = client.post(f"{base}/demographics", json={"age": 30, "gender": "female"})
-    assert answered.status_code == 200
-    client.post(f"{base}/instructions", json={})
-    trial = client.get(f"{base}/trials/next").get_json()
+    # The demographics step takes the code, not the label the page shows.
+    walker = walk(client, slug, Person(age=30, gender="female"), until="instructions",
+                  token=token)
+    trial = client.get(f"{walker.base}/trials/next").get_json()
     assert trial["property"] in PROPERTIES
 
 

@@ -17,7 +17,7 @@ from study.languages import LANGUAGES
 ROOT = Path(__file__).resolve().parents[2]
 TEMPLATES = ROOT / "study" / "templates"
 STATIC = ROOT / "study" / "static"
-#: The pages participants see (CONTRACTS5 L3); the lab's tablet and display when they exist.
+#: The pages participants see; the lab's tablet and display when they exist.
 PARTICIPANT_TEMPLATES = sorted(
     {
         TEMPLATES / "base.html",
@@ -294,27 +294,3 @@ def test_the_japanese_catalogue_says_video_only_where_the_english_does():
     extra = [e for e, j in _english_and_japanese()
              if j.count("動画") > len(re.findall(r"\bvideos?\b|\bclips?\b", e))]
     assert extra == []
-
-
-@pytest.mark.parametrize("module", ["i18n.py", "participant/pages.py", "landing.py"])
-def test_each_function_of_the_participant_modules_has_a_one_line_docstring(module):
-    import ast
-
-    tree = ast.parse((ROOT / "study" / module).read_text(encoding="utf-8"))
-    functions = [n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef | ast.ClassDef)]
-    assert functions
-    wrong = [n.name for n in functions
-             if len((ast.get_docstring(n) or "").strip().splitlines()) != 1]
-    assert wrong == []
-
-
-@pytest.mark.parametrize("path", ["study/i18n.py", "study/participant/pages.py", "study/landing.py",
-                                  "tests/study/test_browser.py", "tests/study/test_i18n.py",
-                                  "tests/study/test_i18n_browser.py", "tests/study/test_phone.py"])
-def test_no_function_of_the_participant_code_is_over_60_lines(path):
-    import ast
-
-    tree = ast.parse((ROOT / path).read_text(encoding="utf-8"))
-    long = [(n.name, n.end_lineno - n.lineno + 1) for n in ast.walk(tree)
-            if isinstance(n, ast.FunctionDef) and n.end_lineno - n.lineno + 1 > 60]
-    assert long == []

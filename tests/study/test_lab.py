@@ -15,6 +15,7 @@ import pytest
 from flask.testing import FlaskClient
 from sqlalchemy import func, select
 
+from analysis.bots import Call, Reply
 from study.dashboard.auth import create_user
 from study.db import session_factory
 from study.lab.sessions import MAX_NOTE_CHARS
@@ -29,6 +30,7 @@ from study.models import (
 )
 
 from .manifests import entry, rating_entries, write_manifest
+from .walks import walk
 
 API = "/api/v1"
 EMAIL, PASSWORD = "lab@example.org", "correct horse battery"
@@ -117,10 +119,7 @@ class Lab:
 
     def to_trials(self) -> None:
         """Pass consent, demographics and instructions on the tablet."""
-        assert self.client.post(f"{self.api}/consent", json={"agree": True}).status_code == 200
-        r = self.client.post(f"{self.api}/demographics", json={"age": 30, "gender": "female"})
-        assert r.status_code == 200
-        assert self.client.post(f"{self.api}/instructions", json={}).status_code == 200
+        walk(self.client, token=self.token, until="instructions")
 
     def answer(self, index: int, rating: int = 1) -> Any:
         return self.client.post(f"{self.api}/trials/{index}", json={"rating": rating, "rt_ms": 900})
@@ -528,6 +527,11 @@ class Device:
                          f"{r.get_data(as_text=True)}")
         return r
 
+    def send(self, call: Call) -> Reply:
+        """Send a Walker's call as the tablet does, and keep the reply."""
+        r = self.fetch(call.method.lower(), call.path, json=call.body, headers=dict(call.headers))
+        return Reply(r.status_code, r.get_json(silent=True), dict(r.headers))
+
     def poll(self) -> dict[str, Any]:
         """Poll the state as the tablet and display do; it must name no property."""
         state = self.fetch("get", f"/lab/{self.run.key}/state").get_json()
@@ -553,9 +557,7 @@ def test_nothing_the_tablet_or_display_receives_names_the_condition(
     device.pages()
     csrf = re.search(r'data-csrf="([^"]+)"', device.fetch("get", f"/lab/{run.key}/display")
                      .get_data(as_text=True)).group(1)
-    device.fetch("post", f"{run.api}/consent", json={"agree": True})
-    device.fetch("post", f"{run.api}/demographics", json={"age": 30, "gender": "female"})
-    device.fetch("post", f"{run.api}/instructions", json={})
+    walk(device.client, token=run.token, until="instructions", transport=device.send)
     with session_factory(db_url)() as s:
         trials = s.scalars(select(Study.trial_count)).one()
     for index in range(trials):

@@ -11,22 +11,14 @@ from study import MAX_CONTENT_LENGTH, post_body_limit
 from study.participant.pages import FIXED_STEPS_S, StudyDuration, plural
 from study.schemas import MAX_TEXT
 
+from .walks import Person, to_post_step
+
 API = "/api/v1"
 
 
 def at_post_step(client, slug: str) -> str:
     """Join and pass every step up to the post-study questions; return the token."""
-    import time
-
-    token = client.post(f"{API}/studies/{slug}/participants", json={}).get_json()["token"]
-    base = f"{API}/participants/{token}"
-    client.post(f"{base}/consent", json={"agree": True})
-    client.post(f"{base}/demographics", json={"age": 30, "gender": "male"})
-    client.post(f"{base}/instructions", json={})
-    while not (trial := client.get(f"{base}/trials/next").get_json()).get("done"):
-        time.sleep(trial["answerable_in_ms"] / 1000)
-        assert client.post(f"{base}/trials/{trial['index']}", json={"rating": 0}).status_code == 201
-    return token
+    return to_post_step(client, slug, Person(gender="male", rating=0)).token
 
 
 def test_durations_are_said_with_the_right_plural():

@@ -75,7 +75,7 @@ class ElementRecognition(TrialType):
         return {"chosen": body["chosen"]}
 
     def same_answer(self, stored: Response, body: dict[str, Any]) -> bool:
-        """A replay carries the same choice."""
+        """Tell whether a replay carries the same choice."""
         return bool(stored.chosen == body["chosen"])
 
     def export_row(self, response: Response) -> dict[str, Any]:

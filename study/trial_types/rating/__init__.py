@@ -53,7 +53,7 @@ class Rating(TrialType):
         return {"rating": int(body["rating"])}
 
     def same_answer(self, stored: Response, body: dict[str, Any]) -> bool:
-        """A replay carries the same rating."""
+        """Tell whether a replay carries the same rating."""
         return stored.rating == int(body["rating"])
 
     def export_row(self, response: Response) -> dict[str, Any]:

@@ -135,7 +135,7 @@ class Recognition(TrialType):
         return {"chosen": body["chosen"], "plausible": sorted(body.get("plausible") or [])}
 
     def same_answer(self, stored: Response, body: dict[str, Any]) -> bool:
-        """A replay carries the same choice and the same plausible set."""
+        """Tell whether a replay carries the same choice and the same plausible set."""
         return stored.chosen == body["chosen"] and sorted(stored.plausible or []) == sorted(
             body.get("plausible") or []
         )
