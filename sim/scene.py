@@ -143,6 +143,9 @@ def _check_look(path: Path, name: str, look: Any) -> None:
             raise SceneError(f"{where}.camera: missing {k}")
     if "key" not in look["lights"]:
         raise SceneError(f"{where}.lights: missing key")
+    fill = look["lights"].get("fill")
+    if fill is not None and not 0 <= float(fill.get("strength", -1)) <= 1:
+        raise SceneError(f"{where}.lights.fill: strength must be in [0, 1]")
     if not isinstance(look["walls"], list):
         raise SceneError(f"{where}.walls: must be a list")
     for i, wall in enumerate(look["walls"]):

@@ -26,9 +26,16 @@ from study.snapshot import StudySnapshot, load_snapshot
 PARTICIPANTS: Table = Participant.__table__  # type: ignore[assignment]
 RESPONSES: Table = Response.__table__  # type: ignore[assignment]
 _STUDIES: Table = Study.__table__  # type: ignore[assignment]
-#: What a read selects: every participant column, then the study's creation time.
-_SELECTED: tuple[Column[Any], ...] = (*PARTICIPANTS.c, _STUDIES.c.created_at)
-_COLUMNS = tuple(column.name for column in PARTICIPANTS.c)
+#: The columns no participant request reads after the join: who the participant is to
+#: the recruiter, how they joined and when they passed the early steps. (psycopg turns
+#: every value of a row into a Python object, so each column read costs CPU.)
+UNREAD = frozenset({"external_id", "recruiter_study_id", "recruiter_session_id", "simulated",
+                    "bot_credential_id", "language", "joined_at", "consented_at",
+                    "demographics_at"})
+#: What a read selects: the participant's other columns, then the study's creation time.
+_COLUMNS = tuple(column.name for column in PARTICIPANTS.c if column.name not in UNREAD)
+_SELECTED: tuple[Column[Any], ...] = (*(PARTICIPANTS.c[name] for name in _COLUMNS),
+                                      _STUDIES.c.created_at)
 _STUDY_ID = _COLUMNS.index("study_id")
 _READ = (
     select(*_SELECTED)
@@ -39,7 +46,7 @@ _LOCKED_READ = _READ.with_for_update(of=PARTICIPANTS)
 
 
 class ParticipantRow:
-    """One participant's columns, read under the request's transaction, with its study.
+    """A participant's columns (all but UNREAD) under the request's transaction, with its study.
 
     `state` and `answered` are read off the progress index, as on the model (once per
     change: a request reads them several times).
@@ -50,24 +57,15 @@ class ParticipantRow:
     token: str
     row: int
     progress: int
-    external_id: str | None
-    recruiter_study_id: str | None
-    recruiter_session_id: str | None
     age: int | None
     gender: str | None
     completion_code: str
     comments: str | None
     post_answers: list[str] | None
-    simulated: bool
-    bot_credential_id: int | None
     clip_ids: list[str] | None
-    language: str | None
     lab: bool
     served_index: int | None
     served_at: datetime | None
-    joined_at: datetime
-    consented_at: datetime | None
-    demographics_at: datetime | None
     trials_completed_at: datetime | None
     finished_at: datetime | None
     lease_expires_at: datetime

@@ -186,17 +186,17 @@ def test_switch_passes_the_box_between_the_hands(executor: Executor, hold: str) 
 
 
 @pytest.mark.parametrize("hold", CATALOGUE.motion("open_and_close_while_move").hold_in)
-def test_open_and_close_opens_fast_and_closes_slowly(executor: Executor, hold: str) -> None:
-    """The free palm opens from closed, then closes again, and closing takes longer."""
+def test_open_and_close_opens_then_closes_more_slowly(executor: Executor, hold: str) -> None:
+    """The free palm opens, then closes further than it opened, and closing takes longer."""
+    # A smooth full open and close takes a Hey5 hand over 5 s, longer than move: the palm
+    # opens by part of its range only.
     run = executor.run_motion("open and close while move", 1, hold_in=hold)
     closure = run.trajectory.positions[:, INDEX["hand_right"]]
     opened = int(np.argmin(closure))
-    assert closure[opened] <= 0.05
-    before = np.flatnonzero(closure[:opened] >= 0.95)
-    after = np.flatnonzero(closure[opened:] >= 0.95)
-    assert len(before) and len(after)
-    opening = opened - before[-1]
-    closing = after[0]
+    assert closure[:opened + 1].max() - closure[opened] >= 0.15
+    assert closure[opened:].max() - closure[opened] >= 0.4
+    step = np.diff(closure)
+    opening, closing = int(np.sum(step[:opened] < -1e-4)), int(np.sum(step[opened:] > 1e-4))
     assert closing > opening
 
 

@@ -342,7 +342,8 @@ def test_the_participant_row_types_every_column_of_the_table(db_url, client, new
     from study.participant import store
 
     hints = typing.get_type_hints(store.ParticipantRow)
-    columns = {c.name: c for c in store.PARTICIPANTS.c}
+    columns = {c.name: c for c in store.PARTICIPANTS.c if c.name not in store.UNREAD}
+    assert {c.name for c in store.PARTICIPANTS.c} > store.UNREAD
     assert set(columns) <= set(hints), set(columns) - set(hints)
     assert set(hints) - set(columns) == {"state", "answered"}
     token = start(client, new_study("rating", rating_manifest))
@@ -355,7 +356,7 @@ def test_the_participant_row_types_every_column_of_the_table(db_url, client, new
         assert value == getattr(orm, name), name
         assert value is None or isinstance(value, column.type.python_type), name
     assert (row.state, row.answered) == ("trials", 0)
-    assert row.joined_at.tzinfo is not None and row.lease_expires_at > row.joined_at
+    assert row.served_at is None and row.lease_expires_at.tzinfo is not None
 
 
 def test_the_compiled_routes_match_as_the_route_table_does(app):
