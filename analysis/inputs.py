@@ -368,9 +368,19 @@ def load_recognition_answers(path: str | Path) -> Answers:
 
 def study_export(database_url: str, slug: str) -> tuple[dict[str, pd.DataFrame], StudySettings]:
     """Return a study's export frames and its settings (defaults for an older export)."""
-    from study.export import export_frames  # type: ignore[import-not-found]
+    from sqlalchemy.exc import OperationalError, ProgrammingError
 
-    exported: dict[Any, Any] = dict(export_frames(database_url, slug))
+    from study.export import export_frames  # type: ignore[import-not-found]
+    from study.studies import StudyError
+
+    try:
+        exported: dict[Any, Any] = dict(export_frames(database_url, slug))
+    except StudyError as exc:
+        raise InputError(str(exc)) from exc
+    except (OperationalError, ProgrammingError) as exc:
+        # A missing table: the database was never upgraded (or is not propcomm's).
+        raise InputError(f"{database_url}: no propcomm tables to read study {slug!r} from "
+                         "(run `propcomm db upgrade`, or pass --database-url)") from exc
     frames = {str(k): v for k, v in exported.items() if isinstance(v, pd.DataFrame)}
     try:
         settings = study_settings(exported.get("study"), f"study {slug!r}")

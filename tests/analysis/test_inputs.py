@@ -116,3 +116,22 @@ def test_frames_from_a_database_validate_like_files() -> None:
     )
     with pytest.raises(InputError, match="duplicate"):
         validate_ratings(frame, source="study 'x' ratings")
+
+
+def test_an_unknown_study_or_an_unupgraded_database_is_an_input_error(tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from analysis.inputs import study_rating_answers
+    from planner.common.cli import main
+
+    bare = f"sqlite:///{tmp_path / 'bare.db'}"
+    with pytest.raises(InputError, match="propcomm db upgrade"):
+        study_rating_answers(bare, "nope")
+    upgraded = f"sqlite:///{tmp_path / 'upgraded.db'}"
+    assert CliRunner().invoke(main, ["db", "upgrade", "--database-url", upgraded]).exit_code == 0
+    with pytest.raises(InputError, match="no study 'nope'"):
+        study_rating_answers(upgraded, "nope")
+    result = CliRunner().invoke(main, ["report", "--study", "nope", "--database-url", upgraded,
+                                       "--out", str(tmp_path / "report")])
+    assert result.exit_code != 0 and "no study 'nope'" in result.output
+    assert result.exception is None or isinstance(result.exception, SystemExit)

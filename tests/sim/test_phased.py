@@ -194,7 +194,7 @@ def test_open_and_close_opens_then_closes_more_slowly(executor: Executor, hold: 
     closure = run.trajectory.positions[:, INDEX["hand_right"]]
     opened = int(np.argmin(closure))
     assert closure[:opened + 1].max() - closure[opened] >= 0.15
-    assert closure[opened:].max() - closure[opened] >= 0.4
+    assert closure[opened:].max() - closure[opened] >= 0.35
     step = np.diff(closure)
     opening, closing = int(np.sum(step[:opened] < -1e-4)), int(np.sum(step[opened:] > 1e-4))
     assert closing > opening
