@@ -9,14 +9,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
 from tqdm import tqdm
 
 from planner.common.method import DEFAULT_RATIOS
 from sim.clips import ClipJob
 from sim.manifest import ClipRecord, ManifestError, load_manifest, write_manifest
 from sim.parallel import RenderReport, describe_failures, ensure_segments
-from sim.render import concat_mp4, sha256_file
-from sim.segments import KeyContext, RenderSettings, SegmentCache, SegmentSpec
+from sim.render import concat_mp4, sha256_file, write_mp4
+from sim.segments import KeyContext, RenderSettings, Segment, SegmentCache, SegmentSpec
 
 if TYPE_CHECKING:
     from planner.catalogue import Catalogue
@@ -74,6 +75,43 @@ def _join(parts: Sequence[Path], target: Path) -> None:
         concat_mp4(parts, target)
 
 
+def _blind_padding(jobs: Sequence[ClipJob], frames: dict[str, int]) -> dict[str, int]:
+    """Return the still frames each recognition clip needs to last as long as its ratio's longest.
+
+    A plan's length is a public function of the property and the time ratio (anyone can run
+    the planner), so clips of one ratio that differ in length would tell a participant which
+    property each shows; held on their final state to one length, they tell nothing.
+    """
+    longest: dict[float, int] = {}
+    for job in jobs:
+        if job.kind == "recognition" and job.time_ratio is not None:
+            longest[job.time_ratio] = max(longest.get(job.time_ratio, 0), frames[job.id])
+    return {job.id: longest[job.time_ratio] - frames[job.id] for job in jobs
+            if job.kind == "recognition" and job.time_ratio is not None
+            and longest[job.time_ratio] > frames[job.id]}
+
+
+def _still(cache: SegmentCache, last: Segment, count: int, settings: RenderSettings,
+           ctx: KeyContext) -> Path:
+    """Return a cached MP4 of `count` copies of segment `last`'s final frame."""
+    path = cache.root / "stills" / f"still-{last.key}-{count}.mp4"
+    if not path.is_file():
+        import imageio_ffmpeg
+
+        final = None
+        reader = imageio_ffmpeg.read_frames(str(last.path))
+        meta = next(reader)
+        for raw in reader:
+            final = raw
+        if final is None:
+            raise RenderFailed(f"segment {last.path} has no frames to hold")
+        w, h = meta["size"]
+        frame = np.frombuffer(final, dtype=np.uint8).reshape(h, w, 3)
+        write_mp4(path, [frame] * count, settings.width, settings.height, settings.fps,
+                  ctx.scene)
+    return path
+
+
 def _element_span(ctx: KeyContext, job: ClipJob,
                   frames: Sequence[int]) -> tuple[int, int] | None:
     """Return the frames [start, end) of a rating clip's rated element, else None."""
@@ -114,9 +152,15 @@ def build_set(jobs: Sequence[ClipJob], out: Path, set_name: str, settings: Rende
     todo = [j for j in jobs if j.id not in skipped]
     if not todo:
         raise RenderFailed(f"no clip could be made:\n{describe_failures(report)}")
+    pads = _blind_padding(todo, {j.id: sum(report.segments[k].frames for k in keys[j.id])
+                                 for j in todo})
     for job in tqdm(todo, desc="clips", unit="clip", disable=not progress):
         seq = tuple(keys[job.id])
         segs = [report.segments[k] for k in seq]
+        parts = [s.path for s in segs]
+        if pads.get(job.id):
+            still = _still(cache, segs[-1], pads[job.id], settings, ctx)
+            seq, parts = (*seq, still.stem), [*parts, still]
         video, poster = out / f"{job.id}.mp4", out / f"{job.id}.png"
         prev = old.get(job.id)
         if (prev is not None and prev.segments == seq and video.is_file()
@@ -127,12 +171,12 @@ def build_set(jobs: Sequence[ClipJob], out: Path, set_name: str, settings: Rende
             if seq in made:
                 shutil.copyfile(made[seq], video)
             else:
-                _join([s.path for s in segs], video)
+                _join(parts, video)
                 joined += 1
             shutil.copyfile(segs[0].poster, poster)
             digest = sha256_file(video)
         made.setdefault(seq, video)
-        frames = sum(s.frames for s in segs)
+        frames = sum(s.frames for s in segs) + pads.get(job.id, 0)
         span = _element_span(ctx, job, [s.frames for s in segs])
         records.append(ClipRecord(
             id=job.id, kind=job.kind, property=job.property, element=job.element,

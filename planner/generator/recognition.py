@@ -49,6 +49,8 @@ import numpy as np
 from planner.generator.exact import _completion
 from planner.generator.problem import SCALE, Compiled, Problem, compile_problem, is_set_stage
 
+#: The tangent bound is tried only when no rival has this share of F at the pairs' bound.
+SHARED = 0.9
 #: Evidence per candidate name and repetition count, as integer logits per property.
 Evidence = dict[tuple[str, int], tuple[int, ...]]
 #: A node to expand: bound, order, stage, hold, duration, gaps, logits, names, repetitions
@@ -317,7 +319,7 @@ class _Search:
                 per_class.append(at)
             self.starts.append(per_class)
         self.first[len(stages)] = len(gains)
-        self.rows = np.array(gains, dtype=np.float64).reshape(-1, n) / SCALE
+        self.rows = np.array(gains, dtype=np.float64).reshape(len(gains), n) / SCALE
         self.row_durations = np.array(durations, dtype=np.float64)
         self.oneof_rows: list[list[Any]] = [[] for _ in range(len(stages) + 1)]
         for index in range(len(stages) - 1, -1, -1):
@@ -325,7 +327,7 @@ class _Search:
             live = [o[3] for i in stages[index] for o in self.options[i]]
             if live and not is_set_stage(index):
                 self.oneof_rows[index].append(
-                    np.array(live, dtype=np.float64).reshape(-1, n) / SCALE)
+                    np.array(live, dtype=np.float64).reshape(len(live), n) / SCALE)
         # Knapsack multipliers tried around the last one that did best.
         self.steps = np.array([1.3 ** k for k in range(-6, 7)], dtype=np.float64)
         self.mu = 0.0
@@ -343,10 +345,14 @@ class _Search:
         separate items).  z is `grown`, where each pair's own bound puts it.  Gaps are in
         logits here; a small margin keeps rounding admissible.
         """
-        z = np.array(grown, dtype=np.float64) / SCALE
-        if z.min() < -600.0:
+        if min(grown) < -600 * SCALE:
             return cheap
-        w = np.exp(-z)
+        terms = [math.exp(-v / SCALE) for v in grown]
+        # With one rival nearly all of F the pairs are bounded nearly together already.
+        if max(terms) >= SHARED * math.fsum(terms):
+            return cheap
+        z = np.array(grown, dtype=np.float64) / SCALE
+        w = np.array(terms, dtype=np.float64)
         most = 0.0
         for rows in self.oneof_rows[stage]:
             most += float((rows @ w).max())
@@ -484,7 +490,7 @@ class _Search:
             need = self._need(nstage, nhold, cpos is not None)
             if self.cut(bound, nd, need):
                 continue
-            if self.tangent_ok and grown is not None and self.cut(
+            if self.tangent_ok and grown is not None and self.best is not None and self.cut(
                     self.tangent(ngaps, grown, nstage, cpos, nd, bound), nd, need):
                 continue
             self.visit(nstage, nhold, nd, ngaps, nlogits, nnames, nreps, cpos)

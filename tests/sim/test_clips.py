@@ -416,3 +416,43 @@ def test_bad_input_fails_clearly_and_writes_nothing(tmp_path: Path, args: list[s
     for w in words:
         assert w in output
     assert not out.exists()
+
+
+def test_recognition_clips_of_a_ratio_are_padded_to_its_longest() -> None:
+    from sim.clipset import _blind_padding
+
+    jobs = [ClipJob("a", "recognition", (TAP_END,), property="hot", time_ratio=2.0),
+            ClipJob("b", "recognition", (TAP_END,), property="cold", time_ratio=2.0),
+            ClipJob("c", "recognition", (TAP_END,), property="hot", time_ratio=3.0),
+            ClipJob("f", "familiarisation", (TAP_END,))]
+    pads = _blind_padding(jobs, {"a": 40, "b": 52, "c": 10, "f": 5})
+    # Only the shorter clip of ratio 2 is held; ratio 3 and familiarisation are left alone.
+    assert pads == {"a": 12}
+
+
+@pytest.mark.slow
+@pytest.mark.render
+def test_recognition_clips_of_one_ratio_last_equally_long(tmp_path: Path) -> None:
+    import imageio_ffmpeg
+    import numpy as np
+
+    from sim.manifest import load_manifest
+
+    plans = {p: plan_sequence(p, 2.0, catalogue=CAT, timings=TIMINGS).to_dict()
+             for p in ("light", "hot")}
+    jobs = [ClipJob("recognition-light-ratio2", "recognition", (TAP_END,), property="light",
+                    time_ratio=2.0, plan=plans["light"]),
+            ClipJob("recognition-hot-ratio2", "recognition", (ROTATE, TAP_END),
+                    property="hot", time_ratio=2.0, plan=plans["hot"])]
+    build_set(jobs, tmp_path / "set", "recognition", SETTINGS, workers=1,
+              cache=SegmentCache(tmp_path / "segments"), progress=False)
+    m = load_manifest(tmp_path / "set" / "manifest.json")
+    short, long_ = m.clip("recognition-light-ratio2"), m.clip("recognition-hot-ratio2")
+    assert short.frames == long_.frames and short.duration_s == long_.duration_s
+    for clip in (short, long_):
+        assert probe(m.folder / clip.path)["frames"] == clip.frames
+    reader = imageio_ffmpeg.read_frames(str(m.folder / short.path))
+    next(reader)
+    frames = [np.frombuffer(f, dtype=np.uint8) for f in reader]
+    # The padding holds the final state: the last frames are (nearly, after H.264) alike.
+    assert np.abs(frames[-1].astype(int) - frames[-2].astype(int)).mean() < 2
