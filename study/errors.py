@@ -70,9 +70,12 @@ class InvalidAnswer(StudyFlowError):
         self.field = field
 
 
-class TooEarly(InvalidAnswer):
+class TooEarly(OutOfOrder):
     """An answer before the clip could have ended since its trial was served."""
 
+    # The body may well be valid: what refuses it is the state of the trial, hence a
+    # conflict (409) naming "timing" and the wait, not an invalid value (422).
     def __init__(self, error: str, retry_after_ms: int) -> None:
         super().__init__(error, field="timing", retry_after_ms=retry_after_ms)
+        self.field = "timing"
         self.retry_after_ms = retry_after_ms

@@ -173,7 +173,7 @@ class Error(Struct, kw_only=True):
 
 
 class Conflict(Error, kw_only=True):
-    """A request out of order: the index or step the participant is at."""
+    """A request out of order: the index or step the participant is at, or the wait."""
 
     expected_index: int | UnsetType = UNSET
     state: Literal[STATES] | UnsetType = UNSET  # type: ignore[valid-type]
@@ -384,11 +384,12 @@ ANSWERS: dict[str, dict[str, Any]] = {kind: answer_component(kind) for kind in T
 _ERRORS = {
     403: "Study not open, or (header X-Propcomm-Bot-Credential) not a valid bot credential",
     404: "Unknown study, participant or trial",
-    409: "Out of order, conflicting with a stored answer, or (join) an external id that has "
-         "already started, sent without the participant's token or session id",
+    409: "Out of order, conflicting with a stored answer, (field timing, with "
+         "retry_after_ms) an answer before the clip could have ended, or (join) an external "
+         "id that has already started, sent without the participant's token or session id",
     413: "Body too large",
     415: "Body is not application/json",
-    422: "Invalid value, or (field timing) an answer before the clip could have ended",
+    422: "Invalid value",
     429: "Too many joins",
 }
 #: The answer body of the study-wide document: any type's (a study takes its own kind's

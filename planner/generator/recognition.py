@@ -49,14 +49,12 @@ import numpy as np
 from planner.generator.exact import _completion
 from planner.generator.problem import SCALE, Compiled, Problem, compile_problem, is_set_stage
 
-#: The tangent bound is tried only when no rival has this share of F at the pairs' bound.
-SHARED = 0.9
 #: Evidence per candidate name and repetition count, as integer logits per property.
 Evidence = dict[tuple[str, int], tuple[int, ...]]
 #: A node to expand: bound, order, stage, hold, duration, gaps, logits, names, repetitions
 #: and, inside a set stage, how far through each class it is.
 Child = tuple[float, int, int, str, int, tuple[int, ...], tuple[int, ...], tuple[str, ...],
-              tuple[int, ...], "tuple[int, ...] | None", "list[int] | None"]
+              tuple[int, ...], "tuple[int, ...] | None"]
 
 
 @dataclass(frozen=True)
@@ -138,7 +136,6 @@ class _Search:
         self.logits0 = tuple(bias)
         self._prepare_bounds()
         self._find_dominators()
-        self._prepare_tangent()
         self._tables: dict[tuple[int, int, str], _Table] = {}
         self._seen: dict[tuple[int, str, tuple[int, ...] | None],
                          list[tuple[tuple[int, ...], tuple[Any, ...]]]] = {}
@@ -296,99 +293,6 @@ class _Search:
                 hulls.insert(0, hulls[0])
         self.knapsacks = [[_Knapsack(h) for h in per_pair] for per_pair in hulls]
 
-    def _prepare_tangent(self) -> None:
-        """Lay out the set stages' options as rows, stage by stage, class by class."""
-        self.tangent_ok = self.m == 1 and self.npairs > 0
-        stages, n = self.cp.stages, self.npairs
-        gains: list[tuple[int, ...]] = []
-        durations: list[int] = []
-        #: first[s]: the first row of stage s (or later); starts[s][c][j]: member j's first.
-        self.first: list[int] = [0] * (len(stages) + 1)
-        self.starts: list[list[list[int]]] = []
-        for index in range(len(stages)):
-            self.first[index] = len(gains)
-            per_class = []
-            for members in self.classes[index]:
-                at = []
-                for i in members:
-                    at.append(len(gains))
-                    for o in self.options[i]:
-                        gains.append(o[3])
-                        durations.append(o[1])
-                at.append(len(gains))
-                per_class.append(at)
-            self.starts.append(per_class)
-        self.first[len(stages)] = len(gains)
-        self.rows = np.array(gains, dtype=np.float64).reshape(len(gains), n) / SCALE
-        self.row_durations = np.array(durations, dtype=np.float64)
-        self.oneof_rows: list[list[Any]] = [[] for _ in range(len(stages) + 1)]
-        for index in range(len(stages) - 1, -1, -1):
-            self.oneof_rows[index] = list(self.oneof_rows[index + 1])
-            live = [o[3] for i in stages[index] for o in self.options[i]]
-            if live and not is_set_stage(index):
-                self.oneof_rows[index].append(
-                    np.array(live, dtype=np.float64).reshape(len(live), n) / SCALE)
-        # Knapsack multipliers tried around the last one that did best.
-        self.steps = np.array([1.3 ** k for k in range(-6, 7)], dtype=np.float64)
-        self.mu = 0.0
-
-    def tangent(self, gaps: tuple[int, ...], grown: list[int], stage: int,
-                pos: tuple[int, ...] | None, d: int, cheap: float) -> float:
-        """Return a value of F no completion beats, from F's tangent plane (one target).
-
-        F = sum of exp(-gap) is convex, so at any point z it lies above its tangent plane:
-        F(y) >= sum_q w_q (1 + z_q - y_q) with w_q = exp(-z_q), y the completed gaps.  Its
-        least value over the completions is at most the plane's least over a relaxation
-        of them: each one-of stage gives its option of most weighted gain (w . gain), and
-        the set stages at most mu * room + sum of max(0, weighted gain - mu * duration)
-        for any mu >= 0 (the dual of a fractional knapsack taking a candidate's counts as
-        separate items).  z is `grown`, where each pair's own bound puts it.  Gaps are in
-        logits here; a small margin keeps rounding admissible.
-        """
-        if min(grown) < -600 * SCALE:
-            return cheap
-        terms = [math.exp(-v / SCALE) for v in grown]
-        # With one rival nearly all of F the pairs are bounded nearly together already.
-        if max(terms) >= SHARED * math.fsum(terms):
-            return cheap
-        z = np.array(grown, dtype=np.float64) / SCALE
-        w = np.array(terms, dtype=np.float64)
-        most = 0.0
-        for rows in self.oneof_rows[stage]:
-            most += float((rows @ w).max())
-        room = float(self.limit - d - self.later_min[stage])
-        top = self.first[stage] if pos is None else self.first[stage + 1]
-        low = self.first[stage] if pos is None else min(
-            [top, *(at[p] for at, p in zip(self.starts[stage], pos, strict=True))])
-        if low < len(self.row_durations):
-            values = self.rows[low:] @ w
-            mus = self.steps * (self.mu if self.mu > 0.0 else
-                                float(values.max(initial=0.0)) / max(room, 1.0))
-            over = np.maximum(values[:, None] - self.row_durations[low:, None] * mus, 0.0)
-            if pos is None:
-                total = over.sum(axis=0)
-            else:
-                total = over[top - low:].sum(axis=0)
-                for at, p in zip(self.starts[stage], pos, strict=True):
-                    total += over[at[p] - low:at[-1] - low].sum(axis=0)
-            dual = total + mus * room
-            best = int(dual.argmin())
-            self.mu = float(mus[best])
-            most += float(dual[best])
-        # The plane at the completions' gaps: sum_q w_q (1 + z_q - gap_q) - (w . growth).
-        rise = z - np.array(gaps, dtype=np.float64) / SCALE
-        level = float((w * (1.0 + rise)).sum())
-        plane = level - most - 1e-9 * (float((w * (1.0 + np.abs(rise))).sum()) + abs(most))
-        return max(plane, cheap)
-
-    def _extra(self, stage: int, pos: tuple[int, ...] | None) -> tuple[int, ...] | None:
-        """Return what the set stage `stage` may still add from class positions `pos`."""
-        if pos is None:
-            return None
-        suffix = self.class_suffix[stage]
-        return tuple(sum(suffix[k][pos[k]][p] for k in range(len(pos)))
-                     for p in range(self.npairs))
-
     def point(self, gaps: tuple[int, ...], stage: int, set_extra: tuple[int, ...] | None,
               d: int) -> list[int] | None:
         """Return, per pair, the most a completion of this node can make its gap; None if none fits.
@@ -413,13 +317,10 @@ class _Search:
         return grown
 
     def lower(self, gaps: tuple[int, ...], stage: int, set_extra: tuple[int, ...] | None,
-              d: int) -> tuple[float, list[int] | None]:
-        """Return a value of F no completion of this node beats (pairs bounded one by one).
-
-        Also return the gaps that bound is reached at (None when nothing fits).
-        """
+              d: int) -> float:
+        """Return a value of F no completion of this node beats (pairs bounded one by one)."""
         grown = self.point(gaps, stage, set_extra, d)
-        return (math.inf, None) if grown is None else (_bound(grown, self.m, self.r), grown)
+        return float("inf") if grown is None else _bound(grown, self.m, self.r)
 
     def offer(self, f: float, d: int, names: tuple[str, ...], reps: tuple[int, ...],
               logits: tuple[int, ...]) -> None:
@@ -486,12 +387,9 @@ class _Search:
             children = self._stage_children(stage, hold, d, gaps, logits, names, reps)
         # Most promising first, so a good sequence is found early and cuts the rest.
         children.sort(key=lambda ch: (ch[0], ch[4]))
-        for bound, _, nstage, nhold, nd, ngaps, nlogits, nnames, nreps, cpos, grown in children:
+        for bound, _, nstage, nhold, nd, ngaps, nlogits, nnames, nreps, cpos in children:
             need = self._need(nstage, nhold, cpos is not None)
             if self.cut(bound, nd, need):
-                continue
-            if self.tangent_ok and grown is not None and self.best is not None and self.cut(
-                    self.tangent(ngaps, grown, nstage, cpos, nd, bound), nd, need):
                 continue
             self.visit(nstage, nhold, nd, ngaps, nlogits, nnames, nreps, cpos)
 
@@ -503,8 +401,8 @@ class _Search:
         link_row = cp.connect[hold]
         children: list[Child] = []
         # Closing the stage here: the next stage starts from this hold.
-        close, grown = self.lower(gaps, stage + 1, None, d)
-        children.append((close, 0, stage + 1, hold, d, gaps, logits, names, reps, None, grown))
+        children.append((self.lower(gaps, stage + 1, None, d), 0, stage + 1, hold, d,
+                         gaps, logits, names, reps, None))
         suffix = self.class_suffix[stage]
         n = self.npairs
         # What the stage's classes may still add from here; a child moves one class on.
@@ -532,14 +430,14 @@ class _Search:
                     npos = (*pos[:c], j + 1, *pos[c + 1:])
                 nd = d + link.cost + dur
                 ngaps = tuple(a + b for a, b in zip(gaps, gain, strict=True))
-                bound, grown = self.lower(ngaps, stage, extra, nd)
+                bound = self.lower(ngaps, stage, extra, nd)
                 # The best only improves, so a child cut now would be cut when its turn came.
                 if self.best is not None and self.cut(bound, nd,
                                                       self._need(stage, link.after, True)):
                     continue
                 children.append((bound, 1, stage, link.after, nd, ngaps,
                                  tuple(a + b for a, b in zip(logits, vec, strict=True)),
-                                 (*names, cp.names[i]), (*reps, r), npos, grown))
+                                 (*names, cp.names[i]), (*reps, r), npos))
         return children
 
     def _stage_children(self, stage: int, hold: str, d: int, gaps: tuple[int, ...],
@@ -563,13 +461,13 @@ class _Search:
                 if nd + need > self.limit:
                     break  # options are sorted by duration
                 ngaps = tuple(a + b for a, b in zip(gaps, gain, strict=True))
-                bound, grown = self.lower(ngaps, stage + 1, None, nd)
+                bound = self.lower(ngaps, stage + 1, None, nd)
                 if self.best is not None and self.cut(bound, nd,
                                                       self._need(stage + 1, link.after, False)):
                     continue
                 children.append((bound, 1, stage + 1, link.after, nd, ngaps,
                                  tuple(a + b for a, b in zip(logits, vec, strict=True)),
-                                 (*names, cp.names[i]), (*reps, r), None, grown))
+                                 (*names, cp.names[i]), (*reps, r), None))
         return children
 
     def _complete(self, stage: int, hold: str, d: int, gaps: tuple[int, ...],
