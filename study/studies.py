@@ -106,6 +106,10 @@ class StudySettings:
     consent_details: dict[str, str] | None = None
     #: Refuse a consent text with a blank left unfilled (the CLI and the dashboard do).
     require_filled_consent: bool = False
+    #: Give each participant the clips whose ratings most help the plans (planner.adaptive).
+    adaptive: bool = False
+    #: An adaptive study's clips per participant (None: a third of the clip set).
+    clips_per_participant: int | None = None
 
 
 def check_exclusion_policy(policy: Any, source: str = "exclusion_policy") -> dict[str, Any]:
@@ -155,6 +159,38 @@ def _trial_count(kind: TrialType, clips: list[dict[str, Any]], catch_trials: int
         return len(kind.trials(clips, 0, catch_trials))
     except ValueError as exc:  # the design names how many catch trials fit
         raise StudyError("catch_trials", str(exc)) from exc
+
+
+def _adaptive(s: StudySettings, clips: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """Return an adaptive study's settings ({"clips_per_participant": K}), checked, or None."""
+    if not s.adaptive:
+        if s.clips_per_participant is not None:
+            raise StudyError("clips_per_participant", "applies to adaptive studies only "
+                                                      "(add --adaptive)")
+        return None
+    from planner.adaptive import check_adaptive, resolve_k
+
+    if s.kind != "rating":
+        raise StudyError("adaptive", f"applies to rating studies only, not a {s.kind} study")
+    try:
+        check_adaptive(s.kind, clips, None)
+    except ValueError as exc:  # a clip the planner does not offer, or too few clips
+        raise StudyError("clips", str(exc)) from exc
+    try:
+        k = resolve_k(len(clips), s.clips_per_participant)
+    except ValueError as exc:
+        raise StudyError("clips_per_participant", str(exc)) from exc
+    return {"clips_per_participant": k}
+
+
+def _adaptive_trial_count(clips: list[dict[str, Any]], k: int, catch_trials: int) -> int:
+    """Return how many trials an adaptive participant answers: K clips plus catch trials."""
+    from study.trial_types.rating import design
+
+    try:
+        return len(design.trials(clips, 0, catch_trials, chosen=[str(c["id"]) for c in clips[:k]]))
+    except ValueError as exc:
+        raise StudyError("catch_trials", f"{exc} (each participant rates {k} clips)") from exc
 
 
 def _hint(name: str, valid: Sequence[str]) -> str:
@@ -227,6 +263,10 @@ def validate_settings(session: Session, s: StudySettings) -> dict[str, Any]:
     prompts = _post_prompts(s)
     kind = trial_type(s.kind)
     manifest, clips = _study_clips(s, kind)
+    adaptive = _adaptive(s, clips)
+    trial_count = (_trial_count(kind, clips, s.catch_trials) if adaptive is None else
+                   _adaptive_trial_count(clips, adaptive["clips_per_participant"],
+                                         s.catch_trials))
     rows = kind.rows(clips)
     return {
         "offer_groups": _offered_groups(kind, s.offer_groups),
@@ -238,7 +278,8 @@ def validate_settings(session: Session, s: StudySettings) -> dict[str, Any]:
         "clips": clips,
         "familiarisation": [clip_record(c) for c in manifest.clips if is_familiarisation(c)],
         "rows": rows,
-        "trial_count": _trial_count(kind, clips, s.catch_trials),
+        "trial_count": trial_count,
+        "adaptive": adaptive,
         "planned_n": s.planned_n,
         "lease_minutes": s.lease_minutes,
         "plausible": s.plausible and kind.asks_plausible,

@@ -16,6 +16,9 @@
   propcomm.text = () => JSON.parse($("page-text").textContent);
   // The length the server counts: code points, so an emoji (two UTF-16 units) is one.
   propcomm.characters = (value) => [...value].length;
+  // The API's refusal of an answer sent before its trial could have been watched: a
+  // conflict (409) naming "timing", with how long to wait before sending it again.
+  propcomm.tooEarly = (reply) => reply.status === 409 && reply.data.field === "timing";
   // A signed scale value as the page writes it: one minus sign (U+2212), a plus sign.
   propcomm.signed = (value) => (value > 0 ? "+" + value : value < 0 ? "\u2212" + -value : "0");
 
@@ -137,8 +140,9 @@
       const reply = await adapter.sent(await send(), send, core);
       if (!reply) return;  // the adapter took the reply over (the trial waits again)
       const { status, data } = reply;
-      // 409 means the server expects another trial (e.g. answered in another tab): resync.
-      if (status === 201 || status === 200 || status === 409) {
+      // Any other 409 means the server expects another trial (e.g. answered in another
+      // tab): resync. Still too early after the adapter's waits: keep the answer, say so.
+      if (status === 201 || status === 200 || (status === 409 && !propcomm.tooEarly(reply))) {
         if (data.state && data.state !== "trials") return route();
         // The reply carries the next trial (already served), so no second request; the
         // adapter still decides when that trial may be answered.

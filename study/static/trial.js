@@ -41,10 +41,10 @@
       playback_errors: metrics.errors,
     }),
     async sent(reply, send) {
-      // 422 "timing": the server counts the clip from when it served the trial, so an
+      // 409 "timing": the server counts the clip from when it served the trial, so an
       // answer can arrive a moment early (a clip that started late is still fine here).
-      // Wait as told and send the same answer again; it is never dropped.
-      for (let tries = 0; reply.status === 422 && reply.data.field === "timing" && tries < 5; tries++) {
+      // Wait retry_after_ms and send the same answer again; it is never dropped.
+      for (let tries = 0; window.propcomm.tooEarly(reply) && tries < 5; tries++) {
         await new Promise((resolve) => setTimeout(resolve, Math.max(50, reply.data.retry_after_ms || 0)));
         reply = await send();
       }

@@ -60,7 +60,7 @@
       playback_errors: 0,
     }),
     sent(reply) {
-      if (reply.status === 422 && reply.data.field === "timing") {
+      if (window.propcomm.tooEarly(reply)) {
         // Not released after all (e.g. another tab): lock again and wait for the release.
         releasedAt = null;
         core.setAnswerEnabled(false);

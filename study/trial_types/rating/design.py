@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import random
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from typing import Any
 
 from planner.common.method import RATING_SCALE
@@ -57,16 +57,28 @@ def balance_unit(clips: Sequence[Clip]) -> int:
     return williams_rows(len(ordered_properties(clips)))
 
 
-def trials(clips: Sequence[Clip], row: int, catch_trials: int = 0, key: str = "") -> list[Trial]:
-    """Return the ordered trials of one rating design row: one block per property."""
+def trials(clips: Sequence[Clip], row: int, catch_trials: int = 0, key: str = "",
+           chosen: Collection[str] | None = None) -> list[Trial]:
+    """Return the ordered trials of one rating design row: one block per property.
+
+    With `chosen` (an adaptive participant's clip ids) the row's order is kept and
+    restricted to those clips: blocks in the row's property order, each block's clips in
+    the row's reversal-paired Williams order of the whole block.
+    """
     props, grouped = blocks(clips, key)
     row %= rows(clips)
+    if chosen is not None:
+        chosen = frozenset(chosen)
+        unknown = chosen - {str(c["id"]) for c in clips}
+        if unknown:
+            raise ValueError(f"chosen clips not in the study: {', '.join(sorted(unknown))}")
     prop_square = williams(len(props))
     ordered: list[Clip] = []
     for p_index in prop_square[row % len(prop_square)]:
         block = grouped[props[p_index]]
         square = reversal_paired_williams(len(block))
-        ordered += [block[i] for i in square[row % len(square)]]
+        ordered += [block[i] for i in square[row % len(square)]
+                    if chosen is None or str(block[i]["id"]) in chosen]
     return with_catch_trials(ordered, row, catch_trials, "property", catch, KIND, key)
 
 
