@@ -202,7 +202,7 @@ def _next_with_wrong_token(attempt: Attempt) -> str:
 #: The must-fail requests the bots and the loop know by name (`--must-fail`).
 MUST_FAIL: dict[str, MustFail] = {m.name: m for m in (
     # Before the clip can have ended: refused, naming the viewing rule.
-    MustFail("early", "answer", 422, field="timing",
+    MustFail("early", "answer", 409, field="timing",
              applies=lambda a: int((a.trial or {}).get("answerable_in_ms") or 0) > 0),
     MustFail("invalid", "answer", 422, body=_invalid, field=_invalid_field),
     # A different answer to a trial already answered.
@@ -251,7 +251,6 @@ class Walker:
     stop: Callable[[], bool] | None = None
     max_answers: int | None = None
     token: str = ""
-    row: int = -1
     trial_count: int = 0
     state: str = ""
     acked: dict[int, dict[str, Any]] = field(default_factory=dict)
@@ -264,6 +263,8 @@ class Walker:
     checks: dict[str, str] = field(default_factory=dict)
     timings: dict[str, list[float]] = field(default_factory=dict)
     requests: int = 0
+    #: Whether the server marks this participant as it is: a simulated walker joined with
+    #: a bot credential, or a walker standing for a person (run_bots counts the others).
     flagged: bool = True
     #: Whether the join created the participant (201), not found a known one (200).
     created: bool | None = None
@@ -330,7 +331,6 @@ class Walker:
             return False
         self.created = reply.status == 201
         self.token = str(reply.field("token"))
-        self.row = int(reply.field("row", -1))
         self.trial_count = int(reply.field("trial_count", 0))
         return True
 
@@ -384,22 +384,23 @@ class Walker:
         """Submit one answer, waiting out a timing refusal; record what was acknowledged."""
         call = Call("answer", "POST", f"{self.base}/trials/{index}", body)
         for _ in range(_MAX_RETRIES):
-            reply = yield from self._call(call, ok=(200, 201, 422))
+            reply = yield from self._call(call, ok=(200, 201, 409))
             if reply is None:
                 if self.interrupted:
                     # No reply: the answer may or may not be stored.
                     self.in_flight[index] = body
                 return False
-            if reply.status != 422:
+            if reply.status != 409:
                 self.acked[index], self.kinds[index] = body, kind
                 self._take_next(reply)
                 return True
             if reply.field("field") != "timing":
                 self._refuse("answer", reply)
                 return False
-            # Answered before the server's clock saw the clip end: wait as it says.
+            # Answered before the server's clock saw the clip end (409 "timing"): nothing
+            # was stored, so wait as it says and send the same answer again.
             yield Wait(int(reply.field("retry_after_ms", 100)) / 1000, "viewing rule")
-        self._refuse("answer", Reply(422, f"still too early after {_MAX_RETRIES} tries"))
+        self._refuse("answer", Reply(409, f"still too early after {_MAX_RETRIES} tries"))
         return False
 
     def _take_next(self, reply: Reply) -> None:

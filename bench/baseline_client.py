@@ -67,7 +67,7 @@ def _answer(send: Send, base: str, trial: dict[str, Any], rating: int) -> dict[s
         status, body = send(call)
         if status in (200, 201):
             return dict(body)
-        if status != 422 or body.get("field") != "timing":
+        if status != 409 or body.get("field") != "timing":
             raise SessionFailed(f"answer: {status} {body}")
         time.sleep(int(body.get("retry_after_ms", 100)) / 1000)
     raise SessionFailed(f"answer: still too early after {MAX_RETRIES} tries")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -230,7 +231,8 @@ def plank_texture(tex: dict[str, Any], folder: Path) -> Path:
     seam = np.minimum(edge_across, edge_along) < 1.0
     tone[seam] = tex["seam_rgb"]
     folder.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
+    # Render workers start together: each writes its own file, the first rename wins.
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.png")
     Image.fromarray((np.clip(tone, 0, 1) * 255).astype(np.uint8)).save(tmp)
     tmp.replace(path)
     return path

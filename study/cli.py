@@ -286,6 +286,10 @@ def study_group() -> None:
 @click.option("--owner", default=None,
               help="email of the experimenter who owns the study (default: the only one; "
                    "required when there are several)")
+@click.option("--adaptive", is_flag=True,
+              help="rating: give each participant the clips whose ratings most help the plans")
+@click.option("--clips-per-participant", type=int, default=None,
+              help="adaptive: clips each participant rates (default: a third of the clips)")
 @_consent_options
 @click.option("--draft-consent", is_flag=True,
               help="allow the consent's blanks unfilled, for a pilot with bots or colleagues "
@@ -300,7 +304,8 @@ def study_create(
     lease_minutes: int, plausible: bool, offer_groups: bool, completion_url: str | None,
     consent_file: str | None,
     properties: str, prompts: tuple[str, ...], policy_file: str | None, catch_trials: int,
-    language: str, interview: tuple[str, ...], owner: str | None, draft_consent: bool,
+    language: str, interview: tuple[str, ...], owner: str | None, adaptive: bool,
+    clips_per_participant: int | None, draft_consent: bool,
     base_url: str | None, database_url: str | None, **consent: str | None,
 ) -> None:
     """Create a study from a clip manifest and print its participant link."""
@@ -325,15 +330,19 @@ def study_create(
             interview_questions=interview, owner=owner,
             consent_details={k: v for k, v in consent.items() if v},
             require_filled_consent=not draft_consent,
+            adaptive=adaptive, clips_per_participant=clips_per_participant,
         )
         with _sessions(database_url)() as session, session.begin():
             study = create_study(session, settings)
             rows, trials, warning = study.rows, study.trial_count, planned_n_warning(study)
             policy = dict(study.exclusion_policy or {})
+            per, n_clips = (study.adaptive or {}).get("clips_per_participant"), len(study.clips)
     except StudyError as exc:
         raise click.ClickException(str(exc)) from exc
     catch = f" ({catch_trials} of them catch trials)" if catch_trials else ""
-    click.echo(f"created {kind} study {slug!r}: {trials} trials{catch}, {rows} design rows")
+    chosen = f", adaptive: {per} of {n_clips} clips each" if per else ""
+    click.echo(f"created {kind} study {slug!r}: {trials} trials{catch}, {rows} design rows"
+               f"{chosen}")
     rules = ", ".join(f"{k} {'off' if v is None else v}" for k, v in policy.items())
     click.echo(f"exclusion policy (analysis applies it; the export keeps every answer): {rules}")
     for line in ([warning] if warning else []) + text_warnings(settings):

@@ -9,7 +9,7 @@ reused id comes with a new created_at, so a snapshot is never stale.
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from datetime import datetime
 from typing import Any
 
@@ -20,6 +20,8 @@ from study.models import Study
 
 #: Studies kept per process; a worker serves a handful, so this only bounds a long run.
 MAX_STUDIES = 64
+#: Adaptive participants' trial lists kept per study (each participant has their own).
+MAX_CHOSEN = 4096
 #: Clip page fields kept per study (clips × script roots × clip prefixes).
 MAX_CLIP_FIELDS = 50_000
 _STUDIES: Table = Study.__table__  # type: ignore[assignment]
@@ -66,14 +68,30 @@ class StudySnapshot:
         # Trial clips win over a familiarisation clip of the same id.
         self.by_id.update({clip["id"]: clip for clip in self.clips})
         self._trials: dict[int, tuple[Trial, ...]] = {}
+        self._chosen: dict[tuple[int, tuple[str, ...]], tuple[Trial, ...]] = {}
         self._page_fields: dict[tuple[Any, ...], dict[str, Any]] = {}
 
-    def trials(self, row: int) -> tuple[Trial, ...]:
-        """Return the ordered trials of one design row."""
+    def trials(self, row: int, clip_ids: Sequence[str] | None = None) -> tuple[Trial, ...]:
+        """Return the ordered trials of one design row (an adaptive participant: their clips)."""
+        if clip_ids is not None:
+            return self._chosen_trials(row, tuple(clip_ids))
         trials = self._trials.get(row)
         if trials is None:
             trials = self._trials[row] = tuple(trial_list(
                 self.kind, self.clips, row, self.catch_trials, key=self.stimulus_key or ""))
+        return trials
+
+    def _chosen_trials(self, row: int, clip_ids: tuple[str, ...]) -> tuple[Trial, ...]:
+        """Return the trials of a design row over the clips chosen for one participant."""
+        from study.trial_types import trial_type
+
+        key = (row, clip_ids)
+        trials = self._chosen.get(key)
+        if trials is None:
+            if len(self._chosen) >= MAX_CHOSEN:
+                self._chosen.clear()
+            trials = self._chosen[key] = tuple(trial_type(self.kind).design_module.trials(
+                self.clips, row, self.catch_trials, self.stimulus_key or "", chosen=clip_ids))
         return trials
 
     def clip(self, clip_id: str) -> dict[str, Any] | None:

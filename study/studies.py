@@ -161,7 +161,8 @@ def _trial_count(kind: TrialType, clips: list[dict[str, Any]], catch_trials: int
         raise StudyError("catch_trials", str(exc)) from exc
 
 
-def _adaptive(s: StudySettings, clips: list[dict[str, Any]]) -> dict[str, Any] | None:
+def _adaptive(s: StudySettings, kind: TrialType,
+              clips: list[dict[str, Any]]) -> dict[str, Any] | None:
     """Return an adaptive study's settings ({"clips_per_participant": K}), checked, or None."""
     if not s.adaptive:
         if s.clips_per_participant is not None:
@@ -170,8 +171,10 @@ def _adaptive(s: StudySettings, clips: list[dict[str, Any]]) -> dict[str, Any] |
         return None
     from planner.adaptive import check_adaptive, resolve_k
 
-    if s.kind != "rating":
-        raise StudyError("adaptive", f"applies to rating studies only, not a {s.kind} study")
+    if not getattr(kind, "adaptive", False):
+        able = [k for k in KINDS if getattr(trial_type(k), "adaptive", False)]
+        raise StudyError("adaptive", f"applies to {', '.join(able)} studies only, "
+                                     f"not a {s.kind} study")
     try:
         check_adaptive(s.kind, clips, None)
     except ValueError as exc:  # a clip the planner does not offer, or too few clips
@@ -183,12 +186,12 @@ def _adaptive(s: StudySettings, clips: list[dict[str, Any]]) -> dict[str, Any] |
     return {"clips_per_participant": k}
 
 
-def _adaptive_trial_count(clips: list[dict[str, Any]], k: int, catch_trials: int) -> int:
+def _adaptive_trial_count(kind: TrialType, clips: list[dict[str, Any]], k: int,
+                          catch_trials: int) -> int:
     """Return how many trials an adaptive participant answers: K clips plus catch trials."""
-    from study.trial_types.rating import design
-
+    chosen = [str(c["id"]) for c in clips[:k]]
     try:
-        return len(design.trials(clips, 0, catch_trials, chosen=[str(c["id"]) for c in clips[:k]]))
+        return len(kind.design_module.trials(clips, 0, catch_trials, chosen=chosen))
     except ValueError as exc:
         raise StudyError("catch_trials", f"{exc} (each participant rates {k} clips)") from exc
 
@@ -263,9 +266,9 @@ def validate_settings(session: Session, s: StudySettings) -> dict[str, Any]:
     prompts = _post_prompts(s)
     kind = trial_type(s.kind)
     manifest, clips = _study_clips(s, kind)
-    adaptive = _adaptive(s, clips)
+    adaptive = _adaptive(s, kind, clips)
     trial_count = (_trial_count(kind, clips, s.catch_trials) if adaptive is None else
-                   _adaptive_trial_count(clips, adaptive["clips_per_participant"],
+                   _adaptive_trial_count(kind, clips, adaptive["clips_per_participant"],
                                          s.catch_trials))
     rows = kind.rows(clips)
     return {

@@ -230,6 +230,11 @@ def check_name(name: str | None) -> str:
               exists=True), default=None,
               help="Recognition model file to replan with (default: the one --element-study "
                    "fits).")
+@click.option("--adaptive", is_flag=True,
+              help="Run the rating study adaptively: each participant rates the clips whose "
+                   "ratings most help the plans.")
+@click.option("--clips-per-participant", type=int, default=None,
+              help="Adaptive: clips each participant rates (default: a third of the set).")
 @database_option
 def loop_command(
     out: Path | None, name: str | None, properties: str, elements: str | None,
@@ -237,7 +242,8 @@ def loop_command(
     playback_speed: float | None, transitions: str, seed: int, n_boot: int,
     start_table: Path | None, truth: Path | None, wait: bool, concurrency: int, host: str,
     port: int, workers: int | None, allow_missing: bool, element_study: bool, objective: str,
-    model_path: Path | None, database_url: str | None,
+    model_path: Path | None, adaptive: bool, clips_per_participant: int | None,
+    database_url: str | None,
 ) -> None:
     """Run the research loop: rate, estimate, update the planner, replan, recognise, report.
 
@@ -267,6 +273,7 @@ def loop_command(
             workers=workers, allow_missing=allow_missing, transitions=transitions,
             playback_speed=playback_speed, concurrency=concurrency,
             element_study=element_study, objective=objective, model=model_path,
+            adaptive=adaptive, clips_per_participant=clips_per_participant,
         )
     except LoopError as exc:
         raise click.UsageError(str(exc)) from exc

@@ -96,6 +96,10 @@ class LoopSettings:
     objective: str = "utility"
     #: A recognition model file to replan with instead of (or before) fitting one.
     model: Path | None = None
+    #: Run the rating study adaptively: each participant rates the clips most useful to
+    #: the plans (planner.adaptive), `clips_per_participant` of them (None: a third).
+    adaptive: bool = False
+    clips_per_participant: int | None = None
 
     def __post_init__(self) -> None:
         if self.wait and self.speed != 1:
@@ -106,6 +110,9 @@ class LoopSettings:
         if self.objective == "recognition" and not (self.element_study or self.model):
             raise LoopError("the recognition objective plans with a recognition model: run "
                             "the element study (--element-study) or give one (--model FILE)")
+        if self.clips_per_participant is not None and not self.adaptive:
+            raise LoopError("--clips-per-participant applies to an adaptive rating study: "
+                            "add --adaptive")
 
     @property
     def speed(self) -> float:
@@ -268,14 +275,16 @@ def render_recognition(s: LoopSettings, plans: Sequence[Plan], folder: Path) -> 
 
 
 def create_study(s: LoopSettings, kind: str, slug: str, manifest: Path,
-                 plausible: bool = False) -> None:
-    """Create one study of `kind` from a clip manifest (asking plausibility if told)."""
+                 plausible: bool = False, adaptive: bool = False) -> None:
+    """Create one study of `kind` from a clip manifest (plausibility, adaptive if told)."""
     from study.db import session_factory
     from study.studies import StudyError, StudySettings
     from study.studies import create_study as create
 
     settings = StudySettings(kind=kind, slug=slug, manifest=str(manifest),
-                             title=f"{s.name} {kind}", planned_n=s.n, plausible=plausible)
+                             title=f"{s.name} {kind}", planned_n=s.n, plausible=plausible,
+                             adaptive=adaptive,
+                             clips_per_participant=s.clips_per_participant if adaptive else None)
     try:
         with session_factory(s.database_url)() as session, session.begin():
             create(session, settings)
@@ -522,7 +531,7 @@ class Loop:
         from study.db import upgrade
 
         upgrade(s.database_url)
-        create_study(s, "rating", s.rating_slug, rating_manifest)
+        create_study(s, "rating", s.rating_slug, rating_manifest, adaptive=s.adaptive)
         self._done()
         bots: dict[str, BotSummary] = {}
         with serve_study(s.database_url, s.host, s.port, bots_only=s.simulated) as base_url:

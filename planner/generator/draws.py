@@ -19,22 +19,13 @@ from typing import Any
 
 import numpy as np
 
-from planner.generator.problem import (
-    SCALE,
-    Compiled,
-    Problem,
-    compile_problem,
-    is_set_stage,
-    limit_units,
-)
+from planner.generator.dfs import Step, TieBreak, each_fit, tie_break
+from planner.generator.problem import SCALE, Compiled, Problem, compile_problem, limit_units
 
 #: More rows than this means a catalogue too large to enumerate; plan per draw instead.
 MAX_SEQUENCES = 500_000
 #: Draws scored per block, so the (draws x sequences) matrix stays small.
 BLOCK = 512
-
-Key = tuple[int, int, tuple[str, ...], tuple[int, ...]]
-
 
 @dataclass(frozen=True)
 class SequenceSet:
@@ -93,57 +84,42 @@ class SequenceSet:
         return out
 
 
-def _walk(cp: Compiled, limit: int) -> dict[frozenset[tuple[int, int]], Key]:
-    """Return, per option set of an executable sequence that fits, its best tie-break key."""
-    found: dict[frozenset[tuple[int, int]], Key] = {}
-    last = len(cp.stages)
+def _walk(cp: Compiled, limit: int) -> list[TieBreak]:
+    """Return the tie-break key of each option set's first executable sequence that fits."""
+    # An option set is keyed by its steps: a candidate's option is fixed by its repetitions.
+    found: dict[frozenset[Step], TieBreak] = {}
 
-    def visit(stage: int, used: int, hold: str, d: int, chosen: tuple[tuple[int, int], ...],
-              names: tuple[str, ...], reps: tuple[int, ...]) -> None:
-        if stage == last:
-            key = (d, len(names), names, reps)
-            options = frozenset(chosen)
-            old = found.get(options)
-            if old is None or key < old:
-                found[options] = key
-                if len(found) > MAX_SEQUENCES:
-                    raise ValueError(f"over {MAX_SEQUENCES} executable sequences fit "
-                                     f"{limit / SCALE:.3f} s; plan draws one by one instead")
+    def take(_: int, d: int, steps: tuple[Step, ...]) -> None:
+        options = frozenset(steps)
+        old = found.get(options)
+        # The same option set has the same length, so a longer duration cannot come first.
+        if old is not None and d > old[0]:
             return
-        set_stage = is_set_stage(stage)
-        if set_stage:
-            visit(stage + 1, 0, hold, d, chosen, names, reps)
-        links = cp.connect[hold]
-        for i in cp.stages[stage]:
-            link = links[i]
-            if used & (1 << i) or link is None:
-                continue
-            for opt in cp.options[i]:
-                nd = d + link.cost + opt.duration
-                if nd > limit:
-                    continue
-                visit(stage if set_stage else stage + 1, used | (1 << i), link.after, nd,
-                      (*chosen, (i, opt.repetitions)), (*names, cp.names[i]),
-                      (*reps, opt.repetitions))
+        key = tie_break(cp, d, steps)
+        if old is None or key < old:
+            found[options] = key
+            if len(found) > MAX_SEQUENCES:
+                raise ValueError(f"over {MAX_SEQUENCES} executable sequences fit "
+                                 f"{limit / SCALE:.3f} s; plan draws one by one instead")
 
-    visit(0, 0, cp.initial_hold, 0, (), (), ())
-    return found
+    each_fit(cp, limit, take)
+    return sorted(found.values())
 
 
 def enumerate_sequences(problem: Problem, limit_s: float) -> SequenceSet:
     """Return every distinct executable option set of `problem` fitting `limit_s` seconds."""
     cp = compile_problem(problem)
     limit = limit_units(limit_s)
-    found = sorted(_walk(cp, limit).items(), key=lambda kv: kv[1])
+    found = _walk(cp, limit)
     columns = tuple((cp.names[i], o.repetitions) for i, opts in enumerate(cp.options)
                     for o in opts)
     index = {c: j for j, c in enumerate(columns)}
     incidence = np.zeros((len(found), len(columns)))
     steps = []
-    for row, (_, (_, _, names, reps)) in enumerate(found):
+    for row, (_, _, names, reps) in enumerate(found):
         step = tuple(zip(names, reps, strict=True))
         steps.append(step)
         for s in step:
             incidence[row, index[s]] = 1.0
-    durations = np.array([key[0] for _, key in found], dtype=np.int64)
+    durations = np.array([key[0] for key in found], dtype=np.int64)
     return SequenceSet(columns, tuple(steps), durations, incidence, limit)

@@ -46,6 +46,7 @@ from typing import Any
 
 import numpy as np
 
+from planner.generator.dfs import Step, TieBreak, each_fit, tie_break
 from planner.generator.exact import _completion
 from planner.generator.problem import SCALE, Compiled, Problem, compile_problem, is_set_stage
 
@@ -578,35 +579,20 @@ def brute_force(problem: Problem, limit: int, evidence: Evidence, bias: Sequence
     cp = compile_problem(problem)
     pairs = [(g, q) for q in rivals for g in members]
     zero = (0,) * len(bias)
-    best: list[tuple[float, int, int, tuple[str, ...], tuple[int, ...], tuple[int, ...]]] = []
-    last = len(cp.stages)
+    best: list[tuple[float, TieBreak, tuple[int, ...]]] = []
 
-    def visit(stage: int, used: int, hold: str, d: int, logits: tuple[int, ...],
-              names: tuple[str, ...], reps: tuple[int, ...]) -> None:
-        if stage == last:
-            gaps = [logits[g] - logits[q] for g, q in pairs]
-            key = (_bound(gaps, len(members), len(rivals)), d, len(names), names, reps, logits)
-            if not best or key < best[0]:
-                best[:] = [key]
-            return
-        setstage = is_set_stage(stage)
-        if setstage:
-            visit(stage + 1, 0, hold, d, logits, names, reps)
-        for i in cp.stages[stage]:
-            link = cp.connect[hold][i]
-            if used & (1 << i) or link is None:
-                continue
-            for o in cp.options[i]:
-                nd = d + link.cost + o.duration
-                if nd > limit:
-                    continue
-                vec = evidence.get((cp.names[i], o.repetitions), zero)
-                visit(stage if setstage else stage + 1, used | (1 << i), link.after, nd,
-                      tuple(a + b for a, b in zip(logits, vec, strict=True)),
-                      (*names, cp.names[i]), (*reps, o.repetitions))
+    def take(_: int, d: int, steps: tuple[Step, ...]) -> None:
+        logits = tuple(bias)
+        for i, o in steps:
+            vec = evidence.get((cp.names[i], o.repetitions), zero)
+            logits = tuple(a + b for a, b in zip(logits, vec, strict=True))
+        gaps = [logits[g] - logits[q] for g, q in pairs]
+        key = (_bound(gaps, len(members), len(rivals)), tie_break(cp, d, steps), logits)
+        if not best or key < best[0]:
+            best[:] = [key]
 
-    visit(0, 0, cp.initial_hold, 0, tuple(bias), (), ())
+    each_fit(cp, limit, take)
     if not best:
         return None
-    f, d, _, names, reps, logits = best[0]
+    f, (d, _, names, reps), logits = best[0]
     return Found(tuple(zip(names, reps, strict=True)), f, d, logits)

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import fcntl
+import io
 import json
 import logging
 import threading
@@ -72,6 +74,49 @@ def answer_summary(session: Session, study: Study) -> tuple[Stamp, dict[int, int
 def answer_stamp(session: Session, study: Study) -> Stamp:
     """Return the stamp of a study's answers."""
     return answer_summary(session, study)[0]
+
+
+def stability_figure(database_url: str, slug: str) -> Figure | None:
+    """Return an adaptive study's plan-stability figure (None for any other study).
+
+    Its title is the stopping rule's verdict: the study-wide chance that any plan changes
+    with more participants, and "stable" below planner.adaptive.STABLE_BELOW.
+    """
+    from study.db import session_factory
+
+    with session_factory(database_url)() as session:
+        study = session.scalars(select(Study).where(Study.slug == slug)).one_or_none()
+        if study is None or study.adaptive is None:
+            return None
+        clips = list(study.clips)
+        rated = session.execute(
+            select(Response.participant_id, Response.clip_id, Response.rating)
+            .join(Participant, Participant.id == Response.participant_id)
+            .where(Participant.study_id == study.id, Response.catch_expected.is_(None),
+                   Response.rating.is_not(None))
+        ).all()
+    from planner.adaptive import Answer, plan_stability
+
+    result = plan_stability(clips, [Answer(str(p), c, float(r)) for p, c, r in rated])
+    title = f"Plan stability from {len(rated)} ratings: {result.summary()}"
+    return title, base64.b64encode(_stability_png(result)).decode("ascii"), None
+
+
+def _stability_png(result: Any) -> bytes:
+    """Draw each property x ratio's chance that its plan changes as a heat map (PNG)."""
+    from matplotlib.figure import Figure as Canvas
+
+    canvas = Canvas(figsize=(5.0, 0.4 * len(result.properties) + 1.2), dpi=100)
+    ax = canvas.subplots()
+    shown = ax.imshow(result.change, vmin=0, vmax=1, cmap="Reds", aspect="auto")
+    ax.set_xticks(range(len(result.ratios)), [f"{r:g}" for r in result.ratios])
+    ax.set_yticks(range(len(result.properties)), list(result.properties))
+    ax.set_xlabel("time ratio")
+    canvas.colorbar(shown, ax=ax, label="chance the plan changes")
+    canvas.tight_layout()
+    out = io.BytesIO()
+    canvas.savefig(out, format="png")
+    return out.getvalue()
 
 
 @dataclass(frozen=True)

@@ -33,7 +33,13 @@ from wtforms.fields.choices import SelectChoice
 from wtforms.validators import URL, DataRequired, Length, NumberRange, Optional
 
 from study.access import owned_study, visible_studies
-from study.dashboard.figure_cache import Figure, FigureCache, answer_stamp, answer_summary
+from study.dashboard.figure_cache import (
+    Figure,
+    FigureCache,
+    answer_stamp,
+    answer_summary,
+    stability_figure,
+)
 from study.db import transaction
 from study.defaults import CONSENT_FIELD_HELP
 from study.export import export_names, frames_for, participant_label, study_settings
@@ -146,8 +152,17 @@ def progress(study: Study) -> list[RowProgress]:
 
 
 def compute_figures(database_url: str, slug: str) -> list[Figure]:
-    """Call every dashboard-figure plug-in; return (title, base64 PNG, error) triples."""
+    """Return an adaptive study's plan stability, then every dashboard-figure plug-in's figures.
+
+    Each is a (title, base64 PNG, error) triple.
+    """
     out: list[Figure] = []
+    try:
+        stability = stability_figure(database_url, slug)
+    except Exception as exc:  # as a plug-in's: the page shows what failed, not a 500
+        stability = ("Plan stability", None, f"{type(exc).__name__}: {exc}")
+    if stability is not None:
+        out.append(stability)
     for ep in sorted(entry_points(group="propcomm.dashboard_figures"), key=lambda e: e.name):
         try:
             for title, png in ep.load()(database_url, slug):

@@ -5,15 +5,19 @@ from __future__ import annotations
 import hmac
 import secrets
 from dataclasses import dataclass
-from datetime import timedelta
-from typing import Any
+from datetime import datetime, timedelta
+from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import Table, bindparam, func, insert, or_, select, update
 from sqlalchemy.orm import Session
 
 from study.errors import AlreadyStarted, NotFound, NotOpen
-from study.models import Participant, Study, utcnow
+from study.models import Participant, Response, Study, utcnow
 from study.participant import credentials
+from study.snapshot import load_snapshot
+
+if TYPE_CHECKING:
+    from planner.adaptive import Answer
 
 
 def new_token() -> str:
@@ -45,9 +49,11 @@ def join(session: Session, slug: str, external_id: str | None, *,
 # (bench/profile_server.py shows it).
 _STUDIES: Table = Study.__table__  # type: ignore[assignment]
 _PARTICIPANTS: Table = Participant.__table__  # type: ignore[assignment]
+_RESPONSES: Table = Response.__table__  # type: ignore[assignment]
 _LOCK_STUDY = (
     select(_STUDIES.c.id, _STUDIES.c.state, _STUDIES.c.rows, _STUDIES.c.trial_count,
-           _STUDIES.c.lease_minutes, _STUDIES.c.language)
+           _STUDIES.c.lease_minutes, _STUDIES.c.language, _STUDIES.c.adaptive,
+           _STUDIES.c.created_at)
     .where(_STUDIES.c.slug == bindparam("slug"))
     .with_for_update()
 )
@@ -65,6 +71,19 @@ _FILL = (
             _PARTICIPANTS.c.lease_expires_at > bindparam("now")),
     )
     .group_by(_PARTICIPANTS.c.row)
+)
+# An adaptive study's answers so far: every committed rating (catch trials aside), and
+# the clips of participants still holding a lease, answered or not.
+_RATINGS = (
+    select(_RESPONSES.c.participant_id, _RESPONSES.c.clip_id, _RESPONSES.c.rating)
+    .join(_PARTICIPANTS, _PARTICIPANTS.c.id == _RESPONSES.c.participant_id)
+    .where(_PARTICIPANTS.c.study_id == bindparam("sid"), _RESPONSES.c.catch_expected.is_(None),
+           _RESPONSES.c.rating.is_not(None))
+)
+_IN_FLIGHT = select(_PARTICIPANTS.c.id, _PARTICIPANTS.c.clip_ids).where(
+    _PARTICIPANTS.c.study_id == bindparam("sid"), _PARTICIPANTS.c.clip_ids.is_not(None),
+    _PARTICIPANTS.c.trials_completed_at.is_(None),
+    _PARTICIPANTS.c.lease_expires_at > bindparam("now"),
 )
 _EXTEND_LEASE = (update(_PARTICIPANTS).where(_PARTICIPANTS.c.id == bindparam("pid"))
                  .values(lease_expires_at=bindparam("until")))
@@ -150,17 +169,49 @@ def join_row(
     now = utcnow()
     fill = {row: count for row, count in connection.execute(_FILL, {"sid": study.id, "now": now})}
     row = least_filled_row(fill, study.rows)
+    clip_ids = None if study.adaptive is None else adaptive_clips(connection, study, row, now)
     token = new_token()
     connection.execute(_INSERT_PARTICIPANT, {
         "study_id": study.id, "token": token, "row": row, "progress": 0,
         "external_id": external_id, "recruiter_study_id": recruiter_study_id,
         "recruiter_session_id": recruiter_session_id, "simulated": credential is not None,
-        "bot_credential_id": credential,
+        "bot_credential_id": credential, "clip_ids": clip_ids,
         "language": language or study.language, "lab": lab,
         "completion_code": secrets.token_hex(4).upper(), "joined_at": now,
         "lease_expires_at": now + timedelta(minutes=study.lease_minutes),
     })
     return Joined(token, row, study.trial_count, created=True)
+
+
+def adaptive_answers(connection: Any, study_id: int, now: datetime) -> list[Answer]:
+    """Return an adaptive study's answers: committed ratings, and leased clips not yet rated."""
+    from planner.adaptive import Answer  # numpy and scipy: only adaptive studies load them
+
+    answers = [Answer(str(pid), clip, float(rating))
+               for pid, clip, rating in connection.execute(_RATINGS, {"sid": study_id})]
+    rated = {(a.participant, a.clip) for a in answers}
+    for pid, clip_ids in connection.execute(_IN_FLIGHT, {"sid": study_id, "now": now}):
+        answers += [Answer(str(pid), clip) for clip in clip_ids or ()
+                    if (str(pid), clip) not in rated]
+    return answers
+
+
+def adaptive_clips(connection: Any, study: Any, row: int, now: datetime) -> list[str]:
+    """Return a new participant's clips: the K most valuable given the answers so far.
+
+    Runs under the study's row lock (PostgreSQL) or the write transaction (SQLite), so
+    arrivals are allocated one at a time and each sees the clips of those before it.
+    """
+    from planner.adaptive import next_clips
+    from study.trial_types import trial_type
+
+    snapshot = load_snapshot(connection, study.id, study.created_at)
+    chosen = next_clips(snapshot.clips, adaptive_answers(connection, study.id, now),
+                        int(study.adaptive["clips_per_participant"]))
+    # Stored in the order the participant's design row shows them.
+    ordered = trial_type(snapshot.kind).design_module.trials(
+        snapshot.clips, row, 0, snapshot.stimulus_key or "", chosen=chosen)
+    return [t.clip_id for t in ordered]
 
 
 def join_request(connection: Any, slug: str, body: dict[str, Any],

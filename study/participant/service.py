@@ -34,8 +34,8 @@ def _lease(participant: ParticipantRow, now: datetime) -> dict[str, Any]:
 
 
 def trials_of(participant: Participant | ParticipantRow) -> tuple[Trial, ...]:
-    """Return the participant's ordered trial list (fixed by their design row)."""
-    return snapshot_of(participant.study).trials(participant.row)
+    """Return the participant's ordered trial list (fixed by their design row and clips)."""
+    return snapshot_of(participant.study).trials(participant.row, participant.clip_ids)
 
 
 def completion_url(participant: ParticipantRow) -> str | None:

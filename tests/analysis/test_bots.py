@@ -124,6 +124,7 @@ def _bots(base: str, db: str, slug: str, table: Path, n: int, seed: int, *extra:
     return result.output
 
 
+@pytest.mark.slow
 def test_rating_bots_follow_the_response_model(
     tmp_path: Path, served: tuple[str, str], true_table: Path
 ) -> None:
@@ -258,7 +259,8 @@ def test_steps_that_must_fail_are_refused_and_store_nothing(
     assert set(walker.checks) == {*MUST_FAIL, "early post"}
     # Each was checked by reading the answers back, not only through the next index.
     assert all(c.endswith("nothing stored (answers read back)") for c in walker.checks.values())
-    assert walker.checks["early"].startswith("refused with 422")
+    # Too early is a conflict with the trial's state (409 "timing"), not an invalid body.
+    assert walker.checks["early"].startswith("refused with 409")
     stored = _responses(db)
     assert [(i, r) for _, i, r in stored] == [(i, walker.acked[i]["rating"])
                                               for i in range(walker.trial_count)]
@@ -295,8 +297,10 @@ class FakeStudy:
     """A scripted API v1 of one rating study; `lenient` accepts what it must refuse."""
 
     def __init__(self, trials: int = 3, answerable_ms: int = 300, lenient: bool = False,
-                 catch: dict[int, dict[str, Any]] | None = None) -> None:
+                 catch: dict[int, dict[str, Any]] | None = None, late_ms: int = 0) -> None:
         self.trials, self.answerable_ms, self.lenient = trials, answerable_ms, lenient
+        # How much later than the trial body says the server counts the clip as ended.
+        self.late_ms = late_ms
         self.catch = catch or {}
         self.stored: dict[int, dict[str, Any]] = {}
         self.state = "consent"
@@ -309,7 +313,7 @@ class FakeStudy:
     def __call__(self, call: Call) -> Reply:
         parts = call.path.split("/")
         if call.path.endswith("/participants") and call.method == "POST":
-            return Reply(201, {"token": "tok", "row": 0, "trial_count": self.trials})
+            return Reply(201, {"token": "tok", "trial_count": self.trials})
         if "tok" not in parts:
             return Reply(404, {"error": "unknown participant token"})
         state = {"state": self.state, "next_index": len(self.stored), "trial_count":
@@ -334,10 +338,10 @@ class FakeStudy:
         if index in self.stored:
             same = self.stored[index] == call.body
             return Reply(200 if same or self.lenient else 409, {"error": "x"})
-        early = self.clock < (self.served_at or 0) + self.answerable_ms / 1000 - 0.01
-        if early and not self.lenient:
-            return Reply(422, {"error": "too early", "field": "timing",
-                               "retry_after_ms": self.answerable_ms})
+        ends = (self.served_at or 0) + (self.answerable_ms + self.late_ms) / 1000
+        if self.clock < ends - 0.01 and not self.lenient:
+            return Reply(409, {"error": "too early", "field": "timing",
+                               "retry_after_ms": round((ends - self.clock) * 1000)})
         self.stored[index] = call.body
         if len(self.stored) == self.trials:
             self.state = "post"
@@ -370,6 +374,23 @@ def test_the_walker_watches_each_clip_to_its_end_before_answering() -> None:
     assert len(study.stored) == 3 and len(waits) == 3
     assert all(w >= 0.29 for w in waits)
     assert walker.timings["answer"] and "early" not in walker.checks
+
+
+def test_the_walker_waits_out_a_timing_refusal_and_sends_the_same_answer_again() -> None:
+    study = FakeStudy(trials=2, answerable_ms=300, late_ms=200)
+    waits: list[float] = []
+
+    def sleep(seconds: float) -> None:
+        waits.append(seconds)
+        study.sleep(seconds)
+
+    walker = run(Walker("fake", Rater()), study, sleep=sleep)
+    assert walker.refusals == [] and walker.finished
+    # Each trial: the advertised 0.3 s, then the 0.2 s the 409 "timing" asked for.
+    assert len(waits) == 4 and all(0.29 <= waits[i] <= 0.3 for i in (0, 2))
+    assert waits[1] == waits[3] == 0.2
+    assert study.stored == {0: {"rating": 1}, 1: {"rating": 1}}
+    assert len(walker.timings["answer"]) == 4 and walker.acked == study.stored
 
 
 def test_a_server_that_accepts_a_must_fail_step_fails_the_walk() -> None:

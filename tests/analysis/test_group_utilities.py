@@ -120,6 +120,7 @@ def test_cli_by_writes_one_table_per_group(
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.slow
 def test_report_has_a_section_per_grouping(
     tmp_path: Path, make_utilities, cli: Callable[[list[str]], str],
 ) -> None:

@@ -273,6 +273,7 @@ def _element_answers(database: str, slug: str) -> pd.DataFrame:
     return export_frames(database, slug)["element_recognition"]
 
 
+@pytest.mark.slow
 def test_element_study_bots_fit_a_model_the_planner_uses(
     tmp_path: Path, rating_manifest: Callable[[Path, tuple[Clip, ...]], Path],
 ) -> None:
@@ -332,6 +333,7 @@ def test_element_study_bots_fit_a_model_the_planner_uses(
     assert objective_changes(plans, plans) == []
 
 
+@pytest.mark.slow
 def test_a_whole_loop_with_the_element_study_replans_for_recognition(
     tmp_path: Path, rating_manifest: Callable[[Path, tuple[Clip, ...]], Path],
     monkeypatch: pytest.MonkeyPatch,

@@ -292,6 +292,7 @@ def test_a_property_given_to_every_clip_has_a_high_hit_rate_but_hu_at_chance() -
         assert row["p_value"] == 1.0 and row["p_vs_pc"] == 1.0
 
 
+@pytest.mark.slow
 def test_hu_of_a_response_bias_stays_at_chance_while_pc_would_call_it_above() -> None:
     df = _biased(1, participants=200, light=0.7)
     light = df[df["shown_property"] == "light"]

@@ -74,6 +74,7 @@ def _recognition_manifest(folder: Path) -> Path:
                           [ClipRecord(**c) for c in clips])
 
 
+@pytest.mark.slow
 def test_both_analyses_read_a_study_from_its_database(
     tmp_path: Path, database: str, rating_manifest: Callable[[Path, tuple[Clip, ...]], Path]
 ) -> None:

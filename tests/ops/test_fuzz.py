@@ -126,17 +126,12 @@ def test_fuzzed_requests_never_fail_the_server_nor_write_when_refused(
     print({label: sorted(codes) for label, codes in seen.items()})
 
 
-#: What the CLI run is told beyond the document: one real participant per study, so
-#: the operations reach past 404; and that an answer refused for its timing (422, field
-#: "timing": sent before the clip could have played) is the viewing rule, not a schema
-#: mismatch: a schema-valid answer is accepted once its trial was served and watched.
+#: What the CLI run is told beyond the document: one real participant per study, so the
+#: operations reach past 404. Nothing else: no route may refuse a schema-valid body
+#: with 422 (an answer sent before its clip could have played is a 409 "timing").
 SCHEMATHESIS_CONFIG = """
 [parameters]
 token = "{token}"
-
-[[operations]]
-include-name = "POST /api/v1/participants/{{token}}/trials/{{index}}"
-checks.positive_data_acceptance.expected-statuses = ["2xx", "404", "409", "422", "429"]
 """
 
 

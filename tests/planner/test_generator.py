@@ -391,6 +391,7 @@ def brute_force(problem: Problem, limit_s: float):
     return best
 
 
+@pytest.mark.slow
 @settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(problems(), st.integers(0, 40).map(lambda x: x / 2))
 def test_exact_equals_dfs_and_fits(problem: Problem, limit_s: float) -> None:
@@ -485,6 +486,7 @@ def _with_utilities(problem: Problem, values: dict[tuple[str, int], float]) -> P
     return Problem(cands, problem.transitions, problem.initial_hold, problem.charge_transitions)
 
 
+@pytest.mark.slow
 @settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(problems(), st.lists(st.integers(0, 40).map(lambda x: x / 2), min_size=1, max_size=4),
        st.lists(st.lists(st.integers(-8, 12).map(lambda x: x / 4), min_size=60, max_size=60),

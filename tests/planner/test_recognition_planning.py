@@ -93,6 +93,7 @@ def enumerate_all(problem: Problem, limit_s: float):
                 yield steps, scored[1]
 
 
+@pytest.mark.slow
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.data(), problems(), st.integers(0, 40).map(lambda x: x / 2))
 def test_branch_and_bound_equals_brute_force(data, problem: Problem, limit_s: float) -> None:

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import random
 import time
+from collections.abc import Mapping
 from datetime import timedelta
 from typing import Any
 
 from flask.testing import FlaskClient
 from sqlalchemy import func, select, update
 
+from analysis.bots import Walker, flask_transport, run
 from study.db import session_factory
 from study.design import PROPERTIES, trial_list
 from study.models import Participant, Response, Study, utcnow
@@ -32,19 +34,48 @@ def row_of(url: str, token: str) -> int:
         return s.scalars(select(Participant.row).where(Participant.token == token)).one()
 
 
+class Made:
+    """A participant's answers made up from a seed (a Walker's Answers); keeps each trial."""
+
+    def __init__(self, seed: int = 0) -> None:
+        self.rng = random.Random(seed)
+        self.trials: dict[int, dict[str, Any]] = {}
+
+    def demographics(self) -> dict[str, Any]:
+        return {"age": 30, "gender": "female"}
+
+    def answer(self, trial: Mapping[str, Any]) -> dict[str, Any]:
+        self.trials[int(trial["index"])] = dict(trial)
+        return answer_for(dict(trial), self.rng)
+
+    def post(self) -> dict[str, Any]:
+        return {"comments": "fine", "answers": ["a", "b"]}
+
+
+def walked(client: FlaskClient, slug: str, until: str, answers: Made | None = None,
+           bot_credential: str | None = None, **body: Any) -> Walker:
+    """Walk one participant (analysis.bots) to `until`; a join body is sent by hand first."""
+    token = join(client, slug, **body)["token"] if body else ""
+    walker = Walker(slug, answers or Made(), simulated=bot_credential is not None,
+                    bot_credential=bot_credential, token=token)
+    run(walker, flask_transport(client), until=until)
+    assert not walker.refusals and not walker.interrupted, walker.refusals
+    return walker
+
+
 def start(client: FlaskClient, slug: str, **body: Any) -> str:
-    """Join, consent and give demographics; return the token."""
-    token = join(client, slug, **body)["token"]
-    assert (
-        client.post(f"{API}/participants/{token}/consent", json={"agree": True}).status_code == 200
-    )
-    r = client.post(
-        f"{API}/participants/{token}/demographics", json={"age": 30, "gender": "female"}
-    )
-    assert r.status_code == 200 and r.get_json()["state"] == "instructions"
-    r = client.post(f"{API}/participants/{token}/instructions", json={})
-    assert r.status_code == 200 and r.get_json()["state"] == "trials"
-    return token
+    """Join, consent, give demographics and read the instructions; return the token."""
+    walker = walked(client, slug, "ready", **body)
+    assert walker.state == "trials", walker.state
+    return walker.token
+
+
+def answer_trials(client: FlaskClient, token: str, count: int) -> Walker:
+    """Answer the next `count` trials as a page does (analysis.bots), stopping before post."""
+    walker = Walker("", Made(), simulated=False, token=token, max_answers=count)
+    run(walker, flask_transport(client))
+    assert not walker.refusals and len(walker.acked) == count, walker.refusals
+    return walker
 
 
 def ready(client: FlaskClient, token: str) -> dict[str, Any]:
@@ -77,24 +108,13 @@ def answer_for(trial: dict[str, Any], rng: random.Random) -> dict[str, Any]:
     return body
 
 
-def walk(client: FlaskClient, slug: str, seed: int = 0, **join_body: Any) -> tuple[str, list]:
+def walk(client: FlaskClient, slug: str, seed: int = 0, bot_credential: str | None = None,
+         **join_body: Any) -> tuple[str, list]:
     """Walk one participant through a whole session; return token and (trial, answer) pairs."""
-    rng = random.Random(seed)
-    token = start(client, slug, **join_body)
-    given = []
-    while True:
-        trial = ready(client, token)
-        if trial.get("done"):
-            break
-        body = answer_for(trial, rng)
-        r = client.post(f"{API}/participants/{token}/trials/{trial['index']}", json=body)
-        assert r.status_code == 201, r.get_json()
-        given.append((trial, body))
-    r = client.post(
-        f"{API}/participants/{token}/post", json={"comments": "fine", "answers": ["a", "b"]}
-    )
-    assert r.status_code == 200
-    return token, given
+    made = Made(seed)
+    walker = walked(client, slug, "done", made, bot_credential, **join_body)
+    assert walker.finished
+    return walker.token, [(made.trials[i], walker.acked[i]) for i in sorted(walker.acked)]
 
 
 def stored(url: str) -> tuple[int, int, list[tuple]]:
@@ -274,8 +294,7 @@ def test_answers_past_the_last_trial_are_refused_naming_the_step(
     slug = new_study("rating", rating_manifest)
     token = start(client, slug)
     base = f"{API}/participants/{token}"
-    for _ in range(6):
-        assert answer_next(client, token, {"rating": 1}).status_code == 201
+    acked = answer_trials(client, token, 6).acked
     before = stored(db_url)
     for index in (6, 7, 0):
         r = client.post(f"{base}/trials/{index}", json={"rating": -2})
@@ -283,7 +302,7 @@ def test_answers_past_the_last_trial_are_refused_naming_the_step(
         assert r.get_json()["state"] == "post" and r.get_json()["error"]
     r = client.post(f"{base}/trials/6", json={"rating": -2})
     assert "all 6 trials are answered" in r.get_json()["error"]
-    assert client.post(f"{base}/trials/5", json={"rating": 1}).status_code == 200  # replay
+    assert client.post(f"{base}/trials/5", json=acked[5]).status_code == 200  # replay
     assert stored(db_url) == before
     assert client.post(f"{base}/post", json={"comments": ""}).status_code == 200
     r = client.post(f"{base}/trials/6", json={"rating": 0})
@@ -296,8 +315,7 @@ def test_completion_url_carries_the_participants_code(client, new_study, rating_
     token = start(client, slug)
     base = f"{API}/participants/{token}"
     assert client.get(base).get_json()["completion_url"] is None  # not before the end
-    for _ in range(6):
-        answer_next(client, token, {"rating": 0})
+    answer_trials(client, token, 6)
     done = client.post(f"{base}/post", json={"comments": ""}).get_json()
     assert done["completion_url"] == f"https://r.example/done?cc={done['completion_code']}"
     assert client.get(base).get_json()["completion_url"] == done["completion_url"]
@@ -510,9 +528,10 @@ def test_an_answer_before_the_clip_could_end_is_refused(
     token = start(client, slug)
     url = f"{API}/participants/{token}/trials/0"
     before = stored(db_url)
-    # Never served: refused the same way, with the whole clip still to wait.
+    # Never served: refused the same way, with the whole clip still to wait. The body is
+    # valid; what refuses it is the trial's state, hence a conflict (409), not a 422.
     r = client.post(url, json={"rating": 2})
-    assert (r.status_code, r.get_json()["field"]) == (422, "timing")
+    assert (r.status_code, r.get_json()["field"]) == (409, "timing")
     assert r.get_json()["retry_after_ms"] == int((30.0 - VIEWING_TOLERANCE_S) * 1000)
     assert "not served" in r.get_json()["error"]
     trial = client.get(f"{API}/participants/{token}/trials/next").get_json()
@@ -520,14 +539,14 @@ def test_an_answer_before_the_clip_could_end_is_refused(
     assert 0 < trial["answerable_in_ms"] <= int((30.0 - VIEWING_TOLERANCE_S) * 1000)
     r = client.post(url, json={"rating": 2, "rt_ms": 10})
     body = r.get_json()
-    assert (r.status_code, body["field"]) == (422, "timing"), body
+    assert (r.status_code, body["field"]) == (409, "timing"), body
     assert 0 < body["retry_after_ms"] <= trial["answerable_in_ms"]
     assert stored(db_url) == before
     # Most of the clip has played: the wait shrinks but the answer is still early.
     _backdate_serving(db_url, token, 20.0)
     again = client.get(f"{API}/participants/{token}/trials/next").get_json()
     assert again["index"] == 0 and 0 < again["answerable_in_ms"] <= 10_000
-    assert client.post(url, json={"rating": 2}).status_code == 422
+    assert client.post(url, json={"rating": 2}).status_code == 409
     assert stored(db_url) == before
     # Once the clip could have ended, the same answer is stored.
     _backdate_serving(db_url, token, 30.0 - VIEWING_TOLERANCE_S)
@@ -563,10 +582,10 @@ def test_waiting_answerable_in_ms_is_enough(client, db_url, new_study, rating_ma
 def test_export_marks_simulated_participants_and_answers(client, db_url, new_study,
                                                          rating_manifest):
     from study.export import CODEBOOK, export_frames
-    from study.participant.credentials import HEADER, issue_for
+    from study.participant.credentials import issue_for
 
     slug = new_study("rating", rating_manifest)
-    walk(client, slug, seed=3, headers={HEADER: issue_for(db_url, slug, "tests")})
+    walk(client, slug, seed=3, bot_credential=issue_for(db_url, slug, "tests"))
     walk(client, slug, seed=4)
     frames = export_frames(db_url, slug)
     people = frames["participants"]
@@ -718,7 +737,7 @@ def test_the_answer_reply_carries_the_next_trial_served_at_once(
         assert person.served_index == 1 and person.served_at is not None
         served = person.served_at
     early = client.post(f"{base}/trials/1", json={"rating": 1})
-    assert (early.status_code, early.get_json()["field"]) == (422, "timing")
+    assert (early.status_code, early.get_json()["field"]) == (409, "timing")
     # An identical replay of trial 0 hands out the same next trial, not a fresh stamp.
     again = client.post(f"{base}/trials/0", json={"rating": 2})
     assert again.status_code == 200 and again.get_json()["next_trial"]["index"] == 1

@@ -203,7 +203,7 @@ def test_an_answer_waits_for_the_release_and_then_for_no_clip(
     assert trial["index"] == 0 and run.served_index() is None  # a lab GET never serves
     assert run.state()["released"] is False
     r = run.answer(0)
-    assert r.status_code == 422 and r.get_json()["field"] == "timing"
+    assert r.status_code == 409 and r.get_json()["field"] == "timing"
     assert count(db_url, Response) == 0
     r = run.post("/trials/1/performed")
     assert r.status_code == 409
@@ -222,7 +222,9 @@ def test_an_answer_waits_for_the_release_and_then_for_no_clip(
     reply = r.get_json()
     assert reply["next_trial"]["index"] == 1 and run.served_index() == 0  # not served
     assert run.state()["trial_index"] == 1 and run.state()["released"] is False
-    assert run.answer(1).status_code == 422 and count(db_url, Response) == 1
+    early = run.answer(1)
+    assert (early.status_code, early.get_json()["field"]) == (409, "timing")
+    assert count(db_url, Response) == 1
     with session_factory(db_url)() as s:
         [answer] = s.scalars(select(Response)).all()
         [event] = s.scalars(select(LabEvent).where(LabEvent.event == "released")).all()
@@ -265,7 +267,8 @@ def test_a_clip_played_on_the_display_releases_the_trial_when_it_ends(
     assert lab.get(play["clip_url"]).status_code == 200
     assert not re.search(r"rating|hot|cold|heavy|fan|rub", play["clip_url"].rsplit("/", 1)[1])
     assert run.state()["play"] == play  # a reloaded display plays the same request again
-    assert run.answer(0).status_code == 422  # playing is not released
+    playing = run.answer(0)  # playing is not released: refused for its timing
+    assert (playing.status_code, playing.get_json()["field"]) == (409, "timing")
     r = run.post("/trials/0/ended", {"play": play["id"] + 99})
     assert r.status_code == 409 and "no play request" in r.get_json()["error"]
     r = run.post("/trials/0/ended", {"play": "x"})
@@ -596,7 +599,7 @@ def test_a_key_acts_only_on_its_own_session(lab, db_url, new_study, rating_manif
     assert mine.state()["play"]["id"] == play
     # A playback error reported by the tablet does not stand in for the release either.
     r = lab.post(f"{mine.api}/trials/0", json={"rating": 1, "rt_ms": 5, "playback_errors": 1})
-    assert r.status_code == 422 and r.get_json()["field"] == "timing"
+    assert r.status_code == 409 and r.get_json()["field"] == "timing"
     assert mine.post("/trials/0/ended", {"play": play}).get_json()["changed"] is True
     assert (mine.state()["released"], other.state()["released"]) == (True, False)
 
@@ -791,7 +794,7 @@ def test_every_study_kind_runs_in_the_lab(
         trials = s.scalars(select(Study.trial_count)).one()
     for index in range(trials):
         r = lab.post(f"{run.api}/trials/{index}", json=answer)
-        assert r.status_code == 422 and r.get_json()["field"] == "timing"
+        assert r.status_code == 409 and r.get_json()["field"] == "timing"
         assert run.post(f"/trials/{index}/performed").status_code == 200
         assert lab.post(f"{run.api}/trials/{index}", json=answer).status_code == 201
     assert run.state()["state"] == "post" and count(db_url, Response) == trials

@@ -411,7 +411,7 @@ def test_a_session_walks_with_every_refusal_named(client, db_url, new_study, rat
     replies, headers = _walk(client, slug)
     statuses = {name: status for name, status, _ in replies}
     assert statuses["answer"] == 201 and statuses["replay"] == 200
-    assert statuses["changed replay"] == 409 and statuses["too early"] == 422
+    assert statuses["changed replay"] == 409 and statuses["too early"] == 409
     assert statuses["not json"] == 415 and statuses["broken json"] == 400
     assert statuses["too large"] == 413 and statuses["wrong method"] == 405
     assert statuses["unknown token"] == 404 and statuses["unknown state"] == 404

@@ -33,6 +33,9 @@ class Rating(TrialType):
     export_name = "ratings"
     answer = Answer
     block = "property"
+    #: A study may give each participant a chosen subset of the clips (planner.adaptive);
+    #: the design's `trials(..., chosen=ids)` orders that subset.
+    adaptive = True
     columns = (
         Column("property", "string", "property named in the question"),
         Column("element", "string", "key element shown (Table II name)"),
