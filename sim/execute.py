@@ -159,7 +159,9 @@ class Executor:
         last sample, moves at the safe speed and ends at the plans' start pose.
         """
         q, obj, carried = after.end_state()
-        if set(carried) != set(self.data.hold_sites(hold)):
+        # A gesture on move's clock may end with its free hand beside or under the box
+        # rather than gripping it: the hands that carry it put it down, the others go home.
+        if not carried or not set(carried) <= set(self.data.hold_sites(hold)):
             raise MotionPlanningError(after.motion, after.subgoals[-1], f"ends with "
                                       f"{sorted(carried)} carrying the box, not hold {hold!r}")
         self.kin.set_state(q)

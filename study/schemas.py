@@ -447,11 +447,11 @@ _CREDENTIAL_HEADER = {
 }
 
 
-def _answer_body(kind: str | None) -> dict[str, Any]:
-    """Return the answer body schema: one study kind's, or any kind's."""
-    if kind is not None:
+def _answer_body(kind: str, study: Any | None) -> dict[str, Any]:
+    """Return a study kind's answer body schema, narrowed to `study`'s rules when given."""
+    if study is None:
         return {"$ref": _REF.format(name=_answer_name(kind))}
-    return {"anyOf": [{"$ref": _REF.format(name=_answer_name(k))} for k in KINDS]}
+    return trial_type(kind).study_answer_schema(study, answer_component(kind))
 
 
 def _parameters(params: tuple[str, ...], op_id: str, slug: str | None) -> list[dict[str, Any]]:
@@ -467,14 +467,19 @@ def _parameters(params: tuple[str, ...], op_id: str, slug: str | None) -> list[d
     return out
 
 
-def openapi_document(kind: str | None = None, slug: str | None = None) -> dict[str, Any]:
+def openapi_document(kind: str | None = None, slug: str | None = None,
+                     study: Any | None = None) -> dict[str, Any]:
     """Return the OpenAPI 3.1 description of the participant API.
 
-    With a study's `kind` (and `slug`), the document of that study: its answer body is
-    its own kind's, and the study paths take its slug only.
+    With a study's `kind` (and `slug`, and the `study` itself), the document of that study:
+    its answer body is what that study accepts, and the study paths take its slug only.
+    The study-wide document leaves the answer out: its body depends on the study's kind,
+    and a schema that admitted every kind's would promise bodies a study refuses.
     """
     paths: dict[str, dict[str, Any]] = {}
     for path, method, op_id, params, body, ok, errors in _OPERATIONS:
+        if body == _ANSWER_BODY and kind is None:
+            continue
         responses: dict[str, Any] = {
             code: {"description": text, **_json(reply)} for code, (text, reply) in ok.items()
         }
@@ -488,13 +493,16 @@ def openapi_document(kind: str | None = None, slug: str | None = None) -> dict[s
             "responses": responses,
         }
         if body is not None:
-            schema = _answer_body(kind) if body == _ANSWER_BODY else body
+            schema = _answer_body(kind, study) if body == _ANSWER_BODY and kind else body
             operation["requestBody"] = {"required": True, **_json(schema)}
         paths.setdefault(path, {})[method] = operation
     return {
         "openapi": "3.1.0",
         "info": {"title": "propcomm study platform" + (f", study {slug}" if slug else ""),
-                 "version": "1"},
+                 "version": "1",
+                 "description": "Each study's own document, GET /api/v1/studies/{slug}/"
+                                "openapi.json, adds the answer operation with that study's "
+                                "answer body."},
         "paths": paths,
         # A copy: the cached components also serve the answer schemas and must not change.
         "components": {"schemas": copy.deepcopy(components())},

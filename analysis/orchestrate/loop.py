@@ -532,6 +532,9 @@ class Loop:
 
         upgrade(s.database_url)
         create_study(s, "rating", s.rating_slug, rating_manifest, adaptive=s.adaptive)
+        if s.adaptive:
+            self.echo("  adaptive: each participant rates the clips whose ratings most help "
+                      "the plans, given the answers so far")
         self._done()
         bots: dict[str, BotSummary] = {}
         with serve_study(s.database_url, s.host, s.port, bots_only=s.simulated) as base_url:

@@ -97,7 +97,8 @@ def stability_figure(database_url: str, slug: str) -> Figure | None:
         ).all()
     from planner.adaptive import Answer, plan_stability
 
-    result = plan_stability(clips, [Answer(str(p), c, float(r)) for p, c, r in rated])
+    result = plan_stability(clips, [Answer(str(p), c, float(r)) for p, c, r in rated
+                                    if r is not None])
     title = f"Plan stability from {len(rated)} ratings: {result.summary()}"
     return title, base64.b64encode(_stability_png(result)).decode("ascii"), None
 

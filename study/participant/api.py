@@ -161,10 +161,10 @@ def openapi() -> ResponseReturnValue:
 def study_openapi(slug: str) -> ResponseReturnValue:
     """Serve the OpenAPI document of one study: its own kind's answer body."""
     with transaction(write=False) as session:
-        kind = session.scalar(select(Study.kind).where(Study.slug == slug))
-        if kind is None:
+        study = session.scalar(select(Study).where(Study.slug == slug))
+        if study is None:
             raise NotFound(f"no study {slug!r}")
-        return jsonify(schemas.openapi_document(kind, slug))
+        return jsonify(schemas.openapi_document(study.kind, slug, study))
 
 
 @bp.get("/studies/<slug>")

@@ -163,6 +163,10 @@ class TrialType:
     def check_answer(self, study: StudyView, body: dict[str, Any]) -> None:
         """Check an answer's values against the study (raise InvalidAnswer naming the field)."""
 
+    def study_answer_schema(self, study: StudyView, schema: dict[str, Any]) -> dict[str, Any]:
+        """Return the answer's JSON Schema narrowed to what `study` accepts."""
+        return schema
+
     def stored(self, body: dict[str, Any]) -> dict[str, Any]:
         """Return the answer columns (of ANSWER_COLUMNS) this type fills from a body."""
         raise NotImplementedError

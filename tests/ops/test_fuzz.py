@@ -166,6 +166,7 @@ def test_schemathesis_with_every_check_finds_nothing_against_a_live_server(
     thread.start()
     base = f"http://127.0.0.1:{server.server_port}"
     st = shutil.which("schemathesis") or str(Path(sys.executable).with_name("schemathesis"))
+    failed: list[str] = []
     try:
         documents = ["/api/v1/openapi.json",
                      *(f"/api/v1/studies/live-{kind}/openapi.json" for kind in kinds)]
@@ -180,7 +181,10 @@ def test_schemathesis_with_every_check_finds_nothing_against_a_live_server(
                 [st, "--config-file", str(config), "run", base + document, "--url", base,
                  "--checks", "all", "--max-examples", "25", "--seed", "1",
                  "--no-color"], capture_output=True, text=True, timeout=900, cwd=tmp_path)
-            assert done.returncode == 0, f"{document}:\n{done.stdout[-6000:]}"
+            if done.returncode != 0:
+                failed.append(f"{document}:\n{done.stdout[-6000:]}")
+        # Every document runs, so one report names all that fail.
+        assert not failed, "\n\n".join(failed)
     finally:
         server.shutdown()
         thread.join()

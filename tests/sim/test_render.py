@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import pybullet as p
 import pytest
 
 from sim.render import macro_block, probe, write_mp4
@@ -224,34 +226,44 @@ def test_edge_blend_softens_a_hard_step() -> None:
     assert row[0] == 0 and row[-1] == 200 and 0 < row[3] < row[4] < 200
 
 
-def _robot_rows(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
-    """Return the rows where the robot or box covers the background."""
-    drawn = np.any(np.abs(frame.astype(int) - background.astype(int)) > 12, axis=-1)
+def _robot_rows(view: Any) -> np.ndarray:
+    """Return the rows where the robot (base included) or the box is drawn, from body ids."""
+    cam = view.camera
+    img = p.getCameraImage(cam.width, cam.height, cam.view, cam.projection,
+                           renderer=p.ER_TINY_RENDERER, physicsClientId=cam.client)
+    ids = np.reshape(np.asarray(img[4], np.int32), (cam.height, cam.width)) & ((1 << 24) - 1)
+    drawn = (ids == view.kin.robot.body) | (ids == view.kin.world.obj)
     return np.where(drawn.any(axis=1))[0]
 
 
 @pytest.mark.slow
 @pytest.mark.render
 def test_the_room_frames_robot_and_box_without_cutting_them(tmp_path: Path) -> None:
-    from sim.view import CompositeCamera
+    from sim.view import open_view
 
-    renderer = SegmentRenderer(RenderSettings(320, 180, 4))
+    renderer = SegmentRenderer(RenderSettings(64, 36, 4))
+    view = open_view(load_scene(), 320, 180, "tiny", tmp_path)
     try:
-        camera = renderer.view.camera
-        assert isinstance(camera, CompositeCamera) and renderer.ctx.scene.look().name == "room"
-        home = renderer.executor.canonical("both_middle")
-        rows = _robot_rows(renderer.view.show(home.q, home.obj), camera.background)
-        assert (rows.max() - rows.min() + 1) / 180 >= 0.6
-        # The motions that lift highest and reach widest never leave the frame.
-        for motion in ("raise_and_lower", "fan", "turn_over_while_move"):
+        assert renderer.ctx.scene.look().name == "room"
+
+        def rows(q: np.ndarray, obj: np.ndarray) -> np.ndarray:
+            view.kin.set_state(q)
+            view.kin.set_object(obj)
+            return _robot_rows(view)
+
+        start = renderer.executor.canonical("none")
+        at_rest = rows(start.q, start.obj)
+        # The poster's frame: the robot behind the table, the box on it.
+        assert (at_rest.max() - at_rest.min() + 1) / 180 >= 0.58
+        # The motions that lift highest or reach widest never leave the frame.
+        for motion in ("raise_and_lower_while_rotate", "raise_and_lower", "fan",
+                       "turn_over_while_move"):
             ex = renderer.executor.run_motion(motion, 1)
-            for i in np.linspace(0, len(ex.trajectory.times) - 1, 7).astype(int):
-                q, obj = ex.sample(int(i))
-                frame = renderer.view.show(q, obj)
-                rect = camera.crop()
-                assert rect is not None and rect[1] > 0, f"{motion} sample {i}: cut at the top"
-                assert _robot_rows(frame, camera.background).min() > 0
+            for i in np.linspace(0, len(ex.trajectory.times) - 1, 13).astype(int):
+                drawn = rows(*ex.sample(int(i)))
+                assert drawn.min() > 0 and drawn.max() < 179, f"{motion} sample {i}: cut"
     finally:
+        view.close()
         renderer.close()
 
 

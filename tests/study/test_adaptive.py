@@ -200,8 +200,8 @@ def test_clips_per_participant_needs_the_adaptive_loop(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.browser
-def test_an_adaptive_rating_session_in_chromium(  # noqa: F811  (the fixtures imported above)
-        served, sqlite_url, page_for, rating_set):
+def test_an_adaptive_rating_session_in_chromium(
+        served, sqlite_url, page_for, rating_set):  # noqa: F811  (fixtures imported above)
     # Hot and cold: the clips the planner offers (it has no "hold stiffly" for heavy).
     browser_study(sqlite_url, "rating", rating_set, "adapt", consent_text="Ratings only.",
                   properties=("hot", "cold"), adaptive=True, clips_per_participant=3)

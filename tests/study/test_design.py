@@ -26,6 +26,9 @@ from study.trial_types import KINDS, trial_type
 
 #: Stimulus keys of several studies made from one manifest (any key must balance alike).
 KEYS = ["", "k1", new_stimulus_key(), new_stimulus_key()]
+#: Test ids of KEYS: the fresh keys differ per process, and pytest-xdist's workers must
+#: collect the same test names.
+KEY_IDS = ["", "k1", "fresh-1", "fresh-2"]
 
 #: The issue's bound on every clip's mean position within its block over 20 arrivals.
 LOW, HIGH = 0.35, 0.65
@@ -94,7 +97,7 @@ def test_first_twenty_arrivals_see_every_clip_mid_block(catalogue_rating: list[d
     assert low >= LOW and high <= HIGH, result.worst_clip
 
 
-@pytest.mark.parametrize("key", KEYS)
+@pytest.mark.parametrize("key", KEYS, ids=KEY_IDS)
 @pytest.mark.parametrize("kind", KINDS)
 def test_positions_are_exact_at_multiples_of_the_balance_unit(
     kind: str, key: str, catalogue_rating: list[dict], recognition_manifest: Path
@@ -131,7 +134,7 @@ def test_the_same_row_differs_between_studies_of_one_manifest(
     assert set(firsts) == set(PROPERTIES)
 
 
-@pytest.mark.parametrize("key", KEYS)
+@pytest.mark.parametrize("key", KEYS, ids=KEY_IDS)
 def test_block_order_stays_a_property_williams_square(catalogue_rating: list[dict],
                                                       key: str) -> None:
     rows = design_rows("rating", catalogue_rating)
@@ -200,7 +203,7 @@ def test_rating_rows_are_property_blocks_from_squares(rating_manifest: Path) -> 
     assert len(hot_orders) == 6  # the 3-clip hot block walks its own square
 
 
-@pytest.mark.parametrize("key", KEYS)
+@pytest.mark.parametrize("key", KEYS, ids=KEY_IDS)
 def test_recognition_rows_balance_ratios_and_properties(recognition_manifest: Path,
                                                         key: str) -> None:
     clips = _clips(recognition_manifest, "recognition")

@@ -39,15 +39,32 @@ def test_answer_schemas_are_the_trial_types_own_structs():
 
 def test_a_study_document_declares_its_own_kind_of_answer_only():
     path = "/api/v1/participants/{token}/trials/{index}"
-    body = schemas.openapi_document()["paths"][path]["post"]["requestBody"]
-    union = body["content"]["application/json"]["schema"]["anyOf"]
-    assert len(union) == len(TRIAL_TYPES)
+    # The study-wide document cannot know a study's kind, so it leaves the answer out.
+    assert path not in schemas.openapi_document()["paths"]
     for kind in TRIAL_TYPES:
         doc = schemas.openapi_document(kind, "s-1")
         schema = doc["paths"][path]["post"]["requestBody"]["content"]["application/json"]
         assert schema["schema"] == {"$ref": f"#/components/schemas/{kind.capitalize()}Answer"}
         slug = doc["paths"]["/api/v1/studies/{slug}"]["get"]["parameters"][0]["schema"]
         assert slug["enum"] == ["s-1"]
+
+
+def test_a_recognition_study_document_offers_that_study_s_choices_only():
+    from types import SimpleNamespace
+
+    from study.trial_types.recognition import offered_choices
+
+    path = "/api/v1/participants/{token}/trials/{index}"
+    plain = SimpleNamespace(offer_groups=None, plausible=False)
+    grouped = SimpleNamespace(offer_groups={"temperature": ["hot", "cold"]}, plausible=True)
+    for study in (plain, grouped):
+        doc = schemas.openapi_document("recognition", "s-1", study)
+        body = doc["paths"][path]["post"]["requestBody"]["content"]["application/json"]
+        fields = body["schema"]["properties"]
+        assert fields["chosen"] == {"enum": offered_choices(study)}
+        assert ("plausible" in fields) is study.plausible
+    assert "temperature" not in offered_choices(plain)
+    assert "temperature" in offered_choices(grouped)
 
 
 def test_document_components_are_the_structs_schemas():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 from collections import Counter
 from collections.abc import Mapping
@@ -114,6 +115,17 @@ class Recognition(TrialType):
                 name: group_label(members) for name, members in study.offer_groups.items()
             }
         return fields
+
+    def study_answer_schema(self, study: StudyView, schema: dict[str, Any]) -> dict[str, Any]:
+        """Return the answer schema with this study's choices, and plausible only if it asks."""
+        narrowed = copy.deepcopy(schema)
+        fields = narrowed["properties"]
+        fields["chosen"] = {"enum": offered_choices(study)}
+        if study.plausible:
+            fields["plausible"]["items"] = {"enum": offered_choices(study)}
+        else:
+            del fields["plausible"]
+        return narrowed
 
     def check_answer(self, study: StudyView, body: dict[str, Any]) -> None:
         """Refuse a choice outside the offered ones, and plausible ones the study did not ask."""
