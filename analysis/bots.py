@@ -321,7 +321,10 @@ class Walker:
 
     def _join(self) -> Generator[Call | Wait, Reply | None, bool]:
         """Join the study; return whether it worked."""
-        body: dict[str, Any] = {"external_id": self.external_id} if self.external_id else {}
+        # The external id doubles as the recruiter session id: the proof that lets a rerun
+        # with the same seed resume its earlier sessions instead of being refused (409).
+        body: dict[str, Any] = ({"external_id": self.external_id, "session_id": self.external_id}
+                                if self.external_id else {})
         headers = ({BOT_CREDENTIAL_HEADER: self.bot_credential}
                    if self.simulated and self.bot_credential else {})
         self.flagged = bool(headers) or not self.simulated
@@ -632,10 +635,15 @@ class BotSummary:
     unknown_utilities: tuple[str, ...] = field(default_factory=tuple)
     checks: tuple[str, ...] = field(default_factory=tuple)
     unflagged: int = 0
+    #: Participants whose join found the session an earlier run (same seed) had started.
+    resumed: int = 0
 
     def message(self) -> str:
         """Return one line for the CLI."""
         text = f"{self.participants} simulated participants gave {self.answers} answers"
+        if self.resumed:
+            text += (f" ({self.resumed} of them resumed the sessions an earlier run with the "
+                     "same seed had started, so only their remaining answers count)")
         if self.unknown_utilities:
             text += (f"; {len(self.unknown_utilities)} clips had no true utility and were "
                      "rated as neutral (0)")
@@ -815,4 +823,5 @@ def run_bots(
         completion_codes=tuple(w.completion_code for w in walkers if w.completion_code),
         unknown_utilities=tuple(sorted({c for b in bots for c in b.unknown})),
         checks=tuple(sorted({name for w in walkers for name in w.checks})),
-        unflagged=sum(not w.flagged for w in walkers))
+        unflagged=sum(not w.flagged for w in walkers),
+        resumed=sum(w.created is False for w in walkers))

@@ -286,6 +286,20 @@ def test_bots_join_flagged_and_refused_steps_show_in_the_summary(
     assert people["simulated"].astype(bool).all()
 
 
+def test_a_rerun_with_the_same_seed_resumes_and_says_so(
+    tmp_path: Path, served: tuple[str, str], true_table: Path
+) -> None:
+    base, db = served
+    _rating_study(tmp_path, db, "again")
+    first = _bots(base, db, "again", true_table, 3, 5)
+    assert "resumed" not in first
+    again = _bots(base, db, "again", true_table, 3, 5)
+    # The same seeded bots prove who they are with their session id and resume (finished
+    # sessions give no more answers), and the summary says so instead of counting anew.
+    assert "3 simulated participants gave 0 answers (3 of them resumed" in again
+    assert len(study_frames(db, "again")["participants"]) == 3
+
+
 def test_an_unknown_must_fail_step_is_refused_by_name() -> None:
     result = CliRunner().invoke(bots_command, ["--study", "x", "--must-fail", "replay,late"])
     assert result.exit_code == 2 and "unknown 'late'" in result.output
