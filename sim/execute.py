@@ -116,7 +116,7 @@ class Executor:
         for side in ARMS:
             h = INDEX[f"hand_{side}"]
             vel[h] = min(lim.velocity[h], slowest) if hands else lim.velocity[h]
-        return Limits(vel, lim.acceleration, lim.jerk)
+        return Limits(vel, lim.acceleration, lim.jerk, lower=lim.lower, upper=lim.upper)
 
     def approach(self) -> Execution:
         """Plan PAL's home pose → the plans' start pose, slowly and clear of the scene."""

@@ -45,7 +45,7 @@ def frame_rotation(fingers: Sequence[float], palm: Sequence[float]) -> np.ndarra
 
 
 def joint_limits(kin: Kinematics) -> Limits:
-    """Return per-joint limits: the description's velocities, the scene's accelerations.
+    """Return per-joint limits: the description's velocities and soft ranges, the scene's accelerations.
 
     A hand's closure moves no faster than its slowest Hey5 actuator allows, whatever share
     of the limits a sub-goal moves at.
@@ -64,7 +64,10 @@ def joint_limits(kin: Kinematics) -> Limits:
         acc.append(lim[f"{group}_acceleration"])
         jerk.append(lim[f"{group}_jerk"])
     hands = np.array([n.startswith("hand_") for n in DOF])
-    return Limits(np.array(vel), np.array(acc), np.array(jerk), hands)
+    soft = kin.robot.description
+    lower = np.array([soft[n].soft_lower if n in soft else -np.inf for n in DOF])
+    upper = np.array([soft[n].soft_upper if n in soft else np.inf for n in DOF])
+    return Limits(np.array(vel), np.array(acc), np.array(jerk), hands, lower, upper)
 
 
 def vec3(values: Any) -> tuple[float, float, float]:

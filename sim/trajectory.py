@@ -13,7 +13,7 @@ from typing import Protocol, TypeAlias
 import numpy as np
 from ruckig import InputParameter, Result, Ruckig
 from ruckig import Trajectory as RuckigTrajectory
-from scipy.interpolate import CubicSpline
+from scipy.interpolate import CubicSpline, PchipInterpolator
 
 
 class Subgoal(Protocol):
@@ -58,13 +58,18 @@ class Limits:
     #: Joints a sub-goal's speed share leaves at their full limits (slow actuators such as
     #: a hand, whose own limit already sets its pace); None: every joint is scaled.
     unscaled: np.ndarray | None = None
+    #: Per-joint position range a path between waypoints must stay inside (the soft
+    #: limits); None, or infinite entries: unbounded.
+    lower: np.ndarray | None = None
+    upper: np.ndarray | None = None
 
     def scaled(self, speed: float) -> Limits:
         """Return the limits a sub-goal moving at this share of them uses."""
         share = np.full(len(self.velocity), float(speed))
         if self.unscaled is not None:
             share[self.unscaled] = 1.0
-        return Limits(self.velocity * share, self.acceleration * share, self.jerk * share)
+        return Limits(self.velocity * share, self.acceleration * share, self.jerk * share,
+                      lower=self.lower, upper=self.upper)
 
 
 @dataclass(frozen=True)
@@ -111,6 +116,9 @@ class PathSegment:
 
     A cubic spline through the waypoints, parametrised by s in [0, 1], is followed with a
     one-dimensional ruckig profile for s whose limits keep every joint inside its own.
+    Where the spline would swing past a position limit (waypoints solved on a joint's
+    limit), a shape-preserving cubic is used instead: between two waypoints it stays
+    within their values, so waypoints inside the limits keep the whole path inside.
     """
 
     def __init__(self, waypoints: np.ndarray, limits: Limits, speed: float, motion: str,
@@ -121,8 +129,8 @@ class PathSegment:
             raise UnreachableSubgoal(motion, name, "the path has no length")
         knots /= knots[-1]
         keep = np.concatenate([[True], np.diff(knots) > 1e-9])
-        self.spline = CubicSpline(knots[keep], waypoints[keep], bc_type="natural")
         s = np.linspace(0.0, 1.0, 400)
+        self.spline = _path_spline(knots[keep], waypoints[keep], s, limits)
         d1 = np.abs(self.spline(s, 1)).max(axis=0) + 1e-9
         d2 = np.abs(self.spline(s, 2)).max(axis=0) + 1e-9
         scaled = limits.scaled(speed)
@@ -139,6 +147,23 @@ class PathSegment:
         """Return the joint configuration at time t (as a 1-tuple, like ruckig)."""
         s = float(np.clip(self.profile.at_time(t)[0][0], 0.0, 1.0))
         return (np.asarray(self.spline(s)),)
+
+
+#: Waypoints this close (rad, m) to a position limit may hide an overshoot between samples.
+LIMIT_MARGIN = 1e-3
+
+
+def _path_spline(knots: np.ndarray, waypoints: np.ndarray, s: np.ndarray,
+                 limits: Limits) -> CubicSpline | PchipInterpolator:
+    """Return the smoothest interpolant of the waypoints that keeps inside the position limits."""
+    spline = CubicSpline(knots, waypoints, bc_type="natural")
+    if limits.lower is None or limits.upper is None:
+        return spline
+    lower, upper = limits.lower + LIMIT_MARGIN, limits.upper - LIMIT_MARGIN
+    points = spline(s)
+    if np.all(points >= lower) and np.all(points <= upper):
+        return spline
+    return PchipInterpolator(knots, waypoints)
 
 
 Segment: TypeAlias = "RuckigTrajectory | PathSegment"

@@ -284,9 +284,9 @@ def test_element_study_bots_fit_a_model_the_planner_uses(
         objective_changes,
         plan_keys,
     )
-    from study.trial_types.element_recognition import KIND as ELEMENT_KIND
     from planner.recognition import load_recognition_model
     from study.db import upgrade
+    from study.trial_types.element_recognition import KIND as ELEMENT_KIND
 
     _needs_the_recognition_model()
     n = 6
@@ -393,8 +393,8 @@ def test_the_bots_command_answers_an_element_study(
     tmp_path: Path, rating_manifest: Callable[[Path, tuple[Clip, ...]], Path],
 ) -> None:
     from analysis.orchestrate.loop import create_study
-    from study.trial_types.element_recognition import KIND as ELEMENT_KIND
     from study.db import upgrade
+    from study.trial_types.element_recognition import KIND as ELEMENT_KIND
 
     database = f"sqlite:///{tmp_path / 'bots.db'}"
     manifest = rating_manifest(tmp_path / "clips", ELEMENT_CLIPS[:2])

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from sim.execute import Executor
-from sim.poses import frame_rotation
 from sim.kinematics import Kinematics, arm_slice, pose
+from sim.poses import frame_rotation
 from sim.robot import KEEP_JOINTS, reduced_urdf_text
 
 

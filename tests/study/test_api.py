@@ -445,10 +445,16 @@ def test_tokens_are_128_bit_and_unique(client, new_study, rating_manifest):
     assert len(tokens) == 20 and all(len(t) == 22 for t in tokens)  # 16 bytes, base64url
 
 
-def test_openapi_describes_every_participant_endpoint(client):
+def test_openapi_describes_every_participant_endpoint(client, new_study, rating_manifest):
     doc = client.get(f"{API}/openapi.json").get_json()
     assert doc["openapi"].startswith("3.1")
     ops = {(path, method) for path, item in doc["paths"].items() for method in item}
+    # The answer's body depends on the study's kind: a study's own document describes it.
+    slug = new_study("rating", rating_manifest)
+    own = client.get(f"{API}/studies/{slug}/openapi.json").get_json()
+    answer = ("/api/v1/participants/{token}/trials/{index}", "post")
+    assert answer not in ops and answer[1] in own["paths"][answer[0]]
+    ops.add(answer)
     assert ops == {
         ("/api/v1/studies/{slug}", "get"),
         ("/api/v1/studies/{slug}/participants", "post"),
@@ -469,7 +475,7 @@ def test_openapi_describes_every_participant_endpoint(client):
         "minimum": -3,
         "maximum": 3,
     }
-    # The eight properties, and whatever group names the type may offer besides (C12).
+    # The eight properties, and whatever group names the type may offer besides.
     assert set(PROPERTIES) <= set(schemas["RecognitionAnswer"]["properties"]["chosen"]["enum"])
     for path, item in doc["paths"].items():
         for method, op in item.items():
