@@ -13,7 +13,7 @@ from typing import Protocol, TypeAlias
 import numpy as np
 from ruckig import InputParameter, Result, Ruckig
 from ruckig import Trajectory as RuckigTrajectory
-from scipy.interpolate import CubicSpline, PchipInterpolator
+from scipy.interpolate import CubicSpline, PchipInterpolator, PPoly
 
 
 class Subgoal(Protocol):
@@ -154,16 +154,23 @@ LIMIT_MARGIN = 1e-3
 
 
 def _path_spline(knots: np.ndarray, waypoints: np.ndarray, s: np.ndarray,
-                 limits: Limits) -> CubicSpline | PchipInterpolator:
-    """Return the smoothest interpolant of the waypoints that keeps inside the position limits."""
+                 limits: Limits) -> PPoly:
+    """Return a cubic through the waypoints, shape-preserving for joints it would push out.
+
+    Joints the natural spline keeps inside their position limits keep it (smoothest); the
+    others take the shape-preserving cubic, which cannot pass a limit the waypoints respect.
+    """
     spline = CubicSpline(knots, waypoints, bc_type="natural")
     if limits.lower is None or limits.upper is None:
         return spline
-    lower, upper = limits.lower + LIMIT_MARGIN, limits.upper - LIMIT_MARGIN
     points = spline(s)
-    if np.all(points >= lower) and np.all(points <= upper):
+    out = np.any((points < limits.lower + LIMIT_MARGIN)
+                 | (points > limits.upper - LIMIT_MARGIN), axis=0)
+    if not out.any():
         return spline
-    return PchipInterpolator(knots, waypoints)
+    coeffs = spline.c.copy()
+    coeffs[:, :, out] = PchipInterpolator(knots, waypoints).c[:, :, out]
+    return PPoly(coeffs, spline.x)
 
 
 Segment: TypeAlias = "RuckigTrajectory | PathSegment"
