@@ -45,7 +45,7 @@ def frame_rotation(fingers: Sequence[float], palm: Sequence[float]) -> np.ndarra
 
 
 def joint_limits(kin: Kinematics) -> Limits:
-    """Return per-joint limits: the description's speeds and soft ranges, the scene's rest.
+    """Return per-joint limits: ranges and speeds from the description, the rest from the scene.
 
     A hand's closure moves no faster than its slowest Hey5 actuator allows, whatever share
     of the limits a sub-goal moves at.

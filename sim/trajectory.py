@@ -149,8 +149,8 @@ class PathSegment:
         return (np.asarray(self.spline(s)),)
 
 
-#: Waypoints this close (rad, m) to a position limit may hide an overshoot between samples.
-LIMIT_MARGIN = 1e-3
+#: A spline this far (rad, m) past a position limit overshoots it (not rounding).
+LIMIT_MARGIN = 1e-6
 
 
 def _path_spline(knots: np.ndarray, waypoints: np.ndarray, s: np.ndarray,
@@ -164,8 +164,8 @@ def _path_spline(knots: np.ndarray, waypoints: np.ndarray, s: np.ndarray,
     if limits.lower is None or limits.upper is None:
         return spline
     points = spline(s)
-    out = np.any((points < limits.lower + LIMIT_MARGIN)
-                 | (points > limits.upper - LIMIT_MARGIN), axis=0)
+    out = np.any((points < limits.lower - LIMIT_MARGIN)
+                 | (points > limits.upper + LIMIT_MARGIN), axis=0)
     if not out.any():
         return spline
     coeffs = spline.c.copy()

@@ -17,11 +17,13 @@ from click.testing import CliRunner
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from planner.catalogue import load_catalogue
+from planner.catalogue import Motion, load_catalogue
+from planner.common.method import DEFAULT_RATIOS, PROPERTIES
 from planner.generator import plan_sequence
 from planner.plan import TRANSITION, Plan
 from planner.timings import load_timings
 from sim.execute import Executor
+from sim.execution import Execution
 from sim.export_motion import (
     DECIMALS,
     MotionExporter,
@@ -521,3 +523,45 @@ def test_the_scene_file_holds_the_table_and_box_in_base_footprint() -> None:
         list(scene.object_xyz("initial")))
     assert [float(v) for v in lines[box + 5].split()] == pytest.approx(
         list(scene.object_size))
+
+
+class _MemoExecutor(Executor):
+    """An Executor that plans each element and regrasp once (plans share most of them)."""
+
+    def __init__(self, ex: Executor) -> None:
+        super().__init__(ex.kin, ex.data, ex.catalogue)
+        self._runs: dict[tuple, Execution] = {}
+
+    def run_motion(self, motion: Motion | str, repetitions: int = 1,
+                   hold_in: str | None = None) -> Execution:
+        """Return the cached run of a motion, planning it the first time."""
+        key = ("motion", getattr(motion, "id", motion), repetitions, hold_in)
+        if key not in self._runs:
+            self._runs[key] = super().run_motion(motion, repetitions, hold_in)
+        return self._runs[key]
+
+    def run_transition(self, from_hold: str, to_hold: str) -> Execution:
+        """Return the cached run of a regrasp, planning it the first time."""
+        key = ("transition", from_hold, to_hold)
+        if key not in self._runs:
+            self._runs[key] = super().run_transition(from_hold, to_hold)
+        return self._runs[key]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("transitions", ["measured", "none"])
+def test_every_plan_of_plan_all_exports(executor: Executor, transitions: str) -> None:
+    """Each plan `plan --all` makes exports inside the soft limits, at either transition mode."""
+    exporter = MotionExporter(_MemoExecutor(executor), load_catalogue())
+    soft = _soft()
+    for prop in PROPERTIES:
+        for ratio in DEFAULT_RATIOS:
+            plan = plan_sequence(prop, ratio, timings=load_timings(), transitions=transitions)
+            motion = exporter.plan(plan)
+            text = play_motion2_yaml([motion], limits=urdf_limits())
+            m = _motions(text)[motion.key]
+            written = np.array(m["positions"]).reshape(len(m["times_from_start"]), -1)
+            for j, name in enumerate(motion.joints):
+                lo, hi = soft[name]
+                assert lo <= written[:, j].min() and written[:, j].max() <= hi, (
+                    prop, ratio, transitions, name)
