@@ -321,7 +321,11 @@ def test_all_writes_every_element_and_regrasp_with_its_timing(tmp_path: Path) ->
     expected |= {f"regrasp {t.from_hold} to {t.to_hold}": timings.transitions[
         (t.from_hold, t.to_hold)] for t in catalogue.transitions}
     files = {p.stem: p for p in out.glob("*.csv")}
-    assert len(files) == len(expected)
+    # Besides the elements and regrasps: the approach from home and a reset per transport.
+    extra = {name for name in files
+             if name == "propcomm_approach" or name.startswith("propcomm_reset_after_")}
+    assert "propcomm_approach" in extra and len(extra) > 1
+    assert len(files) - len(extra) == len(expected)
     for name, seconds in expected.items():
         key = "propcomm_" + "_".join("".join(c if c.isalnum() else " " for c in name).split())
         rows = list(csv.reader(files[key.lower()].open()))
