@@ -467,11 +467,18 @@ def test_a_clip_that_will_not_play_is_recorded_and_does_not_trap(
     ]
     manifest = write_manifest(tmp_path / "broken", "rating", clips, scene)
     new_study(sqlite_url, "rating", manifest, "broken")
-    # Damaged on disk after the study was created (creation checks every checksum).
-    (manifest.parent / "rating-hot-fan-r1.mp4").write_bytes(b"this is not a video" * 50)
     page = page_for()
     page.goto(f"{served.url}/s/broken")
     page.click("#start")
+    page.locator("#step-consent").wait_for(state="visible")
+    # The keyed order decides which clip comes first: damage that one on disk, after the
+    # study was created (creation checks every checksum) and before the page loads it.
+    from study.participant.service import trials_of
+
+    with session_factory(sqlite_url)() as session:
+        [person] = session.scalars(select(Participant)).all()
+        first = trials_of(person)[0].clip_id
+    (manifest.parent / f"{first}.mp4").write_bytes(b"this is not a video" * 50)
     consent_and_demographics(page, "voluntary", familiarisation=0)
     wait_for_trial(page, 1)
     page.locator("#playback-error").wait_for(state="visible")
@@ -493,7 +500,7 @@ def test_a_clip_that_will_not_play_is_recorded_and_does_not_trap(
     broken, fine = person.responses
     assert (broken.rating, broken.playback_errors, broken.watched_fraction) == (-1, 2, 0.0)
     assert (fine.rating, fine.playback_errors, fine.watched_fraction) == (1, 0, 1.0)
-    assert broken.clip_id == "rating-hot-fan-r1" and broken.rt_ms is not None
+    assert broken.clip_id == first and broken.rt_ms is not None
 
 
 def test_an_early_answer_is_sent_again_after_the_servers_wait(
