@@ -526,8 +526,8 @@ def test_an_early_answer_is_sent_again_after_the_servers_wait(
     assert (answer.rating, answer.playback_errors) == (2, 0)
     assert (answer.answered_at - answer.served_at).total_seconds() >= 2.5 - VIEWING_TOLERANCE_S
     # The only failed requests were the refused early sends (and Chromium's note of them).
-    refused = [e for e in page.errors if e.startswith("422 ")]
-    assert refused and all(e.startswith("422 ") or "status of 422" in e for e in page.errors)
+    refused = [e for e in page.errors if e.startswith("409 ")]
+    assert refused and all(e.startswith("409 ") or "status of 409" in e for e in page.errors)
 
 
 def test_a_catch_trial_shows_its_instruction(served, sqlite_url, page_for, recognition_set):
