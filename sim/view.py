@@ -234,8 +234,10 @@ class Shadows:
                 continue
             soft = img.crop((x0, y0, x1, y1)).filter(blur).resize(
                 (fx1 - fx0, fy1 - fy0), Image.Resampling.BILINEAR,
-                box=(fx0 * self.scale - x0, fy0 * self.scale - y0,
-                     fx1 * self.scale - x0, fy1 * self.scale - y0))
+                # fx0 >= x0 / scale, so the offsets are >= 0 but for rounding, which Pillow
+                # refuses ("box offset can't be negative"): clamp that rounding away.
+                box=(max(0.0, fx0 * self.scale - x0), max(0.0, fy0 * self.scale - y0),
+                     min(x1 - x0, fx1 * self.scale - x0), min(y1 - y0, fy1 * self.scale - y0)))
             cover = np.asarray(soft, np.uint8)
             np.maximum(out, np.where(seen[fy0:fy1, fx0:fx1], cover, 0), out=out)
         # Darkness in 256ths: full cover darkens by the look's strength.
