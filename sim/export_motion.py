@@ -62,21 +62,6 @@ KEY_PREFIX = "propcomm_"
 #: The motion from PAL's home pose to where every plan starts.
 APPROACH_KEY = KEY_PREFIX + "approach"
 #: ROS 2 message definition of sensor_msgs/msg/JointState with its dependencies.
-JOINT_STATE_MSGDEF = """\
-std_msgs/Header header
-string[] name
-float64[] position
-float64[] velocity
-float64[] effort
-================================================================================
-MSG: std_msgs/Header
-builtin_interfaces/Time stamp
-string frame_id
-================================================================================
-MSG: builtin_interfaces/Time
-int32 sec
-uint32 nanosec
-"""
 _HEADER_MSGDEF = """\
 ================================================================================
 MSG: std_msgs/Header
@@ -87,6 +72,13 @@ MSG: builtin_interfaces/Time
 int32 sec
 uint32 nanosec
 """
+JOINT_STATE_MSGDEF = """\
+std_msgs/Header header
+string[] name
+float64[] position
+float64[] velocity
+float64[] effort
+""" + _HEADER_MSGDEF
 _POSE_MSGDEF = """\
 ================================================================================
 MSG: geometry_msgs/Point
