@@ -3,27 +3,21 @@ and the recognition statistics (cluster bootstrap, Hu, GEE) on 20 and 200 partic
 
 from __future__ import annotations
 
-import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager, nullcontext
-from pathlib import Path
 
-# Run as a script, bench/ leads sys.path and this file's name would shadow the package.
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+import numpy as np
+import pandas as pd
 
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
-
-from analysis import utilities as utilities_module  # noqa: E402
-from analysis.blas import blas_threads  # noqa: E402
-from analysis.recognition import analyse_recognition  # noqa: E402
-from analysis.simulate import simulate_ratings  # noqa: E402
-from analysis.utilities import bootstrap_ci, fit_mixed  # noqa: E402
-from planner.catalogue import load_catalogue  # noqa: E402
-from planner.common.method import DEFAULT_RATIOS, PROPERTIES  # noqa: E402
-from planner.utilities import TABLE2_PATH, load_utilities  # noqa: E402
+from analysis import utilities as utilities_module
+from analysis.blas import blas_threads
+from analysis.recognition import analyse_recognition
+from analysis.simulate import simulate_ratings
+from analysis.utilities import bootstrap_ci, fit_mixed
+from planner.catalogue import load_catalogue
+from planner.common.method import DEFAULT_RATIOS, PROPERTIES
+from planner.utilities import TABLE2_PATH, load_utilities
 
 TARGET_S = 5.0
 
