@@ -367,7 +367,7 @@ def load_recognition_answers(path: str | Path) -> Answers:
 
 
 def study_export(database_url: str, slug: str) -> tuple[dict[str, pd.DataFrame], StudySettings]:
-    """Return a study's export frames and its settings (defaults for an older export)."""
+    """Return a study's export frames and its settings (the defaults where it records none)."""
     from sqlalchemy.exc import OperationalError, ProgrammingError
 
     from study.export import export_frames  # type: ignore[import-not-found]

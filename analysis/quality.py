@@ -115,7 +115,7 @@ class StudySettings:
 
 
 def study_settings(data: Any, source: str) -> StudySettings:
-    """Return the settings of a study export's `study` object (None: an older export)."""
+    """Return the settings of a study export's `study` object (None: the defaults)."""
     if data is None:
         return StudySettings(policy=ExclusionPolicy(source=f"{source}: defaults"))
     if not isinstance(data, Mapping):

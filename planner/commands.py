@@ -11,15 +11,19 @@ from typing import Any
 import click
 
 from planner.catalogue import Catalogue, load_catalogue
-from planner.common.method import DEFAULT_RATIOS as RATIOS
-from planner.common.options import number_list
+from planner.common.method import TRANSITION_MODES
+from planner.common.options import (
+    DEFAULT_RATIOS_TEXT,
+    number_list,
+    objective_options,
+    require_model,
+    transitions_option,
+)
 from planner.generator import ALGORITHMS, plan_sequence
 from planner.holds import INITIAL_HOLD
 from planner.plan import (
     CATEGORY_RULE,
     NO_TRANSITIONS_NOTE,
-    OBJECTIVES,
-    TRANSITION_MODES,
     Plan,
     PlanChange,
     describe_sequence,
@@ -37,7 +41,6 @@ from planner.utilities import (
     load_utilities,
 )
 
-DEFAULT_RATIOS = ",".join(f"{r:g}" for r in RATIOS)
 ANALYSIS_TABLE = "utility_table.json"
 
 
@@ -99,36 +102,10 @@ def _context(utilities: str | None) -> tuple[Catalogue, Timings, UtilityTable]:
     return catalogue, load_timings(), _table_from(utilities, catalogue)
 
 
-def transitions_option(func: Callable[..., Any]) -> Callable[..., Any]:
-    """Add --transitions measured|none to a command."""
-    return click.option(
-        "--transitions", type=click.Choice(TRANSITION_MODES), default="measured",
-        show_default=True,
-        help="measured: plan and time the regrasps between holds; none: the published "
-             "planner, a sequence takes the sum of its elements' times (sim still "
-             "regrasps when rendering).")(func)
-
-
-def objective_options(func: Callable[..., Any]) -> Callable[..., Any]:
-    """Add --objective utility|recognition and --model FILE to a command."""
-    func = click.option(
-        "--model", "model_path", metavar="FILE",
-        help="Recognition model JSON (analyze recognition-model's recognition_model.json). "
-             "Required by --objective recognition; with either objective, plans then show "
-             "the predicted recognition and the top two confusions.")(func)
-    return click.option(
-        "--objective", type=click.Choice(OBJECTIVES), default="utility", show_default=True,
-        help="utility: the published objective, the highest summed utility; recognition: "
-             "the highest probability the model predicts that the target is chosen "
-             "(branch and bound, proven optimal).")(func)
-
-
 def load_model_option(objective: str, model_path: str | None,
                       catalogue: Catalogue) -> RecognitionModel | None:
     """Return the --model file's model, refusing --objective recognition without one."""
-    if objective == "recognition" and model_path is None:
-        raise click.UsageError("--objective recognition needs --model FILE (a recognition "
-                               "model, e.g. from `propcomm analyze recognition-model`).")
+    require_model(objective, model_path)
     return None if model_path is None else load_recognition_model(model_path, catalogue)
 
 
@@ -157,7 +134,7 @@ def _mode_differences(plans: list[Plan], others: list[Plan]) -> list[str]:
 @click.option("--ratio", type=float, help="Time ratio (allowed / default duration), >= 1.")
 @click.option("--all", "all_", is_flag=True,
               help="Plan every property (or the --category) at every ratio.")
-@click.option("--ratios", default=DEFAULT_RATIOS, show_default=True,
+@click.option("--ratios", default=DEFAULT_RATIOS_TEXT, show_default=True,
               help="Ratios for --all, comma-separated.")
 @click.option("--algorithm", type=click.Choice(ALGORITHMS), default="exact", show_default=True,
               help="exact: the fast search (branch and bound under --objective recognition); "
@@ -355,7 +332,7 @@ def format_changes(changes: list[PlanChange]) -> str:
 @utilities.command("diff")
 @click.argument("old")
 @click.argument("new")
-@click.option("--ratios", default=DEFAULT_RATIOS, show_default=True)
+@click.option("--ratios", default=DEFAULT_RATIOS_TEXT, show_default=True)
 @transitions_option
 def diff(old: str, new: str, ratios: str, transitions: str) -> None:
     """List every property x ratio whose plan sequence changes from table OLD to table NEW."""

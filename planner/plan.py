@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 from planner.catalogue import SCHEMA_VERSION, STAGES, Catalogue, load_catalogue
 from planner.common.files import FileFormatError, check_header, read_json, write_json
-from planner.common.method import DEFAULT_RATIOS
+from planner.common.method import DEFAULT_RATIOS, OBJECTIVES, TRANSITION_MODES
 
 if TYPE_CHECKING:
     from planner.recognition import RecognitionModel
@@ -20,16 +20,10 @@ if TYPE_CHECKING:
 
 KIND = "propcomm.plan"
 TRANSITION = "transition"
-#: measured: regrasps between holds are planned and timed; none: the published planner,
-#: a sequence's duration is the sum of its elements' (sim still regrasps when rendering).
-TRANSITION_MODES = ("measured", "none")
 #: What a plan made without transitions says about its durations.
 NO_TRANSITIONS_NOTE = ("planned without transitions: durations exclude the regrasps sim "
                        "inserts where an element starts from another hold than the last left")
 PLAN_STAGES = (*STAGES, TRANSITION)
-#: utility: the published objective, the highest summed utility; recognition: the highest
-#: probability a recognition model predicts that the viewer chooses the target.
-OBJECTIVES = ("utility", "recognition")
 #: How a plan for a property group scores utilities (stated in the plan JSON and the help).
 CATEGORY_RULE = ("utility of a group = the mean over its members of each element's utility "
                  "(an element a member's table does not rate counts 0, the neutral point); "

@@ -61,69 +61,42 @@ JOIN_TOLERANCE = 1e-6
 KEY_PREFIX = "propcomm_"
 #: The motion from PAL's home pose to where every plan starts.
 APPROACH_KEY = KEY_PREFIX + "approach"
-#: ROS 2 message definition of sensor_msgs/msg/JointState with its dependencies.
-_HEADER_MSGDEF = """\
-================================================================================
-MSG: std_msgs/Header
-builtin_interfaces/Time stamp
-string frame_id
-================================================================================
-MSG: builtin_interfaces/Time
-int32 sec
-uint32 nanosec
-"""
-JOINT_STATE_MSGDEF = """\
-std_msgs/Header header
-string[] name
-float64[] position
-float64[] velocity
-float64[] effort
-""" + _HEADER_MSGDEF
-_POSE_MSGDEF = """\
-================================================================================
-MSG: geometry_msgs/Point
-float64 x
-float64 y
-float64 z
-================================================================================
-MSG: geometry_msgs/Quaternion
-float64 x
-float64 y
-float64 z
-float64 w
-"""
-#: geometry_msgs/msg/PoseStamped and tf2_msgs/msg/TFMessage with their dependencies.
-POSE_STAMPED_MSGDEF = """\
-std_msgs/Header header
-geometry_msgs/Pose pose
-================================================================================
-MSG: geometry_msgs/Pose
-geometry_msgs/Point position
-geometry_msgs/Quaternion orientation
-""" + _POSE_MSGDEF + _HEADER_MSGDEF
-TF_MESSAGE_MSGDEF = """\
-geometry_msgs/TransformStamped[] transforms
-================================================================================
-MSG: geometry_msgs/TransformStamped
-std_msgs/Header header
-string child_frame_id
-geometry_msgs/Transform transform
-================================================================================
-MSG: geometry_msgs/Transform
-geometry_msgs/Vector3 translation
-geometry_msgs/Quaternion rotation
-================================================================================
-MSG: geometry_msgs/Vector3
-float64 x
-float64 y
-float64 z
-================================================================================
-MSG: geometry_msgs/Quaternion
-float64 x
-float64 y
-float64 z
-float64 w
-""" + _HEADER_MSGDEF
+#: The line that sets off each dependency in a ROS 2 message definition (as rosbag2 writes).
+_SEPARATOR = "=" * 80
+
+
+def _lines(*lines: str) -> str:
+    """Return the lines of a message definition, each ended by a newline."""
+    return "".join(f"{line}\n" for line in lines)
+
+
+def _msg(name: str, *fields: str) -> str:
+    """Return one dependency's block of a ROS 2 message definition."""
+    return _lines(_SEPARATOR, f"MSG: {name}", *fields)
+
+
+_XYZ = ("float64 x", "float64 y", "float64 z")
+_HEADER_MSGDEF = (
+    _msg("std_msgs/Header", "builtin_interfaces/Time stamp", "string frame_id")
+    + _msg("builtin_interfaces/Time", "int32 sec", "uint32 nanosec"))
+_QUATERNION_MSGDEF = _msg("geometry_msgs/Quaternion", *_XYZ, "float64 w")
+#: ROS 2 message definitions, each with its dependencies: sensor_msgs/msg/JointState,
+#: geometry_msgs/msg/PoseStamped and tf2_msgs/msg/TFMessage.
+JOINT_STATE_MSGDEF = _lines(
+    "std_msgs/Header header", "string[] name", "float64[] position", "float64[] velocity",
+    "float64[] effort") + _HEADER_MSGDEF
+POSE_STAMPED_MSGDEF = (
+    _lines("std_msgs/Header header", "geometry_msgs/Pose pose")
+    + _msg("geometry_msgs/Pose", "geometry_msgs/Point position",
+           "geometry_msgs/Quaternion orientation")
+    + _msg("geometry_msgs/Point", *_XYZ) + _QUATERNION_MSGDEF + _HEADER_MSGDEF)
+TF_MESSAGE_MSGDEF = (
+    _lines("geometry_msgs/TransformStamped[] transforms")
+    + _msg("geometry_msgs/TransformStamped", "std_msgs/Header header",
+           "string child_frame_id", "geometry_msgs/Transform transform")
+    + _msg("geometry_msgs/Transform", "geometry_msgs/Vector3 translation",
+           "geometry_msgs/Quaternion rotation")
+    + _msg("geometry_msgs/Vector3", *_XYZ) + _QUATERNION_MSGDEF + _HEADER_MSGDEF)
 JOINT_STATES_TOPIC = "/joint_states"
 PLAN_TOPIC = "/propcomm/plan"
 BOX_POSE_TOPIC = "/propcomm/box_pose"

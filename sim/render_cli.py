@@ -11,11 +11,13 @@ from typing import Any
 
 import click
 
-from planner.common.method import DEFAULT_RATIOS as RATIOS
-from planner.common.options import number_list
-from planner.plan import OBJECTIVES, TRANSITION_MODES
-
-DEFAULT_RATIOS = ",".join(f"{r:g}" for r in RATIOS)
+from planner.common.options import (
+    DEFAULT_RATIOS_TEXT,
+    number_list,
+    objective_options,
+    require_model,
+    transitions_option,
+)
 
 
 def _split(text: str | None) -> list[str]:
@@ -64,15 +66,6 @@ def _speed_option(func: Callable[..., Any]) -> Callable[..., Any]:
         "--playback-speed", "playback_speed", type=float, default=1.0, show_default=True,
         help="Render the same motion S times faster in clip time (for unattended simulated "
              "runs, whose participants must watch every clip to its end); 1 = real time.")(func)
-
-
-def _transitions_option(func: Callable[..., Any]) -> Callable[..., Any]:
-    """Add --transitions measured|none (as on `propcomm plan`)."""
-    return click.option(
-        "--transitions", type=click.Choice(TRANSITION_MODES), default="measured",
-        show_default=True,
-        help="Plan with measured regrasps between holds, or none (the published planner; "
-             "the clips still show the regrasps the robot needs).")(func)
 
 
 def _settings(width: int | None, height: int | None, fps: int | None, renderer: str | None,
@@ -176,18 +169,13 @@ def _shared(plans: Any) -> list[str]:
 @render.command("recognition-set")
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Folder for the clips and manifest.json.")
-@click.option("--ratios", default=DEFAULT_RATIOS, show_default=True,
+@click.option("--ratios", default=DEFAULT_RATIOS_TEXT, show_default=True,
               help="Comma-separated time ratios.")
 @click.option("--properties", help="Comma-separated properties (default: all in the table).")
 @click.option("--utilities", metavar="FILE",
               help="Utility table the planner uses (default: active, else Table II).")
-@_transitions_option
-@click.option("--objective", type=click.Choice(OBJECTIVES), default="utility",
-              show_default=True,
-              help="What the plans maximise: utility (published) or recognition, the "
-                   "probability the --model predicts that the property is chosen.")
-@click.option("--model", "model_path", metavar="FILE",
-              help="Recognition model JSON; required by --objective recognition.")
+@transitions_option
+@objective_options
 @_speed_option
 @_render_options
 def recognition_set(out: Path, ratios: str, properties: str | None, utilities: str | None,
@@ -200,8 +188,7 @@ def recognition_set(out: Path, ratios: str, properties: str | None, utilities: s
     from sim.clipset import recognition_set as build_recognition_set
 
     values = number_list(ratios, "--ratios", required=True, what="ratio")
-    if objective == "recognition" and model_path is None:
-        raise click.UsageError("--objective recognition needs --model FILE.")
+    require_model(objective, model_path)
     with _errors():
         settings = _settings(width, height, fps, renderer, workers, scheduler, playback_speed, look)
         result = build_recognition_set(out, ratios=values,
@@ -235,7 +222,7 @@ def recognition_set(out: Path, ratios: str, properties: str | None, utilities: s
 @click.option("-o", "--output", "output", required=True,
               type=click.Path(dir_okay=False, path_type=Path), help="MP4 file to write.")
 @click.option("--utilities", metavar="FILE", help="Utility table the planner uses.")
-@_transitions_option
+@transitions_option
 @_render_options
 def plan_clip(property_: str | None, ratio: float | None, plan_file: Path | None,
               output: Path, utilities: str | None, transitions: str, width: int | None,

@@ -33,7 +33,8 @@ MAX_PROMPTS = 10  # the post-study schema accepts at most ten answers
 MAX_PROMPT_CHARS = 500
 MAX_CATCH_TRIALS = 20
 
-#: The exclusion policy a study gets when it declares none (CONTRACTS C4). An answer is
+#: The exclusion policy a study gets when it declares none; the study stores it and the
+#: analysis applies the stored policy, not its own defaults. An answer is
 #: excluded below min_watched_fraction, above max_playback_errors or below min_rt_ms; a
 #: participant who failed a catch trial (catch_trials) or gave one answer to every
 #: ordinary trial (identical_answers). None switches a rule off.
@@ -149,7 +150,7 @@ def exclusion_policy_from_file(path: str | None) -> dict[str, Any] | None:
 
 
 def exclusion_policy_of(study: Study) -> dict[str, Any]:
-    """Return a study's declared exclusion policy (the defaults for older studies)."""
+    """Return a study's declared exclusion policy, the defaults filling the rules it omits."""
     return {**EXCLUSION_DEFAULTS, **(study.exclusion_policy or {})}
 
 

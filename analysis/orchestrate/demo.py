@@ -30,17 +30,16 @@ DEMO_FPS = 12
 
 @dataclass(frozen=True)
 class DemoStudy:
-    """One demo study: its slug, kind, and the clip set it is built from."""
+    """One demo study: its slug (which also names the clip set it is built from) and kind."""
 
     slug: str
     kind: str
-    clip_set: str
     plausible: bool = False
 
 
 STUDIES = (
-    DemoStudy("demo-rating", "rating", "demo-rating"),
-    DemoStudy("demo-recognition", "recognition", "demo-recognition", plausible=True),
+    DemoStudy("demo-rating", "rating"),
+    DemoStudy("demo-recognition", "recognition", plausible=True),
 )
 
 
@@ -69,14 +68,14 @@ def _reusable(manifest: Path, size: tuple[int, int], fps: int) -> int:
     return len(clips) if shown == set(DEMO_PROPERTIES) else 0
 
 
-def _render_set(name: str, out: Path, size: tuple[int, int], fps: int) -> Path:
-    """Render one demo clip set into `out`; return its manifest."""
+def _render_set(demo: DemoStudy, out: Path, size: tuple[int, int], fps: int) -> Path:
+    """Render the clip set of one demo study into `out`; return its manifest."""
     # sim's renderer loads PyBullet: imported only when a clip set is rendered, not reused.
     from sim.clipset import render_rating_set, render_recognition_set
     from sim.segments import default_settings
 
     settings = default_settings(size[0], size[1], fps)
-    if name == "demo-rating":
+    if demo.kind == "rating":
         return render_rating_set(out, properties=list(DEMO_PROPERTIES),
                                  elements=list(DEMO_ELEMENTS), repetitions=[1, 2],
                                  settings=settings)
@@ -87,7 +86,8 @@ def _render_set(name: str, out: Path, size: tuple[int, int], fps: int) -> Path:
 def _render(clips: Path, size: tuple[int, int], fps: int, again: bool) -> dict[str, Path]:
     """Render the demo clip sets unless an earlier run left them intact; return manifests."""
     manifests: dict[str, Path] = {}
-    for name in ("demo-rating", "demo-recognition"):
+    for demo in STUDIES:
+        name = demo.slug
         folder = clips / name
         kept = 0 if again else _reusable(folder / "manifest.json", size, fps)
         if kept:
@@ -96,7 +96,7 @@ def _render(clips: Path, size: tuple[int, int], fps: int, again: bool) -> dict[s
             manifests[name] = folder / "manifest.json"
         else:
             try:
-                manifests[name] = _render_set(name, folder, size, fps)
+                manifests[name] = _render_set(demo, folder, size, fps)
             except (ValueError, RuntimeError) as exc:
                 raise click.ClickException(f"rendering {name}: {exc}") from exc
             click.echo(f"  {name}: rendered -> {manifests[name]}")
@@ -115,7 +115,7 @@ def _studies(database_url: str, manifests: dict[str, Path]) -> list[tuple[DemoSt
                 find_study(session, demo.slug)
             except StudyError:
                 create_study(session, StudySettings(
-                    kind=demo.kind, slug=demo.slug, manifest=str(manifests[demo.clip_set]),
+                    kind=demo.kind, slug=demo.slug, manifest=str(manifests[demo.slug]),
                     title=f"Demo {demo.kind} study",
                     plausible=demo.plausible, owner=DEMO_EMAIL, consent_details=DEMO_CONSENT,
                     require_filled_consent=True,

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 from planner.common.files import write_json
 from planner.common.method import DEFAULT_RATIOS, PROPERTIES
+from planner.plan import OBJECTIVES
 from planner.utilities import TABLE2_PATH, active_utilities_path, load_utilities
 
 if TYPE_CHECKING:
@@ -41,14 +42,13 @@ STAGES: tuple[str, ...] = (
     "Analyse recognition",
     "Write the report",
 )
-#: The stages `--element-study` adds after the rating answers (CONTRACTS C11, C9).
+#: The stages `--element-study` adds after the rating answers: an element-recognition
+#: study whose answers fit the recognition model the recognition objective plans with.
 ELEMENT_STAGES: tuple[str, ...] = (
     "Create the element-recognition study",
     "Collect element-recognition answers",
     "Analyse element recognition and fit the recognition model",
 )
-#: Planning objectives of the replan (CONTRACTS C10).
-OBJECTIVES = ("utility", "recognition")
 #: Join limit of the loop's private server when only its own bots take part.
 _BOT_JOIN_LIMIT = "100000 per minute"
 #: Seconds between checks of the database while waiting for real participants.
@@ -374,7 +374,8 @@ def install(s: LoopSettings, table: Path, echo: Callable[[str], None] = _quiet_e
     """Install the estimated table as the planner's active one; return the installed file.
 
     Only the loop's own simulated participants make it pass `allow_simulated=True`; a
-    table from simulated answers is otherwise refused (CONTRACTS C5).
+    table from simulated answers is otherwise refused, so a loop run on bots never
+    replaces the planner's table without saying so.
     """
     from planner.utilities import install_utilities
 

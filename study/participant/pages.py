@@ -37,8 +37,6 @@ class StudyDuration:
     minutes: int
     video_s: float
     trials: int
-    answer_allowance_s: int = ANSWER_ALLOWANCE_S
-    fixed_steps_s: int = FIXED_STEPS_S
 
     @property
     def minutes_text(self) -> str:
@@ -60,12 +58,12 @@ class StudyDuration:
     @property
     def answer_text(self) -> str:
         """Return the time allowed for answering each video in words."""
-        return seconds_text(self.answer_allowance_s)
+        return seconds_text(ANSWER_ALLOWANCE_S)
 
     @property
     def fixed_steps_text(self) -> str:
         """Return the time of the steps around the trials in words, in whole minutes."""
-        return minutes_text(math.ceil(self.fixed_steps_s / 60))
+        return minutes_text(math.ceil(FIXED_STEPS_S / 60))
 
 
 def minutes_text(count: int) -> str:
