@@ -13,7 +13,7 @@ from threadpoolctl import threadpool_info, threadpool_limits
 def one_blas_thread() -> Iterator[None]:
     """Limit BLAS to one thread inside the block, then restore its thread counts."""
     # MixedLM multiplies many small matrices, where a second BLAS thread only adds
-    # hand-over and spin-wait time (bench/analysis.py measures it against BLAS's default).
+    # hand-over and spin-wait time (bench/utility_fit.py measures it against BLAS's default).
     with threadpool_limits(limits=1, user_api="blas"):
         yield
 

@@ -53,7 +53,7 @@ def _secret_key(instance: Path) -> str:
             own.unlink()
     from planner.common.instance import PRIVATE_FILE_MODE, restrict_mode
 
-    restrict_mode(path, PRIVATE_FILE_MODE)  # a key written by an older version may be 0644
+    restrict_mode(path, PRIVATE_FILE_MODE)  # a key copied in or restored may be 0644
     return path.read_text().strip()
 
 
