@@ -355,10 +355,11 @@ def gee_trend(responses: pd.DataFrame) -> GeeTrend:
         except (np.linalg.LinAlgError, ValueError, ZeroDivisionError) as exc:
             return GeeTrend(None, None, None, None, None, None, None, participants, (),
                             f"GEE failed: {exc}")
+        # A diverged fit's standard errors warn too (sqrt of a negative variance): caught.
+        coef = float(result.params["time_ratio"])
+        se = float(result.bse["time_ratio"])
+        low, high = (float(v) for v in result.conf_int().loc["time_ratio"])
     messages = tuple(sorted({str(w.message) for w in caught}))
-    coef = float(result.params["time_ratio"])
-    se = float(result.bse["time_ratio"])
-    low, high = (float(v) for v in result.conf_int().loc["time_ratio"])
     if not all(math.isfinite(v) and abs(v) < _MAX_LOG_ODDS for v in (coef, se, low, high)):
         # Every answer right above some ratio and wrong below it: the slope diverges.
         return GeeTrend(None, None, None, None, None, None, None, participants, messages,

@@ -14,9 +14,9 @@ from typing import Any
 import click
 import imageio_ffmpeg
 
+from planner.common.files import sha256_file
 from sim.clips import ClipJob, CompositionError, familiarisation_job, rating_jobs, recognition_job
 from sim.manifest import ClipRecord, write_manifest
-from sim.render import sha256_file
 
 #: How far a filmed clip's length may be from the plan's, as a fraction of the plan's.
 LENGTH_TOLERANCE = 0.15

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from planner.catalogue import load_catalogue
-from planner.common.files import atomic_write_text, did_you_mean
+from planner.common.files import atomic_write_text, did_you_mean, sha256_file
 
 KIND = "propcomm.clip-manifest"
 SCHEMA_VERSION = 1
@@ -204,9 +204,6 @@ def _clip_video(
     c: _Clip, folder: Path,
 ) -> tuple[float, dict[str, int], str, str, str | None]:
     """Check a clip's duration, frame size and rate, files and checksum."""
-    # sim.render loads PyBullet: imported here, reading a manifest (study, analysis) does not.
-    from sim.render import sha256_file
-
     duration = float(c.get("duration_s", (int, float)))
     if duration <= 0:
         raise c.fail("duration_s", f"must be positive, got {duration}")

@@ -349,10 +349,10 @@ def _owner_id(session: Session, owner: str | None) -> int | None:
 
 
 def text_warnings(s: StudySettings) -> list[str]:
-    """Warn about each custom text whose script does not match the study's language."""
+    """Warn about each participant-facing text whose script is not the study's language."""
+    # Interview questions are left out: only the experimenter's console shows them.
     custom = [("title", "has", [s.title or ""]), ("consent text", "has", [s.consent_text or ""]),
-              ("closing questions", "have", list(s.post_prompts)),
-              ("interview questions", "have", list(s.interview_questions))]
+              ("closing questions", "have", list(s.post_prompts))]
     name = LANGUAGE_NAMES.get(s.language, s.language)
     out = []
     for what, verb, texts in custom:

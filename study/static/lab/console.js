@@ -13,6 +13,10 @@
   const poll = Number(root.dataset.poll) || 1000;
   let state = null;
   let busy = false;
+  // 24-hour clock time, as the server's own messages ("closed at 23:05") write it.
+  const clock = (date) => date.toLocaleTimeString([], {
+    hour: "2-digit", minute: "2-digit", second: "2-digit", hour12: false,
+  });
 
   async function post(path, body) {
     let response;
@@ -137,14 +141,14 @@
     const { status, data } = await post("/close");
     if (status !== 200) return fail(data.error || "Could not close the session.");
     showClosed(true);
-    $("close-status").textContent = "closed " + new Date(data.closed_at).toLocaleTimeString();
+    $("close-status").textContent = "closed " + clock(new Date(data.closed_at));
     render(Object.assign({}, state, data));
   });
   $("reopen-lab").addEventListener("click", async () => {
     const { status, data } = await post("/reopen");
     if (status !== 200) return fail(data.error || "Could not reopen the session.");
     showClosed(false);
-    $("close-status").textContent = "reopened " + new Date().toLocaleTimeString();
+    $("close-status").textContent = "reopened " + clock(new Date());
     render(Object.assign({}, state, data));
   });
 
@@ -185,12 +189,12 @@
     if (code === 200) {
       box.dataset.saved = sent;
       box.dataset.base = data.saved_at;
-      status.textContent = "saved " + new Date(data.saved_at).toLocaleTimeString();
+      status.textContent = "saved " + clock(new Date(data.saved_at));
       if (again && box.value !== sent) save(question);
     } else if (code === 409 && data.field === "base") {
       conflict[question] = data.saved_at;
       status.textContent = "Not saved: another console saved this note at " +
-        new Date(data.saved_at).toLocaleTimeString() + ". Save replaces it with the text here; " +
+        clock(new Date(data.saved_at)) + ". Save replaces it with the text here; " +
         "reload the page to see theirs.";
     } else status.textContent = data.error || "Not saved (HTTP " + code + ").";
   }
@@ -202,7 +206,7 @@
       if (note.updated_at === box.dataset.base) continue;
       box.value = box.dataset.saved = note.text;
       box.dataset.base = note.updated_at;
-      $("note-" + question + "-status").textContent = "saved " + new Date(note.updated_at).toLocaleTimeString();
+      $("note-" + question + "-status").textContent = "saved " + clock(new Date(note.updated_at));
     }
   }
   for (const box of document.querySelectorAll("textarea.note-text")) {
