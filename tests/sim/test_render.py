@@ -226,14 +226,13 @@ def test_edge_blend_softens_a_hard_step() -> None:
     assert row[0] == 0 and row[-1] == 200 and 0 < row[3] < row[4] < 200
 
 
-def _robot_rows(view: Any) -> np.ndarray:
-    """Return the rows where the robot (base included) or the box is drawn, from body ids."""
+def _robot_pixels(view: Any) -> np.ndarray:
+    """Return where the robot (base included) or the box is drawn, from body ids."""
     cam = view.camera
     img = p.getCameraImage(cam.width, cam.height, cam.view, cam.projection,
                            renderer=p.ER_TINY_RENDERER, physicsClientId=cam.client)
     ids = np.reshape(np.asarray(img[4], np.int32), (cam.height, cam.width)) & ((1 << 24) - 1)
-    drawn = (ids == view.kin.robot.body) | (ids == view.kin.world.obj)
-    return np.where(drawn.any(axis=1))[0]
+    return np.asarray((ids == view.kin.robot.body) | (ids == view.kin.world.obj))
 
 
 @pytest.mark.slow
@@ -246,30 +245,76 @@ def test_the_room_frames_robot_and_box_without_cutting_them(tmp_path: Path) -> N
     try:
         assert renderer.ctx.scene.look().name == "room"
 
-        def rows(q: np.ndarray, obj: np.ndarray) -> np.ndarray:
+        def drawn(q: np.ndarray, obj: np.ndarray) -> np.ndarray:
             view.kin.set_state(q)
             view.kin.set_object(obj)
-            return _robot_rows(view)
+            return _robot_pixels(view)
 
-        start = renderer.executor.canonical("none")
-        at_rest = rows(start.q, start.obj)
-        # The poster's frame: the robot behind the table, the box on it.
-        assert (at_rest.max() - at_rest.min() + 1) / 180 >= 0.58
-        # The motions that lift highest or reach widest never leave the frame.
-        for motion in ("raise_and_lower_while_rotate", "raise_and_lower", "fan",
-                       "turn_over_while_move"):
-            ex = renderer.executor.run_motion(motion, 1)
-            for i in np.linspace(0, len(ex.trajectory.times) - 1, 13).astype(int):
-                drawn = rows(*ex.sample(int(i)))
-                assert drawn.min() > 0 and drawn.max() < 179, f"{motion} sample {i}: cut"
+        def height(mask: np.ndarray) -> float:
+            rows = np.where(mask.any(axis=1))[0]
+            return float(rows.max() - rows.min() + 1) / 180
+
+        # The poster's frame: the robot beside the table, the box on it; then the box held
+        # at the chest with both hands.
+        assert height(drawn(*_canonical(renderer, "none"))) >= 0.66
+        assert height(drawn(*_canonical(renderer, "both_middle"))) >= 0.66
+        # No motion, from any hold it starts in, brings the robot or the box to the edge.
+        catalogue = renderer.executor.catalogue
+        for motion in catalogue.names:
+            for hold in catalogue.motion(motion).hold_in:
+                ex = renderer.executor.run_motion(motion, 1, hold)
+                for i in np.linspace(0, len(ex.trajectory.times) - 1, 13).astype(int):
+                    mask = drawn(*ex.sample(int(i)))
+                    rows, cols = np.where(mask.any(axis=1))[0], np.where(mask.any(axis=0))[0]
+                    assert rows.min() > 0 and rows.max() < 179, f"{motion} ({hold}) {i}: cut"
+                    assert cols.min() > 0 and cols.max() < 319, f"{motion} ({hold}) {i}: cut"
     finally:
         view.close()
         renderer.close()
 
 
+def _canonical(renderer: SegmentRenderer, hold: str) -> tuple[np.ndarray, np.ndarray]:
+    """Return a hold's canonical configuration and box pose."""
+    state = renderer.executor.canonical(hold)
+    return state.q, state.obj
+
+
+@pytest.mark.slow
+@pytest.mark.render
+def test_the_room_casts_shadows_at_the_demo_size(tmp_path: Path) -> None:
+    from sim.view import CompositeCamera
+
+    def no_shadows(d):  # type: ignore[no-untyped-def]
+        d["looks"]["room"]["shadows"] = None
+
+    flat = _scene_with(tmp_path, no_shadows)
+    shaded = SegmentRenderer(RenderSettings(640, 360, 4))
+    unshaded = SegmentRenderer(RenderSettings(640, 360, 4, scene_path=str(flat)))
+    try:
+        look = shaded.ctx.scene.look().shadows
+        assert look is not None and look["scale"] == 0.35
+        camera = shaded.view.camera
+        assert isinstance(camera, CompositeCamera) and camera.shadows is not None
+        receivers = np.logical_or.reduce([seen > 0 for _, seen in camera.shadows.planes])
+        ex = shaded.executor.run_motion("raise_and_lower", 1)
+        for i in np.linspace(0, len(ex.trajectory.times) - 1, 4).astype(int):
+            q, obj = ex.sample(int(i))
+            a = shaded.view.show(q, obj)
+            b = unshaded.view.show(q, obj)
+            assert a.shape == b.shape == (360, 640, 3) and a.dtype == np.uint8
+            # The robot and the box darken the floor and the table where they cast.
+            darker = (b.astype(int) - a.astype(int)).sum(axis=-1)
+            assert (darker[receivers] > 30).sum() > 200, f"sample {i}: no shadow"
+    finally:
+        shaded.close()
+        unshaded.close()
+
+
 @pytest.mark.slow
 @pytest.mark.render
 def test_the_room_casts_soft_shadows_of_robot_and_box(tmp_path: Path) -> None:
+    from sim.view import CompositeCamera
+
     def no_shadows(d):  # type: ignore[no-untyped-def]
         d["looks"]["room"]["shadows"] = None
 
@@ -281,6 +326,7 @@ def test_the_room_casts_soft_shadows_of_robot_and_box(tmp_path: Path) -> None:
         a = shaded.view.show(home.q, home.obj).astype(int)
         b = unshaded.view.show(home.q, home.obj).astype(int)
         camera = shaded.view.camera
+        assert isinstance(camera, CompositeCamera)
         assert camera.shadows is not None and camera.static is not None
         seen = {z: mask for z, mask in camera.shadows.planes}
         darker = (b - a).sum(axis=-1)
@@ -292,7 +338,9 @@ def test_the_room_casts_soft_shadows_of_robot_and_box(tmp_path: Path) -> None:
         levels = darker[table & (darker > 0)]
         assert ((levels > 3) & (levels < levels.max() * 0.5)).sum() > 10
         # Shadows only darken (bar edge smoothing beside the robot's silhouette).
-        bare = np.all(b == unshaded.view.camera.background, axis=-1)
+        plain = unshaded.view.camera
+        assert isinstance(plain, CompositeCamera)
+        bare = np.all(b == plain.background, axis=-1)
         assert bare.mean() > 0.5 and (darker[bare] < -3).mean() < 0.001
     finally:
         shaded.close()
