@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: install test demo bench check translations clean distclean
+.PHONY: install test demo bench check screenshots translations clean distclean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -26,9 +26,14 @@ bench: $(STAMP)
 	@for b in bench/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
 
 check: $(STAMP)
-	$(BIN)/ruff check planner sim study analysis tests bench
+	$(BIN)/ruff check planner sim study analysis tests bench docs
 	$(BIN)/mypy
 	$(BIN)/lint-imports
+
+# screenshots: the README's trial, phone and Japanese screenshots from the demo, built and
+# served in a throwaway instance folder (needs Chromium and a Japanese font).
+screenshots: $(STAMP)
+	$(BIN)/python docs/screenshots.py
 
 # translations: the participant pages' texts extracted again (babel.cfg) into the .pot, and
 # the en and ja catalogues updated from it; translate what is new in the ja .po by hand.

@@ -106,7 +106,7 @@ def test_a_rating_session_in_each_language(
             value = str(int(told.group(2)) * (-1 if told.group(1) == "\u2212" else 1))
         page.check(f"#rating-set input[value='{value}']")
         if shown == "ja" and link_lang is None and index == 1:
-            screenshot(page, "rating-trial-ja", readme="screenshot-trial-ja.png")
+            screenshot(page, "rating-trial-ja")
         page.click("#submit-answer")
     assert len(catch_seen) == 1
     post_questions(page)
