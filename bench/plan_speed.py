@@ -3,10 +3,16 @@
 The recognition objective (branch and bound) is timed the same way beside the utility
 objective, on a model whose evidence is Table II's utilities x1.5 (an element rated for two
 properties raises both, so plans face confusions), and checked against brute force.
+
+`--baseline FILE` also times another version of planner/generator/recognition.py in the
+same run, query by query beside the current one, and checks their answers agree, e.g.
+`git show HEAD~1:planner/generator/recognition.py > /tmp/recognition_before.py`.
 """
 
 from __future__ import annotations
 
+import argparse
+import importlib.util
 import random
 import statistics
 import sys
@@ -26,10 +32,17 @@ from planner.generator import (  # noqa: E402
     build_recognition_problem,
     clear_model_cache,
     exact,
+    model_inputs,
     solve,
     solve_recognition,
 )
-from planner.generator.problem import Candidate, Problem, Solution, compile_problem  # noqa: E402
+from planner.generator.problem import (  # noqa: E402
+    Candidate,
+    Problem,
+    Solution,
+    compile_problem,
+    limit_units,
+)
 from planner.recognition import RecognitionModel  # noqa: E402
 from planner.timings import load_timings  # noqa: E402
 from planner.utilities import TABLE2_PATH, UtilityTable, load_utilities  # noqa: E402
@@ -125,8 +138,31 @@ def scaled_recognition(problem: Problem, model: RecognitionModel, factor: int,
                              model.provenance))
 
 
+#: A recognition query: problem, seconds, model, property -> the plan.
+Solver = Callable[[Problem, float, RecognitionModel, str], Solution | None]
+
+
+def load_baseline(path: str) -> Solver:
+    """Return a query running the `solve` of another recognition.py (the baseline)."""
+    spec = importlib.util.spec_from_file_location("plan_speed_baseline", path)
+    if spec is None or spec.loader is None:
+        raise SystemExit(f"cannot load {path}")
+    module = importlib.util.module_from_spec(spec)
+    # Dataclasses look their module up while the file is being executed.
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+
+    def query(problem: Problem, limit_s: float, model: RecognitionModel,
+              prop: str) -> Solution | None:
+        found = module.solve(problem, limit_units(limit_s), *model_inputs(model, (prop,)))
+        return None if found is None else Solution(found.steps, 0, found.duration)
+
+    return query
+
+
 def recognition_time(problem: Problem, limit_s: float, model: RecognitionModel, prop: str,
-                     algorithm: str = "exact", repeat: bool = True) -> tuple[float, Any]:
+                     algorithm: str = "exact", repeat: bool = True,
+                     solver: Solver | None = None) -> tuple[float, Any]:
     """Return the median CPU seconds of cold recognition queries and the answer."""
     times: list[float] = []
     answer = None
@@ -135,33 +171,47 @@ def recognition_time(problem: Problem, limit_s: float, model: RecognitionModel, 
         compile_problem.cache_clear()
         clear_model_cache()
         start = time.process_time()
-        answer = solve_recognition(problem, limit_s, model, (prop,), algorithm)
+        answer = solve_recognition(problem, limit_s, model, (prop,), algorithm) \
+            if solver is None else solver(problem, limit_s, model, prop)
         times.append(time.process_time() - start)
         spent += times[-1]
     return statistics.median(times), answer
 
 
 def recognition_section(catalogue: Any, timings: Any, table: UtilityTable,
-                        problems: dict[str, Problem], default_s: float) -> tuple[int, float,
-                                                                                 float]:
-    """Print the recognition objective's timings; return mismatches and the worst figures."""
+                        problems: dict[str, Problem], default_s: float,
+                        baseline: Solver | None = None) -> tuple[int, list[float]]:
+    """Print the recognition objective's timings; return mismatches and the worst figures.
+
+    The figures are the slowest query on Table II (measured, --transitions none) and the
+    slowest property on the 10x catalogue at ratios 1..3, then the same for `baseline`.
+    """
     model = table_model(table)
+    before = f" {'before ms':>10}" if baseline else ""
     print(f"\nRecognition objective (branch and bound), model: {model.provenance['source']} "
           f"as evidence; cold = compile and model caches emptied; utility = exact cold on "
           f"the same property (baseline); brute = every sequence (ratios <= "
-          f"{BRUTE_MAX_RATIO:g}):")
-    print(f"{'ratio':>5} {'property':<9} {'utility ms':>10} {'recog ms':>10} {'brute ms':>10}"
-          f"  same  predicted")
+          f"{BRUTE_MAX_RATIO:g}){'; before = --baseline' if baseline else ''}:")
+    print(f"{'ratio':>5} {'property':<9} {'utility ms':>10} {'recog ms':>10}{before} "
+          f"{'brute ms':>10}  same  predicted")
     recognition = {m: build_recognition_problem(catalogue, timings, model, m)
                    for m in ("measured", "none")}
-    mismatches, worst = 0, 0.0
+    mismatches = 0
+    # Slowest at ratios 1..3: Table II measured, none, 10x; then the baseline's.
+    worst = [0.0] * 6
     for ratio in RATIOS:
         limit = ratio * default_s
         for prop in PROPERTIES:
             t_util, _, _ = median_time(cold, problems[prop], limit, "exact")
             t_rec, found = recognition_time(recognition["measured"], limit, model, prop)
             if ratio <= 3:
-                worst = max(worst, t_rec)
+                worst[0] = max(worst[0], t_rec)
+            if baseline:
+                t_before, earlier = recognition_time(recognition["measured"], limit, model,
+                                                     prop, solver=baseline)
+                mismatches += earlier != found
+                if ratio <= 3:
+                    worst[3] = max(worst[3], t_before)
             brute, same = "", ""
             if ratio <= BRUTE_MAX_RATIO:
                 t_brute, reference = recognition_time(recognition["measured"], limit, model,
@@ -170,39 +220,60 @@ def recognition_section(catalogue: Any, timings: Any, table: UtilityTable,
                 mismatches += not ok
                 brute, same = ms(t_brute), "yes" if ok else "NO"
             p = model.probabilities(found.steps)[prop] if found else float("nan")
-            print(f"{ratio:>5g} {prop:<9} {ms(t_util)} {ms(t_rec)} {brute:>10}  {same:<4}  "
+            print(f"{ratio:>5g} {prop:<9} {ms(t_util)} {ms(t_rec)}"
+                  f"{' ' + ms(t_before) if baseline else ''} {brute:>10}  {same:<4}  "
                   f"{p:9.1%}")
-    free_worst, free_mismatches = 0.0, 0
+    free_mismatches = 0
     for ratio in RATIOS:
         for prop in PROPERTIES:
             limit = ratio * default_s
             t_rec, found = recognition_time(recognition["none"], limit, model, prop)
-            free_worst = max(free_worst, t_rec) if ratio <= 3 else free_worst
+            worst[1] = max(worst[1], t_rec) if ratio <= 3 else worst[1]
+            if baseline:
+                t_before, earlier = recognition_time(recognition["none"], limit, model, prop,
+                                                     solver=baseline)
+                free_mismatches += earlier != found
+                worst[4] = max(worst[4], t_before) if ratio <= 3 else worst[4]
             if ratio <= BRUTE_MAX_RATIO:
                 _, reference = recognition_time(recognition["none"], limit, model, prop, "dfs",
                                                 repeat=False)
                 free_mismatches += found != reference
     mismatches += free_mismatches
     print(f"--transitions none: slowest cold recognition query (ratios 1..3) "
-          f"{free_worst * 1e3:.3f} ms; branch and bound == brute force: "
+          f"{worst[1] * 1e3:.3f} ms{f' (before: {worst[4] * 1e3:.3f} ms)' if baseline else ''}"
+          f"; branch and bound == brute force{' and before' if baseline else ''}: "
           f"{'yes' if not free_mismatches else f'NO ({free_mismatches} differ)'}")
 
     big, big_model = scaled_recognition(recognition["measured"], model, SCALE, "recognition")
     print(f"\nRecognition objective on the {SCALE}x catalogue (variants' evidence +-0.3), "
-          f"cold, beside the utility objective's exact on its {SCALE}x catalogue:")
-    print(f"{'ratio':>5} {'median ms':>10} {'max ms':>10} {'slowest':<9}")
-    scaled_worst = 0.0
+          f"cold, per property the median of repeated queries"
+          f"{'; before = --baseline, same = both give the same plans' if baseline else ''}:")
+    print(f"{'ratio':>5} {'median ms':>10} {'max ms':>10} {'slowest':<9}"
+          + (f" {'before med':>10} {'before max':>10} {'faster':>6}  same" if baseline else ""))
     for ratio in RATIOS:
         limit = ratio * default_s
         # Beyond the study's ratios one query can take seconds: time each once.
-        times = {p: recognition_time(big, limit, big_model, p, repeat=ratio <= 3)[0]
+        timed = {p: recognition_time(big, limit, big_model, p, repeat=ratio <= 3)
                  for p in PROPERTIES}
+        times = {p: t for p, (t, _) in timed.items()}
         slowest = max(times, key=lambda p: times[p])
         if ratio <= 3:
-            scaled_worst = max(scaled_worst, times[slowest])
-        print(f"{ratio:>5g} {ms(statistics.median(times.values()))} {ms(times[slowest])} "
-              f"{slowest:<9}{'' if ratio <= 3 else ' (timed once)'}")
-    return mismatches, worst, scaled_worst
+            worst[2] = max(worst[2], times[slowest])
+        line = (f"{ratio:>5g} {ms(statistics.median(times.values()))} {ms(times[slowest])} "
+                f"{slowest:<9}")
+        if baseline:
+            earlier = {p: recognition_time(big, limit, big_model, p, repeat=ratio <= 3,
+                                           solver=baseline) for p in PROPERTIES}
+            before_times = [t for t, _ in earlier.values()]
+            differ = sum(earlier[p][1] != timed[p][1] for p in PROPERTIES)
+            mismatches += differ
+            if ratio <= 3:
+                worst[5] = max(worst[5], max(before_times))
+            line += (f" {ms(statistics.median(before_times))} {ms(max(before_times))} "
+                     f"{max(before_times) / times[slowest]:5.1f}x  "
+                     f"{'yes' if not differ else f'NO ({differ})'}")
+        print(line + ("" if ratio <= 3 else " (timed once)"))
+    return mismatches, worst
 
 
 def ms(seconds: float) -> str:
@@ -212,6 +283,11 @@ def ms(seconds: float) -> str:
 
 def main() -> int:
     """Print the tables and whether each target is met; return 1 on a utility mismatch."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--baseline", metavar="FILE",
+                        help="another recognition.py to time beside this one")
+    args = parser.parse_args()
+    baseline = load_baseline(args.baseline) if args.baseline else None
     catalogue = load_catalogue()
     timings = load_timings()
     table = load_utilities(TABLE2_PATH, catalogue)
@@ -288,8 +364,8 @@ def main() -> int:
         print(f"{ratio:>5g} {ms(statistics.median(times.values()))} {ms(times[slowest])} "
               f"{slowest:<9}")
 
-    rec_mismatches, rec_worst, rec_scaled = recognition_section(
-        catalogue, timings, table, problems, default_s)
+    rec_mismatches, rec_worst = recognition_section(catalogue, timings, table, problems,
+                                                    default_s, baseline)
     mismatches += rec_mismatches
 
     dfs3, cold3, warm3 = summary[3.0]
@@ -307,11 +383,17 @@ def main() -> int:
           f"{worst_exact * 1e3:.3f} ms")
     print(f"  exact <= {TARGET_SCALED_S * 1e3:g} ms on the {SCALE}x catalogue (ratios 1..3): "
           f"slowest property median {scaled_worst * 1e3:.3f} ms")
+    def versus(now: float, then: float) -> str:
+        return f" (before: {then * 1e3:.3f} ms, {then / now:.1f}x)" if baseline else ""
+
     print(f"  recognition <= {TARGET_RECOGNITION_S * 1e3:g} ms per query (ratios 1..3): "
-          f"slowest cold query {rec_worst * 1e3:.3f} ms")
+          f"slowest cold query {rec_worst[0] * 1e3:.3f} ms{versus(rec_worst[0], rec_worst[3])};"
+          f" --transitions none {rec_worst[1] * 1e3:.3f} ms{versus(rec_worst[1], rec_worst[4])}")
     print(f"  recognition <= {TARGET_RECOGNITION_SCALED_S * 1e3:g} ms on the {SCALE}x catalogue "
-          f"(ratios 1..3): slowest property median {rec_scaled * 1e3:.3f} ms")
-    print(f"  identical answers (utilities; recognition vs brute force): "
+          f"(ratios 1..3): slowest property median {rec_worst[2] * 1e3:.3f} ms"
+          f"{versus(rec_worst[2], rec_worst[5])}")
+    print(f"  identical answers (utilities; recognition vs brute force"
+          f"{' and the baseline' if baseline else ''}): "
           f"{'yes' if not mismatches else f'NO ({mismatches} differ)'}")
     return 1 if mismatches else 0
 

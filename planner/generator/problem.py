@@ -110,10 +110,11 @@ def compile_problem(problem: Problem) -> Compiled:
     cands = problem.candidates
     options = []
     for c in cands:
-        opts = tuple(Option(k + 1, units(u), units(c.durations[k]))
-                     for k, u in enumerate(c.utilities)
-                     if u is not None and k < len(c.durations))
-        options.append(opts)
+        # units() inlined: a large catalogue has thousands of options.
+        durations = c.durations
+        options.append(tuple([Option(k + 1, round(u * SCALE), round(durations[k] * SCALE))
+                              for k, u in enumerate(c.utilities)
+                              if u is not None and k < len(durations)]))
     stages = tuple(tuple(i for i, c in enumerate(cands) if c.stage == s and options[i])
                    for s in STAGES)
     holds = {problem.initial_hold}
@@ -127,15 +128,21 @@ def compile_problem(problem: Problem) -> Compiled:
     connect: dict[str, tuple[Link | None, ...]] = {}
     seconds = {(a, b): d for a, b, d in problem.transitions}
     for h in holds:
+        # Candidates share hold behaviour (a large catalogue has many variants of each).
+        links: dict[tuple[tuple[str, ...], str], Link | None] = {}
         row: list[Link | None] = []
         for c in cands:
-            link = regrasp(h, c.hold_in, seconds)
-            if link is None:
-                row.append(None)
-                continue
-            start = link[1]
-            charged = cost[(h, start)] if start != h and problem.charge_transitions else 0
-            row.append(Link(charged, start, leaves(c.hold_out, start)))
+            key = (c.hold_in, c.hold_out)
+            if key not in links:
+                link = regrasp(h, c.hold_in, seconds)
+                if link is None:
+                    links[key] = None
+                else:
+                    start = link[1]
+                    charged = cost[(h, start)] if start != h and problem.charge_transitions \
+                        else 0
+                    links[key] = Link(charged, start, leaves(c.hold_out, start))
+            row.append(links[key])
         connect[h] = tuple(row)
     return Compiled(names=tuple(c.name for c in cands), stages=stages,
                     options=tuple(options), connect=connect,

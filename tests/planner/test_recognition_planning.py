@@ -6,6 +6,7 @@ import itertools
 import json
 import math
 from pathlib import Path
+from unittest import mock
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -15,11 +16,14 @@ from planner.catalogue import STAGES, load_catalogue
 from planner.common.method import DEFAULT_RATIOS, PROPERTIES
 from planner.generator import (
     PlanningError,
+    build_recognition_problem,
     group_utilities,
+    model_inputs,
     plan_sequence,
+    recognition,
     solve_recognition,
 )
-from planner.generator.problem import Problem, limit_units
+from planner.generator.problem import Problem, compile_problem, limit_units
 from planner.plan import CATEGORY_RULE, PlanFormatError, load_plan, plan_all, save_plan
 from planner.recognition import RecognitionModel
 from planner.timings import load_timings
@@ -105,6 +109,76 @@ def test_branch_and_bound_equals_brute_force(data, problem: Problem, limit_s: fl
         assert fast.duration <= limit_units(limit_s)
         assert score(problem, fast.steps) is not None
         assert score(problem, fast.steps)[1] == fast.duration
+
+
+@st.composite
+def single_target_models(draw, problem: Problem, behind: float = 0.0):
+    """Draw a one-property target with evidence off the grid (few exact ties).
+
+    `behind` puts the target that many logits behind every rival at the start.
+    """
+    props = tuple(draw(st.lists(st.sampled_from(PROPERTIES), min_size=2, max_size=5,
+                                unique=True)))
+    value = st.integers(-3000, 3000).map(lambda x: x / 1000)
+    evidence = {}
+    for c in problem.candidates:
+        for k in range(1, len(c.durations) + 1):
+            if draw(st.integers(0, 5)) == 0:
+                continue
+            evidence[(c.name, k)] = {p: draw(value) for p in props if draw(st.booleans())}
+    bias = {p: draw(value) for p in props}
+    target = draw(st.sampled_from(props))
+    bias[target] -= behind
+    return RecognitionModel(props, bias, 0.0, evidence), (target,)
+
+
+@pytest.mark.slow
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.data(), problems(), st.integers(0, 40).map(lambda x: x / 2),
+       st.sampled_from((0.0, 9.0)), st.sampled_from((0, 300)))
+def test_tangent_plane_search_equals_brute_force(data, problem: Problem, limit_s: float,
+                                                 behind: float, pairs_after: int) -> None:
+    # One target: the search bounds by tangent planes of F (at the root, then at each
+    # much better sequence found); 9 logits behind, the root's plane is refused. Small
+    # searches rarely visit enough nodes for the pair bound to join the plane: with 0
+    # it joins at once.
+    model, members = data.draw(single_target_models(problem, behind))
+    with mock.patch.object(recognition, "_PAIRS_AFTER", pairs_after):
+        fast = solve_recognition(problem, limit_s, model, members, "exact")
+    assert fast == solve_recognition(problem, limit_s, model, members, "dfs")
+
+
+@pytest.mark.parametrize("transitions", MODES)
+def test_recognition_equals_brute_force_on_the_catalogue(data, transitions) -> None:
+    cat, timings, table = data
+    # Evidence for every rated property (x1.5): elements rated for two raise both.
+    model = table_model(table, scale=1.5)
+    problem = build_recognition_problem(cat, timings, model, transitions)
+    base = timings.default_duration(cat.default_sequence)
+    for ratio in (1.0, 1.5):
+        for prop in PROPERTIES:
+            fast = solve_recognition(problem, ratio * base, model, (prop,), "exact")
+            assert fast == solve_recognition(problem, ratio * base, model, (prop,), "dfs")
+        members = tuple(PROPERTIES[:3])
+        fast = solve_recognition(problem, ratio * base, model, members, "exact")
+        assert fast == solve_recognition(problem, ratio * base, model, members, "dfs")
+
+
+def test_a_single_target_search_lays_a_tangent_plane(data) -> None:
+    # The brute-force comparisons above cover the plane only if the search uses it.
+    cat, timings, table = data
+    model = table_model(table, scale=1.5)
+    problem = build_recognition_problem(cat, timings, model)
+    evidence, bias, members, rivals = model_inputs(model, ("hot",))
+    search = recognition._Search(compile_problem(problem),
+                                 limit_units(timings.default_duration(cat.default_sequence)),
+                                 evidence, bias, members, rivals)
+    assert search.tangent is not None
+    assert search.run() is not None
+    evidence, bias, members, rivals = model_inputs(model, ("hot", "cold"))
+    search = recognition._Search(compile_problem(problem), search.limit, evidence, bias,
+                                 members, rivals)
+    assert search.tangent is None  # F of two members is not convex: pair bounds only
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
