@@ -1,21 +1,22 @@
 """Load-test `propcomm serve` with simulated participants on PostgreSQL and SQLite.
 
 Loopback only. For each database this starts a throwaway server (`propcomm serve
---server granian --workers N --join-rate-limit ...`, the production settings otherwise:
-docs/production.md), then measures in
-one run: the floor (app CPU per request of the minimal endpoint /healthz), the cost per
-answer (app CPU per answer over whole sessions answered as fast as the viewing rule
-allows) and its ratio to the floor, and the largest N held. For each load level it
-creates one rating study of 1.5 s clips and ramps N participants, each an outside
-client: one thread per participant, a new connection per request, an answer every 2 s
-(jittered) through a whole session (one request per trial: the answer's reply carries
-the next trial). Arrivals are spread over 60 s, as a recruiting site fills its places
-over minutes, and sessions of 48 trials outlast the ramp, so all N answer at once; one
-more level at the largest N held lets them arrive within 5 s, to show the limit a
-burst sets. It prints throughput, p50/p95/p99 of trial submission and errors per
-level, searches for the largest N holding p99 <= 100 ms with no errors (stopping after
-two misses in a row, then bisecting between the last level held and the first missed),
-and checks afterwards that every acknowledged answer is stored exactly once.
+--server granian --join-rate-limit ...`, the production settings otherwise, 2 workers x
+4 threads: docs/production.md), then measures in one run: the floor (app CPU per
+request of the minimal endpoint /healthz), the cost per answer (app CPU per answer over
+whole sessions answered as fast as the viewing rule allows) and its ratio to the floor,
+and the largest N held. For each load level it creates one rating study of 1.5 s clips
+and ramps N participants, each an outside client: one thread per participant, a new
+connection per request (sent and read on a bare socket: `connection_transport` says
+why), an answer every 2 s (jittered) through a whole session (one request per trial:
+the answer's reply carries the next trial). Arrivals are spread over 60 s, as a
+recruiting site fills its places over minutes, and sessions of 48 trials outlast the
+ramp, so all N answer at once; one more level at the largest N held lets them arrive
+within 5 s, to show the limit a burst sets. It prints throughput, p50/p95/p99 of trial
+submission and errors per level, searches for the largest N holding p99 <= 100 ms with
+no errors (stopping after two misses in a row, then bisecting between the last level
+held and the first missed), and checks afterwards that every acknowledged answer is
+stored exactly once.
 
     .venv/bin/python bench/load.py                 # both databases, default levels
     .venv/bin/python bench/load.py --db postgres --cost-only --server gunicorn
@@ -27,7 +28,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import hashlib
-import http.client
 import importlib.util
 import json
 import os
@@ -50,8 +50,8 @@ import httpx
 import pandas as pd
 
 ROOT = Path(__file__).resolve().parent.parent
-# Run as a script, this folder comes first on sys.path, and its planner.py would shadow
-# the planner package that sim and the walker import.
+# Run as a script, this folder comes first on sys.path, and its analysis.py would shadow
+# the analysis package whose walker (analysis.bots) drives the participants.
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != ROOT / "bench"]
 PROPCOMM = str(Path(sys.executable).with_name("propcomm"))
 P99_LIMIT_MS = 100.0
@@ -280,30 +280,70 @@ def app_server(env: dict[str, str], workers: int, worker_class: str = "gthread",
 
 
 def connection_transport(url: str) -> Any:
-    """Return a walker transport that opens a new connection for every request."""
+    """Return a walker transport that opens a new connection for every request.
+
+    Each request is sent as a browser behind a proxy would send it: HTTP/1.1 on a
+    connection of its own (Connection: close), the reply read until the server closes
+    it. The client is not the system under test but shares the machine's cores with it,
+    so it does no more than a request needs: the request's bytes are joined by hand and
+    the reply's head split by hand (http.client parses headers with the email package,
+    as much CPU as the server's work for an answer).
+    """
     from analysis.bots import Call, Reply, _reply
 
     parts = httpx.URL(url)
+    address = (parts.host, parts.port or 80)
+    host = f"Host: {parts.host}:{address[1]}\r\nConnection: close\r\n"
 
     def send(call: Call) -> Reply:
         started = time.perf_counter()
-        conn = http.client.HTTPConnection(parts.host, parts.port, timeout=30)
+        head = [f"{call.method} {call.path} HTTP/1.1\r\n", host,
+                *(f"{name}: {value}\r\n" for name, value in call.headers.items())]
+        body = b""
+        if call.body is not None:
+            body = json.dumps(call.body, separators=(",", ":")).encode()
+            head.append(f"Content-Type: application/json\r\nContent-Length: {len(body)}\r\n")
+        head.append("\r\n")
+        chunks = []
         try:
-            headers = {"Connection": "close", **call.headers}
-            body = None
-            if call.body is not None:
-                body = json.dumps(call.body).encode()
-                headers["Content-Type"] = "application/json"
-            conn.request(call.method, call.path, body=body, headers=headers)
-            response = conn.getresponse()
-            content = response.read()
-        except (OSError, http.client.HTTPException) as exc:
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+                sock.settimeout(30)
+                sock.connect(address)
+                sock.sendall("".join(head).encode("latin-1") + body)
+                while chunk := sock.recv(65536):
+                    chunks.append(chunk)
+            status, headers, content = parse_reply(b"".join(chunks))
+        except (OSError, ValueError) as exc:
             return Reply(0, error=f"{type(exc).__name__}: {exc}")
-        finally:
-            conn.close()
-        return _reply(response.status, content, dict(response.getheaders()), started)
+        return _reply(status, content, headers, started)
 
     return send
+
+
+def parse_reply(data: bytes) -> tuple[int, dict[str, str], bytes]:
+    """Split a whole HTTP/1.1 reply into status, headers and body (ValueError if broken)."""
+    head, found, content = data.partition(b"\r\n\r\n")
+    if not found:
+        raise ValueError(f"incomplete reply ({len(data)} bytes)")
+    lines = head.decode("latin-1").split("\r\n")
+    status = int(lines[0].split(" ", 2)[1])
+    headers = dict(line.split(": ", 1) for line in lines[1:])
+    if headers.get("transfer-encoding", headers.get("Transfer-Encoding", "")) == "chunked":
+        content = _unchunked(content)
+    return status, headers, content
+
+
+def _unchunked(data: bytes) -> bytes:
+    """Return a chunked body's content."""
+    out: list[bytes] = []
+    at = 0
+    while True:
+        end = data.index(b"\r\n", at)
+        size = int(data[at:end].split(b";", 1)[0], 16)
+        if size == 0:
+            return b"".join(out)
+        out.append(data[end + 2:end + 2 + size])
+        at = end + 2 + size + 2
 
 
 class LoadAnswers:
@@ -620,7 +660,9 @@ def _parser() -> argparse.ArgumentParser:
         default="250,500",
         help="participant counts to try, ascending (stops after two misses in a row)",
     )
-    parser.add_argument("--workers", type=int, default=2 * (os.cpu_count() or 1) + 1)
+    parser.add_argument("--workers", type=int, default=2,
+                        help="propcomm serve --workers (its default: docs/production.md "
+                             "section 8 compares 2 with 5 on two cores)")
     parser.add_argument("--trials", type=int, default=48,
                         help="clips (trials) per session (48 at 2 s outlast a 60 s ramp)")
     parser.add_argument("--pace-s", type=float, default=2.0, help="seconds between answers")

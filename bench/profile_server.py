@@ -183,7 +183,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--db", choices=["postgres", "sqlite"], default="postgres")
     parser.add_argument("--server", default="gunicorn", help="propcomm serve --server")
-    parser.add_argument("--workers", type=int, default=2 * (os.cpu_count() or 1) + 1)
+    parser.add_argument("--workers", type=int, default=2, help="propcomm serve --workers")
     parser.add_argument("--threads", type=int, default=4)
     parser.add_argument("--sessions", type=int, default=60)
     parser.add_argument("--trials", type=int, default=24)

@@ -27,7 +27,7 @@ WRITE_OPTION = "propcomm_write"
 PING_AFTER_IDLE_S = 10.0
 #: Server connections older than this are replaced at checkout, whatever their use.
 POOL_RECYCLE_S = 1800
-_engines: dict[str, Engine] = {}
+_engines: dict[tuple[str, bool], Engine] = {}
 _lock = threading.Lock()
 
 
@@ -116,8 +116,27 @@ def _json_text(value: Any) -> str:
 
 def get_engine(url: str) -> Engine:
     """Return the shared engine for a database URL, creating it on first use."""
+    return _engine(url, autocommit=False)
+
+
+def autocommit_engine(url: str) -> Engine:
+    """Return the URL's engine whose connections commit every statement as it runs.
+
+    The participant requests check their participants out of its pool
+    (study.participant.store says why each of their writes stands alone). PostgreSQL's
+    connections are a pool of their own, set to autocommit once when they connect;
+    SQLite's driver connections are in autocommit already (its BEGIN is sent explicitly),
+    so there it is the shared engine.
+    """
+    if make_url(url).get_backend_name() == "sqlite":
+        return get_engine(url)
+    return _engine(url, autocommit=True)
+
+
+def _engine(url: str, autocommit: bool) -> Engine:
+    """Return the engine of a URL and commit mode, creating it on first use."""
     with _lock:
-        engine = _engines.get(url)
+        engine = _engines.get((url, autocommit))
         if engine is None:
             parsed = make_url(url)
             if parsed.get_backend_name() == "sqlite":
@@ -133,18 +152,23 @@ def get_engine(url: str) -> Engine:
                 engine = create_engine(
                     url, pool_size=10, max_overflow=20, pool_recycle=POOL_RECYCLE_S,
                     json_serializer=_json_text,
+                    # In autocommit no transaction outlives a statement, so a connection
+                    # going back to the pool needs no rollback.
+                    **({"isolation_level": "AUTOCOMMIT", "pool_reset_on_return": None}
+                       if autocommit else {}),
                 )
                 _ping_when_idle(engine)
-            _engines[url] = engine
+            _engines[(url, autocommit)] = engine
         return engine
 
 
 def dispose_engine(url: str) -> None:
-    """Close every pooled connection of a URL's engine and forget it."""
+    """Close every pooled connection of a URL's engines and forget them."""
     with _lock:
-        engine = _engines.pop(url, None)
-    if engine is not None:
-        engine.dispose()
+        engines = [_engines.pop((url, autocommit), None) for autocommit in (False, True)]
+    for engine in engines:
+        if engine is not None:
+            engine.dispose()
 
 
 def session_factory(url: str, write: bool = True) -> sessionmaker[Session]:

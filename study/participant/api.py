@@ -15,8 +15,11 @@ documents stay on Flask: the join carries the rate limit. Flask's url_map gets a
 build-only copy of `ROUTES`, so `url_for("api.participant", token=...)` works in
 templates while matching never reaches Flask.
 
-The handlers read and write with SQLAlchemy Core (study.participant.store): loading ORM
-objects and the session's unit of work cost about half of a request's CPU.
+The handlers read and write through study.participant.store: statements compiled once,
+run in autocommit on a connection checked out of the pool (`ParticipantApi.database`),
+each write guarded by the progress it was decided on. A write that finds the progress
+moved on (store.Conflict: a concurrent request of the same participant) changes nothing,
+and the request is answered afresh from a new read (`ParticipantApi.handle`).
 """
 
 from __future__ import annotations
@@ -44,7 +47,7 @@ from werkzeug.routing import BaseConverter, Map, MapAdapter, Rule
 from werkzeug.wsgi import get_input_stream
 
 from study import schemas, security_headers, stimuli
-from study.db import get_engine, transaction, write_engine
+from study.db import autocommit_engine, transaction
 from study.design import Trial
 from study.errors import (
     ApiError,
@@ -167,6 +170,10 @@ def study_openapi(slug: str) -> ResponseReturnValue:
         return jsonify(schemas.openapi_document(study.kind, slug, study))
 
 
+#: What a study's description tells its participants.
+_DESCRIBED = ("slug", "kind", "title", "state", "trial_count", "rows")
+
+
 @bp.get("/studies/<slug>")
 def get_study(slug: str) -> ResponseReturnValue:
     """Describe a study to its participants."""
@@ -174,14 +181,7 @@ def get_study(slug: str) -> ResponseReturnValue:
         study = session.scalars(select(Study).where(Study.slug == slug)).first()
         if study is None:
             raise NotFound(f"no study {slug!r}")
-        return jsonify(
-            slug=study.slug,
-            kind=study.kind,
-            title=study.title,
-            state=study.state,
-            trial_count=study.trial_count,
-            rows=study.rows,
-        )
+        return jsonify({name: getattr(study, name) for name in _DESCRIBED})
 
 
 @bp.post("/studies/<slug>/participants")
@@ -247,10 +247,11 @@ def _clip_fields(app: Flask, study: StudySnapshot, clip_id: str,
 
 
 class Exchange:
-    """What one participant request sent: its app, URL root, body and content type."""
+    """What one participant request sent (app, URL root, body, type) and its connection."""
 
-    def __init__(self, api: ParticipantApi, environ: dict[str, Any], data: bytes) -> None:
-        self.api, self.app, self.data = api, api.app, data
+    def __init__(self, api: ParticipantApi, environ: dict[str, Any], data: bytes,
+                 db: store.Db) -> None:
+        self.api, self.app, self.data, self.db = api, api.app, data, db
         # As werkzeug's Request.mimetype: the type before any parameters, lower case.
         self.mimetype = environ.get("CONTENT_TYPE", "").split(";", 1)[0].strip().lower()
         # The dispatcher moved the mount point into SCRIPT_NAME; clip URLs start above it.
@@ -289,8 +290,7 @@ Reply = tuple[dict[str, Any], int]
 
 def _participant_state(exchange: Exchange, token: str) -> Reply:
     """Report where the participant is (read only)."""
-    with exchange.api.connection(write=False) as connection:
-        return service.state_body(store.read(connection, token, lock=False)), 200
+    return service.state_body(store.read(exchange.db, token)), 200
 
 
 def _pre_trial_step(name: str) -> Callable[[Exchange, str], Reply]:
@@ -302,16 +302,15 @@ def _pre_trial_step(name: str) -> Callable[[Exchange, str], Reply]:
 
     def handle(exchange: Exchange, token: str) -> Reply:
         body = exchange.body(struct)
-        with exchange.api.connection() as connection:
-            participant = store.read(connection, token)
-            if name == "consent":
-                service.give_consent(connection, participant)
-            elif name == "demographics":
-                service.give_demographics(connection, participant, int(body["age"]),
-                                          body["gender"])
-            else:
-                service.begin_trials(connection, participant)
-            return service.state_body(participant), 200
+        db = exchange.db
+        participant = store.read(db, token)
+        if name == "consent":
+            service.give_consent(db, participant)
+        elif name == "demographics":
+            service.give_demographics(db, participant, int(body["age"]), body["gender"])
+        else:
+            service.begin_trials(db, participant)
+        return service.state_body(participant), 200
 
     handle.__doc__ = f"Record the {name} step and report the state after it."
     return handle
@@ -319,30 +318,20 @@ def _pre_trial_step(name: str) -> Callable[[Exchange, str], Reply]:
 
 def _next_trial(exchange: Exchange, token: str) -> Reply:
     """Return the first unanswered trial (stamped as served the first time), or done."""
-    with exchange.api.connection(write=False) as connection:
-        participant = store.read(connection, token, lock=False)
-        trial, after = service.next_trial(participant)
-        if trial is None:
-            return {"done": True}, 200
-        # One clock reading for the stamp and the wait it implies, so a client that waits
-        # answerable_in_ms is never early by the time the stamp took.
-        now = utcnow()
-        since = service.served_at(participant, trial.index)
-        wait_ms = service.answerable_in_ms(participant.study, trial, since, now)
-        body = exchange.trial_body(participant, trial, after, wait_ms)
-        # Writing only on the first serving keeps reloads and polls read-only.
-        # A lab participant's trial is served by the experimenter's release (study.lab.pages).
-        stamp = since is None and not participant.lab
-        if stamp and connection.dialect.name != "sqlite":
-            # PostgreSQL: the conditional UPDATE takes the row lock itself, so it may join
-            # this transaction. SQLite must not turn a read into a write mid-transaction
-            # (it can fail as busy), so there it gets a write transaction of its own.
-            store.mark_served(connection, participant.id, trial.index, now)
-            stamp = False
-    if stamp:
-        with exchange.api.connection() as connection:
-            store.mark_served(connection, participant.id, trial.index, now)
-    return body, 200
+    participant = store.read(exchange.db, token)
+    trial, after = service.next_trial(participant)
+    if trial is None:
+        return {"done": True}, 200
+    # One clock reading for the stamp and the wait it implies, so a client that waits
+    # answerable_in_ms is never early by the time the stamp took.
+    now = utcnow()
+    since = service.served_at(participant, trial.index)
+    wait_ms = service.answerable_in_ms(participant.study, trial, since, now)
+    # Writing only on the first serving keeps reloads and polls read-only.
+    # A lab participant's trial is served by the experimenter's release (study.lab.pages).
+    if since is None and not participant.lab:
+        store.mark_served(exchange.db, participant.id, trial.index, now)
+    return exchange.trial_body(participant, trial, after, wait_ms), 200
 
 
 def _answer(exchange: Exchange, token: str, index: str) -> Reply:
@@ -351,21 +340,19 @@ def _answer(exchange: Exchange, token: str, index: str) -> Reply:
         raise ApiError(415, "send the body as application/json")
     if not _INDEX.match(index):
         raise ApiError(422, "index must be a non-negative integer", field="index")
-    with exchange.api.connection() as connection:
-        participant = store.read(connection, token)
-        body = exchange.body(schemas.answer_struct(participant.study.kind))
-        created = service.answer(connection, participant, int(index), body)
-        reply = {"index": int(index), **service.state_body(participant),
-                 "next_trial": _serve_next(exchange, connection, participant)}
+    participant = store.read(exchange.db, token)
+    body = exchange.body(schemas.answer_struct(participant.study.kind))
+    created = service.answer(exchange.db, participant, int(index), body)
+    reply = {"index": int(index), **service.state_body(participant),
+             "next_trial": _serve_next(exchange, participant)}
     return reply, 201 if created else 200
 
 
-def _serve_next(exchange: Exchange, connection: Connection,
-                participant: store.ParticipantRow) -> dict[str, Any] | None:
+def _serve_next(exchange: Exchange, participant: store.ParticipantRow
+                ) -> dict[str, Any] | None:
     """Return the participant's next trial body, stamped as served, or None after the last.
 
-    The answer's reply carries it, so a participant makes one request per trial; the
-    caller holds the participant's row lock in a write transaction.
+    The answer's reply carries it, so a participant makes one request per trial.
     """
     if participant.state != "trials":
         return None
@@ -376,7 +363,7 @@ def _serve_next(exchange: Exchange, connection: Connection,
     since = service.served_at(participant, trial.index)
     if since is None and not participant.lab:
         # A replay of an older answer, or one whose next trial was never handed out.
-        store.mark_served(connection, participant.id, trial.index, now)
+        store.mark_served(exchange.db, participant.id, trial.index, now)
         participant.stored({"served_index": trial.index, "served_at": now})
     wait_ms = service.answerable_in_ms(participant.study, trial, since, now)
     return exchange.trial_body(participant, trial, after, wait_ms)
@@ -385,11 +372,10 @@ def _serve_next(exchange: Exchange, connection: Connection,
 def _post_study(exchange: Exchange, token: str) -> Reply:
     """Record the post-study answers and hand out the completion code."""
     body = exchange.body(schemas.Post)
-    with exchange.api.connection() as connection:
-        participant = store.read(connection, token)
-        service.finish(connection, participant, body["comments"], body.get("answers"))
-        return {"completion_code": participant.completion_code,
-                "completion_url": service.completion_url(participant)}, 200
+    participant = store.read(exchange.db, token)
+    service.finish(exchange.db, participant, body["comments"], body.get("answers"))
+    return {"completion_code": participant.completion_code,
+            "completion_url": service.completion_url(participant)}, 200
 
 
 class _TrialToAnswer(BaseConverter):
@@ -414,6 +400,11 @@ HANDLERS: dict[str, Callable[..., Reply]] = {
     "answer": _answer,
     "post_study": _post_study,
 }
+#: Where a pooled connection keeps its cursor for the participant requests.
+_CURSOR = "propcomm.participant_cursor"
+#: How often a request is answered afresh when its write finds the state moved on: once
+#: per concurrent request of the same participant that overtook it.
+ATTEMPTS = 5
 #: The config key of each route's body limit: the post-study answers may be long.
 BODY_LIMITS = {"post_study": "POST_MAX_CONTENT_LENGTH"}
 
@@ -465,16 +456,45 @@ class ParticipantApi:
 
     def __init__(self, app: Flask) -> None:
         self.app = app
-        url = app.config["DATABASE_URL"]
-        self.engines: dict[bool, Engine] = {True: write_engine(url), False: get_engine(url)}
+        self.engine: Engine = autocommit_engine(app.config["DATABASE_URL"])
         self.routes = ROUTES.bind("localhost")
         self._headers: dict[bool, list[tuple[str, str]]] = {}
 
     @contextmanager
-    def connection(self, write: bool = True) -> Iterator[Connection]:
-        """Yield a connection inside one transaction, committed only if nothing failed."""
-        with self.engines[write].begin() as connection:
-            yield connection
+    def database(self) -> Iterator[store.Db]:
+        """Yield a connection of the pool, in autocommit, for one request."""
+        engine = self.engine
+        pooled = engine.raw_connection()  # the pool's checkout: idle ping, recycling
+        driver: Any = pooled.driver_connection
+        # One cursor per pooled connection, kept with it: a request opens none.
+        kept = pooled.info.get(_CURSOR)
+        if kept is None or kept[0] is not driver:
+            kept = pooled.info[_CURSOR] = (driver, driver.cursor())
+        db = store.Db(driver, engine.dialect, cursor=kept[1])
+        try:
+            yield db
+        except Exception as exc:
+            if engine.dialect.is_disconnect(exc, pooled.dbapi_connection, None):  # type: ignore[arg-type]
+                # As SQLAlchemy does on a lost connection: this one is dropped, and so are
+                # the others of the pool, which a database restart has broken too.
+                pooled.invalidate(exc)
+                engine.dispose(close=False)
+            raise
+        finally:
+            db.close()
+            pooled.close()
+
+    def handle(self, endpoint: str, environ: dict[str, Any], data: bytes,
+               args: Mapping[str, Any]) -> Reply:
+        """Run a route's handler; answer afresh when a concurrent request moved the state on."""
+        with self.database() as db:
+            for _ in range(ATTEMPTS):
+                try:
+                    return HANDLERS[endpoint](Exchange(self, environ, data, db), **args)
+                except store.Conflict:
+                    continue
+        raise OutOfOrder("the participant's progress kept changing while this request was "
+                         "answered; send it again")
 
     def route(self, path: str, method: str) -> tuple[str, Mapping[str, Any]]:
         """Return the endpoint and arguments of a request (404 or 405 if none fits)."""
@@ -502,7 +522,7 @@ class ParticipantApi:
             endpoint, args = self.route(environ.get("PATH_INFO", ""), method)
             limit = self.body_limit(endpoint)
             data = _body(environ, limit) if method == "POST" else b""
-            payload, status = HANDLERS[endpoint](Exchange(self, environ, data), **args)
+            payload, status = self.handle(endpoint, environ, data, args)
         except Exception as exc:  # noqa: BLE001 - every failure gets its JSON reply
             if not isinstance(exc, ApiError | StudyFlowError | HTTPException):
                 if self.app.testing or self.app.config.get("PROPAGATE_EXCEPTIONS"):

@@ -1,9 +1,9 @@
 """Participant progress: consent, demographics, trials and the post-study questions.
 
-Each step takes a participant read by study.participant.store under its row lock and
-the connection of the request's transaction, checks the step against the progress
-index, and stores what it changes with one statement. The domain errors it raises
-(study.errors) know nothing of HTTP.
+Each step takes a participant read by study.participant.store and the request's
+connection, checks the step against the progress index, and stores what it changes with
+one statement guarded by that index (store.Conflict if another request moved it on).
+The domain errors it raises (study.errors) know nothing of HTTP.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from study.design import Trial
 from study.errors import OutOfOrder, TooEarly
 from study.models import Participant, Study, utcnow
 from study.participant import store
-from study.participant.store import ParticipantRow
+from study.participant.store import Db, ParticipantRow
 from study.snapshot import StudySnapshot, snapshot_of
 from study.trial_types import answer_columns, trial_type
 
@@ -56,17 +56,16 @@ def state_body(participant: ParticipantRow) -> dict[str, Any]:
     }
 
 
-def give_consent(connection: Any, participant: ParticipantRow) -> None:
+def give_consent(db: Db, participant: ParticipantRow) -> None:
     """Record consent (a repeat is a no-op)."""
     if participant.state == "consent":
         now = utcnow()
-        store.write(connection, participant, {
+        store.write(db, participant, {
             "progress": steps.PRE_TRIAL.index("demographics"), "consented_at": now,
             **_lease(participant, now)})
 
 
-def give_demographics(connection: Any, participant: ParticipantRow, age: int,
-                      gender: str) -> None:
+def give_demographics(db: Db, participant: ParticipantRow, age: int, gender: str) -> None:
     """Record demographics once; the same values again are a no-op."""
     if participant.state == "consent":
         raise OutOfOrder("consent comes before demographics", state=participant.state)
@@ -75,18 +74,18 @@ def give_demographics(connection: Any, participant: ParticipantRow, age: int,
             raise OutOfOrder("demographics were already recorded", state=participant.state)
         return
     now = utcnow()
-    store.write(connection, participant, {
+    store.write(db, participant, {
         "age": age, "gender": gender, "demographics_at": now,
         "progress": steps.PRE_TRIAL.index("instructions"), **_lease(participant, now)})
 
 
-def begin_trials(connection: Any, participant: ParticipantRow) -> None:
+def begin_trials(db: Db, participant: ParticipantRow) -> None:
     """Record that the instructions were read and the trials begin (a repeat is a no-op)."""
     if steps.before("instructions", participant.progress, participant.study.trial_count):
         raise OutOfOrder(f"finish the {participant.state} step first", state=participant.state)
     if participant.state == "instructions":
-        store.write(connection, participant, {"progress": steps.FIRST_TRIAL,
-                                              **_lease(participant, utcnow())})
+        store.write(db, participant, {"progress": steps.FIRST_TRIAL,
+                                      **_lease(participant, utcnow())})
 
 
 def study_clip(study: Study | StudySnapshot, clip_id: str) -> dict[str, Any] | None:
@@ -106,10 +105,10 @@ def next_trial(participant: ParticipantRow) -> tuple[Trial | None, Trial | None]
     return trials[index], after
 
 
-def release(connection: Any, participant_id: int, index: int,
+def release(session: Any, participant_id: int, index: int,
             now: datetime | None = None) -> None:
     """Serve trial `index` of a lab participant: the demonstration is over (study.lab.pages)."""
-    store.mark_served(connection, participant_id, index, now or utcnow())
+    store.mark_served(store.Db.of(session), participant_id, index, now or utcnow())
 
 
 def clip_duration(study: Study | StudySnapshot, trial: Trial) -> float:
@@ -140,18 +139,17 @@ def answerable_in_ms(study: Study | StudySnapshot, trial: Trial, since: datetime
     return math.ceil(viewing_wait_s(study, trial, since, now) * 1000)
 
 
-def _replayed(connection: Any, participant: ParticipantRow, index: int,
+def _replayed(db: Db, participant: ParticipantRow, index: int,
               body: dict[str, Any], next_index: int) -> bool:
     """Tell whether the answer replays the stored one; refuse a different one."""
     # Only an index behind the count can have a stored answer (they form a prefix).
     if index >= next_index:
         return False
-    stored = connection.execute(store.STORED_ANSWER,
-                                {"pid": participant.id, "index": index}).first()
+    stored = store.stored_answer(db, participant.id, index)
     if stored is None:
         return False
-    # A Core row: the trial types read its columns by name, as on a Response.
-    if trial_type(participant.study.kind).same_answer(stored, body):
+    # The trial types read its columns by name, which a Record has as a Response does.
+    if trial_type(participant.study.kind).same_answer(stored, body):  # type: ignore[arg-type]
         return True
     raise OutOfOrder(
         f"trial {index} already has a different answer",
@@ -208,20 +206,20 @@ def _check_viewing(participant: ParticipantRow, trial: Trial, body: dict[str, An
         raise TooEarly(reason, retry_after_ms=wait_ms)
 
 
+#: The responses columns that copy the trial's design: (column, Trial attribute).
+_TRIAL_COLUMNS = (("trial_index", "index"), ("clip_id", "clip_id"), ("kind", "kind"),
+                  ("shown_property", "property"), ("element", "element"),
+                  ("repetitions", "repetitions"), ("time_ratio", "time_ratio"),
+                  ("catch_expected", "catch_expected"))
+
+
 def _answer_row(participant: ParticipantRow, trial: Trial, body: dict[str, Any],
                 since: datetime | None, now: datetime) -> dict[str, Any]:
     """Return the responses row of an accepted answer."""
-    return dict(
+    row = {column: getattr(trial, name) for column, name in _TRIAL_COLUMNS}
+    row.update(answer_columns(participant.study.kind, body))
+    row.update(
         participant_id=participant.id,
-        trial_index=trial.index,
-        clip_id=trial.clip_id,
-        kind=trial.kind,
-        shown_property=trial.property,
-        element=trial.element,
-        repetitions=trial.repetitions,
-        time_ratio=trial.time_ratio,
-        catch_expected=trial.catch_expected,
-        **answer_columns(participant.study.kind, body),
         rt_ms=int(body["rt_ms"]) if "rt_ms" in body else None,
         watched_fraction=body.get("watched_fraction"),
         replays=int(body.get("replays", 0)),
@@ -229,9 +227,10 @@ def _answer_row(participant: ParticipantRow, trial: Trial, body: dict[str, Any],
         served_at=since,
         answered_at=now,
     )
+    return row
 
 
-def answer(connection: Any, participant: ParticipantRow, index: int,
+def answer(db: Db, participant: ParticipantRow, index: int,
            body: dict[str, Any]) -> bool:
     """Store the answer to trial `index`; return False when it replays the stored one.
 
@@ -240,7 +239,7 @@ def answer(connection: Any, participant: ParticipantRow, index: int,
     study = participant.study
     trial_type(study.kind).check_answer(study, body)
     next_index = participant.answered
-    if _replayed(connection, participant, index, body, next_index):
+    if _replayed(db, participant, index, body, next_index):
         return False
     trial = _next_to_answer(participant, index, next_index)
     now = utcnow()
@@ -253,12 +252,11 @@ def answer(connection: Any, participant: ParticipantRow, index: int,
         # The reply carries the next trial, so it is served now: stamping it in the same
         # UPDATE saves the conditional one GET trials/next would send.
         values["served_index"], values["served_at"] = index + 1, now
-    store.store_answer(connection, participant, _answer_row(participant, trial, body, since, now),
-                       values)
+    store.store_answer(db, participant, _answer_row(participant, trial, body, since, now), values)
     return True
 
 
-def finish(connection: Any, participant: ParticipantRow, comments: str,
+def finish(db: Db, participant: ParticipantRow, comments: str,
            answers: list[str] | None) -> bool:
     """Record the post-study answers; return False when they were already recorded."""
     if steps.before("post", participant.progress, participant.study.trial_count):
@@ -267,7 +265,7 @@ def finish(connection: Any, participant: ParticipantRow, comments: str,
         if participant.comments != comments or (participant.post_answers or []) != (answers or []):
             raise OutOfOrder("the post-study answers were already recorded", state="done")
         return False
-    store.write(connection, participant, {
+    store.write(db, participant, {
         "comments": comments, "post_answers": answers or [],
         "progress": steps.done_step(participant.study.trial_count), "finished_at": utcnow()})
     return True

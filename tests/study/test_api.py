@@ -705,14 +705,15 @@ def test_service_steps_raise_domain_errors_without_http(db_url, new_study, ratin
     slug = new_study("rating", rating_manifest)
     with write_engine(db_url).begin() as connection:
         joined = assignment.join_row(connection, slug, None)
-        person = store.read(connection, joined.token)
+        db = store.Db.of(connection)
+        person = store.read(db, joined.token)
         with pytest.raises(OutOfOrder, match="consent comes before demographics"):
-            service.give_demographics(connection, person, 30, "male")
-        service.give_consent(connection, person)
+            service.give_demographics(db, person, 30, "male")
+        service.give_consent(db, person)
         assert person.state == "demographics"
-        assert store.read(connection, joined.token).state == "demographics"
+        assert store.read(db, joined.token).state == "demographics"
         with pytest.raises(NotFound):
-            store.read(connection, "no-such-token")
+            store.read(db, "no-such-token")
         with pytest.raises(NotFound, match="no study"):
             assignment.join_row(connection, "no-such-study", None)
 

@@ -14,7 +14,8 @@ from sqlalchemy import event, inspect, select, text
 from analysis.bots import Walker, flask_transport, run, study_stimuli
 from study.db import alembic_config, get_engine, session_factory, upgrade
 from study.models import Participant, Response, Study, utcnow
-from study.participant.store import mark_served
+from study.participant import store
+from study.participant.store import Db, mark_served
 
 API = "/api/v1"
 
@@ -61,20 +62,40 @@ def shown(trial):
 
 
 @contextmanager
-def writes(url: str) -> Iterator[list[str]]:
-    """Collect the INSERT/UPDATE/DELETE statements sent while the block runs."""
+def sent(url: str) -> Iterator[list[str]]:
+    """Collect the statements sent while the block runs: SQLAlchemy's and store.Db's.
+
+    SQLite's BEGIN (sent as a statement, see study.db and store.Db.atomic) is left out.
+    """
     seen: list[str] = []
 
     def record(_conn, _cursor, statement, *_args) -> None:
-        if statement.lstrip().split(None, 1)[0].upper() in ("INSERT", "UPDATE", "DELETE"):
-            seen.append(statement)
+        seen.append(statement)
+
+    run = Db.run
+
+    def run_recorded(db, statement, values):
+        record(None, None, statement.text)
+        return run(db, statement, values)
 
     engine = get_engine(url)
     event.listen(engine, "before_cursor_execute", record)
+    Db.run = run_recorded  # type: ignore[method-assign]
     try:
         yield seen
     finally:
+        Db.run = run  # type: ignore[method-assign]
         event.remove(engine, "before_cursor_execute", record)
+
+
+@contextmanager
+def writes(url: str) -> Iterator[list[str]]:
+    """Collect the INSERT/UPDATE/DELETE/WITH statements sent while the block runs."""
+    with sent(url) as seen:
+        writing: list[str] = []
+        yield writing
+    writing.extend(s for s in seen if s.lstrip().split(None, 1)[0].upper()
+                   in ("INSERT", "UPDATE", "DELETE", "WITH"))
 
 
 def person(url: str, token: str) -> Participant:
@@ -110,7 +131,7 @@ def test_a_stale_serving_stamp_is_dropped(client, db_url, new_study, rating_mani
     before = person(db_url, token)
     # A trials/next that read index 0 just before the answer committed must not stamp it.
     with session_factory(db_url)() as session, session.begin():
-        mark_served(session, before.id, 0, utcnow())
+        mark_served(Db.of(session), before.id, 0, utcnow())
     after = person(db_url, token)
     assert (after.served_index, after.served_at) == (before.served_index, before.served_at)
 
@@ -197,23 +218,11 @@ def test_migration_0002_backfills_and_downgrades(db_url):
 
 @contextmanager
 def statements(url: str) -> Iterator[list[str]]:
-    """Collect the statements SQLAlchemy sends while the block runs (first word, upper).
-
-    SQLite's BEGIN (sent as a statement, see study.db) is left out.
-    """
-    seen: list[str] = []
-
-    def record(_conn, _cursor, statement, *_args) -> None:
-        word = statement.lstrip().split(None, 1)[0].upper()
-        if word != "BEGIN":
-            seen.append(word)
-
-    engine = get_engine(url)
-    event.listen(engine, "before_cursor_execute", record)
-    try:
-        yield seen
-    finally:
-        event.remove(engine, "before_cursor_execute", record)
+    """Collect the first words (upper case) of the statements sent while the block runs."""
+    with sent(url) as seen:
+        words: list[str] = []
+        yield words
+    words.extend(w for w in (s.lstrip().split(None, 1)[0].upper() for s in seen) if w != "BEGIN")
 
 
 def test_each_participant_step_is_one_write(client, db_url, new_study, rating_manifest):
@@ -236,9 +245,9 @@ def test_each_participant_step_is_one_write(client, db_url, new_study, rating_ma
     with statements(db_url) as answer:
         r = client.post(f"{base}/trials/0", json={"rating": 1, "rt_ms": 700})
     assert r.status_code == 201 and r.get_json()["next_trial"]["index"] == 1
-    # The participant read runs on the driver's cursor (study.participant.store); on
-    # PostgreSQL the answer and the progress are one statement, on SQLite two.
-    assert answer == (["WITH"] if postgres else ["INSERT", "UPDATE"])
+    # One read; on PostgreSQL the answer and the progress are one statement, on SQLite
+    # two in one transaction.
+    assert answer == (["SELECT", "WITH"] if postgres else ["SELECT", "UPDATE", "INSERT"])
     with session_factory(db_url)() as session:
         stored = session.scalars(select(Response)).one()
         person = session.scalars(select(Participant).where(Participant.token == token)).one()
@@ -348,7 +357,7 @@ def test_the_participant_row_types_every_column_of_the_table(db_url, client, new
     assert set(hints) - set(columns) == {"state", "answered"}
     token = start(client, new_study("rating", rating_manifest))
     with write_engine(db_url).begin() as connection:
-        row = store.read(connection, token)
+        row = store.read(Db.of(connection), token)
     orm = person(db_url, token)
     for name, column in columns.items():
         value = getattr(row, name)
@@ -469,3 +478,44 @@ def test_a_dead_pooled_connection_is_replaced_after_idling(
     for _ in range(3):
         assert client.get(f"{API}/participants/{token}").status_code == 200
     assert client.get(f"{API}/participants/{token}/trials/next").status_code == 200
+
+
+def test_a_write_decided_on_a_stale_read_changes_nothing_and_is_answered_afresh(
+    client, db_url, new_study, rating_manifest, monkeypatch
+):
+    from study.db import autocommit_engine
+    from study.participant import service
+
+    token = start(client, new_study("rating", rating_manifest))
+    base = f"{API}/participants/{token}/trials"
+    watch(client.get(f"{base}/next").get_json())
+    body = {"rating": 2, "rt_ms": 800}
+    pooled = autocommit_engine(db_url).raw_connection()
+    try:
+        db = Db(pooled.driver_connection, autocommit_engine(db_url).dialect)
+        stale = store.read(db, token)  # read, then overtaken by a concurrent answer
+        assert client.post(f"{base}/0", json=body).status_code == 201
+        with pytest.raises(store.Conflict):
+            service.answer(db, stale, 0, dict(body))
+        with pytest.raises(store.Conflict):
+            store.write(db, stale, {"progress": stale.progress + 5})
+        db.close()
+    finally:
+        pooled.close()
+    with session_factory(db_url)() as session:
+        assert session.scalars(select(Response.trial_index)).all() == [0]
+    assert person(db_url, token).answered == 1
+    # Through the API: the request's first read is the stale one; its write changes
+    # nothing, and the request read afresh is a replay of the stored answer.
+    reads = []
+
+    def first_stale(db, token):
+        reads.append(token)
+        return stale if len(reads) == 1 else real_read(db, token)
+
+    real_read = store.read
+    monkeypatch.setattr(store, "read", first_stale)
+    r = client.post(f"{base}/0", json=body)
+    assert r.status_code == 200 and r.get_json()["next_index"] == 1 and len(reads) == 2
+    with session_factory(db_url)() as session:
+        assert session.scalars(select(Response.trial_index)).all() == [0]
