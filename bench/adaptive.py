@@ -21,12 +21,8 @@ from typing import Any
 
 import numpy as np
 
-# Run as a script, bench/ leads sys.path and this file's name would shadow the package.
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-
-from analysis.simulate import RatingModel  # noqa: E402
-from planner.adaptive import (  # noqa: E402
+from analysis.simulate import RatingModel
+from planner.adaptive import (
     Answer,
     PlanSpace,
     default_space,
@@ -34,9 +30,9 @@ from planner.adaptive import (  # noqa: E402
     next_clips,
     plan_stability,
 )
-from planner.catalogue import load_catalogue  # noqa: E402
-from planner.common.method import PROPERTIES  # noqa: E402
-from planner.utilities import TABLE2_PATH, load_utilities  # noqa: E402
+from planner.catalogue import load_catalogue
+from planner.common.method import PROPERTIES
+from planner.utilities import TABLE2_PATH, load_utilities
 
 FULL_PARTICIPANTS = 20
 GOAL_SHARE = 0.60

@@ -27,8 +27,6 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
-# Run as a script, bench/ leads sys.path and its analysis.py would shadow the package.
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != ROOT / "bench"]
 PARTICIPANTS, CLIPS = 20, 117
 EMAIL, PASSWORD = "bench@example.org", "bench password"
 

@@ -50,9 +50,6 @@ import httpx
 import pandas as pd
 
 ROOT = Path(__file__).resolve().parent.parent
-# Run as a script, this folder comes first on sys.path, and its analysis.py would shadow
-# the analysis package whose walker (analysis.bots) drives the participants.
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != ROOT / "bench"]
 PROPCOMM = str(Path(sys.executable).with_name("propcomm"))
 P99_LIMIT_MS = 100.0
 PG_PORT = 55433

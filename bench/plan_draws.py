@@ -12,21 +12,16 @@ from __future__ import annotations
 
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-# Run as a script, bench/ leads sys.path and this file's name would shadow the package.
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-
-from planner.catalogue import load_catalogue  # noqa: E402
-from planner.common.method import DEFAULT_RATIOS  # noqa: E402
-from planner.generator import build_problem, exact, solve  # noqa: E402
-from planner.generator.draws import enumerate_sequences  # noqa: E402
-from planner.generator.problem import Candidate, Problem, compile_problem  # noqa: E402
-from planner.timings import load_timings  # noqa: E402
-from planner.utilities import TABLE2_PATH, load_utilities  # noqa: E402
+from planner.catalogue import load_catalogue
+from planner.common.method import DEFAULT_RATIOS
+from planner.generator import build_problem, exact, solve
+from planner.generator.draws import enumerate_sequences
+from planner.generator.problem import Candidate, Problem, compile_problem
+from planner.timings import load_timings
+from planner.utilities import TABLE2_PATH, load_utilities
 
 DRAWS = 1000
 BASELINE_DRAWS = 40

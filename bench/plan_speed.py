@@ -18,16 +18,11 @@ import statistics
 import sys
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
-# Run as a script, bench/ leads sys.path and this file's name would shadow the package.
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-
-from planner.catalogue import load_catalogue  # noqa: E402
-from planner.common.method import PROPERTIES  # noqa: E402
-from planner.generator import (  # noqa: E402
+from planner.catalogue import load_catalogue
+from planner.common.method import PROPERTIES
+from planner.generator import (
     build_problem,
     build_recognition_problem,
     clear_model_cache,
@@ -36,16 +31,16 @@ from planner.generator import (  # noqa: E402
     solve,
     solve_recognition,
 )
-from planner.generator.problem import (  # noqa: E402
+from planner.generator.problem import (
     Candidate,
     Problem,
     Solution,
     compile_problem,
     limit_units,
 )
-from planner.recognition import RecognitionModel  # noqa: E402
-from planner.timings import load_timings  # noqa: E402
-from planner.utilities import TABLE2_PATH, UtilityTable, load_utilities  # noqa: E402
+from planner.recognition import RecognitionModel
+from planner.timings import load_timings
+from planner.utilities import TABLE2_PATH, UtilityTable, load_utilities
 
 RATIOS = (1.0, 1.5, 2.0, 2.5, 3.0, 5.0)
 SCALE = 10

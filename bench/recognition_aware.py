@@ -11,30 +11,24 @@ comparison in a world without the added confusions, where the objectives should 
 
 from __future__ import annotations
 
-import sys
+import os
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
-# Run as a script, bench/ leads sys.path and this file's name would shadow the package.
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from analysis.elements import validate_elements  # noqa: E402
-from analysis.recognition_model import fit_recognition_model  # noqa: E402
-from planner.catalogue import load_catalogue  # noqa: E402
-from planner.common.method import PROPERTIES  # noqa: E402
-from planner.plan import Plan, plan_all  # noqa: E402
-from planner.recognition import RecognitionModel, rating_sequence  # noqa: E402
-from planner.utilities import TABLE2_PATH, UtilityTable, load_utilities  # noqa: E402
+from analysis.elements import validate_elements
+from analysis.recognition_model import fit_recognition_model
+from planner.catalogue import load_catalogue
+from planner.common.method import PROPERTIES
+from planner.plan import Plan, plan_all
+from planner.recognition import RecognitionModel, rating_sequence
+from planner.utilities import TABLE2_PATH, UtilityTable, load_utilities
 
 RATIOS = (1.0, 1.5, 2.0)
-import os  # noqa: E402
 
 #: The fit's penalty (BENCH_PENALTY=l2 for the analysis default). The bench uses l1: the
 #: stated world departs from "evidence = utility" on a few elements only, and an L1 penalty

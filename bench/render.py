@@ -30,9 +30,9 @@ REBUILD_TARGET_S = 30.0
 RATIOS = (1.0, 1.5, 2.0, 2.5, 3.0)
 
 
-def raw_fps(settings: RenderSettings, frames: int = 60) -> tuple[float, float, str]:
-    """Return frames/s of bare camera frames (wall and per CPU second) and the renderer."""
-    from sim.segments import SegmentRenderer
+def raw_fps(settings: RenderSettings, frames: int = 60) -> tuple[float, float, float, str]:
+    """Return frames/s of one pose (wall, per CPU s), per CPU s of a planned segment, renderer."""
+    from sim.segments import SegmentRenderer, SegmentSpec, frame_indices
 
     r = SegmentRenderer(settings)
     try:
@@ -42,7 +42,16 @@ def raw_fps(settings: RenderSettings, frames: int = 60) -> tuple[float, float, s
         for _ in range(frames):
             r.view.camera.frame()
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-        return frames / wall, frames / max(cpu, 1e-9), r.renderer_name
+        # A segment's frames, where links that stay put are drawn once per run of frames.
+        ex = r.execute(SegmentSpec("rotate", 1, "left", "left"))
+        traj = ex.trajectory
+        idx = frame_indices(ex.duration_s, len(traj.times), 1.0 / traj.dt, settings.fps,
+                            False)
+        moving = time.process_time()
+        count = sum(1 for _ in r.view.frames(traj.positions, ex.object_poses, idx))
+        moving = time.process_time() - moving
+        return frames / wall, frames / max(cpu, 1e-9), count / max(moving, 1e-9), \
+            r.renderer_name
     finally:
         r.close()
 
@@ -51,19 +60,21 @@ def compare_looks(width: int, height: int, fps: int) -> None:
     """Print frames per CPU second of the default room, of plain, of EGL and TinyRenderer."""
     size = f"{width}x{height}@{fps}"
     per_cpu: dict[str, float] = {}
+    per_seg: dict[str, float] = {}
     # The default (room on the fast renderer), today's plain look, and EGL drawing the room.
     for label, renderer, look in (("room (default)", "fast", "room"),
                                   ("plain", "fast", "plain"), ("egl room", "egl", "room"),
                                   ("tiny room", "tiny", "room")):
-        wall, cpu, actual = raw_fps(RenderSettings(width, height, fps,
-                                                   renderer, look=look))
-        per_cpu[label] = cpu
+        wall, cpu, seg, actual = raw_fps(RenderSettings(width, height, fps,
+                                                        renderer, look=look))
+        per_cpu[label], per_seg[label] = cpu, seg
         print(f"raw frames, {label} (drawn by {actual}, {size}): {wall:.1f} frames/s wall, "
-              f"{cpu:.1f} frames per CPU second")
+              f"{cpu:.1f} frames per CPU second; a moving segment (rotate x1): {seg:.1f}")
     cost = per_cpu["plain"] / per_cpu["room (default)"]
-    print(f"room frame costs {cost:.2f} x plain's (budget {LOOK_BUDGET:.1f} x); EGL draws "
+    print(f"room frame costs {cost:.2f} x plain's (budget {LOOK_BUDGET:.1f} x), "
+          f"{per_seg['plain'] / per_seg['room (default)']:.2f} x in a moving segment; EGL draws "
           f"{per_cpu['egl room'] / per_cpu['room (default)']:.2f} x the default's frames "
-          f"per CPU second")
+          f"per CPU second ({per_seg['egl room'] / per_seg['room (default)']:.2f} x moving)")
 
 
 def pipeline_fps(settings: RenderSettings, root: Path) -> tuple[float, int]:
@@ -140,6 +151,9 @@ def main() -> None:
     parser.add_argument("--look", default="room", help="Look of the pipeline and clip sets.")
     parser.add_argument("--skip-sets", action="store_true",
                         help="Only the renderer and pipeline figures.")
+    parser.add_argument("--every", type=int, default=1, metavar="N",
+                        help="Build every Nth clip of each set only (a subset whose CPU per "
+                             "frame can be scaled to the whole sets' frames).")
     parser.add_argument("--keep", type=Path, metavar="DIR",
                         help="Work in DIR and keep it (clip sets, segment cache) instead of a "
                              "temporary folder; a second run there measures a warm cache.")
@@ -158,7 +172,7 @@ def main() -> None:
               f"{frames} frames): {pipe:.1f} frames/s")
         if args.skip_sets:
             return
-        rating, recog = jobs(None)
+        rating, recog = (j[::args.every] for j in jobs(None))
         t_rating, c_rating, r_rating = build(rating, root / "rating", "rating", settings,
                                              args.workers)
         t_recog, c_recog, r_recog = build(recog, root / "recognition", "recognition", settings,
@@ -170,7 +184,8 @@ def main() -> None:
             frames = sum(s.frames for s in rep.segments.values())
             print(f"{name} set cold ({args.workers} workers): {t:.1f} s wall, {c:.1f} CPU s, "
                   f"{r.clips}/{n} clips, {frames} frames in its segments, {rep.rendered} rendered, "
-                  f"{rep.reused} reused, {len(rep.failed)} do not execute")
+                  f"{rep.reused} reused, {len(rep.failed)} do not execute; "
+                  f"{frames / max(c, 1e-9):.1f} frames per CPU second")
         idle = cpu / (os.cpu_count() or 1)
         print(f"both sets: {total:.1f} s wall = {total / SETS_TARGET_S:.2f} x the "
               f"{SETS_TARGET_S:.0f} s target; {cpu:.1f} CPU s, i.e. about {idle:.0f} s on an "

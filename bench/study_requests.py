@@ -183,8 +183,6 @@ def main() -> None:
     parser.add_argument("--measure", choices=["sqlite", "postgres"], help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.measure:
-        # The script's own folder holds a file named like a package would shadow it.
-        sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != ROOT / "bench"]
         print(json.dumps(measure(args.measure, args.participants, args.clips)))
         return
     dbs = ["sqlite", "postgres"] if args.db == "both" else [args.db]
