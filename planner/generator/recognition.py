@@ -71,6 +71,8 @@ Evidence = dict[tuple[str, int], tuple[int, ...]]
 _MARGIN = 1e-9
 _TINY = 1e-300
 _INF = float("inf")
+#: What `_pruned` says of a child: visit it, skip it, or skip it and the rest.
+_VISIT, _SKIP, _STOP = 0, 1, 2
 #: The tangent plane's value of "no option fits": sums with it stay far below any real one.
 _NONE = -1e30
 #: The tangent plane's grid divides the time limit into about this many budgets.
@@ -948,23 +950,30 @@ class _Search:
         for o in sorted(range(len(est)), key=lambda o: (key[o], durations[o])):
             i = rows[o]
             if i < 0:
-                if self._cut(est[o], None if close_grown is None else close_grown[0], d,
-                             close_need):
-                    if self._stop(est[o]):
-                        break
-                    continue
-                self.visit(stage + 1, hold, d, gaps, names, reps, None)
+                verdict = self._pruned(est[o], None if close_grown is None else close_grown[0],
+                                       d, close_need)
+                if verdict == _STOP:
+                    break
+                if verdict == _VISIT:
+                    self.visit(stage + 1, hold, d, gaps, names, reps, None)
                 continue
             row = int(sel[i])
-            if self._cut(est[o], None if grown is None else grown[i], durations[o],
-                         table.need_list[row]):
-                if self._stop(est[o]):
-                    break
+            verdict = self._pruned(est[o], None if grown is None else grown[i], durations[o],
+                                   table.need_list[row])
+            if verdict == _STOP:
+                break
+            if verdict == _SKIP:
                 continue
             c, j = table.cls_list[row], table.owner_list[row]
             self.visit(stage, table.after[row], durations[o], ngaps[i],
                        (*names, table.names[row]), (*reps, table.reps[row]),
                        (*pos[:c], j + 1, *pos[c + 1:]))
+
+    def _pruned(self, estimate: float, grown: _Array | None, d: int, need: float) -> int:
+        """Return whether to visit a child, skip it, or skip it and every later child."""
+        if not self._cut(estimate, grown, d, need):
+            return _VISIT
+        return _STOP if self._stop(estimate) else _SKIP
 
     def _stop(self, estimate: float) -> bool:
         """Return whether every later child is cut too: children in order of estimate (no
@@ -989,10 +998,11 @@ class _Search:
         for o in sorted(range(len(est)), key=lambda o: (key[o], durations[o])):
             i = int(keep[o])
             row = int(sel[i])
-            if self._cut(est[o], None if grown is None else grown[i], durations[o],
-                         table.need_list[row]):
-                if self._stop(est[o]):
-                    break
+            verdict = self._pruned(est[o], None if grown is None else grown[i], durations[o],
+                                   table.need_list[row])
+            if verdict == _STOP:
+                break
+            if verdict == _SKIP:
                 continue
             self.visit(stage + 1, table.after[row], durations[o], ngaps[i],
                        (*names, table.names[row]), (*reps, table.reps[row]), None)
