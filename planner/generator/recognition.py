@@ -55,7 +55,7 @@ from __future__ import annotations
 import math
 import operator
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -945,29 +945,38 @@ class _Search:
         durations = [*([d] if len(close_keep) else []), *nd[keep].tolist()]
         rows = [-1] * len(close_keep) + keep.tolist()
         close_need = self._need(stage + 1, hold, False)
-        # Most promising first, so a good sequence is found early and cuts the rest;
-        # the closing child first among equals.
-        for o in sorted(range(len(est)), key=lambda o: (key[o], durations[o])):
+        def bound(o: int) -> tuple[_Array | None, float]:
             i = rows[o]
             if i < 0:
-                verdict = self._pruned(est[o], None if close_grown is None else close_grown[0],
-                                       d, close_need)
-                if verdict == _STOP:
-                    break
-                if verdict == _VISIT:
-                    self.visit(stage + 1, hold, d, gaps, names, reps, None)
+                return None if close_grown is None else close_grown[0], close_need
+            return None if grown is None else grown[i], table.need_list[int(sel[i])]
+
+        # The closing child first among equals.
+        for o in self._unpruned(est, key, durations, bound):
+            i = rows[o]
+            if i < 0:
+                self.visit(stage + 1, hold, d, gaps, names, reps, None)
                 continue
             row = int(sel[i])
-            verdict = self._pruned(est[o], None if grown is None else grown[i], durations[o],
-                                   table.need_list[row])
-            if verdict == _STOP:
-                break
-            if verdict == _SKIP:
-                continue
             c, j = table.cls_list[row], table.owner_list[row]
             self.visit(stage, table.after[row], durations[o], ngaps[i],
                        (*names, table.names[row]), (*reps, table.reps[row]),
                        (*pos[:c], j + 1, *pos[c + 1:]))
+
+    def _unpruned(self, est: list[float], key: list[Any], durations: list[int],
+                  bound: Callable[[int], tuple[_Array | None, float]]) -> Iterator[int]:
+        """Yield the children to visit, most promising first, leaving out those cut.
+
+        Most promising first, so a good sequence is found early and cuts the rest; each
+        child is judged when its turn comes, against the best found by then.
+        """
+        for o in sorted(range(len(est)), key=lambda o: (key[o], durations[o])):
+            grown, need = bound(o)
+            verdict = self._pruned(est[o], grown, durations[o], need)
+            if verdict == _STOP:
+                return
+            if verdict == _VISIT:
+                yield o
 
     def _pruned(self, estimate: float, grown: _Array | None, d: int, need: float) -> int:
         """Return whether to visit a child, skip it, or skip it and every later child."""
@@ -995,15 +1004,13 @@ class _Search:
                                                    (table, sel, None))
         est, durations = estimate[keep].tolist(), nd[keep].tolist()
         key = order[keep].tolist()
-        for o in sorted(range(len(est)), key=lambda o: (key[o], durations[o])):
+        def bound(o: int) -> tuple[_Array | None, float]:
+            i = int(keep[o])
+            return None if grown is None else grown[i], table.need_list[int(sel[i])]
+
+        for o in self._unpruned(est, key, durations, bound):
             i = int(keep[o])
             row = int(sel[i])
-            verdict = self._pruned(est[o], None if grown is None else grown[i], durations[o],
-                                   table.need_list[row])
-            if verdict == _STOP:
-                break
-            if verdict == _SKIP:
-                continue
             self.visit(stage + 1, table.after[row], durations[o], ngaps[i],
                        (*names, table.names[row]), (*reps, table.reps[row]), None)
 
