@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -127,6 +127,55 @@ def _element_span(ctx: KeyContext, job: ClipJob,
     return None
 
 
+@dataclass
+class _Assembly:
+    """Writes a set's clips from rendered segments, reusing clips that have not changed."""
+
+    out: Path
+    report: RenderReport
+    cache: SegmentCache
+    settings: RenderSettings
+    ctx: KeyContext
+    old: dict[str, ClipRecord]
+    #: Clips written in this build by segment sequence: a second clip of the same is a copy.
+    made: dict[tuple[str, ...], Path] = field(default_factory=dict)
+    joined: int = 0
+    reused: int = 0
+
+    def clip(self, job: ClipJob, keys: Sequence[str], pad: int) -> ClipRecord:
+        """Write (or keep) one clip's video and poster and return its record."""
+        seq = tuple(keys)
+        segs = [self.report.segments[k] for k in seq]
+        parts = [s.path for s in segs]
+        if pad:
+            still = _still(self.cache, segs[-1], pad, self.settings, self.ctx)
+            seq, parts = (*seq, still.stem), [*parts, still]
+        video, poster = self.out / f"{job.id}.mp4", self.out / f"{job.id}.png"
+        prev = self.old.get(job.id)
+        if (prev is not None and prev.segments == seq and video.is_file()
+                and poster.is_file()):
+            digest = prev.sha256
+            self.reused += 1
+        else:
+            if seq in self.made:
+                shutil.copyfile(self.made[seq], video)
+            else:
+                _join(parts, video)
+                self.joined += 1
+            shutil.copyfile(segs[0].poster, poster)
+            digest = sha256_file(video)
+        self.made.setdefault(seq, video)
+        frames = sum(s.frames for s in segs) + pad
+        s = self.settings
+        return ClipRecord(
+            id=job.id, kind=job.kind, property=job.property, element=job.element,
+            repetitions=job.repetitions, time_ratio=job.time_ratio, plan=job.plan,
+            duration_s=round(frames / s.fps, 4), width=s.width, height=s.height, fps=s.fps,
+            sha256=digest, path=video.name, poster=poster.name, segments=seq, frames=frames,
+            element_span=_element_span(self.ctx, job, [g.frames for g in segs]),
+            playback_speed=s.playback_speed)
+
+
 def build_set(jobs: Sequence[ClipJob], out: Path, set_name: str, settings: RenderSettings,
               workers: int | None = None, scheduler: str | None = None,
               cache: SegmentCache | None = None, allow_missing: bool = False,
@@ -146,48 +195,18 @@ def build_set(jobs: Sequence[ClipJob], out: Path, set_name: str, settings: Rende
                            f"{out}:\n{describe_failures(report)}")
     old = _previous(out)
     out.mkdir(parents=True, exist_ok=True)
-    records: list[ClipRecord] = []
-    joined = reused = 0
-    made: dict[tuple[str, ...], Path] = {}
     todo = [j for j in jobs if j.id not in skipped]
     if not todo:
         raise RenderFailed(f"no clip could be made:\n{describe_failures(report)}")
     pads = _blind_padding(todo, {j.id: sum(report.segments[k].frames for k in keys[j.id])
                                  for j in todo})
-    for job in tqdm(todo, desc="clips", unit="clip", disable=not progress):
-        seq = tuple(keys[job.id])
-        segs = [report.segments[k] for k in seq]
-        parts = [s.path for s in segs]
-        if pads.get(job.id):
-            still = _still(cache, segs[-1], pads[job.id], settings, ctx)
-            seq, parts = (*seq, still.stem), [*parts, still]
-        video, poster = out / f"{job.id}.mp4", out / f"{job.id}.png"
-        prev = old.get(job.id)
-        if (prev is not None and prev.segments == seq and video.is_file()
-                and poster.is_file()):
-            digest = prev.sha256
-            reused += 1
-        else:
-            if seq in made:
-                shutil.copyfile(made[seq], video)
-            else:
-                _join(parts, video)
-                joined += 1
-            shutil.copyfile(segs[0].poster, poster)
-            digest = sha256_file(video)
-        made.setdefault(seq, video)
-        frames = sum(s.frames for s in segs) + pads.get(job.id, 0)
-        span = _element_span(ctx, job, [s.frames for s in segs])
-        records.append(ClipRecord(
-            id=job.id, kind=job.kind, property=job.property, element=job.element,
-            repetitions=job.repetitions, time_ratio=job.time_ratio, plan=job.plan,
-            duration_s=round(frames / settings.fps, 4), width=settings.width,
-            height=settings.height, fps=settings.fps, sha256=digest, path=video.name,
-            poster=poster.name, segments=seq, frames=frames, element_span=span,
-            playback_speed=settings.playback_speed))
+    assembly = _Assembly(out, report, cache, settings, ctx, old)
+    records = [assembly.clip(job, keys[job.id], pads.get(job.id, 0))
+               for job in tqdm(todo, desc="clips", unit="clip", disable=not progress)]
     manifest = write_manifest(out / "manifest.json", set_name, records)
     _remove_stale(out, old, records)
-    return SetResult(manifest, len(records), joined, reused, report, skipped)
+    return SetResult(manifest, len(records), assembly.joined, assembly.reused, report,
+                     skipped)
 
 
 # --- whole sets from the planner's data, for the CLI and the loop ---------------------------

@@ -276,16 +276,8 @@ class SegmentRenderer:
         idx = frame_indices(ex.duration_s, len(traj.times), 1.0 / traj.dt,
                             self.settings.fps, spec.terminal, self.settings.playback_speed)
 
-        def gen() -> Iterator[np.ndarray]:
-            last = -1
-            frame: np.ndarray | None = None
-            for i in idx:
-                if i != last or frame is None:
-                    frame = self.view.show(traj.positions[i], ex.object_poses[i])
-                    last = i
-                yield frame
-
-        return gen(), len(idx), float(ex.duration_s)
+        frames = self.view.frames(traj.positions, ex.object_poses, idx)
+        return frames, len(idx), float(ex.duration_s)
 
     def render(self, spec: SegmentSpec, video: Path, poster: Path) -> tuple[int, float]:
         """Render a segment into a video and its first frame into a poster PNG."""

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 import pybullet as p
@@ -15,6 +16,9 @@ from sim.kinematics import Kinematics
 from sim.render import Camera, enable_egl, make_camera
 from sim.render_model import load_render_robot
 from sim.scene import Look, Scene, World, build_world
+
+if TYPE_CHECKING:
+    from PIL import Image
 
 #: auto = fast where it can run; egl = PyBullet's EGL plugin (Mesa's software OpenGL here);
 #: tiny = TinyRenderer drawing everything; fast = TinyRenderer drawing only the robot and
@@ -108,9 +112,6 @@ class BodyBounds:
     row: np.ndarray
     corners: np.ndarray
 
-    #: Where each visual shape's points start in `corners` (and, last, their count).
-    starts: np.ndarray = field(default_factory=lambda: np.zeros(1, int))
-
     @classmethod
     def of(cls, client: int, body: int, hull: bool = False) -> BodyBounds:
         """Collect the visual shapes' corners (or convex hull points) from PyBullet."""
@@ -130,18 +131,13 @@ class BodyBounds:
             links.append(np.full(len(local), link))
         if not corners:
             return cls(body, (), np.zeros(0, int), np.zeros((0, 3)))
-        every = np.concatenate(links)
-        ids, row = np.unique(every, return_inverse=True)
-        starts = np.cumsum([0, *(len(c) for c in corners)])
-        return cls(body, tuple(int(i) for i in ids), row.ravel(), np.concatenate(corners),
-                   starts)
+        ids, row = np.unique(np.concatenate(links), return_inverse=True)
+        return cls(body, tuple(int(i) for i in ids), row.ravel(), np.concatenate(corners))
 
-    def world(self, client: int) -> np.ndarray:
-        """Return the corners in world coordinates in the body's current state."""
-        if not self.ids:
-            return self.corners
+    def link_frames(self, client: int) -> np.ndarray:
+        """Return each link's position and xyzw quaternion (n, 7) in the current state."""
         frames: list[tuple[tuple[float, ...], tuple[float, ...]]] = []
-        if self.ids[0] == -1:
+        if self.ids and self.ids[0] == -1:
             frames.append(p.getBasePositionAndOrientation(self.body, physicsClientId=client))
         links = [i for i in self.ids if i >= 0]
         if links:
@@ -149,9 +145,23 @@ class BodyBounds:
             states = p.getLinkStates(self.body, links, computeForwardKinematics=True,
                                      physicsClientId=client)
             frames.extend((s[4], s[5]) for s in states)
-        pos = np.asarray([f[0] for f in frames], float)
-        rot = _quat_matrices(np.asarray([f[1] for f in frames], float))
-        return np.einsum("nij,nj->ni", rot[self.row], self.corners) + pos[self.row]
+        return np.asarray([(*f[0], *f[1]) for f in frames], float).reshape(-1, 7)
+
+    def world(self, client: int) -> np.ndarray:
+        """Return the corners in world coordinates in the body's current state."""
+        if not self.ids:
+            return self.corners
+        frames = self.link_frames(client)
+        rot = _quat_matrices(frames[:, 3:])
+        return np.einsum("nij,nj->ni", rot[self.row], self.corners) + frames[self.row, :3]
+
+    def only(self, links: Collection[int]) -> BodyBounds:
+        """Return the bounds of the shapes carried by the given links alone."""
+        ids = tuple(i for i in self.ids if i in links)
+        keep = np.isin(np.asarray(self.ids, int)[self.row], ids) if ids else np.zeros(
+            len(self.row), bool)
+        position = np.searchsorted(np.asarray(ids, int), np.asarray(self.ids, int)[self.row])
+        return BodyBounds(self.body, ids, position[keep], self.corners[keep])
 
 
 def _pixels(clip_from_world: np.ndarray, pts: np.ndarray, width: float,
@@ -161,6 +171,10 @@ def _pixels(clip_from_world: np.ndarray, pts: np.ndarray, width: float,
     front = clip[3] > 1e-6
     w = np.where(front, clip[3], 1.0)
     return np.c_[(clip[0] / w + 1) / 2 * width, (1 - clip[1] / w) / 2 * height], front
+
+
+#: A shadow mask: darkness in 256ths over a region (x0, y0, x1, y1) of the frame.
+_Mask = tuple[np.ndarray, tuple[int, int, int, int]]
 
 
 @dataclass
@@ -183,6 +197,10 @@ class Shadows:
     blur_px: float
     strength: float
     casters: tuple[BodyBounds, ...] = ()
+    #: While held: the still casters' filled outlines per plane, the moving casters, and the
+    #: mask itself when nothing moves.
+    _held: tuple[list[Image.Image], tuple[BodyBounds, ...], _Mask | None] | None = field(
+        default=None, repr=False)
 
     def _outlines(self, pts: np.ndarray, z: float, size: tuple[int, int]) -> np.ndarray:
         """Return (shapes, directions, 2) pixel outlines of the shapes' shadows on plane z."""
@@ -200,20 +218,56 @@ class Shadows:
         best = np.argmax(shapes @ dirs, axis=1)
         return np.take_along_axis(shapes, best[:, :, None], axis=1)
 
-    def masks(self, client: int) -> tuple[np.ndarray, tuple[int, int, int, int]] | None:
-        """Return the shadow darkness (uint8, 256ths) of a frame's region and it, or None."""
-        from PIL import Image, ImageDraw, ImageFilter
+    def _size(self) -> tuple[int, int]:
+        """Return the size of the image shadows are drawn in."""
+        return int(round(self.width * self.scale)), int(round(self.height * self.scale))
 
-        sw, sh = int(round(self.width * self.scale)), int(round(self.height * self.scale))
-        pts = np.concatenate([b.world(client) for b in self.casters])
-        layers, boxes = [], []
-        for z, _ in self.planes:
-            img = Image.new("L", (sw, sh), 0)
-            draw = ImageDraw.Draw(img)
-            for ring in self._outlines(pts, z, (sw, sh)):
-                draw.polygon(ring.ravel().tolist(), fill=255)
-            layers.append(img)
-            boxes.append(img.getbbox())
+    def _draw(self, client: int, casters: Sequence[BodyBounds],
+              base: Sequence[Image.Image] | None = None) -> list[Image.Image]:
+        """Fill the casters' shadow outlines on each plane (over copies of base if given)."""
+        from PIL import Image, ImageDraw
+
+        size = self._size()
+        layers = [b.copy() for b in base] if base else [
+            Image.new("L", size, 0) for _ in self.planes]
+        if casters:
+            pts = np.concatenate([b.world(client) for b in casters])
+            for img, (z, _) in zip(layers, self.planes, strict=True):
+                draw = ImageDraw.Draw(img)
+                for ring in self._outlines(pts, z, size):
+                    draw.polygon(ring.ravel().tolist(), fill=255)
+        return layers
+
+    def hold(self, client: int, still: Mapping[int, Collection[int]]) -> None:
+        """Draw the given links' outlines once, as they are; masks then add only the rest's."""
+        self.release()
+        parts = [(b.only(still.get(b.body, ())),
+                  b.only(frozenset(b.ids) - frozenset(still.get(b.body, ()))))
+                 for b in self.casters]
+        if not any(s.ids for s, _ in parts):
+            return
+        moving = tuple(m for _, m in parts if m.ids)
+        base = self._draw(client, [s for s, _ in parts if s.ids])
+        # With nothing moving the mask is the same on every frame: it is made once.
+        self._held = (base, moving, None if moving else self._blur(base))
+
+    def release(self) -> None:
+        """Draw every caster's outlines on every frame again."""
+        self._held = None
+
+    def masks(self, client: int) -> _Mask | None:
+        """Return the shadow darkness (uint8, 256ths) of a frame's region and it, or None."""
+        if self._held is None:
+            return self._blur(self._draw(client, self.casters))
+        base, moving, fixed = self._held
+        return self._blur(self._draw(client, moving, base)) if moving else fixed
+
+    def _blur(self, layers: Sequence[Image.Image]) -> _Mask | None:
+        """Return the blurred, merged darkness of the filled outlines and its region, or None."""
+        from PIL import Image, ImageFilter
+
+        sw, sh = self._size()
+        boxes = [img.getbbox() for img in layers]
         found = [b for b in boxes if b]
         if not found:
             return None
@@ -254,13 +308,15 @@ def _edge_blend(img: np.ndarray, threshold: int = 28) -> None:
     luma = ((wide[..., 0] * 77 + wide[..., 1] * 150 + wide[..., 2] * 29) >> 8).astype(np.int16)
     gx = np.abs(luma[1:-1, 2:] - luma[1:-1, :-2])
     gy = np.abs(luma[2:, 1:-1] - luma[:-2, 1:-1])
-    ys, xs = np.nonzero(np.maximum(gx, gy) > threshold)
-    if not len(ys):
-        return
-    ys, xs = ys + 1, xs + 1
-    total = (4 * wide[ys, xs] + wide[ys - 1, xs] + wide[ys + 1, xs] + wide[ys, xs - 1]
-             + wide[ys, xs + 1])
-    img[ys, xs] = (total + 4) >> 3
+    edge = np.maximum(gx, gy) > threshold
+    # Every inner pixel's blend at once is cheaper than gathering the edge pixels' neighbours.
+    total = wide[1:-1, 1:-1] * np.uint16(4)
+    for shifted in (wide[:-2, 1:-1], wide[2:, 1:-1], wide[1:-1, :-2], wide[1:-1, 2:]):
+        total += shifted
+    total += 4
+    total >>= 3
+    np.copyto(img[1:-1, 1:-1], total, where=np.repeat(edge[:, :, None], 3, axis=2),
+              casting="unsafe")
 
 
 @dataclass
@@ -299,8 +355,45 @@ class Fill:
         # Gain in 128ths, so 255 times it still fits 16 bits (strength up to 1).
         gain = 128 + (np.clip(lit, 0, 1) * np.float32(self.strength * 128)).astype(np.uint16)
         full = np.repeat(np.repeat(gain, 2, axis=0), 2, axis=1)[:h, :w]
-        np.copyto(rgb, np.minimum((rgb * full[..., None]) >> 7, 255).astype(np.uint8),
-                  where=mask[..., None])
+        # Gain 128 (x 1) off the mask leaves those pixels exactly as they are.
+        full = np.where(mask, full, np.uint16(128))
+        lifted = rgb.astype(np.uint16) * full[..., None]
+        lifted >>= 7
+        np.minimum(lifted, 255, out=lifted)
+        rgb[...] = lifted
+
+
+Rect = tuple[int, int, int, int]
+#: Frames one still layer serves at most: over them, the links that stay put are drawn once.
+STILL_FRAMES = 30
+
+
+def _union(a: Rect | None, b: Rect | None) -> Rect | None:
+    """Return the rectangle spanning two spans (None: one reaches the eye)."""
+    if a is None or b is None:
+        return None
+    return min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])
+
+
+def _settle(span: Rect | None) -> Rect | None:
+    """Return a span as a crop: None stays the whole frame, an inverted span draws nothing."""
+    if span is None:
+        return None
+    x0, y0, x1, y1 = span
+    return (0, 0, 0, 0) if x1 <= x0 or y1 <= y0 else span
+
+
+@dataclass
+class StillLayer:
+    """The moving bodies' links that stay put over a run of frames, drawn once for it."""
+
+    #: The span of the still links (see CompositeCamera.span).
+    span: Rect | None
+    #: Their colour and depth over the whole frame (depth 1 where they do not cover).
+    rgb: np.ndarray = field(repr=False)
+    depth: np.ndarray = field(repr=False)
+    #: Bounds of the shapes that move during the run.
+    moving: tuple[BodyBounds, ...]
 
 
 @dataclass
@@ -322,6 +415,11 @@ class CompositeCamera:
     static: np.ndarray | None = field(default=None, repr=False)
     fill: Fill | None = None
     smooth_edges: bool = False
+    #: Every visual shape of the moving bodies: body, link, index on the link, colour.
+    visuals: tuple[tuple[int, int, int, tuple[float, ...]], ...] = ()
+    #: While set (see `hold`), only the links that move are drawn per frame.
+    still: StillLayer | None = field(default=None, repr=False)
+    _hidden: set[tuple[int, int, int]] = field(default_factory=set, repr=False)
 
     @cached_property
     def _clip_from_world(self) -> np.ndarray:
@@ -329,23 +427,107 @@ class CompositeCamera:
         view = np.asarray(self.fg.view, float).reshape(4, 4).T
         return np.asarray(self.fg.projection, float).reshape(4, 4).T @ view
 
-    def crop(self) -> tuple[int, int, int, int] | None:
-        """Return the pixel rectangle (x0, y0, x1, y1) the moving bodies can cover now."""
+    def span(self, bounds: Sequence[BodyBounds]) -> Rect | None:
+        """Return the clamped pixel span of bounds (inverted off-screen; None: at the eye)."""
+        # Spans of parts join with `_union` into exactly the span of the whole: min, max,
+        # floor and clamping commute.
         c = self.fg
-        if not self.bounds:
-            return None
-        pts = np.concatenate([b.world(c.client) for b in self.bounds])
+        if not bounds:
+            return (c.width, c.height, 0, 0)
+        pts = np.concatenate([b.world(c.client) for b in bounds])
         pix, front = _pixels(self._clip_from_world, pts, c.width, c.height)
         if not front.all():
-            return None  # something at or behind the eye: draw the whole frame
+            return None
         cols, rows = pix[:, 0], pix[:, 1]
-        x0 = max(0, int(np.floor(cols.min())) - CROP_MARGIN_PX)
-        x1 = min(c.width, int(np.ceil(cols.max())) + CROP_MARGIN_PX)
-        y0 = max(0, int(np.floor(rows.min())) - CROP_MARGIN_PX)
-        y1 = min(c.height, int(np.ceil(rows.max())) + CROP_MARGIN_PX)
-        if x1 <= x0 or y1 <= y0:
-            return (0, 0, 0, 0)
-        return x0, y0, x1, y1
+        return (max(0, int(np.floor(cols.min())) - CROP_MARGIN_PX),
+                max(0, int(np.floor(rows.min())) - CROP_MARGIN_PX),
+                min(c.width, int(np.ceil(cols.max())) + CROP_MARGIN_PX),
+                min(c.height, int(np.ceil(rows.max())) + CROP_MARGIN_PX))
+
+    def _spans(self) -> tuple[Rect | None, Rect | None]:
+        """Return the frame's crop and, while a still layer is held, the moving links' crop."""
+        if self.still is None:
+            return _settle(self.span(self.bounds)) if self.bounds else None, None
+        moving = self.span(self.still.moving)
+        return _settle(_union(self.still.span, moving)), _settle(moving)
+
+    def crop(self) -> Rect | None:
+        """Return the pixel rectangle (x0, y0, x1, y1) the moving bodies can cover now."""
+        return self._spans()[0]
+
+    def _draw(self, rect: Rect) -> tuple[np.ndarray, np.ndarray]:
+        """Draw the visible shapes in a rectangle of the frame; return colour and depth."""
+        c = self.fg
+        x0, y0, x1, y1 = rect
+        w, h = x1 - x0, y1 - y0
+        # Scale and shift clip space so the rectangle fills a w x h image, which rasterises
+        # the same pixels as the full frame would there.
+        shift = np.array([[c.width / w, 0, 0, (c.width - 2 * x0 - w) / w],
+                          [0, c.height / h, 0, -(c.height - 2 * y0 - h) / h],
+                          [0, 0, 1, 0], [0, 0, 0, 1]])
+        proj = shift @ np.asarray(c.projection, float).reshape(4, 4).T
+        img = p.getCameraImage(w, h, c.view, proj.T.reshape(-1).tolist(),
+                               renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK,
+                               physicsClientId=c.client, **self.kwargs)
+        rgba = np.reshape(np.asarray(img[2], np.uint8), (h, w, 4))
+        return rgba[:, :, :3], np.reshape(np.asarray(img[3], np.float32), (h, w))
+
+    def _foreground(self, rect: Rect, moving: Rect | None) -> tuple[np.ndarray, np.ndarray]:
+        """Return colour and depth of the moving bodies in rect (a held still layer merged in)."""
+        if self.still is None:
+            return self._draw(rect)
+        x0, y0, x1, y1 = rect
+        rgb = self.still.rgb[y0:y1, x0:x1].copy()
+        depth = self.still.depth[y0:y1, x0:x1].copy()
+        m = moving if moving is not None else (0, 0, self.fg.width, self.fg.height)
+        if m[2] > m[0] and m[3] > m[1]:
+            m_rgb, m_depth = self._draw(m)
+            sub = (slice(m[1] - y0, m[3] - y0), slice(m[0] - x0, m[2] - x0))
+            nearer = m_depth < depth[sub]
+            np.copyto(rgb[sub], m_rgb, where=nearer[:, :, None])
+            np.copyto(depth[sub], m_depth, where=nearer)
+        return rgb, depth
+
+    def _show(self, links: Mapping[int, Collection[int]] | None) -> None:
+        """Draw only the shapes on the given links of each body (None: every shape)."""
+        for body, link, index, rgba in self.visuals:
+            key = (body, link, index)
+            hide = links is not None and link not in links.get(body, ())
+            if hide != (key in self._hidden):
+                colour = [*rgba[:3], 0.0] if hide else list(rgba)
+                p.changeVisualShape(body, link, shapeIndex=index, rgbaColor=colour,
+                                    physicsClientId=self.fg.client)
+                (self._hidden.add if hide else self._hidden.discard)(key)
+
+    def hold(self, still: Mapping[int, Collection[int]]) -> None:
+        """Draw the given links of each body once, as they are; frames then draw only the rest."""
+        self.release()
+        parts = [b.only(still.get(b.body, ())) for b in self.bounds]
+        if not any(b.ids for b in parts):
+            return
+        c = self.fg
+        rgb = np.zeros((c.height, c.width, 3), np.uint8)
+        depth = np.ones((c.height, c.width), np.float32)
+        span = self.span([b for b in parts if b.ids])
+        rect = _settle(span) or (0, 0, c.width, c.height)
+        if rect[2] > rect[0]:
+            self._show(still)
+            x0, y0, x1, y1 = rect
+            rgb[y0:y1, x0:x1], depth[y0:y1, x0:x1] = self._draw(rect)
+        moving = {b.body: frozenset(b.ids) - frozenset(still.get(b.body, ()))
+                  for b in self.bounds}
+        self._show(moving)
+        self.still = StillLayer(span, rgb, depth, tuple(
+            m for b in self.bounds if (m := b.only(moving[b.body])).ids))
+        if self.shadows is not None:
+            self.shadows.hold(c.client, still)
+
+    def release(self) -> None:
+        """Draw every link on every frame again."""
+        self.still = None
+        self._show(None)
+        if self.shadows is not None:
+            self.shadows.release()
 
     def _backdrop(self) -> np.ndarray:
         """Return the background with the moving bodies' shadows on floor and table."""
@@ -365,27 +547,14 @@ class CompositeCamera:
     def frame(self) -> np.ndarray:
         """Render the robot and box and put them in front of the background where nearer."""
         c = self.fg
-        rect = self.crop()
+        rect, moving = self._spans()
         x0, y0, x1, y1 = rect if rect is not None else (0, 0, c.width, c.height)
         out = self._backdrop()
-        w, h = x1 - x0, y1 - y0
-        if w == 0 or h == 0:
+        if x1 == x0 or y1 == y0:
             return out
-        # Draw only the rectangle: scale and shift clip space so it fills a w x h image,
-        # which rasterises the same pixels as the full frame would there.
-        shift = np.array([[c.width / w, 0, 0, (c.width - 2 * x0 - w) / w],
-                          [0, c.height / h, 0, -(c.height - 2 * y0 - h) / h],
-                          [0, 0, 1, 0], [0, 0, 0, 1]])
-        proj = shift @ np.asarray(c.projection, float).reshape(4, 4).T
-        img = p.getCameraImage(w, h, c.view, proj.T.reshape(-1).tolist(),
-                               renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK,
-                               physicsClientId=c.client, **self.kwargs)
-        rgba = np.reshape(np.asarray(img[2], np.uint8), (h, w, 4))
-        depth = np.reshape(np.asarray(img[3], np.float32), (h, w))
+        rgb, depth = self._foreground((x0, y0, x1, y1), moving)
         near = depth < self.depth[y0:y1, x0:x1]
-        rgb = rgba[:, :, :3]
         if self.fill is not None:
-            rgb = rgb.copy()
             self.fill.apply(rgb, depth, near, (c.width, c.height))
         np.copyto(out[y0:y1, x0:x1], rgb, where=near[:, :, None])
         if self.smooth_edges:
@@ -409,6 +578,68 @@ class View:
         self.kin.set_state(q)
         self.kin.set_object(obj)
         return self.camera.frame()
+
+    def frames(self, positions: np.ndarray, object_poses: np.ndarray,
+               indices: Sequence[int]) -> Iterator[np.ndarray]:
+        """Yield the frame of each sample index in turn (a repeated index repeats its frame)."""
+        cam = self.camera if isinstance(self.camera, CompositeCamera) else None
+        frame: np.ndarray | None = None
+        last = -1
+        try:
+            for start in range(0, len(indices), STILL_FRAMES):
+                run = indices[start:start + STILL_FRAMES]
+                if cam is not None and cam.bounds:
+                    # Links that stay put over the run are drawn once for all of its frames.
+                    still = self._still_links(cam.bounds, positions, object_poses, run)
+                    self.kin.set_state(positions[run[0]])
+                    self.kin.set_object(object_poses[run[0]])
+                    cam.hold(still)
+                for i in run:
+                    if i != last or frame is None:
+                        frame, last = self.show(positions[i], object_poses[i]), i
+                    yield frame
+        finally:
+            if cam is not None:
+                cam.release()
+
+    def _link_frames(self) -> np.ndarray:
+        """Return the position and quaternion (n, 7) of every robot link in the current state."""
+        body, client = self.kin.robot.body, self.kin.client
+        links = list(range(p.getNumJoints(body, physicsClientId=client)))
+        states = p.getLinkStates(body, links, computeForwardKinematics=True,
+                                 physicsClientId=client)
+        return np.asarray([(*s[4], *s[5]) for s in states], float).reshape(-1, 7)
+
+    @cached_property
+    def _moved_by(self) -> tuple[frozenset[int], ...]:
+        """Return, per configuration entry, the robot links whose pose changes with it."""
+        q = self.kin.neutral()
+        self.kin.set_state(q)
+        rest = self._link_frames()
+        moved = []
+        for k in range(len(q)):
+            nudged = q.copy()
+            nudged[k] += 0.1
+            self.kin.set_state(nudged)
+            changed = np.any(self._link_frames() != rest, axis=1)
+            moved.append(frozenset(int(i) for i in np.flatnonzero(changed)))
+        return tuple(moved)
+
+    def _still_links(self, bounds: Sequence[BodyBounds], positions: np.ndarray,
+                     object_poses: np.ndarray, run: Sequence[int]) -> dict[int, frozenset[int]]:
+        """Return, per body, the links whose pose is the same in every state of the run."""
+        rows = np.unique(np.asarray(run, int))
+        changing = np.flatnonzero(np.ptp(positions[rows], axis=0) > 0)
+        moved = frozenset().union(*(self._moved_by[k] for k in changing))
+        box_still = not np.ptp(object_poses[rows], axis=0).any()
+        still = {}
+        for b in bounds:
+            if b.body == self.kin.robot.body:
+                still[b.body] = frozenset(b.ids) - moved
+            else:
+                still[b.body] = frozenset(b.ids) if b.body == self.kin.world.obj and box_still \
+                    else frozenset()
+        return still
 
     def close(self) -> None:
         """Disconnect every client."""
@@ -513,6 +744,19 @@ def _fill(look: Look, cam: Camera) -> Fill | None:
                 float(c["far"]), (1 / proj[0, 0], 1 / proj[1, 1]))
 
 
+def _visuals(client: int, bodies: Sequence[int],
+             ) -> tuple[tuple[int, int, int, tuple[float, ...]], ...]:
+    """Return every visual shape of the bodies: body, link, index on the link and colour."""
+    out = []
+    for body in bodies:
+        count: dict[int, int] = {}
+        for shape in p.getVisualShapeData(body, physicsClientId=client):
+            link = int(shape[1])
+            out.append((body, link, count.get(link, 0), tuple(float(v) for v in shape[7])))
+            count[link] = count.get(link, 0) + 1
+    return tuple(out)
+
+
 def open_view(scene: Scene, width: int, height: int, renderer: str,
               model_dir: Path, look: str | None = None) -> View:
     """Open the clients a renderer needs; an EGL plugin that fails to load falls back to tiny."""
@@ -551,5 +795,6 @@ def open_view(scene: Scene, width: int, height: int, renderer: str,
                                 for b in (kin.robot.body, w.obj))
     aa = chosen.antialias or {}
     camera = CompositeCamera(fg, background, depth, _light_kwargs(bg_cam, shadow=False), bounds,
-                             shadows, lit8, static, _fill(chosen, fg), bool(aa.get("edges")))
+                             shadows, lit8, static, _fill(chosen, fg), bool(aa.get("edges")),
+                             _visuals(kin.client, (kin.robot.body, w.obj)))
     return View("fast", kin, camera, (kin.client,))
