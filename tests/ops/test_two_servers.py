@@ -169,8 +169,11 @@ def test_workers_die_with_a_server_killed_by_sigkill(ops: Any, ops_env: dict[str
     assert len(workers) >= 2, workers
     os.kill(running.proc.pid, signal.SIGKILL)  # the server alone, as the OOM killer would
     running.proc.wait()
-    deadline = time.monotonic() + 60  # a wait for the kernel, not a speed requirement
-    while any(alive(w) for w in workers) and time.monotonic() < deadline:
+    # A wait for the kernel, not a speed requirement: a dead worker's listening socket
+    # is torn down a moment after the process itself has gone.
+    deadline = time.monotonic() + 60
+    while ((any(alive(w) for w in workers) or listening(running.port))
+           and time.monotonic() < deadline):
         time.sleep(0.1)
     assert not [w for w in workers if alive(w)], "workers outlived their server"
     assert not listening(running.port), "something still listens on the server's port"
