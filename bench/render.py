@@ -5,23 +5,18 @@ from __future__ import annotations
 import argparse
 import os
 import resource
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-# Run as a script, bench/ leads sys.path and this file's name would shadow the package.
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-
-from planner.catalogue import load_catalogue  # noqa: E402
-from planner.common.files import write_json  # noqa: E402
-from planner.generator import PlanningError, plan_sequence  # noqa: E402
-from planner.timings import load_timings  # noqa: E402
-from planner.utilities import load_utilities, utilities_to_dict  # noqa: E402
-from sim.clips import ClipJob  # noqa: E402
-from sim.clipset import SetResult  # noqa: E402
-from sim.segments import RenderSettings  # noqa: E402
+from planner.catalogue import load_catalogue
+from planner.common.files import write_json
+from planner.generator import PlanningError, plan_sequence
+from planner.timings import load_timings
+from planner.utilities import load_utilities, utilities_to_dict
+from sim.clips import ClipJob
+from sim.clipset import SetResult
+from sim.segments import RenderSettings
 
 SETS_TARGET_S = 600.0
 #: The room may cost at most this many times the plain look's frame.
