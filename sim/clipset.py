@@ -12,11 +12,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from tqdm import tqdm
 
+from planner.common.files import sha256_file
 from planner.common.method import DEFAULT_RATIOS
 from sim.clips import ClipJob
 from sim.manifest import ClipRecord, ManifestError, load_manifest, write_manifest
 from sim.parallel import RenderReport, describe_failures, ensure_segments
-from sim.render import concat_mp4, sha256_file, write_mp4
+from sim.render import concat_mp4, write_mp4
 from sim.segments import KeyContext, RenderSettings, Segment, SegmentCache, SegmentSpec
 
 if TYPE_CHECKING:

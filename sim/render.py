@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import os
 import pkgutil
 import subprocess
@@ -143,15 +142,6 @@ def write_png(path: Path, frame: np.ndarray) -> None:
 
     path.parent.mkdir(parents=True, exist_ok=True)
     matplotlib.image.imsave(path, frame)
-
-
-def sha256_file(path: Path) -> str:
-    """Return a file's sha256."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def probe(path: Path) -> dict[str, object]:

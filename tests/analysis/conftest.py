@@ -68,8 +68,8 @@ def make_utilities() -> Callable[[int], dict[Clip, float]]:
 
 def _write_rating_manifest(folder: Path, clips: tuple[Clip, ...]) -> Path:
     """Write a rating clip manifest with one-byte placeholder clip files."""
+    from planner.common.files import sha256_file
     from sim.manifest import ClipRecord, write_manifest
-    from sim.render import sha256_file
 
     folder.mkdir(parents=True)
     records = []

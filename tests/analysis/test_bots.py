@@ -61,8 +61,8 @@ def _rating_clips() -> list[dict[str, Any]]:
 
 
 def _manifest(folder: Path, clip_set: str, clips: list[dict[str, Any]]) -> Path:
+    from planner.common.files import sha256_file
     from sim.manifest import ClipRecord, write_manifest
-    from sim.render import sha256_file
 
     folder.mkdir(parents=True)
     for clip in clips:

@@ -341,8 +341,8 @@ def test_a_whole_loop_with_the_element_study_replans_for_recognition(
     # Placeholder clips stand in for rendering: the stages, studies, bots, fit and replan
     # are the real ones.
     import analysis.orchestrate.loop as loop_module
+    from planner.common.files import sha256_file
     from sim.manifest import ClipRecord, write_manifest
-    from sim.render import sha256_file
 
     _needs_the_recognition_model()
     manifest = rating_manifest(tmp_path / "clips", ELEMENT_CLIPS)

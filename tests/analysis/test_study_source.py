@@ -49,8 +49,8 @@ def _invoke(args: list[str]) -> str:
 
 def _recognition_manifest(folder: Path) -> Path:
     """Write a recognition manifest: light and heavy plans at ratios 1 and 3."""
+    from planner.common.files import sha256_file
     from sim.manifest import ClipRecord, write_manifest
-    from sim.render import sha256_file
 
     folder.mkdir(parents=True)
     plans = {1.0: [("grasp from middle", 1), ("move", 1)],

@@ -8,9 +8,9 @@ from typing import Any
 
 import pytest
 
+from planner.common.files import sha256_file
 from planner.generator import plan_sequence
 from sim.manifest import ClipRecord, ManifestError, load_manifest, write_manifest
-from sim.render import sha256_file
 
 
 def _clips(folder: Path) -> list[ClipRecord]:
