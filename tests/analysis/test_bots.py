@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -375,14 +375,20 @@ class Rater:
         return {"comments": ""}
 
 
-def test_the_walker_watches_each_clip_to_its_end_before_answering() -> None:
-    study = FakeStudy(trials=3, answerable_ms=300)
+def recorded_sleep(study: FakeStudy) -> tuple[list[float], Callable[[float], None]]:
+    """Return a list of the waits asked for and a sleep that records them on the study."""
     waits: list[float] = []
 
     def sleep(seconds: float) -> None:
         waits.append(seconds)
         study.sleep(seconds)
 
+    return waits, sleep
+
+
+def test_the_walker_watches_each_clip_to_its_end_before_answering() -> None:
+    study = FakeStudy(trials=3, answerable_ms=300)
+    waits, sleep = recorded_sleep(study)
     walker = run(Walker("fake", Rater()), study, sleep=sleep)
     assert walker.refusals == [] and walker.finished
     assert len(study.stored) == 3 and len(waits) == 3
@@ -392,12 +398,7 @@ def test_the_walker_watches_each_clip_to_its_end_before_answering() -> None:
 
 def test_the_walker_waits_out_a_timing_refusal_and_sends_the_same_answer_again() -> None:
     study = FakeStudy(trials=2, answerable_ms=300, late_ms=200)
-    waits: list[float] = []
-
-    def sleep(seconds: float) -> None:
-        waits.append(seconds)
-        study.sleep(seconds)
-
+    waits, sleep = recorded_sleep(study)
     walker = run(Walker("fake", Rater()), study, sleep=sleep)
     assert walker.refusals == [] and walker.finished
     # Each trial: the advertised 0.3 s, then the 0.2 s the 409 "timing" asked for.
